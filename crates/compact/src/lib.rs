@@ -1,0 +1,1 @@
+//! shellmarch-compact (to be written)

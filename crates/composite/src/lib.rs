@@ -1,0 +1,1 @@
+//! shellmarch-composite (to be written)

@@ -1,0 +1,1 @@
+//! shellmarch-generate (to be written)

@@ -1,0 +1,1 @@
+//! shellmarch-ingest (to be written)

@@ -1,0 +1,1 @@
+//! shellmarch-march (to be written)

@@ -1,0 +1,1 @@
+//! shellmarch-render (to be written)

@@ -1,0 +1,1 @@
+//! shellmarch-shell-bvh (to be written)

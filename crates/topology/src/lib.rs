@@ -1,0 +1,1 @@
+//! shellmarch-topology (to be written)

@@ -1,0 +1,1 @@
+//! shellmarch-vk (to be written)
