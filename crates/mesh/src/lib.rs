@@ -55,21 +55,61 @@ pub enum Association {
     Cell,
 }
 
-/// A scalar field. Point fields have one value per cluster vertex; cell fields one per element
-/// in element order (tets, pyramids, wedges, hexes).
+/// A field: `components` values per point (point fields) or per element in element order
+/// (tets, pyramids, wedges, hexes; cell fields), interleaved. The renderer uses scalar fields;
+/// readers reduce vectors with [`Field::to_scalar`] when asked for a component or the magnitude,
+/// and keep all components for conversion and round trips.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Field {
     pub name: String,
     pub association: Association,
-    /// How many components the source array had (1 for scalars, 3 for vectors, ...).
-    pub source_components: usize,
+    pub components: usize,
     pub values: Vec<f64>,
 }
 
+/// Which scalar to take from a vector field.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Component {
+    Magnitude,
+    Index(usize),
+}
+
 impl Field {
-    /// The (min, max) over finite values, or `None` if there is none.
+    /// A one-component field.
+    pub fn scalar(name: impl Into<String>, association: Association, values: Vec<f64>) -> Field {
+        Field { name: name.into(), association, components: 1, values }
+    }
+    /// Number of tuples (points or cells).
+    pub fn len(&self) -> usize {
+        self.values.len() / self.components.max(1)
+    }
+    pub fn is_empty(&self) -> bool {
+        self.values.is_empty()
+    }
+    /// The scalar field for a component or the magnitude; `None` if the index is out of range.
+    /// A scalar field is returned unchanged for `Magnitude` and `Index(0)`.
+    pub fn to_scalar(&self, c: Component) -> Option<Field> {
+        let n = self.components.max(1);
+        if n == 1 && matches!(c, Component::Magnitude | Component::Index(0)) {
+            return Some(self.clone());
+        }
+        let values: Vec<f64> = match c {
+            Component::Index(k) if k < n => self.values.chunks_exact(n).map(|t| t[k]).collect(),
+            Component::Index(_) => return None,
+            Component::Magnitude => {
+                self.values.chunks_exact(n).map(|t| t.iter().map(|x| x * x).sum::<f64>().sqrt()).collect()
+            }
+        };
+        Some(Field { name: self.name.clone(), association: self.association, components: 1, values })
+    }
+    /// The (min, max) over finite values of the scalar (vectors: the magnitude), or `None`.
     pub fn range(&self) -> Option<(f64, f64)> {
-        finite_range(&self.values)
+        if self.components <= 1 {
+            finite_range(&self.values)
+        } else {
+            finite_range(&self.to_scalar(Component::Magnitude)?.values)
+        }
     }
 }
 
