@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Installs what the test suite needs on Debian 12 (bookworm), as root:
+#   - Mesa 25 lavapipe from bookworm-backports (Vulkan 1.4 with ray queries and ray-tracing
+#     pipelines; bookworm's own Mesa 22 has neither), the Vulkan loader, spirv-tools
+#   - Open MPI 4.1 and libclang (bindgen for the `mpi` crate), pkg-config
+# Other systems: install a Vulkan loader + a Vulkan driver (Mesa >= 24 lavapipe works),
+# Open MPI or MPICH development files, libclang and pkg-config.
+set -euo pipefail
+SUDO=""
+if [ "$(id -u)" != 0 ]; then SUDO="sudo"; fi
+if ! grep -rqs bookworm-backports /etc/apt/sources.list /etc/apt/sources.list.d/; then
+  uri=$(awk '/^URIs:/{print $2; exit}' /etc/apt/sources.list.d/debian.sources 2>/dev/null || true)
+  uri=${uri:-http://deb.debian.org/debian}
+  printf 'Types: deb\nURIs: %s\nSuites: bookworm-backports\nComponents: main\nSigned-By: /usr/share/keyrings/debian-archive-keyring.gpg\n' "$uri" \
+    | $SUDO tee /etc/apt/sources.list.d/bookworm-backports.sources >/dev/null
+fi
+$SUDO apt-get update -qq
+DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends \
+  libvulkan1 vulkan-tools spirv-tools libclang-dev clang libopenmpi-dev openmpi-bin pkg-config >/dev/null
+DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends \
+  -t bookworm-backports mesa-vulkan-drivers >/dev/null
+echo "installed: $(dpkg-query -W -f='${Package} ${Version}\n' mesa-vulkan-drivers libopenmpi-dev libclang-dev | tr '\n' ';')"
