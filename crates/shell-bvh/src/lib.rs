@@ -1,1 +1,273 @@
-//! shellmarch-shell-bvh (to be written)
+//! # shellmarch-shell-bvh — find where rays cross a cluster's shell
+//!
+//! A cluster's *shell* is its boundary, as outward-facing triangles (from `shellmarch-topology`).
+//! This crate builds a BVH over those triangles and answers the two queries that shell traversal
+//! (paper §III-B) needs: the nearest **exit** face along a ray (front faces culled) and, tracing
+//! back from there, the nearest **entry** face.
+//!
+//! Design choices:
+//! - The tree is an obvhs BVH2 over f32 boxes of the triangles relative to the cluster's own
+//!   origin, each box padded by a few ulps so rounding can never drop a triangle from the
+//!   traversal. The triangle test itself runs in **f64 in camera-relative coordinates**, so the
+//!   f32 tree only prunes and never decides a hit.
+//! - Culling convention (the same as Vulkan's, measured on lavapipe, see TOOLCHAIN.md): a triangle
+//!   is *front-facing* when `dot(dir, (v1−v0)×(v2−v0)) < 0`. Shell triangles are counter-clockwise
+//!   seen from outside, so front faces are where a ray enters the cluster.
+//! - Edges are inclusive with a tiny relative slack: a ray through a shell edge or vertex hits at
+//!   least one of the triangles sharing it (a double hit is harmless: the nearest is taken).
+//!
+//! GPU layouts (Vulkan acceleration structures, a compute-walkable node array) are built from the
+//! same triangles in a later step.
+//!
+//! ```
+//! use shellmarch_shell_bvh::{ShellBvh, Cull};
+//! // One triangle in the z = 0 plane, normal +z (counter-clockwise seen from +z).
+//! let pos = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]];
+//! let bvh = ShellBvh::build(&pos, &[[0, 1, 2]]);
+//! // A ray going +z leaves through it (normal along the ray: back-facing, kept by front culling).
+//! let hit = bvh.trace([0.2, 0.2, -1.0], [0.0, 0.0, 1.0], 0.0, f64::INFINITY, Cull::FrontFacing);
+//! assert_eq!(hit.map(|h| h.tri), Some(0));
+//! assert!((hit.unwrap().t - 1.0).abs() < 1e-12);
+//! // Going −z it would enter through it: culled.
+//! assert!(bvh.trace([0.2, 0.2, 1.0], [0.0, 0.0, -1.0], 0.0, f64::INFINITY, Cull::FrontFacing).is_none());
+//! ```
+
+use glam::Vec3A;
+use obvhs::aabb::Aabb;
+use obvhs::bvh2::Bvh2;
+use obvhs::ray::{Ray, RayHit};
+use obvhs::{BvhBuildParams, Boundable};
+use std::time::Duration;
+
+/// Which faces a trace ignores.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Cull {
+    /// Ignore faces whose outward normal points against the ray (`dot(dir, n) < 0`): finds exits.
+    FrontFacing,
+    /// Ignore faces whose outward normal points along the ray: finds entries.
+    BackFacing,
+    None,
+}
+
+/// A hit: the triangle's index in the shell and the ray parameter.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Hit {
+    pub tri: u32,
+    pub t: f64,
+}
+
+struct Prim(Aabb);
+impl Boundable for Prim {
+    fn aabb(&self) -> Aabb {
+        self.0
+    }
+}
+
+/// BVH over one cluster's shell.
+pub struct ShellBvh {
+    bvh: Bvh2,
+    /// Triangle vertices in f64, world coordinates, in shell order.
+    tris: Vec<[[f64; 3]; 3]>,
+    origin: [f64; 3],
+}
+
+impl ShellBvh {
+    /// Builds over triangles `tris` (indices into `positions`), counter-clockwise seen from outside.
+    pub fn build(positions: &[[f64; 3]], tris: &[[u32; 3]]) -> ShellBvh {
+        let tv: Vec<[[f64; 3]; 3]> =
+            tris.iter().map(|t| [positions[t[0] as usize], positions[t[1] as usize], positions[t[2] as usize]]).collect();
+        let mut origin = [0.0; 3];
+        if let Some(first) = tv.first() {
+            origin = first[0];
+        }
+        let prims: Vec<Prim> = tv
+            .iter()
+            .map(|t| {
+                let mut lo = [f64::INFINITY; 3];
+                let mut hi = [f64::NEG_INFINITY; 3];
+                for p in t {
+                    for k in 0..3 {
+                        let x = p[k] - origin[k];
+                        lo[k] = lo[k].min(x);
+                        hi[k] = hi[k].max(x);
+                    }
+                }
+                // Pad by a relative amount well above f32 rounding so no triangle can be pruned.
+                let pad = |x: f64| 1e-5 * x.abs().max(1e-30) + 1e-30;
+                let l = Vec3A::new(
+                    (lo[0] - pad(lo[0]) - pad(hi[0] - lo[0])) as f32,
+                    (lo[1] - pad(lo[1]) - pad(hi[1] - lo[1])) as f32,
+                    (lo[2] - pad(lo[2]) - pad(hi[2] - lo[2])) as f32,
+                );
+                let h = Vec3A::new(
+                    (hi[0] + pad(hi[0]) + pad(hi[0] - lo[0])) as f32,
+                    (hi[1] + pad(hi[1]) + pad(hi[1] - lo[1])) as f32,
+                    (hi[2] + pad(hi[2]) + pad(hi[2] - lo[2])) as f32,
+                );
+                Prim(Aabb::new(l, h))
+            })
+            .collect();
+        let bvh = if prims.is_empty() {
+            Bvh2::default()
+        } else {
+            obvhs::bvh2::builder::build_bvh2(&prims, BvhBuildParams::fast_build(), &mut Duration::default())
+        };
+        ShellBvh { bvh, tris: tv, origin }
+    }
+
+    pub fn len(&self) -> usize {
+        self.tris.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.tris.is_empty()
+    }
+
+    /// Bytes held (nodes, indices, triangle copies).
+    pub fn bytes(&self) -> usize {
+        self.bvh.nodes.len() * std::mem::size_of::<obvhs::bvh2::node::Bvh2Node>()
+            + self.bvh.primitive_indices.len() * 4
+            + self.tris.len() * 72
+    }
+
+    /// Nearest hit with `tmin < t < tmax` along `o + t·d` (world coordinates, f64).
+    pub fn trace(&self, o: [f64; 3], d: [f64; 3], tmin: f64, tmax: f64, cull: Cull) -> Option<Hit> {
+        if self.tris.is_empty() {
+            return None;
+        }
+        let ro = Vec3A::new((o[0] - self.origin[0]) as f32, (o[1] - self.origin[1]) as f32, (o[2] - self.origin[2]) as f32);
+        let rd = Vec3A::new(d[0] as f32, d[1] as f32, d[2] as f32);
+        // The f32 ray only prunes boxes; give it an open interval so rounding cannot prune a hit.
+        let ray = Ray::new(ro, rd, 0.0, f32::INFINITY);
+        let mut best: Option<Hit> = None;
+        let mut rh = RayHit::none();
+        self.bvh.ray_traverse(ray, &mut rh, |_r, id| {
+            let tri = self.bvh.primitive_indices[id];
+            if let Some(t) = intersect(&self.tris[tri as usize], o, d, cull) {
+                if t > tmin && t < tmax && best.is_none_or(|b| t < b.t || (t == b.t && tri < b.tri)) {
+                    best = Some(Hit { tri, t });
+                }
+            }
+            // Prune with a padded f32 copy of the best f64 t: rounding can only keep more boxes.
+            match best {
+                Some(b) => ((b.t * (1.0 + 1e-5)).abs() + 1e-6 * b.t.abs().max(1.0)) as f32,
+                None => f32::INFINITY,
+            }
+        });
+        best
+    }
+}
+
+/// f64 ray/triangle test with culling; inclusive edges with a relative slack of 1e-12.
+pub fn intersect(tri: &[[f64; 3]; 3], o: [f64; 3], d: [f64; 3], cull: Cull) -> Option<f64> {
+    let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+    let cross = |a: [f64; 3], b: [f64; 3]| [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
+    let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    // Camera-relative vertices keep precision for far-from-origin meshes.
+    let a = sub(tri[0], o);
+    let b = sub(tri[1], o);
+    let c = sub(tri[2], o);
+    let n = cross(sub(b, a), sub(c, a));
+    let dn = dot(d, n);
+    match cull {
+        Cull::FrontFacing if dn < 0.0 => return None,
+        Cull::BackFacing if dn > 0.0 => return None,
+        _ => {}
+    }
+    if dn == 0.0 {
+        return None;
+    }
+    // Barycentrics via scalar triple products (signed volumes with the ray).
+    let w0 = dot(d, cross(b, c));
+    let w1 = dot(d, cross(c, a));
+    let w2 = dot(d, cross(a, b));
+    let sum = w0 + w1 + w2;
+    let slack = -1e-12 * (w0.abs() + w1.abs() + w2.abs());
+    let inside = if sum > 0.0 {
+        w0 >= slack && w1 >= slack && w2 >= slack
+    } else {
+        -w0 >= slack && -w1 >= slack && -w2 >= slack
+    };
+    if !inside {
+        return None;
+    }
+    let t = dot(a, n) / dn;
+    t.is_finite().then_some(t)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Unit cube shell, 12 triangles, counter-clockwise from outside.
+    fn cube() -> (Vec<[f64; 3]>, Vec<[u32; 3]>) {
+        let p: Vec<[f64; 3]> = (0..8).map(|i| [(i & 1) as f64, ((i >> 1) & 1) as f64, ((i >> 2) & 1) as f64]).collect();
+        // quads CCW from outside, bit-indexed vertices
+        let quads = [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]];
+        let mut t = Vec::new();
+        for q in quads {
+            t.push([q[0], q[1], q[2]]);
+            t.push([q[0], q[2], q[3]]);
+        }
+        (p, t)
+    }
+
+    #[test]
+    fn exit_and_entry_of_a_cube_match_the_analytic_chord() {
+        let (p, t) = cube();
+        let bvh = ShellBvh::build(&p, &t);
+        let mut state = 12345u64;
+        let mut rnd = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for _ in 0..2000 {
+            let o = [-2.0, rnd() * 3.0 - 1.0, rnd() * 3.0 - 1.0];
+            let target = [0.5, rnd(), rnd()];
+            let mut d = [target[0] - o[0], target[1] - o[1], target[2] - o[2]];
+            let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            d.iter_mut().for_each(|x| *x /= l);
+            // Slab method: independent analytic chord.
+            let (mut t0, mut t1) = (f64::NEG_INFINITY, f64::INFINITY);
+            for k in 0..3 {
+                let a = (0.0 - o[k]) / d[k];
+                let b = (1.0 - o[k]) / d[k];
+                t0 = t0.max(a.min(b));
+                t1 = t1.min(a.max(b));
+            }
+            let exit = bvh.trace(o, d, 0.0, f64::INFINITY, Cull::FrontFacing).expect("ray aimed at the cube");
+            assert!((exit.t - t1).abs() < 1e-12, "exit {} vs {}", exit.t, t1);
+            let po = [o[0] + exit.t * d[0], o[1] + exit.t * d[1], o[2] + exit.t * d[2]];
+            let back = bvh.trace(po, [-d[0], -d[1], -d[2]], 0.0, exit.t, Cull::FrontFacing).expect("entry");
+            assert!((exit.t - back.t - t0).abs() < 1e-12, "entry {} vs {}", exit.t - back.t, t0);
+        }
+    }
+
+    #[test]
+    fn rays_through_shared_edges_and_vertices_still_hit() {
+        let (p, t) = cube();
+        let bvh = ShellBvh::build(&p, &t);
+        // Through the diagonal edge of the x = 1 face and through corner-adjacent edges.
+        for target in [[1.0, 0.5, 0.5], [1.0, 0.0, 0.5], [1.0, 1.0, 1.0], [1.0, 0.25, 0.25]] {
+            let o = [0.5, 0.5, 0.5];
+            let d0 = [target[0] - o[0], target[1] - o[1], target[2] - o[2]];
+            let l = (d0.iter().map(|x| x * x).sum::<f64>()).sqrt();
+            let d = [d0[0] / l, d0[1] / l, d0[2] / l];
+            let h = bvh.trace(o, d, 0.0, f64::INFINITY, Cull::FrontFacing);
+            assert!(h.is_some_and(|h| (h.t - l).abs() < 1e-12), "missed {target:?}: {h:?}");
+        }
+    }
+
+    #[test]
+    fn far_from_origin_keeps_precision() {
+        let (mut p, t) = cube();
+        for q in &mut p {
+            for x in q.iter_mut() {
+                *x += 1e5;
+            }
+        }
+        let bvh = ShellBvh::build(&p, &t);
+        let o = [1e5 - 3.0, 1e5 + 0.3, 1e5 + 0.7];
+        let h = bvh.trace(o, [1.0, 0.0, 0.0], 0.0, f64::INFINITY, Cull::FrontFacing).unwrap();
+        assert!((h.t - 4.0).abs() < 1e-9, "{}", h.t);
+    }
+}
