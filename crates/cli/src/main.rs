@@ -1,1 +1,324 @@
-fn main() {}
+//! `shellmarch` — render huge unstructured meshes where they are.
+//!
+//! Subcommands: `render`, `mesh info`, `generate`, `demo`. Logs go to stderr (`RUST_LOG` or
+//! `-v` for more); machine-readable output goes to stdout (`--json`) or files.
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use serde_json::json;
+use shellmarch_composite::Comm;
+use shellmarch_mesh::ElemType;
+use std::path::{Path, PathBuf};
+
+#[derive(Parser)]
+#[command(name = "shellmarch", version, about = "Data-parallel direct volume rendering of huge unstructured meshes")]
+struct Cli {
+    /// More log output (-v: debug, -vv: trace).
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    verbose: u8,
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Render a scene file (alone or under mpirun).
+    Render(RenderArgs),
+    /// Inspect meshes.
+    Mesh {
+        #[command(subcommand)]
+        cmd: MeshCmd,
+    },
+    /// Generate demo and test meshes (`lander` or a hard case).
+    Generate(GenerateArgs),
+    /// Generate the demo lander (cached), render it, write demo.png.
+    Demo(DemoArgs),
+}
+
+#[derive(Args)]
+struct RenderArgs {
+    scene: PathBuf,
+    /// EXR output (RGBA premultiplied f32, Z, fragments, steps).
+    #[arg(short, long)]
+    output: Option<PathBuf>,
+    /// PNG output (over the background, sRGB).
+    #[arg(long)]
+    png: Option<PathBuf>,
+    /// JSON report.
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// PNG heat map of fragments per pixel across ranks.
+    #[arg(long)]
+    heatmap: Option<PathBuf>,
+    /// Frames to render after the warm-up frame.
+    #[arg(long, default_value_t = 0)]
+    frames: usize,
+    /// Total orbit angle in degrees over the frames.
+    #[arg(long, default_value_t = 0.0)]
+    orbit: f64,
+}
+
+#[derive(Subcommand)]
+enum MeshCmd {
+    /// Counts per type, clusters, bounds, fields and ranges, validation, bytes.
+    Info {
+        path: PathBuf,
+        /// Machine-readable output (stable keys, see docs/cli.md).
+        #[arg(long)]
+        json: bool,
+        /// Split a single file into clusters by this cell array.
+        #[arg(long)]
+        clusters_by: Option<String>,
+    },
+}
+
+#[derive(Args)]
+struct GenerateArgs {
+    /// `lander`, or a hard case: slivers, nonplanar_hex, seam_gap, seam_overlap, inverted, offset_1e5, ...
+    what: String,
+    #[arg(long, default_value_t = 200_000)]
+    elements: usize,
+    #[arg(long, default_value_t = 8)]
+    clusters: usize,
+    /// graph | interleaved | sfc
+    #[arg(long, default_value = "graph")]
+    partition: String,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Output .pvtu (pieces beside it) or .vtu (single cluster only).
+    #[arg(short, long)]
+    output: PathBuf,
+    /// zlib-compress the data blocks.
+    #[arg(long)]
+    zlib: bool,
+}
+
+#[derive(Args)]
+struct DemoArgs {
+    /// Where the generated lander is cached.
+    #[arg(long, default_value = "demo-cache")]
+    cache: PathBuf,
+    #[arg(long, default_value_t = 200_000)]
+    elements: usize,
+    #[arg(long, default_value_t = 384)]
+    size: u32,
+    #[arg(short, long, default_value = "demo.png")]
+    output: PathBuf,
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let level = match cli.verbose {
+        0 => "info",
+        1 => "debug",
+        _ => "trace",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).init();
+    let comm = make_comm();
+    let res = match cli.cmd {
+        Cmd::Render(a) => cmd_render(&a, comm.as_ref()),
+        Cmd::Mesh { cmd: MeshCmd::Info { path, json, clusters_by } } => cmd_info(&path, json, clusters_by),
+        Cmd::Generate(a) => cmd_generate(&a),
+        Cmd::Demo(a) => cmd_demo(&a, comm.as_ref()),
+    };
+    if let Err(e) = res {
+        let msg = format!("error: {e:#}");
+        if comm.size() > 1 {
+            // Other ranks may be waiting in a collective: stop them all.
+            comm.abort(&format!("rank {}: {msg}", comm.rank()));
+        }
+        eprintln!("{msg}");
+        std::process::exit(1);
+    }
+}
+
+fn make_comm() -> Box<dyn Comm> {
+    #[cfg(feature = "mpi")]
+    {
+        if let Some(c) = shellmarch_composite::MpiComm::init() {
+            return Box::new(c);
+        }
+    }
+    Box::new(shellmarch_composite::LocalComm)
+}
+
+fn cmd_render(a: &RenderArgs, comm: &dyn Comm) -> Result<()> {
+    let scene = shellmarch_render::scene::Scene::load(&a.scene)?;
+    if a.output.is_none() && a.png.is_none() && a.report.is_none() {
+        bail!("nothing to write: give -o out.exr, --png out.png and/or --report report.json");
+    }
+    let opts = shellmarch_render::RenderOptions {
+        exr: a.output.clone(),
+        png: a.png.clone(),
+        report: a.report.clone(),
+        heatmap: a.heatmap.clone(),
+        frames: a.frames,
+        orbit_deg: a.orbit,
+    };
+    let report = shellmarch_render::render(&scene, comm, &opts)?;
+    if let Some(r) = report {
+        summary(&r);
+    }
+    Ok(())
+}
+
+/// One screen of human summary on stderr.
+fn summary(r: &shellmarch_render::Report) {
+    let elements: u64 = r.per_rank.iter().map(|x| x.elements).sum();
+    let clusters: usize = r.per_rank.iter().map(|x| x.clusters.len()).sum();
+    let skipped: usize = r.per_rank.iter().map(|x| x.clusters_skipped_empty.len()).sum();
+    eprintln!("shellmarch render: {}x{} px, {} rank(s), backend {} ({}), traversal {}", r.width, r.height, r.ranks, r.backend, r.device, r.traversal);
+    eprintln!("  mesh: {elements} elements in {clusters} clusters ({skipped} skipped: transparent under the transfer function)");
+    eprintln!("  mode {}{}, compositor {}, fragments {}", r.mode, r.step.map(|s| format!(" (step {s:.4e})")).unwrap_or_default(), r.compositor, r.fragments);
+    eprintln!("  fragments per pixel: max {} mean {:.2}; lost segments {}", r.fragments_max_per_pixel_all_ranks, r.fragments_mean_per_pixel_all_ranks, r.lost_segments);
+    for p in &r.per_rank {
+        let st = |k: &str| p.stages_s.get(k).copied().unwrap_or(0.0);
+        eprintln!(
+            "  rank {}: {} elements, load {:.2}s topology {:.2}s bvh {:.2}s trace+march {:.2}s composite {:.3}s, {} segments, {} element steps",
+            p.rank, p.elements, st("load"), st("topology"), st("bvh_build"), st("traversal_and_marching"), st("compositing"), p.frame.segments, p.frame.element_steps
+        );
+    }
+    if r.frame_times_s.len() > 1 {
+        let f = &r.frame_times_s[1..];
+        eprintln!("  frames after warm-up: {} , mean {:.3}s", f.len(), f.iter().sum::<f64>() / f.len() as f64);
+    }
+    eprintln!("  total {:.2}s", r.total_s);
+}
+
+fn cmd_info(path: &Path, as_json: bool, clusters_by: Option<String>) -> Result<()> {
+    let opts = shellmarch_ingest::ReadOptions { clusters_by, progress: !as_json, ..Default::default() };
+    let res = shellmarch_ingest::read(path, &opts)?;
+    let mesh = &res.mesh;
+    let v = mesh.validate();
+    let mut cells = serde_json::Map::new();
+    let mut inverted = serde_json::Map::new();
+    for t in ElemType::ALL {
+        cells.insert(t.name().into(), json!(mesh.count(t)));
+        inverted.insert(t.name().into(), json!(v.inverted.get(t)));
+    }
+    let mut fields = serde_json::Map::new();
+    let mut field_info = serde_json::Map::new();
+    for name in mesh.field_names() {
+        let f = mesh.clusters.iter().find_map(|c| c.field(&name)).expect("listed");
+        let r = mesh.field_range(&name).map(|(a, b)| json!([a, b])).unwrap_or(json!(null));
+        fields.insert(name.clone(), r);
+        field_info.insert(name.clone(), json!({"association": f.association, "components": f.components}));
+    }
+    let b = mesh.bytes();
+    let out = json!({
+        "points": mesh.points(),
+        "cells": cells,
+        "clusters": mesh.clusters.len(),
+        "bounds": mesh.bounds().map(|b| b.to_vec()).unwrap_or_default(),
+        "fields": fields,
+        "field_info": field_info,
+        "validation": {
+            "inverted": v.inverted_total(),
+            "degenerate": v.degenerate_total(),
+            "nonfinite": v.nonfinite,
+            "skipped_cells": res.skipped_cells,
+            "index_out_of_range": v.index_out_of_range,
+            "inverted_by_type": inverted,
+            "inverted_examples": v.inverted_examples.iter().map(|(c, t, i)| json!({"cluster": c, "type": t.name(), "index": i})).collect::<Vec<_>>(),
+        },
+        "skipped_by_kind": res.skipped_by_kind,
+        "ghost_cells_dropped": res.ghost_cells_dropped,
+        "format": res.format,
+        "global_ids": mesh.clusters.first().map(|c| json!(c.global_id_source)).unwrap_or(json!(null)),
+        "bytes": {"positions": b.positions, "global_ids": b.global_ids, "elements": b.elements, "fields": b.fields, "total": b.total()},
+    });
+    if as_json {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!("{}: {}", path.display(), res.format);
+        println!("  points {}   clusters {}", mesh.points(), mesh.clusters.len());
+        for t in ElemType::ALL {
+            println!("  {:<11} {:>12}   inverted {}", t.name(), mesh.count(t), v.inverted.get(t));
+        }
+        if let Some(b) = mesh.bounds() {
+            println!("  bounds [{:.6}, {:.6}, {:.6}] .. [{:.6}, {:.6}, {:.6}]", b[0], b[1], b[2], b[3], b[4], b[5]);
+        }
+        for (k, r) in &fields {
+            println!("  field {k}: {r}");
+        }
+        println!(
+            "  validation: {} inverted, {} degenerate, {} non-finite, {} out-of-range indices, {} skipped cells, {} ghost cells dropped",
+            v.inverted_total(),
+            v.degenerate_total(),
+            v.nonfinite,
+            v.index_out_of_range,
+            res.skipped_cells,
+            res.ghost_cells_dropped
+        );
+        println!("  bytes: {:.1} MiB", b.total() as f64 / 1048576.0);
+    }
+    Ok(())
+}
+
+fn generate_mesh(what: &str, elements: usize, clusters: usize, partition: &str, seed: u64) -> Result<shellmarch_mesh::Mesh> {
+    if what == "lander" {
+        let part: shellmarch_generate::Partition = partition.parse().map_err(|e| anyhow::anyhow!("--partition {partition}: {e:?}"))?;
+        let p = shellmarch_generate::LanderParams { elements, clusters, partition: part, seed };
+        let bar = indicatif::ProgressBar::new(1000);
+        bar.set_style(indicatif::ProgressStyle::with_template("{msg:>12} [{bar:40}] {percent}% {elapsed}").unwrap());
+        let mesh = shellmarch_generate::lander_with_progress(&p, &|stage: &str, f: f64| {
+            bar.set_message(stage.to_string());
+            bar.set_position((f.clamp(0.0, 1.0) * 1000.0) as u64);
+        })
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+        bar.finish_and_clear();
+        Ok(mesh)
+    } else if shellmarch_generate::HARD_CASES.contains(&what) {
+        shellmarch_generate::hard_case(what).map_err(|e| anyhow::anyhow!("{e}"))
+    } else {
+        bail!("unknown mesh `{what}`: use `lander` or one of {}", shellmarch_generate::HARD_CASES.join(", "))
+    }
+}
+
+fn write_mesh(mesh: &shellmarch_mesh::Mesh, out: &Path, zlib: bool) -> Result<()> {
+    let wo = shellmarch_ingest::WriteOptions { zlib };
+    match out.extension().and_then(|e| e.to_str()) {
+        Some("pvtu") => shellmarch_ingest::write_pvtu(out, mesh, &wo)?,
+        Some("vtu") if mesh.clusters.len() == 1 => shellmarch_ingest::write_vtu(out, &mesh.clusters[0], &wo)?,
+        Some("vtu") => bail!("{}: a .vtu holds one cluster; this mesh has {} — write a .pvtu", out.display(), mesh.clusters.len()),
+        _ => bail!("{}: output must end in .pvtu or .vtu", out.display()),
+    }
+    Ok(())
+}
+
+fn cmd_generate(a: &GenerateArgs) -> Result<()> {
+    let t = std::time::Instant::now();
+    let mesh = generate_mesh(&a.what, a.elements, a.clusters, &a.partition, a.seed)?;
+    tracing::info!("generated {} elements, {} points, {} clusters in {:.2}s", mesh.elements(), mesh.points(), mesh.clusters.len(), t.elapsed().as_secs_f64());
+    write_mesh(&mesh, &a.output, a.zlib)?;
+    tracing::info!("wrote {}", a.output.display());
+    Ok(())
+}
+
+fn cmd_demo(a: &DemoArgs, comm: &dyn Comm) -> Result<()> {
+    std::fs::create_dir_all(&a.cache).with_context(|| format!("{}: cannot create cache folder", a.cache.display()))?;
+    let mesh_path = a.cache.join(format!("lander_{}_8_graph_1.pvtu", a.elements));
+    if comm.rank() == 0 && !mesh_path.exists() {
+        tracing::info!("generating the demo lander ({} elements) into {}", a.elements, mesh_path.display());
+        let mesh = generate_mesh("lander", a.elements, 8, "graph", 1)?;
+        write_mesh(&mesh, &mesh_path, false)?;
+    }
+    let scene_path = a.cache.join("demo.toml");
+    let scene_text = format!(
+        "# Written by `shellmarch demo`. No [camera]: the camera frames the mesh bounds.\n[mesh]\npath = \"{}\"\nfield = \"pressure\"\n\n[transfer_function]\npreset = \"Cool to Warm\"\n\n[render]\nmode = \"volume\"\nbackground = [1.0, 1.0, 1.0, 1.0]\n",
+        mesh_path.file_name().unwrap().to_string_lossy(),
+    );
+    if comm.rank() == 0 {
+        std::fs::write(&scene_path, &scene_text).with_context(|| format!("{}: cannot write", scene_path.display()))?;
+    }
+    let scene = shellmarch_render::scene::Scene::parse(&scene_text, &scene_path)?;
+    let mut scene = scene;
+    scene.mesh.path = a.cache.join(&scene.mesh.path);
+    let opts = shellmarch_render::RenderOptions { png: Some(a.output.clone()), exr: Some(a.output.with_extension("exr")), default_size: Some((a.size, a.size)), ..Default::default() };
+    if let Some(r) = shellmarch_render::render(&scene, comm, &opts)? {
+        summary(&r);
+        eprintln!("wrote {} and {}", a.output.display(), a.output.with_extension("exr").display());
+    }
+    Ok(())
+}

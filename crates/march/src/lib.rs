@@ -1,1 +1,470 @@
-//! shellmarch-march (to be written)
+//! # shellmarch-march — element marching and volume integration (paper §III-C)
+//!
+//! From a ray segment's entry (a shell triangle's element and face), the marcher walks element to
+//! element through the connectivity, finds each element's exit face with 2D orientation tests in
+//! a ray-centric frame, and integrates the one optical model ([`TransferFunction`]) along the
+//! chord, returning the segment's premultiplied RGBA — a *fragment*.
+//!
+//! Watertightness: a vertex's ray-centric coordinates depend only on the vertex and the ray, and
+//! the edge function `E(a, b) = a.x·b.y − a.y·b.x` is exactly antisymmetric in floating point, so
+//! two faces sharing an edge always disagree about which side of it the ray passes; an exact zero
+//! (ray through an edge or vertex) is broken by the global ids of the edge's end points, the same
+//! way on both sides. Quads are split by `shellmarch_topology::split_quad`, the rule the shell
+//! uses, so a ray can never slip between two elements or be claimed by neither.
+//!
+//! This crate is the shared math and the CPU path; the compute shader in `shaders/` follows it.
+
+mod optics;
+pub mod shape;
+
+pub use optics::{Accum, TransferFunction, MAX_OPACITY};
+
+use serde::{Deserialize, Serialize};
+use shellmarch_mesh::{Association, Cluster, ElemType, FACE_NONE};
+use shellmarch_topology::{split_quad, unpack, Connectivity};
+
+/// What a ray segment computes.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    /// Samples at t_k = k·dt on one global grid along each ray.
+    Volume { dt: f64 },
+    /// The same model integrated along each element's chord without dt.
+    Exact,
+    /// Total length of the ray inside the mesh.
+    PathLength,
+    /// Number of elements the ray visits.
+    ElementCount,
+}
+
+/// A ray with its ray-centric frame: `u`, `v`, `d` right-handed and orthonormal.
+#[derive(Clone, Copy, Debug)]
+pub struct RayFrame {
+    pub o: [f64; 3],
+    pub d: [f64; 3],
+    u: [f64; 3],
+    v: [f64; 3],
+}
+
+impl RayFrame {
+    /// `d` must be non-zero; it is normalised.
+    pub fn new(o: [f64; 3], d: [f64; 3]) -> RayFrame {
+        let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        let d = [d[0] / l, d[1] / l, d[2] / l];
+        // Duff et al.'s branchless orthonormal basis.
+        let sign = 1f64.copysign(d[2]);
+        let a = -1.0 / (sign + d[2]);
+        let b = d[0] * d[1] * a;
+        let u = [1.0 + sign * d[0] * d[0] * a, sign * b, -sign * d[0]];
+        let v = [b, sign + d[1] * d[1] * a, -d[1]];
+        RayFrame { o, d, u, v }
+    }
+
+    /// Ray-centric coordinates of a world point: (x, y) across the ray, z along it.
+    #[inline]
+    pub fn project(&self, p: [f64; 3]) -> [f64; 3] {
+        let q = [p[0] - self.o[0], p[1] - self.o[1], p[2] - self.o[2]];
+        [
+            q[0] * self.u[0] + q[1] * self.u[1] + q[2] * self.u[2],
+            q[0] * self.v[0] + q[1] * self.v[1] + q[2] * self.v[2],
+            q[0] * self.d[0] + q[1] * self.d[1] + q[2] * self.d[2],
+        ]
+    }
+
+    #[inline]
+    pub fn at(&self, t: f64) -> [f64; 3] {
+        [self.o[0] + t * self.d[0], self.o[1] + t * self.d[1], self.o[2] + t * self.d[2]]
+    }
+}
+
+/// One cluster as the marcher needs it.
+pub struct MarchCluster<'a> {
+    pub cluster: &'a Cluster,
+    pub conn: &'a Connectivity,
+    /// The rendered scalar: per vertex or per element (element order).
+    pub scalar: &'a [f64],
+    pub association: Association,
+    /// Element-order offsets of each type (for cell scalars).
+    pub type_offset: [usize; 4],
+}
+
+impl<'a> MarchCluster<'a> {
+    pub fn new(cluster: &'a Cluster, conn: &'a Connectivity, scalar: &'a [f64], association: Association) -> Self {
+        let mut type_offset = [0; 4];
+        for t in ElemType::ALL {
+            type_offset[t as usize] = cluster.elements.type_offset(t);
+        }
+        MarchCluster { cluster, conn, scalar, association, type_offset }
+    }
+}
+
+/// Parameters shared by all segments of a frame.
+#[derive(Clone, Debug)]
+pub struct MarchParams {
+    pub mode: Mode,
+    pub tf: TransferFunction,
+    /// Stop a segment once its opacity reaches this.
+    pub early_termination: f64,
+    /// Hard limit on elements visited per segment (bad meshes never hang the renderer).
+    pub max_steps: u32,
+}
+
+/// What one segment produced.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SegmentResult {
+    /// Premultiplied RGBA (for `PathLength`/`ElementCount`: the value in RGB, A = 0).
+    pub rgba: [f64; 4],
+    /// Ray parameter where the march left the cluster (or stopped).
+    pub t_out: f64,
+    pub steps: u32,
+    /// The march could not find an exit face (numerical failure) or hit the step limit.
+    pub lost: bool,
+}
+
+struct Elem {
+    t: ElemType,
+    i: usize,
+    ids: [u32; 8],
+    /// Ray-centric coordinates of the vertices.
+    p: [[f64; 3]; 8],
+}
+
+impl<'a> MarchCluster<'a> {
+    fn load(&self, ray: &RayFrame, t: ElemType, i: usize) -> Elem {
+        let v = self.cluster.elements.vertices(t, i);
+        let mut ids = [0u32; 8];
+        let mut p = [[0.0; 3]; 8];
+        for (k, &vi) in v.iter().enumerate() {
+            ids[k] = vi;
+            p[k] = ray.project(self.cluster.positions[vi as usize]);
+        }
+        Elem { t, i, ids, p }
+    }
+
+    /// Positive side of directed edge a→b (ties broken by global id, antisymmetric).
+    #[inline]
+    fn pos(&self, e: &Elem, a: usize, b: usize) -> bool {
+        let (pa, pb) = (e.p[a], e.p[b]);
+        let x = pa[0] * pb[1] - pa[1] * pb[0];
+        if x != 0.0 {
+            x > 0.0
+        } else {
+            let g = &self.cluster.global_ids;
+            g[e.ids[a] as usize] < g[e.ids[b] as usize]
+        }
+    }
+
+    /// Does the ray leave through triangle (a,b,c) (slots, CCW from outside)? Returns its t.
+    #[inline]
+    fn exit_tri(&self, e: &Elem, a: usize, b: usize, c: usize) -> Option<f64> {
+        if !(self.pos(e, a, b) && self.pos(e, b, c) && self.pos(e, c, a)) {
+            return None;
+        }
+        let ed = |x: usize, y: usize| e.p[x][0] * e.p[y][1] - e.p[x][1] * e.p[y][0];
+        let (wa, wb, wc) = (ed(b, c), ed(c, a), ed(a, b));
+        let s = wa + wb + wc;
+        let t = if s > 0.0 {
+            (wa * e.p[a][2] + wb * e.p[b][2] + wc * e.p[c][2]) / s
+        } else {
+            // Ray in the face's plane (grazing): leave at the face's farthest point.
+            e.p[a][2].max(e.p[b][2]).max(e.p[c][2])
+        };
+        Some(t)
+    }
+
+    /// The exit face (VTK face index) and t, ignoring `entry`; the nearest one past `t_in`.
+    fn exit_face(&self, e: &Elem, entry: usize, t_in: f64) -> Option<(usize, f64)> {
+        let mut best: Option<(usize, f64)> = None;
+        let g = &self.cluster.global_ids;
+        let tol = 1e-12 * (t_in.abs() + 1.0);
+        for (f, fv) in e.t.faces().iter().enumerate() {
+            if f == entry {
+                continue;
+            }
+            let mut consider = |t: Option<f64>| {
+                if let Some(t) = t {
+                    if t >= t_in - tol && best.is_none_or(|b| t < b.1) {
+                        best = Some((f, t));
+                    }
+                }
+            };
+            if fv.len() == 3 {
+                consider(self.exit_tri(e, fv[0] as usize, fv[1] as usize, fv[2] as usize));
+            } else {
+                let slots = [fv[0] as usize, fv[1] as usize, fv[2] as usize, fv[3] as usize];
+                for tri in split_slots(slots, &e.ids, g) {
+                    consider(self.exit_tri(e, tri[0], tri[1], tri[2]));
+                }
+            }
+        }
+        best
+    }
+
+    /// The face of element (t, i) whose vertex set equals face `f` of `from`.
+    fn matching_face(&self, from: &Elem, f: usize, t: ElemType, i: usize) -> Option<usize> {
+        let fv = from.t.faces()[f];
+        let mut want = [u32::MAX; 4];
+        for (k, &s) in fv.iter().enumerate() {
+            want[k] = from.ids[s as usize];
+        }
+        want.sort_unstable();
+        let v = self.cluster.elements.vertices(t, i);
+        t.faces().iter().position(|g| {
+            if g.len() != fv.len() {
+                return false;
+            }
+            let mut have = [u32::MAX; 4];
+            for (k, &s) in g.iter().enumerate() {
+                have[k] = v[s as usize];
+            }
+            have.sort_unstable();
+            have == want
+        })
+    }
+
+    fn scalar_at(&self, e: &Elem, q_world: [f64; 3], pts_world: &[[f64; 3]]) -> f64 {
+        match self.association {
+            Association::Cell => self.scalar[self.type_offset[e.t as usize] + e.i],
+            Association::Point => {
+                let n = e.t.num_vertices();
+                let w = shape::locate(e.t, &pts_world[..n], q_world);
+                (0..n).map(|k| w[k] * self.scalar[e.ids[k] as usize]).sum()
+            }
+        }
+    }
+
+    /// Marches one segment that enters element `rec` (packed) through face `entry_face` at
+    /// `t_in`, and integrates it. The caller supplies the segment's ray.
+    pub fn march(&self, ray: &RayFrame, rec: u32, entry_face: usize, t_in: f64, prm: &MarchParams) -> SegmentResult {
+        let (mut t, mut i) = {
+            let (t, i) = unpack(rec);
+            (t, i as usize)
+        };
+        let mut entry = entry_face;
+        let mut t0 = t_in;
+        let mut acc = Accum::new();
+        let mut value = 0.0;
+        let mut steps = 0u32;
+        let mut lost = false;
+        loop {
+            if steps >= prm.max_steps {
+                lost = true;
+                break;
+            }
+            steps += 1;
+            let e = self.load(ray, t, i);
+            let Some((f, t1)) = self.exit_face(&e, entry, t0) else {
+                lost = true;
+                break;
+            };
+            let t1 = t1.max(t0);
+            self.integrate(ray, &e, t0, t1, prm, &mut acc, &mut value);
+            t0 = t1;
+            if acc.opacity() >= prm.early_termination {
+                break;
+            }
+            let nb = self.conn.neighbor(t, i, f);
+            if nb == FACE_NONE {
+                break;
+            }
+            let (nt, ni) = unpack(nb);
+            match self.matching_face(&e, f, nt, ni as usize) {
+                Some(nf) => {
+                    t = nt;
+                    i = ni as usize;
+                    entry = nf;
+                }
+                None => {
+                    lost = true;
+                    break;
+                }
+            }
+        }
+        let rgba = match prm.mode {
+            Mode::PathLength | Mode::ElementCount => [value, value, value, 0.0],
+            _ => acc.rgba(),
+        };
+        SegmentResult { rgba, t_out: t0, steps, lost }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn integrate(&self, ray: &RayFrame, e: &Elem, t0: f64, t1: f64, prm: &MarchParams, acc: &mut Accum, value: &mut f64) {
+        let n = e.t.num_vertices();
+        let mut pw = [[0.0; 3]; 8];
+        for k in 0..n {
+            pw[k] = self.cluster.positions[e.ids[k] as usize];
+        }
+        match prm.mode {
+            Mode::ElementCount => *value += 1.0,
+            Mode::PathLength => *value += t1 - t0,
+            Mode::Volume { dt } => {
+                let alpha_exp = dt / prm.tf.unit_distance;
+                let mut k = (t0 / dt).ceil();
+                // Samples with t0 <= k·dt < t1 belong to this element.
+                while k * dt < t1 {
+                    let ts = k * dt;
+                    let s = self.scalar_at(e, ray.at(ts), &pw[..n]);
+                    let (c, a) = prm.tf.eval(s);
+                    if a > 0.0 {
+                        acc.add(c, 1.0 - (1.0 - a).powf(alpha_exp));
+                        if acc.opacity() >= prm.early_termination {
+                            return;
+                        }
+                    }
+                    k += 1.0;
+                }
+            }
+            Mode::Exact => {
+                // Tets: s is linear along the chord. Other types: the chord is cut into 4 pieces
+                // with s linear on each between isoparametric values (documented approximation).
+                let pieces = if e.t == ElemType::Tet || self.association == Association::Cell { 1 } else { 4 };
+                let mut ta = t0;
+                let mut sa = self.scalar_at(e, ray.at(t0), &pw[..n]);
+                for k in 1..=pieces {
+                    let tb = t0 + (t1 - t0) * k as f64 / pieces as f64;
+                    let sb = self.scalar_at(e, ray.at(tb), &pw[..n]);
+                    exact_linear(&prm.tf, sa, sb, tb - ta, acc);
+                    ta = tb;
+                    sa = sb;
+                }
+            }
+        }
+    }
+}
+
+/// Splits a quad face given by element slots with the shared diagonal rule, in slot space.
+#[inline]
+fn split_slots(s: [usize; 4], ids: &[u32; 8], gid: &[u64]) -> [[usize; 3]; 2] {
+    let q = [ids[s[0]], ids[s[1]], ids[s[2]], ids[s[3]]];
+    let tris = split_quad(q, gid);
+    let slot = |v: u32| s[q.iter().position(|&x| x == v).expect("split_quad returns the quad's vertices")];
+    [
+        [slot(tris[0][0]), slot(tris[0][1]), slot(tris[0][2])],
+        [slot(tris[1][0]), slot(tris[1][1]), slot(tris[1][2])],
+    ]
+}
+
+/// Integrates emission–absorption exactly along a chord of length `len` over which the scalar
+/// goes linearly from `s0` to `s1`: the chord is cut at the transfer function's break points;
+/// on each piece a is linear in s, so the optical depth is closed-form
+/// (∫ ln(1 − a) ds = −((1 − a) ln(1 − a) − (1 − a)) / a'), and the emission ∫ c σ e^{−τ} dt is
+/// 5-point Gauss–Legendre per piece (exact to ~1e-10 relative for the smooth integrand).
+pub fn exact_linear(tf: &TransferFunction, s0: f64, s1: f64, len: f64, acc: &mut Accum) {
+    if len <= 0.0 {
+        return;
+    }
+    let (x0, x1) = (tf.normalise(s0), tf.normalise(s1));
+    // Cut points in [0, 1] along the chord.
+    let mut cuts: Vec<f64> = vec![0.0, 1.0];
+    if x1 != x0 {
+        for p in &tf.points {
+            let f = (p[0] - x0) / (x1 - x0);
+            if f > 0.0 && f < 1.0 {
+                cuts.push(f);
+            }
+        }
+    }
+    cuts.sort_by(|a, b| a.total_cmp(b));
+    const GX: [f64; 5] = [-0.906_179_845_938_664, -0.538_469_310_105_683, 0.0, 0.538_469_310_105_683, 0.906_179_845_938_664];
+    const GW: [f64; 5] = [0.236_926_885_056_189, 0.478_628_670_499_366, 0.568_888_888_888_889, 0.478_628_670_499_366, 0.236_926_885_056_189];
+    let u = tf.unit_distance;
+    for w in cuts.windows(2) {
+        let (fa, fb) = (w[0], w[1]);
+        let l = (fb - fa) * len;
+        if l <= 0.0 {
+            continue;
+        }
+        let xa = x0 + (x1 - x0) * fa;
+        let xb = x0 + (x1 - x0) * fb;
+        let aa = tf.eval_normalised(xa).1;
+        let ab = tf.eval_normalised(xb).1;
+        // Optical depth from the piece start to fraction g in [0, 1] of the piece: a is linear
+        // in g here, a(g) = aa + (ab − aa) g.
+        let tau = |g: f64| -> f64 {
+            let da = ab - aa;
+            if da.abs() < 1e-9 {
+                let am = aa + 0.5 * da * g;
+                -(1.0 - am).ln() * l * g / u
+            } else {
+                let ua = 1.0 - aa;
+                let ug = 1.0 - (aa + da * g);
+                // ∫_0^g −ln(1 − a) dg' = [(u ln u − u)]_{ua}^{ug} / da  with u = 1 − a
+                let prim = |x: f64| x * x.ln() - x;
+                (prim(ug) - prim(ua)) / da * l / u
+            }
+        };
+        let mut rgb = [0.0; 3];
+        for k in 0..5 {
+            let g = 0.5 * (GX[k] + 1.0);
+            let (c, a) = tf.eval_normalised(xa + (xb - xa) * g);
+            let sigma = -(1.0 - a).ln() / u;
+            let wgt = 0.5 * GW[k] * l * sigma * (-tau(g)).exp();
+            for m in 0..3 {
+                rgb[m] += wgt * c[m];
+            }
+        }
+        let tr = (-tau(1.0)).exp();
+        for m in 0..3 {
+            acc.rgb[m] += acc.trans * rgb[m];
+        }
+        acc.trans *= tr;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn const_tf(c: [f64; 3], a: f64) -> TransferFunction {
+        TransferFunction { range: [0.0, 1.0], points: vec![[0.0, c[0], c[1], c[2], a], [1.0, c[0], c[1], c[2], a]], unit_distance: 1.0 }
+    }
+
+    #[test]
+    fn exact_constant_opacity_matches_beer_lambert() {
+        let tf = const_tf([1.0, 0.5, 0.25], 0.3);
+        for len in [0.1, 1.0, 2.5] {
+            let mut acc = Accum::new();
+            exact_linear(&tf, 0.2, 0.7, len, &mut acc);
+            let alpha = 1.0 - (1.0f64 - 0.3).powf(len);
+            assert!((acc.opacity() - alpha).abs() < 1e-12, "{} vs {alpha}", acc.opacity());
+            // Constant colour: premultiplied colour = c · alpha.
+            assert!((acc.rgb[1] - 0.5 * alpha).abs() < 1e-9, "{} vs {}", acc.rgb[1], 0.5 * alpha);
+        }
+    }
+
+    #[test]
+    fn exact_ramp_matches_dense_midpoint_sampling() {
+        let tf = TransferFunction {
+            range: [0.0, 1.0],
+            points: vec![[0.0, 0.0, 0.0, 1.0, 0.0], [0.4, 0.0, 1.0, 0.0, 0.6], [1.0, 1.0, 0.0, 0.0, 0.1]],
+            unit_distance: 0.5,
+        };
+        let (s0, s1, len) = (-0.1, 1.2, 1.7);
+        let mut ex = Accum::new();
+        exact_linear(&tf, s0, s1, len, &mut ex);
+        // Independent reference: 200 000 midpoint slabs.
+        let n = 200_000;
+        let dt = len / n as f64;
+        let mut r = Accum::new();
+        for k in 0..n {
+            let f = (k as f64 + 0.5) / n as f64;
+            let (c, a) = tf.eval(s0 + (s1 - s0) * f);
+            r.add(c, 1.0 - (1.0 - a).powf(dt / tf.unit_distance));
+        }
+        for m in 0..3 {
+            assert!((ex.rgb[m] - r.rgb[m]).abs() < 1e-6, "channel {m}: {} vs {}", ex.rgb[m], r.rgb[m]);
+        }
+        assert!((ex.trans - r.trans).abs() < 1e-7);
+    }
+
+    #[test]
+    fn ray_frame_is_orthonormal_and_right_handed() {
+        for d in [[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [1.0, 2.0, -3.0], [-1e-9, 1.0, 0.0]] {
+            let r = RayFrame::new([0.0; 3], d);
+            let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+            assert!(dot(r.u, r.v).abs() < 1e-14 && dot(r.u, r.d).abs() < 1e-14 && dot(r.v, r.d).abs() < 1e-14);
+            let c = [r.u[1] * r.v[2] - r.u[2] * r.v[1], r.u[2] * r.v[0] - r.u[0] * r.v[2], r.u[0] * r.v[1] - r.u[1] * r.v[0]];
+            assert!((dot(c, r.d) - 1.0).abs() < 1e-14, "u × v must be d");
+        }
+    }
+}

@@ -1,1 +1,420 @@
-//! shellmarch-render (to be written)
+//! # shellmarch-render — the pipeline users run
+//!
+//! `scene file → load this rank's clusters (only the rendered field) → per cluster: topology and
+//! shell BVH → per frame: shell traversal + element marching → fragments → deep compositing →
+//! EXR / PNG / JSON report`. The same code runs alone ([`shellmarch_composite::LocalComm`]) and
+//! under `mpirun` (`MpiComm`, feature `mpi`); clusters are assigned to ranks round-robin.
+//!
+//! The CPU path (obvhs traversal + the CPU marcher) is what runs today; the Vulkan stages plug in
+//! behind the same [`frame`] interface. `backend = "auto"` logs what it chose and why.
+
+pub mod camera;
+pub mod frame;
+pub mod output;
+pub mod prepare;
+pub mod presets;
+pub mod scene;
+
+use camera::Camera;
+use prepare::PreparedCluster;
+use scene::{BackendKey, ComponentKey, CompositorKey, FragmentsKey, ModeKey, OverflowKey, Scene, TimeStepKey, TraversalKey};
+use serde::Serialize;
+use shellmarch_composite::{Comm, FragmentPolicy, Image, Mode as CMode, Overflow};
+use shellmarch_march::{MarchParams, Mode, TransferFunction};
+use std::path::PathBuf;
+use std::time::Instant;
+use tracing::info;
+
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum RenderError {
+    #[error(transparent)]
+    Scene(#[from] scene::SceneError),
+    #[error("{0}")]
+    Ingest(#[from] shellmarch_ingest::IngestError),
+    #[error("{path}: {source}")]
+    Prepare { path: PathBuf, source: prepare::PrepareError },
+    #[error(transparent)]
+    Output(#[from] output::OutputError),
+    #[error("{0}")]
+    Composite(String),
+    /// The scene asks for something this build or device cannot do.
+    #[error("{0}")]
+    Unsupported(String),
+    #[error("{0}")]
+    Other(String),
+}
+
+/// Where outputs go and how many frames to render.
+#[derive(Clone, Debug, Default)]
+pub struct RenderOptions {
+    pub exr: Option<PathBuf>,
+    pub png: Option<PathBuf>,
+    pub report: Option<PathBuf>,
+    pub heatmap: Option<PathBuf>,
+    /// Frames after the first (warm-up) one, orbiting by `orbit_deg` in total.
+    pub frames: usize,
+    pub orbit_deg: f64,
+    /// Image size when the scene has no `[camera]` (default 512 × 512).
+    pub default_size: Option<(u32, u32)>,
+}
+
+/// Per-rank facts for the report.
+#[derive(Clone, Debug, Serialize, serde::Deserialize, Default)]
+pub struct RankReport {
+    pub rank: usize,
+    pub clusters: Vec<u32>,
+    pub clusters_skipped_empty: Vec<u32>,
+    pub elements: u64,
+    pub points: u64,
+    pub shell_triangles: u64,
+    pub bytes: std::collections::BTreeMap<String, u64>,
+    pub stages_s: std::collections::BTreeMap<String, f64>,
+    pub frame: frame::FrameStats,
+    pub fragments_max_per_pixel: u32,
+    pub fragments_mean_per_pixel: f64,
+    pub fragments_overflowed: u64,
+    pub device: String,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Report {
+    pub ranks: usize,
+    pub backend: String,
+    pub traversal: String,
+    pub device: String,
+    pub mode: String,
+    pub step: Option<f64>,
+    pub compositor: String,
+    pub fragments: String,
+    pub width: u32,
+    pub height: u32,
+    /// Rank 0's own facts; `per_rank` holds every rank's (gathered on rank 0).
+    pub per_rank: Vec<RankReport>,
+    pub fragments_max_per_pixel_all_ranks: u32,
+    pub fragments_mean_per_pixel_all_ranks: f64,
+    pub lost_segments: u64,
+    pub composite_s: f64,
+    pub frame_times_s: Vec<f64>,
+    pub total_s: f64,
+}
+
+/// Union of f64 min/max vectors over ranks (`mins` reduced by min, `maxs` by max), through the
+/// communicator's Alltoallv (every rank sends its values to every rank).
+pub fn all_reduce_minmax(comm: &dyn Comm, mins: &mut [f64], maxs: &mut [f64]) {
+    let n = comm.size();
+    let mut mine: Vec<u8> = Vec::new();
+    for v in mins.iter().chain(maxs.iter()) {
+        mine.extend_from_slice(&v.to_le_bytes());
+    }
+    let len = mine.len();
+    let send: Vec<u8> = (0..n).flat_map(|_| mine.iter().copied()).collect();
+    let mut recv = vec![0u8; len * n];
+    comm.all_to_all_v(&send, &vec![len; n], &mut recv, &vec![len; n]);
+    for r in 0..n {
+        let block = &recv[r * len..(r + 1) * len];
+        let val = |k: usize| f64::from_le_bytes(block[8 * k..8 * k + 8].try_into().unwrap());
+        for k in 0..mins.len() {
+            mins[k] = mins[k].min(val(k));
+        }
+        for k in 0..maxs.len() {
+            maxs[k] = maxs[k].max(val(mins.len() + k));
+        }
+    }
+}
+
+/// Clusters of rank `rank` out of `n` when `size` ranks share them round-robin.
+pub fn assign_round_robin(n: usize, size: usize, rank: usize) -> Vec<usize> {
+    (rank..n).step_by(size.max(1)).collect()
+}
+
+fn mem_available() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = s.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    line.split_whitespace().nth(1)?.parse::<u64>().ok().map(|kb| kb * 1024)
+}
+
+/// The transfer function of a scene, given the field range used by default.
+pub fn transfer_function(scene: &Scene, field_range: (f64, f64)) -> TransferFunction {
+    let tfs = &scene.transfer_function;
+    let range = tfs.range.unwrap_or([field_range.0, field_range.1]);
+    let range = if range[1] > range[0] { range } else { [range[0] - 0.5, range[0] + 0.5] };
+    let points = match (&tfs.points, &tfs.preset) {
+        (Some(p), _) => p.clone(),
+        (None, Some(name)) => presets::preset(name).expect("validated"),
+        (None, None) => presets::preset("Cool to Warm").expect("built in"),
+    };
+    TransferFunction { range, points, unit_distance: tfs.unit_distance }
+}
+
+/// Renders a scene: loads this rank's clusters, renders, composites, writes outputs on rank 0.
+pub fn render(scene: &Scene, comm: &dyn Comm, opts: &RenderOptions) -> Result<Option<Report>, RenderError> {
+    let t_total = Instant::now();
+    let (rank, size) = (comm.rank(), comm.size());
+    let mut rr = RankReport { rank, ..Default::default() };
+
+    // Backend choice: logged, never silent.
+    let (backend, traversal, device) = match (scene.render.backend, scene.render.traversal) {
+        (BackendKey::Vulkan, _) => {
+            return Err(RenderError::Unsupported(
+                "render.backend = \"vulkan\": the Vulkan traversal and marching stages are not built yet; use backend = \"cpu\" or \"auto\"".into(),
+            ))
+        }
+        (_, TraversalKey::RayQuery | TraversalKey::RtPipeline | TraversalKey::ComputeBvh) => {
+            return Err(RenderError::Unsupported(format!(
+                "render.traversal = {:?}: GPU traversals are not built yet; use traversal = \"cpu\" or \"auto\"",
+                scene.render.traversal
+            )))
+        }
+        (BackendKey::Auto, _) => {
+            if rank == 0 {
+                info!("backend auto: CPU (obvhs traversal, CPU marcher) — the Vulkan marching path is not built yet, so no GPU is used");
+            }
+            ("cpu", "cpu", format!("CPU ({} threads)", rayon::current_num_threads()))
+        }
+        (BackendKey::Cpu, _) => ("cpu", "cpu", format!("CPU ({} threads)", rayon::current_num_threads())),
+    };
+    rr.device = device.clone();
+
+    // Load only this rank's clusters and only the rendered field.
+    let t_load = Instant::now();
+    let path = &scene.mesh.path;
+    let mut ropts = shellmarch_ingest::ReadOptions::default();
+    let component = match &scene.mesh.component {
+        ComponentKey::Default => None,
+        ComponentKey::Index(k) => Some(shellmarch_mesh::Component::Index(*k)),
+        ComponentKey::Name(_) => Some(shellmarch_mesh::Component::Magnitude),
+    };
+    ropts.fields = shellmarch_ingest::FieldSelection::Only(vec![shellmarch_ingest::FieldRequest {
+        name: scene.mesh.field.clone(),
+        // Vectors default to the magnitude so the renderer always gets a scalar.
+        component: Some(component.unwrap_or(shellmarch_mesh::Component::Magnitude)),
+    }]);
+    ropts.clusters_by = scene.mesh.clusters_by.clone();
+    ropts.time_step = match scene.mesh.time_step {
+        TimeStepKey::Index(k) => shellmarch_ingest::TimeStep::Index(k),
+        _ => shellmarch_ingest::TimeStep::Last,
+    };
+    let n_pieces = shellmarch_ingest::count_pieces(path)?;
+    let mine = assign_round_robin(n_pieces, size, rank);
+    // Memory estimate before loading: decoded meshes take at most ~12x their file bytes here
+    // (f64 positions, ids, elements, topology, BVH); stop early if that cannot fit.
+    let file_bytes = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+    let est = file_bytes.saturating_mul(12) / size.max(1) as u64;
+    if let Some(avail) = mem_available() {
+        if est > avail {
+            return Err(RenderError::Other(format!(
+                "rank {rank}: loading {} needs an estimated {:.1} GiB of host memory, {:.1} GiB available; use more ranks",
+                path.display(),
+                est as f64 / 2f64.powi(30),
+                avail as f64 / 2f64.powi(30)
+            )));
+        }
+    }
+    ropts.pieces = Some(mine.clone());
+    let mesh = if mine.is_empty() { shellmarch_mesh::Mesh::default() } else { shellmarch_ingest::read(path, &ropts)?.mesh };
+    rr.stages_s.insert("load".into(), t_load.elapsed().as_secs_f64());
+
+    let t_topo = Instant::now();
+    let mut prepared = Vec::with_capacity(mesh.clusters.len());
+    for c in mesh.clusters {
+        prepared.push(PreparedCluster::new(c, &scene.mesh.field).map_err(|source| RenderError::Prepare { path: path.clone(), source })?);
+    }
+    let (mut topo_s, mut bvh_s) = (0.0, 0.0);
+    for p in &prepared {
+        topo_s += p.topology_s;
+        bvh_s += p.bvh_s;
+        rr.clusters.push(p.cluster.id);
+        rr.elements += p.cluster.elements.total() as u64;
+        rr.points += p.cluster.positions.len() as u64;
+        rr.shell_triangles += p.topo.shell.tris.len() as u64;
+        *rr.bytes.entry("mesh".into()).or_default() += p.cluster.bytes().total() as u64;
+        *rr.bytes.entry("connectivity".into()).or_default() += p.topo.conn.neighbors.len() as u64 * 4;
+        *rr.bytes.entry("shell".into()).or_default() += p.topo.shell.tris.len() as u64 * 17;
+        *rr.bytes.entry("shell_bvh".into()).or_default() += p.bvh.bytes() as u64;
+        *rr.bytes.entry("scalar".into()).or_default() += p.scalar.len() as u64 * 8;
+    }
+    let _ = t_topo;
+    rr.stages_s.insert("topology".into(), topo_s);
+    rr.stages_s.insert("bvh_build".into(), bvh_s);
+
+    // Agree on bounds, field range and the default step with every rank.
+    let mut mins = [f64::INFINITY; 5];
+    let mut maxs = [f64::NEG_INFINITY; 5];
+    for p in &prepared {
+        for k in 0..3 {
+            mins[k] = mins[k].min(p.bounds[k]);
+            maxs[k] = maxs[k].max(p.bounds[k + 3]);
+        }
+        if let Some((lo, hi)) = p.scalar_range {
+            mins[3] = mins[3].min(lo);
+            maxs[3] = maxs[3].max(hi);
+        }
+        if let Some(m) = p.median_edge() {
+            // Smallest per-cluster median edge (as −max of −x).
+            maxs[4] = maxs[4].max(-m);
+        }
+    }
+    all_reduce_minmax(comm, &mut mins, &mut maxs);
+    if !(mins[0] <= maxs[0]) {
+        return Err(RenderError::Other(format!("{}: the mesh has no volume elements", path.display())));
+    }
+    let bounds = [mins[0], mins[1], mins[2], maxs[0], maxs[1], maxs[2]];
+    let field_range = if mins[3] <= maxs[3] { (mins[3], maxs[3]) } else { (0.0, 1.0) };
+    let median_edge = -maxs[4];
+    let tf = transfer_function(scene, field_range);
+    let mode = match scene.render.mode {
+        ModeKey::Volume => {
+            let dt = scene.render.step.unwrap_or(0.5 * median_edge);
+            Mode::Volume { dt }
+        }
+        ModeKey::Exact => Mode::Exact,
+        ModeKey::PathLength => Mode::PathLength,
+        ModeKey::ElementCount => Mode::ElementCount,
+    };
+    // Model only what the scene needs: clusters the transfer function makes fully transparent.
+    if matches!(mode, Mode::Volume { .. } | Mode::Exact) {
+        let (keep, skip): (Vec<_>, Vec<_>) = prepared.into_iter().partition(|p| !p.invisible(&tf));
+        rr.clusters_skipped_empty = skip.iter().map(|p| p.cluster.id).collect();
+        prepared = keep;
+    }
+    let camera = match &scene.camera {
+        Some(c) => Camera::from_section(c),
+        None => {
+            let (w, h) = opts.default_size.unwrap_or((512, 512));
+            Camera::framing(&bounds, w, h)
+        }
+    };
+    let prm = MarchParams { mode, tf, early_termination: scene.render.early_termination, max_steps: scene.render.max_steps };
+    let policy = match &scene.render.fragments {
+        FragmentsKey::All(_) => FragmentPolicy::All,
+        FragmentsKey::Fixed { max, overflow } => FragmentPolicy::Fixed {
+            max: *max,
+            overflow: match overflow {
+                OverflowKey::Merge => Overflow::Merge,
+                OverflowKey::Drop => Overflow::Drop,
+            },
+        },
+    };
+    let cmode = match scene.render.compositor {
+        CompositorKey::Deep => CMode::Deep,
+        CompositorKey::Icet => CMode::Icet,
+    };
+    if rank == 0 {
+        info!(
+            "rendering {}x{} on {size} rank(s), mode {:?}, {} fragments, compositor {:?}",
+            camera.width, camera.height, prm.mode, match policy { FragmentPolicy::All => "all".to_string(), FragmentPolicy::Fixed { max, .. } => format!("max {max}") }, cmode
+        );
+    }
+
+    // Frames: the first is the warm-up; `frames` more orbit the target.
+    let mut frame_times = Vec::new();
+    let mut result: Option<(Image, frame::FrameDiag)> = None;
+    let mut composite_s = 0.0;
+    let n_frames = 1 + opts.frames;
+    for f in 0..n_frames {
+        let cam = if f == 0 || opts.frames == 0 { camera } else { camera.orbit(opts.orbit_deg * f as f64 / opts.frames as f64) };
+        let tf0 = Instant::now();
+        let (lists, diag, stats) = frame::render_fragments(&prepared, &cam, &prm, policy);
+        rr.fragments_max_per_pixel = lists.max_list();
+        rr.fragments_mean_per_pixel = lists.frags.len() as f64 / (lists.offsets.len().max(2) - 1) as f64;
+        rr.fragments_overflowed = lists.overflowed;
+        rr.stages_s.insert("traversal_and_marching".into(), stats.traversal_s);
+        rr.frame = stats;
+        // icet ordering key: this rank's clusters' nearest bounding-box distance to the eye.
+        let key = prepared.iter().map(|p| box_distance(&p.bounds, cam.eye)).fold(f64::INFINITY, f64::min);
+        let tc = Instant::now();
+        let (img, cstats) = shellmarch_composite::composite(comm, &lists, cmode, key).map_err(|e| RenderError::Composite(e.to_string()))?;
+        composite_s = tc.elapsed().as_secs_f64();
+        let _ = cstats;
+        rr.stages_s.insert("compositing".into(), composite_s);
+        frame_times.push(tf0.elapsed().as_secs_f64());
+        if let Some(img) = img {
+            result = Some((img, diag));
+        }
+    }
+
+    // Gather every rank's report on rank 0.
+    let mine_json = serde_json::to_vec(&rr).map_err(|e| RenderError::Other(e.to_string()))?;
+    let per_rank = gather_reports(comm, &mine_json)?;
+    let Some((mut img, diag)) = result else { return Ok(None) };
+    if matches!(prm.mode, Mode::PathLength | Mode::ElementCount) {
+        for (p, &n) in img.rgba.iter_mut().zip(&img.fragments) {
+            p[3] = if n > 0 { 1.0 } else { 0.0 };
+        }
+    }
+    if let Some(p) = &opts.exr {
+        output::write_exr(p, &img, &output::Diagnostics { steps: (size == 1).then_some(&diag.steps[..]) })?;
+    }
+    if let Some(p) = &opts.png {
+        output::write_png(p, &img, scene.render.background)?;
+    }
+    if let Some(p) = &opts.heatmap {
+        output::write_heatmap(p, img.width, img.height, &img.fragments)?;
+    }
+    let lost = per_rank.iter().map(|r| r.frame.lost_segments).sum();
+    let report = Report {
+        ranks: size,
+        backend: backend.into(),
+        traversal: traversal.into(),
+        device,
+        mode: format!("{:?}", scene.render.mode).to_lowercase(),
+        step: match prm.mode {
+            Mode::Volume { dt } => Some(dt),
+            _ => None,
+        },
+        compositor: format!("{:?}", scene.render.compositor).to_lowercase(),
+        fragments: match policy {
+            FragmentPolicy::All => "all".into(),
+            FragmentPolicy::Fixed { max, overflow } => format!("max {max}, {overflow:?}").to_lowercase(),
+        },
+        width: img.width,
+        height: img.height,
+        fragments_max_per_pixel_all_ranks: img.fragments.iter().copied().max().unwrap_or(0),
+        fragments_mean_per_pixel_all_ranks: img.fragments.iter().map(|&x| x as f64).sum::<f64>() / img.fragments.len().max(1) as f64,
+        per_rank,
+        lost_segments: lost,
+        composite_s,
+        frame_times_s: frame_times,
+        total_s: t_total.elapsed().as_secs_f64(),
+    };
+    if let Some(p) = &opts.report {
+        let text = serde_json::to_string_pretty(&report).map_err(|e| RenderError::Other(e.to_string()))?;
+        let tmp = p.with_extension("json.tmp");
+        std::fs::write(&tmp, text).and_then(|_| std::fs::rename(&tmp, p)).map_err(|e| RenderError::Other(format!("{}: cannot write report: {e}", p.display())))?;
+    }
+    Ok(Some(report))
+}
+
+fn box_distance(b: &[f64; 6], p: [f64; 3]) -> f64 {
+    let mut d2 = 0.0;
+    for k in 0..3 {
+        let e = (b[k] - p[k]).max(0.0).max(p[k] - b[k + 3]);
+        d2 += e * e;
+    }
+    d2.sqrt()
+}
+
+fn gather_reports(comm: &dyn Comm, mine: &[u8]) -> Result<Vec<RankReport>, RenderError> {
+    // Sizes first (through Alltoallv, so every rank knows every size), then the bytes.
+    let n = comm.size();
+    let len = (mine.len() as u64).to_le_bytes();
+    let send: Vec<u8> = (0..n).flat_map(|_| len).collect();
+    let mut recv = vec![0u8; 8 * n];
+    comm.all_to_all_v(&send, &vec![8; n], &mut recv, &vec![8; n]);
+    let sizes: Vec<usize> = recv.chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().unwrap()) as usize).collect();
+    if comm.rank() == 0 {
+        let mut buf = vec![0u8; sizes.iter().sum()];
+        comm.gather_v(mine, Some((&mut buf, &sizes)));
+        let mut out = Vec::new();
+        let mut off = 0;
+        for s in sizes {
+            out.push(serde_json::from_slice(&buf[off..off + s]).map_err(|e| RenderError::Other(e.to_string()))?);
+            off += s;
+        }
+        Ok(out)
+    } else {
+        comm.gather_v(mine, None);
+        Ok(Vec::new())
+    }
+}

@@ -1,0 +1,116 @@
+//! The one optical model: a piecewise-linear transfer function and emission–absorption.
+
+use serde::{Deserialize, Serialize};
+
+/// Piecewise-linear transfer function over the normalised scalar `s' = (s − lo) / (hi − lo)`.
+/// Each control point is `[s', r, g, b, a]`; colours are linear RGB; `a` is the opacity of a
+/// slab `unit_distance` thick, so the extinction is σ = −ln(1 − a) / unit_distance.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TransferFunction {
+    pub range: [f64; 2],
+    pub points: Vec<[f64; 5]>,
+    pub unit_distance: f64,
+}
+
+/// Opacity is clamped below 1 so σ stays finite.
+pub const MAX_OPACITY: f64 = 1.0 - 1e-9;
+
+impl TransferFunction {
+    /// Normalised scalar.
+    #[inline]
+    pub fn normalise(&self, s: f64) -> f64 {
+        let w = self.range[1] - self.range[0];
+        if w > 0.0 {
+            (s - self.range[0]) / w
+        } else {
+            0.5
+        }
+    }
+
+    /// Colour and opacity at the *normalised* scalar `x` (clamped to the end points).
+    #[inline]
+    pub fn eval_normalised(&self, x: f64) -> ([f64; 3], f64) {
+        let p = &self.points;
+        if p.is_empty() {
+            return ([0.0; 3], 0.0);
+        }
+        let (c, a) = if x <= p[0][0] || !x.is_finite() {
+            ([p[0][1], p[0][2], p[0][3]], p[0][4])
+        } else if x >= p[p.len() - 1][0] {
+            let l = p[p.len() - 1];
+            ([l[1], l[2], l[3]], l[4])
+        } else {
+            // p.len() is small (a handful of points): linear search beats anything clever.
+            let mut k = 0;
+            while k + 1 < p.len() && p[k + 1][0] < x {
+                k += 1;
+            }
+            let (a0, a1) = (p[k], p[k + 1]);
+            let w = a1[0] - a0[0];
+            let f = if w > 0.0 { (x - a0[0]) / w } else { 1.0 };
+            (
+                [a0[1] + f * (a1[1] - a0[1]), a0[2] + f * (a1[2] - a0[2]), a0[3] + f * (a1[3] - a0[3])],
+                a0[4] + f * (a1[4] - a0[4]),
+            )
+        };
+        (c, a.clamp(0.0, MAX_OPACITY))
+    }
+
+    #[inline]
+    pub fn eval(&self, s: f64) -> ([f64; 3], f64) {
+        self.eval_normalised(self.normalise(s))
+    }
+
+    /// Extinction σ(s) per world unit.
+    #[inline]
+    pub fn sigma(&self, s: f64) -> f64 {
+        -(1.0 - self.eval(s).1).ln() / self.unit_distance
+    }
+
+    /// Break points of the transfer function in *un-normalised* scalar units.
+    pub fn breakpoints(&self) -> impl Iterator<Item = f64> + '_ {
+        let w = self.range[1] - self.range[0];
+        self.points.iter().map(move |p| self.range[0] + p[0] * w)
+    }
+
+    /// True when the opacity is zero over the whole scalar interval [s0, s1]: elements there
+    /// contribute nothing and can be skipped.
+    pub fn is_empty_over(&self, s0: f64, s1: f64) -> bool {
+        let (lo, hi) = (s0.min(s1), s0.max(s1));
+        if self.eval(lo).1 > 0.0 || self.eval(hi).1 > 0.0 {
+            return false;
+        }
+        !self.breakpoints().zip(&self.points).any(|(s, p)| s > lo && s < hi && p[4] > 0.0)
+    }
+}
+
+/// Front-to-back accumulator of premultiplied colour.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Accum {
+    /// Premultiplied colour.
+    pub rgb: [f64; 3],
+    /// Transmittance left (1 − opacity).
+    pub trans: f64,
+}
+
+impl Accum {
+    pub fn new() -> Accum {
+        Accum { rgb: [0.0; 3], trans: 1.0 }
+    }
+    #[inline]
+    pub fn opacity(&self) -> f64 {
+        1.0 - self.trans
+    }
+    /// Adds a slab of opacity `alpha` and colour `c` behind what is there.
+    #[inline]
+    pub fn add(&mut self, c: [f64; 3], alpha: f64) {
+        let w = self.trans * alpha;
+        self.rgb[0] += w * c[0];
+        self.rgb[1] += w * c[1];
+        self.rgb[2] += w * c[2];
+        self.trans *= 1.0 - alpha;
+    }
+    pub fn rgba(&self) -> [f64; 4] {
+        [self.rgb[0], self.rgb[1], self.rgb[2], 1.0 - self.trans]
+    }
+}

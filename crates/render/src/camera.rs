@@ -1,0 +1,129 @@
+//! Pinhole camera: pixel (i, j), i to the right and j downward from the top-left corner, has its
+//! ray through the pixel centre, starting at the eye.
+
+use crate::scene::CameraSection;
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Camera {
+    pub eye: [f64; 3],
+    pub target: [f64; 3],
+    pub up: [f64; 3],
+    pub fovy_deg: f64,
+    pub width: u32,
+    pub height: u32,
+}
+
+fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+fn norm(a: [f64; 3]) -> [f64; 3] {
+    let l = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
+    [a[0] / l, a[1] / l, a[2] / l]
+}
+
+impl Camera {
+    pub fn from_section(c: &CameraSection) -> Camera {
+        Camera { eye: c.eye, target: c.target, up: c.up, fovy_deg: c.fovy_deg, width: c.width, height: c.height }
+    }
+
+    /// A camera that frames bounds `b` from the direction (1, −1.5, 0.75), z up.
+    pub fn framing(b: &[f64; 6], width: u32, height: u32) -> Camera {
+        let c = [0.5 * (b[0] + b[3]), 0.5 * (b[1] + b[4]), 0.5 * (b[2] + b[5])];
+        let r = 0.5 * ((b[3] - b[0]).powi(2) + (b[4] - b[1]).powi(2) + (b[5] - b[2]).powi(2)).sqrt();
+        let fovy: f64 = 35.0;
+        let aspect = width as f64 / height as f64;
+        let half = (fovy.to_radians() * 0.5).tan().min((fovy.to_radians() * 0.5).tan() * aspect);
+        let dist = r.max(1e-300) / half.atan().sin() * 1.05;
+        let dir = norm([1.0, -1.5, 0.75]);
+        Camera { eye: [c[0] + dist * dir[0], c[1] + dist * dir[1], c[2] + dist * dir[2]], target: c, up: [0.0, 0.0, 1.0], fovy_deg: fovy, width, height }
+    }
+
+    /// The camera rotated by `deg` degrees about the up axis through the target.
+    pub fn orbit(&self, deg: f64) -> Camera {
+        let up = norm(self.up);
+        let v = sub(self.eye, self.target);
+        let (s, c) = deg.to_radians().sin_cos();
+        // Rodrigues' rotation of v about up.
+        let k_x_v = cross(up, v);
+        let k_d_v = up[0] * v[0] + up[1] * v[1] + up[2] * v[2];
+        let r = [
+            v[0] * c + k_x_v[0] * s + up[0] * k_d_v * (1.0 - c),
+            v[1] * c + k_x_v[1] * s + up[1] * k_d_v * (1.0 - c),
+            v[2] * c + k_x_v[2] * s + up[2] * k_d_v * (1.0 - c),
+        ];
+        Camera { eye: [self.target[0] + r[0], self.target[1] + r[1], self.target[2] + r[2]], ..*self }
+    }
+
+    /// Per-frame basis: (forward, right, true up) scaled for pixel offsets.
+    pub fn basis(&self) -> RayGen {
+        let f = norm(sub(self.target, self.eye));
+        let r = norm(cross(f, self.up));
+        let u = cross(r, f);
+        let th = (self.fovy_deg.to_radians() * 0.5).tan();
+        let aspect = self.width as f64 / self.height as f64;
+        RayGen { eye: self.eye, f, r: [r[0] * th * aspect, r[1] * th * aspect, r[2] * th * aspect], u: [u[0] * th, u[1] * th, u[2] * th], w: self.width, h: self.height }
+    }
+}
+
+/// Generates the primary rays of a frame.
+#[derive(Clone, Copy, Debug)]
+pub struct RayGen {
+    pub eye: [f64; 3],
+    f: [f64; 3],
+    r: [f64; 3],
+    u: [f64; 3],
+    w: u32,
+    h: u32,
+}
+
+impl RayGen {
+    /// Unit direction of pixel (i, j).
+    pub fn dir(&self, i: u32, j: u32) -> [f64; 3] {
+        let x = 2.0 * (i as f64 + 0.5) / self.w as f64 - 1.0;
+        let y = 1.0 - 2.0 * (j as f64 + 0.5) / self.h as f64;
+        norm([
+            self.f[0] + x * self.r[0] + y * self.u[0],
+            self.f[1] + x * self.r[1] + y * self.u[1],
+            self.f[2] + x * self.r[2] + y * self.u[2],
+        ])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn centre_pixel_looks_at_the_target_and_top_row_looks_up() {
+        let c = Camera { eye: [0.0, -5.0, 0.0], target: [0.0; 3], up: [0.0, 0.0, 1.0], fovy_deg: 90.0, width: 3, height: 3 };
+        let g = c.basis();
+        let d = g.dir(1, 1);
+        assert!((d[1] - 1.0).abs() < 1e-15);
+        // fovy 90°: the top row's centre is at y = 1 − 1/3 of the half-height, tan = 2/3.
+        let t = g.dir(1, 0);
+        assert!((t[2] / t[1] - 2.0 / 3.0).abs() < 1e-14, "{t:?}");
+        let r = g.dir(2, 1);
+        assert!(r[0] > 0.0, "i grows to the right");
+    }
+
+    #[test]
+    fn framing_sees_every_corner() {
+        let b = [-1.0, -2.0, 0.0, 3.0, 1.0, 0.5];
+        let c = Camera::framing(&b, 64, 48);
+        let g = c.basis();
+        let f = norm(sub(c.target, c.eye));
+        let th = (c.fovy_deg.to_radians() * 0.5).tan();
+        for k in 0..8 {
+            let p = [b[if k & 1 == 0 { 0 } else { 3 }], b[if k & 2 == 0 { 1 } else { 4 }], b[if k & 4 == 0 { 2 } else { 5 }]];
+            let v = sub(p, c.eye);
+            let z = v[0] * f[0] + v[1] * f[1] + v[2] * f[2];
+            let up = cross(norm(cross(f, c.up)), f);
+            let y = (v[0] * up[0] + v[1] * up[1] + v[2] * up[2]) / z;
+            assert!(z > 0.0 && y.abs() < th, "corner {k} outside the view");
+        }
+        let _ = g;
+    }
+}

@@ -1,0 +1,128 @@
+//! One frame on the CPU path: shell traversal per cluster, marching per segment, fragments.
+
+use crate::camera::Camera;
+use crate::prepare::PreparedCluster;
+use rayon::prelude::*;
+use shellmarch_composite::{Fragment, FragmentPolicy, FragmentStore, PixelLists};
+use shellmarch_march::{MarchCluster, MarchParams, RayFrame};
+use shellmarch_shell_bvh::Cull;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// Counters of one frame on one rank.
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
+pub struct FrameStats {
+    pub segments: u64,
+    pub element_steps: u64,
+    /// Segments where the march lost its way (no exit face, step limit) or no entry face was found.
+    pub lost_segments: u64,
+    /// Segments whose entry was found by tracing back from the exit but whose march ended early
+    /// and was resumed from the shell exit.
+    pub recovered_segments: u64,
+    pub traversal_s: f64,
+    pub marching_s: f64,
+}
+
+/// Per-pixel diagnostics of one rank.
+pub struct FrameDiag {
+    pub steps: Vec<u32>,
+}
+
+/// Segments per ray and cluster are bounded: a corrupt shell can never hang a frame.
+const MAX_SEGMENTS_PER_CLUSTER: usize = 100_000;
+
+/// Renders this rank's clusters into per-pixel fragment lists.
+pub fn render_fragments(clusters: &[PreparedCluster], cam: &Camera, prm: &MarchParams, policy: FragmentPolicy) -> (PixelLists, FrameDiag, FrameStats) {
+    let w = cam.width as usize;
+    let gen = cam.basis();
+    let mut store = FragmentStore::new(cam.width, cam.height, policy);
+    let mut steps = vec![0u32; w * cam.height as usize];
+    let segs = AtomicU64::new(0);
+    let lost = AtomicU64::new(0);
+    let rec = AtomicU64::new(0);
+    let marchers: Vec<MarchCluster> = clusters.iter().map(|c| MarchCluster::new(&c.cluster, &c.topo.conn, &c.scalar, c.association)).collect();
+    let t0 = std::time::Instant::now();
+    store.par_rows_mut().zip(steps.par_chunks_mut(w.max(1))).for_each(|(mut row, steps_row)| {
+        let (mut n_seg, mut n_lost, mut n_rec) = (0u64, 0u64, 0u64);
+        for i in 0..cam.width {
+            let d = gen.dir(i, row.y);
+            let ray = RayFrame::new(gen.eye, d);
+            let mut px_steps = 0u32;
+            for (pc, mc) in clusters.iter().zip(&marchers) {
+                let Some((tb0, tb1)) = slab(&pc.bounds, gen.eye, d) else { continue };
+                let _ = tb0;
+                let mut t = 0.0f64;
+                for _ in 0..MAX_SEGMENTS_PER_CLUSTER {
+                    let Some(exit) = pc.bvh.trace(gen.eye, d, t, tb1 * (1.0 + 1e-9) + 1e-9, Cull::FrontFacing) else { break };
+                    let pe = ray.at(exit.t);
+                    let back = pc.bvh.trace(pe, [-d[0], -d[1], -d[2]], 0.0, exit.t - t, Cull::FrontFacing);
+                    let Some(back) = back else {
+                        // No entry face between the previous exit and this one: the eye is inside
+                        // the cluster (not rendered yet) or the shell has a hole.
+                        n_lost += 1;
+                        t = exit.t;
+                        continue;
+                    };
+                    let t_in = exit.t - back.t;
+                    let tri = pc.topo.shell.tris[back.tri as usize];
+                    let face = pc.topo.shell.face[back.tri as usize] as usize;
+                    let r = mc.march(&ray, tri.rec, face, t_in, prm);
+                    n_seg += 1;
+                    px_steps = px_steps.saturating_add(r.steps);
+                    if r.lost {
+                        n_lost += 1;
+                    }
+                    let rgba = [r.rgba[0] as f32, r.rgba[1] as f32, r.rgba[2] as f32, r.rgba[3] as f32];
+                    // Additive modes (path length, element count) are carried as emission-only
+                    // fragments (A = 0), which `over` sums.
+                    row.push(i, Fragment::new(t_in as f32, rgba, pc.cluster.id));
+                    // Continue past the exit; if the march went further (a shell face the
+                    // traversal missed), continue from there so nothing is counted twice.
+                    let stopped_early = r.rgba[3] >= prm.early_termination;
+                    if !stopped_early && r.t_out > exit.t * (1.0 + 1e-12) {
+                        n_rec += 1;
+                        t = r.t_out;
+                    } else {
+                        t = exit.t;
+                    }
+                }
+            }
+            steps_row[i as usize] = px_steps;
+        }
+        segs.fetch_add(n_seg, Ordering::Relaxed);
+        lost.fetch_add(n_lost, Ordering::Relaxed);
+        rec.fetch_add(n_rec, Ordering::Relaxed);
+    });
+    let elapsed = t0.elapsed().as_secs_f64();
+    let element_steps = steps.iter().map(|&s| s as u64).sum();
+    let lists = store.finish();
+    let stats = FrameStats {
+        segments: segs.into_inner(),
+        element_steps,
+        lost_segments: lost.into_inner(),
+        recovered_segments: rec.into_inner(),
+        // Traversal and marching are interleaved per ray on the CPU path; reported together.
+        traversal_s: elapsed,
+        marching_s: elapsed,
+    };
+    (lists, FrameDiag { steps }, stats)
+}
+
+/// Ray/box slab test: the (t0, t1) interval inside bounds `b`, if any with t1 > 0.
+fn slab(b: &[f64; 6], o: [f64; 3], d: [f64; 3]) -> Option<(f64, f64)> {
+    let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
+    for k in 0..3 {
+        let pad = 1e-9 * (b[k + 3] - b[k]).abs().max(b[k].abs().max(b[k + 3].abs()) * 1e-6);
+        let (lo, hi) = (b[k] - pad, b[k + 3] + pad);
+        if d[k] == 0.0 {
+            if o[k] < lo || o[k] > hi {
+                return None;
+            }
+            continue;
+        }
+        let a = (lo - o[k]) / d[k];
+        let c = (hi - o[k]) / d[k];
+        t0 = t0.max(a.min(c));
+        t1 = t1.min(a.max(c));
+    }
+    (t1 >= t0).then_some((t0, t1))
+}

@@ -1,0 +1,118 @@
+//! EXR and PNG output, written atomically (temporary file in the same folder, then rename).
+
+use shellmarch_composite::Image;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum OutputError {
+    #[error("{path}: cannot write: {message}")]
+    Write { path: PathBuf, message: String },
+}
+
+/// Extra per-pixel channels written beside RGBA and Z.
+pub struct Diagnostics<'a> {
+    /// Element steps per pixel on this rank (rank 0's own clusters when run under MPI).
+    pub steps: Option<&'a [u32]>,
+}
+
+fn tmp_path(path: &Path) -> PathBuf {
+    let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    name.push(format!(".tmp{}", std::process::id()));
+    path.with_file_name(name)
+}
+
+fn atomic<F: FnOnce(&Path) -> Result<(), String>>(path: &Path, write: F) -> Result<(), OutputError> {
+    let tmp = tmp_path(path);
+    let res = write(&tmp).and_then(|_| std::fs::rename(&tmp, path).map_err(|e| e.to_string()));
+    if let Err(message) = res {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(OutputError::Write { path: path.into(), message });
+    }
+    Ok(())
+}
+
+/// EXR: R, G, B, A (f32, premultiplied, linear), Z (depth of the first fragment, +inf where
+/// none), `fragments` (fragments per pixel across ranks), `steps` (element steps).
+pub fn write_exr(path: &Path, img: &Image, diag: &Diagnostics) -> Result<(), OutputError> {
+    use exr::prelude::*;
+    let (w, h) = (img.width as usize, img.height as usize);
+    let ch = |k: usize| -> Vec<f32> { img.rgba.iter().map(|p| p[k]).collect() };
+    let mut list: Vec<AnyChannel<FlatSamples>> = vec![
+        AnyChannel::new("R", FlatSamples::F32(ch(0))),
+        AnyChannel::new("G", FlatSamples::F32(ch(1))),
+        AnyChannel::new("B", FlatSamples::F32(ch(2))),
+        AnyChannel::new("A", FlatSamples::F32(ch(3))),
+        AnyChannel::new("Z", FlatSamples::F32(img.depth.clone())),
+        AnyChannel::new("fragments", FlatSamples::F32(img.fragments.iter().map(|&c| c as f32).collect())),
+    ];
+    if let Some(s) = diag.steps {
+        list.push(AnyChannel::new("steps", FlatSamples::F32(s.iter().map(|&c| c as f32).collect())));
+    }
+    let layer = Layer::new((w, h), LayerAttributes::named("shellmarch"), Encoding::FAST_LOSSLESS, AnyChannels::sort(SmallVec::from_vec(list)));
+    let image = exr::image::Image::from_layer(layer);
+    atomic(path, |tmp| image.write().to_file(tmp).map_err(|e| e.to_string()))
+}
+
+/// Reads the named f32 channels of an EXR written by [`write_exr`] (for tests and tools).
+pub fn read_exr_channels(path: &Path) -> Result<(usize, usize, std::collections::BTreeMap<String, Vec<f32>>), String> {
+    use exr::prelude::*;
+    let img = read_all_flat_layers_from_file(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let layer = img.layer_data.first().ok_or_else(|| format!("{}: no layer", path.display()))?;
+    let size = layer.size;
+    let mut out = std::collections::BTreeMap::new();
+    for c in &layer.channel_data.list {
+        let v: Vec<f32> = match &c.sample_data {
+            FlatSamples::F32(v) => v.clone(),
+            FlatSamples::F16(v) => v.iter().map(|x| x.to_f32()).collect(),
+            FlatSamples::U32(v) => v.iter().map(|&x| x as f32).collect(),
+        };
+        out.insert(c.name.to_string(), v);
+    }
+    Ok((size.0, size.1, out))
+}
+
+/// PNG: composited over `background` (straight RGBA, linear), sRGB-encoded, 8-bit RGBA.
+pub fn write_png(path: &Path, img: &Image, background: [f64; 4]) -> Result<(), OutputError> {
+    let mut buf = Vec::with_capacity(img.rgba.len() * 4);
+    for p in &img.rgba {
+        let a = p[3] as f64;
+        let ba = background[3];
+        let out_a = a + (1.0 - a) * ba;
+        for k in 0..3 {
+            let c = p[k] as f64 + (1.0 - a) * background[k] * ba;
+            let straight = if out_a > 0.0 { c / out_a } else { 0.0 };
+            buf.push((srgb(straight) * 255.0 + 0.5).clamp(0.0, 255.0) as u8);
+        }
+        buf.push((out_a * 255.0 + 0.5).clamp(0.0, 255.0) as u8);
+    }
+    atomic(path, |tmp| {
+        image::save_buffer_with_format(tmp, &buf, img.width, img.height, image::ColorType::Rgba8, image::ImageFormat::Png).map_err(|e| e.to_string())
+    })
+}
+
+/// A heat map PNG of per-pixel counts (black = 0, through red and yellow to white = max).
+pub fn write_heatmap(path: &Path, width: u32, height: u32, counts: &[u32]) -> Result<(), OutputError> {
+    let max = counts.iter().copied().max().unwrap_or(0).max(1) as f64;
+    let mut buf = Vec::with_capacity(counts.len() * 3);
+    for &c in counts {
+        let x = c as f64 / max;
+        let r = (3.0 * x).min(1.0);
+        let g = (3.0 * x - 1.0).clamp(0.0, 1.0);
+        let b = (3.0 * x - 2.0).clamp(0.0, 1.0);
+        buf.extend([(r * 255.0) as u8, (g * 255.0) as u8, (b * 255.0) as u8]);
+    }
+    atomic(path, |tmp| {
+        image::save_buffer_with_format(tmp, &buf, width, height, image::ColorType::Rgb8, image::ImageFormat::Png).map_err(|e| e.to_string())
+    })
+}
+
+/// Linear → sRGB transfer function.
+pub fn srgb(x: f64) -> f64 {
+    let x = x.clamp(0.0, 1.0);
+    if x <= 0.003_130_8 {
+        12.92 * x
+    } else {
+        1.055 * x.powf(1.0 / 2.4) - 0.055
+    }
+}
