@@ -1,1 +1,872 @@
-//! shellmarch-topology (to be written)
+//! # shellmarch-topology — element connectivity and the outward shell of a cluster
+//!
+//! The pre-process of paper §III-A 2)–3), run once per cluster: which element lies across every
+//! element face ([`Connectivity`]), and the faces with nothing across them, turned outward and
+//! triangulated ([`Shell`]), which the shell BVH is built over and every ray segment starts from.
+//!
+//! ## Records
+//! Elements are named by a packed 32-bit record in the style of PBRT's BVH nodes
+//! ([`pack`]/[`unpack`]): bits 0–1 hold the [`ElemType`] code (0 tet, 1 pyramid, 2 wedge,
+//! 3 hex), bits 2–31 the element's index within its type. [`FACE_NONE`] (all ones) is "nothing
+//! there"; it would decode as hex 2³⁰−1, which [`ElemType::MAX_PER_TYPE`] keeps out of range, so
+//! [`build`] refuses clusters with more elements of one type ([`TopologyError::TooManyElements`]).
+//!
+//! ## Connectivity
+//! One `u32` per element face, faces in VTK order ([`ElemType::faces`]):
+//! `neighbors[base[t] + i·t.num_faces() + f]` is the record across face `f` of element `i` of
+//! type `t`, or [`FACE_NONE`]. Faces are keyed by their sorted local vertex ids, packed into as
+//! few bits as the cluster's vertex count needs, together with the face slot, into one `u128`
+//! (a wider 24-byte item when that does not fit), radix-sorted on the key bits only
+//! ([`FaceSort::Radix`], the default; [`FaceSort::Comparison`] is rayon's `par_sort_unstable`, kept
+//! for the benchmark), and equal keys are matched pairwise.
+//!
+//! Problems are **reported, not repaired** ([`TopologyReport`]); the faces involved keep
+//! [`FACE_NONE`] and therefore also appear in the shell:
+//! - a face shared by more than two elements (non-manifold),
+//! - a quad face whose four vertices are covered by two unmatched triangle faces of other
+//!   elements (non-conforming hex/wedge/pyramid against tets),
+//! - a face with a repeated vertex (degenerate); it is never matched.
+//!
+//! ## Shell
+//! Every face with [`FACE_NONE`] is emitted, turned outward by the element's **own** orientation:
+//! the face-table order if the element's signed volume is ≥ 0, reversed if it is negative (so
+//! inverted elements still give an outward shell). Quads are split by [`split_quad`], whose
+//! diagonal goes through the vertex with the smallest *global* id, so the two clusters on either
+//! side of a seam triangulate every seam quad identically whatever their local numbering.
+//!
+//! Each shell triangle is a [`ShellTri`] — the paper's int4: three local vertex ids,
+//! counter-clockwise seen from outside, plus the packed record of the element behind it — and a
+//! fifth word kept beside it, [`Shell::face`]: which face (VTK order) of that element the
+//! triangle lies on. That is how the marcher starting from a shell hit knows its entry face: the
+//! record gives type and index, `face` gives the face, and [`ElemType::faces`] the face's vertex
+//! slots. All triangles of quad faces come first, in pairs `(2k, 2k+1)` — the halves
+//! `[a, b, c]` and `[a, c, d]` of quad `(a, b, c, d)` — so the quad's fourth vertex is in the
+//! partner triangle `j ^ 1` ([`Shell::face_vertices`]); triangle faces follow. The XOR-compacted
+//! elements of `shellmarch-compact` need the whole entry face, not one half of it.
+//!
+//! ```
+//! use shellmarch_mesh::{Cluster, ElemType, FACE_NONE};
+//! use shellmarch_topology::{build, pack};
+//! let mut c = Cluster::new(0);
+//! c.positions = vec![[0., 0., 0.], [1., 0., 0.], [0., 1., 0.], [0., 0., 1.], [1., 1., 1.]];
+//! c.elements.tets = vec![[0, 1, 2, 3], [1, 2, 3, 4]];
+//! c.derive_global_ids_from_positions();
+//! let topo = build(&c).unwrap();
+//! // Face 1 of tet 0 is (1, 2, 3), shared with tet 1.
+//! assert_eq!(topo.conn.neighbor(ElemType::Tet, 0, 1), pack(ElemType::Tet, 1));
+//! assert_eq!(topo.conn.neighbor(ElemType::Tet, 0, 0), FACE_NONE);
+//! assert_eq!(topo.report.interior_pairs, 1);
+//! assert_eq!(topo.shell.tris.len(), 6);
+//! ```
+
+mod radix;
+pub mod synth;
+
+use std::time::Instant;
+
+use rayon::prelude::*;
+use shellmarch_mesh::{Cluster, Elements};
+pub use shellmarch_mesh::{ElemType, FACE_NONE};
+
+/// Packed element record: `(index << 2) | type code`. `index` must be below 2³⁰.
+pub const fn pack(t: ElemType, index: u32) -> u32 {
+    (index << 2) | t as u32
+}
+
+/// Inverse of [`pack`]. Do not call on [`FACE_NONE`].
+pub fn unpack(rec: u32) -> (ElemType, u32) {
+    (ElemType::from_code(rec & 3), rec >> 2)
+}
+
+/// The quad diagonal rule shared by topology and marching: quad `(q0, q1, q2, q3)` (local ids,
+/// cyclic order) is split along the diagonal through the vertex with the smallest **global** id
+/// (`gid[q]`); with that vertex at `k` the triangles are `[qk, qk+1, qk+2]` and `[qk, qk+2, qk+3]`,
+/// both with the quad's orientation. A seam quad seen reversed from the other side has the same
+/// smallest vertex, hence the same diagonal and the reversed triangles.
+pub fn split_quad(q: [u32; 4], gid: &[u64]) -> [[u32; 3]; 2] {
+    let mut k = 0;
+    for j in 1..4 {
+        if gid[q[j] as usize] < gid[q[k] as usize] {
+            k = j;
+        }
+    }
+    let a = q[k];
+    let b = q[(k + 1) & 3];
+    let c = q[(k + 2) & 3];
+    let d = q[(k + 3) & 3];
+    [[a, b, c], [a, c, d]]
+}
+
+/// Neighbour across every element face.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Connectivity {
+    /// One u32 per element face: `neighbors[base[t] + i * t.num_faces() + f]` = packed record of
+    /// the element across face f (VTK face order) of element i of type t, or [`FACE_NONE`].
+    pub neighbors: Vec<u32>,
+    /// Offset of each type's faces in `neighbors`, indexed by the type code.
+    pub base: [usize; 4],
+}
+
+impl Connectivity {
+    /// The record across face `face` of element `i` of type `t`, or [`FACE_NONE`].
+    #[inline]
+    pub fn neighbor(&self, t: ElemType, i: usize, face: usize) -> u32 {
+        self.neighbors[self.slot(t, i, face)]
+    }
+    /// Index of that face in `neighbors`.
+    #[inline]
+    pub fn slot(&self, t: ElemType, i: usize, face: usize) -> usize {
+        debug_assert!(face < t.num_faces());
+        self.base[t as usize] + i * t.num_faces() + face
+    }
+    /// Inverse of [`Connectivity::slot`]: `(type, element index, face)`.
+    pub fn locate(&self, slot: usize) -> (ElemType, usize, usize) {
+        locate(&self.base, slot)
+    }
+}
+
+fn locate(base: &[usize; 4], slot: usize) -> (ElemType, usize, usize) {
+    let t = ElemType::ALL
+        .into_iter()
+        .rev()
+        .find(|&t| base[t as usize] <= slot)
+        .expect("base[0] is 0");
+    let r = slot - base[t as usize];
+    (t, r / t.num_faces(), r % t.num_faces())
+}
+
+/// One shell triangle: the int4 the shell BVH stores.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct ShellTri {
+    /// Local vertex ids, counter-clockwise seen from outside the cluster (outward normal by the
+    /// right-hand rule).
+    pub v: [u32; 3],
+    /// Packed record ([`pack`]) of the element behind the triangle.
+    pub rec: u32,
+}
+const _: () = assert!(std::mem::size_of::<ShellTri>() == 16);
+
+/// The outward boundary of a cluster, triangulated.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Shell {
+    /// Quad halves first, in pairs `(2k, 2k+1)`; then triangle faces.
+    pub tris: Vec<ShellTri>,
+    /// Which face (VTK order) of the element `tris[j].rec` triangle `j` lies on.
+    pub face: Vec<u8>,
+}
+
+impl Shell {
+    /// Whether triangle `j` is half of a quad face.
+    pub fn is_quad_half(&self, j: usize) -> bool {
+        let (t, _) = unpack(self.tris[j].rec);
+        t.faces()[self.face[j] as usize].len() == 4
+    }
+    /// The whole element face triangle `j` lies on, outward (counter-clockwise seen from outside),
+    /// and its vertex count (3 or 4): for a quad half the fourth vertex comes from the partner
+    /// triangle `j ^ 1`. This is the entry face a marcher starting at triangle `j` holds.
+    pub fn face_vertices(&self, j: usize) -> ([u32; 4], usize) {
+        let v = self.tris[j].v;
+        if !self.is_quad_half(j) {
+            return ([v[0], v[1], v[2], u32::MAX], 3);
+        }
+        let p = self.tris[j ^ 1].v;
+        if j & 1 == 0 {
+            ([v[0], v[1], v[2], p[2]], 4) // [a b c] + [a c d]
+        } else {
+            ([v[0], p[1], v[1], v[2]], 4) // [a c d] + [a b c]
+        }
+    }
+}
+
+/// A face of an element: packed record plus face index (VTK order).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct FaceRef {
+    /// Packed record of the element.
+    pub elem: u32,
+    /// Face index in [`ElemType::faces`] order.
+    pub face: u8,
+}
+
+impl FaceRef {
+    pub fn elem_type(&self) -> ElemType {
+        unpack(self.elem).0
+    }
+    pub fn index(&self) -> usize {
+        unpack(self.elem).1 as usize
+    }
+}
+
+/// A face with more than two elements on it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct NonManifoldFace {
+    /// The face's local vertex ids, sorted.
+    pub vertices: Vec<u32>,
+    /// Every element face with that vertex set, in slot order.
+    pub faces: Vec<FaceRef>,
+}
+
+/// A quad face whose vertices are covered by two triangle faces of other elements.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct NonConformingFace {
+    pub quad: FaceRef,
+    pub tris: [FaceRef; 2],
+}
+
+/// Time spent per phase, seconds.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PhaseSeconds {
+    /// Extracting and keying faces.
+    pub gather: f64,
+    /// Sorting the keys.
+    pub sort: f64,
+    /// Matching runs, writing `neighbors`, checking non-conforming quads.
+    pub matching: f64,
+    /// Emitting the shell.
+    pub shell: f64,
+}
+
+/// What [`build`] found.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct TopologyReport {
+    /// Element faces (slots in `neighbors`).
+    pub faces: usize,
+    /// Faces matched with exactly one other face (each pair counted once).
+    pub interior_pairs: usize,
+    /// Faces left at [`FACE_NONE`], all of which are in the shell.
+    pub shell_faces: usize,
+    /// Triangles in the shell.
+    pub shell_tris: usize,
+    /// Faces shared by more than two elements.
+    pub nonmanifold: Vec<NonManifoldFace>,
+    /// Quads covered by two triangles of other elements.
+    pub nonconforming: Vec<NonConformingFace>,
+    /// Faces with a repeated vertex, in slot order.
+    pub degenerate_faces: Vec<FaceRef>,
+    /// Wall time of [`build`].
+    pub seconds: f64,
+    pub phases: PhaseSeconds,
+}
+
+impl TopologyReport {
+    /// No non-manifold, non-conforming or degenerate faces.
+    pub fn is_clean(&self) -> bool {
+        self.nonmanifold.is_empty()
+            && self.nonconforming.is_empty()
+            && self.degenerate_faces.is_empty()
+    }
+}
+
+/// Everything [`build`] produces.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Topology {
+    pub conn: Connectivity,
+    pub shell: Shell,
+    pub report: TopologyReport,
+}
+
+/// Why [`build`] refused a cluster.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum TopologyError {
+    /// More elements of one type than a 30-bit packed record index can name.
+    #[error(
+        "cluster {cluster} has {count} {} elements, but a packed element record holds at most \
+         {max} of one type (30-bit index); split the cluster into smaller clusters",
+        .elem_type.name()
+    )]
+    TooManyElements {
+        cluster: u32,
+        elem_type: ElemType,
+        count: usize,
+        max: usize,
+    },
+    /// An element names a vertex the cluster does not have.
+    #[error(
+        "cluster {cluster}: {} {index} uses vertex {vertex}, but the cluster has {vertices} vertices",
+        .elem_type.name()
+    )]
+    IndexOutOfRange {
+        cluster: u32,
+        elem_type: ElemType,
+        index: usize,
+        vertex: u32,
+        vertices: usize,
+    },
+    /// The quad diagonal rule needs one global id per vertex.
+    #[error(
+        "cluster {cluster} has {global_ids} global ids for {vertices} vertices; the shell's quad \
+         split needs one per vertex (Cluster::derive_global_ids_from_positions makes them)"
+    )]
+    GlobalIds {
+        cluster: u32,
+        global_ids: usize,
+        vertices: usize,
+    },
+}
+
+/// How faces are sorted.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum FaceSort {
+    /// Parallel LSD radix sort over the key bits only (default; measured faster).
+    #[default]
+    Radix,
+    /// rayon's `par_sort_unstable` on the packed items.
+    Comparison,
+}
+
+/// Options of [`build_with`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct BuildParams {
+    pub sort: FaceSort,
+}
+
+impl BuildParams {
+    pub const fn radix() -> Self {
+        BuildParams {
+            sort: FaceSort::Radix,
+        }
+    }
+    pub const fn comparison() -> Self {
+        BuildParams {
+            sort: FaceSort::Comparison,
+        }
+    }
+}
+
+/// Connectivity, shell and report of one cluster, with default parameters.
+pub fn build(cluster: &Cluster) -> Result<Topology, TopologyError> {
+    build_with(cluster, &BuildParams::default())
+}
+
+/// Connectivity, shell and report of one cluster.
+pub fn build_with(cluster: &Cluster, params: &BuildParams) -> Result<Topology, TopologyError> {
+    let t0 = Instant::now();
+    check(cluster)?;
+    let els = &cluster.elements;
+    let mut base = [0usize; 4];
+    let mut total = 0;
+    for t in ElemType::ALL {
+        base[t as usize] = total;
+        total += els.count(t) * t.num_faces();
+    }
+    let mut neighbors = vec![FACE_NONE; total];
+    let nverts = cluster.positions.len();
+    let vbits = bits_for(nverts.saturating_sub(1) as u64);
+    let fbits = bits_for(total.saturating_sub(1) as u64);
+    let mut phases = PhaseSeconds::default();
+    let mut found = Found::default();
+
+    let ctx = Ctx {
+        els,
+        base: &base,
+        sort: params.sort,
+    };
+    let out = SharedMut(neighbors.as_mut_ptr());
+    // Triangles, then quads (the quads' non-conforming check looks up unmatched triangles).
+    let tris = if 3 * vbits + fbits <= 128 {
+        ctx.run(
+            &Narrow { vbits, fbits, m: 3 },
+            3,
+            out,
+            &mut found,
+            &mut phases,
+        )
+    } else {
+        ctx.run(&Wide { m: 3 }, 3, out, &mut found, &mut phases)
+    };
+    let quads = if 4 * vbits + fbits <= 128 {
+        ctx.run(
+            &Narrow { vbits, fbits, m: 4 },
+            4,
+            out,
+            &mut found,
+            &mut phases,
+        )
+    } else {
+        ctx.run(&Wide { m: 4 }, 4, out, &mut found, &mut phases)
+    };
+    let tm = Instant::now();
+    found.nonconforming = nonconforming(els, &base, &tris, &quads);
+    phases.matching += tm.elapsed().as_secs_f64();
+
+    let ts = Instant::now();
+    let shell = build_shell(cluster, &base, &neighbors);
+    phases.shell = ts.elapsed().as_secs_f64();
+
+    let shell_faces = neighbors.iter().filter(|&&r| r == FACE_NONE).count();
+    found.degenerate.sort_unstable();
+    let degenerate_faces = found
+        .degenerate
+        .iter()
+        .map(|&s| face_ref(&base, s as usize))
+        .collect();
+    found
+        .nonmanifold
+        .sort_unstable_by(|a, b| a.faces.cmp(&b.faces));
+    let report = TopologyReport {
+        faces: total,
+        interior_pairs: found.pairs,
+        shell_faces,
+        shell_tris: shell.tris.len(),
+        nonmanifold: found.nonmanifold,
+        nonconforming: found.nonconforming,
+        degenerate_faces,
+        seconds: t0.elapsed().as_secs_f64(),
+        phases,
+    };
+    Ok(Topology {
+        conn: Connectivity { neighbors, base },
+        shell,
+        report,
+    })
+}
+
+fn check(c: &Cluster) -> Result<(), TopologyError> {
+    let n = c.positions.len();
+    for t in ElemType::ALL {
+        let count = c.elements.count(t);
+        if count > ElemType::MAX_PER_TYPE {
+            return Err(TopologyError::TooManyElements {
+                cluster: c.id,
+                elem_type: t,
+                count,
+                max: ElemType::MAX_PER_TYPE,
+            });
+        }
+    }
+    if c.global_ids.len() != n {
+        return Err(TopologyError::GlobalIds {
+            cluster: c.id,
+            global_ids: c.global_ids.len(),
+            vertices: n,
+        });
+    }
+    for t in ElemType::ALL {
+        let bad = (0..c.elements.count(t))
+            .into_par_iter()
+            .find_first(|&i| c.elements.vertices(t, i).iter().any(|&v| v as usize >= n));
+        if let Some(index) = bad {
+            let vertex = *c
+                .elements
+                .vertices(t, index)
+                .iter()
+                .find(|&&v| v as usize >= n)
+                .unwrap();
+            return Err(TopologyError::IndexOutOfRange {
+                cluster: c.id,
+                elem_type: t,
+                index,
+                vertex,
+                vertices: n,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Bits needed to write `x` (at least 1).
+fn bits_for(x: u64) -> u32 {
+    (64 - x.leading_zeros()).max(1)
+}
+
+fn face_ref(base: &[usize; 4], slot: usize) -> FaceRef {
+    let (t, i, f) = locate(base, slot);
+    FaceRef {
+        elem: pack(t, i as u32),
+        face: f as u8,
+    }
+}
+
+/// Face indices of each type with `m` vertices.
+fn faces_with(t: ElemType, m: usize) -> impl Iterator<Item = usize> {
+    t.faces()
+        .iter()
+        .enumerate()
+        .filter(move |(_, f)| f.len() == m)
+        .map(|(k, _)| k)
+}
+
+fn count_with(t: ElemType, m: usize) -> usize {
+    faces_with(t, m).count()
+}
+
+#[derive(Clone, Copy)]
+struct SharedMut<T>(*mut T);
+unsafe impl<T: Send> Send for SharedMut<T> {}
+unsafe impl<T: Send> Sync for SharedMut<T> {}
+
+/// How a face (sorted vertex ids + slot) becomes a sortable item.
+trait Encoding: Sync {
+    type Item: Copy + Send + Sync + bytemuck::Zeroable + Ord;
+    fn make(&self, sorted: &[u32], slot: u64) -> Self::Item;
+    /// Key (lexicographic in the sorted vertex ids) in bits `key_range()` of this value.
+    fn raw(&self, it: &Self::Item) -> u128;
+    fn key_range(&self) -> (u32, u32);
+    fn slot(&self, it: &Self::Item) -> u64;
+    fn key(&self, it: &Self::Item) -> u128 {
+        let (lo, bits) = self.key_range();
+        let v = self.raw(it) >> lo;
+        if bits >= 128 {
+            v
+        } else {
+            v & ((1u128 << bits) - 1)
+        }
+    }
+    fn vertices(&self, it: &Self::Item) -> [u32; 4];
+}
+
+/// Key and slot packed into one u128: `key << fbits | slot`.
+struct Narrow {
+    vbits: u32,
+    fbits: u32,
+    m: u32,
+}
+
+impl Encoding for Narrow {
+    type Item = u128;
+    #[inline]
+    fn make(&self, s: &[u32], slot: u64) -> u128 {
+        let mut k = 0u128;
+        for &v in s {
+            k = (k << self.vbits) | v as u128;
+        }
+        (k << self.fbits) | slot as u128
+    }
+    fn raw(&self, it: &u128) -> u128 {
+        *it
+    }
+    fn key_range(&self) -> (u32, u32) {
+        (self.fbits, self.m * self.vbits)
+    }
+    fn slot(&self, it: &u128) -> u64 {
+        (*it & ((1u128 << self.fbits) - 1)) as u64
+    }
+    fn vertices(&self, it: &u128) -> [u32; 4] {
+        let k = self.key(it);
+        let mut v = [0u32; 4];
+        let mask = (1u128 << self.vbits) - 1;
+        for j in 0..self.m as usize {
+            v[j] = ((k >> (self.vbits * (self.m - 1 - j as u32))) & mask) as u32;
+        }
+        v
+    }
+}
+
+/// Fallback when key and slot do not fit 128 bits: 32 bits per vertex, slot beside.
+struct Wide {
+    m: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, bytemuck::Pod, bytemuck::Zeroable)]
+struct WideItem {
+    // Field order makes the derived Ord (hi, lo, slot) = (key, slot).
+    hi: u64,
+    lo: u64,
+    slot: u64,
+}
+
+impl Encoding for Wide {
+    type Item = WideItem;
+    fn make(&self, s: &[u32], slot: u64) -> WideItem {
+        let mut k = 0u128;
+        for &v in s {
+            k = (k << 32) | v as u128;
+        }
+        WideItem {
+            hi: (k >> 64) as u64,
+            lo: k as u64,
+            slot,
+        }
+    }
+    fn raw(&self, it: &WideItem) -> u128 {
+        ((it.hi as u128) << 64) | it.lo as u128
+    }
+    fn key_range(&self) -> (u32, u32) {
+        (0, 32 * self.m)
+    }
+    fn slot(&self, it: &WideItem) -> u64 {
+        it.slot
+    }
+    fn vertices(&self, it: &WideItem) -> [u32; 4] {
+        let k = self.raw(it);
+        let mut v = [0u32; 4];
+        for j in 0..self.m as usize {
+            v[j] = (k >> (32 * (self.m as usize - 1 - j))) as u32;
+        }
+        v
+    }
+}
+
+#[derive(Default)]
+struct Found {
+    pairs: usize,
+    nonmanifold: Vec<NonManifoldFace>,
+    nonconforming: Vec<NonConformingFace>,
+    degenerate: Vec<u64>,
+}
+
+/// Unmatched, non-degenerate faces of one kind: `(canonical key, slot)` sorted by key, the
+/// canonical key being the sorted vertex ids at 32 bits each.
+type Unmatched = Vec<(u128, u64)>;
+
+fn canonical(s: &[u32]) -> u128 {
+    s.iter().fold(0u128, |k, &v| (k << 32) | v as u128)
+}
+
+struct Ctx<'a> {
+    els: &'a Elements,
+    base: &'a [usize; 4],
+    sort: FaceSort,
+}
+
+#[derive(Default)]
+struct ChunkOut {
+    pairs: usize,
+    nonmanifold: Vec<NonManifoldFace>,
+    degenerate: Vec<u64>,
+    unmatched: Unmatched,
+}
+
+impl Ctx<'_> {
+    /// Gathers, sorts and matches all faces with `m` vertices; writes matched pairs through `out`.
+    fn run<E: Encoding>(
+        &self,
+        enc: &E,
+        m: usize,
+        out: SharedMut<u32>,
+        found: &mut Found,
+        phases: &mut PhaseSeconds,
+    ) -> Unmatched {
+        let tg = Instant::now();
+        let mut items = self.gather(enc, m);
+        phases.gather += tg.elapsed().as_secs_f64();
+
+        let ts = Instant::now();
+        match self.sort {
+            FaceSort::Radix => {
+                let (lo, bits) = enc.key_range();
+                radix::radix_sort_by_key(&mut items, lo, bits, |x| enc.raw(x));
+            }
+            FaceSort::Comparison => items.par_sort_unstable(),
+        }
+        phases.sort += ts.elapsed().as_secs_f64();
+
+        let tm = Instant::now();
+        let n = items.len();
+        let parts = (rayon::current_num_threads() * 8)
+            .min(n.div_ceil(1 << 12))
+            .max(1);
+        let mut cuts: Vec<usize> = (0..=parts).map(|p| p * n / parts).collect();
+        for c in cuts.iter_mut().take(parts).skip(1) {
+            // Move each cut forward to the start of a run.
+            while *c < n && *c > 0 && enc.key(&items[*c]) == enc.key(&items[*c - 1]) {
+                *c += 1;
+            }
+        }
+        let ranges: Vec<(usize, usize)> = cuts.windows(2).map(|w| (w[0], w[1].max(w[0]))).collect();
+        let items = &items;
+        let chunks: Vec<ChunkOut> = ranges
+            .into_par_iter()
+            .map(|(a, b)| {
+                let out = out;
+                let mut co = ChunkOut::default();
+                let mut i = a;
+                while i < b {
+                    let k = enc.key(&items[i]);
+                    let mut j = i + 1;
+                    while j < b && enc.key(&items[j]) == k {
+                        j += 1;
+                    }
+                    let verts = enc.vertices(&items[i]);
+                    let s = &verts[..m];
+                    if s.windows(2).any(|w| w[0] == w[1]) {
+                        co.degenerate
+                            .extend(items[i..j].iter().map(|x| enc.slot(x)));
+                    } else if j - i == 2 {
+                        let s0 = enc.slot(&items[i]) as usize;
+                        let s1 = enc.slot(&items[i + 1]) as usize;
+                        let (r0, r1) = (self.record_of(s0), self.record_of(s1));
+                        // SAFETY: every slot occurs in exactly one item, so each index of
+                        // `neighbors` (length = number of slots) is written at most once.
+                        unsafe {
+                            out.0.add(s0).write(r1);
+                            out.0.add(s1).write(r0);
+                        }
+                        co.pairs += 1;
+                    } else if j - i == 1 {
+                        co.unmatched.push((canonical(s), enc.slot(&items[i])));
+                    } else {
+                        co.nonmanifold.push(NonManifoldFace {
+                            vertices: s.to_vec(),
+                            faces: items[i..j]
+                                .iter()
+                                .map(|x| face_ref(self.base, enc.slot(x) as usize))
+                                .collect(),
+                        });
+                    }
+                    i = j;
+                }
+                co
+            })
+            .collect();
+        let mut unmatched = Vec::new();
+        for co in chunks {
+            found.pairs += co.pairs;
+            found.nonmanifold.extend(co.nonmanifold);
+            found.degenerate.extend(co.degenerate);
+            unmatched.extend(co.unmatched);
+        }
+        phases.matching += tm.elapsed().as_secs_f64();
+        unmatched
+    }
+
+    fn record_of(&self, slot: usize) -> u32 {
+        let (t, i, _) = locate(self.base, slot);
+        pack(t, i as u32)
+    }
+
+    fn gather<E: Encoding>(&self, enc: &E, m: usize) -> Vec<E::Item> {
+        let counts: Vec<usize> = ElemType::ALL
+            .iter()
+            .map(|&t| self.els.count(t) * count_with(t, m))
+            .collect();
+        let mut items: Vec<E::Item> = bytemuck::zeroed_vec(counts.iter().sum());
+        let mut rest = &mut items[..];
+        for t in ElemType::ALL {
+            let per = count_with(t, m);
+            let (mine, r) = rest.split_at_mut(counts[t as usize]);
+            rest = r;
+            if per == 0 {
+                continue;
+            }
+            let fl: Vec<usize> = faces_with(t, m).collect();
+            let nf = t.num_faces();
+            let base = self.base[t as usize];
+            mine.par_chunks_mut(per * 1024)
+                .enumerate()
+                .for_each(|(c, block)| {
+                    for (e, out) in block.chunks_mut(per).enumerate() {
+                        let i = c * 1024 + e;
+                        let v = self.els.vertices(t, i);
+                        for (o, &f) in out.iter_mut().zip(&fl) {
+                            let mut s = [0u32; 4];
+                            for (d, &k) in s.iter_mut().zip(t.faces()[f].iter()) {
+                                *d = v[k as usize];
+                            }
+                            let s = &mut s[..m];
+                            s.sort_unstable();
+                            *o = enc.make(s, (base + i * nf + f) as u64);
+                        }
+                    }
+                });
+        }
+        items
+    }
+}
+
+/// Quads (unmatched) whose vertices are covered by two unmatched triangles.
+fn nonconforming(
+    els: &Elements,
+    base: &[usize; 4],
+    tris: &Unmatched,
+    quads: &Unmatched,
+) -> Vec<NonConformingFace> {
+    if tris.is_empty() {
+        return Vec::new();
+    }
+    let find = |mut t: [u32; 3]| -> Option<u64> {
+        t.sort_unstable();
+        let k = canonical(&t);
+        tris.binary_search_by_key(&k, |x| x.0)
+            .ok()
+            .map(|p| tris[p].1)
+    };
+    let mut v: Vec<NonConformingFace> = quads
+        .par_iter()
+        .filter_map(|&(_, slot)| {
+            let (t, i, f) = locate(base, slot as usize);
+            let e = els.vertices(t, i);
+            let q: Vec<u32> = t.faces()[f].iter().map(|&k| e[k as usize]).collect();
+            for r in 0..2 {
+                let a = [q[r], q[r + 1], q[(r + 2) & 3]];
+                let b = [q[r], q[(r + 2) & 3], q[(r + 3) & 3]];
+                if let (Some(sa), Some(sb)) = (find(a), find(b)) {
+                    return Some(NonConformingFace {
+                        quad: face_ref(base, slot as usize),
+                        tris: [face_ref(base, sa as usize), face_ref(base, sb as usize)],
+                    });
+                }
+            }
+            None
+        })
+        .collect();
+    v.sort_unstable_by_key(|x| (x.quad, x.tris));
+    v
+}
+
+type ShellPart = (Vec<ShellTri>, Vec<u8>, Vec<ShellTri>, Vec<u8>);
+
+fn build_shell(c: &Cluster, base: &[usize; 4], neighbors: &[u32]) -> Shell {
+    let gid = &c.global_ids;
+    const BLOCK: usize = 4096;
+    let mut parts: Vec<ShellPart> = Vec::new();
+    for t in ElemType::ALL {
+        let n = c.elements.count(t);
+        let nf = t.num_faces();
+        let b = base[t as usize];
+        let p: Vec<ShellPart> = (0..n.div_ceil(BLOCK))
+            .into_par_iter()
+            .map(|blk| {
+                let mut part: ShellPart = Default::default();
+                for i in blk * BLOCK..((blk + 1) * BLOCK).min(n) {
+                    let nb = &neighbors[b + i * nf..b + (i + 1) * nf];
+                    if !nb.contains(&FACE_NONE) {
+                        continue;
+                    }
+                    let outward = c.element_volume(t, i) >= 0.0;
+                    let v = c.elements.vertices(t, i);
+                    let rec = pack(t, i as u32);
+                    for (f, face) in t.faces().iter().enumerate() {
+                        if nb[f] != FACE_NONE {
+                            continue;
+                        }
+                        let mut q = [0u32; 4];
+                        for (d, &k) in q.iter_mut().zip(face.iter()) {
+                            *d = v[k as usize];
+                        }
+                        let m = face.len();
+                        if !outward {
+                            q[..m].reverse();
+                        }
+                        if m == 4 {
+                            for tri in split_quad(q, gid) {
+                                part.0.push(ShellTri { v: tri, rec });
+                                part.1.push(f as u8);
+                            }
+                        } else {
+                            part.2.push(ShellTri {
+                                v: [q[0], q[1], q[2]],
+                                rec,
+                            });
+                            part.3.push(f as u8);
+                        }
+                    }
+                }
+                part
+            })
+            .collect();
+        parts.extend(p);
+    }
+    let mut shell = Shell::default();
+    for p in &parts {
+        shell.tris.extend_from_slice(&p.0);
+        shell.face.extend_from_slice(&p.1);
+    }
+    for p in &parts {
+        shell.tris.extend_from_slice(&p.2);
+        shell.face.extend_from_slice(&p.3);
+    }
+    shell
+}
