@@ -1,1 +1,85 @@
-//! shellmarch-vk (to be written)
+//! shellmarch-vk: the Vulkan backend of shellmarch — the one crate with unsafe `ash` code.
+//!
+//! It loads Vulkan at run time, picks a device, and offers storage buffers, compute pipelines
+//! from SPIR-V and timed dispatches, plus the GPU stages built on them (prefix sum, fragment
+//! counting, fragment resolve). Algorithm crates above it stay safe and see no ash types.
+//!
+//! ```no_run
+//! use shellmarch_vk::{exclusive_scan, Context, DeviceRequest};
+//! let ctx = Context::new(&DeviceRequest::ANY)?;
+//! println!("{} ({})", ctx.features().device_name, ctx.selection().reason);
+//! assert_eq!(exclusive_scan(&ctx, &[3, 1, 4])?, vec![0, 3, 4]);
+//! # Ok::<(), shellmarch_vk::VkError>(())
+//! ```
+//!
+//! # Design choices
+//! - **Loaded, not linked**: `ash::Entry::load()` opens `libvulkan.so.1` at run time, so the
+//!   binaries start (and report [`VkError::LoaderMissing`]) on machines without Vulkan.
+//! - **Device choice is explicit and logged**: hardware before software, discrete >
+//!   integrated > virtual, NVIDIA among equals, enumeration order last; an installed Mesa
+//!   lavapipe never takes an NVIDIA GPU's place. `SHELLMARCH_DEVICE` (index or name substring)
+//!   overrides. See [`select_device`].
+//! - **Probe, don't assume**: [`Features`] records what the device has (ray queries exist on
+//!   lavapipe, not on an H100) for the renderer to choose a traversal and to put in reports.
+//! - **One compute queue, one-shot submissions**: every call records a fresh command buffer,
+//!   submits, and waits on a fence before returning. Slower than a frame graph, but no object
+//!   can be freed while the GPU uses it, which is most of the safety contract.
+//!   [`Context::dispatch_many`] puts several dispatches (with barriers) in one submission.
+//! - **Memory through gpu-allocator**; buffers are storage buffers in device-local memory,
+//!   moved through staging buffers. Arrays beyond `maxStorageBufferRange` are split with
+//!   [`BigBuffer`] and bound as descriptor arrays.
+//! - **Shaders are WGSL** in `shaders/`, compiled and validated by naga in `build.rs`
+//!   (no external compiler); structs shared with the host live in `shaders/shared.wgsl` and
+//!   [`shared`](crate::GpuFragment) side by side. Push constants carry per-dispatch
+//!   parameters. Every shader loop is bounded, and indices are clamped (naga `Restrict`).
+//!
+//! # Safety contract
+//! The public API is safe. Internally:
+//! - Every [`Buffer`] and [`Pipeline`] holds an `Arc` of the device state, so the device,
+//!   allocator and instance are destroyed after the last object made from them.
+//! - Each submission waits for its fence before the call returns (on an error path it waits
+//!   for the device to idle), so command buffers, descriptor pools, and the buffers a dispatch
+//!   borrows are never destroyed while in use.
+//! - Dispatches are checked on the host before submission: buffers and pipeline belong to this
+//!   context, the buffer count and push-constant size match the pipeline, workgroup counts
+//!   and binding sizes are within limits. Using a buffer of another context panics.
+//! - Queue submission is serialised by a mutex; `Context` is `Send + Sync`.
+//! - A lost device returns [`VkError::DeviceLost`] naming the last submitted dispatch(es).
+//! - [`Context::raw`] and [`Buffer::raw`] hand out ash handles and are `unsafe`; their docs
+//!   state what the caller must uphold.
+
+#![warn(missing_docs)]
+
+mod big;
+mod context;
+mod error;
+mod ops;
+mod select;
+mod shared;
+
+/// SPIR-V of the shaders in `shaders/`, compiled by `build.rs`.
+pub mod shaders {
+    include!(concat!(env!("OUT_DIR"), "/shaders.rs"));
+}
+
+pub use big::BigBuffer;
+pub use context::{Buffer, Context, Dispatch, Features, Pipeline, RawHandles, Timing, Timings};
+pub use error::VkError;
+pub use ops::{
+    exclusive_scan, fragment_offsets, resolve_fragments, resolve_fragments_with, Resolved, Scanner,
+    SCAN_BLOCK,
+};
+pub use select::{
+    select_device, AdapterInfo, DeviceKind, DeviceRequest, DeviceSelection, DEVICE_ENV,
+    VENDOR_NVIDIA,
+};
+pub use shared::{BigParams, FrameParams, GpuFragment, ScanParams};
+
+/// SPIR-V bytes (as embedded with `include_bytes!`) to words, whatever their alignment.
+///
+/// # Panics
+/// If the bytes are not SPIR-V (length not a multiple of 4 or wrong magic number); the
+/// embedded shaders are validated at build time.
+pub fn spirv_words(bytes: &[u8]) -> Vec<u32> {
+    ash::util::read_spv(&mut std::io::Cursor::new(bytes)).expect("embedded SPIR-V is valid")
+}

@@ -1,0 +1,76 @@
+//! Host twins of the structs in `shaders/shared.wgsl`, field for field, in the same order.
+//!
+//! Each is `#[repr(C)]` + [`bytemuck::Pod`] with explicit padding; the size and field-offset
+//! asserts below fail the build if a field moves, and `tests/gpu.rs::struct_roundtrip` checks
+//! on a device that the shader sees the same layout. Change both files together.
+
+use bytemuck::{Pod, Zeroable};
+use core::mem::{offset_of, size_of};
+use serde::{Deserialize, Serialize};
+
+/// One ray segment's integrated colour (WGSL `Fragment`, 32 bytes, 16-byte aligned there).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable, Serialize, Deserialize)]
+pub struct GpuFragment {
+    /// Premultiplied (associated) colour and opacity.
+    pub rgba: [f32; 4],
+    /// Entry distance along the ray; lists are sorted by it, nearest first.
+    pub depth: f32,
+    /// Cluster that produced the fragment.
+    pub cluster: u32,
+    /// Explicit padding to WGSL's 16-byte struct alignment.
+    pub pad: [u32; 2],
+}
+const _: () = assert!(size_of::<GpuFragment>() == 32);
+const _: () = assert!(offset_of!(GpuFragment, depth) == 16);
+const _: () = assert!(offset_of!(GpuFragment, cluster) == 20);
+
+/// Per-frame parameters, pushed as push constants (WGSL `FrameParams`, 32 bytes).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable, Serialize, Deserialize)]
+pub struct FrameParams {
+    /// Image width in pixels.
+    pub width: u32,
+    /// Image height in pixels.
+    pub height: u32,
+    /// Pixels resolved (width * height, or a rank's region).
+    pub pixel_count: u32,
+    /// Length of the fragment array.
+    pub fragment_count: u32,
+    /// Upper bound on fragments composited per pixel (every per-pixel loop stops here).
+    pub max_steps: u32,
+    /// Compositing stops once accumulated alpha reaches this; 1.0 loses nothing.
+    pub opaque_alpha: f32,
+    /// Padding.
+    pub pad: [u32; 2],
+}
+const _: () = assert!(size_of::<FrameParams>() == 32);
+const _: () = assert!(offset_of!(FrameParams, opaque_alpha) == 20);
+
+/// Parameters of the scan and count dispatches (WGSL `ScanParams`, 16 bytes).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable, Serialize, Deserialize)]
+pub struct ScanParams {
+    /// Elements scanned, or fragments counted.
+    pub count: u32,
+    /// Pixels (count pass only).
+    pub pixels: u32,
+    /// Padding.
+    pub pad: [u32; 2],
+}
+const _: () = assert!(size_of::<ScanParams>() == 16);
+
+/// Parameters of a gather through a [`crate::BigBuffer`] (WGSL `BigParams`, 16 bytes).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable, Serialize, Deserialize)]
+pub struct BigParams {
+    /// Elements per chunk (all chunks but the last are full).
+    pub chunk_elems: u32,
+    /// Number of chunks.
+    pub chunk_count: u32,
+    /// Number of gathers.
+    pub count: u32,
+    /// Padding.
+    pub pad: u32,
+}
+const _: () = assert!(size_of::<BigParams>() == 16);
