@@ -1,0 +1,189 @@
+//! The communicator abstraction: one code path for one process and for MPI.
+
+/// The collectives the compositor needs. Every rank must make the same calls in the same order.
+///
+/// Byte counts are per rank, in rank order; block `i` of a send or receive buffer starts where
+/// block `i − 1` ends (displacements are the prefix sums of the counts). Implementations may
+/// limit a buffer to `i32::MAX` bytes (MPI counts are `int`); the compositor checks that before
+/// calling, on all ranks alike.
+pub trait Comm {
+    /// This process's rank, `0..size()`.
+    fn rank(&self) -> usize;
+    /// Number of ranks.
+    fn size(&self) -> usize;
+    /// Maximum of `v` over all ranks (`MPI_Allreduce` with `MPI_MAX`).
+    fn all_reduce_max_u32(&self, v: u32) -> u32;
+    /// Sends `send` block `i` (`send_counts[i]` bytes) to rank `i` and receives rank `i`'s block
+    /// for this rank into `recv` block `i` (`recv_counts[i]` bytes) (`MPI_Alltoallv`).
+    fn all_to_all_v(
+        &self,
+        send: &[u8],
+        send_counts: &[usize],
+        recv: &mut [u8],
+        recv_counts: &[usize],
+    );
+    /// Gathers every rank's `send` on rank 0 (`MPI_Gatherv`): rank 0 passes
+    /// `Some((buffer, counts))`, the others `None`.
+    fn gather_v(&self, send: &[u8], recv: Option<(&mut [u8], &[usize])>);
+    /// Stops all ranks, printing `msg` (`MPI_Abort`). Used when one rank fails where the
+    /// others cannot learn of it, so that nobody waits forever in a collective.
+    fn abort(&self, msg: &str) -> !;
+    /// The largest buffer one collective may carry, in bytes.
+    fn max_message_bytes(&self) -> usize {
+        usize::MAX
+    }
+}
+
+/// The one-process communicator (size 1). [`Comm::abort`] panics with the message.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct LocalComm;
+
+impl Comm for LocalComm {
+    fn rank(&self) -> usize {
+        0
+    }
+    fn size(&self) -> usize {
+        1
+    }
+    fn all_reduce_max_u32(&self, v: u32) -> u32 {
+        v
+    }
+    fn all_to_all_v(
+        &self,
+        send: &[u8],
+        send_counts: &[usize],
+        recv: &mut [u8],
+        recv_counts: &[usize],
+    ) {
+        assert_eq!((send_counts.len(), recv_counts.len()), (1, 1));
+        assert_eq!(send_counts[0], recv_counts[0]);
+        recv[..recv_counts[0]].copy_from_slice(&send[..send_counts[0]]);
+    }
+    fn gather_v(&self, send: &[u8], recv: Option<(&mut [u8], &[usize])>) {
+        let (buf, counts) = recv.expect("rank 0 passes a receive buffer");
+        assert_eq!(counts, [send.len()]);
+        buf[..send.len()].copy_from_slice(send);
+    }
+    fn abort(&self, msg: &str) -> ! {
+        panic!("composite aborted: {msg}")
+    }
+}
+
+#[cfg(feature = "mpi")]
+pub use mpi_impl::MpiComm;
+
+#[cfg(feature = "mpi")]
+mod mpi_impl {
+    use super::Comm;
+    use mpi::collective::SystemOperation;
+    use mpi::datatype::{Partition, PartitionMut};
+    use mpi::environment::Universe;
+    use mpi::topology::{Communicator, SimpleCommunicator};
+    use mpi::traits::*;
+
+    /// [`Comm`] over MPI's world communicator (feature `mpi`, through rsmpi).
+    ///
+    /// Made by [`MpiComm::init`], it owns the MPI environment and finalizes it when dropped;
+    /// [`MpiComm::from_world`] wraps a communicator whose environment the caller owns.
+    pub struct MpiComm {
+        world: SimpleCommunicator,
+        _universe: Option<Universe>,
+    }
+
+    /// Displacements (prefix sums) of `counts`, as MPI `int`s, or `None` if any count or offset
+    /// exceeds `i32::MAX`.
+    fn mpi_counts(counts: &[usize]) -> Option<(Vec<i32>, Vec<i32>)> {
+        let mut c = Vec::with_capacity(counts.len());
+        let mut d = Vec::with_capacity(counts.len());
+        let mut at = 0usize;
+        for &n in counts {
+            d.push(i32::try_from(at).ok()?);
+            c.push(i32::try_from(n).ok()?);
+            at = at.checked_add(n)?;
+        }
+        i32::try_from(at).ok()?;
+        Some((c, d))
+    }
+
+    impl MpiComm {
+        /// Initializes MPI and takes the world communicator; `None` if MPI was already
+        /// initialized (then use [`MpiComm::from_world`]).
+        pub fn init() -> Option<Self> {
+            let universe = mpi::initialize()?;
+            Some(Self {
+                world: universe.world(),
+                _universe: Some(universe),
+            })
+        }
+
+        /// Wraps `world`; the caller keeps the `Universe` alive for as long as this is used.
+        pub fn from_world(world: SimpleCommunicator) -> Self {
+            Self {
+                world,
+                _universe: None,
+            }
+        }
+
+        /// The wrapped communicator.
+        pub fn world(&self) -> &SimpleCommunicator {
+            &self.world
+        }
+
+        fn counts(&self, what: &str, counts: &[usize]) -> (Vec<i32>, Vec<i32>) {
+            mpi_counts(counts).unwrap_or_else(|| {
+                self.abort(&format!(
+                    "{what}: a buffer over i32::MAX bytes reached MpiComm (the compositor should have refused it)"
+                ))
+            })
+        }
+    }
+
+    impl Comm for MpiComm {
+        fn rank(&self) -> usize {
+            self.world.rank() as usize
+        }
+        fn size(&self) -> usize {
+            self.world.size() as usize
+        }
+        fn all_reduce_max_u32(&self, v: u32) -> u32 {
+            let mut out = 0u32;
+            self.world
+                .all_reduce_into(&v, &mut out, SystemOperation::max());
+            out
+        }
+        fn all_to_all_v(
+            &self,
+            send: &[u8],
+            send_counts: &[usize],
+            recv: &mut [u8],
+            recv_counts: &[usize],
+        ) {
+            assert_eq!(send_counts.len(), self.size());
+            assert_eq!(recv_counts.len(), self.size());
+            let (sc, sd) = self.counts("all_to_all_v send", send_counts);
+            let (rc, rd) = self.counts("all_to_all_v receive", recv_counts);
+            let s = Partition::new(send, sc, sd);
+            let mut r = PartitionMut::new(recv, rc, rd);
+            self.world.all_to_all_varcount_into(&s, &mut r);
+        }
+        fn gather_v(&self, send: &[u8], recv: Option<(&mut [u8], &[usize])>) {
+            let root = self.world.process_at_rank(0);
+            match recv {
+                Some((buf, counts)) => {
+                    assert_eq!(self.rank(), 0, "only rank 0 receives");
+                    let (c, d) = self.counts("gather_v", counts);
+                    let mut r = PartitionMut::new(buf, c, d);
+                    root.gather_varcount_into_root(send, &mut r);
+                }
+                None => root.gather_varcount_into(send),
+            }
+        }
+        fn abort(&self, msg: &str) -> ! {
+            eprintln!("shellmarch-composite: rank {}: {msg}", self.rank());
+            self.world.abort(1)
+        }
+        fn max_message_bytes(&self) -> usize {
+            i32::MAX as usize
+        }
+    }
+}
