@@ -201,12 +201,21 @@ pub fn tet_order(v: [u32; 4]) -> u8 {
 }
 
 pub fn compact_tet(v: [u32; 4]) -> (Tet, u8) {
-    (Tet { vx: v[0] ^ v[1] ^ v[2] ^ v[3] }, tet_order(v))
+    (
+        Tet {
+            vx: v[0] ^ v[1] ^ v[2] ^ v[3],
+        },
+        tet_order(v),
+    )
 }
 
 pub fn compact_pyramid(v: [u32; 5]) -> (Pyramid, u8) {
     (
-        Pyramid { dx: v[0] ^ v[2], diag: [v[1], v[3]], top: v[4] },
+        Pyramid {
+            dx: v[0] ^ v[2],
+            diag: [v[1], v[3]],
+            top: v[4],
+        },
         (v[0] > v[2]) as u8,
     )
 }
@@ -222,7 +231,10 @@ pub fn wedge_order(v: [u32; 6]) -> u8 {
 
 pub fn compact_wedge(v: [u32; 6]) -> (Wedge, u8) {
     (
-        Wedge { dx: [v[2] ^ v[3], v[1] ^ v[5]], diag: [v[0], v[4]] },
+        Wedge {
+            dx: [v[2] ^ v[3], v[1] ^ v[5]],
+            diag: [v[0], v[4]],
+        },
         wedge_order(v),
     )
 }
@@ -237,16 +249,33 @@ pub fn compact(elements: &Elements) -> Compacted {
             if distinct(&v) {
                 compact_tet(v)
             } else {
-                (Tet { vx: v[0] ^ v[1] ^ v[2] ^ v[3] }, u8::MAX)
+                (
+                    Tet {
+                        vx: v[0] ^ v[1] ^ v[2] ^ v[3],
+                    },
+                    u8::MAX,
+                )
             }
         })
         .unzip();
-    let (pyramids, pt): (Vec<Pyramid>, Vec<u8>) =
-        elements.pyramids.par_iter().map(|&v| compact_pyramid(v)).unzip();
-    let (wedges, wt): (Vec<Wedge>, Vec<u8>) =
-        elements.wedges.par_iter().map(|&v| compact_wedge(v)).unzip();
+    let (pyramids, pt): (Vec<Pyramid>, Vec<u8>) = elements
+        .pyramids
+        .par_iter()
+        .map(|&v| compact_pyramid(v))
+        .unzip();
+    let (wedges, wt): (Vec<Wedge>, Vec<u8>) = elements
+        .wedges
+        .par_iter()
+        .map(|&v| compact_wedge(v))
+        .unzip();
     let hexes = elements.hexes.par_iter().map(|&v| Hex { v }).collect();
-    Compacted { tets, pyramids, wedges, hexes, order: [tt, pt, wt, Vec::new()] }
+    Compacted {
+        tets,
+        pyramids,
+        wedges,
+        hexes,
+        order: [tt, pt, wt, Vec::new()],
+    }
 }
 
 fn distinct(s: &[u32]) -> bool {
@@ -275,7 +304,12 @@ pub fn reconstruct_tet(rec: &Tet, order: u8, entry: &[u32]) -> Option<[u32; 4]> 
     }
     let p = TET_PERMS.get(order as usize)?;
     s.sort_unstable();
-    Some([s[p[0] as usize], s[p[1] as usize], s[p[2] as usize], s[p[3] as usize]])
+    Some([
+        s[p[0] as usize],
+        s[p[1] as usize],
+        s[p[2] as usize],
+        s[p[3] as usize],
+    ])
 }
 
 /// Reconstructs a pyramid entered through the face with vertex set `entry` (4 ids: the base,
@@ -298,7 +332,9 @@ pub fn reconstruct_pyramid(rec: &Pyramid, order: u8, entry: &[u32]) -> Option<[u
             if entry.contains(&v1) == entry.contains(&v3) {
                 return None;
             }
-            let x = *entry.iter().find(|&&x| x != v1 && x != v3 && x != rec.top)?;
+            let x = *entry
+                .iter()
+                .find(|&&x| x != v1 && x != v3 && x != rec.top)?;
             by_bit(x, x ^ rec.dx, order)
         }
         _ => return None,
@@ -317,7 +353,11 @@ pub fn reconstruct_wedge(rec: &Wedge, order: u8, entry: &[u32]) -> Option<[u32; 
     let has0 = entry.contains(&v0);
     let has4 = entry.contains(&v4);
     let others = |skip: &[u32]| -> Vec<u32> {
-        entry.iter().copied().filter(|x| !skip.contains(x)).collect()
+        entry
+            .iter()
+            .copied()
+            .filter(|x| !skip.contains(x))
+            .collect()
     };
     let v = match (entry.len(), has0, has4) {
         (3, true, false) => {
@@ -375,7 +415,11 @@ pub fn reconstruct_hex(rec: &Hex, entry: &[u32]) -> Option<[u32; 8]> {
     ElemType::Hex
         .faces()
         .iter()
-        .any(|f| entry.iter().all(|x| f.iter().any(|&k| rec.v[k as usize] == *x)))
+        .any(|f| {
+            entry
+                .iter()
+                .all(|x| f.iter().any(|&k| rec.v[k as usize] == *x))
+        })
         .then_some(rec.v)
 }
 
@@ -391,11 +435,18 @@ pub fn reconstruct(t: ElemType, rec: &Record, entry: &[u32]) -> Option<[u32; 8]>
             out[..4].copy_from_slice(&reconstruct_tet(&Tet { vx: w[0] }, rec.order, entry)?)
         }
         ElemType::Pyramid => {
-            let r = Pyramid { dx: w[0], diag: [w[1], w[2]], top: w[3] };
+            let r = Pyramid {
+                dx: w[0],
+                diag: [w[1], w[2]],
+                top: w[3],
+            };
             out[..5].copy_from_slice(&reconstruct_pyramid(&r, rec.order, entry)?)
         }
         ElemType::Wedge => {
-            let r = Wedge { dx: [w[0], w[1]], diag: [w[2], w[3]] };
+            let r = Wedge {
+                dx: [w[0], w[1]],
+                diag: [w[2], w[3]],
+            };
             out[..6].copy_from_slice(&reconstruct_wedge(&r, rec.order, entry)?)
         }
         ElemType::Hex => out = reconstruct_hex(&Hex { v: w }, entry)?,
