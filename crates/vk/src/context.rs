@@ -384,7 +384,8 @@ impl Context {
             },
             r => VkError::from_vk("vkCreateInstance", r, ""),
         })?;
-        let result = Self::create_device(entry, instance.clone(), request, device_override);
+        // `entry` stays alive past the destroy below: dropping it unloads libvulkan.
+        let result = Self::create_device(entry.clone(), instance.clone(), request, device_override);
         if result.is_err() {
             instance.destroy_instance(None);
         }

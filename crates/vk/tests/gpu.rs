@@ -143,7 +143,7 @@ fn device_override_env() {
         .output()
         .unwrap();
     let text = String::from_utf8_lossy(&out.stdout) + String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "{text}");
+    assert!(out.status.success(), "{:?}: {text}", out.status);
     assert!(text.contains("OVERRIDE_OK"), "{text}");
 
     let bad = std::process::Command::new(std::env::current_exe().unwrap())
@@ -158,7 +158,7 @@ fn device_override_env() {
         .output()
         .unwrap();
     let text = String::from_utf8_lossy(&bad.stdout) + String::from_utf8_lossy(&bad.stderr);
-    assert!(bad.status.success(), "{text}");
+    assert!(bad.status.success(), "{:?}: {text}", bad.status);
     assert!(text.contains("OVERRIDE_REJECTED"), "{text}");
 }
 
@@ -287,4 +287,275 @@ fn exclusive_scan_matches_cpu() {
     let v = vec![u32::MAX / 3; 5000];
     assert_eq!(exclusive_scan(ctx, &v).unwrap(), cpu_exclusive_scan(&v));
     assert!(exclusive_scan(ctx, &[]).unwrap().is_empty());
+}
+
+#[test]
+fn fragment_offsets_match_cpu() {
+    let Some(ctx) = gpu("fragment_offsets_match_cpu", Needs::default()) else {
+        return;
+    };
+    let mut rng = Rng(7);
+    let pixels = 5000u32;
+    // Some ids out of range: they must be ignored.
+    let ids: Vec<u32> = (0..40_000)
+        .map(|_| rng.next_u32() % (pixels + 50))
+        .collect();
+    let mut counts = vec![0u32; pixels as usize + 1];
+    for &p in &ids {
+        if p < pixels {
+            counts[p as usize] += 1;
+        }
+    }
+    let want = cpu_exclusive_scan(&counts);
+    let got = fragment_offsets(ctx, &ids, pixels).unwrap();
+    assert_eq!(got, want);
+    assert_eq!(
+        *got.last().unwrap() as usize,
+        ids.iter().filter(|&&p| p < pixels).count()
+    );
+}
+
+/// Front-to-back premultiplied `over`, written here independently of the shader but in the
+/// same f32 operation order: t = 1 - A; C_c = C_c + t * c_c for the four channels.
+fn cpu_resolve(
+    offsets: &[u32],
+    frags: &[GpuFragment],
+    max_steps: u32,
+    opaque_alpha: f32,
+) -> (Vec<[f32; 4]>, Vec<f32>, Vec<u32>) {
+    let mut rgba = Vec::new();
+    let mut depth = Vec::new();
+    let mut count = Vec::new();
+    for w in offsets.windows(2) {
+        let list = &frags[w[0] as usize..w[1] as usize];
+        let mut acc = [0.0f32; 4];
+        let mut n = 0;
+        for f in list.iter().take(max_steps as usize) {
+            if acc[3] >= opaque_alpha {
+                break;
+            }
+            let t = 1.0 - acc[3];
+            for c in 0..4 {
+                acc[c] += t * f.rgba[c];
+            }
+            n += 1;
+        }
+        rgba.push(acc);
+        depth.push(list.first().map_or(f32::INFINITY, |f| f.depth));
+        count.push(n);
+    }
+    (rgba, depth, count)
+}
+
+fn random_lists(rng: &mut Rng, pixels: usize, max_len: u32) -> (Vec<u32>, Vec<GpuFragment>) {
+    let mut offsets = vec![0u32];
+    let mut frags = Vec::new();
+    for p in 0..pixels {
+        let n = rng.next_u32() % (max_len + 1);
+        let mut d = rng.unit();
+        for _ in 0..n {
+            d += 0.01 + rng.unit();
+            // Every 7th pixel gets fully opaque fragments to exercise the early exit.
+            let a = if p % 7 == 0 { 1.0 } else { rng.unit() };
+            frags.push(GpuFragment {
+                rgba: [a * rng.unit(), a * rng.unit(), a * rng.unit(), a],
+                depth: d,
+                cluster: rng.next_u32() % 16,
+                pad: [0; 2],
+            });
+        }
+        offsets.push(frags.len() as u32);
+    }
+    (offsets, frags)
+}
+
+fn max_abs_diff(a: &[[f32; 4]], b: &[[f32; 4]]) -> f32 {
+    a.iter()
+        .flatten()
+        .zip(b.iter().flatten())
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+#[test]
+fn resolve_fragments_matches_cpu() {
+    let Some(ctx) = gpu("resolve_fragments_matches_cpu", Needs::default()) else {
+        return;
+    };
+    let (w, h) = (67u32, 45u32); // not a multiple of the 64-wide workgroup
+    let mut rng = Rng(0xfeed);
+    let (offsets, frags) = random_lists(&mut rng, (w * h) as usize, 12);
+    let (rgba, depth, count, timing) = resolve_fragments(ctx, &offsets, &frags, w, h).unwrap();
+    let (want_rgba, want_depth, want_count) = cpu_resolve(&offsets, &frags, u32::MAX, 1.0);
+    let diff = max_abs_diff(&rgba, &want_rgba);
+    let bitwise = rgba
+        .iter()
+        .flatten()
+        .zip(want_rgba.iter().flatten())
+        .all(|(x, y)| x.to_bits() == y.to_bits());
+    eprintln!(
+        "resolve {w}x{h}, {} fragments on {}: max |diff| = {diff:e}, bitwise = {bitwise}, {:.3} ms",
+        frags.len(),
+        ctx.features().device_name,
+        timing.ms()
+    );
+    // Tolerance: the shader and the reference do the same f32 operations in the same order,
+    // so the only freedom left to the compiler is fusing `acc + t * c` into one FMA (SPIR-V
+    // without NoContraction allows it). One fused rounding per step of at most 2^-24 relative
+    // on values <= 1, summed over <= 12 steps, stays below 1e-6.
+    assert!(diff <= 1e-6, "max |diff| {diff}");
+    if ctx.features().driver_name.contains("llvmpipe") {
+        // Measured on lavapipe (Mesa 25.0.7): identical bits, i.e. no contraction.
+        assert!(
+            bitwise,
+            "lavapipe used to match bit for bit; max |diff| {diff}"
+        );
+    }
+    assert_eq!(count, want_count);
+    let same_depth = depth
+        .iter()
+        .zip(&want_depth)
+        .all(|(a, b)| a.to_bits() == b.to_bits());
+    assert!(same_depth, "first depths differ");
+    assert!(rgba
+        .iter()
+        .all(|p| p[3] <= 1.0 && p.iter().all(|c| c.is_finite())));
+
+    // Step limit and early-out alpha are honoured.
+    let params = FrameParams {
+        width: w,
+        height: h,
+        pixel_count: w * h,
+        fragment_count: frags.len() as u32,
+        max_steps: 3,
+        opaque_alpha: 0.9,
+        pad: [0; 2],
+    };
+    let (rgba, _, count, _) = resolve_fragments_with(ctx, &offsets, &frags, &params).unwrap();
+    let (want_rgba, _, want_count) = cpu_resolve(&offsets, &frags, 3, 0.9);
+    assert_eq!(count, want_count);
+    assert!(count.iter().all(|&n| n <= 3));
+    assert!(max_abs_diff(&rgba, &want_rgba) <= 1e-6);
+}
+
+#[test]
+fn resolve_empty_image_lists() {
+    let Some(ctx) = gpu("resolve_empty_image_lists", Needs::default()) else {
+        return;
+    };
+    let (rgba, depth, count, _) = resolve_fragments(ctx, &[0; 5], &[], 2, 2).unwrap();
+    assert_eq!(rgba, vec![[0.0; 4]; 4]);
+    assert!(depth.iter().all(|d| *d == f32::INFINITY));
+    assert_eq!(count, vec![0; 4]);
+}
+
+#[test]
+fn big_buffer_chunks_with_small_limit() {
+    let needs = Needs {
+        non_uniform_indexing: true,
+    };
+    let Some(ctx) = gpu("big_buffer_chunks_with_small_limit", needs) else {
+        return;
+    };
+    // 1000 u32 under a 1000-byte "maxStorageBufferRange": 4 chunks of 250.
+    let data: Vec<u32> = (0..1000u32).map(|i| i * 7 + 3).collect();
+    let big = BigBuffer::upload_with_limit(ctx, &data, 1000).unwrap();
+    assert_eq!(big.chunks().len(), 4);
+    assert_eq!(big.chunk_elems(), 250);
+    assert!(big.chunks().iter().all(|c| c.len_bytes() <= 1000));
+    assert_eq!(big.download::<u32>(ctx).unwrap(), data);
+
+    // A limit that is not a multiple of the element: 12-byte elements, 100-byte limit.
+    let triples: Vec<[u32; 3]> = (0..50u32).map(|i| [i, i + 1, i + 2]).collect();
+    let big3 = BigBuffer::upload_with_limit(ctx, &triples, 100).unwrap();
+    assert_eq!(big3.chunk_elems(), 8);
+    assert_eq!(big3.chunks().len(), 7);
+    assert_eq!(big3.chunks()[0].len_bytes(), 96);
+    assert_eq!(big3.download::<[u32; 3]>(ctx).unwrap(), triples);
+
+    // Gather through the descriptor array on the GPU, chunk boundaries included.
+    let mut rng = Rng(3);
+    let mut idx: Vec<u32> = vec![0, 249, 250, 251, 499, 500, 749, 750, 999];
+    idx.extend((0..500).map(|_| rng.next_u32() % 1000));
+    let ib = ctx.upload(&idx).unwrap();
+    let out = ctx.alloc(idx.len() as u64 * 4).unwrap();
+    let pipe = ctx
+        .compute_pipeline_with_arrays(&spirv_words(shaders::BIG_GATHER), "main", &[4, 1, 1], 16)
+        .unwrap();
+    let params = BigParams {
+        count: idx.len() as u32,
+        ..big.params()
+    };
+    let mut bufs = big.bindings(4);
+    bufs.extend([&ib, &out]);
+    ctx.dispatch(
+        &pipe,
+        &bufs,
+        bytemuck::bytes_of(&params),
+        ctx.groups_for(idx.len() as u64, 64),
+        "big_gather",
+    )
+    .unwrap();
+    let got: Vec<u32> = ctx.download(&out).unwrap();
+    let want: Vec<u32> = idx.iter().map(|&i| data[i as usize]).collect();
+    assert_eq!(got, want);
+
+    // Two chunks bound to four slots (padding with the last chunk).
+    let small = BigBuffer::upload_with_limit(ctx, &data[..300], 1000).unwrap();
+    assert_eq!(small.bindings(4).len(), 4);
+}
+
+#[test]
+fn bad_dispatch_is_rejected_with_its_label() {
+    let Some(ctx) = gpu("bad_dispatch_is_rejected_with_its_label", Needs::default()) else {
+        return;
+    };
+    let pipe = ctx
+        .compute_pipeline(&spirv_words(shaders::SCAN), "scan_blocks", 2, 16)
+        .unwrap();
+    let a = ctx.alloc(64).unwrap();
+    let push = [0u8; 16];
+    let cases: [(&[&shellmarch_vk::Buffer], &[u8], [u32; 3], &str); 3] = [
+        (&[&a], &push, [1, 1, 1], "too few buffers"),
+        (&[&a, &a], &push[..8], [1, 1, 1], "short push constants"),
+        (&[&a, &a], &push, [u32::MAX, 1, 1], "too many groups"),
+    ];
+    for (bufs, pc, groups, label) in cases {
+        let e = ctx.dispatch(&pipe, bufs, pc, groups, label).unwrap_err();
+        assert!(
+            matches!(&e, VkError::InvalidDispatch { label: l, .. } if l == label),
+            "{e}"
+        );
+        assert!(e.to_string().contains(label));
+    }
+    // Bad SPIR-V and unknown entry points are typed errors, not crashes.
+    assert!(ctx
+        .compute_pipeline(&spirv_words(shaders::SCAN), "a\0b", 2, 16)
+        .is_err());
+    assert!(ctx
+        .compute_pipeline(&spirv_words(shaders::SCAN), "main", 2, 6)
+        .is_err());
+    // The context still works after rejections; rejected dispatches were never submitted.
+    assert_eq!(exclusive_scan(ctx, &[1, 2]).unwrap(), vec![0, 1]);
+    assert!(!ctx.last_dispatch().contains("too many groups"));
+}
+
+#[test]
+fn timings_are_reported() {
+    let Some(ctx) = gpu("timings_are_reported", Needs::default()) else {
+        return;
+    };
+    let data: Vec<u32> = (0..200_000).collect();
+    let buf = ctx.upload(&data).unwrap();
+    let scanner = shellmarch_vk::Scanner::new(ctx).unwrap();
+    let t = scanner.scan_in_place(ctx, &buf, data.len() as u64).unwrap();
+    // 200 000 > 1024^1: two levels down, one back up.
+    let labels: Vec<&str> = t.iter().map(|t| t.label.as_str()).collect();
+    assert_eq!(labels, ["scan.blocks", "scan.blocks", "scan.add_offsets"]);
+    let all: shellmarch_vk::Timings = t.iter().collect();
+    eprintln!("scan of 200k on {}: {:?}", ctx.features().device_name, all);
+    if ctx.features().timestamps {
+        assert!(t.iter().all(|t| t.gpu_ms.is_some_and(|ms| ms >= 0.0)));
+    }
+    assert!(all.total_ms() > 0.0);
 }
