@@ -38,7 +38,7 @@ pub const SEAM_OFFSET: f64 = 1e-6;
 pub const OFFSET_1E5: f64 = 1e5;
 
 /// `"slivers"`: the number of sliver tets and the heights of their vertices off the plane
-/// (`±10^-(2+i)` for lattice column `i`, so the flattest sliver is 1e-6 thick with edges ≥ 1).
+/// (`±10^-(3+i)` for lattice column `i`, 1e-3 down to 1e-7, all edges ≥ 1).
 pub const SLIVERS: usize = 16;
 
 /// `"nonplanar_hex"`: each vertex of a 4×4×4 hex grid of the unit cube (spacing 0.25) is moved by
@@ -47,11 +47,12 @@ pub const NONPLANAR_JITTER: f64 = 0.2;
 
 /// One of the hard cases, by name (see [`HARD_CASES`]):
 ///
-/// - `slivers`: a slab of 4×4 octahedra with a 1e-2..1e-6-thick sliver tet at each centre (16
-///   slivers, edges ≥ 1), two tets above and two below each, and tets filling between the
+/// - `slivers`: a slab of 4×4 octahedra with a sliver tet at each centre (16 slivers, edges ≥ 1,
+///   vertex heights ±1e-3 … ±1e-7 off the mid-plane), two tets above and two below each, and tets filling between the
 ///   octahedra; conforming, all positive.
 /// - `nonplanar_hex`: 64 hexes of the unit cube, vertices jittered by ±0.2 of the spacing:
-///   positive, conforming, quad faces non-planar (out-of-plane distances up to ≈ 0.1 of an edge).
+///   positive, conforming, every quad face non-planar: the 4th vertex lies off the plane of the
+///   first three by a median 0.17 and at most 0.65 of the 0.25 spacing.
 /// - `seam_gap` / `seam_overlap`: a 4×4×4 tet grid of the unit cube in two clusters split at
 ///   x = ½; cluster 1's seam vertices moved by +1e-6 (gap) or −1e-6 (overlap) in x and given new
 ///   global ids, so the seams do not match.
@@ -281,7 +282,7 @@ fn seam(dx: f64) -> Result<Mesh, GenerateError> {
 /// The sliver slab (see [`hard_case`]).
 fn slivers() -> Global {
     let n = 4usize;
-    let eps = |i: usize| 10f64.powi(-(2 + i as i32));
+    let eps = |i: usize| 10f64.powi(-(3 + i as i32));
     let mut p: Vec<[f64; 3]> = Vec::new();
     // Square lattice vertices (n+1)², heights ±eps by parity.
     for j in 0..=n {

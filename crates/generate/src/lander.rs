@@ -270,7 +270,7 @@ fn choose_resolution(elements: usize) -> (usize, usize, usize, usize) {
             .round()
             .max(1.0) as usize;
         let total = (6 * n * n * per_column(m_bl, m_h, m_t)) as f64;
-        let score = (total - e).abs() / e + 0.02 * (m_t as f64 / n as f64 - 1.2).abs();
+        let score = (total - e).abs() / e + 0.1 * (m_t as f64 / n as f64 - 1.2).abs();
         if score < best.0 {
             best = (score, n, m_bl, m_h, m_t);
         }
