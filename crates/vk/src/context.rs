@@ -328,6 +328,20 @@ unsafe fn probe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) 
     }
 }
 
+/// Opens the Vulkan loader: the system's `libvulkan.so.1`, or `path` (tests).
+fn load_entry(path: Option<&std::path::Path>) -> Result<ash::Entry, VkError> {
+    // SAFETY: loading the loader runs its initialisers; libvulkan is designed for that.
+    let entry = unsafe {
+        match path {
+            None => ash::Entry::load(),
+            Some(p) => ash::Entry::load_from(p),
+        }
+    };
+    entry.map_err(|e| VkError::LoaderMissing {
+        reason: e.to_string(),
+    })
+}
+
 impl Context {
     /// Loads Vulkan, picks a device (see [`crate::select_device`]; `SHELLMARCH_DEVICE`
     /// overrides `request`) and creates it with one compute queue. Set `SHELLMARCH_VALIDATION=1`
@@ -342,10 +356,7 @@ impl Context {
         request: &DeviceRequest,
         device_override: Option<&str>,
     ) -> Result<Context, VkError> {
-        // SAFETY: loading the loader runs its initialisers; libvulkan is designed for that.
-        let entry = unsafe { ash::Entry::load() }.map_err(|e| VkError::LoaderMissing {
-            reason: e.to_string(),
-        })?;
+        let entry = load_entry(None)?;
         // SAFETY: all handles below are created here and destroyed in `Shared::drop` (or on the
         // error paths) in reverse order; no handle escapes before `Shared` owns it.
         unsafe { Self::create(entry, request, device_override) }
@@ -601,7 +612,7 @@ impl Context {
     pub fn upload<T: bytemuck::Pod>(&self, data: &[T]) -> Result<Buffer, VkError> {
         let bytes: &[u8] = bytemuck::cast_slice(data);
         let len = bytes.len() as u64;
-        let staging = self.buffer(
+        let mut staging = self.buffer(
             len,
             MemoryLocation::CpuToGpu,
             vk::BufferUsageFlags::TRANSFER_SRC,
@@ -1155,12 +1166,8 @@ impl Buffer {
         self.allocation.as_ref()?.mapped_slice()
     }
 
-    fn mapped_mut(&self) -> Option<&mut [u8]> {
-        let a = self.allocation.as_ref()?;
-        let ptr = a.mapped_ptr()?;
-        // SAFETY: used only on freshly made staging buffers no other reference or GPU work
-        // touches at the time; the mapping covers the allocation's size.
-        Some(unsafe { std::slice::from_raw_parts_mut(ptr.as_ptr() as *mut u8, a.size() as usize) })
+    fn mapped_mut(&mut self) -> Option<&mut [u8]> {
+        self.allocation.as_mut()?.mapped_slice_mut()
     }
 
     /// The raw `VkBuffer`.
@@ -1216,5 +1223,19 @@ impl std::fmt::Debug for Buffer {
         f.debug_struct("Buffer")
             .field("bytes", &self.bytes)
             .finish()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn missing_loader_is_a_typed_error() {
+        let e = load_entry(Some(std::path::Path::new("/nonexistent/libvulkan.so.1")))
+            .err()
+            .unwrap();
+        assert!(matches!(e, VkError::LoaderMissing { .. }));
+        assert!(e.to_string().contains("Vulkan loader not found"), "{e}");
     }
 }

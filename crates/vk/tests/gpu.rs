@@ -25,7 +25,9 @@ fn skip(test: &str, reason: &str, adapter: &str) {
     if require_gpu() {
         panic!("{msg}, and SHELLMARCH_REQUIRE_GPU=1");
     }
-    eprintln!("{msg}");
+    // Straight to the process's stderr, past libtest's capture, so skips show in CI logs.
+    use std::io::Write as _;
+    let _ = writeln!(std::io::stderr(), "{msg}");
 }
 
 /// One context for the whole test binary (device creation costs; lavapipe has 2 cores here).
@@ -335,8 +337,8 @@ fn cpu_resolve(
                 break;
             }
             let t = 1.0 - acc[3];
-            for c in 0..4 {
-                acc[c] += t * f.rgba[c];
+            for (a, c) in acc.iter_mut().zip(f.rgba) {
+                *a += t * c;
             }
             n += 1;
         }
@@ -515,7 +517,8 @@ fn bad_dispatch_is_rejected_with_its_label() {
         .unwrap();
     let a = ctx.alloc(64).unwrap();
     let push = [0u8; 16];
-    let cases: [(&[&shellmarch_vk::Buffer], &[u8], [u32; 3], &str); 3] = [
+    type Case<'a> = (&'a [&'a shellmarch_vk::Buffer], &'a [u8], [u32; 3], &'a str);
+    let cases: [Case; 3] = [
         (&[&a], &push, [1, 1, 1], "too few buffers"),
         (&[&a, &a], &push[..8], [1, 1, 1], "short push constants"),
         (&[&a, &a], &push, [u32::MAX, 1, 1], "too many groups"),
