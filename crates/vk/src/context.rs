@@ -3,6 +3,7 @@
 use std::collections::BTreeMap;
 use std::ffi::{CStr, CString};
 use std::mem::ManuallyDrop;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
@@ -112,6 +113,8 @@ impl<'a> FromIterator<&'a Timing> for Timings {
 /// State shared by the context and every object made from it; destroyed last.
 pub(crate) struct Shared {
     _entry: ash::Entry,
+    /// Validation-layer message sink, when `SHELLMARCH_VALIDATION=1`.
+    messenger: Option<Messenger>,
     instance: ash::Instance,
     physical: vk::PhysicalDevice,
     device: ash::Device,
@@ -133,6 +136,9 @@ impl Drop for Shared {
             let _ = self.device.device_wait_idle();
             ManuallyDrop::drop(&mut self.allocator);
             self.device.destroy_device(None);
+            if let Some((du, m)) = self.messenger.take() {
+                du.destroy_debug_utils_messenger(m, None);
+            }
             self.instance.destroy_instance(None);
         }
     }
@@ -328,6 +334,37 @@ unsafe fn probe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) 
     }
 }
 
+type Messenger = (ash::ext::debug_utils::Instance, vk::DebugUtilsMessengerEXT);
+
+static VALIDATION_ERRORS: AtomicU64 = AtomicU64::new(0);
+
+/// Validation-layer errors reported in this process so far (0 unless `SHELLMARCH_VALIDATION=1`
+/// and the Khronos layer is installed). Tests assert it stays 0.
+pub fn validation_error_count() -> u64 {
+    VALIDATION_ERRORS.load(Ordering::Relaxed)
+}
+
+unsafe extern "system" fn debug_callback(
+    severity: vk::DebugUtilsMessageSeverityFlagsEXT,
+    _types: vk::DebugUtilsMessageTypeFlagsEXT,
+    data: *const vk::DebugUtilsMessengerCallbackDataEXT<'_>,
+    _user: *mut std::ffi::c_void,
+) -> vk::Bool32 {
+    // SAFETY: the layer passes a valid callback-data struct for the duration of the call.
+    let msg = unsafe { data.as_ref() }
+        .and_then(|d| unsafe { d.message_as_c_str() })
+        .map(|c| c.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    if severity.contains(vk::DebugUtilsMessageSeverityFlagsEXT::ERROR) {
+        VALIDATION_ERRORS.fetch_add(1, Ordering::Relaxed);
+        tracing::error!("vulkan validation: {msg}");
+        eprintln!("vulkan validation error: {msg}");
+    } else {
+        warn!("vulkan validation: {msg}");
+    }
+    vk::FALSE
+}
+
 /// Opens the Vulkan loader: the system's `libvulkan.so.1`, or `path` (tests).
 fn load_entry(path: Option<&std::path::Path>) -> Result<ash::Entry, VkError> {
     // SAFETY: loading the loader runs its initialisers; libvulkan is designed for that.
@@ -382,22 +419,53 @@ impl Context {
                 .any(|l| l.layer_name_as_c_str() == Ok(validation))
             {
                 layers.push(validation.as_ptr());
+                info!("shellmarch-vk: VK_LAYER_KHRONOS_validation enabled");
             } else {
                 warn!("SHELLMARCH_VALIDATION=1 but VK_LAYER_KHRONOS_validation is not installed");
             }
         }
+        let extensions = [ash::ext::debug_utils::NAME.as_ptr()];
+        let ext_count = if layers.is_empty() { 0 } else { 1 };
         let ici = vk::InstanceCreateInfo::default()
             .application_info(&app)
-            .enabled_layer_names(&layers);
+            .enabled_layer_names(&layers)
+            .enabled_extension_names(&extensions[..ext_count]);
         let instance = entry.create_instance(&ici, None).map_err(|r| match r {
             vk::Result::ERROR_INCOMPATIBLE_DRIVER => VkError::NoDevice {
                 detail: "the loader found no driver (VK_ERROR_INCOMPATIBLE_DRIVER)".into(),
             },
             r => VkError::from_vk("vkCreateInstance", r, ""),
         })?;
+        let mut messenger = None;
+        if ext_count == 1 {
+            let du = ash::ext::debug_utils::Instance::new(&entry, &instance);
+            let info = vk::DebugUtilsMessengerCreateInfoEXT::default()
+                .message_severity(
+                    vk::DebugUtilsMessageSeverityFlagsEXT::ERROR
+                        | vk::DebugUtilsMessageSeverityFlagsEXT::WARNING,
+                )
+                .message_type(
+                    vk::DebugUtilsMessageTypeFlagsEXT::VALIDATION
+                        | vk::DebugUtilsMessageTypeFlagsEXT::PERFORMANCE,
+                )
+                .pfn_user_callback(Some(debug_callback));
+            match du.create_debug_utils_messenger(&info, None) {
+                Ok(m) => messenger = Some((du, m)),
+                Err(r) => warn!("vkCreateDebugUtilsMessengerEXT failed: {r:?}"),
+            }
+        }
         // `entry` stays alive past the destroy below: dropping it unloads libvulkan.
-        let result = Self::create_device(entry.clone(), instance.clone(), request, device_override);
+        let result = Self::create_device(
+            entry.clone(),
+            instance.clone(),
+            request,
+            device_override,
+            &mut messenger,
+        );
         if result.is_err() {
+            if let Some((du, m)) = messenger {
+                du.destroy_debug_utils_messenger(m, None);
+            }
             instance.destroy_instance(None);
         }
         result
@@ -408,6 +476,7 @@ impl Context {
         instance: ash::Instance,
         request: &DeviceRequest,
         device_override: Option<&str>,
+        messenger: &mut Option<Messenger>,
     ) -> Result<Context, VkError> {
         let pds = instance
             .enumerate_physical_devices()
@@ -478,6 +547,7 @@ impl Context {
         Ok(Context {
             shared: Arc::new(Shared {
                 _entry: entry,
+                messenger: messenger.take(),
                 instance,
                 physical: pd,
                 device,

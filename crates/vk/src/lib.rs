@@ -63,7 +63,10 @@ pub mod shaders {
 }
 
 pub use big::BigBuffer;
-pub use context::{Buffer, Context, Dispatch, Features, Pipeline, RawHandles, Timing, Timings};
+pub use context::{
+    validation_error_count, Buffer, Context, Dispatch, Features, Pipeline, RawHandles, Timing,
+    Timings,
+};
 pub use error::VkError;
 pub use ops::{
     exclusive_scan, fragment_offsets, resolve_fragments, resolve_fragments_with, Resolved, Scanner,

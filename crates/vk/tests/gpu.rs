@@ -64,6 +64,16 @@ fn gpu(test: &str, needs: Needs) -> Option<&'static Context> {
     }
 }
 
+/// With `SHELLMARCH_VALIDATION=1` (and the Khronos layer installed) the layer's errors are
+/// counted process-wide; every GPU test ends by checking there were none.
+fn assert_no_validation_errors() {
+    assert_eq!(
+        shellmarch_vk::validation_error_count(),
+        0,
+        "Vulkan validation errors"
+    );
+}
+
 fn cpu_exclusive_scan(v: &[u32]) -> Vec<u32> {
     let mut acc = 0u32;
     v.iter()
@@ -122,6 +132,7 @@ fn device_selection_logs_choice() {
         assert_eq!(f.max_storage_buffer_range, 128 << 20);
         assert!(f.ray_query && f.int64 && f.atomic_int64);
     }
+    assert_no_validation_errors();
 }
 
 /// Runs this test binary again with `SHELLMARCH_DEVICE` set, checking the override reaches
@@ -162,6 +173,7 @@ fn device_override_env() {
     let text = String::from_utf8_lossy(&bad.stdout) + String::from_utf8_lossy(&bad.stderr);
     assert!(bad.status.success(), "{:?}: {text}", bad.status);
     assert!(text.contains("OVERRIDE_REJECTED"), "{text}");
+    assert_no_validation_errors();
 }
 
 /// Child half of `device_override_env`; does nothing in a normal run.
@@ -269,6 +281,7 @@ fn struct_roundtrip() {
     assert!(bytemuck::cast_slice::<_, u32>(&bigs[WRITTEN..])
         .iter()
         .all(|&w| w == canary));
+    assert_no_validation_errors();
 }
 
 #[test]
@@ -289,6 +302,7 @@ fn exclusive_scan_matches_cpu() {
     let v = vec![u32::MAX / 3; 5000];
     assert_eq!(exclusive_scan(ctx, &v).unwrap(), cpu_exclusive_scan(&v));
     assert!(exclusive_scan(ctx, &[]).unwrap().is_empty());
+    assert_no_validation_errors();
 }
 
 #[test]
@@ -315,6 +329,7 @@ fn fragment_offsets_match_cpu() {
         *got.last().unwrap() as usize,
         ids.iter().filter(|&&p| p < pixels).count()
     );
+    assert_no_validation_errors();
 }
 
 /// Front-to-back premultiplied `over`, written here independently of the shader but in the
@@ -438,6 +453,7 @@ fn resolve_fragments_matches_cpu() {
     assert_eq!(count, want_count);
     assert!(count.iter().all(|&n| n <= 3));
     assert!(max_abs_diff(&rgba, &want_rgba) <= 1e-6);
+    assert_no_validation_errors();
 }
 
 #[test]
@@ -449,6 +465,7 @@ fn resolve_empty_image_lists() {
     assert_eq!(rgba, vec![[0.0; 4]; 4]);
     assert!(depth.iter().all(|d| *d == f32::INFINITY));
     assert_eq!(count, vec![0; 4]);
+    assert_no_validation_errors();
 }
 
 #[test]
@@ -505,6 +522,7 @@ fn big_buffer_chunks_with_small_limit() {
     // Two chunks bound to four slots (padding with the last chunk).
     let small = BigBuffer::upload_with_limit(ctx, &data[..300], 1000).unwrap();
     assert_eq!(small.bindings(4).len(), 4);
+    assert_no_validation_errors();
 }
 
 #[test]
@@ -541,6 +559,7 @@ fn bad_dispatch_is_rejected_with_its_label() {
     // The context still works after rejections; rejected dispatches were never submitted.
     assert_eq!(exclusive_scan(ctx, &[1, 2]).unwrap(), vec![0, 1]);
     assert!(!ctx.last_dispatch().contains("too many groups"));
+    assert_no_validation_errors();
 }
 
 #[test]
@@ -561,4 +580,5 @@ fn timings_are_reported() {
         assert!(t.iter().all(|t| t.gpu_ms.is_some_and(|ms| ms >= 0.0)));
     }
     assert!(all.total_ms() > 0.0);
+    assert_no_validation_errors();
 }
