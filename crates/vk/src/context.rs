@@ -507,7 +507,10 @@ impl Context {
             .queue_priorities(&priorities)];
         let f10 = vk::PhysicalDeviceFeatures::default()
             .shader_int64(p.f10.shader_int64 == vk::TRUE)
-            .shader_float64(p.f10.shader_float64 == vk::TRUE);
+            .shader_float64(p.f10.shader_float64 == vk::TRUE)
+            .shader_storage_buffer_array_dynamic_indexing(
+                p.f10.shader_storage_buffer_array_dynamic_indexing == vk::TRUE,
+            );
         let mut f12 = vk::PhysicalDeviceVulkan12Features::default()
             .shader_buffer_int64_atomics(p.features.atomic_int64)
             .shader_storage_buffer_array_non_uniform_indexing(p.non_uniform)
