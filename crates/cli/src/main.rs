@@ -155,6 +155,7 @@ fn cmd_render(a: &RenderArgs, comm: &dyn Comm) -> Result<()> {
         heatmap: a.heatmap.clone(),
         frames: a.frames,
         orbit_deg: a.orbit,
+        default_size: None,
     };
     let report = shellmarch_render::render(&scene, comm, &opts)?;
     if let Some(r) = report {

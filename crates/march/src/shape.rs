@@ -207,7 +207,7 @@ mod tests {
             let map = |r: [f64; 3]| [1e5 + 2.0 * r[0] + 0.3 * r[1], -7.0 + 0.5 * r[1] + 0.1 * r[2], 3.0 * r[2] + 0.2 * r[0]];
             let p: Vec<[f64; 3]> = rp.iter().map(|&r| map(r)).collect();
             let vals: Vec<f64> = p.iter().map(|&q| f(q)).collect();
-            for s in [[0.2, 0.1, 0.3], [0.05, 0.05, 0.05], [0.3, 0.3, 0.1]] {
+            for s in [[0.2, 0.2, 0.3], [0.05, 0.05, 0.05], [0.3, 0.3, 0.1]] {
                 let q = map(s);
                 let w = locate(t, &p, q);
                 let v: f64 = (0..t.num_vertices()).map(|i| w[i] * vals[i]).sum();
