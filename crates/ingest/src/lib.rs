@@ -455,3 +455,26 @@ pub fn field_names(path: &Path) -> Result<Vec<(String, Association, usize)>, Ing
         .map(|a| (a.name, a.assoc, a.components))
         .collect())
 }
+
+/// Entry points for fuzzing: the single-file parsers on in-memory bytes. Not a stable API.
+#[doc(hidden)]
+pub mod fuzzing {
+    use super::*;
+
+    /// Parses `data` as a `.vtu` (`vtk == false`) or legacy `.vtk` and assembles clusters.
+    pub fn read_bytes(
+        data: &[u8],
+        vtk: bool,
+        opts: &ReadOptions,
+    ) -> Result<ReadResult, IngestError> {
+        let path = Path::new(if vtk { "fuzz.vtk" } else { "fuzz.vtu" });
+        let (raw, label) = if vtk {
+            vtk::read_vtk_raw(path, data, opts)?
+        } else {
+            vtu::read_vtu_raw(path, data, opts)?
+        };
+        let mut r = ReadResult::empty(label);
+        r.absorb(assemble(path, raw, 0, opts.skip_unsupported)?);
+        Ok(r)
+    }
+}

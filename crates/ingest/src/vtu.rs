@@ -775,6 +775,17 @@ fn decode_piece(
     match (find("connectivity"), find("offsets"), find("types")) {
         (Some(ca), Some(oa), Some(ta)) => {
             let offs = d.u64s(path, data, oa, ncells)?;
+            let mut prev = 0u64;
+            for (i, &o) in offs.iter().enumerate() {
+                if o < prev {
+                    return Err(IngestError::Cell {
+                        path: path.into(),
+                        cell: i,
+                        msg: format!("offsets decrease ({prev} then {o})"),
+                    });
+                }
+                prev = o;
+            }
             let total = offs.last().copied().unwrap_or(0);
             // connectivity length is the last offset (checked against the data when decoded)
             let conn = d.u64s(path, data, ca, total)?;
