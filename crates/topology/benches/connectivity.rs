@@ -1,1 +1,66 @@
-fn main() {}
+//! Connectivity + shell build on structured tet blocks (Kuhn split of a hex grid), radix sort
+//! against rayon's `par_sort_unstable`, side by side.
+//!
+//! `cargo bench -p shellmarch-topology --bench connectivity` (sizes: env `SIZES`, comma-separated
+//! element counts, default `1000000,10000000`; repetitions: env `REPS`, default 3, best taken).
+
+use std::time::Instant;
+
+use shellmarch_topology::{build_with, synth, BuildParams, FaceSort};
+
+fn main() {
+    let sizes: Vec<usize> = std::env::var("SIZES")
+        .unwrap_or_else(|_| "1000000,10000000".into())
+        .split(',')
+        .filter_map(|s| s.trim().parse().ok())
+        .collect();
+    let reps: usize = std::env::var("REPS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(3);
+    println!("threads: {}", rayon::current_num_threads());
+    println!(
+        "{:>10} {:>9} {:>11} | {:>8} {:>8} {:>8} {:>8} {:>8} | {:>9}",
+        "elements", "vertices", "sort", "gather", "sort", "match", "shell", "total", "Melem/s"
+    );
+    for n in sizes {
+        let t = Instant::now();
+        let c = synth::tet_block_of(n);
+        let gen = t.elapsed().as_secs_f64();
+        let ne = c.elements.tets.len();
+        let mut reference = None;
+        for sort in [FaceSort::Radix, FaceSort::RadixLsd, FaceSort::Comparison] {
+            let mut best: Option<shellmarch_topology::TopologyReport> = None;
+            for _ in 0..reps {
+                let topo = build_with(&c, &BuildParams { sort }).unwrap();
+                match &reference {
+                    None => reference = Some((topo.conn.neighbors.clone(), topo.shell.tris.len())),
+                    Some((nb, st)) => {
+                        assert!(*nb == topo.conn.neighbors && *st == topo.shell.tris.len())
+                    }
+                }
+                if best
+                    .as_ref()
+                    .is_none_or(|b| topo.report.seconds < b.seconds)
+                {
+                    best = Some(topo.report);
+                }
+            }
+            let r = best.unwrap();
+            let p = r.phases;
+            println!(
+                "{:>10} {:>9} {:>11} | {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>8.3} | {:>9.2}",
+                ne,
+                c.positions.len(),
+                format!("{sort:?}"),
+                p.gather,
+                p.sort,
+                p.matching,
+                p.shell,
+                r.seconds,
+                ne as f64 / r.seconds / 1e6
+            );
+        }
+        eprintln!("  (generated in {gen:.2} s)");
+    }
+}

@@ -308,9 +308,12 @@ pub enum TopologyError {
 /// How faces are sorted.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum FaceSort {
-    /// Parallel LSD radix sort over the key bits only (default; measured faster).
+    /// One MSD counting pass on the top key bits (≈ the face's smallest vertex), then a
+    /// comparison sort inside each small bucket (default; fastest measured).
     #[default]
     Radix,
+    /// Parallel LSD radix sort over the key bits only, 8 bits per pass, constant passes skipped.
+    RadixLsd,
     /// rayon's `par_sort_unstable` on the packed items.
     Comparison,
 }
@@ -325,6 +328,11 @@ impl BuildParams {
     pub const fn radix() -> Self {
         BuildParams {
             sort: FaceSort::Radix,
+        }
+    }
+    pub const fn radix_lsd() -> Self {
+        BuildParams {
+            sort: FaceSort::RadixLsd,
         }
     }
     pub const fn comparison() -> Self {
@@ -514,6 +522,8 @@ trait Encoding: Sync {
         }
     }
     fn vertices(&self, it: &Self::Item) -> [u32; 4];
+    /// Bits per vertex id in the key.
+    fn vertex_bits(&self) -> u32;
 }
 
 /// Key and slot packed into one u128: `key << fbits | slot`.
@@ -525,6 +535,9 @@ struct Narrow {
 
 impl Encoding for Narrow {
     type Item = u128;
+    fn vertex_bits(&self) -> u32 {
+        self.vbits
+    }
     #[inline]
     fn make(&self, s: &[u32], slot: u64) -> u128 {
         let mut k = 0u128;
@@ -569,6 +582,9 @@ struct WideItem {
 
 impl Encoding for Wide {
     type Item = WideItem;
+    fn vertex_bits(&self) -> u32 {
+        32
+    }
     fn make(&self, s: &[u32], slot: u64) -> WideItem {
         let mut k = 0u128;
         for &v in s {
@@ -646,6 +662,12 @@ impl Ctx<'_> {
         let ts = Instant::now();
         match self.sort {
             FaceSort::Radix => {
+                let (lo, bits) = enc.key_range();
+                // About one bucket per vertex: the top key bits are the smallest vertex id.
+                let top = enc.vertex_bits().min(bits);
+                radix::bucket_sort_by_key(&mut items, lo, bits, top, |x| enc.raw(x));
+            }
+            FaceSort::RadixLsd => {
                 let (lo, bits) = enc.key_range();
                 radix::radix_sort_by_key(&mut items, lo, bits, |x| enc.raw(x));
             }

@@ -100,6 +100,103 @@ where
     }
 }
 
+/// Sorts `v` by `Ord` with one MSD counting pass on the top `top` bits of the key bits
+/// `[lo, lo + bits)` of `key(item)`, then a comparison sort inside every bucket.
+///
+/// For face keys the top bits are (mostly) the face's smallest vertex id, so the buckets are a
+/// vertex's few faces: one histogram sweep, one scatter and many tiny cache-resident sorts. The
+/// result is the same as `v.sort_unstable()` provided the key order agrees with `Ord` (as it does
+/// for the face items: key in the high bits, slot below).
+pub(crate) fn bucket_sort_by_key<T, K>(v: &mut Vec<T>, lo: u32, bits: u32, top: u32, key: K)
+where
+    T: Copy + Send + Sync + Zeroable + Ord,
+    K: Fn(&T) -> u128 + Sync,
+{
+    let n = v.len();
+    // No more buckets than items, and at most 2^24 (64 MiB of counters per chunk).
+    let top = top.min(bits).min(24).min(usize::BITS - n.leading_zeros());
+    if n < 1 << 14 || top == 0 {
+        v.par_sort_unstable();
+        return;
+    }
+    let nb = 1usize << top;
+    let shift = lo + bits - top;
+    let bmask = (nb - 1) as u128;
+    let bucket = |x: &T| ((key(x) >> shift) & bmask) as usize;
+    // Per-chunk counters cost chunks × buckets words: keep that bounded.
+    let threads = rayon::current_num_threads().max(1);
+    let chunks = threads
+        .min((1usize << 26) / nb)
+        .clamp(1, n.div_ceil(1 << 12));
+    let chunk_len = n.div_ceil(chunks);
+    let mut hist: Vec<Vec<u32>> = v
+        .par_chunks(chunk_len)
+        .map(|c| {
+            let mut h = vec![0u32; nb];
+            for x in c {
+                h[bucket(x)] += 1;
+            }
+            h
+        })
+        .collect();
+    let mut starts = vec![0usize; nb + 1];
+    let mut run = 0usize;
+    for d in 0..nb {
+        starts[d] = run;
+        for h in hist.iter_mut() {
+            let c = h[d] as usize;
+            h[d] = run as u32;
+            run += c;
+        }
+    }
+    starts[nb] = run;
+    assert!(
+        n <= u32::MAX as usize,
+        "bucket_sort_by_key: at most 2^32 items"
+    );
+    let mut out: Vec<T> = bytemuck::zeroed_vec(n);
+    let dst = SharedMut(out.as_mut_ptr());
+    hist.par_iter_mut()
+        .zip(v.par_chunks(chunk_len))
+        .for_each(|(off, c)| {
+            let dst = dst;
+            for x in c {
+                let d = bucket(x);
+                // SAFETY: the offsets of different chunks and buckets are disjoint ranges that
+                // partition 0..n; each is written once.
+                unsafe { dst.0.add(off[d] as usize).write(*x) };
+                off[d] += 1;
+            }
+        });
+    drop(hist);
+    // Sort the buckets, grouped into about equal shares of items.
+    let groups = threads * 16;
+    let mut slices: Vec<(&mut [T], &[usize])> = Vec::with_capacity(groups);
+    let mut rest: &mut [T] = &mut out[..];
+    let mut b0 = 0usize;
+    while b0 < nb {
+        let target = starts[b0] + n.div_ceil(groups);
+        let mut b1 = b0 + 1;
+        while b1 < nb && starts[b1] < target {
+            b1 += 1;
+        }
+        let (mine, r) = std::mem::take(&mut rest).split_at_mut(starts[b1] - starts[b0]);
+        rest = r;
+        slices.push((mine, &starts[b0..=b1]));
+        b0 = b1;
+    }
+    slices.into_par_iter().for_each(|(s, st)| {
+        let base = st[0];
+        for w in st.windows(2) {
+            let b = &mut s[w[0] - base..w[1] - base];
+            if b.len() > 1 {
+                b.sort_unstable();
+            }
+        }
+    });
+    *v = out;
+}
+
 fn mask(bits: u32) -> u128 {
     if bits >= 128 {
         u128::MAX
@@ -118,6 +215,28 @@ mod tests {
         z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
         z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
         z ^ (z >> 31)
+    }
+
+    #[test]
+    fn bucket_sort_matches_sort_unstable() {
+        let mut s = 9;
+        for &(n, lo, bits, top) in &[
+            (100_000usize, 20u32, 61u32, 22u32),
+            (70_000, 0, 128, 26),
+            (50_000, 3, 5, 5),
+        ] {
+            let v: Vec<u128> = (0..n)
+                .map(|_| {
+                    ((splitmix(&mut s) as u128) << 64 | splitmix(&mut s) as u128)
+                        % (1u128 << (lo + bits).min(127))
+                })
+                .collect();
+            let mut a = v.clone();
+            bucket_sort_by_key(&mut a, lo, bits, top, |x| *x);
+            let mut b = v.clone();
+            b.sort_unstable();
+            assert_eq!(a, b, "n={n} lo={lo} bits={bits}");
+        }
     }
 
     #[test]

@@ -376,12 +376,14 @@ fn inverted_elements_still_give_an_outward_shell() {
 
 #[test]
 fn radix_and_comparison_sorts_agree() {
-    for c in [synth::tet_block(9, 7, 8), synth::hex_block(12, 11, 10)] {
+    for c in [synth::tet_block(14, 13, 12), synth::hex_block(20, 18, 16)] {
         let a = build_with(&c, &BuildParams::radix()).unwrap();
-        let b = build_with(&c, &BuildParams::comparison()).unwrap();
-        assert_eq!(a.conn, b.conn);
-        assert_eq!(a.shell, b.shell);
-        assert_eq!(a.report.interior_pairs, b.report.interior_pairs);
+        for p in [BuildParams::radix_lsd(), BuildParams::comparison()] {
+            let b = build_with(&c, &p).unwrap();
+            assert_eq!(a.conn, b.conn);
+            assert_eq!(a.shell, b.shell);
+            assert_eq!(a.report.interior_pairs, b.report.interior_pairs);
+        }
         check_all(&c, &a);
     }
 }
