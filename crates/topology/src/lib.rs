@@ -14,11 +14,15 @@
 //! ## Connectivity
 //! One `u32` per element face, faces in VTK order ([`ElemType::faces`]):
 //! `neighbors[base[t] + i·t.num_faces() + f]` is the record across face `f` of element `i` of
-//! type `t`, or [`FACE_NONE`]. Faces are keyed by their sorted local vertex ids, packed into as
-//! few bits as the cluster's vertex count needs, together with the face slot, into one `u128`
-//! (a wider 24-byte item when that does not fit), radix-sorted on the key bits only
-//! ([`FaceSort::Radix`], the default; [`FaceSort::Comparison`] is rayon's `par_sort_unstable`, kept
-//! for the benchmark), and equal keys are matched pairwise.
+//! type `t`, or [`FACE_NONE`]. Faces are keyed by their sorted local vertex ids, packed with as
+//! few bits per id as the cluster's vertex count needs and, below them, the face's slot, into one
+//! `u128` (a 24-byte item when that does not fit), so one integer order is "by vertex set, then
+//! by slot" and the result is deterministic. Triangles and quads are sorted separately and equal
+//! keys matched pairwise. The default sort ([`FaceSort::Radix`]) is a single MSD counting pass on
+//! the key's top bits — the face's smallest vertex id, about one bucket per vertex — followed by
+//! tiny in-cache sorts of each bucket; on the 2-core development box it beats rayon's
+//! `par_sort_unstable` ([`FaceSort::Comparison`]) by ≈ 1.6× at 10 M tets and a full 8-bit LSD
+//! radix sort ([`FaceSort::RadixLsd`]) by ≈ 4× (`benches/connectivity.rs`).
 //!
 //! Problems are **reported, not repaired** ([`TopologyReport`]); the faces involved keep
 //! [`FACE_NONE`] and therefore also appear in the shell:
