@@ -50,6 +50,26 @@ fn main() {
                 part.name(),
                 dt
             );
+            if std::env::var("VALIDATE").is_ok() {
+                let r = mesh.validate();
+                println!(
+                    "{:>11} validate: inverted {} degenerate {}",
+                    "",
+                    r.inverted_total(),
+                    r.degenerate_total()
+                );
+            }
+            if std::env::var("REPARTITION").is_ok() {
+                let t0 = Instant::now();
+                let m2 = shellmarch_generate::partition(&mesh, 16, Partition::Graph, 1)
+                    .expect("partition");
+                println!(
+                    "{:>11} partition(graph, 16) of the mesh: {:.2} s",
+                    "",
+                    t0.elapsed().as_secs_f64()
+                );
+                drop(m2);
+            }
             drop(mesh);
             let s = lander_stats(&p);
             println!(

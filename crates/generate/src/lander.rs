@@ -80,9 +80,11 @@ pub struct LanderGeometry {
     /// Shoulder: maximum radius and rounding radius.
     pub max_radius: f64,
     pub shoulder_radius: f64,
-    /// Backshell cone angle (degrees, converging toward +x) and the flat base's radius.
+    /// Backshell cone angle (degrees, converging toward +x), the flat base's radius and the
+    /// rounding radius of the base corner.
     pub backshell_angle_deg: f64,
     pub base_radius: f64,
+    pub base_corner_radius: f64,
 }
 
 /// Derived profile constants.
@@ -101,6 +103,10 @@ struct Profile {
     x2: f64,
     r2: f64,
     tan_b: f64,
+    x3: f64,
+    xcc: f64,
+    ycc: f64,
+    rc: f64,
     x_base: f64,
 }
 
@@ -117,6 +123,7 @@ impl LanderGeometry {
             shoulder_radius: 0.08,
             backshell_angle_deg: 35.0,
             base_radius: 0.4,
+            base_corner_radius: 0.08,
         }
     }
 
@@ -136,7 +143,12 @@ impl LanderGeometry {
         let tan_b = sb / cb;
         let x2 = xs + rs * sb;
         let r2 = ys + rs * cb;
-        let x_base = x2 + (r2 - self.base_radius) / tan_b;
+        // Base corner circle: tangent to the backshell and to the base plane.
+        let rc = self.base_corner_radius;
+        let ycc = self.base_radius;
+        let xcc = x2 + (r2 - ycc - rc * cb) / tan_b - rc * sb;
+        let x3 = xcc + rc * sb;
+        let x_base = xcc + rc;
         Profile {
             xn: self.x_nose,
             rn,
@@ -151,6 +163,10 @@ impl LanderGeometry {
             x2,
             r2,
             tan_b,
+            x3,
+            xcc,
+            ycc,
+            rc,
             x_base,
         }
     }
@@ -191,8 +207,10 @@ fn profile_radius(p: &Profile, x: f64) -> Option<f64> {
         p.r_t + (x - p.x_t) * p.tan_c
     } else if x <= p.x2 {
         p.ys + (p.rs * p.rs - (x - p.xs) * (x - p.xs)).max(0.0).sqrt()
-    } else {
+    } else if x <= p.x3 {
         p.r2 - (x - p.x2) * p.tan_b
+    } else {
+        p.ycc + (p.rc * p.rc - (x - p.xcc) * (x - p.xcc)).max(0.0).sqrt()
     })
 }
 
@@ -375,10 +393,13 @@ impl Layout {
         };
         // Reference tangential spacing at the body and the boundary layer.
         let dref = FRAC_PI_2 * 0.8 / n as f64;
-        const WALL_ASPECT: f64 = 400.0;
-        let h0 = dref / WALL_ASPECT;
+        // Wall aspect ratio of the first layer: 400, lowered above n ≈ 40 (to 150 at n ≥ 55) so
+        // the thinnest wedges keep a volume above `Cluster::validate`'s absolute degeneracy
+        // tolerance (1e-12 × bounding-box diagonal³) as long as possible.
+        let wall_aspect = (2.5e7 / (n as f64).powi(3)).clamp(150.0, 400.0);
+        let h0 = dref / wall_aspect;
         let q_bl = if m_bl >= 2 {
-            (WALL_ASPECT / 3.0)
+            (wall_aspect / 3.0)
                 .powf(1.0 / (m_bl - 1) as f64)
                 .clamp(1.05, 1.6)
         } else {
@@ -486,7 +507,10 @@ impl Layout {
             rb: cols.iter().map(|c| c.1).collect(),
             wbox: cols.iter().map(|c| c.2).collect(),
             rbox: cols.iter().map(|c| c.3).collect(),
-            beta: cols.iter().map(|c| c.4).collect(),
+            // One stretching for all columns (the smallest, so every column's first outer layer
+            // is thick enough): per-column exponents would make the layer surfaces wavy, and thin
+            // transition cells on a wavy layer can lose their centre vertex's visibility.
+            beta: vec![cols.iter().map(|c| c.4).fold(f64::INFINITY, f64::min); ns],
             tbl,
             h0,
             q_bl,
