@@ -559,6 +559,7 @@ impl Encoding for Narrow {
     fn slot(&self, it: &u128) -> u64 {
         (*it & ((1u128 << self.fbits) - 1)) as u64
     }
+    #[allow(clippy::needless_range_loop)]
     fn vertices(&self, it: &u128) -> [u32; 4] {
         let k = self.key(it);
         let mut v = [0u32; 4];
@@ -609,6 +610,7 @@ impl Encoding for Wide {
     fn slot(&self, it: &WideItem) -> u64 {
         it.slot
     }
+    #[allow(clippy::needless_range_loop)]
     fn vertices(&self, it: &WideItem) -> [u32; 4] {
         let k = self.raw(it);
         let mut v = [0u32; 4];
@@ -696,6 +698,7 @@ impl Ctx<'_> {
         let chunks: Vec<ChunkOut> = ranges
             .into_par_iter()
             .map(|(a, b)| {
+                #[allow(clippy::redundant_locals)] // capture the Sync wrapper, not its raw pointer
                 let out = out;
                 let mut co = ChunkOut::default();
                 let mut i = a;

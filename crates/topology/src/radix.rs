@@ -68,7 +68,7 @@ where
                 total[d] += h[d];
             }
         }
-        if total.iter().any(|&t| t == n) {
+        if total.contains(&n) {
             continue;
         }
         let mut run = 0usize;
@@ -83,6 +83,7 @@ where
         hist.par_iter_mut()
             .zip(src.par_chunks(chunk_len))
             .for_each(|(off, c)| {
+                #[allow(clippy::redundant_locals)] // capture the Sync wrapper, not its raw pointer
                 let out = out;
                 for x in c {
                     let d = digit(x);
@@ -159,6 +160,7 @@ where
     hist.par_iter_mut()
         .zip(v.par_chunks(chunk_len))
         .for_each(|(off, c)| {
+            #[allow(clippy::redundant_locals)] // capture the Sync wrapper, not its raw pointer
             let dst = dst;
             for x in c {
                 let d = bucket(x);
