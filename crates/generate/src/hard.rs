@@ -339,8 +339,10 @@ fn slivers() -> Global {
             }
         }
     }
-    let mut e = Elements::default();
-    e.tets = slivers.into_iter().chain(tets).collect();
+    let mut e = Elements {
+        tets: slivers.into_iter().chain(tets).collect(),
+        ..Default::default()
+    };
     // Orient each tet positively (the construction above fixes only the vertex sets).
     for t in &mut e.tets {
         let q = t.map(|v| p[v as usize]);

@@ -280,7 +280,7 @@ fn choose_resolution(elements: usize) -> (usize, usize, usize, usize) {
     let e = elements.max(100) as f64;
     let n0 = (e / 48.0).cbrt().round().max(2.0) as usize;
     let mut best = (f64::INFINITY, 0, 0, 0, 0);
-    for n in n0.saturating_sub(2).max(2)..=n0 + 2 {
+    for n in n0.saturating_sub(2).max(2)..=n0 + 2 + n0 / 10 {
         let m_bl = ((n as f64 / 4.0).round() as usize).max(2);
         let m_h = ((n as f64 / 4.0).round() as usize).max(1);
         let col = e / (6 * n * n) as f64;
@@ -288,7 +288,11 @@ fn choose_resolution(elements: usize) -> (usize, usize, usize, usize) {
             .round()
             .max(1.0) as usize;
         let total = (6 * n * n * per_column(m_bl, m_h, m_t)) as f64;
-        let score = (total - e).abs() / e + 0.1 * (m_t as f64 / n as f64 - 1.2).abs();
+        let mut score = (total - e).abs() / e + 0.1 * (m_t as f64 / n as f64 - 1.2).abs();
+        // Keep pyramids (10 per column) above 1 % of the elements at every size.
+        if 10.0 / (per_column(m_bl, m_h, m_t) as f64) < 0.011 {
+            score += 1.0;
+        }
         if score < best.0 {
             best = (score, n, m_bl, m_h, m_t);
         }
@@ -298,6 +302,7 @@ fn choose_resolution(elements: usize) -> (usize, usize, usize, usize) {
 
 /// The cube-sphere lattice on the surface of `[0,n]³`: unique vertex ids and outward quads.
 /// Returns (lattice coordinates per vertex, quads).
+#[allow(clippy::needless_range_loop)]
 fn cube_surface(n: usize) -> (Vec<[usize; 3]>, Vec<[u32; 4]>) {
     let n1 = n + 1;
     let mut table = vec![vec![u32::MAX; n1 * n1]; 6];
@@ -467,6 +472,7 @@ impl Layout {
                 edge[b] = edge[b].max(l);
             }
         }
+        #[allow(clippy::type_complexity)]
         let cols: Vec<([f64; 3], f64, [f64; 3], f64, f64)> = cols
             .into_par_iter()
             .zip(edge.par_iter())

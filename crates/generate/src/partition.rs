@@ -286,8 +286,8 @@ pub(crate) fn interleaved(c: &[[f64; 3]], k: usize, seed: u64) -> Vec<u32> {
 fn dual_graph(g: &Global) -> (Vec<u64>, Vec<u32>) {
     let n = g.elements.total();
     let mut faces: Vec<([u32; 4], u32)> = Vec::new();
-    let mut e = 0u32;
-    for (t, _, v) in g.elements.iter() {
+    for (e, (t, _, v)) in g.elements.iter().enumerate() {
+        let e = e as u32;
         for f in t.faces() {
             let mut key = [u32::MAX; 4];
             for (k, &i) in f.iter().enumerate() {
@@ -296,7 +296,6 @@ fn dual_graph(g: &Global) -> (Vec<u64>, Vec<u32>) {
             key[..f.len()].sort_unstable();
             faces.push((key, e));
         }
-        e += 1;
     }
     faces.par_sort_unstable();
     let mut deg = vec![0u64; n + 1];

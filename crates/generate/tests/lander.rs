@@ -97,12 +97,18 @@ fn sizes_land_near_the_request_and_match_the_stats() {
             all_volumes_positive(&m);
         }
     }
-    // 10⁷: counts only (the mesh itself is in the benchmark); all types ≥ 1 %.
-    let s = lander_stats(&params(10_000_000, 8, Partition::Sfc));
-    let e = s.elements() as f64;
-    assert!((e - 1e7).abs() < 0.1e7);
-    for c in [s.tets, s.pyramids, s.wedges, s.hexes] {
-        assert!(c as f64 >= 0.01 * e);
+    // 10⁷ and 10⁸: counts only (the meshes themselves are in the benchmark); all types ≥ 1 %.
+    for req in [10_000_000usize, 100_000_000] {
+        let s = lander_stats(&params(req, 8, Partition::Sfc));
+        let e = s.elements() as f64;
+        assert!(
+            (e - req as f64).abs() < 0.1 * req as f64,
+            "requested {req}, got {e}"
+        );
+        for c in [s.tets, s.pyramids, s.wedges, s.hexes] {
+            assert!(c as f64 >= 0.01 * e, "{req}: {s:?}");
+        }
+        assert!(s.max_aspect_ratio_bl >= 100.0);
     }
 }
 

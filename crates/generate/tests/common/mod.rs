@@ -150,8 +150,10 @@ pub fn element_contains(t: ElemType, p: &[[f64; 3]], q: [f64; 3]) -> bool {
 }
 
 /// Brute-force point location with bounding boxes: every (cluster, type, index) containing `q`.
+type Item = ([f64; 6], u32, ElemType, usize, Vec<[f64; 3]>);
+
 pub struct Locator {
-    items: Vec<([f64; 6], u32, ElemType, usize, Vec<[f64; 3]>)>,
+    items: Vec<Item>,
 }
 
 impl Locator {
