@@ -11,7 +11,11 @@ use shellmarch_mesh::ElemType;
 use std::path::{Path, PathBuf};
 
 #[derive(Parser)]
-#[command(name = "shellmarch", version, about = "Data-parallel direct volume rendering of huge unstructured meshes")]
+#[command(
+    name = "shellmarch",
+    version,
+    about = "Data-parallel direct volume rendering of huge unstructured meshes"
+)]
 struct Cli {
     /// More log output (-v: debug, -vv: trace).
     #[arg(short, long, global = true, action = clap::ArgAction::Count)]
@@ -113,12 +117,24 @@ fn main() {
         1 => "debug",
         _ => "trace",
     };
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).init();
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .init();
     let comm = make_comm();
     let res = match cli.cmd {
         Cmd::Render(a) => cmd_render(&a, comm.as_ref()),
-        Cmd::Mesh { cmd: MeshCmd::Info { path, json, clusters_by } } => cmd_info(&path, json, clusters_by),
+        Cmd::Mesh {
+            cmd:
+                MeshCmd::Info {
+                    path,
+                    json,
+                    clusters_by,
+                },
+        } => cmd_info(&path, json, clusters_by),
         Cmd::Generate(a) => cmd_generate(&a),
         Cmd::Demo(a) => cmd_demo(&a, comm.as_ref()),
     };
@@ -168,11 +184,29 @@ fn cmd_render(a: &RenderArgs, comm: &dyn Comm) -> Result<()> {
 fn summary(r: &shellmarch_render::Report) {
     let elements: u64 = r.per_rank.iter().map(|x| x.elements).sum();
     let clusters: usize = r.per_rank.iter().map(|x| x.clusters.len()).sum();
-    let skipped: usize = r.per_rank.iter().map(|x| x.clusters_skipped_empty.len()).sum();
-    eprintln!("shellmarch render: {}x{} px, {} rank(s), backend {} ({}), traversal {}", r.width, r.height, r.ranks, r.backend, r.device, r.traversal);
+    let skipped: usize = r
+        .per_rank
+        .iter()
+        .map(|x| x.clusters_skipped_empty.len())
+        .sum();
+    eprintln!(
+        "shellmarch render: {}x{} px, {} rank(s), backend {} ({}), traversal {}",
+        r.width, r.height, r.ranks, r.backend, r.device, r.traversal
+    );
     eprintln!("  mesh: {elements} elements in {clusters} clusters ({skipped} skipped: transparent under the transfer function)");
-    eprintln!("  mode {}{}, compositor {}, fragments {}", r.mode, r.step.map(|s| format!(" (step {s:.4e})")).unwrap_or_default(), r.compositor, r.fragments);
-    eprintln!("  fragments per pixel: max {} mean {:.2}; lost segments {}", r.fragments_max_per_pixel_all_ranks, r.fragments_mean_per_pixel_all_ranks, r.lost_segments);
+    eprintln!(
+        "  mode {}{}, compositor {}, fragments {}",
+        r.mode,
+        r.step
+            .map(|s| format!(" (step {s:.4e})"))
+            .unwrap_or_default(),
+        r.compositor,
+        r.fragments
+    );
+    eprintln!(
+        "  fragments per pixel: max {} mean {:.2}; lost segments {}",
+        r.fragments_max_per_pixel_all_ranks, r.fragments_mean_per_pixel_all_ranks, r.lost_segments
+    );
     for p in &r.per_rank {
         let st = |k: &str| p.stages_s.get(k).copied().unwrap_or(0.0);
         eprintln!(
@@ -182,13 +216,21 @@ fn summary(r: &shellmarch_render::Report) {
     }
     if r.frame_times_s.len() > 1 {
         let f = &r.frame_times_s[1..];
-        eprintln!("  frames after warm-up: {} , mean {:.3}s", f.len(), f.iter().sum::<f64>() / f.len() as f64);
+        eprintln!(
+            "  frames after warm-up: {} , mean {:.3}s",
+            f.len(),
+            f.iter().sum::<f64>() / f.len() as f64
+        );
     }
     eprintln!("  total {:.2}s", r.total_s);
 }
 
 fn cmd_info(path: &Path, as_json: bool, clusters_by: Option<String>) -> Result<()> {
-    let opts = shellmarch_ingest::ReadOptions { clusters_by, progress: !as_json, ..Default::default() };
+    let opts = shellmarch_ingest::ReadOptions {
+        clusters_by,
+        progress: !as_json,
+        ..Default::default()
+    };
     let res = shellmarch_ingest::read(path, &opts)?;
     let mesh = &res.mesh;
     let v = mesh.validate();
@@ -201,10 +243,20 @@ fn cmd_info(path: &Path, as_json: bool, clusters_by: Option<String>) -> Result<(
     let mut fields = serde_json::Map::new();
     let mut field_info = serde_json::Map::new();
     for name in mesh.field_names() {
-        let f = mesh.clusters.iter().find_map(|c| c.field(&name)).expect("listed");
-        let r = mesh.field_range(&name).map(|(a, b)| json!([a, b])).unwrap_or(json!(null));
+        let f = mesh
+            .clusters
+            .iter()
+            .find_map(|c| c.field(&name))
+            .expect("listed");
+        let r = mesh
+            .field_range(&name)
+            .map(|(a, b)| json!([a, b]))
+            .unwrap_or(json!(null));
         fields.insert(name.clone(), r);
-        field_info.insert(name.clone(), json!({"association": f.association, "components": f.components}));
+        field_info.insert(
+            name.clone(),
+            json!({"association": f.association, "components": f.components}),
+        );
     }
     let b = mesh.bytes();
     let out = json!({
@@ -233,12 +285,24 @@ fn cmd_info(path: &Path, as_json: bool, clusters_by: Option<String>) -> Result<(
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
         println!("{}: {}", path.display(), res.format);
-        println!("  points {}   clusters {}", mesh.points(), mesh.clusters.len());
+        println!(
+            "  points {}   clusters {}",
+            mesh.points(),
+            mesh.clusters.len()
+        );
         for t in ElemType::ALL {
-            println!("  {:<11} {:>12}   inverted {}", t.name(), mesh.count(t), v.inverted.get(t));
+            println!(
+                "  {:<11} {:>12}   inverted {}",
+                t.name(),
+                mesh.count(t),
+                v.inverted.get(t)
+            );
         }
         if let Some(b) = mesh.bounds() {
-            println!("  bounds [{:.6}, {:.6}, {:.6}] .. [{:.6}, {:.6}, {:.6}]", b[0], b[1], b[2], b[3], b[4], b[5]);
+            println!(
+                "  bounds [{:.6}, {:.6}, {:.6}] .. [{:.6}, {:.6}, {:.6}]",
+                b[0], b[1], b[2], b[3], b[4], b[5]
+            );
         }
         for (k, r) in &fields {
             println!("  field {k}: {r}");
@@ -257,12 +321,28 @@ fn cmd_info(path: &Path, as_json: bool, clusters_by: Option<String>) -> Result<(
     Ok(())
 }
 
-fn generate_mesh(what: &str, elements: usize, clusters: usize, partition: &str, seed: u64) -> Result<shellmarch_mesh::Mesh> {
+fn generate_mesh(
+    what: &str,
+    elements: usize,
+    clusters: usize,
+    partition: &str,
+    seed: u64,
+) -> Result<shellmarch_mesh::Mesh> {
     if what == "lander" {
-        let part: shellmarch_generate::Partition = partition.parse().map_err(|e| anyhow::anyhow!("--partition {partition}: {e:?}"))?;
-        let p = shellmarch_generate::LanderParams { elements, clusters, partition: part, seed };
+        let part: shellmarch_generate::Partition = partition
+            .parse()
+            .map_err(|e| anyhow::anyhow!("--partition {partition}: {e:?}"))?;
+        let p = shellmarch_generate::LanderParams {
+            elements,
+            clusters,
+            partition: part,
+            seed,
+        };
         let bar = indicatif::ProgressBar::new(1000);
-        bar.set_style(indicatif::ProgressStyle::with_template("{msg:>12} [{bar:40}] {percent}% {elapsed}").unwrap());
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("{msg:>12} [{bar:40}] {percent}% {elapsed}")
+                .unwrap(),
+        );
         let mesh = shellmarch_generate::lander_with_progress(&p, &|stage: &str, f: f64| {
             bar.set_message(stage.to_string());
             bar.set_position((f.clamp(0.0, 1.0) * 1000.0) as u64);
@@ -273,7 +353,10 @@ fn generate_mesh(what: &str, elements: usize, clusters: usize, partition: &str, 
     } else if shellmarch_generate::HARD_CASES.contains(&what) {
         shellmarch_generate::hard_case(what).map_err(|e| anyhow::anyhow!("{e}"))
     } else {
-        bail!("unknown mesh `{what}`: use `lander` or one of {}", shellmarch_generate::HARD_CASES.join(", "))
+        bail!(
+            "unknown mesh `{what}`: use `lander` or one of {}",
+            shellmarch_generate::HARD_CASES.join(", ")
+        )
     }
 }
 
@@ -281,8 +364,14 @@ fn write_mesh(mesh: &shellmarch_mesh::Mesh, out: &Path, zlib: bool) -> Result<()
     let wo = shellmarch_ingest::WriteOptions { zlib };
     match out.extension().and_then(|e| e.to_str()) {
         Some("pvtu") => shellmarch_ingest::write_pvtu(out, mesh, &wo)?,
-        Some("vtu") if mesh.clusters.len() == 1 => shellmarch_ingest::write_vtu(out, &mesh.clusters[0], &wo)?,
-        Some("vtu") => bail!("{}: a .vtu holds one cluster; this mesh has {} — write a .pvtu", out.display(), mesh.clusters.len()),
+        Some("vtu") if mesh.clusters.len() == 1 => {
+            shellmarch_ingest::write_vtu(out, &mesh.clusters[0], &wo)?
+        }
+        Some("vtu") => bail!(
+            "{}: a .vtu holds one cluster; this mesh has {} — write a .pvtu",
+            out.display(),
+            mesh.clusters.len()
+        ),
         _ => bail!("{}: output must end in .pvtu or .vtu", out.display()),
     }
     Ok(())
@@ -291,17 +380,30 @@ fn write_mesh(mesh: &shellmarch_mesh::Mesh, out: &Path, zlib: bool) -> Result<()
 fn cmd_generate(a: &GenerateArgs) -> Result<()> {
     let t = std::time::Instant::now();
     let mesh = generate_mesh(&a.what, a.elements, a.clusters, &a.partition, a.seed)?;
-    tracing::info!("generated {} elements, {} points, {} clusters in {:.2}s", mesh.elements(), mesh.points(), mesh.clusters.len(), t.elapsed().as_secs_f64());
+    tracing::info!(
+        "generated {} elements, {} points, {} clusters in {:.2}s",
+        mesh.elements(),
+        mesh.points(),
+        mesh.clusters.len(),
+        t.elapsed().as_secs_f64()
+    );
     write_mesh(&mesh, &a.output, a.zlib)?;
     tracing::info!("wrote {}", a.output.display());
     Ok(())
 }
 
 fn cmd_demo(a: &DemoArgs, comm: &dyn Comm) -> Result<()> {
-    std::fs::create_dir_all(&a.cache).with_context(|| format!("{}: cannot create cache folder", a.cache.display()))?;
-    let mesh_path = a.cache.join(format!("lander_{}_8_graph_1.pvtu", a.elements));
+    std::fs::create_dir_all(&a.cache)
+        .with_context(|| format!("{}: cannot create cache folder", a.cache.display()))?;
+    let mesh_path = a
+        .cache
+        .join(format!("lander_{}_8_graph_1.pvtu", a.elements));
     if comm.rank() == 0 && !mesh_path.exists() {
-        tracing::info!("generating the demo lander ({} elements) into {}", a.elements, mesh_path.display());
+        tracing::info!(
+            "generating the demo lander ({} elements) into {}",
+            a.elements,
+            mesh_path.display()
+        );
         let mesh = generate_mesh("lander", a.elements, 8, "graph", 1)?;
         write_mesh(&mesh, &mesh_path, false)?;
     }
@@ -311,15 +413,25 @@ fn cmd_demo(a: &DemoArgs, comm: &dyn Comm) -> Result<()> {
         mesh_path.file_name().unwrap().to_string_lossy(),
     );
     if comm.rank() == 0 {
-        std::fs::write(&scene_path, &scene_text).with_context(|| format!("{}: cannot write", scene_path.display()))?;
+        std::fs::write(&scene_path, &scene_text)
+            .with_context(|| format!("{}: cannot write", scene_path.display()))?;
     }
     let scene = shellmarch_render::scene::Scene::parse(&scene_text, &scene_path)?;
     let mut scene = scene;
     scene.mesh.path = a.cache.join(&scene.mesh.path);
-    let opts = shellmarch_render::RenderOptions { png: Some(a.output.clone()), exr: Some(a.output.with_extension("exr")), default_size: Some((a.size, a.size)), ..Default::default() };
+    let opts = shellmarch_render::RenderOptions {
+        png: Some(a.output.clone()),
+        exr: Some(a.output.with_extension("exr")),
+        default_size: Some((a.size, a.size)),
+        ..Default::default()
+    };
     if let Some(r) = shellmarch_render::render(&scene, comm, &opts)? {
         summary(&r);
-        eprintln!("wrote {} and {}", a.output.display(), a.output.with_extension("exr").display());
+        eprintln!(
+            "wrote {} and {}",
+            a.output.display(),
+            a.output.with_extension("exr").display()
+        );
     }
     Ok(())
 }

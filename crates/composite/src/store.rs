@@ -82,8 +82,11 @@ impl FragmentPolicy {
     /// Returns whether an overflow event happened.
     #[inline]
     fn push(self, list: &mut Vec<Fragment>, f: Fragment) -> bool {
-        // Also rejects a NaN opacity.
-        if f.rgba[3].partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
+        // A fragment contributes under premultiplied `over` if its opacity or any colour channel
+        // is positive (A = 0 with colour > 0 is pure emission: the additive `path_length` and
+        // `element_count` modes use it). Also rejects NaN.
+        let gt0 = |x: f32| x.partial_cmp(&0.0) == Some(std::cmp::Ordering::Greater);
+        if !(gt0(f.rgba[3]) || gt0(f.rgba[0]) || gt0(f.rgba[1]) || gt0(f.rgba[2])) || f.rgba.iter().any(|x| x.is_nan()) {
             return false;
         }
         match self {

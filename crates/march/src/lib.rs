@@ -73,7 +73,11 @@ impl RayFrame {
 
     #[inline]
     pub fn at(&self, t: f64) -> [f64; 3] {
-        [self.o[0] + t * self.d[0], self.o[1] + t * self.d[1], self.o[2] + t * self.d[2]]
+        [
+            self.o[0] + t * self.d[0],
+            self.o[1] + t * self.d[1],
+            self.o[2] + t * self.d[2],
+        ]
     }
 }
 
@@ -89,12 +93,23 @@ pub struct MarchCluster<'a> {
 }
 
 impl<'a> MarchCluster<'a> {
-    pub fn new(cluster: &'a Cluster, conn: &'a Connectivity, scalar: &'a [f64], association: Association) -> Self {
+    pub fn new(
+        cluster: &'a Cluster,
+        conn: &'a Connectivity,
+        scalar: &'a [f64],
+        association: Association,
+    ) -> Self {
         let mut type_offset = [0; 4];
         for t in ElemType::ALL {
             type_offset[t as usize] = cluster.elements.type_offset(t);
         }
-        MarchCluster { cluster, conn, scalar, association, type_offset }
+        MarchCluster {
+            cluster,
+            conn,
+            scalar,
+            association,
+            type_offset,
+        }
     }
 }
 
@@ -141,17 +156,11 @@ impl<'a> MarchCluster<'a> {
         Elem { t, i, ids, p }
     }
 
-    /// Positive side of directed edge a→b (ties broken by global id, antisymmetric).
+    /// Positive side of directed edge a→b, see [`edge_pos`].
     #[inline]
     fn pos(&self, e: &Elem, a: usize, b: usize) -> bool {
-        let (pa, pb) = (e.p[a], e.p[b]);
-        let x = pa[0] * pb[1] - pa[1] * pb[0];
-        if x != 0.0 {
-            x > 0.0
-        } else {
-            let g = &self.cluster.global_ids;
-            g[e.ids[a] as usize] < g[e.ids[b] as usize]
-        }
+        let g = &self.cluster.global_ids;
+        edge_pos(e.p[a], e.p[b], g[e.ids[a] as usize], g[e.ids[b] as usize])
     }
 
     /// Does the ray leave through triangle (a,b,c) (slots, CCW from outside)? Returns its t.
@@ -191,7 +200,12 @@ impl<'a> MarchCluster<'a> {
             if fv.len() == 3 {
                 consider(self.exit_tri(e, fv[0] as usize, fv[1] as usize, fv[2] as usize));
             } else {
-                let slots = [fv[0] as usize, fv[1] as usize, fv[2] as usize, fv[3] as usize];
+                let slots = [
+                    fv[0] as usize,
+                    fv[1] as usize,
+                    fv[2] as usize,
+                    fv[3] as usize,
+                ];
                 for tri in split_slots(slots, &e.ids, g) {
                     consider(self.exit_tri(e, tri[0], tri[1], tri[2]));
                 }
@@ -235,7 +249,14 @@ impl<'a> MarchCluster<'a> {
 
     /// Marches one segment that enters element `rec` (packed) through face `entry_face` at
     /// `t_in`, and integrates it. The caller supplies the segment's ray.
-    pub fn march(&self, ray: &RayFrame, rec: u32, entry_face: usize, t_in: f64, prm: &MarchParams) -> SegmentResult {
+    pub fn march(
+        &self,
+        ray: &RayFrame,
+        rec: u32,
+        entry_face: usize,
+        t_in: f64,
+        prm: &MarchParams,
+    ) -> SegmentResult {
         let (mut t, mut i) = {
             let (t, i) = unpack(rec);
             (t, i as usize)
@@ -284,11 +305,25 @@ impl<'a> MarchCluster<'a> {
             Mode::PathLength | Mode::ElementCount => [value, value, value, 0.0],
             _ => acc.rgba(),
         };
-        SegmentResult { rgba, t_out: t0, steps, lost }
+        SegmentResult {
+            rgba,
+            t_out: t0,
+            steps,
+            lost,
+        }
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn integrate(&self, ray: &RayFrame, e: &Elem, t0: f64, t1: f64, prm: &MarchParams, acc: &mut Accum, value: &mut f64) {
+    fn integrate(
+        &self,
+        ray: &RayFrame,
+        e: &Elem,
+        t0: f64,
+        t1: f64,
+        prm: &MarchParams,
+        acc: &mut Accum,
+        value: &mut f64,
+    ) {
         let n = e.t.num_vertices();
         let mut pw = [[0.0; 3]; 8];
         for k in 0..n {
@@ -317,7 +352,11 @@ impl<'a> MarchCluster<'a> {
             Mode::Exact => {
                 // Tets: s is linear along the chord. Other types: the chord is cut into 4 pieces
                 // with s linear on each between isoparametric values (documented approximation).
-                let pieces = if e.t == ElemType::Tet || self.association == Association::Cell { 1 } else { 4 };
+                let pieces = if e.t == ElemType::Tet || self.association == Association::Cell {
+                    1
+                } else {
+                    4
+                };
                 let mut ta = t0;
                 let mut sa = self.scalar_at(e, ray.at(t0), &pw[..n]);
                 for k in 1..=pieces {
@@ -332,12 +371,77 @@ impl<'a> MarchCluster<'a> {
     }
 }
 
+/// Is the ray (the ray-centric z axis) on the positive (left) side of the directed edge a→b of
+/// projected points? `E(a, b) = a.x·b.y − a.y·b.x`, exactly antisymmetric in floating point.
+/// An exact zero (ray through the edge or a vertex) is decided by symbolic perturbation: the ray
+/// is moved by (ε, ε²) across itself, the same for every edge of every element, so the decision
+/// stays antisymmetric and consistent around vertices too (simulation of simplicity). Only an
+/// edge seen end-on (a = b in projection) falls back to the global ids.
+#[inline]
+pub fn edge_pos(a: [f64; 3], b: [f64; 3], ga: u64, gb: u64) -> bool {
+    let e = a[0] * b[1] - a[1] * b[0];
+    if e != 0.0 {
+        return e > 0.0;
+    }
+    // E at origin (ε, ε²) = E − ε (b.y − a.y) + ε² (b.x − a.x).
+    let dy = b[1] - a[1];
+    if dy != 0.0 {
+        return dy < 0.0;
+    }
+    let dx = b[0] - a[0];
+    if dx != 0.0 {
+        return dx > 0.0;
+    }
+    ga < gb
+}
+
+/// How a ray crosses a triangle that is counter-clockwise seen from outside.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Crossing {
+    /// The outward normal points along the ray: the ray leaves here.
+    Exit,
+    /// The ray comes in here.
+    Entry,
+}
+
+/// The crossing of `ray` with triangle (a, b, c) (world positions, counter-clockwise seen from
+/// outside; global ids for ties), with the marcher's exact edge rule, so shell traversal and
+/// marching agree on every ray through an edge or a vertex. Returns t and the kind.
+#[inline]
+pub fn crossing(ray: &RayFrame, p: [[f64; 3]; 3], g: [u64; 3]) -> Option<(f64, Crossing)> {
+    let (a, b, c) = (ray.project(p[0]), ray.project(p[1]), ray.project(p[2]));
+    let kind = if edge_pos(a, b, g[0], g[1])
+        && edge_pos(b, c, g[1], g[2])
+        && edge_pos(c, a, g[2], g[0])
+    {
+        Crossing::Exit
+    } else if edge_pos(b, a, g[1], g[0]) && edge_pos(c, b, g[2], g[1]) && edge_pos(a, c, g[0], g[2])
+    {
+        Crossing::Entry
+    } else {
+        return None;
+    };
+    let ed = |x: [f64; 3], y: [f64; 3]| x[0] * y[1] - x[1] * y[0];
+    let (wa, wb, wc) = (ed(b, c), ed(c, a), ed(a, b));
+    let s = wa + wb + wc;
+    let t = if s != 0.0 {
+        (wa * a[2] + wb * b[2] + wc * c[2]) / s
+    } else {
+        a[2].min(b[2]).min(c[2])
+    };
+    Some((t, kind))
+}
+
 /// Splits a quad face given by element slots with the shared diagonal rule, in slot space.
 #[inline]
 fn split_slots(s: [usize; 4], ids: &[u32; 8], gid: &[u64]) -> [[usize; 3]; 2] {
     let q = [ids[s[0]], ids[s[1]], ids[s[2]], ids[s[3]]];
     let tris = split_quad(q, gid);
-    let slot = |v: u32| s[q.iter().position(|&x| x == v).expect("split_quad returns the quad's vertices")];
+    let slot = |v: u32| {
+        s[q.iter()
+            .position(|&x| x == v)
+            .expect("split_quad returns the quad's vertices")]
+    };
     [
         [slot(tris[0][0]), slot(tris[0][1]), slot(tris[0][2])],
         [slot(tris[1][0]), slot(tris[1][1]), slot(tris[1][2])],
@@ -365,8 +469,20 @@ pub fn exact_linear(tf: &TransferFunction, s0: f64, s1: f64, len: f64, acc: &mut
         }
     }
     cuts.sort_by(|a, b| a.total_cmp(b));
-    const GX: [f64; 5] = [-0.906_179_845_938_664, -0.538_469_310_105_683, 0.0, 0.538_469_310_105_683, 0.906_179_845_938_664];
-    const GW: [f64; 5] = [0.236_926_885_056_189, 0.478_628_670_499_366, 0.568_888_888_888_889, 0.478_628_670_499_366, 0.236_926_885_056_189];
+    const GX: [f64; 5] = [
+        -0.906_179_845_938_664,
+        -0.538_469_310_105_683,
+        0.0,
+        0.538_469_310_105_683,
+        0.906_179_845_938_664,
+    ];
+    const GW: [f64; 5] = [
+        0.236_926_885_056_189,
+        0.478_628_670_499_366,
+        0.568_888_888_888_889,
+        0.478_628_670_499_366,
+        0.236_926_885_056_189,
+    ];
     let u = tf.unit_distance;
     for w in cuts.windows(2) {
         let (fa, fb) = (w[0], w[1]);
@@ -416,7 +532,11 @@ mod tests {
     use super::*;
 
     fn const_tf(c: [f64; 3], a: f64) -> TransferFunction {
-        TransferFunction { range: [0.0, 1.0], points: vec![[0.0, c[0], c[1], c[2], a], [1.0, c[0], c[1], c[2], a]], unit_distance: 1.0 }
+        TransferFunction {
+            range: [0.0, 1.0],
+            points: vec![[0.0, c[0], c[1], c[2], a], [1.0, c[0], c[1], c[2], a]],
+            unit_distance: 1.0,
+        }
     }
 
     #[test]
@@ -426,9 +546,18 @@ mod tests {
             let mut acc = Accum::new();
             exact_linear(&tf, 0.2, 0.7, len, &mut acc);
             let alpha = 1.0 - (1.0f64 - 0.3).powf(len);
-            assert!((acc.opacity() - alpha).abs() < 1e-12, "{} vs {alpha}", acc.opacity());
+            assert!(
+                (acc.opacity() - alpha).abs() < 1e-12,
+                "{} vs {alpha}",
+                acc.opacity()
+            );
             // Constant colour: premultiplied colour = c · alpha.
-            assert!((acc.rgb[1] - 0.5 * alpha).abs() < 1e-9, "{} vs {}", acc.rgb[1], 0.5 * alpha);
+            assert!(
+                (acc.rgb[1] - 0.5 * alpha).abs() < 1e-9,
+                "{} vs {}",
+                acc.rgb[1],
+                0.5 * alpha
+            );
         }
     }
 
@@ -436,7 +565,11 @@ mod tests {
     fn exact_ramp_matches_dense_midpoint_sampling() {
         let tf = TransferFunction {
             range: [0.0, 1.0],
-            points: vec![[0.0, 0.0, 0.0, 1.0, 0.0], [0.4, 0.0, 1.0, 0.0, 0.6], [1.0, 1.0, 0.0, 0.0, 0.1]],
+            points: vec![
+                [0.0, 0.0, 0.0, 1.0, 0.0],
+                [0.4, 0.0, 1.0, 0.0, 0.6],
+                [1.0, 1.0, 0.0, 0.0, 0.1],
+            ],
             unit_distance: 0.5,
         };
         let (s0, s1, len) = (-0.1, 1.2, 1.7);
@@ -452,18 +585,36 @@ mod tests {
             r.add(c, 1.0 - (1.0 - a).powf(dt / tf.unit_distance));
         }
         for m in 0..3 {
-            assert!((ex.rgb[m] - r.rgb[m]).abs() < 1e-6, "channel {m}: {} vs {}", ex.rgb[m], r.rgb[m]);
+            assert!(
+                (ex.rgb[m] - r.rgb[m]).abs() < 1e-6,
+                "channel {m}: {} vs {}",
+                ex.rgb[m],
+                r.rgb[m]
+            );
         }
         assert!((ex.trans - r.trans).abs() < 1e-7);
     }
 
     #[test]
     fn ray_frame_is_orthonormal_and_right_handed() {
-        for d in [[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [1.0, 2.0, -3.0], [-1e-9, 1.0, 0.0]] {
+        for d in [
+            [0.0, 0.0, 1.0],
+            [0.0, 0.0, -1.0],
+            [1.0, 2.0, -3.0],
+            [-1e-9, 1.0, 0.0],
+        ] {
             let r = RayFrame::new([0.0; 3], d);
             let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
-            assert!(dot(r.u, r.v).abs() < 1e-14 && dot(r.u, r.d).abs() < 1e-14 && dot(r.v, r.d).abs() < 1e-14);
-            let c = [r.u[1] * r.v[2] - r.u[2] * r.v[1], r.u[2] * r.v[0] - r.u[0] * r.v[2], r.u[0] * r.v[1] - r.u[1] * r.v[0]];
+            assert!(
+                dot(r.u, r.v).abs() < 1e-14
+                    && dot(r.u, r.d).abs() < 1e-14
+                    && dot(r.v, r.d).abs() < 1e-14
+            );
+            let c = [
+                r.u[1] * r.v[2] - r.u[2] * r.v[1],
+                r.u[2] * r.v[0] - r.u[0] * r.v[2],
+                r.u[0] * r.v[1] - r.u[1] * r.v[0],
+            ];
             assert!((dot(c, r.d) - 1.0).abs() < 1e-14, "u × v must be d");
         }
     }

@@ -49,7 +49,11 @@ impl TransferFunction {
             let w = a1[0] - a0[0];
             let f = if w > 0.0 { (x - a0[0]) / w } else { 1.0 };
             (
-                [a0[1] + f * (a1[1] - a0[1]), a0[2] + f * (a1[2] - a0[2]), a0[3] + f * (a1[3] - a0[3])],
+                [
+                    a0[1] + f * (a1[1] - a0[1]),
+                    a0[2] + f * (a1[2] - a0[2]),
+                    a0[3] + f * (a1[3] - a0[3]),
+                ],
                 a0[4] + f * (a1[4] - a0[4]),
             )
         };
@@ -80,7 +84,10 @@ impl TransferFunction {
         if self.eval(lo).1 > 0.0 || self.eval(hi).1 > 0.0 {
             return false;
         }
-        !self.breakpoints().zip(&self.points).any(|(s, p)| s > lo && s < hi && p[4] > 0.0)
+        !self
+            .breakpoints()
+            .zip(&self.points)
+            .any(|(s, p)| s > lo && s < hi && p[4] > 0.0)
     }
 }
 
@@ -95,7 +102,10 @@ pub struct Accum {
 
 impl Accum {
     pub fn new() -> Accum {
-        Accum { rgb: [0.0; 3], trans: 1.0 }
+        Accum {
+            rgb: [0.0; 3],
+            trans: 1.0,
+        }
     }
     #[inline]
     pub fn opacity(&self) -> f64 {

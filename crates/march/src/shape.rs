@@ -162,7 +162,8 @@ fn clamp_reference(t: ElemType, r: [f64; 3]) -> [f64; 3] {
 /// Solves `j · x = f` by Cramer's rule; `None` when singular.
 pub fn solve3(j: &[[f64; 3]; 3], f: [f64; 3]) -> Option<[f64; 3]> {
     let det = |m: &[[f64; 3]; 3]| {
-        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
             + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
     };
     let d = det(j);
@@ -204,14 +205,24 @@ mod tests {
         let f = |p: [f64; 3]| 1.0 + 2.0 * p[0] - 3.0 * p[1] + 0.5 * p[2];
         for t in ElemType::ALL {
             let rp = t.reference_points();
-            let map = |r: [f64; 3]| [1e5 + 2.0 * r[0] + 0.3 * r[1], -7.0 + 0.5 * r[1] + 0.1 * r[2], 3.0 * r[2] + 0.2 * r[0]];
+            let map = |r: [f64; 3]| {
+                [
+                    1e5 + 2.0 * r[0] + 0.3 * r[1],
+                    -7.0 + 0.5 * r[1] + 0.1 * r[2],
+                    3.0 * r[2] + 0.2 * r[0],
+                ]
+            };
             let p: Vec<[f64; 3]> = rp.iter().map(|&r| map(r)).collect();
             let vals: Vec<f64> = p.iter().map(|&q| f(q)).collect();
             for s in [[0.2, 0.2, 0.3], [0.05, 0.05, 0.05], [0.3, 0.3, 0.1]] {
                 let q = map(s);
                 let w = locate(t, &p, q);
                 let v: f64 = (0..t.num_vertices()).map(|i| w[i] * vals[i]).sum();
-                assert!((v - f(q)).abs() < 1e-8 * f(q).abs().max(1.0), "{t:?} {s:?}: {v} vs {}", f(q));
+                assert!(
+                    (v - f(q)).abs() < 1e-8 * f(q).abs().max(1.0),
+                    "{t:?} {s:?}: {v} vs {}",
+                    f(q)
+                );
             }
         }
     }

@@ -17,7 +17,11 @@ fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 }
 fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 fn norm(a: [f64; 3]) -> [f64; 3] {
     let l = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
@@ -26,19 +30,44 @@ fn norm(a: [f64; 3]) -> [f64; 3] {
 
 impl Camera {
     pub fn from_section(c: &CameraSection) -> Camera {
-        Camera { eye: c.eye, target: c.target, up: c.up, fovy_deg: c.fovy_deg, width: c.width, height: c.height }
+        Camera {
+            eye: c.eye,
+            target: c.target,
+            up: c.up,
+            fovy_deg: c.fovy_deg,
+            width: c.width,
+            height: c.height,
+        }
     }
 
     /// A camera that frames bounds `b` from the direction (1, −1.5, 0.75), z up.
     pub fn framing(b: &[f64; 6], width: u32, height: u32) -> Camera {
-        let c = [0.5 * (b[0] + b[3]), 0.5 * (b[1] + b[4]), 0.5 * (b[2] + b[5])];
-        let r = 0.5 * ((b[3] - b[0]).powi(2) + (b[4] - b[1]).powi(2) + (b[5] - b[2]).powi(2)).sqrt();
+        let c = [
+            0.5 * (b[0] + b[3]),
+            0.5 * (b[1] + b[4]),
+            0.5 * (b[2] + b[5]),
+        ];
+        let r =
+            0.5 * ((b[3] - b[0]).powi(2) + (b[4] - b[1]).powi(2) + (b[5] - b[2]).powi(2)).sqrt();
         let fovy: f64 = 35.0;
         let aspect = width as f64 / height as f64;
-        let half = (fovy.to_radians() * 0.5).tan().min((fovy.to_radians() * 0.5).tan() * aspect);
+        let half = (fovy.to_radians() * 0.5)
+            .tan()
+            .min((fovy.to_radians() * 0.5).tan() * aspect);
         let dist = r.max(1e-300) / half.atan().sin() * 1.05;
         let dir = norm([1.0, -1.5, 0.75]);
-        Camera { eye: [c[0] + dist * dir[0], c[1] + dist * dir[1], c[2] + dist * dir[2]], target: c, up: [0.0, 0.0, 1.0], fovy_deg: fovy, width, height }
+        Camera {
+            eye: [
+                c[0] + dist * dir[0],
+                c[1] + dist * dir[1],
+                c[2] + dist * dir[2],
+            ],
+            target: c,
+            up: [0.0, 0.0, 1.0],
+            fovy_deg: fovy,
+            width,
+            height,
+        }
     }
 
     /// The camera rotated by `deg` degrees about the up axis through the target.
@@ -54,7 +83,14 @@ impl Camera {
             v[1] * c + k_x_v[1] * s + up[1] * k_d_v * (1.0 - c),
             v[2] * c + k_x_v[2] * s + up[2] * k_d_v * (1.0 - c),
         ];
-        Camera { eye: [self.target[0] + r[0], self.target[1] + r[1], self.target[2] + r[2]], ..*self }
+        Camera {
+            eye: [
+                self.target[0] + r[0],
+                self.target[1] + r[1],
+                self.target[2] + r[2],
+            ],
+            ..*self
+        }
     }
 
     /// Per-frame basis: (forward, right, true up) scaled for pixel offsets.
@@ -64,7 +100,14 @@ impl Camera {
         let u = cross(r, f);
         let th = (self.fovy_deg.to_radians() * 0.5).tan();
         let aspect = self.width as f64 / self.height as f64;
-        RayGen { eye: self.eye, f, r: [r[0] * th * aspect, r[1] * th * aspect, r[2] * th * aspect], u: [u[0] * th, u[1] * th, u[2] * th], w: self.width, h: self.height }
+        RayGen {
+            eye: self.eye,
+            f,
+            r: [r[0] * th * aspect, r[1] * th * aspect, r[2] * th * aspect],
+            u: [u[0] * th, u[1] * th, u[2] * th],
+            w: self.width,
+            h: self.height,
+        }
     }
 }
 
@@ -98,7 +141,14 @@ mod tests {
 
     #[test]
     fn centre_pixel_looks_at_the_target_and_top_row_looks_up() {
-        let c = Camera { eye: [0.0, -5.0, 0.0], target: [0.0; 3], up: [0.0, 0.0, 1.0], fovy_deg: 90.0, width: 3, height: 3 };
+        let c = Camera {
+            eye: [0.0, -5.0, 0.0],
+            target: [0.0; 3],
+            up: [0.0, 0.0, 1.0],
+            fovy_deg: 90.0,
+            width: 3,
+            height: 3,
+        };
         let g = c.basis();
         let d = g.dir(1, 1);
         assert!((d[1] - 1.0).abs() < 1e-15);
@@ -117,7 +167,11 @@ mod tests {
         let f = norm(sub(c.target, c.eye));
         let th = (c.fovy_deg.to_radians() * 0.5).tan();
         for k in 0..8 {
-            let p = [b[if k & 1 == 0 { 0 } else { 3 }], b[if k & 2 == 0 { 1 } else { 4 }], b[if k & 4 == 0 { 2 } else { 5 }]];
+            let p = [
+                b[if k & 1 == 0 { 0 } else { 3 }],
+                b[if k & 2 == 0 { 1 } else { 4 }],
+                b[if k & 4 == 0 { 2 } else { 5 }],
+            ];
             let v = sub(p, c.eye);
             let z = v[0] * f[0] + v[1] * f[1] + v[2] * f[2];
             let up = cross(norm(cross(f, c.up)), f);

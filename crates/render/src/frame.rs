@@ -4,8 +4,7 @@ use crate::camera::Camera;
 use crate::prepare::PreparedCluster;
 use rayon::prelude::*;
 use shellmarch_composite::{Fragment, FragmentPolicy, FragmentStore, PixelLists};
-use shellmarch_march::{MarchCluster, MarchParams, RayFrame};
-use shellmarch_shell_bvh::Cull;
+use shellmarch_march::{crossing, Crossing, MarchCluster, MarchParams, RayFrame};
 use std::sync::atomic::{AtomicU64, Ordering};
 
 /// Counters of one frame on one rank.
@@ -31,7 +30,12 @@ pub struct FrameDiag {
 const MAX_SEGMENTS_PER_CLUSTER: usize = 100_000;
 
 /// Renders this rank's clusters into per-pixel fragment lists.
-pub fn render_fragments(clusters: &[PreparedCluster], cam: &Camera, prm: &MarchParams, policy: FragmentPolicy) -> (PixelLists, FrameDiag, FrameStats) {
+pub fn render_fragments(
+    clusters: &[PreparedCluster],
+    cam: &Camera,
+    prm: &MarchParams,
+    policy: FragmentPolicy,
+) -> (PixelLists, FrameDiag, FrameStats) {
     let w = cam.width as usize;
     let gen = cam.basis();
     let mut store = FragmentStore::new(cam.width, cam.height, policy);
@@ -39,7 +43,10 @@ pub fn render_fragments(clusters: &[PreparedCluster], cam: &Camera, prm: &MarchP
     let segs = AtomicU64::new(0);
     let lost = AtomicU64::new(0);
     let rec = AtomicU64::new(0);
-    let marchers: Vec<MarchCluster> = clusters.iter().map(|c| MarchCluster::new(&c.cluster, &c.topo.conn, &c.scalar, c.association)).collect();
+    let marchers: Vec<MarchCluster> = clusters
+        .iter()
+        .map(|c| MarchCluster::new(&c.cluster, &c.topo.conn, &c.scalar, c.association))
+        .collect();
     let t0 = std::time::Instant::now();
     store.par_rows_mut().zip(steps.par_chunks_mut(w.max(1))).for_each(|(mut row, steps_row)| {
         let (mut n_seg, mut n_lost, mut n_rec) = (0u64, 0u64, 0u64);
@@ -48,21 +55,41 @@ pub fn render_fragments(clusters: &[PreparedCluster], cam: &Camera, prm: &MarchP
             let ray = RayFrame::new(gen.eye, d);
             let mut px_steps = 0u32;
             for (pc, mc) in clusters.iter().zip(&marchers) {
-                let Some((tb0, tb1)) = slab(&pc.bounds, gen.eye, d) else { continue };
-                let _ = tb0;
+                let Some((_, tb1)) = slab(&pc.bounds, gen.eye, d) else { continue };
                 let mut t = 0.0f64;
                 for _ in 0..MAX_SEGMENTS_PER_CLUSTER {
-                    let Some(exit) = pc.bvh.trace(gen.eye, d, t, tb1 * (1.0 + 1e-9) + 1e-9, Cull::FrontFacing) else { break };
+                    // Exact crossings with the marcher's edge rule, so both agree on rays
+                    // through shell edges and vertices.
+                    let gid = &pc.cluster.global_ids;
+                    let cross = |tri: u32| {
+                        let st = pc.topo.shell.tris[tri as usize];
+                        let g = [gid[st.v[0] as usize], gid[st.v[1] as usize], gid[st.v[2] as usize]];
+                        crossing(&ray, *pc.bvh.triangle(tri), g)
+                    };
+                    let t_prev = t;
+                    let exit = pc.bvh.trace_with(gen.eye, d, |tri| match cross(tri) {
+                        Some((tt, Crossing::Exit)) if tt > t_prev && tt <= tb1 * (1.0 + 1e-9) + 1e-9 => Some(tt),
+                        _ => None,
+                    });
+                    let Some(exit) = exit else { break };
                     let pe = ray.at(exit.t);
-                    let back = pc.bvh.trace(pe, [-d[0], -d[1], -d[2]], 0.0, exit.t - t, Cull::FrontFacing);
+                    // Trace back from the exit: the nearest entry face in (t_prev, exit.t].
+                    let back = pc.bvh.trace_with(pe, [-d[0], -d[1], -d[2]], |tri| match cross(tri) {
+                        Some((tt, Crossing::Entry)) if tt >= t_prev && tt <= exit.t => Some(exit.t - tt),
+                        _ => None,
+                    });
                     let Some(back) = back else {
                         // No entry face between the previous exit and this one: the eye is inside
                         // the cluster (not rendered yet) or the shell has a hole.
                         n_lost += 1;
+                        if std::env::var_os("SHELLMARCH_DEBUG_LOST").is_some() {
+                            eprintln!("lost: no entry face, pixel ({i},{}), cluster {}, exit t {}", row.y, pc.cluster.id, exit.t);
+                        }
                         t = exit.t;
                         continue;
                     };
-                    let t_in = exit.t - back.t;
+                    // The entry's own t (not exit − distance) so segments abut exactly.
+                    let t_in = cross(back.tri).map_or(exit.t - back.t, |c| c.0);
                     let tri = pc.topo.shell.tris[back.tri as usize];
                     let face = pc.topo.shell.face[back.tri as usize] as usize;
                     let r = mc.march(&ray, tri.rec, face, t_in, prm);
@@ -70,6 +97,9 @@ pub fn render_fragments(clusters: &[PreparedCluster], cam: &Camera, prm: &MarchP
                     px_steps = px_steps.saturating_add(r.steps);
                     if r.lost {
                         n_lost += 1;
+                        if std::env::var_os("SHELLMARCH_DEBUG_LOST").is_some() {
+                            eprintln!("lost: march, pixel ({i},{}), cluster {}, t_in {t_in}, t_out {}, exit t {}, steps {}", row.y, pc.cluster.id, r.t_out, exit.t, r.steps);
+                        }
                     }
                     let rgba = [r.rgba[0] as f32, r.rgba[1] as f32, r.rgba[2] as f32, r.rgba[3] as f32];
                     // Additive modes (path length, element count) are carried as emission-only
@@ -111,7 +141,10 @@ pub fn render_fragments(clusters: &[PreparedCluster], cam: &Camera, prm: &MarchP
 fn slab(b: &[f64; 6], o: [f64; 3], d: [f64; 3]) -> Option<(f64, f64)> {
     let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
     for k in 0..3 {
-        let pad = 1e-9 * (b[k + 3] - b[k]).abs().max(b[k].abs().max(b[k + 3].abs()) * 1e-6);
+        let pad = 1e-9
+            * (b[k + 3] - b[k])
+                .abs()
+                .max(b[k].abs().max(b[k + 3].abs()) * 1e-6);
         let (lo, hi) = (b[k] - pad, b[k + 3] + pad);
         if d[k] == 0.0 {
             if o[k] < lo || o[k] > hi {

@@ -17,7 +17,10 @@ pub mod scene;
 
 use camera::Camera;
 use prepare::PreparedCluster;
-use scene::{BackendKey, ComponentKey, CompositorKey, FragmentsKey, ModeKey, OverflowKey, Scene, TimeStepKey, TraversalKey};
+use scene::{
+    BackendKey, ComponentKey, CompositorKey, FragmentsKey, ModeKey, OverflowKey, Scene,
+    TimeStepKey, TraversalKey,
+};
 use serde::Serialize;
 use shellmarch_composite::{Comm, FragmentPolicy, Image, Mode as CMode, Overflow};
 use shellmarch_march::{MarchParams, Mode, TransferFunction};
@@ -33,7 +36,10 @@ pub enum RenderError {
     #[error("{0}")]
     Ingest(#[from] shellmarch_ingest::IngestError),
     #[error("{path}: {source}")]
-    Prepare { path: PathBuf, source: prepare::PrepareError },
+    Prepare {
+        path: PathBuf,
+        source: prepare::PrepareError,
+    },
     #[error(transparent)]
     Output(#[from] output::OutputError),
     #[error("{0}")]
@@ -131,50 +137,45 @@ pub fn assign_round_robin(n: usize, size: usize, rank: usize) -> Vec<usize> {
 fn mem_available() -> Option<u64> {
     let s = std::fs::read_to_string("/proc/meminfo").ok()?;
     let line = s.lines().find(|l| l.starts_with("MemAvailable:"))?;
-    line.split_whitespace().nth(1)?.parse::<u64>().ok().map(|kb| kb * 1024)
+    line.split_whitespace()
+        .nth(1)?
+        .parse::<u64>()
+        .ok()
+        .map(|kb| kb * 1024)
 }
 
 /// The transfer function of a scene, given the field range used by default.
 pub fn transfer_function(scene: &Scene, field_range: (f64, f64)) -> TransferFunction {
     let tfs = &scene.transfer_function;
     let range = tfs.range.unwrap_or([field_range.0, field_range.1]);
-    let range = if range[1] > range[0] { range } else { [range[0] - 0.5, range[0] + 0.5] };
+    let range = if range[1] > range[0] {
+        range
+    } else {
+        [range[0] - 0.5, range[0] + 0.5]
+    };
     let points = match (&tfs.points, &tfs.preset) {
         (Some(p), _) => p.clone(),
         (None, Some(name)) => presets::preset(name).expect("validated"),
         (None, None) => presets::preset("Cool to Warm").expect("built in"),
     };
-    TransferFunction { range, points, unit_distance: tfs.unit_distance }
+    TransferFunction {
+        range,
+        points,
+        unit_distance: tfs.unit_distance,
+    }
 }
 
 /// Renders a scene: loads this rank's clusters, renders, composites, writes outputs on rank 0.
-pub fn render(scene: &Scene, comm: &dyn Comm, opts: &RenderOptions) -> Result<Option<Report>, RenderError> {
+pub fn render(
+    scene: &Scene,
+    comm: &dyn Comm,
+    opts: &RenderOptions,
+) -> Result<Option<Report>, RenderError> {
     let t_total = Instant::now();
     let (rank, size) = (comm.rank(), comm.size());
-    let mut rr = RankReport { rank, ..Default::default() };
 
-    // Backend choice: logged, never silent.
-    let (backend, traversal, device) = match (scene.render.backend, scene.render.traversal) {
-        (BackendKey::Vulkan, _) => {
-            return Err(RenderError::Unsupported(
-                "render.backend = \"vulkan\": the Vulkan traversal and marching stages are not built yet; use backend = \"cpu\" or \"auto\"".into(),
-            ))
-        }
-        (_, TraversalKey::RayQuery | TraversalKey::RtPipeline | TraversalKey::ComputeBvh) => {
-            return Err(RenderError::Unsupported(format!(
-                "render.traversal = {:?}: GPU traversals are not built yet; use traversal = \"cpu\" or \"auto\"",
-                scene.render.traversal
-            )))
-        }
-        (BackendKey::Auto, _) => {
-            if rank == 0 {
-                info!("backend auto: CPU (obvhs traversal, CPU marcher) — the Vulkan marching path is not built yet, so no GPU is used");
-            }
-            ("cpu", "cpu", format!("CPU ({} threads)", rayon::current_num_threads()))
-        }
-        (BackendKey::Cpu, _) => ("cpu", "cpu", format!("CPU ({} threads)", rayon::current_num_threads())),
-    };
-    rr.device = device.clone();
+    // Fail before loading if the backend cannot be had (logged once, below).
+    choose_backend(scene, false)?;
 
     // Load only this rank's clusters and only the rendered field.
     let t_load = Instant::now();
@@ -212,13 +213,44 @@ pub fn render(scene: &Scene, comm: &dyn Comm, opts: &RenderOptions) -> Result<Op
         }
     }
     ropts.pieces = Some(mine.clone());
-    let mesh = if mine.is_empty() { shellmarch_mesh::Mesh::default() } else { shellmarch_ingest::read(path, &ropts)?.mesh };
-    rr.stages_s.insert("load".into(), t_load.elapsed().as_secs_f64());
+    let mesh = if mine.is_empty() {
+        shellmarch_mesh::Mesh::default()
+    } else {
+        shellmarch_ingest::read(path, &ropts)?.mesh
+    };
+    let load_s = t_load.elapsed().as_secs_f64();
+    render_clusters(mesh.clusters, scene, comm, opts, Some(load_s), t_total)
+}
 
-    let t_topo = Instant::now();
-    let mut prepared = Vec::with_capacity(mesh.clusters.len());
-    for c in mesh.clusters {
-        prepared.push(PreparedCluster::new(c, &scene.mesh.field).map_err(|source| RenderError::Prepare { path: path.clone(), source })?);
+/// Renders clusters already in memory (what an embedding solver calls every N steps): the
+/// same pipeline as [`render`] after loading. `scene.mesh.path` is used only in messages.
+pub fn render_clusters(
+    clusters: Vec<shellmarch_mesh::Cluster>,
+    scene: &Scene,
+    comm: &dyn Comm,
+    opts: &RenderOptions,
+    load_s: Option<f64>,
+    t_total: Instant,
+) -> Result<Option<Report>, RenderError> {
+    let (rank, size) = (comm.rank(), comm.size());
+    let (backend, traversal, device) = choose_backend(scene, rank == 0)?;
+    let mut rr = RankReport {
+        rank,
+        device: device.clone(),
+        ..Default::default()
+    };
+    let path = &scene.mesh.path;
+    if let Some(l) = load_s {
+        rr.stages_s.insert("load".into(), l);
+    }
+    let mut prepared = Vec::with_capacity(clusters.len());
+    for c in clusters {
+        prepared.push(
+            PreparedCluster::new(c, &scene.mesh.field).map_err(|source| RenderError::Prepare {
+                path: path.clone(),
+                source,
+            })?,
+        );
     }
     let (mut topo_s, mut bvh_s) = (0.0, 0.0);
     for p in &prepared {
@@ -229,12 +261,12 @@ pub fn render(scene: &Scene, comm: &dyn Comm, opts: &RenderOptions) -> Result<Op
         rr.points += p.cluster.positions.len() as u64;
         rr.shell_triangles += p.topo.shell.tris.len() as u64;
         *rr.bytes.entry("mesh".into()).or_default() += p.cluster.bytes().total() as u64;
-        *rr.bytes.entry("connectivity".into()).or_default() += p.topo.conn.neighbors.len() as u64 * 4;
+        *rr.bytes.entry("connectivity".into()).or_default() +=
+            p.topo.conn.neighbors.len() as u64 * 4;
         *rr.bytes.entry("shell".into()).or_default() += p.topo.shell.tris.len() as u64 * 17;
         *rr.bytes.entry("shell_bvh".into()).or_default() += p.bvh.bytes() as u64;
         *rr.bytes.entry("scalar".into()).or_default() += p.scalar.len() as u64 * 8;
     }
-    let _ = t_topo;
     rr.stages_s.insert("topology".into(), topo_s);
     rr.stages_s.insert("bvh_build".into(), bvh_s);
 
@@ -257,10 +289,17 @@ pub fn render(scene: &Scene, comm: &dyn Comm, opts: &RenderOptions) -> Result<Op
     }
     all_reduce_minmax(comm, &mut mins, &mut maxs);
     if !(mins[0] <= maxs[0]) {
-        return Err(RenderError::Other(format!("{}: the mesh has no volume elements", path.display())));
+        return Err(RenderError::Other(format!(
+            "{}: the mesh has no volume elements",
+            path.display()
+        )));
     }
     let bounds = [mins[0], mins[1], mins[2], maxs[0], maxs[1], maxs[2]];
-    let field_range = if mins[3] <= maxs[3] { (mins[3], maxs[3]) } else { (0.0, 1.0) };
+    let field_range = if mins[3] <= maxs[3] {
+        (mins[3], maxs[3])
+    } else {
+        (0.0, 1.0)
+    };
     let median_edge = -maxs[4];
     let tf = transfer_function(scene, field_range);
     let mode = match scene.render.mode {
@@ -285,7 +324,12 @@ pub fn render(scene: &Scene, comm: &dyn Comm, opts: &RenderOptions) -> Result<Op
             Camera::framing(&bounds, w, h)
         }
     };
-    let prm = MarchParams { mode, tf, early_termination: scene.render.early_termination, max_steps: scene.render.max_steps };
+    let prm = MarchParams {
+        mode,
+        tf,
+        early_termination: scene.render.early_termination,
+        max_steps: scene.render.max_steps,
+    };
     let policy = match &scene.render.fragments {
         FragmentsKey::All(_) => FragmentPolicy::All,
         FragmentsKey::Fixed { max, overflow } => FragmentPolicy::Fixed {
@@ -303,7 +347,14 @@ pub fn render(scene: &Scene, comm: &dyn Comm, opts: &RenderOptions) -> Result<Op
     if rank == 0 {
         info!(
             "rendering {}x{} on {size} rank(s), mode {:?}, {} fragments, compositor {:?}",
-            camera.width, camera.height, prm.mode, match policy { FragmentPolicy::All => "all".to_string(), FragmentPolicy::Fixed { max, .. } => format!("max {max}") }, cmode
+            camera.width,
+            camera.height,
+            prm.mode,
+            match policy {
+                FragmentPolicy::All => "all".to_string(),
+                FragmentPolicy::Fixed { max, .. } => format!("max {max}"),
+            },
+            cmode
         );
     }
 
@@ -313,18 +364,28 @@ pub fn render(scene: &Scene, comm: &dyn Comm, opts: &RenderOptions) -> Result<Op
     let mut composite_s = 0.0;
     let n_frames = 1 + opts.frames;
     for f in 0..n_frames {
-        let cam = if f == 0 || opts.frames == 0 { camera } else { camera.orbit(opts.orbit_deg * f as f64 / opts.frames as f64) };
+        let cam = if f == 0 || opts.frames == 0 {
+            camera
+        } else {
+            camera.orbit(opts.orbit_deg * f as f64 / opts.frames as f64)
+        };
         let tf0 = Instant::now();
         let (lists, diag, stats) = frame::render_fragments(&prepared, &cam, &prm, policy);
         rr.fragments_max_per_pixel = lists.max_list();
-        rr.fragments_mean_per_pixel = lists.frags.len() as f64 / (lists.offsets.len().max(2) - 1) as f64;
+        rr.fragments_mean_per_pixel =
+            lists.frags.len() as f64 / (lists.offsets.len().max(2) - 1) as f64;
         rr.fragments_overflowed = lists.overflowed;
-        rr.stages_s.insert("traversal_and_marching".into(), stats.traversal_s);
+        rr.stages_s
+            .insert("traversal_and_marching".into(), stats.traversal_s);
         rr.frame = stats;
         // icet ordering key: this rank's clusters' nearest bounding-box distance to the eye.
-        let key = prepared.iter().map(|p| box_distance(&p.bounds, cam.eye)).fold(f64::INFINITY, f64::min);
+        let key = prepared
+            .iter()
+            .map(|p| box_distance(&p.bounds, cam.eye))
+            .fold(f64::INFINITY, f64::min);
         let tc = Instant::now();
-        let (img, cstats) = shellmarch_composite::composite(comm, &lists, cmode, key).map_err(|e| RenderError::Composite(e.to_string()))?;
+        let (img, cstats) = shellmarch_composite::composite(comm, &lists, cmode, key)
+            .map_err(|e| RenderError::Composite(e.to_string()))?;
         composite_s = tc.elapsed().as_secs_f64();
         let _ = cstats;
         rr.stages_s.insert("compositing".into(), composite_s);
@@ -337,14 +398,22 @@ pub fn render(scene: &Scene, comm: &dyn Comm, opts: &RenderOptions) -> Result<Op
     // Gather every rank's report on rank 0.
     let mine_json = serde_json::to_vec(&rr).map_err(|e| RenderError::Other(e.to_string()))?;
     let per_rank = gather_reports(comm, &mine_json)?;
-    let Some((mut img, diag)) = result else { return Ok(None) };
+    let Some((mut img, diag)) = result else {
+        return Ok(None);
+    };
     if matches!(prm.mode, Mode::PathLength | Mode::ElementCount) {
         for (p, &n) in img.rgba.iter_mut().zip(&img.fragments) {
             p[3] = if n > 0 { 1.0 } else { 0.0 };
         }
     }
     if let Some(p) = &opts.exr {
-        output::write_exr(p, &img, &output::Diagnostics { steps: (size == 1).then_some(&diag.steps[..]) })?;
+        output::write_exr(
+            p,
+            &img,
+            &output::Diagnostics {
+                steps: (size == 1).then_some(&diag.steps[..]),
+            },
+        )?;
     }
     if let Some(p) = &opts.png {
         output::write_png(p, &img, scene.render.background)?;
@@ -366,12 +435,15 @@ pub fn render(scene: &Scene, comm: &dyn Comm, opts: &RenderOptions) -> Result<Op
         compositor: format!("{:?}", scene.render.compositor).to_lowercase(),
         fragments: match policy {
             FragmentPolicy::All => "all".into(),
-            FragmentPolicy::Fixed { max, overflow } => format!("max {max}, {overflow:?}").to_lowercase(),
+            FragmentPolicy::Fixed { max, overflow } => {
+                format!("max {max}, {overflow:?}").to_lowercase()
+            }
         },
         width: img.width,
         height: img.height,
         fragments_max_per_pixel_all_ranks: img.fragments.iter().copied().max().unwrap_or(0),
-        fragments_mean_per_pixel_all_ranks: img.fragments.iter().map(|&x| x as f64).sum::<f64>() / img.fragments.len().max(1) as f64,
+        fragments_mean_per_pixel_all_ranks: img.fragments.iter().map(|&x| x as f64).sum::<f64>()
+            / img.fragments.len().max(1) as f64,
         per_rank,
         lost_segments: lost,
         composite_s,
@@ -379,11 +451,43 @@ pub fn render(scene: &Scene, comm: &dyn Comm, opts: &RenderOptions) -> Result<Op
         total_s: t_total.elapsed().as_secs_f64(),
     };
     if let Some(p) = &opts.report {
-        let text = serde_json::to_string_pretty(&report).map_err(|e| RenderError::Other(e.to_string()))?;
+        let text =
+            serde_json::to_string_pretty(&report).map_err(|e| RenderError::Other(e.to_string()))?;
         let tmp = p.with_extension("json.tmp");
-        std::fs::write(&tmp, text).and_then(|_| std::fs::rename(&tmp, p)).map_err(|e| RenderError::Other(format!("{}: cannot write report: {e}", p.display())))?;
+        std::fs::write(&tmp, text)
+            .and_then(|_| std::fs::rename(&tmp, p))
+            .map_err(|e| {
+                RenderError::Other(format!("{}: cannot write report: {e}", p.display()))
+            })?;
     }
     Ok(Some(report))
+}
+
+/// Backend choice: logged, never silent. Returns (backend, traversal, device description).
+fn choose_backend(
+    scene: &Scene,
+    log: bool,
+) -> Result<(&'static str, &'static str, String), RenderError> {
+    match (scene.render.backend, scene.render.traversal) {
+        (BackendKey::Vulkan, _) => {
+            Err(RenderError::Unsupported(
+                "render.backend = \"vulkan\": the Vulkan traversal and marching stages are not built yet; use backend = \"cpu\" or \"auto\"".into(),
+            ))
+        }
+        (_, TraversalKey::RayQuery | TraversalKey::RtPipeline | TraversalKey::ComputeBvh) => {
+            Err(RenderError::Unsupported(format!(
+                "render.traversal = {:?}: GPU traversals are not built yet; use traversal = \"cpu\" or \"auto\"",
+                scene.render.traversal
+            )))
+        }
+        (BackendKey::Auto, _) => {
+            if log {
+                info!("backend auto: CPU (obvhs traversal, CPU marcher) — the Vulkan marching path is not built yet, so no GPU is used");
+            }
+            Ok(("cpu", "cpu", format!("CPU ({} threads)", rayon::current_num_threads())))
+        }
+        (BackendKey::Cpu, _) => Ok(("cpu", "cpu", format!("CPU ({} threads)", rayon::current_num_threads()))),
+    }
 }
 
 fn box_distance(b: &[f64; 6], p: [f64; 3]) -> f64 {
@@ -402,14 +506,20 @@ fn gather_reports(comm: &dyn Comm, mine: &[u8]) -> Result<Vec<RankReport>, Rende
     let send: Vec<u8> = (0..n).flat_map(|_| len).collect();
     let mut recv = vec![0u8; 8 * n];
     comm.all_to_all_v(&send, &vec![8; n], &mut recv, &vec![8; n]);
-    let sizes: Vec<usize> = recv.chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().unwrap()) as usize).collect();
+    let sizes: Vec<usize> = recv
+        .chunks_exact(8)
+        .map(|c| u64::from_le_bytes(c.try_into().unwrap()) as usize)
+        .collect();
     if comm.rank() == 0 {
         let mut buf = vec![0u8; sizes.iter().sum()];
         comm.gather_v(mine, Some((&mut buf, &sizes)));
         let mut out = Vec::new();
         let mut off = 0;
         for s in sizes {
-            out.push(serde_json::from_slice(&buf[off..off + s]).map_err(|e| RenderError::Other(e.to_string()))?);
+            out.push(
+                serde_json::from_slice(&buf[off..off + s])
+                    .map_err(|e| RenderError::Other(e.to_string()))?,
+            );
             off += s;
         }
         Ok(out)

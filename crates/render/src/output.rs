@@ -17,17 +17,26 @@ pub struct Diagnostics<'a> {
 }
 
 fn tmp_path(path: &Path) -> PathBuf {
-    let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    let mut name = path
+        .file_name()
+        .map(|n| n.to_os_string())
+        .unwrap_or_default();
     name.push(format!(".tmp{}", std::process::id()));
     path.with_file_name(name)
 }
 
-fn atomic<F: FnOnce(&Path) -> Result<(), String>>(path: &Path, write: F) -> Result<(), OutputError> {
+fn atomic<F: FnOnce(&Path) -> Result<(), String>>(
+    path: &Path,
+    write: F,
+) -> Result<(), OutputError> {
     let tmp = tmp_path(path);
     let res = write(&tmp).and_then(|_| std::fs::rename(&tmp, path).map_err(|e| e.to_string()));
     if let Err(message) = res {
         let _ = std::fs::remove_file(&tmp);
-        return Err(OutputError::Write { path: path.into(), message });
+        return Err(OutputError::Write {
+            path: path.into(),
+            message,
+        });
     }
     Ok(())
 }
@@ -44,21 +53,40 @@ pub fn write_exr(path: &Path, img: &Image, diag: &Diagnostics) -> Result<(), Out
         AnyChannel::new("B", FlatSamples::F32(ch(2))),
         AnyChannel::new("A", FlatSamples::F32(ch(3))),
         AnyChannel::new("Z", FlatSamples::F32(img.depth.clone())),
-        AnyChannel::new("fragments", FlatSamples::F32(img.fragments.iter().map(|&c| c as f32).collect())),
+        AnyChannel::new(
+            "fragments",
+            FlatSamples::F32(img.fragments.iter().map(|&c| c as f32).collect()),
+        ),
     ];
     if let Some(s) = diag.steps {
-        list.push(AnyChannel::new("steps", FlatSamples::F32(s.iter().map(|&c| c as f32).collect())));
+        list.push(AnyChannel::new(
+            "steps",
+            FlatSamples::F32(s.iter().map(|&c| c as f32).collect()),
+        ));
     }
-    let layer = Layer::new((w, h), LayerAttributes::named("shellmarch"), Encoding::FAST_LOSSLESS, AnyChannels::sort(SmallVec::from_vec(list)));
+    let layer = Layer::new(
+        (w, h),
+        LayerAttributes::named("shellmarch"),
+        Encoding::FAST_LOSSLESS,
+        AnyChannels::sort(SmallVec::from_vec(list)),
+    );
     let image = exr::image::Image::from_layer(layer);
-    atomic(path, |tmp| image.write().to_file(tmp).map_err(|e| e.to_string()))
+    atomic(path, |tmp| {
+        image.write().to_file(tmp).map_err(|e| e.to_string())
+    })
 }
 
 /// Reads the named f32 channels of an EXR written by [`write_exr`] (for tests and tools).
-pub fn read_exr_channels(path: &Path) -> Result<(usize, usize, std::collections::BTreeMap<String, Vec<f32>>), String> {
+pub fn read_exr_channels(
+    path: &Path,
+) -> Result<(usize, usize, std::collections::BTreeMap<String, Vec<f32>>), String> {
     use exr::prelude::*;
-    let img = read_all_flat_layers_from_file(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let layer = img.layer_data.first().ok_or_else(|| format!("{}: no layer", path.display()))?;
+    let img =
+        read_all_flat_layers_from_file(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let layer = img
+        .layer_data
+        .first()
+        .ok_or_else(|| format!("{}: no layer", path.display()))?;
     let size = layer.size;
     let mut out = std::collections::BTreeMap::new();
     for c in &layer.channel_data.list {
@@ -87,12 +115,25 @@ pub fn write_png(path: &Path, img: &Image, background: [f64; 4]) -> Result<(), O
         buf.push((out_a * 255.0 + 0.5).clamp(0.0, 255.0) as u8);
     }
     atomic(path, |tmp| {
-        image::save_buffer_with_format(tmp, &buf, img.width, img.height, image::ColorType::Rgba8, image::ImageFormat::Png).map_err(|e| e.to_string())
+        image::save_buffer_with_format(
+            tmp,
+            &buf,
+            img.width,
+            img.height,
+            image::ColorType::Rgba8,
+            image::ImageFormat::Png,
+        )
+        .map_err(|e| e.to_string())
     })
 }
 
 /// A heat map PNG of per-pixel counts (black = 0, through red and yellow to white = max).
-pub fn write_heatmap(path: &Path, width: u32, height: u32, counts: &[u32]) -> Result<(), OutputError> {
+pub fn write_heatmap(
+    path: &Path,
+    width: u32,
+    height: u32,
+    counts: &[u32],
+) -> Result<(), OutputError> {
     let max = counts.iter().copied().max().unwrap_or(0).max(1) as f64;
     let mut buf = Vec::with_capacity(counts.len() * 3);
     for &c in counts {
@@ -103,7 +144,15 @@ pub fn write_heatmap(path: &Path, width: u32, height: u32, counts: &[u32]) -> Re
         buf.extend([(r * 255.0) as u8, (g * 255.0) as u8, (b * 255.0) as u8]);
     }
     atomic(path, |tmp| {
-        image::save_buffer_with_format(tmp, &buf, width, height, image::ColorType::Rgb8, image::ImageFormat::Png).map_err(|e| e.to_string())
+        image::save_buffer_with_format(
+            tmp,
+            &buf,
+            width,
+            height,
+            image::ColorType::Rgb8,
+            image::ImageFormat::Png,
+        )
+        .map_err(|e| e.to_string())
     })
 }
 

@@ -28,23 +28,43 @@ pub enum PrepareError {
     #[error("cluster {cluster}: topology: {message}")]
     Topology { cluster: u32, message: String },
     #[error("cluster {cluster}: field `{field}` has {got} values, expected {want}")]
-    FieldSize { cluster: u32, field: String, got: usize, want: usize },
+    FieldSize {
+        cluster: u32,
+        field: String,
+        got: usize,
+        want: usize,
+    },
 }
 
 impl PreparedCluster {
     /// Builds topology and shell BVH; moves the named scalar field out of the cluster.
     pub fn new(mut cluster: Cluster, field: &str) -> Result<PreparedCluster, PrepareError> {
-        let idx = cluster.fields.iter().position(|f| f.name == field).ok_or_else(|| PrepareError::MissingField { cluster: cluster.id, field: field.into() })?;
+        let idx = cluster
+            .fields
+            .iter()
+            .position(|f| f.name == field)
+            .ok_or_else(|| PrepareError::MissingField {
+                cluster: cluster.id,
+                field: field.into(),
+            })?;
         let f = cluster.fields.swap_remove(idx);
         let want = match f.association {
             Association::Point => cluster.positions.len(),
             Association::Cell => cluster.elements.total(),
         };
         if f.values.len() != want || f.components != 1 {
-            return Err(PrepareError::FieldSize { cluster: cluster.id, field: field.into(), got: f.values.len(), want });
+            return Err(PrepareError::FieldSize {
+                cluster: cluster.id,
+                field: field.into(),
+                got: f.values.len(),
+                want,
+            });
         }
         let t0 = Instant::now();
-        let topo = shellmarch_topology::build(&cluster).map_err(|e| PrepareError::Topology { cluster: cluster.id, message: e.to_string() })?;
+        let topo = shellmarch_topology::build(&cluster).map_err(|e| PrepareError::Topology {
+            cluster: cluster.id,
+            message: e.to_string(),
+        })?;
         let topology_s = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
         let tris: Vec<[u32; 3]> = topo.shell.tris.iter().map(|t| t.v).collect();
@@ -52,7 +72,17 @@ impl PreparedCluster {
         let bvh_s = t1.elapsed().as_secs_f64();
         let bounds = cluster.bounds().unwrap_or([0.0; 6]);
         let scalar_range = shellmarch_mesh::finite_range(&f.values);
-        Ok(PreparedCluster { cluster, topo, bvh, scalar: f.values, association: f.association, bounds, scalar_range, topology_s, bvh_s })
+        Ok(PreparedCluster {
+            cluster,
+            topo,
+            bvh,
+            scalar: f.values,
+            association: f.association,
+            bounds,
+            scalar_range,
+            topology_s,
+            bvh_s,
+        })
     }
 
     /// True when the transfer function gives zero opacity over the cluster's whole scalar range,
@@ -71,7 +101,11 @@ impl PreparedCluster {
     }
 
     pub fn bytes(&self) -> usize {
-        self.cluster.bytes().total() + self.scalar.len() * 8 + self.topo.conn.neighbors.len() * 4 + self.topo.shell.tris.len() * 17 + self.bvh.bytes()
+        self.cluster.bytes().total()
+            + self.scalar.len() * 8
+            + self.topo.conn.neighbors.len() * 4
+            + self.topo.shell.tris.len() * 17
+            + self.bvh.bytes()
     }
 }
 
@@ -91,7 +125,10 @@ pub fn median_edge(c: &Cluster) -> Option<f64> {
                 for e in 0..f.len() {
                     let a = c.positions[v[f[e] as usize] as usize];
                     let b = c.positions[v[f[(e + 1) % f.len()] as usize] as usize];
-                    lens.push(((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt());
+                    lens.push(
+                        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2))
+                            .sqrt(),
+                    );
                 }
             }
             k += 1;

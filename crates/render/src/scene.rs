@@ -8,13 +8,20 @@ use std::path::{Path, PathBuf};
 pub enum SceneError {
     /// The file could not be read.
     #[error("{path}: cannot read scene file: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     /// TOML syntax, a missing or unknown key, or a value of the wrong type.
     #[error("{path}: {message}")]
     Parse { path: PathBuf, message: String },
     /// A value with the right type but an unusable value.
     #[error("{path}: key `{key}`: {message}")]
-    Invalid { path: PathBuf, key: String, message: String },
+    Invalid {
+        path: PathBuf,
+        key: String,
+        message: String,
+    },
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -114,7 +121,12 @@ fn one() -> f64 {
 
 impl Default for TfSection {
     fn default() -> Self {
-        TfSection { range: None, points: None, preset: None, unit_distance: 1.0 }
+        TfSection {
+            range: None,
+            points: None,
+            preset: None,
+            unit_distance: 1.0,
+        }
     }
 }
 
@@ -231,7 +243,10 @@ impl Default for RenderSection {
 impl Scene {
     /// Reads and validates a scene file; relative mesh paths become relative to the file.
     pub fn load(path: &Path) -> Result<Scene, SceneError> {
-        let text = std::fs::read_to_string(path).map_err(|source| SceneError::Io { path: path.into(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| SceneError::Io {
+            path: path.into(),
+            source,
+        })?;
         let mut s = Scene::parse(&text, path)?;
         if s.mesh.path.is_relative() {
             if let Some(dir) = path.parent() {
@@ -243,74 +258,136 @@ impl Scene {
 
     /// Parses and validates scene text; `path` is only used in messages.
     pub fn parse(text: &str, path: &Path) -> Result<Scene, SceneError> {
-        let s: Scene = toml::from_str(text).map_err(|e| SceneError::Parse { path: path.into(), message: e.to_string().trim_end().to_string() })?;
+        let s: Scene = toml::from_str(text).map_err(|e| SceneError::Parse {
+            path: path.into(),
+            message: e.to_string().trim_end().to_string(),
+        })?;
         s.validate(path)?;
         Ok(s)
     }
 
     fn validate(&self, path: &Path) -> Result<(), SceneError> {
-        let bad = |key: &str, message: String| Err(SceneError::Invalid { path: path.into(), key: key.into(), message });
+        let bad = |key: &str, message: String| {
+            Err(SceneError::Invalid {
+                path: path.into(),
+                key: key.into(),
+                message,
+            })
+        };
         if self.mesh.field.is_empty() {
             return bad("mesh.field", "must name a point or cell array".into());
         }
         match &self.mesh.component {
             ComponentKey::Name(n) if n != "magnitude" => {
-                return bad("mesh.component", format!("expected \"magnitude\" or 0, 1, 2; got \"{n}\""))
+                return bad(
+                    "mesh.component",
+                    format!("expected \"magnitude\" or 0, 1, 2; got \"{n}\""),
+                )
             }
             _ => {}
         }
         if let TimeStepKey::Name(n) = &self.mesh.time_step {
             if n != "last" {
-                return bad("mesh.time_step", format!("expected \"last\" or an index; got \"{n}\""));
+                return bad(
+                    "mesh.time_step",
+                    format!("expected \"last\" or an index; got \"{n}\""),
+                );
             }
         }
         if let Some(c) = &self.camera {
-            let d = [c.target[0] - c.eye[0], c.target[1] - c.eye[1], c.target[2] - c.eye[2]];
+            let d = [
+                c.target[0] - c.eye[0],
+                c.target[1] - c.eye[1],
+                c.target[2] - c.eye[2],
+            ];
             let dl = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
             if !(dl > 0.0) || !dl.is_finite() {
-                return bad("camera.target", "must differ from camera.eye (degenerate camera)".into());
+                return bad(
+                    "camera.target",
+                    "must differ from camera.eye (degenerate camera)".into(),
+                );
             }
-            let cr = [d[1] * c.up[2] - d[2] * c.up[1], d[2] * c.up[0] - d[0] * c.up[2], d[0] * c.up[1] - d[1] * c.up[0]];
+            let cr = [
+                d[1] * c.up[2] - d[2] * c.up[1],
+                d[2] * c.up[0] - d[0] * c.up[2],
+                d[0] * c.up[1] - d[1] * c.up[0],
+            ];
             let cl = (cr[0] * cr[0] + cr[1] * cr[1] + cr[2] * cr[2]).sqrt();
             if !(cl > 1e-12 * dl) {
-                return bad("camera.up", "must not be parallel to the view direction (degenerate camera)".into());
+                return bad(
+                    "camera.up",
+                    "must not be parallel to the view direction (degenerate camera)".into(),
+                );
             }
             if !(c.fovy_deg > 0.0 && c.fovy_deg < 179.0) {
-                return bad("camera.fovy_deg", format!("must be in (0, 179), got {}", c.fovy_deg));
+                return bad(
+                    "camera.fovy_deg",
+                    format!("must be in (0, 179), got {}", c.fovy_deg),
+                );
             }
             if c.width == 0 || c.height == 0 || c.width > 16384 || c.height > 16384 {
-                return bad("camera.width", format!("image size {}x{} must be 1..16384 on each side", c.width, c.height));
+                return bad(
+                    "camera.width",
+                    format!(
+                        "image size {}x{} must be 1..16384 on each side",
+                        c.width, c.height
+                    ),
+                );
             }
         }
         let tf = &self.transfer_function;
         if let Some(r) = tf.range {
             if !(r[0].is_finite() && r[1].is_finite() && r[1] > r[0]) {
-                return bad("transfer_function.range", format!("must be [lo, hi] with lo < hi, got {r:?}"));
+                return bad(
+                    "transfer_function.range",
+                    format!("must be [lo, hi] with lo < hi, got {r:?}"),
+                );
             }
         }
         if tf.points.is_some() && tf.preset.is_some() {
-            return bad("transfer_function.preset", "give either `points` or `preset`, not both".into());
+            return bad(
+                "transfer_function.preset",
+                "give either `points` or `preset`, not both".into(),
+            );
         }
         if let Some(p) = &tf.points {
             if p.is_empty() {
-                return bad("transfer_function.points", "needs at least one point".into());
+                return bad(
+                    "transfer_function.points",
+                    "needs at least one point".into(),
+                );
             }
             for (k, q) in p.iter().enumerate() {
                 if q.iter().any(|x| !x.is_finite()) || q[4] < 0.0 || q[4] > 1.0 {
-                    return bad("transfer_function.points", format!("point {k} {q:?}: values must be finite and a in [0, 1]"));
+                    return bad(
+                        "transfer_function.points",
+                        format!("point {k} {q:?}: values must be finite and a in [0, 1]"),
+                    );
                 }
                 if k > 0 && q[0] < p[k - 1][0] {
-                    return bad("transfer_function.points", format!("point {k}: s must not decrease"));
+                    return bad(
+                        "transfer_function.points",
+                        format!("point {k}: s must not decrease"),
+                    );
                 }
             }
         }
         if let Some(name) = &tf.preset {
             if crate::presets::preset(name).is_none() {
-                return bad("transfer_function.preset", format!("unknown preset \"{name}\"; known: {}", crate::presets::NAMES.join(", ")));
+                return bad(
+                    "transfer_function.preset",
+                    format!(
+                        "unknown preset \"{name}\"; known: {}",
+                        crate::presets::NAMES.join(", ")
+                    ),
+                );
             }
         }
         if !(tf.unit_distance > 0.0 && tf.unit_distance.is_finite()) {
-            return bad("transfer_function.unit_distance", format!("must be > 0, got {}", tf.unit_distance));
+            return bad(
+                "transfer_function.unit_distance",
+                format!("must be > 0, got {}", tf.unit_distance),
+            );
         }
         let r = &self.render;
         if let Some(s) = r.step {
@@ -319,7 +396,10 @@ impl Scene {
             }
         }
         if !(r.early_termination > 0.0 && r.early_termination <= 1.0) {
-            return bad("render.early_termination", format!("must be in (0, 1], got {}", r.early_termination));
+            return bad(
+                "render.early_termination",
+                format!("must be in (0, 1], got {}", r.early_termination),
+            );
         }
         match &r.fragments {
             FragmentsKey::All(s) if s != "all" => {
@@ -359,7 +439,13 @@ mod tests {
     fn full_example_from_the_docs_parses() {
         let text = include_str!("../../../docs/scene-example.toml");
         let s = parse(text).unwrap();
-        assert_eq!(s.render.fragments, FragmentsKey::Fixed { max: 8, overflow: OverflowKey::Merge });
+        assert_eq!(
+            s.render.fragments,
+            FragmentsKey::Fixed {
+                max: 8,
+                overflow: OverflowKey::Merge
+            }
+        );
         assert_eq!(s.camera.unwrap().width, 512);
     }
 
@@ -368,17 +454,41 @@ mod tests {
         let cases = [
             ("[mesh]\nfield = \"p\"\n", "path"),
             ("[mesh]\npath = \"a\"\n", "field"),
-            ("[mesh]\npath = \"a\"\nfield = \"p\"\ncolour = 1\n", "colour"),
-            ("[mesh]\npath = \"a\"\nfield = \"p\"\n[render]\nstep = \"big\"\n", "step"),
-            ("[mesh]\npath = \"a\"\nfield = \"p\"\n[camera]\neye = [0,0,0]\ntarget = [0,0,0]\n", "camera.target"),
-            ("[mesh]\npath = \"a\"\nfield = \"p\"\n[camera]\neye = [0,0,0]\ntarget = [0,0,1]\n", "camera.up"),
-            ("[mesh]\npath = \"a\"\nfield = \"p\"\n[render]\nfragments = \"some\"\n", "render.fragments"),
-            ("[mesh]\npath = \"a\"\nfield = \"p\"\n[transfer_function]\nunit_distance = -1\n", "unit_distance"),
-            ("[mesh]\npath = \"a\"\nfield = \"p\"\n[transfer_function]\npreset = \"nope\"\n", "preset"),
+            (
+                "[mesh]\npath = \"a\"\nfield = \"p\"\ncolour = 1\n",
+                "colour",
+            ),
+            (
+                "[mesh]\npath = \"a\"\nfield = \"p\"\n[render]\nstep = \"big\"\n",
+                "step",
+            ),
+            (
+                "[mesh]\npath = \"a\"\nfield = \"p\"\n[camera]\neye = [0,0,0]\ntarget = [0,0,0]\n",
+                "camera.target",
+            ),
+            (
+                "[mesh]\npath = \"a\"\nfield = \"p\"\n[camera]\neye = [0,0,0]\ntarget = [0,0,1]\n",
+                "camera.up",
+            ),
+            (
+                "[mesh]\npath = \"a\"\nfield = \"p\"\n[render]\nfragments = \"some\"\n",
+                "render.fragments",
+            ),
+            (
+                "[mesh]\npath = \"a\"\nfield = \"p\"\n[transfer_function]\nunit_distance = -1\n",
+                "unit_distance",
+            ),
+            (
+                "[mesh]\npath = \"a\"\nfield = \"p\"\n[transfer_function]\npreset = \"nope\"\n",
+                "preset",
+            ),
         ];
         for (text, key) in cases {
             let e = parse(text).expect_err(text).to_string();
-            assert!(e.contains(key), "error for {text:?} should name `{key}`: {e}");
+            assert!(
+                e.contains(key),
+                "error for {text:?} should name `{key}`: {e}"
+            );
             assert!(e.contains("test.toml"), "error should name the file: {e}");
         }
     }

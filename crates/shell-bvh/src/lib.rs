@@ -36,7 +36,7 @@ use glam::Vec3A;
 use obvhs::aabb::Aabb;
 use obvhs::bvh2::Bvh2;
 use obvhs::ray::{Ray, RayHit};
-use obvhs::{BvhBuildParams, Boundable};
+use obvhs::{Boundable, BvhBuildParams};
 use std::time::Duration;
 
 /// Which faces a trace ignores.
@@ -74,8 +74,16 @@ pub struct ShellBvh {
 impl ShellBvh {
     /// Builds over triangles `tris` (indices into `positions`), counter-clockwise seen from outside.
     pub fn build(positions: &[[f64; 3]], tris: &[[u32; 3]]) -> ShellBvh {
-        let tv: Vec<[[f64; 3]; 3]> =
-            tris.iter().map(|t| [positions[t[0] as usize], positions[t[1] as usize], positions[t[2] as usize]]).collect();
+        let tv: Vec<[[f64; 3]; 3]> = tris
+            .iter()
+            .map(|t| {
+                [
+                    positions[t[0] as usize],
+                    positions[t[1] as usize],
+                    positions[t[2] as usize],
+                ]
+            })
+            .collect();
         let mut origin = [0.0; 3];
         if let Some(first) = tv.first() {
             origin = first[0];
@@ -110,9 +118,17 @@ impl ShellBvh {
         let bvh = if prims.is_empty() {
             Bvh2::default()
         } else {
-            obvhs::bvh2::builder::build_bvh2(&prims, BvhBuildParams::fast_build(), &mut Duration::default())
+            obvhs::bvh2::builder::build_bvh2(
+                &prims,
+                BvhBuildParams::fast_build(),
+                &mut Duration::default(),
+            )
         };
-        ShellBvh { bvh, tris: tv, origin }
+        ShellBvh {
+            bvh,
+            tris: tv,
+            origin,
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -129,12 +145,58 @@ impl ShellBvh {
             + self.tris.len() * 72
     }
 
+    /// Nearest hit along `o + t·d` as decided by `test(tri) -> Option<distance>`: the BVH only
+    /// prunes boxes (with a padded f32 ray), the caller's exact test decides. `distance` is the
+    /// ray parameter from `o` along `d` (unit), and must be ≥ 0; hits are returned nearest first,
+    /// ties by triangle index.
+    pub fn trace_with(
+        &self,
+        o: [f64; 3],
+        d: [f64; 3],
+        mut test: impl FnMut(u32) -> Option<f64>,
+    ) -> Option<Hit> {
+        if self.tris.is_empty() {
+            return None;
+        }
+        let ro = Vec3A::new(
+            (o[0] - self.origin[0]) as f32,
+            (o[1] - self.origin[1]) as f32,
+            (o[2] - self.origin[2]) as f32,
+        );
+        let rd = Vec3A::new(d[0] as f32, d[1] as f32, d[2] as f32);
+        let ray = Ray::new(ro, rd, 0.0, f32::INFINITY);
+        let mut best: Option<Hit> = None;
+        let mut rh = RayHit::none();
+        self.bvh.ray_traverse(ray, &mut rh, |_r, id| {
+            let tri = self.bvh.primitive_indices[id];
+            if let Some(t) = test(tri) {
+                if best.is_none_or(|b| t < b.t || (t == b.t && tri < b.tri)) {
+                    best = Some(Hit { tri, t });
+                }
+            }
+            match best {
+                Some(b) => ((b.t * (1.0 + 1e-5)).abs() + 1e-6 * b.t.abs().max(1.0)) as f32,
+                None => f32::INFINITY,
+            }
+        });
+        best
+    }
+
+    /// World positions of shell triangle `tri`.
+    pub fn triangle(&self, tri: u32) -> &[[f64; 3]; 3] {
+        &self.tris[tri as usize]
+    }
+
     /// Nearest hit with `tmin < t < tmax` along `o + t·d` (world coordinates, f64).
     pub fn trace(&self, o: [f64; 3], d: [f64; 3], tmin: f64, tmax: f64, cull: Cull) -> Option<Hit> {
         if self.tris.is_empty() {
             return None;
         }
-        let ro = Vec3A::new((o[0] - self.origin[0]) as f32, (o[1] - self.origin[1]) as f32, (o[2] - self.origin[2]) as f32);
+        let ro = Vec3A::new(
+            (o[0] - self.origin[0]) as f32,
+            (o[1] - self.origin[1]) as f32,
+            (o[2] - self.origin[2]) as f32,
+        );
         let rd = Vec3A::new(d[0] as f32, d[1] as f32, d[2] as f32);
         // The f32 ray only prunes boxes; give it an open interval so rounding cannot prune a hit.
         let ray = Ray::new(ro, rd, 0.0, f32::INFINITY);
@@ -143,7 +205,8 @@ impl ShellBvh {
         self.bvh.ray_traverse(ray, &mut rh, |_r, id| {
             let tri = self.bvh.primitive_indices[id];
             if let Some(t) = intersect(&self.tris[tri as usize], o, d, cull) {
-                if t > tmin && t < tmax && best.is_none_or(|b| t < b.t || (t == b.t && tri < b.tri)) {
+                if t > tmin && t < tmax && best.is_none_or(|b| t < b.t || (t == b.t && tri < b.tri))
+                {
                     best = Some(Hit { tri, t });
                 }
             }
@@ -160,7 +223,13 @@ impl ShellBvh {
 /// f64 ray/triangle test with culling; inclusive edges with a relative slack of 1e-12.
 pub fn intersect(tri: &[[f64; 3]; 3], o: [f64; 3], d: [f64; 3], cull: Cull) -> Option<f64> {
     let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
-    let cross = |a: [f64; 3], b: [f64; 3]| [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
+    let cross = |a: [f64; 3], b: [f64; 3]| {
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
+    };
     let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
     // Camera-relative vertices keep precision for far-from-origin meshes.
     let a = sub(tri[0], o);
@@ -200,9 +269,18 @@ mod tests {
 
     /// Unit cube shell, 12 triangles, counter-clockwise from outside.
     fn cube() -> (Vec<[f64; 3]>, Vec<[u32; 3]>) {
-        let p: Vec<[f64; 3]> = (0..8).map(|i| [(i & 1) as f64, ((i >> 1) & 1) as f64, ((i >> 2) & 1) as f64]).collect();
+        let p: Vec<[f64; 3]> = (0..8)
+            .map(|i| [(i & 1) as f64, ((i >> 1) & 1) as f64, ((i >> 2) & 1) as f64])
+            .collect();
         // quads CCW from outside, bit-indexed vertices
-        let quads = [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]];
+        let quads = [
+            [0, 2, 3, 1],
+            [4, 5, 7, 6],
+            [0, 1, 5, 4],
+            [2, 6, 7, 3],
+            [0, 4, 6, 2],
+            [1, 3, 7, 5],
+        ];
         let mut t = Vec::new();
         for q in quads {
             t.push([q[0], q[1], q[2]]);
@@ -217,7 +295,9 @@ mod tests {
         let bvh = ShellBvh::build(&p, &t);
         let mut state = 12345u64;
         let mut rnd = || {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             (state >> 11) as f64 / (1u64 << 53) as f64
         };
         for _ in 0..2000 {
@@ -234,11 +314,24 @@ mod tests {
                 t0 = t0.max(a.min(b));
                 t1 = t1.min(a.max(b));
             }
-            let exit = bvh.trace(o, d, 0.0, f64::INFINITY, Cull::FrontFacing).expect("ray aimed at the cube");
+            let exit = bvh
+                .trace(o, d, 0.0, f64::INFINITY, Cull::FrontFacing)
+                .expect("ray aimed at the cube");
             assert!((exit.t - t1).abs() < 1e-12, "exit {} vs {}", exit.t, t1);
-            let po = [o[0] + exit.t * d[0], o[1] + exit.t * d[1], o[2] + exit.t * d[2]];
-            let back = bvh.trace(po, [-d[0], -d[1], -d[2]], 0.0, exit.t, Cull::FrontFacing).expect("entry");
-            assert!((exit.t - back.t - t0).abs() < 1e-12, "entry {} vs {}", exit.t - back.t, t0);
+            let po = [
+                o[0] + exit.t * d[0],
+                o[1] + exit.t * d[1],
+                o[2] + exit.t * d[2],
+            ];
+            let back = bvh
+                .trace(po, [-d[0], -d[1], -d[2]], 0.0, exit.t, Cull::FrontFacing)
+                .expect("entry");
+            assert!(
+                (exit.t - back.t - t0).abs() < 1e-12,
+                "entry {} vs {}",
+                exit.t - back.t,
+                t0
+            );
         }
     }
 
@@ -247,13 +340,21 @@ mod tests {
         let (p, t) = cube();
         let bvh = ShellBvh::build(&p, &t);
         // Through the diagonal edge of the x = 1 face and through corner-adjacent edges.
-        for target in [[1.0, 0.5, 0.5], [1.0, 0.0, 0.5], [1.0, 1.0, 1.0], [1.0, 0.25, 0.25]] {
+        for target in [
+            [1.0, 0.5, 0.5],
+            [1.0, 0.0, 0.5],
+            [1.0, 1.0, 1.0],
+            [1.0, 0.25, 0.25],
+        ] {
             let o = [0.5, 0.5, 0.5];
             let d0 = [target[0] - o[0], target[1] - o[1], target[2] - o[2]];
             let l = (d0.iter().map(|x| x * x).sum::<f64>()).sqrt();
             let d = [d0[0] / l, d0[1] / l, d0[2] / l];
             let h = bvh.trace(o, d, 0.0, f64::INFINITY, Cull::FrontFacing);
-            assert!(h.is_some_and(|h| (h.t - l).abs() < 1e-12), "missed {target:?}: {h:?}");
+            assert!(
+                h.is_some_and(|h| (h.t - l).abs() < 1e-12),
+                "missed {target:?}: {h:?}"
+            );
         }
     }
 
@@ -267,7 +368,9 @@ mod tests {
         }
         let bvh = ShellBvh::build(&p, &t);
         let o = [1e5 - 3.0, 1e5 + 0.3, 1e5 + 0.7];
-        let h = bvh.trace(o, [1.0, 0.0, 0.0], 0.0, f64::INFINITY, Cull::FrontFacing).unwrap();
+        let h = bvh
+            .trace(o, [1.0, 0.0, 0.0], 0.0, f64::INFINITY, Cull::FrontFacing)
+            .unwrap();
         assert!((h.t - 4.0).abs() < 1e-9, "{}", h.t);
     }
 }
