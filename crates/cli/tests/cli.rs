@@ -1,0 +1,328 @@
+//! The `shellmarch` binary end to end: generated data, scene files, EXR checks, and the same
+//! scene under `mpirun -np 1..4` (when the binary is built with `--features mpi`).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_shellmarch"))
+}
+
+fn run(args: &[&str], dir: &Path) -> Output {
+    Command::new(bin())
+        .args(args)
+        .current_dir(dir)
+        .output()
+        .expect("run shellmarch")
+}
+
+fn ok(args: &[&str], dir: &Path) -> String {
+    let o = run(args, dir);
+    assert!(
+        o.status.success(),
+        "shellmarch {args:?} failed:\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn exr(path: &Path) -> std::collections::BTreeMap<String, Vec<f32>> {
+    shellmarch_render::output::read_exr_channels(path)
+        .unwrap()
+        .2
+}
+
+/// A small interleaved lander (rays re-enter clusters) with 4 clusters, shared by the tests.
+fn lander(dir: &Path, partition: &str) -> PathBuf {
+    let out = dir.join(format!("lander_{partition}.pvtu"));
+    ok(
+        &[
+            "generate",
+            "lander",
+            "--elements",
+            "8000",
+            "--clusters",
+            "4",
+            "--partition",
+            partition,
+            "--seed",
+            "5",
+            "-o",
+            out.to_str().unwrap(),
+        ],
+        dir,
+    );
+    out
+}
+
+fn write_scene(dir: &Path, name: &str, mesh: &Path, render: &str) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(
+        &p,
+        format!(
+            "[mesh]\npath = \"{}\"\nfield = \"pressure\"\n[camera]\neye = [18.0, -22.0, 9.0]\ntarget = [2.0, 0.0, 0.0]\nwidth = 64\nheight = 48\n[transfer_function]\npoints = [[0.0, 0.1, 0.2, 0.9, 0.05], [0.5, 0.9, 0.9, 0.9, 0.2], [1.0, 0.8, 0.05, 0.02, 0.9]]\nunit_distance = 2.0\n[render]\n{render}\n",
+            mesh.display()
+        ),
+    )
+    .unwrap();
+    p
+}
+
+#[test]
+fn mesh_info_json_has_the_stable_keys() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = lander(dir.path(), "graph");
+    let out = ok(&["mesh", "info", m.to_str().unwrap(), "--json"], dir.path());
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    for k in [
+        "points",
+        "cells",
+        "clusters",
+        "bounds",
+        "fields",
+        "validation",
+    ] {
+        assert!(v.get(k).is_some(), "missing key {k}");
+    }
+    assert_eq!(v["clusters"], 4);
+    for t in ["tetra", "pyramid", "wedge", "hexahedron"] {
+        assert!(v["cells"][t].as_u64().unwrap() > 0, "{t}");
+    }
+    for k in ["inverted", "degenerate", "nonfinite", "skipped_cells"] {
+        assert_eq!(v["validation"][k], 0, "{k}");
+    }
+    assert_eq!(v["bounds"].as_array().unwrap().len(), 6);
+    assert!(v["fields"]["pressure"].as_array().is_some());
+}
+
+#[test]
+fn render_writes_exr_png_and_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = lander(dir.path(), "graph");
+    let s = write_scene(dir.path(), "s.toml", &m, "");
+    ok(
+        &[
+            "render",
+            s.to_str().unwrap(),
+            "-o",
+            "o.exr",
+            "--png",
+            "o.png",
+            "--report",
+            "r.json",
+        ],
+        dir.path(),
+    );
+    let ch = exr(&dir.path().join("o.exr"));
+    for c in ["R", "G", "B", "A", "Z", "fragments", "steps"] {
+        assert_eq!(ch[c].len(), 64 * 48, "channel {c}");
+    }
+    let lit = ch["A"].iter().filter(|&&a| a > 0.0).count();
+    assert!(lit > 200, "the lander is visible ({lit} pixels)");
+    // Premultiplied: colour never exceeds opacity × the brightest transfer-function colour.
+    for i in 0..ch["A"].len() {
+        assert!(ch["R"][i] <= ch["A"][i] * 0.9 + 1e-6);
+        assert_eq!(
+            ch["A"][i] > 0.0,
+            ch["Z"][i].is_finite(),
+            "depth where and only where something was hit"
+        );
+    }
+    let img = image::open(dir.path().join("o.png")).unwrap();
+    assert_eq!((img.width(), img.height()), (64, 48));
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("r.json")).unwrap()).unwrap();
+    assert_eq!(r["backend"], "cpu");
+    assert_eq!(r["per_rank"][0]["elements"].as_u64().unwrap() > 7000, true);
+}
+
+#[test]
+fn bad_scene_files_name_the_key_and_leave_no_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = lander(dir.path(), "graph");
+    let mp = m.display().to_string();
+    let cases: Vec<(String, &str)> = vec![
+        ("[mesh]\nfield = \"pressure\"\n".into(), "path"),
+        (format!("[mesh]\npath = \"{mp}\"\n"), "field"),
+        (format!("[mesh]\npath = \"{mp}\"\nfield = \"pressure\"\nbogus = 1\n"), "bogus"),
+        (format!("[mesh]\npath = \"{mp}\"\nfield = \"pressure\"\n[render]\nstep = \"x\"\n"), "step"),
+        ("[mesh]\npath = \"/nonexistent/mesh.pvtu\"\nfield = \"pressure\"\n".into(), "/nonexistent/mesh.pvtu"),
+        (format!("[mesh]\npath = \"{mp}\"\nfield = \"no_such_field\"\n"), "no_such_field"),
+        (format!("[mesh]\npath = \"{mp}\"\nfield = \"pressure\"\n[camera]\neye = [1,2,3]\ntarget = [1,2,3]\n"), "camera.target"),
+    ];
+    for (k, (text, key)) in cases.iter().enumerate() {
+        let s = dir.path().join(format!("bad{k}.toml"));
+        std::fs::write(&s, text).unwrap();
+        let out = format!("bad{k}.exr");
+        let o = run(
+            &[
+                "render",
+                s.to_str().unwrap(),
+                "-o",
+                &out,
+                "--png",
+                &format!("bad{k}.png"),
+            ],
+            dir.path(),
+        );
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "case {k} should fail");
+        assert!(
+            err.contains(key),
+            "case {k}: message should name `{key}`:\n{err}"
+        );
+        assert!(!err.contains("panicked"), "case {k} panicked:\n{err}");
+        let leftovers: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .filter(|e| {
+                e.file_name()
+                    .to_string_lossy()
+                    .starts_with(&format!("bad{k}."))
+            })
+            .filter(|e| !e.file_name().to_string_lossy().ends_with(".toml"))
+            .collect();
+        assert!(leftovers.is_empty(), "case {k} left {leftovers:?}");
+    }
+}
+
+fn mpirun() -> Option<PathBuf> {
+    let found = std::env::var_os("PATH").and_then(|p| {
+        std::env::split_paths(&p)
+            .map(|d| d.join("mpirun"))
+            .find(|p| p.exists())
+    });
+    if found.is_none() {
+        let why = "mpirun not found";
+        if std::env::var("SHELLMARCH_REQUIRE_MPI").as_deref() == Ok("1") {
+            panic!("{why} and SHELLMARCH_REQUIRE_MPI=1");
+        }
+        eprintln!("SKIP mpi tests: {why}");
+    }
+    found
+}
+
+fn built_with_mpi() -> bool {
+    let o = Command::new(bin()).arg("--version").output().unwrap();
+    let _ = o;
+    cfg!(feature = "mpi")
+}
+
+fn mpi_render(np: usize, scene: &Path, out: &str, dir: &Path) -> serde_json::Value {
+    let mpirun = mpirun().unwrap();
+    let o = Command::new(mpirun)
+        .args(["--oversubscribe", "-np", &np.to_string()])
+        .arg(bin())
+        .args([
+            "render",
+            scene.to_str().unwrap(),
+            "-o",
+            out,
+            "--report",
+            &format!("{out}.json"),
+        ])
+        .env("OMPI_ALLOW_RUN_AS_ROOT", "1")
+        .env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
+        .env("OMPI_MCA_mpi_yield_when_idle", "1")
+        .env("OMPI_MCA_btl", "self,vader")
+        .env("RAYON_NUM_THREADS", "1")
+        .current_dir(dir)
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "mpirun -np {np} failed:\n{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_str(&std::fs::read_to_string(dir.join(format!("{out}.json"))).unwrap())
+        .unwrap()
+}
+
+#[test]
+fn one_rank_and_n_ranks_are_bitwise_identical_and_icet_is_not() {
+    if !built_with_mpi() {
+        let why = "the binary was built without the `mpi` feature";
+        if std::env::var("SHELLMARCH_REQUIRE_MPI").as_deref() == Ok("1") {
+            panic!("{why} and SHELLMARCH_REQUIRE_MPI=1");
+        }
+        eprintln!("SKIP mpi tests: {why}");
+        return;
+    }
+    if mpirun().is_none() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let m = lander(dir.path(), "interleaved");
+    let deep = write_scene(
+        dir.path(),
+        "deep.toml",
+        &m,
+        "fragments = \"all\"\ncompositor = \"deep\"",
+    );
+    let icet = write_scene(
+        dir.path(),
+        "icet.toml",
+        &m,
+        "fragments = \"all\"\ncompositor = \"icet\"",
+    );
+    // Reference: the plain single-process run.
+    ok(
+        &["render", deep.to_str().unwrap(), "-o", "ref.exr"],
+        dir.path(),
+    );
+    let reference = exr(&dir.path().join("ref.exr"));
+    let total_elements: u64 = {
+        let v: serde_json::Value = serde_json::from_str(&ok(
+            &["mesh", "info", m.to_str().unwrap(), "--json"],
+            dir.path(),
+        ))
+        .unwrap();
+        ["tetra", "pyramid", "wedge", "hexahedron"]
+            .iter()
+            .map(|t| v["cells"][t].as_u64().unwrap())
+            .sum()
+    };
+    for np in 1..=4 {
+        let out = format!("np{np}.exr");
+        let rep = mpi_render(np, &deep, &out, dir.path());
+        let img = exr(&dir.path().join(&out));
+        for c in ["R", "G", "B", "A", "Z", "fragments"] {
+            let same = reference[c]
+                .iter()
+                .zip(&img[c])
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(
+                same,
+                "np {np}: channel {c} differs from the 1-process image"
+            );
+        }
+        // Elements loaded per rank: disjoint clusters that sum to the mesh.
+        let ranks = rep["per_rank"].as_array().unwrap();
+        assert_eq!(ranks.len(), np);
+        let mut seen = std::collections::BTreeSet::new();
+        let mut sum = 0;
+        for r in ranks {
+            for c in r["clusters"].as_array().unwrap() {
+                assert!(seen.insert(c.as_u64().unwrap()), "cluster {c} on two ranks");
+            }
+            sum += r["elements"].as_u64().unwrap();
+        }
+        assert_eq!(
+            sum, total_elements,
+            "np {np}: elements per rank sum to the mesh"
+        );
+    }
+    // IceT-style compositing is wrong where clusters interleave along rays.
+    mpi_render(4, &icet, "icet.exr", dir.path());
+    let ic = exr(&dir.path().join("icet.exr"));
+    let differ = reference["R"]
+        .iter()
+        .zip(&ic["R"])
+        .filter(|(a, b)| (*a - *b).abs() > 1e-3)
+        .count();
+    assert!(
+        differ > 50,
+        "icet should differ from deep on an interleaved partition ({differ} pixels)"
+    );
+}
