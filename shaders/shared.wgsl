@@ -51,6 +51,24 @@ struct BigParams {
     pad0: u32,
 }
 
+// One ray segment through one cluster: what shell traversal hands to marching. 32 bytes.
+struct Segment {
+    // Pixel index y * width + x.
+    pixel: u32,
+    // Index of the cluster in the frame's cluster list (not its id).
+    cluster: u32,
+    // Packed element record behind the entry face: low 2 bits type, high 30 bits index.
+    rec: u32,
+    // Entry face of that element, in VTK face order.
+    face: u32,
+    // Ray parameter of the entry (distance from the eye along the unit direction).
+    t_in: f32,
+    // Ray parameter of the shell exit found by traversal.
+    t_exit: f32,
+    pad0: u32,
+    pad1: u32,
+}
+
 // Dispatches are 2-D when one dimension would exceed the 65 535-group limit; this turns the
 // workgroup id back into a linear index.
 fn linear_workgroup(wg: vec3<u32>, nwg: vec3<u32>) -> u32 {

@@ -76,7 +76,7 @@ pub use select::{
     select_device, AdapterInfo, DeviceKind, DeviceRequest, DeviceSelection, DEVICE_ENV,
     VENDOR_NVIDIA,
 };
-pub use shared::{BigParams, FrameParams, GpuFragment, ScanParams};
+pub use shared::{BigParams, FrameParams, GpuFragment, GpuSegment, ScanParams};
 
 /// SPIR-V bytes (as embedded with `include_bytes!`) to words, whatever their alignment.
 ///

@@ -74,3 +74,25 @@ pub struct BigParams {
     pub pad: u32,
 }
 const _: () = assert!(size_of::<BigParams>() == 16);
+
+/// One ray segment through one cluster, from shell traversal to marching (WGSL `Segment`, 32 B).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable, Serialize, Deserialize)]
+pub struct GpuSegment {
+    /// Pixel index `y * width + x`.
+    pub pixel: u32,
+    /// Index of the cluster in the frame's cluster list (not its id).
+    pub cluster: u32,
+    /// Packed element record behind the entry face (low 2 bits type, high 30 bits index).
+    pub rec: u32,
+    /// Entry face of that element, VTK face order.
+    pub face: u32,
+    /// Ray parameter of the entry.
+    pub t_in: f32,
+    /// Ray parameter of the shell exit found by traversal.
+    pub t_exit: f32,
+    /// Padding.
+    pub pad: [u32; 2],
+}
+const _: () = assert!(size_of::<GpuSegment>() == 32);
+const _: () = assert!(offset_of!(GpuSegment, t_in) == 16);

@@ -1,0 +1,10 @@
+//! # shellmarch-gpu — the pipeline's GPU stages on `shellmarch-vk`
+//!
+//! Safe code only: cluster data goes to the device through `shellmarch-vk` buffers, and the
+//! WGSL shaders in `shaders/` do the work.
+//! - [`traverse`]: shell traversal on the GPU (compute-shader BVH walk everywhere; ray-tracing
+//!   pipelines and ray queries where the device has them) producing [`shellmarch_vk::GpuSegment`]s.
+//! - [`march`]: element marching of segments into fragments, the GPU twin of `shellmarch-march`.
+
+pub mod march;
+pub mod traverse;

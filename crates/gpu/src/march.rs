@@ -1,0 +1,1 @@
+//! GPU element marching (being written).

@@ -1,0 +1,1 @@
+//! GPU shell traversal (being written).
