@@ -52,6 +52,10 @@
 //!   `{v2, v3}` (bit 4), the remaining id is `v5`, `v1 = dx[1] ⊕ v5`, `v4 = diag[1]`.
 //! - Hex: the record, if `S` equals one of its faces' vertex sets.
 //!
+//! At a shell start the entry face is the whole element face behind the shell triangle, which
+//! `shellmarch_topology::Shell::face_vertices` gives (a quad's fourth vertex is in the partner
+//! triangle); one half of a wedge's quad is not enough (e.g. `{v0, v4, v1}` leaves `v2 ⊕ v3`).
+//!
 //! ## A wrong entry face
 //! - Hex: always `None`.
 //! - Pyramid and wedge: `None` whenever the explicit fields (`top`, `diag`) do not match as the

@@ -28,10 +28,12 @@ fn main() {
         let c = synth::tet_block_of(n);
         let gen = t.elapsed().as_secs_f64();
         let ne = c.elements.tets.len();
+        let sorts = [FaceSort::Radix, FaceSort::RadixLsd, FaceSort::Comparison];
         let mut reference = None;
-        for sort in [FaceSort::Radix, FaceSort::RadixLsd, FaceSort::Comparison] {
-            let mut best: Option<shellmarch_topology::TopologyReport> = None;
-            for _ in 0..reps {
+        let mut best: Vec<Option<shellmarch_topology::TopologyReport>> = vec![None; sorts.len()];
+        // Round-robin over the sorts so that load from elsewhere hits them alike; best of REPS.
+        for _ in 0..reps {
+            for (k, &sort) in sorts.iter().enumerate() {
                 let topo = build_with(&c, &BuildParams { sort }).unwrap();
                 match &reference {
                     None => reference = Some((topo.conn.neighbors.clone(), topo.shell.tris.len())),
@@ -39,14 +41,16 @@ fn main() {
                         assert!(*nb == topo.conn.neighbors && *st == topo.shell.tris.len())
                     }
                 }
-                if best
+                if best[k]
                     .as_ref()
                     .is_none_or(|b| topo.report.seconds < b.seconds)
                 {
-                    best = Some(topo.report);
+                    best[k] = Some(topo.report);
                 }
             }
-            let r = best.unwrap();
+        }
+        for (sort, r) in sorts.iter().zip(best) {
+            let r = r.unwrap();
             let p = r.phases;
             println!(
                 "{:>10} {:>9} {:>11} | {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>8.3} | {:>9.2}",

@@ -20,9 +20,10 @@
 //! by slot" and the result is deterministic. Triangles and quads are sorted separately and equal
 //! keys matched pairwise. The default sort ([`FaceSort::Radix`]) is a single MSD counting pass on
 //! the key's top bits — the face's smallest vertex id, about one bucket per vertex — followed by
-//! tiny in-cache sorts of each bucket; on the 2-core development box it beats rayon's
-//! `par_sort_unstable` ([`FaceSort::Comparison`]) by ≈ 1.6× at 10 M tets and a full 8-bit LSD
-//! radix sort ([`FaceSort::RadixLsd`]) by ≈ 4× (`benches/connectivity.rs`).
+//! tiny in-cache sorts of each bucket; on the 2-core development box it sorts 10 M tets' 40 M
+//! triangle keys in 0.96 s against 1.95 s for rayon's `par_sort_unstable`
+//! ([`FaceSort::Comparison`]) and 4.2 s for a full 8-bit LSD
+//! radix sort ([`FaceSort::RadixLsd`]); whole build 2.3 s vs 3.3 s (`benches/connectivity.rs`).
 //!
 //! Problems are **reported, not repaired** ([`TopologyReport`]); the faces involved keep
 //! [`FACE_NONE`] and therefore also appear in the shell:
