@@ -1,1 +1,41 @@
-fn main() {}
+//! `cargo xtask <task>`: project automation.
+//!
+//! - `bench speed-error [ELEMENTS SIZE]`: speed against error on the demo lander (CPU path).
+//! - `bench generate [SIZES...]`: lander generation time.
+//! - `bench topology`: connectivity build, radix vs comparison sort.
+//! - `bench composite`: deep compositing over virtual ranks.
+//! - `test`: the README's test command.
+
+use anyhow::{bail, Result};
+use std::process::Command;
+
+fn cargo(args: &[&str]) -> Result<()> {
+    let status = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
+        .args(args)
+        .status()?;
+    if !status.success() {
+        bail!("cargo {} failed", args.join(" "));
+    }
+    Ok(())
+}
+
+fn main() -> Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let rest: Vec<&str> = args.iter().skip(2).map(|s| s.as_str()).collect();
+    match (args.first().map(|s| s.as_str()), args.get(1).map(|s| s.as_str())) {
+        (Some("bench"), Some(name)) => {
+            let (pkg, bench) = match name {
+                "speed-error" => ("shellmarch-render", "speed_error"),
+                "generate" => ("shellmarch-generate", "lander"),
+                "topology" => ("shellmarch-topology", "connectivity"),
+                "composite" => ("shellmarch-composite", "composite"),
+                other => bail!("unknown benchmark `{other}`: speed-error, generate, topology, composite"),
+            };
+            let mut a = vec!["bench", "-p", pkg, "--bench", bench, "--"];
+            a.extend(rest);
+            cargo(&a)
+        }
+        (Some("test"), _) => cargo(&["test", "--workspace", "--features", "shellmarch/mpi"]),
+        _ => bail!("usage: cargo xtask bench <speed-error|generate|topology|composite> [args] | cargo xtask test"),
+    }
+}
