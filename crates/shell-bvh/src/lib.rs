@@ -16,8 +16,8 @@
 //! - Edges are inclusive with a tiny relative slack: a ray through a shell edge or vertex hits at
 //!   least one of the triangles sharing it (a double hit is harmless: the nearest is taken).
 //!
-//! GPU layouts (Vulkan acceleration structures, a compute-walkable node array) are built from the
-//! same triangles in a later step.
+//! GPU layouts: [`gpu`] flattens the tree for the compute-shader walk (acceleration structures are
+//! built from the same triangles by `shellmarch-gpu`).
 //!
 //! ```
 //! use shellmarch_shell_bvh::{ShellBvh, Cull};
@@ -31,6 +31,8 @@
 //! // Going −z it would enter through it: culled.
 //! assert!(bvh.trace([0.2, 0.2, 1.0], [0.0, 0.0, -1.0], 0.0, f64::INFINITY, Cull::FrontFacing).is_none());
 //! ```
+
+pub mod gpu;
 
 use glam::Vec3A;
 use obvhs::aabb::Aabb;
