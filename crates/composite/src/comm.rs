@@ -138,6 +138,26 @@ mod mpi_impl {
         }
     }
 
+    /// An empty slice's pointer is dangling, and `[u8]`'s dangling pointer is `0x1`, which is
+    /// Open MPI's `MPI_IN_PLACE`: an empty send buffer would turn the call into an in-place one
+    /// (seen as heap corruption in `MPI_Alltoallv` on ranks with no fragments). Empty buffers
+    /// are therefore replaced by an empty slice of a real one-byte array.
+    fn real_ptr<'a>(b: &'a [u8], dummy: &'a [u8; 1]) -> &'a [u8] {
+        if b.is_empty() {
+            &dummy[..0]
+        } else {
+            b
+        }
+    }
+
+    fn real_ptr_mut<'a>(b: &'a mut [u8], dummy: &'a mut [u8; 1]) -> &'a mut [u8] {
+        if b.is_empty() {
+            &mut dummy[..0]
+        } else {
+            b
+        }
+    }
+
     impl Comm for MpiComm {
         fn rank(&self) -> usize {
             self.world.rank() as usize
@@ -162,17 +182,23 @@ mod mpi_impl {
             assert_eq!(recv_counts.len(), self.size());
             let (sc, sd) = self.counts("all_to_all_v send", send_counts);
             let (rc, rd) = self.counts("all_to_all_v receive", recv_counts);
+            let (mut d0, d1) = ([0u8; 1], [0u8; 1]);
+            let send = real_ptr(send, &d1);
+            let recv = real_ptr_mut(recv, &mut d0);
             let s = Partition::new(send, sc, sd);
             let mut r = PartitionMut::new(recv, rc, rd);
             self.world.all_to_all_varcount_into(&s, &mut r);
         }
         fn gather_v(&self, send: &[u8], recv: Option<(&mut [u8], &[usize])>) {
             let root = self.world.process_at_rank(0);
+            let d1 = [0u8; 1];
+            let send = real_ptr(send, &d1);
             match recv {
                 Some((buf, counts)) => {
                     assert_eq!(self.rank(), 0, "only rank 0 receives");
                     let (c, d) = self.counts("gather_v", counts);
-                    let mut r = PartitionMut::new(buf, c, d);
+                    let mut d0 = [0u8; 1];
+                    let mut r = PartitionMut::new(real_ptr_mut(buf, &mut d0), c, d);
                     root.gather_varcount_into_root(send, &mut r);
                 }
                 None => root.gather_varcount_into(send),

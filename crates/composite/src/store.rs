@@ -86,7 +86,9 @@ impl FragmentPolicy {
         // is positive (A = 0 with colour > 0 is pure emission: the additive `path_length` and
         // `element_count` modes use it). Also rejects NaN.
         let gt0 = |x: f32| x.partial_cmp(&0.0) == Some(std::cmp::Ordering::Greater);
-        if !(gt0(f.rgba[3]) || gt0(f.rgba[0]) || gt0(f.rgba[1]) || gt0(f.rgba[2])) || f.rgba.iter().any(|x| x.is_nan()) {
+        if !(gt0(f.rgba[3]) || gt0(f.rgba[0]) || gt0(f.rgba[1]) || gt0(f.rgba[2]))
+            || f.rgba.iter().any(|x| x.is_nan())
+        {
             return false;
         }
         match self {
