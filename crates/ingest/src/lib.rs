@@ -34,11 +34,16 @@ mod assemble;
 mod binary;
 mod error;
 mod select;
+pub mod ugrid;
 mod vtk;
 mod vtu;
 mod write;
 
 pub use error::IngestError;
+pub use ugrid::{
+    read_ugrid, read_ugrid_with, write_ugrid, UgridConvention, UgridReadOptions, UgridReport,
+    UgridVariant, UgridWriteOptions, UgridWriter,
+};
 pub use write::{write_pvtu, write_vtu, WriteOptions};
 
 use assemble::{assemble, Assembled, RawPiece};
@@ -162,9 +167,14 @@ enum Kind {
     Pvtu,
     Vtk,
     Pvd,
+    /// Binary AFLR3 UGRID (`*.<variant>.ugrid`, `*.ugrid64`).
+    Ugrid,
 }
 
 fn kind_of(path: &Path) -> Result<Kind, IngestError> {
+    if ugrid::UgridVariant::from_path(path).is_some() {
+        return Ok(Kind::Ugrid);
+    }
     let ext = path
         .extension()
         .and_then(|e| e.to_str())
@@ -176,7 +186,7 @@ fn kind_of(path: &Path) -> Result<Kind, IngestError> {
         Some("pvd") => Ok(Kind::Pvd),
         _ => Err(IngestError::UnsupportedFormat {
             path: path.into(),
-            msg: "unknown extension (expected .vtu, .pvtu, .vtk or .pvd)".into(),
+            msg: "unknown extension (expected .vtu, .pvtu, .vtk, .pvd or a binary UGRID such as .lb8.ugrid)".into(),
         }),
     }
 }
@@ -188,7 +198,8 @@ pub(crate) fn read_bytes(path: &Path) -> Result<Vec<u8>, IngestError> {
     })
 }
 
-/// Reads a mesh file; the format follows from the extension (`.vtu`, `.pvtu`, `.vtk`, `.pvd`).
+/// Reads a mesh file; the format follows from the extension (`.vtu`, `.pvtu`, `.vtk`, `.pvd`,
+/// binary UGRID `.<variant>.ugrid` / `.ugrid64` via [`read_ugrid`]).
 pub fn read(path: &Path, opts: &ReadOptions) -> Result<ReadResult, IngestError> {
     read_kind(path, opts, true)
 }
@@ -202,6 +213,7 @@ fn read_kind(path: &Path, opts: &ReadOptions, allow_pvd: bool) -> Result<ReadRes
             path: path.into(),
             msg: "a .pvd inside a .pvd".into(),
         }),
+        Kind::Ugrid => Ok(ugrid::read_ugrid(path, None, opts)?.0),
     }
 }
 
@@ -382,6 +394,10 @@ pub fn count_pieces(path: &Path) -> Result<usize, IngestError> {
             Ok(1)
         }
         Kind::Pvtu => Ok(vtu::parse_pvtu(path, &read_bytes(path)?)?.sources.len()),
+        Kind::Ugrid => {
+            ugrid::check_header(path, None)?;
+            Ok(1)
+        }
         Kind::Pvd => {
             let sets = vtu::parse_pvd(path, &read_bytes(path)?)?;
             let (_, files) = pvd_select(path, &sets, TimeStep::Last)?;
@@ -423,6 +439,7 @@ pub fn field_names(path: &Path) -> Result<Vec<(String, Association, usize)>, Ing
     let infos = match kind_of(path)? {
         Kind::Vtu => vtu::vtu_field_names(path, &read_bytes(path)?)?,
         Kind::Vtk => vtk::vtk_field_names(path, &read_bytes(path)?)?,
+        Kind::Ugrid => Vec::new(),
         Kind::Pvtu => {
             let d = vtu::parse_pvtu(path, &read_bytes(path)?)?;
             if !d.arrays.is_empty() || d.sources.is_empty() {
