@@ -1,1 +1,436 @@
-//! GPU shell traversal (being written).
+//! GPU shell traversal (paper §III-B): per pixel ray and per cluster, the entry/exit segments the
+//! CPU path (`shellmarch_render::frame::render_fragments`) finds, as a list of [`GpuSegment`]s.
+//!
+//! - **Compute-shader BVH walk** (`shaders/traverse_bvh.wgsl`, works on every device): one
+//!   invocation per pixel ray, an ordered stack walk over the flat layout of
+//!   [`shellmarch_shell_bvh::gpu`], for each exit crossing (t > t_prev, nearest first) a second
+//!   walk for the farthest entry crossing in [t_prev, t_exit], then on past the exit. The crossing
+//!   test is `shellmarch_march::crossing` ported to f32 (same tie rule, global-id ranks), so the
+//!   GPU agrees with the marcher on rays through shell edges and vertices.
+//! - **Two passes, no sort**: a count pass writes `counts[pixel · n_clusters + cluster]`, an
+//!   exclusive scan ([`shellmarch_vk::Scanner`]) turns them into offsets, and a write pass (the
+//!   same walk again) stores each ray's segments at its offset in increasing t. The list is
+//!   therefore sorted by (pixel, cluster, t_in) and deterministic.
+//! - **Rays**: the host uploads one f32 direction per pixel ([`Rays::from_fn`], e.g. with
+//!   `RayGen::dir` of the CPU camera), so the GPU rays are the CPU rays rounded to f32, not a
+//!   reimplementation. Per cluster the eye is taken relative to the cluster's GPU origin in f64 on
+//!   the host, then rounded to f32.
+//! - **Bounds**: segments per ray and cluster ([`TraverseParams::max_segments`]), nodes per walk
+//!   (the node count: each node is pushed at most once per walk), stack depth 64 (checked on
+//!   upload).
+
+use bytemuck::{Pod, Zeroable};
+use core::mem::size_of;
+use shellmarch_mesh::{Cluster, GpuFrame};
+use shellmarch_shell_bvh::gpu::{gid_ranks, GpuBvhLayout, TriAttrs};
+use shellmarch_shell_bvh::ShellBvh;
+use shellmarch_topology::Topology;
+use shellmarch_vk::{
+    shaders, spirv_words, Buffer, Context, Dispatch, GpuSegment, Pipeline, Scanner, Timings,
+    VkError,
+};
+
+/// Stack entries of the shader's walk (`STACK` in `shaders/traverse_bvh.wgsl`).
+pub const WALK_STACK: u32 = 64;
+const WG: u32 = 64;
+
+/// Why traversal failed.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum TraverseError {
+    /// A Vulkan call failed.
+    #[error(transparent)]
+    Vk(#[from] VkError),
+    /// The shell's BVH is deeper than the shader's stack.
+    #[error("cluster {cluster}: shell BVH depth {depth} exceeds the GPU walk's stack of {max}")]
+    TooDeep {
+        /// Cluster id.
+        cluster: u32,
+        /// Tree depth.
+        depth: u32,
+        /// Stack size.
+        max: u32,
+    },
+    /// A buffer would exceed the device's `maxStorageBufferRange`.
+    #[error("{what} needs {bytes} bytes, more than one binding may cover ({limit})")]
+    TooLarge {
+        /// Which buffer.
+        what: &'static str,
+        /// Its size.
+        bytes: u64,
+        /// The device limit.
+        limit: u64,
+    },
+}
+
+/// Push constants of `traverse_bvh.wgsl` (WGSL `TravParams`, 64 bytes).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct TravParams {
+    /// Image width.
+    pub width: u32,
+    /// Image height.
+    pub height: u32,
+    /// Rays (width · height).
+    pub pixel_count: u32,
+    /// This dispatch's cluster (index in the frame's list).
+    pub cluster: u32,
+    /// Clusters in the frame.
+    pub n_clusters: u32,
+    /// Bound on exits visited per ray and cluster.
+    pub max_segments: u32,
+    /// Bound on nodes popped per walk.
+    pub max_iters: u32,
+    /// Segments the output holds.
+    pub capacity: u32,
+    /// Eye relative to the cluster's origin.
+    pub eye: [f32; 3],
+    /// Absolute box padding against rounding of the f32 ray.
+    pub ray_pad: f32,
+    /// Nodes in the cluster's BVH.
+    pub node_count: u32,
+    /// Triangles.
+    pub tri_count: u32,
+    /// Padding.
+    pub pad: [u32; 2],
+}
+const _: () = assert!(size_of::<TravParams>() == 64);
+const _: () = assert!(core::mem::offset_of!(TravParams, eye) == 32);
+
+/// One cluster's shell on the device: the flat BVH of [`GpuBvhLayout`].
+pub struct GpuShell {
+    nodes: Buffer,
+    tris: Buffer,
+    origin: [f64; 3],
+    n_nodes: u32,
+    n_tris: u32,
+    /// Largest |coordinate| of a box corner (relative to the origin), for the ray padding.
+    extent: f64,
+    /// The cluster's id.
+    pub cluster_id: u32,
+}
+
+impl GpuShell {
+    /// The flat layout of cluster `cluster`'s shell BVH `bvh` (built over the cluster's positions
+    /// and `topo.shell`), f32 relative to `frame`'s origin (positions snapped by the frame).
+    pub fn layout(
+        bvh: &ShellBvh,
+        cluster: &Cluster,
+        topo: &Topology,
+        frame: &GpuFrame,
+    ) -> GpuBvhLayout {
+        let rank = gid_ranks(&cluster.global_ids);
+        let shell = &topo.shell;
+        GpuBvhLayout::build(
+            bvh,
+            frame.origin,
+            |p| frame.to_gpu(p),
+            |j| {
+                let t = shell.tris[j as usize];
+                TriAttrs {
+                    gid_rank: t.v.map(|v| rank[v as usize]),
+                    rec: t.rec,
+                    face: shell.face[j as usize] as u32,
+                }
+            },
+        )
+    }
+
+    /// Builds the layout and uploads it.
+    pub fn upload(
+        ctx: &Context,
+        bvh: &ShellBvh,
+        cluster: &Cluster,
+        topo: &Topology,
+        frame: &GpuFrame,
+    ) -> Result<GpuShell, TraverseError> {
+        GpuShell::from_layout(
+            ctx,
+            &GpuShell::layout(bvh, cluster, topo, frame),
+            cluster.id,
+        )
+    }
+
+    /// Uploads a layout.
+    pub fn from_layout(
+        ctx: &Context,
+        layout: &GpuBvhLayout,
+        cluster_id: u32,
+    ) -> Result<GpuShell, TraverseError> {
+        if layout.depth > WALK_STACK - 1 {
+            return Err(TraverseError::TooDeep {
+                cluster: cluster_id,
+                depth: layout.depth,
+                max: WALK_STACK - 1,
+            });
+        }
+        let limit = ctx.features().max_storage_buffer_range;
+        let tri_bytes = std::mem::size_of_val(layout.tris.as_slice()) as u64;
+        if tri_bytes > limit {
+            return Err(TraverseError::TooLarge {
+                what: "shell triangles",
+                bytes: tri_bytes,
+                limit,
+            });
+        }
+        let extent = layout
+            .nodes
+            .first()
+            .map(|n| {
+                n.lo.iter()
+                    .chain(&n.hi)
+                    .fold(0f64, |m, &x| m.max((x as f64).abs()))
+            })
+            .unwrap_or(0.0);
+        // Zero-length buffers are padded by the context; keep one element so indices clamp.
+        let nodes = if layout.nodes.is_empty() {
+            ctx.alloc(32)?
+        } else {
+            ctx.upload(&layout.nodes)?
+        };
+        let tris = if layout.tris.is_empty() {
+            ctx.alloc(64)?
+        } else {
+            ctx.upload(&layout.tris)?
+        };
+        Ok(GpuShell {
+            nodes,
+            tris,
+            origin: layout.origin,
+            n_nodes: layout.nodes.len() as u32,
+            n_tris: layout.tris.len() as u32,
+            extent,
+            cluster_id,
+        })
+    }
+
+    /// Triangles in the shell.
+    pub fn triangles(&self) -> u32 {
+        self.n_tris
+    }
+}
+
+/// The primary rays of a frame: one eye, one unit direction per pixel (f32, row-major).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Rays {
+    /// World position of the eye (f64).
+    pub eye: [f64; 3],
+    /// Image width.
+    pub width: u32,
+    /// Image height.
+    pub height: u32,
+    /// `3 · width · height` direction components, pixel `y · width + x` at `3 · pixel`.
+    pub dirs: Vec<f32>,
+}
+
+impl Rays {
+    /// Rays from `eye` with direction `dir(x, y)` (unit, f64), e.g. `|x, y| raygen.dir(x, y)`.
+    pub fn from_fn(
+        eye: [f64; 3],
+        width: u32,
+        height: u32,
+        dir: impl Fn(u32, u32) -> [f64; 3],
+    ) -> Rays {
+        let mut dirs = Vec::with_capacity(3 * width as usize * height as usize);
+        for y in 0..height {
+            for x in 0..width {
+                let d = dir(x, y);
+                dirs.extend([d[0] as f32, d[1] as f32, d[2] as f32]);
+            }
+        }
+        Rays {
+            eye,
+            width,
+            height,
+            dirs,
+        }
+    }
+
+    /// Number of rays.
+    pub fn len(&self) -> usize {
+        self.width as usize * self.height as usize
+    }
+
+    /// Whether there are no rays.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Knobs of a traversal.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct TraverseParams {
+    /// Exit crossings visited per ray and cluster (the CPU path's `MAX_SEGMENTS_PER_CLUSTER`).
+    pub max_segments: u32,
+}
+
+impl Default for TraverseParams {
+    fn default() -> Self {
+        TraverseParams {
+            max_segments: 100_000,
+        }
+    }
+}
+
+/// The compute-walk pipelines, made once per context.
+pub struct Traverser {
+    count: Pipeline,
+    write: Pipeline,
+    scanner: Scanner,
+}
+
+impl Traverser {
+    /// Builds the pipelines of `shaders/traverse_bvh.wgsl`.
+    pub fn new(ctx: &Context) -> Result<Traverser, TraverseError> {
+        let words = spirv_words(shaders::TRAVERSE_BVH);
+        let push = size_of::<TravParams>() as u32;
+        Ok(Traverser {
+            count: ctx.compute_pipeline(&words, "count_segments", 6, push)?,
+            write: ctx.compute_pipeline(&words, "write_segments", 6, push)?,
+            scanner: Scanner::new(ctx)?,
+        })
+    }
+
+    /// Traverses `rays` through every shell; segments sorted by (pixel, cluster, t_in), where
+    /// `cluster` is the index in `shells`. Timings under `traverse.count`, `scan.*`,
+    /// `traverse.write`.
+    pub fn run(
+        &self,
+        ctx: &Context,
+        shells: &[GpuShell],
+        rays: &Rays,
+        params: &TraverseParams,
+    ) -> Result<(Vec<GpuSegment>, Timings), TraverseError> {
+        let mut timings = Timings::default();
+        let pixels = rays.len() as u64;
+        let nc = shells.len() as u64;
+        if pixels == 0 || shells.iter().all(|s| s.n_tris == 0) {
+            return Ok((Vec::new(), timings));
+        }
+        assert_eq!(
+            rays.dirs.len() as u64,
+            3 * pixels,
+            "one direction per pixel"
+        );
+        let limit = ctx.features().max_storage_buffer_range;
+        let slots = pixels * nc + 1;
+        if slots * 4 > limit || slots > u32::MAX as u64 {
+            return Err(TraverseError::TooLarge {
+                what: "per-pixel, per-cluster segment counts",
+                bytes: slots * 4,
+                limit,
+            });
+        }
+        let dirs = ctx.upload(&rays.dirs)?;
+        let counts = ctx.alloc(slots * 4)?;
+        let total = ctx.alloc(4)?;
+        let none = ctx.alloc(size_of::<GpuSegment>() as u64)?;
+        let groups = ctx.groups_for(pixels, WG);
+        let push = |c: usize, capacity: u32| -> [u8; 64] {
+            let s = &shells[c];
+            let eye = [
+                rays.eye[0] - s.origin[0],
+                rays.eye[1] - s.origin[1],
+                rays.eye[2] - s.origin[2],
+            ];
+            let far = eye.iter().fold(0f64, |m, x| m.max(x.abs()));
+            bytemuck::cast(TravParams {
+                width: rays.width,
+                height: rays.height,
+                pixel_count: pixels as u32,
+                cluster: c as u32,
+                n_clusters: nc as u32,
+                max_segments: params.max_segments,
+                max_iters: s.n_nodes.max(1),
+                capacity,
+                eye: eye.map(|x| x as f32),
+                // f32 rounding of the eye and direction moves the ray by ~1e-7 of the distances
+                // involved; pad boxes by ten times that.
+                ray_pad: (1e-6 * (2.0 * far + 2.0 * s.extent)) as f32,
+                node_count: s.n_nodes,
+                tri_count: s.n_tris,
+                pad: [0; 2],
+            })
+        };
+        let active: Vec<usize> = (0..shells.len())
+            .filter(|&c| shells[c].n_tris > 0)
+            .collect();
+        let count_push: Vec<[u8; 64]> = active.iter().map(|&c| push(c, 0)).collect();
+        let bufs: Vec<[&Buffer; 6]> = active
+            .iter()
+            .map(|&c| {
+                [
+                    &shells[c].nodes,
+                    &shells[c].tris,
+                    &dirs,
+                    &counts,
+                    &none,
+                    &total,
+                ]
+            })
+            .collect();
+        let ds: Vec<Dispatch> = (0..active.len())
+            .map(|k| Dispatch {
+                pipeline: &self.count,
+                buffers: &bufs[k],
+                push_constants: &count_push[k],
+                groups,
+                label: "traverse.count",
+            })
+            .collect();
+        ctx.dispatch_many(&ds)?.iter().for_each(|t| timings.add(t));
+        let n = ctx.download::<u32>(&total)?[0] as u64;
+        if n == 0 {
+            return Ok((Vec::new(), timings));
+        }
+        let seg_bytes = n * size_of::<GpuSegment>() as u64;
+        if seg_bytes > limit {
+            return Err(TraverseError::TooLarge {
+                what: "segment list",
+                bytes: seg_bytes,
+                limit,
+            });
+        }
+        self.scanner
+            .scan_in_place(ctx, &counts, slots)?
+            .iter()
+            .for_each(|t| timings.add(t));
+        let segs = ctx.alloc(seg_bytes)?;
+        let write_push: Vec<[u8; 64]> = active.iter().map(|&c| push(c, n as u32)).collect();
+        let bufs: Vec<[&Buffer; 6]> = active
+            .iter()
+            .map(|&c| {
+                [
+                    &shells[c].nodes,
+                    &shells[c].tris,
+                    &dirs,
+                    &counts,
+                    &segs,
+                    &total,
+                ]
+            })
+            .collect();
+        let ds: Vec<Dispatch> = (0..active.len())
+            .map(|k| Dispatch {
+                pipeline: &self.write,
+                buffers: &bufs[k],
+                push_constants: &write_push[k],
+                groups,
+                label: "traverse.write",
+            })
+            .collect();
+        ctx.dispatch_many(&ds)?.iter().for_each(|t| timings.add(t));
+        let mut out: Vec<GpuSegment> = ctx.download(&segs)?;
+        out.truncate(n as usize);
+        Ok((out, timings))
+    }
+}
+
+/// One-shot traversal with the compute walk: builds the pipelines, runs [`Traverser::run`].
+pub fn traverse(
+    ctx: &Context,
+    shells: &[GpuShell],
+    rays: &Rays,
+) -> Result<(Vec<GpuSegment>, Timings), TraverseError> {
+    Traverser::new(ctx)?.run(ctx, shells, rays, &TraverseParams::default())
+}

@@ -1,0 +1,431 @@
+//! GPU shell traversal against the CPU traversal (the spec: the loop of
+//! `shellmarch_render::frame::render_fragments`) and against analytic chords.
+//!
+//! GPU tests print `SKIP <test>: <reason> (adapter: ...)` to stderr and pass when no Vulkan
+//! device exists, unless `SHELLMARCH_REQUIRE_GPU=1`. The flat-layout test needs no GPU.
+
+use std::collections::BTreeMap;
+use std::sync::OnceLock;
+
+use shellmarch_generate::{hard_case, lander, LanderParams, Partition};
+use shellmarch_gpu::traverse::{GpuShell, Rays, TraverseParams, Traverser};
+use shellmarch_march::{crossing, Crossing, RayFrame};
+use shellmarch_mesh::{Cluster, GpuFrame, Mesh};
+use shellmarch_render::camera::Camera;
+use shellmarch_shell_bvh::ShellBvh;
+use shellmarch_topology::Topology;
+use shellmarch_vk::{Context, DeviceRequest, GpuSegment};
+
+fn require_gpu() -> bool {
+    std::env::var("SHELLMARCH_REQUIRE_GPU").is_ok_and(|v| v == "1")
+}
+
+fn skip(test: &str, reason: &str, adapter: &str) {
+    let msg = format!("SKIP {test}: {reason} (adapter: {adapter})");
+    if require_gpu() {
+        panic!("{msg}, and SHELLMARCH_REQUIRE_GPU=1");
+    }
+    use std::io::Write as _;
+    let _ = writeln!(std::io::stderr(), "{msg}");
+}
+
+fn gpu(test: &str) -> Option<&'static Context> {
+    static CTX: OnceLock<Result<Context, String>> = OnceLock::new();
+    match CTX.get_or_init(|| Context::new(&DeviceRequest::ANY).map_err(|e| e.to_string())) {
+        Err(e) => {
+            skip(test, &format!("no Vulkan device: {e}"), "none");
+            None
+        }
+        Ok(ctx) => Some(ctx),
+    }
+}
+
+fn note(msg: &str) {
+    use std::io::Write as _;
+    let _ = writeln!(std::io::stderr(), "{msg}");
+}
+
+/// One cluster prepared as the renderer does (topology, shell BVH over f64 positions) plus its
+/// GPU frame.
+struct Prep {
+    cluster: Cluster,
+    topo: Topology,
+    bvh: ShellBvh,
+    frame: GpuFrame,
+    bounds: [f64; 6],
+}
+
+fn prepare(mesh: Mesh) -> Vec<Prep> {
+    let b = mesh.bounds().unwrap();
+    let qe = GpuFrame::quantum_exp_for_extent((b[3] - b[0]).max(b[4] - b[1]).max(b[5] - b[2]));
+    mesh.clusters
+        .into_iter()
+        .map(|cluster| {
+            let topo = shellmarch_topology::build(&cluster).unwrap();
+            let tris: Vec<[u32; 3]> = topo.shell.tris.iter().map(|t| t.v).collect();
+            let bvh = ShellBvh::build(&cluster.positions, &tris);
+            let bounds = cluster.bounds().unwrap();
+            let frame = GpuFrame::for_cluster(&bounds, qe);
+            Prep {
+                cluster,
+                topo,
+                bvh,
+                frame,
+                bounds,
+            }
+        })
+        .collect()
+}
+
+fn upload(ctx: &Context, p: &[Prep]) -> Vec<GpuShell> {
+    p.iter()
+        .map(|c| GpuShell::upload(ctx, &c.bvh, &c.cluster, &c.topo, &c.frame).unwrap())
+        .collect()
+}
+
+/// A segment of the CPU traversal.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct CpuSeg {
+    rec: u32,
+    face: u32,
+    t_in: f64,
+    t_exit: f64,
+}
+
+/// `render_fragments`' slab test on the cluster bounds.
+fn slab(b: &[f64; 6], o: [f64; 3], d: [f64; 3]) -> Option<(f64, f64)> {
+    let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
+    for k in 0..3 {
+        let pad = 1e-9
+            * (b[k + 3] - b[k])
+                .abs()
+                .max(b[k].abs().max(b[k + 3].abs()) * 1e-6);
+        let (lo, hi) = (b[k] - pad, b[k + 3] + pad);
+        if d[k] == 0.0 {
+            if o[k] < lo || o[k] > hi {
+                return None;
+            }
+            continue;
+        }
+        let a = (lo - o[k]) / d[k];
+        let c = (hi - o[k]) / d[k];
+        t0 = t0.max(a.min(c));
+        t1 = t1.min(a.max(c));
+    }
+    (t1 >= t0).then_some((t0, t1))
+}
+
+/// The traversal loop of `render_fragments` without marching (continue past each exit): the
+/// segments of one ray through one cluster.
+fn cpu_segments(pc: &Prep, eye: [f64; 3], d: [f64; 3]) -> Vec<CpuSeg> {
+    let mut out = Vec::new();
+    let Some((_, tb1)) = slab(&pc.bounds, eye, d) else {
+        return out;
+    };
+    let ray = RayFrame::new(eye, d);
+    let gid = &pc.cluster.global_ids;
+    let cross = |tri: u32| {
+        let st = pc.topo.shell.tris[tri as usize];
+        let g = [
+            gid[st.v[0] as usize],
+            gid[st.v[1] as usize],
+            gid[st.v[2] as usize],
+        ];
+        crossing(&ray, *pc.bvh.triangle(tri), g)
+    };
+    let mut t = 0.0f64;
+    for _ in 0..100_000 {
+        let t_prev = t;
+        let exit = pc.bvh.trace_with(eye, d, |tri| match cross(tri) {
+            Some((tt, Crossing::Exit)) if tt > t_prev && tt <= tb1 * (1.0 + 1e-9) + 1e-9 => {
+                Some(tt)
+            }
+            _ => None,
+        });
+        let Some(exit) = exit else { break };
+        let pe = ray.at(exit.t);
+        let back = pc
+            .bvh
+            .trace_with(pe, [-d[0], -d[1], -d[2]], |tri| match cross(tri) {
+                Some((tt, Crossing::Entry)) if tt >= t_prev && tt <= exit.t => Some(exit.t - tt),
+                _ => None,
+            });
+        if let Some(back) = back {
+            let t_in = cross(back.tri).map_or(exit.t - back.t, |c| c.0);
+            out.push(CpuSeg {
+                rec: pc.topo.shell.tris[back.tri as usize].rec,
+                face: pc.topo.shell.face[back.tri as usize] as u32,
+                t_in,
+                t_exit: exit.t,
+            });
+        }
+        t = exit.t;
+    }
+    out
+}
+
+/// Checks the GPU list is sorted by (pixel, cluster, t_in) and groups it.
+fn group(segs: &[GpuSegment]) -> BTreeMap<(u32, u32), Vec<GpuSegment>> {
+    for w in segs.windows(2) {
+        let (a, b) = (w[0], w[1]);
+        assert!(
+            (a.pixel, a.cluster) < (b.pixel, b.cluster)
+                || ((a.pixel, a.cluster) == (b.pixel, b.cluster) && a.t_in <= b.t_in),
+            "segments out of order: {a:?} then {b:?}"
+        );
+    }
+    let mut m: BTreeMap<(u32, u32), Vec<GpuSegment>> = BTreeMap::new();
+    for s in segs {
+        m.entry((s.pixel, s.cluster)).or_default().push(*s);
+    }
+    m
+}
+
+#[test]
+fn flat_layout_walk_equals_obvhs_walk_on_random_rays() {
+    // No GPU: the CPU walk of the uploaded layout must find exactly what ShellBvh finds.
+    let preps = prepare(
+        lander(&LanderParams {
+            elements: 8000,
+            clusters: 4,
+            partition: Partition::Interleaved,
+            seed: 5,
+        })
+        .unwrap(),
+    );
+    let mut s = 7u64;
+    let mut rnd = || {
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (s >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let (mut rays, mut hits) = (0, 0);
+    for pc in &preps {
+        let flat = GpuShell::layout(&pc.bvh, &pc.cluster, &pc.topo, &pc.frame);
+        assert_eq!(flat.tris.len(), pc.topo.shell.tris.len());
+        assert!(
+            flat.depth < shellmarch_gpu::traverse::WALK_STACK,
+            "depth {}",
+            flat.depth
+        );
+        let b = pc.bounds;
+        let gid = &pc.cluster.global_ids;
+        for _ in 0..400 {
+            let pick = |r: f64, k: usize| b[k] + (b[k + 3] - b[k]) * (1.6 * r - 0.3);
+            let o = [pick(rnd(), 0), pick(rnd(), 1), pick(rnd(), 2)];
+            let tg = [pick(rnd(), 0), pick(rnd(), 1), pick(rnd(), 2)];
+            let mut d = [tg[0] - o[0], tg[1] - o[1], tg[2] - o[2]];
+            let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            d.iter_mut().for_each(|x| *x /= l);
+            let ray = RayFrame::new(o, d);
+            for want_kind in [Crossing::Exit, Crossing::Entry] {
+                let test = |tri: u32| {
+                    let st = pc.topo.shell.tris[tri as usize];
+                    let g = st.v.map(|v| gid[v as usize]);
+                    match crossing(&ray, *pc.bvh.triangle(tri), g) {
+                        Some((t, k)) if k == want_kind && t > 0.0 => Some(t),
+                        _ => None,
+                    }
+                };
+                let want = pc.bvh.trace_with(o, d, test);
+                let got = flat.trace_with(o, d, |k| test(flat.tris[k as usize].shell));
+                assert_eq!(
+                    got, want,
+                    "cluster {} ray {o:?} {d:?} {want_kind:?}",
+                    pc.cluster.id
+                );
+                rays += 1;
+                hits += want.is_some() as u32;
+            }
+        }
+    }
+    assert!(
+        hits * 4 > rays,
+        "too few hits to mean anything: {hits} of {rays}"
+    );
+}
+
+#[test]
+fn unit_cube_segments_match_the_analytic_chord() {
+    let Some(ctx) = gpu("unit_cube_segments_match_the_analytic_chord") else {
+        return;
+    };
+    let preps = prepare(hard_case("unit_cube_tets").unwrap());
+    let shells = upload(ctx, &preps);
+    let tr = Traverser::new(ctx).unwrap();
+    // An axis-aligned pinhole camera with odd sizes: the centre column and row lie exactly in
+    // the planes x = 0.5 and y = 0.5 (shell edges), the centre ray through shell vertices; and
+    // rays aimed from the same eye at the 1/8 grid of the z = 0 face, the face's edges and
+    // corners included.
+    let cam = Camera {
+        eye: [0.5, 0.5, -2.0],
+        target: [0.5, 0.5, 0.5],
+        up: [0.0, 1.0, 0.0],
+        fovy_deg: 40.0,
+        width: 33,
+        height: 31,
+    };
+    let g = cam.basis();
+    let pinhole = Rays::from_fn(g.eye, cam.width, cam.height, |x, y| g.dir(x, y));
+    let aimed = Rays::from_fn(cam.eye, 13, 13, |x, y| {
+        let t = [(x as f64 - 2.0) * 0.125, (y as f64 - 2.0) * 0.125, 0.0];
+        let d = [t[0] - cam.eye[0], t[1] - cam.eye[1], t[2] - cam.eye[2]];
+        let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        d.map(|c| c / l)
+    });
+    for (name, rays) in [("pinhole", &pinhole), ("aimed", &aimed)] {
+        let (segs, _) = tr
+            .run(ctx, &shells, rays, &TraverseParams::default())
+            .unwrap();
+        let by = group(&segs);
+        let (mut inside, mut degenerate) = (0, 0);
+        let mut worst = 0f64;
+        for p in 0..rays.len() as u32 {
+            // The ray as the GPU sees it: the f32 direction.
+            let d: [f64; 3] = std::array::from_fn(|k| rays.dirs[3 * p as usize + k] as f64);
+            let (mut t0, mut t1) = (f64::NEG_INFINITY, f64::INFINITY);
+            for k in 0..3 {
+                if d[k] == 0.0 {
+                    if !(0.0..=1.0).contains(&rays.eye[k]) {
+                        t1 = f64::NEG_INFINITY;
+                    }
+                    continue;
+                }
+                let a = (0.0 - rays.eye[k]) / d[k];
+                let b = (1.0 - rays.eye[k]) / d[k];
+                t0 = t0.max(a.min(b));
+                t1 = t1.min(a.max(b));
+            }
+            let got = by.get(&(p, 0)).map_or(&[][..], |v| &v[..]);
+            if t1 - t0 > 1e-4 {
+                inside += 1;
+                assert_eq!(
+                    got.len(),
+                    1,
+                    "{name} pixel {p}: chord [{t0}, {t1}], got {got:?}"
+                );
+                let s = got[0];
+                let e = ((s.t_in as f64 - t0).abs()).max((s.t_exit as f64 - t1).abs());
+                worst = worst.max(e);
+                assert!(e <= 1e-5, "{name} pixel {p}: {s:?} vs [{t0}, {t1}]");
+                assert!(
+                    s.face < 4 && s.rec & 3 == 0,
+                    "a tet behind the entry: {s:?}"
+                );
+            } else if t1 >= t0 {
+                // Grazing an edge or corner: at most one zero-length segment there.
+                degenerate += 1;
+                assert!(got.len() <= 1, "{name} pixel {p}: {got:?}");
+                for s in got {
+                    assert!(
+                        (s.t_in as f64 - t0).abs() <= 1e-4 && (s.t_exit as f64 - t1).abs() <= 1e-4
+                    );
+                }
+            } else {
+                assert!(got.is_empty(), "{name} pixel {p} misses the cube: {got:?}");
+            }
+        }
+        assert!(
+            inside > rays.len() / 4,
+            "{name}: only {inside} rays hit the cube"
+        );
+        note(&format!(
+            "unit cube ({name}): {inside} hitting rays, {degenerate} grazing, max |Δt| {worst:.2e}"
+        ));
+    }
+}
+
+#[test]
+fn interleaved_lander_equals_cpu_traversal() {
+    let Some(ctx) = gpu("interleaved_lander_equals_cpu_traversal") else {
+        return;
+    };
+    let mesh = lander(&LanderParams {
+        elements: 8000,
+        clusters: 4,
+        partition: Partition::Interleaved,
+        seed: 5,
+    })
+    .unwrap();
+    let cam = Camera::framing(&mesh.bounds().unwrap(), 64, 48);
+    let preps = prepare(mesh);
+    let shells = upload(ctx, &preps);
+    let g = cam.basis();
+    let rays = Rays::from_fn(g.eye, cam.width, cam.height, |x, y| g.dir(x, y));
+    let t0 = std::time::Instant::now();
+    let (segs, timings) = Traverser::new(ctx)
+        .unwrap()
+        .run(ctx, &shells, &rays, &TraverseParams::default())
+        .unwrap();
+    let gpu_s = t0.elapsed().as_secs_f64();
+    let by = group(&segs);
+    let (mut n_cpu, mut same_count_pairs, mut pairs, mut same_rf, mut compared) = (0, 0, 0, 0, 0);
+    let mut worst_t = 0f64;
+    let (mut t_values, mut t_close) = (0usize, 0usize);
+    let mut mismatched = Vec::new();
+    for y in 0..cam.height {
+        for x in 0..cam.width {
+            let p = y * cam.width + x;
+            let d = g.dir(x, y);
+            for (c, pc) in preps.iter().enumerate() {
+                let want = cpu_segments(pc, g.eye, d);
+                let got = by.get(&(p, c as u32)).map_or(&[][..], |v| &v[..]);
+                n_cpu += want.len();
+                if want.is_empty() && got.is_empty() {
+                    continue;
+                }
+                pairs += 1;
+                if want.len() != got.len() {
+                    mismatched.push((p, c, want.len(), got.len()));
+                    continue;
+                }
+                same_count_pairs += 1;
+                for (w, s) in want.iter().zip(got) {
+                    compared += 1;
+                    same_rf += (w.rec == s.rec && w.face == s.face) as usize;
+                    for (a, b) in [(w.t_in, s.t_in), (w.t_exit, s.t_exit)] {
+                        let e = (a - b as f64).abs() / a.abs().max(1e-30);
+                        worst_t = worst_t.max(e);
+                        t_values += 1;
+                        t_close += (e <= 1e-5) as usize;
+                    }
+                }
+            }
+        }
+    }
+    let rate = same_rf as f64 / compared.max(1) as f64;
+    note(&format!(
+        "interleaved lander {}x{}: {} GPU / {n_cpu} CPU segments, {same_count_pairs}/{pairs} \
+         (pixel, cluster) pairs with equal counts, rec/face equal {same_rf}/{compared} \
+         ({:.4} %), t within 1e-5 relative {t_close}/{t_values}, max relative |Δt| {worst_t:.2e}; GPU {gpu_s:.2} s, timings {:?}",
+        cam.width,
+        cam.height,
+        segs.len(),
+        100.0 * rate,
+        timings.0
+    ));
+    assert!(
+        n_cpu > 4 * (cam.width * cam.height) as usize / 4,
+        "too few segments: {n_cpu}"
+    );
+    assert!(
+        mismatched.is_empty(),
+        "segment counts differ (pixel, cluster, cpu, gpu): {mismatched:?}"
+    );
+    assert_eq!(segs.len(), n_cpu);
+    assert!(
+        rate >= 0.999,
+        "rec/face agree on only {:.4} %",
+        100.0 * rate
+    );
+    // f32 rays: the eye (relative to the cluster origin) and the direction are rounded by ~1e-7
+    // of the distances, which at a grazing seam moves the crossing by that over tan(angle): a
+    // handful of seam crossings differ by a little more than 1e-5 (measured on lavapipe: one
+    // seam, i.e. 2 of 28,960 t values, 1.04e-5). Every t within 1e-4, 99.9 % within 1e-5.
+    assert!(worst_t <= 1e-4, "t differs by {worst_t:.2e} relative");
+    assert!(
+        t_close as f64 >= 0.999 * t_values as f64,
+        "only {t_close}/{t_values} t values within 1e-5 relative"
+    );
+}
