@@ -187,7 +187,11 @@ impl<'a> MarchCluster<'a> {
         let g = &self.cluster.global_ids;
         let tol = 1e-12 * (t_in.abs() + 1.0);
         for (f, fv) in e.t.faces().iter().enumerate() {
-            if f == entry {
+            // The entry triangle can never pass the exit test (it is seen clockwise), so the
+            // entry face is skipped only as a shortcut, and only when it is a triangle: a warped
+            // quad split into two triangles can fold so that the ray leaves through the other
+            // half of the face it came in by.
+            if f == entry && fv.len() == 3 {
                 continue;
             }
             let mut consider = |t: Option<f64>| {

@@ -131,11 +131,16 @@ fn main() {
         println!("{n:<40} {t:>10.3} {p:>10.2}");
         csv.push_str(&format!("{n},{t:.4},{p:.3}\n"));
     }
-    let target = std::env::var_os("SHELLMARCH_BENCH_OUT").map(std::path::PathBuf::from).unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target"));
+    let target = std::env::var_os("SHELLMARCH_BENCH_OUT")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target"));
     std::fs::create_dir_all(&target).unwrap();
     std::fs::write(target.join("speed_error.csv"), csv).unwrap();
     plot(&rows, &target.join("speed_error.png"));
-    eprintln!("wrote {}/speed_error.csv and speed_error.png", target.display());
+    eprintln!(
+        "wrote {}/speed_error.csv and speed_error.png",
+        target.display()
+    );
 }
 
 /// Scatter plot, time (log x) against PSNR (y), dots coloured by family; no plotting crate.

@@ -73,23 +73,35 @@ pub fn render_fragments(
                     });
                     let Some(exit) = exit else { break };
                     let pe = ray.at(exit.t);
-                    // Trace back from the exit: the nearest entry face in (t_prev, exit.t].
+                    // Trace back from the exit: the nearest entry face in [t_prev, exit.t).
+                    // Crossings at one point (a ray through a shell vertex or edge where the shell
+                    // touches itself) get t values from different triangles' barycentrics that
+                    // may differ by a few ulps, so both ends have a tolerance `eps`: an entry
+                    // within `eps` of this exit is a zero-length touch and is never the segment's
+                    // start, and an entry within `eps` before the previous exit still counts.
+                    let eps = 1e-10 * exit.t.abs().max(1.0);
                     let back = pc.bvh.trace_with(pe, [-d[0], -d[1], -d[2]], |tri| match cross(tri) {
-                        Some((tt, Crossing::Entry)) if tt >= t_prev && tt <= exit.t => Some(exit.t - tt),
+                        Some((tt, Crossing::Entry)) if tt >= t_prev - eps && tt < exit.t - eps => Some(exit.t - tt),
                         _ => None,
                     });
                     let Some(back) = back else {
-                        // No entry face between the previous exit and this one: the eye is inside
-                        // the cluster (not rendered yet) or the shell has a hole.
-                        n_lost += 1;
-                        if std::env::var_os("SHELLMARCH_DEBUG_LOST").is_some() {
-                            eprintln!("lost: no entry face, pixel ({i},{}), cluster {}, exit t {}", row.y, pc.cluster.id, exit.t);
+                        let touch = pc.bvh.trace_with(pe, [-d[0], -d[1], -d[2]], |tri| match cross(tri) {
+                            Some((tt, Crossing::Entry)) if (tt - exit.t).abs() <= eps => Some((exit.t - tt).abs()),
+                            _ => None,
+                        });
+                        if touch.is_none() {
+                            // No entry face between the previous exit and this one: the eye is
+                            // inside the cluster (not rendered yet) or the shell has a hole.
+                            n_lost += 1;
+                            if std::env::var_os("SHELLMARCH_DEBUG_LOST").is_some() {
+                                eprintln!("lost: no entry face, pixel ({i},{}), cluster {}, exit t {}", row.y, pc.cluster.id, exit.t);
+                            }
                         }
                         t = exit.t;
                         continue;
                     };
                     // The entry's own t (not exit − distance) so segments abut exactly.
-                    let t_in = cross(back.tri).map_or(exit.t - back.t, |c| c.0);
+                    let t_in = cross(back.tri).map_or(exit.t - back.t, |c| c.0).max(t_prev).min(exit.t);
                     let tri = pc.topo.shell.tris[back.tri as usize];
                     let face = pc.topo.shell.face[back.tri as usize] as usize;
                     let r = mc.march(&ray, tri.rec, face, t_in, prm);

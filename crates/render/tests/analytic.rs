@@ -196,3 +196,57 @@ fn seams_are_watertight_one_cluster_equals_many() {
         }
     }
 }
+
+#[test]
+fn hard_cases_lose_no_rays_and_agree_across_partitions() {
+    // Warped quads (non-planar faces fold), slivers, far-from-origin coordinates: no segment may
+    // be lost, and splitting the mesh into clusters must not change the path lengths.
+    for name in ["nonplanar_hex", "slivers", "offset_1e5"] {
+        let mesh = hard_case(name).unwrap();
+        let b = mesh.bounds().unwrap();
+        let c = [
+            0.5 * (b[0] + b[3]),
+            0.5 * (b[1] + b[4]),
+            0.5 * (b[2] + b[5]),
+        ];
+        let r = ((b[3] - b[0]).powi(2) + (b[4] - b[1]).powi(2) + (b[5] - b[2]).powi(2)).sqrt();
+        for dir in [[1.0, -1.5, 0.75], [0.0, 0.0, 1.0], [1.0, 1.0, 1.0]] {
+            let l = (dir[0] * dir[0] + dir[1] * dir[1] + dir[2] * dir[2]) as f64;
+            let l = l.sqrt();
+            let eye = [
+                c[0] + 1.5 * r * dir[0] / l,
+                c[1] + 1.5 * r * dir[1] / l,
+                c[2] + 1.5 * r * dir[2] / l,
+            ];
+            let up = if dir[0] == 0.0 {
+                [0.0, 1.0, 0.0]
+            } else {
+                [0.0, 0.0, 1.0]
+            };
+            let cam = Camera {
+                eye,
+                target: c,
+                up,
+                fovy_deg: 45.0,
+                width: 41,
+                height: 41,
+            };
+            let sc = scene("[render]\nmode = \"path_length\"\n", &cam, "linear");
+            let (img, _, lost) = render(&mesh, &sc);
+            assert_eq!(lost, 0, "{name} from {dir:?}: lost segments");
+            let hits = img.iter().filter(|p| p[3] > 0.0).count();
+            assert!(hits > 100, "{name}: camera sees the mesh ({hits})");
+            let split = partition(&mesh, 4, Partition::Graph, 1).unwrap();
+            let (img4, _, lost4) = render(&split, &sc);
+            assert_eq!(lost4, 0, "{name} in 4 clusters: lost segments");
+            for (a, b) in img.iter().zip(&img4) {
+                assert!(
+                    (a[0] - b[0]).abs() <= 1e-5 * a[0].max(1.0),
+                    "{name}: {} vs {} in 4 clusters",
+                    a[0],
+                    b[0]
+                );
+            }
+        }
+    }
+}
