@@ -83,10 +83,43 @@ impl SynthScene {
         PixelLists::from_per_pixel(self.width, self.height, policy, per)
     }
 
-    /// All ranks' lists, rank by rank.
+    /// All ranks' lists, rank by rank (one pass over the fragments for [`FragmentPolicy::All`]).
     pub fn all_ranks(&self, nranks: u32, policy: FragmentPolicy) -> Vec<PixelLists> {
-        (0..nranks)
-            .map(|r| self.rank_lists(r, nranks, policy))
-            .collect()
+        if policy != FragmentPolicy::All {
+            return (0..nranks)
+                .map(|r| self.rank_lists(r, nranks, policy))
+                .collect();
+        }
+        let pixels = self.width as usize * self.height as usize;
+        let mut out: Vec<PixelLists> = (0..nranks)
+            .map(|_| PixelLists {
+                width: self.width,
+                height: self.height,
+                offsets: Vec::with_capacity(pixels + 1),
+                frags: Vec::new(),
+                overflowed: 0,
+            })
+            .collect();
+        out.iter_mut().for_each(|l| l.offsets.push(0));
+        let rows: Vec<Vec<Fragment>> = (0..pixels)
+            .into_par_iter()
+            .map(|p| {
+                (0..self.frags_per_pixel)
+                    .map(|i| self.fragment(p, i))
+                    .filter(|f| f.rgba[3] > 0.0)
+                    .collect()
+            })
+            .collect();
+        for row in rows {
+            for f in row {
+                out[(f.cluster % nranks) as usize].frags.push(f);
+            }
+            for l in &mut out {
+                let start = *l.offsets.last().unwrap() as usize;
+                l.frags[start..].sort_by(crate::fragment::list_order);
+                l.offsets.push(l.frags.len() as u32);
+            }
+        }
+        out
     }
 }

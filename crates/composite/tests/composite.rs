@@ -302,6 +302,19 @@ fn parallel_fills_equal_serial_push() {
 }
 
 #[test]
+fn synth_all_ranks_equals_rank_by_rank() {
+    let s = scene(12);
+    let fast = s.all_ranks(5, FragmentPolicy::All);
+    for (r, l) in fast.iter().enumerate() {
+        assert_eq!(
+            l,
+            &s.rank_lists(r as u32, 5, FragmentPolicy::All),
+            "rank {r}"
+        );
+    }
+}
+
+#[test]
 fn policy_reads_from_scene_toml() {
     #[derive(serde::Deserialize)]
     struct Scene {
