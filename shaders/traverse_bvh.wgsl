@@ -1,6 +1,6 @@
 // Shell traversal as a compute-shader BVH walk (paper §III-B), the GPU twin of the CPU loop in
 // crates/render/src/frame.rs: per pixel ray and per cluster, find the nearest EXIT crossing with
-// t > t_prev, then the nearest ENTRY crossing in [t_prev, t_exit] (the "trace back"), emit a
+// t > t_prev, then the nearest ENTRY crossing in [t_prev, t_exit) (the "trace back"), emit a
 // Segment, continue past the exit. One dispatch per cluster; two passes:
 //   count_segments: counts[pixel * n_clusters + cluster] = segments of that ray in that cluster
 //                   (and their sum into total[0]);
@@ -191,7 +191,7 @@ fn slack(t: f32) -> f32 {
 }
 
 // EXIT mode: the nearest exit crossing with t > t_lo. ENTRY mode: the farthest entry crossing with
-// t_lo <= t <= t_hi. Ties go to the smaller shell index. Ordered stack walk, bounded.
+// t_lo <= t < t_hi. Ties go to the smaller shell index. Ordered stack walk, bounded.
 fn walk(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
     var best = Best(INF, 0xffffffffu, 0xffffffffu);
     if mode == KIND_ENTRY {
@@ -242,7 +242,7 @@ fn walk(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
                         best = Best(c.t, k, tri.shell);
                     }
                 } else {
-                    if c.t >= t_lo && c.t <= t_hi && (c.t > best.t || (c.t == best.t && tri.shell < best.shell)) {
+                    if c.t >= t_lo && c.t < t_hi && (c.t > best.t || (c.t == best.t && tri.shell < best.shell)) {
                         best = Best(c.t, k, tri.shell);
                     }
                 }
@@ -291,15 +291,23 @@ fn trace_pixel(pixel: u32, write: bool, base: u32, room: u32) -> u32 {
         if ex.tri == 0xffffffffu {
             break;
         }
-        let en = walk(r, KIND_ENTRY, t_prev, ex.t);
+        // Crossings at one point (a ray through a shell vertex or edge where the shell touches
+        // itself) get t values from different triangles that differ by a few ulps: an entry
+        // within eps of this exit is a zero-length touch, never a segment's start; one within
+        // eps before the previous exit still counts (the CPU rule, eps 2-4 f32 ulps of t: segments
+        // shorter than that are dropped).
+        let eps = 2.5e-7 * max(abs(ex.t), 1.0);
+        let en = walk(r, KIND_ENTRY, t_prev - eps, ex.t - eps);
         if en.tri != 0xffffffffu {
             if write && n < room && base + n < tp.capacity {
                 let tri = tris[en.tri];
-                segments[base + n] = Segment(pixel, tp.cluster, tri.rec, tri.face, en.t, ex.t, 0u, 0u);
+                let t_in = min(max(en.t, t_prev), ex.t);
+                segments[base + n] = Segment(pixel, tp.cluster, tri.rec, tri.face, t_in, ex.t, 0u, 0u);
             }
             n += 1u;
         }
-        // else: no entry between the previous exit and this one (eye inside, or a hole): lost.
+        // else: a touch, or no entry between the previous exit and this one (eye inside, or a
+        // hole): lost.
         t_prev = ex.t;
     }
     return n;

@@ -144,14 +144,21 @@ fn cpu_segments(pc: &Prep, eye: [f64; 3], d: [f64; 3]) -> Vec<CpuSeg> {
         });
         let Some(exit) = exit else { break };
         let pe = ray.at(exit.t);
+        // Zero-length touches are not segments (the working-tree rule of render_fragments).
+        let eps = 1e-10 * exit.t.abs().max(1.0);
         let back = pc
             .bvh
             .trace_with(pe, [-d[0], -d[1], -d[2]], |tri| match cross(tri) {
-                Some((tt, Crossing::Entry)) if tt >= t_prev && tt <= exit.t => Some(exit.t - tt),
+                Some((tt, Crossing::Entry)) if tt >= t_prev - eps && tt < exit.t - eps => {
+                    Some(exit.t - tt)
+                }
                 _ => None,
             });
         if let Some(back) = back {
-            let t_in = cross(back.tri).map_or(exit.t - back.t, |c| c.0);
+            let t_in = cross(back.tri)
+                .map_or(exit.t - back.t, |c| c.0)
+                .max(t_prev)
+                .min(exit.t);
             out.push(CpuSeg {
                 rec: pc.topo.shell.tris[back.tri as usize].rec,
                 face: pc.topo.shell.face[back.tri as usize] as u32,
@@ -393,6 +400,14 @@ fn interleaved_lander_equals_cpu_traversal() {
                 }
             }
         }
+    }
+    for &(p, c, nc, ng) in &mismatched {
+        let (x, y) = (p % cam.width, p / cam.width);
+        let want = cpu_segments(&preps[c], g.eye, g.dir(x, y));
+        note(&format!(
+            "count mismatch pixel {p} cluster {c}: cpu {nc} {want:?}, gpu {ng} {:?}",
+            by.get(&(p, c as u32))
+        ));
     }
     let rate = same_rf as f64 / compared.max(1) as f64;
     note(&format!(
