@@ -26,8 +26,8 @@ use shellmarch_shell_bvh::gpu::{gid_ranks, GpuBvhLayout, TriAttrs};
 use shellmarch_shell_bvh::ShellBvh;
 use shellmarch_topology::Topology;
 use shellmarch_vk::{
-    shaders, spirv_words, Buffer, Context, Dispatch, GpuSegment, Pipeline, Scanner, Timings,
-    VkError,
+    shaders, spirv_words, Buffer, Context, Dispatch, Features, GpuSegment, Pipeline, Scanner,
+    Timings, VkError,
 };
 
 /// Stack entries of the shader's walk (`STACK` in `shaders/traverse_bvh.wgsl`).
@@ -424,6 +424,113 @@ impl Traverser {
         out.truncate(n as usize);
         Ok((out, timings))
     }
+}
+
+/// The ways shell traversal can run on a device, best first.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Traversal {
+    /// Ray queries in a compute shader over BLAS/TLAS (`VK_KHR_ray_query`; lavapipe yes, H100 no).
+    RayQuery,
+    /// A ray-tracing pipeline (raygen doing the exit/entry scheme) over BLAS/TLAS
+    /// (`VK_KHR_ray_tracing_pipeline`; lavapipe and H100).
+    RtPipeline,
+    /// The compute-shader BVH walk of this module: every device.
+    ComputeBvh,
+}
+
+impl Traversal {
+    /// Name in logs, reports and `SHELLMARCH_TRAVERSAL`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Traversal::RayQuery => "ray_query",
+            Traversal::RtPipeline => "rt_pipeline",
+            Traversal::ComputeBvh => "compute_bvh",
+        }
+    }
+
+    /// Whether this build can run it.
+    pub fn implemented(self) -> bool {
+        matches!(self, Traversal::ComputeBvh)
+    }
+
+    /// What the device must expose for it.
+    pub fn supported_by(self, f: &Features) -> bool {
+        match self {
+            Traversal::RayQuery => f.ray_query && f.acceleration_structure,
+            Traversal::RtPipeline => f.ray_tracing_pipeline && f.acceleration_structure,
+            Traversal::ComputeBvh => true,
+        }
+    }
+}
+
+/// Environment variable naming a traversal (`ray_query`, `rt_pipeline`, `compute_bvh`) to use
+/// instead of the probe-based choice, if the device and this build can run it.
+pub const TRAVERSAL_ENV: &str = "SHELLMARCH_TRAVERSAL";
+
+/// The traversal chosen for a device and why.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct TraversalChoice {
+    /// The choice.
+    pub traversal: Traversal,
+    /// One line: what the device has, what was skipped and why.
+    pub reason: String,
+}
+
+/// Picks the best traversal the device exposes and this build implements, in the order
+/// `ray_query` > `rt_pipeline` > `compute_bvh`; `wanted` (e.g. from [`TRAVERSAL_ENV`]) asks for
+/// one by name and is honoured when possible. Pure: [`choose_for`] adds the environment and the
+/// log line.
+pub fn choose(f: &Features, wanted: Option<&str>) -> TraversalChoice {
+    let order = [
+        Traversal::RayQuery,
+        Traversal::RtPipeline,
+        Traversal::ComputeBvh,
+    ];
+    let mut notes = Vec::new();
+    if let Some(w) = wanted {
+        match order.iter().find(|t| t.name() == w) {
+            Some(&t) if t.supported_by(f) && t.implemented() => {
+                return TraversalChoice {
+                    traversal: t,
+                    reason: format!("{w} requested by {TRAVERSAL_ENV}"),
+                };
+            }
+            Some(&t) if !t.supported_by(f) => {
+                notes.push(format!("{TRAVERSAL_ENV}={w} ignored: the device lacks it"))
+            }
+            Some(_) => notes.push(format!(
+                "{TRAVERSAL_ENV}={w} ignored: not implemented in this build"
+            )),
+            None => notes.push(format!("{TRAVERSAL_ENV}={w} ignored: unknown traversal")),
+        }
+    }
+    for t in order {
+        if !t.supported_by(f) {
+            notes.push(format!("no {}", t.name()));
+            continue;
+        }
+        if !t.implemented() {
+            notes.push(format!("{} exposed but not implemented yet", t.name()));
+            continue;
+        }
+        let mut reason = format!("{} on {}", t.name(), f.device_name);
+        if !notes.is_empty() {
+            reason = format!("{reason} ({})", notes.join("; "));
+        }
+        return TraversalChoice {
+            traversal: t,
+            reason,
+        };
+    }
+    unreachable!("compute_bvh is always supported and implemented")
+}
+
+/// [`choose`] with [`TRAVERSAL_ENV`], logged at info level.
+pub fn choose_for(ctx: &Context) -> TraversalChoice {
+    let wanted = std::env::var(TRAVERSAL_ENV).ok();
+    let c = choose(ctx.features(), wanted.as_deref());
+    tracing::info!(traversal = c.traversal.name(), reason = %c.reason, "shellmarch-gpu: shell traversal");
+    c
 }
 
 /// One-shot traversal with the compute walk: builds the pipelines, runs [`Traverser::run`].

@@ -8,7 +8,7 @@ use std::collections::BTreeMap;
 use std::sync::OnceLock;
 
 use shellmarch_generate::{hard_case, lander, LanderParams, Partition};
-use shellmarch_gpu::traverse::{GpuShell, Rays, TraverseParams, Traverser};
+use shellmarch_gpu::traverse::{choose, GpuShell, Rays, Traversal, TraverseParams, Traverser};
 use shellmarch_march::{crossing, Crossing, RayFrame};
 use shellmarch_mesh::{Cluster, GpuFrame, Mesh};
 use shellmarch_render::camera::Camera;
@@ -38,6 +38,15 @@ fn gpu(test: &str) -> Option<&'static Context> {
         }
         Ok(ctx) => Some(ctx),
     }
+}
+
+/// With `SHELLMARCH_VALIDATION=1` (and the Khronos layer) the layer's errors are counted.
+fn assert_no_validation_errors() {
+    assert_eq!(
+        shellmarch_vk::validation_error_count(),
+        0,
+        "Vulkan validation errors"
+    );
 }
 
 fn note(msg: &str) {
@@ -341,6 +350,7 @@ fn unit_cube_segments_match_the_analytic_chord() {
             "unit cube ({name}): {inside} hitting rays, {degenerate} grazing, max |Δt| {worst:.2e}"
         ));
     }
+    assert_no_validation_errors();
 }
 
 #[test]
@@ -443,4 +453,39 @@ fn interleaved_lander_equals_cpu_traversal() {
         t_close as f64 >= 0.999 * t_values as f64,
         "only {t_close}/{t_values} t values within 1e-5 relative"
     );
+    assert_no_validation_errors();
+}
+
+#[test]
+fn traversal_choice_follows_the_probe() {
+    let Some(ctx) = gpu("traversal_choice_follows_the_probe") else {
+        return;
+    };
+    let mut f = ctx.features().clone();
+    // An H100: RT pipelines and acceleration structures, no ray queries.
+    f.ray_query = false;
+    f.ray_tracing_pipeline = true;
+    f.acceleration_structure = true;
+    let c = choose(&f, None);
+    let want = if Traversal::RtPipeline.implemented() {
+        Traversal::RtPipeline
+    } else {
+        Traversal::ComputeBvh
+    };
+    assert_eq!(c.traversal, want, "{}", c.reason);
+    assert!(c.reason.contains("no ray_query"), "{}", c.reason);
+    // Nothing but compute.
+    f.ray_tracing_pipeline = false;
+    f.acceleration_structure = false;
+    let c = choose(&f, Some("rt_pipeline"));
+    assert_eq!(c.traversal, Traversal::ComputeBvh);
+    assert!(c.reason.contains("lacks it"), "{}", c.reason);
+    assert_eq!(
+        choose(&f, Some("compute_bvh")).traversal,
+        Traversal::ComputeBvh
+    );
+    note(&format!(
+        "traversal on this device: {}",
+        shellmarch_gpu::traverse::choose_for(ctx).reason
+    ));
 }
