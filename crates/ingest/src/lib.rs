@@ -33,6 +33,7 @@
 mod assemble;
 mod binary;
 mod error;
+pub mod fun3d;
 mod select;
 pub mod ugrid;
 mod vtk;
@@ -40,6 +41,10 @@ mod vtu;
 mod write;
 
 pub use error::IngestError;
+pub use fun3d::{
+    read_fun3d, read_fun3d_with, write_fun3d_dump, Fun3dReadOptions, Fun3dReport, Fun3dStep,
+    Fun3dWriteOptions,
+};
 pub use ugrid::{
     read_ugrid, read_ugrid_with, write_ugrid, UgridConvention, UgridReadOptions, UgridReport,
     UgridVariant, UgridWriteOptions, UgridWriter,
@@ -169,6 +174,8 @@ enum Kind {
     Pvd,
     /// Binary AFLR3 UGRID (`*.<variant>.ugrid`, `*.ugrid64`).
     Ugrid,
+    /// A Fun3D partitioned dump (`<prefix>` or `<prefix>_mesh.lb4.<i>`).
+    Fun3d,
 }
 
 fn kind_of(path: &Path) -> Result<Kind, IngestError> {
@@ -184,9 +191,10 @@ fn kind_of(path: &Path) -> Result<Kind, IngestError> {
         Some("pvtu") => Ok(Kind::Pvtu),
         Some("vtk") => Ok(Kind::Vtk),
         Some("pvd") => Ok(Kind::Pvd),
+        _ if fun3d::find_dump(path).is_some() => Ok(Kind::Fun3d),
         _ => Err(IngestError::UnsupportedFormat {
             path: path.into(),
-            msg: "unknown extension (expected .vtu, .pvtu, .vtk, .pvd or a binary UGRID such as .lb8.ugrid)".into(),
+            msg: "unknown extension (expected .vtu, .pvtu, .vtk, .pvd, a binary UGRID such as .lb8.ugrid, or a Fun3D dump prefix with <prefix>_mesh.lb4.<i> files)".into(),
         }),
     }
 }
@@ -214,6 +222,7 @@ fn read_kind(path: &Path, opts: &ReadOptions, allow_pvd: bool) -> Result<ReadRes
             msg: "a .pvd inside a .pvd".into(),
         }),
         Kind::Ugrid => Ok(ugrid::read_ugrid(path, None, opts)?.0),
+        Kind::Fun3d => Ok(fun3d::read_fun3d(path, opts)?.0),
     }
 }
 
@@ -398,6 +407,7 @@ pub fn count_pieces(path: &Path) -> Result<usize, IngestError> {
             ugrid::check_header(path, None)?;
             Ok(1)
         }
+        Kind::Fun3d => fun3d::count_ranks(path),
         Kind::Pvd => {
             let sets = vtu::parse_pvd(path, &read_bytes(path)?)?;
             let (_, files) = pvd_select(path, &sets, TimeStep::Last)?;
@@ -440,6 +450,14 @@ pub fn field_names(path: &Path) -> Result<Vec<(String, Association, usize)>, Ing
         Kind::Vtu => vtu::vtu_field_names(path, &read_bytes(path)?)?,
         Kind::Vtk => vtk::vtk_field_names(path, &read_bytes(path)?)?,
         Kind::Ugrid => Vec::new(),
+        Kind::Fun3d => fun3d::variable_names(path)?
+            .into_iter()
+            .map(|name| select::ArrayInfo {
+                name,
+                assoc: Association::Point,
+                components: 1,
+            })
+            .collect(),
         Kind::Pvtu => {
             let d = vtu::parse_pvtu(path, &read_bytes(path)?)?;
             if !d.arrays.is_empty() || d.sources.is_empty() {
