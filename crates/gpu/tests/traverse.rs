@@ -353,19 +353,18 @@ fn unit_cube_segments_match_the_analytic_chord() {
     assert_no_validation_errors();
 }
 
-#[test]
-fn interleaved_lander_equals_cpu_traversal() {
-    let Some(ctx) = gpu("interleaved_lander_equals_cpu_traversal") else {
-        return;
-    };
-    let mesh = lander(&LanderParams {
-        elements: 8000,
-        clusters: 4,
-        partition: Partition::Interleaved,
-        seed: 5,
-    })
-    .unwrap();
-    let cam = Camera::framing(&mesh.bounds().unwrap(), 64, 48);
+/// What a GPU-vs-CPU comparison measured.
+struct Agreement {
+    cpu: usize,
+    gpu: usize,
+    mismatched: Vec<(u32, usize, usize, usize)>,
+    rec_face_rate: f64,
+    worst_t: f64,
+    t_close_rate: f64,
+}
+
+/// Traverses `mesh` from `cam` on the GPU and with the CPU loop, and compares segment by segment.
+fn compare(ctx: &Context, name: &str, mesh: Mesh, cam: &Camera) -> Agreement {
     let preps = prepare(mesh);
     let shells = upload(ctx, &preps);
     let g = cam.basis();
@@ -377,7 +376,7 @@ fn interleaved_lander_equals_cpu_traversal() {
         .unwrap();
     let gpu_s = t0.elapsed().as_secs_f64();
     let by = group(&segs);
-    let (mut n_cpu, mut same_count_pairs, mut pairs, mut same_rf, mut compared) = (0, 0, 0, 0, 0);
+    let (mut n_cpu, mut pairs, mut same_rf, mut compared) = (0, 0, 0, 0);
     let mut worst_t = 0f64;
     let (mut t_values, mut t_close) = (0usize, 0usize);
     let mut mismatched = Vec::new();
@@ -394,10 +393,12 @@ fn interleaved_lander_equals_cpu_traversal() {
                 }
                 pairs += 1;
                 if want.len() != got.len() {
+                    note(&format!(
+                        "{name}: count mismatch pixel {p} cluster {c}: cpu {want:?}, gpu {got:?}"
+                    ));
                     mismatched.push((p, c, want.len(), got.len()));
                     continue;
                 }
-                same_count_pairs += 1;
                 for (w, s) in want.iter().zip(got) {
                     compared += 1;
                     same_rf += (w.rec == s.rec && w.face == s.face) as usize;
@@ -411,48 +412,98 @@ fn interleaved_lander_equals_cpu_traversal() {
             }
         }
     }
-    for &(p, c, nc, ng) in &mismatched {
-        let (x, y) = (p % cam.width, p / cam.width);
-        let want = cpu_segments(&preps[c], g.eye, g.dir(x, y));
-        note(&format!(
-            "count mismatch pixel {p} cluster {c}: cpu {nc} {want:?}, gpu {ng} {:?}",
-            by.get(&(p, c as u32))
-        ));
-    }
-    let rate = same_rf as f64 / compared.max(1) as f64;
+    let a = Agreement {
+        cpu: n_cpu,
+        gpu: segs.len(),
+        rec_face_rate: same_rf as f64 / compared.max(1) as f64,
+        worst_t,
+        t_close_rate: t_close as f64 / t_values.max(1) as f64,
+        mismatched,
+    };
     note(&format!(
-        "interleaved lander {}x{}: {} GPU / {n_cpu} CPU segments, {same_count_pairs}/{pairs} \
-         (pixel, cluster) pairs with equal counts, rec/face equal {same_rf}/{compared} \
-         ({:.4} %), t within 1e-5 relative {t_close}/{t_values}, max relative |Δt| {worst_t:.2e}; GPU {gpu_s:.2} s, timings {:?}",
+        "{name} {}x{}: {} GPU / {} CPU segments, {}/{pairs} (pixel, cluster) pairs with equal \
+         counts, rec/face equal {same_rf}/{compared} ({:.4} %), t within 1e-5 relative \
+         {t_close}/{t_values}, max relative |Δt| {worst_t:.2e}; GPU {gpu_s:.2} s, timings {:?}",
         cam.width,
         cam.height,
-        segs.len(),
-        100.0 * rate,
+        a.gpu,
+        a.cpu,
+        pairs - a.mismatched.len(),
+        100.0 * a.rec_face_rate,
         timings.0
     ));
+    a
+}
+
+/// The agreement the GPU walk must reach: equal counts everywhere, rec/face on 99.9 % of the
+/// segments, every t within 1e-4 relative and 99.9 % within 1e-5.
+///
+/// f32 rays: the eye (relative to the cluster origin) and the direction are rounded by ~1e-7 of
+/// the distances, which at a grazing seam moves the crossing by that over tan(angle); on the
+/// interleaved lander one seam crossing (2 of 28,960 t values) differs by 1.04e-5 (lavapipe).
+fn assert_agrees(name: &str, a: &Agreement, min_segments: usize) {
+    assert!(a.cpu >= min_segments, "{name}: too few segments: {}", a.cpu);
     assert!(
-        n_cpu > 4 * (cam.width * cam.height) as usize / 4,
-        "too few segments: {n_cpu}"
+        a.mismatched.is_empty(),
+        "{name}: segment counts differ (pixel, cluster, cpu, gpu): {:?}",
+        a.mismatched
+    );
+    assert_eq!(a.gpu, a.cpu, "{name}");
+    assert!(
+        a.rec_face_rate >= 0.999,
+        "{name}: rec/face agree on only {:.4} %",
+        100.0 * a.rec_face_rate
     );
     assert!(
-        mismatched.is_empty(),
-        "segment counts differ (pixel, cluster, cpu, gpu): {mismatched:?}"
+        a.worst_t <= 1e-4,
+        "{name}: t differs by {:.2e} relative",
+        a.worst_t
     );
-    assert_eq!(segs.len(), n_cpu);
     assert!(
-        rate >= 0.999,
-        "rec/face agree on only {:.4} %",
-        100.0 * rate
+        a.t_close_rate >= 0.999,
+        "{name}: only {:.4} % of t within 1e-5 relative",
+        100.0 * a.t_close_rate
     );
-    // f32 rays: the eye (relative to the cluster origin) and the direction are rounded by ~1e-7
-    // of the distances, which at a grazing seam moves the crossing by that over tan(angle): a
-    // handful of seam crossings differ by a little more than 1e-5 (measured on lavapipe: one
-    // seam, i.e. 2 of 28,960 t values, 1.04e-5). Every t within 1e-4, 99.9 % within 1e-5.
-    assert!(worst_t <= 1e-4, "t differs by {worst_t:.2e} relative");
-    assert!(
-        t_close as f64 >= 0.999 * t_values as f64,
-        "only {t_close}/{t_values} t values within 1e-5 relative"
-    );
+}
+
+#[test]
+fn interleaved_lander_equals_cpu_traversal() {
+    let Some(ctx) = gpu("interleaved_lander_equals_cpu_traversal") else {
+        return;
+    };
+    let mesh = lander(&LanderParams {
+        elements: 8000,
+        clusters: 4,
+        partition: Partition::Interleaved,
+        seed: 5,
+    })
+    .unwrap();
+    let cam = Camera::framing(&mesh.bounds().unwrap(), 64, 48);
+    let a = compare(ctx, "interleaved lander", mesh, &cam);
+    // An interleaved ray re-enters every cluster: well over one segment per ray.
+    assert_agrees("interleaved lander", &a, 2 * 64 * 48);
+    assert_no_validation_errors();
+}
+
+#[test]
+fn hard_cases_equal_cpu_traversal() {
+    let Some(ctx) = gpu("hard_cases_equal_cpu_traversal") else {
+        return;
+    };
+    // Far from the origin (per-cluster origins in f64 on the host), warped quads (shell quad
+    // halves), slivers, and seams that do not match.
+    for name in [
+        "offset_1e5",
+        "nonplanar_hex",
+        "slivers",
+        "seam_gap",
+        "seam_overlap",
+    ] {
+        let mesh = hard_case(name).unwrap();
+        let cam = Camera::framing(&mesh.bounds().unwrap(), 40, 32);
+        let a = compare(ctx, name, mesh, &cam);
+        assert_agrees(name, &a, 40 * 32 / 4);
+    }
     assert_no_validation_errors();
 }
 
