@@ -3,7 +3,8 @@
 //! best of 3 runs: total, exchange (packing, counters, offsets, encode/decode, copies) and merge
 //! times, bytes that would cross the network, and Compact8's error against Full.
 //!
-//! `cargo bench -p shellmarch-composite` (set `SHELLMARCH_BENCH_SIZE` for another frame edge).
+//! `cargo bench -p shellmarch-composite`; `SHELLMARCH_BENCH_SIZE` (frame edge),
+//! `SHELLMARCH_BENCH_F` and `SHELLMARCH_BENCH_R` (comma lists) change the sweep.
 
 use shellmarch_composite::synth::SynthScene;
 use shellmarch_composite::*;
@@ -21,6 +22,14 @@ fn main() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(512);
+    let list = |var: &str, default: &[u32]| -> Vec<u32> {
+        std::env::var(var)
+            .ok()
+            .map(|s| s.split(',').filter_map(|v| v.trim().parse().ok()).collect())
+            .unwrap_or_else(|| default.to_vec())
+    };
+    let fs = list("SHELLMARCH_BENCH_F", &[1, 4, 8, 16]);
+    let rs = list("SHELLMARCH_BENCH_R", &[2, 4, 8, 16, 32, 64]);
     let reps = 3;
     println!(
         "# deep compositing, {size}x{size} pixels, virtual ranks in one process, {} rayon threads, best of {reps}",
@@ -30,8 +39,8 @@ fn main() {
         "| R | F | frags | merge | encoding | total ms | exchange ms | merge ms | network MB | counter bits | max err vs Full |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|---|");
-    for f in [1u32, 4, 8, 16] {
-        for nr in [2u32, 4, 8, 16, 32, 64] {
+    for &f in &fs {
+        for &nr in &rs {
             let scene = SynthScene {
                 width: size,
                 height: size,
@@ -77,7 +86,7 @@ fn main() {
         }
     }
     // IceT-style baseline for scale (one configuration per F).
-    for f in [4u32, 16] {
+    for f in [4u32, 16].into_iter().filter(|f| fs.contains(f)) {
         let nr = 16;
         let scene = SynthScene {
             width: size,

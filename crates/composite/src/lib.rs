@@ -84,10 +84,15 @@
 //! assert_eq!(icet.rgba[0], [0.75, 0.1875, 0.0, 0.9375]);
 //! ```
 //!
-//! ## Speed (2-core machine, `cargo bench -p shellmarch-composite`)
-//! See `benches/composite.rs` and `docs/performance.md`-style notes in the report: at 512², the
-//! merge dominates once several fragments per pixel arrive, and [`SCAN_MAX_LISTS`] was chosen
-//! from the scan-versus-heap columns.
+//! ## Speed (measured on the project's 2-core machine, `cargo bench -p shellmarch-composite`)
+//! Virtual ranks in one process (no network), 512² pixels, unique depths, best of 3, noisy
+//! (other builds shared the cores). Deep, Full, scan merge, total / merge ms:
+//! R = 2, F = 1: 14.9 / 6.2; R = 16, F = 4: 112 / 56; R = 64, F = 16 (3.9 M fragments):
+//! 328 / 180. Scan beats the heap up to ~16 non-empty lists per pixel; at 256², R = 64,
+//! F = 64 (~40 non-empty lists) the heap merges in 166 ms against 237 ms, hence
+//! [`SCAN_MAX_LISTS`] = 16. Compact8 sends 2.4× fewer bytes (107 → 45 MB at R = 64, F = 16) but
+//! in-process its encode/decode costs more than the memcpy it saves; its max abs error against
+//! Full is 2.0e-3 (F = 1) to 8.9e-3 (F = 16).
 
 mod comm;
 mod composite;
