@@ -19,6 +19,9 @@ pub mod shape;
 
 pub use optics::{Accum, TransferFunction, MAX_OPACITY};
 
+/// `entry_face` for a march that has no entry face (it starts at the ray origin).
+pub const NO_FACE: usize = usize::MAX;
+
 use serde::{Deserialize, Serialize};
 use shellmarch_mesh::{Association, Cluster, ElemType, FACE_NONE};
 use shellmarch_topology::{split_quad, unpack, Connectivity};
@@ -251,6 +254,52 @@ impl<'a> MarchCluster<'a> {
         }
     }
 
+    /// Finds the element that contains the ray origin (the eye inside the cluster), walking
+    /// backwards from the shell face where the ray leaves: the reversed ray enters through that
+    /// face and is marched until it passes the origin. Returns the packed element, or `None`
+    /// when the walk leaves the cluster first (the origin is in a hole of this cluster) or gets
+    /// lost. `exit_rec`/`exit_face` are the shell triangle's element and face, `t_exit` its t.
+    pub fn locate_origin(
+        &self,
+        ray: &RayFrame,
+        exit_rec: u32,
+        exit_face: usize,
+        t_exit: f64,
+        max_steps: u32,
+    ) -> Option<u32> {
+        let back = RayFrame::new(ray.o, [-ray.d[0], -ray.d[1], -ray.d[2]]);
+        let (mut t, mut i) = {
+            let (t, i) = unpack(exit_rec);
+            (t, i as usize)
+        };
+        let mut entry = exit_face;
+        // On the reversed ray the exit point is at s = −t_exit; the origin at s = 0.
+        let mut s0 = -t_exit;
+        for _ in 0..max_steps {
+            let e = self.load(&back, t, i);
+            let (f, s1) = self.exit_face(&e, entry, s0)?;
+            if s1 >= 0.0 {
+                return Some(shellmarch_topology::pack(t, i as u32));
+            }
+            s0 = s1.max(s0);
+            let nb = self.conn.neighbor(t, i, f);
+            if nb == FACE_NONE {
+                return None;
+            }
+            let (nt, ni) = unpack(nb);
+            entry = self.matching_face(&e, f, nt, ni as usize)?;
+            t = nt;
+            i = ni as usize;
+        }
+        None
+    }
+
+    /// Like [`MarchCluster::march`] for a segment that starts at the ray origin inside element
+    /// `rec` (from [`MarchCluster::locate_origin`]): no entry face, t from 0.
+    pub fn march_from_origin(&self, ray: &RayFrame, rec: u32, prm: &MarchParams) -> SegmentResult {
+        self.march(ray, rec, NO_FACE, 0.0, prm)
+    }
+
     /// Marches one segment that enters element `rec` (packed) through face `entry_face` at
     /// `t_in`, and integrates it. The caller supplies the segment's ray.
     pub fn march(
@@ -338,8 +387,8 @@ impl<'a> MarchCluster<'a> {
             Mode::PathLength => *value += t1 - t0,
             Mode::Volume { dt } => {
                 let alpha_exp = dt / prm.tf.unit_distance;
-                let mut k = (t0 / dt).ceil();
-                // Samples with t0 <= k·dt < t1 belong to this element.
+                // Samples with t0 <= k·dt < t1 belong to this element; k = 1, 2, … (none at the eye).
+                let mut k = (t0 / dt).ceil().max(1.0);
                 while k * dt < t1 {
                     let ts = k * dt;
                     let s = self.scalar_at(e, ray.at(ts), &pw[..n]);

@@ -89,9 +89,25 @@ pub fn render_fragments(
                             Some((tt, Crossing::Entry)) if (tt - exit.t).abs() <= eps => Some((exit.t - tt).abs()),
                             _ => None,
                         });
+                        if touch.is_none() && t_prev == 0.0 {
+                            // No entry face before the first exit: the eye is inside the cluster.
+                            // Find its element by walking back from the exit, and march from the eye.
+                            let ex = pc.topo.shell.tris[exit.tri as usize];
+                            let ef = pc.topo.shell.face[exit.tri as usize] as usize;
+                            if let Some(rec0) = mc.locate_origin(&ray, ex.rec, ef, exit.t, prm.max_steps) {
+                                let r = mc.march_from_origin(&ray, rec0, prm);
+                                n_seg += 1;
+                                px_steps = px_steps.saturating_add(r.steps);
+                                n_lost += r.lost as u64;
+                                let rgba = [r.rgba[0] as f32, r.rgba[1] as f32, r.rgba[2] as f32, r.rgba[3] as f32];
+                                row.push(i, Fragment::new(0.0, rgba, pc.cluster.id));
+                                t = exit.t.max(r.t_out);
+                                continue;
+                            }
+                        }
                         if touch.is_none() {
-                            // No entry face between the previous exit and this one: the eye is
-                            // inside the cluster (not rendered yet) or the shell has a hole.
+                            // No entry face between the previous exit and this one, and the eye is
+                            // not inside this cluster: the shell has a hole.
                             n_lost += 1;
                             if std::env::var_os("SHELLMARCH_DEBUG_LOST").is_some() {
                                 eprintln!("lost: no entry face, pixel ({i},{}), cluster {}, exit t {}", row.y, pc.cluster.id, exit.t);

@@ -81,6 +81,24 @@ fn cameras() -> Vec<Camera> {
         c([2.5, 2.5, 0.5], [0.0, 0.0, 1.0]),
         c([2.9, 2.9, 2.9], [0.0, 0.0, 1.0]),
         c([-1.3, 2.2, 1.7], [0.0, 0.0, 1.0]),
+        // Eye inside the mesh: the volume in front of it is rendered (chord from the eye).
+        Camera {
+            eye: [0.3, 0.55, 0.4],
+            target: [0.9, 0.5, 0.6],
+            up: [0.0, 0.0, 1.0],
+            fovy_deg: 100.0,
+            width: 33,
+            height: 33,
+        },
+        // Eye exactly on an interior vertex of the 2×2×2 grid.
+        Camera {
+            eye: [0.5, 0.5, 0.5],
+            target: [1.0, 0.8, 0.7],
+            up: [0.0, 0.0, 1.0],
+            fovy_deg: 90.0,
+            width: 21,
+            height: 21,
+        },
     ]
 }
 
