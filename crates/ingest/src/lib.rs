@@ -32,6 +32,7 @@
 
 mod assemble;
 mod binary;
+pub mod convert;
 mod error;
 pub mod fun3d;
 mod select;
@@ -40,6 +41,7 @@ mod vtk;
 mod vtu;
 mod write;
 
+pub use convert::{convert, merge_clusters, ConvertOptions, ConvertReport, OutputFormat};
 pub use error::IngestError;
 pub use fun3d::{
     read_fun3d, read_fun3d_with, write_fun3d_dump, Fun3dReadOptions, Fun3dReport, Fun3dStep,
