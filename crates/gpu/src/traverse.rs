@@ -18,6 +18,14 @@
 //! - **Bounds**: segments per ray and cluster ([`TraverseParams::max_segments`]), nodes per walk
 //!   (the node count: each node is pushed at most once per walk), stack depth 64 (checked on
 //!   upload).
+//! - **Choice** ([`choose`], [`choose_for`]): `ray_query` > `rt_pipeline` > `compute_bvh` among
+//!   what the device exposes *and* this build implements, overridable with
+//!   [`TRAVERSAL_ENV`], logged with its reason. Only `compute_bvh` is implemented so far, so an
+//!   H100 (RT pipelines, no ray queries) and lavapipe both run the compute walk today.
+//! - **Limits**: one binding each for a cluster's triangles (64 B each), the per-pixel,
+//!   per-cluster counts (4 B each) and the segment list (32 B each), so all must fit
+//!   `maxStorageBufferRange` (128 MiB on lavapipe, 4 GiB on an H100); [`TraverseError::TooLarge`]
+//!   says which did not.
 
 use bytemuck::{Pod, Zeroable};
 use core::mem::size_of;

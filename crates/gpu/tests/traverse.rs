@@ -301,6 +301,7 @@ fn unit_cube_segments_match_the_analytic_chord() {
             // The ray as the GPU sees it: the f32 direction.
             let d: [f64; 3] = std::array::from_fn(|k| rays.dirs[3 * p as usize + k] as f64);
             let (mut t0, mut t1) = (f64::NEG_INFINITY, f64::INFINITY);
+            #[allow(clippy::needless_range_loop)] // three axes of two arrays
             for k in 0..3 {
                 if d[k] == 0.0 {
                     if !(0.0..=1.0).contains(&rays.eye[k]) {

@@ -100,6 +100,16 @@ pub struct GpuBvhLayout {
     pub depth: u32,
 }
 
+/// The next f32 up or down (`f32::next_up` is newer than the MSRV); finite inputs only.
+fn step(x: f32, up: bool) -> f32 {
+    if x == 0.0 {
+        let tiny = f32::from_bits(1);
+        return if up { tiny } else { -tiny };
+    }
+    let b = x.to_bits();
+    f32::from_bits(if (x > 0.0) == up { b + 1 } else { b - 1 })
+}
+
 /// Pads a box coordinate outward like the CPU boxes (1e-5 relative to the value and extent).
 fn pad(lo: f64, hi: f64) -> (f32, f32) {
     let p = |x: f64| 1e-5 * x.abs().max(1e-30) + 1e-30;
@@ -109,11 +119,11 @@ fn pad(lo: f64, hi: f64) -> (f32, f32) {
     // Round outward: f32 of a value can land on either side.
     let mut lf = l as f32;
     if lf as f64 > l {
-        lf = lf.next_down();
+        lf = step(lf, false);
     }
     let mut hf = h as f32;
     if (hf as f64) < h {
-        hf = hf.next_up();
+        hf = step(hf, true);
     }
     (lf, hf)
 }
@@ -298,6 +308,18 @@ impl GpuBvhLayout {
 mod tests {
     use super::*;
     use crate::{intersect, Cull};
+
+    #[test]
+    fn f32_steps_are_one_ulp() {
+        for x in [1.0f32, -1.0, 3.5e-3, -7e12, 0.0] {
+            let (u, d) = (step(x, true), step(x, false));
+            assert!(u > x && d < x, "{x}: {d} {u}");
+            assert_eq!(step(u, false), x);
+            if x != 0.0 {
+                assert_eq!(step(d, true), x);
+            }
+        }
+    }
 
     #[test]
     fn ranks_preserve_order() {
