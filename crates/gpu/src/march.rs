@@ -1,1 +1,564 @@
-//! GPU element marching (being written).
+//! GPU element marching: the twin of `shellmarch_march::MarchCluster::march` as a compute shader
+//! (`shaders/march.wgsl`), one invocation per ray segment.
+//!
+//! ```text
+//! GpuCluster::upload(ctx, cluster, conn, scalar, association, frame)   // once per cluster
+//! GpuMarchParams::new(&march_params)?                                  // Volume / PathLength / ElementCount
+//! GpuCamera::from_fn(eye, w, h, |i, j| ray_gen.dir(i, j))              // the CPU's rays, per pixel
+//! Marcher::new(ctx)?.march(ctx, &gpu_cluster, &segments, &camera, &params)?  // -> MarchOutput
+//! ```
+//!
+//! Precision: positions go to the device as f32 relative to the cluster's [`GpuFrame`] origin
+//! (snapped, so seam vertices agree between clusters); the ray origin `eye − origin` is computed
+//! in f64 here and then cast; directions are the host's f64 unit directions cast to f32. The tie
+//! rules are the CPU's and exact in f32 (see the shader's header), so the GPU march is
+//! watertight on its own; against the f64 CPU march it differs only where f32 rounding moves a
+//! ray across an edge or a sample across an element boundary (see `tests/march.rs`).
+//!
+//! Global ids: the shader gets each vertex's *gid rank* (the rank of its global id among the
+//! cluster's vertices), a u32 that orders vertices exactly as their u64 global ids do, so the
+//! smallest-gid quad diagonal and the last edge tie-break are the CPU's.
+//!
+//! Not done yet (each a later step): XOR compaction of element indices (`shellmarch-compact`);
+//! arrays beyond `maxStorageBufferRange` (128 MiB on lavapipe) — [`GpuCluster::upload`] refuses
+//! them, they are to be split with [`shellmarch_vk::BigBuffer`]; `Mode::Exact` (rejected by
+//! [`GpuMarchParams::new`]); rays generated in the shader from the camera basis instead of one
+//! uploaded direction per pixel.
+
+use bytemuck::{Pod, Zeroable};
+use shellmarch_march::{MarchParams, Mode, TransferFunction};
+use shellmarch_mesh::{Association, Cluster, ElemType, GpuFrame};
+use shellmarch_topology::Connectivity;
+use shellmarch_vk::{
+    shaders, spirv_words, Buffer, Context, GpuFragment, GpuSegment, Pipeline, Timing, VkError,
+};
+
+/// Errors of the GPU marcher.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum MarchError {
+    /// The Vulkan layer failed.
+    #[error(transparent)]
+    Vk(#[from] VkError),
+    /// The mode has no GPU implementation yet.
+    #[error("march mode {0:?} is not implemented on the GPU")]
+    UnsupportedMode(Mode),
+    /// An input array has the wrong length.
+    #[error("{what}: {got} values, expected {want}")]
+    Size {
+        what: &'static str,
+        got: usize,
+        want: usize,
+    },
+    /// One array is larger than one storage-buffer binding may be.
+    #[error(
+        "{what} needs {bytes} bytes, over the device's maxStorageBufferRange of {limit} \
+         (split it with BigBuffer: not implemented for marching yet)"
+    )]
+    TooLarge {
+        what: &'static str,
+        bytes: u64,
+        limit: u64,
+    },
+    /// Too many transfer-function points or a bad parameter.
+    #[error("bad march parameters: {0}")]
+    Params(String),
+    /// A segment names a pixel the camera does not have.
+    #[error("segment {segment} has pixel {pixel}, the camera has {pixels}")]
+    Pixel {
+        segment: usize,
+        pixel: u32,
+        pixels: usize,
+    },
+}
+
+/// Largest transfer function the shader takes (its search loop is bounded by the count).
+pub const MAX_TF_POINTS: usize = 4096;
+
+/// Default bound on samples per segment in `Volume` mode.
+pub const DEFAULT_MAX_SAMPLES: u32 = 1 << 20;
+
+/// Why a segment was lost (the `lost` output; 0 = not lost).
+pub mod lost {
+    /// No exit face found (numerical failure or a broken element).
+    pub const NO_EXIT: u32 = 1;
+    /// The neighbour across the exit face has no face with that face's vertex set.
+    pub const NO_MATCH: u32 = 2;
+    /// `max_steps` elements visited and the segment not done.
+    pub const STEP_LIMIT: u32 = 3;
+    /// The segment's record, face, pixel or t_in is invalid.
+    pub const BAD_INPUT: u32 = 4;
+    /// `max_samples` samples taken and the segment not done.
+    pub const SAMPLE_LIMIT: u32 = 5;
+}
+
+const MARCH_WORKGROUP: u32 = 64;
+const N_BINDINGS: usize = 10;
+
+/// Push constants of `shaders/march.wgsl` (WGSL `MarchPush`, 128 bytes).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct MarchPush {
+    pub eye: [f32; 3],
+    pub segment_count: u32,
+    pub mode: u32,
+    pub max_steps: u32,
+    pub dt: f32,
+    pub alpha_exp: f32,
+    pub early_termination: f32,
+    pub tf_lo: f32,
+    pub tf_w: f32,
+    pub tf_count: u32,
+    pub association: u32,
+    pub pixel_count: u32,
+    pub max_samples: u32,
+    pub pad0: u32,
+    pub elem_base: [u32; 4],
+    pub nb_base: [u32; 4],
+    pub cell_base: [u32; 4],
+    pub elem_count: [u32; 4],
+}
+const _: () = assert!(size_of::<MarchPush>() == 128);
+const _: () = assert!(core::mem::offset_of!(MarchPush, elem_base) == 64);
+
+/// Per-segment diagnostics written by the shader (WGSL `MarchResult`, 16 bytes).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct MarchResult {
+    /// Elements visited.
+    pub steps: u32,
+    /// 0, or one of [`lost`].
+    pub lost: u32,
+    /// Ray parameter where the march left the cluster (or stopped).
+    pub t_out: f32,
+    pub pad: u32,
+}
+const _: () = assert!(size_of::<MarchResult>() == 16);
+
+/// One cluster's marching data on the device.
+///
+/// Buffer layouts (all storage buffers, little-endian):
+/// - `positions`: 3 × f32 per vertex, `frame.to_gpu(p)` (relative to `frame.origin`);
+/// - `gid_rank`: u32 per vertex, dense rank of its global id (equal ids, equal ranks);
+/// - `elems`: u32 vertex indices in VTK order, tets then pyramids, wedges, hexes, each type at
+///   `elem_base[t]` with 4/5/6/8 u32 per element (full indices, no XOR compaction yet);
+/// - `neighbors`: `Connectivity::neighbors` as is (packed records, `FACE_NONE`), `nb_base[t]`;
+/// - `scalar`: f32 per vertex (`Point`) or per element in element order (`Cell`, `cell_base`).
+pub struct GpuCluster {
+    /// The cluster's id (for reports; segments carry their own cluster index).
+    pub id: u32,
+    /// The frame the positions are relative to.
+    pub frame: GpuFrame,
+    pub association: Association,
+    positions: Buffer,
+    gid_rank: Buffer,
+    elems: Buffer,
+    neighbors: Buffer,
+    scalar: Buffer,
+    elem_base: [u32; 4],
+    nb_base: [u32; 4],
+    cell_base: [u32; 4],
+    elem_count: [u32; 4],
+    vertices: usize,
+}
+
+/// Dense ranks of `gids`: `rank[a] < rank[b]` iff `gids[a] < gids[b]`.
+pub fn gid_ranks(gids: &[u64]) -> Vec<u32> {
+    let mut order: Vec<u32> = (0..gids.len() as u32).collect();
+    order.sort_unstable_by_key(|&i| gids[i as usize]);
+    let mut rank = vec![0u32; gids.len()];
+    let mut r = 0u32;
+    for (k, &i) in order.iter().enumerate() {
+        if k > 0 && gids[i as usize] != gids[order[k - 1] as usize] {
+            r += 1;
+        }
+        rank[i as usize] = r;
+    }
+    rank
+}
+
+impl GpuCluster {
+    /// Uploads a cluster. `scalar` is per vertex or per element (element order) as
+    /// `association` says; `conn` is the cluster's topology.
+    pub fn upload(
+        ctx: &Context,
+        cluster: &Cluster,
+        conn: &Connectivity,
+        scalar: &[f64],
+        association: Association,
+        frame: &GpuFrame,
+    ) -> Result<GpuCluster, MarchError> {
+        let nv = cluster.positions.len();
+        if cluster.global_ids.len() != nv {
+            return Err(MarchError::Size {
+                what: "global_ids",
+                got: cluster.global_ids.len(),
+                want: nv,
+            });
+        }
+        let want = match association {
+            Association::Point => nv,
+            Association::Cell => cluster.elements.total(),
+        };
+        if scalar.len() != want {
+            return Err(MarchError::Size {
+                what: "scalar",
+                got: scalar.len(),
+                want,
+            });
+        }
+        let nfaces: usize = ElemType::ALL
+            .iter()
+            .map(|&t| cluster.elements.count(t) * t.num_faces())
+            .sum();
+        if conn.neighbors.len() != nfaces {
+            return Err(MarchError::Size {
+                what: "neighbors",
+                got: conn.neighbors.len(),
+                want: nfaces,
+            });
+        }
+        let limit = ctx.features().max_storage_buffer_range;
+        let check = |what: &'static str, bytes: u64| {
+            if bytes > limit {
+                Err(MarchError::TooLarge { what, bytes, limit })
+            } else {
+                Ok(())
+            }
+        };
+        let positions: Vec<f32> = cluster
+            .positions
+            .iter()
+            .flat_map(|&p| frame.to_gpu(p))
+            .collect();
+        check("positions", positions.len() as u64 * 4)?;
+        let ranks = gid_ranks(&cluster.global_ids);
+        let mut elems: Vec<u32> = Vec::new();
+        let mut elem_base = [0u32; 4];
+        let mut elem_count = [0u32; 4];
+        let mut cell_base = [0u32; 4];
+        let e = &cluster.elements;
+        for t in ElemType::ALL {
+            elem_base[t as usize] = elems.len() as u32;
+            elem_count[t as usize] = e.count(t) as u32;
+            cell_base[t as usize] = e.type_offset(t) as u32;
+            match t {
+                ElemType::Tet => elems.extend(e.tets.iter().flatten()),
+                ElemType::Pyramid => elems.extend(e.pyramids.iter().flatten()),
+                ElemType::Wedge => elems.extend(e.wedges.iter().flatten()),
+                ElemType::Hex => elems.extend(e.hexes.iter().flatten()),
+            }
+        }
+        check("element indices", elems.len() as u64 * 4)?;
+        check("neighbors", conn.neighbors.len() as u64 * 4)?;
+        let mut nb_base = [0u32; 4];
+        for t in 0..4 {
+            nb_base[t] = u32::try_from(conn.base[t]).map_err(|_| MarchError::TooLarge {
+                what: "neighbors",
+                bytes: conn.neighbors.len() as u64 * 4,
+                limit,
+            })?;
+        }
+        let scalar32: Vec<f32> = scalar.iter().map(|&s| s as f32).collect();
+        // Empty arrays still need a buffer to bind.
+        let nonempty = |v: Vec<u32>| if v.is_empty() { vec![0] } else { v };
+        let positions = if positions.is_empty() {
+            vec![0.0f32; 3]
+        } else {
+            positions
+        };
+        let scalar32 = if scalar32.is_empty() {
+            vec![0.0f32]
+        } else {
+            scalar32
+        };
+        Ok(GpuCluster {
+            id: cluster.id,
+            frame: *frame,
+            association,
+            positions: ctx.upload(&positions)?,
+            gid_rank: ctx.upload(&nonempty(ranks))?,
+            elems: ctx.upload(&nonempty(elems))?,
+            neighbors: ctx.upload(&nonempty(conn.neighbors.clone()))?,
+            scalar: ctx.upload(&scalar32)?,
+            elem_base,
+            nb_base,
+            cell_base,
+            elem_count,
+            vertices: nv,
+        })
+    }
+
+    /// Device bytes held.
+    pub fn bytes(&self) -> u64 {
+        [
+            &self.positions,
+            &self.gid_rank,
+            &self.elems,
+            &self.neighbors,
+            &self.scalar,
+        ]
+        .iter()
+        .map(|b| b.len_bytes())
+        .sum()
+    }
+
+    /// Number of vertices.
+    pub fn vertices(&self) -> usize {
+        self.vertices
+    }
+}
+
+/// Frame parameters for the GPU march, built from the CPU's [`MarchParams`].
+#[derive(Clone, Debug)]
+pub struct GpuMarchParams {
+    /// `Volume`, `PathLength` or `ElementCount`.
+    pub mode: Mode,
+    pub tf: TransferFunction,
+    pub early_termination: f64,
+    pub max_steps: u32,
+    /// Bound on samples per segment (`Volume`); a segment that needs more is lost.
+    pub max_samples: u32,
+}
+
+impl GpuMarchParams {
+    /// The GPU twin of `p`; `Mode::Exact` is not implemented on the GPU yet.
+    pub fn new(p: &MarchParams) -> Result<GpuMarchParams, MarchError> {
+        match p.mode {
+            Mode::Exact => return Err(MarchError::UnsupportedMode(p.mode)),
+            Mode::Volume { dt } if !(dt > 0.0 && (dt as f32) > 0.0) => {
+                return Err(MarchError::Params(format!("dt must be > 0, got {dt}")))
+            }
+            _ => {}
+        }
+        if p.tf.points.len() > MAX_TF_POINTS {
+            return Err(MarchError::Params(format!(
+                "{} transfer-function points, at most {MAX_TF_POINTS}",
+                p.tf.points.len()
+            )));
+        }
+        if !(p.tf.unit_distance > 0.0) {
+            return Err(MarchError::Params(format!(
+                "unit_distance must be > 0, got {}",
+                p.tf.unit_distance
+            )));
+        }
+        Ok(GpuMarchParams {
+            mode: p.mode,
+            tf: p.tf.clone(),
+            early_termination: p.early_termination,
+            max_steps: p.max_steps,
+            max_samples: DEFAULT_MAX_SAMPLES,
+        })
+    }
+}
+
+/// The frame's rays: the eye (f64, world) and one unit direction per pixel (`y * width + x`).
+#[derive(Clone, Debug)]
+pub struct GpuCamera {
+    pub eye: [f64; 3],
+    pub width: u32,
+    pub height: u32,
+    /// Unit directions, cast to f32 (xyz, w = 0).
+    pub dirs: Vec<[f32; 4]>,
+}
+
+impl GpuCamera {
+    /// Directions from `dir(i, j)` (e.g. `shellmarch_render`'s `RayGen::dir`), normalised in f64
+    /// as `RayFrame::new` does, then cast.
+    pub fn from_fn(
+        eye: [f64; 3],
+        width: u32,
+        height: u32,
+        dir: impl Fn(u32, u32) -> [f64; 3],
+    ) -> GpuCamera {
+        let mut dirs = Vec::with_capacity(width as usize * height as usize);
+        for j in 0..height {
+            for i in 0..width {
+                let d = dir(i, j);
+                let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                dirs.push([(d[0] / l) as f32, (d[1] / l) as f32, (d[2] / l) as f32, 0.0]);
+            }
+        }
+        GpuCamera {
+            eye,
+            width,
+            height,
+            dirs,
+        }
+    }
+}
+
+/// What [`Marcher::march`] returns, one entry per segment in segment order.
+#[derive(Clone, Debug, Default)]
+pub struct MarchOutput {
+    /// Premultiplied RGBA (`PathLength`/`ElementCount`: the value in RGB, A = 0); depth =
+    /// the segment's `t_in`, cluster = the segment's cluster.
+    pub fragments: Vec<GpuFragment>,
+    /// Elements visited.
+    pub steps: Vec<u32>,
+    /// 0, or why the segment was lost ([`lost`]).
+    pub lost: Vec<u32>,
+    /// Ray parameter where the march left the cluster or stopped.
+    pub t_out: Vec<f32>,
+    /// The march dispatch (without uploads and downloads).
+    pub timing: Option<Timing>,
+}
+
+/// The march pipeline, built once and reused.
+pub struct Marcher {
+    pipeline: Pipeline,
+}
+
+impl Marcher {
+    /// Builds the pipeline of `shaders/march.wgsl`.
+    pub fn new(ctx: &Context) -> Result<Marcher, MarchError> {
+        let pipeline = ctx.compute_pipeline(
+            &spirv_words(shaders::MARCH),
+            "main",
+            N_BINDINGS,
+            size_of::<MarchPush>() as u32,
+        )?;
+        Ok(Marcher { pipeline })
+    }
+
+    /// Marches `segments` (all of `cluster`) and integrates them into fragments.
+    pub fn march(
+        &self,
+        ctx: &Context,
+        cluster: &GpuCluster,
+        segments: &[GpuSegment],
+        cam: &GpuCamera,
+        prm: &GpuMarchParams,
+    ) -> Result<MarchOutput, MarchError> {
+        let pixels = cam.dirs.len();
+        if pixels != cam.width as usize * cam.height as usize {
+            return Err(MarchError::Size {
+                what: "camera directions",
+                got: pixels,
+                want: cam.width as usize * cam.height as usize,
+            });
+        }
+        if let Some((k, s)) = segments
+            .iter()
+            .enumerate()
+            .find(|(_, s)| s.pixel as usize >= pixels)
+        {
+            return Err(MarchError::Pixel {
+                segment: k,
+                pixel: s.pixel,
+                pixels,
+            });
+        }
+        if segments.is_empty() {
+            return Ok(MarchOutput::default());
+        }
+        let n = segments.len() as u64;
+        let limit = ctx.features().max_storage_buffer_range;
+        for (what, bytes) in [
+            ("segments", n * 32),
+            ("camera directions", pixels as u64 * 16),
+        ] {
+            if bytes > limit {
+                return Err(MarchError::TooLarge { what, bytes, limit });
+            }
+        }
+        let (mode, dt, alpha_exp) = match prm.mode {
+            Mode::Volume { dt } => (0u32, dt, dt / prm.tf.unit_distance),
+            Mode::PathLength => (1, 1.0, 1.0),
+            Mode::ElementCount => (2, 1.0, 1.0),
+            Mode::Exact => return Err(MarchError::UnsupportedMode(prm.mode)),
+        };
+        let mut tf: Vec<f32> = prm
+            .tf
+            .points
+            .iter()
+            .flat_map(|p| p.map(|x| x as f32))
+            .collect();
+        if tf.is_empty() {
+            tf.push(0.0);
+        }
+        let fr = &cluster.frame;
+        let push = MarchPush {
+            eye: [
+                (cam.eye[0] - fr.origin[0]) as f32,
+                (cam.eye[1] - fr.origin[1]) as f32,
+                (cam.eye[2] - fr.origin[2]) as f32,
+            ],
+            segment_count: n as u32,
+            mode,
+            max_steps: prm.max_steps,
+            dt: dt as f32,
+            alpha_exp: alpha_exp as f32,
+            early_termination: prm.early_termination as f32,
+            tf_lo: prm.tf.range[0] as f32,
+            tf_w: (prm.tf.range[1] - prm.tf.range[0]) as f32,
+            tf_count: prm.tf.points.len() as u32,
+            association: match cluster.association {
+                Association::Point => 0,
+                Association::Cell => 1,
+            },
+            pixel_count: pixels as u32,
+            max_samples: prm.max_samples,
+            pad0: 0,
+            elem_base: cluster.elem_base,
+            nb_base: cluster.nb_base,
+            cell_base: cluster.cell_base,
+            elem_count: cluster.elem_count,
+        };
+        let segs = ctx.upload(segments)?;
+        let dirs = ctx.upload(&cam.dirs)?;
+        let tfb = ctx.upload(&tf)?;
+        let frags = ctx.alloc(n * size_of::<GpuFragment>() as u64)?;
+        let results = ctx.alloc(n * size_of::<MarchResult>() as u64)?;
+        let timing = ctx.dispatch(
+            &self.pipeline,
+            &[
+                &segs,
+                &dirs,
+                &cluster.positions,
+                &cluster.gid_rank,
+                &cluster.elems,
+                &cluster.neighbors,
+                &cluster.scalar,
+                &tfb,
+                &frags,
+                &results,
+            ],
+            bytemuck::bytes_of(&push),
+            ctx.groups_for(n, MARCH_WORKGROUP),
+            "march",
+        )?;
+        let fragments: Vec<GpuFragment> = ctx.download(&frags)?;
+        let res: Vec<MarchResult> = ctx.download(&results)?;
+        Ok(MarchOutput {
+            fragments,
+            steps: res.iter().map(|r| r.steps).collect(),
+            lost: res.iter().map(|r| r.lost).collect(),
+            t_out: res.iter().map(|r| r.t_out).collect(),
+            timing: Some(timing),
+        })
+    }
+}
+
+/// One-shot [`Marcher::march`] (builds the pipeline each call; keep a [`Marcher`] for frames).
+pub fn march_segments(
+    ctx: &Context,
+    cluster: &GpuCluster,
+    segments: &[GpuSegment],
+    cam: &GpuCamera,
+    prm: &GpuMarchParams,
+) -> Result<MarchOutput, MarchError> {
+    Marcher::new(ctx)?.march(ctx, cluster, segments, cam, prm)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gid_ranks_preserve_order_and_ties() {
+        let g = [50u64, 7, u64::MAX, 7, 1 << 40];
+        assert_eq!(gid_ranks(&g), vec![1, 0, 3, 0, 2]);
+    }
+}

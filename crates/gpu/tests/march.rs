@@ -1,0 +1,689 @@
+//! GPU element marcher (`shaders/march.wgsl`) against the analytic chord and the CPU marcher.
+//!
+//! Segments are made on the CPU exactly as `crates/render/src/frame.rs` makes them (exit trace
+//! with the marcher's `crossing()`, trace back to the entry, the shell triangle's `rec` and
+//! `face`), then marched by both `MarchCluster::march` (f64) and the GPU (f32).
+//!
+//! Convention of `crates/vk/tests/gpu.rs`: without a Vulkan device each test prints
+//! `SKIP <test>: <reason>` to stderr and passes, unless `SHELLMARCH_REQUIRE_GPU=1`.
+
+use std::sync::OnceLock;
+
+use shellmarch_generate::{hard_case, lander, LanderParams, Partition};
+use shellmarch_gpu::march::{
+    lost, GpuCamera, GpuCluster, GpuMarchParams, MarchOutput, Marcher, MAX_TF_POINTS,
+};
+use shellmarch_march::{
+    crossing, Crossing, MarchCluster, MarchParams, Mode, RayFrame, SegmentResult, TransferFunction,
+};
+use shellmarch_mesh::{Association, Cluster, ElemType, GpuFrame, Mesh};
+use shellmarch_shell_bvh::ShellBvh;
+use shellmarch_topology::Topology;
+use shellmarch_vk::{Context, DeviceRequest, GpuSegment};
+
+// ---------------------------------------------------------------------------------------------
+// Device and skips
+
+fn require_gpu() -> bool {
+    std::env::var("SHELLMARCH_REQUIRE_GPU").is_ok_and(|v| v == "1")
+}
+
+fn shared() -> &'static Result<(Context, Marcher), String> {
+    static CTX: OnceLock<Result<(Context, Marcher), String>> = OnceLock::new();
+    CTX.get_or_init(|| {
+        let ctx = Context::new(&DeviceRequest::ANY).map_err(|e| e.to_string())?;
+        let m = Marcher::new(&ctx).map_err(|e| format!("march pipeline: {e}"))?;
+        Ok((ctx, m))
+    })
+}
+
+fn gpu(test: &str) -> Option<&'static (Context, Marcher)> {
+    match shared() {
+        Ok(c) => Some(c),
+        Err(e) => {
+            let msg = format!("SKIP {test}: no Vulkan device: {e}");
+            if require_gpu() {
+                panic!("{msg}, and SHELLMARCH_REQUIRE_GPU=1");
+            }
+            use std::io::Write as _;
+            let _ = writeln!(std::io::stderr(), "{msg}");
+            None
+        }
+    }
+}
+
+fn log(msg: String) {
+    use std::io::Write as _;
+    let _ = writeln!(std::io::stderr(), "{msg}");
+}
+
+// ---------------------------------------------------------------------------------------------
+// Camera: the pinhole of crates/render/src/camera.rs (Camera::basis + RayGen::dir), f64.
+
+fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+fn cross3(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+fn norm(a: [f64; 3]) -> [f64; 3] {
+    let l = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
+    [a[0] / l, a[1] / l, a[2] / l]
+}
+
+#[derive(Clone, Copy)]
+struct Pinhole {
+    eye: [f64; 3],
+    f: [f64; 3],
+    r: [f64; 3],
+    u: [f64; 3],
+    w: u32,
+    h: u32,
+}
+
+impl Pinhole {
+    fn new(eye: [f64; 3], target: [f64; 3], up: [f64; 3], fovy_deg: f64, w: u32, h: u32) -> Self {
+        let f = norm(sub(target, eye));
+        let r = norm(cross3(f, up));
+        let u = cross3(r, f);
+        let th = (fovy_deg.to_radians() * 0.5).tan();
+        let aspect = w as f64 / h as f64;
+        Pinhole {
+            eye,
+            f,
+            r: r.map(|x| x * th * aspect),
+            u: u.map(|x| x * th),
+            w,
+            h,
+        }
+    }
+    /// `Camera::framing`: bounds seen from (1, −1.5, 0.75), z up, fovy 35°.
+    fn framing(b: &[f64; 6], w: u32, h: u32) -> Self {
+        let c = [
+            0.5 * (b[0] + b[3]),
+            0.5 * (b[1] + b[4]),
+            0.5 * (b[2] + b[5]),
+        ];
+        let r =
+            0.5 * ((b[3] - b[0]).powi(2) + (b[4] - b[1]).powi(2) + (b[5] - b[2]).powi(2)).sqrt();
+        let fovy: f64 = 35.0;
+        let aspect = w as f64 / h as f64;
+        let half = (fovy.to_radians() * 0.5)
+            .tan()
+            .min((fovy.to_radians() * 0.5).tan() * aspect);
+        let dist = r / half.atan().sin() * 1.05;
+        let dir = norm([1.0, -1.5, 0.75]);
+        let eye = [
+            c[0] + dist * dir[0],
+            c[1] + dist * dir[1],
+            c[2] + dist * dir[2],
+        ];
+        Pinhole::new(eye, c, [0.0, 0.0, 1.0], fovy, w, h)
+    }
+    fn dir(&self, i: u32, j: u32) -> [f64; 3] {
+        let x = 2.0 * (i as f64 + 0.5) / self.w as f64 - 1.0;
+        let y = 1.0 - 2.0 * (j as f64 + 0.5) / self.h as f64;
+        norm([
+            self.f[0] + x * self.r[0] + y * self.u[0],
+            self.f[1] + x * self.r[1] + y * self.u[1],
+            self.f[2] + x * self.r[2] + y * self.u[2],
+        ])
+    }
+    fn gpu(&self) -> GpuCamera {
+        GpuCamera::from_fn(self.eye, self.w, self.h, |i, j| self.dir(i, j))
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Scene: one cluster with topology, shell BVH, scalar, GPU frame.
+
+struct Scene {
+    cluster: Cluster,
+    topo: Topology,
+    bvh: ShellBvh,
+    scalar: Vec<f64>,
+    association: Association,
+    bounds: [f64; 6],
+    frame: GpuFrame,
+}
+
+impl Scene {
+    fn new(mesh: Mesh, field: &str) -> Scene {
+        let mut cluster = mesh.clusters.into_iter().next().expect("one cluster");
+        let f = cluster
+            .fields
+            .iter()
+            .position(|f| f.name == field)
+            .expect("field");
+        let f = cluster.fields.swap_remove(f);
+        Scene::with_scalar(cluster, f.values, f.association)
+    }
+    fn with_scalar(cluster: Cluster, scalar: Vec<f64>, association: Association) -> Scene {
+        let topo = shellmarch_topology::build(&cluster).expect("topology");
+        let tris: Vec<[u32; 3]> = topo.shell.tris.iter().map(|t| t.v).collect();
+        let bvh = ShellBvh::build(&cluster.positions, &tris);
+        let bounds = cluster.bounds().unwrap();
+        let extent = (0..3)
+            .map(|k| bounds[k + 3] - bounds[k])
+            .fold(0.0, f64::max);
+        let frame = GpuFrame::for_cluster(&bounds, GpuFrame::quantum_exp_for_extent(extent));
+        Scene {
+            cluster,
+            topo,
+            bvh,
+            scalar,
+            association,
+            bounds,
+            frame,
+        }
+    }
+    fn marcher(&self) -> MarchCluster<'_> {
+        MarchCluster::new(
+            &self.cluster,
+            &self.topo.conn,
+            &self.scalar,
+            self.association,
+        )
+    }
+    fn upload(&self, ctx: &Context) -> GpuCluster {
+        GpuCluster::upload(
+            ctx,
+            &self.cluster,
+            &self.topo.conn,
+            &self.scalar,
+            self.association,
+            &self.frame,
+        )
+        .expect("upload")
+    }
+
+    /// Segments of every pixel, as `render_fragments` finds them (one cluster, f64).
+    fn segments(&self, cam: &Pinhole) -> Vec<Seg> {
+        let gid = &self.cluster.global_ids;
+        let mut out = Vec::new();
+        for j in 0..cam.h {
+            for i in 0..cam.w {
+                let d = cam.dir(i, j);
+                let ray = RayFrame::new(cam.eye, d);
+                let cross = |tri: u32| {
+                    let st = self.topo.shell.tris[tri as usize];
+                    let g = [
+                        gid[st.v[0] as usize],
+                        gid[st.v[1] as usize],
+                        gid[st.v[2] as usize],
+                    ];
+                    crossing(&ray, *self.bvh.triangle(tri), g)
+                };
+                let mut t = 0.0f64;
+                for _ in 0..1000 {
+                    let t_prev = t;
+                    let exit = self.bvh.trace_with(cam.eye, d, |tri| match cross(tri) {
+                        Some((tt, Crossing::Exit)) if tt > t_prev => Some(tt),
+                        _ => None,
+                    });
+                    let Some(exit) = exit else { break };
+                    let pe = ray.at(exit.t);
+                    // frame.rs: the nearest entry in [t_prev, exit.t), with the `eps` tolerance
+                    // for coincident crossings at shell vertices and edges.
+                    let eps = 1e-10 * exit.t.abs().max(1.0);
+                    let back =
+                        self.bvh
+                            .trace_with(pe, [-d[0], -d[1], -d[2]], |tri| match cross(tri) {
+                                Some((tt, Crossing::Entry))
+                                    if tt >= t_prev - eps && tt < exit.t - eps =>
+                                {
+                                    Some(exit.t - tt)
+                                }
+                                _ => None,
+                            });
+                    let Some(back) = back else {
+                        let touch =
+                            self.bvh.trace_with(pe, [-d[0], -d[1], -d[2]], |tri| {
+                                match cross(tri) {
+                                    Some((tt, Crossing::Entry)) if (tt - exit.t).abs() <= eps => {
+                                        Some((exit.t - tt).abs())
+                                    }
+                                    _ => None,
+                                }
+                            });
+                        if touch.is_none() && t_prev == 0.0 {
+                            // The eye is inside the cluster: a segment from the eye, no entry face.
+                            let ex = self.topo.shell.tris[exit.tri as usize];
+                            let ef = self.topo.shell.face[exit.tri as usize] as usize;
+                            let mc = self.marcher();
+                            if let Some(rec0) = mc.locate_origin(&ray, ex.rec, ef, exit.t, 100_000)
+                            {
+                                out.push(Seg {
+                                    pixel: j * cam.w + i,
+                                    ray,
+                                    rec: rec0,
+                                    face: u32::MAX,
+                                    t_in: 0.0,
+                                    t_exit: exit.t,
+                                });
+                            }
+                        }
+                        t = exit.t;
+                        continue;
+                    };
+                    let t_in = cross(back.tri)
+                        .map_or(exit.t - back.t, |c| c.0)
+                        .max(t_prev)
+                        .min(exit.t);
+                    let tri = self.topo.shell.tris[back.tri as usize];
+                    let face = self.topo.shell.face[back.tri as usize] as u32;
+                    out.push(Seg {
+                        pixel: j * cam.w + i,
+                        ray,
+                        rec: tri.rec,
+                        face,
+                        t_in,
+                        t_exit: exit.t,
+                    });
+                    t = exit.t;
+                }
+            }
+        }
+        out
+    }
+}
+
+#[derive(Clone, Copy)]
+struct Seg {
+    pixel: u32,
+    ray: RayFrame,
+    rec: u32,
+    face: u32,
+    t_in: f64,
+    t_exit: f64,
+}
+
+fn gpu_segments(segs: &[Seg]) -> Vec<GpuSegment> {
+    segs.iter()
+        .map(|s| GpuSegment {
+            pixel: s.pixel,
+            cluster: 0,
+            rec: s.rec,
+            face: s.face,
+            t_in: s.t_in as f32,
+            t_exit: s.t_exit as f32,
+            pad: [0; 2],
+        })
+        .collect()
+}
+
+fn cpu_march(sc: &Scene, segs: &[Seg], prm: &MarchParams) -> Vec<SegmentResult> {
+    let mc = sc.marcher();
+    segs.iter()
+        .map(|s| {
+            if s.face == u32::MAX {
+                mc.march_from_origin(&s.ray, s.rec, prm)
+            } else {
+                mc.march(&s.ray, s.rec, s.face as usize, s.t_in, prm)
+            }
+        })
+        .collect()
+}
+
+fn gpu_march(
+    ctx: &Context,
+    m: &Marcher,
+    sc: &Scene,
+    segs: &[Seg],
+    cam: &Pinhole,
+    prm: &MarchParams,
+) -> MarchOutput {
+    let gc = sc.upload(ctx);
+    let gp = GpuMarchParams::new(prm).expect("gpu params");
+    let out = m
+        .march(ctx, &gc, &gpu_segments(segs), &cam.gpu(), &gp)
+        .expect("march");
+    assert_eq!(out.fragments.len(), segs.len());
+    for (k, (f, s)) in out.fragments.iter().zip(segs).enumerate() {
+        assert_eq!(f.depth, s.t_in as f32, "segment {k}: depth is t_in");
+        assert_eq!(f.cluster, 0, "segment {k}: cluster");
+    }
+    out
+}
+
+fn params(mode: Mode, tf: TransferFunction) -> MarchParams {
+    MarchParams {
+        mode,
+        tf,
+        early_termination: 0.99,
+        max_steps: 100_000,
+    }
+}
+
+/// A ramp over the scalar's range, opaque enough that many rays get to alpha ~0.3–0.99.
+fn ramp_tf(values: &[f64], unit_distance: f64) -> TransferFunction {
+    let (lo, hi) = shellmarch_mesh::finite_range(values).unwrap();
+    TransferFunction {
+        range: [lo, hi],
+        points: vec![
+            [0.0, 0.1, 0.2, 1.0, 0.05],
+            [0.3, 0.0, 1.0, 0.3, 0.2],
+            [0.6, 1.0, 0.8, 0.0, 0.05],
+            [1.0, 1.0, 0.0, 0.0, 0.6],
+        ],
+        unit_distance,
+    }
+}
+
+fn unit_tf() -> TransferFunction {
+    TransferFunction {
+        range: [0.0, 1.0],
+        points: vec![[0.0, 1.0, 1.0, 1.0, 0.5], [1.0, 1.0, 1.0, 1.0, 0.5]],
+        unit_distance: 1.0,
+    }
+}
+
+/// The chord of the ray through the box `b` (slab method, f64).
+fn slab_chord(b: &[f64; 6], o: [f64; 3], d: [f64; 3]) -> f64 {
+    let (mut t0, mut t1) = (f64::NEG_INFINITY, f64::INFINITY);
+    for k in 0..3 {
+        if d[k] == 0.0 {
+            if o[k] < b[k] || o[k] > b[k + 3] {
+                return 0.0;
+            }
+            continue;
+        }
+        let a = (b[k] - o[k]) / d[k];
+        let c = (b[k + 3] - o[k]) / d[k];
+        t0 = t0.max(a.min(c));
+        t1 = t1.min(a.max(c));
+    }
+    (t1 - t0).max(0.0)
+}
+
+fn lander_scene() -> Scene {
+    let m = lander(&LanderParams {
+        elements: 5000,
+        clusters: 1,
+        partition: Partition::Sfc,
+        seed: 1,
+    })
+    .expect("lander");
+    Scene::new(m, "pressure")
+}
+
+fn extent(b: &[f64; 6]) -> f64 {
+    (0..3).map(|k| b[k + 3] - b[k]).fold(0.0, f64::max)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Tests
+
+/// PathLength through the unit cube (48 tets; one hex) equals the analytic slab chord to 1e-5,
+/// also for an axis-aligned camera whose centre row and column run exactly through grid edges,
+/// faces and vertices (exact zeros in f32 too: the eye and those vertices project to x or y = 0
+/// exactly, so the symbolic-perturbation tie rule decides). f32 budget: t ≈ 2–4 has an ulp of
+/// 2.4e-7; t_in is rounded to f32, the direction to f32 (relative 6e-8), the eye relative to the
+/// origin to f32, and each element's exit t adds a few ulp: a few 1e-6 at worst, so 1e-5.
+#[test]
+fn path_length_unit_cube_matches_analytic_chord() {
+    let Some((ctx, m)) = gpu("path_length_unit_cube_matches_analytic_chord") else {
+        return;
+    };
+    let cube = [0.0, 0.0, 0.0, 1.0, 1.0, 1.0];
+    for name in ["unit_cube_tets", "single_hex"] {
+        let sc = Scene::new(hard_case(name).unwrap(), "linear");
+        let cams = [
+            ("oblique", Pinhole::framing(&cube, 24, 20)),
+            (
+                "axis z",
+                Pinhole::new(
+                    [0.5, 0.5, -2.0],
+                    [0.5, 0.5, 0.5],
+                    [0.0, 1.0, 0.0],
+                    30.0,
+                    17,
+                    17,
+                ),
+            ),
+        ];
+        for (cname, cam) in cams {
+            let segs = sc.segments(&cam);
+            // Every pixel whose ray clearly hits the cube has exactly one segment.
+            let mut per_pixel = vec![0u32; (cam.w * cam.h) as usize];
+            for s in &segs {
+                per_pixel[s.pixel as usize] += 1;
+            }
+            let mut hit = 0;
+            for j in 0..cam.h {
+                for i in 0..cam.w {
+                    let c = slab_chord(&cube, cam.eye, cam.dir(i, j));
+                    let n = per_pixel[(j * cam.w + i) as usize];
+                    if c > 1e-6 {
+                        hit += 1;
+                        assert_eq!(n, 1, "{name} {cname}: pixel ({i},{j}) chord {c}");
+                    } else {
+                        assert_eq!(n, 0, "{name} {cname}: pixel ({i},{j}) misses");
+                    }
+                }
+            }
+            assert!(hit > 50, "{name} {cname}: only {hit} pixels hit the cube");
+            let prm = params(Mode::PathLength, unit_tf());
+            let out = gpu_march(ctx, m, &sc, &segs, &cam, &prm);
+            let mut worst = 0.0f64;
+            for (k, s) in segs.iter().enumerate() {
+                assert_eq!(out.lost[k], 0, "{name} {cname}: segment {k} lost");
+                assert!(out.steps[k] >= 1);
+                let want = slab_chord(&cube, cam.eye, s.ray.d);
+                let got = out.fragments[k].rgba[0] as f64;
+                assert_eq!(out.fragments[k].rgba[3], 0.0);
+                let d = (got - want).abs();
+                worst = worst.max(d);
+                assert!(
+                    d <= 1e-5,
+                    "{name} {cname}: pixel {} chord {got} vs {want}",
+                    s.pixel
+                );
+                // The march ends at the shell exit.
+                assert!((out.t_out[k] as f64 - s.t_exit).abs() <= 1e-5);
+            }
+            log(format!(
+                "{name} {cname}: {} segments, max |chord − analytic| {worst:.2e}",
+                segs.len()
+            ));
+        }
+    }
+}
+
+/// Volume mode, GPU (f32) vs CPU (f64) per segment, on the lander (tets, pyramids, wedges,
+/// hexes; point pressure, and a cell scalar) and on nonplanar_hex (warped quads split by the
+/// smallest-gid diagonal). Tolerance: the GPU's sample positions differ from the CPU's by f32
+/// rounding (~1e-7 relative to the eye distance), so a sample within that of an element face
+/// may be taken in the neighbour (the same point-field value up to interpolation error), and a
+/// near-tie edge test may send the f32 ray through a different element sequence. Measured on
+/// lavapipe: max |ΔRGBA| in the log line of this test (≈1e-5 typical, ≤ 2e-4 worst for point
+/// data); asserted: ≤ 2e-3 for every segment and ≤ 1e-4 for 99 % of them, step counts equal for
+/// ≥ 99 %, nothing lost on either side.
+#[test]
+fn volume_gpu_matches_cpu() {
+    let Some((ctx, m)) = gpu("volume_gpu_matches_cpu") else {
+        return;
+    };
+    let lander = lander_scene();
+    // A cell scalar on the same mesh: smooth in the element centroid.
+    let cell: Vec<f64> = lander
+        .cluster
+        .elements
+        .iter()
+        .map(|(_, _, v)| {
+            let mut c = [0.0; 3];
+            for &i in v {
+                for k in 0..3 {
+                    c[k] += lander.cluster.positions[i as usize][k] / v.len() as f64;
+                }
+            }
+            c[0] + 0.5 * c[1] - 0.25 * c[2]
+        })
+        .collect();
+    let lander_cell = Scene::with_scalar(lander.cluster.clone(), cell, Association::Cell);
+    let hexes = Scene::new(hard_case("nonplanar_hex").unwrap(), "linear");
+    for (name, sc) in [
+        ("lander", &lander),
+        ("lander cell", &lander_cell),
+        ("nonplanar_hex", &hexes),
+    ] {
+        let e = extent(&sc.bounds);
+        let cam = Pinhole::framing(&sc.bounds, 40, 32);
+        let segs = sc.segments(&cam);
+        assert!(segs.len() > 400, "{name}: {} segments", segs.len());
+        let prm = params(
+            Mode::Volume { dt: e / 300.0 },
+            ramp_tf(&sc.scalar, e / 20.0),
+        );
+        let cpu = cpu_march(sc, &segs, &prm);
+        let t0 = std::time::Instant::now();
+        let gpu = gpu_march(ctx, m, sc, &segs, &cam, &prm);
+        let secs = t0.elapsed().as_secs_f64();
+        let mut diffs = Vec::with_capacity(segs.len());
+        let mut same_steps = 0;
+        let mut opaque = 0;
+        for (k, c) in cpu.iter().enumerate() {
+            assert!(!c.lost, "{name}: CPU lost segment {k}");
+            let g = gpu.fragments[k].rgba;
+            let d = (0..4)
+                .map(|q| (g[q] as f64 - c.rgba[q]).abs())
+                .fold(0.0, f64::max);
+            assert!(
+                d <= 2e-3,
+                "{name}: segment {k} GPU {g:?} vs CPU {:?}",
+                c.rgba
+            );
+            diffs.push(d);
+            same_steps += (gpu.steps[k] == c.steps) as usize;
+            opaque += (c.rgba[3] > 0.3) as usize;
+        }
+        diffs.sort_by(f64::total_cmp);
+        let p99 = diffs[diffs.len() * 99 / 100];
+        let frac = same_steps as f64 / segs.len() as f64;
+        log(format!(
+            "{name}: {} segments, {} with alpha > 0.3, max |ΔRGBA| {:.2e}, p99 {p99:.2e}, \
+             median {:.2e}, steps equal {:.2} %, GPU march {secs:.2} s (with upload)",
+            segs.len(),
+            opaque,
+            diffs[diffs.len() - 1],
+            diffs[diffs.len() / 2],
+            100.0 * frac
+        ));
+        assert!(p99 <= 1e-4, "{name}: p99 |ΔRGBA| {p99}");
+        assert!(frac >= 0.99, "{name}: steps equal for only {frac}");
+        assert!(
+            opaque * 5 > segs.len(),
+            "{name}: too few visible segments ({opaque}) for the test to mean much"
+        );
+    }
+}
+
+/// ElementCount equals the CPU's exactly for ≥ 99.9 % of segments (a miss needs an f32 ray on
+/// the other side of an edge than the f64 ray).
+#[test]
+fn element_count_matches_cpu() {
+    let Some((ctx, m)) = gpu("element_count_matches_cpu") else {
+        return;
+    };
+    let lander = lander_scene();
+    let hexes = Scene::new(hard_case("nonplanar_hex").unwrap(), "linear");
+    let tets = Scene::new(hard_case("unit_cube_tets").unwrap(), "linear");
+    for (name, sc) in [
+        ("lander", &lander),
+        ("nonplanar_hex", &hexes),
+        ("unit_cube_tets", &tets),
+    ] {
+        let cam = Pinhole::framing(&sc.bounds, 48, 40);
+        let segs = sc.segments(&cam);
+        let prm = params(Mode::ElementCount, unit_tf());
+        let cpu = cpu_march(sc, &segs, &prm);
+        let gpu = gpu_march(ctx, m, sc, &segs, &cam, &prm);
+        let mut equal = 0;
+        let mut total_steps = 0u64;
+        for (k, c) in cpu.iter().enumerate() {
+            assert!(!c.lost);
+            assert_eq!(gpu.lost[k], 0, "{name}: GPU lost segment {k}");
+            let g = gpu.fragments[k].rgba[0];
+            assert_eq!(g, gpu.steps[k] as f32, "count = steps");
+            equal += (g as f64 == c.rgba[0]) as usize;
+            total_steps += c.steps as u64;
+        }
+        let frac = equal as f64 / segs.len() as f64;
+        log(format!(
+            "{name}: {} segments, {total_steps} element steps, counts equal {:.3} %",
+            segs.len(),
+            100.0 * frac
+        ));
+        assert!(
+            total_steps > 2 * segs.len() as u64,
+            "{name}: rays too short"
+        );
+        assert!(frac >= 0.999, "{name}: counts equal for only {frac}");
+    }
+}
+
+/// `max_steps = 3`: segments that need more elements are flagged lost (step limit) after
+/// exactly 3 steps and the dispatch terminates; shorter ones are not. Bad records are flagged.
+#[test]
+fn step_limit_flags_long_segments() {
+    let Some((ctx, m)) = gpu("step_limit_flags_long_segments") else {
+        return;
+    };
+    let sc = lander_scene();
+    let cam = Pinhole::framing(&sc.bounds, 32, 24);
+    let segs = sc.segments(&cam);
+    let mut prm = params(Mode::ElementCount, unit_tf());
+    let full = cpu_march(&sc, &segs, &prm);
+    prm.max_steps = 3;
+    let gpu = gpu_march(ctx, m, &sc, &segs, &cam, &prm);
+    let mut long = 0;
+    for (k, f) in full.iter().enumerate() {
+        if f.steps > 3 {
+            long += 1;
+            assert_eq!(
+                gpu.lost[k],
+                lost::STEP_LIMIT,
+                "segment {k} ({} steps)",
+                f.steps
+            );
+            assert_eq!(gpu.steps[k], 3);
+            assert_eq!(gpu.fragments[k].rgba[0], 3.0);
+        } else {
+            assert_eq!(gpu.lost[k], 0, "segment {k} ({} steps)", f.steps);
+            assert_eq!(gpu.steps[k], f.steps);
+        }
+    }
+    assert!(long * 2 > segs.len(), "only {long} long segments");
+
+    // Invalid inputs: an element index past the end, an entry face past the type's faces.
+    let gc = sc.upload(ctx);
+    let gp = GpuMarchParams::new(&prm).unwrap();
+    let mut bad = gpu_segments(&segs[..2]);
+    let ntets = sc.cluster.elements.count(ElemType::Tet) as u32;
+    bad[0].rec = shellmarch_topology::pack(ElemType::Tet, ntets);
+    bad[1].face = 6;
+    let out = m.march(ctx, &gc, &bad, &cam.gpu(), &gp).unwrap();
+    assert_eq!(out.lost, vec![lost::BAD_INPUT; 2]);
+    assert_eq!(out.steps, vec![0; 2]);
+}
+
+/// What the GPU does not do is refused up front.
+#[test]
+fn unsupported_parameters_are_rejected() {
+    let mut prm = params(Mode::Exact, unit_tf());
+    assert!(
+        GpuMarchParams::new(&prm).is_err(),
+        "Exact is not on the GPU"
+    );
+    prm.mode = Mode::Volume { dt: 0.0 };
+    assert!(GpuMarchParams::new(&prm).is_err());
+    prm.mode = Mode::PathLength;
+    prm.tf.points = vec![[0.0, 0.0, 0.0, 0.0, 0.0]; MAX_TF_POINTS + 1];
+    assert!(GpuMarchParams::new(&prm).is_err());
+    prm.tf = unit_tf();
+    assert!(GpuMarchParams::new(&prm).is_ok());
+}

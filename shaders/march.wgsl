@@ -1,0 +1,776 @@
+// GPU element marcher: one invocation per ray segment, the twin of crates/march/src/lib.rs
+// (`MarchCluster::march`). From the segment's entry element and face it walks element to element
+// through the neighbour table, finds each element's exit face with 2-D orientation tests in the
+// ray-centric frame (Duff et al.'s basis), and integrates the chord into a fragment.
+//
+// Tie rules are the CPU's, made exact in f32:
+// - `edge_pos` compares the two products of the edge function instead of subtracting them, so
+//   E(a, b) = −E(b, a) holds bit for bit even if the compiler contracts to FMA or flushes
+//   denormals; exact zeros fall back to the symbolic perturbation (dy, dx) and then to the
+//   vertices' gid ranks (order-preserving ranks of the global ids, see march.rs).
+// - quads split along the diagonal through the vertex with the smallest gid rank (first one on
+//   ties), as `shellmarch_topology::split_quad`;
+// - the exit face is the nearest candidate with t >= t_in − tol, first in VTK face order on ties,
+//   the entry face excluded if it is a triangle (a warped entry quad can fold: its other half may
+//   be the exit); the neighbour's entry face is the one with the same vertex set;
+// - samples lie on the global grid t_k = k·dt; those with t0 <= k·dt < t1 belong to the element
+//   (k·dt is computed one way everywhere, so adjacent elements never share or drop a sample).
+//
+// Positions are f32 relative to the cluster's GpuFrame origin; the ray origin (eye − origin) is
+// computed in f64 on the host. Every loop is bounded: elements by `max_steps`, samples by
+// `max_samples`, Newton by 16 iterations, the transfer-function search by its point count.
+
+@group(0) @binding(0) var<storage, read> segments: array<Segment>;
+// One unit direction per pixel (xyz; w unused).
+@group(0) @binding(1) var<storage, read> dirs: array<vec4<f32>>;
+// Vertex positions relative to the cluster origin, 3 floats per vertex.
+@group(0) @binding(2) var<storage, read> positions: array<f32>;
+// Rank of each vertex's global id among the cluster's vertices (order-preserving).
+@group(0) @binding(3) var<storage, read> gid_rank: array<u32>;
+// Element vertex indices, VTK order, all types in one array: type t starts at elem_base[t] and
+// has num_vertices(t) u32 per element.
+@group(0) @binding(4) var<storage, read> elems: array<u32>;
+// Flat neighbour table: neighbors[nb_base[t] + i * num_faces(t) + f] (packed record or NONE).
+@group(0) @binding(5) var<storage, read> neighbors: array<u32>;
+// The scalar per vertex (Point) or per element in element order (Cell).
+@group(0) @binding(6) var<storage, read> scalars: array<f32>;
+// Transfer-function control points, 5 floats each: normalised s, r, g, b, a.
+@group(0) @binding(7) var<storage, read> tf_points: array<f32>;
+@group(0) @binding(8) var<storage, read_write> out_fragments: array<Fragment>;
+@group(0) @binding(9) var<storage, read_write> out_results: array<MarchResult>;
+
+// Push constants, 128 bytes (Rust twin: `MarchPush` in crates/gpu/src/march.rs).
+struct MarchPush {
+    // Ray origin (eye) relative to the cluster origin.
+    eye: vec3<f32>,
+    segment_count: u32,
+    // 0 volume, 1 path length, 2 element count.
+    mode: u32,
+    max_steps: u32,
+    dt: f32,
+    // dt / unit_distance.
+    alpha_exp: f32,
+    early_termination: f32,
+    tf_lo: f32,
+    // hi − lo of the transfer-function range (<= 0: every scalar normalises to 0.5).
+    tf_w: f32,
+    tf_count: u32,
+    // 0 point, 1 cell.
+    association: u32,
+    pixel_count: u32,
+    // Upper bound on samples per segment (Volume).
+    max_samples: u32,
+    pad0: u32,
+    elem_base: vec4<u32>,
+    nb_base: vec4<u32>,
+    // Element-order offset of each type (cell scalars).
+    cell_base: vec4<u32>,
+    elem_count: vec4<u32>,
+}
+
+// Per-segment diagnostics (Rust twin: `MarchResult`).
+struct MarchResult {
+    // Elements visited.
+    steps: u32,
+    // 0 ok, else LOST_* below.
+    lost: u32,
+    // Ray parameter where the march left the cluster (or stopped).
+    t_out: f32,
+    pad0: u32,
+}
+
+var<immediate> prm: MarchPush;
+
+const NONE: u32 = 0xffffffffu;
+const LOST_NO_EXIT: u32 = 1u;
+const LOST_NO_MATCH: u32 = 2u;
+const LOST_STEP_LIMIT: u32 = 3u;
+const LOST_BAD_INPUT: u32 = 4u;
+const LOST_SAMPLE_LIMIT: u32 = 5u;
+
+const MODE_VOLUME: u32 = 0u;
+const MODE_PATH_LENGTH: u32 = 1u;
+const MODE_ELEMENT_COUNT: u32 = 2u;
+
+// The CPU clamps opacity to 1 − 1e-9; in f32 that is kept as a floor on 1 − a.
+const MIN_TRANSMIT: f32 = 1e-9;
+
+// Faces in VTK order, counter-clockwise seen from outside (crates/mesh/src/elem.rs); a
+// triangle has 255 in its 4th slot. Tets at 0, pyramids at 4, wedges at 9, hexes at 14.
+const FACES = array<vec4<u32>, 20>(
+    vec4<u32>(0u, 1u, 3u, 255u), vec4<u32>(1u, 2u, 3u, 255u),
+    vec4<u32>(2u, 0u, 3u, 255u), vec4<u32>(0u, 2u, 1u, 255u),
+    vec4<u32>(0u, 3u, 2u, 1u), vec4<u32>(0u, 1u, 4u, 255u), vec4<u32>(1u, 2u, 4u, 255u),
+    vec4<u32>(2u, 3u, 4u, 255u), vec4<u32>(3u, 0u, 4u, 255u),
+    vec4<u32>(0u, 2u, 1u, 255u), vec4<u32>(3u, 4u, 5u, 255u), vec4<u32>(0u, 1u, 4u, 3u),
+    vec4<u32>(1u, 2u, 5u, 4u), vec4<u32>(2u, 0u, 3u, 5u),
+    vec4<u32>(0u, 4u, 7u, 3u), vec4<u32>(1u, 2u, 6u, 5u), vec4<u32>(0u, 1u, 5u, 4u),
+    vec4<u32>(3u, 7u, 6u, 2u), vec4<u32>(0u, 3u, 2u, 1u), vec4<u32>(4u, 5u, 6u, 7u),
+);
+
+fn face_start(t: u32) -> u32 {
+    return select(select(select(14u, 9u, t == 2u), 4u, t == 1u), 0u, t == 0u);
+}
+fn num_faces(t: u32) -> u32 {
+    return select(select(5u, 6u, t == 3u), 4u, t == 0u);
+}
+fn num_vertices(t: u32) -> u32 {
+    return select(select(select(8u, 6u, t == 2u), 5u, t == 1u), 4u, t == 0u);
+}
+fn face_slots(t: u32, f: u32) -> vec4<u32> {
+    var table = FACES;
+    return table[min(face_start(t) + f, 19u)];
+}
+
+// The ray: origin relative to the cluster origin, unit direction, ray-centric basis.
+var<private> ray_o: vec3<f32>;
+var<private> ray_d: vec3<f32>;
+var<private> ray_u: vec3<f32>;
+var<private> ray_v: vec3<f32>;
+
+// The current element: type, index, vertex ids, gid ranks, ray-centric coordinates, and
+// positions relative to its vertex 0 (for the inverse isoparametric map).
+var<private> e_type: u32;
+var<private> e_index: u32;
+var<private> e_ids: array<u32, 8>;
+var<private> e_rank: array<u32, 8>;
+var<private> e_p: array<vec3<f32>, 8>;
+var<private> e_w: array<vec3<f32>, 8>;
+var<private> e_origin: vec3<f32>;
+
+// Accumulator: premultiplied colour, transmittance, additive value, samples left.
+var<private> acc_rgb: vec3<f32>;
+var<private> acc_trans: f32;
+var<private> acc_value: f32;
+var<private> samples_left: u32;
+
+fn is_finite(x: f32) -> bool {
+    return (bitcast<u32>(x) & 0x7f800000u) != 0x7f800000u;
+}
+
+fn position(v: u32) -> vec3<f32> {
+    return vec3<f32>(positions[3u * v], positions[3u * v + 1u], positions[3u * v + 2u]);
+}
+
+// Duff et al.'s branchless orthonormal basis (RayFrame::new).
+fn set_ray(o: vec3<f32>, d: vec3<f32>) {
+    ray_o = o;
+    ray_d = d;
+    let sign = select(-1.0, 1.0, d.z >= 0.0);
+    let a = -1.0 / (sign + d.z);
+    let b = d.x * d.y * a;
+    ray_u = vec3<f32>(1.0 + sign * d.x * d.x * a, sign * b, -sign * d.x);
+    ray_v = vec3<f32>(b, sign + d.y * d.y * a, -d.y);
+}
+
+fn project(p: vec3<f32>) -> vec3<f32> {
+    let q = p - ray_o;
+    return vec3<f32>(
+        q.x * ray_u.x + q.y * ray_u.y + q.z * ray_u.z,
+        q.x * ray_v.x + q.y * ray_v.y + q.z * ray_v.z,
+        q.x * ray_d.x + q.y * ray_d.y + q.z * ray_d.z,
+    );
+}
+
+fn load(t: u32, i: u32) {
+    e_type = t;
+    e_index = i;
+    let n = num_vertices(t);
+    let base = prm.elem_base[t] + i * n;
+    let v0 = elems[base];
+    e_origin = position(v0);
+    for (var k = 0u; k < 8u; k++) {
+        if k >= n {
+            break;
+        }
+        let v = elems[base + k];
+        let p = position(v);
+        e_ids[k] = v;
+        e_rank[k] = gid_rank[v];
+        e_p[k] = project(p);
+        // Exact: both are f32 on the same snapped grid, close to each other.
+        e_w[k] = p - e_origin;
+    }
+}
+
+// |x| as (24-bit mantissa with the implicit bit, biased exponent); zero and subnormals (which
+// GPUs may flush anyway) give (0, 0).
+fn mant_exp(x: f32) -> vec2<u32> {
+    let bits = bitcast<u32>(x) & 0x7fffffffu;
+    let e = bits >> 23u;
+    if e == 0u {
+        return vec2<u32>(0u);
+    }
+    return vec2<u32>((bits & 0x7fffffu) | 0x800000u, e);
+}
+
+// The exact magnitude of x·y as (effective exponent, high 24 bits, low 24 bits) of the
+// normalised 48-bit mantissa product; zero is (0, 0, 0).
+fn mag_prod(x: f32, y: f32) -> vec3<u32> {
+    let mx = mant_exp(x);
+    let my = mant_exp(y);
+    if mx.x == 0u || my.x == 0u {
+        return vec3<u32>(0u);
+    }
+    let a1 = mx.x >> 12u;
+    let a0 = mx.x & 0xfffu;
+    let b1 = my.x >> 12u;
+    let b0 = my.x & 0xfffu;
+    let p0 = a0 * b0;
+    let p1 = a1 * b0 + a0 * b1;
+    let p2 = a1 * b1;
+    var lo = p0 + ((p1 & 0xfffu) << 12u);
+    var hi = p2 + (p1 >> 12u) + (lo >> 24u);
+    lo = lo & 0xffffffu;
+    // The product is in [2^46, 2^48): normalise to a leading bit at 47.
+    var e = mx.y + my.y + 1u;
+    if hi < 0x800000u {
+        hi = (hi << 1u) | (lo >> 23u);
+        lo = (lo << 1u) & 0xffffffu;
+        e -= 1u;
+    }
+    return vec3<u32>(e, hi, lo);
+}
+
+// Sign of x·y − z·w computed exactly (−1, 0, 1); only called when the rounded products are
+// equal, which says nothing about the exact ones.
+fn cmp_prod(x: f32, y: f32, z: f32, w: f32) -> i32 {
+    let m1 = mag_prod(x, y);
+    let m2 = mag_prod(z, w);
+    let neg1 = (m1.y != 0u) && ((x < 0.0) != (y < 0.0));
+    let neg2 = (m2.y != 0u) && ((z < 0.0) != (w < 0.0));
+    // Compare magnitudes lexicographically (exponent, high, low).
+    var c = 0;
+    if m1.x != m2.x {
+        c = select(-1, 1, m1.x > m2.x);
+    } else if m1.y != m2.y {
+        c = select(-1, 1, m1.y > m2.y);
+    } else if m1.z != m2.z {
+        c = select(-1, 1, m1.z > m2.z);
+    }
+    let z1 = m1.y == 0u;
+    let z2 = m2.y == 0u;
+    if z1 && z2 {
+        return 0;
+    }
+    if z1 {
+        return select(-1, 1, neg2);
+    }
+    if z2 {
+        return select(1, -1, neg1);
+    }
+    if neg1 != neg2 {
+        return select(1, -1, neg1);
+    }
+    return select(c, -c, neg1);
+}
+
+// Is the ray on the positive (left) side of directed edge a→b of projected points, i.e. is
+// E(a, b) = a.x·b.y − a.y·b.x > 0? Decided exactly, so E(a, b) = −E(b, a) and every decision is
+// the one the (f32) projected points really have: if the correctly rounded products differ, so
+// do the exact ones, in the same order (rounding is monotonic, and nothing is subtracted that a
+// compiler could contract into an FMA); if they are equal, the exact 48-bit products are
+// compared. A true zero (ray through the edge or a vertex) goes to the symbolic perturbation of
+// `shellmarch_march::edge_pos`, then the gid ranks.
+fn edge_pos(a: vec3<f32>, b: vec3<f32>, ra: u32, rb: u32) -> bool {
+    let l = a.x * b.y;
+    let r = a.y * b.x;
+    if l != r {
+        return l > r;
+    }
+    let c = cmp_prod(a.x, b.y, a.y, b.x);
+    if c != 0 {
+        return c > 0;
+    }
+    if b.y != a.y {
+        return b.y < a.y;
+    }
+    if b.x != a.x {
+        return b.x > a.x;
+    }
+    return ra < rb;
+}
+
+fn pos(a: u32, b: u32) -> bool {
+    return edge_pos(e_p[a], e_p[b], e_rank[a], e_rank[b]);
+}
+
+fn ed(x: vec3<f32>, y: vec3<f32>) -> f32 {
+    return x.x * y.y - x.y * y.x;
+}
+
+// Exit through triangle (a, b, c) (slots, CCW from outside): its t, or NaN-free sentinel -1
+// with `ok` false.
+struct TriHit {
+    ok: bool,
+    t: f32,
+}
+
+fn exit_tri(a: u32, b: u32, c: u32) -> TriHit {
+    if !(pos(a, b) && pos(b, c) && pos(c, a)) {
+        return TriHit(false, 0.0);
+    }
+    let pa = e_p[a];
+    let pb = e_p[b];
+    let pc = e_p[c];
+    let wa = ed(pb, pc);
+    let wb = ed(pc, pa);
+    let wc = ed(pa, pb);
+    let s = wa + wb + wc;
+    var t: f32;
+    if s > 0.0 {
+        t = (wa * pa.z + wb * pb.z + wc * pc.z) / s;
+    } else {
+        // Ray in the face's plane (grazing): leave at the face's farthest point.
+        t = max(max(pa.z, pb.z), pc.z);
+    }
+    return TriHit(true, t);
+}
+
+struct Exit {
+    face: u32,
+    t: f32,
+}
+
+// The exit face and t, ignoring `entry`: the nearest candidate with t >= t_in − tol.
+fn exit_face(entry: u32, t_in: f32) -> Exit {
+    var best = Exit(NONE, 0.0);
+    // The CPU's 1e-12 relative tolerance, at f32 resolution.
+    let tol = 1e-6 * (abs(t_in) + 1.0);
+    let nf = num_faces(e_type);
+    for (var f = 0u; f < 6u; f++) {
+        if f >= nf {
+            break;
+        }
+        let s = face_slots(e_type, f);
+        // The entry triangle never passes the exit test (it is seen clockwise): skipping it is
+        // a shortcut, taken only for triangles; a warped quad split in two can fold so that the
+        // ray leaves through the other half of the face it came in by.
+        if f == entry && s.w == 255u {
+            continue;
+        }
+        var hits: array<TriHit, 2>;
+        hits[1] = TriHit(false, 0.0);
+        if s.w == 255u {
+            hits[0] = exit_tri(s.x, s.y, s.z);
+        } else {
+            // The diagonal through the vertex with the smallest gid (first on ties).
+            var q = array<u32, 4>(s.x, s.y, s.z, s.w);
+            var k = 0u;
+            for (var j = 1u; j < 4u; j++) {
+                if e_rank[q[j]] < e_rank[q[k]] {
+                    k = j;
+                }
+            }
+            let qa = q[k];
+            let qb = q[(k + 1u) & 3u];
+            let qc = q[(k + 2u) & 3u];
+            let qd = q[(k + 3u) & 3u];
+            hits[0] = exit_tri(qa, qb, qc);
+            hits[1] = exit_tri(qa, qc, qd);
+        }
+        for (var h = 0u; h < 2u; h++) {
+            let hit = hits[h];
+            if hit.ok && hit.t >= t_in - tol && (best.face == NONE || hit.t < best.t) {
+                best = Exit(f, hit.t);
+            }
+        }
+    }
+    return best;
+}
+
+fn sort4(x: vec4<u32>) -> vec4<u32> {
+    var a = x;
+    // Sorting network (5 compare-exchanges).
+    var lo = min(a.x, a.y); var hi = max(a.x, a.y); a.x = lo; a.y = hi;
+    lo = min(a.z, a.w); hi = max(a.z, a.w); a.z = lo; a.w = hi;
+    lo = min(a.x, a.z); hi = max(a.x, a.z); a.x = lo; a.z = hi;
+    lo = min(a.y, a.w); hi = max(a.y, a.w); a.y = lo; a.w = hi;
+    lo = min(a.y, a.z); hi = max(a.y, a.z); a.y = lo; a.z = hi;
+    return a;
+}
+
+// Vertex ids of face f of the current element, sorted (NONE in a triangle's 4th place).
+fn face_ids_sorted(f: u32) -> vec4<u32> {
+    let s = face_slots(e_type, f);
+    var w = vec4<u32>(e_ids[s.x], e_ids[s.y], e_ids[s.z], NONE);
+    if s.w != 255u {
+        w.w = e_ids[s.w];
+    }
+    return sort4(w);
+}
+
+// The face of element (t, i) with the vertex set `want` (sorted), or NONE.
+fn matching_face(want: vec4<u32>, is_quad: bool, t: u32, i: u32) -> u32 {
+    let n = num_vertices(t);
+    let base = prm.elem_base[t] + i * n;
+    let nf = num_faces(t);
+    for (var g = 0u; g < 6u; g++) {
+        if g >= nf {
+            break;
+        }
+        let s = face_slots(t, g);
+        if (s.w != 255u) != is_quad {
+            continue;
+        }
+        var h = vec4<u32>(elems[base + s.x], elems[base + s.y], elems[base + s.z], NONE);
+        if is_quad {
+            h.w = elems[base + s.w];
+        }
+        if all(sort4(h) == want) {
+            return g;
+        }
+    }
+    return NONE;
+}
+
+// ---- isoparametric interpolation (crates/march/src/shape.rs) ----
+
+var<private> sh_w: array<f32, 8>;
+var<private> sh_d: array<vec3<f32>, 8>;
+
+fn shape(t: u32, r: vec3<f32>) {
+    let u = r.x;
+    let v = r.y;
+    let w = r.z;
+    let a = 1.0 - u;
+    let b = 1.0 - v;
+    let c = 1.0 - w;
+    switch t {
+        case 0u {
+            sh_w[0] = 1.0 - u - v - w;
+            sh_w[1] = u;
+            sh_w[2] = v;
+            sh_w[3] = w;
+            sh_d[0] = vec3<f32>(-1.0, -1.0, -1.0);
+            sh_d[1] = vec3<f32>(1.0, 0.0, 0.0);
+            sh_d[2] = vec3<f32>(0.0, 1.0, 0.0);
+            sh_d[3] = vec3<f32>(0.0, 0.0, 1.0);
+        }
+        case 1u {
+            sh_w[0] = a * b * c;
+            sh_w[1] = u * b * c;
+            sh_w[2] = u * v * c;
+            sh_w[3] = a * v * c;
+            sh_w[4] = w;
+            sh_d[0] = vec3<f32>(-b * c, -a * c, -a * b);
+            sh_d[1] = vec3<f32>(b * c, -u * c, -u * b);
+            sh_d[2] = vec3<f32>(v * c, u * c, -u * v);
+            sh_d[3] = vec3<f32>(-v * c, a * c, -a * v);
+            sh_d[4] = vec3<f32>(0.0, 0.0, 1.0);
+        }
+        case 2u {
+            let s = 1.0 - u - v;
+            sh_w[0] = s * c;
+            sh_w[1] = u * c;
+            sh_w[2] = v * c;
+            sh_w[3] = s * w;
+            sh_w[4] = u * w;
+            sh_w[5] = v * w;
+            sh_d[0] = vec3<f32>(-c, -c, -s);
+            sh_d[1] = vec3<f32>(c, 0.0, -u);
+            sh_d[2] = vec3<f32>(0.0, c, -v);
+            sh_d[3] = vec3<f32>(-w, -w, s);
+            sh_d[4] = vec3<f32>(w, 0.0, u);
+            sh_d[5] = vec3<f32>(0.0, w, v);
+        }
+        default {
+            sh_w[0] = a * b * c;
+            sh_w[1] = u * b * c;
+            sh_w[2] = u * v * c;
+            sh_w[3] = a * v * c;
+            sh_w[4] = a * b * w;
+            sh_w[5] = u * b * w;
+            sh_w[6] = u * v * w;
+            sh_w[7] = a * v * w;
+            sh_d[0] = vec3<f32>(-b * c, -a * c, -a * b);
+            sh_d[1] = vec3<f32>(b * c, -u * c, -u * b);
+            sh_d[2] = vec3<f32>(v * c, u * c, -u * v);
+            sh_d[3] = vec3<f32>(-v * c, a * c, -a * v);
+            sh_d[4] = vec3<f32>(-b * w, -a * w, a * b);
+            sh_d[5] = vec3<f32>(b * w, -u * w, u * b);
+            sh_d[6] = vec3<f32>(v * w, u * w, u * v);
+            sh_d[7] = vec3<f32>(-v * w, a * w, a * v);
+        }
+    }
+}
+
+fn centre(t: u32) -> vec3<f32> {
+    switch t {
+        case 0u {
+            return vec3<f32>(0.25, 0.25, 0.25);
+        }
+        case 1u {
+            return vec3<f32>(0.5, 0.5, 0.2);
+        }
+        case 2u {
+            return vec3<f32>(1.0 / 3.0, 1.0 / 3.0, 0.5);
+        }
+        default {
+            return vec3<f32>(0.5, 0.5, 0.5);
+        }
+    }
+}
+
+fn clamp_reference(t: u32, r: vec3<f32>) -> vec3<f32> {
+    let c = clamp(r, vec3<f32>(0.0), vec3<f32>(1.0));
+    if t == 0u {
+        let s = c.x + c.y + c.z;
+        if s > 1.0 {
+            return c / s;
+        }
+    } else if t == 2u {
+        let s = c.x + c.y;
+        if s > 1.0 {
+            return vec3<f32>(c.x / s, c.y / s, c.z);
+        }
+    }
+    return c;
+}
+
+fn det3(c0: vec3<f32>, c1: vec3<f32>, c2: vec3<f32>) -> f32 {
+    return dot(c0, cross(c1, c2));
+}
+
+// Damped Newton from the centre (shape::locate); leaves the weights in sh_w.
+// `q` is relative to the element's vertex 0, like e_w.
+fn locate(t: u32, q: vec3<f32>) {
+    let n = num_vertices(t);
+    var r = centre(t);
+    for (var it = 0u; it < 16u; it++) {
+        shape(t, r);
+        var x = vec3<f32>(0.0);
+        // Jacobian columns: ∂x/∂u, ∂x/∂v, ∂x/∂w.
+        var ju = vec3<f32>(0.0);
+        var jv = vec3<f32>(0.0);
+        var jw = vec3<f32>(0.0);
+        for (var i = 0u; i < 8u; i++) {
+            if i >= n {
+                break;
+            }
+            let p = e_w[i];
+            x += sh_w[i] * p;
+            ju += p * sh_d[i].x;
+            jv += p * sh_d[i].y;
+            jw += p * sh_d[i].z;
+        }
+        let f = x - q;
+        let d = det3(ju, jv, jw);
+        if !(abs(d) > 0.0) || !is_finite(d) {
+            break;
+        }
+        // Cramer's rule.
+        let dr = vec3<f32>(det3(f, jv, jw), det3(ju, f, jw), det3(ju, jv, f)) / d;
+        let mx = max(max(abs(dr.x), abs(dr.y)), abs(dr.z));
+        if !is_finite(mx) {
+            break;
+        }
+        var step = 1.0;
+        if mx > 0.5 {
+            step = 0.5 / mx;
+        }
+        r -= step * dr;
+        // The CPU stops at 1e-12 in f64; this is f32's converged level.
+        if mx * step < 1e-6 {
+            break;
+        }
+    }
+    shape(t, clamp_reference(t, r));
+}
+
+fn scalar_at(ts: f32) -> f32 {
+    if prm.association == 1u {
+        return scalars[prm.cell_base[e_type] + e_index];
+    }
+    let q = (ray_o - e_origin) + ts * ray_d;
+    locate(e_type, q);
+    let n = num_vertices(e_type);
+    var s = 0.0;
+    for (var k = 0u; k < 8u; k++) {
+        if k >= n {
+            break;
+        }
+        s += sh_w[k] * scalars[e_ids[k]];
+    }
+    return s;
+}
+
+// ---- transfer function (crates/march/src/optics.rs) ----
+
+fn tf_x(k: u32) -> f32 {
+    return tf_points[5u * k];
+}
+fn tf_rgba(k: u32) -> vec4<f32> {
+    let b = 5u * k;
+    return vec4<f32>(tf_points[b + 1u], tf_points[b + 2u], tf_points[b + 3u], tf_points[b + 4u]);
+}
+
+// Colour and opacity at scalar s (opacity clamped to [0, 1]; 1 − a is floored separately).
+fn tf_eval(s: f32) -> vec4<f32> {
+    let n = prm.tf_count;
+    if n == 0u {
+        return vec4<f32>(0.0);
+    }
+    var x = 0.5;
+    if prm.tf_w > 0.0 {
+        x = (s - prm.tf_lo) / prm.tf_w;
+    }
+    var out: vec4<f32>;
+    if x <= tf_x(0u) || !is_finite(x) {
+        out = tf_rgba(0u);
+    } else if x >= tf_x(n - 1u) {
+        out = tf_rgba(n - 1u);
+    } else {
+        var k = 0u;
+        for (var it = 0u; it < n; it++) {
+            if k + 1u < n && tf_x(k + 1u) < x {
+                k += 1u;
+            } else {
+                break;
+            }
+        }
+        let a0 = tf_rgba(k);
+        let a1 = tf_rgba(k + 1u);
+        let w = tf_x(k + 1u) - tf_x(k);
+        var f = 1.0;
+        if w > 0.0 {
+            f = (x - tf_x(k)) / w;
+        }
+        out = a0 + f * (a1 - a0);
+    }
+    out.w = clamp(out.w, 0.0, 1.0);
+    return out;
+}
+
+fn opacity() -> f32 {
+    return 1.0 - acc_trans;
+}
+
+// Integrates [t0, t1) of the current element. Returns false when the sample budget ran out.
+fn integrate(t0: f32, t1: f32) -> bool {
+    if prm.mode == MODE_ELEMENT_COUNT {
+        acc_value += 1.0;
+        return true;
+    }
+    if prm.mode == MODE_PATH_LENGTH {
+        acc_value += t1 - t0;
+        return true;
+    }
+    let dt = prm.dt;
+    // The first k >= 1 with k·dt >= t0 (no sample at the eye), computed with the same f32
+    // product as the loop test, so adjacent elements never share or drop a sample.
+    var k = i32(ceil(t0 / dt));
+    if f32(k) * dt < t0 {
+        k += 1;
+    } else if f32(k - 1) * dt >= t0 {
+        k -= 1;
+    }
+    k = max(k, 1);
+    loop {
+        let ts = f32(k) * dt;
+        if !(ts < t1) {
+            break;
+        }
+        if samples_left == 0u {
+            return false;
+        }
+        samples_left -= 1u;
+        let c = tf_eval(scalar_at(ts));
+        if c.w > 0.0 {
+            let alpha = 1.0 - pow(max(1.0 - c.w, MIN_TRANSMIT), prm.alpha_exp);
+            acc_rgb += (acc_trans * alpha) * c.xyz;
+            acc_trans *= 1.0 - alpha;
+            if opacity() >= prm.early_termination {
+                return true;
+            }
+        }
+        k += 1;
+    }
+    return true;
+}
+
+fn finish(idx: u32, sg: Segment, steps: u32, lost: u32, t_out: f32) {
+    var rgba: vec4<f32>;
+    if prm.mode == MODE_VOLUME {
+        rgba = vec4<f32>(acc_rgb, 1.0 - acc_trans);
+    } else {
+        rgba = vec4<f32>(acc_value, acc_value, acc_value, 0.0);
+    }
+    out_fragments[idx] = Fragment(rgba, sg.t_in, sg.cluster, 0u, 0u);
+    out_results[idx] = MarchResult(steps, lost, t_out, 0u);
+}
+
+@compute @workgroup_size(64)
+fn main(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) li: u32,
+) {
+    let idx = linear_workgroup(wg, nwg) * 64u + li;
+    if idx >= prm.segment_count {
+        return;
+    }
+    let sg = segments[idx];
+    acc_rgb = vec3<f32>(0.0);
+    acc_trans = 1.0;
+    acc_value = 0.0;
+    samples_left = prm.max_samples;
+
+    var t = sg.rec & 3u;
+    var i = sg.rec >> 2u;
+    var entry = sg.face;
+    var t0 = sg.t_in;
+    // face = NONE: the segment starts at the eye inside element `rec` (no entry face).
+    if sg.rec == NONE || i >= prm.elem_count[t] || (entry >= num_faces(t) && entry != NONE)
+        || sg.pixel >= prm.pixel_count
+        || !is_finite(t0) {
+        finish(idx, sg, 0u, LOST_BAD_INPUT, t0);
+        return;
+    }
+    set_ray(prm.eye, dirs[sg.pixel].xyz);
+
+    var steps = 0u;
+    var lost = 0u;
+    loop {
+        if steps >= prm.max_steps {
+            lost = LOST_STEP_LIMIT;
+            break;
+        }
+        steps += 1u;
+        load(t, i);
+        let ex = exit_face(entry, t0);
+        if ex.face == NONE {
+            lost = LOST_NO_EXIT;
+            break;
+        }
+        let t1 = max(ex.t, t0);
+        if !integrate(t0, t1) {
+            lost = LOST_SAMPLE_LIMIT;
+            break;
+        }
+        t0 = t1;
+        if opacity() >= prm.early_termination {
+            break;
+        }
+        let nb = neighbors[prm.nb_base[t] + i * num_faces(t) + ex.face];
+        if nb == NONE {
+            break;
+        }
+        let nt = nb & 3u;
+        let ni = nb >> 2u;
+        if ni >= prm.elem_count[nt] {
+            lost = LOST_NO_MATCH;
+            break;
+        }
+        let s = face_slots(t, ex.face);
+        let nf = matching_face(face_ids_sorted(ex.face), s.w != 255u, nt, ni);
+        if nf == NONE {
+            lost = LOST_NO_MATCH;
+            break;
+        }
+        t = nt;
+        i = ni;
+        entry = nf;
+    }
+    finish(idx, sg, steps, lost, t0);
+}
