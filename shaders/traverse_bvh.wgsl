@@ -78,6 +78,8 @@ const KIND_NONE: u32 = 0u;
 const KIND_EXIT: u32 = 1u;
 const KIND_ENTRY: u32 = 2u;
 const INF: f32 = 3.0e38;
+// Segment.face flag: the eye is inside the cluster; t_in = 0, rec/face are the exit's.
+const EYE_INSIDE: u32 = 0x80000000u;
 
 struct Ray {
     o: vec3<f32>,
@@ -305,9 +307,21 @@ fn trace_pixel(pixel: u32, write: bool, base: u32, room: u32) -> u32 {
                 segments[base + n] = Segment(pixel, tp.cluster, tri.rec, tri.face, t_in, ex.t, 0u, 0u);
             }
             n += 1u;
+        } else if t_prev == 0.0 {
+            // No entry before the first exit: unless that is a touch, the eye is inside the
+            // cluster. Emit a segment from t = 0 flagged EYE_INSIDE, carrying the EXIT triangle's
+            // element and face, from which the marcher locates the eye's element (as the CPU's
+            // locate_origin walks back from the exit).
+            let touch = walk(r, KIND_ENTRY, ex.t - eps, ex.t + eps);
+            if touch.tri == 0xffffffffu {
+                if write && n < room && base + n < tp.capacity {
+                    let tri = tris[ex.tri];
+                    segments[base + n] = Segment(pixel, tp.cluster, tri.rec, EYE_INSIDE | tri.face, 0.0, ex.t, 0u, 0u);
+                }
+                n += 1u;
+            }
         }
-        // else: a touch, or no entry between the previous exit and this one (eye inside, or a
-        // hole): lost.
+        // else: a touch, or no entry between two exits (a hole in the shell): lost.
         t_prev = ex.t;
     }
     return n;

@@ -38,6 +38,12 @@ use shellmarch_vk::{
     Timings, VkError,
 };
 
+/// Flag in [`GpuSegment::face`]: the eye is inside the cluster (no entry face before the first
+/// exit, and not a touch). Such a segment starts at `t_in = 0` and carries the *exit* triangle's
+/// element (`rec`) and face (`face & !SEGMENT_EYE_INSIDE`), from which the marcher locates the
+/// eye's element by walking back (the CPU path's `locate_origin`).
+pub const SEGMENT_EYE_INSIDE: u32 = 1 << 31;
+
 /// Stack entries of the shader's walk (`STACK` in `shaders/traverse_bvh.wgsl`).
 pub const WALK_STACK: u32 = 64;
 const WG: u32 = 64;

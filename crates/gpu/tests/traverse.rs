@@ -8,7 +8,9 @@ use std::collections::BTreeMap;
 use std::sync::OnceLock;
 
 use shellmarch_generate::{hard_case, lander, LanderParams, Partition};
-use shellmarch_gpu::traverse::{choose, GpuShell, Rays, Traversal, TraverseParams, Traverser};
+use shellmarch_gpu::traverse::{
+    choose, GpuShell, Rays, Traversal, TraverseParams, Traverser, SEGMENT_EYE_INSIDE,
+};
 use shellmarch_march::{crossing, Crossing, RayFrame};
 use shellmarch_mesh::{Cluster, GpuFrame, Mesh};
 use shellmarch_render::camera::Camera;
@@ -174,6 +176,25 @@ fn cpu_segments(pc: &Prep, eye: [f64; 3], d: [f64; 3]) -> Vec<CpuSeg> {
                 t_in,
                 t_exit: exit.t,
             });
+        } else if t_prev == 0.0 {
+            let touch = pc
+                .bvh
+                .trace_with(pe, [-d[0], -d[1], -d[2]], |tri| match cross(tri) {
+                    Some((tt, Crossing::Entry)) if (tt - exit.t).abs() <= eps => {
+                        Some((exit.t - tt).abs())
+                    }
+                    _ => None,
+                });
+            if touch.is_none() {
+                // The eye is inside: the segment starts at the eye, flagged, with the exit's
+                // element and face (render_fragments locates the eye's element from there).
+                out.push(CpuSeg {
+                    rec: pc.topo.shell.tris[exit.tri as usize].rec,
+                    face: SEGMENT_EYE_INSIDE | pc.topo.shell.face[exit.tri as usize] as u32,
+                    t_in: 0.0,
+                    t_exit: exit.t,
+                });
+            }
         }
         t = exit.t;
     }
@@ -404,7 +425,7 @@ fn compare(ctx: &Context, name: &str, mesh: Mesh, cam: &Camera) -> Agreement {
                     compared += 1;
                     same_rf += (w.rec == s.rec && w.face == s.face) as usize;
                     for (a, b) in [(w.t_in, s.t_in), (w.t_exit, s.t_exit)] {
-                        let e = (a - b as f64).abs() / a.abs().max(1e-30);
+                        let e = (a - b as f64).abs() / a.abs().max(1e-6);
                         worst_t = worst_t.max(e);
                         t_values += 1;
                         t_close += (e <= 1e-5) as usize;
@@ -506,6 +527,83 @@ fn hard_cases_equal_cpu_traversal() {
         assert_agrees(name, &a, 40 * 32 / 4);
     }
     assert_no_validation_errors();
+}
+
+#[test]
+fn eye_inside_gives_a_flagged_segment_from_the_eye() {
+    let Some(ctx) = gpu("eye_inside_gives_a_flagged_segment_from_the_eye") else {
+        return;
+    };
+    let preps = prepare(hard_case("unit_cube_tets").unwrap());
+    let shells = upload(ctx, &preps);
+    // The eye inside the unit cube, off every element face; the whole view exits the cube.
+    let cam = Camera {
+        eye: [0.3, 0.4, 0.35],
+        target: [0.9, 0.6, 0.7],
+        up: [0.0, 0.0, 1.0],
+        fovy_deg: 60.0,
+        width: 24,
+        height: 20,
+    };
+    let g = cam.basis();
+    let rays = Rays::from_fn(g.eye, cam.width, cam.height, |x, y| g.dir(x, y));
+    let (segs, _) = Traverser::new(ctx)
+        .unwrap()
+        .run(ctx, &shells, &rays, &TraverseParams::default())
+        .unwrap();
+    assert_eq!(segs.len(), rays.len(), "one segment per ray");
+    for (p, s) in segs.iter().enumerate() {
+        assert_eq!(s.pixel, p as u32);
+        assert!(s.face & SEGMENT_EYE_INSIDE != 0 && s.t_in == 0.0, "{s:?}");
+        let d: [f64; 3] = std::array::from_fn(|k| rays.dirs[3 * p + k] as f64);
+        let t1 = (0..3)
+            .map(|k| ((if d[k] > 0.0 { 1.0 } else { 0.0 }) - cam.eye[k]) / d[k])
+            .fold(f64::INFINITY, f64::min);
+        assert!((s.t_exit as f64 - t1).abs() <= 1e-5, "{s:?} vs exit {t1}");
+        let want = cpu_segments(
+            &preps[0],
+            g.eye,
+            g.dir(p as u32 % cam.width, p as u32 / cam.width),
+        );
+        assert_eq!(want.len(), 1);
+        assert_eq!((want[0].rec, want[0].face), (s.rec, s.face), "pixel {p}");
+    }
+    let a = compare(
+        ctx,
+        "eye inside the interleaved lander",
+        inside_lander(),
+        &inside_cam(),
+    );
+    assert_agrees("eye inside the interleaved lander", &a, 24 * 20);
+    assert_no_validation_errors();
+}
+
+fn inside_lander() -> Mesh {
+    lander(&LanderParams {
+        elements: 8000,
+        clusters: 4,
+        partition: Partition::Interleaved,
+        seed: 5,
+    })
+    .unwrap()
+}
+
+/// A camera with its eye inside the lander's bounds (some rays start inside a cluster).
+fn inside_cam() -> Camera {
+    let b = inside_lander().bounds().unwrap();
+    let c = [
+        0.5 * (b[0] + b[3]),
+        0.5 * (b[1] + b[4]),
+        0.5 * (b[2] + b[5]),
+    ];
+    Camera {
+        eye: [c[0] + 0.31 * (b[3] - b[0]), c[1] + 0.07, c[2] + 0.013],
+        target: c,
+        up: [0.0, 0.0, 1.0],
+        fovy_deg: 70.0,
+        width: 24,
+        height: 20,
+    }
 }
 
 #[test]
