@@ -76,7 +76,8 @@ struct MarchResult {
     lost: u32,
     // Ray parameter where the march left the cluster (or stopped).
     t_out: f32,
-    pad0: u32,
+    // Exits taken within rounding of a missed face (see `exit_face`).
+    nudges: u32,
 }
 
 var<immediate> prm: MarchPush;
@@ -94,6 +95,9 @@ const MODE_ELEMENT_COUNT: u32 = 2u;
 
 // The CPU clamps opacity to 1 − 1e-9; in f32 that is kept as a floor on 1 − a.
 const MIN_TRANSMIT: f32 = 1e-9;
+
+// Relative tolerance of the nudged exit (≈ 64 f32 ulps).
+const NUDGE_REL: f32 = 4e-6;
 
 // Faces in VTK order, counter-clockwise seen from outside (crates/mesh/src/elem.rs); a
 // triangle has 255 in its 4th slot. Tets at 0, pyramids at 4, wedges at 9, hexes at 14.
@@ -137,6 +141,11 @@ var<private> e_rank: array<u32, 8>;
 var<private> e_p: array<vec3<f32>, 8>;
 var<private> e_w: array<vec3<f32>, 8>;
 var<private> e_origin: vec3<f32>;
+// How far (world units, across the ray) a face may be missed and still be taken as the exit
+// when no face passes (see `exit_face`): a few hundred f32 ulps of the vertices' distances.
+var<private> e_nudge_tol: f32;
+// Exits taken that way in this segment.
+var<private> nudges: u32;
 
 // Accumulator: premultiplied colour, transmittance, additive value, samples left.
 var<private> acc_rgb: vec3<f32>;
@@ -179,6 +188,7 @@ fn load(t: u32, i: u32) {
     let base = prm.elem_base[t] + i * n;
     let v0 = elems[base];
     e_origin = position(v0);
+    var far = 0.0;
     for (var k = 0u; k < 8u; k++) {
         if k >= n {
             break;
@@ -188,9 +198,11 @@ fn load(t: u32, i: u32) {
         e_ids[k] = v;
         e_rank[k] = gid_rank[v];
         e_p[k] = project(p);
+        far = max(far, length(e_p[k]));
         // Exact: both are f32 on the same snapped grid, close to each other.
         e_w[k] = p - e_origin;
     }
+    e_nudge_tol = NUDGE_REL * far;
 }
 
 // |x| as (24-bit mantissa with the implicit bit, biased exponent); zero and subnormals (which
@@ -299,20 +311,36 @@ fn ed(x: vec3<f32>, y: vec3<f32>) -> f32 {
     return x.x * y.y - x.y * y.x;
 }
 
-// Exit through triangle (a, b, c) (slots, CCW from outside): its t, or NaN-free sentinel -1
-// with `ok` false.
+// Distance of the ray from the line through projected a, b when it is on the wrong side.
+fn miss_by(pa: vec3<f32>, pb: vec3<f32>, ok: bool) -> f32 {
+    if ok {
+        return 0.0;
+    }
+    let l = length(pb.xy - pa.xy);
+    return select(0.0, abs(ed(pa, pb)) / l, l > 0.0);
+}
+
+// Through triangle (a, b, c) (slots, CCW from outside): `ok` when the ray leaves through it;
+// `miss` how far across the ray it misses it otherwise (0 when ok); t where the ray meets its
+// plane.
 struct TriHit {
     ok: bool,
     t: f32,
+    miss: f32,
 }
 
 fn exit_tri(a: u32, b: u32, c: u32) -> TriHit {
-    if !(pos(a, b) && pos(b, c) && pos(c, a)) {
-        return TriHit(false, 0.0);
-    }
     let pa = e_p[a];
     let pb = e_p[b];
     let pc = e_p[c];
+    let ab = pos(a, b);
+    let bc = pos(b, c);
+    let ca = pos(c, a);
+    let ok = ab && bc && ca;
+    let miss = max(max(miss_by(pa, pb, ab), miss_by(pb, pc, bc)), miss_by(pc, pa, ca));
+    if !ok && !(miss <= e_nudge_tol) {
+        return TriHit(false, 0.0, miss);
+    }
     let wa = ed(pb, pc);
     let wb = ed(pc, pa);
     let wc = ed(pa, pb);
@@ -324,7 +352,7 @@ fn exit_tri(a: u32, b: u32, c: u32) -> TriHit {
         // Ray in the face's plane (grazing): leave at the face's farthest point.
         t = max(max(pa.z, pb.z), pc.z);
     }
-    return TriHit(true, t);
+    return TriHit(ok, t, miss);
 }
 
 struct Exit {
@@ -333,8 +361,16 @@ struct Exit {
 }
 
 // The exit face and t, ignoring `entry`: the nearest candidate with t >= t_in − tol.
+//
+// When no face passes (the f32 ray misses the element by a rounding error: a segment whose entry
+// face was found with other arithmetic — the f64 CPU traversal, another ray-triangle test — for
+// a ray through a shell edge or vertex), the non-entry face missed by the least, if that is
+// within `e_nudge_tol`, is taken instead and counted in `nudges`; the walk then goes on around
+// the edge to the element the f32 ray really crosses. Otherwise the segment is lost.
 fn exit_face(entry: u32, t_in: f32) -> Exit {
     var best = Exit(NONE, 0.0);
+    var near = Exit(NONE, 0.0);
+    var near_miss = 0.0;
     // The CPU's 1e-12 relative tolerance, at f32 resolution.
     let tol = 1e-6 * (abs(t_in) + 1.0);
     let nf = num_faces(e_type);
@@ -350,7 +386,7 @@ fn exit_face(entry: u32, t_in: f32) -> Exit {
             continue;
         }
         var hits: array<TriHit, 2>;
-        hits[1] = TriHit(false, 0.0);
+        hits[1] = TriHit(false, 0.0, 3.0e38);
         if s.w == 255u {
             hits[0] = exit_tri(s.x, s.y, s.z);
         } else {
@@ -371,10 +407,20 @@ fn exit_face(entry: u32, t_in: f32) -> Exit {
         }
         for (var h = 0u; h < 2u; h++) {
             let hit = hits[h];
-            if hit.ok && hit.t >= t_in - tol && (best.face == NONE || hit.t < best.t) {
-                best = Exit(f, hit.t);
+            if hit.t >= t_in - tol {
+                if hit.ok && (best.face == NONE || hit.t < best.t) {
+                    best = Exit(f, hit.t);
+                } else if !hit.ok && f != entry && hit.miss <= e_nudge_tol
+                    && (near.face == NONE || hit.miss < near_miss) {
+                    near = Exit(f, hit.t);
+                    near_miss = hit.miss;
+                }
             }
         }
+    }
+    if best.face == NONE && near.face != NONE {
+        nudges += 1u;
+        return near;
     }
     return best;
 }
@@ -697,7 +743,7 @@ fn finish(idx: u32, sg: Segment, steps: u32, lost: u32, t_out: f32) {
         rgba = vec4<f32>(acc_value, acc_value, acc_value, 0.0);
     }
     out_fragments[idx] = Fragment(rgba, sg.t_in, sg.cluster, 0u, 0u);
-    out_results[idx] = MarchResult(steps, lost, t_out, 0u);
+    out_results[idx] = MarchResult(steps, lost, t_out, nudges);
 }
 
 @compute @workgroup_size(64)
@@ -715,6 +761,7 @@ fn main(
     acc_trans = 1.0;
     acc_value = 0.0;
     samples_left = prm.max_samples;
+    nudges = 0u;
 
     var t = sg.rec & 3u;
     var i = sg.rec >> 2u;

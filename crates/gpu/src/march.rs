@@ -15,6 +15,13 @@
 //! watertight on its own; against the f64 CPU march it differs only where f32 rounding moves a
 //! ray across an edge or a sample across an element boundary (see `tests/march.rs`).
 //!
+//! Segments: `GpuSegment { pixel, cluster, rec, face, t_in, .. }`; `face = u32::MAX` marks a
+//! segment that starts at the eye inside element `rec` (`MarchCluster::march_from_origin`).
+//! When the f32 ray misses the element it was handed by rounding only (an entry found with
+//! other arithmetic than the shader's projection, e.g. the f64 CPU traversal, for a ray through a
+//! shell edge), the least-missed face within ~64 ulps is taken as the exit and counted in
+//! [`MarchOutput::nudges`]; the GPU traversal should use the shader's projection so this stays 0.
+//!
 //! Global ids: the shader gets each vertex's *gid rank* (the rank of its global id among the
 //! cluster's vertices), a u32 that orders vertices exactly as their u64 global ids do, so the
 //! smallest-gid quad diagonal and the last edge tie-break are the CPU's.
@@ -131,7 +138,10 @@ pub struct MarchResult {
     pub lost: u32,
     /// Ray parameter where the march left the cluster (or stopped).
     pub t_out: f32,
-    pub pad: u32,
+    /// Exits taken within rounding of a face the f32 ray missed (the entry was found with
+    /// other arithmetic than the marcher's, e.g. the f64 CPU traversal, for a ray through a
+    /// shell edge or vertex); the walk goes on around the edge.
+    pub nudges: u32,
 }
 const _: () = assert!(size_of::<MarchResult>() == 16);
 
@@ -252,8 +262,8 @@ impl GpuCluster {
         check("element indices", elems.len() as u64 * 4)?;
         check("neighbors", conn.neighbors.len() as u64 * 4)?;
         let mut nb_base = [0u32; 4];
-        for t in 0..4 {
-            nb_base[t] = u32::try_from(conn.base[t]).map_err(|_| MarchError::TooLarge {
+        for (dst, &src) in nb_base.iter_mut().zip(&conn.base) {
+            *dst = u32::try_from(src).map_err(|_| MarchError::TooLarge {
                 what: "neighbors",
                 bytes: conn.neighbors.len() as u64 * 4,
                 limit,
@@ -337,7 +347,7 @@ impl GpuMarchParams {
                 p.tf.points.len()
             )));
         }
-        if !(p.tf.unit_distance > 0.0) {
+        if p.tf.unit_distance.is_nan() || p.tf.unit_distance <= 0.0 {
             return Err(MarchError::Params(format!(
                 "unit_distance must be > 0, got {}",
                 p.tf.unit_distance
@@ -401,6 +411,8 @@ pub struct MarchOutput {
     pub lost: Vec<u32>,
     /// Ray parameter where the march left the cluster or stopped.
     pub t_out: Vec<f32>,
+    /// Per segment, exits taken within rounding of a missed face (see [`MarchResult::nudges`]).
+    pub nudges: Vec<u32>,
     /// The march dispatch (without uploads and downloads).
     pub timing: Option<Timing>,
 }
@@ -536,6 +548,7 @@ impl Marcher {
             steps: res.iter().map(|r| r.steps).collect(),
             lost: res.iter().map(|r| r.lost).collect(),
             t_out: res.iter().map(|r| r.t_out).collect(),
+            nudges: res.iter().map(|r| r.nudges).collect(),
             timing: Some(timing),
         })
     }

@@ -445,6 +445,17 @@ fn path_length_unit_cube_matches_analytic_chord() {
                     17,
                 ),
             ),
+            (
+                "axis x",
+                Pinhole::new(
+                    [3.0, 0.5, 0.5],
+                    [0.5, 0.5, 0.5],
+                    [0.0, 0.0, 1.0],
+                    25.0,
+                    15,
+                    15,
+                ),
+            ),
         ];
         for (cname, cam) in cams {
             let segs = sc.segments(&cam);
@@ -486,10 +497,16 @@ fn path_length_unit_cube_matches_analytic_chord() {
                 // The march ends at the shell exit.
                 assert!((out.t_out[k] as f64 - s.t_exit).abs() <= 1e-5);
             }
+            let nudged = out.nudges.iter().filter(|&&n| n > 0).count();
             log(format!(
-                "{name} {cname}: {} segments, max |chord − analytic| {worst:.2e}",
+                "{name} {cname}: {} segments, max |chord − analytic| {worst:.2e}, {nudged} \
+                 nudged",
                 segs.len()
             ));
+            if cname == "axis z" {
+                // Ties exact in f64 and f32 alike: the CPU's entries are the GPU's.
+                assert_eq!(nudged, 0, "{name} {cname}");
+            }
         }
     }
 }
@@ -517,8 +534,8 @@ fn volume_gpu_matches_cpu() {
         .map(|(_, _, v)| {
             let mut c = [0.0; 3];
             for &i in v {
-                for k in 0..3 {
-                    c[k] += lander.cluster.positions[i as usize][k] / v.len() as f64;
+                for (ck, pk) in c.iter_mut().zip(lander.cluster.positions[i as usize]) {
+                    *ck += pk / v.len() as f64;
                 }
             }
             c[0] + 0.5 * c[1] - 0.25 * c[2]
@@ -566,12 +583,13 @@ fn volume_gpu_matches_cpu() {
         let frac = same_steps as f64 / segs.len() as f64;
         log(format!(
             "{name}: {} segments, {} with alpha > 0.3, max |ΔRGBA| {:.2e}, p99 {p99:.2e}, \
-             median {:.2e}, steps equal {:.2} %, GPU march {secs:.2} s (with upload)",
+             median {:.2e}, steps equal {:.2} %, {} nudged, GPU march {secs:.2} s (with upload)",
             segs.len(),
             opaque,
             diffs[diffs.len() - 1],
             diffs[diffs.len() / 2],
-            100.0 * frac
+            100.0 * frac,
+            gpu.nudges.iter().filter(|&&n| n > 0).count()
         ));
         assert!(p99 <= 1e-4, "{name}: p99 |ΔRGBA| {p99}");
         assert!(frac >= 0.99, "{name}: steps equal for only {frac}");
@@ -614,9 +632,10 @@ fn element_count_matches_cpu() {
         }
         let frac = equal as f64 / segs.len() as f64;
         log(format!(
-            "{name}: {} segments, {total_steps} element steps, counts equal {:.3} %",
+            "{name}: {} segments, {total_steps} element steps, counts equal {:.3} %, {} nudged",
             segs.len(),
-            100.0 * frac
+            100.0 * frac,
+            gpu.nudges.iter().filter(|&&n| n > 0).count()
         ));
         assert!(
             total_steps > 2 * segs.len() as u64,
@@ -686,4 +705,49 @@ fn unsupported_parameters_are_rejected() {
     assert!(GpuMarchParams::new(&prm).is_err());
     prm.tf = unit_tf();
     assert!(GpuMarchParams::new(&prm).is_ok());
+}
+
+/// The eye inside the lander's far field: the first segment of each ray starts at the eye in the
+/// element `MarchCluster::locate_origin` finds (face = u32::MAX, t_in = 0). Element counts and
+/// path lengths equal the CPU's.
+#[test]
+fn eye_inside_segments_match_cpu() {
+    let Some((ctx, m)) = gpu("eye_inside_segments_match_cpu") else {
+        return;
+    };
+    let sc = lander_scene();
+    let b = sc.bounds;
+    let c = [
+        0.5 * (b[0] + b[3]),
+        0.5 * (b[1] + b[4]),
+        0.5 * (b[2] + b[5]),
+    ];
+    let eye = [c[0] + 0.3 * (b[3] - b[0]), c[1] - 0.2 * (b[4] - b[1]), c[2]];
+    let cam = Pinhole::new(eye, c, [0.0, 0.0, 1.0], 60.0, 24, 20);
+    let segs = sc.segments(&cam);
+    let inside = segs.iter().filter(|s| s.face == u32::MAX).count();
+    assert!(
+        inside * 2 > (cam.w * cam.h) as usize,
+        "only {inside} segments from the eye"
+    );
+    for (mode, tol) in [(Mode::ElementCount, 0.0), (Mode::PathLength, 1e-5)] {
+        let prm = params(mode, unit_tf());
+        let cpu = cpu_march(&sc, &segs, &prm);
+        let gpu = gpu_march(ctx, m, &sc, &segs, &cam, &prm);
+        let mut equal = 0;
+        for (k, c) in cpu.iter().enumerate() {
+            assert!(!c.lost);
+            assert_eq!(gpu.lost[k], 0, "{mode:?}: GPU lost segment {k}");
+            let g = gpu.fragments[k].rgba[0] as f64;
+            let ok = (g - c.rgba[0]).abs() <= tol * c.rgba[0].abs().max(1.0);
+            equal += ok as usize;
+        }
+        let frac = equal as f64 / segs.len() as f64;
+        log(format!(
+            "eye inside, {mode:?}: {} segments ({inside} from the eye), equal {:.2} %",
+            segs.len(),
+            100.0 * frac
+        ));
+        assert!(frac >= 0.999, "{mode:?}: equal for only {frac}");
+    }
 }
