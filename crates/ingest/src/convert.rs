@@ -51,7 +51,7 @@ impl OutputFormat {
 }
 
 /// How to convert.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct ConvertOptions {
     /// How to read the input (fields, time step, pieces/ranks, `clusters_by`, …).
     pub read: ReadOptions,
@@ -65,19 +65,6 @@ pub struct ConvertOptions {
     pub fun3d: Fun3dWriteOptions,
     /// A progress bar over clusters on stderr.
     pub progress: bool,
-}
-
-impl Default for ConvertOptions {
-    fn default() -> Self {
-        ConvertOptions {
-            read: ReadOptions::default(),
-            format: None,
-            zlib: false,
-            ugrid: UgridWriteOptions::default(),
-            fun3d: Fun3dWriteOptions::default(),
-            progress: false,
-        }
-    }
 }
 
 /// What [`convert`] did.
@@ -110,6 +97,8 @@ fn werr(path: &Path, msg: impl Into<String>) -> IngestError {
     }
 }
 
+type FieldList = (Vec<(String, Association, usize)>, bool);
+
 /// Where converted clusters go.
 enum Sink {
     Pvtu {
@@ -117,7 +106,8 @@ enum Sink {
         stem: String,
         zlib: bool,
         pieces: Vec<String>,
-        first: Option<(Vec<(String, Association, usize)>, bool)>,
+        /// The first piece's fields and whether it has file ids (for the index).
+        first: Option<FieldList>,
     },
     Ugrid(Box<UgridWriter>),
     /// Everything collected (VTU merge, Fun3D).

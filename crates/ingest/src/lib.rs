@@ -514,4 +514,21 @@ pub mod fuzzing {
         r.absorb(assemble(path, raw, 0, opts.skip_unsupported)?);
         Ok(r)
     }
+
+    /// Parses `data` as a binary UGRID of `variant` (conventions detected).
+    pub fn read_ugrid_bytes(
+        data: &[u8],
+        variant: ugrid::UgridVariant,
+        opts: &ReadOptions,
+    ) -> Result<(ReadResult, ugrid::UgridReport), IngestError> {
+        let path = Path::new("fuzz.ugrid");
+        ugrid::read_from(
+            std::io::Cursor::new(data),
+            data.len() as u64,
+            path,
+            variant,
+            &ugrid::UgridReadOptions::default(),
+            opts,
+        )
+    }
 }

@@ -1156,10 +1156,8 @@ pub(crate) fn compact(c: &mut Cluster) -> usize {
         if f.association == shellmarch_mesh::Association::Point {
             let nc = f.components.max(1);
             let mut out = Vec::with_capacity(k as usize * nc);
-            for i in 0..n {
-                if used[i] {
-                    out.extend_from_slice(&f.values[i * nc..i * nc + nc]);
-                }
+            for (i, _) in used.iter().enumerate().filter(|(_, u)| **u) {
+                out.extend_from_slice(&f.values[i * nc..i * nc + nc]);
             }
             f.values = out;
         }

@@ -239,3 +239,77 @@ fn unknown_output_is_an_error_naming_it() {
         Some(OutputFormat::Ugrid(UgridVariant::LR8))
     );
 }
+
+/// Reading speed on a generated mesh of about `SHELLMARCH_BENCH_ELEMENTS` (default 10⁷)
+/// elements: `cargo test -p shellmarch-ingest --test convert -- --ignored --nocapture read_speed`.
+#[test]
+#[ignore]
+fn read_speed() {
+    use std::time::Instant;
+    let n: usize = std::env::var("SHELLMARCH_BENCH_ELEMENTS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(10_000_000);
+    let t = Instant::now();
+    let m = lander(&LanderParams {
+        elements: n,
+        clusters: 8,
+        partition: Partition::Sfc,
+        seed: 1,
+    })
+    .unwrap();
+    eprintln!("generated {} elements in {:.1?}", m.elements(), t.elapsed());
+    let dir = tempfile::tempdir().unwrap();
+    let ug = dir.path().join("big.lb8.ugrid");
+    let t = Instant::now();
+    shellmarch_ingest::write_ugrid(&ug, &m, &Default::default()).unwrap();
+    eprintln!("wrote ugrid in {:.2?}", t.elapsed());
+    let prefix = dir.path().join("big");
+    let t = Instant::now();
+    write_fun3d_dump(&prefix, &m, &[], &Fun3dWriteOptions::default()).unwrap();
+    eprintln!("wrote fun3d dump in {:.2?}", t.elapsed());
+    let size = |p: &std::path::Path| std::fs::metadata(p).unwrap().len();
+    let ug_bytes = size(&ug);
+    let mut dump_bytes = 0;
+    for e in walk(dir.path()) {
+        if e.file_name().unwrap().to_string_lossy().starts_with("big_") {
+            dump_bytes += size(&e);
+        }
+    }
+    for _ in 0..2 {
+        let t = Instant::now();
+        let (r, _) = read_ugrid(&ug, None, &ReadOptions::default()).unwrap();
+        let s = t.elapsed().as_secs_f64();
+        eprintln!(
+            "ugrid lb8: {} elements, {:.0} MB in {s:.2} s: {:.0} MB/s, {:.1} M elements/s",
+            r.mesh.elements(),
+            ug_bytes as f64 / 1e6,
+            ug_bytes as f64 / 1e6 / s,
+            r.mesh.elements() as f64 / 1e6 / s
+        );
+        let t = Instant::now();
+        let (r, _) = read_fun3d(&prefix, &ReadOptions::default()).unwrap();
+        let s = t.elapsed().as_secs_f64();
+        eprintln!(
+            "fun3d dump (8 ranks, ghosts, 3 variables): {} owned elements ({} ghosts dropped), {:.0} MB in {s:.2} s: {:.0} MB/s, {:.1} M elements/s",
+            r.mesh.elements(),
+            r.ghost_cells_dropped,
+            dump_bytes as f64 / 1e6,
+            dump_bytes as f64 / 1e6 / s,
+            (r.mesh.elements() + r.ghost_cells_dropped) as f64 / 1e6 / s
+        );
+    }
+}
+
+fn walk(d: &std::path::Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(d).unwrap().flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else {
+            out.push(p);
+        }
+    }
+    out
+}

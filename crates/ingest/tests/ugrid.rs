@@ -290,7 +290,7 @@ fn detection_is_not_fooled_by_a_positive_volume() {
         r.mesh.clusters[0].elements.pyramids
     );
     assert!(rep.pyramids.summary().starts_with("refine (25/25 valid"));
-    assert!(CORNER_JACOBIAN_MIN > 0.0);
+    const { assert!(CORNER_JACOBIAN_MIN > 0.0) };
 }
 
 /// A mesh with f32-representable positions (so every variant is exact).
@@ -666,6 +666,14 @@ proptest! {
             Err(e) => prop_assert!(e.to_string().contains(name.as_str()), "{}", e),
         }
         let _ = count_pieces(&p);
+        // the in-memory entry point for fuzzers agrees with the file reader
+        let v = UgridVariant::from_path(&p).unwrap();
+        let mem = shellmarch_ingest::fuzzing::read_ugrid_bytes(&bytes, v, &ReadOptions::default());
+        let file = read(&p, &ReadOptions::default());
+        // (compared as text: NaN coordinates are equal there)
+        let same = format!("{:?}", mem.as_ref().map(|r| &r.0.mesh).ok())
+            == format!("{:?}", file.as_ref().map(|r| &r.mesh).ok());
+        prop_assert!(same, "in-memory and file readers disagree");
         prop_assert!(t.elapsed() < Duration::from_secs(5));
         prop_assert!(peak_rss() < 1 << 30, "peak RSS {} MiB", peak_rss() >> 20);
     }
