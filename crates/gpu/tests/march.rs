@@ -517,7 +517,7 @@ fn path_length_unit_cube_matches_analytic_chord() {
 /// rounding (~1e-7 relative to the eye distance), so a sample within that of an element face
 /// may be taken in the neighbour (the same point-field value up to interpolation error), and a
 /// near-tie edge test may send the f32 ray through a different element sequence. Measured on
-/// lavapipe (Mesa 22.3 llvmpipe, 40×32 rays): max |ΔRGBA| 2.7e-6 (lander, point pressure),
+/// lavapipe (Mesa 25.0.7 llvmpipe, 40×32 rays): max |ΔRGBA| 2.7e-6 (lander, point pressure),
 /// 2.0e-6 (lander, cell scalar), 1.6e-6 (nonplanar_hex), p99 ≤ 2.6e-6, step counts equal for
 /// 100 %. Asserted with margin for other GPUs' f32 (FMA contraction, different pow/exp): ≤ 2e-3
 /// for every segment and ≤ 1e-4 for 99 % of them, steps equal for ≥ 99 %, nothing lost.
