@@ -408,9 +408,13 @@ fn cmd_demo(a: &DemoArgs, comm: &dyn Comm) -> Result<()> {
         write_mesh(&mesh, &mesh_path, false)?;
     }
     let scene_path = a.cache.join("demo.toml");
+    // The lander's far field is the box [-4, 10] x [-5, 5]^2 with the capsule near the origin,
+    // flow towards +x: look at the bow shock from upstream. The transfer function makes only
+    // the shock layer (the middle of the `shock` field's range) visible.
     let scene_text = format!(
-        "# Written by `shellmarch demo`. No [camera]: the camera frames the mesh bounds.\n[mesh]\npath = \"{}\"\nfield = \"pressure\"\n\n[transfer_function]\npreset = \"Cool to Warm\"\n\n[render]\nmode = \"volume\"\nbackground = [1.0, 1.0, 1.0, 1.0]\n",
+        "# Written by `shellmarch demo`.\n[mesh]\npath = \"{}\"\nfield = \"shock\"\n\n[camera]\neye = [-14.0, -16.0, 8.0]\ntarget = [1.0, 0.0, 0.0]\nfovy_deg = 40.0\nwidth = {size}\nheight = {size}\n\n[transfer_function]\npoints = [[0.0, 0.2, 0.4, 1.0, 0.0], [0.3, 0.2, 0.4, 1.0, 0.0], [0.5, 1.0, 0.7, 0.2, 0.5], [0.7, 0.9, 0.2, 0.1, 0.02], [1.0, 0.9, 0.1, 0.1, 0.02]]\nunit_distance = 0.5\n\n[render]\nmode = \"volume\"\nbackground = [0.02, 0.02, 0.03, 1.0]\n",
         mesh_path.file_name().unwrap().to_string_lossy(),
+        size = a.size,
     );
     if comm.rank() == 0 {
         std::fs::write(&scene_path, &scene_text)
