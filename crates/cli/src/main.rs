@@ -37,6 +37,30 @@ enum Cmd {
     Generate(GenerateArgs),
     /// Generate the demo lander (cached), render it, write demo.png.
     Demo(DemoArgs),
+    /// Convert between formats (.vtu .pvtu .vtk .pvd, UGRID variants, Fun3D dumps).
+    Convert(ConvertArgs),
+}
+
+#[derive(Args)]
+struct ConvertArgs {
+    input: PathBuf,
+    /// Output: .vtu, .pvtu, a UGRID name (e.g. mesh.lb8.ugrid), or a Fun3D prefix with --fun3d.
+    output: PathBuf,
+    /// Split a single input file into clusters by this cell array.
+    #[arg(long)]
+    clusters_by: Option<String>,
+    /// Repartition into this many clusters (loads the whole mesh).
+    #[arg(long)]
+    repartition: Option<usize>,
+    /// Partitioner for --repartition: graph | interleaved | sfc.
+    #[arg(long, default_value = "graph")]
+    partition: String,
+    /// Write a Fun3D-style dump with this prefix (output path = prefix).
+    #[arg(long)]
+    fun3d: bool,
+    /// zlib-compress VTU/PVTU data blocks.
+    #[arg(long)]
+    zlib: bool,
 }
 
 #[derive(Args)]
@@ -137,6 +161,7 @@ fn main() {
         } => cmd_info(&path, json, clusters_by),
         Cmd::Generate(a) => cmd_generate(&a),
         Cmd::Demo(a) => cmd_demo(&a, comm.as_ref()),
+        Cmd::Convert(a) => cmd_convert(&a),
     };
     if let Err(e) = res {
         let msg = format!("error: {e:#}");
@@ -437,5 +462,59 @@ fn cmd_demo(a: &DemoArgs, comm: &dyn Comm) -> Result<()> {
             a.output.with_extension("exr").display()
         );
     }
+    Ok(())
+}
+
+fn cmd_convert(a: &ConvertArgs) -> Result<()> {
+    let read = shellmarch_ingest::ReadOptions {
+        clusters_by: a.clusters_by.clone(),
+        progress: true,
+        ..Default::default()
+    };
+    if let Some(k) = a.repartition {
+        // Repartitioning needs the whole mesh: read, partition, write.
+        let part: shellmarch_generate::Partition = a
+            .partition
+            .parse()
+            .map_err(|e| anyhow::anyhow!("--partition {}: {e:?}", a.partition))?;
+        let res = shellmarch_ingest::read(&a.input, &read)?;
+        let mesh = shellmarch_generate::partition(&res.mesh, k, part, 1)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", a.input.display()))?;
+        write_mesh(&mesh, &a.output, a.zlib)?;
+        tracing::info!(
+            "{} -> {}: {} elements in {} clusters ({} partition)",
+            a.input.display(),
+            a.output.display(),
+            mesh.elements(),
+            mesh.clusters.len(),
+            a.partition
+        );
+        return Ok(());
+    }
+    let opts = shellmarch_ingest::ConvertOptions {
+        read,
+        format: a.fun3d.then_some(shellmarch_ingest::OutputFormat::Fun3d),
+        zlib: a.zlib,
+        progress: true,
+        ..Default::default()
+    };
+    let r = shellmarch_ingest::convert(&a.input, &a.output, &opts)?;
+    tracing::info!(
+        "{} ({}) -> {} ({}): {} clusters, {} points, {} elements, {} inverted, {} files{}",
+        a.input.display(),
+        r.input_format,
+        a.output.display(),
+        r.output_format,
+        r.clusters,
+        r.points,
+        r.elements,
+        r.inverted,
+        r.files.len(),
+        if r.streamed {
+            ", streamed cluster by cluster"
+        } else {
+            ""
+        }
+    );
     Ok(())
 }

@@ -326,3 +326,27 @@ fn one_rank_and_n_ranks_are_bitwise_identical_and_icet_is_not() {
         "icet should differ from deep on an interleaved partition ({differ} pixels)"
     );
 }
+
+#[test]
+fn convert_ugrid_to_pvtu_keeps_the_reference_counts() {
+    // ../shared/data/hybrid.lb8.ugrid, written by meshio: counts from expected.json.
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/hybrid.lb8.ugrid");
+    let dir = tempfile::tempdir().unwrap();
+    ok(&["convert", data.to_str().unwrap(), "h.pvtu"], dir.path());
+    let v: serde_json::Value =
+        serde_json::from_str(&ok(&["mesh", "info", "h.pvtu", "--json"], dir.path())).unwrap();
+    assert_eq!(v["points"], 661);
+    assert_eq!(v["cells"]["tetra"], 984);
+    assert_eq!(v["cells"]["pyramid"], 25);
+    assert_eq!(v["cells"]["wedge"], 261);
+    assert_eq!(v["cells"]["hexahedron"], 125);
+    assert_eq!(v["validation"]["inverted"], 0);
+    ok(
+        &["convert", "h.pvtu", "h4.pvtu", "--repartition", "4"],
+        dir.path(),
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&ok(&["mesh", "info", "h4.pvtu", "--json"], dir.path())).unwrap();
+    assert_eq!(v["clusters"], 4);
+    assert_eq!(v["cells"]["tetra"], 984);
+}
