@@ -10,6 +10,7 @@
 
 pub mod camera;
 pub mod frame;
+pub mod gpu_frame;
 pub mod output;
 pub mod prepare;
 pub mod presets;
@@ -174,8 +175,8 @@ pub fn render(
     let t_total = Instant::now();
     let (rank, size) = (comm.rank(), comm.size());
 
-    // Fail before loading if the backend cannot be had (logged once, below).
-    choose_backend(scene, false)?;
+    // Fail before loading if the scene asks for a backend combination that does not exist.
+    choose_backend(scene)?;
 
     // Load only this rank's clusters and only the rendered field.
     let t_load = Instant::now();
@@ -233,10 +234,9 @@ pub fn render_clusters(
     t_total: Instant,
 ) -> Result<Option<Report>, RenderError> {
     let (rank, size) = (comm.rank(), comm.size());
-    let (backend, traversal, device) = choose_backend(scene, rank == 0)?;
+    let plan = choose_backend(scene)?;
     let mut rr = RankReport {
         rank,
-        device: device.clone(),
         ..Default::default()
     };
     let path = &scene.mesh.path;
@@ -344,6 +344,58 @@ pub fn render_clusters(
         CompositorKey::Deep => CMode::Deep,
         CompositorKey::Icet => CMode::Icet,
     };
+    // The device: opened after loading, so a rank that has no GPU still knows its clusters.
+    let cpu_name = format!("CPU ({} threads)", rayon::current_num_threads());
+    let gpu = match plan {
+        Plan::Cpu => {
+            if rank == 0 {
+                info!("backend cpu: obvhs shell traversal and the CPU marcher on {cpu_name}");
+            }
+            None
+        }
+        Plan::Gpu {
+            required,
+            allow_software,
+        } => match gpu_frame::open_device(allow_software) {
+            Ok(ctx) => {
+                let name = format!(
+                    "{} ({})",
+                    ctx.features().device_name,
+                    ctx.features().driver_name
+                );
+                let qe = shellmarch_mesh::GpuFrame::quantum_exp_for_extent(
+                    (bounds[3] - bounds[0])
+                        .max(bounds[4] - bounds[1])
+                        .max(bounds[5] - bounds[2]),
+                );
+                let g = gpu_frame::GpuScene::new(ctx, &prepared, qe).map_err(|e| {
+                    RenderError::Other(format!("rank {rank}: GPU setup on {name}: {e}"))
+                })?;
+                info!(
+                    "rank {rank}: backend vulkan on {name}: {}; {:.1} MiB on the device",
+                    g.traversal.reason,
+                    g.device_bytes as f64 / 1048576.0
+                );
+                rr.stages_s.insert("gpu_upload".into(), g.upload_s);
+                rr.bytes.insert("device".into(), g.device_bytes);
+                Some((g, name))
+            }
+            Err(e) if required => {
+                return Err(RenderError::Unsupported(format!(
+                    "rank {rank}: render.backend = \"vulkan\": no usable Vulkan device: {e}"
+                )))
+            }
+            Err(e) => {
+                info!("rank {rank}: backend auto: no hardware GPU ({e}); using obvhs traversal and the CPU marcher on {cpu_name}");
+                None
+            }
+        },
+    };
+    let (backend, traversal, device) = match &gpu {
+        Some((g, name)) => ("vulkan", g.traversal.traversal.name(), name.clone()),
+        None => ("cpu", "cpu", cpu_name),
+    };
+    rr.device = device.clone();
     if rank == 0 {
         info!(
             "rendering {}x{} on {size} rank(s), mode {:?}, {} fragments, compositor {:?}",
@@ -370,7 +422,18 @@ pub fn render_clusters(
             camera.orbit(opts.orbit_deg * f as f64 / opts.frames as f64)
         };
         let tf0 = Instant::now();
-        let (lists, diag, stats) = frame::render_fragments(&prepared, &cam, &prm, policy);
+        let (lists, diag, stats) = match &gpu {
+            None => frame::render_fragments(&prepared, &cam, &prm, policy),
+            Some((g, _)) => {
+                let (l, d, st, gpu_ms) = g
+                    .render_fragments(&prepared, &cam, &prm, policy)
+                    .map_err(|e| RenderError::Other(format!("rank {rank}: {e}")))?;
+                for (k, v) in gpu_ms {
+                    rr.stages_s.insert(format!("gpu.{k}"), v / 1000.0);
+                }
+                (l, d, st)
+            }
+        };
         rr.fragments_max_per_pixel = lists.max_list();
         rr.fragments_mean_per_pixel =
             lists.frags.len() as f64 / (lists.offsets.len().max(2) - 1) as f64;
@@ -463,30 +526,35 @@ pub fn render_clusters(
     Ok(Some(report))
 }
 
-/// Backend choice: logged, never silent. Returns (backend, traversal, device description).
-fn choose_backend(
-    scene: &Scene,
-    log: bool,
-) -> Result<(&'static str, &'static str, String), RenderError> {
+/// What the scene asks of the backend, checked before loading.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Plan {
+    Cpu,
+    /// Vulkan: `required` when the scene says `backend = "vulkan"` (then a software device is
+    /// acceptable too, since it was asked for); otherwise (`auto`) a hardware GPU or the CPU.
+    Gpu {
+        required: bool,
+        allow_software: bool,
+    },
+}
+
+/// Backend choice: validated here, logged when made, never silent.
+fn choose_backend(scene: &Scene) -> Result<Plan, RenderError> {
+    let unsupported = |m: String| Err(RenderError::Unsupported(m));
     match (scene.render.backend, scene.render.traversal) {
-        (BackendKey::Vulkan, _) => {
-            Err(RenderError::Unsupported(
-                "render.backend = \"vulkan\": the Vulkan traversal and marching stages are not built yet; use backend = \"cpu\" or \"auto\"".into(),
-            ))
+        (_, TraversalKey::RayQuery | TraversalKey::RtPipeline) => unsupported(format!(
+            "render.traversal = {:?}: only \"compute_bvh\" (GPU) and \"cpu\" are built so far; use traversal = \"auto\"",
+            scene.render.traversal
+        )),
+        (BackendKey::Cpu, TraversalKey::ComputeBvh) => {
+            unsupported("render.traversal = \"compute_bvh\" runs on the GPU: it needs render.backend = \"vulkan\" or \"auto\"".into())
         }
-        (_, TraversalKey::RayQuery | TraversalKey::RtPipeline | TraversalKey::ComputeBvh) => {
-            Err(RenderError::Unsupported(format!(
-                "render.traversal = {:?}: GPU traversals are not built yet; use traversal = \"cpu\" or \"auto\"",
-                scene.render.traversal
-            )))
-        }
-        (BackendKey::Auto, _) => {
-            if log {
-                info!("backend auto: CPU (obvhs traversal, CPU marcher) — the Vulkan marching path is not built yet, so no GPU is used");
-            }
-            Ok(("cpu", "cpu", format!("CPU ({} threads)", rayon::current_num_threads())))
-        }
-        (BackendKey::Cpu, _) => Ok(("cpu", "cpu", format!("CPU ({} threads)", rayon::current_num_threads()))),
+        (BackendKey::Vulkan, TraversalKey::Cpu) => unsupported(
+            "render.traversal = \"cpu\" with render.backend = \"vulkan\": CPU traversal feeding GPU marching is not built; use backend = \"cpu\" or traversal = \"auto\"".into(),
+        ),
+        (BackendKey::Cpu, _) | (BackendKey::Auto, TraversalKey::Cpu) => Ok(Plan::Cpu),
+        (BackendKey::Vulkan, _) => Ok(Plan::Gpu { required: true, allow_software: true }),
+        (BackendKey::Auto, _) => Ok(Plan::Gpu { required: false, allow_software: false }),
     }
 }
 

@@ -1,0 +1,200 @@
+//! One frame on the Vulkan path: GPU shell traversal (compute BVH walk) → GPU element marching
+//! → fragments in the same per-pixel store as the CPU path, so compositing is shared.
+
+use crate::camera::Camera;
+use crate::frame::{FrameDiag, FrameStats};
+use crate::prepare::PreparedCluster;
+use shellmarch_composite::{Fragment, FragmentPolicy, FragmentStore, PixelLists};
+use shellmarch_gpu::march::{GpuCamera, GpuCluster, GpuMarchParams, Marcher};
+use shellmarch_gpu::traverse::{
+    choose_for, GpuShell, Rays, TraversalChoice, TraverseParams, Traverser, SEGMENT_EYE_INSIDE,
+};
+use shellmarch_march::{MarchCluster, MarchParams, RayFrame};
+use shellmarch_mesh::GpuFrame;
+use shellmarch_vk::{Context, DeviceRequest};
+use std::time::Instant;
+
+/// Device and per-cluster device data, made once per loaded mesh.
+pub struct GpuScene {
+    pub ctx: Context,
+    pub traversal: TraversalChoice,
+    traverser: Traverser,
+    marcher: Marcher,
+    shells: Vec<GpuShell>,
+    clusters: Vec<GpuCluster>,
+    pub upload_s: f64,
+    pub device_bytes: u64,
+}
+
+/// Opens a Vulkan device for this rank. Under `mpirun`, ranks on one host take GPUs by their
+/// local rank (`OMPI_COMM_WORLD_LOCAL_RANK`) unless `SHELLMARCH_DEVICE` names one; several
+/// ranks may share a GPU. `allow_software`: lavapipe is acceptable (only when asked for).
+pub fn open_device(allow_software: bool) -> Result<Context, String> {
+    let req = DeviceRequest {
+        allow_software,
+        name_contains: None,
+    };
+    if std::env::var_os("SHELLMARCH_DEVICE").is_none() {
+        if let Ok(lr) = std::env::var("OMPI_COMM_WORLD_LOCAL_RANK") {
+            if let Ok(ctx) = Context::with_override(&req, Some(&lr)) {
+                if !ctx.features().is_software || allow_software {
+                    return Ok(ctx);
+                }
+            }
+            // Fewer GPUs than local ranks: the index wraps onto a shared GPU.
+            for k in (0..lr.parse::<usize>().unwrap_or(0)).rev() {
+                if let Ok(ctx) = Context::with_override(&req, Some(&k.to_string())) {
+                    if !ctx.features().is_software || allow_software {
+                        return Ok(ctx);
+                    }
+                }
+            }
+        }
+    }
+    Context::new(&req).map_err(|e| e.to_string())
+}
+
+impl GpuScene {
+    /// Uploads every prepared cluster (shell BVH layout and marching data).
+    pub fn new(
+        ctx: Context,
+        prepared: &[PreparedCluster],
+        quantum_exp: i32,
+    ) -> Result<GpuScene, String> {
+        let t = Instant::now();
+        let traversal = choose_for(&ctx);
+        let traverser = Traverser::new(&ctx).map_err(|e| e.to_string())?;
+        let marcher = Marcher::new(&ctx).map_err(|e| e.to_string())?;
+        let mut shells = Vec::new();
+        let mut clusters = Vec::new();
+        let mut device_bytes = 0;
+        for p in prepared {
+            let frame = GpuFrame::for_cluster(&p.bounds, quantum_exp);
+            shells.push(
+                GpuShell::upload(&ctx, &p.bvh, &p.cluster, &p.topo, &frame)
+                    .map_err(|e| format!("cluster {}: shell upload: {e}", p.cluster.id))?,
+            );
+            let gc = GpuCluster::upload(
+                &ctx,
+                &p.cluster,
+                &p.topo.conn,
+                &p.scalar,
+                p.association,
+                &frame,
+            )
+            .map_err(|e| format!("cluster {}: upload: {e}", p.cluster.id))?;
+            device_bytes += gc.bytes();
+            clusters.push(gc);
+        }
+        Ok(GpuScene {
+            ctx,
+            traversal,
+            traverser,
+            marcher,
+            shells,
+            clusters,
+            upload_s: t.elapsed().as_secs_f64(),
+            device_bytes,
+        })
+    }
+
+    /// Renders this rank's clusters into per-pixel fragment lists on the GPU. Returns also the
+    /// GPU stage times (ms) by name.
+    pub fn render_fragments(
+        &self,
+        prepared: &[PreparedCluster],
+        cam: &Camera,
+        prm: &MarchParams,
+        policy: FragmentPolicy,
+    ) -> Result<(PixelLists, FrameDiag, FrameStats, Vec<(String, f64)>), String> {
+        let gen = cam.basis();
+        let (w, h) = (cam.width, cam.height);
+        let gprm = GpuMarchParams::new(prm).map_err(|e| e.to_string())?;
+        let t0 = Instant::now();
+        let rays = Rays::from_fn(gen.eye, w, h, |x, y| gen.dir(x, y));
+        let (mut segs, timings) = self
+            .traverser
+            .run(&self.ctx, &self.shells, &rays, &TraverseParams::default())
+            .map_err(|e| e.to_string())?;
+        let traversal_s = t0.elapsed().as_secs_f64();
+        let mut gpu_ms: Vec<(String, f64)> =
+            timings.0.iter().map(|(k, v)| (k.clone(), *v)).collect();
+        // Eye inside a cluster: the traversal flags the segment; its element is found on the
+        // host by the same backward walk as the CPU path, then the GPU marches from the eye.
+        let mut lost = 0u64;
+        let marchers: Vec<MarchCluster> = prepared
+            .iter()
+            .map(|c| MarchCluster::new(&c.cluster, &c.topo.conn, &c.scalar, c.association))
+            .collect();
+        segs.retain_mut(|s| {
+            if s.face & SEGMENT_EYE_INSIDE == 0 {
+                return true;
+            }
+            let (x, y) = (s.pixel % w, s.pixel / w);
+            let ray = RayFrame::new(gen.eye, gen.dir(x, y));
+            match marchers[s.cluster as usize].locate_origin(
+                &ray,
+                s.rec,
+                (s.face & !SEGMENT_EYE_INSIDE) as usize,
+                s.t_exit as f64,
+                prm.max_steps,
+            ) {
+                Some(rec) => {
+                    s.rec = rec;
+                    s.face = u32::MAX;
+                    s.t_in = 0.0;
+                    true
+                }
+                None => {
+                    lost += 1;
+                    false
+                }
+            }
+        });
+        let t1 = Instant::now();
+        let gcam = GpuCamera::from_fn(gen.eye, w, h, |x, y| gen.dir(x, y));
+        let mut store = FragmentStore::new(w, h, policy);
+        let mut steps = vec![0u32; (w * h) as usize];
+        let mut element_steps = 0u64;
+        let mut n_seg = 0u64;
+        // Segments come sorted by (pixel, cluster, t_in); march them cluster by cluster.
+        for (ci, gc) in self.clusters.iter().enumerate() {
+            let mine: Vec<_> = segs
+                .iter()
+                .copied()
+                .filter(|s| s.cluster as usize == ci)
+                .collect();
+            if mine.is_empty() {
+                continue;
+            }
+            let out = self
+                .marcher
+                .march(&self.ctx, gc, &mine, &gcam, &gprm)
+                .map_err(|e| format!("cluster {}: march: {e}", prepared[ci].cluster.id))?;
+            if let Some(t) = &out.timing {
+                if let Some(ms) = t.gpu_ms {
+                    gpu_ms.push((format!("march.cluster{}", prepared[ci].cluster.id), ms));
+                }
+            }
+            let id = prepared[ci].cluster.id;
+            for (k, s) in mine.iter().enumerate() {
+                let f = out.fragments[k];
+                store.push(s.pixel as usize, Fragment::new(s.t_in, f.rgba, id));
+                steps[s.pixel as usize] = steps[s.pixel as usize].saturating_add(out.steps[k]);
+                element_steps += out.steps[k] as u64;
+                lost += (out.lost[k] != 0) as u64;
+            }
+            n_seg += mine.len() as u64;
+        }
+        let marching_s = t1.elapsed().as_secs_f64();
+        let stats = FrameStats {
+            segments: n_seg,
+            element_steps,
+            lost_segments: lost,
+            recovered_segments: 0,
+            traversal_s,
+            marching_s,
+        };
+        Ok((store.finish(), FrameDiag { steps }, stats, gpu_ms))
+    }
+}

@@ -1,0 +1,125 @@
+//! The Vulkan path (GPU traversal + GPU marching) against the CPU path through the same
+//! pipeline. Runs on whatever Vulkan device exists (lavapipe in CI); without one it prints why
+//! and passes, unless SHELLMARCH_REQUIRE_GPU=1.
+
+use shellmarch_composite::LocalComm;
+use shellmarch_generate::{hard_case, lander, LanderParams, Partition};
+use shellmarch_mesh::Mesh;
+use shellmarch_render::scene::Scene;
+use shellmarch_render::{render_clusters, RenderOptions};
+use std::path::Path;
+use std::time::Instant;
+
+fn gpu_available(test: &str) -> bool {
+    match shellmarch_render::gpu_frame::open_device(true) {
+        Ok(_) => true,
+        Err(e) => {
+            if std::env::var("SHELLMARCH_REQUIRE_GPU").as_deref() == Ok("1") {
+                panic!("{test}: no Vulkan device ({e}) and SHELLMARCH_REQUIRE_GPU=1");
+            }
+            eprintln!("SKIP {test}: no Vulkan device: {e}");
+            false
+        }
+    }
+}
+
+fn render(mesh: &Mesh, text: &str, backend: &str) -> (Vec<[f32; 4]>, serde_json::Value) {
+    let sc = Scene::parse(
+        &format!("{text}\nbackend = \"{backend}\"\n"),
+        Path::new("gpu-test.toml"),
+    )
+    .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let exr = dir.path().join("o.exr");
+    let opts = RenderOptions {
+        exr: Some(exr.clone()),
+        ..Default::default()
+    };
+    let rep = render_clusters(
+        mesh.clusters.clone(),
+        &sc,
+        &LocalComm,
+        &opts,
+        None,
+        Instant::now(),
+    )
+    .unwrap()
+    .unwrap();
+    let ch = shellmarch_render::output::read_exr_channels(&exr)
+        .unwrap()
+        .2;
+    let img = (0..ch["R"].len())
+        .map(|i| [ch["R"][i], ch["G"][i], ch["B"][i], ch["A"][i]])
+        .collect();
+    (img, serde_json::to_value(&rep).unwrap())
+}
+
+#[test]
+fn vulkan_path_length_matches_the_analytic_chord() {
+    if !gpu_available("vulkan_path_length_matches_the_analytic_chord") {
+        return;
+    }
+    let mesh = hard_case("unit_cube_tets").unwrap();
+    let text = "[mesh]\npath = \"m\"\nfield = \"linear\"\n[camera]\neye = [2.2, -1.7, 1.9]\ntarget = [0.5, 0.5, 0.5]\nwidth = 40\nheight = 30\n[render]\nmode = \"path_length\"";
+    let (gpu, rep) = render(&mesh, text, "vulkan");
+    assert_eq!(rep["backend"], "vulkan");
+    assert_eq!(rep["lost_segments"], 0);
+    let (cpu, _) = render(&mesh, text, "cpu");
+    // Both against each other; the CPU one is checked against the slab chord in analytic.rs.
+    // f32 positions and rays on the GPU: chords agree to ~1e-6 of the cube size.
+    let mut worst = 0.0f32;
+    for (g, c) in gpu.iter().zip(&cpu) {
+        assert_eq!(g[3], c[3], "the same pixels meet the mesh");
+        worst = worst.max((g[0] - c[0]).abs());
+    }
+    assert!(worst < 1e-5, "worst chord difference {worst}");
+}
+
+#[test]
+fn vulkan_volume_image_matches_the_cpu_image() {
+    if !gpu_available("vulkan_volume_image_matches_the_cpu_image") {
+        return;
+    }
+    let mesh = lander(&LanderParams {
+        elements: 8000,
+        clusters: 4,
+        partition: Partition::Interleaved,
+        seed: 5,
+    })
+    .unwrap();
+    let text = "[mesh]\npath = \"m\"\nfield = \"pressure\"\n[camera]\neye = [18.0, -22.0, 9.0]\ntarget = [2.0, 0.0, 0.0]\nwidth = 48\nheight = 40\n[transfer_function]\npoints = [[0.0, 0.1, 0.2, 0.9, 0.05], [0.5, 0.9, 0.9, 0.9, 0.2], [1.0, 0.8, 0.05, 0.02, 0.9]]\nunit_distance = 2.0\n[render]\nmode = \"volume\"";
+    let (gpu, rep) = render(&mesh, text, "vulkan");
+    assert_eq!(rep["lost_segments"], 0);
+    let (cpu, _) = render(&mesh, text, "cpu");
+    let mut worst = 0.0f32;
+    for (g, c) in gpu.iter().zip(&cpu) {
+        for k in 0..4 {
+            worst = worst.max((g[k] - c[k]).abs());
+        }
+    }
+    // Measured on lavapipe: per-segment RGBA within ~3e-6 (crates/gpu/tests/march.rs); a sample
+    // within f32 rounding of a face may land in the neighbour element, so the image bound is
+    // looser: 1e-3 of full scale.
+    assert!(worst < 1e-3, "worst RGBA difference GPU vs CPU: {worst}");
+    let lit = cpu.iter().filter(|p| p[3] > 0.0).count();
+    assert!(lit > 300, "the lander is visible ({lit})");
+}
+
+#[test]
+fn vulkan_with_the_eye_inside_the_mesh() {
+    if !gpu_available("vulkan_with_the_eye_inside_the_mesh") {
+        return;
+    }
+    let mesh = hard_case("unit_cube_tets").unwrap();
+    let text = "[mesh]\npath = \"m\"\nfield = \"linear\"\n[camera]\neye = [0.3, 0.55, 0.4]\ntarget = [0.9, 0.5, 0.6]\nfovy_deg = 100.0\nwidth = 24\nheight = 24\n[render]\nmode = \"path_length\"";
+    let (gpu, rep) = render(&mesh, text, "vulkan");
+    assert_eq!(rep["lost_segments"], 0);
+    let (cpu, _) = render(&mesh, text, "cpu");
+    for (g, c) in gpu.iter().zip(&cpu) {
+        assert!((g[0] - c[0]).abs() < 1e-5, "{} vs {}", g[0], c[0]);
+    }
+    assert!(
+        cpu.iter().all(|p| p[3] == 1.0),
+        "every ray starts inside the cube"
+    );
+}
