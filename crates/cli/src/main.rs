@@ -235,8 +235,18 @@ fn summary(r: &shellmarch_render::Report) {
     for p in &r.per_rank {
         let st = |k: &str| p.stages_s.get(k).copied().unwrap_or(0.0);
         eprintln!(
-            "  rank {}: {} elements, load {:.2}s topology {:.2}s bvh {:.2}s trace+march {:.2}s composite {:.3}s, {} segments, {} element steps",
-            p.rank, p.elements, st("load"), st("topology"), st("bvh_build"), st("traversal_and_marching"), st("compositing"), p.frame.segments, p.frame.element_steps
+            "  rank {}: {} elements, load {:.2}s topology {:.2}s bvh {:.2}s trace+march {:.2}s (GPU: trace {:.2}s march {:.2}s) composite {:.3}s, {} segments, {} element steps",
+            p.rank,
+            p.elements,
+            st("load"),
+            st("topology"),
+            st("bvh_build"),
+            st("traversal_and_marching") + st("traversal") + st("marching"),
+            st("traversal"),
+            st("marching"),
+            st("compositing"),
+            p.frame.segments,
+            p.frame.element_steps
         );
     }
     if r.frame_times_s.len() > 1 {

@@ -62,6 +62,12 @@ fn main() {
             .filter_map(shellmarch_render::prepare::median_edge)
             .fold(f64::INFINITY, f64::min);
     let run = |render: &str| -> (f64, Vec<f32>) {
+        // Variants that name no backend run on the CPU (the reference always does).
+        let render = if render.contains("backend") {
+            render.to_string()
+        } else {
+            format!("{render}\nbackend = \"cpu\"")
+        };
         let sc = Scene::parse(
             &format!("{base}[render]\n{render}\n"),
             Path::new("bench.toml"),
@@ -124,6 +130,21 @@ fn main() {
             t,
             psnr(&img, &reference),
         ));
+    }
+    // GPU variants, side by side in the same run, when SHELLMARCH_BENCH_GPU=1 (hardware or
+    // lavapipe — the log's device line says which).
+    if std::env::var("SHELLMARCH_BENCH_GPU").as_deref() == Ok("1") {
+        for f in [4.0, 2.0, 1.0, 0.5, 0.25, 0.125] {
+            let (t, img) = run(&format!(
+                "mode = \"volume\"\nstep = {}\nbackend = \"vulkan\"",
+                dt0 * f
+            ));
+            rows.push((
+                format!("vulkan volume dt={f}x default"),
+                t,
+                psnr(&img, &reference),
+            ));
+        }
     }
     let mut csv = String::from("variant,frame_s,psnr_db\n");
     println!("{:<40} {:>10} {:>10}", "variant", "frame s", "PSNR dB");

@@ -438,8 +438,14 @@ pub fn render_clusters(
         rr.fragments_mean_per_pixel =
             lists.frags.len() as f64 / (lists.offsets.len().max(2) - 1) as f64;
         rr.fragments_overflowed = lists.overflowed;
-        rr.stages_s
-            .insert("traversal_and_marching".into(), stats.traversal_s);
+        if gpu.is_some() {
+            rr.stages_s.insert("traversal".into(), stats.traversal_s);
+            rr.stages_s.insert("marching".into(), stats.marching_s);
+        } else {
+            // Interleaved per ray on the CPU path.
+            rr.stages_s
+                .insert("traversal_and_marching".into(), stats.traversal_s);
+        }
         rr.frame = stats;
         // icet ordering key: this rank's clusters' nearest bounding-box distance to the eye.
         let key = prepared
