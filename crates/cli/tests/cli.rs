@@ -55,12 +55,20 @@ fn lander(dir: &Path, partition: &str) -> PathBuf {
     out
 }
 
+const TF_SOFT: &str = "points = [[0.0, 0.1, 0.2, 0.9, 0.05], [0.5, 0.9, 0.9, 0.9, 0.2], [1.0, 0.8, 0.05, 0.02, 0.9]]\nunit_distance = 2.0";
+/// Opaque and strongly coloured: the order of fragments matters (for the icet comparison).
+const TF_OPAQUE: &str = "points = [[0.0, 1.0, 0.0, 0.0, 0.7], [0.5, 0.0, 1.0, 0.0, 0.7], [1.0, 0.0, 0.0, 1.0, 0.7]]\nunit_distance = 0.3";
+
 fn write_scene(dir: &Path, name: &str, mesh: &Path, render: &str) -> PathBuf {
+    write_scene_tf(dir, name, mesh, render, TF_SOFT)
+}
+
+fn write_scene_tf(dir: &Path, name: &str, mesh: &Path, render: &str, tf: &str) -> PathBuf {
     let p = dir.join(name);
     std::fs::write(
         &p,
         format!(
-            "[mesh]\npath = \"{}\"\nfield = \"pressure\"\n[camera]\neye = [18.0, -22.0, 9.0]\ntarget = [2.0, 0.0, 0.0]\nwidth = 64\nheight = 48\n[transfer_function]\npoints = [[0.0, 0.1, 0.2, 0.9, 0.05], [0.5, 0.9, 0.9, 0.9, 0.2], [1.0, 0.8, 0.05, 0.02, 0.9]]\nunit_distance = 2.0\n[render]\n{render}\n",
+            "[mesh]\npath = \"{}\"\nfield = \"pressure\"\n[camera]\neye = [18.0, -22.0, 9.0]\ntarget = [2.0, 0.0, 0.0]\nwidth = 64\nheight = 48\n[transfer_function]\n{tf}\n[render]\n{render}\n",
             mesh.display()
         ),
     )
@@ -325,6 +333,80 @@ fn one_rank_and_n_ranks_are_bitwise_identical_and_icet_is_not() {
         differ > 50,
         "icet should differ from deep on an interleaved partition ({differ} pixels)"
     );
+    // And by how much, against the graph partition of the same mesh (paper Fig. 11): on graph
+    // clusters a ray re-enters a cluster rarely, so icet is closer to right. Measured on the dev
+    // box (64x48, 8000 elements, opaque colourful transfer function): graph 25.0 dB, interleaved
+    // 22.2 dB; asserted: interleaved < 30 dB and at least 1 dB below graph.
+    let ideep = write_scene_tf(
+        dir.path(),
+        "ideep.toml",
+        &m,
+        "compositor = \"deep\"",
+        TF_OPAQUE,
+    );
+    let iicet = write_scene_tf(
+        dir.path(),
+        "iicet.toml",
+        &m,
+        "compositor = \"icet\"",
+        TF_OPAQUE,
+    );
+    mpi_render(4, &ideep, "ideep.exr", dir.path());
+    mpi_render(4, &iicet, "iicet.exr", dir.path());
+    let psnr_interleaved = psnr(
+        &exr(&dir.path().join("ideep.exr")),
+        &exr(&dir.path().join("iicet.exr")),
+    );
+    let g = lander(dir.path(), "graph");
+    let gdeep = write_scene_tf(
+        dir.path(),
+        "gdeep.toml",
+        &g,
+        "compositor = \"deep\"",
+        TF_OPAQUE,
+    );
+    let gicet = write_scene_tf(
+        dir.path(),
+        "gicet.toml",
+        &g,
+        "compositor = \"icet\"",
+        TF_OPAQUE,
+    );
+    mpi_render(4, &gdeep, "gdeep.exr", dir.path());
+    mpi_render(4, &gicet, "gicet.exr", dir.path());
+    let psnr_graph = psnr(
+        &exr(&dir.path().join("gdeep.exr")),
+        &exr(&dir.path().join("gicet.exr")),
+    );
+    eprintln!("icet vs deep, 4 ranks: graph partition {psnr_graph:.1} dB, interleaved {psnr_interleaved:.1} dB");
+    assert!(
+        psnr_interleaved < 30.0,
+        "icet on the interleaved partition is visibly wrong: {psnr_interleaved:.1} dB"
+    );
+    assert!(
+        psnr_graph > psnr_interleaved + 1.0,
+        "graph {psnr_graph:.1} dB vs interleaved {psnr_interleaved:.1} dB"
+    );
+}
+
+/// PSNR of premultiplied RGB (clamped to [0, 1]) between two EXR channel sets.
+fn psnr(
+    a: &std::collections::BTreeMap<String, Vec<f32>>,
+    b: &std::collections::BTreeMap<String, Vec<f32>>,
+) -> f64 {
+    let mut se = 0.0f64;
+    let mut n = 0usize;
+    for c in ["R", "G", "B"] {
+        for (x, y) in a[c].iter().zip(&b[c]) {
+            se += ((x.clamp(0.0, 1.0) - y.clamp(0.0, 1.0)) as f64).powi(2);
+            n += 1;
+        }
+    }
+    if se == 0.0 {
+        f64::INFINITY
+    } else {
+        10.0 * ((n as f64) / se).log10()
+    }
 }
 
 #[test]
