@@ -4,7 +4,11 @@
 //! - `bench generate [SIZES...]`: lander generation time.
 //! - `bench topology`: connectivity build, radix vs comparison sort.
 //! - `bench composite`: deep compositing over virtual ranks.
+//! - `scaling [--bin B] [--elements N] [--ranks 1,2,4,8] [--size 1024] [--backend auto] [--weak] [--out DIR]`:
+//!   strong (or weak) scaling under mpirun, see `scaling.rs`.
 //! - `test`: the README's test command.
+
+mod scaling;
 
 use anyhow::{bail, Result};
 use std::process::Command;
@@ -35,7 +39,8 @@ fn main() -> Result<()> {
             a.extend(rest);
             cargo(&a)
         }
+        (Some("scaling"), _) => scaling::run(&scaling::parse(&args[1..])?),
         (Some("test"), _) => cargo(&["test", "--workspace", "--features", "shellmarch/mpi"]),
-        _ => bail!("usage: cargo xtask bench <speed-error|generate|topology|composite> [args] | cargo xtask test"),
+        _ => bail!("usage: cargo xtask bench <speed-error|generate|topology|composite> [args] | cargo xtask scaling [..] | cargo xtask test"),
     }
 }

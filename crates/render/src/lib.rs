@@ -82,6 +82,22 @@ pub struct RankReport {
     pub fragments_mean_per_pixel: f64,
     pub fragments_overflowed: u64,
     pub device: String,
+    /// The compositing exchange of the last frame (staged through host memory).
+    pub composite: CompositeReport,
+}
+
+/// What this rank's compositing moved (last frame).
+#[derive(Clone, Debug, Serialize, serde::Deserialize, Default)]
+pub struct CompositeReport {
+    pub bytes_sent: u64,
+    pub bytes_received: u64,
+    pub host_copies: u64,
+    pub host_copy_bytes: u64,
+    pub counter_bits: u32,
+    pub fragments_sent: u64,
+    pub fragments_received: u64,
+    pub exchange_s: f64,
+    pub merge_s: f64,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -456,7 +472,17 @@ pub fn render_clusters(
         let (img, cstats) = shellmarch_composite::composite(comm, &lists, cmode, key)
             .map_err(|e| RenderError::Composite(e.to_string()))?;
         composite_s = tc.elapsed().as_secs_f64();
-        let _ = cstats;
+        rr.composite = CompositeReport {
+            bytes_sent: cstats.bytes_sent,
+            bytes_received: cstats.bytes_received,
+            host_copies: cstats.host_copies,
+            host_copy_bytes: cstats.host_copy_bytes,
+            counter_bits: cstats.counter_bits,
+            fragments_sent: cstats.fragments_sent,
+            fragments_received: cstats.fragments_received,
+            exchange_s: cstats.seconds_exchange,
+            merge_s: cstats.seconds_merge,
+        };
         rr.stages_s.insert("compositing".into(), composite_s);
         frame_times.push(tf0.elapsed().as_secs_f64());
         if let Some(img) = img {
