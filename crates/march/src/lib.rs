@@ -12,19 +12,41 @@
 //! way on both sides. Quads are split by `shellmarch_topology::split_quad`, the rule the shell
 //! uses, so a ray can never slip between two elements or be claimed by neither.
 //!
+//! ## Element ids without the element array
+//! The marcher never sees the cluster's full element vertex arrays: it holds the XOR-compacted
+//! records of `shellmarch-compact` (1, 4, 4 or 8 words plus a one-byte order tag per element),
+//! the connectivity, positions, global ids and the shell. The march state ([`ElemState`]) keeps
+//! the current element's full vertex ids once reconstructed (the paper's march state, §III-C);
+//! the next element is reconstructed from its compact record and the vertex ids of the face it
+//! is entered through, which the state already holds:
+//! - **shell entry** ([`MarchCluster::march_shell`]): the entry face's ids come from the shell,
+//!   [`Shell::face_vertices`] (a quad's fourth vertex is in the partner triangle `j ^ 1`), the face
+//!   index from `Shell::face`;
+//! - **neighbour step**: the exit face's ids are read from the current element's reconstructed
+//!   ids; the neighbour's face with that vertex set is found in *its* reconstruction;
+//! - **entry named by record and face only** (GPU traversal segments): [`ShellFaces`] maps
+//!   `(record, face)` of every shell face to its vertex ids;
+//! - **eye inside** ([`MarchCluster::locate_origin`]): the backward walk starts from the exit
+//!   shell face (shell ids again) and steps as above; it returns the eye's element as an
+//!   [`ElemState`] (ids included), from which [`MarchCluster::march_from_origin`] starts with no
+//!   entry face.
+//!
 //! This crate is the shared math and the CPU path; the compute shader in `shaders/` follows it.
 
 mod optics;
 pub mod shape;
 
 pub use optics::{Accum, TransferFunction, MAX_OPACITY};
+/// The compacted records the marcher reads (re-exported so users need no direct dependency).
+pub use shellmarch_compact as compact;
 
 /// `entry_face` for a march that has no entry face (it starts at the ray origin).
 pub const NO_FACE: usize = usize::MAX;
 
 use serde::{Deserialize, Serialize};
-use shellmarch_mesh::{Association, Cluster, ElemType, FACE_NONE};
-use shellmarch_topology::{split_quad, unpack, Connectivity};
+use shellmarch_compact::{reconstruct, Compacted};
+use shellmarch_mesh::{Association, ElemType, FACE_NONE};
+use shellmarch_topology::{pack, split_quad, unpack, Connectivity, Shell};
 
 /// What a ray segment computes.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -84,10 +106,15 @@ impl RayFrame {
     }
 }
 
-/// One cluster as the marcher needs it.
+/// One cluster as the marcher needs it: compacted elements, no full element arrays.
 pub struct MarchCluster<'a> {
-    pub cluster: &'a Cluster,
+    pub positions: &'a [[f64; 3]],
+    pub global_ids: &'a [u64],
+    /// The XOR-compacted element records and order tags.
+    pub compact: &'a Compacted,
     pub conn: &'a Connectivity,
+    /// The cluster's shell: entry faces of segments that start on it.
+    pub shell: &'a Shell,
     /// The rendered scalar: per vertex or per element (element order).
     pub scalar: &'a [f64],
     pub association: Association,
@@ -97,22 +124,164 @@ pub struct MarchCluster<'a> {
 
 impl<'a> MarchCluster<'a> {
     pub fn new(
-        cluster: &'a Cluster,
+        positions: &'a [[f64; 3]],
+        global_ids: &'a [u64],
+        compact: &'a Compacted,
         conn: &'a Connectivity,
+        shell: &'a Shell,
         scalar: &'a [f64],
         association: Association,
     ) -> Self {
-        let mut type_offset = [0; 4];
-        for t in ElemType::ALL {
-            type_offset[t as usize] = cluster.elements.type_offset(t);
-        }
         MarchCluster {
-            cluster,
+            positions,
+            global_ids,
+            compact,
             conn,
+            shell,
             scalar,
             association,
-            type_offset,
+            type_offset: type_offsets(compact),
         }
+    }
+
+    /// Number of elements of type `t`.
+    pub fn count(&self, t: ElemType) -> usize {
+        compact_count(self.compact, t)
+    }
+
+    /// The element (t, i) entered through a face with vertex ids `entry` (any rotation or
+    /// direction), reconstructed from its compact record; `None` when the face is not one of
+    /// its faces as far as the record can tell (see `shellmarch_compact::reconstruct`).
+    pub fn reconstruct(&self, t: ElemType, i: usize, entry: &[u32]) -> Option<ElemState> {
+        if i >= self.count(t) {
+            return None;
+        }
+        let ids = reconstruct(t, &self.compact.record(t, i), entry)?;
+        Some(ElemState {
+            rec: pack(t, i as u32),
+            ids,
+        })
+    }
+
+    /// The march state of the element behind shell triangle `tri`, entered through the whole
+    /// element face the triangle lies on, and that face's index.
+    pub fn shell_entry(&self, tri: usize) -> Option<(ElemState, usize)> {
+        let (fv, n) = self.shell.face_vertices(tri);
+        let (t, i) = unpack(self.shell.tris[tri].rec);
+        let face = self.shell.face[tri] as usize;
+        let st = self.reconstruct(t, i as usize, &fv[..n])?;
+        // The face index must name that vertex set in the reconstruction.
+        (st.face_set(face) == sorted_set(&fv[..n])).then_some((st, face))
+    }
+}
+
+/// Element-order offset of each type in a compacted cluster.
+pub fn type_offsets(c: &Compacted) -> [usize; 4] {
+    let mut out = [0; 4];
+    let mut acc = 0;
+    for t in ElemType::ALL {
+        out[t as usize] = acc;
+        acc += compact_count(c, t);
+    }
+    out
+}
+
+fn compact_count(c: &Compacted, t: ElemType) -> usize {
+    match t {
+        ElemType::Tet => c.tets.len(),
+        ElemType::Pyramid => c.pyramids.len(),
+        ElemType::Wedge => c.wedges.len(),
+        ElemType::Hex => c.hexes.len(),
+    }
+}
+
+/// The march state's element: its packed record and its full vertex ids in VTK order
+/// (reconstructed; slots past the type's vertex count are zero).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct ElemState {
+    pub rec: u32,
+    pub ids: [u32; 8],
+}
+
+impl ElemState {
+    pub fn elem_type(&self) -> ElemType {
+        unpack(self.rec).0
+    }
+    pub fn index(&self) -> usize {
+        unpack(self.rec).1 as usize
+    }
+    /// Vertex ids of face `f` (VTK order, `u32::MAX` in a triangle's 4th place) and its size.
+    pub fn face_ids(&self, f: usize) -> ([u32; 4], usize) {
+        let fv = self.elem_type().faces()[f];
+        let mut w = [u32::MAX; 4];
+        for (k, &s) in fv.iter().enumerate() {
+            w[k] = self.ids[s as usize];
+        }
+        (w, fv.len())
+    }
+    fn face_set(&self, f: usize) -> [u32; 4] {
+        let (w, n) = self.face_ids(f);
+        sorted_set(&w[..n])
+    }
+    /// The face with the vertex set of `ids` (any order), if any.
+    pub fn find_face(&self, ids: &[u32]) -> Option<usize> {
+        let want = sorted_set(ids);
+        let faces = self.elem_type().faces();
+        (0..faces.len()).find(|&f| faces[f].len() == ids.len() && self.face_set(f) == want)
+    }
+}
+
+fn sorted_set(ids: &[u32]) -> [u32; 4] {
+    let mut w = [u32::MAX; 4];
+    w[..ids.len()].copy_from_slice(ids);
+    w.sort_unstable();
+    w
+}
+
+/// Every shell face by `(packed record, face)`, with its vertex ids: the entry face of a segment
+/// that names only its element and face (the GPU traversal's segments). Sorted by key, so a
+/// lookup is a binary search (the GPU marcher uploads the same table).
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct ShellFaces {
+    /// `[rec, face, v0, v1, v2, v3]` per face, sorted by `(rec, face)`; `v3 = u32::MAX` for a
+    /// triangle. Vertex ids are outward (counter-clockwise seen from outside).
+    pub rows: Vec<[u32; 6]>,
+}
+
+impl ShellFaces {
+    pub fn new(shell: &Shell) -> ShellFaces {
+        let mut rows = Vec::with_capacity(shell.tris.len());
+        for j in 0..shell.tris.len() {
+            // One row per face: a quad's two halves give the same face; keep the first.
+            if shell.is_quad_half(j) && j & 1 == 1 {
+                continue;
+            }
+            let (v, _) = shell.face_vertices(j);
+            rows.push([
+                shell.tris[j].rec,
+                shell.face[j] as u32,
+                v[0],
+                v[1],
+                v[2],
+                v[3],
+            ]);
+        }
+        rows.sort_unstable_by_key(|r| (r[0], r[1]));
+        rows.dedup_by_key(|r| (r[0], r[1]));
+        ShellFaces { rows }
+    }
+    /// The vertex ids of face `face` of element `rec` if it is a shell face, and their count.
+    pub fn get(&self, rec: u32, face: usize) -> Option<([u32; 4], usize)> {
+        let k = self
+            .rows
+            .binary_search_by_key(&(rec, face as u32), |r| (r[0], r[1]))
+            .ok()?;
+        let r = self.rows[k];
+        let v = [r[2], r[3], r[4], r[5]];
+        Some((v, if v[3] == u32::MAX { 3 } else { 4 }))
+    }
+    pub fn bytes(&self) -> usize {
+        self.rows.len() * 24
     }
 }
 
@@ -148,21 +317,44 @@ struct Elem {
 }
 
 impl<'a> MarchCluster<'a> {
-    fn load(&self, ray: &RayFrame, t: ElemType, i: usize) -> Elem {
-        let v = self.cluster.elements.vertices(t, i);
-        let mut ids = [0u32; 8];
+    fn load(&self, ray: &RayFrame, st: &ElemState) -> Elem {
+        let (t, i) = (st.elem_type(), st.index());
         let mut p = [[0.0; 3]; 8];
-        for (k, &vi) in v.iter().enumerate() {
-            ids[k] = vi;
-            p[k] = ray.project(self.cluster.positions[vi as usize]);
+        for k in 0..t.num_vertices() {
+            p[k] = ray.project(self.positions[st.ids[k] as usize]);
         }
-        Elem { t, i, ids, p }
+        Elem {
+            t,
+            i,
+            ids: st.ids,
+            p,
+        }
+    }
+
+    /// The neighbour across face `f` of `e`, reconstructed from its record and the shared
+    /// face's ids, and its face with that vertex set. `Ok(None)`: no neighbour (shell face);
+    /// `Err(())`: the record does not fit the face (broken topology or record).
+    #[allow(clippy::result_unit_err)]
+    fn step(&self, e: &Elem, f: usize) -> Result<Option<(ElemState, usize)>, ()> {
+        let nb = self.conn.neighbor(e.t, e.i, f);
+        if nb == FACE_NONE {
+            return Ok(None);
+        }
+        let (nt, ni) = unpack(nb);
+        let here = ElemState {
+            rec: pack(e.t, e.i as u32),
+            ids: e.ids,
+        };
+        let (fv, n) = here.face_ids(f);
+        let next = self.reconstruct(nt, ni as usize, &fv[..n]).ok_or(())?;
+        let nf = next.find_face(&fv[..n]).ok_or(())?;
+        Ok(Some((next, nf)))
     }
 
     /// Positive side of directed edge a→b, see [`edge_pos`].
     #[inline]
     fn pos(&self, e: &Elem, a: usize, b: usize) -> bool {
-        let g = &self.cluster.global_ids;
+        let g = self.global_ids;
         edge_pos(e.p[a], e.p[b], g[e.ids[a] as usize], g[e.ids[b] as usize])
     }
 
@@ -187,7 +379,7 @@ impl<'a> MarchCluster<'a> {
     /// The exit face (VTK face index) and t, ignoring `entry`; the nearest one past `t_in`.
     fn exit_face(&self, e: &Elem, entry: usize, t_in: f64) -> Option<(usize, f64)> {
         let mut best: Option<(usize, f64)> = None;
-        let g = &self.cluster.global_ids;
+        let g = self.global_ids;
         let tol = 1e-12 * (t_in.abs() + 1.0);
         for (f, fv) in e.t.faces().iter().enumerate() {
             // The entry triangle can never pass the exit test (it is seen clockwise), so the
@@ -221,28 +413,6 @@ impl<'a> MarchCluster<'a> {
         best
     }
 
-    /// The face of element (t, i) whose vertex set equals face `f` of `from`.
-    fn matching_face(&self, from: &Elem, f: usize, t: ElemType, i: usize) -> Option<usize> {
-        let fv = from.t.faces()[f];
-        let mut want = [u32::MAX; 4];
-        for (k, &s) in fv.iter().enumerate() {
-            want[k] = from.ids[s as usize];
-        }
-        want.sort_unstable();
-        let v = self.cluster.elements.vertices(t, i);
-        t.faces().iter().position(|g| {
-            if g.len() != fv.len() {
-                return false;
-            }
-            let mut have = [u32::MAX; 4];
-            for (k, &s) in g.iter().enumerate() {
-                have[k] = v[s as usize];
-            }
-            have.sort_unstable();
-            have == want
-        })
-    }
-
     fn scalar_at(&self, e: &Elem, q_world: [f64; 3], pts_world: &[[f64; 3]]) -> f64 {
         match self.association {
             Association::Cell => self.scalar[self.type_offset[e.t as usize] + e.i],
@@ -256,64 +426,123 @@ impl<'a> MarchCluster<'a> {
 
     /// Finds the element that contains the ray origin (the eye inside the cluster), walking
     /// backwards from the shell face where the ray leaves: the reversed ray enters through that
-    /// face and is marched until it passes the origin. Returns the packed element, or `None`
-    /// when the walk leaves the cluster first (the origin is in a hole of this cluster) or gets
-    /// lost. `exit_rec`/`exit_face` are the shell triangle's element and face, `t_exit` its t.
+    /// face and is marched until it passes the origin. Returns the element's march state, or
+    /// `None` when the walk leaves the cluster first (the origin is in a hole of this cluster)
+    /// or gets lost. `exit_tri` is the shell triangle where the ray leaves, `t_exit` its t.
     pub fn locate_origin(
         &self,
         ray: &RayFrame,
-        exit_rec: u32,
+        exit_tri: usize,
+        t_exit: f64,
+        max_steps: u32,
+    ) -> Option<ElemState> {
+        let (st, face) = self.shell_entry(exit_tri)?;
+        self.locate_origin_from(ray, st, face, t_exit, max_steps)
+    }
+
+    /// [`MarchCluster::locate_origin`] from a shell exit named by its element's state (e.g.
+    /// reconstructed from [`ShellFaces`]) and face.
+    pub fn locate_origin_from(
+        &self,
+        ray: &RayFrame,
+        exit: ElemState,
         exit_face: usize,
         t_exit: f64,
         max_steps: u32,
-    ) -> Option<u32> {
+    ) -> Option<ElemState> {
         let back = RayFrame::new(ray.o, [-ray.d[0], -ray.d[1], -ray.d[2]]);
-        let (mut t, mut i) = {
-            let (t, i) = unpack(exit_rec);
-            (t, i as usize)
-        };
+        let mut st = exit;
         let mut entry = exit_face;
         // On the reversed ray the exit point is at s = −t_exit; the origin at s = 0.
         let mut s0 = -t_exit;
         for _ in 0..max_steps {
-            let e = self.load(&back, t, i);
+            let e = self.load(&back, &st);
             let (f, s1) = self.exit_face(&e, entry, s0)?;
             if s1 >= 0.0 {
-                return Some(shellmarch_topology::pack(t, i as u32));
+                return Some(st);
             }
             s0 = s1.max(s0);
-            let nb = self.conn.neighbor(t, i, f);
-            if nb == FACE_NONE {
-                return None;
-            }
-            let (nt, ni) = unpack(nb);
-            entry = self.matching_face(&e, f, nt, ni as usize)?;
-            t = nt;
-            i = ni as usize;
+            let (next, nf) = self.step(&e, f).ok()??;
+            st = next;
+            entry = nf;
         }
         None
     }
 
     /// Like [`MarchCluster::march`] for a segment that starts at the ray origin inside element
-    /// `rec` (from [`MarchCluster::locate_origin`]): no entry face, t from 0.
-    pub fn march_from_origin(&self, ray: &RayFrame, rec: u32, prm: &MarchParams) -> SegmentResult {
-        self.march(ray, rec, NO_FACE, 0.0, prm)
+    /// `st` (from [`MarchCluster::locate_origin`]): no entry face, t from 0.
+    pub fn march_from_origin(
+        &self,
+        ray: &RayFrame,
+        st: &ElemState,
+        prm: &MarchParams,
+    ) -> SegmentResult {
+        self.march_state(ray, *st, NO_FACE, 0.0, prm)
+    }
+
+    /// Marches a segment that enters the cluster through shell triangle `tri` at `t_in`: the
+    /// element behind it is reconstructed from its compact record and the whole shell face.
+    pub fn march_shell(
+        &self,
+        ray: &RayFrame,
+        tri: usize,
+        t_in: f64,
+        prm: &MarchParams,
+    ) -> SegmentResult {
+        match self.shell_entry(tri) {
+            Some((st, face)) => self.march_state(ray, st, face, t_in, prm),
+            None => lost_at(t_in),
+        }
     }
 
     /// Marches one segment that enters element `rec` (packed) through face `entry_face` at
-    /// `t_in`, and integrates it. The caller supplies the segment's ray.
+    /// `t_in`, whose vertex ids are `entry_ids` (any rotation or direction); the element is
+    /// reconstructed from its compact record and those ids. The caller supplies the ray.
     pub fn march(
         &self,
         ray: &RayFrame,
         rec: u32,
         entry_face: usize,
+        entry_ids: &[u32],
         t_in: f64,
         prm: &MarchParams,
     ) -> SegmentResult {
-        let (mut t, mut i) = {
-            let (t, i) = unpack(rec);
-            (t, i as usize)
-        };
+        let (t, i) = unpack(rec);
+        match self.reconstruct(t, i as usize, entry_ids) {
+            Some(st)
+                if entry_face < t.num_faces() && st.find_face(entry_ids) == Some(entry_face) =>
+            {
+                self.march_state(ray, st, entry_face, t_in, prm)
+            }
+            _ => lost_at(t_in),
+        }
+    }
+
+    /// Marches from a known march state entered through `entry_face` ([`NO_FACE`]: from the
+    /// ray origin inside it).
+    pub fn march_state(
+        &self,
+        ray: &RayFrame,
+        start: ElemState,
+        entry_face: usize,
+        t_in: f64,
+        prm: &MarchParams,
+    ) -> SegmentResult {
+        self.march_visit(ray, start, entry_face, t_in, prm, |_| {})
+    }
+
+    /// [`MarchCluster::march_state`] calling `visit` with the march state of every element
+    /// visited, in order (tests compare the reconstructed ids with the original elements).
+    pub fn march_visit(
+        &self,
+        ray: &RayFrame,
+        start: ElemState,
+        entry_face: usize,
+        t_in: f64,
+        prm: &MarchParams,
+        mut visit: impl FnMut(&ElemState),
+    ) -> SegmentResult {
+        let mut st = start;
         let mut entry = entry_face;
         let mut t0 = t_in;
         let mut acc = Accum::new();
@@ -326,7 +555,8 @@ impl<'a> MarchCluster<'a> {
                 break;
             }
             steps += 1;
-            let e = self.load(ray, t, i);
+            visit(&st);
+            let e = self.load(ray, &st);
             let Some((f, t1)) = self.exit_face(&e, entry, t0) else {
                 lost = true;
                 break;
@@ -337,18 +567,13 @@ impl<'a> MarchCluster<'a> {
             if acc.opacity() >= prm.early_termination {
                 break;
             }
-            let nb = self.conn.neighbor(t, i, f);
-            if nb == FACE_NONE {
-                break;
-            }
-            let (nt, ni) = unpack(nb);
-            match self.matching_face(&e, f, nt, ni as usize) {
-                Some(nf) => {
-                    t = nt;
-                    i = ni as usize;
+            match self.step(&e, f) {
+                Ok(Some((next, nf))) => {
+                    st = next;
                     entry = nf;
                 }
-                None => {
+                Ok(None) => break,
+                Err(()) => {
                     lost = true;
                     break;
                 }
@@ -380,7 +605,7 @@ impl<'a> MarchCluster<'a> {
         let n = e.t.num_vertices();
         let mut pw = [[0.0; 3]; 8];
         for k in 0..n {
-            pw[k] = self.cluster.positions[e.ids[k] as usize];
+            pw[k] = self.positions[e.ids[k] as usize];
         }
         match prm.mode {
             Mode::ElementCount => *value += 1.0,
@@ -421,6 +646,15 @@ impl<'a> MarchCluster<'a> {
                 }
             }
         }
+    }
+}
+
+fn lost_at(t: f64) -> SegmentResult {
+    SegmentResult {
+        rgba: [0.0; 4],
+        t_out: t,
+        steps: 0,
+        lost: true,
     }
 }
 

@@ -43,10 +43,7 @@ pub fn render_fragments(
     let segs = AtomicU64::new(0);
     let lost = AtomicU64::new(0);
     let rec = AtomicU64::new(0);
-    let marchers: Vec<MarchCluster> = clusters
-        .iter()
-        .map(|c| MarchCluster::new(&c.cluster, &c.topo.conn, &c.scalar, c.association))
-        .collect();
+    let marchers: Vec<MarchCluster> = clusters.iter().map(PreparedCluster::marcher).collect();
     let t0 = std::time::Instant::now();
     store.par_rows_mut().zip(steps.par_chunks_mut(w.max(1))).for_each(|(mut row, steps_row)| {
         let (mut n_seg, mut n_lost, mut n_rec) = (0u64, 0u64, 0u64);
@@ -92,10 +89,8 @@ pub fn render_fragments(
                         if touch.is_none() && t_prev == 0.0 {
                             // No entry face before the first exit: the eye is inside the cluster.
                             // Find its element by walking back from the exit, and march from the eye.
-                            let ex = pc.topo.shell.tris[exit.tri as usize];
-                            let ef = pc.topo.shell.face[exit.tri as usize] as usize;
-                            if let Some(rec0) = mc.locate_origin(&ray, ex.rec, ef, exit.t, prm.max_steps) {
-                                let r = mc.march_from_origin(&ray, rec0, prm);
+                            if let Some(st0) = mc.locate_origin(&ray, exit.tri as usize, exit.t, prm.max_steps) {
+                                let r = mc.march_from_origin(&ray, &st0, prm);
                                 n_seg += 1;
                                 px_steps = px_steps.saturating_add(r.steps);
                                 n_lost += r.lost as u64;
@@ -118,9 +113,8 @@ pub fn render_fragments(
                     };
                     // The entry's own t (not exit − distance) so segments abut exactly.
                     let t_in = cross(back.tri).map_or(exit.t - back.t, |c| c.0).max(t_prev).min(exit.t);
-                    let tri = pc.topo.shell.tris[back.tri as usize];
-                    let face = pc.topo.shell.face[back.tri as usize] as usize;
-                    let r = mc.march(&ray, tri.rec, face, t_in, prm);
+                    // The entry face's vertex ids come from the shell (the whole face).
+                    let r = mc.march_shell(&ray, back.tri as usize, t_in, prm);
                     n_seg += 1;
                     px_steps = px_steps.saturating_add(r.steps);
                     if r.lost {

@@ -9,7 +9,7 @@ use shellmarch_gpu::march::{GpuCamera, GpuCluster, GpuMarchParams, Marcher};
 use shellmarch_gpu::traverse::{
     choose_for, GpuShell, Rays, TraversalChoice, TraverseParams, Traverser, SEGMENT_EYE_INSIDE,
 };
-use shellmarch_march::{MarchCluster, MarchParams, RayFrame};
+use shellmarch_march::{MarchCluster, MarchParams, RayFrame, ShellFaces};
 use shellmarch_mesh::GpuFrame;
 use shellmarch_vk::{Context, DeviceRequest};
 use std::time::Instant;
@@ -122,9 +122,10 @@ impl GpuScene {
         // Eye inside a cluster: the traversal flags the segment; its element is found on the
         // host by the same backward walk as the CPU path, then the GPU marches from the eye.
         let mut lost = 0u64;
-        let marchers: Vec<MarchCluster> = prepared
+        let marchers: Vec<MarchCluster> = prepared.iter().map(PreparedCluster::marcher).collect();
+        let shell_faces: Vec<ShellFaces> = prepared
             .iter()
-            .map(|c| MarchCluster::new(&c.cluster, &c.topo.conn, &c.scalar, c.association))
+            .map(|c| ShellFaces::new(&c.topo.shell))
             .collect();
         segs.retain_mut(|s| {
             if s.face & SEGMENT_EYE_INSIDE == 0 {
@@ -132,15 +133,21 @@ impl GpuScene {
             }
             let (x, y) = (s.pixel % w, s.pixel / w);
             let ray = RayFrame::new(gen.eye, gen.dir(x, y));
-            match marchers[s.cluster as usize].locate_origin(
-                &ray,
-                s.rec,
-                (s.face & !SEGMENT_EYE_INSIDE) as usize,
-                s.t_exit as f64,
-                prm.max_steps,
-            ) {
-                Some(rec) => {
-                    s.rec = rec;
+            let mc = &marchers[s.cluster as usize];
+            let face = (s.face & !SEGMENT_EYE_INSIDE) as usize;
+            // The exit face's vertex ids from the shell, then the walk back to the eye.
+            let found = shell_faces[s.cluster as usize]
+                .get(s.rec, face)
+                .and_then(|(v, n)| {
+                    let (t, i) = shellmarch_topology::unpack(s.rec);
+                    mc.reconstruct(t, i as usize, &v[..n])
+                })
+                .and_then(|st| {
+                    mc.locate_origin_from(&ray, st, face, s.t_exit as f64, prm.max_steps)
+                });
+            match found {
+                Some(st) => {
+                    s.rec = st.rec;
                     s.face = u32::MAX;
                     s.t_in = 0.0;
                     true

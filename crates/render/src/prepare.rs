@@ -1,6 +1,7 @@
 //! Per-cluster preparation, done once per loaded mesh: topology, shell BVH, the rendered scalar.
 
-use shellmarch_march::TransferFunction;
+use shellmarch_march::compact::{compact, Compacted};
+use shellmarch_march::{MarchCluster, TransferFunction};
 use shellmarch_mesh::{Association, Cluster, ElemType};
 use shellmarch_shell_bvh::ShellBvh;
 use shellmarch_topology::Topology;
@@ -10,6 +11,8 @@ use std::time::Instant;
 pub struct PreparedCluster {
     pub cluster: Cluster,
     pub topo: Topology,
+    /// The XOR-compacted elements: all the marchers (CPU and GPU) read of the element arrays.
+    pub compact: Compacted,
     pub bvh: ShellBvh,
     /// The rendered scalar (point or cell values), taken out of the cluster's fields.
     pub scalar: Vec<f64>,
@@ -18,6 +21,9 @@ pub struct PreparedCluster {
     pub scalar_range: Option<(f64, f64)>,
     pub topology_s: f64,
     pub bvh_s: f64,
+    /// Seconds spent compacting the elements.
+    pub compact_s: f64,
+    median_edge: Option<f64>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -66,6 +72,10 @@ impl PreparedCluster {
             message: e.to_string(),
         })?;
         let topology_s = t0.elapsed().as_secs_f64();
+        let tc = Instant::now();
+        let compact = compact(&cluster.elements);
+        let compact_s = tc.elapsed().as_secs_f64();
+        let median_edge = median_edge(&cluster);
         let t1 = Instant::now();
         let tris: Vec<[u32; 3]> = topo.shell.tris.iter().map(|t| t.v).collect();
         let bvh = ShellBvh::build(&cluster.positions, &tris);
@@ -75,6 +85,7 @@ impl PreparedCluster {
         Ok(PreparedCluster {
             cluster,
             topo,
+            compact,
             bvh,
             scalar: f.values,
             association: f.association,
@@ -82,6 +93,8 @@ impl PreparedCluster {
             scalar_range,
             topology_s,
             bvh_s,
+            compact_s,
+            median_edge,
         })
     }
 
@@ -97,11 +110,26 @@ impl PreparedCluster {
     /// Median edge length over a deterministic sample of at most 4096 elements (first edge of
     /// each), used for the default sampling step.
     pub fn median_edge(&self) -> Option<f64> {
-        median_edge(&self.cluster)
+        self.median_edge
+    }
+
+    /// The CPU marcher's view of this cluster: compacted records, connectivity, shell,
+    /// positions, global ids and the scalar (not the element arrays).
+    pub fn marcher(&self) -> MarchCluster<'_> {
+        MarchCluster::new(
+            &self.cluster.positions,
+            &self.cluster.global_ids,
+            &self.compact,
+            &self.topo.conn,
+            &self.topo.shell,
+            &self.scalar,
+            self.association,
+        )
     }
 
     pub fn bytes(&self) -> usize {
         self.cluster.bytes().total()
+            + self.compact.bytes()
             + self.scalar.len() * 8
             + self.topo.conn.neighbors.len() * 4
             + self.topo.shell.tris.len() * 17
