@@ -430,6 +430,7 @@ pub fn render_clusters(
     let mut frame_times = Vec::new();
     let mut result: Option<(Image, frame::FrameDiag)> = None;
     let mut composite_s = 0.0;
+    let mut last_counts: Vec<u32> = Vec::new();
     let n_frames = 1 + opts.frames;
     for f in 0..n_frames {
         let cam = if f == 0 || opts.frames == 0 {
@@ -450,6 +451,7 @@ pub fn render_clusters(
                 (l, d, st)
             }
         };
+        last_counts = lists.offsets.windows(2).map(|w| w[1] - w[0]).collect();
         rr.fragments_max_per_pixel = lists.max_list();
         rr.fragments_mean_per_pixel =
             lists.frags.len() as f64 / (lists.offsets.len().max(2) - 1) as f64;
@@ -490,6 +492,12 @@ pub fn render_clusters(
         }
     }
 
+    // Per-rank fragment heat maps (paper Fig. 15): every rank's counts gathered on rank 0.
+    let rank_counts = if opts.heatmap.is_some() {
+        Some(gather_counts(comm, &last_counts)?)
+    } else {
+        None
+    };
     // Gather every rank's report on rank 0.
     let mine_json = serde_json::to_vec(&rr).map_err(|e| RenderError::Other(e.to_string()))?;
     let per_rank = gather_reports(comm, &mine_json)?;
@@ -515,6 +523,18 @@ pub fn render_clusters(
     }
     if let Some(p) = &opts.heatmap {
         output::write_heatmap(p, img.width, img.height, &img.fragments)?;
+        for (r, counts) in rank_counts.iter().flatten().enumerate() {
+            let stem = p
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            output::write_heatmap(
+                &p.with_file_name(format!("{stem}_rank{r}.png")),
+                img.width,
+                img.height,
+                counts,
+            )?;
+        }
     }
     let lost = per_rank.iter().map(|r| r.frame.lost_segments).sum();
     let report = Report {
@@ -597,6 +617,28 @@ fn box_distance(b: &[f64; 6], p: [f64; 3]) -> f64 {
         d2 += e * e;
     }
     d2.sqrt()
+}
+
+/// Every rank's per-pixel counts on rank 0 (empty on the others).
+fn gather_counts(comm: &dyn Comm, mine: &[u32]) -> Result<Vec<Vec<u32>>, RenderError> {
+    let bytes: Vec<u8> = mine.iter().flat_map(|c| c.to_le_bytes()).collect();
+    let n = comm.size();
+    if comm.rank() == 0 {
+        let sizes = vec![bytes.len(); n];
+        let mut buf = vec![0u8; bytes.len() * n];
+        comm.gather_v(&bytes, Some((&mut buf, &sizes)));
+        Ok(buf
+            .chunks_exact(bytes.len().max(1))
+            .map(|c| {
+                c.chunks_exact(4)
+                    .map(|w| u32::from_le_bytes(w.try_into().unwrap()))
+                    .collect()
+            })
+            .collect())
+    } else {
+        comm.gather_v(&bytes, None);
+        Ok(Vec::new())
+    }
 }
 
 fn gather_reports(comm: &dyn Comm, mine: &[u8]) -> Result<Vec<RankReport>, RenderError> {
