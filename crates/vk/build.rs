@@ -56,7 +56,10 @@ fn main() {
             .collect();
         let source = format!("{enables}{shared}\n{}", body.join("\n"));
         let shared_lines = shared_lines + enables.lines().count();
-        let words = compile(path, &source, shared_lines);
+        // Ray-tracing pipeline stages (`shaders/traverse_rt*.wgsl`) need naga's RT capability
+        // and SPIR-V 1.4; every other shader stays at 1.3 with the compute capabilities.
+        let ray_tracing = stem.starts_with("traverse_rt");
+        let words = compile(path, &source, shared_lines, ray_tracing);
         let spv = out_dir.join(format!("{stem}.spv"));
         let bytes: Vec<u8> = words.iter().flat_map(|w| w.to_le_bytes()).collect();
         std::fs::write(&spv, bytes).unwrap();
@@ -72,7 +75,7 @@ fn main() {
     std::fs::write(out_dir.join("shaders.rs"), index).unwrap();
 }
 
-fn compile(path: &Path, source: &str, shared_lines: usize) -> Vec<u32> {
+fn compile(path: &Path, source: &str, shared_lines: usize, ray_tracing: bool) -> Vec<u32> {
     let name = path.display().to_string();
     let fail = |what: &str, msg: String| -> ! {
         panic!(
@@ -83,15 +86,19 @@ fn compile(path: &Path, source: &str, shared_lines: usize) -> Vec<u32> {
     let module = naga::front::wgsl::parse_str(source)
         .unwrap_or_else(|e| fail("WGSL parsing", e.emit_to_string_with_path(source, &name)));
     // Only what every device we target has: push constants ("immediates") and arrays of
-    // storage buffers (BigBuffer chunks). Ray tracing comes with its own shaders later.
-    let caps = Capabilities::IMMEDIATES
+    // storage buffers (BigBuffer chunks); ray-tracing pipelines (with `primitive_index`) for the
+    // RT shaders only.
+    let mut caps = Capabilities::IMMEDIATES
         | Capabilities::STORAGE_BUFFER_BINDING_ARRAY
         | Capabilities::STORAGE_BUFFER_BINDING_ARRAY_NON_UNIFORM_INDEXING;
+    if ray_tracing {
+        caps |= Capabilities::RAY_TRACING_PIPELINE | Capabilities::PRIMITIVE_INDEX;
+    }
     let info = Validator::new(ValidationFlags::all(), caps)
         .validate(&module)
         .unwrap_or_else(|e| fail("validation", e.emit_to_string_with_path(source, &name)));
     let mut options = naga::back::spv::Options {
-        lang_version: (1, 3),
+        lang_version: if ray_tracing { (1, 4) } else { (1, 3) },
         ..Default::default()
     };
     // Indices are clamped into range, so an indexing bug in a shader produces wrong numbers in

@@ -29,8 +29,11 @@
 
 use bytemuck::{Pod, Zeroable};
 use core::mem::size_of;
+use std::sync::OnceLock;
+
+use crate::traverse_rt::{RtPipelines, RtShell};
 use shellmarch_mesh::{Cluster, GpuFrame};
-use shellmarch_shell_bvh::gpu::{gid_ranks, GpuBvhLayout, TriAttrs};
+use shellmarch_shell_bvh::gpu::{gid_ranks, BvhTri, GpuBvhLayout, TriAttrs};
 use shellmarch_shell_bvh::ShellBvh;
 use shellmarch_topology::Topology;
 use shellmarch_vk::{
@@ -74,6 +77,13 @@ pub enum TraverseError {
         bytes: u64,
         /// The device limit.
         limit: u64,
+    },
+    /// Ray-tracing traces were skipped by the shader's argument guard (a bug: non-finite ray,
+    /// tmin > tmax, ...).
+    #[error("{count} ray-tracing traces were skipped by naga's traceRay argument guard")]
+    SkippedTraces {
+        /// How many.
+        count: u32,
     },
 }
 
@@ -122,6 +132,10 @@ pub struct GpuShell {
     extent: f64,
     /// The cluster's id.
     pub cluster_id: u32,
+    /// Host copy of the triangles (leaf order) where the device can ray trace, for the
+    /// acceleration structures built on the first ray-tracing traversal.
+    host_tris: Option<Vec<BvhTri>>,
+    rt: OnceLock<RtShell>,
 }
 
 impl GpuShell {
@@ -215,7 +229,65 @@ impl GpuShell {
             n_tris: layout.tris.len() as u32,
             extent,
             cluster_id,
+            host_tris: ctx.ray_tracing().then(|| layout.tris.clone()),
+            rt: OnceLock::new(),
         })
+    }
+
+    /// The triangle buffer (leaf order).
+    pub(crate) fn tris(&self) -> &Buffer {
+        &self.tris
+    }
+
+    /// The acceleration structures, built on first use (build timings then, empty after).
+    pub(crate) fn rt(&self, ctx: &Context) -> Result<(&RtShell, Timings), TraverseError> {
+        if let Some(r) = self.rt.get() {
+            return Ok((r, Timings::default()));
+        }
+        let tris = self.host_tris.as_ref().ok_or_else(|| {
+            TraverseError::Vk(VkError::Unsupported {
+                what:
+                    "ray-tracing traversal: the shell was uploaded to a device without ray tracing"
+                        .into(),
+            })
+        })?;
+        let (r, t) = RtShell::build(ctx, tris)?;
+        let _ = self.rt.set(r);
+        Ok((self.rt.get().expect("just set"), t))
+    }
+
+    /// The push constants of one dispatch over this shell (cluster index `c` of `nc`).
+    pub(crate) fn params(
+        &self,
+        rays: &Rays,
+        c: u32,
+        nc: u32,
+        params: &TraverseParams,
+        capacity: u32,
+    ) -> TravParams {
+        let eye = [
+            rays.eye[0] - self.origin[0],
+            rays.eye[1] - self.origin[1],
+            rays.eye[2] - self.origin[2],
+        ];
+        let far = eye.iter().fold(0f64, |m, x| m.max(x.abs()));
+        TravParams {
+            width: rays.width,
+            height: rays.height,
+            pixel_count: rays.len() as u32,
+            cluster: c,
+            n_clusters: nc,
+            max_segments: params.max_segments,
+            max_iters: self.n_nodes.max(1),
+            capacity,
+            eye: eye.map(|x| x as f32),
+            // f32 rounding of the eye and direction moves the ray by ~1e-7 of the distances
+            // involved; pad boxes by ten times that.
+            ray_pad: (1e-6 * (2.0 * far + 2.0 * self.extent)) as f32,
+            node_count: self.n_nodes,
+            tri_count: self.n_tris,
+            pad: [0; 2],
+        }
     }
 
     /// Triangles in the shell.
@@ -286,28 +358,66 @@ impl Default for TraverseParams {
     }
 }
 
-/// The compute-walk pipelines, made once per context.
+/// The traversal pipelines, made once per context: the compute walk always, the ray-tracing
+/// pipelines when the traversal is [`Traversal::RtPipeline`].
 pub struct Traverser {
     count: Pipeline,
     write: Pipeline,
     scanner: Scanner,
+    rt: Option<RtPipelines>,
+    traversal: Traversal,
 }
 
 impl Traverser {
-    /// Builds the pipelines of `shaders/traverse_bvh.wgsl`.
+    /// The traversal [`choose`] picks for this device (and [`TRAVERSAL_ENV`]), without logging
+    /// (the renderer logs [`choose_for`]).
     pub fn new(ctx: &Context) -> Result<Traverser, TraverseError> {
+        let wanted = std::env::var(TRAVERSAL_ENV).ok();
+        let mut t = choose(ctx.features(), wanted.as_deref()).traversal;
+        if t == Traversal::RtPipeline && !ctx.ray_tracing() {
+            // Extensions listed but a required feature (e.g. buffer device address) missing.
+            t = Traversal::ComputeBvh;
+        }
+        Traverser::with(ctx, t)
+    }
+
+    /// A given traversal; one this build or device cannot run is an error.
+    pub fn with(ctx: &Context, traversal: Traversal) -> Result<Traverser, TraverseError> {
+        let unsupported = !traversal.implemented()
+            || !traversal.supported_by(ctx.features())
+            || (traversal == Traversal::RtPipeline && !ctx.ray_tracing());
+        if unsupported {
+            return Err(TraverseError::Vk(VkError::Unsupported {
+                what: format!(
+                    "traversal {} on {}",
+                    traversal.name(),
+                    ctx.features().device_name
+                ),
+            }));
+        }
         let words = spirv_words(shaders::TRAVERSE_BVH);
         let push = size_of::<TravParams>() as u32;
         Ok(Traverser {
             count: ctx.compute_pipeline(&words, "count_segments", 6, push)?,
             write: ctx.compute_pipeline(&words, "write_segments", 6, push)?,
             scanner: Scanner::new(ctx)?,
+            rt: match traversal {
+                Traversal::RtPipeline => Some(RtPipelines::new(ctx)?),
+                _ => None,
+            },
+            traversal,
         })
+    }
+
+    /// The traversal [`Traverser::run`] uses.
+    pub fn traversal(&self) -> Traversal {
+        self.traversal
     }
 
     /// Traverses `rays` through every shell; segments sorted by (pixel, cluster, t_in), where
     /// `cluster` is the index in `shells`. Timings under `traverse.count`, `scan.*`,
-    /// `traverse.write`.
+    /// `traverse.write` (compute walk) or `rt.build_*`, `rt.count`, `scan.*`, `rt.write` (ray
+    /// tracing).
     pub fn run(
         &self,
         ctx: &Context,
@@ -315,6 +425,9 @@ impl Traverser {
         rays: &Rays,
         params: &TraverseParams,
     ) -> Result<(Vec<GpuSegment>, Timings), TraverseError> {
+        if let Some(rt) = &self.rt {
+            return rt.run(ctx, &self.scanner, shells, rays, params);
+        }
         let mut timings = Timings::default();
         let pixels = rays.len() as u64;
         let nc = shells.len() as u64;
@@ -341,30 +454,7 @@ impl Traverser {
         let none = ctx.alloc(size_of::<GpuSegment>() as u64)?;
         let groups = ctx.groups_for(pixels, WG);
         let push = |c: usize, capacity: u32| -> [u8; 64] {
-            let s = &shells[c];
-            let eye = [
-                rays.eye[0] - s.origin[0],
-                rays.eye[1] - s.origin[1],
-                rays.eye[2] - s.origin[2],
-            ];
-            let far = eye.iter().fold(0f64, |m, x| m.max(x.abs()));
-            bytemuck::cast(TravParams {
-                width: rays.width,
-                height: rays.height,
-                pixel_count: pixels as u32,
-                cluster: c as u32,
-                n_clusters: nc as u32,
-                max_segments: params.max_segments,
-                max_iters: s.n_nodes.max(1),
-                capacity,
-                eye: eye.map(|x| x as f32),
-                // f32 rounding of the eye and direction moves the ray by ~1e-7 of the distances
-                // involved; pad boxes by ten times that.
-                ray_pad: (1e-6 * (2.0 * far + 2.0 * s.extent)) as f32,
-                node_count: s.n_nodes,
-                tri_count: s.n_tris,
-                pad: [0; 2],
-            })
+            bytemuck::cast(shells[c].params(rays, c as u32, nc as u32, params, capacity))
         };
         let active: Vec<usize> = (0..shells.len())
             .filter(|&c| shells[c].n_tris > 0)
@@ -464,7 +554,7 @@ impl Traversal {
 
     /// Whether this build can run it.
     pub fn implemented(self) -> bool {
-        matches!(self, Traversal::ComputeBvh)
+        matches!(self, Traversal::ComputeBvh | Traversal::RtPipeline)
     }
 
     /// What the device must expose for it.
@@ -547,7 +637,8 @@ pub fn choose_for(ctx: &Context) -> TraversalChoice {
     c
 }
 
-/// One-shot traversal with the compute walk: builds the pipelines, runs [`Traverser::run`].
+/// One-shot traversal with the chosen traversal ([`Traverser::new`]): builds the pipelines, runs
+/// [`Traverser::run`].
 pub fn traverse(
     ctx: &Context,
     shells: &[GpuShell],

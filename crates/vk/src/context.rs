@@ -117,15 +117,17 @@ pub(crate) struct Shared {
     messenger: Option<Messenger>,
     instance: ash::Instance,
     physical: vk::PhysicalDevice,
-    device: ash::Device,
+    pub(crate) device: ash::Device,
     queue_family: u32,
     /// The queue; the mutex also serialises submissions.
     queue: Mutex<vk::Queue>,
-    allocator: ManuallyDrop<Mutex<Allocator>>,
+    pub(crate) allocator: ManuallyDrop<Mutex<Allocator>>,
     last_dispatch: Mutex<String>,
-    timestamp_mask: u64,
-    features: Features,
+    pub(crate) timestamp_mask: u64,
+    pub(crate) features: Features,
     selection: DeviceSelection,
+    /// Ray-tracing entry points and properties, when enabled.
+    pub(crate) rt: Option<crate::rt::RtFns>,
 }
 
 impl Drop for Shared {
@@ -152,8 +154,8 @@ pub struct Context {
 
 /// A storage buffer on one device. Freed on drop.
 pub struct Buffer {
-    shared: Arc<Shared>,
-    raw: vk::Buffer,
+    pub(crate) shared: Arc<Shared>,
+    pub(crate) raw: vk::Buffer,
     allocation: Option<Allocation>,
     bytes: u64,
 }
@@ -197,7 +199,7 @@ pub struct RawHandles<'a> {
     pub queue_family: u32,
 }
 
-fn vkerr(call: &'static str) -> impl Fn(vk::Result) -> VkError {
+pub(crate) fn vkerr(call: &'static str) -> impl Fn(vk::Result) -> VkError {
     move |r| VkError::from_vk(call, r, "")
 }
 
@@ -234,6 +236,9 @@ struct Probe {
     f10: vk::PhysicalDeviceFeatures,
     non_uniform: bool,
     runtime_array: bool,
+    /// Acceleration structures, ray-tracing pipelines, deferred host operations and buffer
+    /// device address are all there (extensions and features): ray tracing can be enabled.
+    ray_tracing: bool,
 }
 
 /// # Safety
@@ -251,13 +256,6 @@ unsafe fn probe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) 
             .push_next(&mut maint3);
         instance.get_physical_device_properties2(pd, &mut p2);
     }
-    let mut f12 = vk::PhysicalDeviceVulkan12Features::default();
-    let mut f2 = vk::PhysicalDeviceFeatures2::default();
-    if new_enough {
-        f2 = f2.push_next(&mut f12);
-        instance.get_physical_device_features2(pd, &mut f2);
-    }
-    let f10 = f2.features;
     let exts: Vec<String> = instance
         .enumerate_device_extension_properties(pd)
         .unwrap_or_default()
@@ -265,6 +263,25 @@ unsafe fn probe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) 
         .map(|e| cstr(e.extension_name_as_c_str()))
         .collect();
     let has = |n: &CStr| exts.iter().any(|e| e.as_bytes() == n.to_bytes());
+    let rt_exts = has(ash::khr::acceleration_structure::NAME)
+        && has(ash::khr::ray_tracing_pipeline::NAME)
+        && has(ash::khr::deferred_host_operations::NAME);
+    let mut f12 = vk::PhysicalDeviceVulkan12Features::default();
+    let mut f_as = vk::PhysicalDeviceAccelerationStructureFeaturesKHR::default();
+    let mut f_rt = vk::PhysicalDeviceRayTracingPipelineFeaturesKHR::default();
+    let mut f2 = vk::PhysicalDeviceFeatures2::default();
+    if new_enough {
+        f2 = f2.push_next(&mut f12);
+        if rt_exts {
+            f2 = f2.push_next(&mut f_as).push_next(&mut f_rt);
+        }
+        instance.get_physical_device_features2(pd, &mut f2);
+    }
+    let f10 = f2.features;
+    let ray_tracing = rt_exts
+        && f_as.acceleration_structure == vk::TRUE
+        && f_rt.ray_tracing_pipeline == vk::TRUE
+        && f12.buffer_device_address == vk::TRUE;
     let families = instance.get_physical_device_queue_family_properties(pd);
     // A compute family with timestamps first, any compute family otherwise.
     let compute: Vec<(u32, u32)> = families
@@ -331,6 +348,7 @@ unsafe fn probe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) 
         f10,
         non_uniform: f12.shader_storage_buffer_array_non_uniform_indexing == vk::TRUE,
         runtime_array: f12.runtime_descriptor_array == vk::TRUE,
+        ray_tracing,
     }
 }
 
@@ -505,7 +523,11 @@ impl Context {
         let qci = [vk::DeviceQueueCreateInfo::default()
             .queue_family_index(queue_family)
             .queue_priorities(&priorities)];
+        // Ray tracing (acceleration structures + RT pipelines) only where the device has all of
+        // it; `geometryShader` because naga declares `Geometry` with `primitive_index`.
+        let rt = p.ray_tracing;
         let f10 = vk::PhysicalDeviceFeatures::default()
+            .geometry_shader(rt && p.f10.geometry_shader == vk::TRUE)
             .shader_int64(p.f10.shader_int64 == vk::TRUE)
             .shader_float64(p.f10.shader_float64 == vk::TRUE)
             .shader_storage_buffer_array_dynamic_indexing(
@@ -514,11 +536,28 @@ impl Context {
         let mut f12 = vk::PhysicalDeviceVulkan12Features::default()
             .shader_buffer_int64_atomics(p.features.atomic_int64)
             .shader_storage_buffer_array_non_uniform_indexing(p.non_uniform)
-            .runtime_descriptor_array(p.runtime_array);
-        let dci = vk::DeviceCreateInfo::default()
+            .runtime_descriptor_array(p.runtime_array)
+            .buffer_device_address(rt);
+        let mut f_as = vk::PhysicalDeviceAccelerationStructureFeaturesKHR::default()
+            .acceleration_structure(true);
+        let mut f_rt =
+            vk::PhysicalDeviceRayTracingPipelineFeaturesKHR::default().ray_tracing_pipeline(true);
+        let rt_exts = [
+            ash::khr::acceleration_structure::NAME.as_ptr(),
+            ash::khr::ray_tracing_pipeline::NAME.as_ptr(),
+            ash::khr::deferred_host_operations::NAME.as_ptr(),
+        ];
+        let mut dci = vk::DeviceCreateInfo::default()
             .queue_create_infos(&qci)
             .enabled_features(&f10)
             .push_next(&mut f12);
+        if rt {
+            dci = dci
+                .enabled_extension_names(&rt_exts)
+                .push_next(&mut f_as)
+                .push_next(&mut f_rt);
+            info!("shellmarch-vk: ray tracing enabled (acceleration structures, RT pipelines, buffer device address)");
+        }
         let device = instance
             .create_device(pd, &dci, None)
             .map_err(vkerr("vkCreateDevice"))?;
@@ -527,7 +566,7 @@ impl Context {
             device: device.clone(),
             physical_device: pd,
             debug_settings: Default::default(),
-            buffer_device_address: false,
+            buffer_device_address: rt,
             allocation_sizes: Default::default(),
         });
         let allocator = match allocator {
@@ -547,8 +586,31 @@ impl Context {
             64.. => u64::MAX,
             b => (1u64 << b) - 1,
         };
+        let rt_props = if rt {
+            let mut rtp = vk::PhysicalDeviceRayTracingPipelinePropertiesKHR::default();
+            let mut asp = vk::PhysicalDeviceAccelerationStructurePropertiesKHR::default();
+            let mut p2 = vk::PhysicalDeviceProperties2::default()
+                .push_next(&mut rtp)
+                .push_next(&mut asp);
+            instance.get_physical_device_properties2(pd, &mut p2);
+            Some(crate::rt::RtProps {
+                handle_size: rtp.shader_group_handle_size,
+                handle_alignment: rtp.shader_group_handle_alignment,
+                base_alignment: rtp.shader_group_base_alignment,
+                max_recursion: rtp.max_ray_recursion_depth,
+                scratch_alignment: asp.min_acceleration_structure_scratch_offset_alignment,
+                max_dispatch: rtp.max_ray_dispatch_invocation_count,
+            })
+        } else {
+            None
+        };
         Ok(Context {
             shared: Arc::new(Shared {
+                rt: rt_props.map(|props| crate::rt::RtFns {
+                    props,
+                    accel: ash::khr::acceleration_structure::Device::new(&instance, &device),
+                    pipeline: ash::khr::ray_tracing_pipeline::Device::new(&instance, &device),
+                }),
                 _entry: entry,
                 messenger: messenger.take(),
                 instance,
@@ -608,7 +670,7 @@ impl Context {
         }
     }
 
-    fn buffer(
+    pub(crate) fn buffer(
         &self,
         bytes: u64,
         location: MemoryLocation,
@@ -1094,7 +1156,7 @@ impl Context {
     }
 
     /// Records `record` into a fresh command buffer, submits it and waits.
-    fn one_shot(
+    pub(crate) fn one_shot(
         &self,
         label: &str,
         record: impl FnOnce(&ash::Device, vk::CommandBuffer),
@@ -1113,19 +1175,19 @@ impl Context {
 /// The per-submission objects: a command pool with one buffer, a fence, and optional
 /// descriptor and query pools. Dropped after the fence has signalled (or on an error path,
 /// after the device is idle), so nothing in use is destroyed.
-struct Submission<'a> {
+pub(crate) struct Submission<'a> {
     sh: &'a Shared,
     pool: vk::CommandPool,
     cmd: vk::CommandBuffer,
     fence: vk::Fence,
-    descriptor_pool: vk::DescriptorPool,
-    query_pool: vk::QueryPool,
+    pub(crate) descriptor_pool: vk::DescriptorPool,
+    pub(crate) query_pool: vk::QueryPool,
     submitted: bool,
     completed: bool,
 }
 
 impl<'a> Submission<'a> {
-    unsafe fn new(sh: &'a Shared) -> Result<Self, VkError> {
+    pub(crate) unsafe fn new(sh: &'a Shared) -> Result<Self, VkError> {
         let d = &sh.device;
         let pool = d
             .create_command_pool(
@@ -1159,7 +1221,7 @@ impl<'a> Submission<'a> {
         Ok(s)
     }
 
-    unsafe fn begin(&mut self) -> Result<vk::CommandBuffer, VkError> {
+    pub(crate) unsafe fn begin(&mut self) -> Result<vk::CommandBuffer, VkError> {
         let d = &self.sh.device;
         d.begin_command_buffer(
             self.cmd,
@@ -1183,7 +1245,7 @@ impl<'a> Submission<'a> {
         Ok(self.cmd)
     }
 
-    unsafe fn submit_and_wait(&mut self, label: &str) -> Result<(), VkError> {
+    pub(crate) unsafe fn submit_and_wait(&mut self, label: &str) -> Result<(), VkError> {
         let d = &self.sh.device;
         d.end_command_buffer(self.cmd)
             .map_err(|r| VkError::from_vk("vkEndCommandBuffer", r, label))?;
@@ -1231,7 +1293,7 @@ impl Buffer {
     }
 
     /// Size of the Vulkan buffer (rounded up to whole words, at least 4 bytes).
-    fn size(&self) -> u64 {
+    pub(crate) fn size(&self) -> u64 {
         self.bytes.max(4).next_multiple_of(4)
     }
 
@@ -1239,7 +1301,7 @@ impl Buffer {
         self.allocation.as_ref()?.mapped_slice()
     }
 
-    fn mapped_mut(&mut self) -> Option<&mut [u8]> {
+    pub(crate) fn mapped_mut(&mut self) -> Option<&mut [u8]> {
         self.allocation.as_mut()?.mapped_slice_mut()
     }
 

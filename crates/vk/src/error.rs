@@ -87,6 +87,12 @@ pub enum VkError {
         /// Driver message or result.
         reason: String,
     },
+    /// The device (or this context) lacks what the call needs, e.g. ray tracing.
+    #[error("unsupported: {what}")]
+    Unsupported {
+        /// What is missing.
+        what: String,
+    },
 }
 
 impl VkError {

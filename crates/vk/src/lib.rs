@@ -54,6 +54,7 @@ mod big;
 mod context;
 mod error;
 mod ops;
+mod rt;
 mod select;
 mod shared;
 
@@ -72,6 +73,7 @@ pub use ops::{
     exclusive_scan, fragment_offsets, resolve_fragments, resolve_fragments_with, Resolved, Scanner,
     SCAN_BLOCK,
 };
+pub use rt::{AccelerationStructure, RtPipeline, RtShaders, TlasInstance, Trace, IDENTITY_3X4};
 pub use select::{
     select_device, AdapterInfo, DeviceKind, DeviceRequest, DeviceSelection, DEVICE_ENV,
     VENDOR_NVIDIA,
