@@ -432,3 +432,46 @@ fn convert_ugrid_to_pvtu_keeps_the_reference_counts() {
     assert_eq!(v["clusters"], 4);
     assert_eq!(v["cells"]["tetra"], 984);
 }
+
+#[test]
+fn a_bad_piece_on_one_rank_aborts_every_rank_with_a_message() {
+    if !built_with_mpi() || mpirun().is_none() {
+        if std::env::var("SHELLMARCH_REQUIRE_MPI").as_deref() == Ok("1") && !built_with_mpi() {
+            panic!("the binary was built without the `mpi` feature and SHELLMARCH_REQUIRE_MPI=1");
+        }
+        eprintln!(
+            "SKIP a_bad_piece_on_one_rank_aborts_every_rank_with_a_message: no MPI build or mpirun"
+        );
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let m = lander(dir.path(), "graph");
+    // Piece 1 (read by rank 1 of 2) is truncated: only that rank fails while reading.
+    let piece = dir.path().join("lander_graph_1.vtu");
+    let bytes = std::fs::read(&piece).unwrap();
+    std::fs::write(&piece, &bytes[..bytes.len() / 2]).unwrap();
+    let s = write_scene(dir.path(), "s.toml", &m, "");
+    let t = std::time::Instant::now();
+    let o = Command::new(mpirun().unwrap())
+        .args(["--oversubscribe", "-np", "2"])
+        .arg(bin())
+        .args(["render", s.to_str().unwrap(), "-o", "bad.exr"])
+        .env("OMPI_ALLOW_RUN_AS_ROOT", "1")
+        .env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
+        .env("OMPI_MCA_mpi_yield_when_idle", "1")
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "the run must fail");
+    assert!(
+        err.contains("rank 1") && err.contains("lander_graph_1.vtu"),
+        "message names the rank and the file:\n{err}"
+    );
+    assert!(
+        t.elapsed().as_secs() < 60,
+        "aborted within seconds, not a hang ({:?})",
+        t.elapsed()
+    );
+    assert!(!dir.path().join("bad.exr").exists(), "no partial output");
+}
