@@ -16,6 +16,15 @@
 // - samples lie on the global grid t_k = k·dt; those with t0 <= k·dt < t1 belong to the element
 //   (k·dt is computed one way everywhere, so adjacent elements never share or drop a sample).
 //
+// Elements: the shader never reads full element vertex arrays (none are uploaded). It holds the
+// XOR-compacted records of shellmarch-compact (tet 1 word, pyramid 4, wedge 4, hex 8) and one
+// order-tag byte per tet/pyramid/wedge, and reconstructs each element from its record and the
+// vertex ids of the face it is entered through (`reconstruct`, the twin of
+// `shellmarch_compact::reconstruct`): a shell entry's face ids come from the shell-face table
+// (sorted by (rec, face), binary search), a neighbour step's from the current element's ids,
+// and a segment from the eye (face = NONE) carries the eye element's ids in `origins`
+// (found on the host by `MarchCluster::locate_origin`).
+//
 // Positions are f32 relative to the cluster's GpuFrame origin; the ray origin (eye − origin) is
 // computed in f64 on the host. Every loop is bounded: elements by `max_steps`, samples by
 // `max_samples`, Newton by 16 iterations, the transfer-function search by its point count.
@@ -27,9 +36,10 @@
 @group(0) @binding(2) var<storage, read> positions: array<f32>;
 // Rank of each vertex's global id among the cluster's vertices (order-preserving).
 @group(0) @binding(3) var<storage, read> gid_rank: array<u32>;
-// Element vertex indices, VTK order, all types in one array: type t starts at elem_base[t] and
-// has num_vertices(t) u32 per element.
-@group(0) @binding(4) var<storage, read> elems: array<u32>;
+// Compacted element records, all types in one array: type t starts at word rec_base[t] and has
+// 1 / 4 / 4 / 8 words per element (tet vx; pyramid dx, diag[2], top; wedge dx[2], diag[2];
+// hex v[8]).
+@group(0) @binding(4) var<storage, read> records: array<u32>;
 // Flat neighbour table: neighbors[nb_base[t] + i * num_faces(t) + f] (packed record or NONE).
 @group(0) @binding(5) var<storage, read> neighbors: array<u32>;
 // The scalar per vertex (Point) or per element in element order (Cell).
@@ -38,6 +48,14 @@
 @group(0) @binding(7) var<storage, read> tf_points: array<f32>;
 @group(0) @binding(8) var<storage, read_write> out_fragments: array<Fragment>;
 @group(0) @binding(9) var<storage, read_write> out_results: array<MarchResult>;
+// Order tags, one byte per tet, pyramid and wedge in element order (byte cell_base[t] + i),
+// four to a word, little-endian.
+@group(0) @binding(10) var<storage, read> tags: array<u32>;
+// Shell faces: 6 words each, [rec, face, v0, v1, v2, v3 (NONE for a triangle)], sorted by
+// (rec, face); prm.shell_count rows.
+@group(0) @binding(11) var<storage, read> shell_faces: array<u32>;
+// Eye-element ids of segments with face = NONE: 8 words each, indexed by the segment's pad0.
+@group(0) @binding(12) var<storage, read> origins: array<u32>;
 
 // Push constants, 128 bytes (Rust twin: `MarchPush` in crates/gpu/src/march.rs).
 struct MarchPush {
@@ -60,11 +78,14 @@ struct MarchPush {
     pixel_count: u32,
     // Upper bound on samples per segment (Volume).
     max_samples: u32,
-    pad0: u32,
-    elem_base: vec4<u32>,
+    // Rows of `shell_faces`.
+    shell_count: u32,
+    // Word offset of each type's records.
+    rec_base: vec4<u32>,
     nb_base: vec4<u32>,
-    // Element-order offset of each type (cell scalars).
+    // Element-order offset of each type (cell scalars, order tags).
     cell_base: vec4<u32>,
+    // elem_count.w: hexes; the origin count is `arrayLength(&origins) / 8` (host-checked).
     elem_count: vec4<u32>,
 }
 
@@ -181,21 +202,19 @@ fn project(p: vec3<f32>) -> vec3<f32> {
     );
 }
 
+// Loads the current element (t, i) whose ids are already in e_ids (reconstructed).
 fn load(t: u32, i: u32) {
     e_type = t;
     e_index = i;
     let n = num_vertices(t);
-    let base = prm.elem_base[t] + i * n;
-    let v0 = elems[base];
-    e_origin = position(v0);
+    e_origin = position(e_ids[0]);
     var far = 0.0;
     for (var k = 0u; k < 8u; k++) {
         if k >= n {
             break;
         }
-        let v = elems[base + k];
+        let v = e_ids[k];
         let p = position(v);
-        e_ids[k] = v;
         e_rank[k] = gid_rank[v];
         e_p[k] = project(p);
         far = max(far, length(e_p[k]));
@@ -203,6 +222,303 @@ fn load(t: u32, i: u32) {
         e_w[k] = p - e_origin;
     }
     e_nudge_tol = NUDGE_REL * far;
+}
+
+// ---- reconstruction from the compact record (crates/compact/src/lib.rs) ----
+
+// The 24 permutations of 0..4 in lexicographic order (shellmarch_compact::TET_PERMS), two bits
+// per slot: tag p means v[k] = sorted[(TET_PERMS[p] >> 2k) & 3].
+const TET_PERMS = array<u32, 24>(
+    228u, 180u, 216u, 120u, 156u, 108u, 225u, 177u, 201u, 57u, 141u, 45u,
+    210u, 114u, 198u, 54u, 78u, 30u, 147u, 99u, 135u, 39u, 75u, 27u,
+);
+
+var<private> r_ids: array<u32, 8>;
+
+fn has4(s: vec4<u32>, n: u32, x: u32) -> bool {
+    return s.x == x || s.y == x || s.z == x || (n == 4u && s.w == x);
+}
+
+fn distinct_n(n: u32) -> bool {
+    for (var a = 1u; a < 8u; a++) {
+        if a >= n {
+            break;
+        }
+        for (var b = 0u; b < a; b++) {
+            if r_ids[a] == r_ids[b] {
+                return false;
+            }
+        }
+    }
+    return true;
+}
+
+fn tag_of(t: u32, i: u32) -> u32 {
+    let byte = prm.cell_base[t] + i;
+    return (tags[byte >> 2u] >> (8u * (byte & 3u))) & 0xffu;
+}
+
+// (smaller, larger) when bit is 0, else (larger, smaller).
+fn by_bit(a: u32, b: u32, bit: u32) -> vec2<u32> {
+    let lo = min(a, b);
+    let hi = max(a, b);
+    return select(vec2<u32>(lo, hi), vec2<u32>(hi, lo), (bit & 1u) != 0u);
+}
+
+// The three ids of a quad entry other than `skip` (which is in it), in order.
+fn others3(s: vec4<u32>, skip: u32) -> vec3<u32> {
+    var o = vec3<u32>(NONE);
+    var k = 0u;
+    for (var j = 0u; j < 4u; j++) {
+        if s[j] != skip {
+            if k < 3u {
+                o[k] = s[j];
+            }
+            k += 1u;
+        }
+    }
+    return o;
+}
+
+// Element (t, i) entered through the face with ids `s` (`n` of them, any rotation or
+// direction), into r_ids; false when the face does not fit the record.
+fn reconstruct(t: u32, i: u32, s: vec4<u32>, n: u32) -> bool {
+    // The entry set must be distinct.
+    if s.x == s.y || s.x == s.z || s.y == s.z
+        || (n == 4u && (s.w == s.x || s.w == s.y || s.w == s.z)) {
+        return false;
+    }
+    for (var k = 0u; k < 8u; k++) {
+        r_ids[k] = 0u;
+    }
+    let b = prm.rec_base[t];
+    switch t {
+        case 0u {
+            if n != 3u {
+                return false;
+            }
+            let tag = tag_of(t, i);
+            if tag >= 24u {
+                return false;
+            }
+            let d = records[b + i] ^ s.x ^ s.y ^ s.z;
+            let q = sort4(vec4<u32>(s.x, s.y, s.z, d));
+            if q.x == q.y || q.y == q.z || q.z == q.w {
+                return false;
+            }
+            var perms = TET_PERMS;
+            let p = perms[tag];
+            for (var k = 0u; k < 4u; k++) {
+                r_ids[k] = q[(p >> (2u * k)) & 3u];
+            }
+            return true;
+        }
+        case 1u {
+            let w = b + 4u * i;
+            let dx = records[w];
+            let v1 = records[w + 1u];
+            let v3 = records[w + 2u];
+            let top = records[w + 3u];
+            let tag = tag_of(t, i);
+            var pq: vec2<u32>;
+            if n == 4u {
+                if has4(s, n, top) || !has4(s, n, v1) || !has4(s, n, v3) {
+                    return false;
+                }
+                var rest = vec2<u32>(NONE);
+                var k = 0u;
+                for (var j = 0u; j < 4u; j++) {
+                    if s[j] != v1 && s[j] != v3 {
+                        if k < 2u {
+                            rest[k] = s[j];
+                        }
+                        k += 1u;
+                    }
+                }
+                if k != 2u || (rest.x ^ rest.y) != dx {
+                    return false;
+                }
+                pq = by_bit(rest.x, rest.y, tag);
+            } else {
+                if !has4(s, n, top) || has4(s, n, v1) == has4(s, n, v3) {
+                    return false;
+                }
+                var x = NONE;
+                for (var j = 0u; j < 3u; j++) {
+                    if s[j] != v1 && s[j] != v3 && s[j] != top {
+                        x = s[j];
+                    }
+                }
+                if x == NONE {
+                    return false;
+                }
+                pq = by_bit(x, x ^ dx, tag);
+            }
+            r_ids[0] = pq.x;
+            r_ids[1] = v1;
+            r_ids[2] = pq.y;
+            r_ids[3] = v3;
+            r_ids[4] = top;
+            return distinct_n(5u);
+        }
+        case 2u {
+            let w = b + 4u * i;
+            let d0 = records[w];
+            let d1 = records[w + 1u];
+            let v0 = records[w + 2u];
+            let v4 = records[w + 3u];
+            let tag = tag_of(t, i);
+            let h0 = has4(s, n, v0);
+            let h4 = has4(s, n, v4);
+            r_ids[0] = v0;
+            r_ids[4] = v4;
+            if n == 3u && h0 && !h4 {
+                let o = others3(vec4<u32>(s.xyz, v0), v0);
+                let p = by_bit(o.x, o.y, tag);
+                r_ids[1] = p.x;
+                r_ids[2] = p.y;
+                r_ids[3] = d0 ^ p.y;
+                r_ids[5] = d1 ^ p.x;
+            } else if n == 3u && !h0 && h4 {
+                let o = others3(vec4<u32>(s.xyz, v4), v4);
+                let p = by_bit(o.x, o.y, tag >> 1u);
+                r_ids[3] = p.x;
+                r_ids[5] = p.y;
+                r_ids[1] = d1 ^ p.y;
+                r_ids[2] = d0 ^ p.x;
+            } else if n == 4u && h0 && h4 {
+                var o = vec2<u32>(NONE);
+                var k = 0u;
+                for (var j = 0u; j < 4u; j++) {
+                    if s[j] != v0 && s[j] != v4 && k < 2u {
+                        o[k] = s[j];
+                        k += 1u;
+                    }
+                }
+                let p = by_bit(o.x, o.y, tag >> 2u);
+                r_ids[1] = p.x;
+                r_ids[3] = p.y;
+                r_ids[2] = d0 ^ p.y;
+                r_ids[5] = d1 ^ p.x;
+            } else if n == 4u && !h0 && h4 {
+                let o = others3(s, v4);
+                // The pair XOR-ing to d1 is {v1, v5}; the remaining id is v2.
+                var a = o.x;
+                var c = o.y;
+                var rem = o.z;
+                if (o.x ^ o.y) == d1 {
+                } else if (o.x ^ o.z) == d1 {
+                    c = o.z;
+                    rem = o.y;
+                } else if (o.y ^ o.z) == d1 {
+                    a = o.y;
+                    c = o.z;
+                    rem = o.x;
+                } else {
+                    return false;
+                }
+                let p = by_bit(a, c, tag >> 3u);
+                r_ids[1] = p.x;
+                r_ids[5] = p.y;
+                r_ids[2] = rem;
+                r_ids[3] = d0 ^ rem;
+            } else if n == 4u && h0 && !h4 {
+                let o = others3(s, v0);
+                // The pair XOR-ing to d0 is {v2, v3}; the remaining id is v5.
+                var a = o.x;
+                var c = o.y;
+                var rem = o.z;
+                if (o.x ^ o.y) == d0 {
+                } else if (o.x ^ o.z) == d0 {
+                    c = o.z;
+                    rem = o.y;
+                } else if (o.y ^ o.z) == d0 {
+                    a = o.y;
+                    c = o.z;
+                    rem = o.x;
+                } else {
+                    return false;
+                }
+                let p = by_bit(a, c, tag >> 4u);
+                r_ids[2] = p.x;
+                r_ids[3] = p.y;
+                r_ids[5] = rem;
+                r_ids[1] = d1 ^ rem;
+            } else {
+                return false;
+            }
+            return distinct_n(6u);
+        }
+        default {
+            if n != 4u {
+                return false;
+            }
+            let w = b + 8u * i;
+            for (var k = 0u; k < 8u; k++) {
+                r_ids[k] = records[w + k];
+            }
+            let want = sort4(s);
+            for (var f = 0u; f < 6u; f++) {
+                let q = face_slots(3u, f);
+                let h = vec4<u32>(r_ids[q.x], r_ids[q.y], r_ids[q.z], r_ids[q.w]);
+                if all(sort4(h) == want) {
+                    return true;
+                }
+            }
+            return false;
+        }
+    }
+}
+
+// The face of the reconstruction in r_ids (type t) with the vertex set `want` (sorted), or NONE.
+fn matching_face(want: vec4<u32>, is_quad: bool, t: u32) -> u32 {
+    let nf = num_faces(t);
+    for (var g = 0u; g < 6u; g++) {
+        if g >= nf {
+            break;
+        }
+        let s = face_slots(t, g);
+        if (s.w != 255u) != is_quad {
+            continue;
+        }
+        var h = vec4<u32>(r_ids[s.x], r_ids[s.y], r_ids[s.z], NONE);
+        if is_quad {
+            h.w = r_ids[s.w];
+        }
+        if all(sort4(h) == want) {
+            return g;
+        }
+    }
+    return NONE;
+}
+
+fn accept() {
+    for (var k = 0u; k < 8u; k++) {
+        e_ids[k] = r_ids[k];
+    }
+}
+
+// Row of the shell-face table for (rec, face), or NONE (binary search).
+fn shell_row(rec: u32, face: u32) -> u32 {
+    var lo = 0u;
+    var hi = prm.shell_count;
+    for (var it = 0u; it < 40u; it++) {
+        if lo >= hi {
+            break;
+        }
+        let mid = (lo + hi) / 2u;
+        let r = shell_faces[6u * mid];
+        let f = shell_faces[6u * mid + 1u];
+        if r < rec || (r == rec && f < face) {
+            lo = mid + 1u;
+        } else {
+            hi = mid;
+        }
+    }
+    if lo < prm.shell_count && shell_faces[6u * lo] == rec && shell_faces[6u * lo + 1u] == face {
+        return lo;
+    }
+    return NONE;
 }
 
 // |x| as (24-bit mantissa with the implicit bit, biased exponent); zero and subnormals (which
@@ -434,40 +750,6 @@ fn sort4(x: vec4<u32>) -> vec4<u32> {
     lo = min(a.y, a.w); hi = max(a.y, a.w); a.y = lo; a.w = hi;
     lo = min(a.y, a.z); hi = max(a.y, a.z); a.y = lo; a.z = hi;
     return a;
-}
-
-// Vertex ids of face f of the current element, sorted (NONE in a triangle's 4th place).
-fn face_ids_sorted(f: u32) -> vec4<u32> {
-    let s = face_slots(e_type, f);
-    var w = vec4<u32>(e_ids[s.x], e_ids[s.y], e_ids[s.z], NONE);
-    if s.w != 255u {
-        w.w = e_ids[s.w];
-    }
-    return sort4(w);
-}
-
-// The face of element (t, i) with the vertex set `want` (sorted), or NONE.
-fn matching_face(want: vec4<u32>, is_quad: bool, t: u32, i: u32) -> u32 {
-    let n = num_vertices(t);
-    let base = prm.elem_base[t] + i * n;
-    let nf = num_faces(t);
-    for (var g = 0u; g < 6u; g++) {
-        if g >= nf {
-            break;
-        }
-        let s = face_slots(t, g);
-        if (s.w != 255u) != is_quad {
-            continue;
-        }
-        var h = vec4<u32>(elems[base + s.x], elems[base + s.y], elems[base + s.z], NONE);
-        if is_quad {
-            h.w = elems[base + s.w];
-        }
-        if all(sort4(h) == want) {
-            return g;
-        }
-    }
-    return NONE;
 }
 
 // ---- isoparametric interpolation (crates/march/src/shape.rs) ----
@@ -767,13 +1049,46 @@ fn main(
     var i = sg.rec >> 2u;
     var entry = sg.face;
     var t0 = sg.t_in;
-    // face = NONE: the segment starts at the eye inside element `rec` (no entry face).
+    // face = NONE: the segment starts at the eye inside element `rec` (no entry face), whose
+    // ids are origins[8 · pad0 ..].
     if sg.rec == NONE || i >= prm.elem_count[t] || (entry >= num_faces(t) && entry != NONE)
         || sg.pixel >= prm.pixel_count
         || !is_finite(t0) {
         finish(idx, sg, 0u, LOST_BAD_INPUT, t0);
         return;
     }
+    let nv = arrayLength(&gid_rank);
+    if entry == NONE {
+        let o = 8u * sg.pad0;
+        if o + 8u > arrayLength(&origins) {
+            finish(idx, sg, 0u, LOST_BAD_INPUT, t0);
+            return;
+        }
+        for (var k = 0u; k < 8u; k++) {
+            r_ids[k] = origins[o + k];
+        }
+    } else {
+        // A shell entry: the whole face's ids from the shell-face table.
+        let row = shell_row(sg.rec, entry);
+        if row == NONE {
+            finish(idx, sg, 0u, LOST_BAD_INPUT, t0);
+            return;
+        }
+        let b = 6u * row;
+        let fv = vec4<u32>(shell_faces[b + 2u], shell_faces[b + 3u], shell_faces[b + 4u], shell_faces[b + 5u]);
+        let n = select(4u, 3u, fv.w == NONE);
+        if !reconstruct(t, i, fv, n) || matching_face(sort4(fv), n == 4u, t) != entry {
+            finish(idx, sg, 0u, LOST_BAD_INPUT, t0);
+            return;
+        }
+    }
+    for (var k = 0u; k < 8u; k++) {
+        if k < num_vertices(t) && r_ids[k] >= nv {
+            finish(idx, sg, 0u, LOST_BAD_INPUT, t0);
+            return;
+        }
+    }
+    accept();
     set_ray(prm.eye, dirs[sg.pixel].xyz);
 
     var steps = 0u;
@@ -809,12 +1124,23 @@ fn main(
             lost = LOST_NO_MATCH;
             break;
         }
+        // The shared face's ids, from the current element; the neighbour from its record.
         let s = face_slots(t, ex.face);
-        let nf = matching_face(face_ids_sorted(ex.face), s.w != 255u, nt, ni);
+        let quad = s.w != 255u;
+        var fv = vec4<u32>(e_ids[s.x], e_ids[s.y], e_ids[s.z], NONE);
+        if quad {
+            fv.w = e_ids[s.w];
+        }
+        if !reconstruct(nt, ni, fv, select(3u, 4u, quad)) {
+            lost = LOST_NO_MATCH;
+            break;
+        }
+        let nf = matching_face(sort4(fv), quad, nt);
         if nf == NONE {
             lost = LOST_NO_MATCH;
             break;
         }
+        accept();
         t = nt;
         i = ni;
         entry = nf;

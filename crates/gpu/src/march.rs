@@ -2,7 +2,7 @@
 //! (`shaders/march.wgsl`), one invocation per ray segment.
 //!
 //! ```text
-//! GpuCluster::upload(ctx, cluster, conn, scalar, association, frame)   // once per cluster
+//! GpuCluster::upload(ctx, cluster_id, &march_cluster, frame)           // once per cluster
 //! GpuMarchParams::new(&march_params)?                                  // Volume / PathLength / ElementCount
 //! GpuCamera::from_fn(eye, w, h, |i, j| ray_gen.dir(i, j))              // the CPU's rays, per pixel
 //! Marcher::new(ctx)?.march(ctx, &gpu_cluster, &segments, &camera, &params)?  // -> MarchOutput
@@ -15,8 +15,17 @@
 //! watertight on its own; against the f64 CPU march it differs only where f32 rounding moves a
 //! ray across an edge or a sample across an element boundary (see `tests/march.rs`).
 //!
+//! Elements: only the XOR-compacted records of `shellmarch-compact` and their one-byte order
+//! tags are uploaded, never the full element vertex arrays ([`GpuCluster::upload`] takes the
+//! CPU marcher's [`MarchCluster`] view, which has none). The shader reconstructs each element
+//! from its record and the entry face's vertex ids: for a shell entry from the uploaded
+//! shell-face table (`ShellFaces`, looked up by the segment's `(rec, face)`), for a step from
+//! the current element's ids.
+//!
 //! Segments: `GpuSegment { pixel, cluster, rec, face, t_in, .. }`; `face = u32::MAX` marks a
-//! segment that starts at the eye inside element `rec` (`MarchCluster::march_from_origin`).
+//! segment that starts at the eye inside element `rec` (`MarchCluster::march_from_origin`); its
+//! element's vertex ids (the CPU's `ElemState::ids`, from `MarchCluster::locate_origin`) are
+//! `origins[pad[0]]` of [`Marcher::march_with_origins`].
 //! When the f32 ray misses the element it was handed by rounding only (an entry found with
 //! other arithmetic than the shader's projection, e.g. the f64 CPU traversal, for a ray through a
 //! shell edge), the least-missed face within ~64 ulps is taken as the exit and counted in
@@ -26,16 +35,14 @@
 //! cluster's vertices), a u32 that orders vertices exactly as their u64 global ids do, so the
 //! smallest-gid quad diagonal and the last edge tie-break are the CPU's.
 //!
-//! Not done yet (each a later step): XOR compaction of element indices (`shellmarch-compact`);
-//! arrays beyond `maxStorageBufferRange` (128 MiB on lavapipe) — [`GpuCluster::upload`] refuses
+//! Not done yet (each a later step): arrays beyond `maxStorageBufferRange` (128 MiB on lavapipe) — [`GpuCluster::upload`] refuses
 //! them, they are to be split with [`shellmarch_vk::BigBuffer`]; `Mode::Exact` (rejected by
 //! [`GpuMarchParams::new`]); rays generated in the shader from the camera basis instead of one
 //! uploaded direction per pixel.
 
 use bytemuck::{Pod, Zeroable};
-use shellmarch_march::{MarchParams, Mode, TransferFunction};
-use shellmarch_mesh::{Association, Cluster, ElemType, GpuFrame};
-use shellmarch_topology::Connectivity;
+use shellmarch_march::{MarchCluster, MarchParams, Mode, ShellFaces, TransferFunction};
+use shellmarch_mesh::{Association, ElemType, GpuFrame};
 use shellmarch_vk::{
     shaders, spirv_words, Buffer, Context, GpuFragment, GpuSegment, Pipeline, Timing, VkError,
 };
@@ -100,7 +107,7 @@ pub mod lost {
 }
 
 const MARCH_WORKGROUP: u32 = 64;
-const N_BINDINGS: usize = 10;
+const N_BINDINGS: usize = 13;
 
 /// Push constants of `shaders/march.wgsl` (WGSL `MarchPush`, 128 bytes).
 #[repr(C)]
@@ -119,14 +126,16 @@ pub struct MarchPush {
     pub association: u32,
     pub pixel_count: u32,
     pub max_samples: u32,
-    pub pad0: u32,
-    pub elem_base: [u32; 4],
+    /// Rows of the shell-face table.
+    pub shell_count: u32,
+    /// Word offset of each type's compact records.
+    pub rec_base: [u32; 4],
     pub nb_base: [u32; 4],
     pub cell_base: [u32; 4],
     pub elem_count: [u32; 4],
 }
 const _: () = assert!(size_of::<MarchPush>() == 128);
-const _: () = assert!(core::mem::offset_of!(MarchPush, elem_base) == 64);
+const _: () = assert!(core::mem::offset_of!(MarchPush, rec_base) == 64);
 
 /// Per-segment diagnostics written by the shader (WGSL `MarchResult`, 16 bytes).
 #[repr(C)]
@@ -150,9 +159,13 @@ const _: () = assert!(size_of::<MarchResult>() == 16);
 /// Buffer layouts (all storage buffers, little-endian):
 /// - `positions`: 3 × f32 per vertex, `frame.to_gpu(p)` (relative to `frame.origin`);
 /// - `gid_rank`: u32 per vertex, dense rank of its global id (equal ids, equal ranks);
-/// - `elems`: u32 vertex indices in VTK order, tets then pyramids, wedges, hexes, each type at
-///   `elem_base[t]` with 4/5/6/8 u32 per element (full indices, no XOR compaction yet);
+/// - `records`: the XOR-compacted elements (`shellmarch_compact`), tets then pyramids, wedges,
+///   hexes, each type at word `rec_base[t]` with 1/4/4/8 u32 per element — no full vertex
+///   arrays;
+/// - `tags`: the order tags, one byte per tet, pyramid and wedge in element order (byte
+///   `cell_base[t] + i`), packed four to a u32;
 /// - `neighbors`: `Connectivity::neighbors` as is (packed records, `FACE_NONE`), `nb_base[t]`;
+/// - `shell`: [`ShellFaces::rows`] (6 u32 per shell face), the entry faces' vertex ids;
 /// - `scalar`: f32 per vertex (`Point`) or per element in element order (`Cell`, `cell_base`).
 pub struct GpuCluster {
     /// The cluster's id (for reports; segments carry their own cluster index).
@@ -162,14 +175,18 @@ pub struct GpuCluster {
     pub association: Association,
     positions: Buffer,
     gid_rank: Buffer,
-    elems: Buffer,
+    records: Buffer,
+    tags: Buffer,
     neighbors: Buffer,
+    shell: Buffer,
     scalar: Buffer,
-    elem_base: [u32; 4],
+    rec_base: [u32; 4],
     nb_base: [u32; 4],
     cell_base: [u32; 4],
     elem_count: [u32; 4],
+    shell_count: u32,
     vertices: usize,
+    shell_faces: ShellFaces,
 }
 
 /// Dense ranks of `gids`: `rank[a] < rank[b]` iff `gids[a] < gids[b]`.
@@ -188,45 +205,54 @@ pub fn gid_ranks(gids: &[u64]) -> Vec<u32> {
 }
 
 impl GpuCluster {
-    /// Uploads a cluster. `scalar` is per vertex or per element (element order) as
-    /// `association` says; `conn` is the cluster's topology.
+    /// Uploads the cluster `mc` describes (the CPU marcher's view: compacted records, order
+    /// tags, connectivity, shell, positions, global ids, scalar — no element arrays).
     pub fn upload(
         ctx: &Context,
-        cluster: &Cluster,
-        conn: &Connectivity,
-        scalar: &[f64],
-        association: Association,
+        id: u32,
+        mc: &MarchCluster<'_>,
         frame: &GpuFrame,
     ) -> Result<GpuCluster, MarchError> {
-        let nv = cluster.positions.len();
-        if cluster.global_ids.len() != nv {
+        let nv = mc.positions.len();
+        if mc.global_ids.len() != nv {
             return Err(MarchError::Size {
                 what: "global_ids",
-                got: cluster.global_ids.len(),
+                got: mc.global_ids.len(),
                 want: nv,
             });
         }
-        let want = match association {
+        let total: usize = ElemType::ALL.iter().map(|&t| mc.count(t)).sum();
+        let want = match mc.association {
             Association::Point => nv,
-            Association::Cell => cluster.elements.total(),
+            Association::Cell => total,
         };
-        if scalar.len() != want {
+        if mc.scalar.len() != want {
             return Err(MarchError::Size {
                 what: "scalar",
-                got: scalar.len(),
+                got: mc.scalar.len(),
                 want,
             });
         }
         let nfaces: usize = ElemType::ALL
             .iter()
-            .map(|&t| cluster.elements.count(t) * t.num_faces())
+            .map(|&t| mc.count(t) * t.num_faces())
             .sum();
-        if conn.neighbors.len() != nfaces {
+        if mc.conn.neighbors.len() != nfaces {
             return Err(MarchError::Size {
                 what: "neighbors",
-                got: conn.neighbors.len(),
+                got: mc.conn.neighbors.len(),
                 want: nfaces,
             });
+        }
+        let c = mc.compact;
+        for t in [ElemType::Tet, ElemType::Pyramid, ElemType::Wedge] {
+            if c.order[t as usize].len() != mc.count(t) {
+                return Err(MarchError::Size {
+                    what: "order tags",
+                    got: c.order[t as usize].len(),
+                    want: mc.count(t),
+                });
+            }
         }
         let limit = ctx.features().max_storage_buffer_range;
         let check = |what: &'static str, bytes: u64| {
@@ -236,40 +262,45 @@ impl GpuCluster {
                 Ok(())
             }
         };
-        let positions: Vec<f32> = cluster
-            .positions
-            .iter()
-            .flat_map(|&p| frame.to_gpu(p))
-            .collect();
+        let positions: Vec<f32> = mc.positions.iter().flat_map(|&p| frame.to_gpu(p)).collect();
         check("positions", positions.len() as u64 * 4)?;
-        let ranks = gid_ranks(&cluster.global_ids);
-        let mut elems: Vec<u32> = Vec::new();
-        let mut elem_base = [0u32; 4];
+        let ranks = gid_ranks(mc.global_ids);
+        let mut records: Vec<u32> = Vec::new();
+        let mut rec_base = [0u32; 4];
         let mut elem_count = [0u32; 4];
         let mut cell_base = [0u32; 4];
-        let e = &cluster.elements;
         for t in ElemType::ALL {
-            elem_base[t as usize] = elems.len() as u32;
-            elem_count[t as usize] = e.count(t) as u32;
-            cell_base[t as usize] = e.type_offset(t) as u32;
+            rec_base[t as usize] = records.len() as u32;
+            elem_count[t as usize] = mc.count(t) as u32;
+            cell_base[t as usize] = mc.type_offset[t as usize] as u32;
             match t {
-                ElemType::Tet => elems.extend(e.tets.iter().flatten()),
-                ElemType::Pyramid => elems.extend(e.pyramids.iter().flatten()),
-                ElemType::Wedge => elems.extend(e.wedges.iter().flatten()),
-                ElemType::Hex => elems.extend(e.hexes.iter().flatten()),
+                ElemType::Tet => records.extend_from_slice(bytemuck::cast_slice(&c.tets)),
+                ElemType::Pyramid => records.extend_from_slice(bytemuck::cast_slice(&c.pyramids)),
+                ElemType::Wedge => records.extend_from_slice(bytemuck::cast_slice(&c.wedges)),
+                ElemType::Hex => records.extend_from_slice(bytemuck::cast_slice(&c.hexes)),
             }
         }
-        check("element indices", elems.len() as u64 * 4)?;
-        check("neighbors", conn.neighbors.len() as u64 * 4)?;
+        check("compact records", records.len() as u64 * 4)?;
+        // Tags of tets, pyramids, wedges in element order (they come first), four to a word.
+        let tag_bytes: Vec<u8> = c.order[..3].iter().flatten().copied().collect();
+        let mut tags = vec![0u32; tag_bytes.len().div_ceil(4)];
+        for (k, &b) in tag_bytes.iter().enumerate() {
+            tags[k / 4] |= (b as u32) << (8 * (k % 4));
+        }
+        check("order tags", tags.len() as u64 * 4)?;
+        check("neighbors", mc.conn.neighbors.len() as u64 * 4)?;
         let mut nb_base = [0u32; 4];
-        for (dst, &src) in nb_base.iter_mut().zip(&conn.base) {
+        for (dst, &src) in nb_base.iter_mut().zip(&mc.conn.base) {
             *dst = u32::try_from(src).map_err(|_| MarchError::TooLarge {
                 what: "neighbors",
-                bytes: conn.neighbors.len() as u64 * 4,
+                bytes: mc.conn.neighbors.len() as u64 * 4,
                 limit,
             })?;
         }
-        let scalar32: Vec<f32> = scalar.iter().map(|&s| s as f32).collect();
+        let shell_faces = ShellFaces::new(mc.shell);
+        let shell: Vec<u32> = shell_faces.rows.iter().flatten().copied().collect();
+        check("shell faces", shell.len() as u64 * 4)?;
+        let scalar32: Vec<f32> = mc.scalar.iter().map(|&s| s as f32).collect();
         // Empty arrays still need a buffer to bind.
         let nonempty = |v: Vec<u32>| if v.is_empty() { vec![0] } else { v };
         let positions = if positions.is_empty() {
@@ -283,39 +314,53 @@ impl GpuCluster {
             scalar32
         };
         Ok(GpuCluster {
-            id: cluster.id,
+            id,
             frame: *frame,
-            association,
+            association: mc.association,
             positions: ctx.upload(&positions)?,
             gid_rank: ctx.upload(&nonempty(ranks))?,
-            elems: ctx.upload(&nonempty(elems))?,
-            neighbors: ctx.upload(&nonempty(conn.neighbors.clone()))?,
+            records: ctx.upload(&nonempty(records))?,
+            tags: ctx.upload(&nonempty(tags))?,
+            neighbors: ctx.upload(&nonempty(mc.conn.neighbors.clone()))?,
+            shell: ctx.upload(&nonempty(shell))?,
             scalar: ctx.upload(&scalar32)?,
-            elem_base,
+            rec_base,
             nb_base,
             cell_base,
             elem_count,
+            shell_count: shell_faces.rows.len() as u32,
             vertices: nv,
+            shell_faces,
         })
     }
 
     /// Device bytes held.
     pub fn bytes(&self) -> u64 {
+        self.bytes_by_structure().iter().map(|(_, b)| b).sum()
+    }
+
+    /// Device bytes per structure: positions, gid ranks, compact records, order tags,
+    /// neighbours (connectivity), shell faces, scalar.
+    pub fn bytes_by_structure(&self) -> [(&'static str, u64); 7] {
         [
-            &self.positions,
-            &self.gid_rank,
-            &self.elems,
-            &self.neighbors,
-            &self.scalar,
+            ("positions", self.positions.len_bytes()),
+            ("gid_rank", self.gid_rank.len_bytes()),
+            ("records", self.records.len_bytes()),
+            ("tags", self.tags.len_bytes()),
+            ("neighbors", self.neighbors.len_bytes()),
+            ("shell_faces", self.shell.len_bytes()),
+            ("scalar", self.scalar.len_bytes()),
         ]
-        .iter()
-        .map(|b| b.len_bytes())
-        .sum()
     }
 
     /// Number of vertices.
     pub fn vertices(&self) -> usize {
         self.vertices
+    }
+
+    /// The host copy of the uploaded shell-face table (entry faces by record and face).
+    pub fn shell_faces(&self) -> &ShellFaces {
+        &self.shell_faces
     }
 }
 
@@ -434,12 +479,29 @@ impl Marcher {
         Ok(Marcher { pipeline })
     }
 
-    /// Marches `segments` (all of `cluster`) and integrates them into fragments.
+    /// Marches `segments` (all of `cluster`, entering through shell faces) and integrates them
+    /// into fragments. A segment from the eye (`face = u32::MAX`) needs
+    /// [`Marcher::march_with_origins`]; here it is lost as [`lost::BAD_INPUT`].
     pub fn march(
         &self,
         ctx: &Context,
         cluster: &GpuCluster,
         segments: &[GpuSegment],
+        cam: &GpuCamera,
+        prm: &GpuMarchParams,
+    ) -> Result<MarchOutput, MarchError> {
+        self.march_with_origins(ctx, cluster, segments, &[], cam, prm)
+    }
+
+    /// [`Marcher::march`] where segments with `face = u32::MAX` start at the eye inside element
+    /// `rec` whose vertex ids (VTK order, the march state `ElemState::ids` that
+    /// `MarchCluster::locate_origin` returns) are `origins[seg.pad[0]]`.
+    pub fn march_with_origins(
+        &self,
+        ctx: &Context,
+        cluster: &GpuCluster,
+        segments: &[GpuSegment],
+        origins: &[[u32; 8]],
         cam: &GpuCamera,
         prm: &GpuMarchParams,
     ) -> Result<MarchOutput, MarchError> {
@@ -470,6 +532,7 @@ impl Marcher {
         for (what, bytes) in [
             ("segments", n * 32),
             ("camera directions", pixels as u64 * 16),
+            ("origins", origins.len() as u64 * 32),
         ] {
             if bytes > limit {
                 return Err(MarchError::TooLarge { what, bytes, limit });
@@ -512,13 +575,20 @@ impl Marcher {
             },
             pixel_count: pixels as u32,
             max_samples: prm.max_samples,
-            pad0: 0,
-            elem_base: cluster.elem_base,
+            shell_count: cluster.shell_count,
+            rec_base: cluster.rec_base,
             nb_base: cluster.nb_base,
             cell_base: cluster.cell_base,
             elem_count: cluster.elem_count,
         };
         let segs = ctx.upload(segments)?;
+        // Empty: one row of NONE (never valid: the shader checks the count by arrayLength, and
+        // the host uploads none unless asked).
+        let origins_b = if origins.is_empty() {
+            ctx.upload(&[u32::MAX][..])?
+        } else {
+            ctx.upload(origins)?
+        };
         let dirs = ctx.upload(&cam.dirs)?;
         let tfb = ctx.upload(&tf)?;
         let frags = ctx.alloc(n * size_of::<GpuFragment>() as u64)?;
@@ -530,12 +600,15 @@ impl Marcher {
                 &dirs,
                 &cluster.positions,
                 &cluster.gid_rank,
-                &cluster.elems,
+                &cluster.records,
                 &cluster.neighbors,
                 &cluster.scalar,
                 &tfb,
                 &frags,
                 &results,
+                &cluster.tags,
+                &cluster.shell,
+                &origins_b,
             ],
             bytemuck::bytes_of(&push),
             ctx.groups_for(n, MARCH_WORKGROUP),

@@ -2,7 +2,11 @@
 //!
 //! Segments are made on the CPU exactly as `crates/render/src/frame.rs` makes them (exit trace
 //! with the marcher's `crossing()`, trace back to the entry, the shell triangle's `rec` and
-//! `face`), then marched by both `MarchCluster::march` (f64) and the GPU (f32).
+//! `face`), then marched by both `MarchCluster::march_shell` (f64) and the GPU (f32).
+//!
+//! Both marchers work from the XOR-compacted records only: each scene's cluster has its element
+//! arrays **cleared** once topology and compaction are built, before anything is marched or
+//! uploaded.
 //!
 //! Convention of `crates/vk/tests/gpu.rs`: without a Vulkan device each test prints
 //! `SKIP <test>: <reason>` to stderr and passes, unless `SHELLMARCH_REQUIRE_GPU=1`.
@@ -13,6 +17,7 @@ use shellmarch_generate::{hard_case, lander, LanderParams, Partition};
 use shellmarch_gpu::march::{
     lost, GpuCamera, GpuCluster, GpuMarchParams, MarchOutput, Marcher, MAX_TF_POINTS,
 };
+use shellmarch_march::compact::{compact, Compacted};
 use shellmarch_march::{
     crossing, Crossing, MarchCluster, MarchParams, Mode, RayFrame, SegmentResult, TransferFunction,
 };
@@ -142,8 +147,10 @@ impl Pinhole {
 // Scene: one cluster with topology, shell BVH, scalar, GPU frame.
 
 struct Scene {
+    /// Element arrays cleared (positions, global ids, id only).
     cluster: Cluster,
     topo: Topology,
+    compact: Compacted,
     bvh: ShellBvh,
     scalar: Vec<f64>,
     association: Association,
@@ -162,8 +169,11 @@ impl Scene {
         let f = cluster.fields.swap_remove(f);
         Scene::with_scalar(cluster, f.values, f.association)
     }
-    fn with_scalar(cluster: Cluster, scalar: Vec<f64>, association: Association) -> Scene {
+    fn with_scalar(mut cluster: Cluster, scalar: Vec<f64>, association: Association) -> Scene {
         let topo = shellmarch_topology::build(&cluster).expect("topology");
+        let compact = compact(&cluster.elements);
+        // Nothing below may use the element arrays.
+        cluster.elements = Default::default();
         let tris: Vec<[u32; 3]> = topo.shell.tris.iter().map(|t| t.v).collect();
         let bvh = ShellBvh::build(&cluster.positions, &tris);
         let bounds = cluster.bounds().unwrap();
@@ -174,6 +184,7 @@ impl Scene {
         Scene {
             cluster,
             topo,
+            compact,
             bvh,
             scalar,
             association,
@@ -183,22 +194,17 @@ impl Scene {
     }
     fn marcher(&self) -> MarchCluster<'_> {
         MarchCluster::new(
-            &self.cluster,
+            &self.cluster.positions,
+            &self.cluster.global_ids,
+            &self.compact,
             &self.topo.conn,
+            &self.topo.shell,
             &self.scalar,
             self.association,
         )
     }
     fn upload(&self, ctx: &Context) -> GpuCluster {
-        GpuCluster::upload(
-            ctx,
-            &self.cluster,
-            &self.topo.conn,
-            &self.scalar,
-            self.association,
-            &self.frame,
-        )
-        .expect("upload")
+        GpuCluster::upload(ctx, self.cluster.id, &self.marcher(), &self.frame).expect("upload")
     }
 
     /// Segments of every pixel, as `render_fragments` finds them (one cluster, f64).
@@ -252,15 +258,16 @@ impl Scene {
                             });
                         if touch.is_none() && t_prev == 0.0 {
                             // The eye is inside the cluster: a segment from the eye, no entry face.
-                            let ex = self.topo.shell.tris[exit.tri as usize];
-                            let ef = self.topo.shell.face[exit.tri as usize] as usize;
                             let mc = self.marcher();
-                            if let Some(rec0) = mc.locate_origin(&ray, ex.rec, ef, exit.t, 100_000)
+                            if let Some(st) =
+                                mc.locate_origin(&ray, exit.tri as usize, exit.t, 100_000)
                             {
                                 out.push(Seg {
                                     pixel: j * cam.w + i,
                                     ray,
-                                    rec: rec0,
+                                    rec: st.rec,
+                                    tri: usize::MAX,
+                                    origin: st.ids,
                                     face: u32::MAX,
                                     t_in: 0.0,
                                     t_exit: exit.t,
@@ -280,6 +287,8 @@ impl Scene {
                         pixel: j * cam.w + i,
                         ray,
                         rec: tri.rec,
+                        tri: back.tri as usize,
+                        origin: [0; 8],
                         face,
                         t_in,
                         t_exit: exit.t,
@@ -297,23 +306,38 @@ struct Seg {
     pixel: u32,
     ray: RayFrame,
     rec: u32,
+    /// The shell triangle of the entry (`usize::MAX` for a segment from the eye).
+    tri: usize,
+    /// Segments from the eye: the eye element's ids (the CPU march state).
+    origin: [u32; 8],
     face: u32,
     t_in: f64,
     t_exit: f64,
 }
 
-fn gpu_segments(segs: &[Seg]) -> Vec<GpuSegment> {
-    segs.iter()
-        .map(|s| GpuSegment {
-            pixel: s.pixel,
-            cluster: 0,
-            rec: s.rec,
-            face: s.face,
-            t_in: s.t_in as f32,
-            t_exit: s.t_exit as f32,
-            pad: [0; 2],
+/// The GPU segments and the eye elements' ids they index (`pad[0]`).
+fn gpu_segments(segs: &[Seg]) -> (Vec<GpuSegment>, Vec<[u32; 8]>) {
+    let mut origins = Vec::new();
+    let g = segs
+        .iter()
+        .map(|s| {
+            let mut pad = [0; 2];
+            if s.face == u32::MAX {
+                pad[0] = origins.len() as u32;
+                origins.push(s.origin);
+            }
+            GpuSegment {
+                pixel: s.pixel,
+                cluster: 0,
+                rec: s.rec,
+                face: s.face,
+                t_in: s.t_in as f32,
+                t_exit: s.t_exit as f32,
+                pad,
+            }
         })
-        .collect()
+        .collect();
+    (g, origins)
 }
 
 fn cpu_march(sc: &Scene, segs: &[Seg], prm: &MarchParams) -> Vec<SegmentResult> {
@@ -321,9 +345,13 @@ fn cpu_march(sc: &Scene, segs: &[Seg], prm: &MarchParams) -> Vec<SegmentResult> 
     segs.iter()
         .map(|s| {
             if s.face == u32::MAX {
-                mc.march_from_origin(&s.ray, s.rec, prm)
+                let st = shellmarch_march::ElemState {
+                    rec: s.rec,
+                    ids: s.origin,
+                };
+                mc.march_from_origin(&s.ray, &st, prm)
             } else {
-                mc.march(&s.ray, s.rec, s.face as usize, s.t_in, prm)
+                mc.march_shell(&s.ray, s.tri, s.t_in, prm)
             }
         })
         .collect()
@@ -339,8 +367,9 @@ fn gpu_march(
 ) -> MarchOutput {
     let gc = sc.upload(ctx);
     let gp = GpuMarchParams::new(prm).expect("gpu params");
+    let (gs, origins) = gpu_segments(segs);
     let out = m
-        .march(ctx, &gc, &gpu_segments(segs), &cam.gpu(), &gp)
+        .march_with_origins(ctx, &gc, &gs, &origins, &cam.gpu(), &gp)
         .expect("march");
     assert_eq!(out.fragments.len(), segs.len());
     for (k, (f, s)) in out.fragments.iter().zip(segs).enumerate() {
@@ -400,15 +429,18 @@ fn slab_chord(b: &[f64; 6], o: [f64; 3], d: [f64; 3]) -> f64 {
     (t1 - t0).max(0.0)
 }
 
-fn lander_scene() -> Scene {
-    let m = lander(&LanderParams {
+fn lander_mesh() -> Mesh {
+    lander(&LanderParams {
         elements: 5000,
         clusters: 1,
         partition: Partition::Sfc,
         seed: 1,
     })
-    .expect("lander");
-    Scene::new(m, "pressure")
+    .expect("lander")
+}
+
+fn lander_scene() -> Scene {
+    Scene::new(lander_mesh(), "pressure")
 }
 
 fn extent(b: &[f64; 6]) -> f64 {
@@ -527,9 +559,10 @@ fn volume_gpu_matches_cpu() {
         return;
     };
     let lander = lander_scene();
-    // A cell scalar on the same mesh: smooth in the element centroid.
-    let cell: Vec<f64> = lander
-        .cluster
+    // A cell scalar on the same mesh: smooth in the element centroid (from a fresh copy: the
+    // scene's element arrays are cleared).
+    let mut fresh = lander_mesh().clusters.remove(0);
+    let cell: Vec<f64> = fresh
         .elements
         .iter()
         .map(|(_, _, v)| {
@@ -542,7 +575,8 @@ fn volume_gpu_matches_cpu() {
             c[0] + 0.5 * c[1] - 0.25 * c[2]
         })
         .collect();
-    let lander_cell = Scene::with_scalar(lander.cluster.clone(), cell, Association::Cell);
+    fresh.fields.clear();
+    let lander_cell = Scene::with_scalar(fresh, cell, Association::Cell);
     let hexes = Scene::new(hard_case("nonplanar_hex").unwrap(), "linear");
     for (name, sc) in [
         ("lander", &lander),
@@ -682,13 +716,23 @@ fn step_limit_flags_long_segments() {
     // Invalid inputs: an element index past the end, an entry face past the type's faces.
     let gc = sc.upload(ctx);
     let gp = GpuMarchParams::new(&prm).unwrap();
-    let mut bad = gpu_segments(&segs[..2]);
-    let ntets = sc.cluster.elements.count(ElemType::Tet) as u32;
+    let (mut bad, _) = gpu_segments(&segs[..4]);
+    let ntets = sc.compact.tets.len() as u32;
     bad[0].rec = shellmarch_topology::pack(ElemType::Tet, ntets);
     bad[1].face = 6;
+    // A face of the right element that is not on the shell (no entry ids for it).
+    let f = (0..6u32)
+        .find(|&f| {
+            f < shellmarch_topology::unpack(bad[2].rec).0.num_faces() as u32
+                && gc.shell_faces().get(bad[2].rec, f as usize).is_none()
+        })
+        .expect("an interior face");
+    bad[2].face = f;
+    // From the eye, with no origin ids given.
+    bad[3].face = u32::MAX;
     let out = m.march(ctx, &gc, &bad, &cam.gpu(), &gp).unwrap();
-    assert_eq!(out.lost, vec![lost::BAD_INPUT; 2]);
-    assert_eq!(out.steps, vec![0; 2]);
+    assert_eq!(out.lost, vec![lost::BAD_INPUT; 4]);
+    assert_eq!(out.steps, vec![0; 4]);
 }
 
 /// What the GPU does not do is refused up front.

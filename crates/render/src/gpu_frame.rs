@@ -9,7 +9,7 @@ use shellmarch_gpu::march::{GpuCamera, GpuCluster, GpuMarchParams, Marcher};
 use shellmarch_gpu::traverse::{
     choose_for, GpuShell, Rays, TraversalChoice, TraverseParams, Traverser, SEGMENT_EYE_INSIDE,
 };
-use shellmarch_march::{MarchCluster, MarchParams, RayFrame, ShellFaces};
+use shellmarch_march::{MarchCluster, MarchParams, RayFrame};
 use shellmarch_mesh::GpuFrame;
 use shellmarch_vk::{Context, DeviceRequest};
 use std::time::Instant;
@@ -74,15 +74,9 @@ impl GpuScene {
                 GpuShell::upload(&ctx, &p.bvh, &p.cluster, &p.topo, &frame)
                     .map_err(|e| format!("cluster {}: shell upload: {e}", p.cluster.id))?,
             );
-            let gc = GpuCluster::upload(
-                &ctx,
-                &p.cluster,
-                &p.topo.conn,
-                &p.scalar,
-                p.association,
-                &frame,
-            )
-            .map_err(|e| format!("cluster {}: upload: {e}", p.cluster.id))?;
+            // The compacted records, connectivity and shell faces; no element arrays.
+            let gc = GpuCluster::upload(&ctx, p.cluster.id, &p.marcher(), &frame)
+                .map_err(|e| format!("cluster {}: upload: {e}", p.cluster.id))?;
             device_bytes += gc.bytes();
             clusters.push(gc);
         }
@@ -123,10 +117,9 @@ impl GpuScene {
         // host by the same backward walk as the CPU path, then the GPU marches from the eye.
         let mut lost = 0u64;
         let marchers: Vec<MarchCluster> = prepared.iter().map(PreparedCluster::marcher).collect();
-        let shell_faces: Vec<ShellFaces> = prepared
-            .iter()
-            .map(|c| ShellFaces::new(&c.topo.shell))
-            .collect();
+        // The eye elements' ids (the march state the GPU starts from), per cluster; a segment
+        // names its row in pad[0].
+        let mut origins: Vec<Vec<[u32; 8]>> = vec![Vec::new(); prepared.len()];
         segs.retain_mut(|s| {
             if s.face & SEGMENT_EYE_INSIDE == 0 {
                 return true;
@@ -136,7 +129,8 @@ impl GpuScene {
             let mc = &marchers[s.cluster as usize];
             let face = (s.face & !SEGMENT_EYE_INSIDE) as usize;
             // The exit face's vertex ids from the shell, then the walk back to the eye.
-            let found = shell_faces[s.cluster as usize]
+            let found = self.clusters[s.cluster as usize]
+                .shell_faces()
                 .get(s.rec, face)
                 .and_then(|(v, n)| {
                     let (t, i) = shellmarch_topology::unpack(s.rec);
@@ -147,6 +141,9 @@ impl GpuScene {
                 });
             match found {
                 Some(st) => {
+                    let o = &mut origins[s.cluster as usize];
+                    s.pad[0] = o.len() as u32;
+                    o.push(st.ids);
                     s.rec = st.rec;
                     s.face = u32::MAX;
                     s.t_in = 0.0;
@@ -176,7 +173,7 @@ impl GpuScene {
             }
             let out = self
                 .marcher
-                .march(&self.ctx, gc, &mine, &gcam, &gprm)
+                .march_with_origins(&self.ctx, gc, &mine, &origins[ci], &gcam, &gprm)
                 .map_err(|e| format!("cluster {}: march: {e}", prepared[ci].cluster.id))?;
             if let Some(t) = &out.timing {
                 if let Some(ms) = t.gpu_ms {
