@@ -273,10 +273,12 @@ pub fn render_clusters(
         topo_s += p.topology_s;
         bvh_s += p.bvh_s;
         rr.clusters.push(p.cluster.id);
-        rr.elements += p.cluster.elements.total() as u64;
+        rr.elements += p.elements() as u64;
         rr.points += p.cluster.positions.len() as u64;
         rr.shell_triangles += p.topo.shell.tris.len() as u64;
+        // Positions, global ids and fields left in the cluster (element arrays are dropped).
         *rr.bytes.entry("mesh".into()).or_default() += p.cluster.bytes().total() as u64;
+        *rr.bytes.entry("elements_compacted".into()).or_default() += p.compact.bytes() as u64;
         *rr.bytes.entry("connectivity".into()).or_default() +=
             p.topo.conn.neighbors.len() as u64 * 4;
         *rr.bytes.entry("shell".into()).or_default() += p.topo.shell.tris.len() as u64 * 17;

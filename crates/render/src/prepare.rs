@@ -9,6 +9,9 @@ use std::time::Instant;
 
 /// One cluster ready to render.
 pub struct PreparedCluster {
+    /// Elements per type (tet, pyramid, wedge, hex); `cluster.elements` is emptied once the
+    /// compacted records exist.
+    pub element_counts: [usize; 4],
     pub cluster: Cluster,
     pub topo: Topology,
     /// The XOR-compacted elements: all the marchers (CPU and GPU) read of the element arrays.
@@ -82,7 +85,12 @@ impl PreparedCluster {
         let bvh_s = t1.elapsed().as_secs_f64();
         let bounds = cluster.bounds().unwrap_or([0.0; 6]);
         let scalar_range = shellmarch_mesh::finite_range(&f.values);
+        // Model only what the scene needs: from here on the marchers read the compacted records,
+        // so the full element arrays are dropped.
+        let element_counts = ElemType::ALL.map(|t| cluster.elements.count(t));
+        cluster.elements = Default::default();
         Ok(PreparedCluster {
+            element_counts,
             cluster,
             topo,
             compact,
@@ -125,6 +133,11 @@ impl PreparedCluster {
             &self.scalar,
             self.association,
         )
+    }
+
+    /// Elements in this cluster.
+    pub fn elements(&self) -> usize {
+        self.element_counts.iter().sum()
     }
 
     pub fn bytes(&self) -> usize {
