@@ -77,6 +77,9 @@ struct HitPayload {
     t: f32,
     // Its primitive index; NONE on a miss, SKIPPED if the trace did not run.
     prim: u32,
+    // hit_kind: 0xFE front-facing, 0xFF back-facing.
+    kind: u32,
+    pad: u32,
 }
 
 var<ray_payload> hit: HitPayload;
@@ -204,8 +207,12 @@ fn next_up(x: f32) -> f32 {
 }
 
 fn trace_hw(o: vec3<f32>, d: vec3<f32>, tmin: f32, tmax: f32) -> HitPayload {
-    hit = HitPayload(0.0, SKIPPED);
-    traceRay(tlas, RayDesc(RAY_FLAG_CULL_FRONT_FACING, 0xFFu, tmin, tmax, o, d), &hit);
+    return trace_flags(RAY_FLAG_CULL_FRONT_FACING, o, d, tmin, tmax);
+}
+
+fn trace_flags(flags: u32, o: vec3<f32>, d: vec3<f32>, tmin: f32, tmax: f32) -> HitPayload {
+    hit = HitPayload(0.0, SKIPPED, 0u, 0u);
+    traceRay(tlas, RayDesc(flags, 0xFFu, tmin, tmax, o, d), &hit);
     if hit.prim == SKIPPED {
         atomicAdd(&total[1], 1u);
         hit.prim = NONE;
@@ -312,7 +319,7 @@ fn trace_pixel(pixel: u32, write: bool, base: u32, room: u32) -> u32 {
             n += 1u;
         } else if t_prev == 0.0 {
             let touch = search(r, KIND_ENTRY, ex.t - eps, ex.t + eps);
-            if touch.tri == NONE {
+            if touch.tri == NONE && eye_inside(r) {
                 if write && n < room && base + n < tp.capacity {
                     let tri = tris[ex.tri];
                     segments[base + n] = Segment(pixel, tp.cluster, tri.rec, EYE_INSIDE | tri.face, 0.0, ex.t, 0u, 0u);
@@ -323,6 +330,16 @@ fn trace_pixel(pixel: u32, write: bool, base: u32, room: u32) -> u32 {
         t_prev = ex.t;
     }
     return n;
+}
+
+// Confirms that the eye is inside the cluster when the primary ray finds an exit with no entry
+// before it: the hardware may miss the entry of a ray grazing a shell vertex or edge (where the
+// exact test sees a touch). A second ray from the eye in a generic direction, without culling,
+// must hit a back face (an exit) first.
+fn eye_inside(r: Ray) -> bool {
+    let d2 = normalize(r.u + 0.37 * r.v + 0.11 * r.d);
+    let h = trace_flags(0u, r.o, d2, 0.0, INF);
+    return h.prim < tp.tri_count && h.kind == 0xFFu;
 }
 
 fn pixel_of(id: vec3<u32>, size: vec3<u32>) -> u32 {
@@ -365,7 +382,12 @@ fn miss() {
 
 @closest_hit
 @incoming_payload(inc)
-fn closest(@builtin(primitive_index) prim: u32, @builtin(ray_t_current_max) t: f32) {
+fn closest(
+    @builtin(primitive_index) prim: u32,
+    @builtin(ray_t_current_max) t: f32,
+    @builtin(hit_kind) kind: u32,
+) {
     inc.t = t;
     inc.prim = prim;
+    inc.kind = kind;
 }

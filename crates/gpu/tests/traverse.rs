@@ -290,7 +290,14 @@ fn unit_cube_segments_match_the_analytic_chord() {
     };
     let preps = prepare(hard_case("unit_cube_tets").unwrap());
     let shells = upload(ctx, &preps);
-    let tr = Traverser::new(ctx).unwrap();
+    for traversal in traversals(ctx, "unit_cube_segments_match_the_analytic_chord") {
+        unit_cube_with(ctx, &shells, &Traverser::with(ctx, traversal).unwrap());
+    }
+    assert_no_validation_errors();
+}
+
+fn unit_cube_with(ctx: &Context, shells: &[GpuShell], tr: &Traverser) {
+    let kind = tr.traversal().name();
     // An axis-aligned pinhole camera with odd sizes: the centre column and row lie exactly in
     // the planes x = 0.5 and y = 0.5 (shell edges), the centre ray through shell vertices; and
     // rays aimed from the same eye at the 1/8 grid of the z = 0 face, the face's edges and
@@ -313,7 +320,7 @@ fn unit_cube_segments_match_the_analytic_chord() {
     });
     for (name, rays) in [("pinhole", &pinhole), ("aimed", &aimed)] {
         let (segs, _) = tr
-            .run(ctx, &shells, rays, &TraverseParams::default())
+            .run(ctx, shells, rays, &TraverseParams::default())
             .unwrap();
         let by = group(&segs);
         let (mut inside, mut degenerate) = (0, 0);
@@ -357,7 +364,8 @@ fn unit_cube_segments_match_the_analytic_chord() {
                 assert!(got.len() <= 1, "{name} pixel {p}: {got:?}");
                 for s in got {
                     assert!(
-                        (s.t_in as f64 - t0).abs() <= 1e-4 && (s.t_exit as f64 - t1).abs() <= 1e-4
+                        (s.t_in as f64 - t0).abs() <= 1e-4 && (s.t_exit as f64 - t1).abs() <= 1e-4,
+                        "{kind} {name} pixel {p}: {s:?} vs [{t0}, {t1}]"
                     );
                 }
             } else {
@@ -369,10 +377,27 @@ fn unit_cube_segments_match_the_analytic_chord() {
             "{name}: only {inside} rays hit the cube"
         );
         note(&format!(
-            "unit cube ({name}): {inside} hitting rays, {degenerate} grazing, max |Δt| {worst:.2e}"
+            "unit cube ({kind}, {name}): {inside} hitting rays, {degenerate} grazing, max |Δt| \
+             {worst:.2e}"
         ));
     }
-    assert_no_validation_errors();
+}
+
+/// The traversals to test on this device: the compute walk always, the ray-tracing pipeline
+/// where the device has it (lavapipe does: a missing one there is a visible skip, a failure with
+/// `SHELLMARCH_REQUIRE_GPU=1`).
+fn traversals(ctx: &Context, test: &str) -> Vec<Traversal> {
+    let mut v = vec![Traversal::ComputeBvh];
+    if ctx.ray_tracing() {
+        v.push(Traversal::RtPipeline);
+    } else {
+        skip(
+            &format!("{test} (rt_pipeline)"),
+            "the device has no ray-tracing pipeline",
+            &ctx.features().device_name,
+        );
+    }
+    v
 }
 
 /// What a GPU-vs-CPU comparison measured.
@@ -385,14 +410,22 @@ struct Agreement {
     t_close_rate: f64,
 }
 
-/// Traverses `mesh` from `cam` on the GPU and with the CPU loop, and compares segment by segment.
-fn compare(ctx: &Context, name: &str, mesh: Mesh, cam: &Camera) -> Agreement {
+/// Traverses `mesh` from `cam` on the GPU with `traversal` and with the CPU loop, and compares
+/// segment by segment.
+fn compare_with(
+    ctx: &Context,
+    traversal: Traversal,
+    name: &str,
+    mesh: Mesh,
+    cam: &Camera,
+) -> Agreement {
+    let name = &format!("{name} [{}]", traversal.name());
     let preps = prepare(mesh);
     let shells = upload(ctx, &preps);
     let g = cam.basis();
     let rays = Rays::from_fn(g.eye, cam.width, cam.height, |x, y| g.dir(x, y));
     let t0 = std::time::Instant::now();
-    let (segs, timings) = Traverser::new(ctx)
+    let (segs, timings) = Traverser::with(ctx, traversal)
         .unwrap()
         .run(ctx, &shells, &rays, &TraverseParams::default())
         .unwrap();
@@ -501,9 +534,11 @@ fn interleaved_lander_equals_cpu_traversal() {
     })
     .unwrap();
     let cam = Camera::framing(&mesh.bounds().unwrap(), 64, 48);
-    let a = compare(ctx, "interleaved lander", mesh, &cam);
-    // An interleaved ray re-enters every cluster: well over one segment per ray.
-    assert_agrees("interleaved lander", &a, 2 * 64 * 48);
+    for t in traversals(ctx, "interleaved_lander_equals_cpu_traversal") {
+        let a = compare_with(ctx, t, "interleaved lander", mesh.clone(), &cam);
+        // An interleaved ray re-enters every cluster: well over one segment per ray.
+        assert_agrees("interleaved lander", &a, 2 * 64 * 48);
+    }
     assert_no_validation_errors();
 }
 
@@ -523,8 +558,10 @@ fn hard_cases_equal_cpu_traversal() {
     ] {
         let mesh = hard_case(name).unwrap();
         let cam = Camera::framing(&mesh.bounds().unwrap(), 40, 32);
-        let a = compare(ctx, name, mesh, &cam);
-        assert_agrees(name, &a, 40 * 32 / 4);
+        for t in traversals(ctx, "hard_cases_equal_cpu_traversal") {
+            let a = compare_with(ctx, t, name, mesh.clone(), &cam);
+            assert_agrees(name, &a, 40 * 32 / 4);
+        }
     }
     assert_no_validation_errors();
 }
@@ -547,9 +584,32 @@ fn eye_inside_gives_a_flagged_segment_from_the_eye() {
     };
     let g = cam.basis();
     let rays = Rays::from_fn(g.eye, cam.width, cam.height, |x, y| g.dir(x, y));
-    let (segs, _) = Traverser::new(ctx)
+    for t in traversals(ctx, "eye_inside_gives_a_flagged_segment_from_the_eye") {
+        eye_inside_with(ctx, t, &preps, &shells, &cam, &rays);
+        let a = compare_with(
+            ctx,
+            t,
+            "eye inside the interleaved lander",
+            inside_lander(),
+            &inside_cam(),
+        );
+        assert_agrees("eye inside the interleaved lander", &a, 24 * 20);
+    }
+    assert_no_validation_errors();
+}
+
+fn eye_inside_with(
+    ctx: &Context,
+    t: Traversal,
+    preps: &[Prep],
+    shells: &[GpuShell],
+    cam: &Camera,
+    rays: &Rays,
+) {
+    let g = cam.basis();
+    let (segs, _) = Traverser::with(ctx, t)
         .unwrap()
-        .run(ctx, &shells, &rays, &TraverseParams::default())
+        .run(ctx, shells, rays, &TraverseParams::default())
         .unwrap();
     assert_eq!(segs.len(), rays.len(), "one segment per ray");
     for (p, s) in segs.iter().enumerate() {
@@ -568,14 +628,6 @@ fn eye_inside_gives_a_flagged_segment_from_the_eye() {
         assert_eq!(want.len(), 1);
         assert_eq!((want[0].rec, want[0].face), (s.rec, s.face), "pixel {p}");
     }
-    let a = compare(
-        ctx,
-        "eye inside the interleaved lander",
-        inside_lander(),
-        &inside_cam(),
-    );
-    assert_agrees("eye inside the interleaved lander", &a, 24 * 20);
-    assert_no_validation_errors();
 }
 
 fn inside_lander() -> Mesh {
@@ -606,6 +658,111 @@ fn inside_cam() -> Camera {
     }
 }
 
+/// Runs both GPU traversals on `mesh` from `cam`; asserts equal segment counts per (pixel,
+/// cluster), t within 1e-4 relative (99.9 % within 1e-5); returns (segments, rec/face equal).
+fn rt_vs_walk(ctx: &Context, name: &str, mesh: Mesh, cam: &Camera) -> (usize, usize) {
+    let preps = prepare(mesh);
+    let shells = upload(ctx, &preps);
+    let g = cam.basis();
+    let rays = Rays::from_fn(g.eye, cam.width, cam.height, |x, y| g.dir(x, y));
+    let run = |t| {
+        let t0 = std::time::Instant::now();
+        let (segs, timings) = Traverser::with(ctx, t)
+            .unwrap()
+            .run(ctx, &shells, &rays, &TraverseParams::default())
+            .unwrap();
+        (segs, timings, t0.elapsed().as_secs_f64())
+    };
+    let (walk, wt, ws) = run(Traversal::ComputeBvh);
+    let (rt, rtt, rs) = run(Traversal::RtPipeline);
+    let (a, b) = (group(&walk), group(&rt));
+    let keys: std::collections::BTreeSet<_> = a.keys().chain(b.keys()).collect();
+    let (mut same, mut n, mut close, mut tn) = (0, 0, 0, 0);
+    for k in keys {
+        let (x, y) = (
+            a.get(k).map_or(&[][..], |v| &v[..]),
+            b.get(k).map_or(&[][..], |v| &v[..]),
+        );
+        assert_eq!(
+            x.len(),
+            y.len(),
+            "{name}: (pixel, cluster) {k:?}: walk {x:?}, rt {y:?}"
+        );
+        for (s, r) in x.iter().zip(y) {
+            n += 1;
+            same += (s.rec == r.rec && s.face == r.face) as usize;
+            for (p, q) in [(s.t_in, r.t_in), (s.t_exit, r.t_exit)] {
+                let e = (p - q).abs() as f64 / (p.abs() as f64).max(1e-6);
+                assert!(e <= 1e-4, "{name}: {s:?} vs {r:?}");
+                tn += 1;
+                close += (e <= 1e-5) as usize;
+            }
+        }
+    }
+    assert!(
+        close * 1000 >= tn * 999,
+        "{name}: t within 1e-5 for {close}/{tn}"
+    );
+    note(&format!(
+        "rt_pipeline vs compute_bvh, {name} {}x{}: {n} segments, rec/face equal {same}/{n}, t \
+         within 1e-5 {close}/{tn}; walk {ws:.2} s {:?}; rt {rs:.2} s {:?}",
+        cam.width, cam.height, wt.0, rtt.0
+    ));
+    (n, same)
+}
+
+#[test]
+fn rt_pipeline_equals_compute_walk() {
+    let Some(ctx) = gpu("rt_pipeline_equals_compute_walk") else {
+        return;
+    };
+    if !ctx.ray_tracing() {
+        skip(
+            "rt_pipeline_equals_compute_walk",
+            "the device has no ray-tracing pipeline",
+            &ctx.features().device_name,
+        );
+        return;
+    }
+    let cube = Camera {
+        eye: [0.5, 0.5, -2.0],
+        target: [0.5, 0.5, 0.5],
+        up: [0.0, 1.0, 0.0],
+        fovy_deg: 40.0,
+        width: 33,
+        height: 31,
+    };
+    let lander = inside_lander();
+    let lander_cam = Camera::framing(&lander.bounds().unwrap(), 64, 48);
+    let mut cases = vec![
+        ("unit_cube_tets", hard_case("unit_cube_tets").unwrap(), cube),
+        ("interleaved lander", lander, lander_cam),
+        ("eye inside the lander", inside_lander(), inside_cam()),
+    ];
+    for name in [
+        "offset_1e5",
+        "nonplanar_hex",
+        "slivers",
+        "seam_gap",
+        "seam_overlap",
+    ] {
+        let m = hard_case(name).unwrap();
+        let c = Camera::framing(&m.bounds().unwrap(), 40, 32);
+        cases.push((name, m, c));
+    }
+    let (mut n, mut same) = (0, 0);
+    for (name, mesh, cam) in cases {
+        let (a, b) = rt_vs_walk(ctx, name, mesh, &cam);
+        n += a;
+        same += b;
+    }
+    note(&format!(
+        "rt_pipeline vs compute_bvh overall: rec/face equal {same}/{n}"
+    ));
+    assert!(same * 1000 >= n * 999, "rec/face equal for only {same}/{n}");
+    assert_no_validation_errors();
+}
+
 #[test]
 fn traversal_choice_follows_the_probe() {
     let Some(ctx) = gpu("traversal_choice_follows_the_probe") else {
@@ -617,12 +774,8 @@ fn traversal_choice_follows_the_probe() {
     f.ray_tracing_pipeline = true;
     f.acceleration_structure = true;
     let c = choose(&f, None);
-    let want = if Traversal::RtPipeline.implemented() {
-        Traversal::RtPipeline
-    } else {
-        Traversal::ComputeBvh
-    };
-    assert_eq!(c.traversal, want, "{}", c.reason);
+    assert!(Traversal::RtPipeline.implemented());
+    assert_eq!(c.traversal, Traversal::RtPipeline, "{}", c.reason);
     assert!(c.reason.contains("no ray_query"), "{}", c.reason);
     // Nothing but compute.
     f.ray_tracing_pipeline = false;
@@ -634,6 +787,22 @@ fn traversal_choice_follows_the_probe() {
         choose(&f, Some("compute_bvh")).traversal,
         Traversal::ComputeBvh
     );
+    // This device as probed (lavapipe: ray queries and RT pipelines; ray queries are not
+    // implemented, so the RT pipeline), and the environment override back to the walk.
+    let own = ctx.features();
+    if own.ray_tracing_pipeline && own.acceleration_structure {
+        assert_eq!(choose(own, None).traversal, Traversal::RtPipeline);
+        assert_eq!(
+            Traverser::new(ctx).unwrap().traversal(),
+            if std::env::var("SHELLMARCH_TRAVERSAL").is_ok_and(|v| v == "compute_bvh") {
+                Traversal::ComputeBvh
+            } else {
+                Traversal::RtPipeline
+            }
+        );
+    }
+    let forced = choose(own, Some("compute_bvh"));
+    assert_eq!(forced.traversal, Traversal::ComputeBvh, "{}", forced.reason);
     note(&format!(
         "traversal on this device: {}",
         shellmarch_gpu::traverse::choose_for(ctx).reason
