@@ -20,8 +20,11 @@
 //!   upload).
 //! - **Choice** ([`choose`], [`choose_for`]): `ray_query` > `rt_pipeline` > `compute_bvh` among
 //!   what the device exposes *and* this build implements, overridable with
-//!   [`TRAVERSAL_ENV`], logged with its reason. Only `compute_bvh` is implemented so far, so an
-//!   H100 (RT pipelines, no ray queries) and lavapipe both run the compute walk today.
+//!   [`TRAVERSAL_ENV`], logged with its reason. `compute_bvh` and `rt_pipeline`
+//!   ([`crate::traverse_rt`]) are implemented, so an H100 (RT pipelines, no ray queries) and
+//!   lavapipe (both; ray queries not implemented here) run the ray-tracing pipeline;
+//!   `SHELLMARCH_TRAVERSAL=compute_bvh` forces the walk. [`Traverser::new`] follows the choice,
+//!   [`Traverser::with`] takes one explicitly.
 //! - **Limits**: one binding each for a cluster's triangles (64 B each), the per-pixel,
 //!   per-cluster counts (4 B each) and the segment list (32 B each), so all must fit
 //!   `maxStorageBufferRange` (128 MiB on lavapipe, 4 GiB on an H100); [`TraverseError::TooLarge`]
