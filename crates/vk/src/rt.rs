@@ -34,6 +34,7 @@ pub(crate) struct RtProps {
     pub handle_size: u32,
     pub handle_alignment: u32,
     pub base_alignment: u32,
+    #[allow(dead_code)] // read for reports; the pipeline needs depth 1 only
     pub max_recursion: u32,
     pub scratch_alignment: u32,
     pub max_dispatch: u32,
@@ -507,7 +508,7 @@ impl Context {
             let info = [vk::RayTracingPipelineCreateInfoKHR::default()
                 .stages(&stages)
                 .groups(&groups)
-                .max_pipeline_ray_recursion_depth(1.min(rt.props.max_recursion.max(1)))
+                .max_pipeline_ray_recursion_depth(1)
                 .layout(layout)];
             let created = rt.pipeline.create_ray_tracing_pipelines(
                 vk::DeferredOperationKHR::null(),
