@@ -614,9 +614,28 @@ impl<'a> MarchCluster<'a> {
                 let alpha_exp = dt / prm.tf.unit_distance;
                 // Samples with t0 <= k·dt < t1 belong to this element; k = 1, 2, … (none at the eye).
                 let mut k = (t0 / dt).ceil().max(1.0);
+                // In a tet a point field is linear, so along the chord it is linear in t: two
+                // inverse maps per element (at the chord's ends, computed only if a sample
+                // falls in it) instead of one per sample.
+                let linear = e.t == ElemType::Tet && self.association == Association::Point;
+                let mut ends: Option<(f64, f64)> = None;
                 while k * dt < t1 {
                     let ts = k * dt;
-                    let s = self.scalar_at(e, ray.at(ts), &pw[..n]);
+                    let s = if linear {
+                        let (sa, sb) = *ends.get_or_insert_with(|| {
+                            (
+                                self.scalar_at(e, ray.at(t0), &pw[..n]),
+                                self.scalar_at(e, ray.at(t1), &pw[..n]),
+                            )
+                        });
+                        if t1 > t0 {
+                            sa + (sb - sa) * ((ts - t0) / (t1 - t0))
+                        } else {
+                            sa
+                        }
+                    } else {
+                        self.scalar_at(e, ray.at(ts), &pw[..n])
+                    };
                     let (c, a) = prm.tf.eval(s);
                     if a > 0.0 {
                         acc.add(c, 1.0 - (1.0 - a).powf(alpha_exp));

@@ -101,6 +101,19 @@ fn centre(t: ElemType) -> [f64; 3] {
 /// result is clamped to the reference element (the sample is known to lie in the element, so
 /// clamping only absorbs round-off and the pyramid apex singularity). Returns the weights.
 pub fn locate(t: ElemType, p: &[[f64; 3]], q: [f64; 3]) -> [f64; 8] {
+    if t == ElemType::Tet {
+        // Linear map: one solve, relative to vertex 0 (precise far from the origin).
+        let d = |a: [f64; 3]| [a[0] - p[0][0], a[1] - p[0][1], a[2] - p[0][2]];
+        let (e1, e2, e3, r) = (d(p[1]), d(p[2]), d(p[3]), d(q));
+        let j = [
+            [e1[0], e2[0], e3[0]],
+            [e1[1], e2[1], e3[1]],
+            [e1[2], e2[2], e3[2]],
+        ];
+        if let Some(x) = solve3(&j, r) {
+            return weights(t, clamp_reference(t, x));
+        }
+    }
     let n = t.num_vertices();
     let mut r = centre(t);
     for _ in 0..16 {
