@@ -84,6 +84,8 @@ pub struct RankReport {
     pub device: String,
     /// The compositing exchange of the last frame (staged through host memory).
     pub composite: CompositeReport,
+    /// Elements reoriented by `mesh.repair`.
+    pub repaired_elements: u64,
 }
 
 /// What this rank's compositing moved (last frame).
@@ -260,7 +262,29 @@ pub fn render_clusters(
         rr.stages_s.insert("load".into(), l);
     }
     let mut prepared = Vec::with_capacity(clusters.len());
-    for c in clusters {
+    let mut repaired = 0usize;
+    for mut c in clusters {
+        // Inverted elements would break the outward shell and the marcher's exit tests. Elements
+        // whose volume is ≤ 0 only by round-off count as degenerate (not inverted) and are kept.
+        let v = c.validate();
+        if v.inverted_total() > 0 {
+            if scene.mesh.repair {
+                repaired += c.reorient_inverted();
+            } else {
+                let ex: Vec<String> = v
+                    .inverted_examples
+                    .iter()
+                    .take(4)
+                    .map(|(cl, t, i)| format!("cluster {cl} {} {i}", t.name()))
+                    .collect();
+                return Err(RenderError::Other(format!(
+                    "{}: {} inverted elements (e.g. {}); set mesh.repair = true to reorient them, or fix the mesh",
+                    path.display(),
+                    v.inverted_total(),
+                    ex.join(", ")
+                )));
+            }
+        }
         prepared.push(
             PreparedCluster::new(c, &scene.mesh.field).map_err(|source| RenderError::Prepare {
                 path: path.clone(),
@@ -268,6 +292,10 @@ pub fn render_clusters(
             })?,
         );
     }
+    if repaired > 0 {
+        info!("rank {rank}: mesh.repair: reoriented {repaired} inverted elements");
+    }
+    rr.repaired_elements = repaired as u64;
     let (mut topo_s, mut bvh_s) = (0.0, 0.0);
     for p in &prepared {
         topo_s += p.topology_s;

@@ -52,6 +52,10 @@ pub struct MeshSection {
     /// Cell array that splits a single file into clusters (e.g. "part").
     #[serde(default)]
     pub clusters_by: Option<String>,
+    /// Reorient inverted elements (negative signed volume) before rendering. Without it a mesh
+    /// with inverted elements is refused with a message naming them.
+    #[serde(default)]
+    pub repair: bool,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Default)]

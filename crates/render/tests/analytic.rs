@@ -268,3 +268,40 @@ fn hard_cases_lose_no_rays_and_agree_across_partitions() {
         }
     }
 }
+
+#[test]
+fn inverted_elements_are_refused_or_repaired() {
+    let mesh = hard_case("inverted").unwrap();
+    let cam = Camera {
+        eye: [3.0, -4.0, 3.0],
+        target: [1.0, 0.5, 0.5],
+        up: [0.0, 0.0, 1.0],
+        fovy_deg: 45.0,
+        width: 32,
+        height: 32,
+    };
+    let sc = scene("[render]\nmode = \"path_length\"\n", &cam, "linear");
+    let err = render_clusters(
+        mesh.clusters.clone(),
+        &sc,
+        &LocalComm,
+        &RenderOptions::default(),
+        None,
+        Instant::now(),
+    )
+    .err()
+    .expect("refused");
+    let msg = err.to_string();
+    assert!(
+        msg.contains("inverted") && msg.contains("mesh.repair"),
+        "{msg}"
+    );
+    let text = format!(
+        "[mesh]\npath = \"memory\"\nfield = \"linear\"\nrepair = true\n[camera]\neye = {:?}\ntarget = {:?}\nwidth = 32\nheight = 32\nfovy_deg = 45.0\n[render]\nmode = \"path_length\"\n",
+        cam.eye, cam.target
+    );
+    let sc = Scene::parse(&text, Path::new("repair.toml")).unwrap();
+    let (img, _, lost) = render(&mesh, &sc);
+    assert_eq!(lost, 0, "repaired mesh loses no segments");
+    assert!(img.iter().filter(|p| p[3] > 0.0).count() > 100);
+}
