@@ -78,7 +78,12 @@ pub enum Component {
 impl Field {
     /// A one-component field.
     pub fn scalar(name: impl Into<String>, association: Association, values: Vec<f64>) -> Field {
-        Field { name: name.into(), association, components: 1, values }
+        Field {
+            name: name.into(),
+            association,
+            components: 1,
+            values,
+        }
     }
     /// Number of tuples (points or cells).
     pub fn len(&self) -> usize {
@@ -97,11 +102,18 @@ impl Field {
         let values: Vec<f64> = match c {
             Component::Index(k) if k < n => self.values.chunks_exact(n).map(|t| t[k]).collect(),
             Component::Index(_) => return None,
-            Component::Magnitude => {
-                self.values.chunks_exact(n).map(|t| t.iter().map(|x| x * x).sum::<f64>().sqrt()).collect()
-            }
+            Component::Magnitude => self
+                .values
+                .chunks_exact(n)
+                .map(|t| t.iter().map(|x| x * x).sum::<f64>().sqrt())
+                .collect(),
         };
-        Some(Field { name: self.name.clone(), association: self.association, components: 1, values })
+        Some(Field {
+            name: self.name.clone(),
+            association: self.association,
+            components: 1,
+            values,
+        })
     }
     /// The (min, max) over finite values of the scalar (vectors: the magnitude), or `None`.
     pub fn range(&self) -> Option<(f64, f64)> {
