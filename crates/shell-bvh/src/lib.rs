@@ -191,34 +191,9 @@ impl ShellBvh {
 
     /// Nearest hit with `tmin < t < tmax` along `o + t·d` (world coordinates, f64).
     pub fn trace(&self, o: [f64; 3], d: [f64; 3], tmin: f64, tmax: f64, cull: Cull) -> Option<Hit> {
-        if self.tris.is_empty() {
-            return None;
-        }
-        let ro = Vec3A::new(
-            (o[0] - self.origin[0]) as f32,
-            (o[1] - self.origin[1]) as f32,
-            (o[2] - self.origin[2]) as f32,
-        );
-        let rd = Vec3A::new(d[0] as f32, d[1] as f32, d[2] as f32);
-        // The f32 ray only prunes boxes; give it an open interval so rounding cannot prune a hit.
-        let ray = Ray::new(ro, rd, 0.0, f32::INFINITY);
-        let mut best: Option<Hit> = None;
-        let mut rh = RayHit::none();
-        self.bvh.ray_traverse(ray, &mut rh, |_r, id| {
-            let tri = self.bvh.primitive_indices[id];
-            if let Some(t) = intersect(&self.tris[tri as usize], o, d, cull) {
-                if t > tmin && t < tmax && best.is_none_or(|b| t < b.t || (t == b.t && tri < b.tri))
-                {
-                    best = Some(Hit { tri, t });
-                }
-            }
-            // Prune with a padded f32 copy of the best f64 t: rounding can only keep more boxes.
-            match best {
-                Some(b) => ((b.t * (1.0 + 1e-5)).abs() + 1e-6 * b.t.abs().max(1.0)) as f32,
-                None => f32::INFINITY,
-            }
-        });
-        best
+        self.trace_with(o, d, |tri| {
+            intersect(&self.tris[tri as usize], o, d, cull).filter(|&t| t > tmin && t < tmax)
+        })
     }
 }
 
