@@ -153,6 +153,26 @@ pub fn assign_round_robin(n: usize, size: usize, rank: usize) -> Vec<usize> {
     (rank..n).step_by(size.max(1)).collect()
 }
 
+/// Bytes of input this rank will read: its pieces of a .pvtu (the `Source` files it lists), or
+/// its share of any other file.
+fn input_bytes(path: &std::path::Path, mine: &[usize], n_pieces: usize) -> u64 {
+    let size = |p: &std::path::Path| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0);
+    if path.extension().and_then(|e| e.to_str()) == Some("pvtu") {
+        if let Ok(text) = std::fs::read_to_string(path) {
+            let dir = path.parent().unwrap_or(std::path::Path::new("."));
+            let sources: Vec<&str> = text
+                .split("Source=\"")
+                .skip(1)
+                .filter_map(|r| r.split('"').next())
+                .collect();
+            if sources.len() == n_pieces {
+                return mine.iter().map(|&i| size(&dir.join(sources[i]))).sum();
+            }
+        }
+    }
+    size(path) * mine.len() as u64 / n_pieces.max(1) as u64
+}
+
 fn mem_available() -> Option<u64> {
     let s = std::fs::read_to_string("/proc/meminfo").ok()?;
     let line = s.lines().find(|l| l.starts_with("MemAvailable:"))?;
@@ -219,8 +239,7 @@ pub fn render(
     let mine = assign_round_robin(n_pieces, size, rank);
     // Memory estimate before loading: decoded meshes take at most ~12x their file bytes here
     // (f64 positions, ids, elements, topology, BVH); stop early if that cannot fit.
-    let file_bytes = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
-    let est = file_bytes.saturating_mul(12) / size.max(1) as u64;
+    let est = input_bytes(path, &mine, n_pieces).saturating_mul(12);
     if let Some(avail) = mem_available() {
         if est > avail {
             return Err(RenderError::Other(format!(
