@@ -475,3 +475,59 @@ fn a_bad_piece_on_one_rank_aborts_every_rank_with_a_message() {
     );
     assert!(!dir.path().join("bad.exr").exists(), "no partial output");
 }
+
+#[test]
+fn binary_exact_mode_constant_opacity_matches_beer_lambert_over_independent_chords() {
+    // The unit cube as 48 tets, written and read back through the binary; constant colour and
+    // opacity: A = 1 − (1 − a)^(chord / unit_distance) per pixel, chord by the slab method.
+    let dir = tempfile::tempdir().unwrap();
+    ok(
+        &["generate", "unit_cube_tets", "-o", "cube.vtu"],
+        dir.path(),
+    );
+    let (a, unit) = (0.4, 0.7);
+    let s = dir.path().join("exact.toml");
+    std::fs::write(
+        &s,
+        format!(
+            "[mesh]\npath = \"cube.vtu\"\nfield = \"linear\"\n[camera]\neye = [2.3, -1.6, 1.9]\ntarget = [0.5, 0.5, 0.5]\nwidth = 31\nheight = 27\n[transfer_function]\nrange = [0.0, 1.0]\npoints = [[0.0, 0.5, 0.5, 0.5, {a}], [1.0, 0.5, 0.5, 0.5, {a}]]\nunit_distance = {unit}\n[render]\nmode = \"exact\"\nearly_termination = 1.0\n"
+        ),
+    )
+    .unwrap();
+    ok(
+        &["render", s.to_str().unwrap(), "-o", "exact.exr"],
+        dir.path(),
+    );
+    let ch = exr(&dir.path().join("exact.exr"));
+    let cam = shellmarch_render::camera::Camera {
+        eye: [2.3, -1.6, 1.9],
+        target: [0.5, 0.5, 0.5],
+        up: [0.0, 0.0, 1.0],
+        fovy_deg: 35.0,
+        width: 31,
+        height: 27,
+    };
+    let g = cam.basis();
+    let mut hit = 0;
+    for j in 0..27u32 {
+        for i in 0..31u32 {
+            let d = g.dir(i, j);
+            let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
+            for k in 0..3 {
+                let (p, q) = ((0.0 - cam.eye[k]) / d[k], (1.0 - cam.eye[k]) / d[k]);
+                t0 = t0.max(p.min(q));
+                t1 = t1.min(p.max(q));
+            }
+            let chord = (t1 - t0).max(0.0);
+            let want = 1.0 - (1.0f64 - a).powf(chord / unit);
+            let got = ch["A"][(j * 31 + i) as usize] as f64;
+            // f32 output; 2e-6 absolute.
+            assert!(
+                (got - want).abs() < 2e-6,
+                "pixel ({i},{j}): {got} vs {want}"
+            );
+            hit += (chord > 0.0) as usize;
+        }
+    }
+    assert!(hit > 100, "the cube fills part of the image ({hit})");
+}
