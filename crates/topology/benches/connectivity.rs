@@ -67,4 +67,46 @@ fn main() {
         }
         eprintln!("  (generated in {gen:.2} s)");
     }
+    // Hex-only blocks and the mixed lander (one cluster), default sort, best of REPS.
+    println!(
+        "\n{:>10} {:>22} | {:>8} {:>9}",
+        "elements", "mesh", "total s", "Melem/s"
+    );
+    for n in std::env::var("SIZES")
+        .unwrap_or_else(|_| "1000000,10000000".into())
+        .split(',')
+        .filter_map(|s| s.trim().parse::<usize>().ok())
+    {
+        let side = (n as f64).cbrt().round().max(1.0) as usize;
+        let hex = synth::hex_block(side, side, side);
+        let lander = shellmarch_generate::lander(&shellmarch_generate::LanderParams {
+            elements: n,
+            clusters: 1,
+            partition: shellmarch_generate::Partition::Sfc,
+            seed: 1,
+        })
+        .unwrap()
+        .clusters
+        .remove(0);
+        for (name, c) in [("hex block", &hex), ("lander (all 4 types)", &lander)] {
+            let ne = c.elements.total();
+            let best = (0..reps)
+                .map(|_| {
+                    build_with(
+                        c,
+                        &BuildParams {
+                            sort: FaceSort::Radix,
+                        },
+                    )
+                    .unwrap()
+                    .report
+                    .seconds
+                })
+                .fold(f64::INFINITY, f64::min);
+            println!(
+                "{ne:>10} {name:>22} | {best:>8.3} {:>9.2}",
+                ne as f64 / best / 1e6
+            );
+        }
+    }
 }
