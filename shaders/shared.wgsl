@@ -74,3 +74,103 @@ struct Segment {
 fn linear_workgroup(wg: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return wg.x + wg.y * nwg.x;
 }
+
+// ---- The exact edge test shared by shell traversal (traverse_*.wgsl) and marching (march.wgsl).
+
+// |x| as (24-bit mantissa with the implicit bit, biased exponent); zero and subnormals (which
+// GPUs may flush anyway) give (0, 0).
+fn mant_exp(x: f32) -> vec2<u32> {
+    let bits = bitcast<u32>(x) & 0x7fffffffu;
+    let e = bits >> 23u;
+    if e == 0u {
+        return vec2<u32>(0u);
+    }
+    return vec2<u32>((bits & 0x7fffffu) | 0x800000u, e);
+}
+
+// The exact magnitude of x·y as (effective exponent, high 24 bits, low 24 bits) of the
+// normalised 48-bit mantissa product; zero is (0, 0, 0).
+fn mag_prod(x: f32, y: f32) -> vec3<u32> {
+    let mx = mant_exp(x);
+    let my = mant_exp(y);
+    if mx.x == 0u || my.x == 0u {
+        return vec3<u32>(0u);
+    }
+    let a1 = mx.x >> 12u;
+    let a0 = mx.x & 0xfffu;
+    let b1 = my.x >> 12u;
+    let b0 = my.x & 0xfffu;
+    let p0 = a0 * b0;
+    let p1 = a1 * b0 + a0 * b1;
+    let p2 = a1 * b1;
+    var lo = p0 + ((p1 & 0xfffu) << 12u);
+    var hi = p2 + (p1 >> 12u) + (lo >> 24u);
+    lo = lo & 0xffffffu;
+    // The product is in [2^46, 2^48): normalise to a leading bit at 47.
+    var e = mx.y + my.y + 1u;
+    if hi < 0x800000u {
+        hi = (hi << 1u) | (lo >> 23u);
+        lo = (lo << 1u) & 0xffffffu;
+        e -= 1u;
+    }
+    return vec3<u32>(e, hi, lo);
+}
+
+// Sign of x·y − z·w computed exactly (−1, 0, 1); only called when the rounded products are
+// equal, which says nothing about the exact ones.
+fn cmp_prod(x: f32, y: f32, z: f32, w: f32) -> i32 {
+    let m1 = mag_prod(x, y);
+    let m2 = mag_prod(z, w);
+    let neg1 = (m1.y != 0u) && ((x < 0.0) != (y < 0.0));
+    let neg2 = (m2.y != 0u) && ((z < 0.0) != (w < 0.0));
+    // Compare magnitudes lexicographically (exponent, high, low).
+    var c = 0;
+    if m1.x != m2.x {
+        c = select(-1, 1, m1.x > m2.x);
+    } else if m1.y != m2.y {
+        c = select(-1, 1, m1.y > m2.y);
+    } else if m1.z != m2.z {
+        c = select(-1, 1, m1.z > m2.z);
+    }
+    let z1 = m1.y == 0u;
+    let z2 = m2.y == 0u;
+    if z1 && z2 {
+        return 0;
+    }
+    if z1 {
+        return select(-1, 1, neg2);
+    }
+    if z2 {
+        return select(1, -1, neg1);
+    }
+    if neg1 != neg2 {
+        return select(1, -1, neg1);
+    }
+    return select(c, -c, neg1);
+}
+
+// Is the ray on the positive (left) side of directed edge a→b of projected points, i.e. is
+// E(a, b) = a.x·b.y − a.y·b.x > 0? Decided exactly, so E(a, b) = −E(b, a) and every decision is
+// the one the (f32) projected points really have: if the correctly rounded products differ, so
+// do the exact ones, in the same order (rounding is monotonic, and nothing is subtracted that a
+// compiler could contract into an FMA); if they are equal, the exact 48-bit products are
+// compared. A true zero (ray through the edge or a vertex) goes to the symbolic perturbation of
+// `shellmarch_march::edge_pos`, then the gid ranks.
+fn edge_pos(a: vec3<f32>, b: vec3<f32>, ra: u32, rb: u32) -> bool {
+    let l = a.x * b.y;
+    let r = a.y * b.x;
+    if l != r {
+        return l > r;
+    }
+    let c = cmp_prod(a.x, b.y, a.y, b.x);
+    if c != 0 {
+        return c > 0;
+    }
+    if b.y != a.y {
+        return b.y < a.y;
+    }
+    if b.x != a.x {
+        return b.x > a.x;
+    }
+    return ra < rb;
+}
