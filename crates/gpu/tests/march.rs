@@ -63,80 +63,42 @@ fn log(msg: String) {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Camera: the pinhole of crates/render/src/camera.rs (Camera::basis + RayGen::dir), f64.
-
-fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-fn cross3(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
-}
-fn norm(a: [f64; 3]) -> [f64; 3] {
-    let l = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
-    [a[0] / l, a[1] / l, a[2] / l]
-}
+// Camera: the renderer's own pinhole (crates/render/src/camera.rs), so the GPU marcher is tested
+// on exactly the rays `shellmarch render` makes.
 
 #[derive(Clone, Copy)]
 struct Pinhole {
     eye: [f64; 3],
-    f: [f64; 3],
-    r: [f64; 3],
-    u: [f64; 3],
+    gen: shellmarch_render::camera::RayGen,
     w: u32,
     h: u32,
 }
 
 impl Pinhole {
-    fn new(eye: [f64; 3], target: [f64; 3], up: [f64; 3], fovy_deg: f64, w: u32, h: u32) -> Self {
-        let f = norm(sub(target, eye));
-        let r = norm(cross3(f, up));
-        let u = cross3(r, f);
-        let th = (fovy_deg.to_radians() * 0.5).tan();
-        let aspect = w as f64 / h as f64;
+    fn from(cam: shellmarch_render::camera::Camera) -> Self {
         Pinhole {
-            eye,
-            f,
-            r: r.map(|x| x * th * aspect),
-            u: u.map(|x| x * th),
-            w,
-            h,
+            eye: cam.eye,
+            gen: cam.basis(),
+            w: cam.width,
+            h: cam.height,
         }
+    }
+    fn new(eye: [f64; 3], target: [f64; 3], up: [f64; 3], fovy_deg: f64, w: u32, h: u32) -> Self {
+        Self::from(shellmarch_render::camera::Camera {
+            eye,
+            target,
+            up,
+            fovy_deg,
+            width: w,
+            height: h,
+        })
     }
     /// `Camera::framing`: bounds seen from (1, −1.5, 0.75), z up, fovy 35°.
     fn framing(b: &[f64; 6], w: u32, h: u32) -> Self {
-        let c = [
-            0.5 * (b[0] + b[3]),
-            0.5 * (b[1] + b[4]),
-            0.5 * (b[2] + b[5]),
-        ];
-        let r =
-            0.5 * ((b[3] - b[0]).powi(2) + (b[4] - b[1]).powi(2) + (b[5] - b[2]).powi(2)).sqrt();
-        let fovy: f64 = 35.0;
-        let aspect = w as f64 / h as f64;
-        let half = (fovy.to_radians() * 0.5)
-            .tan()
-            .min((fovy.to_radians() * 0.5).tan() * aspect);
-        let dist = r / half.atan().sin() * 1.05;
-        let dir = norm([1.0, -1.5, 0.75]);
-        let eye = [
-            c[0] + dist * dir[0],
-            c[1] + dist * dir[1],
-            c[2] + dist * dir[2],
-        ];
-        Pinhole::new(eye, c, [0.0, 0.0, 1.0], fovy, w, h)
+        Self::from(shellmarch_render::camera::Camera::framing(b, w, h))
     }
     fn dir(&self, i: u32, j: u32) -> [f64; 3] {
-        let x = 2.0 * (i as f64 + 0.5) / self.w as f64 - 1.0;
-        let y = 1.0 - 2.0 * (j as f64 + 0.5) / self.h as f64;
-        norm([
-            self.f[0] + x * self.r[0] + y * self.u[0],
-            self.f[1] + x * self.r[1] + y * self.u[1],
-            self.f[2] + x * self.r[2] + y * self.u[2],
-        ])
+        self.gen.dir(i, j)
     }
     fn gpu(&self) -> GpuCamera {
         GpuCamera::from_fn(self.eye, self.w, self.h, |i, j| self.dir(i, j))
