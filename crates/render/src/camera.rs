@@ -163,7 +163,6 @@ mod tests {
     fn framing_sees_every_corner() {
         let b = [-1.0, -2.0, 0.0, 3.0, 1.0, 0.5];
         let c = Camera::framing(&b, 64, 48);
-        let g = c.basis();
         let f = norm(sub(c.target, c.eye));
         let th = (c.fovy_deg.to_radians() * 0.5).tan();
         for k in 0..8 {
@@ -174,10 +173,18 @@ mod tests {
             ];
             let v = sub(p, c.eye);
             let z = v[0] * f[0] + v[1] * f[1] + v[2] * f[2];
-            let up = cross(norm(cross(f, c.up)), f);
+            let right = norm(cross(f, c.up));
+            let up = cross(right, f);
             let y = (v[0] * up[0] + v[1] * up[1] + v[2] * up[2]) / z;
-            assert!(z > 0.0 && y.abs() < th, "corner {k} outside the view");
+            let x = (v[0] * right[0] + v[1] * right[1] + v[2] * right[2]) / z;
+            assert!(
+                z > 0.0 && y.abs() < th,
+                "corner {k} outside the view vertically"
+            );
+            assert!(
+                x.abs() < th * 64.0 / 48.0,
+                "corner {k} outside the view horizontally"
+            );
         }
-        let _ = g;
     }
 }
