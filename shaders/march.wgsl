@@ -62,11 +62,12 @@ struct MarchPush {
     // Ray origin (eye) relative to the cluster origin.
     eye: vec3<f32>,
     segment_count: u32,
-    // 0 volume, 1 path length, 2 element count.
+    // 0 volume, 1 path length, 2 element count, 3 exact.
     mode: u32,
     max_steps: u32,
+    // Volume: the sample spacing; exact: unit_distance.
     dt: f32,
-    // dt / unit_distance.
+    // Volume: dt / unit_distance; exact: 1 / unit_distance.
     alpha_exp: f32,
     early_termination: f32,
     tf_lo: f32,
@@ -113,6 +114,8 @@ const LOST_SAMPLE_LIMIT: u32 = 5u;
 const MODE_VOLUME: u32 = 0u;
 const MODE_PATH_LENGTH: u32 = 1u;
 const MODE_ELEMENT_COUNT: u32 = 2u;
+// `exact`: dt holds unit_distance, alpha_exp 1 / unit_distance.
+const MODE_EXACT: u32 = 3u;
 
 // The CPU clamps opacity to 1 − 1e-9; in f32 that is kept as a floor on 1 − a.
 const MIN_TRANSMIT: f32 = 1e-9;
@@ -890,6 +893,10 @@ fn integrate(t0: f32, t1: f32) -> bool {
         acc_value += t1 - t0;
         return true;
     }
+    if prm.mode == MODE_EXACT {
+        integrate_exact(t0, t1);
+        return true;
+    }
     let dt = prm.dt;
     // The first k >= 1 with k·dt >= t0 (no sample at the eye), computed with the same f32
     // product as the loop test, so adjacent elements never share or drop a sample.
@@ -923,9 +930,205 @@ fn integrate(t0: f32, t1: f32) -> bool {
     return true;
 }
 
+// ---- exact mode (crates/march/src/lib.rs, `integrate` and `exact_linear`) ----
+//
+// The chord [t0, t1) of the element is integrated without dt: in a tet (point field) or any
+// element with a cell field, s is linear along the chord: one piece between the scalars at its
+// ends; in pyramids, wedges and hexes the chord is cut into 4 pieces with s linear on each
+// between isoparametric values at their ends (the CPU's documented approximation). Each piece is
+// cut at the transfer function's break points; on each sub-piece a and c are linear, so the
+// optical depth is closed form and the emission ∫ c σ e^{−τ} is 5-point Gauss–Legendre, as on
+// the CPU. f32 care: −ln(1 − a) by an atanh series for a < 1/4 (GPU `log` has only ~2^-21
+// absolute accuracy near 1, which would be a relative error of 1e-2 at a = 1e-4); the mean of
+// −ln(1 − a) over a linear piece as −ln(1 − a_lo) + D(y) with y = (a_hi − a_lo)/(1 − a_lo) and
+// D a series of positive terms for y < 1/4 (the closed form (P(w_b) − P(w_a))/Δa divides a
+// cancellation by Δa → 0); no division by a small Δa anywhere.
+
+// −ln(1 − a) for a in [0, 1], with 1 − a floored at MIN_TRANSMIT (the CPU clamps a to 1 − 1e-9).
+fn neg_log1m(a: f32) -> f32 {
+    if a < 0.25 {
+        // −ln(1 − a) = 2 atanh(z), z = a / (2 − a) <= 1/7: 6 odd terms, truncation < 1e-11.
+        let z = a / (2.0 - a);
+        let z2 = z * z;
+        let p = 1.0 + z2 * (1.0 / 3.0 + z2 * (0.2 + z2 * (1.0 / 7.0 + z2 * (1.0 / 9.0 + z2 * (1.0 / 11.0)))));
+        return 2.0 * z * p;
+    }
+    return -log(max(1.0 - a, MIN_TRANSMIT));
+}
+
+// Mean of −ln(1 − a) over a linear in [p, q] (either order): with lo <= hi and
+// w = 1 − a, it is −ln(w_lo) + D(y), y = 1 − w_hi / w_lo in [0, 1),
+// D(y) = 1 + (1 − y) ln(1 − y) / y = Σ_{j>=1} y^j / (j (j + 1)) (every term positive: no
+// cancellation against −ln(w_lo)); D(0) = 0 is the limit for a constant piece.
+fn mean_neg_log1m(p: f32, q: f32) -> f32 {
+    let lo = min(p, q);
+    let hi = max(p, q);
+    let w_lo = max(1.0 - lo, MIN_TRANSMIT);
+    let y = (hi - lo) / w_lo;
+    var d: f32;
+    if y < 0.25 {
+        // 10 terms: truncation < y^11 / 132 < 2e-9 at y = 1/4.
+        d = y * (1.0 / 2.0 + y * (1.0 / 6.0 + y * (1.0 / 12.0 + y * (1.0 / 20.0 + y * (1.0 / 30.0
+            + y * (1.0 / 42.0 + y * (1.0 / 56.0 + y * (1.0 / 72.0 + y * (1.0 / 90.0 + y * (1.0 / 110.0))))))))));
+    } else {
+        let w_hi = max(1.0 - hi, MIN_TRANSMIT);
+        let r = min(w_hi / w_lo, 0.75);
+        d = 1.0 + r * log(r) / (1.0 - r);
+    }
+    return neg_log1m(lo) + d;
+}
+
+// Normalised scalar (CPU: TransferFunction::normalise).
+fn tf_norm(s: f32) -> f32 {
+    if prm.tf_w > 0.0 {
+        return (s - prm.tf_lo) / prm.tf_w;
+    }
+    return 0.5;
+}
+
+// The transfer-function region containing normalised x: k in [0, n − 2] for [x_k, x_{k+1}],
+// n − 1 right of the last point, NONE left of the first (n >= 1).
+fn tf_region(x: f32) -> u32 {
+    let n = prm.tf_count;
+    if !(x > tf_x(0u)) {
+        return NONE;
+    }
+    var k = 0u;
+    for (var it = 0u; it < n; it++) {
+        if k + 1u < n && tf_x(k + 1u) < x {
+            k += 1u;
+        } else {
+            break;
+        }
+    }
+    return k;
+}
+
+// Colour and opacity at normalised x by region r's linear formula (x may lie on its ends).
+fn tf_in_region(r: u32, x: f32) -> vec4<f32> {
+    let n = prm.tf_count;
+    var out: vec4<f32>;
+    if r == NONE {
+        out = tf_rgba(0u);
+    } else if r + 1u >= n {
+        out = tf_rgba(n - 1u);
+    } else {
+        let a0 = tf_rgba(r);
+        let a1 = tf_rgba(r + 1u);
+        let w = tf_x(r + 1u) - tf_x(r);
+        var f = 1.0;
+        if w > 0.0 {
+            f = clamp((x - tf_x(r)) / w, 0.0, 1.0);
+        }
+        out = a0 + f * (a1 - a0);
+    }
+    out.w = clamp(out.w, 0.0, 1.0);
+    return out;
+}
+
+// Gauss–Legendre nodes on [0, 1] and half-weights (the CPU's 5-point rule).
+fn gl_node(k: u32) -> vec2<f32> {
+    var x = array<f32, 5>(-0.906179845938664, -0.538469310105683, 0.0, 0.538469310105683, 0.906179845938664);
+    var w = array<f32, 5>(0.236926885056189, 0.478628670499366, 0.568888888888889, 0.478628670499366, 0.236926885056189);
+    return vec2<f32>(0.5 * (x[k] + 1.0), 0.5 * w[k]);
+}
+
+// One piece of length l over which x goes linearly from xa to xb inside one TF region.
+fn exact_piece(xa: f32, xb: f32, l: f32) {
+    let r = tf_region(0.5 * (xa + xb));
+    let ca = tf_in_region(r, xa);
+    let cb = tf_in_region(r, xb);
+    let lu = l * prm.alpha_exp;
+    var rgb = vec3<f32>(0.0);
+    for (var k = 0u; k < 5u; k++) {
+        let gw = gl_node(k);
+        let g = gw.x;
+        let c = ca + (cb - ca) * g;
+        let a = clamp(c.w, 0.0, 1.0);
+        // σ(g) l and τ(g) = l/u · g · mean(−ln(1 − a)) over [0, g].
+        let sigma_l = neg_log1m(a) * lu;
+        let tau = lu * g * mean_neg_log1m(ca.w, a);
+        rgb += (gw.y * sigma_l * exp(-tau)) * c.xyz;
+    }
+    let tr = exp(-lu * mean_neg_log1m(ca.w, cb.w));
+    acc_rgb += acc_trans * rgb;
+    acc_trans *= tr;
+}
+
+// Exact emission–absorption along a chord of length `len` over which s goes linearly from s0 to
+// s1 (CPU: `exact_linear`): cut at the break points, crossed in the direction of travel.
+fn exact_linear(s0: f32, s1: f32, len: f32) {
+    let n = prm.tf_count;
+    if !(len > 0.0) || n == 0u {
+        return;
+    }
+    var x0 = tf_norm(s0);
+    var x1 = tf_norm(s1);
+    if !is_finite(x0) || !is_finite(x1) {
+        // The CPU evaluates a non-finite scalar as the first point's value.
+        x0 = tf_x(0u) - 1.0;
+        x1 = x0;
+    }
+    let dx = x1 - x0;
+    let up = dx > 0.0;
+    var fa = 0.0;
+    var j = 0u;
+    for (var piece = 0u; piece <= n; piece++) {
+        // The next break point strictly inside (fa, 1) in the direction of travel.
+        var fb = 1.0;
+        for (var it = 0u; it < n; it++) {
+            if j >= n || dx == 0.0 {
+                break;
+            }
+            let k = select(n - 1u - j, j, up);
+            j += 1u;
+            let f = (tf_x(k) - x0) / dx;
+            if f > fa && f < 1.0 {
+                fb = f;
+                break;
+            }
+        }
+        let l = (fb - fa) * len;
+        if l > 0.0 {
+            exact_piece(x0 + dx * fa, x0 + dx * fb, l);
+        }
+        if fb >= 1.0 {
+            break;
+        }
+        fa = fb;
+    }
+}
+
+// The current element's chord [t0, t1) in exact mode.
+fn integrate_exact(t0: f32, t1: f32) {
+    let len = t1 - t0;
+    if !(len > 0.0) {
+        return;
+    }
+    var pieces = 4u;
+    if e_type == 0u || prm.association == 1u {
+        pieces = 1u;
+    }
+    var ta = t0;
+    var sa = scalar_at(t0);
+    for (var k = 1u; k <= 4u; k++) {
+        if k > pieces {
+            break;
+        }
+        var tb = t1;
+        if k < pieces {
+            tb = t0 + len * f32(k) / f32(pieces);
+        }
+        let sb = scalar_at(tb);
+        exact_linear(sa, sb, tb - ta);
+        ta = tb;
+        sa = sb;
+    }
+}
+
 fn finish(idx: u32, sg: Segment, steps: u32, lost: u32, t_out: f32) {
     var rgba: vec4<f32>;
-    if prm.mode == MODE_VOLUME {
+    if prm.mode == MODE_VOLUME || prm.mode == MODE_EXACT {
         rgba = vec4<f32>(acc_rgb, 1.0 - acc_trans);
     } else {
         rgba = vec4<f32>(acc_value, acc_value, acc_value, 0.0);

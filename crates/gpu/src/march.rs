@@ -3,7 +3,7 @@
 //!
 //! ```text
 //! GpuCluster::upload(ctx, cluster_id, &march_cluster, frame)           // once per cluster
-//! GpuMarchParams::new(&march_params)?                                  // Volume / PathLength / ElementCount
+//! GpuMarchParams::new(&march_params)?                                  // any Mode
 //! GpuCamera::from_fn(eye, w, h, |i, j| ray_gen.dir(i, j))              // the CPU's rays, per pixel
 //! Marcher::new(ctx)?.march(ctx, &gpu_cluster, &segments, &camera, &params)?  // -> MarchOutput
 //! ```
@@ -31,13 +31,18 @@
 //! shell edge), the least-missed face within ~64 ulps is taken as the exit and counted in
 //! [`MarchOutput::nudges`]; the GPU traversal should use the shader's projection so this stays 0.
 //!
+//! `Mode::Exact`: the CPU's method in f32 (`shellmarch_march::exact_linear`): per element one
+//! linear piece of s (tets with a point field, any element with a cell field) or four
+//! (pyramids, wedges, hexes: isoparametric values at the piece ends), each cut at the transfer
+//! function's break points; closed-form optical depth and 5-point Gauss–Legendre emission per
+//! sub-piece, with series forms where the closed form would cancel (see the shader).
+//!
 //! Global ids: the shader gets each vertex's *gid rank* (the rank of its global id among the
 //! cluster's vertices), a u32 that orders vertices exactly as their u64 global ids do, so the
 //! smallest-gid quad diagonal and the last edge tie-break are the CPU's.
 //!
 //! Not done yet (each a later step): arrays beyond `maxStorageBufferRange` (128 MiB on lavapipe) — [`GpuCluster::upload`] refuses
-//! them, they are to be split with [`shellmarch_vk::BigBuffer`]; `Mode::Exact` (rejected by
-//! [`GpuMarchParams::new`]); rays generated in the shader from the camera basis instead of one
+//! them, they are to be split with [`shellmarch_vk::BigBuffer`]; rays generated in the shader from the camera basis instead of one
 //! uploaded direction per pixel.
 
 use bytemuck::{Pod, Zeroable};
@@ -166,7 +171,9 @@ const _: () = assert!(size_of::<MarchResult>() == 16);
 ///   `cell_base[t] + i`), packed four to a u32;
 /// - `neighbors`: `Connectivity::neighbors` as is (packed records, `FACE_NONE`), `nb_base[t]`;
 /// - `shell`: [`ShellFaces::rows`] (6 u32 per shell face), the entry faces' vertex ids;
-/// - `scalar`: f32 per vertex (`Point`) or per element in element order (`Cell`, `cell_base`).
+/// - `scalar`: f32 per vertex (`Point`) or per element in element order (`Cell`, `cell_base`),
+///   relative to the midpoint of the cluster's scalar range (the push constants' `tf_lo` is
+///   made relative to the same point).
 pub struct GpuCluster {
     /// The cluster's id (for reports; segments carry their own cluster index).
     pub id: u32,
@@ -185,6 +192,8 @@ pub struct GpuCluster {
     cell_base: [u32; 4],
     elem_count: [u32; 4],
     shell_count: u32,
+    /// The uploaded scalars are `s − scalar_ref` (f64 midpoint of the cluster's range).
+    scalar_ref: f64,
     vertices: usize,
     shell_faces: ShellFaces,
 }
@@ -300,7 +309,12 @@ impl GpuCluster {
         let shell_faces = ShellFaces::new(mc.shell);
         let shell: Vec<u32> = shell_faces.rows.iter().flatten().copied().collect();
         check("shell faces", shell.len() as u64 * 4)?;
-        let scalar32: Vec<f32> = mc.scalar.iter().map(|&s| s as f32).collect();
+        // Relative to the midpoint of the cluster's range (in f64), so f32 keeps the precision
+        // of the range, not of the magnitude: a field like x + 2y + 3z on a mesh offset by 1e5
+        // has values ~6e5 (f32 spacing 0.06) and a range of a few units.
+        let scalar_ref =
+            shellmarch_mesh::finite_range(mc.scalar).map_or(0.0, |(lo, hi)| 0.5 * (lo + hi));
+        let scalar32: Vec<f32> = mc.scalar.iter().map(|&s| (s - scalar_ref) as f32).collect();
         // Empty arrays still need a buffer to bind.
         let nonempty = |v: Vec<u32>| if v.is_empty() { vec![0] } else { v };
         let positions = if positions.is_empty() {
@@ -329,6 +343,7 @@ impl GpuCluster {
             cell_base,
             elem_count,
             shell_count: shell_faces.rows.len() as u32,
+            scalar_ref,
             vertices: nv,
             shell_faces,
         })
@@ -367,7 +382,7 @@ impl GpuCluster {
 /// Frame parameters for the GPU march, built from the CPU's [`MarchParams`].
 #[derive(Clone, Debug)]
 pub struct GpuMarchParams {
-    /// `Volume`, `PathLength` or `ElementCount`.
+    /// `Volume`, `Exact`, `PathLength` or `ElementCount`.
     pub mode: Mode,
     pub tf: TransferFunction,
     pub early_termination: f64,
@@ -377,10 +392,9 @@ pub struct GpuMarchParams {
 }
 
 impl GpuMarchParams {
-    /// The GPU twin of `p`; `Mode::Exact` is not implemented on the GPU yet.
+    /// The GPU twin of `p` (every mode).
     pub fn new(p: &MarchParams) -> Result<GpuMarchParams, MarchError> {
         match p.mode {
-            Mode::Exact => return Err(MarchError::UnsupportedMode(p.mode)),
             Mode::Volume { dt } if !(dt > 0.0 && (dt as f32) > 0.0) => {
                 return Err(MarchError::Params(format!("dt must be > 0, got {dt}")))
             }
@@ -542,7 +556,9 @@ impl Marcher {
             Mode::Volume { dt } => (0u32, dt, dt / prm.tf.unit_distance),
             Mode::PathLength => (1, 1.0, 1.0),
             Mode::ElementCount => (2, 1.0, 1.0),
-            Mode::Exact => return Err(MarchError::UnsupportedMode(prm.mode)),
+            // The shader's exact mode reads unit_distance from `dt` and its inverse from
+            // `alpha_exp`.
+            Mode::Exact => (3, prm.tf.unit_distance, 1.0 / prm.tf.unit_distance),
         };
         let mut tf: Vec<f32> = prm
             .tf
@@ -566,7 +582,7 @@ impl Marcher {
             dt: dt as f32,
             alpha_exp: alpha_exp as f32,
             early_termination: prm.early_termination as f32,
-            tf_lo: prm.tf.range[0] as f32,
+            tf_lo: (prm.tf.range[0] - cluster.scalar_ref) as f32,
             tf_w: (prm.tf.range[1] - prm.tf.range[0]) as f32,
             tf_count: prm.tf.points.len() as u32,
             association: match cluster.association {

@@ -697,14 +697,14 @@ fn step_limit_flags_long_segments() {
     assert_eq!(out.steps, vec![0; 4]);
 }
 
-/// What the GPU does not do is refused up front.
+/// Bad parameters are refused up front; every mode (exact included) is accepted.
 #[test]
 fn unsupported_parameters_are_rejected() {
     let mut prm = params(Mode::Exact, unit_tf());
-    assert!(
-        GpuMarchParams::new(&prm).is_err(),
-        "Exact is not on the GPU"
-    );
+    assert!(GpuMarchParams::new(&prm).is_ok(), "Exact runs on the GPU");
+    prm.tf.unit_distance = 0.0;
+    assert!(GpuMarchParams::new(&prm).is_err(), "unit_distance 0");
+    prm.tf = unit_tf();
     prm.mode = Mode::Volume { dt: 0.0 };
     assert!(GpuMarchParams::new(&prm).is_err());
     prm.mode = Mode::PathLength;
@@ -756,5 +756,266 @@ fn eye_inside_segments_match_cpu() {
             100.0 * frac
         ));
         assert!(frac >= 0.999, "{mode:?}: equal for only {frac}");
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Exact mode
+
+fn max_abs4(g: [f32; 4], c: [f64; 4]) -> f64 {
+    (0..4)
+        .map(|q| (g[q] as f64 - c[q]).abs())
+        .fold(0.0, f64::max)
+}
+
+fn finite_fragment(g: [f32; 4]) -> bool {
+    g.iter().all(|x| x.is_finite())
+        && (0.0..=1.0 + 1e-6).contains(&g[3])
+        && g[..3].iter().all(|&x| x >= -1e-7)
+}
+
+/// Exact mode, GPU (f32) vs CPU (f64) per segment: the lander (all four types, point
+/// pressure; and a cell scalar), nonplanar_hex (4 isoparametric pieces per hex), unit_cube_tets
+/// (one linear piece per tet). The transfer function has break points inside elements, so pieces
+/// are cut. Tolerance: the GPU's chord ends differ from the CPU's by f32 rounding of positions
+/// and rays (~1e-7 of the eye distance), its scalars at them by f32 inverse maps (~1e-6 of the
+/// range), and a near-tie edge test may send the f32 ray through another element sequence; the
+/// optical model itself is evaluated to ~1e-6 relative in f32 (series forms, see the shader).
+/// Measured on lavapipe (Mesa 25.0.7 llvmpipe, 40×32 rays): see the log line; asserted with the
+/// volume test's margins for other GPUs' f32: ≤ 2e-3 for every segment, ≤ 1e-4 for 99 %, steps
+/// equal for ≥ 99 %, nothing lost.
+#[test]
+fn exact_gpu_matches_cpu() {
+    let Some((ctx, m)) = gpu("exact_gpu_matches_cpu") else {
+        return;
+    };
+    let lander = lander_scene();
+    let mut fresh = lander_mesh().clusters.remove(0);
+    let cell: Vec<f64> = fresh
+        .elements
+        .iter()
+        .map(|(_, _, v)| {
+            let mut c = [0.0; 3];
+            for &i in v {
+                for (ck, pk) in c.iter_mut().zip(lander.cluster.positions[i as usize]) {
+                    *ck += pk / v.len() as f64;
+                }
+            }
+            c[0] + 0.5 * c[1] - 0.25 * c[2]
+        })
+        .collect();
+    fresh.fields.clear();
+    let lander_cell = Scene::with_scalar(fresh, cell, Association::Cell);
+    let hexes = Scene::new(hard_case("nonplanar_hex").unwrap(), "linear");
+    let tets = Scene::new(hard_case("unit_cube_tets").unwrap(), "linear");
+    for (name, sc) in [
+        ("lander", &lander),
+        ("lander cell", &lander_cell),
+        ("nonplanar_hex", &hexes),
+        ("unit_cube_tets", &tets),
+    ] {
+        let e = extent(&sc.bounds);
+        let cam = Pinhole::framing(&sc.bounds, 40, 32);
+        let segs = sc.segments(&cam);
+        assert!(segs.len() > 400, "{name}: {} segments", segs.len());
+        let prm = params(Mode::Exact, ramp_tf(&sc.scalar, e / 20.0));
+        let cpu = cpu_march(sc, &segs, &prm);
+        let gpu = gpu_march(ctx, m, sc, &segs, &cam, &prm);
+        let mut diffs = Vec::with_capacity(segs.len());
+        let mut same_steps = 0;
+        let mut opaque = 0;
+        for (k, c) in cpu.iter().enumerate() {
+            assert!(!c.lost, "{name}: CPU lost segment {k}");
+            assert_eq!(gpu.lost[k], 0, "{name}: GPU lost segment {k}");
+            let g = gpu.fragments[k].rgba;
+            assert!(finite_fragment(g), "{name}: segment {k}: {g:?}");
+            let d = max_abs4(g, c.rgba);
+            assert!(
+                d <= 2e-3,
+                "{name}: segment {k} GPU {g:?} vs CPU {:?}",
+                c.rgba
+            );
+            diffs.push(d);
+            same_steps += (gpu.steps[k] == c.steps) as usize;
+            opaque += (c.rgba[3] > 0.3) as usize;
+        }
+        diffs.sort_by(f64::total_cmp);
+        let p99 = diffs[diffs.len() * 99 / 100];
+        let frac = same_steps as f64 / segs.len() as f64;
+        log(format!(
+            "exact {name}: {} segments, {opaque} with alpha > 0.3, max |ΔRGBA| {:.2e}, p99 \
+             {p99:.2e}, median {:.2e}, steps equal {:.2} %, {} nudged",
+            segs.len(),
+            diffs[diffs.len() - 1],
+            diffs[diffs.len() / 2],
+            100.0 * frac,
+            gpu.nudges.iter().filter(|&&n| n > 0).count()
+        ));
+        assert!(p99 <= 1e-4, "{name}: p99 |ΔRGBA| {p99}");
+        assert!(frac >= 0.99, "{name}: steps equal for only {frac}");
+        assert!(
+            opaque * 5 > segs.len(),
+            "{name}: too few visible segments ({opaque}) for the test to mean much"
+        );
+    }
+}
+
+/// Constant opacity a and colour c: exact mode must give opacity 1 − (1 − a)^(chord / u) and
+/// premultiplied colour c · opacity for every segment, the chord from the slab method (f64,
+/// independent of the mesh): the unit cube as 48 tets (one piece each) and as one hex (four
+/// isoparametric pieces). Tolerance: the f32 chord is within 1e-5 (path-length test), which
+/// moves the opacity by ≤ σ e^{−τ} · 1e-5 < 1e-5; exp/log/series in f32 add ~1e-6; the
+/// 5-point Gauss–Legendre colour on pieces with τ < 1 is exact to ~1e-9. So 2e-5.
+#[test]
+fn exact_constant_opacity_matches_beer_lambert() {
+    let Some((ctx, m)) = gpu("exact_constant_opacity_matches_beer_lambert") else {
+        return;
+    };
+    let cube = [0.0, 0.0, 0.0, 1.0, 1.0, 1.0];
+    let (a, c, u) = (0.3f64, [1.0, 0.5, 0.25], 0.7f64);
+    for a in [a, 1e-4, 0.999] {
+        let tf = TransferFunction {
+            range: [0.0, 1.0],
+            points: vec![[0.0, c[0], c[1], c[2], a], [1.0, c[0], c[1], c[2], a]],
+            unit_distance: u,
+        };
+        for name in ["unit_cube_tets", "single_hex"] {
+            let sc = Scene::new(hard_case(name).unwrap(), "linear");
+            let cam = Pinhole::framing(&cube, 24, 20);
+            let segs = sc.segments(&cam);
+            let prm = params(Mode::Exact, tf.clone());
+            let mut prm = prm;
+            prm.early_termination = 1.0;
+            let out = gpu_march(ctx, m, &sc, &segs, &cam, &prm);
+            let mut worst = 0.0f64;
+            for (k, s) in segs.iter().enumerate() {
+                assert_eq!(out.lost[k], 0, "{name} a={a}: segment {k} lost");
+                let chord = slab_chord(&cube, cam.eye, s.ray.d);
+                let want = 1.0 - (1.0 - a).powf(chord / u);
+                let g = out.fragments[k].rgba;
+                let mut d = (g[3] as f64 - want).abs();
+                for q in 0..3 {
+                    d = d.max((g[q] as f64 - c[q] * want).abs());
+                }
+                worst = worst.max(d);
+                assert!(
+                    d <= 2e-5,
+                    "{name} a={a}: pixel {} chord {chord}: {g:?} vs alpha {want}",
+                    s.pixel
+                );
+            }
+            log(format!(
+                "exact Beer-Lambert {name} a={a}: {} segments, max |Δ| {worst:.2e}",
+                segs.len()
+            ));
+        }
+    }
+}
+
+/// A field linear in space on the unit cube (48 tets): exact mode against volume mode at
+/// decreasing dt, both on the GPU. Volume sampling has an O(dt) error (the first sample of a
+/// segment lies up to dt past its entry), so the difference must shrink with dt and be small at
+/// the finest one; it is a check of the two integrators against each other, neither computed
+/// from the other.
+#[test]
+fn exact_matches_volume_at_small_dt() {
+    let Some((ctx, m)) = gpu("exact_matches_volume_at_small_dt") else {
+        return;
+    };
+    let sc = Scene::new(hard_case("unit_cube_tets").unwrap(), "linear");
+    let cam = Pinhole::framing(&sc.bounds, 24, 20);
+    let segs = sc.segments(&cam);
+    let tf = ramp_tf(&sc.scalar, 0.3);
+    let ex = gpu_march(ctx, m, &sc, &segs, &cam, &params(Mode::Exact, tf.clone()));
+    let mut errs = Vec::new();
+    for dt in [1.0 / 250.0, 1.0 / 1000.0, 1.0 / 4000.0] {
+        let vo = gpu_march(
+            ctx,
+            m,
+            &sc,
+            &segs,
+            &cam,
+            &params(Mode::Volume { dt }, tf.clone()),
+        );
+        let worst = (0..segs.len())
+            .map(|k| {
+                let e = ex.fragments[k].rgba.map(|x| x as f64);
+                max_abs4(vo.fragments[k].rgba, e)
+            })
+            .fold(0.0, f64::max);
+        log(format!(
+            "exact vs volume dt={dt:.2e}: {} segments, max |ΔRGBA| {worst:.2e}",
+            segs.len()
+        ));
+        errs.push(worst);
+    }
+    // Halving dt twice per step should cut the O(dt) error by ~4; asserted: by ≥ 2.
+    assert!(errs[1] * 2.0 <= errs[0], "no convergence: {errs:?}");
+    assert!(
+        errs[2] * 2.0 <= errs[1] || errs[2] <= 2e-4,
+        "no convergence: {errs:?}"
+    );
+    assert!(errs[2] <= 1e-3, "exact vs volume at dt = 1/4000: {errs:?}");
+}
+
+/// Hard cases in exact mode (GPU): no NaN/Inf, opacity in [0, 1], no negative colour, lost
+/// segments counted and equal to zero where the CPU loses none; agreement with the CPU within
+/// the `exact_gpu_matches_cpu` bound for 99 % of segments.
+#[test]
+fn exact_hard_cases() {
+    let Some((ctx, m)) = gpu("exact_hard_cases") else {
+        return;
+    };
+    for name in [
+        "single_tet",
+        "slivers",
+        "roundoff_slivers",
+        "nonplanar_hex",
+        "offset_1e5",
+        "seam_gap",
+    ] {
+        let sc = Scene::new(hard_case(name).unwrap(), "linear");
+        let e = extent(&sc.bounds);
+        let cam = Pinhole::framing(&sc.bounds, 32, 24);
+        let segs = sc.segments(&cam);
+        assert!(!segs.is_empty(), "{name}: no segments");
+        // Steep: a narrow opaque bump inside the range, so pieces are cut.
+        let (lo, hi) = shellmarch_mesh::finite_range(&sc.scalar).unwrap();
+        let tf = TransferFunction {
+            range: [lo, hi],
+            points: vec![
+                [0.0, 0.2, 0.2, 1.0, 0.0],
+                [0.45, 0.2, 1.0, 0.2, 0.0],
+                [0.5, 1.0, 1.0, 0.0, 1.0],
+                [0.55, 1.0, 0.2, 0.0, 0.0],
+                [1.0, 1.0, 0.0, 0.0, 0.3],
+            ],
+            unit_distance: e / 10.0,
+        };
+        let prm = params(Mode::Exact, tf);
+        let cpu = cpu_march(&sc, &segs, &prm);
+        let gpu = gpu_march(ctx, m, &sc, &segs, &cam, &prm);
+        let cpu_lost = cpu.iter().filter(|c| c.lost).count();
+        let gpu_lost = gpu.lost.iter().filter(|&&l| l != 0).count();
+        let mut close = 0;
+        for (k, c) in cpu.iter().enumerate() {
+            let g = gpu.fragments[k].rgba;
+            assert!(finite_fragment(g), "{name}: segment {k}: {g:?}");
+            close += (max_abs4(g, c.rgba) <= 2e-3) as usize;
+        }
+        log(format!(
+            "exact hard case {name}: {} segments, lost CPU {cpu_lost} GPU {gpu_lost}, {} nudged, \
+             within 2e-3 of the CPU {close}",
+            segs.len(),
+            gpu.nudges.iter().filter(|&&n| n > 0).count()
+        ));
+        if cpu_lost == 0 {
+            assert_eq!(gpu_lost, 0, "{name}: GPU lost segments");
+        }
+        assert!(
+            close * 100 >= segs.len() * 99,
+            "{name}: only {close} of {} within 2e-3",
+            segs.len()
+        );
     }
 }
