@@ -73,7 +73,9 @@ fn main() {
         // Ray-tracing pipeline stages (`shaders/traverse_rt*.wgsl`) need naga's RT capability
         // and SPIR-V 1.4; every other shader stays at 1.3 with the compute capabilities.
         let ray_tracing = stem.starts_with("traverse_rt");
-        let words = compile(path, &source, shared_lines, ray_tracing);
+        // Ray queries in compute (`shaders/traverse_rq*.wgsl`): naga's RAY_QUERY capability.
+        let ray_query = stem.starts_with("traverse_rq");
+        let words = compile(path, &source, shared_lines, ray_tracing, ray_query);
         let spv = out_dir.join(format!("{stem}.spv"));
         let bytes: Vec<u8> = words.iter().flat_map(|w| w.to_le_bytes()).collect();
         std::fs::write(&spv, bytes).unwrap();
@@ -89,7 +91,13 @@ fn main() {
     std::fs::write(out_dir.join("shaders.rs"), index).unwrap();
 }
 
-fn compile(path: &Path, source: &str, shared_lines: usize, ray_tracing: bool) -> Vec<u32> {
+fn compile(
+    path: &Path,
+    source: &str,
+    shared_lines: usize,
+    ray_tracing: bool,
+    ray_query: bool,
+) -> Vec<u32> {
     let name = path.display().to_string();
     let fail = |what: &str, msg: String| -> ! {
         panic!(
@@ -108,11 +116,18 @@ fn compile(path: &Path, source: &str, shared_lines: usize, ray_tracing: bool) ->
     if ray_tracing {
         caps |= Capabilities::RAY_TRACING_PIPELINE | Capabilities::PRIMITIVE_INDEX;
     }
+    if ray_query {
+        caps |= Capabilities::RAY_QUERY;
+    }
     let info = Validator::new(ValidationFlags::all(), caps)
         .validate(&module)
         .unwrap_or_else(|e| fail("validation", e.emit_to_string_with_path(source, &name)));
     let mut options = naga::back::spv::Options {
-        lang_version: if ray_tracing { (1, 4) } else { (1, 3) },
+        lang_version: if ray_tracing || ray_query {
+            (1, 4)
+        } else {
+            (1, 3)
+        },
         ..Default::default()
     };
     // Indices are clamped into range, so an indexing bug in a shader produces wrong numbers in

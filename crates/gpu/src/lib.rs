@@ -3,10 +3,12 @@
 //! Safe code only: cluster data goes to the device through `shellmarch-vk` buffers, and the
 //! WGSL shaders in `shaders/` do the work.
 //! - [`traverse`]: shell traversal on the GPU (compute-shader BVH walk everywhere; a
-//!   ray-tracing pipeline, [`traverse_rt`], where the device has one) producing
+//!   ray-tracing pipeline, [`traverse_rt`], or ray queries, [`traverse_rq`], where the device
+//!   has them) producing
 //!   [`shellmarch_vk::GpuSegment`]s.
 //! - [`march`]: element marching of segments into fragments, the GPU twin of `shellmarch-march`.
 
 pub mod march;
 pub mod traverse;
+pub mod traverse_rq;
 pub mod traverse_rt;

@@ -20,11 +20,11 @@
 //!   upload).
 //! - **Choice** ([`choose`], [`choose_for`]): `ray_query` > `rt_pipeline` > `compute_bvh` among
 //!   what the device exposes *and* this build implements, overridable with
-//!   [`TRAVERSAL_ENV`], logged with its reason. `compute_bvh` and `rt_pipeline`
-//!   ([`crate::traverse_rt`]) are implemented, so an H100 (RT pipelines, no ray queries) and
-//!   lavapipe (both; ray queries not implemented here) run the ray-tracing pipeline;
-//!   `SHELLMARCH_TRAVERSAL=compute_bvh` forces the walk. [`Traverser::new`] follows the choice,
-//!   [`Traverser::with`] takes one explicitly.
+//!   [`TRAVERSAL_ENV`], logged with its reason. All three are implemented (`rt_pipeline` in
+//!   [`crate::traverse_rt`], `ray_query` in [`crate::traverse_rq`]), so lavapipe (both
+//!   extensions) runs ray queries and an H100 (RT pipelines, no ray queries) the ray-tracing
+//!   pipeline; `SHELLMARCH_TRAVERSAL=compute_bvh` forces the walk. [`Traverser::new`] follows
+//!   the choice, [`Traverser::with`] takes one explicitly.
 //! - **Limits**: one binding each for a cluster's triangles (64 B each), the per-pixel,
 //!   per-cluster counts (4 B each) and the segment list (32 B each), so all must fit
 //!   `maxStorageBufferRange` (128 MiB on lavapipe, 4 GiB on an H100); [`TraverseError::TooLarge`]
@@ -362,7 +362,8 @@ impl Default for TraverseParams {
 }
 
 /// The traversal pipelines, made once per context: the compute walk always, the ray-tracing
-/// pipelines when the traversal is [`Traversal::RtPipeline`].
+/// pipelines when the traversal is [`Traversal::RtPipeline`], the ray-query compute pipelines
+/// when it is [`Traversal::RayQuery`].
 pub struct Traverser {
     count: Pipeline,
     write: Pipeline,
@@ -377,6 +378,10 @@ impl Traverser {
     pub fn new(ctx: &Context) -> Result<Traverser, TraverseError> {
         let wanted = std::env::var(TRAVERSAL_ENV).ok();
         let mut t = choose(ctx.features(), wanted.as_deref()).traversal;
+        if t == Traversal::RayQuery && !ctx.ray_query() {
+            // Extensions listed but a required feature (e.g. rayQuery) missing.
+            t = Traversal::RtPipeline;
+        }
         if t == Traversal::RtPipeline && !ctx.ray_tracing() {
             // Extensions listed but a required feature (e.g. buffer device address) missing.
             t = Traversal::ComputeBvh;
@@ -384,19 +389,37 @@ impl Traverser {
         Traverser::with(ctx, t)
     }
 
+    /// Why `traversal` cannot run on this context (`None` if it can): names the device and the
+    /// missing extension or feature.
+    pub fn unavailable(ctx: &Context, traversal: Traversal) -> Option<String> {
+        let f = ctx.features();
+        let dev = &f.device_name;
+        let name = traversal.name();
+        let missing = match traversal {
+            Traversal::ComputeBvh => return None,
+            Traversal::RayQuery if !f.ray_query => "the device does not expose VK_KHR_ray_query",
+            Traversal::RayQuery | Traversal::RtPipeline if !f.acceleration_structure => {
+                "the device does not expose VK_KHR_acceleration_structure"
+            }
+            Traversal::RtPipeline if !f.ray_tracing_pipeline => {
+                "the device does not expose VK_KHR_ray_tracing_pipeline"
+            }
+            Traversal::RtPipeline if !ctx.ray_tracing() => {
+                "ray tracing could not be enabled (VK_KHR_deferred_host_operations, bufferDeviceAddress or the accelerationStructure/rayTracingPipeline features missing)"
+            }
+            Traversal::RayQuery if !ctx.ray_query() => {
+                "ray queries could not be enabled (the rayQuery feature, VK_KHR_ray_tracing_pipeline, VK_KHR_deferred_host_operations or bufferDeviceAddress missing)"
+            }
+            _ if !traversal.implemented() => "not implemented in this build",
+            _ => return None,
+        };
+        Some(format!("traversal {name} on {dev}: {missing}"))
+    }
+
     /// A given traversal; one this build or device cannot run is an error.
     pub fn with(ctx: &Context, traversal: Traversal) -> Result<Traverser, TraverseError> {
-        let unsupported = !traversal.implemented()
-            || !traversal.supported_by(ctx.features())
-            || (traversal == Traversal::RtPipeline && !ctx.ray_tracing());
-        if unsupported {
-            return Err(TraverseError::Vk(VkError::Unsupported {
-                what: format!(
-                    "traversal {} on {}",
-                    traversal.name(),
-                    ctx.features().device_name
-                ),
-            }));
+        if let Some(what) = Traverser::unavailable(ctx, traversal) {
+            return Err(TraverseError::Vk(VkError::Unsupported { what }));
         }
         let words = spirv_words(shaders::TRAVERSE_BVH);
         let push = size_of::<TravParams>() as u32;
@@ -406,7 +429,8 @@ impl Traverser {
             scanner: Scanner::new(ctx)?,
             rt: match traversal {
                 Traversal::RtPipeline => Some(RtPipelines::new(ctx)?),
-                _ => None,
+                Traversal::RayQuery => Some(RtPipelines::new_ray_query(ctx)?),
+                Traversal::ComputeBvh => None,
             },
             traversal,
         })
@@ -419,8 +443,8 @@ impl Traverser {
 
     /// Traverses `rays` through every shell; segments sorted by (pixel, cluster, t_in), where
     /// `cluster` is the index in `shells`. Timings under `traverse.count`, `scan.*`,
-    /// `traverse.write` (compute walk) or `rt.build_*`, `rt.count`, `scan.*`, `rt.write` (ray
-    /// tracing).
+    /// `traverse.write` (compute walk), `rt.build_*`, `rt.count`, `scan.*`, `rt.write` (ray
+    /// tracing) or `rt.build_*`, `rq.count`, `scan.*`, `rq.write` (ray queries).
     pub fn run(
         &self,
         ctx: &Context,
@@ -557,7 +581,7 @@ impl Traversal {
 
     /// Whether this build can run it.
     pub fn implemented(self) -> bool {
-        matches!(self, Traversal::ComputeBvh | Traversal::RtPipeline)
+        true
     }
 
     /// What the device must expose for it.

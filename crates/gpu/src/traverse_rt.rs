@@ -93,10 +93,13 @@ impl RtShell {
     }
 }
 
-/// The two ray-tracing pipelines of `shaders/traverse_rt.wgsl`.
+/// The two ray-tracing pipelines of `shaders/traverse_rt.wgsl`, or the two ray-query compute
+/// pipelines of `shaders/traverse_rq.wgsl` ([`crate::traverse_rq`]): same bindings, same passes.
 pub(crate) struct RtPipelines {
-    count: RtPipeline,
-    write: RtPipeline,
+    pub(crate) count: RtPipeline,
+    pub(crate) write: RtPipeline,
+    /// Ray-query compute pipelines (launched in workgroups of 64 pixels) instead of raygen.
+    pub(crate) ray_query: bool,
 }
 
 impl RtPipelines {
@@ -119,6 +122,7 @@ impl RtPipelines {
         Ok(RtPipelines {
             count: make("count_rg")?,
             write: make("write_rg")?,
+            ray_query: false,
         })
     }
 
@@ -164,11 +168,23 @@ impl RtPipelines {
         let counts = ctx.alloc(slots * 4)?;
         let total = ctx.alloc(8)?;
         let none = ctx.alloc(size_of::<GpuSegment>() as u64)?;
-        // Launch rows of `width` (2-D), so the raygen's pixel is id.x + id.y * width.
-        let size = [rays.width, rays.height, 1];
+        // Raygen: launch rows of `width` (2-D), so the raygen's pixel is id.x + id.y * width.
+        // Ray queries: workgroups of 64 pixels, linear.
+        let (size, labels) = if self.ray_query {
+            (
+                ctx.groups_for(pixels, crate::traverse_rq::RQ_WG),
+                ["rq.count", "rq.write"],
+            )
+        } else {
+            ([rays.width, rays.height, 1], ["rt.count", "rt.write"])
+        };
         let push = |c: usize, capacity: u32| -> [u8; 64] {
             let mut p = shells[c].params(rays, c as u32, nc as u32, params, capacity);
-            p.max_iters = RT_MAX_SKIPS;
+            p.max_iters = if self.ray_query {
+                crate::traverse_rq::max_candidates(shells[c].triangles())
+            } else {
+                RT_MAX_SKIPS
+            };
             bytemuck::cast(p)
         };
         let count_push: Vec<[u8; 64]> = active.iter().map(|&c| push(c, 0)).collect();
@@ -184,7 +200,7 @@ impl RtPipelines {
                 buffers: &bufs[k],
                 push_constants: &count_push[k],
                 size,
-                label: "rt.count",
+                label: labels[0],
             })
             .collect();
         ctx.trace_many(&traces)?.iter().for_each(|t| timings.add(t));
@@ -222,7 +238,7 @@ impl RtPipelines {
                 buffers: &bufs[k],
                 push_constants: &write_push[k],
                 size,
-                label: "rt.write",
+                label: labels[1],
             })
             .collect();
         ctx.trace_many(&traces)?.iter().for_each(|t| timings.add(t));

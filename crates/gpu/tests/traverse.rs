@@ -383,19 +383,20 @@ fn unit_cube_with(ctx: &Context, shells: &[GpuShell], tr: &Traverser) {
     }
 }
 
-/// The traversals to test on this device: the compute walk always, the ray-tracing pipeline
-/// where the device has it (lavapipe does: a missing one there is a visible skip, a failure with
-/// `SHELLMARCH_REQUIRE_GPU=1`).
+/// The traversals to test on this device: the compute walk always, the ray-tracing pipeline and
+/// ray queries where the device has them (lavapipe has both: a missing one is a visible skip, a
+/// failure with `SHELLMARCH_REQUIRE_GPU=1`).
 fn traversals(ctx: &Context, test: &str) -> Vec<Traversal> {
     let mut v = vec![Traversal::ComputeBvh];
-    if ctx.ray_tracing() {
-        v.push(Traversal::RtPipeline);
-    } else {
-        skip(
-            &format!("{test} (rt_pipeline)"),
-            "the device has no ray-tracing pipeline",
-            &ctx.features().device_name,
-        );
+    for t in [Traversal::RtPipeline, Traversal::RayQuery] {
+        match Traverser::unavailable(ctx, t) {
+            None => v.push(t),
+            Some(why) => skip(
+                &format!("{test} ({})", t.name()),
+                &why,
+                &ctx.features().device_name,
+            ),
+        }
     }
     v
 }
@@ -658,9 +659,16 @@ fn inside_cam() -> Camera {
     }
 }
 
-/// Runs both GPU traversals on `mesh` from `cam`; asserts equal segment counts per (pixel,
-/// cluster), t within 1e-4 relative (99.9 % within 1e-5); returns (segments, rec/face equal).
-fn rt_vs_walk(ctx: &Context, name: &str, mesh: Mesh, cam: &Camera) -> (usize, usize) {
+/// Runs the compute walk and `other` on `mesh` from `cam`; asserts equal segment counts per
+/// (pixel, cluster), t within 1e-4 relative (99.9 % within 1e-5); returns (segments, rec/face
+/// equal).
+fn rt_vs_walk(
+    ctx: &Context,
+    other: Traversal,
+    name: &str,
+    mesh: Mesh,
+    cam: &Camera,
+) -> (usize, usize) {
     let preps = prepare(mesh);
     let shells = upload(ctx, &preps);
     let g = cam.basis();
@@ -674,7 +682,7 @@ fn rt_vs_walk(ctx: &Context, name: &str, mesh: Mesh, cam: &Camera) -> (usize, us
         (segs, timings, t0.elapsed().as_secs_f64())
     };
     let (walk, wt, ws) = run(Traversal::ComputeBvh);
-    let (rt, rtt, rs) = run(Traversal::RtPipeline);
+    let (rt, rtt, rs) = run(other);
     let (a, b) = (group(&walk), group(&rt));
     let keys: std::collections::BTreeSet<_> = a.keys().chain(b.keys()).collect();
     let (mut same, mut n, mut close, mut tn) = (0, 0, 0, 0);
@@ -704,9 +712,14 @@ fn rt_vs_walk(ctx: &Context, name: &str, mesh: Mesh, cam: &Camera) -> (usize, us
         "{name}: t within 1e-5 for {close}/{tn}"
     );
     note(&format!(
-        "rt_pipeline vs compute_bvh, {name} {}x{}: {n} segments, rec/face equal {same}/{n}, t \
-         within 1e-5 {close}/{tn}; walk {ws:.2} s {:?}; rt {rs:.2} s {:?}",
-        cam.width, cam.height, wt.0, rtt.0
+        "{} vs compute_bvh, {name} {}x{}: {n} segments, rec/face equal {same}/{n}, t within \
+         1e-5 {close}/{tn}; walk {ws:.2} s {:?}; {} {rs:.2} s {:?}",
+        other.name(),
+        cam.width,
+        cam.height,
+        wt.0,
+        other.name(),
+        rtt.0
     ));
     (n, same)
 }
@@ -750,16 +763,27 @@ fn rt_pipeline_equals_compute_walk() {
         let c = Camera::framing(&m.bounds().unwrap(), 40, 32);
         cases.push((name, m, c));
     }
-    let (mut n, mut same) = (0, 0);
-    for (name, mesh, cam) in cases {
-        let (a, b) = rt_vs_walk(ctx, name, mesh, &cam);
-        n += a;
-        same += b;
+    let others: Vec<Traversal> = traversals(ctx, "rt_pipeline_equals_compute_walk")
+        .into_iter()
+        .filter(|&t| t != Traversal::ComputeBvh)
+        .collect();
+    for other in others {
+        let (mut n, mut same) = (0, 0);
+        for (name, mesh, cam) in &cases {
+            let (a, b) = rt_vs_walk(ctx, other, name, mesh.clone(), cam);
+            n += a;
+            same += b;
+        }
+        note(&format!(
+            "{} vs compute_bvh overall: rec/face equal {same}/{n}",
+            other.name()
+        ));
+        assert!(
+            same * 1000 >= n * 999,
+            "{}: rec/face equal for only {same}/{n}",
+            other.name()
+        );
     }
-    note(&format!(
-        "rt_pipeline vs compute_bvh overall: rec/face equal {same}/{n}"
-    ));
-    assert!(same * 1000 >= n * 999, "rec/face equal for only {same}/{n}");
     assert_no_validation_errors();
 }
 
@@ -787,18 +811,47 @@ fn traversal_choice_follows_the_probe() {
         choose(&f, Some("compute_bvh")).traversal,
         Traversal::ComputeBvh
     );
-    // This device as probed (lavapipe: ray queries and RT pipelines; ray queries are not
-    // implemented, so the RT pipeline), and the environment override back to the walk.
+    // Ray queries come first where the device lists them.
+    f.ray_query = true;
+    f.ray_tracing_pipeline = true;
+    f.acceleration_structure = true;
+    assert_eq!(choose(&f, None).traversal, Traversal::RayQuery);
+    assert_eq!(
+        choose(&f, Some("rt_pipeline")).traversal,
+        Traversal::RtPipeline
+    );
+    // This device as probed (lavapipe: ray queries and RT pipelines, so ray queries), and the
+    // environment override.
     let own = ctx.features();
-    if own.ray_tracing_pipeline && own.acceleration_structure {
-        assert_eq!(choose(own, None).traversal, Traversal::RtPipeline);
-        assert_eq!(
-            Traverser::new(ctx).unwrap().traversal(),
-            if std::env::var("SHELLMARCH_TRAVERSAL").is_ok_and(|v| v == "compute_bvh") {
-                Traversal::ComputeBvh
-            } else {
-                Traversal::RtPipeline
-            }
+    let want = if ctx.ray_query() {
+        Traversal::RayQuery
+    } else if ctx.ray_tracing() {
+        Traversal::RtPipeline
+    } else {
+        Traversal::ComputeBvh
+    };
+    let env = std::env::var("SHELLMARCH_TRAVERSAL").ok();
+    let env_choice = choose(own, env.as_deref()).traversal;
+    if env.is_none() {
+        assert_eq!(env_choice, want, "{}", choose(own, None).reason);
+    }
+    assert_eq!(Traverser::new(ctx).unwrap().traversal(), env_choice);
+    if !ctx.ray_query() {
+        // Asking for ray queries where there are none is an error naming device and extension.
+        let e = Traverser::with(ctx, Traversal::RayQuery)
+            .err()
+            .expect("no ray queries");
+        let msg = e.to_string();
+        assert!(
+            msg.contains(&own.device_name) && msg.contains("ray"),
+            "{msg}"
+        );
+    }
+    if own.is_software && !ctx.ray_query() {
+        skip(
+            "traversal_choice_follows_the_probe (ray_query on lavapipe)",
+            "lavapipe without VK_KHR_ray_query (Mesa < 25?)",
+            &own.device_name,
         );
     }
     let forced = choose(own, Some("compute_bvh"));

@@ -7,7 +7,8 @@ use crate::prepare::PreparedCluster;
 use shellmarch_composite::{Fragment, FragmentPolicy, FragmentStore, PixelLists};
 use shellmarch_gpu::march::{GpuCamera, GpuCluster, GpuMarchParams, Marcher};
 use shellmarch_gpu::traverse::{
-    choose_for, GpuShell, Rays, TraversalChoice, TraverseParams, Traverser, SEGMENT_EYE_INSIDE,
+    choose_for, GpuShell, Rays, Traversal, TraversalChoice, TraverseParams, Traverser,
+    SEGMENT_EYE_INSIDE,
 };
 use shellmarch_march::{MarchCluster, MarchParams, RayFrame};
 use shellmarch_mesh::GpuFrame;
@@ -55,15 +56,46 @@ pub fn open_device(allow_software: bool) -> Result<Context, String> {
 }
 
 impl GpuScene {
-    /// Uploads every prepared cluster (shell BVH layout and marching data).
+    /// Uploads every prepared cluster (shell BVH layout and marching data). `traversal`: the one
+    /// the scene names (`render.traversal`), or `None` for the probe's choice ([`choose_for`]).
     pub fn new(
         ctx: Context,
         prepared: &[PreparedCluster],
         quantum_exp: i32,
+        traversal: Option<Traversal>,
     ) -> Result<GpuScene, String> {
         let t = Instant::now();
-        let traversal = choose_for(&ctx);
-        let traverser = Traverser::new(&ctx).map_err(|e| e.to_string())?;
+        let (traversal, traverser) = match traversal {
+            Some(want) => (
+                TraversalChoice {
+                    traversal: want,
+                    reason: format!(
+                        "{} on {} (render.traversal)",
+                        want.name(),
+                        ctx.features().device_name
+                    ),
+                },
+                Traverser::with(&ctx, want).map_err(|e| e.to_string())?,
+            ),
+            None => {
+                let c = choose_for(&ctx);
+                let tr = Traverser::new(&ctx).map_err(|e| e.to_string())?;
+                let c = if tr.traversal() == c.traversal {
+                    c
+                } else {
+                    TraversalChoice {
+                        traversal: tr.traversal(),
+                        reason: format!(
+                            "{} on {} ({} listed but could not be enabled)",
+                            tr.traversal().name(),
+                            ctx.features().device_name,
+                            c.traversal.name()
+                        ),
+                    }
+                };
+                (c, tr)
+            }
+        };
         let marcher = Marcher::new(&ctx).map_err(|e| e.to_string())?;
         let mut shells = Vec::new();
         let mut clusters = Vec::new();

@@ -433,7 +433,16 @@ pub fn render_clusters(
                         .max(bounds[4] - bounds[1])
                         .max(bounds[5] - bounds[2]),
                 );
-                let g = gpu_frame::GpuScene::new(ctx, &prepared, qe).map_err(|e| {
+                let wanted = gpu_traversal(scene.render.traversal);
+                if let Some(why) =
+                    wanted.and_then(|t| shellmarch_gpu::traverse::Traverser::unavailable(&ctx, t))
+                {
+                    return Err(RenderError::Unsupported(format!(
+                        "rank {rank}: render.traversal = {:?}: {why}",
+                        wanted.map_or("?", |t| t.name())
+                    )));
+                }
+                let g = gpu_frame::GpuScene::new(ctx, &prepared, qe, wanted).map_err(|e| {
                     RenderError::Other(format!("rank {rank}: GPU setup on {name}: {e}"))
                 })?;
                 info!(
@@ -643,19 +652,28 @@ enum Plan {
 fn choose_backend(scene: &Scene) -> Result<Plan, RenderError> {
     let unsupported = |m: String| Err(RenderError::Unsupported(m));
     match (scene.render.backend, scene.render.traversal) {
-        (_, TraversalKey::RayQuery | TraversalKey::RtPipeline) => unsupported(format!(
-            "render.traversal = {:?}: only \"compute_bvh\" (GPU) and \"cpu\" are built so far; use traversal = \"auto\"",
-            scene.render.traversal
-        )),
-        (BackendKey::Cpu, TraversalKey::ComputeBvh) => {
-            unsupported("render.traversal = \"compute_bvh\" runs on the GPU: it needs render.backend = \"vulkan\" or \"auto\"".into())
+        (BackendKey::Cpu, t @ (TraversalKey::ComputeBvh | TraversalKey::RtPipeline | TraversalKey::RayQuery)) => {
+            unsupported(format!("render.traversal = \"{}\" runs on the GPU: it needs render.backend = \"vulkan\" or \"auto\"", gpu_traversal(t).map_or("?", |t| t.name())))
         }
         (BackendKey::Vulkan, TraversalKey::Cpu) => unsupported(
             "render.traversal = \"cpu\" with render.backend = \"vulkan\": CPU traversal feeding GPU marching is not built; use backend = \"cpu\" or traversal = \"auto\"".into(),
         ),
         (BackendKey::Cpu, _) | (BackendKey::Auto, TraversalKey::Cpu) => Ok(Plan::Cpu),
         (BackendKey::Vulkan, _) => Ok(Plan::Gpu { required: true, allow_software: true }),
-        (BackendKey::Auto, _) => Ok(Plan::Gpu { required: false, allow_software: false }),
+        (BackendKey::Auto, TraversalKey::Auto) => Ok(Plan::Gpu { required: false, allow_software: false }),
+        // A GPU traversal named explicitly asks for a GPU: no silent fall-back to the CPU.
+        (BackendKey::Auto, _) => Ok(Plan::Gpu { required: true, allow_software: true }),
+    }
+}
+
+/// The GPU traversal a scene's `render.traversal` names, if it names one.
+fn gpu_traversal(t: TraversalKey) -> Option<shellmarch_gpu::traverse::Traversal> {
+    use shellmarch_gpu::traverse::Traversal;
+    match t {
+        TraversalKey::RayQuery => Some(Traversal::RayQuery),
+        TraversalKey::RtPipeline => Some(Traversal::RtPipeline),
+        TraversalKey::ComputeBvh => Some(Traversal::ComputeBvh),
+        TraversalKey::Auto | TraversalKey::Cpu => None,
     }
 }
 

@@ -239,6 +239,8 @@ struct Probe {
     /// Acceleration structures, ray-tracing pipelines, deferred host operations and buffer
     /// device address are all there (extensions and features): ray tracing can be enabled.
     ray_tracing: bool,
+    /// `VK_KHR_ray_query` and its `rayQuery` feature are there too (on top of `ray_tracing`).
+    ray_query: bool,
 }
 
 /// # Safety
@@ -269,11 +271,16 @@ unsafe fn probe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) 
     let mut f12 = vk::PhysicalDeviceVulkan12Features::default();
     let mut f_as = vk::PhysicalDeviceAccelerationStructureFeaturesKHR::default();
     let mut f_rt = vk::PhysicalDeviceRayTracingPipelineFeaturesKHR::default();
+    let mut f_rq = vk::PhysicalDeviceRayQueryFeaturesKHR::default();
+    let rq_ext = has(ash::khr::ray_query::NAME);
     let mut f2 = vk::PhysicalDeviceFeatures2::default();
     if new_enough {
         f2 = f2.push_next(&mut f12);
         if rt_exts {
             f2 = f2.push_next(&mut f_as).push_next(&mut f_rt);
+            if rq_ext {
+                f2 = f2.push_next(&mut f_rq);
+            }
         }
         instance.get_physical_device_features2(pd, &mut f2);
     }
@@ -282,6 +289,7 @@ unsafe fn probe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) 
         && f_as.acceleration_structure == vk::TRUE
         && f_rt.ray_tracing_pipeline == vk::TRUE
         && f12.buffer_device_address == vk::TRUE;
+    let ray_query = ray_tracing && rq_ext && f_rq.ray_query == vk::TRUE;
     let families = instance.get_physical_device_queue_family_properties(pd);
     // A compute family with timestamps first, any compute family otherwise.
     let compute: Vec<(u32, u32)> = families
@@ -349,6 +357,7 @@ unsafe fn probe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) 
         non_uniform: f12.shader_storage_buffer_array_non_uniform_indexing == vk::TRUE,
         runtime_array: f12.runtime_descriptor_array == vk::TRUE,
         ray_tracing,
+        ray_query,
     }
 }
 
@@ -542,11 +551,18 @@ impl Context {
             .acceleration_structure(true);
         let mut f_rt =
             vk::PhysicalDeviceRayTracingPipelineFeaturesKHR::default().ray_tracing_pipeline(true);
-        let rt_exts = [
+        // Ray queries (compute shaders over the same acceleration structures) where the device
+        // also has `VK_KHR_ray_query` with its `rayQuery` feature (lavapipe yes, H100 no).
+        let rq = rt && p.ray_query;
+        let mut f_rq = vk::PhysicalDeviceRayQueryFeaturesKHR::default().ray_query(true);
+        let mut rt_exts = vec![
             ash::khr::acceleration_structure::NAME.as_ptr(),
             ash::khr::ray_tracing_pipeline::NAME.as_ptr(),
             ash::khr::deferred_host_operations::NAME.as_ptr(),
         ];
+        if rq {
+            rt_exts.push(ash::khr::ray_query::NAME.as_ptr());
+        }
         let mut dci = vk::DeviceCreateInfo::default()
             .queue_create_infos(&qci)
             .enabled_features(&f10)
@@ -556,7 +572,13 @@ impl Context {
                 .enabled_extension_names(&rt_exts)
                 .push_next(&mut f_as)
                 .push_next(&mut f_rt);
-            info!("shellmarch-vk: ray tracing enabled (acceleration structures, RT pipelines, buffer device address)");
+            if rq {
+                dci = dci.push_next(&mut f_rq);
+            }
+            info!(
+                ray_query = rq,
+                "shellmarch-vk: ray tracing enabled (acceleration structures, RT pipelines, buffer device address)"
+            );
         }
         let device = instance
             .create_device(pd, &dci, None)
@@ -608,6 +630,7 @@ impl Context {
             shared: Arc::new(Shared {
                 rt: rt_props.map(|props| crate::rt::RtFns {
                     props,
+                    ray_query: rq,
                     accel: ash::khr::acceleration_structure::Device::new(&instance, &device),
                     pipeline: ash::khr::ray_tracing_pipeline::Device::new(&instance, &device),
                 }),

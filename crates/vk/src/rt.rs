@@ -17,6 +17,10 @@
 //!   trusted), the raygen region's size equals its stride.
 //! - Group create infos set all four shader indices (`SHADER_UNUSED_KHR` where unused; ash's
 //!   `default()` sets 0).
+//! - **Ray queries**: where the device also has `VK_KHR_ray_query` (lavapipe; not an H100),
+//!   [`Context::ray_query_pipeline`] makes a compute pipeline with the same descriptor layout
+//!   (TLAS at binding 0, storage buffers after it), dispatched by the same
+//!   [`Context::trace_many`] (`Trace::size` is then workgroup counts).
 
 use std::ffi::CString;
 use std::sync::Arc;
@@ -43,6 +47,8 @@ pub(crate) struct RtProps {
 /// Extension entry points plus properties.
 pub(crate) struct RtFns {
     pub props: RtProps,
+    /// `VK_KHR_ray_query` enabled too (compute pipelines may bind the TLAS).
+    pub ray_query: bool,
     pub accel: ash::khr::acceleration_structure::Device,
     pub pipeline: ash::khr::ray_tracing_pipeline::Device,
 }
@@ -99,7 +105,9 @@ pub struct RtShaders<'a> {
     pub hit_groups: &'a [(Option<&'a str>, Option<&'a str>)],
 }
 
-/// A ray-tracing pipeline with its shader binding table.
+/// A ray-tracing pipeline with its shader binding table, or (from
+/// [`Context::ray_query_pipeline`]) a compute pipeline whose shader uses ray queries; both bind
+/// the TLAS at binding 0 and are run by [`Context::trace_many`].
 pub struct RtPipeline {
     shared: Arc<Shared>,
     raw: vk::Pipeline,
@@ -107,7 +115,10 @@ pub struct RtPipeline {
     set_layout: vk::DescriptorSetLayout,
     n_buffers: usize,
     push_constant_bytes: u32,
-    _sbt: Buffer,
+    /// `RAY_TRACING_KHR`, or `COMPUTE` for a ray-query pipeline.
+    bind_point: vk::PipelineBindPoint,
+    stages: vk::ShaderStageFlags,
+    _sbt: Option<Buffer>,
     regions: [vk::StridedDeviceAddressRegionKHR; 4],
     entry: String,
 }
@@ -135,7 +146,7 @@ pub struct Trace<'a> {
     pub buffers: &'a [&'a Buffer],
     /// Push constants, exactly the pipeline's size.
     pub push_constants: &'a [u8],
-    /// Launch size (`num_ray_invocations`).
+    /// Launch size (`num_ray_invocations`); workgroup counts for a ray-query pipeline.
     pub size: [u32; 3],
     /// Name for timings and device-lost reports.
     pub label: &'a str,
@@ -156,6 +167,126 @@ impl Context {
     /// Whether acceleration structures and ray-tracing pipelines are enabled on this device.
     pub fn ray_tracing(&self) -> bool {
         self.shared.rt.is_some()
+    }
+
+    /// Whether ray queries (`VK_KHR_ray_query`, `rayQuery`) are enabled too, so that
+    /// [`Context::ray_query_pipeline`] works.
+    pub fn ray_query(&self) -> bool {
+        self.shared.rt.as_ref().is_some_and(|r| r.ray_query)
+    }
+
+    /// A compute pipeline (one entry point of `spirv`, which uses ray queries) with the TLAS at
+    /// binding 0 and `n_buffers` storage buffers at bindings `1..=n`, plus a push-constant block;
+    /// run by [`Context::trace_many`] with [`Trace::size`] = workgroup counts.
+    pub fn ray_query_pipeline(
+        &self,
+        spirv: &[u32],
+        entry: &str,
+        n_buffers: usize,
+        push_constant_bytes: u32,
+    ) -> Result<RtPipeline, VkError> {
+        if !self.ray_query() {
+            return Err(VkError::Unsupported {
+                what: format!(
+                    "ray-query pipeline on {}: VK_KHR_ray_query (rayQuery) is not enabled on this device",
+                    self.shared.features.device_name
+                ),
+            });
+        }
+        let sh = &self.shared;
+        let perr = |reason: String| VkError::Pipeline {
+            entry: entry.to_owned(),
+            reason,
+        };
+        if push_constant_bytes % 4 != 0 || push_constant_bytes > sh.features.max_push_constants_size
+        {
+            return Err(perr(format!(
+                "push-constant size {push_constant_bytes} is not a multiple of 4 of at most {}",
+                sh.features.max_push_constants_size
+            )));
+        }
+        let stages = vk::ShaderStageFlags::COMPUTE;
+        let mut bindings = vec![vk::DescriptorSetLayoutBinding::default()
+            .binding(0)
+            .descriptor_type(vk::DescriptorType::ACCELERATION_STRUCTURE_KHR)
+            .descriptor_count(1)
+            .stage_flags(stages)];
+        for i in 0..n_buffers {
+            bindings.push(
+                vk::DescriptorSetLayoutBinding::default()
+                    .binding(i as u32 + 1)
+                    .descriptor_type(vk::DescriptorType::STORAGE_BUFFER)
+                    .descriptor_count(1)
+                    .stage_flags(stages),
+            );
+        }
+        let entry_c = CString::new(entry).map_err(|e| perr(e.to_string()))?;
+        // SAFETY: objects are destroyed on every error path or owned by the returned pipeline.
+        unsafe {
+            let d = &sh.device;
+            let set_layout = d
+                .create_descriptor_set_layout(
+                    &vk::DescriptorSetLayoutCreateInfo::default().bindings(&bindings),
+                    None,
+                )
+                .map_err(vkerr("vkCreateDescriptorSetLayout"))?;
+            let ranges = [vk::PushConstantRange::default()
+                .stage_flags(stages)
+                .size(push_constant_bytes)];
+            let set_layouts = [set_layout];
+            let mut lci = vk::PipelineLayoutCreateInfo::default().set_layouts(&set_layouts);
+            if push_constant_bytes > 0 {
+                lci = lci.push_constant_ranges(&ranges);
+            }
+            let layout = match d.create_pipeline_layout(&lci, None) {
+                Ok(l) => l,
+                Err(r) => {
+                    d.destroy_descriptor_set_layout(set_layout, None);
+                    return Err(VkError::from_vk("vkCreatePipelineLayout", r, ""));
+                }
+            };
+            let cleanup = || {
+                d.destroy_pipeline_layout(layout, None);
+                d.destroy_descriptor_set_layout(set_layout, None);
+            };
+            let module = match d
+                .create_shader_module(&vk::ShaderModuleCreateInfo::default().code(spirv), None)
+            {
+                Ok(m) => m,
+                Err(r) => {
+                    cleanup();
+                    return Err(perr(format!("vkCreateShaderModule: {r:?}")));
+                }
+            };
+            let stage = vk::PipelineShaderStageCreateInfo::default()
+                .stage(stages)
+                .module(module)
+                .name(&entry_c);
+            let info = [vk::ComputePipelineCreateInfo::default()
+                .stage(stage)
+                .layout(layout)];
+            let created = d.create_compute_pipelines(vk::PipelineCache::null(), &info, None);
+            d.destroy_shader_module(module, None);
+            match created {
+                Ok(p) => Ok(RtPipeline {
+                    shared: sh.clone(),
+                    raw: p[0],
+                    layout,
+                    set_layout,
+                    n_buffers,
+                    push_constant_bytes,
+                    bind_point: vk::PipelineBindPoint::COMPUTE,
+                    stages,
+                    _sbt: None,
+                    regions: [vk::StridedDeviceAddressRegionKHR::default(); 4],
+                    entry: entry.to_owned(),
+                }),
+                Err((_, r)) => {
+                    cleanup();
+                    Err(perr(format!("vkCreateComputePipelines: {r:?}")))
+                }
+            }
+        }
     }
 
     fn rt(&self, what: &str) -> Result<&RtFns, VkError> {
@@ -609,7 +740,9 @@ impl Context {
                 set_layout,
                 n_buffers,
                 push_constant_bytes,
-                _sbt: sbt,
+                bind_point: vk::PipelineBindPoint::RAY_TRACING_KHR,
+                stages: RT_STAGES,
+                _sbt: Some(sbt),
                 regions,
                 entry: shaders.raygen.to_owned(),
             })
@@ -647,7 +780,20 @@ impl Context {
                 )));
             }
             let n = t.size.iter().map(|&x| x as u64).product::<u64>();
-            if n > rt.props.max_dispatch as u64 {
+            if t.pipeline.bind_point == vk::PipelineBindPoint::COMPUTE {
+                for (i, (&g, &max)) in t
+                    .size
+                    .iter()
+                    .zip(&f.max_compute_workgroup_count)
+                    .enumerate()
+                {
+                    if g > max {
+                        return Err(bad(format!(
+                            "{g} workgroups in dimension {i}, the device allows {max}"
+                        )));
+                    }
+                }
+            } else if n > rt.props.max_dispatch as u64 {
                 return Err(bad(format!(
                     "{n} invocations, the device allows {}",
                     rt.props.max_dispatch
@@ -759,10 +905,12 @@ impl Context {
                         .dst_access_mask(
                             vk::AccessFlags::SHADER_READ | vk::AccessFlags::SHADER_WRITE,
                         )];
+                    let st = vk::PipelineStageFlags::RAY_TRACING_SHADER_KHR
+                        | vk::PipelineStageFlags::COMPUTE_SHADER;
                     dev.cmd_pipeline_barrier(
                         cmd,
-                        vk::PipelineStageFlags::RAY_TRACING_SHADER_KHR,
-                        vk::PipelineStageFlags::RAY_TRACING_SHADER_KHR,
+                        st,
+                        st,
                         vk::DependencyFlags::empty(),
                         &barrier,
                         &[],
@@ -777,22 +925,19 @@ impl Context {
                         2 * k as u32,
                     );
                 }
-                dev.cmd_bind_pipeline(cmd, vk::PipelineBindPoint::RAY_TRACING_KHR, p.raw);
-                dev.cmd_bind_descriptor_sets(
-                    cmd,
-                    vk::PipelineBindPoint::RAY_TRACING_KHR,
-                    p.layout,
-                    0,
-                    &[set],
-                    &[],
-                );
+                dev.cmd_bind_pipeline(cmd, p.bind_point, p.raw);
+                dev.cmd_bind_descriptor_sets(cmd, p.bind_point, p.layout, 0, &[set], &[]);
                 if !t.push_constants.is_empty() {
-                    dev.cmd_push_constants(cmd, p.layout, RT_STAGES, 0, t.push_constants);
+                    dev.cmd_push_constants(cmd, p.layout, p.stages, 0, t.push_constants);
                 }
-                let r = &p.regions;
-                rt.pipeline.cmd_trace_rays(
-                    cmd, &r[0], &r[1], &r[2], &r[3], t.size[0], t.size[1], t.size[2],
-                );
+                if p.bind_point == vk::PipelineBindPoint::COMPUTE {
+                    dev.cmd_dispatch(cmd, t.size[0], t.size[1], t.size[2]);
+                } else {
+                    let r = &p.regions;
+                    rt.pipeline.cmd_trace_rays(
+                        cmd, &r[0], &r[1], &r[2], &r[3], t.size[0], t.size[1], t.size[2],
+                    );
+                }
                 if timestamps {
                     dev.cmd_write_timestamp(
                         cmd,
