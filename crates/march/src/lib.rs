@@ -311,21 +311,103 @@ pub struct SegmentResult {
 struct Elem {
     t: ElemType,
     i: usize,
+    /// Vertex count of the type.
+    n: usize,
     ids: [u32; 8],
     /// Ray-centric coordinates of the vertices.
     p: [[f64; 3]; 8],
 }
 
+/// The exit found by [`MarchCluster::exit_face_hit`]: face, t, and the exit triangle's slots with
+/// their (unnormalised) barycentric weights `w` (sum `ws`; `ws <= 0` for a grazing exit).
+#[derive(Clone, Copy)]
+struct ExitHit {
+    f: usize,
+    t: f64,
+    tri: [usize; 3],
+    w: [f64; 3],
+    ws: f64,
+}
+
+/// Slot masks of each type's faces (bit k: slot k is on the face), in `ElemType::faces` order.
+const FACE_MASKS: [&[u8]; 4] = [
+    &[0b1011, 0b1110, 0b1101, 0b0111],
+    &[0b01111, 0b10011, 0b10110, 0b11100, 0b11001],
+    &[0b000111, 0b111000, 0b011011, 0b110110, 0b101101],
+    &[
+        0b1001_1001,
+        0b0110_0110,
+        0b0011_0011,
+        0b1100_1100,
+        0b0000_1111,
+        0b1111_0000,
+    ],
+];
+
+impl ElemState {
+    /// [`ElemState::find_face`] without sorting: the face whose slots are exactly the slots
+    /// holding an id of `ids`, accepted when its ids are pairwise distinct (then, and only then,
+    /// its vertex set equals `ids` as a multiset, and no other face can match); any other case
+    /// falls back to the sorted comparison, so the answer is always `find_face`'s.
+    #[inline]
+    fn find_face_fast(&self, ids: &[u32]) -> Option<usize> {
+        let t = self.elem_type();
+        let mut m = 0u8;
+        for k in 0..t.num_vertices() {
+            if ids.contains(&self.ids[k]) {
+                m |= 1 << k;
+            }
+        }
+        if m.count_ones() as usize == ids.len() {
+            if let Some(f) = FACE_MASKS[t as usize].iter().position(|&fm| fm == m) {
+                let fv = t.faces()[f];
+                let distinct = (1..fv.len())
+                    .all(|a| (0..a).all(|b| self.ids[fv[a] as usize] != self.ids[fv[b] as usize]));
+                if distinct {
+                    return Some(f);
+                }
+            }
+        }
+        self.find_face(ids)
+    }
+}
+
 impl<'a> MarchCluster<'a> {
     fn load(&self, ray: &RayFrame, st: &ElemState) -> Elem {
         let (t, i) = (st.elem_type(), st.index());
+        let n = t.num_vertices();
         let mut p = [[0.0; 3]; 8];
-        for k in 0..t.num_vertices() {
+        for k in 0..n {
             p[k] = ray.project(self.positions[st.ids[k] as usize]);
         }
         Elem {
             t,
             i,
+            n,
+            ids: st.ids,
+            p,
+        }
+    }
+
+    /// [`MarchCluster::load`] reusing the projections of the vertices `prev` shares with `st`
+    /// (a vertex's ray-centric coordinates depend only on the vertex and the ray, so the copy is
+    /// bitwise what projecting again would give; a tet-to-tet step projects one vertex).
+    #[inline]
+    fn load_after(&self, ray: &RayFrame, st: &ElemState, prev: &Elem) -> Elem {
+        let (t, i) = (st.elem_type(), st.index());
+        let n = t.num_vertices();
+        let mut p = [[0.0; 3]; 8];
+        for k in 0..n {
+            let id = st.ids[k];
+            p[k] = match prev.ids[..prev.n].iter().position(|&x| x == id) {
+                Some(j) => prev.p[j],
+                None => ray.project(self.positions[id as usize]),
+            };
+        }
+        Elem {
+            t,
+            i,
+            n,
             ids: st.ids,
             p,
         }
@@ -335,32 +417,52 @@ impl<'a> MarchCluster<'a> {
     /// face's ids, and its face with that vertex set. `Ok(None)`: no neighbour (shell face);
     /// `Err(())`: the record does not fit the face (broken topology or record).
     #[allow(clippy::result_unit_err)]
+    #[inline]
     fn step(&self, e: &Elem, f: usize) -> Result<Option<(ElemState, usize)>, ()> {
         let nb = self.conn.neighbor(e.t, e.i, f);
         if nb == FACE_NONE {
             return Ok(None);
         }
         let (nt, ni) = unpack(nb);
-        let here = ElemState {
-            rec: pack(e.t, e.i as u32),
-            ids: e.ids,
+        let fs = e.t.faces()[f];
+        let n = fs.len();
+        let mut fv = [u32::MAX; 4];
+        for (k, &s) in fs.iter().enumerate() {
+            fv[k] = e.ids[s as usize];
+        }
+        let ni = ni as usize;
+        let next = if nt == ElemType::Tet {
+            // The tet record read in place (what `reconstruct` does through a `Record` copy).
+            let tet = self.compact.tets.get(ni).ok_or(())?;
+            let order = self.compact.order[0].get(ni).copied().unwrap_or(0);
+            let v = shellmarch_compact::reconstruct_tet(tet, order, &fv[..n]).ok_or(())?;
+            ElemState {
+                rec: nb,
+                ids: [v[0], v[1], v[2], v[3], 0, 0, 0, 0],
+            }
+        } else {
+            self.reconstruct(nt, ni, &fv[..n]).ok_or(())?
         };
-        let (fv, n) = here.face_ids(f);
-        let next = self.reconstruct(nt, ni as usize, &fv[..n]).ok_or(())?;
-        let nf = next.find_face(&fv[..n]).ok_or(())?;
+        let nf = next.find_face_fast(&fv[..n]).ok_or(())?;
         Ok(Some((next, nf)))
     }
 
-    /// Positive side of directed edge a→b, see [`edge_pos`].
+    /// Positive side of directed edge a→b, see [`edge_pos`] (global ids read only on a tie).
     #[inline]
     fn pos(&self, e: &Elem, a: usize, b: usize) -> bool {
+        let (pa, pb) = (e.p[a], e.p[b]);
+        let ev = pa[0] * pb[1] - pa[1] * pb[0];
+        if ev != 0.0 {
+            return ev > 0.0;
+        }
         let g = self.global_ids;
-        edge_pos(e.p[a], e.p[b], g[e.ids[a] as usize], g[e.ids[b] as usize])
+        edge_pos(pa, pb, g[e.ids[a] as usize], g[e.ids[b] as usize])
     }
 
-    /// Does the ray leave through triangle (a,b,c) (slots, CCW from outside)? Returns its t.
+    /// Does the ray leave through triangle (a,b,c) (slots, CCW from outside)? Returns its t and
+    /// barycentric weights.
     #[inline]
-    fn exit_tri(&self, e: &Elem, a: usize, b: usize, c: usize) -> Option<f64> {
+    fn exit_tri(&self, e: &Elem, a: usize, b: usize, c: usize) -> Option<(f64, [f64; 3], f64)> {
         if !(self.pos(e, a, b) && self.pos(e, b, c) && self.pos(e, c, a)) {
             return None;
         }
@@ -373,12 +475,18 @@ impl<'a> MarchCluster<'a> {
             // Ray in the face's plane (grazing): leave at the face's farthest point.
             e.p[a][2].max(e.p[b][2]).max(e.p[c][2])
         };
-        Some(t)
+        Some((t, [wa, wb, wc], s))
     }
 
     /// The exit face (VTK face index) and t, ignoring `entry`; the nearest one past `t_in`.
     fn exit_face(&self, e: &Elem, entry: usize, t_in: f64) -> Option<(usize, f64)> {
-        let mut best: Option<(usize, f64)> = None;
+        self.exit_face_hit(e, entry, t_in).map(|h| (h.f, h.t))
+    }
+
+    /// [`MarchCluster::exit_face`] with the exit triangle and its barycentric weights.
+    #[inline]
+    fn exit_face_hit(&self, e: &Elem, entry: usize, t_in: f64) -> Option<ExitHit> {
+        let mut best: Option<ExitHit> = None;
         let g = self.global_ids;
         let tol = 1e-12 * (t_in.abs() + 1.0);
         for (f, fv) in e.t.faces().iter().enumerate() {
@@ -389,15 +497,15 @@ impl<'a> MarchCluster<'a> {
             if f == entry && fv.len() == 3 {
                 continue;
             }
-            let mut consider = |t: Option<f64>| {
-                if let Some(t) = t {
-                    if t >= t_in - tol && best.is_none_or(|b| t < b.1) {
-                        best = Some((f, t));
+            let mut consider = |tri: [usize; 3]| {
+                if let Some((t, w, ws)) = self.exit_tri(e, tri[0], tri[1], tri[2]) {
+                    if t >= t_in - tol && best.is_none_or(|b| t < b.t) {
+                        best = Some(ExitHit { f, t, tri, w, ws });
                     }
                 }
             };
             if fv.len() == 3 {
-                consider(self.exit_tri(e, fv[0] as usize, fv[1] as usize, fv[2] as usize));
+                consider([fv[0] as usize, fv[1] as usize, fv[2] as usize]);
             } else {
                 let slots = [
                     fv[0] as usize,
@@ -406,11 +514,22 @@ impl<'a> MarchCluster<'a> {
                     fv[3] as usize,
                 ];
                 for tri in split_slots(slots, &e.ids, g) {
-                    consider(self.exit_tri(e, tri[0], tri[1], tri[2]));
+                    consider(tri);
                 }
             }
         }
         best
+    }
+
+    /// The point field at an exit hit, interpolated on the exit triangle (where the field is
+    /// linear: a tet's face); `None` for a grazing exit (no barycentrics).
+    #[inline]
+    fn scalar_on_exit(&self, e: &Elem, h: &ExitHit) -> Option<f64> {
+        if !(h.ws > 0.0) {
+            return None;
+        }
+        let s = |k: usize| self.scalar[e.ids[h.tri[k]] as usize];
+        Some((h.w[0] * s(0) + h.w[1] * s(1) + h.w[2] * s(2)) / h.ws)
     }
 
     fn scalar_at(&self, e: &Elem, q_world: [f64; 3], pts_world: &[[f64; 3]]) -> f64 {
@@ -549,6 +668,13 @@ impl<'a> MarchCluster<'a> {
         let mut value = 0.0;
         let mut steps = 0u32;
         let mut lost = false;
+        // Tets with a point field: the field is linear in the element, so the march carries the
+        // value where the ray crosses the face into the next element (interpolated on that
+        // face from the exit triangle's barycentrics) instead of inverse-mapping both chord ends.
+        let scalars = matches!(prm.mode, Mode::Volume { .. } | Mode::Exact)
+            && self.association == Association::Point;
+        let mut s_in: Option<f64> = None;
+        let mut prev: Option<Elem> = None;
         loop {
             if steps >= prm.max_steps {
                 lost = true;
@@ -556,13 +682,30 @@ impl<'a> MarchCluster<'a> {
             }
             steps += 1;
             visit(&st);
-            let e = self.load(ray, &st);
-            let Some((f, t1)) = self.exit_face(&e, entry, t0) else {
+            let e = match &prev {
+                Some(p) => self.load_after(ray, &st, p),
+                None => self.load(ray, &st),
+            };
+            let Some(hit) = self.exit_face_hit(&e, entry, t0) else {
                 lost = true;
                 break;
             };
-            let t1 = t1.max(t0);
-            self.integrate(ray, &e, t0, t1, prm, &mut acc, &mut value);
+            let (f, t1) = (hit.f, hit.t.max(t0));
+            let ends = if scalars && e.t == ElemType::Tet {
+                let sa = match s_in {
+                    Some(s) => s,
+                    None => self.scalar_at_point(&e, ray.at(t0)),
+                };
+                let sb = match self.scalar_on_exit(&e, &hit) {
+                    Some(s) => s,
+                    None => self.scalar_at_point(&e, ray.at(t1)),
+                };
+                Some((sa, sb))
+            } else {
+                None
+            };
+            s_in = ends.map(|x| x.1);
+            self.integrate(ray, &e, t0, t1, ends, prm, &mut acc, &mut value);
             t0 = t1;
             if acc.opacity() >= prm.early_termination {
                 break;
@@ -571,6 +714,7 @@ impl<'a> MarchCluster<'a> {
                 Ok(Some((next, nf))) => {
                     st = next;
                     entry = nf;
+                    prev = Some(e);
                 }
                 Ok(None) => break,
                 Err(()) => {
@@ -591,22 +735,38 @@ impl<'a> MarchCluster<'a> {
         }
     }
 
+    /// The point field at world point `q` in `e` (inverse map of its own type).
+    fn scalar_at_point(&self, e: &Elem, q: [f64; 3]) -> f64 {
+        let mut pw = [[0.0; 3]; 8];
+        for k in 0..e.n {
+            pw[k] = self.positions[e.ids[k] as usize];
+        }
+        self.scalar_at(e, q, &pw[..e.n])
+    }
+
+    /// Integrates `e` over [t0, t1]. `ends`: the point field at t0 and t1 where it is linear
+    /// along the chord (tets), so no inverse map is needed.
     #[allow(clippy::too_many_arguments)]
+    #[inline]
     fn integrate(
         &self,
         ray: &RayFrame,
         e: &Elem,
         t0: f64,
         t1: f64,
+        ends: Option<(f64, f64)>,
         prm: &MarchParams,
         acc: &mut Accum,
         value: &mut f64,
     ) {
-        let n = e.t.num_vertices();
-        let mut pw = [[0.0; 3]; 8];
-        for k in 0..n {
-            pw[k] = self.positions[e.ids[k] as usize];
-        }
+        let n = e.n;
+        let gather = || {
+            let mut pw = [[0.0; 3]; 8];
+            for k in 0..n {
+                pw[k] = self.positions[e.ids[k] as usize];
+            }
+            pw
+        };
         match prm.mode {
             Mode::ElementCount => *value += 1.0,
             Mode::PathLength => *value += t1 - t0,
@@ -614,27 +774,27 @@ impl<'a> MarchCluster<'a> {
                 let alpha_exp = dt / prm.tf.unit_distance;
                 // Samples with t0 <= k·dt < t1 belong to this element; k = 1, 2, … (none at the eye).
                 let mut k = (t0 / dt).ceil().max(1.0);
-                // In a tet a point field is linear, so along the chord it is linear in t: two
-                // inverse maps per element (at the chord's ends, computed only if a sample
-                // falls in it) instead of one per sample.
-                let linear = e.t == ElemType::Tet && self.association == Association::Point;
-                let mut ends: Option<(f64, f64)> = None;
+                if k * dt >= t1 {
+                    return;
+                }
+                // In a tet a point field is linear, so along the chord it is linear in t
+                // between the values at the chord's ends (`ends`).
+                let pw = if ends.is_none() {
+                    gather()
+                } else {
+                    [[0.0; 3]; 8]
+                };
                 while k * dt < t1 {
                     let ts = k * dt;
-                    let s = if linear {
-                        let (sa, sb) = *ends.get_or_insert_with(|| {
-                            (
-                                self.scalar_at(e, ray.at(t0), &pw[..n]),
-                                self.scalar_at(e, ray.at(t1), &pw[..n]),
-                            )
-                        });
-                        if t1 > t0 {
-                            sa + (sb - sa) * ((ts - t0) / (t1 - t0))
-                        } else {
-                            sa
+                    let s = match ends {
+                        Some((sa, sb)) => {
+                            if t1 > t0 {
+                                sa + (sb - sa) * ((ts - t0) / (t1 - t0))
+                            } else {
+                                sa
+                            }
                         }
-                    } else {
-                        self.scalar_at(e, ray.at(ts), &pw[..n])
+                        None => self.scalar_at(e, ray.at(ts), &pw[..n]),
                     };
                     let (c, a) = prm.tf.eval(s);
                     if a > 0.0 {
@@ -649,6 +809,11 @@ impl<'a> MarchCluster<'a> {
             Mode::Exact => {
                 // Tets: s is linear along the chord. Other types: the chord is cut into 4 pieces
                 // with s linear on each between isoparametric values (documented approximation).
+                if let Some((sa, sb)) = ends {
+                    exact_linear(&prm.tf, sa, sb, t1 - t0, acc);
+                    return;
+                }
+                let pw = gather();
                 let pieces = if e.t == ElemType::Tet || self.association == Association::Cell {
                     1
                 } else {
@@ -899,6 +1064,64 @@ mod tests {
             );
         }
         assert!((ex.trans - r.trans).abs() < 1e-7);
+    }
+
+    #[test]
+    fn face_masks_name_the_faces_slots() {
+        for t in ElemType::ALL {
+            let faces = t.faces();
+            assert_eq!(FACE_MASKS[t as usize].len(), faces.len(), "{t:?}");
+            for (f, fv) in faces.iter().enumerate() {
+                let m = fv.iter().fold(0u8, |m, &s| m | 1 << s);
+                assert_eq!(FACE_MASKS[t as usize][f], m, "{t:?} face {f}");
+            }
+        }
+    }
+
+    #[test]
+    fn find_face_fast_agrees_with_the_sorted_comparison() {
+        // Distinct ids, and degenerate elements with repeated ids (where the fast path must
+        // fall back), entry sets in every rotation and some that are no face at all.
+        let cases: [(ElemType, [u32; 8]); 6] = [
+            (ElemType::Tet, [5, 9, 2, 7, 0, 0, 0, 0]),
+            (ElemType::Pyramid, [3, 8, 1, 6, 4, 0, 0, 0]),
+            (ElemType::Wedge, [10, 11, 12, 13, 14, 15, 0, 0]),
+            (ElemType::Hex, [1, 2, 3, 4, 5, 6, 7, 8]),
+            (ElemType::Hex, [1, 2, 3, 4, 1, 6, 7, 8]),
+            (ElemType::Wedge, [10, 11, 10, 13, 14, 15, 0, 0]),
+        ];
+        for (t, ids) in cases {
+            let st = ElemState {
+                rec: pack(t, 0),
+                ids,
+            };
+            let mut tried = 0;
+            for f in 0..t.num_faces() {
+                let (w, n) = st.face_ids(f);
+                for r in 0..n {
+                    let mut q: Vec<u32> = (0..n).map(|k| w[(k + r) % n]).collect();
+                    assert_eq!(
+                        st.find_face_fast(&q),
+                        st.find_face(&q),
+                        "{t:?} {ids:?} {q:?}"
+                    );
+                    q.reverse();
+                    assert_eq!(
+                        st.find_face_fast(&q),
+                        st.find_face(&q),
+                        "{t:?} {ids:?} {q:?}"
+                    );
+                    q[0] = 99;
+                    assert_eq!(
+                        st.find_face_fast(&q),
+                        st.find_face(&q),
+                        "{t:?} {ids:?} {q:?}"
+                    );
+                    tried += 1;
+                }
+            }
+            assert!(tried >= 12);
+        }
     }
 
     #[test]
