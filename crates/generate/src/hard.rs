@@ -17,6 +17,7 @@ pub const HARD_CASES: &[&str] = &[
     "single_tet",
     "single_hex",
     "unit_cube_tets",
+    "roundoff_slivers",
 ];
 
 /// The elements that `"inverted"` has inverted: (type, index within the type). All other
@@ -41,6 +42,37 @@ pub const OFFSET_1E5: f64 = 1e5;
 /// (`±10^-(3+i)` for lattice column `i`, 1e-3 down to 1e-7, all edges ≥ 1).
 pub const SLIVERS: usize = 16;
 
+/// `"roundoff_slivers"`: every coordinate is offset by this (the flat elements' vertices lie on
+/// a plane far from the origin, so their computed volume is round-off).
+pub const ROUNDOFF_OFFSET: f64 = 1e5;
+
+/// `"roundoff_slivers"`: the four convex regions the mesh fills exactly, in local coordinates
+/// (add [`ROUNDOFF_OFFSET`] to every coordinate): `[x0, x1, sx, sy]` is the region
+/// `x ∈ [x0, x1]`, `y ∈ [0, 4]`, `wall ≤ z ≤ ROUNDOFF_TOP` under the wall plane
+/// `wall(x, y) = sx·(x − x0) + sy·y`. Regions 0 and 2 have a dyadic wall (flat volumes exactly
+/// 0), 1 and 3 an irrational one (flat volumes round-off of either sign; their interior wall
+/// vertices are also moved within the wall plane by up to ±0.1 in x and y). Regions 0, 1: hexes on
+/// a layer of flat wedges; 2, 3: pyramids and tets on a layer of flat tets.
+pub const ROUNDOFF_BOXES: [[f64; 4]; 4] = [
+    [0.0, 8.0, 1.0 / 16.0, 0.0],
+    [
+        10.0,
+        18.0,
+        std::f64::consts::SQRT_2 / 20.0,
+        0.0866025403784438597,
+    ],
+    [20.0, 24.0, 1.0 / 16.0, 0.0],
+    [
+        26.0,
+        30.0,
+        std::f64::consts::SQRT_2 / 20.0,
+        0.0866025403784438597,
+    ],
+];
+
+/// `"roundoff_slivers"`: height of the flat top of every region (local z).
+pub const ROUNDOFF_TOP: f64 = 2.0;
+
 /// `"nonplanar_hex"`: each vertex of a 4×4×4 hex grid of the unit cube (spacing 0.25) is moved by
 /// up to this fraction of the spacing per coordinate, so quad faces are warped.
 pub const NONPLANAR_JITTER: f64 = 0.2;
@@ -59,6 +91,15 @@ pub const NONPLANAR_JITTER: f64 = 0.2;
 /// - `inverted`: a 4×2×2 grid of hexes, wedges, pyramids + tets and tets (by x column) with the
 ///   elements of [`INVERTED_ELEMENTS`] inverted.
 /// - `offset_1e5`: a ~2000-element lander (2 clusters) with every coordinate offset by 1e5.
+/// - `roundoff_slivers`: four boxes on tilted walls ([`ROUNDOFF_BOXES`]), every coordinate
+///   offset by [`ROUNDOFF_OFFSET`]. On each wall sits a layer of **flat** elements whose
+///   vertices all lie on the wall plane, so their exact volume is 0 and the computed one is
+///   exactly 0 (dyadic walls) or round-off of either sign (irrational walls): 16 wedges per wedge
+///   box (wedge `A B C` with `C` between `A` and `B` on the wall, under two hexes: a boundary-
+///   layer cell of zero height), 16 tets per tet box (the four corners of a wall quad, under the
+///   two tets of a hex split along the other diagonal; pyramids fill the rest of each hex around
+///   its centre). Conforming; every element is wound as if the flat ones had positive height
+///   (odd wall vertices of a wedge box and the checkerboard "up" corners of a tet box raised).
 /// - `single_tet`: the unit right tet; `single_hex`: the unit cube; `unit_cube_tets`: the unit
 ///   cube as a 2×2×2 grid of 6-tet cubes (48 tets).
 pub fn hard_case(name: &str) -> Result<Mesh, GenerateError> {
@@ -125,6 +166,7 @@ pub fn hard_case(name: &str) -> Result<Mesh, GenerateError> {
             Ok(m)
         }
         "slivers" => one(slivers()),
+        "roundoff_slivers" => one(roundoff_slivers()),
         "offset_1e5" => {
             let mut m = lander(&LanderParams {
                 elements: 2000,
@@ -351,4 +393,127 @@ fn slivers() -> Global {
         }
     }
     global(p, e)
+}
+
+/// The round-off sliver boxes (see [`hard_case`]).
+fn roundoff_slivers() -> Global {
+    // Positions twice: `lift` (flat vertices raised or lowered by ±0.25 off the wall) decides
+    // every element's winding; then the flat vertices go onto the wall.
+    let mut lift: Vec<[f64; 3]> = Vec::new();
+    let mut flat: Vec<[f64; 3]> = Vec::new();
+    let mut push = |p: [f64; 3], dz: f64| -> u32 {
+        flat.push(p);
+        lift.push([p[0], p[1], p[2] + dz]);
+        (flat.len() - 1) as u32
+    };
+    let ny = 4usize;
+    let mut hexes: Vec<[u32; 8]> = Vec::new();
+    let mut wedges: Vec<[u32; 6]> = Vec::new();
+    let mut tets: Vec<[u32; 4]> = Vec::new();
+    let mut pyramids: Vec<[u32; 5]> = Vec::new();
+    for (bx, &[x0, x1, sx, sy]) in ROUNDOFF_BOXES.iter().enumerate() {
+        let wall = |x: f64, y: f64| sx * (x - x0) + sy * y;
+        let wedge_box = bx < 2;
+        let nx = (x1 - x0) as usize;
+        let mut w = vec![vec![0u32; ny + 1]; nx + 1];
+        let mut t = vec![vec![0u32; ny + 1]; nx + 1];
+        for i in 0..=nx {
+            for j in 0..=ny {
+                let (mut x, mut y) = (x0 + i as f64, j as f64);
+                if sy != 0.0 {
+                    // Irrational wall: jitter interior wall vertices within the plane (x, y no
+                    // longer integers), so every coordinate of a flat element carries rounding.
+                    let id = (bx * 1000 + i * 10 + j) as u64;
+                    let u = |s: u64| (splitmix64(id * 2 + s) >> 11) as f64 / (1u64 << 53) as f64;
+                    if i > 0 && i < nx {
+                        x += 0.2 * (u(0) - 0.5);
+                    }
+                    if j > 0 && j < ny {
+                        y += 0.2 * (u(1) - 0.5);
+                    }
+                }
+                let dz = match (wedge_box, i % 2 == 1, (i + j) % 2 == 0) {
+                    (true, true, _) => 0.25,
+                    (true, false, _) => 0.0,
+                    (false, _, true) => 0.25,
+                    (false, _, false) => -0.25,
+                };
+                w[i][j] = push([x, y, wall(x, y)], dz);
+                t[i][j] = push([x0 + i as f64, j as f64, ROUNDOFF_TOP], 0.0);
+            }
+        }
+        for j in 0..ny {
+            for i in 0..nx {
+                let h = [
+                    w[i][j],
+                    w[i + 1][j],
+                    w[i + 1][j + 1],
+                    w[i][j + 1],
+                    t[i][j],
+                    t[i + 1][j],
+                    t[i + 1][j + 1],
+                    t[i][j + 1],
+                ];
+                if wedge_box {
+                    // A flat wedge under every pair of hexes.
+                    hexes.push(h);
+                    if i % 2 == 0 {
+                        let (a, c, b) = (i, i + 1, i + 2);
+                        wedges.push([
+                            w[a][j],
+                            w[b][j],
+                            w[c][j],
+                            w[a][j + 1],
+                            w[b][j + 1],
+                            w[c][j + 1],
+                        ]);
+                    }
+                    continue;
+                }
+                // A flat tet under a hex split around its centre: the hex's bottom face along
+                // the diagonal of the "up" corners, the flat tet's wall faces along the other.
+                let (u0, u1, d0, d1) = if (i + j) % 2 == 0 {
+                    (h[0], h[2], h[1], h[3])
+                } else {
+                    (h[1], h[3], h[0], h[2])
+                };
+                let (x, y) = (x0 + i as f64 + 0.5, j as f64 + 0.5);
+                let c = push([x, y, 0.5 * (wall(x, y) + ROUNDOFF_TOP)], 0.0);
+                tets.push([u0, u1, d0, d1]);
+                tets.push([u0, u1, d0, c]);
+                tets.push([u0, u1, d1, c]);
+                for (f, face) in ElemType::Hex.faces().iter().enumerate() {
+                    if f == 4 {
+                        continue; // the bottom (wall side) face: the two tets above
+                    }
+                    let q = face.iter().map(|&k| h[k as usize]).collect::<Vec<_>>();
+                    pyramids.push([q[0], q[1], q[2], q[3], c]);
+                }
+            }
+        }
+    }
+    fn orient<const N: usize>(t: ElemType, v: &mut [[u32; N]], p: &[[f64; 3]]) {
+        for el in v {
+            let q: Vec<[f64; 3]> = el.iter().map(|&k| p[k as usize]).collect();
+            if t.signed_volume(&q) < 0.0 {
+                t.reorient(el);
+            }
+        }
+    }
+    orient(ElemType::Tet, &mut tets, &lift);
+    orient(ElemType::Pyramid, &mut pyramids, &lift);
+    orient(ElemType::Wedge, &mut wedges, &lift);
+    orient(ElemType::Hex, &mut hexes, &lift);
+    let e = Elements {
+        tets,
+        pyramids,
+        wedges,
+        hexes,
+    };
+    for p in &mut flat {
+        for x in p.iter_mut() {
+            *x += ROUNDOFF_OFFSET;
+        }
+    }
+    global(flat, e)
 }

@@ -28,7 +28,8 @@ mod partition;
 mod split;
 
 pub use hard::{
-    hard_case, HARD_CASES, INVERTED_ELEMENTS, NONPLANAR_JITTER, OFFSET_1E5, SEAM_OFFSET, SLIVERS,
+    hard_case, HARD_CASES, INVERTED_ELEMENTS, NONPLANAR_JITTER, OFFSET_1E5, ROUNDOFF_BOXES,
+    ROUNDOFF_OFFSET, ROUNDOFF_TOP, SEAM_OFFSET, SLIVERS,
 };
 pub use lander::{
     lander, lander_stats, lander_with_progress, LanderGeometry, LanderParams, LanderStats,

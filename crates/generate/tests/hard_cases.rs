@@ -204,3 +204,88 @@ fn offset_lander_is_far_from_the_origin() {
     assert!(m.validate().is_clean(), "{:?}", m.validate());
     check_conforming(&m);
 }
+
+#[test]
+fn roundoff_slivers_are_flat_by_roundoff_only_and_kept() {
+    use shellmarch_generate::{ROUNDOFF_BOXES, ROUNDOFF_OFFSET, ROUNDOFF_TOP};
+    let m = hard_case("roundoff_slivers").unwrap();
+    check_conforming(&m);
+    let c = &m.clusters[0];
+    // Scale of the mesh: the largest box side.
+    let l = 8.0f64;
+    // Which region a local x lies in.
+    let region = |x: f64| {
+        ROUNDOFF_BOXES
+            .iter()
+            .find(|b| x >= b[0] - 1e-9 && x <= b[1] + 1e-9)
+            .expect("every vertex in a region")
+    };
+    let (mut flat, mut zero, mut negative) = ([0usize; 4], [0usize; 4], [0usize; 4]);
+    for (t, i, v) in c.elements.iter() {
+        let vol = c.element_volume(t, i);
+        let tol = c.volume_tolerance(t, i);
+        // Flat elements: every vertex on the wall plane of its region.
+        let on_wall = v.iter().all(|&k| {
+            let p = c.positions[k as usize];
+            let (x, y) = (p[0] - ROUNDOFF_OFFSET, p[1] - ROUNDOFF_OFFSET);
+            let [x0, _, sx, sy] = *region(x);
+            // Within rounding of the offset coordinate (ulp(1e5) = 1.5e-11).
+            (p[2] - ROUNDOFF_OFFSET - (sx * (x - x0) + sy * y)).abs() < 1e-10
+        });
+        if on_wall {
+            flat[t as usize] += 1;
+            // Round-off only: far below anything an element of this size could have.
+            assert!(vol.abs() <= 1e-12 * l.powi(3), "{t:?} {i}: vol {vol:e}");
+            assert!(vol.abs() <= tol, "{t:?} {i}: vol {vol:e} tol {tol:e}");
+            zero[t as usize] += (vol == 0.0) as usize;
+            negative[t as usize] += (vol < 0.0) as usize;
+        } else {
+            assert!(
+                vol > tol && vol > 1e-3,
+                "{t:?} {i}: thick element vol {vol:e}"
+            );
+        }
+    }
+    eprintln!("flat {flat:?} zero {zero:?} negative {negative:?}");
+    assert_eq!(flat, [32, 0, 32, 0], "32 flat tets and 32 flat wedges");
+    for t in [ElemType::Tet, ElemType::Wedge] {
+        assert!(
+            zero[t as usize] >= 16,
+            "{t:?}: volumes exactly 0 on the dyadic walls"
+        );
+        assert!(
+            negative[t as usize] > 0,
+            "{t:?}: some volumes negative by round-off"
+        );
+    }
+    let v = m.validate();
+    assert_eq!(v.inverted_total(), 0, "{v:?}");
+    assert_eq!(v.degenerate_total(), 64, "{v:?}");
+    assert_eq!(
+        v.flat_nonpositive.tetra,
+        zero[0] + negative[0],
+        "flat tets with volume ≤ 0"
+    );
+    assert_eq!(v.flat_nonpositive.wedge, zero[2] + negative[2]);
+    // The mesh fills the regions exactly: ∫∫ (top − wall) dx dy over x ∈ [x0, x1], y ∈ [0, 4].
+    let mut want = 0.0;
+    for [x0, x1, sx, sy] in ROUNDOFF_BOXES {
+        let lx = x1 - x0;
+        want += lx * 4.0 * ROUNDOFF_TOP - sx * 0.5 * lx * lx * 4.0 - sy * lx * 8.0;
+    }
+    // Element volumes are exact to ~1e-11 each at this offset; ~700 elements.
+    assert!(
+        (total_volume(&m) - want).abs() < 1e-8,
+        "{} vs {want}",
+        total_volume(&m)
+    );
+    // A grossly inverted element among the flat ones is still reported, and the repair
+    // touches only it.
+    let mut bad = m.clone();
+    ElemType::Hex.reorient(&mut bad.clusters[0].elements.hexes[5]);
+    let v = bad.validate();
+    assert_eq!(v.inverted.hexahedron, 1, "{v:?}");
+    assert_eq!(v.inverted_total(), 1);
+    assert_eq!(bad.clusters[0].reorient_inverted(), 1);
+    assert_eq!(bad, m);
+}

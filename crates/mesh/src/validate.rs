@@ -1,4 +1,26 @@
 //! Validation: reports problems, never fixes them.
+//!
+//! ## Flat by round-off vs inverted
+//! An element's signed volume ([`ElemType::signed_volume`]) is classified against a per-element
+//! tolerance ([`Cluster::volume_tolerance`]):
+//!
+//! `tol = max(1e-12·h³, 4·n·ε·h²·(M + h))`
+//!
+//! with `h` the largest extent of the element's bounding box along an axis, `M` the largest
+//! |coordinate| of its vertices, `n` its vertex count and `ε` = `f64::EPSILON`. The second term
+//! bounds what rounding alone can do: every stored coordinate is within `ε·M/2` of the intended
+//! one, and moving a vertex by `δ` changes the volume by at most `δ` times the area of the faces
+//! around it (`≲ h²`); the `h³` part covers the arithmetic of the determinant itself. So an
+//! element meant to be flat (a boundary-layer sliver, vertices on a plane far from the origin)
+//! may come out with any sign but stays within `tol`.
+//!
+//! - `|vol| ≤ tol`: **degenerate** (flat). Counted, kept, never reoriented; those with
+//!   `vol ≤ 0` are also counted as [`ValidationReport::flat_nonpositive`]. Consumers trust the
+//!   element's VTK winding for them (the shell in `shellmarch-topology` does).
+//! - `vol < −tol`: **inverted**. Reported; [`Cluster::reorient_inverted`] is the explicit repair.
+//!
+//! The tolerance is relative to the element and its position, not to the cluster: a small
+//! inverted element inside a large mesh is still reported as inverted.
 
 use crate::{Cluster, ElemType};
 use serde::Serialize;
@@ -37,10 +59,14 @@ impl TypeCounts {
 /// What [`Cluster::validate`] found. Examples are `(cluster id, type, index)`, at most 8 each.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct ValidationReport {
-    /// Elements with negative signed volume, per type.
+    /// Elements with negative signed volume beyond round-off (`vol < −tol`, see the module
+    /// docs), per type.
     pub inverted: TypeCounts,
-    /// Elements with |volume| ≤ 1e-12 × (bounding-box diagonal)³.
+    /// Elements with |volume| ≤ tol (flat, see the module docs), per type.
     pub degenerate: TypeCounts,
+    /// Degenerate elements whose computed volume is ≤ 0 (flat by round-off: the sign alone would
+    /// call them inverted). Subset of `degenerate`.
+    pub flat_nonpositive: TypeCounts,
     /// Vertex indices ≥ the vertex count.
     pub index_out_of_range: usize,
     /// Non-finite coordinates (vertices) plus non-finite field values.
@@ -63,6 +89,7 @@ impl ValidationReport {
         for t in ElemType::ALL {
             *self.inverted.get_mut(t) += o.inverted.get(t);
             *self.degenerate.get_mut(t) += o.degenerate.get(t);
+            *self.flat_nonpositive.get_mut(t) += o.flat_nonpositive.get(t);
         }
         self.index_out_of_range += o.index_out_of_range;
         self.nonfinite += o.nonfinite;
@@ -86,7 +113,38 @@ impl ValidationReport {
     }
 }
 
+/// Round-off tolerance on the signed volume of the element with vertices `p` (see the module
+/// docs): `max(1e-12·h³, 4·n·ε·h²·(M + h))`.
+pub(crate) fn volume_tolerance(p: &[[f64; 3]]) -> f64 {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    let mut m = 0.0f64;
+    for q in p {
+        for k in 0..3 {
+            lo[k] = lo[k].min(q[k]);
+            hi[k] = hi[k].max(q[k]);
+            m = m.max(q[k].abs());
+        }
+    }
+    let h = (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max);
+    let n = p.len() as f64;
+    (1e-12 * h * h * h).max(4.0 * n * f64::EPSILON * h * h * (m + h))
+}
+
 impl Cluster {
+    /// [`volume_tolerance`] of element `i` of type `t`.
+    pub fn volume_tolerance(&self, t: ElemType, i: usize) -> f64 {
+        let (p, n) = self.element_points(t, i);
+        volume_tolerance(&p[..n])
+    }
+
+    /// Whether element `i` of type `t` is inverted beyond round-off: signed volume below
+    /// `−`[`volume_tolerance`]. Flat elements (either sign within the tolerance) are not.
+    pub fn element_is_inverted(&self, t: ElemType, i: usize) -> bool {
+        let (p, n) = self.element_points(t, i);
+        t.signed_volume(&p[..n]) < -volume_tolerance(&p[..n])
+    }
+
     /// Checks index ranges, signed volumes and finiteness. Never modifies the cluster.
     pub fn validate(&self) -> ValidationReport {
         let mut r = ValidationReport::default();
@@ -99,11 +157,6 @@ impl Cluster {
         for f in &self.fields {
             r.nonfinite += f.values.iter().filter(|x| !x.is_finite()).count();
         }
-        let diag = self
-            .bounds()
-            .map(|b| ((b[3] - b[0]).powi(2) + (b[4] - b[1]).powi(2) + (b[5] - b[2]).powi(2)).sqrt())
-            .unwrap_or(0.0);
-        let tol = 1e-12 * diag.powi(3);
         for t in ElemType::ALL {
             for i in 0..self.elements.count(t) {
                 let v = self.elements.vertices(t, i);
@@ -114,12 +167,16 @@ impl Cluster {
                     }
                     continue;
                 }
-                let vol = self.element_volume(t, i);
+                let (p, nv) = self.element_points(t, i);
+                let vol = t.signed_volume(&p[..nv]);
                 if !vol.is_finite() {
                     continue; // counted as non-finite coordinates already
                 }
-                if vol.abs() <= tol {
+                if vol.abs() <= volume_tolerance(&p[..nv]) {
                     *r.degenerate.get_mut(t) += 1;
+                    if vol <= 0.0 {
+                        *r.flat_nonpositive.get_mut(t) += 1;
+                    }
                     if r.degenerate_examples.len() < MAX_EXAMPLES {
                         r.degenerate_examples.push((self.id, t, i));
                     }
@@ -134,7 +191,8 @@ impl Cluster {
         r
     }
 
-    /// The explicit repair: reorients every element with negative volume. Returns how many.
+    /// The explicit repair: reorients every inverted element ([`Cluster::element_is_inverted`];
+    /// flat elements are left as they are). Returns how many.
     pub fn reorient_inverted(&mut self) -> usize {
         let mut fixed = 0;
         let n = self.positions.len();
@@ -144,7 +202,7 @@ impl Cluster {
                 if v.iter().any(|&x| x as usize >= n) {
                     continue;
                 }
-                if self.element_volume(t, i) < 0.0 {
+                if self.element_is_inverted(t, i) {
                     let mut w: Vec<u32> = v.to_vec();
                     t.reorient(&mut w);
                     match t {

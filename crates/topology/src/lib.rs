@@ -34,8 +34,12 @@
 //!
 //! ## Shell
 //! Every face with [`FACE_NONE`] is emitted, turned outward by the element's **own** orientation:
-//! the face-table order if the element's signed volume is ≥ 0, reversed if it is negative (so
-//! inverted elements still give an outward shell). Quads are split by [`split_quad`], whose
+//! the face-table order, reversed only if the element is inverted beyond round-off
+//! ([`Cluster::element_is_inverted`]: signed volume below minus its round-off tolerance), so
+//! grossly inverted elements still give an outward shell. A **flat** element (|volume| within
+//! the tolerance, e.g. a boundary-layer sliver whose volume rounds to 0 or slightly below) keeps
+//! its VTK winding: the sign of a round-off volume says nothing, and the file's winding agrees
+//! with the neighbours' in a conforming mesh. Quads are split by [`split_quad`], whose
 //! diagonal goes through the vertex with the smallest *global* id, so the two clusters on either
 //! side of a seam triangulate every seam quad identically whatever their local numbering.
 //!
@@ -855,7 +859,7 @@ fn build_shell(c: &Cluster, base: &[usize; 4], neighbors: &[u32]) -> Shell {
                     if !nb.contains(&FACE_NONE) {
                         continue;
                     }
-                    let outward = c.element_volume(t, i) >= 0.0;
+                    let outward = !c.element_is_inverted(t, i);
                     let v = c.elements.vertices(t, i);
                     let rec = pack(t, i as u32);
                     for (f, face) in t.faces().iter().enumerate() {

@@ -91,6 +91,7 @@ fn connectivity_equals_a_hash_map_on_mixed_partitions_and_hard_cases() {
         "seam_overlap",
         "offset_1e5",
         "unit_cube_tets",
+        "roundoff_slivers",
     ] {
         for c in &hard_case(name).unwrap().clusters {
             check(c, name);

@@ -574,3 +574,85 @@ proptest! {
         prop_assert!(topo.report.is_clean());
     }
 }
+
+/// `roundoff_slivers`: flat wedges and tets on tilted walls far from the origin, volumes exactly
+/// 0 or round-off of either sign. Their shell faces keep the VTK winding (a round-off sign must
+/// not flip them), so the shell is outward everywhere.
+#[test]
+fn roundoff_flat_elements_keep_an_outward_shell() {
+    use shellmarch_generate::{hard_case, ROUNDOFF_BOXES, ROUNDOFF_OFFSET, ROUNDOFF_TOP};
+    let m = hard_case("roundoff_slivers").unwrap();
+    let c = &m.clusters[0];
+    let negative_flat = c
+        .elements
+        .iter()
+        .filter(|&(t, i, _)| {
+            let v = c.element_volume(t, i);
+            v < 0.0 && v.abs() <= c.volume_tolerance(t, i)
+        })
+        .count();
+    assert!(
+        negative_flat > 0,
+        "the case has flat elements of negative computed volume"
+    );
+    let topo = build(c).unwrap();
+    check_all(c, &topo);
+    // Every shell triangle is its face in the element's VTK winding (no element is inverted).
+    for (j, tri) in topo.shell.tris.iter().enumerate() {
+        let (t, i) = unpack(tri.rec);
+        let v = c.elements.vertices(t, i as usize);
+        let face: Vec<u32> = t.faces()[topo.shell.face[j] as usize]
+            .iter()
+            .map(|&k| v[k as usize])
+            .collect();
+        let pos = |x: u32| face.iter().position(|&y| y == x).unwrap();
+        let (a, b, d) = (pos(tri.v[0]), pos(tri.v[1]), pos(tri.v[2]));
+        let n = face.len();
+        // a → b → d in the face's cyclic order.
+        assert!(
+            (b + n - a) % n < (d + n - a) % n,
+            "shell tri {j} of {t:?} {i} reverses its face {face:?}: {:?}",
+            tri.v
+        );
+    }
+    // And geometrically outward: a step back along the normal from a triangle's centroid is
+    // inside the region, a step forward outside (step 1e-4, far above the 1e-11 rounding of the
+    // positions, far below the 1-unit cells). Regions from the generator's spec, not the mesh.
+    let inside = |p: [f64; 3]| {
+        let (x, y, z) = (
+            p[0] - ROUNDOFF_OFFSET,
+            p[1] - ROUNDOFF_OFFSET,
+            p[2] - ROUNDOFF_OFFSET,
+        );
+        ROUNDOFF_BOXES.iter().any(|&[x0, x1, sx, sy]| {
+            x > x0 && x < x1 && y > 0.0 && y < 4.0 && z < ROUNDOFF_TOP && z > sx * (x - x0) + sy * y
+        })
+    };
+    let mut checked = 0;
+    for tri in &topo.shell.tris {
+        let p = tri.v.map(|k| c.positions[k as usize]);
+        let e1 = [p[1][0] - p[0][0], p[1][1] - p[0][1], p[1][2] - p[0][2]];
+        let e2 = [p[2][0] - p[0][0], p[2][1] - p[0][1], p[2][2] - p[0][2]];
+        let nrm = [
+            e1[1] * e2[2] - e1[2] * e2[1],
+            e1[2] * e2[0] - e1[0] * e2[2],
+            e1[0] * e2[1] - e1[1] * e2[0],
+        ];
+        let len = (nrm[0] * nrm[0] + nrm[1] * nrm[1] + nrm[2] * nrm[2]).sqrt();
+        if len < 1e-6 {
+            continue; // the flat wedges' end triangles: collinear, checked by winding above
+        }
+        let cen = [0, 1, 2].map(|k| (p[0][k] + p[1][k] + p[2][k]) / 3.0);
+        let step = |s: f64| [0, 1, 2].map(|k| cen[k] + s * 1e-4 * nrm[k] / len);
+        assert!(
+            inside(step(-1.0)) && !inside(step(1.0)),
+            "tri {:?} not outward",
+            tri.v
+        );
+        checked += 1;
+    }
+    assert!(
+        checked > 100,
+        "{checked} shell triangles checked geometrically"
+    );
+}
