@@ -4,6 +4,7 @@
 //! - `bench generate [SIZES...]`: lander generation time.
 //! - `bench topology`: connectivity build, radix vs comparison sort.
 //! - `bench composite`: deep compositing over virtual ranks.
+//! - `bench traversal [--elements N --size S ...]`: rays/s of every shell traversal.
 //! - `scaling [--bin B] [--elements N] [--ranks 1,2,4,8] [--size 1024] [--backend auto] [--weak] [--out DIR]`:
 //!   strong (or weak) scaling under mpirun, see `scaling.rs`.
 //! - `test`: the README's test command.
@@ -33,7 +34,8 @@ fn main() -> Result<()> {
                 "generate" => ("shellmarch-generate", "lander"),
                 "topology" => ("shellmarch-topology", "connectivity"),
                 "composite" => ("shellmarch-composite", "composite"),
-                other => bail!("unknown benchmark `{other}`: speed-error, generate, topology, composite"),
+                "traversal" => ("shellmarch-gpu", "traversal"),
+                other => bail!("unknown benchmark `{other}`: speed-error, generate, topology, composite, traversal"),
             };
             let mut a = vec!["bench", "-p", pkg, "--bench", bench, "--"];
             a.extend(rest);
@@ -41,6 +43,6 @@ fn main() -> Result<()> {
         }
         (Some("scaling"), _) => scaling::run(&scaling::parse(&args[1..])?),
         (Some("test"), _) => cargo(&["test", "--workspace", "--features", "shellmarch/mpi"]),
-        _ => bail!("usage: cargo xtask bench <speed-error|generate|topology|composite> [args] | cargo xtask scaling [..] | cargo xtask test"),
+        _ => bail!("usage: cargo xtask bench <speed-error|generate|topology|composite|traversal> [args] | cargo xtask scaling [..] | cargo xtask test"),
     }
 }
