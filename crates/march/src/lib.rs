@@ -308,6 +308,7 @@ pub struct SegmentResult {
     pub lost: bool,
 }
 
+#[derive(Clone, Copy)]
 struct Elem {
     t: ElemType,
     i: usize,
@@ -391,25 +392,22 @@ impl<'a> MarchCluster<'a> {
 
     /// [`MarchCluster::load`] reusing the projections of the vertices `prev` shares with `st`
     /// (a vertex's ray-centric coordinates depend only on the vertex and the ray, so the copy is
-    /// bitwise what projecting again would give; a tet-to-tet step projects one vertex).
+    /// bitwise what projecting again would give; a tet-to-tet step projects one vertex). Writes
+    /// into `out` in place (the march double-buffers its elements; no copies per step).
     #[inline]
-    fn load_after(&self, ray: &RayFrame, st: &ElemState, prev: &Elem) -> Elem {
+    fn load_after(&self, ray: &RayFrame, st: &ElemState, prev: &Elem, out: &mut Elem) {
         let (t, i) = (st.elem_type(), st.index());
         let n = t.num_vertices();
-        let mut p = [[0.0; 3]; 8];
+        out.t = t;
+        out.i = i;
+        out.n = n;
+        out.ids = st.ids;
         for k in 0..n {
             let id = st.ids[k];
-            p[k] = match prev.ids[..prev.n].iter().position(|&x| x == id) {
+            out.p[k] = match prev.ids[..prev.n].iter().position(|&x| x == id) {
                 Some(j) => prev.p[j],
                 None => ray.project(self.positions[id as usize]),
             };
-        }
-        Elem {
-            t,
-            i,
-            n,
-            ids: st.ids,
-            p,
         }
     }
 
@@ -435,7 +433,10 @@ impl<'a> MarchCluster<'a> {
             // The tet record read in place (what `reconstruct` does through a `Record` copy).
             let tet = self.compact.tets.get(ni).ok_or(())?;
             let order = self.compact.order[0].get(ni).copied().unwrap_or(0);
-            let v = shellmarch_compact::reconstruct_tet(tet, order, &fv[..n]).ok_or(())?;
+            if n != 3 {
+                return Err(());
+            }
+            let v = tet_ids(tet.vx, order, [fv[0], fv[1], fv[2]]).ok_or(())?;
             ElemState {
                 rec: nb,
                 ids: [v[0], v[1], v[2], v[3], 0, 0, 0, 0],
@@ -674,7 +675,17 @@ impl<'a> MarchCluster<'a> {
         let scalars = matches!(prm.mode, Mode::Volume { .. } | Mode::Exact)
             && self.association == Association::Point;
         let mut s_in: Option<f64> = None;
-        let mut prev: Option<Elem> = None;
+        // Two element buffers, alternating: the current element and the one before it.
+        let blank = Elem {
+            t: ElemType::Tet,
+            i: 0,
+            n: 0,
+            ids: [0; 8],
+            p: [[0.0; 3]; 8],
+        };
+        let mut bufs = [blank, blank];
+        let mut cur = 0usize;
+        let mut have_prev = false;
         loop {
             if steps >= prm.max_steps {
                 lost = true;
@@ -682,10 +693,18 @@ impl<'a> MarchCluster<'a> {
             }
             steps += 1;
             visit(&st);
-            let e = match &prev {
-                Some(p) => self.load_after(ray, &st, p),
-                None => self.load(ray, &st),
+            let (b0, b1) = bufs.split_at_mut(1);
+            let (e, p) = if cur == 0 {
+                (&mut b0[0], &b1[0])
+            } else {
+                (&mut b1[0], &b0[0])
             };
+            if have_prev {
+                self.load_after(ray, &st, p, e);
+            } else {
+                *e = self.load(ray, &st);
+            }
+            let e = &*e;
             let Some(hit) = self.exit_face_hit(&e, entry, t0) else {
                 lost = true;
                 break;
@@ -714,7 +733,8 @@ impl<'a> MarchCluster<'a> {
                 Ok(Some((next, nf))) => {
                     st = next;
                     entry = nf;
-                    prev = Some(e);
+                    cur ^= 1;
+                    have_prev = true;
                 }
                 Ok(None) => break,
                 Err(()) => {
@@ -903,6 +923,35 @@ pub fn crossing(ray: &RayFrame, p: [[f64; 3]; 3], g: [u64; 3]) -> Option<(f64, C
     Some((t, kind))
 }
 
+/// `shellmarch_compact::reconstruct_tet` for a tet record `vx` entered through face `f`, with a
+/// sorting network instead of a slice sort (the march's hottest reconstruction).
+#[inline]
+fn tet_ids(vx: u32, order: u8, f: [u32; 3]) -> Option<[u32; 4]> {
+    let [a, b, c] = f;
+    let d = vx ^ a ^ b ^ c;
+    if a == b || a == c || a == d || b == c || b == d || c == d {
+        return None;
+    }
+    let p = shellmarch_compact::TET_PERMS.get(order as usize)?;
+    let mut s = [a, b, c, d];
+    let mut cs = |i: usize, j: usize| {
+        if s[i] > s[j] {
+            s.swap(i, j);
+        }
+    };
+    cs(0, 1);
+    cs(2, 3);
+    cs(0, 2);
+    cs(1, 3);
+    cs(1, 2);
+    Some([
+        s[p[0] as usize],
+        s[p[1] as usize],
+        s[p[2] as usize],
+        s[p[3] as usize],
+    ])
+}
+
 /// Splits a quad face given by element slots with the shared diagonal rule, in slot space.
 #[inline]
 fn split_slots(s: [usize; 4], ids: &[u32; 8], gid: &[u64]) -> [[usize; 3]; 2] {
@@ -1064,6 +1113,30 @@ mod tests {
             );
         }
         assert!((ex.trans - r.trans).abs() < 1e-7);
+    }
+
+    #[test]
+    fn tet_ids_is_reconstruct_tet() {
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        let mut rnd = |m: u32| {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x % m as u64) as u32
+        };
+        let mut some = 0;
+        for _ in 0..20_000 {
+            // Small ids so that repeats (the None case) occur too.
+            let v = [rnd(12), rnd(12), rnd(12), rnd(12)];
+            let vx = v[0] ^ v[1] ^ v[2] ^ v[3] ^ (rnd(4) == 0) as u32;
+            let order = rnd(26) as u8;
+            let f = [v[rnd(4) as usize], v[1], v[2]];
+            let rec = shellmarch_compact::Tet { vx };
+            let want = shellmarch_compact::reconstruct_tet(&rec, order, &f);
+            assert_eq!(tet_ids(vx, order, f), want, "{v:?} {vx} {order} {f:?}");
+            some += want.is_some() as u32;
+        }
+        assert!(some > 1000, "the test must exercise the Some case ({some})");
     }
 
     #[test]
