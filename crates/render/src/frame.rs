@@ -29,6 +29,9 @@ pub struct FrameDiag {
 /// Segments per ray and cluster are bounded: a corrupt shell can never hang a frame.
 const MAX_SEGMENTS_PER_CLUSTER: usize = 100_000;
 
+/// Side of the square pixel tiles the CPU frame walks (rays of a tile share elements in cache).
+const TILE: usize = 8;
+
 /// Renders this rank's clusters into per-pixel fragment lists.
 pub fn render_fragments(
     clusters: &[PreparedCluster],
@@ -45,9 +48,14 @@ pub fn render_fragments(
     let rec = AtomicU64::new(0);
     let marchers: Vec<MarchCluster> = clusters.iter().map(PreparedCluster::marcher).collect();
     let t0 = std::time::Instant::now();
-    store.par_rows_mut().zip(steps.par_chunks_mut(w.max(1))).for_each(|(mut row, steps_row)| {
+    // Bands of TILE rows, walked in TILE × TILE tiles: neighbouring rays visit the same
+    // elements, so a tile's rays find them in cache (whole rows reuse the row above only after
+    // a full row of rays). Fragments go to their own pixel, so the order changes nothing.
+    store.par_rows_mut().zip(steps.par_chunks_mut(w.max(1))).chunks(TILE).for_each(|mut band| {
         let (mut n_seg, mut n_lost, mut n_rec) = (0u64, 0u64, 0u64);
-        for i in 0..cam.width {
+        for x0 in (0..cam.width).step_by(TILE) {
+        for (row, steps_row) in band.iter_mut() {
+        for i in x0..(x0 + TILE as u32).min(cam.width) {
             let d = gen.dir(i, row.y);
             let ray = RayFrame::new(gen.eye, d);
             let mut px_steps = 0u32;
@@ -139,6 +147,8 @@ pub fn render_fragments(
                 }
             }
             steps_row[i as usize] = px_steps;
+        }
+        }
         }
         segs.fetch_add(n_seg, Ordering::Relaxed);
         lost.fetch_add(n_lost, Ordering::Relaxed);
