@@ -100,6 +100,11 @@ struct MarchResult {
     t_out: f32,
     // Exits taken within rounding of a missed face (see `exit_face`).
     nudges: u32,
+    // Elements left through a neighbour found by `recover` (no exit face at all).
+    recovered: u32,
+    pad0: u32,
+    pad1: u32,
+    pad2: u32,
 }
 
 var<immediate> prm: MarchPush;
@@ -170,6 +175,10 @@ var<private> e_origin: vec3<f32>;
 var<private> e_nudge_tol: f32;
 // Exits taken that way in this segment.
 var<private> nudges: u32;
+// Lost-ray recoveries among the neighbours in this segment.
+var<private> recoveries: u32;
+// While probing candidates in `recover`: only exits by the exact test, no fallbacks.
+var<private> strict_exit: bool;
 
 // Accumulator: premultiplied colour, transmittance, additive value, samples left.
 var<private> acc_rgb: vec3<f32>;
@@ -205,6 +214,19 @@ fn project(p: vec3<f32>) -> vec3<f32> {
     );
 }
 
+// Subnormal coordinates to zero. `edge_pos` (shared.wgsl) decides exactly on normal numbers
+// and zeros, but `mant_exp` reads a subnormal as 0 while `l != r` and the perturbation's
+// `b.y != a.y` see its value: with subnormal coordinates one edge test could decide from the
+// value and another from the perturbation, no longer one consistent (perturbed) position of the
+// ray, and an element entered by the ray could then have no exit. Devices that flush
+// subnormals do this anyway, devices that keep them (lavapipe) do not: flushing here makes both
+// the same. (A ray direction with a component of ~1e-45 makes such coordinates; see
+// tests/march.rs, perturbed_f32_rays_through_edge_planes_are_not_lost.)
+fn flush_subnormal(v: vec3<f32>) -> vec3<f32> {
+    let tiny = vec3<f32>(1.17549435e-38);
+    return select(v, vec3<f32>(0.0), abs(v) < tiny);
+}
+
 // Loads the current element (t, i) whose ids are already in e_ids (reconstructed).
 fn load(t: u32, i: u32) {
     e_type = t;
@@ -219,7 +241,7 @@ fn load(t: u32, i: u32) {
         let v = e_ids[k];
         let p = position(v);
         e_rank[k] = gid_rank[v];
-        e_p[k] = project(p);
+        e_p[k] = flush_subnormal(project(p));
         far = max(far, length(e_p[k]));
         // Exact: both are f32 on the same snapped grid, close to each other.
         e_w[k] = p - e_origin;
@@ -566,16 +588,28 @@ fn exit_tri(a: u32, b: u32, c: u32) -> TriHit {
     if !ok && !(miss <= e_nudge_tol) {
         return TriHit(false, 0.0, miss);
     }
-    let wa = ed(pb, pc);
-    let wb = ed(pc, pa);
-    let wc = ed(pa, pb);
+    // Barycentric weights, clamped at 0: for a face the exact test says the ray crosses, a
+    // negative weight is rounding (the products are not exact, and may be contracted into FMAs
+    // differently by each compiler); for a near miss, it is the missed side. Clamped, t is a
+    // convex combination of the vertices' z: never outside the face's z range, however
+    // ill-conditioned (a face nearly containing the ray: s ~ 0) the weights are.
+    let wa = max(ed(pb, pc), 0.0);
+    let wb = max(ed(pc, pa), 0.0);
+    let wc = max(ed(pa, pb), 0.0);
     let s = wa + wb + wc;
+    let zmin = min(min(pa.z, pb.z), pc.z);
+    let zmax = max(max(pa.z, pb.z), pc.z);
+    // The weights' rounding is ~1e-7 of the squared edge lengths: when s is below 1e-4 of
+    // that, the face nearly contains the ray and t (rounding over rounding) could land anywhere
+    // in [zmin, zmax], also past where the ray really leaves the next elements. There the
+    // earliest point of the face is taken: never past the true crossing, so the march cannot
+    // overshoot; the chord's total is kept (the next element starts there).
+    let l2 = max(max(dot(pa - pb, pa - pb), dot(pb - pc, pb - pc)), dot(pc - pa, pc - pa));
     var t: f32;
-    if s > 0.0 {
-        t = (wa * pa.z + wb * pb.z + wc * pc.z) / s;
+    if s > 1e-4 * l2 {
+        t = clamp((wa * pa.z + wb * pb.z + wc * pc.z) / s, zmin, zmax);
     } else {
-        // Ray in the face's plane (grazing): leave at the face's farthest point.
-        t = max(max(pa.z, pb.z), pc.z);
+        t = zmin;
     }
     return TriHit(ok, t, miss);
 }
@@ -585,7 +619,9 @@ struct Exit {
     t: f32,
 }
 
-// The exit face and t, ignoring `entry`: the nearest candidate with t >= t_in − tol.
+// The exit face and t, ignoring `entry`: the nearest candidate with t >= t_in − tol; failing
+// that, the exit by the exact test with the largest t behind t_in (its t is rounding: a face
+// nearly containing the ray), counted in `nudges`.
 //
 // When no face passes (the f32 ray misses the element by a rounding error: a segment whose entry
 // face was found with other arithmetic — the f64 CPU traversal, another ray-triangle test — for
@@ -596,6 +632,8 @@ fn exit_face(entry: u32, t_in: f32) -> Exit {
     var best = Exit(NONE, 0.0);
     var near = Exit(NONE, 0.0);
     var near_miss = 0.0;
+    // A face the ray leaves through by the exact test whose (rounded) t is behind t_in − tol.
+    var back = Exit(NONE, 0.0);
     // The CPU's 1e-12 relative tolerance, at f32 resolution.
     let tol = 1e-6 * (abs(t_in) + 1.0);
     let nf = num_faces(e_type);
@@ -632,6 +670,9 @@ fn exit_face(entry: u32, t_in: f32) -> Exit {
         }
         for (var h = 0u; h < 2u; h++) {
             let hit = hits[h];
+            if hit.ok && hit.t < t_in - tol && (back.face == NONE || hit.t > back.t) {
+                back = Exit(f, hit.t);
+            }
             if hit.t >= t_in - tol {
                 if hit.ok && (best.face == NONE || hit.t < best.t) {
                     best = Exit(f, hit.t);
@@ -642,6 +683,14 @@ fn exit_face(entry: u32, t_in: f32) -> Exit {
                 }
             }
         }
+    }
+    if strict_exit {
+        return best;
+    }
+    if best.face == NONE && back.face != NONE {
+        // Only exits behind t_in: t is rounding there (the march clamps it to t_in).
+        nudges += 1u;
+        return back;
     }
     if best.face == NONE && near.face != NONE {
         nudges += 1u;
@@ -930,6 +979,149 @@ fn integrate(t0: f32, t1: f32) -> bool {
     return true;
 }
 
+// ---- lost-ray recovery among the neighbours ----
+
+// The face (of the loaded element) through which the ray enters it, by the exact test on the
+// reversed triangles, with the largest t <= t_max; NONE if none.
+fn entry_face_upto(t_max: f32) -> Exit {
+    var best = Exit(NONE, 0.0);
+    let nf = num_faces(e_type);
+    for (var f = 0u; f < 6u; f++) {
+        if f >= nf {
+            break;
+        }
+        let s = face_slots(e_type, f);
+        var hits: array<TriHit, 2>;
+        hits[1] = TriHit(false, 0.0, 3.0e38);
+        if s.w == 255u {
+            hits[0] = exit_tri(s.x, s.z, s.y);
+        } else {
+            var q = array<u32, 4>(s.x, s.y, s.z, s.w);
+            var k = 0u;
+            for (var j = 1u; j < 4u; j++) {
+                if e_rank[q[j]] < e_rank[q[k]] {
+                    k = j;
+                }
+            }
+            let qa = q[k];
+            let qb = q[(k + 1u) & 3u];
+            let qc = q[(k + 2u) & 3u];
+            let qd = q[(k + 3u) & 3u];
+            hits[0] = exit_tri(qa, qc, qb);
+            hits[1] = exit_tri(qa, qd, qc);
+        }
+        for (var h = 0u; h < 2u; h++) {
+            let hit = hits[h];
+            if hit.ok && hit.t <= t_max && (best.face == NONE || hit.t > best.t) {
+                best = Exit(f, hit.t);
+            }
+        }
+    }
+    return best;
+}
+
+// Is the loaded element one the ray really crosses at t0 (an entry by the exact test at or
+// before t0 + slack, an exit by the exact test at or after t0 − tol)? Returns its entry face.
+fn crosses_at(t0: f32) -> u32 {
+    let tol = 1e-6 * (abs(t0) + 1.0);
+    let en = entry_face_upto(t0 + 64.0 * tol);
+    if en.face == NONE {
+        return NONE;
+    }
+    strict_exit = true;
+    let ex = exit_face(en.face, t0);
+    strict_exit = false;
+    if ex.face == NONE || ex.t < t0 - tol {
+        return NONE;
+    }
+    return en.face;
+}
+
+// The march found no exit in element (t, i) (ids in e_ids) at t0, not even within rounding:
+// the f32 ray does not cross it (it was handed an entry found with other arithmetic, or a
+// rounding decision sent it here). Looks among the element's face neighbours and theirs (two
+// rings, at most 6 + 36 elements), skipping `avoid` (the element it came from), for one the ray
+// crosses at t0; on success that element is loaded (e_*), and its packed record and entry face
+// are returned; else (NONE, NONE).
+fn recover(t: u32, i: u32, t0: f32, avoid: u32) -> vec2<u32> {
+    var ids0: array<u32, 8>;
+    for (var k = 0u; k < 8u; k++) {
+        ids0[k] = e_ids[k];
+    }
+    let here = (i << 2u) | t;
+    let nf0 = num_faces(t);
+    for (var ring = 0u; ring < 2u; ring++) {
+        for (var f0 = 0u; f0 < 6u; f0++) {
+            if f0 >= nf0 {
+                break;
+            }
+            let nb = neighbors[prm.nb_base[t] + i * nf0 + f0];
+            if nb == NONE || nb == avoid {
+                continue;
+            }
+            let nt = nb & 3u;
+            let ni = nb >> 2u;
+            if ni >= prm.elem_count[nt] {
+                continue;
+            }
+            let s0 = face_slots(t, f0);
+            let quad0 = s0.w != 255u;
+            var fv0 = vec4<u32>(ids0[s0.x], ids0[s0.y], ids0[s0.z], NONE);
+            if quad0 {
+                fv0.w = ids0[s0.w];
+            }
+            if !reconstruct(nt, ni, fv0, select(3u, 4u, quad0)) {
+                continue;
+            }
+            var ids1: array<u32, 8>;
+            for (var k = 0u; k < 8u; k++) {
+                ids1[k] = r_ids[k];
+            }
+            if ring == 0u {
+                accept();
+                load(nt, ni);
+                let en = crosses_at(t0);
+                if en != NONE {
+                    return vec2<u32>(nb, en);
+                }
+                continue;
+            }
+            // Ring 2: the neighbours of nb.
+            let nf1 = num_faces(nt);
+            for (var f1 = 0u; f1 < 6u; f1++) {
+                if f1 >= nf1 {
+                    break;
+                }
+                let nb2 = neighbors[prm.nb_base[nt] + ni * nf1 + f1];
+                if nb2 == NONE || nb2 == avoid || nb2 == here {
+                    continue;
+                }
+                let mt = nb2 & 3u;
+                let mi = nb2 >> 2u;
+                if mi >= prm.elem_count[mt] {
+                    continue;
+                }
+                let s1 = face_slots(nt, f1);
+                let quad1 = s1.w != 255u;
+                var fv1 = vec4<u32>(ids1[s1.x], ids1[s1.y], ids1[s1.z], NONE);
+                if quad1 {
+                    fv1.w = ids1[s1.w];
+                }
+                if !reconstruct(mt, mi, fv1, select(3u, 4u, quad1)) {
+                    continue;
+                }
+                accept();
+                load(mt, mi);
+                let en = crosses_at(t0);
+                if en != NONE {
+                    return vec2<u32>(nb2, en);
+                }
+            }
+        }
+    }
+    return vec2<u32>(NONE, NONE);
+}
+
 // ---- exact mode (crates/march/src/lib.rs, `integrate` and `exact_linear`) ----
 //
 // The chord [t0, t1) of the element is integrated without dt: in a tet (point field) or any
@@ -1134,7 +1326,7 @@ fn finish(idx: u32, sg: Segment, steps: u32, lost: u32, t_out: f32) {
         rgba = vec4<f32>(acc_value, acc_value, acc_value, 0.0);
     }
     out_fragments[idx] = Fragment(rgba, sg.t_in, sg.cluster, 0u, 0u);
-    out_results[idx] = MarchResult(steps, lost, t_out, nudges);
+    out_results[idx] = MarchResult(steps, lost, t_out, nudges, recoveries, 0u, 0u, 0u);
 }
 
 @compute @workgroup_size(64)
@@ -1153,6 +1345,7 @@ fn main(
     acc_value = 0.0;
     samples_left = prm.max_samples;
     nudges = 0u;
+    recoveries = 0u;
 
     var t = sg.rec & 3u;
     var i = sg.rec >> 2u;
@@ -1202,6 +1395,9 @@ fn main(
 
     var steps = 0u;
     var lost = 0u;
+    // The element the march came from (never a recovery's target).
+    var prev = NONE;
+    strict_exit = false;
     loop {
         if steps >= prm.max_steps {
             lost = LOST_STEP_LIMIT;
@@ -1209,10 +1405,24 @@ fn main(
         }
         steps += 1u;
         load(t, i);
-        let ex = exit_face(entry, t0);
+        var ex = exit_face(entry, t0);
         if ex.face == NONE {
-            lost = LOST_NO_EXIT;
-            break;
+            // Not crossed by the f32 ray: go on in a neighbour it does cross, if any.
+            let r = recover(t, i, t0, prev);
+            if r.x == NONE {
+                lost = LOST_NO_EXIT;
+                break;
+            }
+            recoveries += 1u;
+            t = r.x & 3u;
+            i = r.x >> 2u;
+            entry = r.y;
+            // `recover` left that element loaded.
+            ex = exit_face(entry, t0);
+            if ex.face == NONE {
+                lost = LOST_NO_EXIT;
+                break;
+            }
         }
         let t1 = max(ex.t, t0);
         if !integrate(t0, t1) {
@@ -1250,6 +1460,7 @@ fn main(
             break;
         }
         accept();
+        prev = (i << 2u) | t;
         t = nt;
         i = ni;
         entry = nf;

@@ -142,7 +142,7 @@ pub struct MarchPush {
 const _: () = assert!(size_of::<MarchPush>() == 128);
 const _: () = assert!(core::mem::offset_of!(MarchPush, rec_base) == 64);
 
-/// Per-segment diagnostics written by the shader (WGSL `MarchResult`, 16 bytes).
+/// Per-segment diagnostics written by the shader (WGSL `MarchResult`, 32 bytes).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
 pub struct MarchResult {
@@ -156,8 +156,12 @@ pub struct MarchResult {
     /// other arithmetic than the marcher's, e.g. the f64 CPU traversal, for a ray through a
     /// shell edge or vertex); the walk goes on around the edge.
     pub nudges: u32,
+    /// Elements where no exit was found (not even within rounding) and the march went on in a
+    /// neighbour the ray does cross (see the shader's `recover`).
+    pub recovered: u32,
+    pub pad: [u32; 3],
 }
-const _: () = assert!(size_of::<MarchResult>() == 16);
+const _: () = assert!(size_of::<MarchResult>() == 32);
 
 /// One cluster's marching data on the device.
 ///
@@ -472,6 +476,8 @@ pub struct MarchOutput {
     pub t_out: Vec<f32>,
     /// Per segment, exits taken within rounding of a missed face (see [`MarchResult::nudges`]).
     pub nudges: Vec<u32>,
+    /// Per segment, lost-ray recoveries among the neighbours (see [`MarchResult::recovered`]).
+    pub recovered: Vec<u32>,
     /// The march dispatch (without uploads and downloads).
     pub timing: Option<Timing>,
 }
@@ -638,6 +644,7 @@ impl Marcher {
             lost: res.iter().map(|r| r.lost).collect(),
             t_out: res.iter().map(|r| r.t_out).collect(),
             nudges: res.iter().map(|r| r.nudges).collect(),
+            recovered: res.iter().map(|r| r.recovered).collect(),
             timing: Some(timing),
         })
     }

@@ -1019,3 +1019,218 @@ fn exact_hard_cases() {
         );
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// f32 rays that differ from the f64 rays by an ulp (the H100 failure's configuration)
+
+fn ulp_step(x: f32, k: i32) -> f32 {
+    let mut y = x;
+    for _ in 0..k.unsigned_abs() {
+        y = if k > 0 { y.next_up() } else { y.next_down() };
+    }
+    y
+}
+
+/// The configuration of the GPU-marcher failure seen on an NVIDIA H100 (axis-x camera on the
+/// unit cube, 1 of 225 segments lost with "no exit"): entries found by the f64 CPU traversal,
+/// marched by the f32 marcher with a ray that is not the f64 ray rounded the way lavapipe rounds
+/// it. Here every f32 direction component is moved by −1, 0 or +1 ulp (27 variants per camera),
+/// which covers any ≤ 1-ulp difference in the direction and, through it, in the ray-centric
+/// basis a GPU computes (FMA contraction, reciprocal precision). Cameras: axis x and axis z
+/// (centre row and column in planes of mesh edges, the centre ray along edges through
+/// vertices), and one along the cube's diagonal (rays through vertices). Asserted: no segment is
+/// lost, path lengths equal the slab chord to 1e-5 (as in the unperturbed test); nudged and
+/// recovered segments are counted and reported.
+#[test]
+fn perturbed_f32_rays_through_edge_planes_are_not_lost() {
+    let Some((ctx, m)) = gpu("perturbed_f32_rays_through_edge_planes_are_not_lost") else {
+        return;
+    };
+    let cube = [0.0, 0.0, 0.0, 1.0, 1.0, 1.0];
+    let cams = [
+        (
+            "axis x",
+            Pinhole::new(
+                [3.0, 0.5, 0.5],
+                [0.5, 0.5, 0.5],
+                [0.0, 0.0, 1.0],
+                25.0,
+                15,
+                15,
+            ),
+        ),
+        (
+            "axis z",
+            Pinhole::new(
+                [0.5, 0.5, -2.0],
+                [0.5, 0.5, 0.5],
+                [0.0, 1.0, 0.0],
+                30.0,
+                17,
+                17,
+            ),
+        ),
+        (
+            "diagonal",
+            Pinhole::new(
+                [2.5, 2.5, 2.5],
+                [0.5, 0.5, 0.5],
+                [0.0, 0.0, 1.0],
+                30.0,
+                15,
+                15,
+            ),
+        ),
+    ];
+    for name in ["unit_cube_tets", "single_hex"] {
+        let sc = Scene::new(hard_case(name).unwrap(), "linear");
+        let gc = sc.upload(ctx);
+        let prm = params(Mode::PathLength, unit_tf());
+        let gp = GpuMarchParams::new(&prm).unwrap();
+        for (cname, cam) in &cams {
+            let segs = sc.segments(cam);
+            let (gs, origins) = gpu_segments(&segs);
+            let (mut lost_n, mut nudged, mut recovered, mut worst) = (0, 0, 0, 0.0f64);
+            for v in 0..27 {
+                let k = [v % 3 - 1, (v / 3) % 3 - 1, v / 9 - 1];
+                let mut gcam = cam.gpu();
+                for d in &mut gcam.dirs {
+                    for c in 0..3 {
+                        d[c] = ulp_step(d[c], k[c]);
+                    }
+                }
+                let out = m
+                    .march_with_origins(ctx, &gc, &gs, &origins, &gcam, &gp)
+                    .expect("march");
+                for (q, s) in segs.iter().enumerate() {
+                    if out.lost[q] != 0 {
+                        lost_n += 1;
+                        log(format!(
+                            "{name} {cname} variant {k:?}: segment {q} (pixel {}) lost ({}) after \
+                             {} steps at t {} (t_in {}, t_exit {})",
+                            s.pixel, out.lost[q], out.steps[q], out.t_out[q], s.t_in, s.t_exit
+                        ));
+                        continue;
+                    }
+                    nudged += (out.nudges[q] > 0) as usize;
+                    recovered += (out.recovered[q] > 0) as usize;
+                    let want = slab_chord(&cube, cam.eye, s.ray.d);
+                    let d = (out.fragments[q].rgba[0] as f64 - want).abs();
+                    worst = worst.max(d);
+                }
+            }
+            log(format!(
+                "perturbed {name} {cname}: 27 × {} segments, lost {lost_n}, nudged {nudged}, \
+                 recovered {recovered}, max |chord − analytic| {worst:.2e}",
+                segs.len()
+            ));
+            assert_eq!(lost_n, 0, "{name} {cname}: lost segments");
+            assert!(worst <= 1e-5, "{name} {cname}: chord error {worst}");
+        }
+    }
+}
+
+/// Lost-ray recovery among the neighbours: every segment's entry is replaced by a shell face of
+/// an element the ray does not cross at all (a face neighbour of the true entry element, or a
+/// neighbour of one, chosen with the CPU marcher's visit list), so the march finds no exit in
+/// it, not even within rounding of a face. The shader must recover: find, among that element's
+/// face neighbours and theirs, the element the f32 ray crosses at t_in, and march on from there.
+/// Asserted: no segment lost, path lengths equal the slab chord to 1e-5, and the recoveries are
+/// counted (≥ 1 in every segment the nudge did not already catch, and in most segments).
+#[test]
+fn lost_rays_are_recovered_among_neighbours() {
+    let Some((ctx, m)) = gpu("lost_rays_are_recovered_among_neighbours") else {
+        return;
+    };
+    let cube = [0.0, 0.0, 0.0, 1.0, 1.0, 1.0];
+    let sc = Scene::new(hard_case("unit_cube_tets").unwrap(), "linear");
+    let gc = sc.upload(ctx);
+    let cam = Pinhole::framing(&cube, 24, 20);
+    let segs = sc.segments(&cam);
+    let prm = params(Mode::PathLength, unit_tf());
+    let mc = sc.marcher();
+    let rows = &gc.shell_faces().rows;
+    let mut moved = Vec::new();
+    let mut kept = Vec::new();
+    for s in &segs {
+        let mut visited = std::collections::HashSet::new();
+        let (st, face) = mc.shell_entry(s.tri).unwrap();
+        mc.march_visit(&s.ray, st, face, s.t_in, &prm, |e| {
+            visited.insert(e.rec);
+        });
+        // Candidates: neighbours and their neighbours of the entry element, not crossed, with
+        // a shell face.
+        let (t, i) = shellmarch_topology::unpack(s.rec);
+        let mut cand = Vec::new();
+        for f in 0..t.num_faces() {
+            let nb = sc.topo.conn.neighbor(t, i as usize, f);
+            if nb == shellmarch_mesh::FACE_NONE {
+                continue;
+            }
+            cand.push(nb);
+            let (nt, ni) = shellmarch_topology::unpack(nb);
+            for g in 0..nt.num_faces() {
+                let nb2 = sc.topo.conn.neighbor(nt, ni as usize, g);
+                if nb2 != shellmarch_mesh::FACE_NONE {
+                    cand.push(nb2);
+                }
+            }
+        }
+        let w = cand.into_iter().find_map(|w| {
+            if visited.contains(&w) {
+                return None;
+            }
+            rows.iter().find(|r| r[0] == w).map(|r| (r[0], r[1]))
+        });
+        if let Some((rec, face)) = w {
+            let mut g = gpu_segments(std::slice::from_ref(s)).0[0];
+            g.rec = rec;
+            g.face = face;
+            moved.push(g);
+            kept.push(*s);
+        }
+    }
+    assert!(
+        moved.len() * 2 > segs.len(),
+        "only {} of {} segments could be moved",
+        moved.len(),
+        segs.len()
+    );
+    let out = m
+        .march(
+            ctx,
+            &gc,
+            &moved,
+            &cam.gpu(),
+            &GpuMarchParams::new(&prm).unwrap(),
+        )
+        .expect("march");
+    let (mut recovered, mut nudged_only, mut worst) = (0, 0, 0.0f64);
+    for (k, s) in kept.iter().enumerate() {
+        assert_eq!(out.lost[k], 0, "segment {k} (pixel {}) lost", s.pixel);
+        let want = slab_chord(&cube, cam.eye, s.ray.d);
+        let d = (out.fragments[k].rgba[0] as f64 - want).abs();
+        worst = worst.max(d);
+        assert!(
+            d <= 1e-5,
+            "pixel {}: chord {} vs {want}",
+            s.pixel,
+            out.fragments[k].rgba[0]
+        );
+        if out.recovered[k] > 0 {
+            recovered += 1;
+        } else {
+            assert!(
+                out.nudges[k] > 0,
+                "segment {k}: neither recovered nor nudged"
+            );
+            nudged_only += 1;
+        }
+    }
+    log(format!(
+        "wrong entries: {} segments, recovered {recovered}, caught by the nudge only \
+         {nudged_only}, max |chord − analytic| {worst:.2e}",
+        kept.len()
+    ));
+    assert!(recovered * 2 > kept.len(), "recovered only {recovered}");
+}
