@@ -145,6 +145,8 @@ fn main() {
                 psnr(&img, &reference),
             ));
         }
+        let (t, img) = run("mode = \"exact\"\nbackend = \"vulkan\"");
+        rows.push(("vulkan exact".into(), t, psnr(&img, &reference)));
     }
     let mut csv = String::from("variant,frame_s,psnr_db\n");
     println!("{:<40} {:>10} {:>10}", "variant", "frame s", "PSNR dB");
@@ -185,7 +187,7 @@ fn plot(rows: &[(String, f64, f64)], path: &Path) {
         let fx =
             ((r.1.ln() - tmin.ln()) / (tmax.ln() - tmin.ln()).max(1e-9)) * (w - 70) as f64 + 50.0;
         let fy = (h - 40) as f64 - ((r.2 - pmin) / (pmax - pmin).max(1e-9)) * (h - 60) as f64;
-        let c = if r.0.starts_with("exact") {
+        let c = if r.0.contains("exact") {
             [200, 30, 30]
         } else if r.0.contains("F_max") {
             [30, 140, 30]
