@@ -11,7 +11,8 @@
 // hit comes back to the shader as a candidate. Each candidate is re-decided with the exact
 // crossing test (shellmarch_march::crossing in f32 with global-id ranks, shared.wgsl's edge_pos)
 // on the candidate triangle and its three edge neighbours (a ray through a shell edge is owned by
-// exactly one of the two triangles). A candidate that yields a better exact crossing is confirmed
+// exactly one of the two triangles; a neighbour's crossing counts only within slack of the
+// candidate's own t). A candidate that yields a better exact crossing is confirmed
 // (rayQueryConfirmIntersection), so farther candidates are pruned. A candidate with no exact owner
 // among those four is remembered as a hardware-only crossing when its plane t lies in the wanted
 // range (a vertex whose owner is not an edge neighbour, as the RT pipeline does); it wins only if
@@ -94,10 +95,11 @@ fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
     var d = r.d;
     var tmin = max(t_lo - slack(t_lo), 0.0);
     var tmax = INF;
+    var t_o = 0.0;
     if mode == KIND_ENTRY {
         best.t = -INF;
         hw.t = -INF;
-        let t_o = t_hi + slack(t_hi);
+        t_o = t_hi + slack(t_hi);
         o = r.o + r.d * t_o;
         d = -r.d;
         tmin = 0.0;
@@ -125,6 +127,13 @@ fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
             continue;
         }
         let p = cand.primitive_index;
+        // The candidate's ray parameter along r: the edge neighbours only decide who owns THIS
+        // crossing, so their exact crossings count only near it (a sliver neighbour may be
+        // crossed much farther on; confirming this candidate would then prune nearer ones).
+        var hw_t = cand.t;
+        if mode == KIND_ENTRY {
+            hw_t = t_o - cand.t;
+        }
         var improved = false;
         for (var j = 0u; j < 4u; j++) {
             var k = p;
@@ -136,7 +145,7 @@ fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
             }
             let tri = tris[k];
             let c = crossing(r, tri);
-            if c.kind == mode && better(best, c.t, tri.shell, mode, t_lo, t_hi) {
+            if c.kind == mode && abs(c.t - hw_t) <= slack(hw_t) && better(best, c.t, tri.shell, mode, t_lo, t_hi) {
                 best = Best(c.t, k, tri.shell);
                 improved = true;
             }

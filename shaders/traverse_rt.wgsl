@@ -8,7 +8,10 @@
 // The hardware triangle test does not follow shellmarch's tie rule, so the raygen re-decides
 // every hardware hit with the exact crossing test of traverse_bvh.wgsl (shellmarch_march::crossing
 // in f32 with global-id ranks), on the hit triangle and its three edge neighbours (a ray through a
-// shell edge is owned by exactly one of the two triangles). A hit whose triangles the exact test
+// shell edge is owned by exactly one of the two triangles); a neighbour's crossing counts only
+// within slack of the hit's own t (a sliver neighbour can be crossed far beyond the hit, past
+// nearer crossings not reported yet: the interleaved lander of tests/path_length_offset.rs lost
+// a segment that way). A hit whose triangles the exact test
 // all reject is skipped when its plane t is outside the wanted range (e.g. the previous exit found
 // again), and accepted as is otherwise (a ray through a vertex whose owner is not an edge
 // neighbour): counts then follow the hardware, rec/face may differ from the compute walk.
@@ -144,6 +147,13 @@ fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
         if h.prim >= tp.tri_count {
             break;
         }
+        // The hardware hit's ray parameter along r: the edge neighbours only decide who owns
+        // THIS crossing, so their exact crossings count only near it (a sliver neighbour may be
+        // crossed much farther on, past crossings the hardware has not reported yet).
+        var hw_t = h.t;
+        if mode == KIND_ENTRY {
+            hw_t = t_o - h.t;
+        }
         for (var j = 0u; j < 4u; j++) {
             var k = h.prim;
             if j > 0u {
@@ -154,7 +164,7 @@ fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
             }
             let tri = tris[k];
             let c = crossing(r, tri);
-            if c.kind == mode && better(best, c.t, tri.shell, mode, t_lo, t_hi) {
+            if c.kind == mode && abs(c.t - hw_t) <= slack(hw_t) && better(best, c.t, tri.shell, mode, t_lo, t_hi) {
                 best = Best(c.t, k, tri.shell);
             }
         }
