@@ -28,13 +28,25 @@ fn main() {
         let c = synth::tet_block_of(n);
         let gen = t.elapsed().as_secs_f64();
         let ne = c.elements.tets.len();
-        let sorts = [FaceSort::Radix, FaceSort::RadixLsd, FaceSort::Comparison];
+        let sorts = [
+            FaceSort::Bucket,
+            FaceSort::Radix,
+            FaceSort::RadixLsd,
+            FaceSort::Comparison,
+        ];
         let mut reference = None;
         let mut best: Vec<Option<shellmarch_topology::TopologyReport>> = vec![None; sorts.len()];
         // Round-robin over the sorts so that load from elsewhere hits them alike; best of REPS.
         for _ in 0..reps {
             for (k, &sort) in sorts.iter().enumerate() {
-                let topo = build_with(&c, &BuildParams { sort }).unwrap();
+                let topo = build_with(
+                    &c,
+                    &BuildParams {
+                        sort,
+                        bucket_bits: 0,
+                    },
+                )
+                .unwrap();
                 match &reference {
                     None => reference = Some((topo.conn.neighbors.clone(), topo.shell.tris.len())),
                     Some((nb, st)) => {
@@ -92,15 +104,10 @@ fn main() {
             let ne = c.elements.total();
             let best = (0..reps)
                 .map(|_| {
-                    build_with(
-                        c,
-                        &BuildParams {
-                            sort: FaceSort::Radix,
-                        },
-                    )
-                    .unwrap()
-                    .report
-                    .seconds
+                    build_with(c, &BuildParams::default())
+                        .unwrap()
+                        .report
+                        .seconds
                 })
                 .fold(f64::INFINITY, f64::min);
             println!(

@@ -14,16 +14,19 @@
 //! ## Connectivity
 //! One `u32` per element face, faces in VTK order ([`ElemType::faces`]):
 //! `neighbors[base[t] + i·t.num_faces() + f]` is the record across face `f` of element `i` of
-//! type `t`, or [`FACE_NONE`]. Faces are keyed by their sorted local vertex ids, packed with as
-//! few bits per id as the cluster's vertex count needs and, below them, the face's slot, into one
-//! `u128` (a 24-byte item when that does not fit), so one integer order is "by vertex set, then
-//! by slot" and the result is deterministic. Triangles and quads are sorted separately and equal
-//! keys matched pairwise. The default sort ([`FaceSort::Radix`]) is a single MSD counting pass on
-//! the key's top bits — the face's smallest vertex id, about one bucket per vertex — followed by
-//! tiny in-cache sorts of each bucket; on the 2-core development box it sorts 10 M tets' 40 M
-//! triangle keys in 0.96 s against 1.95 s for rayon's `par_sort_unstable`
-//! ([`FaceSort::Comparison`]) and 4.2 s for a full 8-bit LSD
-//! radix sort ([`FaceSort::RadixLsd`]); whole build 2.3 s vs 3.3 s (`benches/connectivity.rs`).
+//! type `t`, or [`FACE_NONE`]. Triangles and quads are matched separately. The default
+//! ([`FaceSort::Bucket`]) never materialises face keys for the whole cluster: a counting sort
+//! buckets the faces' 4-byte slots by their smallest vertex id (two sweeps over the elements:
+//! histogram per thread, then scatter), and each bucket — a vertex's few faces — has its faces'
+//! sorted vertex ids read back from the elements, packed into the narrowest integer that holds
+//! them and the face's rank in the bucket (`u64` for triangles of clusters below 2²¹ vertices
+//! or so, else `u128`), sorted in cache and matched on the spot; every slot is written once, so
+//! the table needs no initial fill. Keys are ordered "by vertex set, then by slot", so the
+//! result is deterministic and equal to the packed-item sorts kept for comparison
+//! ([`FaceSort::Radix`]: faces keyed by their sorted local ids in one `u128` with the slot, an
+//! MSD counting pass on the top bits and tiny bucket sorts; [`FaceSort::RadixLsd`];
+//! [`FaceSort::Comparison`], rayon's `par_sort_unstable`). Measured rates are in
+//! `docs/performance.md` (issue 4).
 //!
 //! Problems are **reported, not repaired** ([`TopologyReport`]); the faces involved keep
 //! [`FACE_NONE`] and therefore also appear in the shell:
@@ -132,6 +135,73 @@ impl Connectivity {
     pub fn locate(&self, slot: usize) -> (ElemType, usize, usize) {
         locate(&self.base, slot)
     }
+}
+
+/// Calls `f(slot, smallest vertex)` for every face listed in `types` of the elements in
+/// `piece` (type, element range), in slot order.
+#[inline]
+fn each_face(
+    els: &Elements,
+    base: &[usize; 4],
+    types: &[(ElemType, Vec<usize>)],
+    piece: &[(ElemType, usize, usize)],
+    mut f: impl FnMut(u32, u32),
+) {
+    for &(t, a, b) in piece {
+        let fl = &types.iter().find(|x| x.0 == t).unwrap().1;
+        let nf = t.num_faces();
+        let faces = t.faces();
+        let bt = base[t as usize];
+        match t {
+            // The hot case, with the element's vertices in a fixed-size array.
+            ElemType::Tet if fl.len() == 4 => {
+                for (i, v) in els.tets[a..b].iter().enumerate() {
+                    let s = (bt + (a + i) * 4) as u32;
+                    let [v0, v1, v2, v3] = *v;
+                    // TET_FACES: (0,1,3) (1,2,3) (2,0,3) (0,2,1).
+                    let m01 = v0.min(v1);
+                    let m23 = v2.min(v3);
+                    f(s, m01.min(v3));
+                    f(s + 1, v1.min(m23));
+                    f(s + 2, m23.min(v0));
+                    f(s + 3, m01.min(v2));
+                }
+            }
+            _ => {
+                for i in a..b {
+                    let v = els.vertices(t, i);
+                    for &k in fl {
+                        let mut mn = u32::MAX;
+                        for &q in faces[k] {
+                            mn = mn.min(v[q as usize]);
+                        }
+                        f((bt + i * nf + k) as u32, mn);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// [`locate`] with the divisions by the (constant) face count of each type.
+#[inline]
+fn locate_fast(base: &[usize; 4], slot: usize) -> (ElemType, usize, usize) {
+    let t = if slot >= base[3] {
+        ElemType::Hex
+    } else if slot >= base[2] {
+        ElemType::Wedge
+    } else if slot >= base[1] {
+        ElemType::Pyramid
+    } else {
+        ElemType::Tet
+    };
+    let r = slot - base[t as usize];
+    let (i, f) = match t {
+        ElemType::Tet => (r / 4, r % 4),
+        ElemType::Pyramid | ElemType::Wedge => (r / 5, r % 5),
+        ElemType::Hex => (r / 6, r % 6),
+    };
+    (t, i, f)
 }
 
 fn locate(base: &[usize; 4], slot: usize) -> (ElemType, usize, usize) {
@@ -317,9 +387,14 @@ pub enum TopologyError {
 /// How faces are sorted.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum FaceSort {
-    /// One MSD counting pass on the top key bits (≈ the face's smallest vertex), then a
-    /// comparison sort inside each small bucket (default; fastest measured).
+    /// Faces bucketed by their smallest vertex id with a counting sort that moves only the
+    /// 4-byte face slot; each bucket's keys are then rebuilt from the elements, sorted in cache
+    /// and matched on the spot (default; fastest measured). Falls back to [`FaceSort::Radix`]
+    /// when a cluster has 2³² or more faces.
     #[default]
+    Bucket,
+    /// One MSD counting pass on the top key bits (≈ the face's smallest vertex) of packed
+    /// 16/24-byte face items, then a comparison sort inside each small bucket.
     Radix,
     /// Parallel LSD radix sort over the key bits only, 8 bits per pass, constant passes skipped.
     RadixLsd,
@@ -331,22 +406,34 @@ pub enum FaceSort {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct BuildParams {
     pub sort: FaceSort,
+    /// [`FaceSort::Bucket`]: at most 2^this buckets (0 = the default, 22); faces are bucketed
+    /// by `smallest vertex >> (vertex bits − this)`. Small values exercise shared buckets.
+    pub bucket_bits: u32,
 }
 
 impl BuildParams {
+    pub const fn bucket() -> Self {
+        BuildParams {
+            sort: FaceSort::Bucket,
+            bucket_bits: 0,
+        }
+    }
     pub const fn radix() -> Self {
         BuildParams {
             sort: FaceSort::Radix,
+            bucket_bits: 0,
         }
     }
     pub const fn radix_lsd() -> Self {
         BuildParams {
             sort: FaceSort::RadixLsd,
+            bucket_bits: 0,
         }
     }
     pub const fn comparison() -> Self {
         BuildParams {
             sort: FaceSort::Comparison,
+            bucket_bits: 0,
         }
     }
 }
@@ -367,7 +454,14 @@ pub fn build_with(cluster: &Cluster, params: &BuildParams) -> Result<Topology, T
         base[t as usize] = total;
         total += els.count(t) * t.num_faces();
     }
-    let mut neighbors = vec![FACE_NONE; total];
+    let bucketed = params.sort == FaceSort::Bucket && total < u32::MAX as usize;
+    // The bucketed path writes every slot exactly once (FACE_NONE where unmatched); the others
+    // write matched pairs only.
+    let mut neighbors: Vec<u32> = if bucketed {
+        Vec::with_capacity(total)
+    } else {
+        vec![FACE_NONE; total]
+    };
     let nverts = cluster.positions.len();
     let vbits = bits_for(nverts.saturating_sub(1) as u64);
     let fbits = bits_for(total.saturating_sub(1) as u64);
@@ -378,30 +472,19 @@ pub fn build_with(cluster: &Cluster, params: &BuildParams) -> Result<Topology, T
         els,
         base: &base,
         sort: params.sort,
+        bucket_bits: params.bucket_bits,
     };
     let out = SharedMut(neighbors.as_mut_ptr());
     // Triangles, then quads (the quads' non-conforming check looks up unmatched triangles).
-    let tris = if 3 * vbits + fbits <= 128 {
-        ctx.run(
-            &Narrow { vbits, fbits, m: 3 },
-            3,
-            out,
-            &mut found,
-            &mut phases,
-        )
+    let (tris, quads) = if bucketed {
+        let tris = ctx.run_bucketed(3, nverts, out, &mut found, &mut phases);
+        let quads = ctx.run_bucketed(4, nverts, out, &mut found, &mut phases);
+        // SAFETY: `run_bucketed` wrote every slot in 0..total (each face has 3 or 4 vertices,
+        // and every face of that size went through exactly one bucket).
+        unsafe { neighbors.set_len(total) };
+        (tris, quads)
     } else {
-        ctx.run(&Wide { m: 3 }, 3, out, &mut found, &mut phases)
-    };
-    let quads = if 4 * vbits + fbits <= 128 {
-        ctx.run(
-            &Narrow { vbits, fbits, m: 4 },
-            4,
-            out,
-            &mut found,
-            &mut phases,
-        )
-    } else {
-        ctx.run(&Wide { m: 4 }, 4, out, &mut found, &mut phases)
+        ctx.run_sorted(vbits, fbits, out, &mut found, &mut phases)
     };
     let tm = Instant::now();
     found.nonconforming = nonconforming(els, &base, &tris, &quads);
@@ -411,7 +494,12 @@ pub fn build_with(cluster: &Cluster, params: &BuildParams) -> Result<Topology, T
     let shell = build_shell(cluster, &base, &neighbors);
     phases.shell = ts.elapsed().as_secs_f64();
 
-    let shell_faces = neighbors.iter().filter(|&&r| r == FACE_NONE).count();
+    // Every face not in a pair keeps FACE_NONE.
+    let shell_faces = total - 2 * found.pairs;
+    debug_assert_eq!(
+        shell_faces,
+        neighbors.iter().filter(|&&r| r == FACE_NONE).count()
+    );
     found.degenerate.sort_unstable();
     let degenerate_faces = found
         .degenerate
@@ -437,6 +525,33 @@ pub fn build_with(cluster: &Cluster, params: &BuildParams) -> Result<Topology, T
         shell,
         report,
     })
+}
+
+impl Ctx<'_> {
+    /// The packed-item paths ([`FaceSort::Radix`], [`FaceSort::RadixLsd`],
+    /// [`FaceSort::Comparison`]): unmatched triangles and quads.
+    fn run_sorted(
+        &self,
+        vbits: u32,
+        fbits: u32,
+        out: SharedMut<u32>,
+        found: &mut Found,
+        phases: &mut PhaseSeconds,
+    ) -> (Unmatched, Unmatched) {
+        let ctx = self;
+        let (found, phases) = (found, phases);
+        let tris = if 3 * vbits + fbits <= 128 {
+            ctx.run(&Narrow { vbits, fbits, m: 3 }, 3, out, found, phases)
+        } else {
+            ctx.run(&Wide { m: 3 }, 3, out, found, phases)
+        };
+        let quads = if 4 * vbits + fbits <= 128 {
+            ctx.run(&Narrow { vbits, fbits, m: 4 }, 4, out, found, phases)
+        } else {
+            ctx.run(&Wide { m: 4 }, 4, out, found, phases)
+        };
+        (tris, quads)
+    }
 }
 
 fn check(c: &Cluster) -> Result<(), TopologyError> {
@@ -646,6 +761,7 @@ struct Ctx<'a> {
     els: &'a Elements,
     base: &'a [usize; 4],
     sort: FaceSort,
+    bucket_bits: u32,
 }
 
 #[derive(Default)]
@@ -672,7 +788,8 @@ impl Ctx<'_> {
 
         let ts = Instant::now();
         match self.sort {
-            FaceSort::Radix => {
+            // Bucket only gets here for clusters with 2^32 or more faces.
+            FaceSort::Radix | FaceSort::Bucket => {
                 let (lo, bits) = enc.key_range();
                 // About one bucket per vertex: the top key bits are the smallest vertex id.
                 let top = enc.vertex_bits().min(bits);
@@ -741,6 +858,241 @@ impl Ctx<'_> {
                         });
                     }
                     i = j;
+                }
+                co
+            })
+            .collect();
+        let mut unmatched = Vec::new();
+        for co in chunks {
+            found.pairs += co.pairs;
+            found.nonmanifold.extend(co.nonmanifold);
+            found.degenerate.extend(co.degenerate);
+            unmatched.extend(co.unmatched);
+        }
+        phases.matching += tm.elapsed().as_secs_f64();
+        unmatched
+    }
+
+    /// [`FaceSort::Bucket`]: all faces with `m` vertices, bucketed by their smallest vertex id
+    /// (`>> shift`, at most 2²² buckets) with a two-sweep counting sort of their `u32` slots;
+    /// then per bucket the faces' sorted vertex ids are read back from the elements, sorted in
+    /// cache by (vertex ids, slot) and matched. Writes every slot of these faces through `out`
+    /// (the record across, or FACE_NONE). Unmatched faces come out sorted by canonical key.
+    fn run_bucketed(
+        &self,
+        m: usize,
+        nverts: usize,
+        out: SharedMut<u32>,
+        found: &mut Found,
+        phases: &mut PhaseSeconds,
+    ) -> Unmatched {
+        let tg = Instant::now();
+        // The element ranges (per type) that have faces with m vertices, cut into chunks of
+        // about equal face counts; one histogram per chunk.
+        let types: Vec<(ElemType, Vec<usize>)> = ElemType::ALL
+            .into_iter()
+            .filter(|&t| self.els.count(t) > 0 && count_with(t, m) > 0)
+            .map(|t| (t, faces_with(t, m).collect()))
+            .collect();
+        let nfaces: usize = types
+            .iter()
+            .map(|(t, fl)| self.els.count(*t) * fl.len())
+            .sum();
+        if nfaces == 0 {
+            return Vec::new();
+        }
+        let cap = if self.bucket_bits == 0 {
+            22
+        } else {
+            self.bucket_bits
+        };
+        let shift = bits_for(nverts.saturating_sub(1) as u64).saturating_sub(cap);
+        let nb = (nverts.saturating_sub(1) >> shift) + 1;
+        let vb = bits_for(nverts.saturating_sub(1) as u64);
+        let threads = rayon::current_num_threads().max(1);
+        let chunks = threads.min(nfaces.div_ceil(1 << 16)).max(1);
+        // Chunk c: (type, element range) pieces covering faces [c·F/C, (c+1)·F/C) roughly.
+        let mut pieces: Vec<Vec<(ElemType, usize, usize)>> = vec![Vec::new(); chunks];
+        {
+            let per_chunk = nfaces.div_ceil(chunks);
+            let (mut c, mut room) = (0usize, per_chunk);
+            for (t, fl) in &types {
+                let n = self.els.count(*t);
+                let mut i = 0;
+                while i < n {
+                    let take = (room.div_ceil(fl.len())).min(n - i).max(1);
+                    pieces[c].push((*t, i, i + take));
+                    i += take;
+                    room = room.saturating_sub(take * fl.len());
+                    if room == 0 && c + 1 < chunks {
+                        c += 1;
+                        room = per_chunk;
+                    }
+                }
+            }
+        }
+        let base = self.base;
+        let els = self.els;
+        let mut hist: Vec<Vec<u32>> = pieces
+            .par_iter()
+            .map(|piece| {
+                let mut h = vec![0u32; nb];
+                each_face(els, base, &types, piece, |_, mn| {
+                    h[(mn >> shift) as usize] += 1
+                });
+                h
+            })
+            .collect();
+        let mut starts = vec![0usize; nb + 1];
+        let mut run = 0usize;
+        for b in 0..nb {
+            starts[b] = run;
+            for h in hist.iter_mut() {
+                let c = h[b] as usize;
+                h[b] = run as u32;
+                run += c;
+            }
+        }
+        starts[nb] = run;
+        debug_assert_eq!(run, nfaces);
+        let mut slots: Vec<u32> = Vec::with_capacity(nfaces);
+        let dst = SharedMut(slots.as_mut_ptr());
+        hist.par_iter_mut()
+            .zip(pieces.par_iter())
+            .for_each(|(off, piece)| {
+                #[allow(clippy::redundant_locals)] // capture the Sync wrapper, not its raw pointer
+                let dst = dst;
+                each_face(els, base, &types, piece, |slot, mn| {
+                    let b = (mn >> shift) as usize;
+                    // SAFETY: the (bucket, chunk) ranges partition 0..nfaces; each index is
+                    // written once.
+                    unsafe { dst.0.add(off[b] as usize).write(slot) };
+                    off[b] += 1;
+                });
+            });
+        // SAFETY: all nfaces entries written above.
+        unsafe { slots.set_len(nfaces) };
+        drop(hist);
+        phases.sort += tg.elapsed().as_secs_f64();
+
+        let tm = Instant::now();
+        // Groups of buckets with about equal face counts.
+        let groups = threads * 16;
+        let mut ranges: Vec<(usize, usize)> = Vec::with_capacity(groups + 1);
+        let mut b0 = 0usize;
+        while b0 < nb {
+            let target = starts[b0] + nfaces.div_ceil(groups);
+            let mut b1 = b0 + 1;
+            while b1 < nb && starts[b1] < target {
+                b1 += 1;
+            }
+            ranges.push((b0, b1));
+            b0 = b1;
+        }
+        let (slots, starts) = (&slots, &starts);
+        let chunks: Vec<ChunkOut> = ranges
+            .into_par_iter()
+            .map(|(b0, b1)| {
+                #[allow(clippy::redundant_locals)] // capture the Sync wrapper, not its raw pointer
+                let out = out;
+                let mut co = ChunkOut::default();
+                let mut faces: Vec<[u32; 4]> = Vec::with_capacity(64);
+                let mut k64: Vec<u64> = Vec::with_capacity(64);
+                let mut k128: Vec<u128> = Vec::with_capacity(64);
+                let mut pairs: Vec<(u128, u32)> = Vec::with_capacity(64);
+                let mut order: Vec<u32> = Vec::with_capacity(64);
+                for b in b0..b1 {
+                    let (lo, hi) = (starts[b], starts[b + 1]);
+                    if lo == hi {
+                        continue;
+                    }
+                    let bs = &slots[lo..hi];
+                    faces.clear();
+                    for &slot in bs {
+                        let (t, i, f) = locate_fast(base, slot as usize);
+                        let v = els.vertices(t, i);
+                        let mut q = [0u32; 4];
+                        for (d, &k) in q.iter_mut().zip(t.faces()[f].iter()) {
+                            *d = v[k as usize];
+                        }
+                        q[..m].sort_unstable();
+                        faces.push(q);
+                    }
+                    // Order the bucket's faces by (vertex ids, slot) with the narrowest sortable
+                    // integer: the slots of a bucket ascend, so the local index stands in for
+                    // the slot. `order` receives local indices in sorted order.
+                    let n = bs.len();
+                    let ib = bits_for(n as u64);
+                    order.clear();
+                    if m == 3 && shift == 0 && 2 * vb + ib <= 64 {
+                        k64.clear();
+                        k64.extend(faces.iter().enumerate().map(|(j, q)| {
+                            ((q[1] as u64) << (vb + ib)) | ((q[2] as u64) << ib) | j as u64
+                        }));
+                        k64.sort_unstable();
+                        let mask = (1u64 << ib) - 1;
+                        order.extend(k64.iter().map(|&x| (x & mask) as u32));
+                    } else if (m == 3 || shift == 0) && ib <= 32 {
+                        k128.clear();
+                        k128.extend(faces.iter().enumerate().map(|(j, q)| {
+                            let key = if m == 3 {
+                                canonical(&q[..3])
+                            } else {
+                                canonical(&q[1..4])
+                            };
+                            (key << 32) | j as u128
+                        }));
+                        k128.sort_unstable();
+                        order.extend(k128.iter().map(|&x| x as u32));
+                    } else {
+                        pairs.clear();
+                        pairs.extend(
+                            faces
+                                .iter()
+                                .enumerate()
+                                .map(|(j, q)| (canonical(&q[..m]), j as u32)),
+                        );
+                        pairs.sort_unstable();
+                        order.extend(pairs.iter().map(|x| x.1));
+                    }
+                    let mut i = 0;
+                    while i < n {
+                        let q = faces[order[i] as usize];
+                        let mut j = i + 1;
+                        while j < n && faces[order[j] as usize] == q {
+                            j += 1;
+                        }
+                        let sv = &q[..m];
+                        let run = &order[i..j];
+                        let slot = |x: u32| bs[x as usize] as usize;
+                        let none = |x: &u32| {
+                            // SAFETY: each slot is in exactly one bucket entry; written once.
+                            unsafe { out.0.add(slot(*x)).write(FACE_NONE) };
+                        };
+                        if sv.windows(2).any(|w| w[0] == w[1]) {
+                            run.iter().for_each(none);
+                            co.degenerate.extend(run.iter().map(|&x| slot(x) as u64));
+                        } else if j - i == 2 {
+                            let (s0, s1) = (slot(run[0]), slot(run[1]));
+                            let (r0, r1) = (self.record_of(s0), self.record_of(s1));
+                            // SAFETY: as above.
+                            unsafe {
+                                out.0.add(s0).write(r1);
+                                out.0.add(s1).write(r0);
+                            }
+                            co.pairs += 1;
+                        } else if j - i == 1 {
+                            none(&run[0]);
+                            co.unmatched.push((canonical(sv), slot(run[0]) as u64));
+                        } else {
+                            run.iter().for_each(none);
+                            co.nonmanifold.push(NonManifoldFace {
+                                vertices: sv.to_vec(),
+                                faces: run.iter().map(|&x| face_ref(base, slot(x))).collect(),
+                            });
+                        }
+                        i = j;
+                    }
                 }
                 co
             })

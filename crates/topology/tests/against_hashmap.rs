@@ -4,11 +4,27 @@
 
 use shellmarch_generate::{hard_case, lander, LanderParams, Partition};
 use shellmarch_mesh::{Cluster, ElemType, FACE_NONE};
-use shellmarch_topology::{build, unpack};
+use shellmarch_topology::{build, build_with, unpack, BuildParams};
 use std::collections::HashMap;
 
 fn check(c: &Cluster, what: &str) {
-    let topo = build(c).unwrap();
+    // Every face sort, and the bucketed one with few buckets (many vertices per bucket).
+    let few = BuildParams {
+        bucket_bits: 4,
+        ..BuildParams::bucket()
+    };
+    for p in [
+        BuildParams::bucket(),
+        few,
+        BuildParams::radix(),
+        BuildParams::comparison(),
+    ] {
+        check_with(c, &format!("{what} {p:?}"), &p);
+    }
+}
+
+fn check_with(c: &Cluster, what: &str, p: &BuildParams) {
+    let topo = build_with(c, p).unwrap();
     // Slow reference: face key (sorted local ids) -> list of (type, index, face).
     let mut faces: HashMap<Vec<u32>, Vec<(ElemType, usize, usize)>> = HashMap::new();
     for t in ElemType::ALL {

@@ -123,6 +123,35 @@ fn check_shell_faces(c: &Cluster, topo: &Topology) {
     }
 }
 
+/// [`build`] with every face sort (and the bucketed one with 2 buckets): all must give the same
+/// connectivity, shell and problem lists. Returns the default build.
+fn build_all(c: &Cluster) -> Topology {
+    let a = build(c).unwrap();
+    let few = BuildParams {
+        bucket_bits: 1,
+        ..BuildParams::bucket()
+    };
+    for p in [
+        few,
+        BuildParams::radix(),
+        BuildParams::radix_lsd(),
+        BuildParams::comparison(),
+    ] {
+        let b = build_with(c, &p).unwrap();
+        assert_eq!(a.conn, b.conn, "{p:?}");
+        assert_eq!(a.shell, b.shell, "{p:?}");
+        assert_eq!(a.report.nonmanifold, b.report.nonmanifold, "{p:?}");
+        assert_eq!(a.report.nonconforming, b.report.nonconforming, "{p:?}");
+        assert_eq!(
+            a.report.degenerate_faces, b.report.degenerate_faces,
+            "{p:?}"
+        );
+        assert_eq!(a.report.interior_pairs, b.report.interior_pairs, "{p:?}");
+        assert_eq!(a.report.shell_faces, b.report.shell_faces, "{p:?}");
+    }
+    a
+}
+
 fn check_all(c: &Cluster, topo: &Topology) {
     check_symmetry(c, topo);
     check_closed(topo, true);
@@ -261,7 +290,7 @@ fn three_tets_on_one_face_are_reported() {
     for apex in [3, 4, 5] {
         push_positive(&mut c, ElemType::Tet, &[0, 1, 2, apex]);
     }
-    let topo = build(&c).unwrap();
+    let topo = build_all(&c);
     let r = &topo.report;
     assert_eq!(r.nonmanifold.len(), 1);
     assert_eq!(r.nonmanifold[0].vertices, vec![0, 1, 2]);
@@ -281,7 +310,7 @@ fn hex_against_two_tets_is_reported_nonconforming() {
     // Hex face 1 is (1 2 6 5); cover it with (1 2 6) and (1 6 5).
     push_positive(&mut c, ElemType::Tet, &[1, 2, 6, 8]);
     push_positive(&mut c, ElemType::Tet, &[1, 6, 5, 8]);
-    let topo = build(&c).unwrap();
+    let topo = build_all(&c);
     let r = &topo.report;
     assert_eq!(r.nonconforming.len(), 1, "{r:?}");
     let nc = r.nonconforming[0];
@@ -312,7 +341,7 @@ fn degenerate_faces_are_reported() {
     let mut c = unit_cube();
     // Collapse vertex 7 onto 6: faces 3 (3 7 6 2) and 5 (4 5 6 7) repeat a vertex.
     c.elements.hexes[0][7] = 6;
-    let topo = build(&c).unwrap();
+    let topo = build_all(&c);
     let r = &topo.report;
     let want = vec![
         FaceRef {
@@ -341,7 +370,7 @@ fn two_collapsed_faces_are_not_matched() {
             }
         }
     }
-    let topo = build(&c).unwrap();
+    let topo = build_all(&c);
     assert_eq!(topo.report.interior_pairs, 0);
     let hx = |i, face| FaceRef {
         elem: pack(ElemType::Hex, i),
@@ -378,11 +407,21 @@ fn inverted_elements_still_give_an_outward_shell() {
 fn radix_and_comparison_sorts_agree() {
     for c in [synth::tet_block(14, 13, 12), synth::hex_block(20, 18, 16)] {
         let a = build_with(&c, &BuildParams::radix()).unwrap();
-        for p in [BuildParams::radix_lsd(), BuildParams::comparison()] {
+        let few_buckets = BuildParams {
+            bucket_bits: 3,
+            ..BuildParams::bucket()
+        };
+        for p in [
+            BuildParams::bucket(),
+            few_buckets,
+            BuildParams::radix_lsd(),
+            BuildParams::comparison(),
+        ] {
             let b = build_with(&c, &p).unwrap();
-            assert_eq!(a.conn, b.conn);
-            assert_eq!(a.shell, b.shell);
+            assert_eq!(a.conn, b.conn, "{p:?}");
+            assert_eq!(a.shell, b.shell, "{p:?}");
             assert_eq!(a.report.interior_pairs, b.report.interior_pairs);
+            assert_eq!(a.report.shell_faces, b.report.shell_faces);
         }
         check_all(&c, &a);
     }
