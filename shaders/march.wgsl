@@ -25,6 +25,11 @@
 // and a segment from the eye (face = NONE) carries the eye element's ids in `origins`
 // (found on the host by `MarchCluster::locate_origin`).
 //
+// Robustness (see crates/gpu/src/march.rs): subnormal projected coordinates are flushed; exit t
+// from clamped barycentrics, the earliest z of a face that nearly contains the ray; an exit by
+// the exact test behind t_in is taken as rounding; an element with no exit at all is left
+// through `recover` (two rings of face neighbours, the one the ray crosses at t), counted.
+//
 // Positions are f32 relative to the cluster's GpuFrame origin; the ray origin (eye − origin) is
 // computed in f64 on the host. Every loop is bounded: elements by `max_steps`, samples by
 // `max_samples`, Newton by 16 iterations, the transfer-function search by its point count.

@@ -37,6 +37,19 @@
 //! function's break points; closed-form optical depth and 5-point Gauss–Legendre emission per
 //! sub-piece, with series forms where the closed form would cancel (see the shader).
 //!
+//! Robustness on f32 rays in planes of mesh edges (the configuration that lost a segment on an
+//! NVIDIA H100 with CPU-made f64 entries; reproduced on lavapipe by rays moved by 1 ulp and by
+//! a ray along the cube diagonal, see `tests/march.rs`): projected coordinates are flushed
+//! when subnormal (so the exact edge test is one consistent perturbation on every device,
+//! whatever its denormal mode); an exit's t comes from barycentric weights clamped at 0 and
+//! lies in the face's z range, and a face that nearly contains the ray (weights' sum below
+//! 1e-4 of its squared edge lengths: t is rounding over rounding there) gives its earliest z,
+//! so the march never jumps past where the ray really is; an exit by the exact test whose t is
+//! behind t_in is taken (as a nudge) rather than dropped. When an element still has no exit,
+//! the segment is *recovered*: among the element's face neighbours and theirs (two rings) the
+//! one the f32 ray crosses at t is found and the march goes on there ([`MarchOutput::recovered`]);
+//! only if none is found is the segment lost ([`lost::NO_EXIT`]).
+//!
 //! Global ids: the shader gets each vertex's *gid rank* (the rank of its global id among the
 //! cluster's vertices), a u32 that orders vertices exactly as their u64 global ids do, so the
 //! smallest-gid quad diagonal and the last edge tie-break are the CPU's.
