@@ -193,15 +193,18 @@ pub const TET_PERMS: [[u8; 4]; 24] = {
 };
 
 /// Tag of a tet: index in [`TET_PERMS`] of the ranks of its ids.
+///
+/// Computed directly as the permutation's lexicographic rank (Lehmer code): with `r` the ranks,
+/// `6·r0 + 2·#{j > 1 : r_j < r1} + [r3 < r2]`. Ids must be distinct.
+#[inline]
 pub fn tet_order(v: [u32; 4]) -> u8 {
-    let mut rank = [0u8; 4];
-    for k in 0..4 {
-        rank[k] = v.iter().filter(|&&x| x < v[k]).count() as u8;
-    }
-    TET_PERMS
-        .iter()
-        .position(|p| *p == rank)
-        .expect("tet vertex ids must be distinct") as u8
+    let lt = |a: u32, b: u32| (a < b) as u8;
+    // Rank of v0 among the four = number of ids below it.
+    let r0 = lt(v[1], v[0]) + lt(v[2], v[0]) + lt(v[3], v[0]);
+    // Among v1, v2, v3 only (the Lehmer digits).
+    let c1 = lt(v[2], v[1]) + lt(v[3], v[1]);
+    let c2 = lt(v[3], v[2]);
+    6 * r0 + 2 * c1 + c2
 }
 
 pub fn compact_tet(v: [u32; 4]) -> (Tet, u8) {
@@ -246,22 +249,20 @@ pub fn compact_wedge(v: [u32; 6]) -> (Wedge, u8) {
 /// Compacts every element. Elements with repeated vertex ids are compacted too, but such an
 /// element cannot be reconstructed (its tet tag is meaningless; [`reconstruct`] returns `None`).
 pub fn compact(elements: &Elements) -> Compacted {
-    let (tets, tt): (Vec<Tet>, Vec<u8>) = elements
-        .tets
-        .par_iter()
-        .map(|&v| {
-            if distinct(&v) {
-                compact_tet(v)
-            } else {
-                (
-                    Tet {
-                        vx: v[0] ^ v[1] ^ v[2] ^ v[3],
-                    },
-                    u8::MAX,
-                )
+    // Tets: the hot type; written in place, blockwise (no unzip).
+    const BLOCK: usize = 1 << 14;
+    let nt = elements.tets.len();
+    let mut tets = vec![Tet { vx: 0 }; nt];
+    let mut tt = vec![0u8; nt];
+    tets.par_chunks_mut(BLOCK)
+        .zip(tt.par_chunks_mut(BLOCK))
+        .zip(elements.tets.par_chunks(BLOCK))
+        .for_each(|((rec, tag), src)| {
+            for ((r, g), &v) in rec.iter_mut().zip(tag.iter_mut()).zip(src) {
+                r.vx = v[0] ^ v[1] ^ v[2] ^ v[3];
+                *g = if distinct(&v) { tet_order(v) } else { u8::MAX };
             }
-        })
-        .unzip();
+        });
     let (pyramids, pt): (Vec<Pyramid>, Vec<u8>) = elements
         .pyramids
         .par_iter()
@@ -456,4 +457,21 @@ pub fn reconstruct(t: ElemType, rec: &Record, entry: &[u32]) -> Option<[u32; 8]>
         ElemType::Hex => out = reconstruct_hex(&Hex { v: w }, entry)?,
     }
     Some(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tet_order_is_the_index_of_the_rank_permutation() {
+        // Every order of four distinct ids (with gaps, and near 2^32): the tag must be the
+        // position in TET_PERMS of the ids' ranks, the definition.
+        let ids = [3u32, 17, 0xFFFF_FFF0, 0xFFFF_FFFF];
+        for p in TET_PERMS {
+            let v = p.map(|k| ids[k as usize]);
+            let want = TET_PERMS.iter().position(|q| *q == p).unwrap() as u8;
+            assert_eq!(tet_order(v), want, "{v:?}");
+        }
+    }
 }
