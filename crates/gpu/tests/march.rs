@@ -1036,7 +1036,8 @@ fn ulp_step(x: f32, k: i32) -> f32 {
 /// marched by the f32 marcher with a ray that is not the f64 ray rounded the way lavapipe rounds
 /// it. Here every f32 direction component is moved by −1, 0 or +1 ulp (27 variants per camera),
 /// which covers any ≤ 1-ulp difference in the direction and, through it, in the ray-centric
-/// basis a GPU computes (FMA contraction, reciprocal precision). Cameras: axis x and axis z
+/// basis a GPU computes (FMA contraction, reciprocal precision); then the f32 eye is moved by
+/// −1, 0 or +1 ulp per component (26 more variants). Cameras: axis x and axis z
 /// (centre row and column in planes of mesh edges, the centre ray along edges through
 /// vertices), and one along the cube's diagonal (rays through vertices). Asserted: no segment is
 /// lost, path lengths equal the slab chord to 1e-5 (as in the unperturbed test); nudged and
@@ -1091,12 +1092,23 @@ fn perturbed_f32_rays_through_edge_planes_are_not_lost() {
             let segs = sc.segments(cam);
             let (gs, origins) = gpu_segments(&segs);
             let (mut lost_n, mut nudged, mut recovered, mut worst) = (0, 0, 0, 0.0f64);
-            for v in 0..27 {
-                let k = [v % 3 - 1, (v / 3) % 3 - 1, v / 9 - 1];
+            // 27 direction variants, then 26 eye variants (the f32 eye relative to the
+            // cluster origin moved by ±1 ulp per component, direction as rounded).
+            for v in 0..53 {
+                let w = if v < 27 { v } else { v - 26 };
+                let k = [w % 3 - 1, (w / 3) % 3 - 1, w / 9 - 1];
                 let mut gcam = cam.gpu();
-                for d in &mut gcam.dirs {
+                if v < 27 {
+                    for d in &mut gcam.dirs {
+                        for c in 0..3 {
+                            d[c] = ulp_step(d[c], k[c]);
+                        }
+                    }
+                } else {
+                    let o = gc.frame.origin;
                     for c in 0..3 {
-                        d[c] = ulp_step(d[c], k[c]);
+                        let e32 = ulp_step((cam.eye[c] - o[c]) as f32, k[c]);
+                        gcam.eye[c] = e32 as f64 + o[c];
                     }
                 }
                 let out = m
@@ -1120,7 +1132,7 @@ fn perturbed_f32_rays_through_edge_planes_are_not_lost() {
                 }
             }
             log(format!(
-                "perturbed {name} {cname}: 27 × {} segments, lost {lost_n}, nudged {nudged}, \
+                "perturbed {name} {cname}: 53 × {} segments, lost {lost_n}, nudged {nudged}, \
                  recovered {recovered}, max |chord − analytic| {worst:.2e}",
                 segs.len()
             ));
