@@ -233,6 +233,10 @@ struct Error {
     lost: u64,
     extra: u64,
     max_dt: f64,
+    /// Over the (pixel, cluster) pairs with fewer segments than the reference: the largest of
+    /// their shortest reference segment (≲ 1e-5 means the GPU's designed drop of segments shorter
+    /// than 2.5e-7·t, a zero-length touch in f32).
+    lost_len: f64,
 }
 
 fn compare(want: &[Seg], got: &[Seg]) -> Error {
@@ -264,6 +268,11 @@ fn compare(want: &[Seg], got: &[Seg]) -> Error {
             }
         } else if w.len() > g.len() {
             e.lost += (w.len() - g.len()) as u64;
+            let shortest = w
+                .iter()
+                .map(|s| s.t_exit - s.t_in)
+                .fold(f64::INFINITY, f64::min);
+            e.lost_len = e.lost_len.max(shortest);
         } else {
             e.extra += (g.len() - w.len()) as u64;
         }
@@ -377,6 +386,7 @@ fn main() {
                 lost: holes,
                 extra: 0,
                 max_dt: 0.0,
+                lost_len: 0.0,
             },
         });
     }
@@ -462,7 +472,7 @@ fn main() {
 
     println!(
         "| traversal | device | wall s | rays/s | kernel s | rays/s (kernel) | segments | \
-         segments/s | lost | extra | max abs Δt | max abs Δt / diameter | AS build s |"
+         segments/s | lost (longest) | extra | max abs Δt | max abs Δt / diameter | AS build s |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     let fmt = |x: Option<f64>, p: usize| x.map_or("–".to_string(), |v| format!("{v:.p$}"));
@@ -470,7 +480,7 @@ fn main() {
         let rps = rays_n as f64 / r.wall_s;
         let krps = r.kernel_s.map(|k| rays_n as f64 / k);
         println!(
-            "| {} | {} | {:.4} | {:.3e} | {} | {} | {} | {:.3e} | {} | {} | {:.2e} | {:.2e} | {} |",
+            "| {} | {} | {:.4} | {:.3e} | {} | {} | {} | {:.3e} | {} ({:.1e}) | {} | {:.2e} | {:.2e} | {} |",
             r.name,
             r.device,
             r.wall_s,
@@ -480,6 +490,7 @@ fn main() {
             r.segments,
             r.segments as f64 / r.wall_s,
             r.err.lost,
+            r.err.lost_len,
             r.err.extra,
             r.err.max_dt,
             r.err.max_dt / diam,
@@ -489,7 +500,7 @@ fn main() {
             "RESULT {{\"traversal\":\"{}\",\"device\":{:?},\"elements\":{elements},\"clusters\":{},\
              \"shell_triangles\":{shell_tris},\"width\":{},\"height\":{},\"rays\":{rays_n},\
              \"wall_s\":{},\"rays_per_s\":{},\"kernel_s\":{},\"segments\":{},\"segments_per_s\":{},\
-             \"lost\":{},\"extra\":{},\"max_abs_dt\":{},\"diameter\":{diam},\"reference\":\"cpu f64\"}}",
+             \"lost\":{},\"lost_shortest_len\":{},\"extra\":{},\"max_abs_dt\":{},\"diameter\":{diam},\"reference\":\"cpu f64\"}}",
             r.name,
             r.device,
             preps.len(),
@@ -501,6 +512,7 @@ fn main() {
             r.segments,
             r.segments as f64 / r.wall_s,
             r.err.lost,
+            r.err.lost_len,
             r.err.extra,
             r.err.max_dt,
         );
