@@ -317,6 +317,9 @@ struct Elem {
     ids: [u32; 8],
     /// Ray-centric coordinates of the vertices.
     p: [[f64; 3]; 8],
+    /// The point field at the vertices, when `has_sv` (tets marched with a point field).
+    sv: [f64; 4],
+    has_sv: bool,
 }
 
 /// The exit found by [`MarchCluster::exit_face_hit`]: face, t, and the exit triangle's slots with
@@ -387,21 +390,80 @@ impl<'a> MarchCluster<'a> {
             n,
             ids: st.ids,
             p,
+            sv: [0.0; 4],
+            has_sv: false,
         }
     }
 
-    /// [`MarchCluster::load`] reusing the projections of the vertices `prev` shares with `st`
-    /// (a vertex's ray-centric coordinates depend only on the vertex and the ray, so the copy is
-    /// bitwise what projecting again would give; a tet-to-tet step projects one vertex). Writes
-    /// into `out` in place (the march double-buffers its elements; no copies per step).
+    /// [`MarchCluster::load`], with the vertex values of a tet cached when `want_sv`.
     #[inline]
-    fn load_after(&self, ray: &RayFrame, st: &ElemState, prev: &Elem, out: &mut Elem) {
+    fn load_sv(&self, ray: &RayFrame, st: &ElemState, want_sv: bool) -> Elem {
+        let mut e = self.load(ray, st);
+        if want_sv && e.t == ElemType::Tet {
+            for k in 0..4 {
+                e.sv[k] = self.scalar[e.ids[k] as usize];
+            }
+            e.has_sv = true;
+        }
+        e
+    }
+
+    /// [`MarchCluster::load`] reusing the projections (and cached vertex values) of the
+    /// vertices `prev` shares with `st` (a vertex's ray-centric coordinates depend only on the
+    /// vertex and the ray, so the copy is bitwise what projecting again would give; a
+    /// tet-to-tet step projects one vertex). Writes into `out` in place (the march
+    /// double-buffers its elements; no copies per step).
+    #[inline]
+    fn load_after(
+        &self,
+        ray: &RayFrame,
+        st: &ElemState,
+        prev: &Elem,
+        out: &mut Elem,
+        want_sv: bool,
+    ) {
         let (t, i) = (st.elem_type(), st.index());
         let n = t.num_vertices();
         out.t = t;
         out.i = i;
         out.n = n;
         out.ids = st.ids;
+        out.has_sv = false;
+        if n == 4 && prev.n == 4 {
+            // Tet after tet: match slots without branches; exactly one vertex is new.
+            let q = &prev.ids;
+            let mut fresh = 0usize;
+            let mut unmatched = 0u32;
+            let mut multi = false;
+            for k in 0..4 {
+                let id = st.ids[k];
+                let (e0, e1, e2, e3) = (q[0] == id, q[1] == id, q[2] == id, q[3] == id);
+                let j = e1 as usize | (e2 as usize) << 1 | (e3 as usize) * 3;
+                let c = e0 as u32 + e1 as u32 + e2 as u32 + e3 as u32;
+                multi |= c > 1;
+                out.p[k] = prev.p[j];
+                out.sv[k] = prev.sv[j];
+                if c == 0 {
+                    fresh = k;
+                }
+                unmatched += (c == 0) as u32;
+            }
+            if unmatched == 1 && !multi {
+                let id = st.ids[fresh] as usize;
+                out.p[fresh] = ray.project(self.positions[id]);
+                if want_sv {
+                    if prev.has_sv {
+                        out.sv[fresh] = self.scalar[id];
+                    } else {
+                        for k in 0..4 {
+                            out.sv[k] = self.scalar[st.ids[k] as usize];
+                        }
+                    }
+                    out.has_sv = true;
+                }
+                return;
+            }
+        }
         for k in 0..n {
             let id = st.ids[k];
             out.p[k] = match prev.ids[..prev.n].iter().position(|&x| x == id) {
@@ -409,13 +471,19 @@ impl<'a> MarchCluster<'a> {
                 None => ray.project(self.positions[id as usize]),
             };
         }
+        if want_sv && t == ElemType::Tet {
+            for k in 0..4 {
+                out.sv[k] = self.scalar[st.ids[k] as usize];
+            }
+            out.has_sv = true;
+        }
     }
 
     /// The neighbour across face `f` of `e`, reconstructed from its record and the shared
     /// face's ids, and its face with that vertex set. `Ok(None)`: no neighbour (shell face);
     /// `Err(())`: the record does not fit the face (broken topology or record).
     #[allow(clippy::result_unit_err)]
-    #[inline]
+    #[inline(always)]
     fn step(&self, e: &Elem, f: usize) -> Result<Option<(ElemState, usize)>, ()> {
         let nb = self.conn.neighbor(e.t, e.i, f);
         if nb == FACE_NONE {
@@ -437,10 +505,17 @@ impl<'a> MarchCluster<'a> {
                 return Err(());
             }
             let v = tet_ids(tet.vx, order, [fv[0], fv[1], fv[2]]).ok_or(())?;
-            ElemState {
+            // The four ids are distinct (`tet_ids` checks), so the face with the entry's vertex
+            // set is the one opposite the new vertex — what `find_face` finds by comparison.
+            let d = tet.vx ^ fv[0] ^ fv[1] ^ fv[2];
+            let kd = (v[1] == d) as usize | ((v[2] == d) as usize) << 1 | (v[3] == d) as usize * 3;
+            const OPPOSITE: [usize; 4] = [1, 2, 0, 3];
+            let next = ElemState {
                 rec: nb,
                 ids: [v[0], v[1], v[2], v[3], 0, 0, 0, 0],
-            }
+            };
+            debug_assert_eq!(next.find_face(&fv[..3]), Some(OPPOSITE[kd]));
+            return Ok(Some((next, OPPOSITE[kd])));
         } else {
             self.reconstruct(nt, ni, &fv[..n]).ok_or(())?
         };
@@ -487,6 +562,11 @@ impl<'a> MarchCluster<'a> {
     /// [`MarchCluster::exit_face`] with the exit triangle and its barycentric weights.
     #[inline]
     fn exit_face_hit(&self, e: &Elem, entry: usize, t_in: f64) -> Option<ExitHit> {
+        if e.t == ElemType::Tet {
+            if let Some(h) = self.exit_tet(e, entry, t_in) {
+                return h;
+            }
+        }
         let mut best: Option<ExitHit> = None;
         let g = self.global_ids;
         let tol = 1e-12 * (t_in.abs() + 1.0);
@@ -522,6 +602,58 @@ impl<'a> MarchCluster<'a> {
         best
     }
 
+    /// [`MarchCluster::exit_face_hit`] for a tet, from its six edge functions computed once and
+    /// tested without branching per edge. `E(b, a) = −E(a, b)` exactly, so each face's three
+    /// directed edges and barycentric weights are bitwise those of [`MarchCluster::exit_tri`].
+    /// Returns `None` (decide with the general path) when an edge function is exactly zero: the
+    /// symbolic-perturbation tie rule lives there.
+    #[inline]
+    fn exit_tet(&self, e: &Elem, entry: usize, t_in: f64) -> Option<Option<ExitHit>> {
+        let p = &e.p;
+        let ed = |a: usize, b: usize| p[a][0] * p[b][1] - p[a][1] * p[b][0];
+        let (e01, e02, e03) = (ed(0, 1), ed(0, 2), ed(0, 3));
+        let (e12, e13, e23) = (ed(1, 2), ed(1, 3), ed(2, 3));
+        if e01 == 0.0 || e02 == 0.0 || e03 == 0.0 || e12 == 0.0 || e13 == 0.0 || e23 == 0.0 {
+            return None;
+        }
+        // Faces (VTK order, counter-clockwise from outside) as slots, weights (E(b,c), E(c,a),
+        // E(a,b)) and whether all three directed edges have the ray on their positive side.
+        let faces: [([usize; 3], [f64; 3]); 4] = [
+            ([0, 1, 3], [e13, -e03, e01]),
+            ([1, 2, 3], [e23, -e13, e12]),
+            ([2, 0, 3], [e03, -e23, -e02]),
+            ([0, 2, 1], [-e12, -e01, e02]),
+        ];
+        let tol = 1e-12 * (t_in.abs() + 1.0);
+        let pass = |w: &[f64; 3]| (w[0] > 0.0) & (w[1] > 0.0) & (w[2] > 0.0);
+        let skip = if entry < 4 { 1u32 << entry } else { 0 };
+        let mask = (pass(&faces[0].1) as u32
+            | (pass(&faces[1].1) as u32) << 1
+            | (pass(&faces[2].1) as u32) << 2
+            | (pass(&faces[3].1) as u32) << 3)
+            & !skip;
+        if mask.count_ones() == 1 {
+            // The usual case: one exit face; the loop below would pick it (or none).
+            let f = mask.trailing_zeros() as usize;
+            let (tri, w) = faces[f];
+            let ws = w[0] + w[1] + w[2];
+            let t = (w[0] * p[tri[0]][2] + w[1] * p[tri[1]][2] + w[2] * p[tri[2]][2]) / ws;
+            return Some((t >= t_in - tol).then_some(ExitHit { f, t, tri, w, ws }));
+        }
+        let mut best: Option<ExitHit> = None;
+        for (f, (tri, w)) in faces.into_iter().enumerate() {
+            if f == entry || !((w[0] > 0.0) & (w[1] > 0.0) & (w[2] > 0.0)) {
+                continue;
+            }
+            let ws = w[0] + w[1] + w[2];
+            let t = (w[0] * p[tri[0]][2] + w[1] * p[tri[1]][2] + w[2] * p[tri[2]][2]) / ws;
+            if t >= t_in - tol && best.is_none_or(|b| t < b.t) {
+                best = Some(ExitHit { f, t, tri, w, ws });
+            }
+        }
+        Some(best)
+    }
+
     /// The point field at an exit hit, interpolated on the exit triangle (where the field is
     /// linear: a tet's face); `None` for a grazing exit (no barycentrics).
     #[inline]
@@ -529,7 +661,13 @@ impl<'a> MarchCluster<'a> {
         if !(h.ws > 0.0) {
             return None;
         }
-        let s = |k: usize| self.scalar[e.ids[h.tri[k]] as usize];
+        let s = |k: usize| {
+            if e.has_sv {
+                e.sv[h.tri[k]]
+            } else {
+                self.scalar[e.ids[h.tri[k]] as usize]
+            }
+        };
         Some((h.w[0] * s(0) + h.w[1] * s(1) + h.w[2] * s(2)) / h.ws)
     }
 
@@ -682,6 +820,8 @@ impl<'a> MarchCluster<'a> {
             n: 0,
             ids: [0; 8],
             p: [[0.0; 3]; 8],
+            sv: [0.0; 4],
+            has_sv: false,
         };
         let mut bufs = [blank, blank];
         let mut cur = 0usize;
@@ -700,9 +840,9 @@ impl<'a> MarchCluster<'a> {
                 (&mut b1[0], &b0[0])
             };
             if have_prev {
-                self.load_after(ray, &st, p, e);
+                self.load_after(ray, &st, p, e, scalars);
             } else {
-                *e = self.load(ray, &st);
+                *e = self.load_sv(ray, &st, scalars);
             }
             let e = &*e;
             let Some(hit) = self.exit_face_hit(&e, entry, t0) else {
