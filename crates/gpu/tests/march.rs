@@ -37,6 +37,11 @@ fn shared() -> &'static Result<(Context, Marcher), String> {
     static CTX: OnceLock<Result<(Context, Marcher), String>> = OnceLock::new();
     CTX.get_or_init(|| {
         let ctx = Context::new(&DeviceRequest::ANY).map_err(|e| e.to_string())?;
+        log(format!(
+            "device: {} (software: {})",
+            ctx.features().device_name,
+            ctx.features().is_software
+        ));
         let m = Marcher::new(&ctx).map_err(|e| format!("march pipeline: {e}"))?;
         Ok((ctx, m))
     })
