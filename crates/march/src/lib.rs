@@ -933,7 +933,7 @@ impl<'a> MarchCluster<'a> {
             Mode::Volume { dt } => {
                 let alpha_exp = dt / prm.tf.unit_distance;
                 // Samples with t0 <= k·dt < t1 belong to this element; k = 1, 2, … (none at the eye).
-                let mut k = (t0 / dt).ceil().max(1.0);
+                let mut k = ceil_exact(t0 / dt).max(1.0);
                 if k * dt >= t1 {
                     return;
                 }
@@ -1061,6 +1061,25 @@ pub fn crossing(ray: &RayFrame, p: [[f64; 3]; 3], g: [u64; 3]) -> Option<(f64, C
         a[2].min(b[2]).min(c[2])
     };
     Some((t, kind))
+}
+
+/// `x.ceil()` without a libm call (the baseline x86-64 target has no rounding instruction):
+/// exact for |x| < 2^52, where truncation to an integer is exact; other values go to `ceil`.
+#[inline]
+fn ceil_exact(x: f64) -> f64 {
+    if x.abs() < 4.0e15 {
+        let i = x as i64 as f64;
+        if i < x {
+            i + 1.0
+        } else if i == 0.0 {
+            // ceil(-0.5) is -0.0: keep the sign of zero as `ceil` does.
+            i.copysign(x)
+        } else {
+            i
+        }
+    } else {
+        x.ceil()
+    }
 }
 
 /// `shellmarch_compact::reconstruct_tet` for a tet record `vx` entered through face `f`, with a
@@ -1277,6 +1296,41 @@ mod tests {
             some += want.is_some() as u32;
         }
         assert!(some > 1000, "the test must exercise the Some case ({some})");
+    }
+
+    #[test]
+    fn ceil_exact_is_ceil() {
+        let mut xs = vec![
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            1.0,
+            -1.0,
+            1.5,
+            -1.5,
+            2.0 - 1e-16,
+            4e15,
+            -4e15,
+        ];
+        xs.extend([
+            1e300,
+            -1e300,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            4503599627370495.5,
+        ]);
+        let mut x = 1.234_567f64;
+        for _ in 0..10_000 {
+            x = (x * 7.919 + 0.37) % 1000.0 - 500.0;
+            xs.push(x);
+            xs.push(x.round());
+            xs.push(f64::from_bits(x.round().to_bits() + 1));
+        }
+        for &x in &xs {
+            assert_eq!(ceil_exact(x).to_bits(), x.ceil().to_bits(), "{x:e}");
+        }
+        assert!(ceil_exact(f64::NAN).is_nan());
     }
 
     #[test]
