@@ -62,9 +62,12 @@ struct Boundary {
     edges: Vec<(V3, V3)>,
 }
 
+/// How often a face occurs, and its vertices in face order as (global id, position).
+type FaceUse = (u32, Vec<(u64, V3)>);
+
 fn boundary(mesh: &Mesh) -> Boundary {
     // Sorted global ids of a face → (occurrences, its vertices in face order as (gid, position)).
-    let mut faces: HashMap<Vec<u64>, (u32, Vec<(u64, V3)>)> = HashMap::new();
+    let mut faces: HashMap<Vec<u64>, FaceUse> = HashMap::new();
     for c in &mesh.clusters {
         let e = &c.elements;
         let mut add = |t: ElemType, conn: &[u32]| {
