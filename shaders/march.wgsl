@@ -1223,6 +1223,55 @@ fn tf_in_region(r: u32, x: f32) -> vec4<f32> {
     return out;
 }
 
+// Opacity at normalised x.
+fn tf_alpha_at(x: f32) -> f32 {
+    return tf_in_region(tf_region(x), x).w;
+}
+
+// True when the opacity is zero over the whole range [min, max] of the loaded element's scalar
+// values (CPU: `TransferFunction::is_empty_over`) — not merely at the vertex values: a bump of
+// the transfer function can sit between them. Every interpolated value lies in that range (the
+// shape functions are a partition of unity, non-negative inside the element, and the inverse
+// map is clamped to the element), so nothing the element could add is skipped.
+fn transparent_element() -> bool {
+    if prm.tf_count == 0u {
+        return true;
+    }
+    var lo: f32;
+    var hi: f32;
+    if prm.association == 1u {
+        lo = scalars[prm.cell_base[e_type] + e_index];
+        hi = lo;
+    } else {
+        lo = scalars[e_ids[0]];
+        hi = lo;
+        let n = num_vertices(e_type);
+        for (var k = 1u; k < 8u; k++) {
+            if k >= n {
+                break;
+            }
+            let v = scalars[e_ids[k]];
+            lo = min(lo, v);
+            hi = max(hi, v);
+        }
+    }
+    let x0 = tf_norm(lo);
+    let x1 = tf_norm(hi);
+    if !is_finite(x0) || !is_finite(x1) {
+        return false;
+    }
+    if tf_alpha_at(x0) > 0.0 || tf_alpha_at(x1) > 0.0 {
+        return false;
+    }
+    for (var k = 0u; k < prm.tf_count; k++) {
+        let x = tf_x(k);
+        if x > x0 && x < x1 && tf_rgba(k).w > 0.0 {
+            return false;
+        }
+    }
+    return true;
+}
+
 // Gauss–Legendre nodes on [0, 1] and half-weights (the CPU's 5-point rule).
 fn gl_node(k: u32) -> vec2<f32> {
     var x = array<f32, 5>(-0.906179845938664, -0.538469310105683, 0.0, 0.538469310105683, 0.906179845938664);
@@ -1430,7 +1479,9 @@ fn main(
             }
         }
         let t1 = max(ex.t, t0);
-        if !integrate(t0, t1) {
+        if (prm.mode == MODE_VOLUME || prm.mode == MODE_EXACT) && transparent_element() {
+            // Crossed without sampling (adds nothing); the march goes on.
+        } else if !integrate(t0, t1) {
             lost = LOST_SAMPLE_LIMIT;
             break;
         }

@@ -1251,3 +1251,71 @@ fn lost_rays_are_recovered_among_neighbours() {
     ));
     assert!(recovered * 2 > kept.len(), "recovered only {recovered}");
 }
+
+/// Elements whose scalar range maps to zero opacity are crossed without sampling — judged over
+/// the whole range [min, max] of the vertex values, not at the vertex values: on unit_cube_tets
+/// (field x + 2y + 3z, vertex values on a 0.5 grid) a narrow opacity bump at s = 2.75 sits
+/// between the vertex values of every element that holds it, where a(s) = 0 at every vertex.
+/// GPU (volume and exact) must match the CPU (which samples everything) and see the bump; with
+/// the bump moved outside the range, every fragment is exactly transparent.
+#[test]
+fn transparent_elements_keep_bumps_between_vertex_values() {
+    let Some((ctx, m)) = gpu("transparent_elements_keep_bumps_between_vertex_values") else {
+        return;
+    };
+    let sc = Scene::new(hard_case("unit_cube_tets").unwrap(), "linear");
+    // Along z, where s = x + 2y + 3z changes by 3 across the cube: most rays cross s = 2.75.
+    let cam = Pinhole::new(
+        [0.5, 0.5, -2.0],
+        [0.5, 0.5, 0.5],
+        [0.0, 1.0, 0.0],
+        30.0,
+        24,
+        20,
+    );
+    let segs = sc.segments(&cam);
+    let (lo, hi) = shellmarch_mesh::finite_range(&sc.scalar).unwrap();
+    assert_eq!((lo, hi), (0.0, 6.0));
+    let bump = |c: f64| TransferFunction {
+        range: [lo, hi],
+        points: vec![
+            [0.0, 1.0, 1.0, 1.0, 0.0],
+            [(c - 0.1) / 6.0, 1.0, 1.0, 1.0, 0.0],
+            [c / 6.0, 1.0, 0.5, 0.2, 0.9],
+            [(c + 0.1) / 6.0, 1.0, 1.0, 1.0, 0.0],
+            [1.0, 1.0, 1.0, 1.0, 0.0],
+        ],
+        unit_distance: 0.05,
+    };
+    for mode in [Mode::Exact, Mode::Volume { dt: 1.0 / 2000.0 }] {
+        let prm = params(mode, bump(2.75));
+        let cpu = cpu_march(&sc, &segs, &prm);
+        let gpu = gpu_march(ctx, m, &sc, &segs, &cam, &prm);
+        let mut seen = 0;
+        let mut worst = 0.0f64;
+        for (k, c) in cpu.iter().enumerate() {
+            let d = max_abs4(gpu.fragments[k].rgba, c.rgba);
+            worst = worst.max(d);
+            assert!(
+                d <= 2e-3,
+                "{mode:?}: segment {k}: GPU {:?} vs CPU {:?}",
+                gpu.fragments[k].rgba,
+                c.rgba
+            );
+            seen += (c.rgba[3] > 0.01) as usize;
+        }
+        log(format!(
+            "bump between vertex values, {mode:?}: {} segments, {seen} see it, max |ΔRGBA| \
+             {worst:.2e}",
+            segs.len()
+        ));
+        assert!(
+            seen * 4 > segs.len(),
+            "{mode:?}: the bump is seen by only {seen}"
+        );
+        // Outside the range: nothing at all.
+        let prm = params(mode, bump(-1.0));
+        let gpu = gpu_march(ctx, m, &sc, &segs, &cam, &prm);
+        assert!(gpu.fragments.iter().all(|f| f.rgba == [0.0; 4]));
+    }
+}
