@@ -392,28 +392,12 @@ impl Traverser {
     /// Why `traversal` cannot run on this context (`None` if it can): names the device and the
     /// missing extension or feature.
     pub fn unavailable(ctx: &Context, traversal: Traversal) -> Option<String> {
-        let f = ctx.features();
-        let dev = &f.device_name;
-        let name = traversal.name();
-        let missing = match traversal {
-            Traversal::ComputeBvh => return None,
-            Traversal::RayQuery if !f.ray_query => "the device does not expose VK_KHR_ray_query",
-            Traversal::RayQuery | Traversal::RtPipeline if !f.acceleration_structure => {
-                "the device does not expose VK_KHR_acceleration_structure"
-            }
-            Traversal::RtPipeline if !f.ray_tracing_pipeline => {
-                "the device does not expose VK_KHR_ray_tracing_pipeline"
-            }
-            Traversal::RtPipeline if !ctx.ray_tracing() => {
-                "ray tracing could not be enabled (VK_KHR_deferred_host_operations, bufferDeviceAddress or the accelerationStructure/rayTracingPipeline features missing)"
-            }
-            Traversal::RayQuery if !ctx.ray_query() => {
-                "ray queries could not be enabled (the rayQuery feature, VK_KHR_ray_tracing_pipeline, VK_KHR_deferred_host_operations or bufferDeviceAddress missing)"
-            }
-            _ if !traversal.implemented() => "not implemented in this build",
-            _ => return None,
-        };
-        Some(format!("traversal {name} on {dev}: {missing}"))
+        unavailable_on(
+            ctx.features(),
+            ctx.ray_tracing(),
+            ctx.ray_query(),
+            traversal,
+        )
     }
 
     /// A given traversal; one this build or device cannot run is an error.
@@ -592,6 +576,40 @@ impl Traversal {
             Traversal::ComputeBvh => true,
         }
     }
+}
+
+/// Why `traversal` cannot run on a device with features `f`, where ray tracing / ray queries
+/// could (`ray_tracing`, `ray_query`: what the context enabled) or could not be enabled; `None`
+/// if it can. The message names the device and the missing extension or feature.
+pub fn unavailable_on(
+    f: &Features,
+    ray_tracing: bool,
+    ray_query: bool,
+    traversal: Traversal,
+) -> Option<String> {
+    let missing = match traversal {
+        Traversal::ComputeBvh => return None,
+        Traversal::RayQuery if !f.ray_query => "the device does not expose VK_KHR_ray_query",
+        Traversal::RayQuery | Traversal::RtPipeline if !f.acceleration_structure => {
+            "the device does not expose VK_KHR_acceleration_structure"
+        }
+        Traversal::RtPipeline if !f.ray_tracing_pipeline => {
+            "the device does not expose VK_KHR_ray_tracing_pipeline"
+        }
+        Traversal::RtPipeline if !ray_tracing => {
+            "ray tracing could not be enabled (VK_KHR_deferred_host_operations, bufferDeviceAddress or the accelerationStructure/rayTracingPipeline features missing)"
+        }
+        Traversal::RayQuery if !ray_query => {
+            "ray queries could not be enabled (the rayQuery feature, VK_KHR_ray_tracing_pipeline, VK_KHR_deferred_host_operations or bufferDeviceAddress missing)"
+        }
+        _ if !traversal.implemented() => "not implemented in this build",
+        _ => return None,
+    };
+    Some(format!(
+        "traversal {} on {}: {missing}",
+        traversal.name(),
+        f.device_name
+    ))
 }
 
 /// Environment variable naming a traversal (`ray_query`, `rt_pipeline`, `compute_bvh`) to use

@@ -9,7 +9,8 @@ use std::sync::OnceLock;
 
 use shellmarch_generate::{hard_case, lander, LanderParams, Partition};
 use shellmarch_gpu::traverse::{
-    choose, GpuShell, Rays, Traversal, TraverseParams, Traverser, SEGMENT_EYE_INSIDE,
+    choose, unavailable_on, GpuShell, Rays, Traversal, TraverseParams, Traverser,
+    SEGMENT_EYE_INSIDE,
 };
 use shellmarch_march::{crossing, Crossing, RayFrame};
 use shellmarch_mesh::{Cluster, GpuFrame, Mesh};
@@ -811,6 +812,28 @@ fn traversal_choice_follows_the_probe() {
         choose(&f, Some("compute_bvh")).traversal,
         Traversal::ComputeBvh
     );
+    // An H100 asked for ray queries: the error names the device and the extension.
+    let mut h100 = ctx.features().clone();
+    h100.device_name = "NVIDIA H100 80GB HBM3".into();
+    h100.ray_query = false;
+    h100.ray_tracing_pipeline = true;
+    h100.acceleration_structure = true;
+    let why = unavailable_on(&h100, true, false, Traversal::RayQuery).expect("no ray queries");
+    assert!(
+        why.contains("NVIDIA H100 80GB HBM3") && why.contains("VK_KHR_ray_query"),
+        "{why}"
+    );
+    assert_eq!(
+        unavailable_on(&h100, true, false, Traversal::RtPipeline),
+        None
+    );
+    assert_eq!(
+        unavailable_on(&h100, true, false, Traversal::ComputeBvh),
+        None
+    );
+    h100.ray_tracing_pipeline = false;
+    let why = unavailable_on(&h100, false, false, Traversal::RtPipeline).unwrap();
+    assert!(why.contains("VK_KHR_ray_tracing_pipeline"), "{why}");
     // Ray queries come first where the device lists them.
     f.ray_query = true;
     f.ray_tracing_pipeline = true;
