@@ -1088,15 +1088,16 @@ fn ceil_exact(x: f64) -> f64 {
 fn tet_ids(vx: u32, order: u8, f: [u32; 3]) -> Option<[u32; 4]> {
     let [a, b, c] = f;
     let d = vx ^ a ^ b ^ c;
-    if a == b || a == c || a == d || b == c || b == d || c == d {
+    if (a == b) | (a == c) | (a == d) | (b == c) | (b == d) | (c == d) {
         return None;
     }
     let p = shellmarch_compact::TET_PERMS.get(order as usize)?;
     let mut s = [a, b, c, d];
+    // Compare-exchange by min/max: no data-dependent branches.
     let mut cs = |i: usize, j: usize| {
-        if s[i] > s[j] {
-            s.swap(i, j);
-        }
+        let (x, y) = (s[i], s[j]);
+        s[i] = x.min(y);
+        s[j] = x.max(y);
     };
     cs(0, 1);
     cs(2, 3);
