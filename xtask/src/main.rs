@@ -2,7 +2,8 @@
 //!
 //! - `bench speed-error [ELEMENTS SIZE]`: speed against error on the demo lander (CPU path).
 //! - `bench generate [SIZES...]`: lander generation time.
-//! - `bench topology`: connectivity build, radix vs comparison sort.
+//! - `bench topology`: connectivity, shell, compaction and total rates (tets, hexes, lander), bytes
+//!   per element, 16-bit connectivity estimates (env SIZES, REPS, MESHES, SORTS, SHRINK).
 //! - `bench composite`: deep compositing over virtual ranks.
 //! - `bench traversal [--elements N --size S ...]`: rays/s of every shell traversal.
 //! - `scaling [--bin B] [--elements N] [--ranks 1,2,4,8] [--size 1024] [--backend auto] [--weak] [--out DIR]`:

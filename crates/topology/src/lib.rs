@@ -167,6 +167,26 @@ fn each_face(
                     f(s + 3, m01.min(v2));
                 }
             }
+            ElemType::Hex if fl.len() == 6 => {
+                for (i, v) in els.hexes[a..b].iter().enumerate() {
+                    let s = (bt + (a + i) * 6) as u32;
+                    // HEX_FACES: (0 4 7 3) (1 2 6 5) (0 1 5 4) (3 7 6 2) (0 3 2 1) (4 5 6 7).
+                    let m03 = v[0].min(v[3]);
+                    let m47 = v[4].min(v[7]);
+                    let m12 = v[1].min(v[2]);
+                    let m56 = v[5].min(v[6]);
+                    let m01 = v[0].min(v[1]);
+                    let m45 = v[4].min(v[5]);
+                    let m23 = v[2].min(v[3]);
+                    let m67 = v[6].min(v[7]);
+                    f(s, m03.min(m47));
+                    f(s + 1, m12.min(m56));
+                    f(s + 2, m01.min(m45));
+                    f(s + 3, m23.min(m67));
+                    f(s + 4, m03.min(m12));
+                    f(s + 5, m47.min(m56));
+                }
+            }
             _ => {
                 for i in a..b {
                     let v = els.vertices(t, i);
@@ -181,6 +201,49 @@ fn each_face(
             }
         }
     }
+}
+
+/// How many faces ahead the bucket phase prefetches elements.
+const PREFETCH: usize = 16;
+
+#[inline(always)]
+fn prefetch<T>(p: *const T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch is only a hint; it never faults, whatever the address.
+    #[allow(unused_unsafe)]
+    unsafe {
+        std::arch::x86_64::_mm_prefetch(p as *const i8, std::arch::x86_64::_MM_HINT_T0);
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = p;
+}
+
+/// Sorts `q[0..3]` (branch-free network).
+#[inline]
+fn sort3(q: &mut [u32; 4]) {
+    let cs = |q: &mut [u32; 4], a: usize, b: usize| {
+        let (x, y) = (q[a].min(q[b]), q[a].max(q[b]));
+        q[a] = x;
+        q[b] = y;
+    };
+    cs(q, 0, 1);
+    cs(q, 1, 2);
+    cs(q, 0, 1);
+}
+
+/// Sorts `q[0..4]` (branch-free network).
+#[inline]
+fn sort4(q: &mut [u32; 4]) {
+    let cs = |q: &mut [u32; 4], a: usize, b: usize| {
+        let (x, y) = (q[a].min(q[b]), q[a].max(q[b]));
+        q[a] = x;
+        q[b] = y;
+    };
+    cs(q, 0, 1);
+    cs(q, 2, 3);
+    cs(q, 0, 2);
+    cs(q, 1, 3);
+    cs(q, 1, 2);
 }
 
 /// [`locate`] with the divisions by the (constant) face count of each type.
@@ -390,7 +453,7 @@ pub enum FaceSort {
     /// Faces bucketed by their smallest vertex id with a counting sort that moves only the
     /// 4-byte face slot; each bucket's keys are then rebuilt from the elements, sorted in cache
     /// and matched on the spot (default; fastest measured). Falls back to [`FaceSort::Radix`]
-    /// when a cluster has 2³² or more faces.
+    /// when a cluster has 2³² or more faces or more than 2²⁴ vertices.
     #[default]
     Bucket,
     /// One MSD counting pass on the top key bits (≈ the face's smallest vertex) of packed
@@ -454,7 +517,10 @@ pub fn build_with(cluster: &Cluster, params: &BuildParams) -> Result<Topology, T
         base[t as usize] = total;
         total += els.count(t) * t.num_faces();
     }
-    let bucketed = params.sort == FaceSort::Bucket && total < u32::MAX as usize;
+    // The bucketed keys hold 4 vertex ids of ≤ 24 bits and a 32-bit rank in 128 bits.
+    let bucketed = params.sort == FaceSort::Bucket
+        && total < u32::MAX as usize
+        && cluster.positions.len() <= 1 << 24;
     // The bucketed path writes every slot exactly once (FACE_NONE where unmatched); the others
     // write matched pairs only.
     let mut neighbors: Vec<u32> = if bucketed {
@@ -788,7 +854,7 @@ impl Ctx<'_> {
 
         let ts = Instant::now();
         match self.sort {
-            // Bucket only gets here for clusters with 2^32 or more faces.
+            // Bucket only gets here for clusters with 2^32 or more faces or 2^24+ vertices.
             FaceSort::Radix | FaceSort::Bucket => {
                 let (lo, bits) = enc.key_range();
                 // About one bucket per vertex: the top key bits are the smallest vertex id.
@@ -999,7 +1065,6 @@ impl Ctx<'_> {
                 let mut faces: Vec<[u32; 4]> = Vec::with_capacity(64);
                 let mut k64: Vec<u64> = Vec::with_capacity(64);
                 let mut k128: Vec<u128> = Vec::with_capacity(64);
-                let mut pairs: Vec<(u128, u32)> = Vec::with_capacity(64);
                 let mut order: Vec<u32> = Vec::with_capacity(64);
                 for b in b0..b1 {
                     let (lo, hi) = (starts[b], starts[b + 1]);
@@ -1008,14 +1073,26 @@ impl Ctx<'_> {
                     }
                     let bs = &slots[lo..hi];
                     faces.clear();
-                    for &slot in bs {
+                    let end = starts[b1];
+                    for (p, &slot) in (lo..).zip(bs) {
+                        // The elements behind a bucket's slots are scattered: fetch ahead. Only
+                        // for quads (hexes, wedges, pyramids: 20–32 B elements, e.g. a hex block's
+                        // vertex-per-element ratio of 1); the dev box showed no gain for tets.
+                        if m == 4 && p + PREFETCH < end {
+                            let (t, i, _) = locate_fast(base, slots[p + PREFETCH] as usize);
+                            prefetch(els.vertices(t, i).as_ptr());
+                        }
                         let (t, i, f) = locate_fast(base, slot as usize);
                         let v = els.vertices(t, i);
                         let mut q = [0u32; 4];
                         for (d, &k) in q.iter_mut().zip(t.faces()[f].iter()) {
                             *d = v[k as usize];
                         }
-                        q[..m].sort_unstable();
+                        if m == 3 {
+                            sort3(&mut q);
+                        } else {
+                            sort4(&mut q);
+                        }
                         faces.push(q);
                     }
                     // Order the bucket's faces by (vertex ids, slot) with the narrowest sortable
@@ -1024,36 +1101,36 @@ impl Ctx<'_> {
                     let n = bs.len();
                     let ib = bits_for(n as u64);
                     order.clear();
-                    if m == 3 && shift == 0 && 2 * vb + ib <= 64 {
+                    // v0 is the same for the whole bucket when buckets are single vertices.
+                    let skip = (shift == 0) as usize;
+                    let kbits = (m - skip) as u32 * vb;
+                    let pack =
+                        |q: &[u32; 4]| q[skip..m].iter().fold(0u128, |k, &v| (k << vb) | v as u128);
+                    if kbits + ib <= 64 {
                         k64.clear();
-                        k64.extend(faces.iter().enumerate().map(|(j, q)| {
-                            ((q[1] as u64) << (vb + ib)) | ((q[2] as u64) << ib) | j as u64
-                        }));
-                        k64.sort_unstable();
-                        let mask = (1u64 << ib) - 1;
-                        order.extend(k64.iter().map(|&x| (x & mask) as u32));
-                    } else if (m == 3 || shift == 0) && ib <= 32 {
-                        k128.clear();
-                        k128.extend(faces.iter().enumerate().map(|(j, q)| {
-                            let key = if m == 3 {
-                                canonical(&q[..3])
-                            } else {
-                                canonical(&q[1..4])
-                            };
-                            (key << 32) | j as u128
-                        }));
-                        k128.sort_unstable();
-                        order.extend(k128.iter().map(|&x| x as u32));
-                    } else {
-                        pairs.clear();
-                        pairs.extend(
+                        k64.extend(
                             faces
                                 .iter()
                                 .enumerate()
-                                .map(|(j, q)| (canonical(&q[..m]), j as u32)),
+                                .map(|(j, q)| ((pack(q) as u64) << ib) | j as u64),
                         );
-                        pairs.sort_unstable();
-                        order.extend(pairs.iter().map(|x| x.1));
+                        k64.sort_unstable();
+                        let mask = (1u64 << ib) - 1;
+                        order.extend(k64.iter().map(|&x| (x & mask) as u32));
+                    } else {
+                        // kbits + ib ≤ 4·24 + 32: `build_with` sends clusters of more than 2²⁴
+                        // vertices to the packed-item sort.
+                        debug_assert!(kbits + ib <= 128);
+                        k128.clear();
+                        k128.extend(
+                            faces
+                                .iter()
+                                .enumerate()
+                                .map(|(j, q)| (pack(q) << ib) | j as u128),
+                        );
+                        k128.sort_unstable();
+                        let mask = (1u128 << ib) - 1;
+                        order.extend(k128.iter().map(|&x| (x & mask) as u32));
                     }
                     let mut i = 0;
                     while i < n {
