@@ -1028,10 +1028,19 @@ fn exact_hard_cases() {
 // ---------------------------------------------------------------------------------------------
 // f32 rays that differ from the f64 rays by an ulp (the H100 failure's configuration)
 
+/// `x` moved by `k` ulps towards +∞ (k > 0) or −∞ (k < 0), through zero and subnormals
+/// (`f32::next_up`, which the MSRV 1.85 lacks).
 fn ulp_step(x: f32, k: i32) -> f32 {
     let mut y = x;
     for _ in 0..k.unsigned_abs() {
-        y = if k > 0 { y.next_up() } else { y.next_down() };
+        let up = k > 0;
+        y = if y == 0.0 {
+            f32::from_bits(1) * if up { 1.0 } else { -1.0 }
+        } else if (y > 0.0) == up {
+            f32::from_bits(y.to_bits() + 1)
+        } else {
+            f32::from_bits(y.to_bits() - 1)
+        };
     }
     y
 }
