@@ -826,6 +826,18 @@ fn det3(c0: vec3<f32>, c1: vec3<f32>, c2: vec3<f32>) -> f32 {
 // Damped Newton from the centre (shape::locate); leaves the weights in sh_w.
 // `q` is relative to the element's vertex 0, like e_w.
 fn locate(t: u32, q: vec3<f32>) {
+    // Tets: the map is linear, x = Σ r_k (v_k − v_0): one Cramer solve is exact (the CPU's
+    // closed-form tet inverse); Newton only if the tet is degenerate.
+    if t == 0u {
+        let d = det3(e_w[1], e_w[2], e_w[3]);
+        if abs(d) > 0.0 && is_finite(d) {
+            let r = vec3<f32>(det3(q, e_w[2], e_w[3]), det3(e_w[1], q, e_w[3]), det3(e_w[1], e_w[2], q)) / d;
+            if is_finite(r.x) && is_finite(r.y) && is_finite(r.z) {
+                shape(0u, clamp_reference(0u, r));
+                return;
+            }
+        }
+    }
     let n = num_vertices(t);
     var r = centre(t);
     for (var it = 0u; it < 16u; it++) {
@@ -961,6 +973,12 @@ fn integrate(t0: f32, t1: f32) -> bool {
         k -= 1;
     }
     k = max(k, 1);
+    // In a tet a point field is linear along the chord: two inverse maps per element (at the
+    // chord's ends, made only when a sample falls in it), as the CPU does.
+    let linear = e_type == 0u && prm.association == 0u;
+    var have_ends = false;
+    var sa = 0.0;
+    var sb = 0.0;
     loop {
         let ts = f32(k) * dt;
         if !(ts < t1) {
@@ -970,7 +988,21 @@ fn integrate(t0: f32, t1: f32) -> bool {
             return false;
         }
         samples_left -= 1u;
-        let c = tf_eval(scalar_at(ts));
+        var sv: f32;
+        if linear {
+            if !have_ends {
+                sa = scalar_at(t0);
+                sb = scalar_at(t1);
+                have_ends = true;
+            }
+            sv = sa;
+            if t1 > t0 {
+                sv = sa + (sb - sa) * ((ts - t0) / (t1 - t0));
+            }
+        } else {
+            sv = scalar_at(ts);
+        }
+        let c = tf_eval(sv);
         if c.w > 0.0 {
             let alpha = 1.0 - pow(max(1.0 - c.w, MIN_TRANSMIT), prm.alpha_exp);
             acc_rgb += (acc_trans * alpha) * c.xyz;
