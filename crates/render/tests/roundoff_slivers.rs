@@ -174,13 +174,14 @@ fn roundoff_slivers_render_with_exact_chords() {
 
 /// Rays entering at a shallow angle (~8° to the wall) through flat wedges of the irrational
 /// wall: 2 of 1536 rays lose their segment with `steps = 1` (`SHELLMARCH_DEBUG_LOST=1`: no exit
-/// face found in the entry element). Likely cause: in the stored f64 positions such an element
-/// is folded by ~1e-11 (negative computed volume), so at this angle the ray meets its exit face
-/// up to ~1e-10 *before* the entry t, beyond the CPU marcher's exit tolerance `1e-12·(t + 1)`
-/// (crates/march `exit_face_hit`), which scales with t, not with the coordinates' magnitude
-/// (1e5). Not this crate's code: reported, ignored until the marcher is fixed.
+/// face found in the entry element). Checked for pixel (19, 16): it enters wedge 28 (computed
+/// volume −2.1e-12, folded by round-off) through its wall quad at t ≈ 16.3138790232095; the ray
+/// meets one half of the exit quad (face 4) at t = 16.3138790231946, 1.5e-11 *before* the entry
+/// (f64 ray–triangle test), at the edge of the CPU marcher's exit tolerance `1e-12·(t + 1)` =
+/// 1.7e-11 (crates/march `exit_face_hit`), which scales with t, not with the coordinates'
+/// magnitude (1e5: ulp 1.5e-11). Not this crate's code: reported, ignored until it is fixed.
 #[test]
-#[ignore = "CPU marcher loses 2 shallow rays entering negative flat wedges at offset 1e5 (exit tolerance scales with t, not coordinates); see doc comment"]
+#[ignore = "CPU marcher loses 2 shallow rays entering a negative flat wedge at offset 1e5 (exit 1.5e-11 before entry vs tolerance 1e-12*(t+1)); see doc comment"]
 fn roundoff_slivers_shallow_entry_through_flat_elements() {
     let mesh = hard_case("roundoff_slivers").unwrap();
     premise(&mesh);
