@@ -14,8 +14,12 @@ use std::path::Path;
 use std::time::Instant;
 
 fn scene(cam: &Camera) -> Scene {
+    scene_with(cam, "")
+}
+
+fn scene_with(cam: &Camera, mesh_extra: &str) -> Scene {
     let text = format!(
-        "[mesh]\npath = \"memory\"\nfield = \"linear\"\n[camera]\neye = {:?}\ntarget = {:?}\nup = {:?}\nfovy_deg = {}\nwidth = {}\nheight = {}\n[render]\nmode = \"path_length\"\nbackend = \"cpu\"\n",
+        "[mesh]\npath = \"memory\"\nfield = \"linear\"\n{mesh_extra}[camera]\neye = {:?}\ntarget = {:?}\nup = {:?}\nfovy_deg = {}\nwidth = {}\nheight = {}\n[render]\nmode = \"path_length\"\nbackend = \"cpu\"\n",
         cam.eye, cam.target, cam.up, cam.fovy_deg, cam.width, cam.height
     );
     Scene::parse(&text, Path::new("roundoff.toml")).unwrap()
@@ -71,7 +75,14 @@ fn cam(eye: [f64; 3], target: [f64; 3], up: [f64; 3], fovy_deg: f64) -> Camera {
 /// Renders `cm` and compares every pixel with the chord: `Ok((pixels that meet the mesh, worst
 /// relative error))`, or every problem found.
 fn check_camera(mesh: &shellmarch_mesh::Mesh, cm: &Camera) -> Result<(usize, f64), String> {
-    let sc = scene(cm);
+    check_scene(mesh, cm, &scene(cm))
+}
+
+fn check_scene(
+    mesh: &shellmarch_mesh::Mesh,
+    cm: &Camera,
+    sc: &Scene,
+) -> Result<(usize, f64), String> {
     let dir = tempfile::tempdir().unwrap();
     let exr = dir.path().join("o.exr");
     let opts = RenderOptions {
@@ -80,7 +91,7 @@ fn check_camera(mesh: &shellmarch_mesh::Mesh, cm: &Camera) -> Result<(usize, f64
     };
     let rep = render_clusters(
         mesh.clusters.clone(),
-        &sc,
+        sc,
         &LocalComm,
         &opts,
         None,
@@ -188,4 +199,24 @@ fn roundoff_slivers_shallow_entry_through_flat_elements() {
     let cm = cam([15.0, -12.0, -3.0], [15.0, 2.0, 0.5], [0.0, 0.0, 1.0], 90.0);
     let (met, _) = check_camera(&mesh, &cm).unwrap_or_else(|e| panic!("{e}"));
     assert!(met > 50, "{met} pixels see the mesh");
+}
+
+/// Grossly inverted elements among the flat ones are still refused without `mesh.repair`, and
+/// with it the repair reorients only them: the path lengths are the chords again.
+#[test]
+fn a_grossly_inverted_element_among_flat_ones_is_refused_or_repaired() {
+    let mut mesh = hard_case("roundoff_slivers").unwrap();
+    premise(&mesh);
+    let e = &mut mesh.clusters[0].elements;
+    ElemType::Hex.reorient(&mut e.hexes[3]);
+    ElemType::Pyramid.reorient(&mut e.pyramids[7]);
+    let cm = cam([-6.0, -9.0, 7.0], [15.0, 2.0, 1.0], [0.0, 0.0, 1.0], 60.0);
+    let err = check_camera(&mesh, &cm).expect_err("refused");
+    assert!(
+        err.contains("refused") && err.contains("2 inverted") && err.contains("mesh.repair"),
+        "{err}"
+    );
+    let repaired = scene_with(&cm, "repair = true\n");
+    let (met, _) = check_scene(&mesh, &cm, &repaired).unwrap_or_else(|e| panic!("{e}"));
+    assert!(met > 100, "{met} pixels see the mesh");
 }
