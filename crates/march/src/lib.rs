@@ -296,6 +296,33 @@ pub struct MarchParams {
     pub max_steps: u32,
 }
 
+/// One segment's march in progress (see [`MarchCluster::lane`]).
+#[derive(Clone)]
+pub struct MarchLane {
+    ray: RayFrame,
+    st: ElemState,
+    entry: usize,
+    t0: f64,
+    acc: Accum,
+    value: f64,
+    steps: u32,
+    lost: bool,
+    scalars: bool,
+    s_in: Option<f64>,
+    /// Two element buffers, alternating: the current element and the one before it.
+    bufs: [Elem; 2],
+    cur: usize,
+    have_prev: bool,
+    done: bool,
+}
+
+impl MarchLane {
+    /// Whether the march has finished.
+    pub fn is_done(&self) -> bool {
+        self.done
+    }
+}
+
 /// What one segment produced.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SegmentResult {
@@ -800,20 +827,22 @@ impl<'a> MarchCluster<'a> {
         prm: &MarchParams,
         mut visit: impl FnMut(&ElemState),
     ) -> SegmentResult {
-        let mut st = start;
-        let mut entry = entry_face;
-        let mut t0 = t_in;
-        let mut acc = Accum::new();
-        let mut value = 0.0;
-        let mut steps = 0u32;
-        let mut lost = false;
-        // Tets with a point field: the field is linear in the element, so the march carries the
-        // value where the ray crosses the face into the next element (interpolated on that
-        // face from the exit triangle's barycentrics) instead of inverse-mapping both chord ends.
-        let scalars = matches!(prm.mode, Mode::Volume { .. } | Mode::Exact)
-            && self.association == Association::Point;
-        let mut s_in: Option<f64> = None;
-        // Two element buffers, alternating: the current element and the one before it.
+        let mut lane = self.lane(ray, start, entry_face, t_in, prm);
+        while self.lane_step(&mut lane, prm, &mut visit) {}
+        self.lane_result(&lane, prm)
+    }
+
+    /// A segment's march as a resumable state ([`MarchLane`]): the caller advances several
+    /// lanes (rays) in turn, so the dependent loads of one ray's step overlap with another's.
+    /// Each lane computes exactly what [`MarchCluster::march_state`] computes.
+    pub fn lane(
+        &self,
+        ray: &RayFrame,
+        start: ElemState,
+        entry_face: usize,
+        t_in: f64,
+        prm: &MarchParams,
+    ) -> MarchLane {
         let blank = Elem {
             t: ElemType::Tet,
             i: 0,
@@ -823,75 +852,133 @@ impl<'a> MarchCluster<'a> {
             sv: [0.0; 4],
             has_sv: false,
         };
-        let mut bufs = [blank, blank];
-        let mut cur = 0usize;
-        let mut have_prev = false;
-        loop {
-            if steps >= prm.max_steps {
-                lost = true;
-                break;
-            }
-            steps += 1;
-            visit(&st);
-            let (b0, b1) = bufs.split_at_mut(1);
-            let (e, p) = if cur == 0 {
-                (&mut b0[0], &b1[0])
-            } else {
-                (&mut b1[0], &b0[0])
+        MarchLane {
+            ray: *ray,
+            st: start,
+            entry: entry_face,
+            t0: t_in,
+            acc: Accum::new(),
+            value: 0.0,
+            steps: 0,
+            lost: false,
+            // Tets with a point field: the field is linear in the element, so the march carries
+            // the value where the ray crosses the face into the next element (interpolated on
+            // that face from the exit triangle's barycentrics) instead of inverse-mapping both
+            // chord ends.
+            scalars: matches!(prm.mode, Mode::Volume { .. } | Mode::Exact)
+                && self.association == Association::Point,
+            s_in: None,
+            bufs: [blank, blank],
+            cur: 0,
+            have_prev: false,
+            done: false,
+        }
+    }
+
+    /// The lane of a segment entering through shell triangle `tri` at `t_in`
+    /// ([`MarchCluster::march_shell`] as a lane).
+    pub fn lane_shell(
+        &self,
+        ray: &RayFrame,
+        tri: usize,
+        t_in: f64,
+        prm: &MarchParams,
+    ) -> Option<MarchLane> {
+        let (st, face) = self.shell_entry(tri)?;
+        Some(self.lane(ray, st, face, t_in, prm))
+    }
+
+    /// One element of `lane`'s march; `false` once the lane is finished (then
+    /// [`MarchCluster::lane_result`] gives its segment result).
+    #[inline(always)]
+    pub fn lane_step(
+        &self,
+        lane: &mut MarchLane,
+        prm: &MarchParams,
+        visit: &mut impl FnMut(&ElemState),
+    ) -> bool {
+        if lane.done {
+            return false;
+        }
+        if lane.steps >= prm.max_steps {
+            lane.lost = true;
+            lane.done = true;
+            return false;
+        }
+        lane.steps += 1;
+        visit(&lane.st);
+        let ray = &lane.ray;
+        let (b0, b1) = lane.bufs.split_at_mut(1);
+        let (e, p) = if lane.cur == 0 {
+            (&mut b0[0], &b1[0])
+        } else {
+            (&mut b1[0], &b0[0])
+        };
+        if lane.have_prev {
+            self.load_after(ray, &lane.st, p, e, lane.scalars);
+        } else {
+            *e = self.load_sv(ray, &lane.st, lane.scalars);
+        }
+        let e = &*e;
+        let t0 = lane.t0;
+        let Some(hit) = self.exit_face_hit(e, lane.entry, t0) else {
+            lane.lost = true;
+            lane.done = true;
+            return false;
+        };
+        let (f, t1) = (hit.f, hit.t.max(t0));
+        let ends = if lane.scalars && e.t == ElemType::Tet {
+            let sa = match lane.s_in {
+                Some(s) => s,
+                None => self.scalar_at_point(e, ray.at(t0)),
             };
-            if have_prev {
-                self.load_after(ray, &st, p, e, scalars);
-            } else {
-                *e = self.load_sv(ray, &st, scalars);
-            }
-            let e = &*e;
-            let Some(hit) = self.exit_face_hit(&e, entry, t0) else {
-                lost = true;
-                break;
+            let sb = match self.scalar_on_exit(e, &hit) {
+                Some(s) => s,
+                None => self.scalar_at_point(e, ray.at(t1)),
             };
-            let (f, t1) = (hit.f, hit.t.max(t0));
-            let ends = if scalars && e.t == ElemType::Tet {
-                let sa = match s_in {
-                    Some(s) => s,
-                    None => self.scalar_at_point(&e, ray.at(t0)),
-                };
-                let sb = match self.scalar_on_exit(&e, &hit) {
-                    Some(s) => s,
-                    None => self.scalar_at_point(&e, ray.at(t1)),
-                };
-                Some((sa, sb))
-            } else {
-                None
-            };
-            s_in = ends.map(|x| x.1);
-            self.integrate(ray, &e, t0, t1, ends, prm, &mut acc, &mut value);
-            t0 = t1;
-            if acc.opacity() >= prm.early_termination {
-                break;
+            Some((sa, sb))
+        } else {
+            None
+        };
+        lane.s_in = ends.map(|x| x.1);
+        self.integrate(ray, e, t0, t1, ends, prm, &mut lane.acc, &mut lane.value);
+        lane.t0 = t1;
+        if lane.acc.opacity() >= prm.early_termination {
+            lane.done = true;
+            return false;
+        }
+        match self.step(e, f) {
+            Ok(Some((next, nf))) => {
+                lane.st = next;
+                lane.entry = nf;
+                lane.cur ^= 1;
+                lane.have_prev = true;
+                true
             }
-            match self.step(&e, f) {
-                Ok(Some((next, nf))) => {
-                    st = next;
-                    entry = nf;
-                    cur ^= 1;
-                    have_prev = true;
-                }
-                Ok(None) => break,
-                Err(()) => {
-                    lost = true;
-                    break;
-                }
+            Ok(None) => {
+                lane.done = true;
+                false
+            }
+            Err(()) => {
+                lane.lost = true;
+                lane.done = true;
+                false
             }
         }
+    }
+
+    /// The segment result of a finished lane.
+    pub fn lane_result(&self, lane: &MarchLane, prm: &MarchParams) -> SegmentResult {
+        let v = lane.value;
         let rgba = match prm.mode {
-            Mode::PathLength | Mode::ElementCount => [value, value, value, 0.0],
-            _ => acc.rgba(),
+            Mode::PathLength | Mode::ElementCount => [v, v, v, 0.0],
+            _ => lane.acc.rgba(),
         };
         SegmentResult {
             rgba,
-            t_out: t0,
-            steps,
-            lost,
+            t_out: lane.t0,
+            steps: lane.steps,
+            lost: lane.lost,
         }
     }
 

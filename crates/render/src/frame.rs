@@ -3,8 +3,10 @@
 use crate::camera::Camera;
 use crate::prepare::PreparedCluster;
 use rayon::prelude::*;
-use shellmarch_composite::{Fragment, FragmentPolicy, FragmentStore, PixelLists};
-use shellmarch_march::{crossing, Crossing, MarchCluster, MarchParams, RayFrame};
+use shellmarch_composite::{Fragment, FragmentPolicy, FragmentStore, PixelLists, RowMut};
+use shellmarch_march::{
+    crossing, Crossing, MarchCluster, MarchLane, MarchParams, RayFrame, SegmentResult,
+};
 use std::sync::atomic::{AtomicU64, Ordering};
 
 /// Counters of one frame on one rank.
@@ -49,111 +51,103 @@ pub fn render_fragments(
     let marchers: Vec<MarchCluster> = clusters.iter().map(PreparedCluster::marcher).collect();
     let t0 = std::time::Instant::now();
     // Bands of TILE rows, walked in TILE × TILE tiles: neighbouring rays visit the same
-    // elements, so a tile's rays find them in cache (whole rows reuse the row above only after
-    // a full row of rays). Fragments go to their own pixel, so the order changes nothing.
-    store.par_rows_mut().zip(steps.par_chunks_mut(w.max(1))).chunks(TILE).for_each(|mut band| {
-        let (mut n_seg, mut n_lost, mut n_rec) = (0u64, 0u64, 0u64);
-        for x0 in (0..cam.width).step_by(TILE) {
-        for (row, steps_row) in band.iter_mut() {
-        for i in x0..(x0 + TILE as u32).min(cam.width) {
-            let d = gen.dir(i, row.y);
-            let ray = RayFrame::new(gen.eye, d);
-            let mut px_steps = 0u32;
-            for (pc, mc) in clusters.iter().zip(&marchers) {
-                let Some((_, tb1)) = slab(&pc.bounds, gen.eye, d) else { continue };
-                let mut t = 0.0f64;
-                for _ in 0..MAX_SEGMENTS_PER_CLUSTER {
-                    // Exact crossings with the marcher's edge rule, so both agree on rays
-                    // through shell edges and vertices.
-                    let gid = &pc.cluster.global_ids;
-                    let cross = |tri: u32| {
-                        let st = pc.topo.shell.tris[tri as usize];
-                        let g = [gid[st.v[0] as usize], gid[st.v[1] as usize], gid[st.v[2] as usize]];
-                        crossing(&ray, *pc.bvh.triangle(tri), g)
-                    };
-                    let t_prev = t;
-                    let exit = pc.bvh.trace_with(gen.eye, d, |tri| match cross(tri) {
-                        Some((tt, Crossing::Exit)) if tt > t_prev && tt <= tb1 * (1.0 + 1e-9) + 1e-9 => Some(tt),
-                        _ => None,
-                    });
-                    let Some(exit) = exit else { break };
-                    let pe = ray.at(exit.t);
-                    // Trace back from the exit: the nearest entry face in [t_prev, exit.t).
-                    // Crossings at one point (a ray through a shell vertex or edge where the shell
-                    // touches itself) get t values from different triangles' barycentrics that
-                    // may differ by a few ulps, so both ends have a tolerance `eps`: an entry
-                    // within `eps` of this exit is a zero-length touch and is never the segment's
-                    // start, and an entry within `eps` before the previous exit still counts.
-                    let eps = 1e-10 * exit.t.abs().max(1.0);
-                    let back = pc.bvh.trace_with(pe, [-d[0], -d[1], -d[2]], |tri| match cross(tri) {
-                        Some((tt, Crossing::Entry)) if tt >= t_prev - eps && tt < exit.t - eps => Some(exit.t - tt),
-                        _ => None,
-                    });
-                    let Some(back) = back else {
-                        let touch = pc.bvh.trace_with(pe, [-d[0], -d[1], -d[2]], |tri| match cross(tri) {
-                            Some((tt, Crossing::Entry)) if (tt - exit.t).abs() <= eps => Some((exit.t - tt).abs()),
-                            _ => None,
-                        });
-                        if touch.is_none() && t_prev == 0.0 {
-                            // No entry face before the first exit: the eye is inside the cluster.
-                            // Find its element by walking back from the exit, and march from the eye.
-                            if let Some(st0) = mc.locate_origin(&ray, exit.tri as usize, exit.t, prm.max_steps) {
-                                let r = mc.march_from_origin(&ray, &st0, prm);
-                                n_seg += 1;
-                                px_steps = px_steps.saturating_add(r.steps);
-                                n_lost += r.lost as u64;
-                                let rgba = [r.rgba[0] as f32, r.rgba[1] as f32, r.rgba[2] as f32, r.rgba[3] as f32];
-                                row.push(i, Fragment::new(0.0, rgba, pc.cluster.id));
-                                t = exit.t.max(r.t_out);
+    // elements, so a tile's rays find them in cache. Within a tile, LANES rays march at once,
+    // one element each in turn, so the dependent loads of one ray's step overlap with another's
+    // (each lane computes exactly what a lone march would). Fragments go to their own pixel in
+    // that pixel's segment order, so neither order changes the result.
+    store
+        .par_rows_mut()
+        .zip(steps.par_chunks_mut(w.max(1)))
+        .chunks(TILE)
+        .for_each(|mut band| {
+            let mut c = Counts::default();
+            let mut pixels = Vec::with_capacity(TILE * TILE);
+            for x0 in (0..cam.width).step_by(TILE) {
+                pixels.clear();
+                for r in 0..band.len() {
+                    for x in x0..(x0 + TILE as u32).min(cam.width) {
+                        pixels.push((r, x));
+                    }
+                }
+                let mut next = 0;
+                let mut slots: [Option<(RayJob, MarchLane)>; LANES] = Default::default();
+                loop {
+                    let mut active = false;
+                    for slot in slots.iter_mut() {
+                        if let Some((job, lane)) = slot {
+                            let mc = &marchers[job.ci];
+                            if mc.lane_step(lane, prm, &mut |_| {}) {
+                                active = true;
                                 continue;
                             }
-                        }
-                        if touch.is_none() {
-                            // No entry face between the previous exit and this one, and the eye is
-                            // not inside this cluster: the shell has a hole.
-                            n_lost += 1;
-                            if std::env::var_os("SHELLMARCH_DEBUG_LOST").is_some() {
-                                eprintln!("lost: no entry face, pixel ({i},{}), cluster {}, exit t {}", row.y, pc.cluster.id, exit.t);
+                            let r = mc.lane_result(lane, prm);
+                            finish(job, r, clusters, prm, &mut band[job.r].0, &mut c);
+                            match seek(
+                                job,
+                                clusters,
+                                &marchers,
+                                gen.eye,
+                                prm,
+                                &mut band[job.r].0,
+                                &mut c,
+                            ) {
+                                Some(l) => {
+                                    *lane = l;
+                                    active = true;
+                                    continue;
+                                }
+                                None => {
+                                    band[job.r].1[job.x as usize] = job.px_steps;
+                                    *slot = None;
+                                }
                             }
                         }
-                        t = exit.t;
-                        continue;
-                    };
-                    // The entry's own t (not exit − distance) so segments abut exactly.
-                    let t_in = cross(back.tri).map_or(exit.t - back.t, |c| c.0).max(t_prev).min(exit.t);
-                    // The entry face's vertex ids come from the shell (the whole face).
-                    let r = mc.march_shell(&ray, back.tri as usize, t_in, prm);
-                    n_seg += 1;
-                    px_steps = px_steps.saturating_add(r.steps);
-                    if r.lost {
-                        n_lost += 1;
-                        if std::env::var_os("SHELLMARCH_DEBUG_LOST").is_some() {
-                            eprintln!("lost: march, pixel ({i},{}), cluster {}, t_in {t_in}, t_out {}, exit t {}, steps {}", row.y, pc.cluster.id, r.t_out, exit.t, r.steps);
+                        // Refill the free lane from the tile's next pixels.
+                        while next < pixels.len() {
+                            let (r, x) = pixels[next];
+                            next += 1;
+                            let d = gen.dir(x, band[r].0.y);
+                            let mut job = RayJob {
+                                x,
+                                r,
+                                ray: RayFrame::new(gen.eye, d),
+                                d,
+                                ci: 0,
+                                seg: 0,
+                                t: 0.0,
+                                tb1: 0.0,
+                                in_cluster: false,
+                                px_steps: 0,
+                                t_in: 0.0,
+                                exit_t: 0.0,
+                            };
+                            match seek(
+                                &mut job,
+                                clusters,
+                                &marchers,
+                                gen.eye,
+                                prm,
+                                &mut band[r].0,
+                                &mut c,
+                            ) {
+                                Some(l) => {
+                                    *slot = Some((job, l));
+                                    active = true;
+                                    break;
+                                }
+                                None => band[r].1[x as usize] = job.px_steps,
+                            }
                         }
                     }
-                    let rgba = [r.rgba[0] as f32, r.rgba[1] as f32, r.rgba[2] as f32, r.rgba[3] as f32];
-                    // Additive modes (path length, element count) are carried as emission-only
-                    // fragments (A = 0), which `over` sums.
-                    row.push(i, Fragment::new(t_in as f32, rgba, pc.cluster.id));
-                    // Continue past the exit; if the march went further (a shell face the
-                    // traversal missed), continue from there so nothing is counted twice.
-                    let stopped_early = r.rgba[3] >= prm.early_termination;
-                    if !stopped_early && r.t_out > exit.t * (1.0 + 1e-12) {
-                        n_rec += 1;
-                        t = r.t_out;
-                    } else {
-                        t = exit.t;
+                    if !active {
+                        break;
                     }
                 }
             }
-            steps_row[i as usize] = px_steps;
-        }
-        }
-        }
-        segs.fetch_add(n_seg, Ordering::Relaxed);
-        lost.fetch_add(n_lost, Ordering::Relaxed);
-        rec.fetch_add(n_rec, Ordering::Relaxed);
-    });
+            segs.fetch_add(c.seg, Ordering::Relaxed);
+            lost.fetch_add(c.lost, Ordering::Relaxed);
+            rec.fetch_add(c.rec, Ordering::Relaxed);
+        });
     let elapsed = t0.elapsed().as_secs_f64();
     let element_steps = steps.iter().map(|&s| s as u64).sum();
     let lists = store.finish();
@@ -167,6 +161,222 @@ pub fn render_fragments(
         marching_s: elapsed,
     };
     (lists, FrameDiag { steps }, stats)
+}
+
+/// Rays marched at once per thread (see `render_fragments`).
+const LANES: usize = 8;
+
+#[derive(Default)]
+struct Counts {
+    seg: u64,
+    lost: u64,
+    rec: u64,
+}
+
+/// One pixel's ray between segments: which cluster and where along the ray it is.
+struct RayJob {
+    x: u32,
+    /// Row within the band.
+    r: usize,
+    ray: RayFrame,
+    d: [f64; 3],
+    /// Cluster being traversed, segments found in it so far, the search position and the end
+    /// of the cluster's box along the ray (valid once `in_cluster`).
+    ci: usize,
+    seg: usize,
+    t: f64,
+    tb1: f64,
+    in_cluster: bool,
+    px_steps: u32,
+    /// The segment being marched: entry t and the shell exit t.
+    t_in: f64,
+    exit_t: f64,
+}
+
+/// Advances `job` through its clusters' shells to the next segment to march and returns its
+/// lane; segments that need no lane (eye inside a cluster, holes) are handled here. `None`:
+/// the ray is finished.
+fn seek<'a>(
+    job: &mut RayJob,
+    clusters: &[PreparedCluster],
+    marchers: &[MarchCluster<'a>],
+    eye: [f64; 3],
+    prm: &MarchParams,
+    row: &mut RowMut<'_>,
+    c: &mut Counts,
+) -> Option<MarchLane> {
+    let (ray, d) = (job.ray, job.d);
+    while job.ci < clusters.len() {
+        let (pc, mc) = (&clusters[job.ci], &marchers[job.ci]);
+        if !job.in_cluster {
+            match slab(&pc.bounds, eye, d) {
+                Some((_, tb1)) => {
+                    job.tb1 = tb1;
+                    job.t = 0.0;
+                    job.seg = 0;
+                    job.in_cluster = true;
+                }
+                None => {
+                    job.ci += 1;
+                    continue;
+                }
+            }
+        }
+        if job.seg >= MAX_SEGMENTS_PER_CLUSTER {
+            job.in_cluster = false;
+            job.ci += 1;
+            continue;
+        }
+        job.seg += 1;
+        let (tb1, i, y) = (job.tb1, job.x, row.y);
+        // Exact crossings with the marcher's edge rule, so both agree on rays through shell
+        // edges and vertices.
+        let gid = &pc.cluster.global_ids;
+        let cross = |tri: u32| {
+            let st = pc.topo.shell.tris[tri as usize];
+            let g = [
+                gid[st.v[0] as usize],
+                gid[st.v[1] as usize],
+                gid[st.v[2] as usize],
+            ];
+            crossing(&ray, *pc.bvh.triangle(tri), g)
+        };
+        let t_prev = job.t;
+        let exit = pc.bvh.trace_with(eye, d, |tri| match cross(tri) {
+            Some((tt, Crossing::Exit)) if tt > t_prev && tt <= tb1 * (1.0 + 1e-9) + 1e-9 => {
+                Some(tt)
+            }
+            _ => None,
+        });
+        let Some(exit) = exit else {
+            job.in_cluster = false;
+            job.ci += 1;
+            continue;
+        };
+        let pe = ray.at(exit.t);
+        // Trace back from the exit: the nearest entry face in [t_prev, exit.t). Crossings at
+        // one point (a ray through a shell vertex or edge where the shell touches itself) get
+        // t values from different triangles' barycentrics that may differ by a few ulps, so
+        // both ends have a tolerance `eps`: an entry within `eps` of this exit is a zero-length
+        // touch and is never the segment's start, and an entry within `eps` before the
+        // previous exit still counts.
+        let eps = 1e-10 * exit.t.abs().max(1.0);
+        let back = pc
+            .bvh
+            .trace_with(pe, [-d[0], -d[1], -d[2]], |tri| match cross(tri) {
+                Some((tt, Crossing::Entry)) if tt >= t_prev - eps && tt < exit.t - eps => {
+                    Some(exit.t - tt)
+                }
+                _ => None,
+            });
+        let Some(back) = back else {
+            let touch = pc
+                .bvh
+                .trace_with(pe, [-d[0], -d[1], -d[2]], |tri| match cross(tri) {
+                    Some((tt, Crossing::Entry)) if (tt - exit.t).abs() <= eps => {
+                        Some((exit.t - tt).abs())
+                    }
+                    _ => None,
+                });
+            if touch.is_none() && t_prev == 0.0 {
+                // No entry face before the first exit: the eye is inside the cluster. Find its
+                // element by walking back from the exit, and march from the eye.
+                if let Some(st0) = mc.locate_origin(&ray, exit.tri as usize, exit.t, prm.max_steps)
+                {
+                    let r = mc.march_from_origin(&ray, &st0, prm);
+                    c.seg += 1;
+                    job.px_steps = job.px_steps.saturating_add(r.steps);
+                    c.lost += r.lost as u64;
+                    let rgba = [
+                        r.rgba[0] as f32,
+                        r.rgba[1] as f32,
+                        r.rgba[2] as f32,
+                        r.rgba[3] as f32,
+                    ];
+                    row.push(i, Fragment::new(0.0, rgba, pc.cluster.id));
+                    job.t = exit.t.max(r.t_out);
+                    continue;
+                }
+            }
+            if touch.is_none() {
+                // No entry face between the previous exit and this one, and the eye is not
+                // inside this cluster: the shell has a hole.
+                c.lost += 1;
+                if std::env::var_os("SHELLMARCH_DEBUG_LOST").is_some() {
+                    eprintln!(
+                        "lost: no entry face, pixel ({i},{y}), cluster {}, exit t {}",
+                        pc.cluster.id, exit.t
+                    );
+                }
+            }
+            job.t = exit.t;
+            continue;
+        };
+        // The entry's own t (not exit − distance) so segments abut exactly.
+        let t_in = cross(back.tri)
+            .map_or(exit.t - back.t, |c| c.0)
+            .max(t_prev)
+            .min(exit.t);
+        job.t_in = t_in;
+        job.exit_t = exit.t;
+        // The entry face's vertex ids come from the shell (the whole face).
+        match mc.lane_shell(&ray, back.tri as usize, t_in, prm) {
+            Some(lane) => return Some(lane),
+            None => {
+                let r = SegmentResult {
+                    rgba: [0.0; 4],
+                    t_out: t_in,
+                    steps: 0,
+                    lost: true,
+                };
+                finish(job, r, clusters, prm, row, c);
+            }
+        }
+    }
+    None
+}
+
+/// Records the marched segment of `job` (fragment, counters) and sets where its next search
+/// starts.
+fn finish(
+    job: &mut RayJob,
+    r: SegmentResult,
+    clusters: &[PreparedCluster],
+    prm: &MarchParams,
+    row: &mut RowMut<'_>,
+    c: &mut Counts,
+) {
+    let pc = &clusters[job.ci];
+    let (t_in, exit_t) = (job.t_in, job.exit_t);
+    c.seg += 1;
+    job.px_steps = job.px_steps.saturating_add(r.steps);
+    if r.lost {
+        c.lost += 1;
+        if std::env::var_os("SHELLMARCH_DEBUG_LOST").is_some() {
+            eprintln!(
+                "lost: march, pixel ({},{}), cluster {}, t_in {t_in}, t_out {}, exit t {exit_t}, steps {}",
+                job.x, row.y, pc.cluster.id, r.t_out, r.steps
+            );
+        }
+    }
+    let rgba = [
+        r.rgba[0] as f32,
+        r.rgba[1] as f32,
+        r.rgba[2] as f32,
+        r.rgba[3] as f32,
+    ];
+    // Additive modes (path length, element count) are carried as emission-only fragments
+    // (A = 0), which `over` sums.
+    row.push(job.x, Fragment::new(t_in as f32, rgba, pc.cluster.id));
+    // Continue past the exit; if the march went further (a shell face the traversal missed),
+    // continue from there so nothing is counted twice.
+    let stopped_early = r.rgba[3] >= prm.early_termination;
+    if !stopped_early && r.t_out > exit_t * (1.0 + 1e-12) {
+        c.rec += 1;
+        job.t = r.t_out;
+    } else {
+        job.t = exit_t;
+    }
 }
 
 /// Ray/box slab test: the (t0, t1) interval inside bounds `b`, if any with t1 > 0.
