@@ -1225,16 +1225,34 @@ pub fn exact_linear(tf: &TransferFunction, s0: f64, s1: f64, len: f64, acc: &mut
         return;
     }
     let (x0, x1) = (tf.normalise(s0), tf.normalise(s1));
-    // Cut points in [0, 1] along the chord.
-    let mut cuts: Vec<f64> = vec![0.0, 1.0];
+    // Cut points in [0, 1] along the chord (on the stack for up to 14 transfer-function
+    // points: this runs once per element).
+    let mut buf = [0.0f64; 16];
+    let mut heap: Vec<f64> = Vec::new();
+    let mut n = 2;
+    buf[1] = 1.0;
+    let on_stack = tf.points.len() + 2 <= buf.len();
+    if !on_stack {
+        heap = vec![0.0, 1.0];
+    }
     if x1 != x0 {
         for p in &tf.points {
             let f = (p[0] - x0) / (x1 - x0);
             if f > 0.0 && f < 1.0 {
-                cuts.push(f);
+                if on_stack {
+                    buf[n] = f;
+                    n += 1;
+                } else {
+                    heap.push(f);
+                }
             }
         }
     }
+    let cuts: &mut [f64] = if on_stack {
+        &mut buf[..n]
+    } else {
+        &mut heap[..]
+    };
     cuts.sort_by(|a, b| a.total_cmp(b));
     const GX: [f64; 5] = [
         -0.906_179_845_938_664,
