@@ -11,14 +11,22 @@
 // shell edge is owned by exactly one of the two triangles); a neighbour's crossing counts only
 // within slack of the hit's own t (a sliver neighbour can be crossed far beyond the hit, past
 // nearer crossings not reported yet: the interleaved lander of tests/path_length_offset.rs lost
-// a segment that way). A hit whose triangles the exact test
-// all reject is skipped when its plane t is outside the wanted range (e.g. the previous exit found
-// again), and accepted as is otherwise (a ray through a vertex whose owner is not an edge
-// neighbour): counts then follow the hardware, rec/face may differ from the compute walk.
+// a segment that way), then on the triangles around its vertices (fan walks through the same
+// table). A hit whose triangles the exact test all reject is skipped when its plane t is outside
+// the wanted range (e.g. the previous exit found again), and accepted as is otherwise: counts then
+// follow the hardware, rec/face may differ from the compute walk. A failed entry search also tries
+// the fans of the previous exit face (a fold of the shell at a grazed edge, where the hardware
+// sees the ray on the culled face's side).
 //
 // Two passes as the walk: count_rg writes counts[pixel * n_clusters + cluster] (+ total[0]);
 // the host scans; write_rg stores the segments at the offsets, in increasing t. total[1] counts
 // traces that naga's argument guard skipped (must stay 0).
+//
+// Diagnostics (count pass only, so every event is counted once): total[2..16] are event counters
+// (DIAG_* below: searches that gave up at max_iters, exits dropped with no entry, hits accepted
+// without an exact owner, ...), and total[16 + pixel * n_clusters + cluster] ORs the DIAG bits of
+// that (pixel, cluster) when tp.pad0 != 0 (the host allocates them only then). The host (crates/gpu/src/traverse_rt.rs, RtDiag) reads them back; dropped
+// exits and give-ups are reported as lost segments.
 //
 // Host twins: BvhTri in crates/shell-bvh/src/gpu.rs, TravParams in crates/gpu/src/traverse.rs;
 // the edge-neighbour table in crates/gpu/src/traverse_rt.rs.
@@ -58,6 +66,67 @@ var<incoming_ray_payload> inc: HitPayload;
 
 const NONE: u32 = 0xffffffffu;
 const SKIPPED: u32 = 0xfffffffeu;
+
+// Diagnostic events: bit b of a slot's flags, counter total[2 + b].
+// An exit search that ended at max_iters (hardware hits skipped, none accepted).
+const DIAG_EXIT_GAVE_UP: u32 = 0u;
+// An entry search that ended at max_iters.
+const DIAG_ENTRY_GAVE_UP: u32 = 1u;
+// An exit after the first with no entry between it and the previous exit: dropped (lost).
+const DIAG_DROPPED_EXIT: u32 = 2u;
+// A first exit with no entry, no touch, and eye_inside false: dropped (lost).
+const DIAG_DROPPED_FIRST: u32 = 3u;
+// A hardware hit accepted without an exact owner (plane t of the hit).
+const DIAG_AS_IS: u32 = 4u;
+// An entry found only by the fans of the previous exit.
+const DIAG_FAN_RESCUE: u32 = 5u;
+// A skip (tmin = next_up(t)) after which the hardware reported the SAME primitive again.
+const DIAG_SAME_AGAIN: u32 = 6u;
+// A skip after which the hardware reported a hit at t below the new tmin.
+const DIAG_BELOW_TMIN: u32 = 7u;
+// An exit search that broke on tmin > tmax or a miss after at least one skip.
+const DIAG_SKIPPED_TO_MISS: u32 = 8u;
+// A first exit with no entry taken as eye inside.
+const DIAG_EYE_INSIDE: u32 = 9u;
+const DIAG_BASE: u32 = 16u;
+
+// Set by count_rg: diagnostics are counted in the count pass only.
+var<private> diag_on: bool;
+// This (pixel, cluster)'s DIAG bits.
+var<private> diag_bits: u32;
+
+// Trace log of one pixel (tp.pad1 = pixel + 1, per-slot flags on): after the flags, a counter
+// and LOG_CAP entries of 8 words: (cluster, code, tmin, tmax, t, prim, kind, iteration) with code
+// = mode for a hardware trace (t, prim, kind: its hit), 16 + mode for the search's result (t,
+// prim: the accepted crossing and triangle, NONE if none), floats as bits.
+const LOG_CAP: u32 = 4096u;
+var<private> log_on: bool;
+
+fn log_event(code: u32, tmin: f32, tmax: f32, t: f32, prim: u32, kind: u32, it: u32) {
+    if !log_on {
+        return;
+    }
+    let base = DIAG_BASE + tp.pixel_count * tp.n_clusters + 1u;
+    let k = atomicAdd(&total[base], 1u);
+    if k < LOG_CAP {
+        let at = base + 1u + 8u * k;
+        atomicStore(&total[at], tp.cluster);
+        atomicStore(&total[at + 1u], code);
+        atomicStore(&total[at + 2u], bitcast<u32>(tmin));
+        atomicStore(&total[at + 3u], bitcast<u32>(tmax));
+        atomicStore(&total[at + 4u], bitcast<u32>(t));
+        atomicStore(&total[at + 5u], prim);
+        atomicStore(&total[at + 6u], kind);
+        atomicStore(&total[at + 7u], it);
+    }
+}
+
+fn diag(event: u32) {
+    if diag_on {
+        diag_bits |= 1u << event;
+        atomicAdd(&total[2u + event], 1u);
+    }
+}
 
 
 
@@ -119,6 +188,59 @@ fn better(best: Best, t: f32, shell: u32, mode: u32, t_lo: f32, t_hi: f32) -> bo
     return t >= t_lo && t < t_hi && (t > best.t || (t == best.t && shell < best.shell));
 }
 
+// Exact crossings (kind `mode`, within slack of hw_t, improving `best_in`) of the triangles around
+// each vertex of triangle x, walked both ways through the edge-neighbour table (16 steps each):
+// the owner of a ray through a shell vertex need not share an edge with the hardware's hit, and a
+// ray-tracing hit reports one triangle per point (skipping past it skips its vertex fan too).
+fn fan_search(r: Ray, x: u32, mode: u32, t_lo: f32, t_hi: f32, hw_t: f32, best_in: Best) -> Best {
+    var best = best_in;
+    let tx = tris[x];
+    var gx = array<u32, 3>(tx.g0, tx.g1, tx.g2);
+    for (var walk = 0u; walk < 6u; walk++) {
+        let vi = walk % 3u;
+        let v = gx[vi];
+        // Edge vi = (g[vi], g[vi+1]) and edge vi+2 = (g[vi+2], g[vi]) both contain v.
+        var out_edge = vi;
+        if walk >= 3u {
+            out_edge = (vi + 2u) % 3u;
+        }
+        var cur = x;
+        for (var step = 0u; step < 16u; step++) {
+            let nb = nbrs[4u * cur + out_edge];
+            if nb >= tp.tri_count || nb == x {
+                break;
+            }
+            let tn = tris[nb];
+            let c = crossing(r, tn);
+            if c.kind == mode && abs(c.t - hw_t) <= slack(hw_t) && better(best, c.t, tn.shell, mode, t_lo, t_hi) {
+                best = Best(c.t, nb, tn.shell);
+            }
+            let tc = tris[cur];
+            var gc = array<u32, 3>(tc.g0, tc.g1, tc.g2);
+            // The far end of the edge just crossed, then nb's other edge at v.
+            var w = gc[out_edge];
+            if w == v {
+                w = gc[(out_edge + 1u) % 3u];
+            }
+            var gn = array<u32, 3>(tn.g0, tn.g1, tn.g2);
+            var next_edge = 3u;
+            for (var j = 0u; j < 3u; j++) {
+                let a = gn[j];
+                let b = gn[(j + 1u) % 3u];
+                if (a == v || b == v) && a != w && b != w {
+                    next_edge = j;
+                }
+            }
+            if next_edge == 3u {
+                break;
+            }
+            cur = nb;
+            out_edge = next_edge;
+        }
+    }
+    return best;
+}
+
 // EXIT mode: the nearest exit crossing with t > t_lo, tracing forward from the eye. ENTRY mode:
 // the farthest entry crossing in [t_lo, t_hi), tracing back from just past t_hi.
 fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
@@ -139,14 +261,31 @@ fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
     }
     // The guard below which a hardware-only exit counts as the previous exit found again.
     let guard = 2.5e-7 * max(abs(t_lo), 1.0);
+    var last_prim = NONE;
+    var gave_up = true;
     for (var it = 0u; it < tp.max_iters; it++) {
         if tmin > tmax {
+            gave_up = false;
             break;
         }
         let h = trace_hw(o, d, tmin, tmax);
+        log_event(mode, tmin, tmax, h.t, h.prim, h.kind, it);
         if h.prim >= tp.tri_count {
+            if it > 0u && mode == KIND_EXIT {
+                diag(DIAG_SKIPPED_TO_MISS);
+            }
+            gave_up = false;
             break;
         }
+        if it > 0u {
+            if h.prim == last_prim {
+                diag(DIAG_SAME_AGAIN);
+            }
+            if h.t < tmin {
+                diag(DIAG_BELOW_TMIN);
+            }
+        }
+        last_prim = h.prim;
         // The hardware hit's ray parameter along r: the edge neighbours only decide who owns
         // THIS crossing, so their exact crossings count only near it (a sliver neighbour may be
         // crossed much farther on, past crossings the hardware has not reported yet).
@@ -169,10 +308,12 @@ fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
             }
         }
         if best.tri != NONE {
+            gave_up = false;
             break;
         }
-        // No exact owner among the hit and its edge neighbours: the hardware's hit stands if its
-        // plane lies in the range (a vertex, or a graze the two tests decide differently).
+        // No exact owner among the hit and its edge neighbours. If its plane lies in the range
+        // (not the previous exit found again), try its vertex fans, else take the hit as is;
+        // otherwise skip it.
         let tri = tris[h.prim];
         let pt = plane_t(r, tri);
         var in_range = pt >= t_lo && pt < t_hi;
@@ -180,10 +321,25 @@ fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
             in_range = pt > t_lo + guard;
         }
         if in_range {
-            best = Best(pt, h.prim, tri.shell);
+            best = fan_search(r, h.prim, mode, t_lo, t_hi, hw_t, best);
+            if best.tri == NONE {
+                // No owner found: the hardware's hit stands (skipping it could skip a real
+                // crossing whose owner the neighbour table cannot reach).
+                best = Best(pt, h.prim, tri.shell);
+                diag(DIAG_AS_IS);
+            }
+            gave_up = false;
             break;
         }
         tmin = next_up(h.t);
+    }
+    log_event(16u + mode, t_lo, t_hi, best.t, best.tri, 0u, 0u);
+    if gave_up && tp.max_iters > 0u {
+        if mode == KIND_EXIT {
+            diag(DIAG_EXIT_GAVE_UP);
+        } else {
+            diag(DIAG_ENTRY_GAVE_UP);
+        }
     }
     return best;
 }
@@ -192,6 +348,7 @@ fn trace_pixel(pixel: u32, write: bool, base: u32, room: u32) -> u32 {
     let d = vec3<f32>(dirs[3u * pixel], dirs[3u * pixel + 1u], dirs[3u * pixel + 2u]);
     let r = make_ray(tp.eye, d);
     var t_prev = 0.0;
+    var prev_exit = NONE;
     var n = 0u;
     for (var s = 0u; s < tp.max_segments; s++) {
         let ex = search(r, KIND_EXIT, t_prev, INF);
@@ -199,7 +356,16 @@ fn trace_pixel(pixel: u32, write: bool, base: u32, room: u32) -> u32 {
             break;
         }
         let eps = 2.5e-7 * max(abs(ex.t), 1.0);
-        let en = search(r, KIND_ENTRY, t_prev - eps, ex.t - eps);
+        var en = search(r, KIND_ENTRY, t_prev - eps, ex.t - eps);
+        if en.tri == NONE && prev_exit != NONE {
+            // The hardware can miss an entry face hinged on the previous exit face (a fold of the
+            // shell at an edge the ray grazes, where it sees the ray on the culled face's side):
+            // the exact test on that exit face's edge neighbours and vertex fans, near t_prev.
+            en = fan_search(r, prev_exit, KIND_ENTRY, t_prev - eps, ex.t - eps, t_prev, Best(-INF, NONE, NONE));
+            if en.tri != NONE {
+                diag(DIAG_FAN_RESCUE);
+            }
+        }
         if en.tri != NONE {
             if write && n < room && base + n < tp.capacity {
                 let tri = tris[en.tri];
@@ -215,9 +381,18 @@ fn trace_pixel(pixel: u32, write: bool, base: u32, room: u32) -> u32 {
                     segments[base + n] = Segment(pixel, tp.cluster, tri.rec, EYE_INSIDE | tri.face, 0.0, ex.t, 0u, 0u);
                 }
                 n += 1u;
+                diag(DIAG_EYE_INSIDE);
+            } else if touch.tri == NONE {
+                // Neither an entry, nor a touch, nor the eye inside: lost.
+                diag(DIAG_DROPPED_FIRST);
             }
+        } else {
+            // No entry between two exits (a hole in the shell, or a missed entry): lost.
+            diag(DIAG_DROPPED_EXIT);
         }
+        // else (first exit, touch found): a zero-length touch, not a segment.
         t_prev = ex.t;
+        prev_exit = ex.tri;
     }
     return n;
 }
@@ -242,8 +417,14 @@ fn count_rg(@builtin(ray_invocation_id) id: vec3<u32>, @builtin(num_ray_invocati
     if pixel >= tp.pixel_count {
         return;
     }
+    diag_on = true;
+    diag_bits = 0u;
+    log_on = tp.pad0 != 0u && tp.pad1 == pixel + 1u;
     let n = trace_pixel(pixel, false, 0u, 0u);
     counts[pixel * tp.n_clusters + tp.cluster] = n;
+    if diag_bits != 0u && tp.pad0 != 0u {
+        atomicOr(&total[DIAG_BASE + pixel * tp.n_clusters + tp.cluster], diag_bits);
+    }
     if n > 0u {
         atomicAdd(&total[0], n);
     }

@@ -32,6 +32,182 @@ use crate::traverse::{GpuShell, Rays, TravParams, TraverseError, TraverseParams}
 /// exit found again, or a graze the exact test rejects).
 pub const RT_MAX_SKIPS: u32 = 32;
 
+/// First word of the per-(pixel, cluster) diagnostic flags in the `total` buffer (words 2..16
+/// are event counters, see [`RtDiag`]).
+const DIAG_BASE: u64 = 16;
+
+/// Diagnostics of one ray-tracing-pipeline traversal, counted by `shaders/traverse_rt.wgsl` in
+/// the count pass (each event once). `exit_gave_up`, `entry_gave_up`, `dropped_exits` and
+/// `dropped_first_exits` are segments (or whole rest-of-ray lists) the traversal lost; the rest
+/// explain how hardware hits were handled. All zero for ray queries (traverse_rq.wgsl has no
+/// counters).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct RtDiag {
+    /// Exit searches that ended at `max_iters` skips (the rest of that (pixel, cluster) is lost).
+    pub exit_gave_up: u32,
+    /// Entry searches that ended at `max_iters` skips.
+    pub entry_gave_up: u32,
+    /// Exits after the first with no entry since the previous exit: dropped.
+    pub dropped_exits: u32,
+    /// First exits with no entry, no touch, and the eye not inside: dropped.
+    pub dropped_first_exits: u32,
+    /// Hardware hits accepted without an exact owner (plane t).
+    pub accepted_as_is: u32,
+    /// Entries found only by the previous exit's vertex fans.
+    pub fan_rescues: u32,
+    /// Skips (tmin = next_up(t)) after which the hardware reported the same primitive again.
+    pub same_again: u32,
+    /// Skips after which the hardware reported a hit with t below the new tmin.
+    pub below_tmin: u32,
+    /// Exit searches that skipped at least one hit and then missed.
+    pub skipped_to_miss: u32,
+    /// First exits taken as "eye inside".
+    pub eye_inside: u32,
+    /// With a log pixel: every hardware trace and search result of that pixel's count pass.
+    pub log: Vec<RtLogEntry>,
+    /// Per (pixel, cluster) slot (`pixel * n_clusters + cluster`): OR of `1 << event`, events
+    /// numbered as the fields above (0 = exit_gave_up ... 9 = eye_inside).
+    pub flags: Vec<u32>,
+}
+
+/// One entry of the count pass's trace log of one pixel (`shaders/traverse_rt.wgsl`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RtLogEntry {
+    /// Cluster (dispatch).
+    pub cluster: u32,
+    /// 1 exit trace, 2 entry trace (t, prim, kind: the hardware hit, prim u32::MAX on a miss);
+    /// 17 exit result, 18 entry result (tmin, tmax = the search's t_lo, t_hi; t, prim = the
+    /// accepted crossing and triangle, u32::MAX for none).
+    pub code: u32,
+    /// Trace tmin (ray of the trace: forward from the eye for exits, backward for entries).
+    pub tmin: f32,
+    /// Trace tmax.
+    pub tmax: f32,
+    /// Hit t (trace) or accepted t (result).
+    pub t: f32,
+    /// Primitive (leaf-order triangle).
+    pub prim: u32,
+    /// hit_kind (0xFE front, 0xFF back).
+    pub kind: u32,
+    /// Iteration of the search.
+    pub it: u32,
+}
+
+/// Capacity of the trace log (entries), as LOG_CAP in the shader.
+const LOG_CAP: u64 = 4096;
+
+impl RtDiag {
+    /// Names of the flag bits, bit 0 first.
+    pub const EVENTS: [&'static str; 10] = [
+        "exit_gave_up",
+        "entry_gave_up",
+        "dropped_exit",
+        "dropped_first_exit",
+        "accepted_as_is",
+        "fan_rescue",
+        "same_again",
+        "below_tmin",
+        "skipped_to_miss",
+        "eye_inside",
+    ];
+
+    fn from_total(total: &[u32], slots: usize) -> RtDiag {
+        let c = |k: usize| total.get(2 + k).copied().unwrap_or(0);
+        let base = DIAG_BASE as usize;
+        let lb = base + slots + 1;
+        let n_log = total.get(lb).map_or(0, |&n| n.min(LOG_CAP as u32)) as usize;
+        let log = (0..n_log)
+            .filter_map(|k| total.get(lb + 1 + 8 * k..lb + 9 + 8 * k))
+            .map(|w| RtLogEntry {
+                cluster: w[0],
+                code: w[1],
+                tmin: f32::from_bits(w[2]),
+                tmax: f32::from_bits(w[3]),
+                t: f32::from_bits(w[4]),
+                prim: w[5],
+                kind: w[6],
+                it: w[7],
+            })
+            .collect();
+        RtDiag {
+            exit_gave_up: c(0),
+            entry_gave_up: c(1),
+            dropped_exits: c(2),
+            dropped_first_exits: c(3),
+            accepted_as_is: c(4),
+            fan_rescues: c(5),
+            same_again: c(6),
+            below_tmin: c(7),
+            skipped_to_miss: c(8),
+            eye_inside: c(9),
+            log,
+            flags: total
+                .get(base..base + slots)
+                .map_or_else(Vec::new, <[u32]>::to_vec),
+        }
+    }
+
+    /// Searches that gave up plus exits dropped with no entry: segments (at least) lost.
+    pub fn lost(&self) -> u64 {
+        self.exit_gave_up as u64
+            + self.entry_gave_up as u64
+            + self.dropped_exits as u64
+            + self.dropped_first_exits as u64
+    }
+
+    /// The event names set in `flags`.
+    pub fn describe(flags: u32) -> String {
+        let v: Vec<&str> = (0..Self::EVENTS.len())
+            .filter(|&b| flags & (1 << b) != 0)
+            .map(|b| Self::EVENTS[b])
+            .collect();
+        v.join("|")
+    }
+
+    /// One line of counters.
+    pub fn summary(&self) -> String {
+        format!(
+            "exit_gave_up {} entry_gave_up {} dropped_exits {} dropped_first_exits {} \
+             accepted_as_is {} fan_rescues {} same_again {} below_tmin {} skipped_to_miss {} \
+             eye_inside {}",
+            self.exit_gave_up,
+            self.entry_gave_up,
+            self.dropped_exits,
+            self.dropped_first_exits,
+            self.accepted_as_is,
+            self.fan_rescues,
+            self.same_again,
+            self.below_tmin,
+            self.skipped_to_miss,
+            self.eye_inside
+        )
+    }
+}
+
+/// A ray-tracing-pipeline traversal (as [`crate::traverse::Traverser::run`] with
+/// [`crate::traverse::Traversal::RtPipeline`]) that also returns its [`RtDiag`]; for diagnostics
+/// (`crates/gpu/tests/rt_pipeline_nvidia.rs`), with per-slot flags and, for `log_pixel`, the
+/// trace log of that pixel. `max_skips` overrides [`RT_MAX_SKIPS`].
+pub fn run_with_diag(
+    ctx: &Context,
+    shells: &[GpuShell],
+    rays: &Rays,
+    params: &TraverseParams,
+    max_skips: u32,
+    log_pixel: Option<u32>,
+) -> Result<(Vec<GpuSegment>, Timings, RtDiag), TraverseError> {
+    let p = RtPipelines::new(ctx)?;
+    let scanner = Scanner::new(ctx)?;
+    p.run_diag(
+        ctx,
+        &scanner,
+        shells,
+        rays,
+        params,
+        Some((max_skips, log_pixel)),
+    )
+}
+
 /// A cluster's acceleration structures and edge-neighbour table.
 pub(crate) struct RtShell {
     _blas: AccelerationStructure,
@@ -126,7 +302,8 @@ impl RtPipelines {
         })
     }
 
-    /// As [`crate::traverse::Traverser::run`], with ray tracing.
+    /// As [`crate::traverse::Traverser::run`], with ray tracing. Segments the traversal lost
+    /// ([`RtDiag::lost`]) are logged as a warning.
     pub(crate) fn run(
         &self,
         ctx: &Context,
@@ -135,6 +312,31 @@ impl RtPipelines {
         rays: &Rays,
         params: &TraverseParams,
     ) -> Result<(Vec<GpuSegment>, Timings), TraverseError> {
+        let (segs, timings, diag) = self.run_diag(ctx, scanner, shells, rays, params, None)?;
+        if diag.lost() > 0 {
+            tracing::warn!(
+                lost = diag.lost(),
+                counters = %diag.summary(),
+                "shellmarch-gpu: ray-tracing traversal lost segments"
+            );
+        }
+        Ok((segs, timings))
+    }
+
+    /// [`RtPipelines::run`] plus the shader's diagnostic counters.
+    pub(crate) fn run_diag(
+        &self,
+        ctx: &Context,
+        scanner: &Scanner,
+        shells: &[GpuShell],
+        rays: &Rays,
+        params: &TraverseParams,
+        diagnose: Option<(u32, Option<u32>)>,
+    ) -> Result<(Vec<GpuSegment>, Timings, RtDiag), TraverseError> {
+        // Per-slot flags and the log only when diagnosing: they double `counts`.
+        let per_slot = diagnose.is_some();
+        let max_skips = diagnose.map(|d| d.0);
+        let log_pixel = diagnose.and_then(|d| d.1);
         let mut timings = Timings::default();
         let pixels = rays.len() as u64;
         let nc = shells.len() as u64;
@@ -142,7 +344,7 @@ impl RtPipelines {
             .filter(|&c| shells[c].triangles() > 0)
             .collect();
         if pixels == 0 || active.is_empty() {
-            return Ok((Vec::new(), timings));
+            return Ok((Vec::new(), timings, RtDiag::default()));
         }
         assert_eq!(
             rays.dirs.len() as u64,
@@ -166,7 +368,10 @@ impl RtPipelines {
         }
         let dirs = ctx.upload(&rays.dirs)?;
         let counts = ctx.alloc(slots * 4)?;
-        let total = ctx.alloc(8)?;
+        // total[0] segments, total[1] skipped traces, [2..16) diagnostic counters, then the
+        // per-slot diagnostic flags.
+        let total =
+            ctx.alloc(4 * (DIAG_BASE + if per_slot { slots + 1 + 8 * LOG_CAP } else { 0 }))?;
         let none = ctx.alloc(size_of::<GpuSegment>() as u64)?;
         // Raygen: launch rows of `width` (2-D), so the raygen's pixel is id.x + id.y * width.
         // Ray queries: workgroups of 64 pixels, linear.
@@ -183,8 +388,12 @@ impl RtPipelines {
             p.max_iters = if self.ray_query {
                 crate::traverse_rq::max_candidates(shells[c].triangles())
             } else {
-                RT_MAX_SKIPS
+                max_skips.unwrap_or(RT_MAX_SKIPS)
             };
+            // traverse_rt.wgsl: pad0 != 0 enables the per-slot diagnostic flags.
+            p.pad[0] = per_slot as u32;
+            // pad1 = pixel + 1: log that pixel's traces.
+            p.pad[1] = log_pixel.map_or(0, |x| x + 1);
             bytemuck::cast(p)
         };
         let count_push: Vec<[u8; 64]> = active.iter().map(|&c| push(c, 0)).collect();
@@ -208,9 +417,10 @@ impl RtPipelines {
         if tot[1] != 0 {
             return Err(TraverseError::SkippedTraces { count: tot[1] });
         }
+        let diag = RtDiag::from_total(&tot, if per_slot { (slots - 1) as usize } else { 0 });
         let n = tot[0] as u64;
         if n == 0 {
-            return Ok((Vec::new(), timings));
+            return Ok((Vec::new(), timings, diag));
         }
         let seg_bytes = n * size_of::<GpuSegment>() as u64;
         if seg_bytes > limit {
@@ -244,7 +454,7 @@ impl RtPipelines {
         ctx.trace_many(&traces)?.iter().for_each(|t| timings.add(t));
         let mut out: Vec<GpuSegment> = ctx.download(&segs)?;
         out.truncate(n as usize);
-        Ok((out, timings))
+        Ok((out, timings, diag))
     }
 }
 
