@@ -15,8 +15,10 @@
 // candidate's own t). A candidate that yields a better exact crossing is confirmed
 // (rayQueryConfirmIntersection), so farther candidates are pruned. A candidate with no exact owner
 // among those four is remembered as a hardware-only crossing when its plane t lies in the wanted
-// range (a vertex whose owner is not an edge neighbour, as the RT pipeline does); it wins only if
-// it lies clearly before (EXIT) / after (ENTRY) the best exact crossing.
+// range and its vertex fans (walked through the same table) have no owner either; it wins only if
+// it lies clearly before (EXIT) / after (ENTRY) the best exact crossing. A failed entry search
+// also tries the fans of the previous exit face (a fold of the shell at a grazed edge, where the
+// hardware sees the ray on the culled face's side).
 //
 // Two passes as the walk: count_segments writes counts[pixel * n_clusters + cluster] (+
 // total[0]); the host scans; write_segments stores the segments at the offsets, in increasing t.
@@ -84,6 +86,59 @@ fn valid_ray(o: vec3<f32>, d: vec3<f32>, tmin: f32, tmax: f32) -> bool {
     let big = 1e30;
     let fin = all(abs(o) < vec3<f32>(big)) && all(abs(d) < vec3<f32>(big));
     return fin && tmin >= 0.0 && tmin <= tmax;
+}
+
+// Exact crossings (kind `mode`, within slack of hw_t, improving `best_in`) of the triangles around
+// each vertex of triangle x, walked both ways through the edge-neighbour table (16 steps each):
+// the owner of a ray through a shell vertex need not share an edge with the hardware's hit, and a
+// ray-tracing hit reports one triangle per point (skipping past it skips its vertex fan too).
+fn fan_search(r: Ray, x: u32, mode: u32, t_lo: f32, t_hi: f32, hw_t: f32, best_in: Best) -> Best {
+    var best = best_in;
+    let tx = tris[x];
+    var gx = array<u32, 3>(tx.g0, tx.g1, tx.g2);
+    for (var walk = 0u; walk < 6u; walk++) {
+        let vi = walk % 3u;
+        let v = gx[vi];
+        // Edge vi = (g[vi], g[vi+1]) and edge vi+2 = (g[vi+2], g[vi]) both contain v.
+        var out_edge = vi;
+        if walk >= 3u {
+            out_edge = (vi + 2u) % 3u;
+        }
+        var cur = x;
+        for (var step = 0u; step < 16u; step++) {
+            let nb = nbrs[4u * cur + out_edge];
+            if nb >= tp.tri_count || nb == x {
+                break;
+            }
+            let tn = tris[nb];
+            let c = crossing(r, tn);
+            if c.kind == mode && abs(c.t - hw_t) <= slack(hw_t) && better(best, c.t, tn.shell, mode, t_lo, t_hi) {
+                best = Best(c.t, nb, tn.shell);
+            }
+            let tc = tris[cur];
+            var gc = array<u32, 3>(tc.g0, tc.g1, tc.g2);
+            // The far end of the edge just crossed, then nb's other edge at v.
+            var w = gc[out_edge];
+            if w == v {
+                w = gc[(out_edge + 1u) % 3u];
+            }
+            var gn = array<u32, 3>(tn.g0, tn.g1, tn.g2);
+            var next_edge = 3u;
+            for (var j = 0u; j < 3u; j++) {
+                let a = gn[j];
+                let b = gn[(j + 1u) % 3u];
+                if (a == v || b == v) && a != w && b != w {
+                    next_edge = j;
+                }
+            }
+            if next_edge == 3u {
+                break;
+            }
+            cur = nb;
+            out_edge = next_edge;
+        }
+    }
+    return best;
 }
 
 // EXIT mode: the nearest exit crossing with t > t_lo, querying forward from the eye. ENTRY
@@ -155,13 +210,22 @@ fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
             rayQueryConfirmIntersection(&rq);
             continue;
         }
-        // No exact owner among the candidate and its edge neighbours: remember it if its plane
-        // lies in the range.
+        // No exact owner among the candidate and its edge neighbours. If its plane lies in the
+        // range (not the previous exit found again) and beats the best so far, try its vertex
+        // fans (the hardware may miss a vertex's owner), else remember it.
         let tri = tris[p];
         let pt = plane_t(r, tri);
         var in_range = pt >= t_lo && pt < t_hi;
         if mode == KIND_EXIT {
             in_range = pt > t_lo + guard;
+        }
+        if in_range && better(best, pt, tri.shell, mode, t_lo, INF) {
+            let before = best.tri;
+            best = fan_search(r, p, mode, t_lo, t_hi, hw_t, best);
+            if best.tri != before {
+                rayQueryConfirmIntersection(&rq);
+                continue;
+            }
         }
         if in_range && better(hw, pt, tri.shell, mode, t_lo, INF) {
             hw = Best(pt, p, tri.shell);
@@ -208,6 +272,7 @@ fn trace_pixel(pixel: u32, write: bool, base: u32, room: u32) -> u32 {
     let d = vec3<f32>(dirs[3u * pixel], dirs[3u * pixel + 1u], dirs[3u * pixel + 2u]);
     let r = make_ray(tp.eye, d);
     var t_prev = 0.0;
+    var prev_exit = NONE;
     var n = 0u;
     for (var s = 0u; s < tp.max_segments; s++) {
         let ex = search(r, KIND_EXIT, t_prev, INF);
@@ -215,7 +280,13 @@ fn trace_pixel(pixel: u32, write: bool, base: u32, room: u32) -> u32 {
             break;
         }
         let eps = 2.5e-7 * max(abs(ex.t), 1.0);
-        let en = search(r, KIND_ENTRY, t_prev - eps, ex.t - eps);
+        var en = search(r, KIND_ENTRY, t_prev - eps, ex.t - eps);
+        if en.tri == NONE && prev_exit != NONE {
+            // The hardware can miss an entry face hinged on the previous exit face (a fold of the
+            // shell at an edge the ray grazes, where it sees the ray on the culled face's side):
+            // the exact test on that exit face's edge neighbours and vertex fans, near t_prev.
+            en = fan_search(r, prev_exit, KIND_ENTRY, t_prev - eps, ex.t - eps, t_prev, Best(-INF, NONE, NONE));
+        }
         if en.tri != NONE {
             if write && n < room && base + n < tp.capacity {
                 let tri = tris[en.tri];
@@ -235,6 +306,7 @@ fn trace_pixel(pixel: u32, write: bool, base: u32, room: u32) -> u32 {
         }
         // else: a touch, or no entry between two exits (a hole in the shell): lost.
         t_prev = ex.t;
+        prev_exit = ex.tri;
     }
     return n;
 }

@@ -6,7 +6,7 @@
 //! ```text
 //! cargo xtask bench traversal [--elements N] [--clusters C] [--partition graph|interleaved|sfc]
 //!     [--size S | --size WxH] [--traversals cpu,compute_bvh,rt_pipeline,ray_query] [--reps R]
-//!     [--threads T] [--no-gpu] [--seed S]
+//!     [--threads T] [--no-gpu] [--seed S] [--show-mismatches N]
 //! ```
 //!
 //! Per traversal it prints one `RESULT {json}` line and a table row: median wall time of
@@ -45,6 +45,7 @@ struct Args {
     threads: Option<usize>,
     no_gpu: bool,
     seed: u64,
+    show: usize,
 }
 
 fn parse() -> Args {
@@ -61,6 +62,7 @@ fn parse() -> Args {
         threads: None,
         no_gpu: false,
         seed: 1,
+        show: 0,
     };
     let mut it = std::env::args().skip(1);
     while let Some(k) = it.next() {
@@ -91,6 +93,7 @@ fn parse() -> Args {
             "--reps" => a.reps = val().parse::<usize>().expect("--reps R").max(1),
             "--threads" => a.threads = Some(val().parse().expect("--threads T")),
             "--no-gpu" => a.no_gpu = true,
+            "--show-mismatches" => a.show = val().parse().expect("--show-mismatches N"),
             other => panic!("unknown argument {other} (see the bench's doc comment)"),
         }
     }
@@ -233,13 +236,15 @@ struct Error {
     lost: u64,
     extra: u64,
     max_dt: f64,
-    /// Over the (pixel, cluster) pairs with fewer segments than the reference: the largest of
-    /// their shortest reference segment (≲ 1e-5 means the GPU's designed drop of segments shorter
-    /// than 2.5e-7·t, a zero-length touch in f32).
+    /// Over the (pixel, cluster) pairs whose segment counts differ: the largest path-length
+    /// difference (Σ reference lengths − Σ lengths); ≲ 1e-5 means the f32 traversals' designed
+    /// drop of segments shorter than 2.5e-7·t (zero-length touches) or two touching segments
+    /// merged.
     lost_len: f64,
 }
 
-fn compare(want: &[Seg], got: &[Seg]) -> Error {
+fn compare(want: &[Seg], got: &[Seg], show: usize, name: &str) -> Error {
+    let mut shown = 0;
     let mut e = Error::default();
     let key = |s: &Seg| (s.pixel, s.cluster);
     let (mut i, mut j) = (0, 0);
@@ -259,6 +264,25 @@ fn compare(want: &[Seg], got: &[Seg]) -> Error {
             j += 1;
         }
         let (w, g) = (&want[i0..i], &got[j0..j]);
+        let pair_dt = if w.len() == g.len() {
+            w.iter()
+                .zip(g)
+                .map(|(a, b)| (a.t_in - b.t_in).abs().max((a.t_exit - b.t_exit).abs()))
+                .fold(0.0, f64::max)
+        } else {
+            0.0
+        };
+        if (w.len() != g.len() || pair_dt > 1e-3) && shown < show {
+            shown += 1;
+            let f = |v: &[Seg]| v.iter().map(|s| (s.t_in, s.t_exit)).collect::<Vec<_>>();
+            println!(
+                "MISMATCH {name} pixel {} cluster {}: cpu {:?} vs {:?}",
+                k.0,
+                k.1,
+                f(w),
+                f(g)
+            );
+        }
         if w.len() == g.len() {
             for (a, b) in w.iter().zip(g) {
                 e.max_dt = e
@@ -266,15 +290,14 @@ fn compare(want: &[Seg], got: &[Seg]) -> Error {
                     .max((a.t_in - b.t_in).abs())
                     .max((a.t_exit - b.t_exit).abs());
             }
-        } else if w.len() > g.len() {
-            e.lost += (w.len() - g.len()) as u64;
-            let shortest = w
-                .iter()
-                .map(|s| s.t_exit - s.t_in)
-                .fold(f64::INFINITY, f64::min);
-            e.lost_len = e.lost_len.max(shortest);
         } else {
-            e.extra += (g.len() - w.len()) as u64;
+            let len = |v: &[Seg]| v.iter().map(|s| s.t_exit - s.t_in).sum::<f64>();
+            e.lost_len = e.lost_len.max((len(w) - len(g)).abs());
+            if w.len() > g.len() {
+                e.lost += (w.len() - g.len()) as u64;
+            } else {
+                e.extra += (g.len() - w.len()) as u64;
+            }
         }
     }
     e
@@ -463,7 +486,7 @@ fn main() {
                         kernel_s: Some(median(kernels)),
                         build_s: (build_ms > 0.0).then_some(build_ms * 1e-3),
                         segments: got.len(),
-                        err: compare(&want, &got),
+                        err: compare(&want, &got, a.show, name),
                     });
                 }
             }
@@ -472,7 +495,7 @@ fn main() {
 
     println!(
         "| traversal | device | wall s | rays/s | kernel s | rays/s (kernel) | segments | \
-         segments/s | lost (longest) | extra | max abs Δt | max abs Δt / diameter | AS build s |"
+         segments/s | lost (max path-length Δ) | extra | max abs Δt | max abs Δt / diameter | AS build s |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     let fmt = |x: Option<f64>, p: usize| x.map_or("–".to_string(), |v| format!("{v:.p$}"));
@@ -500,7 +523,7 @@ fn main() {
             "RESULT {{\"traversal\":\"{}\",\"device\":{:?},\"elements\":{elements},\"clusters\":{},\
              \"shell_triangles\":{shell_tris},\"width\":{},\"height\":{},\"rays\":{rays_n},\
              \"wall_s\":{},\"rays_per_s\":{},\"kernel_s\":{},\"segments\":{},\"segments_per_s\":{},\
-             \"lost\":{},\"lost_shortest_len\":{},\"extra\":{},\"max_abs_dt\":{},\"diameter\":{diam},\"reference\":\"cpu f64\"}}",
+             \"lost\":{},\"lost_path_length_delta\":{},\"extra\":{},\"max_abs_dt\":{},\"diameter\":{diam},\"reference\":\"cpu f64\"}}",
             r.name,
             r.device,
             preps.len(),
