@@ -658,6 +658,16 @@ pub fn choose(f: &Features, wanted: Option<&str>) -> TraversalChoice {
             notes.push(format!("no {}", t.name()));
             continue;
         }
+        if t == Traversal::RtPipeline && !rt_pipeline_proven_on(f) {
+            // Proven on lavapipe only: on an H100 it lost/shortened segments (path_length_offset.rs,
+            // crates/gpu/tests/rt_pipeline_nvidia.rs). Still available by TRAVERSAL_ENV.
+            notes.push(format!(
+                "rt_pipeline not chosen on {}: rt_pipeline failed the path-length check on NVIDIA, \
+                 see docs/performance.md",
+                f.device_name
+            ));
+            continue;
+        }
         if !t.implemented() {
             notes.push(format!("{} exposed but not implemented yet", t.name()));
             continue;
@@ -672,6 +682,16 @@ pub fn choose(f: &Features, wanted: Option<&str>) -> TraversalChoice {
         };
     }
     unreachable!("compute_bvh is always supported and implemented")
+}
+
+/// Whether the ray-tracing-pipeline traversal has passed the exactness checks on this kind of
+/// device (lavapipe only so far), so that [`choose`] may prefer it without being asked.
+pub fn rt_pipeline_proven_on(f: &Features) -> bool {
+    let lavapipe = |s: &str| {
+        let s = s.to_ascii_lowercase();
+        s.contains("llvmpipe") || s.contains("lavapipe")
+    };
+    lavapipe(&f.device_name) || lavapipe(&f.driver_name)
 }
 
 /// [`choose`] with [`TRAVERSAL_ENV`], logged at info level.

@@ -474,3 +474,40 @@ fn rt_pipeline_segments_equal_cpu_where_the_walk_does() {
         );
     }
 }
+
+/// Until rt_pipeline passes this diagnostic on NVIDIA, `choose` prefers it on lavapipe only:
+/// elsewhere compute_bvh, with the reason in the log line, unless asked for by name.
+#[test]
+fn choose_prefers_rt_pipeline_only_where_it_is_proven() {
+    let Ok(ctx) = Context::new(&DeviceRequest::ANY) else {
+        assert!(
+            !std::env::var("SHELLMARCH_REQUIRE_GPU").is_ok_and(|v| v == "1"),
+            "no Vulkan device and SHELLMARCH_REQUIRE_GPU=1"
+        );
+        note("SKIP choose_prefers_rt_pipeline_only_where_it_is_proven: no Vulkan device");
+        return;
+    };
+    use shellmarch_gpu::traverse::{choose, rt_pipeline_proven_on};
+    let mut f = ctx.features().clone();
+    f.ray_query = false;
+    f.ray_tracing_pipeline = true;
+    f.acceleration_structure = true;
+    f.device_name = "llvmpipe (LLVM 15.0.6, 256 bits)".into();
+    f.driver_name = "llvmpipe".into();
+    assert!(rt_pipeline_proven_on(&f));
+    assert_eq!(choose(&f, None).traversal, Traversal::RtPipeline);
+    f.device_name = "NVIDIA H100 80GB HBM3".into();
+    f.driver_name = "NVIDIA".into();
+    assert!(!rt_pipeline_proven_on(&f));
+    let c = choose(&f, None);
+    assert_eq!(c.traversal, Traversal::ComputeBvh, "{}", c.reason);
+    assert!(
+        c.reason.contains(
+            "rt_pipeline failed the path-length check on NVIDIA, see docs/performance.md"
+        ),
+        "{}",
+        c.reason
+    );
+    let c = choose(&f, Some("rt_pipeline"));
+    assert_eq!(c.traversal, Traversal::RtPipeline, "{}", c.reason);
+}
