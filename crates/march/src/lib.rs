@@ -465,7 +465,7 @@ impl<'a> MarchCluster<'a> {
             for k in 0..4 {
                 let id = st.ids[k];
                 let (e0, e1, e2, e3) = (q[0] == id, q[1] == id, q[2] == id, q[3] == id);
-                let j = e1 as usize | (e2 as usize) << 1 | (e3 as usize) * 3;
+                let j = (e1 as usize) | ((e2 as usize) << 1) | ((e3 as usize) * 3);
                 let c = e0 as u32 + e1 as u32 + e2 as u32 + e3 as u32;
                 multi |= c > 1;
                 out.p[k] = prev.p[j];
@@ -535,7 +535,8 @@ impl<'a> MarchCluster<'a> {
             // The four ids are distinct (`tet_ids` checks), so the face with the entry's vertex
             // set is the one opposite the new vertex — what `find_face` finds by comparison.
             let d = tet.vx ^ fv[0] ^ fv[1] ^ fv[2];
-            let kd = (v[1] == d) as usize | ((v[2] == d) as usize) << 1 | (v[3] == d) as usize * 3;
+            let kd =
+                ((v[1] == d) as usize) | (((v[2] == d) as usize) << 1) | ((v[3] == d) as usize * 3);
             const OPPOSITE: [usize; 4] = [1, 2, 0, 3];
             let next = ElemState {
                 rec: nb,
@@ -685,7 +686,8 @@ impl<'a> MarchCluster<'a> {
     /// linear: a tet's face); `None` for a grazing exit (no barycentrics).
     #[inline]
     fn scalar_on_exit(&self, e: &Elem, h: &ExitHit) -> Option<f64> {
-        if !(h.ws > 0.0) {
+        // Also `None` for a NaN sum.
+        if h.ws.is_nan() || h.ws <= 0.0 {
             return None;
         }
         let s = |k: usize| {
