@@ -88,7 +88,16 @@ const DIAG_BELOW_TMIN: u32 = 7u;
 const DIAG_SKIPPED_TO_MISS: u32 = 8u;
 // A first exit with no entry taken as eye inside.
 const DIAG_EYE_INSIDE: u32 = 9u;
+// An exit search that met two exact entries (after the previous exit) before any exit: an exit
+// between them was missed (lost).
+const DIAG_MISSED_EXIT: u32 = 10u;
+// A hit skipped because its exact owner is a crossing of the other kind (uncull traces).
+const DIAG_OTHER_KIND: u32 = 11u;
 const DIAG_BASE: u32 = 16u;
+
+// tp.pad0 bits: per-slot diagnostic flags (and the trace log); uncull traces (experimental).
+const OPT_DIAG: u32 = 1u;
+const OPT_UNCULL: u32 = 2u;
 
 // Set by count_rg: diagnostics are counted in the count pass only.
 var<private> diag_on: bool;
@@ -263,12 +272,28 @@ fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
     let guard = 2.5e-7 * max(abs(t_lo), 1.0);
     var last_prim = NONE;
     var gave_up = true;
+    // Traces cull front faces, unless OPT_UNCULL (experimental, for A/B runs: no culling, the
+    // exact test decides the kind, in case the hardware's facing of a grazing triangle disagrees
+    // with it; other-kind hits are skipped, two entries in a row count as a missed exit).
+    let cull = (tp.pad0 & OPT_UNCULL) == 0u;
+    var other_mode = KIND_EXIT;
+    if mode == KIND_EXIT {
+        other_mode = KIND_ENTRY;
+    }
+    // Exact entries met by an exit search after the previous exit (2: an exit was missed).
+    var entries = 0u;
+    var entry_t = 0.0;
     for (var it = 0u; it < tp.max_iters; it++) {
         if tmin > tmax {
             gave_up = false;
             break;
         }
-        let h = trace_hw(o, d, tmin, tmax);
+        var h: HitPayload;
+        if cull {
+            h = trace_hw(o, d, tmin, tmax);
+        } else {
+            h = trace_flags(0u, o, d, tmin, tmax);
+        }
         log_event(mode, tmin, tmax, h.t, h.prim, h.kind, it);
         if h.prim >= tp.tri_count {
             if it > 0u && mode == KIND_EXIT {
@@ -293,6 +318,8 @@ fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
         if mode == KIND_ENTRY {
             hw_t = t_o - h.t;
         }
+        var other = false;
+        var other_t = 0.0;
         for (var j = 0u; j < 4u; j++) {
             var k = h.prim;
             if j > 0u {
@@ -306,10 +333,29 @@ fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
             if c.kind == mode && abs(c.t - hw_t) <= slack(hw_t) && better(best, c.t, tri.shell, mode, t_lo, t_hi) {
                 best = Best(c.t, k, tri.shell);
             }
+            if c.kind == other_mode && abs(c.t - hw_t) <= slack(hw_t) {
+                other = true;
+                other_t = c.t;
+            }
         }
         if best.tri != NONE {
             gave_up = false;
             break;
+        }
+        if other && !cull {
+            // A crossing of the other kind (the entry before the wanted exit, the exit the entry
+            // search starts from): skip it.
+            diag(DIAG_OTHER_KIND);
+            // Distinct entries only (one crossing can be reported through two triangles).
+            if mode == KIND_EXIT && other_t > t_lo + guard && (entries == 0u || other_t > entry_t + slack(entry_t)) {
+                entries += 1u;
+                entry_t = other_t;
+                if entries == 2u {
+                    diag(DIAG_MISSED_EXIT);
+                }
+            }
+            tmin = next_up(h.t);
+            continue;
         }
         // No exact owner among the hit and its edge neighbours. If its plane lies in the range
         // (not the previous exit found again), try its vertex fans, else take the hit as is;
@@ -319,6 +365,16 @@ fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
         var in_range = pt >= t_lo && pt < t_hi;
         if mode == KIND_EXIT {
             in_range = pt > t_lo + guard;
+        }
+        // Uncull traces: a front-facing hit (0xFE; an entry face for the forward ray, an exit face
+        // for the backward one) with no exact owner is what the culled trace never reported.
+        if in_range && !cull && h.kind != 0xFFu {
+            best = fan_search(r, h.prim, mode, t_lo, t_hi, hw_t, best);
+            if best.tri != NONE {
+                gave_up = false;
+                break;
+            }
+            in_range = false;
         }
         if in_range {
             best = fan_search(r, h.prim, mode, t_lo, t_hi, hw_t, best);
@@ -419,10 +475,10 @@ fn count_rg(@builtin(ray_invocation_id) id: vec3<u32>, @builtin(num_ray_invocati
     }
     diag_on = true;
     diag_bits = 0u;
-    log_on = tp.pad0 != 0u && tp.pad1 == pixel + 1u;
+    log_on = (tp.pad0 & OPT_DIAG) != 0u && tp.pad1 == pixel + 1u;
     let n = trace_pixel(pixel, false, 0u, 0u);
     counts[pixel * tp.n_clusters + tp.cluster] = n;
-    if diag_bits != 0u && tp.pad0 != 0u {
+    if diag_bits != 0u && (tp.pad0 & OPT_DIAG) != 0u {
         atomicOr(&total[DIAG_BASE + pixel * tp.n_clusters + tp.cluster], diag_bits);
     }
     if n > 0u {

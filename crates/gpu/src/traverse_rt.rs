@@ -63,6 +63,10 @@ pub struct RtDiag {
     pub skipped_to_miss: u32,
     /// First exits taken as "eye inside".
     pub eye_inside: u32,
+    /// Exit searches that met two exact entries before an exit: an exit missed (lost).
+    pub missed_exits: u32,
+    /// Hits skipped because their exact owner is a crossing of the other kind (uncull traces).
+    pub other_kind: u32,
     /// With a log pixel: every hardware trace and search result of that pixel's count pass.
     pub log: Vec<RtLogEntry>,
     /// Per (pixel, cluster) slot (`pixel * n_clusters + cluster`): OR of `1 << event`, events
@@ -98,7 +102,7 @@ const LOG_CAP: u64 = 4096;
 
 impl RtDiag {
     /// Names of the flag bits, bit 0 first.
-    pub const EVENTS: [&'static str; 10] = [
+    pub const EVENTS: [&'static str; 12] = [
         "exit_gave_up",
         "entry_gave_up",
         "dropped_exit",
@@ -109,6 +113,8 @@ impl RtDiag {
         "below_tmin",
         "skipped_to_miss",
         "eye_inside",
+        "missed_exit",
+        "other_kind",
     ];
 
     fn from_total(total: &[u32], slots: usize) -> RtDiag {
@@ -140,6 +146,8 @@ impl RtDiag {
             below_tmin: c(7),
             skipped_to_miss: c(8),
             eye_inside: c(9),
+            missed_exits: c(10),
+            other_kind: c(11),
             log,
             flags: total
                 .get(base..base + slots)
@@ -153,6 +161,7 @@ impl RtDiag {
             + self.entry_gave_up as u64
             + self.dropped_exits as u64
             + self.dropped_first_exits as u64
+            + self.missed_exits as u64
     }
 
     /// The event names set in `flags`.
@@ -169,7 +178,7 @@ impl RtDiag {
         format!(
             "exit_gave_up {} entry_gave_up {} dropped_exits {} dropped_first_exits {} \
              accepted_as_is {} fan_rescues {} same_again {} below_tmin {} skipped_to_miss {} \
-             eye_inside {}",
+             eye_inside {} missed_exits {} other_kind {}",
             self.exit_gave_up,
             self.entry_gave_up,
             self.dropped_exits,
@@ -179,7 +188,9 @@ impl RtDiag {
             self.same_again,
             self.below_tmin,
             self.skipped_to_miss,
-            self.eye_inside
+            self.eye_inside,
+            self.missed_exits,
+            self.other_kind
         )
     }
 }
@@ -187,7 +198,9 @@ impl RtDiag {
 /// A ray-tracing-pipeline traversal (as [`crate::traverse::Traverser::run`] with
 /// [`crate::traverse::Traversal::RtPipeline`]) that also returns its [`RtDiag`]; for diagnostics
 /// (`crates/gpu/tests/rt_pipeline_nvidia.rs`), with per-slot flags and, for `log_pixel`, the
-/// trace log of that pixel. `max_skips` overrides [`RT_MAX_SKIPS`].
+/// trace log of that pixel. `max_skips` overrides [`RT_MAX_SKIPS`]; `uncull` selects the
+/// experimental traces without `RAY_FLAG_CULL_FRONT_FACING` (the exact test decides the kind;
+/// also `SHELLMARCH_RT_UNCULL=1` for [`crate::traverse::Traverser::run`]).
 pub fn run_with_diag(
     ctx: &Context,
     shells: &[GpuShell],
@@ -195,6 +208,7 @@ pub fn run_with_diag(
     params: &TraverseParams,
     max_skips: u32,
     log_pixel: Option<u32>,
+    uncull: bool,
 ) -> Result<(Vec<GpuSegment>, Timings, RtDiag), TraverseError> {
     let p = RtPipelines::new(ctx)?;
     let scanner = Scanner::new(ctx)?;
@@ -204,7 +218,7 @@ pub fn run_with_diag(
         shells,
         rays,
         params,
-        Some((max_skips, log_pixel)),
+        Some((max_skips, log_pixel, uncull)),
     )
 }
 
@@ -331,12 +345,18 @@ impl RtPipelines {
         shells: &[GpuShell],
         rays: &Rays,
         params: &TraverseParams,
-        diagnose: Option<(u32, Option<u32>)>,
+        diagnose: Option<(u32, Option<u32>, bool)>,
     ) -> Result<(Vec<GpuSegment>, Timings, RtDiag), TraverseError> {
         // Per-slot flags and the log only when diagnosing: they double `counts`.
         let per_slot = diagnose.is_some();
         let max_skips = diagnose.map(|d| d.0);
         let log_pixel = diagnose.and_then(|d| d.1);
+        // Experimental uncull traces: asked for by the diagnostic, or by SHELLMARCH_RT_UNCULL=1
+        // (A/B runs of the renderer's tests on a device).
+        let uncull = diagnose.map_or_else(
+            || std::env::var("SHELLMARCH_RT_UNCULL").is_ok_and(|v| v == "1"),
+            |d| d.2,
+        );
         let mut timings = Timings::default();
         let pixels = rays.len() as u64;
         let nc = shells.len() as u64;
@@ -391,7 +411,7 @@ impl RtPipelines {
                 max_skips.unwrap_or(RT_MAX_SKIPS)
             };
             // traverse_rt.wgsl: pad0 != 0 enables the per-slot diagnostic flags.
-            p.pad[0] = per_slot as u32;
+            p.pad[0] = per_slot as u32 | (uncull as u32) << 1;
             // pad1 = pixel + 1: log that pixel's traces.
             p.pad[1] = log_pixel.map_or(0, |x| x + 1);
             bytemuck::cast(p)

@@ -279,7 +279,8 @@ struct Found {
     gave_up: u32,
 }
 
-fn case(ctx: &Context, name: &str, mesh: Mesh, cam: &Camera) -> Found {
+fn case(ctx: &Context, name: &str, mesh: Mesh, cam: &Camera, uncull: bool) -> Found {
+    let name = &format!("{name}{}", if uncull { " [uncull]" } else { "" });
     let b = mesh.bounds().unwrap();
     let diameter = ((b[3] - b[0]).powi(2) + (b[4] - b[1]).powi(2) + (b[5] - b[2]).powi(2)).sqrt();
     let tol = 1e-4 * diameter;
@@ -296,7 +297,7 @@ fn case(ctx: &Context, name: &str, mesh: Mesh, cam: &Camera) -> Found {
         .run(ctx, &shells, &rays, &params)
         .unwrap();
     let (rt, timings, diag) =
-        run_with_diag(ctx, &shells, &rays, &params, RT_MAX_SKIPS, None).unwrap();
+        run_with_diag(ctx, &shells, &rays, &params, RT_MAX_SKIPS, None, uncull).unwrap();
     let (walk, rt) = (group(&walk), group(&rt));
     let nc = preps.len() as u32;
     let pixels = cam.width * cam.height;
@@ -375,8 +376,28 @@ fn case(ctx: &Context, name: &str, mesh: Mesh, cam: &Camera) -> Found {
         timings.0
     ));
     note(&format!("{name}: slots by diagnostic flags: {flag_hist:?}"));
+    // SHELLMARCH_RT_DIAG_PIXEL=p: also print that pixel's lists and trace log.
+    if let Some(p) = std::env::var("SHELLMARCH_RT_DIAG_PIXEL")
+        .ok()
+        .and_then(|v| v.parse::<u32>().ok())
+        .filter(|&p| p < pixels)
+    {
+        for c in 0..nc {
+            let empty = Vec::new();
+            note(&format!(
+                "{name}: pixel {p} cluster {c}:\n    cpu  {}\n    walk {}\n    rt   {}",
+                fmt(&cpu[p as usize][c as usize]),
+                fmt(walk.get(&(p, c)).unwrap_or(&empty)),
+                fmt(rt.get(&(p, c)).unwrap_or(&empty))
+            ));
+        }
+        if !logged.contains(&p) {
+            logged.push(p);
+        }
+    }
     for &p in &logged {
-        let (_, _, d) = run_with_diag(ctx, &shells, &rays, &params, RT_MAX_SKIPS, Some(p)).unwrap();
+        let (_, _, d) =
+            run_with_diag(ctx, &shells, &rays, &params, RT_MAX_SKIPS, Some(p), uncull).unwrap();
         note(&format!(
             "{name}: trace log of pixel {p} ({} entries; code 1 exit trace, 2 entry trace, 17/18 \
              search result [tmin tmax = t_lo t_hi]):",
@@ -403,7 +424,7 @@ fn case(ctx: &Context, name: &str, mesh: Mesh, cam: &Camera) -> Found {
     }
     if f.gave_up > 0 || f.rt_bad > 0 {
         // Does a larger skip budget change anything?
-        let (rt2, _, d2) = run_with_diag(ctx, &shells, &rays, &params, 1024, None).unwrap();
+        let (rt2, _, d2) = run_with_diag(ctx, &shells, &rays, &params, 1024, None, uncull).unwrap();
         let rt2 = group(&rt2);
         let mut bad2 = 0;
         for p in 0..pixels {
@@ -454,9 +475,16 @@ fn rt_pipeline_segments_equal_cpu_where_the_walk_does() {
         let cam = outside_cam(&bm, v[2] as u32, v[2] as u32);
         cases.push(("big lander", bm, cam));
     }
+    // Off lavapipe, also the experimental uncull traces (printed, not asserted) for comparison.
+    let other = !shellmarch_gpu::traverse::rt_pipeline_proven_on(ctx.features())
+        || std::env::var("SHELLMARCH_RT_DIAG_UNCULL").is_ok_and(|v| v == "1");
     let mut all = Vec::new();
     for (name, mesh, cam) in cases {
-        let f = case(&ctx, name, mesh, &cam);
+        if other {
+            let f = case(&ctx, name, mesh.clone(), &cam, true);
+            note(&format!("{name} [uncull]: {f:?}"));
+        }
+        let f = case(&ctx, name, mesh, &cam, false);
         all.push((name, f));
     }
     for (name, f) in &all {
