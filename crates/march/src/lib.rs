@@ -69,6 +69,10 @@ pub struct RayFrame {
     pub d: [f64; 3],
     u: [f64; 3],
     v: [f64; 3],
+    /// Absolute rounding scale of the projection: projected coordinates are differences
+    /// `p − o` of world coordinates of about `|o|`, so they carry errors of a few ulps of `|o|`
+    /// whatever t is (1e-13·max |o_k|, ~450 ulps).
+    tol_abs: f64,
 }
 
 impl RayFrame {
@@ -82,7 +86,14 @@ impl RayFrame {
         let b = d[0] * d[1] * a;
         let u = [1.0 + sign * d[0] * d[0] * a, sign * b, -sign * d[0]];
         let v = [b, sign + d[1] * d[1] * a, -d[1]];
-        RayFrame { o, d, u, v }
+        let m = o[0].abs().max(o[1].abs()).max(o[2].abs());
+        RayFrame {
+            o,
+            d,
+            u,
+            v,
+            tol_abs: 1e-13 * m,
+        }
     }
 
     /// Ray-centric coordinates of a world point: (x, y) across the ray, z along it.
@@ -307,6 +318,8 @@ pub struct MarchLane {
     value: f64,
     steps: u32,
     lost: bool,
+    nudges: u32,
+    recovered: u32,
     scalars: bool,
     s_in: Option<f64>,
     /// Two element buffers, alternating: the current element and the one before it.
@@ -333,6 +346,11 @@ pub struct SegmentResult {
     pub steps: u32,
     /// The march could not find an exit face (numerical failure) or hit the step limit.
     pub lost: bool,
+    /// Exits taken behind the entry t (by rounding; clamped to it), see `exit_face_hit`.
+    pub nudges: u32,
+    /// Elements with no exit face (or revisited without progress) whose march went on in a
+    /// neighbour the ray crosses at that t (lost-ray recovery, two rings of neighbours).
+    pub recovered: u32,
 }
 
 #[derive(Clone, Copy)]
@@ -347,6 +365,8 @@ struct Elem {
     /// The point field at the vertices, when `has_sv` (tets marched with a point field).
     sv: [f64; 4],
     has_sv: bool,
+    /// The ray's absolute tolerance ([`RayFrame`]'s `tol_abs`).
+    tol_abs: f64,
 }
 
 /// The exit found by [`MarchCluster::exit_face_hit`]: face, t, and the exit triangle's slots with
@@ -358,6 +378,8 @@ struct ExitHit {
     tri: [usize; 3],
     w: [f64; 3],
     ws: f64,
+    /// Taken although behind `t_in − tol` (no exit ahead; its t is rounding): a "nudge".
+    nudge: bool,
 }
 
 /// Slot masks of each type's faces (bit k: slot k is on the face), in `ElemType::faces` order.
@@ -419,6 +441,7 @@ impl<'a> MarchCluster<'a> {
             p,
             sv: [0.0; 4],
             has_sv: false,
+            tol_abs: ray.tol_abs,
         }
     }
 
@@ -456,6 +479,7 @@ impl<'a> MarchCluster<'a> {
         out.n = n;
         out.ids = st.ids;
         out.has_sv = false;
+        out.tol_abs = ray.tol_abs;
         if n == 4 && prev.n == 4 {
             // Tet after tet: match slots without branches; exactly one vertex is new.
             let q = &prev.ids;
@@ -574,7 +598,12 @@ impl<'a> MarchCluster<'a> {
         let (wa, wb, wc) = (ed(b, c), ed(c, a), ed(a, b));
         let s = wa + wb + wc;
         let t = if s > 0.0 {
-            (wa * e.p[a][2] + wb * e.p[b][2] + wc * e.p[c][2]) / s
+            // Clamped to the face's depth range: the weights are positive, so t is a convex
+            // combination of the vertices' z, and anything outside is rounding.
+            let (za, zb, zc) = (e.p[a][2], e.p[b][2], e.p[c][2]);
+            ((wa * za + wb * zb + wc * zc) / s)
+                .max(za.min(zb).min(zc))
+                .min(za.max(zb).max(zc))
         } else {
             // Ray in the face's plane (grazing): leave at the face's farthest point.
             e.p[a][2].max(e.p[b][2]).max(e.p[c][2])
@@ -583,21 +612,29 @@ impl<'a> MarchCluster<'a> {
     }
 
     /// The exit face (VTK face index) and t, ignoring `entry`; the nearest one past `t_in`.
-    fn exit_face(&self, e: &Elem, entry: usize, t_in: f64) -> Option<(usize, f64)> {
-        self.exit_face_hit(e, entry, t_in).map(|h| (h.f, h.t))
+    fn exit_face(&self, e: &Elem, entry: usize, t_in: f64) -> Option<(usize, f64, bool)> {
+        self.exit_face_hit(e, entry, t_in, false)
+            .map(|h| (h.f, h.t, h.nudge))
     }
 
     /// [`MarchCluster::exit_face`] with the exit triangle and its barycentric weights.
+    ///
+    /// The tolerance behind `t_in` is relative to t and absolute in the coordinates' magnitude
+    /// (`Elem::tol_abs`). When no exit lies ahead but the exact test passes a face behind
+    /// `t_in − tol` (a flat or round-off-folded element, a face nearly containing the ray), the
+    /// latest such face is taken with `nudge` set (the march clamps t to `t_in`), unless
+    /// `strict` (recovery probes).
     #[inline]
-    fn exit_face_hit(&self, e: &Elem, entry: usize, t_in: f64) -> Option<ExitHit> {
+    fn exit_face_hit(&self, e: &Elem, entry: usize, t_in: f64, strict: bool) -> Option<ExitHit> {
+        let tol = 1e-12 * (t_in.abs() + 1.0) + e.tol_abs;
         if e.t == ElemType::Tet {
-            if let Some(h) = self.exit_tet(e, entry, t_in) {
+            if let Some(h) = self.exit_tet(e, entry, t_in, tol, strict) {
                 return h;
             }
         }
         let mut best: Option<ExitHit> = None;
+        let mut back: Option<ExitHit> = None;
         let g = self.global_ids;
-        let tol = 1e-12 * (t_in.abs() + 1.0);
         for (f, fv) in e.t.faces().iter().enumerate() {
             // The entry triangle can never pass the exit test (it is seen clockwise), so the
             // entry face is skipped only as a shortcut, and only when it is a triangle: a warped
@@ -608,8 +645,20 @@ impl<'a> MarchCluster<'a> {
             }
             let mut consider = |tri: [usize; 3]| {
                 if let Some((t, w, ws)) = self.exit_tri(e, tri[0], tri[1], tri[2]) {
-                    if t >= t_in - tol && best.is_none_or(|b| t < b.t) {
-                        best = Some(ExitHit { f, t, tri, w, ws });
+                    let h = ExitHit {
+                        f,
+                        t,
+                        tri,
+                        w,
+                        ws,
+                        nudge: false,
+                    };
+                    if t >= t_in - tol {
+                        if best.is_none_or(|b| t < b.t) {
+                            best = Some(h);
+                        }
+                    } else if back.is_none_or(|b| t > b.t) {
+                        back = Some(ExitHit { nudge: true, ..h });
                     }
                 }
             };
@@ -627,6 +676,9 @@ impl<'a> MarchCluster<'a> {
                 }
             }
         }
+        if best.is_none() && !strict {
+            return back;
+        }
         best
     }
 
@@ -636,7 +688,14 @@ impl<'a> MarchCluster<'a> {
     /// Returns `None` (decide with the general path) when an edge function is exactly zero: the
     /// symbolic-perturbation tie rule lives there.
     #[inline]
-    fn exit_tet(&self, e: &Elem, entry: usize, t_in: f64) -> Option<Option<ExitHit>> {
+    fn exit_tet(
+        &self,
+        e: &Elem,
+        entry: usize,
+        t_in: f64,
+        tol: f64,
+        strict: bool,
+    ) -> Option<Option<ExitHit>> {
         let p = &e.p;
         let ed = |a: usize, b: usize| p[a][0] * p[b][1] - p[a][1] * p[b][0];
         let (e01, e02, e03) = (ed(0, 1), ed(0, 2), ed(0, 3));
@@ -652,7 +711,6 @@ impl<'a> MarchCluster<'a> {
             ([2, 0, 3], [e03, -e23, -e02]),
             ([0, 2, 1], [-e12, -e01, e02]),
         ];
-        let tol = 1e-12 * (t_in.abs() + 1.0);
         let pass = |w: &[f64; 3]| (w[0] > 0.0) & (w[1] > 0.0) & (w[2] > 0.0);
         let skip = if entry < 4 { 1u32 << entry } else { 0 };
         let mask = (pass(&faces[0].1) as u32
@@ -665,19 +723,43 @@ impl<'a> MarchCluster<'a> {
             let f = mask.trailing_zeros() as usize;
             let (tri, w) = faces[f];
             let ws = w[0] + w[1] + w[2];
-            let t = (w[0] * p[tri[0]][2] + w[1] * p[tri[1]][2] + w[2] * p[tri[2]][2]) / ws;
-            return Some((t >= t_in - tol).then_some(ExitHit { f, t, tri, w, ws }));
+            let t = tet_face_t(p, tri, w, ws);
+            let ahead = t >= t_in - tol;
+            return Some((ahead || !strict).then_some(ExitHit {
+                f,
+                t,
+                tri,
+                w,
+                ws,
+                nudge: !ahead,
+            }));
         }
         let mut best: Option<ExitHit> = None;
+        let mut back: Option<ExitHit> = None;
         for (f, (tri, w)) in faces.into_iter().enumerate() {
             if f == entry || !((w[0] > 0.0) & (w[1] > 0.0) & (w[2] > 0.0)) {
                 continue;
             }
             let ws = w[0] + w[1] + w[2];
-            let t = (w[0] * p[tri[0]][2] + w[1] * p[tri[1]][2] + w[2] * p[tri[2]][2]) / ws;
-            if t >= t_in - tol && best.is_none_or(|b| t < b.t) {
-                best = Some(ExitHit { f, t, tri, w, ws });
+            let t = tet_face_t(p, tri, w, ws);
+            let h = ExitHit {
+                f,
+                t,
+                tri,
+                w,
+                ws,
+                nudge: false,
+            };
+            if t >= t_in - tol {
+                if best.is_none_or(|b| t < b.t) {
+                    best = Some(h);
+                }
+            } else if back.is_none_or(|b| t > b.t) {
+                back = Some(ExitHit { nudge: true, ..h });
             }
+        }
+        if best.is_none() && !strict {
+            return Some(back);
         }
         Some(best)
     }
@@ -744,14 +826,21 @@ impl<'a> MarchCluster<'a> {
         let mut s0 = -t_exit;
         for _ in 0..max_steps {
             let e = self.load(&back, &st);
-            let (f, s1) = self.exit_face(&e, entry, s0)?;
+            let (f, s1, _) = self.exit_face(&e, entry, s0)?;
             if s1 >= 0.0 {
                 return Some(st);
             }
             s0 = s1.max(s0);
-            let (next, nf) = self.step(&e, f).ok()??;
-            st = next;
-            entry = nf;
+            match self.step(&e, f).ok()? {
+                Some((next, nf)) => {
+                    st = next;
+                    entry = nf;
+                }
+                // Leaving the cluster within rounding of the origin (an eye on a shell face,
+                // e.g. on the wall of a flat element at large coordinates): the origin is here.
+                None if s1 >= -(1e-12 * (s1.abs() + 1.0) + back.tol_abs) => return Some(st),
+                None => return None,
+            }
         }
         None
     }
@@ -853,6 +942,7 @@ impl<'a> MarchCluster<'a> {
             p: [[0.0; 3]; 8],
             sv: [0.0; 4],
             has_sv: false,
+            tol_abs: 0.0,
         };
         MarchLane {
             ray: *ray,
@@ -863,6 +953,8 @@ impl<'a> MarchCluster<'a> {
             value: 0.0,
             steps: 0,
             lost: false,
+            nudges: 0,
+            recovered: 0,
             // Tets with a point field: the field is linear in the element, so the march carries
             // the value where the ray crosses the face into the next element (interpolated on
             // that face from the exit triangle's barycentrics) instead of inverse-mapping both
@@ -923,11 +1015,12 @@ impl<'a> MarchCluster<'a> {
         }
         let e = &*e;
         let t0 = lane.t0;
-        let Some(hit) = self.exit_face_hit(e, lane.entry, t0) else {
+        let Some(hit) = self.exit_face_hit(e, lane.entry, t0, false) else {
             lane.lost = true;
             lane.done = true;
             return false;
         };
+        lane.nudges += hit.nudge as u32;
         let (f, t1) = (hit.f, hit.t.max(t0));
         let ends = if lane.scalars && e.t == ElemType::Tet {
             let sa = match lane.s_in {
@@ -981,6 +1074,8 @@ impl<'a> MarchCluster<'a> {
             t_out: lane.t0,
             steps: lane.steps,
             lost: lane.lost,
+            nudges: lane.nudges,
+            recovered: lane.recovered,
         }
     }
 
@@ -1082,12 +1177,24 @@ impl<'a> MarchCluster<'a> {
     }
 }
 
+/// An exit triangle's t from its positive weights, clamped to its depth range: bitwise what
+/// [`MarchCluster::exit_tri`] computes.
+#[inline(always)]
+fn tet_face_t(p: &[[f64; 3]; 8], tri: [usize; 3], w: [f64; 3], ws: f64) -> f64 {
+    let (za, zb, zc) = (p[tri[0]][2], p[tri[1]][2], p[tri[2]][2]);
+    ((w[0] * za + w[1] * zb + w[2] * zc) / ws)
+        .max(za.min(zb).min(zc))
+        .min(za.max(zb).max(zc))
+}
+
 fn lost_at(t: f64) -> SegmentResult {
     SegmentResult {
         rgba: [0.0; 4],
         t_out: t,
         steps: 0,
         lost: true,
+        nudges: 0,
+        recovered: 0,
     }
 }
 

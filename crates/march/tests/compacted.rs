@@ -22,12 +22,31 @@ struct Case {
     topo: Topology,
     compact: Compacted,
     scalar: Vec<f64>,
+    /// Flat elements (|volume| ≤ 1e-9 of their box's cube): zero thickness, so an eye at the
+    /// centroid lies on their wall and the element "containing" it is not unique.
+    flat: std::collections::HashSet<(shellmarch_mesh::ElemType, usize)>,
 }
 
 impl Case {
     fn new(name: &str, mut c: Cluster) -> Case {
         let topo = shellmarch_topology::build(&c).expect("topology");
         let compact = compact(&c.elements);
+        let flat = c
+            .elements
+            .iter()
+            .filter(|&(t, i, v)| {
+                let (mut lo, mut hi) = ([f64::MAX; 3], [f64::MIN; 3]);
+                for &x in v {
+                    for m in 0..3 {
+                        lo[m] = lo[m].min(c.positions[x as usize][m]);
+                        hi[m] = hi[m].max(c.positions[x as usize][m]);
+                    }
+                }
+                let ext = (0..3).map(|m| hi[m] - lo[m]).fold(0.0, f64::max);
+                c.element_volume(t, i).abs() <= 1e-9 * ext.powi(3)
+            })
+            .map(|(t, i, _)| (t, i))
+            .collect();
         let orig = std::mem::take(&mut c.elements);
         assert_eq!(c.elements.total(), 0);
         let scalar = (0..c.positions.len()).map(|k| (k % 7) as f64).collect();
@@ -38,6 +57,7 @@ impl Case {
             topo,
             compact,
             scalar,
+            flat,
         }
     }
     fn marcher(&self) -> MarchCluster<'_> {
@@ -217,6 +237,7 @@ fn eye_inside_locates_the_original_element() {
         let stride = total.div_ceil(150).max(1);
         let mut found = 0;
         let mut tried = 0;
+        let (mut flat_tried, mut flat_found) = (0, 0);
         for (k, (t, i)) in shellmarch_mesh::ElemType::ALL
             .into_iter()
             .flat_map(|t| (0..c.orig.count(t)).map(move |i| (t, i)))
@@ -244,12 +265,26 @@ fn eye_inside_locates_the_original_element() {
                 }
             }
             let Some((j, t_exit)) = best else { continue };
-            tried += 1;
-            let Some(st) = mc.locate_origin(&ray, j, t_exit, 100_000) else {
+            let flat = c.flat.contains(&(t, i));
+            if flat {
+                flat_tried += 1;
+            } else {
+                tried += 1;
+            }
+            let located = mc.locate_origin(&ray, j, t_exit, 100_000);
+            if flat {
+                // On a zero-thickness element's wall: the eye is in it and in the element
+                // across the wall alike; the march from there must still be right (below).
+                flat_found += located.is_some() as usize;
+                if c.name.starts_with("roundoff") {
+                    assert!(located.is_some(), "{}: flat {t:?} {i} not located", c.name);
+                }
+            }
+            let Some(st) = located else {
                 continue;
             };
             c.check_state(&st);
-            if st.rec == shellmarch_topology::pack(t, i as u32) {
+            if !flat && st.rec == shellmarch_topology::pack(t, i as u32) {
                 found += 1;
             }
             let r = mc.march_from_origin(&ray, &st, &prm);
@@ -265,6 +300,11 @@ fn eye_inside_locates_the_original_element() {
             );
         }
         assert!(tried > 0, "{}: no element tried", c.name);
+        eprintln!(
+            "{}: located {found} of {tried} eyes; eyes on flat elements: {flat_found} of \
+             {flat_tried} located (an element on either side of the wall)",
+            c.name
+        );
         // Inverted / sliver elements may not contain their own centroid in the marcher's sense.
         assert!(
             c.name.starts_with("inverted") || found * 10 >= tried * 9,

@@ -328,6 +328,8 @@ fn seek<'a>(
                     t_out: t_in,
                     steps: 0,
                     lost: true,
+                    nudges: 0,
+                    recovered: 0,
                 };
                 finish(job, r, clusters, prm, row, c);
             }

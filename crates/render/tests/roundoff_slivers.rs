@@ -182,17 +182,12 @@ fn roundoff_slivers_render_with_exact_chords() {
 }
 
 /// Rays at a shallow angle to the walls (from below through the flat elements, and grazing
-/// along x just above them), 96×64 each: the CPU marcher loses segments (8 and 12 with
-/// `shellmarch render` at this size; the Vulkan path on lavapipe loses none), all with
-/// `steps = 1` (`SHELLMARCH_DEBUG_LOST=1`: no exit face found in the entry element). Checked for
-/// one ray from below (48×32 pixel (19, 16)): it enters wedge 28 (computed volume −2.1e-12,
-/// folded by round-off) through its wall quad at t ≈ 16.3138790232095 and meets one half of the
-/// exit quad (face 4) at t = 16.3138790231946, 1.5e-11 *before* the entry (f64 ray–triangle
-/// test), at the edge of the CPU marcher's exit tolerance `1e-12·(t + 1)` = 1.7e-11 (crates/march
-/// `exit_face_hit`), which scales with t, not with the coordinates' magnitude (1e5: ulp
-/// 1.5e-11). Not this crate's code: reported, ignored until it is fixed.
+/// along x just above them), 96×64 each. Once lost 8 and 12 segments on the CPU (no exit face in
+/// the entry element: e.g. wedge 28, computed volume −2.1e-12, folded by round-off, meets one
+/// half of its exit quad 1.5e-11 *before* the entry, beyond the old exit tolerance
+/// `1e-12·(t + 1)`, which ignored coordinates of 1e5, ulp 1.5e-11). The marcher now scales the
+/// tolerance with the coordinates and takes such an exit behind the entry as a nudge (clamped).
 #[test]
-#[ignore = "CPU marcher loses shallow/grazing rays through negative flat elements at offset 1e5 (exit 1.5e-11 before entry vs tolerance 1e-12*(t+1)); see doc comment"]
 fn roundoff_slivers_shallow_rays_through_flat_elements() {
     let mesh = hard_case("roundoff_slivers").unwrap();
     premise(&mesh);
