@@ -307,6 +307,9 @@ pub struct MarchParams {
     pub max_steps: u32,
 }
 
+/// Elements remembered per lane to break cycles ([`MarchCluster::lane_step`]).
+pub const MAILBOX: usize = 4;
+
 /// One segment's march in progress (see [`MarchCluster::lane`]).
 #[derive(Clone)]
 pub struct MarchLane {
@@ -320,6 +323,10 @@ pub struct MarchLane {
     lost: bool,
     nudges: u32,
     recovered: u32,
+    /// Mailbox: the last [`MAILBOX`] elements visited and the t each was entered at.
+    mbox: [u32; MAILBOX],
+    mbox_t: [f64; MAILBOX],
+    mpos: usize,
     scalars: bool,
     s_in: Option<f64>,
     /// Two element buffers, alternating: the current element and the one before it.
@@ -955,6 +962,9 @@ impl<'a> MarchCluster<'a> {
             lost: false,
             nudges: 0,
             recovered: 0,
+            mbox: [FACE_NONE; MAILBOX],
+            mbox_t: [0.0; MAILBOX],
+            mpos: 0,
             // Tets with a point field: the field is linear in the element, so the march carries
             // the value where the ray crosses the face into the next element (interpolated on
             // that face from the exit triangle's barycentrics) instead of inverse-mapping both
@@ -1015,7 +1025,32 @@ impl<'a> MarchCluster<'a> {
         }
         let e = &*e;
         let t0 = lane.t0;
-        let Some(hit) = self.exit_face_hit(e, lane.entry, t0, false) else {
+        // Mailbox: an element revisited within the last MAILBOX steps with no progress along
+        // the ray since (a cycle from inconsistent winding or round-off nudges) is treated as
+        // lost here and recovered. A revisit with progress (a warped quad face left through its
+        // other half) is a real one.
+        let rec = lane.st.rec;
+        let mut cycle = false;
+        for k in 0..MAILBOX {
+            cycle |= (lane.mbox[k] == rec) & (t0 <= lane.mbox_t[k]);
+        }
+        lane.mbox[lane.mpos] = rec;
+        lane.mbox_t[lane.mpos] = t0;
+        lane.mpos = (lane.mpos + 1) % MAILBOX;
+        let hit = if cycle {
+            None
+        } else {
+            self.exit_face_hit(e, lane.entry, t0, false)
+        };
+        let Some(hit) = hit else {
+            // No exit at all: go on in a neighbour (two rings) that the ray crosses at t0.
+            if let Some((st, en)) = self.recover(ray, e, t0, &lane.mbox) {
+                lane.recovered += 1;
+                lane.st = st;
+                lane.entry = en;
+                lane.have_prev = false;
+                return true;
+            }
             lane.lost = true;
             lane.done = true;
             return false;
@@ -1060,6 +1095,88 @@ impl<'a> MarchCluster<'a> {
                 false
             }
         }
+    }
+
+    /// Lost-ray recovery: `e` has no exit for the ray at `t0` (or was revisited without
+    /// progress). Among its face neighbours, then theirs (two rings), skipping `avoid` (the
+    /// mailbox: recently visited elements), the first that the ray crosses at `t0`
+    /// ([`MarchCluster::crosses_at`]), with the face it enters through.
+    #[cold]
+    #[inline(never)]
+    fn recover(
+        &self,
+        ray: &RayFrame,
+        e: &Elem,
+        t0: f64,
+        avoid: &[u32],
+    ) -> Option<(ElemState, usize)> {
+        let here = pack(e.t, e.i as u32);
+        let nf = e.t.num_faces();
+        let mut ring1: [Option<ElemState>; 6] = [None; 6];
+        for (f, r) in ring1.iter_mut().enumerate().take(nf) {
+            let Ok(Some((n1, _))) = self.step(e, f) else {
+                continue;
+            };
+            *r = Some(n1);
+            if n1.rec == here || avoid.contains(&n1.rec) {
+                continue;
+            }
+            let e1 = self.load(ray, &n1);
+            if let Some(en) = self.crosses_at(&e1, t0) {
+                return Some((n1, en));
+            }
+        }
+        for n1 in ring1.iter().flatten() {
+            let e1 = self.load(ray, n1);
+            for f in 0..e1.t.num_faces() {
+                let Ok(Some((n2, _))) = self.step(&e1, f) else {
+                    continue;
+                };
+                if n2.rec == here || avoid.contains(&n2.rec) {
+                    continue;
+                }
+                let e2 = self.load(ray, &n2);
+                if let Some(en) = self.crosses_at(&e2, t0) {
+                    return Some((n2, en));
+                }
+            }
+        }
+        None
+    }
+
+    /// Does the ray cross `e` at `t0`: an entry face by the exact test (reversed triangles) at
+    /// or before `t0` (within slack), and an exit by the exact test at or after `t0 − tol`
+    /// (no nudges)? Returns the entry face (the latest one).
+    fn crosses_at(&self, e: &Elem, t0: f64) -> Option<usize> {
+        let tol = 1e-12 * (t0.abs() + 1.0) + e.tol_abs;
+        let t_max = t0 + 64.0 * tol;
+        let mut best: Option<(usize, f64)> = None;
+        for (f, fv) in e.t.faces().iter().enumerate() {
+            let mut consider = |tri: [usize; 3]| {
+                // Reversed: passes the exit test where the ray comes in.
+                if let Some((t, _, _)) = self.exit_tri(e, tri[0], tri[2], tri[1]) {
+                    if t <= t_max && best.is_none_or(|b| t > b.1) {
+                        best = Some((f, t));
+                    }
+                }
+            };
+            if fv.len() == 3 {
+                consider([fv[0] as usize, fv[1] as usize, fv[2] as usize]);
+            } else {
+                let slots = [
+                    fv[0] as usize,
+                    fv[1] as usize,
+                    fv[2] as usize,
+                    fv[3] as usize,
+                ];
+                for tri in split_slots(slots, &e.ids, self.global_ids) {
+                    consider(tri);
+                }
+            }
+        }
+        let (en, _) = best?;
+        self.exit_face_hit(e, en, t0, true)?;
+        Some(en)
     }
 
     /// The segment result of a finished lane.

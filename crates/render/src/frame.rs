@@ -16,8 +16,10 @@ pub struct FrameStats {
     pub element_steps: u64,
     /// Segments where the march lost its way (no exit face, step limit) or no entry face was found.
     pub lost_segments: u64,
-    /// Segments whose entry was found by tracing back from the exit but whose march ended early
-    /// and was resumed from the shell exit.
+    /// Segments the march recovered: it lost its way in an element (no exit face, or a cycle
+    /// caught by the mailbox) and went on in a neighbour the ray crosses there
+    /// (`SegmentResult::recovered`), or it went past the shell exit the traversal found (the
+    /// next search resumes from where the march left).
     pub recovered_segments: u64,
     pub traversal_s: f64,
     pub marching_s: f64,
@@ -287,6 +289,7 @@ fn seek<'a>(
                     c.seg += 1;
                     job.px_steps = job.px_steps.saturating_add(r.steps);
                     c.lost += r.lost as u64;
+                    c.rec += (r.recovered > 0) as u64;
                     let rgba = [
                         r.rgba[0] as f32,
                         r.rgba[1] as f32,
@@ -373,12 +376,9 @@ fn finish(
     // Continue past the exit; if the march went further (a shell face the traversal missed),
     // continue from there so nothing is counted twice.
     let stopped_early = r.rgba[3] >= prm.early_termination;
-    if !stopped_early && r.t_out > exit_t * (1.0 + 1e-12) {
-        c.rec += 1;
-        job.t = r.t_out;
-    } else {
-        job.t = exit_t;
-    }
+    let went_past = !stopped_early && r.t_out > exit_t * (1.0 + 1e-12);
+    c.rec += (went_past || r.recovered > 0) as u64;
+    job.t = if went_past { r.t_out } else { exit_t };
 }
 
 /// Ray/box slab test: the (t0, t1) interval inside bounds `b`, if any with t1 > 0.
