@@ -831,9 +831,25 @@ impl<'a> MarchCluster<'a> {
         let mut entry = exit_face;
         // On the reversed ray the exit point is at s = −t_exit; the origin at s = 0.
         let mut s0 = -t_exit;
-        for _ in 0..max_steps {
+        // The march's mailbox and recovery (see `lane_step`), on the reversed ray.
+        let mut mbox = [FACE_NONE; MAILBOX];
+        let mut mbox_t = [0.0; MAILBOX];
+        for step in 0..max_steps as usize {
             let e = self.load(&back, &st);
-            let (f, s1, _) = self.exit_face(&e, entry, s0)?;
+            let cycle = (0..MAILBOX).any(|k| mbox[k] == st.rec && s0 <= mbox_t[k]);
+            mbox[step % MAILBOX] = st.rec;
+            mbox_t[step % MAILBOX] = s0;
+            let hit = if cycle {
+                None
+            } else {
+                self.exit_face(&e, entry, s0)
+            };
+            let Some((f, s1, _)) = hit else {
+                let (next, nf) = self.recover(&back, &e, s0, &mbox)?;
+                st = next;
+                entry = nf;
+                continue;
+            };
             if s1 >= 0.0 {
                 return Some(st);
             }
