@@ -31,6 +31,21 @@
 //!   [`ElemState`] (ids included), from which [`MarchCluster::march_from_origin`] starts with no
 //!   entry face.
 //!
+//! ## Robustness (issue 6)
+//! - The exit tolerance behind `t_in` is `1e-12·(|t_in| + 1)` plus `1e-13·max |o_k|` (projected
+//!   coordinates are differences of world coordinates of about the eye's magnitude); exit t is
+//!   clamped to the exit triangle's depth range.
+//! - An element whose only exits by the exact test lie behind `t_in − tol` (flat or
+//!   round-off-folded elements) is left through the latest of them, t clamped to `t_in`, counted
+//!   in [`SegmentResult::nudges`].
+//! - An element with no exit at all is *recovered*: among its face neighbours and theirs (two
+//!   rings), the first the ray crosses at the current t by the exact tests goes on the march,
+//!   counted in [`SegmentResult::recovered`]; failing that the segment is lost (the renderer
+//!   goes on with the next segment).
+//! - A mailbox of the last [`MAILBOX`] elements: a revisit with no progress along the ray (a
+//!   cycle from inconsistent winding or nudges) is treated as no exit (recovery, else lost);
+//!   `max_steps` stays the last resort. [`MarchCluster::locate_origin`] follows the same rules.
+//!
 //! This crate is the shared math and the CPU path; the compute shader in `shaders/` follows it.
 
 mod optics;
