@@ -67,7 +67,12 @@ pub fn write_exr(path: &Path, img: &Image, diag: &Diagnostics) -> Result<(), Out
     let layer = Layer::new(
         (w, h),
         LayerAttributes::named("shellmarch"),
-        Encoding::FAST_LOSSLESS,
+        // Increasing line order: the parallel compressor then writes chunks sorted, so the same
+        // image always gives the same file bytes (Unspecified writes them as threads finish).
+        Encoding {
+            line_order: LineOrder::Increasing,
+            ..Encoding::FAST_LOSSLESS
+        },
         AnyChannels::sort(SmallVec::from_vec(list)),
     );
     let image = exr::image::Image::from_layer(layer);
@@ -163,5 +168,66 @@ pub fn srgb(x: f64) -> f64 {
         12.92 * x
     } else {
         1.055 * x.powf(1.0 / 2.4) - 0.055
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The same image written twice gives the same bytes (EXR chunks are compressed in
+    /// parallel; without a fixed line order they land in the file in the order threads
+    /// finish), and it reads back unchanged.
+    #[test]
+    fn exr_bytes_are_deterministic_and_round_trip() {
+        let (w, h) = (517u32, 389u32); // many 64×64 tiles, ragged edges
+        let n = (w * h) as usize;
+        let hash = |i: usize, k: usize| ((i * 2654435761 + k * 40503) % 1000) as f32 / 999.0;
+        let img = Image {
+            width: w,
+            height: h,
+            rgba: (0..n)
+                .map(|i| [hash(i, 0), hash(i, 1), hash(i, 2), hash(i, 3)])
+                .collect(),
+            depth: (0..n)
+                .map(|i| {
+                    if i % 7 == 0 {
+                        f32::INFINITY
+                    } else {
+                        i as f32 * 0.25
+                    }
+                })
+                .collect(),
+            fragments: (0..n).map(|i| (i % 13) as u32).collect(),
+        };
+        let steps: Vec<u32> = (0..n as u32).map(|i| i % 101).collect();
+        let diag = Diagnostics {
+            steps: Some(&steps),
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b) = (dir.path().join("a.exr"), dir.path().join("b.exr"));
+        let mut first: Option<Vec<u8>> = None;
+        for _ in 0..4 {
+            write_exr(&a, &img, &diag).unwrap();
+            write_exr(&b, &img, &diag).unwrap();
+            let (ba, bb) = (std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+            assert_eq!(ba, bb, "two writes of one image differ");
+            if let Some(f) = &first {
+                assert_eq!(f, &ba, "a later write differs from the first");
+            }
+            first = Some(ba);
+        }
+        let (bw, bh, back) = read_exr_channels(&a).unwrap();
+        assert_eq!((bw, bh), (w as usize, h as usize));
+        for (k, name) in ["R", "G", "B", "A"].iter().enumerate() {
+            let want: Vec<f32> = img.rgba.iter().map(|p| p[k]).collect();
+            assert!(back[*name] == want, "{name} changed on the round trip");
+        }
+        assert!(back["Z"]
+            .iter()
+            .zip(&img.depth)
+            .all(|(x, y)| x.to_bits() == y.to_bits()));
+        let frags: Vec<f32> = img.fragments.iter().map(|&c| c as f32).collect();
+        assert!(back["fragments"] == frags && back["steps"].len() == n);
     }
 }
