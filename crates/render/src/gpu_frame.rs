@@ -193,6 +193,7 @@ impl GpuScene {
         let mut steps = vec![0u32; (w * h) as usize];
         let mut element_steps = 0u64;
         let mut n_seg = 0u64;
+        let mut recovered = 0u64;
         // Segments come sorted by (pixel, cluster, t_in); march them cluster by cluster.
         for (ci, gc) in self.clusters.iter().enumerate() {
             let mine: Vec<_> = segs
@@ -219,6 +220,7 @@ impl GpuScene {
                 steps[s.pixel as usize] = steps[s.pixel as usize].saturating_add(out.steps[k]);
                 element_steps += out.steps[k] as u64;
                 lost += (out.lost[k] != 0) as u64;
+                recovered += (out.recovered[k] != 0) as u64;
             }
             n_seg += mine.len() as u64;
         }
@@ -227,7 +229,7 @@ impl GpuScene {
             segments: n_seg,
             element_steps,
             lost_segments: lost,
-            recovered_segments: 0,
+            recovered_segments: recovered,
             traversal_s,
             marching_s,
         };
