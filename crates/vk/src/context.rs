@@ -134,6 +134,7 @@ impl Drop for Shared {
     fn drop(&mut self) {
         // SAFETY: every Buffer/Pipeline holds an Arc<Shared>, so none is alive any more; after
         // wait-idle nothing is executing. The allocator must go before the device.
+        let _serial = LIFECYCLE.lock().unwrap_or_else(|e| e.into_inner());
         unsafe {
             let _ = self.device.device_wait_idle();
             ManuallyDrop::drop(&mut self.allocator);
@@ -392,8 +393,33 @@ unsafe extern "system" fn debug_callback(
     vk::FALSE
 }
 
-/// Opens the Vulkan loader: the system's `libvulkan.so.1`, or `path` (tests).
+/// Serialises instance/device creation and destruction process-wide. With one context per
+/// thread created and dropped concurrently (the render tests with `--test-threads=4`), the
+/// NVIDIA 580 driver on an H100 segfaulted; lavapipe did not. Creation is rare and slow
+/// anyway, so this costs nothing measurable; work on existing contexts is not serialised.
+static LIFECYCLE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// The system loader, opened once and kept for the life of the process (no `dlclose` of
+/// `libvulkan` — and with it the driver's libraries — while another thread may use them).
+static SYSTEM_ENTRY: std::sync::OnceLock<ash::Entry> = std::sync::OnceLock::new();
+
+/// Opens the Vulkan loader: the system's `libvulkan.so.1` (once per process), or `path` (tests).
 fn load_entry(path: Option<&std::path::Path>) -> Result<ash::Entry, VkError> {
+    if path.is_none() {
+        if let Some(e) = SYSTEM_ENTRY.get() {
+            return Ok(e.clone());
+        }
+        let _serial = LIFECYCLE.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(e) = SYSTEM_ENTRY.get() {
+            return Ok(e.clone());
+        }
+        let e = load_entry_uncached(None)?;
+        return Ok(SYSTEM_ENTRY.get_or_init(|| e).clone());
+    }
+    load_entry_uncached(path)
+}
+
+fn load_entry_uncached(path: Option<&std::path::Path>) -> Result<ash::Entry, VkError> {
     // SAFETY: loading the loader runs its initialisers; libvulkan is designed for that.
     let entry = unsafe {
         match path {
@@ -421,6 +447,7 @@ impl Context {
         device_override: Option<&str>,
     ) -> Result<Context, VkError> {
         let entry = load_entry(None)?;
+        let _serial = LIFECYCLE.lock().unwrap_or_else(|e| e.into_inner());
         // SAFETY: all handles below are created here and destroyed in `Shared::drop` (or on the
         // error paths) in reverse order; no handle escapes before `Shared` owns it.
         unsafe { Self::create(entry, request, device_override) }
