@@ -1311,26 +1311,67 @@ fn gl_node(k: u32) -> vec2<f32> {
     return vec2<f32>(0.5 * (x[k] + 1.0), 0.5 * w[k]);
 }
 
-// One piece of length l over which x goes linearly from xa to xb inside one TF region.
+// One piece of length l over which x goes linearly from xa to xb inside one TF region. The
+// emission is 5-point Gauss–Legendre on adaptive sub-pieces (CPU: `exact.rs`, `piece`): each
+// grows τ by at most EXACT_SUB_TAU and changes 1 − a by at most a factor EXACT_W_RATIO (σ is
+// logarithmically singular at a = 1), until τ passes EXACT_TAU_CUTOFF; the transmittance of the
+// whole piece is the closed form.
+const EXACT_SUB_TAU: f32 = 0.5;
+const EXACT_W_RATIO: f32 = 1.5;
+const EXACT_TAU_CUTOFF: f32 = 40.0;
+const EXACT_MAX_SUB: u32 = 128u;
+
 fn exact_piece(xa: f32, xb: f32, l: f32) {
     let r = tf_region(0.5 * (xa + xb));
     let ca = tf_in_region(r, xa);
     let cb = tf_in_region(r, xb);
     let lu = l * prm.alpha_exp;
-    var rgb = vec3<f32>(0.0);
-    for (var k = 0u; k < 5u; k++) {
-        let gw = gl_node(k);
-        let g = gw.x;
-        let c = ca + (cb - ca) * g;
-        let a = clamp(c.w, 0.0, 1.0);
-        // σ(g) l and τ(g) = l/u · g · mean(−ln(1 − a)) over [0, g].
-        let sigma_l = neg_log1m(a) * lu;
-        let tau = lu * g * mean_neg_log1m(ca.w, a);
-        rgb += (gw.y * sigma_l * exp(-tau)) * c.xyz;
+    let total = lu * mean_neg_log1m(ca.w, cb.w);
+    if !(total > 0.0) {
+        return;
     }
-    let tr = exp(-lu * mean_neg_log1m(ca.w, cb.w));
+    var rgb = vec3<f32>(0.0);
+    var g0 = 0.0;
+    var tau0 = 0.0;
+    for (var it = 0u; it < EXACT_MAX_SUB; it++) {
+        var dg = 1.0 - g0;
+        if it + 1u < EXACT_MAX_SUB {
+            for (var h = 0u; h < 40u; h++) {
+                let a0 = clamp(ca.w + (cb.w - ca.w) * g0, 0.0, 1.0);
+                let a1 = clamp(ca.w + (cb.w - ca.w) * (g0 + dg), 0.0, 1.0);
+                let w0 = max(1.0 - a0, MIN_TRANSMIT);
+                let w1 = max(1.0 - a1, MIN_TRANSMIT);
+                let grow = lu * max(neg_log1m(a0), neg_log1m(a1)) * dg;
+                if grow <= EXACT_SUB_TAU && max(w0, w1) <= EXACT_W_RATIO * min(w0, w1) {
+                    break;
+                }
+                dg *= 0.5;
+            }
+        }
+        var g1 = g0 + dg;
+        if dg >= 1.0 - g0 {
+            g1 = 1.0;
+        }
+        let c0 = ca + (cb - ca) * g0;
+        for (var k = 0u; k < 5u; k++) {
+            let gw = gl_node(k);
+            let g = g0 + (g1 - g0) * gw.x;
+            let c = ca + (cb - ca) * g;
+            let a = clamp(c.w, 0.0, 1.0);
+            // σ(g) l and τ(g) = τ(g0) + l/u · (g − g0) · mean(−ln(1 − a)) over [g0, g].
+            let sigma_l = neg_log1m(a) * lu;
+            let tau = tau0 + lu * (g - g0) * mean_neg_log1m(c0.w, a);
+            rgb += (gw.y * (g1 - g0) * sigma_l * exp(-tau)) * c.xyz;
+        }
+        let c1 = ca + (cb - ca) * g1;
+        tau0 += lu * (g1 - g0) * mean_neg_log1m(c0.w, c1.w);
+        g0 = g1;
+        if g0 >= 1.0 || tau0 > EXACT_TAU_CUTOFF {
+            break;
+        }
+    }
     acc_rgb += acc_trans * rgb;
-    acc_trans *= tr;
+    acc_trans *= exp(-total);
 }
 
 // Exact emission–absorption along a chord of length `len` over which s goes linearly from s0 to

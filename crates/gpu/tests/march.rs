@@ -1328,3 +1328,69 @@ fn transparent_elements_keep_bumps_between_vertex_values() {
         assert!(gpu.fragments.iter().all(|f| f.rgba == [0.0; 4]));
     }
 }
+
+/// Exact mode on optically thick pieces and a transfer-function step, GPU vs CPU per segment.
+/// The transfer function jumps at x = 0.5 (opacity 0.05 → 0.9, colour blue → red) and rises to
+/// opacity 1 (clamped to 1 − 1e-9) at the top, with unit_distance = extent / 400: pieces reach
+/// σ·l in the hundreds, where one 5-point rule per piece was off by up to ~1e-3 on the CPU
+/// (crates/march/src/exact.rs tests check the CPU against dense sampling) and a piece starting
+/// at the step must take the step's far side. Both sides now cut thick pieces into adaptive
+/// sub-pieces. Tolerance as in `exact_gpu_matches_cpu` (f32 chord ends and scalars): ≤ 2e-3 for
+/// every segment, ≤ 2e-4 for 99 %.
+#[test]
+fn exact_thick_pieces_and_tf_steps_match_cpu() {
+    let Some((ctx, m)) = gpu("exact_thick_pieces_and_tf_steps_match_cpu") else {
+        return;
+    };
+    let lander = lander_scene();
+    let tets = Scene::new(hard_case("unit_cube_tets").unwrap(), "linear");
+    for (name, sc) in [("lander", &lander), ("unit_cube_tets", &tets)] {
+        let e = extent(&sc.bounds);
+        let cam = Pinhole::framing(&sc.bounds, 40, 32);
+        let segs = sc.segments(&cam);
+        let (lo, hi) = shellmarch_mesh::finite_range(&sc.scalar).unwrap();
+        let tf = TransferFunction {
+            range: [lo, hi],
+            points: vec![
+                [0.0, 0.0, 0.2, 1.0, 0.0],
+                [0.5, 0.0, 0.6, 1.0, 0.05],
+                [0.5, 1.0, 0.6, 0.0, 0.9],
+                [1.0, 1.0, 0.0, 0.3, 1.0],
+            ],
+            unit_distance: e / 400.0,
+        };
+        let prm = params(Mode::Exact, tf);
+        let cpu = cpu_march(sc, &segs, &prm);
+        let gpu = gpu_march(ctx, m, sc, &segs, &cam, &prm);
+        let mut diffs = Vec::with_capacity(segs.len());
+        let mut thick = 0;
+        for (k, c) in cpu.iter().enumerate() {
+            assert!(!c.lost, "{name}: CPU lost segment {k}");
+            assert_eq!(gpu.lost[k], 0, "{name}: GPU lost segment {k}");
+            let g = gpu.fragments[k].rgba;
+            assert!(finite_fragment(g), "{name}: segment {k}: {g:?}");
+            let d = max_abs4(g, c.rgba);
+            assert!(
+                d <= 2e-3,
+                "{name}: segment {k} GPU {g:?} vs CPU {:?}",
+                c.rgba
+            );
+            diffs.push(d);
+            thick += (c.rgba[3] > 0.99) as usize;
+        }
+        diffs.sort_by(f64::total_cmp);
+        let p99 = diffs[diffs.len() * 99 / 100];
+        log(format!(
+            "exact thick {name}: {} segments, {thick} with alpha > 0.99, max |ΔRGBA| {:.2e}, \
+             p99 {p99:.2e}",
+            segs.len(),
+            diffs[diffs.len() - 1],
+        ));
+        assert!(p99 <= 2e-4, "{name}: p99 |ΔRGBA| {p99}");
+        assert!(
+            thick * 10 > segs.len(),
+            "{name}: too few thick segments ({thick} of {}) for the test to mean much",
+            segs.len()
+        );
+    }
+}
