@@ -204,6 +204,114 @@ pub(crate) fn vkerr(call: &'static str) -> impl Fn(vk::Result) -> VkError {
     move |r| VkError::from_vk(call, r, "")
 }
 
+/// A pipeline-construction error for entry point `entry`.
+pub(crate) fn pipeline_error(entry: &str, reason: String) -> VkError {
+    VkError::Pipeline {
+        entry: entry.to_owned(),
+        reason,
+    }
+}
+
+/// One descriptor binding of `count` descriptors of type `ty`, visible to `stages`.
+pub(crate) fn binding(
+    i: u32,
+    ty: vk::DescriptorType,
+    count: u32,
+    stages: vk::ShaderStageFlags,
+) -> vk::DescriptorSetLayoutBinding<'static> {
+    vk::DescriptorSetLayoutBinding::default()
+        .binding(i)
+        .descriptor_type(ty)
+        .descriptor_count(count)
+        .stage_flags(stages)
+}
+
+/// What every pipeline (compute, ray query, ray tracing) is built from: a descriptor-set layout,
+/// a pipeline layout with the push-constant range, and the shader module. Made by
+/// [`Shared::pipeline_base`]; the caller creates the pipeline, then destroys the module and, on
+/// its own error paths, the layouts ([`PipelineBase::destroy_layouts`]); on success the layouts
+/// move into the pipeline object.
+pub(crate) struct PipelineBase {
+    pub set_layout: vk::DescriptorSetLayout,
+    pub layout: vk::PipelineLayout,
+    pub module: vk::ShaderModule,
+}
+
+impl PipelineBase {
+    /// # Safety
+    /// `d` is the device that made `self`; no pipeline built on the layouts outlives this.
+    pub unsafe fn destroy_layouts(&self, d: &ash::Device) {
+        d.destroy_pipeline_layout(self.layout, None);
+        d.destroy_descriptor_set_layout(self.set_layout, None);
+    }
+}
+
+impl Shared {
+    /// Checks the push-constant size against the device's limit (a multiple of 4 is required).
+    pub(crate) fn check_push_constants(&self, entry: &str, bytes: u32) -> Result<(), VkError> {
+        let max = self.features.max_push_constants_size;
+        if bytes % 4 != 0 || bytes > max {
+            return Err(pipeline_error(
+                entry,
+                format!("push-constant size {bytes} is not a multiple of 4 of at most {max}"),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Creates the set layout over `bindings`, the pipeline layout (push constants visible to
+    /// `stages`) and the shader module from `spirv`; on any failure destroys what it made.
+    ///
+    /// # Safety
+    /// The returned objects belong to `self.device`; see [`PipelineBase`] for who destroys them.
+    pub(crate) unsafe fn pipeline_base(
+        &self,
+        entry: &str,
+        bindings: &[vk::DescriptorSetLayoutBinding],
+        stages: vk::ShaderStageFlags,
+        push_constant_bytes: u32,
+        spirv: &[u32],
+    ) -> Result<PipelineBase, VkError> {
+        let d = &self.device;
+        let set_layout = d
+            .create_descriptor_set_layout(
+                &vk::DescriptorSetLayoutCreateInfo::default().bindings(bindings),
+                None,
+            )
+            .map_err(vkerr("vkCreateDescriptorSetLayout"))?;
+        let ranges = [vk::PushConstantRange::default()
+            .stage_flags(stages)
+            .size(push_constant_bytes)];
+        let set_layouts = [set_layout];
+        let mut lci = vk::PipelineLayoutCreateInfo::default().set_layouts(&set_layouts);
+        if push_constant_bytes > 0 {
+            lci = lci.push_constant_ranges(&ranges);
+        }
+        let layout = match d.create_pipeline_layout(&lci, None) {
+            Ok(l) => l,
+            Err(r) => {
+                d.destroy_descriptor_set_layout(set_layout, None);
+                return Err(VkError::from_vk("vkCreatePipelineLayout", r, ""));
+            }
+        };
+        match d.create_shader_module(&vk::ShaderModuleCreateInfo::default().code(spirv), None) {
+            Ok(module) => Ok(PipelineBase {
+                set_layout,
+                layout,
+                module,
+            }),
+            Err(r) => {
+                d.destroy_pipeline_layout(layout, None);
+                d.destroy_descriptor_set_layout(set_layout, None);
+                Err(pipeline_error(
+                    entry,
+                    format!("vkCreateShaderModule: {r:?}"),
+                ))
+            }
+        }
+    }
+}
+
 fn version(v: u32) -> String {
     format!(
         "{}.{}.{}",
@@ -876,66 +984,37 @@ impl Context {
         push_constant_bytes: u32,
     ) -> Result<Pipeline, VkError> {
         let sh = &self.shared;
-        let perr = |reason: String| VkError::Pipeline {
-            entry: entry.to_owned(),
-            reason,
-        };
-        if push_constant_bytes % 4 != 0 || push_constant_bytes > sh.features.max_push_constants_size
-        {
-            return Err(perr(format!(
-                "push-constant size {push_constant_bytes} is not a multiple of 4 of at most {}",
-                sh.features.max_push_constants_size
-            )));
-        }
+        let perr = |reason: String| pipeline_error(entry, reason);
+        sh.check_push_constants(entry, push_constant_bytes)?;
         let entry_c = CString::new(entry).map_err(|e| perr(e.to_string()))?;
         let bindings: Vec<vk::DescriptorSetLayoutBinding> = binding_counts
             .iter()
             .enumerate()
             .map(|(i, &n)| {
-                vk::DescriptorSetLayoutBinding::default()
-                    .binding(i as u32)
-                    .descriptor_type(vk::DescriptorType::STORAGE_BUFFER)
-                    .descriptor_count(n)
-                    .stage_flags(vk::ShaderStageFlags::COMPUTE)
+                binding(
+                    i as u32,
+                    vk::DescriptorType::STORAGE_BUFFER,
+                    n,
+                    vk::ShaderStageFlags::COMPUTE,
+                )
             })
             .collect();
         // SAFETY: objects are destroyed on every error path or owned by the returned Pipeline.
         unsafe {
             let d = &sh.device;
-            let set_layout = d
-                .create_descriptor_set_layout(
-                    &vk::DescriptorSetLayoutCreateInfo::default().bindings(&bindings),
-                    None,
-                )
-                .map_err(vkerr("vkCreateDescriptorSetLayout"))?;
-            let ranges = [vk::PushConstantRange::default()
-                .stage_flags(vk::ShaderStageFlags::COMPUTE)
-                .size(push_constant_bytes)];
-            let set_layouts = [set_layout];
-            let mut lci = vk::PipelineLayoutCreateInfo::default().set_layouts(&set_layouts);
-            if push_constant_bytes > 0 {
-                lci = lci.push_constant_ranges(&ranges);
-            }
-            let layout = match d.create_pipeline_layout(&lci, None) {
-                Ok(l) => l,
-                Err(r) => {
-                    d.destroy_descriptor_set_layout(set_layout, None);
-                    return Err(VkError::from_vk("vkCreatePipelineLayout", r, ""));
-                }
-            };
-            let cleanup = || {
-                d.destroy_pipeline_layout(layout, None);
-                d.destroy_descriptor_set_layout(set_layout, None);
-            };
-            let module = match d
-                .create_shader_module(&vk::ShaderModuleCreateInfo::default().code(spirv), None)
-            {
-                Ok(m) => m,
-                Err(r) => {
-                    cleanup();
-                    return Err(perr(format!("vkCreateShaderModule: {r:?}")));
-                }
-            };
+            let base = sh.pipeline_base(
+                entry,
+                &bindings,
+                vk::ShaderStageFlags::COMPUTE,
+                push_constant_bytes,
+                spirv,
+            )?;
+            let PipelineBase {
+                set_layout,
+                layout,
+                module,
+            } = base;
+            let cleanup = || base.destroy_layouts(d);
             let stage = vk::PipelineShaderStageCreateInfo::default()
                 .stage(vk::ShaderStageFlags::COMPUTE)
                 .module(module)
@@ -1172,34 +1251,14 @@ impl Context {
                     );
                 }
             }
-            let start = Instant::now();
-            sub.submit_and_wait(&label)?;
-            let submit_ms = start.elapsed().as_secs_f64() * 1e3;
-            let mut ticks = vec![0u64; 2 * n as usize];
-            if timestamps {
-                dev.get_query_pool_results(
-                    sub.query_pool,
-                    0,
-                    &mut ticks,
-                    vk::QueryResultFlags::TYPE_64 | vk::QueryResultFlags::WAIT,
-                )
-                .map_err(|r| VkError::from_vk("vkGetQueryPoolResults", r, &label))?;
-            }
-            let period = sh.features.timestamp_period as f64;
+            let (submit_ms, gpu_ms) = sub.submit_and_time(&label, n as usize, timestamps)?;
             Ok(dispatches
                 .iter()
-                .enumerate()
-                .map(|(k, d)| {
-                    let gpu_ms = timestamps.then(|| {
-                        let t0 = ticks[2 * k] & sh.timestamp_mask;
-                        let t1 = ticks[2 * k + 1] & sh.timestamp_mask;
-                        t1.wrapping_sub(t0) as f64 * period * 1e-6
-                    });
-                    Timing {
-                        label: d.label.to_owned(),
-                        gpu_ms,
-                        submit_ms,
-                    }
+                .zip(gpu_ms)
+                .map(|(d, gpu_ms)| Timing {
+                    label: d.label.to_owned(),
+                    gpu_ms,
+                    submit_ms,
                 })
                 .collect())
         }
@@ -1293,6 +1352,43 @@ impl<'a> Submission<'a> {
             &[],
         );
         Ok(self.cmd)
+    }
+
+    /// Submits, waits, and reads `n` pairs of timestamps (queries 2k and 2k + 1 around command
+    /// k) when `timestamps`: returns the wall time of the submission in ms and each command's
+    /// GPU time in ms (None without timestamps).
+    pub(crate) unsafe fn submit_and_time(
+        &mut self,
+        label: &str,
+        n: usize,
+        timestamps: bool,
+    ) -> Result<(f64, Vec<Option<f64>>), VkError> {
+        let start = Instant::now();
+        self.submit_and_wait(label)?;
+        let submit_ms = start.elapsed().as_secs_f64() * 1e3;
+        let mut ticks = vec![0u64; 2 * n];
+        if timestamps {
+            self.sh
+                .device
+                .get_query_pool_results(
+                    self.query_pool,
+                    0,
+                    &mut ticks,
+                    vk::QueryResultFlags::TYPE_64 | vk::QueryResultFlags::WAIT,
+                )
+                .map_err(|r| VkError::from_vk("vkGetQueryPoolResults", r, label))?;
+        }
+        let period = self.sh.features.timestamp_period as f64;
+        let mask = self.sh.timestamp_mask;
+        let gpu_ms = (0..n)
+            .map(|k| {
+                timestamps.then(|| {
+                    let (t0, t1) = (ticks[2 * k] & mask, ticks[2 * k + 1] & mask);
+                    t1.wrapping_sub(t0) as f64 * period * 1e-6
+                })
+            })
+            .collect();
+        Ok((submit_ms, gpu_ms))
     }
 
     pub(crate) unsafe fn submit_and_wait(&mut self, label: &str) -> Result<(), VkError> {

@@ -29,7 +29,7 @@ use std::time::Instant;
 use ash::vk;
 use gpu_allocator::MemoryLocation;
 
-use crate::context::{vkerr, Shared, Submission};
+use crate::context::{binding, pipeline_error, vkerr, PipelineBase, Shared, Submission};
 use crate::{Buffer, Context, Timing, VkError};
 
 /// Ray-tracing properties read at device creation.
@@ -163,6 +163,24 @@ fn align_up(x: u64, a: u64) -> u64 {
     x.div_ceil(a.max(1)) * a.max(1)
 }
 
+/// A TLAS at binding 0, then `n_buffers` storage buffers, all visible to `stages`.
+fn tlas_and_buffers(
+    n_buffers: usize,
+    stages: vk::ShaderStageFlags,
+) -> Vec<vk::DescriptorSetLayoutBinding<'static>> {
+    let mut b = vec![binding(
+        0,
+        vk::DescriptorType::ACCELERATION_STRUCTURE_KHR,
+        1,
+        stages,
+    )];
+    b.extend(
+        (0..n_buffers)
+            .map(|i| binding(i as u32 + 1, vk::DescriptorType::STORAGE_BUFFER, 1, stages)),
+    );
+    b
+}
+
 impl Context {
     /// Whether acceleration structures and ray-tracing pipelines are enabled on this device.
     pub fn ray_tracing(&self) -> bool {
@@ -194,70 +212,21 @@ impl Context {
             });
         }
         let sh = &self.shared;
-        let perr = |reason: String| VkError::Pipeline {
-            entry: entry.to_owned(),
-            reason,
-        };
-        if push_constant_bytes % 4 != 0 || push_constant_bytes > sh.features.max_push_constants_size
-        {
-            return Err(perr(format!(
-                "push-constant size {push_constant_bytes} is not a multiple of 4 of at most {}",
-                sh.features.max_push_constants_size
-            )));
-        }
+        let perr = |reason: String| pipeline_error(entry, reason);
+        sh.check_push_constants(entry, push_constant_bytes)?;
         let stages = vk::ShaderStageFlags::COMPUTE;
-        let mut bindings = vec![vk::DescriptorSetLayoutBinding::default()
-            .binding(0)
-            .descriptor_type(vk::DescriptorType::ACCELERATION_STRUCTURE_KHR)
-            .descriptor_count(1)
-            .stage_flags(stages)];
-        for i in 0..n_buffers {
-            bindings.push(
-                vk::DescriptorSetLayoutBinding::default()
-                    .binding(i as u32 + 1)
-                    .descriptor_type(vk::DescriptorType::STORAGE_BUFFER)
-                    .descriptor_count(1)
-                    .stage_flags(stages),
-            );
-        }
+        let bindings = tlas_and_buffers(n_buffers, stages);
         let entry_c = CString::new(entry).map_err(|e| perr(e.to_string()))?;
         // SAFETY: objects are destroyed on every error path or owned by the returned pipeline.
         unsafe {
             let d = &sh.device;
-            let set_layout = d
-                .create_descriptor_set_layout(
-                    &vk::DescriptorSetLayoutCreateInfo::default().bindings(&bindings),
-                    None,
-                )
-                .map_err(vkerr("vkCreateDescriptorSetLayout"))?;
-            let ranges = [vk::PushConstantRange::default()
-                .stage_flags(stages)
-                .size(push_constant_bytes)];
-            let set_layouts = [set_layout];
-            let mut lci = vk::PipelineLayoutCreateInfo::default().set_layouts(&set_layouts);
-            if push_constant_bytes > 0 {
-                lci = lci.push_constant_ranges(&ranges);
-            }
-            let layout = match d.create_pipeline_layout(&lci, None) {
-                Ok(l) => l,
-                Err(r) => {
-                    d.destroy_descriptor_set_layout(set_layout, None);
-                    return Err(VkError::from_vk("vkCreatePipelineLayout", r, ""));
-                }
-            };
-            let cleanup = || {
-                d.destroy_pipeline_layout(layout, None);
-                d.destroy_descriptor_set_layout(set_layout, None);
-            };
-            let module = match d
-                .create_shader_module(&vk::ShaderModuleCreateInfo::default().code(spirv), None)
-            {
-                Ok(m) => m,
-                Err(r) => {
-                    cleanup();
-                    return Err(perr(format!("vkCreateShaderModule: {r:?}")));
-                }
-            };
+            let base = sh.pipeline_base(entry, &bindings, stages, push_constant_bytes, spirv)?;
+            let PipelineBase {
+                set_layout,
+                layout,
+                module,
+            } = base;
+            let cleanup = || base.destroy_layouts(d);
             let stage = vk::PipelineShaderStageCreateInfo::default()
                 .stage(stages)
                 .module(module)
@@ -526,31 +495,10 @@ impl Context {
     ) -> Result<RtPipeline, VkError> {
         let rt = self.rt("ray-tracing pipeline")?;
         let sh = &self.shared;
-        let perr = |reason: String| VkError::Pipeline {
-            entry: shaders.raygen.to_owned(),
-            reason,
-        };
-        if push_constant_bytes % 4 != 0 || push_constant_bytes > sh.features.max_push_constants_size
-        {
-            return Err(perr(format!(
-                "push-constant size {push_constant_bytes} is not a multiple of 4 of at most {}",
-                sh.features.max_push_constants_size
-            )));
-        }
-        let mut bindings = vec![vk::DescriptorSetLayoutBinding::default()
-            .binding(0)
-            .descriptor_type(vk::DescriptorType::ACCELERATION_STRUCTURE_KHR)
-            .descriptor_count(1)
-            .stage_flags(RT_STAGES)];
-        for i in 0..n_buffers {
-            bindings.push(
-                vk::DescriptorSetLayoutBinding::default()
-                    .binding(i as u32 + 1)
-                    .descriptor_type(vk::DescriptorType::STORAGE_BUFFER)
-                    .descriptor_count(1)
-                    .stage_flags(RT_STAGES),
-            );
-        }
+        let entry = shaders.raygen;
+        let perr = |reason: String| pipeline_error(entry, reason);
+        sh.check_push_constants(entry, push_constant_bytes)?;
+        let bindings = tlas_and_buffers(n_buffers, RT_STAGES);
         // Stages: raygen, misses, then each group's closest hit and any hit.
         let mut names: Vec<(vk::ShaderStageFlags, CString)> = Vec::new();
         let c = |s: &str| CString::new(s).map_err(|e| perr(e.to_string()));
@@ -593,40 +541,13 @@ impl Context {
         // SAFETY: objects are destroyed on every error path or owned by the returned pipeline.
         unsafe {
             let d = &sh.device;
-            let set_layout = d
-                .create_descriptor_set_layout(
-                    &vk::DescriptorSetLayoutCreateInfo::default().bindings(&bindings),
-                    None,
-                )
-                .map_err(vkerr("vkCreateDescriptorSetLayout"))?;
-            let ranges = [vk::PushConstantRange::default()
-                .stage_flags(RT_STAGES)
-                .size(push_constant_bytes)];
-            let set_layouts = [set_layout];
-            let mut lci = vk::PipelineLayoutCreateInfo::default().set_layouts(&set_layouts);
-            if push_constant_bytes > 0 {
-                lci = lci.push_constant_ranges(&ranges);
-            }
-            let layout = match d.create_pipeline_layout(&lci, None) {
-                Ok(l) => l,
-                Err(r) => {
-                    d.destroy_descriptor_set_layout(set_layout, None);
-                    return Err(VkError::from_vk("vkCreatePipelineLayout", r, ""));
-                }
-            };
-            let cleanup = || {
-                d.destroy_pipeline_layout(layout, None);
-                d.destroy_descriptor_set_layout(set_layout, None);
-            };
-            let module = match d
-                .create_shader_module(&vk::ShaderModuleCreateInfo::default().code(spirv), None)
-            {
-                Ok(m) => m,
-                Err(r) => {
-                    cleanup();
-                    return Err(perr(format!("vkCreateShaderModule: {r:?}")));
-                }
-            };
+            let base = sh.pipeline_base(entry, &bindings, RT_STAGES, push_constant_bytes, spirv)?;
+            let PipelineBase {
+                set_layout,
+                layout,
+                module,
+            } = base;
+            let cleanup = || base.destroy_layouts(d);
             let stages: Vec<vk::PipelineShaderStageCreateInfo> = names
                 .iter()
                 .map(|(s, n)| {
@@ -947,30 +868,13 @@ impl Context {
                     );
                 }
             }
-            let start = Instant::now();
-            sub.submit_and_wait(&label)?;
-            let submit_ms = start.elapsed().as_secs_f64() * 1e3;
-            let mut ticks = vec![0u64; 2 * n as usize];
-            if timestamps {
-                dev.get_query_pool_results(
-                    sub.query_pool,
-                    0,
-                    &mut ticks,
-                    vk::QueryResultFlags::TYPE_64 | vk::QueryResultFlags::WAIT,
-                )
-                .map_err(|r| VkError::from_vk("vkGetQueryPoolResults", r, &label))?;
-            }
-            let period = f.timestamp_period as f64;
+            let (submit_ms, gpu_ms) = sub.submit_and_time(&label, n as usize, timestamps)?;
             Ok(traces
                 .iter()
-                .enumerate()
-                .map(|(k, t)| Timing {
+                .zip(gpu_ms)
+                .map(|(t, gpu_ms)| Timing {
                     label: t.label.to_owned(),
-                    gpu_ms: timestamps.then(|| {
-                        let t0 = ticks[2 * k] & sh.timestamp_mask;
-                        let t1 = ticks[2 * k + 1] & sh.timestamp_mask;
-                        t1.wrapping_sub(t0) as f64 * period * 1e-6
-                    }),
+                    gpu_ms,
                     submit_ms,
                 })
                 .collect())
