@@ -624,6 +624,42 @@ struct Exit {
     t: f32,
 }
 
+// The exit test on face `s` (slots; s.w = 255 for a triangle) of the loaded element: one
+// triangle, or a quad's two halves split by the diagonal through the vertex with the smallest
+// gid (first on ties: `split_quad`). `entry`: the triangles reversed, so the test finds where the
+// ray enters through the face instead. An unused second hit is a miss at "infinity".
+fn face_hits(s: vec4<u32>, entry: bool) -> array<TriHit, 2> {
+    var hits: array<TriHit, 2>;
+    hits[1] = TriHit(false, 0.0, 3.0e38);
+    if s.w == 255u {
+        if entry {
+            hits[0] = exit_tri(s.x, s.z, s.y);
+        } else {
+            hits[0] = exit_tri(s.x, s.y, s.z);
+        }
+        return hits;
+    }
+    var q = array<u32, 4>(s.x, s.y, s.z, s.w);
+    var k = 0u;
+    for (var j = 1u; j < 4u; j++) {
+        if e_rank[q[j]] < e_rank[q[k]] {
+            k = j;
+        }
+    }
+    let qa = q[k];
+    let qb = q[(k + 1u) & 3u];
+    let qc = q[(k + 2u) & 3u];
+    let qd = q[(k + 3u) & 3u];
+    if entry {
+        hits[0] = exit_tri(qa, qc, qb);
+        hits[1] = exit_tri(qa, qd, qc);
+    } else {
+        hits[0] = exit_tri(qa, qb, qc);
+        hits[1] = exit_tri(qa, qc, qd);
+    }
+    return hits;
+}
+
 // The exit face and t, ignoring `entry`: the nearest candidate with t >= t_in − tol; failing
 // that, the exit by the exact test with the largest t behind t_in (its t is rounding: a face
 // nearly containing the ray), counted in `nudges`.
@@ -653,26 +689,7 @@ fn exit_face(entry: u32, t_in: f32) -> Exit {
         if f == entry && s.w == 255u {
             continue;
         }
-        var hits: array<TriHit, 2>;
-        hits[1] = TriHit(false, 0.0, 3.0e38);
-        if s.w == 255u {
-            hits[0] = exit_tri(s.x, s.y, s.z);
-        } else {
-            // The diagonal through the vertex with the smallest gid (first on ties).
-            var q = array<u32, 4>(s.x, s.y, s.z, s.w);
-            var k = 0u;
-            for (var j = 1u; j < 4u; j++) {
-                if e_rank[q[j]] < e_rank[q[k]] {
-                    k = j;
-                }
-            }
-            let qa = q[k];
-            let qb = q[(k + 1u) & 3u];
-            let qc = q[(k + 2u) & 3u];
-            let qd = q[(k + 3u) & 3u];
-            hits[0] = exit_tri(qa, qb, qc);
-            hits[1] = exit_tri(qa, qc, qd);
-        }
+        let hits = face_hits(s, false);
         for (var h = 0u; h < 2u; h++) {
             let hit = hits[h];
             if hit.ok && hit.t < t_in - tol && (back.face == NONE || hit.t > back.t) {
@@ -1028,25 +1045,7 @@ fn entry_face_upto(t_max: f32) -> Exit {
             break;
         }
         let s = face_slots(e_type, f);
-        var hits: array<TriHit, 2>;
-        hits[1] = TriHit(false, 0.0, 3.0e38);
-        if s.w == 255u {
-            hits[0] = exit_tri(s.x, s.z, s.y);
-        } else {
-            var q = array<u32, 4>(s.x, s.y, s.z, s.w);
-            var k = 0u;
-            for (var j = 1u; j < 4u; j++) {
-                if e_rank[q[j]] < e_rank[q[k]] {
-                    k = j;
-                }
-            }
-            let qa = q[k];
-            let qb = q[(k + 1u) & 3u];
-            let qc = q[(k + 2u) & 3u];
-            let qd = q[(k + 3u) & 3u];
-            hits[0] = exit_tri(qa, qc, qb);
-            hits[1] = exit_tri(qa, qd, qc);
-        }
+        let hits = face_hits(s, true);
         for (var h = 0u; h < 2u; h++) {
             let hit = hits[h];
             if hit.ok && hit.t <= t_max && (best.face == NONE || hit.t > best.t) {
