@@ -7,7 +7,28 @@
 //! cargo xtask bench traversal [--elements N] [--clusters C] [--partition graph|interleaved|sfc]
 //!     [--size S | --size WxH] [--traversals cpu,compute_bvh,rt_pipeline,ray_query] [--reps R]
 //!     [--threads T] [--no-gpu] [--seed S] [--show-mismatches N]
+//!     [--pixels FILE | --rect X,Y,W,H] [--around R] [--cpu-variants f32in,emu,emu_fma]
+//!     [--write-mismatches FILE]
 //! ```
+//!
+//! Diagnosis of disagreements (issue 5):
+//! - `--pixels FILE` (pixel indices `y·width + x`, whitespace or comma separated, `#` comments)
+//!   or `--rect X,Y,W,H` traces only those pixels of the full-size camera (every traversal, the
+//!   reference too), `--around R` adds the (2R+1)² neighbourhood of each; the GPU then sees one
+//!   row of the selected rays (same f32 directions as in the full image).
+//! - `--cpu-variants`: extra CPU rows compared like the GPU rows: `f32in` = the f64 CPU traversal
+//!   on exactly the inputs the GPU gets (per cluster the eye `origin + f32(eye − origin)`, the
+//!   f32 direction, the vertices snapped by `GpuFrame`), `emu` = `traverse_bvh.wgsl` emulated
+//!   on the CPU in f32 ([`shellmarch_gpu::walk_emu`]), `emu_fma` = the same with the dot
+//!   products contracted into FMAs.
+//! - Every mismatching (pixel, cluster) slot of every row is classified and printed as one
+//!   `CLASS {json}` line (the first `--show-mismatches N` also as a readable `MISMATCH` line):
+//!   the lost (or extra) segment, the distance of the f64 ray from the nearest shell edge of
+//!   that cluster along it and from the edges of its entry / exit triangles (over the
+//!   diameter), the grazing cosines |d·n| of the entry and exit triangles, and the pixel's total
+//!   path length over all clusters, reference − traversal (≈ 0 when a neighbour took the
+//!   segment across a seam). A `SUMMARY` line per row buckets them. `--write-mismatches FILE`
+//!   writes the union of the mismatching pixels (for a later `--pixels FILE` run).
 //!
 //! Per traversal it prints one `RESULT {json}` line and a table row: median wall time of
 //! `Traverser::run` over `--reps` runs after one warm-up (which builds the acceleration
@@ -27,9 +48,11 @@ use std::time::Instant;
 use rayon::prelude::*;
 use shellmarch_generate::{lander, LanderParams, Partition};
 use shellmarch_gpu::traverse::{GpuShell, Rays, Traversal, TraverseParams, Traverser};
+use shellmarch_gpu::walk_emu::{Fma, Walker};
 use shellmarch_march::{crossing, Crossing, RayFrame};
 use shellmarch_mesh::{Cluster, GpuFrame};
-use shellmarch_render::camera::Camera;
+use shellmarch_render::camera::{Camera, RayGen};
+use shellmarch_shell_bvh::gpu::GpuBvhLayout;
 use shellmarch_shell_bvh::ShellBvh;
 use shellmarch_topology::Topology;
 use shellmarch_vk::{Context, DeviceRequest, GpuSegment};
@@ -46,6 +69,11 @@ struct Args {
     no_gpu: bool,
     seed: u64,
     show: usize,
+    pixels: Option<String>,
+    rect: Option<[u32; 4]>,
+    around: u32,
+    cpu_variants: Vec<String>,
+    write_mismatches: Option<String>,
 }
 
 fn parse() -> Args {
@@ -63,6 +91,11 @@ fn parse() -> Args {
         no_gpu: false,
         seed: 1,
         show: 0,
+        pixels: None,
+        rect: None,
+        around: 0,
+        cpu_variants: Vec::new(),
+        write_mismatches: None,
     };
     let mut it = std::env::args().skip(1);
     while let Some(k) = it.next() {
@@ -94,6 +127,26 @@ fn parse() -> Args {
             "--threads" => a.threads = Some(val().parse().expect("--threads T")),
             "--no-gpu" => a.no_gpu = true,
             "--show-mismatches" => a.show = val().parse().expect("--show-mismatches N"),
+            "--pixels" => a.pixels = Some(val()),
+            "--rect" => {
+                let v: Vec<u32> = val()
+                    .split(',')
+                    .map(|x| x.parse().expect("--rect X,Y,W,H"))
+                    .collect();
+                assert_eq!(v.len(), 4, "--rect X,Y,W,H");
+                a.rect = Some([v[0], v[1], v[2], v[3]]);
+            }
+            "--around" => a.around = val().parse().expect("--around R"),
+            "--cpu-variants" => {
+                a.cpu_variants = val().split(',').map(String::from).collect();
+                for v in &a.cpu_variants {
+                    assert!(
+                        ["f32in", "emu", "emu_fma"].contains(&v.as_str()),
+                        "unknown CPU variant {v} (f32in, emu, emu_fma)"
+                    );
+                }
+            }
+            "--write-mismatches" => a.write_mismatches = Some(val()),
             other => panic!("unknown argument {other} (see the bench's doc comment)"),
         }
     }
@@ -109,13 +162,17 @@ struct Prep {
     bounds: [f64; 6],
 }
 
-/// A segment (pixel, cluster index, rec, face, t_in, t_exit).
+/// A segment (pixel, cluster index, t_in, t_exit, entry / exit shell triangles).
 #[derive(Clone, Copy, Debug)]
 struct Seg {
     pixel: u32,
     cluster: u32,
     t_in: f64,
     t_exit: f64,
+    /// Shell index of the entry triangle (`u32::MAX`: unknown (GPU rows) or the eye inside).
+    tri_in: u32,
+    /// Shell index of the exit triangle (`u32::MAX`: unknown).
+    tri_exit: u32,
 }
 
 /// `render_fragments`' slab test on the cluster bounds.
@@ -142,9 +199,20 @@ fn slab(b: &[f64; 6], o: [f64; 3], d: [f64; 3]) -> Option<(f64, f64)> {
 }
 
 /// The CPU traversal of one ray through one cluster (the loop of `render_fragments` without
-/// marching): pushes its segments, returns the holes (exits with no entry, not the first).
-fn cpu_ray(pc: &Prep, c: u32, pixel: u32, eye: [f64; 3], d: [f64; 3], out: &mut Vec<Seg>) -> u64 {
-    let Some((_, tb1)) = slab(&pc.bounds, eye, d) else {
+/// marching) over `bvh` (that cluster's shell, world coordinates, bounds `bounds`): pushes its
+/// segments, returns the holes (exits with no entry, not the first).
+#[allow(clippy::too_many_arguments)]
+fn cpu_ray(
+    pc: &Prep,
+    bvh: &ShellBvh,
+    bounds: &[f64; 6],
+    c: u32,
+    pixel: u32,
+    eye: [f64; 3],
+    d: [f64; 3],
+    out: &mut Vec<Seg>,
+) -> u64 {
+    let Some((_, tb1)) = slab(bounds, eye, d) else {
         return 0;
     };
     let ray = RayFrame::new(eye, d);
@@ -152,13 +220,13 @@ fn cpu_ray(pc: &Prep, c: u32, pixel: u32, eye: [f64; 3], d: [f64; 3], out: &mut 
     let cross = |tri: u32| {
         let st = pc.topo.shell.tris[tri as usize];
         let g = st.v.map(|v| gid[v as usize]);
-        crossing(&ray, *pc.bvh.triangle(tri), g)
+        crossing(&ray, *bvh.triangle(tri), g)
     };
     let mut holes = 0;
     let mut t = 0.0f64;
     for _ in 0..100_000 {
         let t_prev = t;
-        let exit = pc.bvh.trace_with(eye, d, |tri| match cross(tri) {
+        let exit = bvh.trace_with(eye, d, |tri| match cross(tri) {
             Some((tt, Crossing::Exit)) if tt > t_prev && tt <= tb1 * (1.0 + 1e-9) + 1e-9 => {
                 Some(tt)
             }
@@ -168,7 +236,7 @@ fn cpu_ray(pc: &Prep, c: u32, pixel: u32, eye: [f64; 3], d: [f64; 3], out: &mut 
         let pe = ray.at(exit.t);
         let eps = 1e-10 * exit.t.abs().max(1.0);
         let nd = [-d[0], -d[1], -d[2]];
-        let back = pc.bvh.trace_with(pe, nd, |tri| match cross(tri) {
+        let back = bvh.trace_with(pe, nd, |tri| match cross(tri) {
             Some((tt, Crossing::Entry)) if tt >= t_prev - eps && tt < exit.t - eps => {
                 Some(exit.t - tt)
             }
@@ -184,9 +252,11 @@ fn cpu_ray(pc: &Prep, c: u32, pixel: u32, eye: [f64; 3], d: [f64; 3], out: &mut 
                 cluster: c,
                 t_in,
                 t_exit: exit.t,
+                tri_in: back.tri,
+                tri_exit: exit.tri,
             });
         } else if t_prev == 0.0 {
-            let touch = pc.bvh.trace_with(pe, nd, |tri| match cross(tri) {
+            let touch = bvh.trace_with(pe, nd, |tri| match cross(tri) {
                 Some((tt, Crossing::Entry)) if (tt - exit.t).abs() <= eps => {
                     Some((exit.t - tt).abs())
                 }
@@ -198,6 +268,8 @@ fn cpu_ray(pc: &Prep, c: u32, pixel: u32, eye: [f64; 3], d: [f64; 3], out: &mut 
                     cluster: c,
                     t_in: 0.0,
                     t_exit: exit.t,
+                    tri_in: u32::MAX,
+                    tri_exit: exit.tri,
                 });
             }
         } else {
@@ -208,26 +280,76 @@ fn cpu_ray(pc: &Prep, c: u32, pixel: u32, eye: [f64; 3], d: [f64; 3], out: &mut 
     holes
 }
 
-/// The CPU traversal of every ray: segments sorted by (pixel, cluster, t_in), and holes.
-fn cpu_traverse(preps: &[Prep], cam: &Camera) -> (Vec<Seg>, u64) {
-    let g = cam.basis();
-    let rows: Vec<(Vec<Seg>, u64)> = (0..cam.height)
-        .into_par_iter()
-        .map(|y| {
+/// How a CPU row traverses.
+enum How<'a> {
+    /// The reference: f64 rays, f64 positions.
+    F64,
+    /// f64 arithmetic on the GPU's inputs: per cluster the snapped shell (and its bounds).
+    F32In(&'a [(ShellBvh, [f64; 6])]),
+    /// `traverse_bvh.wgsl` emulated in f32, one walker per cluster.
+    Emu(&'a [Walker<'a>]),
+}
+
+/// A CPU traversal of the pixels `sel` (sorted) of a `width`-wide image: segments sorted by
+/// (pixel, cluster, t_in), and holes.
+fn cpu_traverse(
+    preps: &[Prep],
+    sel: &[u32],
+    g: &RayGen,
+    width: u32,
+    how: &How<'_>,
+) -> (Vec<Seg>, u64) {
+    let chunks: Vec<(Vec<Seg>, u64)> = sel
+        .par_chunks(256)
+        .map(|ps| {
             let mut out = Vec::new();
             let mut holes = 0;
-            for x in 0..cam.width {
-                let d = g.dir(x, y);
-                let p = y * cam.width + x;
+            for &p in ps {
+                let d = g.dir(p % width, p / width);
                 for (c, pc) in preps.iter().enumerate() {
-                    holes += cpu_ray(pc, c as u32, p, g.eye, d, &mut out);
+                    let c32 = c as u32;
+                    match how {
+                        How::F64 => {
+                            holes += cpu_ray(pc, &pc.bvh, &pc.bounds, c32, p, g.eye, d, &mut out)
+                        }
+                        How::F32In(sn) => {
+                            let o = pc.frame.origin;
+                            let e = [0, 1, 2].map(|k| o[k] + ((g.eye[k] - o[k]) as f32) as f64);
+                            // The f32 direction, renormalised in f64 (same direction; the bounds
+                            // slab below and the crossings then measure t alike).
+                            let d32 = d.map(|x| (x as f32) as f64);
+                            let l = (d32[0] * d32[0] + d32[1] * d32[1] + d32[2] * d32[2]).sqrt();
+                            let d32 = d32.map(|x| x / l);
+                            let (bvh, b) = &sn[c];
+                            holes += cpu_ray(pc, bvh, b, c32, p, e, d32, &mut out);
+                        }
+                        How::Emu(w) => {
+                            let (segs, st) = w[c].trace_stats(d.map(|x| x as f32));
+                            if st.holes > 0 || st.max_below_ratio > 0.25 {
+                                println!(
+                                    "EMU pixel {p} cluster {c}: holes {} (closed by a slack window: {}), entries below the previous exit {}, max (t_prev − t_entry)/eps {:.3}",
+                                    st.holes, st.holes_closed_by_slack, st.below_prev, st.max_below_ratio
+                                );
+                            }
+                            for s in segs {
+                                out.push(Seg {
+                                    pixel: p,
+                                    cluster: c32,
+                                    t_in: s.t_in as f64,
+                                    t_exit: s.t_exit as f64,
+                                    tri_in: s.tri_in,
+                                    tri_exit: s.tri_exit,
+                                });
+                            }
+                        }
+                    }
                 }
             }
             (out, holes)
         })
         .collect();
-    let holes = rows.iter().map(|r| r.1).sum();
-    (rows.into_iter().flat_map(|r| r.0).collect(), holes)
+    let holes = chunks.iter().map(|r| r.1).sum();
+    (chunks.into_iter().flat_map(|r| r.0).collect(), holes)
 }
 
 /// The error of `got` against the CPU reference `want` (both sorted by pixel, cluster, t).
@@ -243,9 +365,41 @@ struct Error {
     lost_len: f64,
 }
 
-fn compare(want: &[Seg], got: &[Seg], show: usize, name: &str) -> Error {
-    let mut shown = 0;
+/// A (pixel, cluster) slot where a traversal disagrees with the reference.
+#[derive(Clone, Debug)]
+struct Mismatch {
+    pixel: u32,
+    cluster: u32,
+    /// Reference and traversal segments (t_in, t_exit, tri_in, tri_exit).
+    want: Vec<Seg>,
+    got: Vec<Seg>,
+}
+
+/// The classification of one mismatch (distances over the diameter).
+#[derive(Clone, Debug, Default)]
+struct Class {
+    kind: &'static str,
+    /// The unmatched segment (the reference's for `lost` and `dt`, the traversal's for `extra`).
+    t_in: f64,
+    t_exit: f64,
+    /// Nearest shell edge of the cluster to the ray along [t_in, t_exit].
+    edge_any: f64,
+    /// Nearest edge of the segment's entry / exit triangle to the ray (NaN when unknown).
+    edge_in: f64,
+    edge_out: f64,
+    /// |d · n| of the entry / exit triangle (NaN when unknown).
+    cos_in: f64,
+    cos_out: f64,
+    /// Path length, reference − traversal, of this slot and of the whole pixel (all clusters).
+    dpath_slot: f64,
+    dpath_pixel: f64,
+    /// Largest |Δt| where counts agree.
+    dt: f64,
+}
+
+fn compare(want: &[Seg], got: &[Seg]) -> (Error, Vec<Mismatch>) {
     let mut e = Error::default();
+    let mut mism = Vec::new();
     let key = |s: &Seg| (s.pixel, s.cluster);
     let (mut i, mut j) = (0, 0);
     while i < want.len() || j < got.len() {
@@ -272,24 +426,16 @@ fn compare(want: &[Seg], got: &[Seg], show: usize, name: &str) -> Error {
         } else {
             0.0
         };
-        if (w.len() != g.len() || pair_dt > 1e-3) && shown < show {
-            shown += 1;
-            let f = |v: &[Seg]| v.iter().map(|s| (s.t_in, s.t_exit)).collect::<Vec<_>>();
-            println!(
-                "MISMATCH {name} pixel {} cluster {}: cpu {:?} vs {:?}",
-                k.0,
-                k.1,
-                f(w),
-                f(g)
-            );
+        if w.len() != g.len() || pair_dt > 1e-3 {
+            mism.push(Mismatch {
+                pixel: k.0,
+                cluster: k.1,
+                want: w.to_vec(),
+                got: g.to_vec(),
+            });
         }
         if w.len() == g.len() {
-            for (a, b) in w.iter().zip(g) {
-                e.max_dt = e
-                    .max_dt
-                    .max((a.t_in - b.t_in).abs())
-                    .max((a.t_exit - b.t_exit).abs());
-            }
+            e.max_dt = e.max_dt.max(pair_dt);
         } else {
             let len = |v: &[Seg]| v.iter().map(|s| s.t_exit - s.t_in).sum::<f64>();
             e.lost_len = e.lost_len.max((len(w) - len(g)).abs());
@@ -300,7 +446,274 @@ fn compare(want: &[Seg], got: &[Seg], show: usize, name: &str) -> Error {
             }
         }
     }
-    e
+    (e, mism)
+}
+
+/// Distance between segments p0p1 and q0q1 (Ericson, Real-Time Collision Detection 5.1.9).
+fn seg_seg(p0: [f64; 3], p1: [f64; 3], q0: [f64; 3], q1: [f64; 3]) -> f64 {
+    let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+    let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let (d1, d2, r) = (sub(p1, p0), sub(q1, q0), sub(p0, q0));
+    let (a, e, f) = (dot(d1, d1), dot(d2, d2), dot(d2, r));
+    let (s, t);
+    if a <= 1e-300 && e <= 1e-300 {
+        return dot(r, r).sqrt();
+    }
+    if a <= 1e-300 {
+        s = 0.0;
+        t = (f / e).clamp(0.0, 1.0);
+    } else {
+        let c = dot(d1, r);
+        if e <= 1e-300 {
+            t = 0.0;
+            s = (-c / a).clamp(0.0, 1.0);
+        } else {
+            let b = dot(d1, d2);
+            let den = a * e - b * b;
+            let mut ss = if den > 0.0 {
+                ((b * f - c * e) / den).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            let mut tt = (b * ss + f) / e;
+            if tt < 0.0 {
+                tt = 0.0;
+                ss = (-c / a).clamp(0.0, 1.0);
+            } else if tt > 1.0 {
+                tt = 1.0;
+                ss = ((b - c) / a).clamp(0.0, 1.0);
+            }
+            s = ss;
+            t = tt;
+        }
+    }
+    let cp = [p0[0] + d1[0] * s, p0[1] + d1[1] * s, p0[2] + d1[2] * s];
+    let cq = [q0[0] + d2[0] * t, q0[1] + d2[1] * t, q0[2] + d2[2] * t];
+    let dd = sub(cp, cq);
+    dot(dd, dd).sqrt()
+}
+
+/// Classifies `m` (a mismatch of a traversal whose segments are `got`, reference `want`).
+fn classify(
+    m: &Mismatch,
+    want: &[Seg],
+    got: &[Seg],
+    preps: &[Prep],
+    g: &RayGen,
+    width: u32,
+    diam: f64,
+) -> Class {
+    let d = g.dir(m.pixel % width, m.pixel / width);
+    let at = |t: f64| [0, 1, 2].map(|k| g.eye[k] + t * d[k]);
+    let len = |v: &[Seg]| v.iter().map(|s| s.t_exit - s.t_in).sum::<f64>();
+    let tol = 5e-5 * diam;
+    let matched = |s: &Seg, other: &[Seg]| {
+        other
+            .iter()
+            .any(|o| (o.t_in - s.t_in).abs() <= tol && (o.t_exit - s.t_exit).abs() <= tol)
+    };
+    let longest = |v: &[Seg], other: &[Seg]| {
+        let un: Vec<&Seg> = v.iter().filter(|s| !matched(s, other)).collect();
+        let pool: Vec<&Seg> = if un.is_empty() {
+            v.iter().collect()
+        } else {
+            un
+        };
+        pool.into_iter()
+            .max_by(|a, b| (a.t_exit - a.t_in).total_cmp(&(b.t_exit - b.t_in)))
+            .copied()
+    };
+    let mut c = Class {
+        edge_in: f64::NAN,
+        edge_out: f64::NAN,
+        cos_in: f64::NAN,
+        cos_out: f64::NAN,
+        ..Default::default()
+    };
+    let seg = if m.want.len() > m.got.len() {
+        c.kind = "lost";
+        longest(&m.want, &m.got)
+    } else if m.want.len() < m.got.len() {
+        c.kind = "extra";
+        longest(&m.got, &m.want)
+    } else {
+        c.kind = "dt";
+        let (mut best, mut k) = (0.0, 0);
+        for (i, (a, b)) in m.want.iter().zip(&m.got).enumerate() {
+            let dt = (a.t_in - b.t_in).abs().max((a.t_exit - b.t_exit).abs());
+            if dt > best {
+                best = dt;
+                k = i;
+            }
+        }
+        c.dt = best;
+        m.want.get(k).copied()
+    };
+    c.dpath_slot = len(&m.want) - len(&m.got);
+    let range = |v: &[Seg]| {
+        let a = v.partition_point(|s| s.pixel < m.pixel);
+        let b = v.partition_point(|s| s.pixel <= m.pixel);
+        len(&v[a..b])
+    };
+    c.dpath_pixel = range(want) - range(got);
+    let Some(s) = seg else { return c };
+    c.t_in = s.t_in;
+    c.t_exit = s.t_exit;
+    let pc = &preps[m.cluster as usize];
+    let (p0, p1) = (at(s.t_in), at(s.t_exit));
+    let edges_of = |tri: &[[f64; 3]; 3], q0: [f64; 3], q1: [f64; 3]| {
+        (0..3)
+            .map(|k| seg_seg(q0, q1, tri[k], tri[(k + 1) % 3]))
+            .fold(f64::INFINITY, f64::min)
+    };
+    c.edge_any = (0..pc.bvh.len() as u32)
+        .map(|t| edges_of(pc.bvh.triangle(t), p0, p1))
+        .fold(f64::INFINITY, f64::min)
+        / diam;
+    let span = 1e-3 * diam;
+    let cosn = |tri: &[[f64; 3]; 3]| {
+        let e1 = [0, 1, 2].map(|k| tri[1][k] - tri[0][k]);
+        let e2 = [0, 1, 2].map(|k| tri[2][k] - tri[0][k]);
+        let n = [
+            e1[1] * e2[2] - e1[2] * e2[1],
+            e1[2] * e2[0] - e1[0] * e2[2],
+            e1[0] * e2[1] - e1[1] * e2[0],
+        ];
+        let l = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+        ((n[0] * d[0] + n[1] * d[1] + n[2] * d[2]) / l).abs()
+    };
+    if s.tri_in != u32::MAX {
+        let tri = pc.bvh.triangle(s.tri_in);
+        c.edge_in = edges_of(tri, at(s.t_in - span), at(s.t_in + span)) / diam;
+        c.cos_in = cosn(tri);
+    }
+    if s.tri_exit != u32::MAX {
+        let tri = pc.bvh.triangle(s.tri_exit);
+        c.edge_out = edges_of(tri, at(s.t_exit - span), at(s.t_exit + span)) / diam;
+        c.cos_out = cosn(tri);
+    }
+    c
+}
+
+/// Prints the mismatches of one row: `MISMATCH` lines (the first `show`), a `CLASS` line each,
+/// and a `SUMMARY`.
+#[allow(clippy::too_many_arguments)]
+fn report(
+    name: &str,
+    mism: &[Mismatch],
+    want: &[Seg],
+    got: &[Seg],
+    preps: &[Prep],
+    g: &RayGen,
+    width: u32,
+    diam: f64,
+    show: usize,
+) {
+    let classes: Vec<Class> = mism
+        .par_iter()
+        .map(|m| classify(m, want, got, preps, g, width, diam))
+        .collect();
+    let f = |v: &[Seg]| v.iter().map(|s| (s.t_in, s.t_exit)).collect::<Vec<_>>();
+    let j = |x: f64| {
+        if x.is_finite() {
+            format!("{x:.4e}")
+        } else {
+            "null".into()
+        }
+    };
+    for (k, (m, c)) in mism.iter().zip(&classes).enumerate() {
+        if k < show {
+            println!(
+                "MISMATCH {name} pixel {} ({}, {}) cluster {}: cpu {:?} vs {:?} | {} [{:.6}, {:.6}] \
+                 len {:.3e} | edge/diam any {:.2e} in {:.2e} out {:.2e} | cos in {:.2e} out {:.2e} \
+                 | Δpath slot {:.3e} pixel {:.3e}",
+                m.pixel,
+                m.pixel % width,
+                m.pixel / width,
+                m.cluster,
+                f(&m.want),
+                f(&m.got),
+                c.kind,
+                c.t_in,
+                c.t_exit,
+                c.t_exit - c.t_in,
+                c.edge_any,
+                c.edge_in,
+                c.edge_out,
+                c.cos_in,
+                c.cos_out,
+                c.dpath_slot,
+                c.dpath_pixel,
+            );
+        }
+        println!(
+            "CLASS {{\"row\":\"{name}\",\"pixel\":{},\"x\":{},\"y\":{},\"cluster\":{},\"kind\":\"{}\",\
+             \"ref\":{},\"got\":{},\"t_in\":{},\"t_exit\":{},\"len\":{},\"edge_any\":{},\"edge_in\":{},\
+             \"edge_out\":{},\"cos_in\":{},\"cos_out\":{},\"dpath_slot\":{},\"dpath_pixel\":{},\"dt\":{}}}",
+            m.pixel,
+            m.pixel % width,
+            m.pixel / width,
+            m.cluster,
+            c.kind,
+            m.want.len(),
+            m.got.len(),
+            j(c.t_in),
+            j(c.t_exit),
+            j(c.t_exit - c.t_in),
+            j(c.edge_any),
+            j(c.edge_in),
+            j(c.edge_out),
+            j(c.cos_in),
+            j(c.cos_out),
+            j(c.dpath_slot),
+            j(c.dpath_pixel),
+            j(c.dt),
+        );
+    }
+    // Buckets of the nearest edge (over the diameter), pixel path length kept, grazing.
+    let bucket = |x: f64| match x {
+        x if x < 1e-7 => 0,
+        x if x < 1e-6 => 1,
+        x if x < 1e-5 => 2,
+        x if x < 1e-4 => 3,
+        _ => 4,
+    };
+    let mut b = [0usize; 5];
+    let (mut kept, mut grazing, mut long_far) = (0, 0, 0.0f64);
+    let mut near_in_out = 0;
+    for c in &classes {
+        b[bucket(c.edge_any)] += 1;
+        if c.dpath_pixel.abs() <= 1e-5 * diam {
+            kept += 1;
+        }
+        if c.cos_in.min(c.cos_out) < 1e-3 {
+            grazing += 1;
+        }
+        let near = c.edge_in.min(c.edge_out);
+        if near < 1e-6 {
+            near_in_out += 1;
+        }
+        if c.kind == "lost" && c.edge_any >= 1e-5 {
+            long_far = long_far.max(c.t_exit - c.t_in);
+        }
+    }
+    let count = |k: &str| classes.iter().filter(|c| c.kind == k).count();
+    println!(
+        "SUMMARY {name}: {} mismatching slots (lost {}, extra {}, dt {}); nearest shell edge / \
+         diameter <1e-7: {}, <1e-6: {}, <1e-5: {}, <1e-4: {}, >=1e-4: {}; entry/exit triangle \
+         edge within 1e-6·diam: {near_in_out}; grazing (cos < 1e-3): {grazing}; pixel path length \
+         kept (|Δ| <= 1e-5·diam): {kept}; longest lost segment with no edge within 1e-5·diam: {:.3e}",
+        classes.len(),
+        count("lost"),
+        count("extra"),
+        count("dt"),
+        b[0],
+        b[1],
+        b[2],
+        b[3],
+        b[4],
+        long_far
+    );
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -316,6 +729,55 @@ struct Row {
     build_s: Option<f64>,
     segments: usize,
     err: Error,
+}
+
+/// The selected pixels (sorted, unique): all, or `--pixels` / `--rect`, grown by `--around`.
+fn selection(a: &Args) -> Vec<u32> {
+    let (w, h) = (a.width, a.height);
+    let mut sel: Vec<u32> = Vec::new();
+    if let Some(file) = &a.pixels {
+        let text = std::fs::read_to_string(file).unwrap_or_else(|e| panic!("{file}: {e}"));
+        for line in text.lines() {
+            let line = line.split('#').next().unwrap_or("");
+            for tok in line.split(|c: char| c.is_whitespace() || c == ',') {
+                if !tok.is_empty() {
+                    sel.push(
+                        tok.parse()
+                            .unwrap_or_else(|_| panic!("{file}: bad pixel {tok}")),
+                    );
+                }
+            }
+        }
+    }
+    if let Some([x0, y0, rw, rh]) = a.rect {
+        for y in y0..(y0 + rh).min(h) {
+            for x in x0..(x0 + rw).min(w) {
+                sel.push(y * w + x);
+            }
+        }
+    }
+    if a.pixels.is_none() && a.rect.is_none() {
+        return (0..w * h).collect();
+    }
+    let r = a.around as i64;
+    if r > 0 {
+        let base = sel.clone();
+        for p in base {
+            let (x, y) = ((p % w) as i64, (p / w) as i64);
+            for dy in -r..=r {
+                for dx in -r..=r {
+                    let (xx, yy) = (x + dx, y + dy);
+                    if xx >= 0 && yy >= 0 && xx < w as i64 && yy < h as i64 {
+                        sel.push(yy as u32 * w + xx as u32);
+                    }
+                }
+            }
+        }
+    }
+    sel.retain(|&p| p < w * h);
+    sel.sort_unstable();
+    sel.dedup();
+    sel
 }
 
 fn main() {
@@ -369,17 +831,24 @@ fn main() {
     let prep_s = t0.elapsed().as_secs_f64();
     let shell_tris: usize = preps.iter().map(|p| p.topo.shell.tris.len()).sum();
     let cam = Camera::framing(&bounds, a.width, a.height);
-    let rays_n = a.width as u64 * a.height as u64;
+    let sel = selection(&a);
+    let rays_n = sel.len() as u64;
     println!(
         "lander {elements} elements ({} requested), {} clusters ({}), {shell_tris} shell triangles, \
-         diameter {diam:.4}; {}x{} = {rays_n} rays; generate {gen_s:.2} s, topology+BVH {prep_s:.2} \
-         s; CPU threads {threads}",
+         diameter {diam:.4}; {}x{} image, {rays_n} rays{}; generate {gen_s:.2} s, topology+BVH \
+         {prep_s:.2} s; CPU threads {threads}",
         a.elements,
         preps.len(),
         a.partition.name(),
         a.width,
         a.height,
+        if rays_n == a.width as u64 * a.height as u64 {
+            ""
+        } else {
+            " (selected pixels)"
+        },
     );
+    let g = cam.basis();
 
     // The reference: the CPU traversal (timed as the `cpu` row when asked for).
     let mut times = Vec::new();
@@ -391,12 +860,13 @@ fn main() {
     };
     for _ in 0..reps {
         let t = Instant::now();
-        let r = cpu_traverse(&preps, &cam);
+        let r = cpu_traverse(&preps, &sel, &g, a.width, &How::F64);
         times.push(t.elapsed().as_secs_f64());
         reference = Some(r);
     }
     let (want, holes) = reference.expect("one run");
     let mut rows = Vec::new();
+    let mut bad_pixels: Vec<u32> = Vec::new();
     if a.traversals.iter().any(|t| t == "cpu") {
         rows.push(Row {
             name: "cpu".into(),
@@ -412,6 +882,91 @@ fn main() {
                 lost_len: 0.0,
             },
         });
+    }
+
+    // CPU variants: the reference's arithmetic on the GPU's inputs, and the walk emulated in f32.
+    let mut add_row = |rows: &mut Vec<Row>,
+                       name: &str,
+                       device: String,
+                       wall: f64,
+                       kernel: Option<f64>,
+                       build: Option<f64>,
+                       got: &[Seg]| {
+        let (err, mism) = compare(&want, got);
+        report(name, &mism, &want, got, &preps, &g, a.width, diam, a.show);
+        bad_pixels.extend(mism.iter().map(|m| m.pixel));
+        rows.push(Row {
+            name: name.into(),
+            device,
+            wall_s: wall,
+            kernel_s: kernel,
+            build_s: build,
+            segments: got.len(),
+            err,
+        });
+    };
+    for v in &a.cpu_variants {
+        let t = Instant::now();
+        let (got, _) = match v.as_str() {
+            "f32in" => {
+                let snapped: Vec<(ShellBvh, [f64; 6])> = preps
+                    .par_iter()
+                    .map(|p| {
+                        let o = p.frame.origin;
+                        let pos: Vec<[f64; 3]> = p
+                            .cluster
+                            .positions
+                            .iter()
+                            .map(|&x| {
+                                let s = p.frame.to_gpu(x);
+                                [0, 1, 2].map(|k| o[k] + s[k] as f64)
+                            })
+                            .collect();
+                        let tris: Vec<[u32; 3]> = p.topo.shell.tris.iter().map(|t| t.v).collect();
+                        let mut b = [
+                            f64::INFINITY,
+                            f64::INFINITY,
+                            f64::INFINITY,
+                            f64::NEG_INFINITY,
+                            f64::NEG_INFINITY,
+                            f64::NEG_INFINITY,
+                        ];
+                        for q in &pos {
+                            for k in 0..3 {
+                                b[k] = b[k].min(q[k]);
+                                b[k + 3] = b[k + 3].max(q[k]);
+                            }
+                        }
+                        (ShellBvh::build(&pos, &tris), b)
+                    })
+                    .collect();
+                cpu_traverse(&preps, &sel, &g, a.width, &How::F32In(&snapped))
+            }
+            emu => {
+                let fma = if emu == "emu_fma" {
+                    Fma::Contract
+                } else {
+                    Fma::None
+                };
+                let layouts: Vec<GpuBvhLayout> = preps
+                    .par_iter()
+                    .map(|p| GpuShell::layout(&p.bvh, &p.cluster, &p.topo, &p.frame))
+                    .collect();
+                let walkers: Vec<Walker> =
+                    layouts.iter().map(|l| Walker::new(l, g.eye, fma)).collect();
+                cpu_traverse(&preps, &sel, &g, a.width, &How::Emu(&walkers))
+            }
+        };
+        let wall = t.elapsed().as_secs_f64();
+        add_row(
+            &mut rows,
+            &format!("cpu_{v}"),
+            format!("CPU, {threads} threads ({v})"),
+            wall,
+            None,
+            None,
+            &got,
+        );
     }
 
     let gpu_names: Vec<&String> = a.traversals.iter().filter(|t| *t != "cpu").collect();
@@ -431,8 +986,16 @@ fn main() {
                             .expect("shell upload")
                     })
                     .collect();
-                let g = cam.basis();
-                let rays = Rays::from_fn(g.eye, cam.width, cam.height, |x, y| g.dir(x, y));
+                // The selected pixels' rays as one row (the full image when all are selected).
+                let full = sel.len() as u64 == a.width as u64 * a.height as u64;
+                let rays = if full {
+                    Rays::from_fn(g.eye, cam.width, cam.height, |x, y| g.dir(x, y))
+                } else {
+                    Rays::from_fn(g.eye, sel.len() as u32, 1, |i, _| {
+                        let p = sel[i as usize];
+                        g.dir(p % a.width, p / a.width)
+                    })
+                };
                 for name in gpu_names {
                     let t = match name.as_str() {
                         "compute_bvh" => Traversal::ComputeBvh,
@@ -473,24 +1036,34 @@ fn main() {
                     let got: Vec<Seg> = segs
                         .iter()
                         .map(|s| Seg {
-                            pixel: s.pixel,
+                            pixel: if full { s.pixel } else { sel[s.pixel as usize] },
                             cluster: s.cluster,
                             t_in: s.t_in as f64,
                             t_exit: s.t_exit as f64,
+                            tri_in: u32::MAX,
+                            tri_exit: u32::MAX,
                         })
                         .collect();
-                    rows.push(Row {
-                        name: name.clone(),
-                        device: dev.clone(),
-                        wall_s: median(walls),
-                        kernel_s: Some(median(kernels)),
-                        build_s: (build_ms > 0.0).then_some(build_ms * 1e-3),
-                        segments: got.len(),
-                        err: compare(&want, &got, a.show, name),
-                    });
+                    add_row(
+                        &mut rows,
+                        name,
+                        dev.clone(),
+                        median(walls),
+                        Some(median(kernels)),
+                        (build_ms > 0.0).then_some(build_ms * 1e-3),
+                        &got,
+                    );
                 }
             }
         }
+    }
+    drop(add_row);
+    if let Some(file) = &a.write_mismatches {
+        bad_pixels.sort_unstable();
+        bad_pixels.dedup();
+        let text: String = bad_pixels.iter().map(|p| format!("{p}\n")).collect();
+        std::fs::write(file, text).unwrap_or_else(|e| panic!("{file}: {e}"));
+        println!("wrote {} mismatching pixels to {file}", bad_pixels.len());
     }
 
     println!(

@@ -6,9 +6,11 @@
 //!   ray-tracing pipeline, [`traverse_rt`], or ray queries, [`traverse_rq`], where the device
 //!   has them) producing
 //!   [`shellmarch_vk::GpuSegment`]s.
+//! - [`walk_emu`]: the compute walk emulated on the CPU in f32, for diagnosis.
 //! - [`march`]: element marching of segments into fragments, the GPU twin of `shellmarch-march`.
 
 pub mod march;
 pub mod traverse;
 pub mod traverse_rq;
 pub mod traverse_rt;
+pub mod walk_emu;
