@@ -599,45 +599,18 @@ impl VtuDesc {
         a: &ArrDesc,
         count: u64,
     ) -> Result<Vec<f64>, IngestError> {
-        let dt = self.dtype(path, a)?;
-        let aerr = |offset: usize, msg: String| IngestError::Array {
-            path: path.into(),
-            array: a.name.clone(),
-            offset: offset as u64,
-            msg,
-        };
-        let eb = count
-            .checked_mul(dt.size() as u64)
-            .ok_or_else(|| aerr(a.pos, "size overflow".into()))?;
-        match self.content(path, data, a, eb)? {
-            Content::Bytes(b) => {
-                let mut v = Vec::new();
-                bytes_to_f64(&b, dt, self.header.big, &mut v);
-                Ok(v)
-            }
-            Content::Text(t) => {
-                let base = a.text.first().map_or(a.pos, |t| t.0);
-                let mut v = Vec::new();
-                for (off, tok) in tokens(&t) {
-                    if v.len() as u64 >= count {
-                        return Err(aerr(
-                            base + off,
-                            format!("more than the expected {count} values"),
-                        ));
-                    }
-                    v.push(parse_f64_token(tok).ok_or_else(|| {
-                        aerr(
-                            base + off,
-                            format!("\"{}\" is not a number", String::from_utf8_lossy(tok)),
-                        )
-                    })?);
-                }
-                if (v.len() as u64) < count {
-                    return Err(aerr(base, format!("{} values, expected {count}", v.len())));
-                }
-                Ok(v)
-            }
-        }
+        self.values(
+            path,
+            data,
+            a,
+            count,
+            |b, dt, big, v| {
+                bytes_to_f64(b, dt, big, v);
+                Ok(())
+            },
+            parse_f64_token,
+            "a number",
+        )
     }
 
     /// Decodes `a` as `count` non-negative integers.
@@ -648,6 +621,31 @@ impl VtuDesc {
         a: &ArrDesc,
         count: u64,
     ) -> Result<Vec<u64>, IngestError> {
+        self.values(
+            path,
+            data,
+            a,
+            count,
+            |b, dt, big, v| bytes_to_u64(b, dt, big, v).map_err(|e| e.msg),
+            parse_u64_token,
+            "a non-negative integer",
+        )
+    }
+
+    /// Decodes `a` as exactly `count` values: binary content by `from_bytes`, text tokens by
+    /// `parse` (a token it refuses is "not `what`"); too many or too few values are errors
+    /// naming the array and the offset.
+    #[allow(clippy::too_many_arguments)]
+    fn values<T>(
+        &self,
+        path: &Path,
+        data: &[u8],
+        a: &ArrDesc,
+        count: u64,
+        from_bytes: impl Fn(&[u8], DType, bool, &mut Vec<T>) -> Result<(), String>,
+        parse: impl Fn(&[u8]) -> Option<T>,
+        what: &str,
+    ) -> Result<Vec<T>, IngestError> {
         let dt = self.dtype(path, a)?;
         let aerr = |offset: usize, msg: String| IngestError::Array {
             path: path.into(),
@@ -661,7 +659,7 @@ impl VtuDesc {
         match self.content(path, data, a, eb)? {
             Content::Bytes(b) => {
                 let mut v = Vec::new();
-                bytes_to_u64(&b, dt, self.header.big, &mut v).map_err(|e| aerr(a.pos, e.msg))?;
+                from_bytes(&b, dt, self.header.big, &mut v).map_err(|m| aerr(a.pos, m))?;
                 Ok(v)
             }
             Content::Text(t) => {
@@ -674,13 +672,10 @@ impl VtuDesc {
                             format!("more than the expected {count} values"),
                         ));
                     }
-                    v.push(parse_u64_token(tok).ok_or_else(|| {
+                    v.push(parse(tok).ok_or_else(|| {
                         aerr(
                             base + off,
-                            format!(
-                                "\"{}\" is not a non-negative integer",
-                                String::from_utf8_lossy(tok)
-                            ),
+                            format!("\"{}\" is not {what}", String::from_utf8_lossy(tok)),
                         )
                     })?);
                 }
