@@ -36,7 +36,8 @@ fn main() -> Result<()> {
                 "topology" => ("shellmarch-topology", "connectivity"),
                 "composite" => ("shellmarch-composite", "composite"),
                 "traversal" => ("shellmarch-gpu", "traversal"),
-                other => bail!("unknown benchmark `{other}`: speed-error, generate, topology, composite, traversal"),
+                "read" => ("shellmarch-ingest", "read"),
+                other => bail!("unknown benchmark `{other}`: speed-error, generate, topology, composite, traversal, read"),
             };
             let mut a = vec!["bench", "-p", pkg, "--bench", bench, "--"];
             a.extend(rest);
@@ -44,6 +45,6 @@ fn main() -> Result<()> {
         }
         (Some("scaling"), _) => scaling::run(&scaling::parse(&args[1..])?),
         (Some("test"), _) => cargo(&["test", "--workspace", "--features", "shellmarch/mpi"]),
-        _ => bail!("usage: cargo xtask bench <speed-error|generate|topology|composite|traversal> [args] | cargo xtask scaling [..] | cargo xtask test"),
+        _ => bail!("usage: cargo xtask bench <speed-error|generate|topology|composite|traversal|read> [args] | cargo xtask scaling [..] | cargo xtask test"),
     }
 }
