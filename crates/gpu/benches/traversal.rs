@@ -1044,6 +1044,37 @@ fn main() {
                             tri_exit: u32::MAX,
                         })
                         .collect();
+                    if t == Traversal::RtPipeline {
+                        // The shader's diagnostic counters and, per mismatching slot, its events.
+                        let (_, _, diag) = shellmarch_gpu::traverse_rt::run_with_diag(
+                            &ctx,
+                            &shells,
+                            &rays,
+                            &prm,
+                            shellmarch_gpu::traverse_rt::RT_MAX_SKIPS,
+                            None,
+                            false,
+                        )
+                        .expect("rt diagnostics");
+                        println!("RTDIAG lost {}: {}", diag.lost(), diag.summary());
+                        let (_, mism) = compare(&want, &got);
+                        let nc = shells.len() as u32;
+                        for m in &mism {
+                            let ray = if full {
+                                Some(m.pixel)
+                            } else {
+                                sel.binary_search(&m.pixel).ok().map(|k| k as u32)
+                            };
+                            if let Some(f) = ray.and_then(|r| diag.flags.get((r * nc + m.cluster) as usize)) {
+                                println!(
+                                    "RTDIAG pixel {} cluster {}: {}",
+                                    m.pixel,
+                                    m.cluster,
+                                    shellmarch_gpu::traverse_rt::RtDiag::describe(*f)
+                                );
+                            }
+                        }
+                    }
                     add_row(
                         &mut rows,
                         name,

@@ -346,6 +346,16 @@ impl Rays {
     }
 }
 
+/// What a traversal counted besides its segments ([`Traverser::run_stats`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct TraverseStats {
+    /// Segments the traversal knows it lost: for the ray-tracing pipeline
+    /// [`crate::traverse_rt::RtDiag::lost`] (exits dropped with no entry, searches that gave
+    /// up, missed exits); 0 for the compute walk and ray queries, which count none (the compute
+    /// walk drops only exits with no entry within 2.5e-7·t before them: sub-ε slivers).
+    pub lost: u64,
+}
+
 /// Knobs of a traversal.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct TraverseParams {
@@ -423,6 +433,22 @@ impl Traverser {
     /// The traversal [`Traverser::run`] uses.
     pub fn traversal(&self) -> Traversal {
         self.traversal
+    }
+
+    /// [`Traverser::run`] plus what the traversal counted ([`TraverseStats`]: segments the
+    /// ray-tracing pipeline knows it lost).
+    pub fn run_stats(
+        &self,
+        ctx: &Context,
+        shells: &[GpuShell],
+        rays: &Rays,
+        params: &TraverseParams,
+    ) -> Result<(Vec<GpuSegment>, Timings, TraverseStats), TraverseError> {
+        if let Some(rt) = &self.rt {
+            return rt.run_stats(ctx, &self.scanner, shells, rays, params);
+        }
+        let (s, t) = self.run(ctx, shells, rays, params)?;
+        Ok((s, t, TraverseStats::default()))
     }
 
     /// Traverses `rays` through every shell; segments sorted by (pixel, cluster, t_in), where

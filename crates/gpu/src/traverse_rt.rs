@@ -26,7 +26,7 @@ use shellmarch_vk::{
     RtShaders, Scanner, Timings, TlasInstance, Trace, IDENTITY_3X4,
 };
 
-use crate::traverse::{GpuShell, Rays, TravParams, TraverseError, TraverseParams};
+use crate::traverse::{GpuShell, Rays, TravParams, TraverseError, TraverseParams, TraverseStats};
 
 /// Hardware hits one search may skip before giving up (each skip passes one hit: the previous
 /// exit found again, or a graze the exact test rejects).
@@ -326,6 +326,19 @@ impl RtPipelines {
         rays: &Rays,
         params: &TraverseParams,
     ) -> Result<(Vec<GpuSegment>, Timings), TraverseError> {
+        let (segs, timings, _) = self.run_stats(ctx, scanner, shells, rays, params)?;
+        Ok((segs, timings))
+    }
+
+    /// [`RtPipelines::run`] with the lost count ([`RtDiag::lost`]) as [`TraverseStats`].
+    pub(crate) fn run_stats(
+        &self,
+        ctx: &Context,
+        scanner: &Scanner,
+        shells: &[GpuShell],
+        rays: &Rays,
+        params: &TraverseParams,
+    ) -> Result<(Vec<GpuSegment>, Timings, TraverseStats), TraverseError> {
         let (segs, timings, diag) = self.run_diag(ctx, scanner, shells, rays, params, None)?;
         if diag.lost() > 0 {
             tracing::warn!(
@@ -334,7 +347,7 @@ impl RtPipelines {
                 "shellmarch-gpu: ray-tracing traversal lost segments"
             );
         }
-        Ok((segs, timings))
+        Ok((segs, timings, TraverseStats { lost: diag.lost() }))
     }
 
     /// [`RtPipelines::run`] plus the shader's diagnostic counters.

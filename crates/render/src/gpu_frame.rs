@@ -138,16 +138,18 @@ impl GpuScene {
         let gprm = GpuMarchParams::new(prm).map_err(|e| e.to_string())?;
         let t0 = Instant::now();
         let rays = Rays::from_fn(gen.eye, w, h, |x, y| gen.dir(x, y));
-        let (mut segs, timings) = self
+        let (mut segs, timings, tstats) = self
             .traverser
-            .run(&self.ctx, &self.shells, &rays, &TraverseParams::default())
+            .run_stats(&self.ctx, &self.shells, &rays, &TraverseParams::default())
             .map_err(|e| e.to_string())?;
         let traversal_s = t0.elapsed().as_secs_f64();
         let mut gpu_ms: Vec<(String, f64)> =
             timings.0.iter().map(|(k, v)| (k.clone(), *v)).collect();
+        // Segments the traversal itself knows it lost (the ray-tracing pipeline's dropped exits,
+        // give-ups and missed exits, RtDiag::lost) count as lost segments: no entry face found.
+        let mut lost = tstats.lost;
         // Eye inside a cluster: the traversal flags the segment; its element is found on the
         // host by the same backward walk as the CPU path, then the GPU marches from the eye.
-        let mut lost = 0u64;
         let marchers: Vec<MarchCluster> = prepared.iter().map(PreparedCluster::marcher).collect();
         // The eye elements' ids (the march state the GPU starts from), per cluster; a segment
         // names its row in pad[0].

@@ -1,0 +1,261 @@
+//! A cluster whose shell touches itself along a face, crossed at grazing angles (issue 5): the
+//! f32 t's of the exit face and of the coincident entry face behind it come out in either order,
+//! by far more than the traversal's touch epsilon (2.5e-7·t) when the ray is nearly parallel to
+//! the face, so before the fix the entry behind the exit was taken by the *previous* segment's
+//! backward search (shortening it to a sliver) and the next exit had no entry (a hole: the
+//! segment dropped) — whole segments lost. `shellmarch_gpu::walk_emu` reproduces it on the CPU
+//! (no GPU needed); the GPU tests print `SKIP` without a device unless `SHELLMARCH_REQUIRE_GPU=1`.
+
+use std::sync::OnceLock;
+
+use shellmarch_gpu::traverse::{GpuShell, Rays, Traversal, TraverseParams, Traverser};
+use shellmarch_gpu::walk_emu::{Fma, Walker};
+use shellmarch_march::{crossing, Crossing, RayFrame};
+use shellmarch_mesh::{Association, Cluster, Field, GlobalIdSource, GpuFrame, Mesh};
+use shellmarch_shell_bvh::ShellBvh;
+use shellmarch_topology::Topology;
+use shellmarch_vk::{Context, DeviceRequest};
+
+fn require_gpu() -> bool {
+    std::env::var("SHELLMARCH_REQUIRE_GPU").is_ok_and(|v| v == "1")
+}
+
+fn skip(test: &str, reason: &str) {
+    let msg = format!("SKIP {test}: {reason}");
+    if require_gpu() {
+        panic!("{msg}, and SHELLMARCH_REQUIRE_GPU=1");
+    }
+    eprintln!("{msg}");
+}
+
+fn gpu(test: &str) -> Option<&'static Context> {
+    static CTX: OnceLock<Result<Context, String>> = OnceLock::new();
+    match CTX.get_or_init(|| Context::new(&DeviceRequest::ANY).map_err(|e| e.to_string())) {
+        Err(e) => {
+            skip(test, &format!("no Vulkan device: {e}"));
+            None
+        }
+        Ok(ctx) => Some(ctx),
+    }
+}
+
+/// The unit cube as ONE cluster of hexes (2×4×4 cells per half) whose halves x < ½ and x > ½
+/// share positions but not vertices at x = ½: the shell has two coincident, opposite sheets
+/// there (an exit face and, at the same point, an entry face). The x > ½ half numbers its
+/// x = ½ vertices with y reversed, so the quad split rule (diagonal through the smallest
+/// global id) cuts its sheet along the other diagonal: at a crossing the exit and the entry t
+/// come from different triangles.
+fn touching_cube() -> Mesh {
+    let (nx, ny, nz) = (2usize, 4usize, 4usize);
+    let mut c = Cluster::new(0);
+    c.global_id_source = GlobalIdSource::File;
+    // Half h (0: x in [0, ½], 1: [½, 1]), lattice (i, j, k) -> local vertex.
+    let mut index = std::collections::HashMap::new();
+    for h in 0..2usize {
+        for k in 0..=nz {
+            for j in 0..=ny {
+                for i in 0..=nx {
+                    let x = 0.5 * h as f64 + 0.5 * i as f64 / nx as f64;
+                    let gid = if h == 1 && i == 0 {
+                        // The second sheet: new ids, y reversed.
+                        1_000_000 + ((ny - j) + (ny + 1) * k) as u64
+                    } else if h == 1 {
+                        2_000_000 + (i + (nx + 1) * (j + (ny + 1) * k)) as u64
+                    } else {
+                        (i + (nx + 1) * (j + (ny + 1) * k)) as u64
+                    };
+                    index.insert((h, i, j, k), c.positions.len() as u32);
+                    c.positions
+                        .push([x, j as f64 / ny as f64, k as f64 / nz as f64]);
+                    c.global_ids.push(gid);
+                }
+            }
+        }
+    }
+    for h in 0..2usize {
+        for k in 0..nz {
+            for j in 0..ny {
+                for i in 0..nx {
+                    let v = |a: usize, b: usize, cc: usize| index[&(h, i + a, j + b, k + cc)];
+                    c.elements.hexes.push([
+                        v(0, 0, 0),
+                        v(1, 0, 0),
+                        v(1, 1, 0),
+                        v(0, 1, 0),
+                        v(0, 0, 1),
+                        v(1, 0, 1),
+                        v(1, 1, 1),
+                        v(0, 1, 1),
+                    ]);
+                }
+            }
+        }
+    }
+    let lin: Vec<f64> = c
+        .positions
+        .iter()
+        .map(|p| p[0] + 2.0 * p[1] + 3.0 * p[2])
+        .collect();
+    c.fields.push(Field {
+        name: "linear".into(),
+        association: Association::Point,
+        components: 1,
+        values: lin,
+    });
+    Mesh { clusters: vec![c] }
+}
+
+struct Prep {
+    cluster: Cluster,
+    topo: Topology,
+    bvh: ShellBvh,
+    frame: GpuFrame,
+}
+
+fn prepare(m: &Mesh) -> Prep {
+    let cluster = m.clusters[0].clone();
+    let topo = shellmarch_topology::build(&cluster).unwrap();
+    let tris: Vec<[u32; 3]> = topo.shell.tris.iter().map(|t| t.v).collect();
+    let bvh = ShellBvh::build(&cluster.positions, &tris);
+    let frame = GpuFrame::for_cluster(
+        &cluster.bounds().unwrap(),
+        GpuFrame::quantum_exp_for_extent(1.0),
+    );
+    Prep {
+        cluster,
+        topo,
+        bvh,
+        frame,
+    }
+}
+
+const EYE: [f64; 3] = [0.497, -3.0, 0.5];
+const W: u32 = 32;
+const H: u32 = 32;
+
+/// Rays from [`EYE`] crossing x = ½ inside the cube at |cos| 0.00076 … 0.00098 to its normal.
+fn dir(i: u32, j: u32) -> [f64; 3] {
+    let sx = 0.003 / (3.1 + 0.8 * (i as f64 + 0.5) / W as f64);
+    let sz = -0.08 + 0.16 * (j as f64 + 0.5) / H as f64;
+    let l = (sx * sx + 1.0 + sz * sz).sqrt();
+    [sx / l, 1.0 / l, sz / l]
+}
+
+/// Path length of the f64 CPU traversal (the loop of `render_fragments`).
+fn cpu_path(p: &Prep, d: [f64; 3]) -> (f64, usize) {
+    let ray = RayFrame::new(EYE, d);
+    let gid = &p.cluster.global_ids;
+    let cross = |tri: u32| {
+        let st = p.topo.shell.tris[tri as usize];
+        crossing(&ray, *p.bvh.triangle(tri), st.v.map(|v| gid[v as usize]))
+    };
+    let (mut t, mut len, mut n) = (0.0f64, 0.0, 0);
+    loop {
+        let t_prev = t;
+        let Some(exit) = p.bvh.trace_with(EYE, d, |tri| match cross(tri) {
+            Some((tt, Crossing::Exit)) if tt > t_prev => Some(tt),
+            _ => None,
+        }) else {
+            break;
+        };
+        let eps = 1e-10 * exit.t.max(1.0);
+        let pe = ray.at(exit.t);
+        let back = p.bvh.trace_with(pe, d.map(|x| -x), |tri| match cross(tri) {
+            Some((tt, Crossing::Entry)) if tt >= t_prev - eps && tt < exit.t - eps => {
+                Some(exit.t - tt)
+            }
+            _ => None,
+        });
+        if let Some(b) = back {
+            len += exit.t - (exit.t - b.t).max(t_prev);
+            n += 1;
+        }
+        t = exit.t;
+    }
+    (len, n)
+}
+
+/// Largest |path length − CPU path length| over the image, and the pixel.
+fn worst(p: &Prep, got: impl Fn(u32, u32) -> f64) -> (f64, u32, u32) {
+    let mut w = (0.0, 0, 0);
+    for j in 0..H {
+        for i in 0..W {
+            let (want, n) = cpu_path(p, dir(i, j));
+            assert_eq!(n, 2, "pixel ({i}, {j}): the CPU sees both halves");
+            let e = (got(i, j) - want).abs();
+            if e > w.0 {
+                w = (e, i, j);
+            }
+        }
+    }
+    w
+}
+
+// Chords are ≈ 1.0: 1e-6·diameter + 1e-5·chord ≈ 1.2e-5.
+const TOL: f64 = 1.2e-5;
+
+#[test]
+fn emulated_walk_keeps_both_halves_of_a_self_touching_cluster() {
+    let p = prepare(&touching_cube());
+    let layout = GpuShell::layout(&p.bvh, &p.cluster, &p.topo, &p.frame);
+    for fma in [Fma::None, Fma::Contract] {
+        let w = Walker::new(&layout, EYE, fma);
+        let (e, i, j) = worst(&p, |i, j| {
+            w.trace(dir(i, j).map(|x| x as f32))
+                .iter()
+                .map(|s| (s.t_exit - s.t_in) as f64)
+                .sum()
+        });
+        assert!(
+            e <= TOL,
+            "{fma:?}: path length off by {e:.3e} at pixel ({i}, {j}): {:?}",
+            w.trace(dir(i, j).map(|x| x as f32))
+        );
+    }
+}
+
+fn gpu_case(test: &str, t: Traversal) {
+    let Some(ctx) = gpu(test) else { return };
+    if let Some(why) = Traverser::unavailable(ctx, t) {
+        skip(test, &why);
+        return;
+    }
+    let p = prepare(&touching_cube());
+    let shells = vec![GpuShell::upload(ctx, &p.bvh, &p.cluster, &p.topo, &p.frame).unwrap()];
+    let rays = Rays::from_fn(EYE, W, H, dir);
+    let (segs, _) = Traverser::with(ctx, t)
+        .unwrap()
+        .run(ctx, &shells, &rays, &TraverseParams::default())
+        .unwrap();
+    let mut len = vec![0.0f64; (W * H) as usize];
+    for s in &segs {
+        len[s.pixel as usize] += (s.t_exit - s.t_in) as f64;
+    }
+    let (e, i, j) = worst(&p, |i, j| len[(j * W + i) as usize]);
+    let px: Vec<_> = segs
+        .iter()
+        .filter(|s| s.pixel == j * W + i)
+        .map(|s| (s.t_in, s.t_exit))
+        .collect();
+    assert!(
+        e <= TOL,
+        "{}: path length off by {e:.3e} at pixel ({i}, {j}): {px:?}",
+        t.name()
+    );
+}
+
+#[test]
+fn compute_walk_keeps_both_halves_of_a_self_touching_cluster() {
+    gpu_case(
+        "compute_walk_keeps_both_halves_of_a_self_touching_cluster",
+        Traversal::ComputeBvh,
+    );
+}
+
+#[test]
+fn rt_pipeline_keeps_both_halves_of_a_self_touching_cluster() {
+    gpu_case(
+        "rt_pipeline_keeps_both_halves_of_a_self_touching_cluster",
+        Traversal::RtPipeline,
+    );
+}
