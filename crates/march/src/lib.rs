@@ -46,6 +46,16 @@
 //!   cycle from inconsistent winding or nudges) is treated as no exit (recovery, else lost);
 //!   `max_steps` stays the last resort. [`MarchCluster::locate_origin`] follows the same rules.
 //!
+//! ## The tet fast path (CPU)
+//! Most steps of a `volume` march with a point field go tet to tet. There [`MarchCluster::lane_step`]
+//! runs a dedicated step on a compact per-lane state (per slot x, y, z and the field value): the
+//! exit face from the sign bits of the six edge functions, t and the field on the exit face from
+//! its barycentrics, the samples, and the neighbour rebuilt from its record by ranks (no sort),
+//! one vertex projected. It computes bitwise what the general path computes (tested on every
+//! hard case); anything the general path must decide — an exactly zero edge function (the tie
+//! rule), not exactly one exit face, a mailbox cycle, a non-tet neighbour — goes to the general
+//! path before any state changes. The sample index is carried from element to element.
+//!
 //! This crate is the shared math and the CPU path; the compute shader in `shaders/` follows it.
 
 mod exact;
@@ -346,17 +356,74 @@ pub struct MarchLane {
     mpos: usize,
     scalars: bool,
     s_in: Option<f64>,
+    /// `Volume`: the index k of the next sample t_k = k·dt not yet taken (NaN before the first
+    /// element): the sample grid is walked once per segment, no `ceil` per element.
+    k_next: f64,
+    /// `Volume`'s dt when the tet fast path applies (a point field), else 0.
+    dt: f64,
     /// Two element buffers, alternating: the current element and the one before it.
     bufs: [Elem; 2],
     cur: usize,
     have_prev: bool,
+    /// Where the current tet's slots come from in the previous element ([`FRESH`], [`NO_SRC`]).
+    src: [u8; 4],
+    /// The current element is a tet held in `tet` (the fast path's state, [`MarchCluster::tet_step`]).
+    tet_on: bool,
+    tet: TetFast,
+    /// `bufs[cur]` already holds the current element (handed over by the fast path).
+    loaded: bool,
+    fast_steps: u32,
     done: bool,
+}
+
+/// The tet fast path's element: per slot (VTK order) the ray-centric x, y, z and the field
+/// value, the ids and the element index.
+#[derive(Clone, Copy, Default)]
+struct TetFast {
+    q: [[f64; 4]; 4],
+    ids: [u32; 4],
+    i: u32,
+}
+
+impl TetFast {
+    /// The general path's element for this tet (the same values).
+    fn elem(&self, tol_abs: f64) -> Elem {
+        let mut p = [[0.0; 3]; 8];
+        let mut sv = [0.0; 4];
+        for k in 0..4 {
+            p[k] = [self.q[k][0], self.q[k][1], self.q[k][2]];
+            sv[k] = self.q[k][3];
+        }
+        let mut ids = [0; 8];
+        ids[..4].copy_from_slice(&self.ids);
+        Elem {
+            t: ElemType::Tet,
+            i: self.i as usize,
+            n: 4,
+            ids,
+            p,
+            sv,
+            has_sv: true,
+            tol_abs,
+        }
+    }
 }
 
 impl MarchLane {
     /// Whether the march has finished.
     pub fn is_done(&self) -> bool {
         self.done
+    }
+    /// Elements this lane marched on the tet fast path ([`MarchCluster::lane_step`]).
+    pub fn fast_steps(&self) -> u32 {
+        self.fast_steps
+    }
+    /// Turns the tet fast path off for this lane (tests: the general path must give the same
+    /// bits).
+    pub fn general_only(mut self) -> MarchLane {
+        self.dt = 0.0;
+        self.tet_on = false;
+        self
     }
 }
 
@@ -495,6 +562,7 @@ impl<'a> MarchCluster<'a> {
         prev: &Elem,
         out: &mut Elem,
         want_sv: bool,
+        src: [u8; 4],
     ) {
         let (t, i) = (st.elem_type(), st.index());
         let n = t.num_vertices();
@@ -504,40 +572,31 @@ impl<'a> MarchCluster<'a> {
         out.ids = st.ids;
         out.has_sv = false;
         out.tol_abs = ray.tol_abs;
-        if n == 4 && prev.n == 4 {
-            // Tet after tet: match slots without branches; exactly one vertex is new.
-            let q = &prev.ids;
+        if src[0] != NO_SRC {
+            // A tet entered from `prev`: the step's tagged reconstruction says where each slot
+            // comes from; exactly one vertex (`FRESH`) is new.
             let mut fresh = 0usize;
-            let mut unmatched = 0u32;
-            let mut multi = false;
-            for k in 0..4 {
-                let id = st.ids[k];
-                let (e0, e1, e2, e3) = (q[0] == id, q[1] == id, q[2] == id, q[3] == id);
-                let j = (e1 as usize) | ((e2 as usize) << 1) | ((e3 as usize) * 3);
-                let c = e0 as u32 + e1 as u32 + e2 as u32 + e3 as u32;
-                multi |= c > 1;
+            for (k, &sk) in src.iter().enumerate() {
+                let j = sk as usize & 7;
                 out.p[k] = prev.p[j];
-                out.sv[k] = prev.sv[j];
-                if c == 0 {
+                out.sv[k] = prev.sv[j & 3];
+                if sk == FRESH {
                     fresh = k;
                 }
-                unmatched += (c == 0) as u32;
             }
-            if unmatched == 1 && !multi {
-                let id = st.ids[fresh] as usize;
-                out.p[fresh] = ray.project(self.positions[id]);
-                if want_sv {
-                    if prev.has_sv {
-                        out.sv[fresh] = self.scalar[id];
-                    } else {
-                        for k in 0..4 {
-                            out.sv[k] = self.scalar[st.ids[k] as usize];
-                        }
+            let id = st.ids[fresh] as usize;
+            out.p[fresh] = ray.project(self.positions[id]);
+            if want_sv {
+                if prev.has_sv {
+                    out.sv[fresh] = self.scalar[id];
+                } else {
+                    for k in 0..4 {
+                        out.sv[k] = self.scalar[st.ids[k] as usize];
                     }
-                    out.has_sv = true;
                 }
-                return;
+                out.has_sv = true;
             }
+            return;
         }
         for k in 0..n {
             let id = st.ids[k];
@@ -560,6 +619,14 @@ impl<'a> MarchCluster<'a> {
     #[allow(clippy::result_unit_err)]
     #[inline(always)]
     fn step(&self, e: &Elem, f: usize) -> Result<Option<(ElemState, usize)>, ()> {
+        self.step_src(e, f).map(|o| o.map(|(st, nf, _)| (st, nf)))
+    }
+
+    /// [`MarchCluster::step`], and for a tet neighbour where each of its slots comes from:
+    /// `src[k]` is the slot of `e` holding the same vertex, or [`FRESH`] for the vertex not on the
+    /// shared face (`[NO_SRC; 4]` for other types). [`MarchCluster::load_after`] copies by it.
+    #[inline(always)]
+    fn step_src(&self, e: &Elem, f: usize) -> Result<Option<(ElemState, usize, [u8; 4])>, ()> {
         let nb = self.conn.neighbor(e.t, e.i, f);
         if nb == FACE_NONE {
             return Ok(None);
@@ -579,24 +646,30 @@ impl<'a> MarchCluster<'a> {
             if n != 3 {
                 return Err(());
             }
-            let v = tet_ids(tet.vx, order, [fv[0], fv[1], fv[2]]).ok_or(())?;
-            // The four ids are distinct (`tet_ids` checks), so the face with the entry's vertex
-            // set is the one opposite the new vertex — what `find_face` finds by comparison.
-            let d = tet.vx ^ fv[0] ^ fv[1] ^ fv[2];
-            let kd =
-                ((v[1] == d) as usize) | (((v[2] == d) as usize) << 1) | ((v[3] == d) as usize * 3);
+            let (v, src) = tet_ids_src(tet.vx, order, [fv[0], fv[1], fv[2]], [fs[0], fs[1], fs[2]])
+                .ok_or(())?;
+            debug_assert_eq!(
+                Some(v),
+                tet_ids(tet.vx, order, [fv[0], fv[1], fv[2]]),
+                "tagged network = sorting network"
+            );
+            // The four ids are distinct (`tet_ids_src` checks), so the face with the entry's
+            // vertex set is the one opposite the new vertex — what `find_face` finds by comparison.
+            let kd = ((src[1] == FRESH) as usize)
+                | (((src[2] == FRESH) as usize) << 1)
+                | ((src[3] == FRESH) as usize * 3);
             const OPPOSITE: [usize; 4] = [1, 2, 0, 3];
             let next = ElemState {
                 rec: nb,
                 ids: [v[0], v[1], v[2], v[3], 0, 0, 0, 0],
             };
             debug_assert_eq!(next.find_face(&fv[..3]), Some(OPPOSITE[kd]));
-            return Ok(Some((next, OPPOSITE[kd])));
+            return Ok(Some((next, OPPOSITE[kd], src)));
         } else {
             self.reconstruct(nt, ni, &fv[..n]).ok_or(())?
         };
         let nf = next.find_face_fast(&fv[..n]).ok_or(())?;
-        Ok(Some((next, nf)))
+        Ok(Some((next, nf, [NO_SRC; 4])))
     }
 
     /// Positive side of directed edge a→b, see [`edge_pos`] (global ids read only on a tie).
@@ -724,28 +797,50 @@ impl<'a> MarchCluster<'a> {
         let ed = |a: usize, b: usize| p[a][0] * p[b][1] - p[a][1] * p[b][0];
         let (e01, e02, e03) = (ed(0, 1), ed(0, 2), ed(0, 3));
         let (e12, e13, e23) = (ed(1, 2), ed(1, 3), ed(2, 3));
-        if e01 == 0.0 || e02 == 0.0 || e03 == 0.0 || e12 == 0.0 || e13 == 0.0 || e23 == 0.0 {
+        if (e01 == 0.0) | (e02 == 0.0) | (e03 == 0.0) | (e12 == 0.0) | (e13 == 0.0) | (e23 == 0.0) {
             return None;
         }
-        // Faces (VTK order, counter-clockwise from outside) as slots, weights (E(b,c), E(c,a),
-        // E(a,b)) and whether all three directed edges have the ray on their positive side.
-        let faces: [([usize; 3], [f64; 3]); 4] = [
-            ([0, 1, 3], [e13, -e03, e01]),
-            ([1, 2, 3], [e23, -e13, e12]),
-            ([2, 0, 3], [e03, -e23, -e02]),
-            ([0, 2, 1], [-e12, -e01, e02]),
-        ];
-        let pass = |w: &[f64; 3]| (w[0] > 0.0) & (w[1] > 0.0) & (w[2] > 0.0);
+        // Which faces pass, from the edge functions' sign bits (bit k of `ps`/`ng`: edge k of
+        // e01, e02, e03, e12, e13, e23 is > 0 / < 0; NaN is neither, so it passes nothing).
+        // Face f (VTK order, counter-clockwise from outside) has the weights
+        // (E(b,c), E(c,a), E(a,b)) of `TET_W[f]` (indices into `ew`: the six edge functions, then
+        // their negations); it passes when all three are > 0.
+        let ev = [e01, e02, e03, e12, e13, e23];
+        let (mut ps, mut ng) = (0u32, 0u32);
+        for (k, &x) in ev.iter().enumerate() {
+            ps |= ((x > 0.0) as u32) << k;
+            ng |= ((x < 0.0) as u32) << k;
+        }
+        let pass = |w: [u8; 3]| {
+            let bit = |i: u8| {
+                if i < 6 {
+                    ps >> i
+                } else {
+                    ng >> (i - 6)
+                }
+            };
+            bit(w[0]) & bit(w[1]) & bit(w[2]) & 1
+        };
         let skip = if entry < 4 { 1u32 << entry } else { 0 };
-        let mask = (pass(&faces[0].1) as u32
-            | (pass(&faces[1].1) as u32) << 1
-            | (pass(&faces[2].1) as u32) << 2
-            | (pass(&faces[3].1) as u32) << 3)
-            & !skip;
+        let mask =
+            (pass(TET_W[0]) | pass(TET_W[1]) << 1 | pass(TET_W[2]) << 2 | pass(TET_W[3]) << 3)
+                & !skip;
+        let ew = [
+            e01, e02, e03, e12, e13, e23, -e01, -e02, -e03, -e12, -e13, -e23,
+        ];
+        let weights = |f: usize| {
+            let wi = TET_W[f];
+            [
+                ew[wi[0] as usize % 12],
+                ew[wi[1] as usize % 12],
+                ew[wi[2] as usize % 12],
+            ]
+        };
         if mask.count_ones() == 1 {
             // The usual case: one exit face; the loop below would pick it (or none).
-            let f = mask.trailing_zeros() as usize;
-            let (tri, w) = faces[f];
+            let f = mask.trailing_zeros() as usize & 3;
+            let tri = TET_TRI[f];
+            let w = weights(f);
             let ws = w[0] + w[1] + w[2];
             let t = tet_face_t(p, tri, w, ws);
             let ahead = t >= t_in - tol;
@@ -758,6 +853,7 @@ impl<'a> MarchCluster<'a> {
                 nudge: !ahead,
             }));
         }
+        let faces: [([usize; 3], [f64; 3]); 4] = [0, 1, 2, 3].map(|f| (TET_TRI[f], weights(f)));
         let mut best: Option<ExitHit> = None;
         let mut back: Option<ExitHit> = None;
         for (f, (tri, w)) in faces.into_iter().enumerate() {
@@ -1005,9 +1101,19 @@ impl<'a> MarchCluster<'a> {
             scalars: matches!(prm.mode, Mode::Volume { .. } | Mode::Exact)
                 && self.association == Association::Point,
             s_in: None,
+            k_next: f64::NAN,
+            dt: match prm.mode {
+                Mode::Volume { dt } if self.association == Association::Point && dt > 0.0 => dt,
+                _ => 0.0,
+            },
             bufs: [blank, blank],
             cur: 0,
             have_prev: false,
+            src: [NO_SRC; 4],
+            tet_on: false,
+            tet: TetFast::default(),
+            loaded: false,
+            fast_steps: 0,
             done: false,
         }
     }
@@ -1044,6 +1150,15 @@ impl<'a> MarchCluster<'a> {
         }
         lane.steps += 1;
         visit(&lane.st);
+        if lane.tet_on {
+            if let Some(go) = self.tet_step(lane, prm) {
+                return go;
+            }
+            // Not for the fast path: the general path takes this element over.
+            lane.bufs[lane.cur] = lane.tet.elem(lane.ray.tol_abs);
+            lane.loaded = true;
+            lane.tet_on = false;
+        }
         let ray = &lane.ray;
         let (b0, b1) = lane.bufs.split_at_mut(1);
         let (e, p) = if lane.cur == 0 {
@@ -1051,8 +1166,11 @@ impl<'a> MarchCluster<'a> {
         } else {
             (&mut b1[0], &b0[0])
         };
-        if lane.have_prev {
-            self.load_after(ray, &lane.st, p, e, lane.scalars);
+        if lane.loaded {
+            // Already in place (handed over by the tet fast path).
+            lane.loaded = false;
+        } else if lane.have_prev {
+            self.load_after(ray, &lane.st, p, e, lane.scalars, lane.src);
         } else {
             *e = self.load_sv(ray, &lane.st, lane.scalars);
         }
@@ -1104,16 +1222,202 @@ impl<'a> MarchCluster<'a> {
             None
         };
         lane.s_in = ends.map(|x| x.1);
-        self.integrate(ray, e, t0, t1, ends, prm, &mut lane.acc, &mut lane.value);
+        self.integrate(
+            ray,
+            e,
+            t0,
+            t1,
+            ends,
+            prm,
+            &mut lane.acc,
+            &mut lane.value,
+            &mut lane.k_next,
+        );
         lane.t0 = t1;
         if lane.acc.opacity() >= prm.early_termination {
             lane.done = true;
             return false;
         }
-        match self.step(e, f) {
-            Ok(Some((next, nf))) => {
+        self.lane_advance(lane, f)
+    }
+
+    /// One tet of a `volume` march with a point field, from the lane's [`TetFast`] state: the
+    /// bulk of every march. The exit test from the sign bits of the six edge functions, the
+    /// exit t and field value, the samples and the step to a tet neighbour, with values bitwise
+    /// those of the general path (`exit_tet`'s one-face case, `scalar_on_exit`, `integrate`,
+    /// `step_src` + `load_after`). `None` before any state has changed when the general path
+    /// must decide (a zero edge function — the tie rule —, not exactly one exit face, a mailbox
+    /// cycle, a grazing exit); the march then goes on in the general path from the same element.
+    // `!(x > y)` on purpose: NaN goes to the general path.
+    #[allow(clippy::neg_cmp_op_on_partial_ord)]
+    #[inline(always)]
+    fn tet_step(&self, lane: &mut MarchLane, prm: &MarchParams) -> Option<bool> {
+        let ts = &lane.tet;
+        let q = &ts.q;
+        let t0 = lane.t0;
+        let ed = |a: usize, b: usize| q[a][0] * q[b][1] - q[a][1] * q[b][0];
+        let ev = [ed(0, 1), ed(0, 2), ed(0, 3), ed(1, 2), ed(1, 3), ed(2, 3)];
+        let (mut ps, mut ng) = (0u32, 0u32);
+        for (k, &x) in ev.iter().enumerate() {
+            ps |= ((x > 0.0) as u32) << k;
+            ng |= ((x < 0.0) as u32) << k;
+        }
+        // Face f passes when its three weights `TET_W[f]` are > 0 (bits as in `exit_tet`); an
+        // exact zero sets neither bit, so `ps | ng` is not all ones.
+        let m = (ps >> 4 & ng >> 2 & ps) & 1
+            | (ps >> 5 & ng >> 4 & ps >> 3 & 1) << 1
+            | (ps >> 2 & ng >> 5 & ng >> 1 & 1) << 2
+            | (ng >> 3 & ng & ps >> 1 & 1) << 3;
+        let skip = if lane.entry < 4 {
+            1u32 << lane.entry
+        } else {
+            0
+        };
+        let mask = m & !skip;
+        let rec = ts.i << 2;
+        let mut cycle = false;
+        for k in 0..MAILBOX {
+            cycle |= (lane.mbox[k] == rec) & (t0 <= lane.mbox_t[k]);
+        }
+        // (An element entered with no field value carried in, e.g. from a wedge, computes it
+        // by its inverse map in the general path.)
+        if (ps | ng) != 0b11_1111 || mask.count_ones() != 1 || cycle || lane.s_in.is_none() {
+            return None;
+        }
+        let f = mask.trailing_zeros() as usize & 3;
+        let tri = TET_TRI[f];
+        let ew = [
+            ev[0], ev[1], ev[2], ev[3], ev[4], ev[5], -ev[0], -ev[1], -ev[2], -ev[3], -ev[4],
+            -ev[5],
+        ];
+        let wi = TET_W[f];
+        let w = [
+            ew[wi[0] as usize % 12],
+            ew[wi[1] as usize % 12],
+            ew[wi[2] as usize % 12],
+        ];
+        let ws = w[0] + w[1] + w[2];
+        if !(ws > 0.0) {
+            return None;
+        }
+        let (va, vb, vc) = (q[tri[0] & 3], q[tri[1] & 3], q[tri[2] & 3]);
+        let (za, zb, zc) = (va[2], vb[2], vc[2]);
+        let t = ((w[0] * za + w[1] * zb + w[2] * zc) / ws)
+            .max(za.min(zb).min(zc))
+            .min(za.max(zb).max(zc));
+        let sb = (w[0] * va[3] + w[1] * vb[3] + w[2] * vc[3]) / ws;
+        // Committed: from here on this is the element's march.
+        lane.fast_steps += 1;
+        lane.mbox[lane.mpos] = rec;
+        lane.mbox_t[lane.mpos] = t0;
+        lane.mpos = (lane.mpos + 1) % MAILBOX;
+        let tol = 1e-12 * (t0.abs() + 1.0) + lane.ray.tol_abs;
+        lane.nudges += !(t >= t0 - tol) as u32;
+        let t1 = t.max(t0);
+        let sa = lane.s_in.unwrap_or(0.0);
+        lane.s_in = Some(sb);
+        sample_linear(
+            lane.dt,
+            t0,
+            t1,
+            sa,
+            sb,
+            prm,
+            &mut lane.acc,
+            &mut lane.k_next,
+        );
+        lane.t0 = t1;
+        if lane.acc.opacity() >= prm.early_termination {
+            lane.done = true;
+            return Some(false);
+        }
+        // The neighbour across face f.
+        let ts = &lane.tet;
+        let nb = self.conn.neighbors[self.conn.base[0] + ts.i as usize * 4 + f];
+        if nb == FACE_NONE {
+            lane.done = true;
+            return Some(false);
+        }
+        let fv = [ts.ids[tri[0] & 3], ts.ids[tri[1] & 3], ts.ids[tri[2] & 3]];
+        let ni = (nb >> 2) as usize;
+        if nb & 3 != ElemType::Tet as u32 {
+            // Into another type: the general path from here.
+            lane.bufs[lane.cur] = ts.elem(lane.ray.tol_abs);
+            lane.tet_on = false;
+            return Some(self.lane_advance(lane, f));
+        }
+        let next = self.compact.tets.get(ni).and_then(|tet| {
+            let order = self.compact.order[0].get(ni).copied().unwrap_or(0);
+            tet_ids_src(
+                tet.vx,
+                order,
+                fv,
+                [tri[0] as u8, tri[1] as u8, tri[2] as u8],
+            )
+        });
+        let Some((v, src)) = next else {
+            lane.lost = true;
+            lane.done = true;
+            return Some(false);
+        };
+        let kd = ((src[1] == FRESH) as usize)
+            | (((src[2] == FRESH) as usize) << 1)
+            | ((src[3] == FRESH) as usize * 3);
+        const OPPOSITE: [usize; 4] = [1, 2, 0, 3];
+        let mut nq = [[0.0; 4]; 4];
+        for k in 0..4 {
+            nq[k] = ts.q[src[k] as usize & 3];
+        }
+        let id = v[kd] as usize;
+        let pf = lane.ray.project(self.positions[id]);
+        nq[kd] = [pf[0], pf[1], pf[2], self.scalar[id]];
+        lane.tet = TetFast {
+            q: nq,
+            ids: v,
+            i: ni as u32,
+        };
+        lane.st = ElemState {
+            rec: nb,
+            ids: [v[0], v[1], v[2], v[3], 0, 0, 0, 0],
+        };
+        lane.entry = OPPOSITE[kd];
+        Some(true)
+    }
+
+    /// The end of a lane step: on to the neighbour across face `f` of the current element.
+    #[inline(always)]
+    fn lane_advance(&self, lane: &mut MarchLane, f: usize) -> bool {
+        let e = &lane.bufs[lane.cur];
+        match self.step_src(e, f) {
+            Ok(Some((next, nf, src))) => {
+                if lane.dt > 0.0 && src[0] != NO_SRC {
+                    // A tet next, in `volume` mode with a point field: the fast path's state.
+                    let mut q = [[0.0; 4]; 4];
+                    for k in 0..4 {
+                        let id = next.ids[k] as usize;
+                        let j = src[k] as usize & 7;
+                        let pk = if src[k] == FRESH {
+                            lane.ray.project(self.positions[id])
+                        } else {
+                            e.p[j]
+                        };
+                        let sk = if src[k] != FRESH && e.has_sv {
+                            e.sv[j & 3]
+                        } else {
+                            self.scalar[id]
+                        };
+                        q[k] = [pk[0], pk[1], pk[2], sk];
+                    }
+                    lane.tet = TetFast {
+                        q,
+                        ids: [next.ids[0], next.ids[1], next.ids[2], next.ids[3]],
+                        i: next.rec >> 2,
+                    };
+                    lane.tet_on = true;
+                }
                 lane.st = next;
                 lane.entry = nf;
+                lane.src = src;
                 lane.cur ^= 1;
                 lane.have_prev = true;
                 true
@@ -1252,6 +1556,7 @@ impl<'a> MarchCluster<'a> {
         prm: &MarchParams,
         acc: &mut Accum,
         value: &mut f64,
+        k_next: &mut f64,
     ) {
         let n = e.n;
         let gather = || {
@@ -1265,12 +1570,20 @@ impl<'a> MarchCluster<'a> {
             Mode::ElementCount => *value += 1.0,
             Mode::PathLength => *value += t1 - t0,
             Mode::Volume { dt } => {
-                let alpha_exp = dt / prm.tf.unit_distance;
-                // Samples with t0 <= k·dt < t1 belong to this element; k = 1, 2, … (none at the eye).
-                let mut k = ceil_exact(t0 / dt).max(1.0);
+                // Samples with t0 <= k·dt < t1 belong to this element; k = 1, 2, … (none at the
+                // eye). The first element of a segment finds its k by `ceil`; each later one
+                // starts where the one before stopped (its t0 is that element's t1), so every
+                // sample of the segment is taken exactly once.
+                let mut k = if k_next.is_nan() {
+                    ceil_exact(t0 / dt).max(1.0)
+                } else {
+                    *k_next
+                };
                 if k * dt >= t1 {
+                    *k_next = k;
                     return;
                 }
+                let alpha_exp = dt / prm.tf.unit_distance;
                 // In a tet a point field is linear, so along the chord it is linear in t
                 // between the values at the chord's ends (`ends`).
                 let pw = if ends.is_none() {
@@ -1291,14 +1604,16 @@ impl<'a> MarchCluster<'a> {
                         None => self.scalar_at(e, ray.at(ts), &pw[..n]),
                     };
                     let (c, a) = prm.tf.eval(s);
+                    k += 1.0;
                     if a > 0.0 {
                         acc.add(c, 1.0 - (1.0 - a).powf(alpha_exp));
                         if acc.opacity() >= prm.early_termination {
+                            *k_next = k;
                             return;
                         }
                     }
-                    k += 1.0;
                 }
+                *k_next = k;
             }
             Mode::Exact => {
                 // Tets: s is linear along the chord. Other types: the chord is cut into 4 pieces
@@ -1327,11 +1642,78 @@ impl<'a> MarchCluster<'a> {
     }
 }
 
+/// `volume` samples k·dt in [t0, t1) of a chord along which the field is linear from `sa` to
+/// `sb` (a tet with a point field): what [`MarchCluster::integrate`] does with `ends`, bitwise.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn sample_linear(
+    dt: f64,
+    t0: f64,
+    t1: f64,
+    sa: f64,
+    sb: f64,
+    prm: &MarchParams,
+    acc: &mut Accum,
+    k_next: &mut f64,
+) {
+    let k = if k_next.is_nan() {
+        ceil_exact(t0 / dt).max(1.0)
+    } else {
+        *k_next
+    };
+    if k * dt >= t1 {
+        *k_next = k;
+        return;
+    }
+    sample_linear_slow(dt, t0, t1, sa, sb, prm, acc, k_next, k);
+}
+
+/// The sampling loop of [`sample_linear`] (out of line: most elements hold no sample).
+#[allow(clippy::too_many_arguments)]
+#[inline(never)]
+fn sample_linear_slow(
+    dt: f64,
+    t0: f64,
+    t1: f64,
+    sa: f64,
+    sb: f64,
+    prm: &MarchParams,
+    acc: &mut Accum,
+    k_next: &mut f64,
+    mut k: f64,
+) {
+    let alpha_exp = dt / prm.tf.unit_distance;
+    while k * dt < t1 {
+        let ts = k * dt;
+        let s = if t1 > t0 {
+            sa + (sb - sa) * ((ts - t0) / (t1 - t0))
+        } else {
+            sa
+        };
+        let (c, a) = prm.tf.eval(s);
+        k += 1.0;
+        if a > 0.0 {
+            acc.add(c, 1.0 - (1.0 - a).powf(alpha_exp));
+            if acc.opacity() >= prm.early_termination {
+                *k_next = k;
+                return;
+            }
+        }
+    }
+    *k_next = k;
+}
+
+/// A tet's faces as slot triangles (`ElemType::Tet.faces()`, counter-clockwise from outside).
+const TET_TRI: [[usize; 3]; 4] = [[0, 1, 3], [1, 2, 3], [2, 0, 3], [0, 2, 1]];
+/// Their barycentric weights (E(b,c), E(c,a), E(a,b)) as indices into
+/// `[e01, e02, e03, e12, e13, e23, −e01, …, −e23]` ([`MarchCluster::exit_tet`]).
+const TET_W: [[u8; 3]; 4] = [[4, 8, 0], [5, 10, 3], [2, 11, 7], [9, 6, 1]];
+
 /// An exit triangle's t from its positive weights, clamped to its depth range: bitwise what
 /// [`MarchCluster::exit_tri`] computes.
 #[inline(always)]
 fn tet_face_t(p: &[[f64; 3]; 8], tri: [usize; 3], w: [f64; 3], ws: f64) -> f64 {
-    let (za, zb, zc) = (p[tri[0]][2], p[tri[1]][2], p[tri[2]][2]);
+    let (za, zb, zc) = (p[tri[0] & 7][2], p[tri[1] & 7][2], p[tri[2] & 7][2]);
     ((w[0] * za + w[1] * zb + w[2] * zc) / ws)
         .max(za.min(zb).min(zc))
         .min(za.max(zb).max(zc))
@@ -1458,6 +1840,46 @@ fn tet_ids(vx: u32, order: u8, f: [u32; 3]) -> Option<[u32; 4]> {
     ])
 }
 
+/// Source tag of the vertex of a tet neighbour that is not on the shared face ([`tet_ids_src`]).
+const FRESH: u8 = 8;
+/// No source map (the neighbour is not a tet).
+const NO_SRC: u8 = 0xff;
+
+/// [`tet_ids`] with, per slot, where its id comes from: the entry face's ids `f` come with the
+/// slots `fs` they hold in the element before, the fourth id with [`FRESH`]. Returns the ids in
+/// VTK order and the source of each slot. No sort: each id's rank among the four (six
+/// comparisons; the ids are distinct) says which slot the order tag's permutation puts it in;
+/// the slots are filled by selects on `id << 8 | tag` keys (a scatter through memory stalls the
+/// reload of the four slots as one vector).
+#[inline(always)]
+fn tet_ids_src(vx: u32, order: u8, f: [u32; 3], fs: [u8; 3]) -> Option<([u32; 4], [u8; 4])> {
+    let [a, b, c] = f;
+    let d = vx ^ a ^ b ^ c;
+    if (a == b) | (a == c) | (a == d) | (b == c) | (b == d) | (c == d) || order >= 24 {
+        return None;
+    }
+    let (ab, ac, ad) = ((a > b) as u8, (a > c) as u8, (a > d) as u8);
+    let (bc, bd, cd) = ((b > c) as u8, (b > d) as u8, (c > d) as u8);
+    let ra = ab + ac + ad;
+    let rb = (1 - ab) + bc + bd;
+    let rc = (1 - ac) + (1 - bc) + cd;
+    let perm = shellmarch_compact::TET_PERMS[order as usize];
+    let key = |id: u32, tag: u8| (id as u64) << 8 | tag as u64;
+    let (ka, kb, kc, kd) = (key(a, fs[0]), key(b, fs[1]), key(c, fs[2]), key(d, FRESH));
+    let pick = |r: u8| {
+        let mut x = kd;
+        x = if ra == r { ka } else { x };
+        x = if rb == r { kb } else { x };
+        if rc == r {
+            kc
+        } else {
+            x
+        }
+    };
+    let k4 = [pick(perm[0]), pick(perm[1]), pick(perm[2]), pick(perm[3])];
+    Some((k4.map(|x| (x >> 8) as u32), k4.map(|x| x as u8)))
+}
+
 /// Splits a quad face given by element slots with the shared diagonal rule, in slot space.
 #[inline]
 fn split_slots(s: [usize; 4], ids: &[u32; 8], gid: &[u64]) -> [[usize; 3]; 2] {
@@ -1561,6 +1983,22 @@ mod tests {
             let rec = shellmarch_compact::Tet { vx };
             let want = shellmarch_compact::reconstruct_tet(&rec, order, &f);
             assert_eq!(tet_ids(vx, order, f), want, "{v:?} {vx} {order} {f:?}");
+            // The tagged variant: the same ids, and each slot's tag is its id's source.
+            let got = tet_ids_src(vx, order, f, [5, 6, 7]);
+            assert_eq!(got.map(|g| g.0), want, "{v:?} {vx} {order} {f:?}");
+            if let (Some((ids, src)), Some(_)) = (got, want) {
+                let d = vx ^ f[0] ^ f[1] ^ f[2];
+                for k in 0..4 {
+                    let expect = match (0..3).find(|&j| f[j] == ids[k]) {
+                        Some(j) => 5 + j as u8,
+                        None => {
+                            assert_eq!(ids[k], d);
+                            FRESH
+                        }
+                    };
+                    assert_eq!(src[k], expect, "{v:?} {vx} {order} {f:?} slot {k}");
+                }
+            }
             some += want.is_some() as u32;
         }
         assert!(some > 1000, "the test must exercise the Some case ({some})");

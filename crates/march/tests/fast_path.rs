@@ -1,0 +1,218 @@
+//! The tet fast path of `lane_step` (volume mode, point field) computes bitwise what the general
+//! path computes, and lanes advanced in any interleaving give the bits of a lone march: on
+//! landers (all four types) and on every hard case, many rays per shell face.
+
+use shellmarch_generate::{hard_case, lander, LanderParams, Partition, HARD_CASES};
+use shellmarch_march::compact::{compact, Compacted};
+use shellmarch_march::{
+    crossing, Crossing, MarchCluster, MarchLane, MarchParams, Mode, RayFrame, SegmentResult,
+    TransferFunction,
+};
+use shellmarch_mesh::{Association, Cluster};
+use shellmarch_topology::Topology;
+
+struct Case {
+    name: String,
+    c: Cluster,
+    topo: Topology,
+    compact: Compacted,
+    scalar: Vec<f64>,
+}
+
+fn cases() -> Vec<Case> {
+    let mut clusters = Vec::new();
+    let m = lander(&LanderParams {
+        elements: 6000,
+        clusters: 2,
+        partition: Partition::Graph,
+        seed: 5,
+    })
+    .expect("lander");
+    for (ci, c) in m.clusters.into_iter().enumerate() {
+        clusters.push((format!("lander cluster {ci}"), c));
+    }
+    for &h in HARD_CASES {
+        for (ci, c) in hard_case(h)
+            .expect("hard case")
+            .clusters
+            .into_iter()
+            .enumerate()
+        {
+            clusters.push((format!("{h} cluster {ci}"), c));
+        }
+    }
+    clusters
+        .into_iter()
+        .filter_map(|(name, c)| {
+            let topo = shellmarch_topology::build(&c).ok()?;
+            let compact = compact(&c.elements);
+            // A smooth field with some structure (so samples and exits differ everywhere).
+            let scalar = c
+                .positions
+                .iter()
+                .map(|p| (0.7 * p[0] + 0.3 * p[1] - 0.2 * p[2]).sin() * 0.5 + 0.5)
+                .collect();
+            Some(Case {
+                name,
+                c,
+                topo,
+                compact,
+                scalar,
+            })
+        })
+        .collect()
+}
+
+fn params(dt: f64) -> MarchParams {
+    MarchParams {
+        mode: Mode::Volume { dt },
+        tf: TransferFunction {
+            range: [0.0, 1.0],
+            points: vec![
+                [0.0, 0.1, 0.2, 0.9, 0.0],
+                [0.3, 0.1, 0.3, 0.9, 0.2],
+                [0.6, 0.9, 0.9, 0.9, 0.05],
+                [1.0, 0.8, 0.05, 0.02, 0.6],
+            ],
+            unit_distance: 0.5,
+        },
+        early_termination: 0.99,
+        max_steps: 100_000,
+    }
+}
+
+/// Lanes for rays into the shell triangles (several directions each), with their entries.
+fn lanes(c: &Case, mc: &MarchCluster, prm: &MarchParams) -> Vec<MarchLane> {
+    let n = c.topo.shell.tris.len();
+    let stride = n.div_ceil(400).max(1);
+    let mut out = Vec::new();
+    for j in (0..n).step_by(stride) {
+        let p = c.topo.shell.tris[j].v.map(|v| c.c.positions[v as usize]);
+        let g = c.topo.shell.tris[j].v.map(|v| c.c.global_ids[v as usize]);
+        let q = [0, 1, 2].map(|m| (p[0][m] + p[1][m] + p[2][m]) / 3.0);
+        let e1 = [0, 1, 2].map(|m| p[1][m] - p[0][m]);
+        let e2 = [0, 1, 2].map(|m| p[2][m] - p[0][m]);
+        let nn = [
+            e1[1] * e2[2] - e1[2] * e2[1],
+            e1[2] * e2[0] - e1[0] * e2[2],
+            e1[0] * e2[1] - e1[1] * e2[0],
+        ];
+        let l = (nn[0] * nn[0] + nn[1] * nn[1] + nn[2] * nn[2]).sqrt();
+        if l.is_nan() || l <= 0.0 {
+            continue;
+        }
+        for tilt in [[0.013, 0.007, -0.011], [-0.2, 0.3, 0.1], [0.35, -0.1, 0.25]] {
+            let d = [0, 1, 2].map(|m| -nn[m] / l + tilt[m]);
+            let o = [0, 1, 2].map(|m| q[m] - 3.0 * d[m]);
+            let ray = RayFrame::new(o, d);
+            if let Some((t_in, Crossing::Entry)) = crossing(&ray, p, g) {
+                if let Some(l) = mc.lane_shell(&ray, j, t_in, prm) {
+                    out.push(l);
+                }
+            }
+        }
+    }
+    out
+}
+
+fn run(mc: &MarchCluster, prm: &MarchParams, mut l: MarchLane) -> (SegmentResult, u32) {
+    while mc.lane_step(&mut l, prm, &mut |_| {}) {}
+    (mc.lane_result(&l, prm), l.fast_steps())
+}
+
+fn bits(r: &SegmentResult) -> ([u64; 4], u64, u32, bool, u32, u32) {
+    (
+        r.rgba.map(f64::to_bits),
+        r.t_out.to_bits(),
+        r.steps,
+        r.lost,
+        r.nudges,
+        r.recovered,
+    )
+}
+
+#[test]
+fn fast_path_gives_the_general_paths_bits() {
+    let (mut fast, mut total, mut segs) = (0u64, 0u64, 0usize);
+    for c in cases() {
+        let mc = MarchCluster::new(
+            &c.c.positions,
+            &c.c.global_ids,
+            &c.compact,
+            &c.topo.conn,
+            &c.topo.shell,
+            &c.scalar,
+            Association::Point,
+        );
+        let ext =
+            c.c.bounds()
+                .map_or(1.0, |b| (b[3] - b[0]).max(b[4] - b[1]).max(b[5] - b[2]));
+        for dt in [ext / 7.0, ext / 300.0] {
+            let prm = params(dt);
+            for l in lanes(&c, &mc, &prm) {
+                let (a, nf) = run(&mc, &prm, l.clone());
+                let (b, ng) = run(&mc, &prm, l.general_only());
+                assert_eq!(bits(&a), bits(&b), "{}: fast vs general path", c.name);
+                assert_eq!(ng, 0);
+                fast += nf as u64;
+                total += a.steps as u64;
+                segs += 1;
+            }
+        }
+    }
+    eprintln!("{segs} segments, {total} element steps, {fast} on the fast path");
+    assert!(segs > 1000, "too few segments ({segs})");
+    // The fast path must actually carry the tet marches, or this test proves nothing.
+    assert!(
+        fast * 2 > total,
+        "fast path took only {fast} of {total} steps"
+    );
+}
+
+#[test]
+fn interleaved_lanes_give_a_lone_marchs_bits() {
+    for c in cases().into_iter().take(3) {
+        let mc = MarchCluster::new(
+            &c.c.positions,
+            &c.c.global_ids,
+            &c.compact,
+            &c.topo.conn,
+            &c.topo.shell,
+            &c.scalar,
+            Association::Point,
+        );
+        let prm = params(0.05);
+        let all = lanes(&c, &mc, &prm);
+        let alone: Vec<_> = all
+            .iter()
+            .map(|l| bits(&run(&mc, &prm, l.clone()).0))
+            .collect();
+        for width in [2usize, 3, 8] {
+            let mut live: Vec<(usize, MarchLane)> = Vec::new();
+            let mut next = 0;
+            let mut got = vec![None; all.len()];
+            // Round-robin over `width` slots, refilled as lanes finish.
+            loop {
+                while live.len() < width && next < all.len() {
+                    live.push((next, all[next].clone()));
+                    next += 1;
+                }
+                if live.is_empty() {
+                    break;
+                }
+                let mut k = 0;
+                while k < live.len() {
+                    if mc.lane_step(&mut live[k].1, &prm, &mut |_| {}) {
+                        k += 1;
+                    } else {
+                        let (i, l) = live.swap_remove(k);
+                        got[i] = Some(bits(&mc.lane_result(&l, &prm)));
+                    }
+                }
+            }
+            for (i, g) in got.iter().enumerate() {
+                assert_eq!(g.as_ref(), Some(&alone[i]), "{}: width {width}", c.name);
+            }
+        }
+    }
+}
