@@ -5,18 +5,13 @@
 // [t_prev - eps, t_exit - eps) by tracing BACK from just past the exit toward the eye, again
 // culling front faces (only entry faces remain), bounded by the previous exit or the eye.
 //
-// The hardware triangle test does not follow shellmarch's tie rule, so the raygen re-decides
-// every hardware hit with the exact crossing test of traverse_bvh.wgsl (shellmarch_march::crossing
-// in f32 with global-id ranks), on the hit triangle and its three edge neighbours (a ray through a
-// shell edge is owned by exactly one of the two triangles); a neighbour's crossing counts only
-// within slack of the hit's own t (a sliver neighbour can be crossed far beyond the hit, past
-// nearer crossings not reported yet: the interleaved lander of tests/path_length_offset.rs lost
-// a segment that way), then on the triangles around its vertices (fan walks through the same
-// table). A hit whose triangles the exact test all reject is skipped when its plane t is outside
-// the wanted range (e.g. the previous exit found again), and accepted as is otherwise: counts then
-// follow the hardware, rec/face may differ from the compute walk. A failed entry search also tries
-// the fans of the previous exit face (a fold of the shell at a grazed edge, where the hardware
-// sees the ray on the culled face's side).
+// The hardware triangle test does not follow shellmarch's tie rule, so the raygen only takes
+// each hardware hit as a hint: the exact walk of traverse_bvh.wgsl (copied here as exact_walk,
+// over the same flat BVH, bound at binding 2) confirms it over the window between the search's
+// start and the hit plus slack; a hit with no exact crossing there is skipped. A failed entry
+// search runs the exact walk over the whole window (a fold of the shell at a grazed edge, where
+// the hardware sees the ray on the culled face's side). The RT pipeline therefore returns the
+// compute walk's segments; the hardware prunes the exact walk to short windows.
 //
 // Two passes as the walk: count_rg writes counts[pixel * n_clusters + cluster] (+ total[0]);
 // the host scans; write_rg stores the segments at the offsets, in increasing t. total[1] counts
@@ -41,9 +36,16 @@ enable primitive_index;
 
 @group(0) @binding(0) var tlas: acceleration_structure;
 @group(0) @binding(1) var<storage, read> tris: array<BvhTri>;
-// Per triangle (leaf order = BLAS primitive order) the triangles across edges v0v1, v1v2, v2v0
-// (0xffffffff: none), and a pad.
-@group(0) @binding(2) var<storage, read> nbrs: array<u32>;
+// The cluster's flat shell BVH (the compute walk's, crates/shell-bvh/src/gpu.rs), for the exact
+// walk that confirms each hardware hit.
+@group(0) @binding(2) var<storage, read> nodes: array<BvhNode>;
+
+struct BvhNode {
+    lo: vec3<f32>,
+    count: u32,
+    hi: vec3<f32>,
+    first: u32,
+}
 @group(0) @binding(3) var<storage, read> dirs: array<f32>;
 @group(0) @binding(4) var<storage, read_write> counts: array<u32>;
 @group(0) @binding(5) var<storage, read_write> segments: array<Segment>;
@@ -188,70 +190,117 @@ struct Best {
     shell: u32,
 }
 
-// Whether an exact crossing (t, kind) of triangle k improves `best` in `mode` (EXIT: nearest with
-// t > t_lo; ENTRY: farthest with t_lo <= t < t_hi; ties to the smaller shell index).
-fn better(best: Best, t: f32, shell: u32, mode: u32, t_lo: f32, t_hi: f32) -> bool {
-    if mode == KIND_EXIT {
-        return t > t_lo && (t < best.t || (t == best.t && shell < best.shell));
+// Slab test against a padded box (traverse_bvh.wgsl's `slab`).
+fn slab(r: Ray, n: BvhNode, lo: f32, hi: f32) -> f32 {
+    let t0 = (n.lo - vec3<f32>(tp.ray_pad) - r.o) * r.inv;
+    let t1 = (n.hi + vec3<f32>(tp.ray_pad) - r.o) * r.inv;
+    let tn = min(t0, t1);
+    let tf = max(t0, t1);
+    let a = max(tn.x, max(tn.y, tn.z));
+    let b = min(tf.x, min(tf.y, tf.z));
+    if b >= a && b >= lo && a <= hi {
+        return a;
     }
-    return t >= t_lo && t < t_hi && (t > best.t || (t == best.t && shell < best.shell));
+    return INF;
 }
 
-// Exact crossings (kind `mode`, within slack of hw_t, improving `best_in`) of the triangles around
-// each vertex of triangle x, walked both ways through the edge-neighbour table (16 steps each):
-// the owner of a ray through a shell vertex need not share an edge with the hardware's hit, and a
-// ray-tracing hit reports one triangle per point (skipping past it skips its vertex fan too).
-fn fan_search(r: Ray, x: u32, mode: u32, t_lo: f32, t_hi: f32, hw_t: f32, best_in: Best) -> Best {
-    var best = best_in;
-    let tx = tris[x];
-    var gx = array<u32, 3>(tx.g0, tx.g1, tx.g2);
-    for (var walk = 0u; walk < 6u; walk++) {
-        let vi = walk % 3u;
-        let v = gx[vi];
-        // Edge vi = (g[vi], g[vi+1]) and edge vi+2 = (g[vi+2], g[vi]) both contain v.
-        var out_edge = vi;
-        if walk >= 3u {
-            out_edge = (vi + 2u) % 3u;
+// The exact walk of traverse_bvh.wgsl (`walk`; keep the two in step), with the EXIT mode also
+// bounded by t_hi: EXIT, the nearest exit crossing with t_lo < t <= t_hi; ENTRY, the farthest
+// entry crossing with t_lo <= t < t_hi. Ties go to the smaller shell index.
+fn exact_walk(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
+    var best = Best(INF, NONE, NONE);
+    if mode == KIND_ENTRY {
+        best.t = -INF;
+    }
+    if tp.node_count == 0u {
+        return best;
+    }
+    var stack_node: array<u32, 64>;
+    var stack_t: array<f32, 64>;
+    var sp = 0u;
+    let box_lo = t_lo - slack(t_lo);
+    let root = slab(r, nodes[0], box_lo, t_hi + slack(t_hi));
+    if root < INF {
+        stack_node[0] = 0u;
+        stack_t[0] = root;
+        sp = 1u;
+    }
+    for (var it = 0u; it < tp.node_count; it++) {
+        if sp == 0u {
+            break;
         }
-        var cur = x;
-        for (var step = 0u; step < 16u; step++) {
-            let nb = nbrs[4u * cur + out_edge];
-            if nb >= tp.tri_count || nb == x {
-                break;
-            }
-            let tn = tris[nb];
-            let c = crossing(r, tn);
-            if c.kind == mode && abs(c.t - hw_t) <= slack(hw_t) && better(best, c.t, tn.shell, mode, t_lo, t_hi) {
-                best = Best(c.t, nb, tn.shell);
-            }
-            let tc = tris[cur];
-            var gc = array<u32, 3>(tc.g0, tc.g1, tc.g2);
-            // The far end of the edge just crossed, then nb's other edge at v.
-            var w = gc[out_edge];
-            if w == v {
-                w = gc[(out_edge + 1u) % 3u];
-            }
-            var gn = array<u32, 3>(tn.g0, tn.g1, tn.g2);
-            var next_edge = 3u;
-            for (var j = 0u; j < 3u; j++) {
-                let a = gn[j];
-                let b = gn[(j + 1u) % 3u];
-                if (a == v || b == v) && a != w && b != w {
-                    next_edge = j;
+        sp -= 1u;
+        let ni = stack_node[sp];
+        var hi = t_hi;
+        var lo = box_lo;
+        if mode == KIND_EXIT {
+            hi = min(best.t, t_hi);
+        } else if best.tri != NONE {
+            lo = best.t - slack(best.t);
+        }
+        let hi_pad = hi + slack(hi);
+        if stack_t[sp] > hi_pad {
+            continue;
+        }
+        let n = nodes[ni];
+        if n.count > 0u {
+            let end = min(n.first + n.count, tp.tri_count);
+            for (var k = n.first; k < end; k++) {
+                let tri = tris[k];
+                let c = crossing(r, tri);
+                if c.kind != mode {
+                    continue;
+                }
+                if mode == KIND_EXIT {
+                    if c.t > t_lo && c.t <= t_hi && (c.t < best.t || (c.t == best.t && tri.shell < best.shell)) {
+                        best = Best(c.t, k, tri.shell);
+                    }
+                } else {
+                    if c.t >= t_lo && c.t < t_hi && (c.t > best.t || (c.t == best.t && tri.shell < best.shell)) {
+                        best = Best(c.t, k, tri.shell);
+                    }
                 }
             }
-            if next_edge == 3u {
-                break;
-            }
-            cur = nb;
-            out_edge = next_edge;
+            continue;
+        }
+        let l = n.first;
+        let tl = slab(r, nodes[l], lo, hi_pad);
+        let tr = slab(r, nodes[l + 1u], lo, hi_pad);
+        var first = l;
+        var tfirst = tl;
+        var second = l + 1u;
+        var tsecond = tr;
+        let swap = select((tl < tr), (tl > tr), mode == KIND_ENTRY);
+        if swap {
+            first = l + 1u;
+            tfirst = tr;
+            second = l;
+            tsecond = tl;
+        }
+        if tfirst < INF && sp < 64u {
+            stack_node[sp] = first;
+            stack_t[sp] = tfirst;
+            sp += 1u;
+        }
+        if tsecond < INF && sp < 64u {
+            stack_node[sp] = second;
+            stack_t[sp] = tsecond;
+            sp += 1u;
         }
     }
     return best;
 }
 
 // EXIT mode: the nearest exit crossing with t > t_lo, tracing forward from the eye. ENTRY mode:
-// the farthest entry crossing in [t_lo, t_hi), tracing back from just past t_hi.
+// the farthest entry crossing in [t_lo, t_hi), tracing back from just past t_hi. The hardware
+// only says where to look: each hit at hw_t is confirmed by the exact walk over the window
+// between the search's start and the hit (plus slack): (t_lo, hw_t + slack] for exits,
+// [hw_t − slack, t_hi) for entries, so every exact crossing the hit could stand for — whichever
+// triangle owns it under the tie rule, however far from the hit triangle in the shell — is
+// found. A hit with no exact crossing in its window (the previous exit found again, a graze the
+// exact test rejects) is skipped. (Before, the hit was re-decided on its edge neighbours and
+// vertex fans only and accepted at its plane t when none owned it: on the 10 M lander that lost
+// whole segments and cut others short, on lavapipe as on the H100.)
 fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
     var best = Best(INF, NONE, NONE);
     var o = r.o;
@@ -268,21 +317,11 @@ fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
         // Bounded by the previous exit (less the slack) or by the eye.
         tmax = t_o - max(t_lo - slack(t_lo), 0.0);
     }
-    // The guard below which a hardware-only exit counts as the previous exit found again.
-    let guard = 2.5e-7 * max(abs(t_lo), 1.0);
     var last_prim = NONE;
     var gave_up = true;
     // Traces cull front faces, unless OPT_UNCULL (experimental, for A/B runs: no culling, the
-    // exact test decides the kind, in case the hardware's facing of a grazing triangle disagrees
-    // with it; other-kind hits are skipped, two entries in a row count as a missed exit).
+    // exact walk decides the kind).
     let cull = (tp.pad0 & OPT_UNCULL) == 0u;
-    var other_mode = KIND_EXIT;
-    if mode == KIND_EXIT {
-        other_mode = KIND_ENTRY;
-    }
-    // Exact entries met by an exit search after the previous exit (2: an exit was missed).
-    var entries = 0u;
-    var entry_t = 0.0;
     for (var it = 0u; it < tp.max_iters; it++) {
         if tmin > tmax {
             gave_up = false;
@@ -311,79 +350,18 @@ fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
             }
         }
         last_prim = h.prim;
-        // The hardware hit's ray parameter along r: the edge neighbours only decide who owns
-        // THIS crossing, so their exact crossings count only near it (a sliver neighbour may be
-        // crossed much farther on, past crossings the hardware has not reported yet).
         var hw_t = h.t;
         if mode == KIND_ENTRY {
             hw_t = t_o - h.t;
         }
-        var other = false;
-        var other_t = 0.0;
-        for (var j = 0u; j < 4u; j++) {
-            var k = h.prim;
-            if j > 0u {
-                k = nbrs[4u * h.prim + j - 1u];
-                if k >= tp.tri_count {
-                    continue;
-                }
-            }
-            let tri = tris[k];
-            let c = crossing(r, tri);
-            if c.kind == mode && abs(c.t - hw_t) <= slack(hw_t) && better(best, c.t, tri.shell, mode, t_lo, t_hi) {
-                best = Best(c.t, k, tri.shell);
-            }
-            if c.kind == other_mode && abs(c.t - hw_t) <= slack(hw_t) {
-                other = true;
-                other_t = c.t;
-            }
-        }
-        if best.tri != NONE {
-            gave_up = false;
-            break;
-        }
-        if other && !cull {
-            // A crossing of the other kind (the entry before the wanted exit, the exit the entry
-            // search starts from): skip it.
-            diag(DIAG_OTHER_KIND);
-            // Distinct entries only (one crossing can be reported through two triangles).
-            if mode == KIND_EXIT && other_t > t_lo + guard && (entries == 0u || other_t > entry_t + slack(entry_t)) {
-                entries += 1u;
-                entry_t = other_t;
-                if entries == 2u {
-                    diag(DIAG_MISSED_EXIT);
-                }
-            }
-            tmin = next_up(h.t);
-            continue;
-        }
-        // No exact owner among the hit and its edge neighbours. If its plane lies in the range
-        // (not the previous exit found again), try its vertex fans, else take the hit as is;
-        // otherwise skip it.
-        let tri = tris[h.prim];
-        let pt = plane_t(r, tri);
-        var in_range = pt >= t_lo && pt < t_hi;
+        var b: Best;
         if mode == KIND_EXIT {
-            in_range = pt > t_lo + guard;
+            b = exact_walk(r, KIND_EXIT, t_lo, hw_t + slack(hw_t));
+        } else {
+            b = exact_walk(r, KIND_ENTRY, max(t_lo, hw_t - slack(hw_t)), t_hi);
         }
-        // Uncull traces: a front-facing hit (0xFE; an entry face for the forward ray, an exit face
-        // for the backward one) with no exact owner is what the culled trace never reported.
-        if in_range && !cull && h.kind != 0xFFu {
-            best = fan_search(r, h.prim, mode, t_lo, t_hi, hw_t, best);
-            if best.tri != NONE {
-                gave_up = false;
-                break;
-            }
-            in_range = false;
-        }
-        if in_range {
-            best = fan_search(r, h.prim, mode, t_lo, t_hi, hw_t, best);
-            if best.tri == NONE {
-                // No owner found: the hardware's hit stands (skipping it could skip a real
-                // crossing whose owner the neighbour table cannot reach).
-                best = Best(pt, h.prim, tri.shell);
-                diag(DIAG_AS_IS);
-            }
+        if b.tri != NONE {
+            best = b;
             gave_up = false;
             break;
         }
@@ -416,8 +394,8 @@ fn trace_pixel(pixel: u32, write: bool, base: u32, room: u32) -> u32 {
         if en.tri == NONE && prev_exit != NONE {
             // The hardware can miss an entry face hinged on the previous exit face (a fold of the
             // shell at an edge the ray grazes, where it sees the ray on the culled face's side):
-            // the exact test on that exit face's edge neighbours and vertex fans, near t_prev.
-            en = fan_search(r, prev_exit, KIND_ENTRY, t_prev - eps, ex.t - eps, t_prev, Best(-INF, NONE, NONE));
+            // the exact walk over the whole window.
+            en = exact_walk(r, KIND_ENTRY, t_prev - eps, ex.t - eps);
             if en.tri != NONE {
                 diag(DIAG_FAN_RESCUE);
             }

@@ -242,6 +242,11 @@ impl GpuShell {
         &self.tris
     }
 
+    /// The flat BVH node buffer.
+    pub(crate) fn nodes(&self) -> &Buffer {
+        &self.nodes
+    }
+
     /// The acceleration structures, built on first use (build timings then, empty after).
     pub(crate) fn rt(&self, ctx: &Context) -> Result<(&RtShell, Timings), TraverseError> {
         if let Some(r) = self.rt.get() {

@@ -11,8 +11,14 @@
 //!   walk: no precision is lost to a common frame origin.
 //! - **Stages**: two ray-generation shaders (`count_rg`, `write_rg`: the exit/entry loop), one
 //!   miss, one closest hit (records `primitive_index` and the hit distance); geometry is opaque.
-//!   The raygen re-decides every hardware hit with the exact crossing test on the hit triangle
-//!   and its three edge neighbours (table built here from global-id ranks).
+//!   The raygen confirms every hardware hit with the compute walk's exact BVH walk
+//!   (`exact_walk`, over the flat layout bound at binding 2) between the search's start and the
+//!   hit plus slack, so the crossing it stands for is decided by the exact test on whichever
+//!   triangle owns it; a hit with no exact crossing there is skipped. (Until then the hit was
+//!   re-decided on its edge neighbours and vertex fans and otherwise taken at its plane t: on the
+//!   10 M-element lander that lost segments of 0.06–2.5 and cut one short by 0.8, on lavapipe
+//!   as on the H100.) The edge-neighbour table (built here from global-id ranks) is still bound
+//!   for ray queries (`traverse_rq.wgsl`).
 //! - **Passes**: count (ray tracing) → [`Scanner`] (compute) → write (ray tracing), timings
 //!   under `rt.count`, `scan.*`, `rt.write` (and `rt.build_blas` / `rt.build_tlas` once per
 //!   shell, host time).
@@ -350,6 +356,16 @@ impl RtPipelines {
         Ok((segs, timings, TraverseStats { lost: diag.lost() }))
     }
 
+    /// Binding 2: the edge-neighbour table (ray queries) or the flat BVH the RT pipeline's exact
+    /// walk reads.
+    fn table<'a>(&self, shells: &'a [GpuShell], c: usize, rt: &'a RtShell) -> &'a Buffer {
+        if self.ray_query {
+            &rt.nbrs
+        } else {
+            shells[c].nodes()
+        }
+    }
+
     /// [`RtPipelines::run`] plus the shader's diagnostic counters.
     pub(crate) fn run_diag(
         &self,
@@ -433,7 +449,16 @@ impl RtPipelines {
         let bufs: Vec<[&Buffer; 6]> = active
             .iter()
             .zip(&rts)
-            .map(|(&c, rt)| [shells[c].tris(), &rt.nbrs, &dirs, &counts, &none, &total])
+            .map(|(&c, rt)| {
+                [
+                    shells[c].tris(),
+                    self.table(shells, c, rt),
+                    &dirs,
+                    &counts,
+                    &none,
+                    &total,
+                ]
+            })
             .collect();
         let traces: Vec<Trace> = (0..active.len())
             .map(|k| Trace {
@@ -472,7 +497,16 @@ impl RtPipelines {
         let bufs: Vec<[&Buffer; 6]> = active
             .iter()
             .zip(&rts)
-            .map(|(&c, rt)| [shells[c].tris(), &rt.nbrs, &dirs, &counts, &segs, &total])
+            .map(|(&c, rt)| {
+                [
+                    shells[c].tris(),
+                    self.table(shells, c, rt),
+                    &dirs,
+                    &counts,
+                    &segs,
+                    &total,
+                ]
+            })
             .collect();
         let traces: Vec<Trace> = (0..active.len())
             .map(|k| Trace {

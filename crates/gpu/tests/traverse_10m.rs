@@ -1,0 +1,95 @@
+//! Issue 5 at scale: pixels of the 10 M-element graph lander (32 clusters, the traversal bench's
+//! `--elements 10000000 --clusters 32 --partition graph --size 1024` camera) where the
+//! ray-tracing pipeline used to lose whole segments (0.8–2.5 long) or cut one short by 0.8,
+//! on lavapipe as on the H100: hardware hits re-decided only on their edge neighbours and
+//! vertex fans and otherwise taken at their plane t. Now every hit is confirmed by the compute
+//! walk's exact BVH walk, and the RT pipeline must give the compute walk's path length on every
+//! pixel. Only a few rays are traced (lavapipe is slow); generating the mesh takes ~1 GB and a
+//! few seconds in release. GPU tests print `SKIP` without a device unless
+//! `SHELLMARCH_REQUIRE_GPU=1`.
+
+use shellmarch_generate::{lander, LanderParams, Partition};
+use shellmarch_gpu::traverse::{GpuShell, Rays, Traversal, TraverseParams, Traverser};
+use shellmarch_mesh::GpuFrame;
+use shellmarch_render::camera::Camera;
+use shellmarch_shell_bvh::ShellBvh;
+use shellmarch_vk::{Context, DeviceRequest};
+
+fn skip(test: &str, reason: &str) {
+    let msg = format!("SKIP {test}: {reason}");
+    if std::env::var("SHELLMARCH_REQUIRE_GPU").is_ok_and(|v| v == "1") {
+        panic!("{msg}, and SHELLMARCH_REQUIRE_GPU=1");
+    }
+    eprintln!("{msg}");
+}
+
+/// (pixel, what the RT pipeline did there before the fix, measured on lavapipe).
+const PIXELS: [(u32, &str); 6] = [
+    (609_697, "lost a 2.50 segment of cluster 14"),
+    (493_909, "lost a 1.09 segment of cluster 3"),
+    (573_115, "lost a 1.08 segment of cluster 9"),
+    (738_962, "lost a 0.83 segment of cluster 17"),
+    (543_578, "cut a cluster-28 segment short by 0.80"),
+    (284_318, "lost a 0.51 segment of cluster 6"),
+];
+
+#[test]
+fn rt_pipeline_equals_compute_walk_on_the_10m_lander() {
+    let test = "rt_pipeline_equals_compute_walk_on_the_10m_lander";
+    let ctx = match Context::new(&DeviceRequest::ANY) {
+        Ok(c) => c,
+        Err(e) => return skip(test, &format!("no Vulkan device: {e}")),
+    };
+    if let Some(why) = Traverser::unavailable(&ctx, Traversal::RtPipeline) {
+        return skip(test, &why);
+    }
+    let mesh = lander(&LanderParams {
+        elements: 10_000_000,
+        clusters: 32,
+        partition: Partition::Graph,
+        seed: 1,
+    })
+    .unwrap();
+    let b = mesh.bounds().unwrap();
+    let qe = GpuFrame::quantum_exp_for_extent((b[3] - b[0]).max(b[4] - b[1]).max(b[5] - b[2]));
+    let shells: Vec<GpuShell> = mesh
+        .clusters
+        .iter()
+        .map(|c| {
+            let topo = shellmarch_topology::build(c).unwrap();
+            let tris: Vec<[u32; 3]> = topo.shell.tris.iter().map(|t| t.v).collect();
+            let bvh = ShellBvh::build(&c.positions, &tris);
+            let frame = GpuFrame::for_cluster(&c.bounds().unwrap(), qe);
+            GpuShell::upload(&ctx, &bvh, c, &topo, &frame).unwrap()
+        })
+        .collect();
+    drop(mesh);
+    let cam = Camera::framing(&b, 1024, 1024);
+    let g = cam.basis();
+    let rays = Rays::from_fn(g.eye, PIXELS.len() as u32, 1, |i, _| {
+        let p = PIXELS[i as usize].0;
+        g.dir(p % 1024, p / 1024)
+    });
+    let path = |t: Traversal| {
+        let (segs, _) = Traverser::with(&ctx, t)
+            .unwrap()
+            .run(&ctx, &shells, &rays, &TraverseParams::default())
+            .unwrap();
+        let mut len = vec![0.0f64; PIXELS.len()];
+        for s in &segs {
+            len[s.pixel as usize] += (s.t_exit - s.t_in) as f64;
+        }
+        len
+    };
+    let walk = path(Traversal::ComputeBvh);
+    let rt = path(Traversal::RtPipeline);
+    for (k, (p, before)) in PIXELS.iter().enumerate() {
+        assert!(walk[k] > 1.0, "pixel {p}: the walk's path {} is implausible", walk[k]);
+        assert!(
+            (rt[k] - walk[k]).abs() <= 1e-4,
+            "pixel {p}: rt_pipeline path length {} vs compute walk {} (before the fix it {before})",
+            rt[k],
+            walk[k]
+        );
+    }
+}
