@@ -325,10 +325,10 @@ fn cpu_traverse(
                         }
                         How::Emu(w) => {
                             let (segs, st) = w[c].trace_stats(d.map(|x| x as f32));
-                            if st.holes > 0 || st.max_below_ratio > 0.25 {
+                            if st.holes > 0 || st.max_below_ratio > 0.25 || st.flips > 0 {
                                 println!(
-                                    "EMU pixel {p} cluster {c}: holes {} (closed by a slack window: {}), entries below the previous exit {}, max (t_prev − t_entry)/eps {:.3}",
-                                    st.holes, st.holes_closed_by_slack, st.below_prev, st.max_below_ratio
+                                    "EMU pixel {p} cluster {c}: holes {} (closed by a slack window: {}), entries below the previous exit {}, max (t_prev − t_entry)/eps {:.3}, flips {}",
+                                    st.holes, st.holes_closed_by_slack, st.below_prev, st.max_below_ratio, st.flips
                                 );
                             }
                             for s in segs {
@@ -1065,7 +1065,9 @@ fn main() {
                             } else {
                                 sel.binary_search(&m.pixel).ok().map(|k| k as u32)
                             };
-                            if let Some(f) = ray.and_then(|r| diag.flags.get((r * nc + m.cluster) as usize)) {
+                            if let Some(f) =
+                                ray.and_then(|r| diag.flags.get((r * nc + m.cluster) as usize))
+                            {
                                 println!(
                                     "RTDIAG pixel {} cluster {}: {}",
                                     m.pixel,

@@ -53,6 +53,11 @@ pub struct EmuStats {
     pub max_below_ratio: f32,
     /// Holes that a window down to t_prev − slack(t_prev) would have closed.
     pub holes_closed_by_slack: u32,
+    /// Entries within 1e-6·t before their exit while another entry lies between the previous
+    /// exit and them: two entries between consecutive exits, which a closed shell cannot have
+    /// (the nearer one belongs after the exit: f32 t's of a touching exit and entry in the wrong
+    /// order by more than the touch epsilon).
+    pub flips: u32,
 }
 
 /// The ray of `make_ray`.
@@ -298,6 +303,10 @@ impl<'a> Walker<'a> {
             }
             let eps = 2.5e-7 * ex_t.abs().max(1.0);
             let (en_t, en) = self.walk(&r, KIND_ENTRY, t_prev - eps, ex_t - eps);
+            if en != u32::MAX && en_t >= ex_t - 4.0 * eps {
+                let (_, back) = self.walk(&r, KIND_ENTRY, t_prev, ex_t - 4.0 * eps);
+                st.flips += (back != u32::MAX) as u32;
+            }
             if en != u32::MAX && t_prev > 0.0 && en_t < t_prev {
                 st.below_prev += 1;
                 st.max_below_ratio = st.max_below_ratio.max((t_prev - en_t) / eps);

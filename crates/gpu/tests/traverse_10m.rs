@@ -10,6 +10,7 @@
 
 use shellmarch_generate::{lander, LanderParams, Partition};
 use shellmarch_gpu::traverse::{GpuShell, Rays, Traversal, TraverseParams, Traverser};
+use shellmarch_gpu::traverse_rt::{run_with_diag, RT_MAX_SKIPS};
 use shellmarch_mesh::GpuFrame;
 use shellmarch_render::camera::Camera;
 use shellmarch_shell_bvh::ShellBvh;
@@ -71,20 +72,36 @@ fn rt_pipeline_equals_compute_walk_on_the_10m_lander() {
         g.dir(p % 1024, p / 1024)
     });
     let path = |t: Traversal| {
-        let (segs, _) = Traverser::with(&ctx, t)
+        let (segs, _, stats) = Traverser::with(&ctx, t)
             .unwrap()
-            .run(&ctx, &shells, &rays, &TraverseParams::default())
+            .run_stats(&ctx, &shells, &rays, &TraverseParams::default())
             .unwrap();
         let mut len = vec![0.0f64; PIXELS.len()];
         for s in &segs {
             len[s.pixel as usize] += (s.t_exit - s.t_in) as f64;
         }
-        len
+        (len, stats.lost)
     };
-    let walk = path(Traversal::ComputeBvh);
-    let rt = path(Traversal::RtPipeline);
+    let (walk, _) = path(Traversal::ComputeBvh);
+    let (rt, rt_lost) = path(Traversal::RtPipeline);
+    // The lost count the renderer reports is the shader's own (RtDiag::lost).
+    let (_, _, diag) = run_with_diag(
+        &ctx,
+        &shells,
+        &rays,
+        &TraverseParams::default(),
+        RT_MAX_SKIPS,
+        None,
+        false,
+    )
+    .unwrap();
+    assert_eq!(rt_lost, diag.lost(), "{}", diag.summary());
     for (k, (p, before)) in PIXELS.iter().enumerate() {
-        assert!(walk[k] > 1.0, "pixel {p}: the walk's path {} is implausible", walk[k]);
+        assert!(
+            walk[k] > 1.0,
+            "pixel {p}: the walk's path {} is implausible",
+            walk[k]
+        );
         assert!(
             (rt[k] - walk[k]).abs() <= 1e-4,
             "pixel {p}: rt_pipeline path length {} vs compute walk {} (before the fix it {before})",
