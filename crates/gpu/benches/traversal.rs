@@ -141,8 +141,8 @@ fn parse() -> Args {
                 a.cpu_variants = val().split(',').map(String::from).collect();
                 for v in &a.cpu_variants {
                     assert!(
-                        ["f32in", "emu", "emu_fma"].contains(&v.as_str()),
-                        "unknown CPU variant {v} (f32in, emu, emu_fma)"
+                        ["f32in", "emu", "emu_fma", "emu_rcp"].contains(&v.as_str()),
+                        "unknown CPU variant {v} (f32in, emu, emu_fma, emu_rcp)"
                     );
                 }
             }
@@ -943,10 +943,10 @@ fn main() {
                 cpu_traverse(&preps, &sel, &g, a.width, &How::F32In(&snapped))
             }
             emu => {
-                let fma = if emu == "emu_fma" {
-                    Fma::Contract
-                } else {
-                    Fma::None
+                let fma = match emu {
+                    "emu_fma" => Fma::Contract,
+                    "emu_rcp" => Fma::Reciprocal,
+                    _ => Fma::None,
                 };
                 let layouts: Vec<GpuBvhLayout> = preps
                     .par_iter()

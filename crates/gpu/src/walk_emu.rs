@@ -26,6 +26,9 @@ pub enum Fma {
     None,
     /// Dot products and determinants contracted into fused multiply-adds.
     Contract,
+    /// As written, but the crossing's t = n / s computed as n · (1 / s) (two roundings: Vulkan
+    /// only requires 2.5 ulp for a division, and GPUs divide through a reciprocal).
+    Reciprocal,
 }
 
 /// One segment of the emulated walk (shell indices of the entry and exit triangles).
@@ -130,7 +133,7 @@ impl<'a> Walker<'a> {
 
     fn dot(&self, q: [f32; 3], w: [f32; 3]) -> f32 {
         match self.fma {
-            Fma::None => q[0] * w[0] + q[1] * w[1] + q[2] * w[2],
+            Fma::None | Fma::Reciprocal => q[0] * w[0] + q[1] * w[1] + q[2] * w[2],
             Fma::Contract => q[2].mul_add(w[2], q[1].mul_add(w[1], q[0] * w[0])),
         }
     }
@@ -138,7 +141,7 @@ impl<'a> Walker<'a> {
     fn det(&self, a: f32, b: f32, c: f32, d: f32) -> f32 {
         // a·b − c·d
         match self.fma {
-            Fma::None => a * b - c * d,
+            Fma::None | Fma::Reciprocal => a * b - c * d,
             Fma::Contract => a.mul_add(b, -(c * d)),
         }
     }
@@ -172,10 +175,14 @@ impl<'a> Walker<'a> {
         let s = wa + wb + wc;
         let t = if s != 0.0 {
             let n = match self.fma {
-                Fma::None => wa * a[2] + wb * b[2] + wc * c[2],
+                Fma::None | Fma::Reciprocal => wa * a[2] + wb * b[2] + wc * c[2],
                 Fma::Contract => wc.mul_add(c[2], wb.mul_add(b[2], wa * a[2])),
             };
-            n / s
+            if self.fma == Fma::Reciprocal {
+                n * (1.0 / s)
+            } else {
+                n / s
+            }
         } else {
             a[2].min(b[2]).min(c[2])
         };
