@@ -1253,15 +1253,10 @@ impl<'a> MarchCluster<'a> {
     #[inline(always)]
     fn tet_step(&self, lane: &mut MarchLane, prm: &MarchParams) -> Option<bool> {
         let ts = &lane.tet;
+        let row = self.conn.base[0] + ts.i as usize * 4;
         let q = &ts.q;
         let t0 = lane.t0;
-        let ed = |a: usize, b: usize| q[a][0] * q[b][1] - q[a][1] * q[b][0];
-        let ev = [ed(0, 1), ed(0, 2), ed(0, 3), ed(1, 2), ed(1, 3), ed(2, 3)];
-        let (mut ps, mut ng) = (0u32, 0u32);
-        for (k, &x) in ev.iter().enumerate() {
-            ps |= ((x > 0.0) as u32) << k;
-            ng |= ((x < 0.0) as u32) << k;
-        }
+        let (ev, ps, ng) = tet_edges(q);
         // Face f passes when its three weights `TET_W[f]` are > 0 (bits as in `exit_tet`); an
         // exact zero sets neither bit, so `ps | ng` is not all ones.
         let m = (ps >> 4 & ng >> 2 & ps) & 1
@@ -1281,7 +1276,8 @@ impl<'a> MarchCluster<'a> {
         }
         // (An element entered with no field value carried in, e.g. from a wedge, computes it
         // by its inverse map in the general path.)
-        if (ps | ng) != 0b11_1111 || mask.count_ones() != 1 || cycle || lane.s_in.is_none() {
+        let one_face = mask != 0 && mask & (mask - 1) == 0;
+        if (ps | ng) != 0b11_1111 || !one_face || cycle || lane.s_in.is_none() {
             return None;
         }
         let f = mask.trailing_zeros() as usize & 3;
@@ -1302,9 +1298,25 @@ impl<'a> MarchCluster<'a> {
         }
         let (va, vb, vc) = (q[tri[0] & 3], q[tri[1] & 3], q[tri[2] & 3]);
         let (za, zb, zc) = (va[2], vb[2], vc[2]);
-        let t = ((w[0] * za + w[1] * zb + w[2] * zc) / ws)
-            .max(za.min(zb).min(zc))
-            .min(za.max(zb).max(zc));
+        if (za - za) + (zb - zb) + (zc - zc) != 0.0 {
+            // A non-finite depth (never on a valid mesh): the general path's NaN rules.
+            return None;
+        }
+        // `f64::min`/`max` for finite z (a NaN quotient yields the bound, as `max` does).
+        let (mn, mx) = (
+            |a: f64, b: f64| if a < b { a } else { b },
+            |a: f64, b: f64| {
+                if a > b {
+                    a
+                } else {
+                    b
+                }
+            },
+        );
+        let t = mn(
+            mx((w[0] * za + w[1] * zb + w[2] * zc) / ws, mn(mn(za, zb), zc)),
+            mx(mx(za, zb), zc),
+        );
         let sb = (w[0] * va[3] + w[1] * vb[3] + w[2] * vc[3]) / ws;
         // Committed: from here on this is the element's march.
         lane.fast_steps += 1;
@@ -1333,7 +1345,7 @@ impl<'a> MarchCluster<'a> {
         }
         // The neighbour across face f.
         let ts = &lane.tet;
-        let nb = self.conn.neighbors[self.conn.base[0] + ts.i as usize * 4 + f];
+        let nb = self.conn.neighbors[row + f];
         if nb == FACE_NONE {
             lane.done = true;
             return Some(false);
@@ -1376,6 +1388,10 @@ impl<'a> MarchCluster<'a> {
             ids: v,
             i: ni as u32,
         };
+        // Its neighbour row, needed at its exit: in cache by the time this lane comes round.
+        if let Some(r) = self.conn.neighbors.get(self.conn.base[0] + ni * 4) {
+            prefetch(r);
+        }
         lane.st = ElemState {
             rec: nb,
             ids: [v[0], v[1], v[2], v[3], 0, 0, 0, 0],
@@ -1838,6 +1854,66 @@ fn tet_ids(vx: u32, order: u8, f: [u32; 3]) -> Option<[u32; 4]> {
         s[p[2] as usize],
         s[p[3] as usize],
     ])
+}
+
+/// A tet's six edge functions `E(a, b) = a.x·b.y − a.y·b.x` for (01, 02, 03, 12, 13, 23) and
+/// their sign bits (bit k: edge k is > 0, resp. < 0; NaN and zero set neither). Each value is
+/// the same IEEE product and difference as the scalar expression, two at a time.
+#[inline(always)]
+fn tet_edges(q: &[[f64; 4]; 4]) -> ([f64; 6], u32, u32) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: SSE2 is part of the x86-64 baseline; loads are of in-bounds array elements.
+    unsafe {
+        use core::arch::x86_64::*;
+        let p0 = _mm_loadu_pd(q[0].as_ptr());
+        let p1 = _mm_loadu_pd(q[1].as_ptr());
+        let p2 = _mm_loadu_pd(q[2].as_ptr());
+        let p3 = _mm_loadu_pd(q[3].as_ptr());
+        // E(a,b) for lanes (a0,b0), (a1,b1): ax·by − ay·bx.
+        let e = |ax: __m128d, ay: __m128d, bx: __m128d, by: __m128d| {
+            _mm_sub_pd(_mm_mul_pd(ax, by), _mm_mul_pd(ay, bx))
+        };
+        let lo = |a: __m128d, b: __m128d| _mm_unpacklo_pd(a, b);
+        let hi = |a: __m128d, b: __m128d| _mm_unpackhi_pd(a, b);
+        let e0 = e(lo(p0, p0), hi(p0, p0), lo(p1, p2), hi(p1, p2)); // 01, 02
+        let e1 = e(lo(p0, p1), hi(p0, p1), lo(p3, p2), hi(p3, p2)); // 03, 12
+        let e2 = e(lo(p1, p2), hi(p1, p2), lo(p3, p3), hi(p3, p3)); // 13, 23
+        let z = _mm_setzero_pd();
+        let gt = |v: __m128d| _mm_movemask_pd(_mm_cmpgt_pd(v, z)) as u32;
+        let lt = |v: __m128d| _mm_movemask_pd(_mm_cmplt_pd(v, z)) as u32;
+        let ps = gt(e0) | gt(e1) << 2 | gt(e2) << 4;
+        let ng = lt(e0) | lt(e1) << 2 | lt(e2) << 4;
+        let mut ev = [0.0; 6];
+        _mm_storeu_pd(ev.as_mut_ptr(), e0);
+        _mm_storeu_pd(ev.as_mut_ptr().add(2), e1);
+        _mm_storeu_pd(ev.as_mut_ptr().add(4), e2);
+        (ev, ps, ng)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let ed = |a: usize, b: usize| q[a][0] * q[b][1] - q[a][1] * q[b][0];
+        let ev = [ed(0, 1), ed(0, 2), ed(0, 3), ed(1, 2), ed(1, 3), ed(2, 3)];
+        let (mut ps, mut ng) = (0u32, 0u32);
+        for (k, &x) in ev.iter().enumerate() {
+            ps |= ((x > 0.0) as u32) << k;
+            ng |= ((x < 0.0) as u32) << k;
+        }
+        (ev, ps, ng)
+    }
+}
+
+/// Asks for the cache line of `x` ahead of its use (a hint; no effect on results).
+#[inline(always)]
+fn prefetch<T>(x: &T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch never faults and reads nothing architecturally.
+    unsafe {
+        core::arch::x86_64::_mm_prefetch::<{ core::arch::x86_64::_MM_HINT_T0 }>(
+            x as *const T as *const i8,
+        );
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = x;
 }
 
 /// Source tag of the vertex of a tet neighbour that is not on the shared face ([`tet_ids_src`]).

@@ -62,90 +62,14 @@ pub fn render_fragments(
         .zip(steps.par_chunks_mut(w.max(1)))
         .chunks(TILE)
         .for_each(|mut band| {
-            let mut c = Counts::default();
-            let mut pixels = Vec::with_capacity(TILE * TILE);
-            for x0 in (0..cam.width).step_by(TILE) {
-                pixels.clear();
-                for r in 0..band.len() {
-                    for x in x0..(x0 + TILE as u32).min(cam.width) {
-                        pixels.push((r, x));
-                    }
-                }
-                let mut next = 0;
-                let mut slots: [Option<(RayJob, MarchLane)>; LANES] = Default::default();
-                loop {
-                    let mut active = false;
-                    for slot in slots.iter_mut() {
-                        if let Some((job, lane)) = slot {
-                            let mc = &marchers[job.ci];
-                            if mc.lane_step(lane, prm, &mut |_| {}) {
-                                active = true;
-                                continue;
-                            }
-                            let r = mc.lane_result(lane, prm);
-                            finish(job, r, clusters, prm, &mut band[job.r].0, &mut c);
-                            match seek(
-                                job,
-                                clusters,
-                                &marchers,
-                                gen.eye,
-                                prm,
-                                &mut band[job.r].0,
-                                &mut c,
-                            ) {
-                                Some(l) => {
-                                    *lane = l;
-                                    active = true;
-                                    continue;
-                                }
-                                None => {
-                                    band[job.r].1[job.x as usize] = job.px_steps;
-                                    *slot = None;
-                                }
-                            }
-                        }
-                        // Refill the free lane from the tile's next pixels.
-                        while next < pixels.len() {
-                            let (r, x) = pixels[next];
-                            next += 1;
-                            let d = gen.dir(x, band[r].0.y);
-                            let mut job = RayJob {
-                                x,
-                                r,
-                                ray: RayFrame::new(gen.eye, d),
-                                d,
-                                ci: 0,
-                                seg: 0,
-                                t: 0.0,
-                                tb1: 0.0,
-                                in_cluster: false,
-                                px_steps: 0,
-                                t_in: 0.0,
-                                exit_t: 0.0,
-                            };
-                            match seek(
-                                &mut job,
-                                clusters,
-                                &marchers,
-                                gen.eye,
-                                prm,
-                                &mut band[r].0,
-                                &mut c,
-                            ) {
-                                Some(l) => {
-                                    *slot = Some((job, l));
-                                    active = true;
-                                    break;
-                                }
-                                None => band[r].1[x as usize] = job.px_steps,
-                            }
-                        }
-                    }
-                    if !active {
-                        break;
-                    }
-                }
-            }
+            let job = BandJob {
+                clusters,
+                marchers: &marchers,
+                cam,
+                gen: &gen,
+                prm,
+            };
+            let c = job.run(&mut band);
             segs.fetch_add(c.seg, Ordering::Relaxed);
             lost.fetch_add(c.lost, Ordering::Relaxed);
             rec.fetch_add(c.rec, Ordering::Relaxed);
@@ -163,6 +87,113 @@ pub fn render_fragments(
         marching_s: elapsed,
     };
     (lists, FrameDiag { steps }, stats)
+}
+
+/// What one band of TILE rows needs ([`render_fragments`]).
+struct BandJob<'a, 'b> {
+    clusters: &'a [PreparedCluster],
+    marchers: &'b [MarchCluster<'a>],
+    cam: &'a Camera,
+    gen: &'a crate::camera::RayGen,
+    prm: &'a MarchParams,
+}
+
+impl BandJob<'_, '_> {
+    /// Marches one band of TILE rows in TILE × TILE tiles, LANES rays at once.
+    fn run(&self, band: &mut [(RowMut<'_>, &mut [u32])]) -> Counts {
+        self.run_any(band)
+    }
+
+    #[inline(always)]
+    fn run_any(&self, band: &mut [(RowMut<'_>, &mut [u32])]) -> Counts {
+        let (clusters, marchers, cam, gen, prm) =
+            (self.clusters, self.marchers, self.cam, self.gen, self.prm);
+        let mut c = Counts::default();
+        let mut pixels = Vec::with_capacity(TILE * TILE);
+        for x0 in (0..cam.width).step_by(TILE) {
+            pixels.clear();
+            for r in 0..band.len() {
+                for x in x0..(x0 + TILE as u32).min(cam.width) {
+                    pixels.push((r, x));
+                }
+            }
+            let mut next = 0;
+            let mut slots: [Option<(RayJob, MarchLane)>; LANES] = Default::default();
+            loop {
+                let mut active = false;
+                for slot in slots.iter_mut() {
+                    if let Some((job, lane)) = slot {
+                        let mc = &marchers[job.ci];
+                        if mc.lane_step(lane, prm, &mut |_| {}) {
+                            active = true;
+                            continue;
+                        }
+                        let r = mc.lane_result(lane, prm);
+                        finish(job, r, clusters, prm, &mut band[job.r].0, &mut c);
+                        match seek(
+                            job,
+                            clusters,
+                            &marchers,
+                            gen.eye,
+                            prm,
+                            &mut band[job.r].0,
+                            &mut c,
+                        ) {
+                            Some(l) => {
+                                *lane = l;
+                                active = true;
+                                continue;
+                            }
+                            None => {
+                                band[job.r].1[job.x as usize] = job.px_steps;
+                                *slot = None;
+                            }
+                        }
+                    }
+                    // Refill the free lane from the tile's next pixels.
+                    while next < pixels.len() {
+                        let (r, x) = pixels[next];
+                        next += 1;
+                        let d = gen.dir(x, band[r].0.y);
+                        let mut job = RayJob {
+                            x,
+                            r,
+                            ray: RayFrame::new(gen.eye, d),
+                            d,
+                            ci: 0,
+                            seg: 0,
+                            t: 0.0,
+                            tb1: 0.0,
+                            in_cluster: false,
+                            px_steps: 0,
+                            t_in: 0.0,
+                            exit_t: 0.0,
+                        };
+                        match seek(
+                            &mut job,
+                            clusters,
+                            &marchers,
+                            gen.eye,
+                            prm,
+                            &mut band[r].0,
+                            &mut c,
+                        ) {
+                            Some(l) => {
+                                *slot = Some((job, l));
+                                active = true;
+                                break;
+                            }
+                            None => band[r].1[x as usize] = job.px_steps,
+                        }
+                    }
+                }
+                if !active {
+                    break;
+                }
+            }
+        }
+        c
+    }
 }
 
 /// Rays marched at once per thread (see `render_fragments`).
