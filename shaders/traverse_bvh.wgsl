@@ -16,14 +16,6 @@
 //
 // Host twins: BvhNode, BvhTri in crates/shell-bvh/src/gpu.rs; TravParams in crates/gpu/src/traverse.rs.
 
-struct BvhNode {
-    lo: vec3<f32>,
-    // Triangles in this leaf; 0 for an inner node.
-    count: u32,
-    hi: vec3<f32>,
-    // Inner: left child (right = first + 1). Leaf: first triangle.
-    first: u32,
-}
 
 
 
@@ -46,119 +38,10 @@ const STACK: u32 = 64u;
 
 
 
-// Slab test against a padded box: the entry distance, or INF when the box is missed or lies
-// wholly outside [lo, hi].
-fn slab(r: Ray, n: BvhNode, lo: f32, hi: f32) -> f32 {
-    let t0 = (n.lo - vec3<f32>(tp.ray_pad) - r.o) * r.inv;
-    let t1 = (n.hi + vec3<f32>(tp.ray_pad) - r.o) * r.inv;
-    let tn = min(t0, t1);
-    let tf = max(t0, t1);
-    let a = max(tn.x, max(tn.y, tn.z));
-    let b = min(tf.x, min(tf.y, tf.z));
-    if b >= a && b >= lo && a <= hi {
-        return a;
-    }
-    return INF;
-}
-
-struct Best {
-    t: f32,
-    // Leaf-order index of the triangle, or 0xffffffff.
-    tri: u32,
-    shell: u32,
-}
-
-fn slack(t: f32) -> f32 {
-    return abs(t) * 1e-5 + tp.ray_pad;
-}
-
 // EXIT mode: the nearest exit crossing with t > t_lo. ENTRY mode: the farthest entry crossing with
-// t_lo <= t < t_hi. Ties go to the smaller shell index. Ordered stack walk, bounded.
+// t_lo <= t < t_hi. traverse_common.wgsl's exact walk.
 fn walk(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
-    var best = Best(INF, 0xffffffffu, 0xffffffffu);
-    if mode == KIND_ENTRY {
-        best.t = -INF;
-    }
-    if tp.node_count == 0u {
-        return best;
-    }
-    var stack_node: array<u32, STACK>;
-    var stack_t: array<f32, STACK>;
-    var sp = 0u;
-    let box_lo = t_lo - slack(t_lo);
-    let root = slab(r, nodes[0], box_lo, t_hi + slack(t_hi));
-    if root < INF {
-        stack_node[0] = 0u;
-        stack_t[0] = root;
-        sp = 1u;
-    }
-    for (var it = 0u; it < tp.max_iters; it++) {
-        if sp == 0u {
-            break;
-        }
-        sp -= 1u;
-        let ni = stack_node[sp];
-        // Bound on the box entry: past the best exit (EXIT) or past t_hi (ENTRY).
-        var hi = t_hi;
-        var lo = box_lo;
-        if mode == KIND_EXIT {
-            hi = best.t;
-        } else if best.tri != 0xffffffffu {
-            lo = best.t - slack(best.t);
-        }
-        let hi_pad = hi + slack(hi);
-        if stack_t[sp] > hi_pad {
-            continue;
-        }
-        let n = nodes[ni];
-        if n.count > 0u {
-            let end = min(n.first + n.count, tp.tri_count);
-            for (var k = n.first; k < end; k++) {
-                let tri = tris[k];
-                let c = crossing(r, tri);
-                if c.kind != mode {
-                    continue;
-                }
-                if mode == KIND_EXIT {
-                    if c.t > t_lo && (c.t < best.t || (c.t == best.t && tri.shell < best.shell)) {
-                        best = Best(c.t, k, tri.shell);
-                    }
-                } else {
-                    if c.t >= t_lo && c.t < t_hi && (c.t > best.t || (c.t == best.t && tri.shell < best.shell)) {
-                        best = Best(c.t, k, tri.shell);
-                    }
-                }
-            }
-            continue;
-        }
-        let l = n.first;
-        let tl = slab(r, nodes[l], lo, hi_pad);
-        let tr = slab(r, nodes[l + 1u], lo, hi_pad);
-        // Push the farther first so the nearer pops first (EXIT); the reverse for ENTRY, which
-        // looks for the farthest crossing.
-        var first = l;
-        var tfirst = tl;
-        var second = l + 1u;
-        var tsecond = tr;
-        let swap = select((tl < tr), (tl > tr), mode == KIND_ENTRY);
-        if swap {
-            first = l + 1u;
-            tfirst = tr;
-            second = l;
-            tsecond = tl;
-        }
-        if tfirst < INF && sp < STACK {
-            stack_node[sp] = first;
-            stack_t[sp] = tfirst;
-            sp += 1u;
-        }
-        if tsecond < INF && sp < STACK {
-            stack_node[sp] = second;
-            stack_t[sp] = tsecond;
-            sp += 1u;
-        }
-    }
-    return best;
+    return exact_walk(r, mode, t_lo, t_hi);
 }
 
 // Walks one ray through this dispatch's cluster; returns the number of segments. With `write`,

@@ -1,6 +1,16 @@
 // Included in front of every `traverse_*.wgsl` shader (after shared.wgsl) by crates/vk/build.rs:
-// what the compute-BVH walk and the ray-tracing pipeline share — the triangle layout, the
-// push constants, the ray-centric frame and the exact crossing test.
+// what the compute-BVH walk, the ray-tracing pipeline and ray queries share — the BVH node and
+// triangle layouts, the push constants, the ray-centric frame, the exact crossing test and the
+// exact BVH walk (`exact_walk`; every shader declares `nodes`, `tris` and `tp`).
+
+struct BvhNode {
+    lo: vec3<f32>,
+    // Triangles in this leaf; 0 for an inner node.
+    count: u32,
+    hi: vec3<f32>,
+    // Inner: left child (right = first + 1). Leaf: first triangle.
+    first: u32,
+}
 
 struct BvhTri {
     v0: vec3<f32>,
@@ -43,6 +53,8 @@ const KIND_EXIT: u32 = 1u;
 const KIND_ENTRY: u32 = 2u;
 const INF: f32 = 3.0e38;
 const EYE_INSIDE: u32 = 0x80000000u;
+// No triangle.
+const NONE: u32 = 0xffffffffu;
 
 struct Ray {
     o: vec3<f32>,
@@ -114,3 +126,121 @@ fn crossing(r: Ray, tri: BvhTri) -> Cross {
     }
     return Cross(t, kind);
 }
+
+struct Best {
+    t: f32,
+    // Leaf-order index of the triangle, or NONE.
+    tri: u32,
+    shell: u32,
+}
+
+// The f32 slack of a ray parameter: relative 1e-5 plus the absolute box padding.
+fn slack(t: f32) -> f32 {
+    return abs(t) * 1e-5 + tp.ray_pad;
+}
+
+// Slab test against a padded box: the entry distance, or INF when the box is missed or lies
+// wholly outside [lo, hi].
+fn slab(r: Ray, n: BvhNode, lo: f32, hi: f32) -> f32 {
+    let t0 = (n.lo - vec3<f32>(tp.ray_pad) - r.o) * r.inv;
+    let t1 = (n.hi + vec3<f32>(tp.ray_pad) - r.o) * r.inv;
+    let tn = min(t0, t1);
+    let tf = max(t0, t1);
+    let a = max(tn.x, max(tn.y, tn.z));
+    let b = min(tf.x, min(tf.y, tf.z));
+    if b >= a && b >= lo && a <= hi {
+        return a;
+    }
+    return INF;
+}
+
+// The exact walk over the cluster's flat shell BVH (`nodes`, `tris`, declared by each shader):
+// EXIT mode, the nearest exit crossing with t_lo < t <= t_hi; ENTRY mode, the farthest entry
+// crossing with t_lo <= t < t_hi. Ties go to the smaller shell index. Ordered stack walk (nearer
+// child first for EXIT, farther first for ENTRY), boxes and t bounds padded by `slack`, at most
+// node_count pops. The compute walk is this alone; the ray-tracing pipeline and ray queries call
+// it on the window a hardware hit stands for.
+fn exact_walk(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
+    var best = Best(INF, NONE, NONE);
+    if mode == KIND_ENTRY {
+        best.t = -INF;
+    }
+    if tp.node_count == 0u {
+        return best;
+    }
+    var stack_node: array<u32, 64>;
+    var stack_t: array<f32, 64>;
+    var sp = 0u;
+    let box_lo = t_lo - slack(t_lo);
+    let root = slab(r, nodes[0], box_lo, t_hi + slack(t_hi));
+    if root < INF {
+        stack_node[0] = 0u;
+        stack_t[0] = root;
+        sp = 1u;
+    }
+    for (var it = 0u; it < tp.node_count; it++) {
+        if sp == 0u {
+            break;
+        }
+        sp -= 1u;
+        let ni = stack_node[sp];
+        var hi = t_hi;
+        var lo = box_lo;
+        if mode == KIND_EXIT {
+            hi = min(best.t, t_hi);
+        } else if best.tri != NONE {
+            lo = best.t - slack(best.t);
+        }
+        let hi_pad = hi + slack(hi);
+        if stack_t[sp] > hi_pad {
+            continue;
+        }
+        let n = nodes[ni];
+        if n.count > 0u {
+            let end = min(n.first + n.count, tp.tri_count);
+            for (var k = n.first; k < end; k++) {
+                let tri = tris[k];
+                let c = crossing(r, tri);
+                if c.kind != mode {
+                    continue;
+                }
+                if mode == KIND_EXIT {
+                    if c.t > t_lo && c.t <= t_hi && (c.t < best.t || (c.t == best.t && tri.shell < best.shell)) {
+                        best = Best(c.t, k, tri.shell);
+                    }
+                } else {
+                    if c.t >= t_lo && c.t < t_hi && (c.t > best.t || (c.t == best.t && tri.shell < best.shell)) {
+                        best = Best(c.t, k, tri.shell);
+                    }
+                }
+            }
+            continue;
+        }
+        let l = n.first;
+        let tl = slab(r, nodes[l], lo, hi_pad);
+        let tr = slab(r, nodes[l + 1u], lo, hi_pad);
+        var first = l;
+        var tfirst = tl;
+        var second = l + 1u;
+        var tsecond = tr;
+        let swap = select((tl < tr), (tl > tr), mode == KIND_ENTRY);
+        if swap {
+            first = l + 1u;
+            tfirst = tr;
+            second = l;
+            tsecond = tl;
+        }
+        if tfirst < INF && sp < 64u {
+            stack_node[sp] = first;
+            stack_t[sp] = tfirst;
+            sp += 1u;
+        }
+        if tsecond < INF && sp < 64u {
+            stack_node[sp] = second;
+            stack_t[sp] = tsecond;
+            sp += 1u;
+        }
+    }
+    return best;
+}
+

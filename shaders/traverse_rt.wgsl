@@ -39,13 +39,6 @@ enable primitive_index;
 // The cluster's flat shell BVH (the compute walk's, crates/shell-bvh/src/gpu.rs), for the exact
 // walk that confirms each hardware hit.
 @group(0) @binding(2) var<storage, read> nodes: array<BvhNode>;
-
-struct BvhNode {
-    lo: vec3<f32>,
-    count: u32,
-    hi: vec3<f32>,
-    first: u32,
-}
 @group(0) @binding(3) var<storage, read> dirs: array<f32>;
 @group(0) @binding(4) var<storage, read_write> counts: array<u32>;
 @group(0) @binding(5) var<storage, read_write> segments: array<Segment>;
@@ -66,7 +59,6 @@ struct HitPayload {
 var<ray_payload> hit: HitPayload;
 var<incoming_ray_payload> inc: HitPayload;
 
-const NONE: u32 = 0xffffffffu;
 const SKIPPED: u32 = 0xfffffffeu;
 
 // Diagnostic events: bit b of a slot's flags, counter total[2 + b].
@@ -142,24 +134,7 @@ fn diag(event: u32) {
 
 
 
-// The ray parameter of the triangle's plane along r (the crossing formula without edge tests).
-fn plane_t(r: Ray, tri: BvhTri) -> f32 {
-    let a = project(r, tri.v0);
-    let b = project(r, tri.v1);
-    let c = project(r, tri.v2);
-    let wa = b.x * c.y - b.y * c.x;
-    let wb = c.x * a.y - c.y * a.x;
-    let wc = a.x * b.y - a.y * b.x;
-    let s = wa + wb + wc;
-    if s != 0.0 {
-        return (wa * a.z + wb * b.z + wc * c.z) / s;
-    }
-    return min(a.z, min(b.z, c.z));
-}
 
-fn slack(t: f32) -> f32 {
-    return abs(t) * 1e-5 + tp.ray_pad;
-}
 
 // The next f32 up (finite, non-negative inputs).
 fn next_up(x: f32) -> f32 {
@@ -183,113 +158,6 @@ fn trace_flags(flags: u32, o: vec3<f32>, d: vec3<f32>, tmin: f32, tmax: f32) -> 
     return hit;
 }
 
-struct Best {
-    t: f32,
-    // Leaf-order index of the triangle, or NONE.
-    tri: u32,
-    shell: u32,
-}
-
-// Slab test against a padded box (traverse_bvh.wgsl's `slab`).
-fn slab(r: Ray, n: BvhNode, lo: f32, hi: f32) -> f32 {
-    let t0 = (n.lo - vec3<f32>(tp.ray_pad) - r.o) * r.inv;
-    let t1 = (n.hi + vec3<f32>(tp.ray_pad) - r.o) * r.inv;
-    let tn = min(t0, t1);
-    let tf = max(t0, t1);
-    let a = max(tn.x, max(tn.y, tn.z));
-    let b = min(tf.x, min(tf.y, tf.z));
-    if b >= a && b >= lo && a <= hi {
-        return a;
-    }
-    return INF;
-}
-
-// The exact walk of traverse_bvh.wgsl (`walk`; keep the two in step), with the EXIT mode also
-// bounded by t_hi: EXIT, the nearest exit crossing with t_lo < t <= t_hi; ENTRY, the farthest
-// entry crossing with t_lo <= t < t_hi. Ties go to the smaller shell index.
-fn exact_walk(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
-    var best = Best(INF, NONE, NONE);
-    if mode == KIND_ENTRY {
-        best.t = -INF;
-    }
-    if tp.node_count == 0u {
-        return best;
-    }
-    var stack_node: array<u32, 64>;
-    var stack_t: array<f32, 64>;
-    var sp = 0u;
-    let box_lo = t_lo - slack(t_lo);
-    let root = slab(r, nodes[0], box_lo, t_hi + slack(t_hi));
-    if root < INF {
-        stack_node[0] = 0u;
-        stack_t[0] = root;
-        sp = 1u;
-    }
-    for (var it = 0u; it < tp.node_count; it++) {
-        if sp == 0u {
-            break;
-        }
-        sp -= 1u;
-        let ni = stack_node[sp];
-        var hi = t_hi;
-        var lo = box_lo;
-        if mode == KIND_EXIT {
-            hi = min(best.t, t_hi);
-        } else if best.tri != NONE {
-            lo = best.t - slack(best.t);
-        }
-        let hi_pad = hi + slack(hi);
-        if stack_t[sp] > hi_pad {
-            continue;
-        }
-        let n = nodes[ni];
-        if n.count > 0u {
-            let end = min(n.first + n.count, tp.tri_count);
-            for (var k = n.first; k < end; k++) {
-                let tri = tris[k];
-                let c = crossing(r, tri);
-                if c.kind != mode {
-                    continue;
-                }
-                if mode == KIND_EXIT {
-                    if c.t > t_lo && c.t <= t_hi && (c.t < best.t || (c.t == best.t && tri.shell < best.shell)) {
-                        best = Best(c.t, k, tri.shell);
-                    }
-                } else {
-                    if c.t >= t_lo && c.t < t_hi && (c.t > best.t || (c.t == best.t && tri.shell < best.shell)) {
-                        best = Best(c.t, k, tri.shell);
-                    }
-                }
-            }
-            continue;
-        }
-        let l = n.first;
-        let tl = slab(r, nodes[l], lo, hi_pad);
-        let tr = slab(r, nodes[l + 1u], lo, hi_pad);
-        var first = l;
-        var tfirst = tl;
-        var second = l + 1u;
-        var tsecond = tr;
-        let swap = select((tl < tr), (tl > tr), mode == KIND_ENTRY);
-        if swap {
-            first = l + 1u;
-            tfirst = tr;
-            second = l;
-            tsecond = tl;
-        }
-        if tfirst < INF && sp < 64u {
-            stack_node[sp] = first;
-            stack_t[sp] = tfirst;
-            sp += 1u;
-        }
-        if tsecond < INF && sp < 64u {
-            stack_node[sp] = second;
-            stack_t[sp] = tsecond;
-            sp += 1u;
-        }
-    }
-    return best;
-}
 
 // EXIT mode: the nearest exit crossing with t > t_lo, tracing forward from the eye. ENTRY mode:
 // the farthest entry crossing in [t_lo, t_hi), tracing back from just past t_hi. The hardware

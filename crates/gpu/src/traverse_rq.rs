@@ -7,9 +7,10 @@
 //!   `GpuFrame` origin) and one-instance TLAS per cluster, bound per dispatch, so the backward
 //!   ray only ever sees faces of the exit face's cluster.
 //! - **Queries**: `RAY_FLAG_CULL_FRONT_FACING | RAY_FLAG_FORCE_NO_OPAQUE`, so every hardware hit
-//!   is a candidate that the shader re-decides with the exact crossing test (the candidate and
-//!   its edge neighbours); a better exact crossing is confirmed, which prunes the rest of the
-//!   ray. The backward query is bounded by the previous exit or the eye. With the eye inside,
+//!   is a candidate, only a hint: the exact BVH walk (`exact_walk`, shared with the compute walk)
+//!   over the window between the search's start and the candidate (plus slack) decides, and the
+//!   first candidate whose window holds an exact crossing ends the query. The backward query is
+//!   bounded by the previous exit or the eye. With the eye inside,
 //!   the segment starts at the eye and carries [`crate::traverse::SEGMENT_EYE_INSIDE`], as the
 //!   other traversals do.
 //! - **Passes**: count (compute, ray queries) → [`shellmarch_vk::Scanner`] → write, timings

@@ -17,8 +17,8 @@
 //!   triangle owns it; a hit with no exact crossing there is skipped. (Until then the hit was
 //!   re-decided on its edge neighbours and vertex fans and otherwise taken at its plane t: on the
 //!   10 M-element lander that lost segments of 0.06–2.5 and cut one short by 0.8, on lavapipe
-//!   as on the H100.) The edge-neighbour table (built here from global-id ranks) is still bound
-//!   for ray queries (`traverse_rq.wgsl`).
+//!   as on the H100.) Ray queries (`traverse_rq.wgsl`) confirm their candidates the same way;
+//!   the exact walk is `exact_walk` in `shaders/traverse_common.wgsl`, shared by all three.
 //! - **Passes**: count (ray tracing) → [`Scanner`] (compute) → write (ray tracing), timings
 //!   under `rt.count`, `scan.*`, `rt.write` (and `rt.build_blas` / `rt.build_tlas` once per
 //!   shell, host time).
@@ -228,15 +228,16 @@ pub fn run_with_diag(
     )
 }
 
-/// A cluster's acceleration structures and edge-neighbour table.
+/// A cluster's acceleration structures.
 pub(crate) struct RtShell {
     _blas: AccelerationStructure,
     pub(crate) tlas: AccelerationStructure,
-    pub(crate) nbrs: Buffer,
 }
 
 /// For each triangle, the triangles across its edges v0v1, v1v2, v2v0 (first other triangle
 /// with the same pair of global-id ranks; `u32::MAX` for none) and a pad: 4 u32 per triangle.
+/// (The shaders re-decided hardware hits on this table until they confirmed them with the exact
+/// BVH walk; kept for diagnostics.)
 pub fn edge_neighbours(tris: &[BvhTri]) -> Vec<u32> {
     let key = |a: u32, b: u32| (a.min(b), a.max(b));
     let edges = |t: &BvhTri| [key(t.g0, t.g1), key(t.g1, t.g2), key(t.g2, t.g0)];
@@ -258,7 +259,7 @@ pub fn edge_neighbours(tris: &[BvhTri]) -> Vec<u32> {
 }
 
 impl RtShell {
-    /// Builds the BLAS (leaf order), the one-instance TLAS and the neighbour table.
+    /// Builds the BLAS (leaf order) and the one-instance TLAS.
     pub(crate) fn build(
         ctx: &Context,
         tris: &[BvhTri],
@@ -277,15 +278,7 @@ impl RtShell {
             transform: IDENTITY_3X4,
         }])?;
         timings.add(&t);
-        let nbrs = ctx.upload(&edge_neighbours(tris))?;
-        Ok((
-            RtShell {
-                _blas: blas,
-                tlas,
-                nbrs,
-            },
-            timings,
-        ))
+        Ok((RtShell { _blas: blas, tlas }, timings))
     }
 }
 
@@ -356,14 +349,9 @@ impl RtPipelines {
         Ok((segs, timings, TraverseStats { lost: diag.lost() }))
     }
 
-    /// Binding 2: the edge-neighbour table (ray queries) or the flat BVH the RT pipeline's exact
-    /// walk reads.
-    fn table<'a>(&self, shells: &'a [GpuShell], c: usize, rt: &'a RtShell) -> &'a Buffer {
-        if self.ray_query {
-            &rt.nbrs
-        } else {
-            shells[c].nodes()
-        }
+    /// Binding 2: the flat BVH the shaders' exact walk reads.
+    fn table<'a>(&self, shells: &'a [GpuShell], c: usize, _rt: &'a RtShell) -> &'a Buffer {
+        shells[c].nodes()
     }
 
     /// [`RtPipelines::run`] plus the shader's diagnostic counters.

@@ -1,4 +1,6 @@
-//! A CPU emulation of the compute-shader walk `shaders/traverse_bvh.wgsl`, operation for
+//! A CPU emulation of the compute-shader walk `shaders/traverse_bvh.wgsl` (its exact walk is
+//! `exact_walk` of `shaders/traverse_common.wgsl`, which the RT pipeline and ray queries run on
+//! the windows their hardware hits stand for), operation for
 //! operation in f32 (same ray frame, same projection, the same exact edge test, the same slab
 //! test, the same ordered walk and exit/entry loop), for diagnosing the GPU traversals without a
 //! GPU: `crates/gpu/benches/traversal.rs` runs it on every ray (`--cpu-variants emu,emu_fma`) and
