@@ -378,7 +378,7 @@ pub struct MarchLane {
 
 /// The tet fast path's element: per slot (VTK order) the ray-centric x, y, z and the field
 /// value, the ids and the element index.
-#[derive(Clone, Copy, Default)]
+#[derive(Clone, Copy)]
 struct TetFast {
     q: [[f64; 4]; 4],
     ids: [u32; 4],
@@ -1111,7 +1111,11 @@ impl<'a> MarchCluster<'a> {
             have_prev: false,
             src: [NO_SRC; 4],
             tet_on: false,
-            tet: TetFast::default(),
+            tet: TetFast {
+                q: [[0.0; 4]; 4],
+                ids: [0; 4],
+                i: 0,
+            },
             loaded: false,
             fast_steps: 0,
             done: false,
@@ -1298,7 +1302,7 @@ impl<'a> MarchCluster<'a> {
         }
         let (va, vb, vc) = (q[tri[0] & 3], q[tri[1] & 3], q[tri[2] & 3]);
         let (za, zb, zc) = (va[2], vb[2], vc[2]);
-        if (za - za) + (zb - zb) + (zc - zc) != 0.0 {
+        if !(za.is_finite() && zb.is_finite() && zc.is_finite()) {
             // A non-finite depth (never on a valid mesh): the general path's NaN rules.
             return None;
         }
@@ -1376,18 +1380,18 @@ impl<'a> MarchCluster<'a> {
             | (((src[2] == FRESH) as usize) << 1)
             | ((src[3] == FRESH) as usize * 3);
         const OPPOSITE: [usize; 4] = [1, 2, 0, 3];
-        let mut nq = [[0.0; 4]; 4];
-        for k in 0..4 {
-            nq[k] = ts.q[src[k] as usize & 3];
+        // The shared vertices move to their new slots (in place: a row assembled on the stack
+        // and copied at once is reloaded before its parts are stored, a store-forwarding stall),
+        // the new vertex is projected.
+        let old = ts.q;
+        for (k, &sk) in src.iter().enumerate() {
+            lane.tet.q[k] = old[sk as usize & 3];
         }
         let id = v[kd] as usize;
         let pf = lane.ray.project(self.positions[id]);
-        nq[kd] = [pf[0], pf[1], pf[2], self.scalar[id]];
-        lane.tet = TetFast {
-            q: nq,
-            ids: v,
-            i: ni as u32,
-        };
+        lane.tet.q[kd] = [pf[0], pf[1], pf[2], self.scalar[id]];
+        lane.tet.ids = v;
+        lane.tet.i = ni as u32;
         // Its neighbour row, needed at its exit: in cache by the time this lane comes round.
         if let Some(r) = self.conn.neighbors.get(self.conn.base[0] + ni * 4) {
             prefetch(r);

@@ -133,7 +133,7 @@ impl BandJob<'_, '_> {
                         match seek(
                             job,
                             clusters,
-                            &marchers,
+                            marchers,
                             gen.eye,
                             prm,
                             &mut band[job.r].0,
@@ -172,7 +172,7 @@ impl BandJob<'_, '_> {
                         match seek(
                             &mut job,
                             clusters,
-                            &marchers,
+                            marchers,
                             gen.eye,
                             prm,
                             &mut band[r].0,
