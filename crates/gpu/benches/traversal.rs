@@ -27,7 +27,9 @@
 //!   that cluster along it and from the edges of its entry / exit triangles (over the
 //!   diameter), the grazing cosines |d·n| of the entry and exit triangles, and the pixel's total
 //!   path length over all clusters, reference − traversal (≈ 0 when a neighbour took the
-//!   segment across a seam). A `SUMMARY` line per row buckets them. `--write-mismatches FILE`
+//!   segment across a seam). `len` is the unmatched segment's length: a merge of two touching
+//!   segments (or a split of one) shows a long unmatched segment with a path-length Δ ≈ 0, so
+//!   judge losses by `dpath_slot` / `dpath_pixel`. A `SUMMARY` line per row buckets them. `--write-mismatches FILE`
 //!   writes the union of the mismatching pixels (for a later `--pixels FILE` run).
 //!
 //! Per traversal it prints one `RESULT {json}` line and a table row: median wall time of
@@ -681,7 +683,10 @@ fn report(
     let mut b = [0usize; 5];
     let (mut kept, mut grazing, mut long_far) = (0, 0, 0.0f64);
     let mut near_in_out = 0;
+    let (mut max_pix, mut max_slot) = (0.0f64, 0.0f64);
     for c in &classes {
+        max_pix = max_pix.max(c.dpath_pixel.abs());
+        max_slot = max_slot.max(c.dpath_slot.abs());
         b[bucket(c.edge_any)] += 1;
         if c.dpath_pixel.abs() <= 1e-5 * diam {
             kept += 1;
@@ -702,7 +707,8 @@ fn report(
         "SUMMARY {name}: {} mismatching slots (lost {}, extra {}, dt {}); nearest shell edge / \
          diameter <1e-7: {}, <1e-6: {}, <1e-5: {}, <1e-4: {}, >=1e-4: {}; entry/exit triangle \
          edge within 1e-6·diam: {near_in_out}; grazing (cos < 1e-3): {grazing}; pixel path length \
-         kept (|Δ| <= 1e-5·diam): {kept}; longest lost segment with no edge within 1e-5·diam: {:.3e}",
+         kept (|Δ| <= 1e-5·diam): {kept}; max |Δ path length| of a slot {max_slot:.3e}, of a pixel \
+         {max_pix:.3e}; longest lost segment with no edge within 1e-5·diam: {:.3e}",
         classes.len(),
         count("lost"),
         count("extra"),
