@@ -1096,7 +1096,6 @@ fn main() {
             }
         }
     }
-    drop(add_row);
     if let Some(file) = &a.write_mismatches {
         bad_pixels.sort_unstable();
         bad_pixels.dedup();
