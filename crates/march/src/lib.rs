@@ -63,7 +63,7 @@ mod optics;
 pub mod shape;
 
 pub use exact::exact_linear;
-pub use optics::{Accum, TransferFunction, MAX_OPACITY};
+pub use optics::{Accum, SampleTable, TransferFunction, MAX_OPACITY};
 /// The compacted records the marcher reads (re-exported so users need no direct dependency).
 pub use shellmarch_compact as compact;
 
@@ -158,6 +158,9 @@ pub struct MarchCluster<'a> {
     pub association: Association,
     /// Element-order offsets of each type (for cell scalars).
     pub type_offset: [usize; 4],
+    /// `volume` samples from this table where it was built for the march's transfer function
+    /// and dt ([`SampleTable`]; `None`: exact `powf` per sample).
+    pub sample_table: Option<&'a SampleTable>,
 }
 
 impl<'a> MarchCluster<'a> {
@@ -179,6 +182,7 @@ impl<'a> MarchCluster<'a> {
             scalar,
             association,
             type_offset: type_offsets(compact),
+            sample_table: None,
         }
     }
 
@@ -361,6 +365,8 @@ pub struct MarchLane {
     k_next: f64,
     /// `Volume`'s dt when the tet fast path applies (a point field), else 0.
     dt: f64,
+    /// The cluster's [`SampleTable`] fits this march (its transfer function and dt).
+    table: bool,
     /// Two element buffers, alternating: the current element and the one before it.
     bufs: [Elem; 2],
     cur: usize,
@@ -1106,6 +1112,10 @@ impl<'a> MarchCluster<'a> {
                 Mode::Volume { dt } if self.association == Association::Point && dt > 0.0 => dt,
                 _ => 0.0,
             },
+            table: match (prm.mode, self.sample_table) {
+                (Mode::Volume { dt }, Some(t)) => t.matches(&prm.tf, dt / prm.tf.unit_distance),
+                _ => false,
+            },
             bufs: [blank, blank],
             cur: 0,
             have_prev: false,
@@ -1236,6 +1246,7 @@ impl<'a> MarchCluster<'a> {
             &mut lane.acc,
             &mut lane.value,
             &mut lane.k_next,
+            lane.table,
         );
         lane.t0 = t1;
         if lane.acc.opacity() >= prm.early_termination {
@@ -1341,6 +1352,7 @@ impl<'a> MarchCluster<'a> {
             prm,
             &mut lane.acc,
             &mut lane.k_next,
+            self.sample_table.filter(|_| lane.table),
         );
         lane.t0 = t1;
         if lane.acc.opacity() >= prm.early_termination {
@@ -1577,7 +1589,9 @@ impl<'a> MarchCluster<'a> {
         acc: &mut Accum,
         value: &mut f64,
         k_next: &mut f64,
+        table: bool,
     ) {
+        let table = self.sample_table.filter(|_| table);
         let n = e.n;
         let gather = || {
             let mut pw = [[0.0; 3]; 8];
@@ -1623,14 +1637,12 @@ impl<'a> MarchCluster<'a> {
                         }
                         None => self.scalar_at(e, ray.at(ts), &pw[..n]),
                     };
-                    let (c, a) = prm.tf.eval(s);
                     k += 1.0;
-                    if a > 0.0 {
-                        acc.add(c, 1.0 - (1.0 - a).powf(alpha_exp));
-                        if acc.opacity() >= prm.early_termination {
-                            *k_next = k;
-                            return;
-                        }
+                    if sample_add(&prm.tf, alpha_exp, s, table, acc)
+                        && acc.opacity() >= prm.early_termination
+                    {
+                        *k_next = k;
+                        return;
                     }
                 }
                 *k_next = k;
@@ -1675,6 +1687,7 @@ fn sample_linear(
     prm: &MarchParams,
     acc: &mut Accum,
     k_next: &mut f64,
+    table: Option<&SampleTable>,
 ) {
     let k = if k_next.is_nan() {
         ceil_exact(t0 / dt).max(1.0)
@@ -1685,7 +1698,7 @@ fn sample_linear(
         *k_next = k;
         return;
     }
-    sample_linear_slow(dt, t0, t1, sa, sb, prm, acc, k_next, k);
+    sample_linear_slow(dt, t0, t1, sa, sb, prm, acc, k_next, k, table);
 }
 
 /// The sampling loop of [`sample_linear`] (out of line: most elements hold no sample).
@@ -1701,6 +1714,7 @@ fn sample_linear_slow(
     acc: &mut Accum,
     k_next: &mut f64,
     mut k: f64,
+    table: Option<&SampleTable>,
 ) {
     let alpha_exp = dt / prm.tf.unit_distance;
     while k * dt < t1 {
@@ -1710,17 +1724,41 @@ fn sample_linear_slow(
         } else {
             sa
         };
-        let (c, a) = prm.tf.eval(s);
         k += 1.0;
-        if a > 0.0 {
-            acc.add(c, 1.0 - (1.0 - a).powf(alpha_exp));
-            if acc.opacity() >= prm.early_termination {
-                *k_next = k;
-                return;
-            }
+        if sample_add(&prm.tf, alpha_exp, s, table, acc) && acc.opacity() >= prm.early_termination {
+            *k_next = k;
+            return;
         }
     }
     *k_next = k;
+}
+
+/// One `volume` sample of scalar `s` added to `acc` (exactly, or from `table`); whether it
+/// was visible.
+#[inline(always)]
+fn sample_add(
+    tf: &TransferFunction,
+    alpha_exp: f64,
+    s: f64,
+    table: Option<&SampleTable>,
+    acc: &mut Accum,
+) -> bool {
+    match table {
+        Some(t) => {
+            let (c, alpha) = t.sample(tf, alpha_exp, s);
+            if alpha > 0.0 {
+                acc.add(c, alpha);
+            }
+            alpha > 0.0
+        }
+        None => {
+            let (c, a) = tf.eval(s);
+            if a > 0.0 {
+                acc.add(c, 1.0 - (1.0 - a).powf(alpha_exp));
+            }
+            a > 0.0
+        }
+    }
 }
 
 /// A tet's faces as slot triangles (`ElemType::Tet.faces()`, counter-clockwise from outside).

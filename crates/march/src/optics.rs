@@ -124,3 +124,84 @@ impl Accum {
         [self.rgb[0], self.rgb[1], self.rgb[2], 1.0 - self.trans]
     }
 }
+
+/// Colour and sample opacity α = 1 − (1 − a)^q of a transfer function at one `volume` dt
+/// (q = dt / unit_distance), tabulated on a uniform grid of the normalised scalar with linear
+/// interpolation: a sample costs a lookup instead of the piece search and a `powf`.
+///
+/// Colour is linear within a transfer-function piece, so its interpolation is exact (up to
+/// rounding); α is smooth within a piece, so its interpolation error is at most h²/8·max |α''|
+/// with h = 1/[`SampleTable::CELLS`] (|α''| = q |q − 1| (1 − a)^(q−2) a'²). Measured on the
+/// benchmark's transfer function (`tests/fast_path.rs`): max |Δα| 7.0e-10 at q = 0.98 (its
+/// 4 × default dt), 1.3e-8 at q = 0.245 (default dt), 5.1e-8 at q = 2.5. Cells that contain a
+/// break point, scalars outside the range (or NaN), and transfer functions whose opacities need
+/// clamping take the exact path ([`TransferFunction::eval`] and `powf`).
+#[derive(Clone, Debug)]
+pub struct SampleTable {
+    tf: TransferFunction,
+    q: f64,
+    /// r, g, b, α at node i (normalised scalar i / CELLS).
+    rows: Vec<[f64; 4]>,
+    /// Cells to take exactly.
+    exact: Vec<bool>,
+}
+
+impl SampleTable {
+    /// Cells over the normalised scalar range.
+    pub const CELLS: usize = 4096;
+
+    pub fn new(tf: &TransferFunction, q: f64) -> SampleTable {
+        let n = Self::CELLS;
+        let rows = (0..=n)
+            .map(|i| {
+                let (c, a) = tf.eval_normalised(i as f64 / n as f64);
+                [c[0], c[1], c[2], 1.0 - (1.0 - a).powf(q)]
+            })
+            .collect();
+        let clamped = tf
+            .points
+            .iter()
+            .any(|p| !(p[4] >= 0.0 && p[4] <= MAX_OPACITY));
+        let exact = (0..n)
+            .map(|i| {
+                let (x0, x1) = (i as f64 / n as f64, (i + 1) as f64 / n as f64);
+                clamped || tf.points.iter().any(|p| p[0] > x0 && p[0] < x1)
+            })
+            .collect();
+        SampleTable {
+            tf: tf.clone(),
+            q,
+            rows,
+            exact,
+        }
+    }
+
+    /// Built for this transfer function and exponent?
+    pub fn matches(&self, tf: &TransferFunction, q: f64) -> bool {
+        self.q.to_bits() == q.to_bits() && self.tf == *tf
+    }
+
+    /// Colour and α at scalar `s` (`tf` and `q` are the ones the table was built for).
+    #[inline]
+    pub fn sample(&self, tf: &TransferFunction, q: f64, s: f64) -> ([f64; 3], f64) {
+        let x = tf.normalise(s) * Self::CELLS as f64;
+        if x >= 0.0 && x < Self::CELLS as f64 {
+            let i = x as usize;
+            if !self.exact[i] {
+                let f = x - i as f64;
+                let (r0, r1) = (&self.rows[i], &self.rows[i + 1]);
+                let l = |k: usize| r0[k] + f * (r1[k] - r0[k]);
+                return ([l(0), l(1), l(2)], l(3));
+            }
+        }
+        let (c, a) = tf.eval(s);
+        (
+            c,
+            if a > 0.0 {
+                1.0 - (1.0 - a).powf(q)
+            } else {
+                0.0
+            },
+        )
+    }
+}

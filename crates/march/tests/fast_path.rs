@@ -5,8 +5,8 @@
 use shellmarch_generate::{hard_case, lander, LanderParams, Partition, HARD_CASES};
 use shellmarch_march::compact::{compact, Compacted};
 use shellmarch_march::{
-    crossing, Crossing, MarchCluster, MarchLane, MarchParams, Mode, RayFrame, SegmentResult,
-    TransferFunction,
+    crossing, Crossing, MarchCluster, MarchLane, MarchParams, Mode, RayFrame, SampleTable,
+    SegmentResult, TransferFunction,
 };
 use shellmarch_mesh::{Association, Cluster};
 use shellmarch_topology::Topology;
@@ -135,23 +135,28 @@ fn bits(r: &SegmentResult) -> ([u64; 4], u64, u32, bool, u32, u32) {
 fn fast_path_gives_the_general_paths_bits() {
     let (mut fast, mut total, mut segs) = (0u64, 0u64, 0usize);
     for c in cases() {
-        let mc = MarchCluster::new(
-            &c.c.positions,
-            &c.c.global_ids,
-            &c.compact,
-            &c.topo.conn,
-            &c.topo.shell,
-            &c.scalar,
-            Association::Point,
-        );
         let ext =
             c.c.bounds()
                 .map_or(1.0, |b| (b[3] - b[0]).max(b[4] - b[1]).max(b[5] - b[2]));
-        for dt in [ext / 7.0, ext / 300.0] {
+        for (dt, tabled) in [(ext / 7.0, false), (ext / 300.0, false), (ext / 40.0, true)] {
             let prm = params(dt);
-            for l in lanes(&c, &mc, &prm) {
-                let (a, nf) = run(&mc, &prm, l.clone());
-                let (b, ng) = run(&mc, &prm, l.general_only());
+            let table = SampleTable::new(&prm.tf, dt / prm.tf.unit_distance);
+            let mut mc = MarchCluster::new(
+                &c.c.positions,
+                &c.c.global_ids,
+                &c.compact,
+                &c.topo.conn,
+                &c.topo.shell,
+                &c.scalar,
+                Association::Point,
+            );
+            if tabled {
+                mc.sample_table = Some(&table);
+            }
+            let mc = &mc;
+            for l in lanes(&c, mc, &prm) {
+                let (a, nf) = run(mc, &prm, l.clone());
+                let (b, ng) = run(mc, &prm, l.general_only());
                 assert_eq!(bits(&a), bits(&b), "{}: fast vs general path", c.name);
                 assert_eq!(ng, 0);
                 fast += nf as u64;
@@ -214,5 +219,39 @@ fn interleaved_lanes_give_a_lone_marchs_bits() {
                 assert_eq!(g.as_ref(), Some(&alone[i]), "{}: width {width}", c.name);
             }
         }
+    }
+}
+
+/// The sample table against the exact colour and `1 − (1 − a)^q`, densely over the scalar range
+/// and beyond it (where it must be exact), at the benchmark's transfer function and q from the
+/// 4 × default dt down to a fine one: the error it adds is far below any PSNR reported.
+#[test]
+fn sample_table_error_is_below_1e_7() {
+    let tf = params(1.0).tf;
+    for q in [0.98, 0.245, 0.03, 2.5] {
+        let t = SampleTable::new(&tf, q);
+        let (mut worst_a, mut worst_c) = (0.0f64, 0.0f64);
+        let n = 200_000;
+        for k in 0..=n {
+            let s = -0.1 + 1.2 * k as f64 / n as f64;
+            let (c, a) = tf.eval(s);
+            let want = if a > 0.0 {
+                1.0 - (1.0 - a).powf(q)
+            } else {
+                0.0
+            };
+            let (tc, ta) = t.sample(&tf, q, s);
+            worst_a = worst_a.max((ta - want).abs());
+            for m in 0..3 {
+                worst_c = worst_c.max((tc[m] - c[m]).abs());
+            }
+            if !(0.0..1.0).contains(&s) {
+                assert_eq!((tc, ta), (c, want), "outside the range: exact");
+            }
+        }
+        eprintln!("q {q}: max |Δα| {worst_a:.2e}, max |Δc| {worst_c:.2e}");
+        assert!(worst_a < 1e-7, "q {q}: α error {worst_a:e}");
+        assert!(worst_c < 1e-12, "q {q}: colour error {worst_c:e}");
+        assert!(worst_a > 0.0, "the table path must have been taken");
     }
 }

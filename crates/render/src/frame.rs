@@ -5,7 +5,8 @@ use crate::prepare::PreparedCluster;
 use rayon::prelude::*;
 use shellmarch_composite::{Fragment, FragmentPolicy, FragmentStore, PixelLists, RowMut};
 use shellmarch_march::{
-    crossing, Crossing, MarchCluster, MarchLane, MarchParams, RayFrame, SegmentResult,
+    crossing, Crossing, MarchCluster, MarchLane, MarchParams, Mode, RayFrame, SampleTable,
+    SegmentResult,
 };
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -50,7 +51,22 @@ pub fn render_fragments(
     let segs = AtomicU64::new(0);
     let lost = AtomicU64::new(0);
     let rec = AtomicU64::new(0);
-    let marchers: Vec<MarchCluster> = clusters.iter().map(PreparedCluster::marcher).collect();
+    // `volume` samples take colour and opacity from a table at this frame's dt (no `powf` per
+    // sample; error ≤ 1e-8 per sample, see `SampleTable`).
+    let table = match prm.mode {
+        Mode::Volume { dt } if dt > 0.0 => {
+            Some(SampleTable::new(&prm.tf, dt / prm.tf.unit_distance))
+        }
+        _ => None,
+    };
+    let marchers: Vec<MarchCluster> = clusters
+        .iter()
+        .map(|c| {
+            let mut m = c.marcher();
+            m.sample_table = table.as_ref();
+            m
+        })
+        .collect();
     let t0 = std::time::Instant::now();
     // Bands of TILE rows, walked in TILE × TILE tiles: neighbouring rays visit the same
     // elements, so a tile's rays find them in cache. Within a tile, LANES rays march at once,
