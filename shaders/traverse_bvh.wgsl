@@ -6,6 +6,7 @@
 //                   (and their sum into total[0]);
 //   (host: exclusive scan of counts, which gives offsets in (pixel, cluster) order)
 //   write_segments: writes them at offsets[pixel * n_clusters + cluster], in increasing t.
+// (Both run as the one entry point traverse_segments, see there.)
 // So the list comes out sorted by (pixel, cluster, t_in) with no sort.
 //
 // The crossing test is shellmarch_march::crossing in f32: ray-centric projection (Duff et al.'s
@@ -90,6 +91,48 @@ fn trace_pixel(pixel: u32, write: bool, base: u32, room: u32) -> u32 {
     return n;
 }
 
+// One pass for one pixel: count (counts[slot] = n, total[0] += n) or write (at the scanned
+// offset; total[1] counts slots where the write pass found a different number of segments than
+// the count pass: the two passes must compute bit for bit the same walk).
+fn pass_pixel(pixel: u32, write: bool) {
+    let slot = pixel * tp.n_clusters + tp.cluster;
+    if !write {
+        let n = trace_pixel(pixel, false, 0u, 0u);
+        counts[slot] = n;
+        if n > 0u {
+            atomicAdd(&total[0], n);
+        }
+        return;
+    }
+    let base = counts[slot];
+    let room = counts[slot + 1u] - base;
+    if room == 0u {
+        return;
+    }
+    let n = trace_pixel(pixel, true, base, room);
+    if n != room {
+        atomicAdd(&total[1], 1u);
+    }
+}
+
+// Both passes through ONE entry point (the write pass has tp.capacity > 0): the same machine code
+// computes the count and the segments. With two entry points a compiler may round them
+// differently (fused multiply-adds contracted in one and not the other), and a ray decided
+// differently in the two passes gets its segments shifted or dropped; count_segments and
+// write_segments remain for A/B runs (SHELLMARCH_TRAVERSE_SPLIT=1).
+@compute @workgroup_size(64)
+fn traverse_segments(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) li: u32,
+) {
+    let pixel = linear_workgroup(wg, nwg) * 64u + li;
+    if pixel >= tp.pixel_count {
+        return;
+    }
+    pass_pixel(pixel, tp.capacity != 0u);
+}
+
 @compute @workgroup_size(64)
 fn count_segments(
     @builtin(workgroup_id) wg: vec3<u32>,
@@ -100,11 +143,7 @@ fn count_segments(
     if pixel >= tp.pixel_count {
         return;
     }
-    let n = trace_pixel(pixel, false, 0u, 0u);
-    counts[pixel * tp.n_clusters + tp.cluster] = n;
-    if n > 0u {
-        atomicAdd(&total[0], n);
-    }
+    pass_pixel(pixel, false);
 }
 
 @compute @workgroup_size(64)
@@ -117,11 +156,5 @@ fn write_segments(
     if pixel >= tp.pixel_count {
         return;
     }
-    let slot = pixel * tp.n_clusters + tp.cluster;
-    let base = counts[slot];
-    let room = counts[slot + 1u] - base;
-    if room == 0u {
-        return;
-    }
-    trace_pixel(pixel, true, base, room);
+    pass_pixel(pixel, true);
 }

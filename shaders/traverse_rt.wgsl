@@ -313,23 +313,59 @@ fn pixel_of(id: vec3<u32>, size: vec3<u32>) -> u32 {
     return id.x + id.y * size.x;
 }
 
+// total[14] (counter 12): slots where the write pass found a different number of segments than
+// the count pass (the two must compute bit for bit the same traversal).
+const PASS_MISMATCH: u32 = 14u;
+
+fn pass_pixel(pixel: u32, write: bool) {
+    let slot = pixel * tp.n_clusters + tp.cluster;
+    if !write {
+        diag_on = true;
+        diag_bits = 0u;
+        log_on = (tp.pad0 & OPT_DIAG) != 0u && tp.pad1 == pixel + 1u;
+        let n = trace_pixel(pixel, false, 0u, 0u);
+        counts[slot] = n;
+        if diag_bits != 0u && (tp.pad0 & OPT_DIAG) != 0u {
+            atomicOr(&total[DIAG_BASE + slot], diag_bits);
+        }
+        if n > 0u {
+            atomicAdd(&total[0], n);
+        }
+        return;
+    }
+    diag_on = false;
+    log_on = false;
+    let base = counts[slot];
+    let room = counts[slot + 1u] - base;
+    if room == 0u {
+        return;
+    }
+    let n = trace_pixel(pixel, true, base, room);
+    if n != room {
+        atomicAdd(&total[PASS_MISMATCH], 1u);
+    }
+}
+
+// Both passes through ONE raygen (the write pass has tp.capacity > 0), so the same machine code
+// computes the count and the segments (with two, a compiler may round them differently and a
+// ray decided differently in the two passes gets its segments shifted or dropped); count_rg and
+// write_rg remain for A/B runs (SHELLMARCH_TRAVERSE_SPLIT=1).
+@ray_generation
+fn traverse_rg(@builtin(ray_invocation_id) id: vec3<u32>, @builtin(num_ray_invocations) size: vec3<u32>) {
+    let pixel = pixel_of(id, size);
+    if pixel >= tp.pixel_count {
+        return;
+    }
+    pass_pixel(pixel, tp.capacity != 0u);
+}
+
 @ray_generation
 fn count_rg(@builtin(ray_invocation_id) id: vec3<u32>, @builtin(num_ray_invocations) size: vec3<u32>) {
     let pixel = pixel_of(id, size);
     if pixel >= tp.pixel_count {
         return;
     }
-    diag_on = true;
-    diag_bits = 0u;
-    log_on = (tp.pad0 & OPT_DIAG) != 0u && tp.pad1 == pixel + 1u;
-    let n = trace_pixel(pixel, false, 0u, 0u);
-    counts[pixel * tp.n_clusters + tp.cluster] = n;
-    if diag_bits != 0u && (tp.pad0 & OPT_DIAG) != 0u {
-        atomicOr(&total[DIAG_BASE + pixel * tp.n_clusters + tp.cluster], diag_bits);
-    }
-    if n > 0u {
-        atomicAdd(&total[0], n);
-    }
+    pass_pixel(pixel, false);
 }
 
 @ray_generation
@@ -338,13 +374,7 @@ fn write_rg(@builtin(ray_invocation_id) id: vec3<u32>, @builtin(num_ray_invocati
     if pixel >= tp.pixel_count {
         return;
     }
-    let slot = pixel * tp.n_clusters + tp.cluster;
-    let base = counts[slot];
-    let room = counts[slot + 1u] - base;
-    if room == 0u {
-        return;
-    }
-    trace_pixel(pixel, true, base, room);
+    pass_pixel(pixel, true);
 }
 
 @miss

@@ -12,6 +12,9 @@
 //! ```
 //!
 //! Diagnosis of disagreements (issue 5):
+//! - A `PASSES` line per GPU traversal: slots where the write pass found another number of
+//!   segments than the count pass (`TraverseStats::pass_mismatches`; both passes share one entry
+//!   point unless `SHELLMARCH_TRAVERSE_SPLIT=1`), and the traversal's own lost count.
 //! - `--pixels FILE` (pixel indices `y·width + x`, whitespace or comma separated, `#` comments)
 //!   or `--rect X,Y,W,H` traces only those pixels of the full-size camera (every traversal, the
 //!   reference too), `--around R` adds the (2R+1)² neighbourhood of each; the GPU then sees one
@@ -1026,9 +1029,12 @@ fn main() {
                     let mut walls = Vec::new();
                     let mut kernels = Vec::new();
                     let mut segs: Vec<GpuSegment> = Vec::new();
+                    let mut stats = Vec::new();
                     for _ in 0..a.reps {
                         let t = Instant::now();
-                        let (s, tm) = tr.run(&ctx, &shells, &rays, &prm).expect("traversal");
+                        let (s, tm, st) =
+                            tr.run_stats(&ctx, &shells, &rays, &prm).expect("traversal");
+                        stats.push(st);
                         walls.push(t.elapsed().as_secs_f64());
                         kernels.push(
                             tm.0.iter()
@@ -1039,6 +1045,13 @@ fn main() {
                         );
                         segs = s;
                     }
+                    // Count/write pass disagreements (0 unless the two passes compute
+                    // differently: SHELLMARCH_TRAVERSE_SPLIT=1 on a contracting compiler).
+                    println!(
+                        "PASSES {name}: count/write pass disagreements per run {:?}, lost counted by the traversal {:?}",
+                        stats.iter().map(|s| s.pass_mismatches).collect::<Vec<_>>(),
+                        stats.iter().map(|s| s.lost).collect::<Vec<_>>(),
+                    );
                     let got: Vec<Seg> = segs
                         .iter()
                         .map(|s| Seg {

@@ -359,6 +359,10 @@ pub struct TraverseStats {
     /// up, missed exits); 0 for the compute walk and ray queries, which count none (the compute
     /// walk drops only exits with no entry within 2.5e-7·t before them: sub-ε slivers).
     pub lost: u64,
+    /// (pixel, cluster) slots where the write pass found a different number of segments than the
+    /// count pass (their segments are shifted or dropped; 0 unless the two passes compute
+    /// differently, see [`TRAVERSE_SPLIT_ENV`]). Compute walk and RT pipeline.
+    pub pass_mismatches: u64,
 }
 
 /// Knobs of a traversal.
@@ -423,8 +427,8 @@ impl Traverser {
         let words = spirv_words(shaders::TRAVERSE_BVH);
         let push = size_of::<TravParams>() as u32;
         Ok(Traverser {
-            count: ctx.compute_pipeline(&words, "count_segments", 6, push)?,
-            write: ctx.compute_pipeline(&words, "write_segments", 6, push)?,
+            count: ctx.compute_pipeline(&words, split_entry("count_segments"), 6, push)?,
+            write: ctx.compute_pipeline(&words, split_entry("write_segments"), 6, push)?,
             scanner: Scanner::new(ctx)?,
             rt: match traversal {
                 Traversal::RtPipeline => Some(RtPipelines::new(ctx)?),
@@ -441,7 +445,7 @@ impl Traverser {
     }
 
     /// [`Traverser::run`] plus what the traversal counted ([`TraverseStats`]: segments the
-    /// ray-tracing pipeline knows it lost).
+    /// ray-tracing pipeline knows it lost, slots where the count and write passes disagreed).
     pub fn run_stats(
         &self,
         ctx: &Context,
@@ -452,8 +456,7 @@ impl Traverser {
         if let Some(rt) = &self.rt {
             return rt.run_stats(ctx, &self.scanner, shells, rays, params);
         }
-        let (s, t) = self.run(ctx, shells, rays, params)?;
-        Ok((s, t, TraverseStats::default()))
+        self.walk(ctx, shells, rays, params)
     }
 
     /// Traverses `rays` through every shell; segments sorted by (pixel, cluster, t_in), where
@@ -467,14 +470,23 @@ impl Traverser {
         rays: &Rays,
         params: &TraverseParams,
     ) -> Result<(Vec<GpuSegment>, Timings), TraverseError> {
-        if let Some(rt) = &self.rt {
-            return rt.run(ctx, &self.scanner, shells, rays, params);
-        }
+        let (s, t, _) = self.run_stats(ctx, shells, rays, params)?;
+        Ok((s, t))
+    }
+
+    /// The compute walk.
+    fn walk(
+        &self,
+        ctx: &Context,
+        shells: &[GpuShell],
+        rays: &Rays,
+        params: &TraverseParams,
+    ) -> Result<(Vec<GpuSegment>, Timings, TraverseStats), TraverseError> {
         let mut timings = Timings::default();
         let pixels = rays.len() as u64;
         let nc = shells.len() as u64;
         if pixels == 0 || shells.iter().all(|s| s.n_tris == 0) {
-            return Ok((Vec::new(), timings));
+            return Ok((Vec::new(), timings, TraverseStats::default()));
         }
         assert_eq!(
             rays.dirs.len() as u64,
@@ -492,7 +504,9 @@ impl Traverser {
         }
         let dirs = ctx.upload(&rays.dirs)?;
         let counts = ctx.alloc(slots * 4)?;
-        let total = ctx.alloc(4)?;
+        // total[0]: segments (count pass); total[1]: slots where the write pass found another
+        // number of segments than the count pass.
+        let total = ctx.alloc(8)?;
         let none = ctx.alloc(size_of::<GpuSegment>() as u64)?;
         let groups = ctx.groups_for(pixels, WG);
         let push = |c: usize, capacity: u32| -> [u8; 64] {
@@ -527,7 +541,7 @@ impl Traverser {
         ctx.dispatch_many(&ds)?.iter().for_each(|t| timings.add(t));
         let n = ctx.download::<u32>(&total)?[0] as u64;
         if n == 0 {
-            return Ok((Vec::new(), timings));
+            return Ok((Vec::new(), timings, TraverseStats::default()));
         }
         let seg_bytes = n * size_of::<GpuSegment>() as u64;
         if seg_bytes > limit {
@@ -568,7 +582,40 @@ impl Traverser {
         ctx.dispatch_many(&ds)?.iter().for_each(|t| timings.add(t));
         let mut out: Vec<GpuSegment> = ctx.download(&segs)?;
         out.truncate(n as usize);
-        Ok((out, timings))
+        let stats = TraverseStats {
+            lost: 0,
+            pass_mismatches: ctx.download::<u32>(&total)?[1] as u64,
+        };
+        warn_pass_mismatches("compute walk", &stats);
+        Ok((out, timings, stats))
+    }
+}
+
+/// Set (to 1) to run the traversals' count and write passes through their two separate entry
+/// points (`count_segments` / `write_segments`, `count_rg` / `write_rg`) instead of the one
+/// entry point both share by default, for A/B runs on a device whose compiler may round the
+/// two differently.
+pub const TRAVERSE_SPLIT_ENV: &str = "SHELLMARCH_TRAVERSE_SPLIT";
+
+/// `split` (a pass's own entry point) under [`TRAVERSE_SPLIT_ENV`], else the shared one.
+pub(crate) fn split_entry(split: &'static str) -> &'static str {
+    if std::env::var(TRAVERSE_SPLIT_ENV).is_ok_and(|v| v == "1") {
+        return split;
+    }
+    match split {
+        "count_segments" | "write_segments" => "traverse_segments",
+        "count_rg" | "write_rg" => "traverse_rg",
+        other => other,
+    }
+}
+
+/// Logs count/write pass disagreements (their segments are shifted or dropped).
+pub(crate) fn warn_pass_mismatches(what: &str, s: &TraverseStats) {
+    if s.pass_mismatches > 0 {
+        tracing::warn!(
+            slots = s.pass_mismatches,
+            "shellmarch-gpu: {what}: the write pass found other segments than the count pass"
+        );
     }
 }
 

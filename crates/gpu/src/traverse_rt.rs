@@ -73,6 +73,9 @@ pub struct RtDiag {
     pub missed_exits: u32,
     /// Hits skipped because their exact owner is a crossing of the other kind (uncull traces).
     pub other_kind: u32,
+    /// Slots where the write pass found a different number of segments than the count pass
+    /// (RT pipeline; see `crate::traverse::TraverseStats::pass_mismatches`).
+    pub pass_mismatches: u32,
     /// With a log pixel: every hardware trace and search result of that pixel's count pass.
     pub log: Vec<RtLogEntry>,
     /// Per (pixel, cluster) slot (`pixel * n_clusters + cluster`): OR of `1 << event`, events
@@ -154,6 +157,7 @@ impl RtDiag {
             eye_inside: c(9),
             missed_exits: c(10),
             other_kind: c(11),
+            pass_mismatches: 0,
             log,
             flags: total
                 .get(base..base + slots)
@@ -184,7 +188,7 @@ impl RtDiag {
         format!(
             "exit_gave_up {} entry_gave_up {} dropped_exits {} dropped_first_exits {} \
              accepted_as_is {} fan_rescues {} same_again {} below_tmin {} skipped_to_miss {} \
-             eye_inside {} missed_exits {} other_kind {}",
+             eye_inside {} missed_exits {} other_kind {} pass_mismatches {}",
             self.exit_gave_up,
             self.entry_gave_up,
             self.dropped_exits,
@@ -196,7 +200,8 @@ impl RtDiag {
             self.skipped_to_miss,
             self.eye_inside,
             self.missed_exits,
-            self.other_kind
+            self.other_kind,
+            self.pass_mismatches
         )
     }
 }
@@ -309,27 +314,15 @@ impl RtPipelines {
             )
         };
         Ok(RtPipelines {
-            count: make("count_rg")?,
-            write: make("write_rg")?,
+            count: make(crate::traverse::split_entry("count_rg"))?,
+            write: make(crate::traverse::split_entry("write_rg"))?,
             ray_query: false,
         })
     }
 
-    /// As [`crate::traverse::Traverser::run`], with ray tracing. Segments the traversal lost
-    /// ([`RtDiag::lost`]) are logged as a warning.
-    pub(crate) fn run(
-        &self,
-        ctx: &Context,
-        scanner: &Scanner,
-        shells: &[GpuShell],
-        rays: &Rays,
-        params: &TraverseParams,
-    ) -> Result<(Vec<GpuSegment>, Timings), TraverseError> {
-        let (segs, timings, _) = self.run_stats(ctx, scanner, shells, rays, params)?;
-        Ok((segs, timings))
-    }
-
-    /// [`RtPipelines::run`] with the lost count ([`RtDiag::lost`]) as [`TraverseStats`].
+    /// As [`crate::traverse::Traverser::run_stats`] with ray tracing: the lost count
+    /// ([`RtDiag::lost`], logged as a warning when not 0) and the pass disagreements as
+    /// [`TraverseStats`].
     pub(crate) fn run_stats(
         &self,
         ctx: &Context,
@@ -339,6 +332,11 @@ impl RtPipelines {
         params: &TraverseParams,
     ) -> Result<(Vec<GpuSegment>, Timings, TraverseStats), TraverseError> {
         let (segs, timings, diag) = self.run_diag(ctx, scanner, shells, rays, params, None)?;
+        let stats = TraverseStats {
+            lost: diag.lost(),
+            pass_mismatches: diag.pass_mismatches as u64,
+        };
+        crate::traverse::warn_pass_mismatches("ray-tracing traversal", &stats);
         if diag.lost() > 0 {
             tracing::warn!(
                 lost = diag.lost(),
@@ -346,7 +344,7 @@ impl RtPipelines {
                 "shellmarch-gpu: ray-tracing traversal lost segments"
             );
         }
-        Ok((segs, timings, TraverseStats { lost: diag.lost() }))
+        Ok((segs, timings, stats))
     }
 
     /// Binding 2: the flat BVH the shaders' exact walk reads.
@@ -354,7 +352,7 @@ impl RtPipelines {
         shells[c].nodes()
     }
 
-    /// [`RtPipelines::run`] plus the shader's diagnostic counters.
+    /// [`RtPipelines::run_stats`] plus the shader's diagnostic counters.
     pub(crate) fn run_diag(
         &self,
         ctx: &Context,
@@ -509,6 +507,9 @@ impl RtPipelines {
         ctx.trace_many(&traces)?.iter().for_each(|t| timings.add(t));
         let mut out: Vec<GpuSegment> = ctx.download(&segs)?;
         out.truncate(n as usize);
+        let mut diag = diag;
+        // Counter 12, written by the write pass (RT pipeline; 0 for ray queries).
+        diag.pass_mismatches = ctx.download::<u32>(&total)?.get(14).copied().unwrap_or(0);
         Ok((out, timings, diag))
     }
 }

@@ -80,6 +80,13 @@ fn rt_pipeline_equals_compute_walk_on_the_10m_lander() {
         for s in &segs {
             len[s.pixel as usize] += (s.t_exit - s.t_in) as f64;
         }
+        // Both passes run one entry point: they must agree on every slot.
+        assert_eq!(
+            stats.pass_mismatches,
+            0,
+            "{}: count/write passes disagree",
+            t.name()
+        );
         (len, stats.lost)
     };
     let (walk, _) = path(Traversal::ComputeBvh);

@@ -146,8 +146,9 @@ impl GpuScene {
         let mut gpu_ms: Vec<(String, f64)> =
             timings.0.iter().map(|(k, v)| (k.clone(), *v)).collect();
         // Segments the traversal itself knows it lost (the ray-tracing pipeline's dropped exits,
-        // give-ups and missed exits, RtDiag::lost) count as lost segments: no entry face found.
-        let mut lost = tstats.lost;
+        // give-ups and missed exits, RtDiag::lost) count as lost segments: no entry face found;
+        // so do slots whose write pass disagreed with the count pass (segments shifted/dropped).
+        let mut lost = tstats.lost + tstats.pass_mismatches;
         // Eye inside a cluster: the traversal flags the segment; its element is found on the
         // host by the same backward walk as the CPU path, then the GPU marches from the eye.
         let marchers: Vec<MarchCluster> = prepared.iter().map(PreparedCluster::marcher).collect();
