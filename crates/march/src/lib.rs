@@ -55,6 +55,9 @@
 //! hard case); anything the general path must decide — an exactly zero edge function (the tie
 //! rule), not exactly one exit face, a mailbox cycle, a non-tet neighbour — goes to the general
 //! path before any state changes. The sample index is carried from element to element.
+//! `volume` samples read colour and opacity from a [`SampleTable`] where the caller set one for
+//! the march's transfer function and dt ([`MarchCluster::sample_table`]; the CPU frame does),
+//! else evaluate the transfer function and `powf` exactly.
 //!
 //! This crate is the shared math and the CPU path; the compute shader in `shaders/` follows it.
 
