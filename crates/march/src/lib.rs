@@ -1300,16 +1300,13 @@ impl<'a> MarchCluster<'a> {
         }
         let f = mask.trailing_zeros() as usize & 3;
         let tri = TET_TRI[f];
-        let ew = [
-            ev[0], ev[1], ev[2], ev[3], ev[4], ev[5], -ev[0], -ev[1], -ev[2], -ev[3], -ev[4],
-            -ev[5],
-        ];
+        // Weight k is edge TET_W[f][k] % 6, negated (sign bit flipped: bitwise `-x`) when ≥ 6.
         let wi = TET_W[f];
-        let w = [
-            ew[wi[0] as usize % 12],
-            ew[wi[1] as usize % 12],
-            ew[wi[2] as usize % 12],
-        ];
+        let wk = |i: u8| {
+            let flip = ((i >= 6) as u64) << 63;
+            f64::from_bits(ev[(i % 6) as usize].to_bits() ^ flip)
+        };
+        let w = [wk(wi[0]), wk(wi[1]), wk(wi[2])];
         let ws = w[0] + w[1] + w[2];
         if !(ws > 0.0) {
             return None;
