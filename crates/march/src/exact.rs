@@ -60,21 +60,42 @@ fn neg_log1m(a: f64) -> f64 {
 
 /// Mean of −ln(1 − a) over a linear in [p, q] (either order), without cancellation.
 fn mean_neg_log1m(p: f64, q: f64) -> f64 {
-    let lo = p.min(q).clamp(0.0, MAX_OPACITY);
-    let hi = p.max(q).clamp(0.0, MAX_OPACITY);
-    let w_lo = 1.0 - lo;
-    let y = (hi - lo) / w_lo;
-    let d = if y < 0.05 {
-        // Σ_{j=1}^{12} y^j / (j (j + 1)); truncation < y^13 / 182 < 1e-19.
+    mean_nl(p, neg_log1m(p), q, neg_log1m(q))
+}
+
+/// [`mean_neg_log1m`] given n_p = −ln(1 − p) and n_q = −ln(1 − q): with lo ≤ hi and w = 1 − a
+/// it is n_lo + D(y), y = 1 − w_hi / w_lo, D(y) = 1 + (1 − y) ln(1 − y) / y, where
+/// ln(1 − y) = n_lo − n_hi (no further logarithm); a series for small y.
+#[inline]
+fn mean_nl(p: f64, np: f64, q: f64, nq: f64) -> f64 {
+    let (lo, n_lo, hi, n_hi) = if p <= q {
+        (p, np, q, nq)
+    } else {
+        (q, nq, p, np)
+    };
+    let (lo, hi) = (lo.clamp(0.0, MAX_OPACITY), hi.clamp(0.0, MAX_OPACITY));
+    let y = (hi - lo) / (1.0 - lo);
+    let d = if y < 0.01 {
+        // Σ_{j=1}^{8} y^j / (j (j + 1)); truncation < y^9 / 90 < 2e-20 (the closed form above
+        // loses ~1e-15 / y to the difference of logarithms).
+        const C: [f64; 8] = {
+            let mut c = [0.0; 8];
+            let mut j = 0;
+            while j < 8 {
+                c[j] = 1.0 / ((j + 1) as f64 * (j + 2) as f64);
+                j += 1;
+            }
+            c
+        };
         let mut s = 0.0;
-        for j in (1..=12).rev() {
-            s = y * (1.0 / (j as f64 * (j as f64 + 1.0)) + s);
+        for c in C.iter().rev() {
+            s = y * (c + s);
         }
         s
     } else {
-        1.0 + (1.0 - y) * (-y).ln_1p() / y
+        1.0 + (1.0 - y) * (n_lo - n_hi) / y
     };
-    neg_log1m(lo) + d
+    n_lo + d
 }
 
 /// The transfer-function segment containing normalised `x`: `Some(k)` for [x_k, x_{k+1}],
@@ -128,38 +149,44 @@ fn eval_in(tf: &TransferFunction, r: Option<usize>, x: f64) -> ([f64; 3], f64) {
 /// One piece of length `l` over which c and a go linearly from (ca, aa) to (cb, ab).
 fn piece(ca: [f64; 3], aa: f64, cb: [f64; 3], ab: f64, l: f64, u: f64, acc: &mut Accum) {
     let lu = l / u;
-    let total = lu * mean_neg_log1m(aa, ab);
+    let (na, nb) = (neg_log1m(aa), neg_log1m(ab));
+    let total = lu * mean_nl(aa, na, ab, nb);
     if total <= 0.0 {
         return; // no extinction: no emission either (emission density is c σ)
     }
     let a_at = |g: f64| aa + (ab - aa) * g;
-    // dτ/dg at g; monotone in g over the piece (a is linear, −ln(1 − a) increasing).
-    let rate = |g: f64| lu * neg_log1m(a_at(g));
-    let trans_w = |g: f64| 1.0 - a_at(g).clamp(0.0, MAX_OPACITY);
-    let (mut g0, mut tau0) = (0.0f64, 0.0f64); // sub-piece start and the optical depth there
+    let w_of = |a: f64| 1.0 - a.clamp(0.0, MAX_OPACITY);
+    // Is [g0, g1] (with −ln(1 − a) = n0, n1 at its ends) short enough? dτ/dg = lu·n is monotone
+    // over the piece, so the larger end bounds it; 1 − a may change by at most MAX_W_RATIO.
+    let fits = |a0: f64, n0: f64, a1: f64, n1: f64, dg: f64| {
+        let (w0, w1) = (w_of(a0), w_of(a1));
+        lu * n0.max(n1) * dg <= MAX_SUB_TAU && w0.max(w1) <= MAX_W_RATIO * w0.min(w1)
+    };
+    // Sub-piece start: g, a, −ln(1 − a), and the optical depth there.
+    let (mut g0, mut a0, mut n0, mut tau0) = (0.0f64, aa, na, 0.0f64);
     for it in 0..MAX_SUB_PIECES {
-        // The longest sub-piece over which τ grows by at most MAX_SUB_TAU (the larger rate of
-        // its two ends bounds the rate inside); the last allowed one takes the rest.
-        let mut dg = 1.0 - g0;
-        if it + 1 < MAX_SUB_PIECES {
+        // The longest sub-piece that fits (the whole piece in the common thin case); the last
+        // allowed one takes the rest.
+        let (mut g1, mut a1, mut n1) = (1.0, ab, nb);
+        if it + 1 < MAX_SUB_PIECES && !fits(a0, n0, a1, n1, 1.0 - g0) {
+            let mut dg = 0.5 * (1.0 - g0);
             for _ in 0..80 {
-                let (w0, w1) = (trans_w(g0), trans_w(g0 + dg));
-                if rate(g0).max(rate(g0 + dg)) * dg <= MAX_SUB_TAU
-                    && w0.max(w1) <= MAX_W_RATIO * w0.min(w1)
-                {
+                g1 = g0 + dg;
+                a1 = a_at(g1);
+                n1 = neg_log1m(a1);
+                if fits(a0, n0, a1, n1, dg) {
                     break;
                 }
                 dg *= 0.5;
             }
         }
-        let g1 = if dg >= 1.0 - g0 { 1.0 } else { g0 + dg };
-        let a0 = a_at(g0);
         let mut rgb = [0.0; 3];
         for k in 0..5 {
             let g = g0 + (g1 - g0) * 0.5 * (GX[k] + 1.0);
             let a = a_at(g);
-            let tau = tau0 + lu * (g - g0) * mean_neg_log1m(a0, a);
-            let wgt = 0.5 * GW[k] * (g1 - g0) * rate(g) * (-tau).exp();
+            let n = neg_log1m(a);
+            let tau = tau0 + lu * (g - g0) * mean_nl(a0, n0, a, n);
+            let wgt = 0.5 * GW[k] * (g1 - g0) * lu * n * (-tau).exp();
             for c in 0..3 {
                 rgb[c] += wgt * (ca[c] + (cb[c] - ca[c]) * g);
             }
@@ -167,8 +194,8 @@ fn piece(ca: [f64; 3], aa: f64, cb: [f64; 3], ab: f64, l: f64, u: f64, acc: &mut
         for c in 0..3 {
             acc.rgb[c] += acc.trans * rgb[c];
         }
-        tau0 += lu * (g1 - g0) * mean_neg_log1m(a0, a_at(g1));
-        g0 = g1;
+        tau0 += lu * (g1 - g0) * mean_nl(a0, n0, a1, n1);
+        (g0, a0, n0) = (g1, a1, n1);
         if g0 >= 1.0 || tau0 > TAU_CUTOFF {
             break;
         }
