@@ -142,6 +142,24 @@ fn render_writes_exr_png_and_report() {
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("r.json")).unwrap()).unwrap();
     assert_eq!(r["backend"], "cpu");
     assert_eq!(r["per_rank"][0]["elements"].as_u64().unwrap() > 7000, true);
+    // The documented frame counters (docs/cli.md) are all there; the CPU path's traversal
+    // reports nothing lost of its own, and the top-level lost count is the ranks' sum.
+    let f = &r["per_rank"][0]["frame"];
+    for k in [
+        "segments",
+        "element_steps",
+        "lost_segments",
+        "recovered_segments",
+        "nudges",
+        "traversal_lost_segments",
+        "traversal_s",
+        "marching_s",
+    ] {
+        assert!(f[k].is_number(), "per_rank[0].frame.{k} missing: {f}");
+    }
+    assert!(f["segments"].as_u64().unwrap() > 200);
+    assert_eq!(f["traversal_lost_segments"], 0);
+    assert_eq!(r["lost_segments"], f["lost_segments"]);
 }
 
 #[test]

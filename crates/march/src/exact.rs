@@ -59,6 +59,7 @@ fn neg_log1m(a: f64) -> f64 {
 }
 
 /// Mean of −ln(1 − a) over a linear in [p, q] (either order), without cancellation.
+#[cfg(test)]
 fn mean_neg_log1m(p: f64, q: f64) -> f64 {
     mean_nl(p, neg_log1m(p), q, neg_log1m(q))
 }

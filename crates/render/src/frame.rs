@@ -22,6 +22,15 @@ pub struct FrameStats {
     /// (`SegmentResult::recovered`), or it went past the shell exit the traversal found (the
     /// next search resumes from where the march left).
     pub recovered_segments: u64,
+    /// Element exits the march took behind its entry point by rounding (counted, never hidden:
+    /// `SegmentResult::nudges` summed over the frame's segments).
+    #[serde(default)]
+    pub nudges: u64,
+    /// Of `lost_segments`, those the traversal itself reported: the RT pipeline's dropped exits
+    /// and give-ups (`RtDiag::lost`) and slots whose count and write passes disagreed (Vulkan
+    /// path only; 0 on the CPU path).
+    #[serde(default)]
+    pub traversal_lost_segments: u64,
     pub traversal_s: f64,
     pub marching_s: f64,
 }
@@ -51,6 +60,7 @@ pub fn render_fragments(
     let segs = AtomicU64::new(0);
     let lost = AtomicU64::new(0);
     let rec = AtomicU64::new(0);
+    let nudges = AtomicU64::new(0);
     // `volume` samples take colour and opacity from a table at this frame's dt (no `powf` per
     // sample; error ≤ 1e-8 per sample, see `SampleTable`).
     let table = match prm.mode {
@@ -89,6 +99,7 @@ pub fn render_fragments(
             segs.fetch_add(c.seg, Ordering::Relaxed);
             lost.fetch_add(c.lost, Ordering::Relaxed);
             rec.fetch_add(c.rec, Ordering::Relaxed);
+            nudges.fetch_add(c.nudges, Ordering::Relaxed);
         });
     let elapsed = t0.elapsed().as_secs_f64();
     let element_steps = steps.iter().map(|&s| s as u64).sum();
@@ -98,6 +109,8 @@ pub fn render_fragments(
         element_steps,
         lost_segments: lost.into_inner(),
         recovered_segments: rec.into_inner(),
+        nudges: nudges.into_inner(),
+        traversal_lost_segments: 0,
         // Traversal and marching are interleaved per ray on the CPU path; reported together.
         traversal_s: elapsed,
         marching_s: elapsed,
@@ -220,6 +233,7 @@ struct Counts {
     seg: u64,
     lost: u64,
     rec: u64,
+    nudges: u64,
 }
 
 /// One pixel's ray between segments: which cluster and where along the ray it is.
@@ -337,6 +351,7 @@ fn seek<'a>(
                     job.px_steps = job.px_steps.saturating_add(r.steps);
                     c.lost += r.lost as u64;
                     c.rec += (r.recovered > 0) as u64;
+                    c.nudges += r.nudges as u64;
                     let rgba = [
                         r.rgba[0] as f32,
                         r.rgba[1] as f32,
@@ -401,6 +416,7 @@ fn finish(
     let pc = &clusters[job.ci];
     let (t_in, exit_t) = (job.t_in, job.exit_t);
     c.seg += 1;
+    c.nudges += r.nudges as u64;
     job.px_steps = job.px_steps.saturating_add(r.steps);
     if r.lost {
         c.lost += 1;

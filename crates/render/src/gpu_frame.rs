@@ -148,7 +148,8 @@ impl GpuScene {
         // Segments the traversal itself knows it lost (the ray-tracing pipeline's dropped exits,
         // give-ups and missed exits, RtDiag::lost) count as lost segments: no entry face found;
         // so do slots whose write pass disagreed with the count pass (segments shifted/dropped).
-        let mut lost = tstats.lost + tstats.pass_mismatches;
+        let traversal_lost = tstats.lost + tstats.pass_mismatches;
+        let mut lost = traversal_lost;
         // Eye inside a cluster: the traversal flags the segment; its element is found on the
         // host by the same backward walk as the CPU path, then the GPU marches from the eye.
         let marchers: Vec<MarchCluster> = prepared.iter().map(PreparedCluster::marcher).collect();
@@ -197,6 +198,7 @@ impl GpuScene {
         let mut element_steps = 0u64;
         let mut n_seg = 0u64;
         let mut recovered = 0u64;
+        let mut nudges = 0u64;
         // Segments come sorted by (pixel, cluster, t_in); march them cluster by cluster.
         for (ci, gc) in self.clusters.iter().enumerate() {
             let mine: Vec<_> = segs
@@ -224,6 +226,7 @@ impl GpuScene {
                 element_steps += out.steps[k] as u64;
                 lost += (out.lost[k] != 0) as u64;
                 recovered += (out.recovered[k] != 0) as u64;
+                nudges += out.nudges[k] as u64;
             }
             n_seg += mine.len() as u64;
         }
@@ -233,6 +236,8 @@ impl GpuScene {
             element_steps,
             lost_segments: lost,
             recovered_segments: recovered,
+            nudges,
+            traversal_lost_segments: traversal_lost,
             traversal_s,
             marching_s,
         };
