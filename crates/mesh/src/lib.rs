@@ -29,10 +29,12 @@
 
 mod elem;
 mod frame;
+mod reorder;
 mod validate;
 
 pub use elem::{ElemType, FACE_NONE};
 pub use frame::GpuFrame;
+pub use reorder::{morton_code, Key as ReorderKey, Reordering};
 pub use validate::{TypeCounts, ValidationReport};
 
 use serde::Serialize;

@@ -2,7 +2,7 @@
 
 use shellmarch_march::compact::{compact, Compacted};
 use shellmarch_march::{MarchCluster, TransferFunction};
-use shellmarch_mesh::{Association, Cluster, ElemType};
+use shellmarch_mesh::{Association, Cluster, ElemType, Reordering};
 use shellmarch_shell_bvh::ShellBvh;
 use shellmarch_topology::Topology;
 use std::time::Instant;
@@ -26,7 +26,41 @@ pub struct PreparedCluster {
     pub bvh_s: f64,
     /// Seconds spent compacting the elements.
     pub compact_s: f64,
+    /// Seconds spent renumbering (`mesh.reorder`).
+    pub reorder_s: f64,
+    /// The renumbering applied (`new → old`), if any.
+    pub reordering: Option<Reordering>,
     median_edge: Option<f64>,
+}
+
+/// How a cluster's vertices and elements are renumbered before topology (`mesh.reorder`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Reorder {
+    /// Keep the file's numbering (the default: on the benchmark lander, whose generator already
+    /// numbers cells layer by layer, Morton order measured the same frame time).
+    #[default]
+    None,
+    /// Vertices by the Morton code of their position, elements of each type by the Morton code
+    /// of their centroid ([`Cluster::reorder_morton`]); the shell's triangle order is restored
+    /// to the file numbering's, so images are bitwise the same.
+    Morton,
+    /// Spatially random numbering (a hash of the position / centroid), for measuring how much
+    /// locality matters; only through `SHELLMARCH_REORDER=shuffle`.
+    #[serde(skip)]
+    Shuffle,
+}
+
+impl Reorder {
+    /// The default, unless `SHELLMARCH_REORDER` (`none` / `morton`) overrides it (for A/B runs).
+    pub fn from_env_or_default() -> Reorder {
+        match std::env::var("SHELLMARCH_REORDER").as_deref() {
+            Ok("none") => Reorder::None,
+            Ok("morton") => Reorder::Morton,
+            Ok("shuffle") => Reorder::Shuffle,
+            _ => Reorder::default(),
+        }
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -46,8 +80,18 @@ pub enum PrepareError {
 }
 
 impl PreparedCluster {
-    /// Builds topology and shell BVH; moves the named scalar field out of the cluster.
-    pub fn new(mut cluster: Cluster, field: &str) -> Result<PreparedCluster, PrepareError> {
+    /// [`PreparedCluster::with_reorder`] with [`Reorder::from_env_or_default`].
+    pub fn new(cluster: Cluster, field: &str) -> Result<PreparedCluster, PrepareError> {
+        Self::with_reorder(cluster, field, Reorder::from_env_or_default())
+    }
+
+    /// Renumbers the cluster as `reorder` says, builds topology and shell BVH; moves the named
+    /// scalar field out of the cluster.
+    pub fn with_reorder(
+        mut cluster: Cluster,
+        field: &str,
+        reorder: Reorder,
+    ) -> Result<PreparedCluster, PrepareError> {
         let idx = cluster
             .fields
             .iter()
@@ -56,7 +100,7 @@ impl PreparedCluster {
                 cluster: cluster.id,
                 field: field.into(),
             })?;
-        let f = cluster.fields.swap_remove(idx);
+        let mut f = cluster.fields.swap_remove(idx);
         let want = match f.association {
             Association::Point => cluster.positions.len(),
             Association::Cell => cluster.elements.total(),
@@ -69,16 +113,32 @@ impl PreparedCluster {
                 want,
             });
         }
+        // Sampled over the file's element order: the default dt must not depend on the numbering.
+        let median_edge = median_edge(&cluster);
         let t0 = Instant::now();
-        let topo = shellmarch_topology::build(&cluster).map_err(|e| PrepareError::Topology {
-            cluster: cluster.id,
-            message: e.to_string(),
-        })?;
+        let mut perm = None;
+        if reorder != Reorder::None {
+            cluster.fields.push(f);
+            perm = Some(match reorder {
+                Reorder::Shuffle => cluster.reorder_by(|p, _| shellmarch_mesh::position_id(&p)),
+                _ => cluster.reorder_morton(),
+            });
+            f = cluster.fields.pop().expect("pushed above");
+        }
+        let reorder_s = t0.elapsed().as_secs_f64();
+        let t0 = Instant::now();
+        let mut topo =
+            shellmarch_topology::build(&cluster).map_err(|e| PrepareError::Topology {
+                cluster: cluster.id,
+                message: e.to_string(),
+            })?;
+        if let Some(p) = &perm {
+            restore_shell_order(&mut topo.shell, p);
+        }
         let topology_s = t0.elapsed().as_secs_f64();
         let tc = Instant::now();
         let compact = compact(&cluster.elements);
         let compact_s = tc.elapsed().as_secs_f64();
-        let median_edge = median_edge(&cluster);
         let t1 = Instant::now();
         let tris: Vec<[u32; 3]> = topo.shell.tris.iter().map(|t| t.v).collect();
         let bvh = ShellBvh::build(&cluster.positions, &tris);
@@ -102,6 +162,8 @@ impl PreparedCluster {
             topology_s,
             bvh_s,
             compact_s,
+            reorder_s,
+            reordering: perm,
             median_edge,
         })
     }
@@ -148,6 +210,32 @@ impl PreparedCluster {
             + self.topo.shell.tris.len() * 17
             + self.bvh.bytes()
     }
+}
+
+/// Sorts the shell triangles back into the order `topology::build` gives for the cluster's
+/// numbering before `perm` (quad halves first, in pairs, then triangles; each group by element
+/// type, old element index, face, half). The shell BVH is built from the triangles in this order,
+/// and equal-t hits go to the smaller triangle index on both paths, so with the same order the
+/// traversal is the same whatever the numbering.
+fn restore_shell_order(shell: &mut shellmarch_topology::Shell, perm: &Reordering) {
+    let n = shell.tris.len();
+    let mut keys: Vec<(u64, u32)> = (0..n)
+        .map(|j| {
+            let (t, i) = shellmarch_topology::unpack(shell.tris[j].rec);
+            let old = perm.elements[t as usize][i as usize] as u64;
+            let quad = shell.is_quad_half(j);
+            let half = if quad { (j & 1) as u64 } else { 0 };
+            let key = ((!quad as u64) << 63)
+                | ((t as u64) << 60)
+                | (old << 8)
+                | ((shell.face[j] as u64) << 1)
+                | half;
+            (key, j as u32)
+        })
+        .collect();
+    keys.sort_unstable();
+    shell.tris = keys.iter().map(|&(_, j)| shell.tris[j as usize]).collect();
+    shell.face = keys.iter().map(|&(_, j)| shell.face[j as usize]).collect();
 }
 
 pub fn median_edge(c: &Cluster) -> Option<f64> {

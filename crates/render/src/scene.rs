@@ -56,6 +56,11 @@ pub struct MeshSection {
     /// with inverted elements is refused with a message naming them.
     #[serde(default)]
     pub repair: bool,
+    /// Renumber each cluster's vertices and elements along a Morton curve before rendering
+    /// ("morton", the default) or keep the file's numbering ("none"). Images are bitwise the
+    /// same either way; only memory locality (speed) changes.
+    #[serde(default)]
+    pub reorder: crate::prepare::Reorder,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Default)]
@@ -451,6 +456,17 @@ mod tests {
             }
         );
         assert_eq!(s.camera.unwrap().width, 512);
+    }
+
+    #[test]
+    fn mesh_reorder_key() {
+        use crate::prepare::Reorder;
+        let base = "[mesh]\npath = \"a\"\nfield = \"p\"\n";
+        assert_eq!(parse(base).unwrap().mesh.reorder, Reorder::None);
+        let m = parse(&format!("{base}reorder = \"morton\"\n")).unwrap();
+        assert_eq!(m.mesh.reorder, Reorder::Morton);
+        assert!(parse(&format!("{base}reorder = \"shuffle\"\n")).is_err());
+        assert!(parse(&format!("{base}reorder = \"hilbert\"\n")).is_err());
     }
 
     #[test]
