@@ -52,13 +52,14 @@ pub enum Reorder {
 }
 
 impl Reorder {
-    /// The default, unless `SHELLMARCH_REORDER` (`none` / `morton`) overrides it (for A/B runs).
-    pub fn from_env_or_default() -> Reorder {
+    /// `scene` (the scene's `mesh.reorder`), unless `SHELLMARCH_REORDER` (`none` / `morton` /
+    /// `shuffle`) overrides it (for A/B runs with one scene file).
+    pub fn from_env_or(scene: Reorder) -> Reorder {
         match std::env::var("SHELLMARCH_REORDER").as_deref() {
             Ok("none") => Reorder::None,
             Ok("morton") => Reorder::Morton,
             Ok("shuffle") => Reorder::Shuffle,
-            _ => Reorder::default(),
+            _ => scene,
         }
     }
 }
@@ -80,9 +81,10 @@ pub enum PrepareError {
 }
 
 impl PreparedCluster {
-    /// [`PreparedCluster::with_reorder`] with [`Reorder::from_env_or_default`].
+    /// [`PreparedCluster::with_reorder`] with the default order unless `SHELLMARCH_REORDER`
+    /// says otherwise ([`Reorder::from_env_or`]).
     pub fn new(cluster: Cluster, field: &str) -> Result<PreparedCluster, PrepareError> {
-        Self::with_reorder(cluster, field, Reorder::from_env_or_default())
+        Self::with_reorder(cluster, field, Reorder::from_env_or(Reorder::default()))
     }
 
     /// Renumbers the cluster as `reorder` says, builds topology and shell BVH; moves the named
