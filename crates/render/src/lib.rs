@@ -281,6 +281,7 @@ pub fn render_clusters(
         rr.stages_s.insert("load".into(), l);
     }
     let mut prepared = Vec::with_capacity(clusters.len());
+    let reorder = crate::prepare::Reorder::from_env_or(scene.mesh.reorder);
     let mut repaired = 0usize;
     for mut c in clusters {
         // Inverted elements would break the outward shell and the marcher's exit tests. Elements
@@ -305,9 +306,11 @@ pub fn render_clusters(
             }
         }
         prepared.push(
-            PreparedCluster::new(c, &scene.mesh.field).map_err(|source| RenderError::Prepare {
-                path: path.clone(),
-                source,
+            PreparedCluster::with_reorder(c, &scene.mesh.field, reorder).map_err(|source| {
+                RenderError::Prepare {
+                    path: path.clone(),
+                    source,
+                }
             })?,
         );
     }

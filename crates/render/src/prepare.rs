@@ -55,12 +55,21 @@ impl Reorder {
     /// `scene` (the scene's `mesh.reorder`), unless `SHELLMARCH_REORDER` (`none` / `morton` /
     /// `shuffle`) overrides it (for A/B runs with one scene file).
     pub fn from_env_or(scene: Reorder) -> Reorder {
-        match std::env::var("SHELLMARCH_REORDER").as_deref() {
+        let r = match std::env::var("SHELLMARCH_REORDER").as_deref() {
             Ok("none") => Reorder::None,
             Ok("morton") => Reorder::Morton,
             Ok("shuffle") => Reorder::Shuffle,
-            _ => scene,
-        }
+            Ok(other) => {
+                tracing::warn!(
+                    "SHELLMARCH_REORDER={other:?} is not none, morton or shuffle: ignored, \
+                     mesh.reorder = {scene:?} applies"
+                );
+                return scene;
+            }
+            Err(_) => return scene,
+        };
+        tracing::info!("SHELLMARCH_REORDER overrides mesh.reorder: {r:?}");
+        r
     }
 }
 
