@@ -8,6 +8,12 @@
 set -euo pipefail
 SUDO=""
 if [ "$(id -u)" != 0 ]; then SUDO="sudo"; fi
+# Seen on a dev VM: /dev/null deleted and then re-created as a regular file by a redirection;
+# apt-key (as _apt) then cannot write it and cargo's rustc probe reads apt's output as source.
+if [ ! -c /dev/null ]; then
+  echo "install-deps: /dev/null is not a character device; re-creating it" >&2
+  $SUDO rm -f /dev/null && $SUDO mknod -m 666 /dev/null c 1 3
+fi
 if ! grep -rqs bookworm-backports /etc/apt/sources.list /etc/apt/sources.list.d/; then
   uri=$(awk '/^URIs:/{print $2; exit}' /etc/apt/sources.list.d/debian.sources 2>/dev/null || true)
   uri=${uri:-http://deb.debian.org/debian}
