@@ -305,12 +305,15 @@ fn seek<'a>(
             crossing(&ray, *pc.bvh.triangle(tri), g)
         };
         let t_prev = job.t;
-        let exit = pc.bvh.trace_with(eye, d, |tri| match cross(tri) {
-            Some((tt, Crossing::Exit)) if tt > t_prev && tt <= tb1 * (1.0 + 1e-9) + 1e-9 => {
-                Some(tt)
-            }
-            _ => None,
-        });
+        let t_hi = tb1 * (1.0 + 1e-9) + 1e-9;
+        let exit = pc
+            .bvh
+            .trace_with_range(eye, d, t_prev, t_hi, |tri| match cross(tri) {
+                Some((tt, Crossing::Exit)) if tt > t_prev && tt <= tb1 * (1.0 + 1e-9) + 1e-9 => {
+                    Some(tt)
+                }
+                _ => None,
+            });
         let Some(exit) = exit else {
             job.in_cluster = false;
             job.ci += 1;
@@ -324,14 +327,20 @@ fn seek<'a>(
         // touch and is never the segment's start, and an entry within `eps` before the
         // previous exit still counts.
         let eps = 1e-10 * exit.t.abs().max(1.0);
-        let back = pc
-            .bvh
-            .trace_with(pe, [-d[0], -d[1], -d[2]], |tri| match cross(tri) {
-                Some((tt, Crossing::Entry)) if tt >= t_prev - eps && tt < exit.t - eps => {
-                    Some(exit.t - tt)
-                }
-                _ => None,
-            });
+        let back_range = (exit.t - t_prev + eps).max(0.0);
+        let back =
+            pc.bvh.trace_with_range(
+                pe,
+                [-d[0], -d[1], -d[2]],
+                0.0,
+                back_range,
+                |tri| match cross(tri) {
+                    Some((tt, Crossing::Entry)) if tt >= t_prev - eps && tt < exit.t - eps => {
+                        Some(exit.t - tt)
+                    }
+                    _ => None,
+                },
+            );
         let Some(back) = back else {
             let touch = pc
                 .bvh

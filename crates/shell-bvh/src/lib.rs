@@ -155,18 +155,51 @@ impl ShellBvh {
         &self,
         o: [f64; 3],
         d: [f64; 3],
+        test: impl FnMut(u32) -> Option<f64>,
+    ) -> Option<Hit> {
+        self.trace_with_range(o, d, 0.0, f64::INFINITY, test)
+    }
+
+    /// [`Self::trace_with`] where `test` accepts only distances in [tmin, tmax]: boxes wholly
+    /// outside that range (padded outward by 1e-5 of the distances and of the f32 ray origin's
+    /// magnitude, far more than f32 rounding) are not visited. The range only prunes; `test`
+    /// must still reject what lies outside it. A ray that resumes behind earlier segments
+    /// (tmin = the previous exit) no longer re-walks every box in front of it.
+    pub fn trace_with_range(
+        &self,
+        o: [f64; 3],
+        d: [f64; 3],
+        tmin: f64,
+        tmax: f64,
         mut test: impl FnMut(u32) -> Option<f64>,
     ) -> Option<Hit> {
-        if self.tris.is_empty() {
+        if self.tris.is_empty() || !(tmin <= tmax) {
             return None;
         }
-        let ro = Vec3A::new(
-            (o[0] - self.origin[0]) as f32,
-            (o[1] - self.origin[1]) as f32,
-            (o[2] - self.origin[2]) as f32,
-        );
+        let f32_origin = |p: [f64; 3]| {
+            Vec3A::new(
+                (p[0] - self.origin[0]) as f32,
+                (p[1] - self.origin[1]) as f32,
+                (p[2] - self.origin[2]) as f32,
+            )
+        };
+        let mag = f32_origin(o).abs().max_element() as f64;
+        let pad = |t: f64| 1e-5 * (t.abs() + mag) + 1e-6;
+        // obvhs prunes boxes behind the ray origin but not behind `Ray::tmin`, so the f32 ray
+        // starts at the padded tmin (in f64) and its distances are shifted by `lo`.
+        let lo = if tmin > 0.0 {
+            (tmin - pad(tmin)).max(0.0)
+        } else {
+            0.0
+        };
+        let start = [o[0] + lo * d[0], o[1] + lo * d[1], o[2] + lo * d[2]];
         let rd = Vec3A::new(d[0] as f32, d[1] as f32, d[2] as f32);
-        let ray = Ray::new(ro, rd, 0.0, f32::INFINITY);
+        let hi = if tmax.is_finite() {
+            (tmax + pad(tmax) - lo) as f32
+        } else {
+            f32::INFINITY
+        };
+        let ray = Ray::new(f32_origin(start), rd, 0.0, hi);
         let mut best: Option<Hit> = None;
         let mut rh = RayHit::none();
         self.bvh.ray_traverse(ray, &mut rh, |_r, id| {
@@ -177,8 +210,11 @@ impl ShellBvh {
                 }
             }
             match best {
-                Some(b) => ((b.t * (1.0 + 1e-5)).abs() + 1e-6 * b.t.abs().max(1.0)) as f32,
-                None => f32::INFINITY,
+                Some(b) => {
+                    let cut = (b.t * (1.0 + 1e-5)).abs() + 1e-6 * b.t.abs().max(1.0) + pad(lo);
+                    ((cut - lo) as f32).min(hi)
+                }
+                None => hi,
             }
         });
         best
@@ -349,5 +385,71 @@ mod tests {
             .trace(o, [1.0, 0.0, 0.0], 0.0, f64::INFINITY, Cull::FrontFacing)
             .unwrap();
         assert!((h.t - 4.0).abs() < 1e-9, "{}", h.t);
+    }
+
+    /// `trace_with_range` prunes boxes outside [tmin, tmax] but finds exactly what the unpruned
+    /// `trace_with` finds with the same range filter: 40 cubes in a row (480 triangles), rays
+    /// along the row with jitter, every successive tmin a previous hit (as the renderer
+    /// resumes behind its last exit), at the origin and translated by 1e5.
+    #[test]
+    fn range_pruning_finds_what_the_full_walk_finds() {
+        let (cp, ct) = cube();
+        for shift in [0.0, 1e5] {
+            let (mut p, mut t) = (Vec::new(), Vec::new());
+            for k in 0..40u32 {
+                for q in &cp {
+                    p.push([q[0] + 2.0 * k as f64 + shift, q[1] + shift, q[2] + shift]);
+                }
+                for tr in &ct {
+                    t.push([tr[0] + 8 * k, tr[1] + 8 * k, tr[2] + 8 * k]);
+                }
+            }
+            let bvh = ShellBvh::build(&p, &t);
+            let mut x = 0x2545_f491_4f6c_dd1du64;
+            let mut rnd = || {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                (x >> 11) as f64 / (1u64 << 53) as f64
+            };
+            let mut hits = 0;
+            for _ in 0..200 {
+                let o = [-3.0 + shift, rnd() + shift, rnd() + shift];
+                let mut d = [1.0, 0.02 * (rnd() - 0.5), 0.02 * (rnd() - 0.5)];
+                let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                d = [d[0] / n, d[1] / n, d[2] / n];
+                let mut tmin = 0.0;
+                for _ in 0..100 {
+                    let tmax = tmin + 10.0 * rnd() + 0.5;
+                    let filt = |tri: u32| {
+                        intersect(&p_tri(&p, &t, tri), o, d, Cull::BackFacing)
+                            .filter(|&tt| tt > tmin && tt <= tmax)
+                    };
+                    let full = bvh.trace_with(o, d, filt);
+                    let pruned = bvh.trace_with_range(o, d, tmin, tmax, filt);
+                    assert_eq!(
+                        full.map(|h| (h.tri, h.t.to_bits())),
+                        pruned.map(|h| (h.tri, h.t.to_bits())),
+                        "shift {shift}, o {o:?}, d {d:?}, range [{tmin}, {tmax}]"
+                    );
+                    match full {
+                        Some(h) => {
+                            hits += 1;
+                            tmin = h.t;
+                        }
+                        None => tmin = tmax,
+                    }
+                    if tmin > 90.0 {
+                        break;
+                    }
+                }
+            }
+            assert!(hits > 2000, "only {hits} hits: the test would prove little");
+        }
+    }
+
+    fn p_tri(p: &[[f64; 3]], t: &[[u32; 3]], tri: u32) -> [[f64; 3]; 3] {
+        let v = t[tri as usize];
+        [p[v[0] as usize], p[v[1] as usize], p[v[2] as usize]]
     }
 }
