@@ -23,8 +23,7 @@
 // that (pixel, cluster) when tp.pad0 != 0 (the host allocates them only then). The host (crates/gpu/src/traverse_rt.rs, RtDiag) reads them back; dropped
 // exits and give-ups are reported as lost segments.
 //
-// Host twins: BvhTri in crates/shell-bvh/src/gpu.rs, TravParams in crates/gpu/src/traverse.rs;
-// the edge-neighbour table in crates/gpu/src/traverse_rt.rs.
+// Host twins: BvhTri in crates/shell-bvh/src/gpu.rs, TravParams in crates/gpu/src/traverse.rs.
 
 enable wgpu_ray_tracing_pipeline;
 enable primitive_index;
@@ -70,9 +69,8 @@ const DIAG_ENTRY_GAVE_UP: u32 = 1u;
 const DIAG_DROPPED_EXIT: u32 = 2u;
 // A first exit with no entry, no touch, and eye_inside false: dropped (lost).
 const DIAG_DROPPED_FIRST: u32 = 3u;
-// A hardware hit accepted without an exact owner (plane t of the hit).
-const DIAG_AS_IS: u32 = 4u;
-// An entry found only by the fans of the previous exit.
+// (4: a hardware hit accepted without an exact owner — no longer raised: hits are only hints.)
+// An entry the hardware search missed, found by the exact walk over the whole window.
 const DIAG_FAN_RESCUE: u32 = 5u;
 // A skip (tmin = next_up(t)) after which the hardware reported the SAME primitive again.
 const DIAG_SAME_AGAIN: u32 = 6u;
@@ -82,11 +80,6 @@ const DIAG_BELOW_TMIN: u32 = 7u;
 const DIAG_SKIPPED_TO_MISS: u32 = 8u;
 // A first exit with no entry taken as eye inside.
 const DIAG_EYE_INSIDE: u32 = 9u;
-// An exit search that met two exact entries (after the previous exit) before any exit: an exit
-// between them was missed (lost).
-const DIAG_MISSED_EXIT: u32 = 10u;
-// A hit skipped because its exact owner is a crossing of the other kind (uncull traces).
-const DIAG_OTHER_KIND: u32 = 11u;
 const DIAG_BASE: u32 = 16u;
 
 // tp.pad0 bits: per-slot diagnostic flags (and the trace log); uncull traces (experimental).

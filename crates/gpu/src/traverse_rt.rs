@@ -24,7 +24,6 @@
 //!   shell, host time).
 
 use core::mem::size_of;
-use std::collections::HashMap;
 
 use shellmarch_shell_bvh::gpu::BvhTri;
 use shellmarch_vk::{
@@ -57,9 +56,7 @@ pub struct RtDiag {
     pub dropped_exits: u32,
     /// First exits with no entry, no touch, and the eye not inside: dropped.
     pub dropped_first_exits: u32,
-    /// Hardware hits accepted without an exact owner (plane t).
-    pub accepted_as_is: u32,
-    /// Entries found only by the previous exit's vertex fans.
+    /// Entries the hardware search missed and the exact walk over the whole window found.
     pub fan_rescues: u32,
     /// Skips (tmin = next_up(t)) after which the hardware reported the same primitive again.
     pub same_again: u32,
@@ -69,17 +66,14 @@ pub struct RtDiag {
     pub skipped_to_miss: u32,
     /// First exits taken as "eye inside".
     pub eye_inside: u32,
-    /// Exit searches that met two exact entries before an exit: an exit missed (lost).
-    pub missed_exits: u32,
-    /// Hits skipped because their exact owner is a crossing of the other kind (uncull traces).
-    pub other_kind: u32,
     /// Slots where the write pass found a different number of segments than the count pass
     /// (RT pipeline; see `crate::traverse::TraverseStats::pass_mismatches`).
     pub pass_mismatches: u32,
     /// With a log pixel: every hardware trace and search result of that pixel's count pass.
     pub log: Vec<RtLogEntry>,
     /// Per (pixel, cluster) slot (`pixel * n_clusters + cluster`): OR of `1 << event`, events
-    /// numbered as the fields above (0 = exit_gave_up ... 9 = eye_inside).
+    /// numbered as [`RtDiag::EVENTS`] (0 = exit_gave_up ... 9 = eye_inside; 4 is unused since
+    /// hardware hits are only hints).
     pub flags: Vec<u32>,
 }
 
@@ -110,8 +104,8 @@ pub struct RtLogEntry {
 const LOG_CAP: u64 = 4096;
 
 impl RtDiag {
-    /// Names of the flag bits, bit 0 first.
-    pub const EVENTS: [&'static str; 12] = [
+    /// Names of the flag bits, bit 0 first (bit 4, "accepted as is", is no longer raised).
+    pub const EVENTS: [&'static str; 10] = [
         "exit_gave_up",
         "entry_gave_up",
         "dropped_exit",
@@ -122,8 +116,6 @@ impl RtDiag {
         "below_tmin",
         "skipped_to_miss",
         "eye_inside",
-        "missed_exit",
-        "other_kind",
     ];
 
     fn from_total(total: &[u32], slots: usize) -> RtDiag {
@@ -149,14 +141,11 @@ impl RtDiag {
             entry_gave_up: c(1),
             dropped_exits: c(2),
             dropped_first_exits: c(3),
-            accepted_as_is: c(4),
             fan_rescues: c(5),
             same_again: c(6),
             below_tmin: c(7),
             skipped_to_miss: c(8),
             eye_inside: c(9),
-            missed_exits: c(10),
-            other_kind: c(11),
             pass_mismatches: 0,
             log,
             flags: total
@@ -171,7 +160,6 @@ impl RtDiag {
             + self.entry_gave_up as u64
             + self.dropped_exits as u64
             + self.dropped_first_exits as u64
-            + self.missed_exits as u64
     }
 
     /// The event names set in `flags`.
@@ -187,20 +175,17 @@ impl RtDiag {
     pub fn summary(&self) -> String {
         format!(
             "exit_gave_up {} entry_gave_up {} dropped_exits {} dropped_first_exits {} \
-             accepted_as_is {} fan_rescues {} same_again {} below_tmin {} skipped_to_miss {} \
-             eye_inside {} missed_exits {} other_kind {} pass_mismatches {}",
+             fan_rescues {} same_again {} below_tmin {} skipped_to_miss {} eye_inside {} \
+             pass_mismatches {}",
             self.exit_gave_up,
             self.entry_gave_up,
             self.dropped_exits,
             self.dropped_first_exits,
-            self.accepted_as_is,
             self.fan_rescues,
             self.same_again,
             self.below_tmin,
             self.skipped_to_miss,
             self.eye_inside,
-            self.missed_exits,
-            self.other_kind,
             self.pass_mismatches
         )
     }
@@ -237,30 +222,6 @@ pub fn run_with_diag(
 pub(crate) struct RtShell {
     _blas: AccelerationStructure,
     pub(crate) tlas: AccelerationStructure,
-}
-
-/// For each triangle, the triangles across its edges v0v1, v1v2, v2v0 (first other triangle
-/// with the same pair of global-id ranks; `u32::MAX` for none) and a pad: 4 u32 per triangle.
-/// (The shaders re-decided hardware hits on this table until they confirmed them with the exact
-/// BVH walk; kept for diagnostics.)
-pub fn edge_neighbours(tris: &[BvhTri]) -> Vec<u32> {
-    let key = |a: u32, b: u32| (a.min(b), a.max(b));
-    let edges = |t: &BvhTri| [key(t.g0, t.g1), key(t.g1, t.g2), key(t.g2, t.g0)];
-    let mut by_edge: HashMap<(u32, u32), Vec<u32>> = HashMap::with_capacity(tris.len() * 3 / 2);
-    for (k, t) in tris.iter().enumerate() {
-        for e in edges(t) {
-            by_edge.entry(e).or_default().push(k as u32);
-        }
-    }
-    let mut out = Vec::with_capacity(4 * tris.len());
-    for (k, t) in tris.iter().enumerate() {
-        for e in edges(t) {
-            let other = by_edge[&e].iter().copied().find(|&j| j != k as u32);
-            out.push(other.unwrap_or(u32::MAX));
-        }
-        out.push(u32::MAX);
-    }
-    out
 }
 
 impl RtShell {
@@ -511,24 +472,5 @@ impl RtPipelines {
         // Counter 12, written by the write pass (RT pipeline; 0 for ray queries).
         diag.pass_mismatches = ctx.download::<u32>(&total)?.get(14).copied().unwrap_or(0);
         Ok((out, timings, diag))
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn neighbours_of_a_tetrahedron() {
-        let t = |g: [u32; 3]| BvhTri {
-            g0: g[0],
-            g1: g[1],
-            g2: g[2],
-            ..Default::default()
-        };
-        let tris = [t([0, 2, 1]), t([0, 1, 3]), t([1, 2, 3]), t([0, 3, 2])];
-        let n = edge_neighbours(&tris);
-        assert_eq!(&n[0..4], &[3, 2, 1, u32::MAX]);
-        assert_eq!(&n[4..8], &[0, 2, 3, u32::MAX]);
     }
 }

@@ -482,6 +482,35 @@ struct ExitHit {
     nudge: bool,
 }
 
+/// The exit choice among an element's candidate faces: the nearest exit at or past `t_in − tol`,
+/// else (unless `strict`) the latest one behind it, taken as a nudge.
+#[derive(Default)]
+struct ExitPick {
+    best: Option<ExitHit>,
+    back: Option<ExitHit>,
+}
+
+impl ExitPick {
+    #[inline]
+    fn offer(&mut self, h: ExitHit, t_in: f64, tol: f64) {
+        if h.t >= t_in - tol {
+            if self.best.is_none_or(|b| h.t < b.t) {
+                self.best = Some(h);
+            }
+        } else if self.back.is_none_or(|b| h.t > b.t) {
+            self.back = Some(ExitHit { nudge: true, ..h });
+        }
+    }
+
+    #[inline]
+    fn finish(self, strict: bool) -> Option<ExitHit> {
+        if self.best.is_none() && !strict {
+            return self.back;
+        }
+        self.best
+    }
+}
+
 /// Slot masks of each type's faces (bit k: slot k is on the face), in `ElemType::faces` order.
 const FACE_MASKS: [&[u8]; 4] = [
     &[0b1011, 0b1110, 0b1101, 0b0111],
@@ -738,8 +767,7 @@ impl<'a> MarchCluster<'a> {
                 return h;
             }
         }
-        let mut best: Option<ExitHit> = None;
-        let mut back: Option<ExitHit> = None;
+        let mut pick = ExitPick::default();
         let g = self.global_ids;
         for (f, fv) in e.t.faces().iter().enumerate() {
             // The entry triangle can never pass the exit test (it is seen clockwise), so the
@@ -759,13 +787,7 @@ impl<'a> MarchCluster<'a> {
                         ws,
                         nudge: false,
                     };
-                    if t >= t_in - tol {
-                        if best.is_none_or(|b| t < b.t) {
-                            best = Some(h);
-                        }
-                    } else if back.is_none_or(|b| t > b.t) {
-                        back = Some(ExitHit { nudge: true, ..h });
-                    }
+                    pick.offer(h, t_in, tol);
                 }
             };
             if fv.len() == 3 {
@@ -782,10 +804,7 @@ impl<'a> MarchCluster<'a> {
                 }
             }
         }
-        if best.is_none() && !strict {
-            return back;
-        }
-        best
+        pick.finish(strict)
     }
 
     /// [`MarchCluster::exit_face_hit`] for a tet, from its six edge functions computed once and
@@ -863,8 +882,7 @@ impl<'a> MarchCluster<'a> {
             }));
         }
         let faces: [([usize; 3], [f64; 3]); 4] = [0, 1, 2, 3].map(|f| (TET_TRI[f], weights(f)));
-        let mut best: Option<ExitHit> = None;
-        let mut back: Option<ExitHit> = None;
+        let mut pick = ExitPick::default();
         for (f, (tri, w)) in faces.into_iter().enumerate() {
             if f == entry || !((w[0] > 0.0) & (w[1] > 0.0) & (w[2] > 0.0)) {
                 continue;
@@ -879,18 +897,9 @@ impl<'a> MarchCluster<'a> {
                 ws,
                 nudge: false,
             };
-            if t >= t_in - tol {
-                if best.is_none_or(|b| t < b.t) {
-                    best = Some(h);
-                }
-            } else if back.is_none_or(|b| t > b.t) {
-                back = Some(ExitHit { nudge: true, ..h });
-            }
+            pick.offer(h, t_in, tol);
         }
-        if best.is_none() && !strict {
-            return Some(back);
-        }
-        Some(best)
+        Some(pick.finish(strict))
     }
 
     /// The point field at an exit hit, interpolated on the exit triangle (where the field is
