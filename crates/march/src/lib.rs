@@ -48,13 +48,17 @@
 //!
 //! ## The tet fast path (CPU)
 //! Most steps of a `volume` march with a point field go tet to tet. There [`MarchCluster::lane_step`]
-//! runs a dedicated step on a compact per-lane state (per slot x, y, z and the field value): the
-//! exit face from the sign bits of the six edge functions, t and the field on the exit face from
-//! its barycentrics, the samples, and the neighbour rebuilt from its record by ranks (no sort),
-//! one vertex projected. It computes bitwise what the general path computes (tested on every
-//! hard case); anything the general path must decide — an exactly zero edge function (the tie
-//! rule), not exactly one exit face, a mailbox cycle, a non-tet neighbour — goes to the general
-//! path before any state changes. The sample index is carried from element to element.
+//! runs a dedicated step, a *walk* on the entry face: three slots (x, y, z and the field value)
+//! kept counter-clockwise as the ray sees them, with their three edge functions. The tet's
+//! fourth vertex is the XOR of its 4-byte record with the three ids; three new edge functions
+//! pick the exit face, which is the entry face with one slot replaced (so it stays
+//! counter-clockwise: nothing is re-sorted); t and the field on the exit face come from its
+//! barycentrics; the neighbour is looked up by the rank of the vertex left behind and the order
+//! tag. Its decisions are the general path's (the same elements, counters and tie handling,
+//! tested on every hard case), its values the same sums in another order (≤ 3e-15 apart in the
+//! test); anything the general path must decide — an exactly zero edge function (the tie rule),
+//! no single exit face, an inverted tet, a mailbox cycle, a non-tet neighbour — goes to the
+//! general path before any state changes. The sample index is carried from element to element.
 //! `volume` samples read colour and opacity from a [`SampleTable`] where the caller set one for
 //! the march's transfer function and dt ([`MarchCluster::sample_table`]; the CPU frame does),
 //! else evaluate the transfer function and `powf` exactly.
@@ -378,15 +382,15 @@ pub struct MarchLane {
     src: [u8; 4],
     /// The current element is a tet held in `tet` (the fast path's state, [`MarchCluster::tet_step`]).
     tet_on: bool,
-    tet: TetFast,
+    tet: TetWalk,
     /// `bufs[cur]` already holds the current element (handed over by the fast path).
     loaded: bool,
     fast_steps: u32,
     done: bool,
 }
 
-/// The tet fast path's element: per slot (VTK order) the ray-centric x, y, z and the field
-/// value, the ids and the element index.
+/// The tet fast path's element in VTK order: per slot the ray-centric x, y, z and the field
+/// value, the ids and the element index (what the general path's [`Elem`] is built from).
 #[derive(Clone, Copy)]
 struct TetFast {
     q: [[f64; 4]; 4],
@@ -416,6 +420,21 @@ impl TetFast {
             tol_abs,
         }
     }
+}
+
+/// The tet fast path's state ([`MarchCluster::tet_step`]): the face through which the ray
+/// entered tet `i`, as three slots in counter-clockwise order as the ray sees them, so that
+/// the three edge functions `e = [E(q0,q1), E(q1,q2), E(q2,q0)]` are all > 0. The tet's
+/// fourth vertex is `vx ⊕ id0 ⊕ id1 ⊕ id2` from its 4-byte XOR record; the exit face is the
+/// entry face with one slot replaced by it, which keeps the counter-clockwise order — no
+/// reconstruction of the VTK order, no permutation of slots per step.
+#[derive(Clone, Copy)]
+struct TetWalk {
+    /// Per slot: ray-centric x, y, z and the field value.
+    q: [[f64; 4]; 3],
+    id: [u32; 3],
+    e: [f64; 3],
+    i: u32,
 }
 
 impl MarchLane {
@@ -1133,9 +1152,10 @@ impl<'a> MarchCluster<'a> {
             have_prev: false,
             src: [NO_SRC; 4],
             tet_on: false,
-            tet: TetFast {
-                q: [[0.0; 4]; 4],
-                ids: [0; 4],
+            tet: TetWalk {
+                q: [[0.0; 4]; 3],
+                id: [0; 3],
+                e: [0.0; 3],
                 i: 0,
             },
             loaded: false,
@@ -1158,9 +1178,27 @@ impl<'a> MarchCluster<'a> {
     }
 
     /// One element of `lane`'s march; `false` once the lane is finished (then
-    /// [`MarchCluster::lane_result`] gives its segment result).
+    /// [`MarchCluster::lane_result`] gives its segment result). `visit` sees the march state
+    /// of the element about to be crossed (rebuilt in VTK order on the tet fast path, so
+    /// [`MarchCluster::lane_advance_one`] is the renderer's cheaper call).
     #[inline(always)]
     pub fn lane_step(
+        &self,
+        lane: &mut MarchLane,
+        prm: &MarchParams,
+        visit: &mut impl FnMut(&ElemState),
+    ) -> bool {
+        self.lane_step_impl::<true>(lane, prm, visit)
+    }
+
+    /// [`MarchCluster::lane_step`] with no visitor (the same results).
+    #[inline(always)]
+    pub fn lane_advance_one(&self, lane: &mut MarchLane, prm: &MarchParams) -> bool {
+        self.lane_step_impl::<false>(lane, prm, &mut |_| {})
+    }
+
+    #[inline(always)]
+    fn lane_step_impl<const VISIT: bool>(
         &self,
         lane: &mut MarchLane,
         prm: &MarchParams,
@@ -1175,15 +1213,21 @@ impl<'a> MarchCluster<'a> {
             return false;
         }
         lane.steps += 1;
+        if VISIT && lane.tet_on {
+            if let Some((_, entry, st)) = self.tet_export(lane) {
+                lane.st = st;
+                lane.entry = entry;
+            }
+        }
         visit(&lane.st);
         if lane.tet_on {
             if let Some(go) = self.tet_step(lane, prm) {
                 return go;
             }
             // Not for the fast path: the general path takes this element over.
-            lane.bufs[lane.cur] = lane.tet.elem(lane.ray.tol_abs);
-            lane.loaded = true;
-            lane.tet_on = false;
+            if !self.tet_handover(lane) {
+                return false;
+            }
         }
         let ray = &lane.ray;
         let (b0, b1) = lane.bufs.split_at_mut(1);
@@ -1268,64 +1312,97 @@ impl<'a> MarchCluster<'a> {
         self.lane_advance(lane, f)
     }
 
-    /// One tet of a `volume` march with a point field, from the lane's [`TetFast`] state: the
-    /// bulk of every march. The exit test from the sign bits of the six edge functions, the
-    /// exit t and field value, the samples and the step to a tet neighbour, with values bitwise
-    /// those of the general path (`exit_tet`'s one-face case, `scalar_on_exit`, `integrate`,
-    /// `step_src` + `load_after`). `None` before any state has changed when the general path
-    /// must decide (a zero edge function — the tie rule —, not exactly one exit face, a mailbox
-    /// cycle, a grazing exit); the march then goes on in the general path from the same element.
+    /// One tet of a `volume` march with a point field, from the lane's [`TetWalk`] state: the
+    /// bulk of every march. The tet's fourth vertex from its XOR record, three edge functions
+    /// (the new vertex against the entry face's three), the exit face from their signs, the
+    /// exit t and field value from the exit face's barycentrics, the samples, and the step to
+    /// the neighbour across the exit face (looked up by the rank of the vertex it leaves
+    /// behind, with the order tag). The decisions are the general path's (`exit_tet`'s
+    /// one-face case: the same edge functions, exactly negated where the vertex order
+    /// differs); the exit t and field value are the same weighted sums taken in another order
+    /// (within a few ulps, `tests/fast_path.rs`). `None` before any state has changed when the
+    /// general path must decide (a zero edge function — the tie rule —, no single exit face, an
+    /// inverted tet, a mailbox cycle, a grazing exit, no field value carried in); the march
+    /// then goes on in the general path from the same element ([`MarchCluster::tet_export`]).
     // `!(x > y)` on purpose: NaN goes to the general path.
     #[allow(clippy::neg_cmp_op_on_partial_ord)]
     #[inline(always)]
     fn tet_step(&self, lane: &mut MarchLane, prm: &MarchParams) -> Option<bool> {
-        let ts = &lane.tet;
-        let row = self.conn.base[0] + ts.i as usize * 4;
-        let q = &ts.q;
+        let i = lane.tet.i as usize;
+        let vx = self.compact.tets.get(i)?.vx;
+        let order = *self.compact.order[0].get(i)? as usize;
+        let [a, b, c] = lane.tet.id;
+        let d = vx ^ a ^ b ^ c;
+        let pw = *self.positions.get(d as usize)?;
+        let sd = *self.scalar.get(d as usize)?;
+        let row = *TET_WALK_ROW.get(order)?;
+        let gt = |x: u32, y: u32| (x > y) as u32;
+        let (ab, ac, ad) = (gt(a, b), gt(a, c), gt(a, d));
+        let (bc, bd, cd) = (gt(b, c), gt(b, d), gt(c, d));
+        // The slot order (a, b, c, d) is an even permutation of the VTK order exactly when
+        // the tet is positively oriented as the ray sees it (the general path's exit faces are
+        // then this walk's). Odd — an inverted tet — goes to the general path, as do repeated
+        // ids (a corrupt record).
+        if (ab ^ ac ^ ad ^ bc ^ bd ^ cd ^ row) & 1 != 0 || (d == a) | (d == b) | (d == c) {
+            return None;
+        }
+        let rec = (i as u32) << 2;
         let t0 = lane.t0;
-        let (ev, ps, ng) = tet_edges(q);
-        // Face f passes when its three weights `TET_W[f]` are > 0 (bits as in `exit_tet`); an
-        // exact zero sets neither bit, so `ps | ng` is not all ones.
-        let m = (ps >> 4 & ng >> 2 & ps) & 1
-            | (ps >> 5 & ng >> 4 & ps >> 3 & 1) << 1
-            | (ps >> 2 & ng >> 5 & ng >> 1 & 1) << 2
-            | (ng >> 3 & ng & ps >> 1 & 1) << 3;
-        let skip = if lane.entry < 4 {
-            1u32 << lane.entry
-        } else {
-            0
-        };
-        let mask = m & !skip;
-        let rec = ts.i << 2;
         let mut cycle = false;
         for k in 0..MAILBOX {
             cycle |= (lane.mbox[k] == rec) & (t0 <= lane.mbox_t[k]);
         }
-        // (An element entered with no field value carried in, e.g. from a wedge, computes it
-        // by its inverse map in the general path.)
-        let one_face = mask != 0 && mask & (mask - 1) == 0;
-        if (ps | ng) != 0b11_1111 || !one_face || cycle || lane.s_in.is_none() {
+        let sa = lane.s_in?;
+        if cycle {
             return None;
         }
-        let f = mask.trailing_zeros() as usize & 3;
-        let tri = TET_TRI[f];
-        // Weight k is edge TET_W[f][k] % 6, negated (sign bit flipped: bitwise `-x`) when ≥ 6.
-        let wi = TET_W[f];
-        let wk = |i: u8| {
-            let flip = ((i >= 6) as u64) << 63;
-            f64::from_bits(ev[(i % 6) as usize].to_bits() ^ flip)
+        let pd = lane.ray.project(pw);
+        // E(q_j, d) = q_j.x·d.y − q_j.y·d.x: bitwise the general path's E of that edge, or
+        // its exact negation.
+        let q = &lane.tet.q;
+        let ed = |j: usize| q[j][0] * pd[1] - q[j][1] * pd[0];
+        let (c0, c1, c2) = (ed(0), ed(1), ed(2));
+        let nz = |x: f64| (x > 0.0) | (x < 0.0);
+        if !(nz(c0) & nz(c1) & nz(c2) & pd[2].is_finite()) {
+            return None;
+        }
+        let (p0, p1, p2) = (c0 > 0.0, c1 > 0.0, c2 > 0.0);
+        // The exit face (q0, q1, d), (d, q1, q2) or (q0, d, q2) contains the ray's point when
+        // its edge functions are > 0; given the entry face's, at most one does. `s` is the slot
+        // d takes, `ne` the exit face's edge functions in slot order, `r` the rank of the
+        // vertex left behind among the four.
+        let e = lane.tet.e;
+        let (s, ne, r) = if !p0 & p1 {
+            (2, [e[0], c1, -c0], 2 - ac - bc + cd)
+        } else if !p1 & p2 {
+            (0, [-c1, e[1], c2], ab + ac + ad)
+        } else if p0 & !p2 {
+            (1, [c0, -c2, e[2]], 1 - ab + bc + bd)
+        } else {
+            return None;
         };
-        let w = [wk(wi[0]), wk(wi[1]), wk(wi[2])];
-        let ws = w[0] + w[1] + w[2];
+        // Barycentric weight of slot j: the edge function of the opposite edge.
+        let wt = [ne[1], ne[2], ne[0]];
+        let ws = wt[0] + wt[1] + wt[2];
         if !(ws > 0.0) {
             return None;
         }
-        let (va, vb, vc) = (q[tri[0] & 3], q[tri[1] & 3], q[tri[2] & 3]);
-        let (za, zb, zc) = (va[2], vb[2], vc[2]);
-        if !(za.is_finite() && zb.is_finite() && zc.is_finite()) {
-            // A non-finite depth (never on a valid mesh): the general path's NaN rules.
-            return None;
-        }
+        // Committed: from here on this is the element's march. Slot s takes the new vertex
+        // (the exit face is the next tet's entry face, still counter-clockwise).
+        let q = lane.tet.q;
+        let pick = |j: usize, k: usize| {
+            if j == s {
+                [pd[0], pd[1], pd[2], sd][k]
+            } else {
+                q[j][k]
+            }
+        };
+        let (za, zb, zc) = (pick(0, 2), pick(1, 2), pick(2, 2));
+        let (sa0, sb0, sc0) = (pick(0, 3), pick(1, 3), pick(2, 3));
+        let q_old = q[s];
+        lane.tet.q[s] = [pd[0], pd[1], pd[2], sd];
+        lane.tet.id[s] = d;
+        lane.tet.e = ne;
         // `f64::min`/`max` for finite z (a NaN quotient yields the bound, as `max` does).
         let (mn, mx) = (
             |a: f64, b: f64| if a < b { a } else { b },
@@ -1338,11 +1415,13 @@ impl<'a> MarchCluster<'a> {
             },
         );
         let t = mn(
-            mx((w[0] * za + w[1] * zb + w[2] * zc) / ws, mn(mn(za, zb), zc)),
+            mx(
+                (wt[0] * za + wt[1] * zb + wt[2] * zc) / ws,
+                mn(mn(za, zb), zc),
+            ),
             mx(mx(za, zb), zc),
         );
-        let sb = (w[0] * va[3] + w[1] * vb[3] + w[2] * vc[3]) / ws;
-        // Committed: from here on this is the element's march.
+        let sb = (wt[0] * sa0 + wt[1] * sb0 + wt[2] * sc0) / ws;
         lane.fast_steps += 1;
         lane.mbox[lane.mpos] = rec;
         lane.mbox_t[lane.mpos] = t0;
@@ -1350,7 +1429,6 @@ impl<'a> MarchCluster<'a> {
         let tol = 1e-12 * (t0.abs() + 1.0) + lane.ray.tol_abs;
         lane.nudges += !(t >= t0 - tol) as u32;
         let t1 = t.max(t0);
-        let sa = lane.s_in.unwrap_or(0.0);
         lane.s_in = Some(sb);
         sample_linear(
             lane.dt,
@@ -1368,61 +1446,105 @@ impl<'a> MarchCluster<'a> {
             lane.done = true;
             return Some(false);
         }
-        // The neighbour across face f.
-        let ts = &lane.tet;
-        let nb = self.conn.neighbors[row + f];
+        // The neighbour across the exit face: the face opposite the vertex left behind.
+        let f = (row >> (8 * r + 4)) as usize & 3;
+        let nb = self.conn.neighbors[self.conn.base[0] + i * 4 + f];
         if nb == FACE_NONE {
             lane.done = true;
             return Some(false);
         }
-        let fv = [ts.ids[tri[0] & 3], ts.ids[tri[1] & 3], ts.ids[tri[2] & 3]];
-        let ni = (nb >> 2) as usize;
         if nb & 3 != ElemType::Tet as u32 {
-            // Into another type: the general path from here.
-            lane.bufs[lane.cur] = ts.elem(lane.ray.tol_abs);
+            // Into another type: the general path from here, with this tet (as it was, the
+            // left-behind vertex in slot s, d fourth) as its element.
+            let mut w = lane.tet;
+            w.q[s] = q_old;
+            w.id[s] = [a, b, c][s];
+            lane.bufs[lane.cur] = self.tet_vtk(&w, d, pd, sd, order).elem(lane.ray.tol_abs);
             lane.tet_on = false;
             return Some(self.lane_advance(lane, f));
         }
-        let next = self.compact.tets.get(ni).and_then(|tet| {
-            let order = self.compact.order[0].get(ni).copied().unwrap_or(0);
-            tet_ids_src(
-                tet.vx,
-                order,
-                fv,
-                [tri[0] as u8, tri[1] as u8, tri[2] as u8],
-            )
-        });
-        let Some((v, src)) = next else {
-            lane.lost = true;
-            lane.done = true;
-            return Some(false);
-        };
-        let kd = ((src[1] == FRESH) as usize)
-            | (((src[2] == FRESH) as usize) << 1)
-            | ((src[3] == FRESH) as usize * 3);
-        const OPPOSITE: [usize; 4] = [1, 2, 0, 3];
-        // The shared vertices move to their new slots (in place: a row assembled on the stack
-        // and copied at once is reloaded before its parts are stored, a store-forwarding stall),
-        // the new vertex is projected.
-        let old = ts.q;
-        for (k, &sk) in src.iter().enumerate() {
-            lane.tet.q[k] = old[sk as usize & 3];
+        let ni = (nb >> 2) as usize;
+        // Its record and neighbour row: the next step starts with the one and ends with the
+        // other.
+        if let Some(r) = self.compact.tets.get(ni) {
+            prefetch(r);
         }
-        let id = v[kd] as usize;
-        let pf = lane.ray.project(self.positions[id]);
-        lane.tet.q[kd] = [pf[0], pf[1], pf[2], self.scalar[id]];
-        lane.tet.ids = v;
-        lane.tet.i = ni as u32;
-        // Its neighbour row, needed at its exit: in cache by the time this lane comes round.
         if let Some(r) = self.conn.neighbors.get(self.conn.base[0] + ni * 4) {
             prefetch(r);
         }
-        lane.st = ElemState {
-            rec: nb,
-            ids: [v[0], v[1], v[2], v[3], 0, 0, 0, 0],
-        };
-        lane.entry = OPPOSITE[kd];
+        lane.tet.i = ni as u32;
         Some(true)
+    }
+
+    /// Tet `w.i` of a walk in VTK order, with its fourth vertex `d` (projected `pd`, field
+    /// value `sd`) and order tag `order` (< 24).
+    #[inline]
+    fn tet_vtk(&self, w: &TetWalk, d: u32, pd: [f64; 3], sd: f64, order: usize) -> TetFast {
+        let ids = [w.id[0], w.id[1], w.id[2], d];
+        let qs = [w.q[0], w.q[1], w.q[2], [pd[0], pd[1], pd[2], sd]];
+        let rank = |k: usize| (0..4).filter(|&j| ids[j] < ids[k]).count() as u8;
+        let r = [rank(0), rank(1), rank(2), rank(3)];
+        let perm = shellmarch_compact::TET_PERMS[order];
+        let mut out = TetFast {
+            q: [[0.0; 4]; 4],
+            ids: [0; 4],
+            i: w.i,
+        };
+        for k in 0..4 {
+            // VTK slot k holds the id of rank perm[k].
+            let j = (0..4).find(|&j| r[j] == perm[k]).unwrap_or(k);
+            out.q[k] = qs[j];
+            out.ids[k] = ids[j];
+        }
+        out
+    }
+
+    /// The walk's current tet as the general path's element, entry face and march state
+    /// (`None`: its record does not give four distinct valid vertices).
+    fn tet_export(&self, lane: &MarchLane) -> Option<(Elem, usize, ElemState)> {
+        let w = &lane.tet;
+        let i = w.i as usize;
+        let vx = self.compact.tets.get(i)?.vx;
+        let order = *self.compact.order[0].get(i)? as usize;
+        let d = vx ^ w.id[0] ^ w.id[1] ^ w.id[2];
+        if order >= 24 || w.id.contains(&d) {
+            return None;
+        }
+        let pd = lane.ray.project(*self.positions.get(d as usize)?);
+        let sd = *self.scalar.get(d as usize)?;
+        let tf = self.tet_vtk(w, d, pd, sd, order);
+        let rd = w.id.iter().filter(|&&x| x < d).count();
+        let entry = tet_face_opp_rank(order, rd);
+        let mut ids = [0; 8];
+        ids[..4].copy_from_slice(&tf.ids);
+        Some((
+            tf.elem(lane.ray.tol_abs),
+            entry,
+            ElemState {
+                rec: (i as u32) << 2,
+                ids,
+            },
+        ))
+    }
+
+    /// Hands the walk's current tet to the general path (`false`: it cannot be rebuilt; the
+    /// lane is lost).
+    fn tet_handover(&self, lane: &mut MarchLane) -> bool {
+        lane.tet_on = false;
+        match self.tet_export(lane) {
+            Some((e, entry, st)) => {
+                lane.bufs[lane.cur] = e;
+                lane.entry = entry;
+                lane.st = st;
+                lane.loaded = true;
+                true
+            }
+            None => {
+                lane.lost = true;
+                lane.done = true;
+                false
+            }
+        }
     }
 
     /// The end of a lane step: on to the neighbour across face `f` of the current element.
@@ -1431,30 +1553,56 @@ impl<'a> MarchCluster<'a> {
         let e = &lane.bufs[lane.cur];
         match self.step_src(e, f) {
             Ok(Some((next, nf, src))) => {
-                if lane.dt > 0.0 && src[0] != NO_SRC {
-                    // A tet next, in `volume` mode with a point field: the fast path's state.
-                    let mut q = [[0.0; 4]; 4];
-                    for k in 0..4 {
-                        let id = next.ids[k] as usize;
-                        let j = src[k] as usize & 7;
+                if lane.dt > 0.0 && src[0] != NO_SRC && nf < 4 {
+                    // A tet next, in `volume` mode with a point field: the fast path's state,
+                    // its entry face counter-clockwise as the ray sees it.
+                    let tri = TET_TRI[nf];
+                    let mut q = [[0.0; 4]; 3];
+                    let mut id = [0; 3];
+                    for (j, &k) in tri.iter().enumerate() {
+                        let vid = next.ids[k];
+                        let sj = src[k] as usize & 7;
                         let pk = if src[k] == FRESH {
-                            lane.ray.project(self.positions[id])
+                            lane.ray.project(self.positions[vid as usize])
                         } else {
-                            e.p[j]
+                            e.p[sj]
                         };
                         let sk = if src[k] != FRESH && e.has_sv {
-                            e.sv[j & 3]
+                            e.sv[sj & 3]
                         } else {
-                            self.scalar[id]
+                            self.scalar[vid as usize]
                         };
-                        q[k] = [pk[0], pk[1], pk[2], sk];
+                        q[j] = [pk[0], pk[1], pk[2], sk];
+                        id[j] = vid;
                     }
-                    lane.tet = TetFast {
-                        q,
-                        ids: [next.ids[0], next.ids[1], next.ids[2], next.ids[3]],
-                        i: next.rec >> 2,
+                    let ed = |a: [f64; 4], b: [f64; 4]| a[0] * b[1] - a[1] * b[0];
+                    let ev = [ed(q[0], q[1]), ed(q[1], q[2]), ed(q[2], q[0])];
+                    let finite = q.iter().all(|x| x[2].is_finite());
+                    let walk = if !finite {
+                        None
+                    } else if ev.iter().all(|&x| x > 0.0) {
+                        Some(TetWalk {
+                            q,
+                            id,
+                            e: ev,
+                            i: next.rec >> 2,
+                        })
+                    } else if ev.iter().all(|&x| x < 0.0) {
+                        // Clockwise: slots 1 and 2 swapped; E(a, b) = −E(b, a) exactly.
+                        Some(TetWalk {
+                            q: [q[0], q[2], q[1]],
+                            id: [id[0], id[2], id[1]],
+                            e: [-ev[2], -ev[1], -ev[0]],
+                            i: next.rec >> 2,
+                        })
+                    } else {
+                        // On an edge or a vertex of the entry face: the general path.
+                        None
                     };
-                    lane.tet_on = true;
+                    if let Some(w) = walk {
+                        lane.tet = w;
+                        lane.tet_on = true;
+                    }
                 }
                 lane.st = next;
                 lane.entry = nf;
@@ -1776,6 +1924,40 @@ const TET_TRI: [[usize; 3]; 4] = [[0, 1, 3], [1, 2, 3], [2, 0, 3], [0, 2, 1]];
 /// `[e01, e02, e03, e12, e13, e23, −e01, …, −e23]` ([`MarchCluster::exit_tet`]).
 const TET_W: [[u8; 3]; 4] = [[4, 8, 0], [5, 10, 3], [2, 11, 7], [9, 6, 1]];
 
+/// Per tet order tag p (`shellmarch_compact::TET_PERMS[p]`: VTK slot k holds the id of rank
+/// `PERM[p][k]` among the four), packed for the walk ([`MarchCluster::tet_step`]): bit 0 the
+/// permutation's parity; bits `8r + 4 ..= 8r + 5` the face opposite the vertex of rank r
+/// (VTK: face 1 is opposite v0, face 2 opposite v1, face 0 opposite v2, face 3 opposite v3).
+const TET_WALK_ROW: [u32; 24] = {
+    const OPP: [u32; 4] = [1, 2, 0, 3];
+    let mut out = [0u32; 24];
+    let mut p = 0;
+    while p < 24 {
+        let m = shellmarch_compact::TET_PERMS[p];
+        let mut row = 0u32;
+        let mut inv = 0u32;
+        let mut k = 0;
+        while k < 4 {
+            row |= OPP[k] << (8 * m[k] as u32 + 4);
+            let mut j = k + 1;
+            while j < 4 {
+                inv += (m[k] > m[j]) as u32;
+                j += 1;
+            }
+            k += 1;
+        }
+        out[p] = row | (inv & 1);
+        p += 1;
+    }
+    out
+};
+
+/// The face of tet order tag `order` opposite its vertex of rank `r` ([`TET_WALK_ROW`]).
+#[inline]
+fn tet_face_opp_rank(order: usize, r: usize) -> usize {
+    (TET_WALK_ROW[order] >> (8 * r + 4)) as usize & 3
+}
+
 /// An exit triangle's t from its positive weights, clamped to its depth range: bitwise what
 /// [`MarchCluster::exit_tri`] computes.
 #[inline(always)]
@@ -1905,52 +2087,6 @@ fn tet_ids(vx: u32, order: u8, f: [u32; 3]) -> Option<[u32; 4]> {
         s[p[2] as usize],
         s[p[3] as usize],
     ])
-}
-
-/// A tet's six edge functions `E(a, b) = a.x·b.y − a.y·b.x` for (01, 02, 03, 12, 13, 23) and
-/// their sign bits (bit k: edge k is > 0, resp. < 0; NaN and zero set neither). Each value is
-/// the same IEEE product and difference as the scalar expression, two at a time.
-#[inline(always)]
-fn tet_edges(q: &[[f64; 4]; 4]) -> ([f64; 6], u32, u32) {
-    #[cfg(target_arch = "x86_64")]
-    // SAFETY: SSE2 is part of the x86-64 baseline; loads are of in-bounds array elements.
-    unsafe {
-        use core::arch::x86_64::*;
-        let p0 = _mm_loadu_pd(q[0].as_ptr());
-        let p1 = _mm_loadu_pd(q[1].as_ptr());
-        let p2 = _mm_loadu_pd(q[2].as_ptr());
-        let p3 = _mm_loadu_pd(q[3].as_ptr());
-        // E(a,b) for lanes (a0,b0), (a1,b1): ax·by − ay·bx.
-        let e = |ax: __m128d, ay: __m128d, bx: __m128d, by: __m128d| {
-            _mm_sub_pd(_mm_mul_pd(ax, by), _mm_mul_pd(ay, bx))
-        };
-        let lo = |a: __m128d, b: __m128d| _mm_unpacklo_pd(a, b);
-        let hi = |a: __m128d, b: __m128d| _mm_unpackhi_pd(a, b);
-        let e0 = e(lo(p0, p0), hi(p0, p0), lo(p1, p2), hi(p1, p2)); // 01, 02
-        let e1 = e(lo(p0, p1), hi(p0, p1), lo(p3, p2), hi(p3, p2)); // 03, 12
-        let e2 = e(lo(p1, p2), hi(p1, p2), lo(p3, p3), hi(p3, p3)); // 13, 23
-        let z = _mm_setzero_pd();
-        let gt = |v: __m128d| _mm_movemask_pd(_mm_cmpgt_pd(v, z)) as u32;
-        let lt = |v: __m128d| _mm_movemask_pd(_mm_cmplt_pd(v, z)) as u32;
-        let ps = gt(e0) | gt(e1) << 2 | gt(e2) << 4;
-        let ng = lt(e0) | lt(e1) << 2 | lt(e2) << 4;
-        let mut ev = [0.0; 6];
-        _mm_storeu_pd(ev.as_mut_ptr(), e0);
-        _mm_storeu_pd(ev.as_mut_ptr().add(2), e1);
-        _mm_storeu_pd(ev.as_mut_ptr().add(4), e2);
-        (ev, ps, ng)
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let ed = |a: usize, b: usize| q[a][0] * q[b][1] - q[a][1] * q[b][0];
-        let ev = [ed(0, 1), ed(0, 2), ed(0, 3), ed(1, 2), ed(1, 3), ed(2, 3)];
-        let (mut ps, mut ng) = (0u32, 0u32);
-        for (k, &x) in ev.iter().enumerate() {
-            ps |= ((x > 0.0) as u32) << k;
-            ng |= ((x < 0.0) as u32) << k;
-        }
-        (ev, ps, ng)
-    }
 }
 
 /// Asks for the cache line of `x` ahead of its use (a hint; no effect on results).

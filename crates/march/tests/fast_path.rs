@@ -1,6 +1,8 @@
-//! The tet fast path of `lane_step` (volume mode, point field) computes bitwise what the general
-//! path computes, and lanes advanced in any interleaving give the bits of a lone march: on
-//! landers (all four types) and on every hard case, many rays per shell face.
+//! The tet fast path of `lane_step` (volume mode, point field) takes the general path's decisions
+//! (the same elements in the same order, the same counters) and its values to within rounding
+//! (the exit t and field value are the same weighted sums in another order), and lanes advanced
+//! in any interleaving give the bits of a lone march: on landers (all four types) and on every
+//! hard case, many rays per shell face.
 
 use shellmarch_generate::{hard_case, lander, LanderParams, Partition, HARD_CASES};
 use shellmarch_march::compact::{compact, Compacted};
@@ -115,9 +117,11 @@ fn lanes(c: &Case, mc: &MarchCluster, prm: &MarchParams) -> Vec<MarchLane> {
     out
 }
 
-fn run(mc: &MarchCluster, prm: &MarchParams, mut l: MarchLane) -> (SegmentResult, u32) {
-    while mc.lane_step(&mut l, prm, &mut |_| {}) {}
-    (mc.lane_result(&l, prm), l.fast_steps())
+/// A lane's result, fast-path step count and the elements it visited, in order.
+fn run(mc: &MarchCluster, prm: &MarchParams, mut l: MarchLane) -> (SegmentResult, u32, Vec<u32>) {
+    let mut seq = Vec::new();
+    while mc.lane_step(&mut l, prm, &mut |st| seq.push(st.rec)) {}
+    (mc.lane_result(&l, prm), l.fast_steps(), seq)
 }
 
 fn bits(r: &SegmentResult) -> ([u64; 4], u64, u32, bool, u32, u32) {
@@ -131,9 +135,15 @@ fn bits(r: &SegmentResult) -> ([u64; 4], u64, u32, bool, u32, u32) {
     )
 }
 
+/// The counters, which must agree exactly.
+fn counters(r: &SegmentResult) -> (u32, bool, u32, u32) {
+    (r.steps, r.lost, r.nudges, r.recovered)
+}
+
 #[test]
-fn fast_path_gives_the_general_paths_bits() {
+fn fast_path_takes_the_general_paths_decisions() {
     let (mut fast, mut total, mut segs) = (0u64, 0u64, 0usize);
+    let (mut worst_rgba, mut worst_t, mut same_bits) = (0.0f64, 0.0f64, 0usize);
     for c in cases() {
         let ext =
             c.c.bounds()
@@ -155,9 +165,30 @@ fn fast_path_gives_the_general_paths_bits() {
             }
             let mc = &mc;
             for l in lanes(&c, mc, &prm) {
-                let (a, nf) = run(mc, &prm, l.clone());
-                let (b, ng) = run(mc, &prm, l.general_only());
-                assert_eq!(bits(&a), bits(&b), "{}: fast vs general path", c.name);
+                let (a, nf, sa) = run(mc, &prm, l.clone());
+                let (b, ng, sb) = run(mc, &prm, l.clone().general_only());
+                // The renderer's call (no visitor) gives the visited march's bits.
+                let mut lv = l.clone();
+                while mc.lane_advance_one(&mut lv, &prm) {}
+                assert_eq!(
+                    bits(&mc.lane_result(&lv, &prm)),
+                    bits(&a),
+                    "{}: no visitor",
+                    c.name
+                );
+                assert_eq!(sa, sb, "{}: fast vs general path: elements visited", c.name);
+                assert_eq!(counters(&a), counters(&b), "{}: counters", c.name);
+                // Values: a few ulps of each exit t and field value, carried along the march;
+                // RGBA is in [0, 1] and t_out is a ray parameter of order the extent.
+                for k in 0..4 {
+                    let d = (a.rgba[k] - b.rgba[k]).abs();
+                    worst_rgba = worst_rgba.max(d);
+                    assert!(d <= 1e-12, "{}: rgba[{k}] differs by {d:e}", c.name);
+                }
+                let dt_out = (a.t_out - b.t_out).abs() / (1.0 + b.t_out.abs());
+                worst_t = worst_t.max(dt_out);
+                assert!(dt_out <= 1e-13, "{}: t_out differs by {dt_out:e}", c.name);
+                same_bits += (bits(&a) == bits(&b)) as usize;
                 assert_eq!(ng, 0);
                 fast += nf as u64;
                 total += a.steps as u64;
@@ -165,7 +196,10 @@ fn fast_path_gives_the_general_paths_bits() {
             }
         }
     }
-    eprintln!("{segs} segments, {total} element steps, {fast} on the fast path");
+    eprintln!(
+        "{segs} segments, {total} element steps, {fast} on the fast path; {same_bits} bitwise \
+         equal, worst |Δrgba| {worst_rgba:e}, worst relative |Δt_out| {worst_t:e}"
+    );
     assert!(segs > 1000, "too few segments ({segs})");
     // The fast path must actually carry the tet marches, or this test proves nothing.
     assert!(

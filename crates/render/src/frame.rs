@@ -153,7 +153,7 @@ impl BandJob<'_, '_> {
                 for slot in slots.iter_mut() {
                     if let Some((job, lane)) = slot {
                         let mc = &marchers[job.ci];
-                        if mc.lane_step(lane, prm, &mut |_| {}) {
+                        if mc.lane_advance_one(lane, prm) {
                             active = true;
                             continue;
                         }
