@@ -8,6 +8,7 @@ use shellmarch_march::{
     crossing, Crossing, MarchCluster, MarchLane, MarchParams, Mode, RayFrame, SampleTable,
     SegmentResult,
 };
+use shellmarch_shell_bvh::Hit;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 /// Counters of one frame on one rank.
@@ -77,6 +78,22 @@ pub fn render_fragments(
             m
         })
         .collect();
+    // `SHELLMARCH_TRAVERSE_PER_SEGMENT=1`: two BVH queries per segment instead of one
+    // crossing list per ray and cluster (the same segments; for A/B timing).
+    let per_segment = std::env::var_os("SHELLMARCH_TRAVERSE_PER_SEGMENT").is_some();
+    // `SHELLMARCH_TRAVERSE_LIST_MAX=n` (≤ 32): a smaller list, so tests reach the fallback.
+    let list_max = std::env::var("SHELLMARCH_TRAVERSE_LIST_MAX")
+        .ok()
+        .and_then(|v| v.parse::<usize>().ok())
+        .map_or(XINGS, |n| n.min(XINGS));
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    if per_segment {
+        ONCE.call_once(|| {
+            tracing::info!(
+                "CPU traversal: two BVH queries per segment (SHELLMARCH_TRAVERSE_PER_SEGMENT)"
+            )
+        });
+    }
     let t0 = std::time::Instant::now();
     // Bands of TILE rows, walked in TILE × TILE tiles: neighbouring rays visit the same
     // elements, so a tile's rays find them in cache. Within a tile, LANES rays march at once,
@@ -94,6 +111,8 @@ pub fn render_fragments(
                 cam,
                 gen: &gen,
                 prm,
+                per_segment,
+                list_max,
             };
             let c = job.run(&mut band);
             segs.fetch_add(c.seg, Ordering::Relaxed);
@@ -125,6 +144,10 @@ struct BandJob<'a, 'b> {
     cam: &'a Camera,
     gen: &'a crate::camera::RayGen,
     prm: &'a MarchParams,
+    /// Find each segment with two BVH queries (the method before crossing lists; A/B).
+    per_segment: bool,
+    /// Crossings a list holds before the ray and cluster fall back to per-segment queries.
+    list_max: usize,
 }
 
 impl BandJob<'_, '_> {
@@ -138,6 +161,8 @@ impl BandJob<'_, '_> {
         let (clusters, marchers, cam, gen, prm) =
             (self.clusters, self.marchers, self.cam, self.gen, self.prm);
         let mut c = Counts::default();
+        // One crossing list per lane (the ray in it, the cluster it is in).
+        let mut xs = [Xings::new(self.per_segment, self.list_max); LANES];
         let mut pixels = Vec::with_capacity(TILE * TILE);
         for x0 in (0..cam.width).step_by(TILE) {
             pixels.clear();
@@ -150,7 +175,7 @@ impl BandJob<'_, '_> {
             let mut slots: [Option<(RayJob, MarchLane)>; LANES] = Default::default();
             loop {
                 let mut active = false;
-                for slot in slots.iter_mut() {
+                for (slot, xs) in slots.iter_mut().zip(xs.iter_mut()) {
                     if let Some((job, lane)) = slot {
                         let mc = &marchers[job.ci];
                         if mc.lane_advance_one(lane, prm) {
@@ -161,6 +186,7 @@ impl BandJob<'_, '_> {
                         finish(job, r, clusters, prm, &mut band[job.r].0, &mut c);
                         match seek(
                             job,
+                            xs,
                             clusters,
                             marchers,
                             gen.eye,
@@ -200,6 +226,7 @@ impl BandJob<'_, '_> {
                         };
                         match seek(
                             &mut job,
+                            xs,
                             clusters,
                             marchers,
                             gen.eye,
@@ -256,11 +283,91 @@ struct RayJob {
     exit_t: f64,
 }
 
+/// Crossings kept per ray and cluster ([`Xings`]); more go to the per-segment queries.
+const XINGS: usize = 32;
+
+/// One exact crossing of a ray with a shell triangle.
+#[derive(Clone, Copy, Default)]
+struct Xing {
+    t: f64,
+    tri: u32,
+    exit: bool,
+}
+
+/// A ray's crossings of the current cluster's shell, all found in one BVH walk when the ray
+/// enters the cluster's box; each segment is then picked from the list with the very filters
+/// and tie rules of the two BVH queries it replaces (nearest exit after the previous one, ties
+/// by triangle; latest entry before it; touches), so the segments are the same. More than
+/// [`XINGS`] crossings (or `per_segment`) fall back to those queries.
+#[derive(Clone, Copy)]
+struct Xings {
+    n: usize,
+    cap: usize,
+    /// The list is not usable for this ray and cluster: query per segment.
+    off: bool,
+    per_segment: bool,
+    v: [Xing; XINGS],
+}
+
+impl Xings {
+    fn new(per_segment: bool, cap: usize) -> Xings {
+        Xings {
+            n: 0,
+            cap: cap.min(XINGS),
+            off: true,
+            per_segment,
+            v: [Xing::default(); XINGS],
+        }
+    }
+
+    fn items(&self) -> &[Xing] {
+        &self.v[..self.n]
+    }
+
+    /// Nearest exit with `lo < t ≤ hi` (ties: smaller triangle).
+    fn exit_after(&self, lo: f64, hi: f64) -> Option<Hit> {
+        let mut best: Option<Hit> = None;
+        for x in self.items() {
+            if x.exit && x.t > lo && x.t <= hi {
+                let (t, tri) = (x.t, x.tri);
+                if best.is_none_or(|b| t < b.t || (t == b.t && tri < b.tri)) {
+                    best = Some(Hit { tri, t });
+                }
+            }
+        }
+        best
+    }
+
+    /// The entry with `lo ≤ t < hi` nearest `from` behind it, as distance `from − t` (ties:
+    /// smaller triangle).
+    fn entry_before(&self, from: f64, lo: f64, hi: f64) -> Option<Hit> {
+        let mut best: Option<Hit> = None;
+        for x in self.items() {
+            if !x.exit && x.t >= lo && x.t < hi {
+                let (t, tri) = (from - x.t, x.tri);
+                if best.is_none_or(|b| t < b.t || (t == b.t && tri < b.tri)) {
+                    best = Some(Hit { tri, t });
+                }
+            }
+        }
+        best
+    }
+
+    /// Whether an entry lies within `eps` of `t`.
+    fn entry_near(&self, t: f64, eps: f64) -> bool {
+        self.items()
+            .iter()
+            .any(|x| !x.exit && (x.t - t).abs() <= eps)
+    }
+}
+
 /// Advances `job` through its clusters' shells to the next segment to march and returns its
 /// lane; segments that need no lane (eye inside a cluster, holes) are handled here. `None`:
 /// the ray is finished.
+#[allow(clippy::too_many_arguments)]
 fn seek<'a>(
     job: &mut RayJob,
+    xs: &mut Xings,
     clusters: &[PreparedCluster],
     marchers: &[MarchCluster<'a>],
     eye: [f64; 3],
@@ -271,6 +378,7 @@ fn seek<'a>(
     let (ray, d) = (job.ray, job.d);
     while job.ci < clusters.len() {
         let (pc, mc) = (&clusters[job.ci], &marchers[job.ci]);
+        let entering = !job.in_cluster;
         if !job.in_cluster {
             match slab(&pc.bounds, eye, d) {
                 Some((_, tb1)) => {
@@ -306,14 +414,45 @@ fn seek<'a>(
         };
         let t_prev = job.t;
         let t_hi = tb1 * (1.0 + 1e-9) + 1e-9;
-        let exit = pc
-            .bvh
-            .trace_with_range(eye, d, t_prev, t_hi, |tri| match cross(tri) {
-                Some((tt, Crossing::Exit)) if tt > t_prev && tt <= tb1 * (1.0 + 1e-9) + 1e-9 => {
-                    Some(tt)
-                }
-                _ => None,
-            });
+        if entering {
+            // All of this ray's crossings of the cluster's shell in one walk (from a little
+            // behind the eye to a little past the box: every triangle the queries below could
+            // accept, touches included).
+            xs.n = 0;
+            xs.off = xs.per_segment;
+            if !xs.off {
+                let back = 1e-6 * tb1.abs().max(1.0);
+                let o = [
+                    eye[0] - back * d[0],
+                    eye[1] - back * d[1],
+                    eye[2] - back * d[2],
+                ];
+                pc.bvh
+                    .visit_range(o, d, 0.0, t_hi * (1.0 + 1e-9) + 1e-9 + back, |tri| {
+                        if let Some((t, k)) = cross(tri) {
+                            if xs.n >= xs.cap {
+                                xs.off = true;
+                            } else {
+                                xs.v[xs.n] = Xing {
+                                    t,
+                                    tri,
+                                    exit: k == Crossing::Exit,
+                                };
+                                xs.n += 1;
+                            }
+                        }
+                    });
+            }
+        }
+        let exit = if xs.off {
+            pc.bvh
+                .trace_with_range(eye, d, t_prev, t_hi, |tri| match cross(tri) {
+                    Some((tt, Crossing::Exit)) if tt > t_prev && tt <= t_hi => Some(tt),
+                    _ => None,
+                })
+        } else {
+            xs.exit_after(t_prev, t_hi)
+        };
         let Some(exit) = exit else {
             job.in_cluster = false;
             job.ci += 1;
@@ -328,7 +467,7 @@ fn seek<'a>(
         // previous exit still counts.
         let eps = 1e-10 * exit.t.abs().max(1.0);
         let back_range = (exit.t - t_prev + eps).max(0.0);
-        let back =
+        let back = if xs.off {
             pc.bvh.trace_with_range(
                 pe,
                 [-d[0], -d[1], -d[2]],
@@ -340,16 +479,23 @@ fn seek<'a>(
                     }
                     _ => None,
                 },
-            );
+            )
+        } else {
+            xs.entry_before(exit.t, t_prev - eps, exit.t - eps)
+        };
         let Some(back) = back else {
-            let touch = pc
-                .bvh
-                .trace_with(pe, [-d[0], -d[1], -d[2]], |tri| match cross(tri) {
-                    Some((tt, Crossing::Entry)) if (tt - exit.t).abs() <= eps => {
-                        Some((exit.t - tt).abs())
-                    }
-                    _ => None,
-                });
+            let touch = if xs.off {
+                pc.bvh
+                    .trace_with(pe, [-d[0], -d[1], -d[2]], |tri| match cross(tri) {
+                        Some((tt, Crossing::Entry)) if (tt - exit.t).abs() <= eps => {
+                            Some((exit.t - tt).abs())
+                        }
+                        _ => None,
+                    })
+                    .map(|_| ())
+            } else {
+                xs.entry_near(exit.t, eps).then_some(())
+            };
             if touch.is_none() && t_prev == 0.0 {
                 // No entry face before the first exit: the eye is inside the cluster. Find its
                 // element by walking back from the exit, and march from the eye.

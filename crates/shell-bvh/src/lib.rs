@@ -220,6 +220,24 @@ impl ShellBvh {
         best
     }
 
+    /// Calls `visit` once for every triangle whose box the padded f32 ray `o + t·d` meets
+    /// for t in [tmin, tmax] (the same padding as [`Self::trace_with_range`]; no early cut):
+    /// every triangle an exact test could accept in that range, each once. The renderer
+    /// collects a ray's crossings of a cluster's shell in one walk this way.
+    pub fn visit_range(
+        &self,
+        o: [f64; 3],
+        d: [f64; 3],
+        tmin: f64,
+        tmax: f64,
+        mut visit: impl FnMut(u32),
+    ) {
+        self.trace_with_range(o, d, tmin, tmax, |tri| {
+            visit(tri);
+            None
+        });
+    }
+
     /// World positions of shell triangle `tri`.
     pub fn triangle(&self, tri: u32) -> &[[f64; 3]; 3] {
         &self.tris[tri as usize]

@@ -1,0 +1,156 @@
+//! The CPU frame finds a ray's segments in a cluster from one list of its shell crossings (one
+//! BVH walk per ray and cluster). It must give exactly the segments of the two BVH queries per
+//! segment it replaced (`SHELLMARCH_TRAVERSE_PER_SEGMENT=1`): the same images, bit for bit, and
+//! the same counters — on landers in graph-grown and interleaved clusters (many re-entries per
+//! ray and cluster), with the eye inside the mesh, and on every hard case (seams with gaps and
+//! overlaps, slivers, offset 1e5, …); and again with lists of 3 crossings, so that most rays
+//! overflow them and take the per-segment queries for that cluster.
+
+use shellmarch_composite::LocalComm;
+use shellmarch_generate::{hard_case, lander, LanderParams, Partition, HARD_CASES};
+use shellmarch_mesh::Mesh;
+use shellmarch_render::scene::Scene;
+use shellmarch_render::{render_clusters, RenderOptions};
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Instant;
+
+type Channels = BTreeMap<String, Vec<u32>>;
+
+/// Renders on the CPU, per segment (`per_segment`) or from crossing lists; the EXR's channels
+/// and the frame counters.
+/// `list_max`: the crossing list's capacity (small: most rays and clusters overflow it and
+/// take the fallback).
+fn render(
+    mesh: &Mesh,
+    text: &str,
+    per_segment: bool,
+    list_max: Option<usize>,
+) -> (Channels, [u64; 5]) {
+    if per_segment {
+        std::env::set_var("SHELLMARCH_TRAVERSE_PER_SEGMENT", "1");
+    } else {
+        std::env::remove_var("SHELLMARCH_TRAVERSE_PER_SEGMENT");
+    }
+    match list_max {
+        Some(n) => std::env::set_var("SHELLMARCH_TRAVERSE_LIST_MAX", n.to_string()),
+        None => std::env::remove_var("SHELLMARCH_TRAVERSE_LIST_MAX"),
+    }
+    let sc = Scene::parse(text, Path::new("traversal-list-test.toml")).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let exr = dir.path().join("o.exr");
+    let opts = RenderOptions {
+        exr: Some(exr.clone()),
+        ..Default::default()
+    };
+    let rep = render_clusters(
+        mesh.clusters.clone(),
+        &sc,
+        &LocalComm,
+        &opts,
+        None,
+        Instant::now(),
+    )
+    .unwrap()
+    .unwrap();
+    std::env::remove_var("SHELLMARCH_TRAVERSE_PER_SEGMENT");
+    std::env::remove_var("SHELLMARCH_TRAVERSE_LIST_MAX");
+    let rep = serde_json::to_value(&rep).unwrap();
+    let f = &rep["per_rank"][0]["frame"];
+    let n = |k: &str| {
+        f[k].as_u64()
+            .unwrap_or_else(|| panic!("report key frame.{k}"))
+    };
+    let counters = [
+        n("segments"),
+        n("element_steps"),
+        n("lost_segments"),
+        n("recovered_segments"),
+        n("nudges"),
+    ];
+    let ch = shellmarch_render::output::read_exr_channels(&exr)
+        .unwrap()
+        .2;
+    let ch = ch
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v.iter().map(|x| x.to_bits()).collect()))
+        .collect();
+    (ch, counters)
+}
+
+fn lander_mesh(clusters: usize, partition: Partition) -> Mesh {
+    lander(&LanderParams {
+        elements: 20_000,
+        clusters,
+        partition,
+        seed: 11,
+    })
+    .unwrap()
+}
+
+const TF: &str = "[transfer_function]\npoints = [[0.0, 0.1, 0.2, 0.9, 0.05], [0.5, 0.9, 0.9, 0.9, 0.2], [1.0, 0.8, 0.05, 0.02, 0.9]]\nunit_distance = 2.0\n";
+
+/// Every image through one test function: the switch is a process-wide environment variable.
+#[test]
+fn crossing_lists_give_the_per_segment_queries_segments() {
+    let mut cases: Vec<(String, Mesh, String)> = Vec::new();
+    let outside =
+        "[camera]\neye = [18.0, -22.0, 9.0]\ntarget = [2.0, 0.0, 0.0]\nwidth = 64\nheight = 48\n";
+    let inside = "[camera]\neye = [-3.0, 1.5, 0.5]\ntarget = [6.0, 0.0, 0.0]\nfovy_deg = 70.0\nwidth = 48\nheight = 40\n";
+    for (name, clusters, partition) in [
+        ("lander 6 graph", 6, Partition::Graph),
+        ("lander 8 interleaved", 8, Partition::Interleaved),
+    ] {
+        let m = lander_mesh(clusters, partition);
+        for (cam, where_) in [(outside, "outside"), (inside, "eye inside")] {
+            for mode in ["volume", "path_length"] {
+                let text = format!(
+                    "[mesh]\npath = \"unused.pvtu\"\nfield = \"pressure\"\n{cam}{TF}[render]\nmode = \"{mode}\"\nbackend = \"cpu\"\n"
+                );
+                cases.push((format!("{name}, {where_}, {mode}"), m.clone(), text));
+            }
+        }
+    }
+    for &h in HARD_CASES {
+        let m = hard_case(h).unwrap();
+        let field = m.clusters[0].fields[0].name.clone();
+        let text = format!(
+            "[mesh]\npath = \"unused.pvtu\"\nfield = \"{field}\"\nrepair = true\n[camera]\neye = [0.0, 0.0, 0.0]\ntarget = [1.0, 1.0, 1.0]\nwidth = 2\nheight = 2\n[render]\nmode = \"path_length\"\nbackend = \"cpu\"\n"
+        );
+        // The default camera (framing the bounds) instead of the placeholder above.
+        let text = text.replace(
+            "[camera]\neye = [0.0, 0.0, 0.0]\ntarget = [1.0, 1.0, 1.0]\nwidth = 2\nheight = 2\n",
+            "",
+        );
+        cases.push((format!("hard case {h}"), m, text));
+    }
+    let mut multi = 0;
+    for (name, m, text) in &cases {
+        let (a, ca) = render(m, text, false, None);
+        let (b, cb) = render(m, text, true, None);
+        let (c, cc) = render(m, text, false, Some(3));
+        for (what, o, co) in [("per segment", &b, cb), ("lists of 3 + fallback", &c, cc)] {
+            assert_eq!(
+                ca, co,
+                "{name}, {what}: counters [segments, steps, lost, recovered, nudges]"
+            );
+            assert_eq!(
+                a.keys().collect::<Vec<_>>(),
+                o.keys().collect::<Vec<_>>(),
+                "{name}"
+            );
+            for (k, va) in &a {
+                assert!(va == &o[k], "{name}, {what}: channel {k} differs");
+            }
+        }
+        assert!(ca[0] > 0, "{name}: no segments at all");
+        let rays = a.values().next().map_or(0, |v| v.len()) as u64;
+        multi += (ca[0] > rays) as usize;
+    }
+    // The interleaved clusters re-enter many times per ray: the lists are exercised with
+    // several segments per ray and cluster.
+    assert!(
+        multi >= 4,
+        "only {multi} cases with more segments than pixels"
+    );
+}
