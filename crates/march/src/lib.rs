@@ -1372,15 +1372,24 @@ impl<'a> MarchCluster<'a> {
         // d takes, `ne` the exit face's edge functions in slot order, `r` the rank of the
         // vertex left behind among the four.
         let e = lane.tet.e;
-        let (s, ne, r) = if !p0 & p1 {
-            (2, [e[0], c1, -c0], 2 - ac - bc + cd)
-        } else if !p1 & p2 {
-            (0, [-c1, e[1], c2], ab + ac + ad)
-        } else if p0 & !p2 {
-            (1, [c0, -c2, e[2]], 1 - ab + bc + bd)
-        } else {
+        // Branch-free: which face it is varies from step to step at random (a branch on it is
+        // mispredicted about once per step). Selections are sums of products with 0.0 / 1.0
+        // (exact: every operand is finite and the unselected products are ±0), which the
+        // compiler cannot turn back into branches.
+        let (m2, m0, m1) = (!p0 & p1, !p1 & p2, p0 & !p2);
+        if (m0 as u32 + m1 as u32 + m2 as u32) != 1 {
             return None;
-        };
+        }
+        let (f2, f0, f1) = (m2 as u8 as f64, m0 as u8 as f64, m1 as u8 as f64);
+        let s = 2 * m2 as usize + m1 as usize;
+        let ne = [
+            f2 * e[0] - f0 * c1 + f1 * c0,
+            f2 * c1 + f0 * e[1] - f1 * c2,
+            -(f2 * c0) + f0 * c2 + f1 * e[2],
+        ];
+        let r = m2 as u32 * (2 + cd - ac - bc)
+            + m0 as u32 * (ab + ac + ad)
+            + m1 as u32 * (1 + bc + bd - ab);
         // Barycentric weight of slot j: the edge function of the opposite edge.
         let wt = [ne[1], ne[2], ne[0]];
         let ws = wt[0] + wt[1] + wt[2];
@@ -1390,13 +1399,9 @@ impl<'a> MarchCluster<'a> {
         // Committed: from here on this is the element's march. Slot s takes the new vertex
         // (the exit face is the next tet's entry face, still counter-clockwise).
         let q = lane.tet.q;
-        let pick = |j: usize, k: usize| {
-            if j == s {
-                [pd[0], pd[1], pd[2], sd][k]
-            } else {
-                q[j][k]
-            }
-        };
+        // Slot j's z and field value after the replacement (the same sums of products).
+        let fs = [f0, f1, f2];
+        let pick = |j: usize, k: usize| (1.0 - fs[j]) * q[j][k] + fs[j] * [pd[2], sd][k - 2];
         let (za, zb, zc) = (pick(0, 2), pick(1, 2), pick(2, 2));
         let (sa0, sb0, sc0) = (pick(0, 3), pick(1, 3), pick(2, 3));
         let q_old = q[s];
