@@ -2307,6 +2307,30 @@ mod tests {
         assert!(ceil_exact(f64::NAN).is_nan());
     }
 
+    /// The walk's packed table against a brute force over every order tag: the face opposite
+    /// the vertex of each rank is the VTK face (`TET_TRI`) without that vertex's slot, and bit 0
+    /// is the permutation's parity (by counting transpositions of a selection sort).
+    #[test]
+    fn tet_walk_rows_name_the_opposite_faces_and_parities() {
+        for (p, perm) in shellmarch_compact::TET_PERMS.iter().enumerate() {
+            for r in 0..4u8 {
+                let k = perm.iter().position(|&x| x == r).unwrap();
+                let f = TET_TRI.iter().position(|t| !t.contains(&k)).unwrap();
+                assert_eq!(tet_face_opp_rank(p, r as usize), f, "tag {p} rank {r}");
+            }
+            let mut a = *perm;
+            let mut swaps = 0;
+            for i in 0..4 {
+                let j = (i..4).min_by_key(|&j| a[j]).unwrap();
+                if j != i {
+                    a.swap(i, j);
+                    swaps += 1;
+                }
+            }
+            assert_eq!(TET_WALK_ROW[p] & 1, swaps & 1, "tag {p} parity");
+        }
+    }
+
     #[test]
     fn face_masks_name_the_faces_slots() {
         for t in ElemType::ALL {
