@@ -1229,6 +1229,14 @@ impl<'a> MarchCluster<'a> {
                 return false;
             }
         }
+        self.general_step(lane, prm)
+    }
+
+    /// One element of the general path (every type; the tet fast path's fallback). Out of
+    /// line: it runs for a few per cent of the steps, and keeping it out of the walk's loop
+    /// keeps that loop small.
+    #[inline(never)]
+    fn general_step(&self, lane: &mut MarchLane, prm: &MarchParams) -> bool {
         let ray = &lane.ray;
         let (b0, b1) = lane.bufs.split_at_mut(1);
         let (e, p) = if lane.cur == 0 {
