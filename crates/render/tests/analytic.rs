@@ -2,6 +2,8 @@
 //! method, Beer–Lambert opacity for constant transfer functions, and seam watertightness (the
 //! same mesh in 1 or many clusters gives the same path lengths).
 
+mod common;
+
 use shellmarch_composite::LocalComm;
 use shellmarch_generate::{hard_case, lander, partition, LanderParams, Partition};
 use shellmarch_mesh::Mesh;
@@ -21,29 +23,13 @@ fn scene(extra: &str, cam: &Camera, field: &str) -> Scene {
 
 /// Renders and returns (rgba, fragments per pixel, lost segments).
 fn render(mesh: &Mesh, sc: &Scene) -> (Vec<[f32; 4]>, Vec<u32>, u64) {
-    let dir = tempfile::tempdir().unwrap();
-    let exr = dir.path().join("o.exr");
-    let opts = RenderOptions {
-        exr: Some(exr.clone()),
-        ..Default::default()
-    };
-    let rep = render_clusters(
-        mesh.clusters.clone(),
-        sc,
-        &LocalComm,
-        &opts,
-        None,
-        Instant::now(),
-    )
-    .unwrap()
-    .unwrap();
-    let (_w, _h, ch) = shellmarch_render::output::read_exr_channels(&exr).unwrap();
-    let n = ch["R"].len();
-    let rgba = (0..n)
-        .map(|i| [ch["R"][i], ch["G"][i], ch["B"][i], ch["A"][i]])
-        .collect();
+    let (rep, ch) = common::render_exr(mesh, sc);
     let frags = ch["fragments"].iter().map(|&x| x as u32).collect();
-    (rgba, frags, rep.lost_segments)
+    (
+        common::rgba(&ch),
+        frags,
+        rep["lost_segments"].as_u64().unwrap(),
+    )
 }
 
 /// Chord of the ray through the unit cube [lo, hi]³ (slab method), 0 if missed.

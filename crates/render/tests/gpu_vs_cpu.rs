@@ -2,13 +2,12 @@
 //! pipeline. Runs on whatever Vulkan device exists (lavapipe in CI); without one it prints why
 //! and passes, unless SHELLMARCH_REQUIRE_GPU=1.
 
-use shellmarch_composite::LocalComm;
+mod common;
+
 use shellmarch_generate::{hard_case, lander, LanderParams, Partition};
 use shellmarch_mesh::Mesh;
 use shellmarch_render::scene::Scene;
-use shellmarch_render::{render_clusters, RenderOptions};
 use std::path::Path;
-use std::time::Instant;
 
 fn gpu_available(test: &str) -> bool {
     match shellmarch_render::gpu_frame::open_device(true) {
@@ -29,29 +28,8 @@ fn render(mesh: &Mesh, text: &str, backend: &str) -> (Vec<[f32; 4]>, serde_json:
         Path::new("gpu-test.toml"),
     )
     .unwrap();
-    let dir = tempfile::tempdir().unwrap();
-    let exr = dir.path().join("o.exr");
-    let opts = RenderOptions {
-        exr: Some(exr.clone()),
-        ..Default::default()
-    };
-    let rep = render_clusters(
-        mesh.clusters.clone(),
-        &sc,
-        &LocalComm,
-        &opts,
-        None,
-        Instant::now(),
-    )
-    .unwrap()
-    .unwrap();
-    let ch = shellmarch_render::output::read_exr_channels(&exr)
-        .unwrap()
-        .2;
-    let img = (0..ch["R"].len())
-        .map(|i| [ch["R"][i], ch["G"][i], ch["B"][i], ch["A"][i]])
-        .collect();
-    (img, serde_json::to_value(&rep).unwrap())
+    let (rep, ch) = common::render_exr(mesh, &sc);
+    (common::rgba(&ch), rep)
 }
 
 #[test]

@@ -2,15 +2,14 @@
 //! only memory layout — the CPU images are bitwise the same, and the reordered cluster is the
 //! same mesh (same elements by global ids, same values).
 
-use shellmarch_composite::LocalComm;
+mod common;
+
 use shellmarch_generate::{lander, LanderParams, Partition};
 use shellmarch_mesh::{Association, Cluster, ElemType, Field, Mesh};
 use shellmarch_render::prepare::{PreparedCluster, Reorder};
 use shellmarch_render::scene::Scene;
-use shellmarch_render::{render_clusters, RenderOptions};
 use std::collections::BTreeMap;
 use std::path::Path;
-use std::time::Instant;
 
 /// The lander in 4 graph-grown clusters with an extra cell field `cellp` (mean vertex
 /// pressure plus a per-element wiggle, so neighbouring cells differ).
@@ -40,35 +39,14 @@ fn mesh() -> Mesh {
     m
 }
 
-/// Renders on the CPU with `SHELLMARCH_REORDER = mode`; returns the EXR's channels.
+/// Renders on the CPU with `SHELLMARCH_REORDER = mode`; returns the EXR's channels as bits.
 fn render(mesh: &Mesh, text: &str, mode: &str) -> BTreeMap<String, Vec<u32>> {
     std::env::set_var("SHELLMARCH_REORDER", mode);
     let sc = Scene::parse(text, Path::new("reorder-test.toml")).unwrap();
-    let dir = tempfile::tempdir().unwrap();
-    let exr = dir.path().join("o.exr");
-    let opts = RenderOptions {
-        exr: Some(exr.clone()),
-        ..Default::default()
-    };
-    let rep = render_clusters(
-        mesh.clusters.clone(),
-        &sc,
-        &LocalComm,
-        &opts,
-        None,
-        Instant::now(),
-    )
-    .unwrap()
-    .unwrap();
+    let (rep, ch) = common::render_exr(mesh, &sc);
     std::env::remove_var("SHELLMARCH_REORDER");
-    let rep = serde_json::to_value(&rep).unwrap();
     assert_eq!(rep["lost_segments"], 0, "{mode}");
-    let ch = shellmarch_render::output::read_exr_channels(&exr)
-        .unwrap()
-        .2;
-    ch.into_iter()
-        .map(|(k, v)| (k.to_string(), v.iter().map(|x| x.to_bits()).collect()))
-        .collect()
+    common::bits(&ch)
 }
 
 /// Every image through the same process (the env var is process-wide, so one test function).

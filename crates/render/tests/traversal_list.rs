@@ -6,21 +6,19 @@
 //! overlaps, slivers, offset 1e5, …); and again with lists of 3 crossings, so that most rays
 //! overflow them and take the per-segment queries for that cluster.
 
-use shellmarch_composite::LocalComm;
+mod common;
+
 use shellmarch_generate::{hard_case, lander, LanderParams, Partition, HARD_CASES};
 use shellmarch_mesh::Mesh;
 use shellmarch_render::scene::Scene;
-use shellmarch_render::{render_clusters, RenderOptions};
 use std::collections::BTreeMap;
 use std::path::Path;
-use std::time::Instant;
 
 type Channels = BTreeMap<String, Vec<u32>>;
 
 /// Renders on the CPU, per segment (`per_segment`) or from crossing lists; the EXR's channels
-/// and the frame counters.
-/// `list_max`: the crossing list's capacity (small: most rays and clusters overflow it and
-/// take the fallback).
+/// as bits and the frame counters. `list_max`: the crossing list's capacity (small: most rays
+/// and clusters overflow it and take the fallback).
 fn render(
     mesh: &Mesh,
     text: &str,
@@ -37,25 +35,9 @@ fn render(
         None => std::env::remove_var("SHELLMARCH_TRAVERSE_LIST_MAX"),
     }
     let sc = Scene::parse(text, Path::new("traversal-list-test.toml")).unwrap();
-    let dir = tempfile::tempdir().unwrap();
-    let exr = dir.path().join("o.exr");
-    let opts = RenderOptions {
-        exr: Some(exr.clone()),
-        ..Default::default()
-    };
-    let rep = render_clusters(
-        mesh.clusters.clone(),
-        &sc,
-        &LocalComm,
-        &opts,
-        None,
-        Instant::now(),
-    )
-    .unwrap()
-    .unwrap();
+    let (rep, ch) = common::render_exr(mesh, &sc);
     std::env::remove_var("SHELLMARCH_TRAVERSE_PER_SEGMENT");
     std::env::remove_var("SHELLMARCH_TRAVERSE_LIST_MAX");
-    let rep = serde_json::to_value(&rep).unwrap();
     let f = &rep["per_rank"][0]["frame"];
     let n = |k: &str| {
         f[k].as_u64()
@@ -68,14 +50,7 @@ fn render(
         n("recovered_segments"),
         n("nudges"),
     ];
-    let ch = shellmarch_render::output::read_exr_channels(&exr)
-        .unwrap()
-        .2;
-    let ch = ch
-        .into_iter()
-        .map(|(k, v)| (k.to_string(), v.iter().map(|x| x.to_bits()).collect()))
-        .collect();
-    (ch, counters)
+    (common::bits(&ch), counters)
 }
 
 fn lander_mesh(clusters: usize, partition: Partition) -> Mesh {
@@ -114,13 +89,9 @@ fn crossing_lists_give_the_per_segment_queries_segments() {
     for &h in HARD_CASES {
         let m = hard_case(h).unwrap();
         let field = m.clusters[0].fields[0].name.clone();
+        // The default camera (framing the bounds).
         let text = format!(
-            "[mesh]\npath = \"unused.pvtu\"\nfield = \"{field}\"\nrepair = true\n[camera]\neye = [0.0, 0.0, 0.0]\ntarget = [1.0, 1.0, 1.0]\nwidth = 2\nheight = 2\n[render]\nmode = \"path_length\"\nbackend = \"cpu\"\n"
-        );
-        // The default camera (framing the bounds) instead of the placeholder above.
-        let text = text.replace(
-            "[camera]\neye = [0.0, 0.0, 0.0]\ntarget = [1.0, 1.0, 1.0]\nwidth = 2\nheight = 2\n",
-            "",
+            "[mesh]\npath = \"unused.pvtu\"\nfield = \"{field}\"\nrepair = true\n[render]\nmode = \"path_length\"\nbackend = \"cpu\"\n"
         );
         cases.push((format!("hard case {h}"), m, text));
     }

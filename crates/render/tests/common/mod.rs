@@ -1,0 +1,50 @@
+//! Shared by the render tests: a scene rendered in process (one rank, `LocalComm`) to an EXR
+//! and read back, so each test compares what a user's `shellmarch render -o` would write.
+// Each test binary uses a subset.
+#![allow(dead_code)]
+
+use shellmarch_composite::LocalComm;
+use shellmarch_mesh::Mesh;
+use shellmarch_render::scene::Scene;
+use shellmarch_render::{render_clusters, RenderOptions};
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+/// The EXR's channels by name.
+pub type Channels = BTreeMap<String, Vec<f32>>;
+
+/// Renders `mesh` with scene `sc`; the report (as its JSON) and the EXR's channels.
+pub fn render_exr(mesh: &Mesh, sc: &Scene) -> (serde_json::Value, Channels) {
+    let dir = tempfile::tempdir().unwrap();
+    let exr = dir.path().join("o.exr");
+    let opts = RenderOptions {
+        exr: Some(exr.clone()),
+        ..Default::default()
+    };
+    let rep = render_clusters(
+        mesh.clusters.clone(),
+        sc,
+        &LocalComm,
+        &opts,
+        None,
+        Instant::now(),
+    )
+    .unwrap()
+    .unwrap();
+    let (_w, _h, ch) = shellmarch_render::output::read_exr_channels(&exr).unwrap();
+    (serde_json::to_value(&rep).unwrap(), ch)
+}
+
+/// Premultiplied RGBA per pixel.
+pub fn rgba(ch: &Channels) -> Vec<[f32; 4]> {
+    (0..ch["R"].len())
+        .map(|i| [ch["R"][i], ch["G"][i], ch["B"][i], ch["A"][i]])
+        .collect()
+}
+
+/// Every channel as bits (for bitwise comparisons).
+pub fn bits(ch: &Channels) -> BTreeMap<String, Vec<u32>> {
+    ch.iter()
+        .map(|(k, v)| (k.clone(), v.iter().map(|x| x.to_bits()).collect()))
+        .collect()
+}
