@@ -1460,7 +1460,7 @@ impl<'a> MarchCluster<'a> {
             return Some(false);
         }
         // The neighbour across the exit face: the face opposite the vertex left behind.
-        let f = (row >> (8 * r + 4)) as usize & 3;
+        let f = row_face(row, r as usize);
         let nb = self.conn.neighbors[self.conn.base[0] + i * 4 + f];
         if nb == FACE_NONE {
             lane.done = true;
@@ -1968,7 +1968,13 @@ const TET_WALK_ROW: [u32; 24] = {
 /// The face of tet order tag `order` opposite its vertex of rank `r` ([`TET_WALK_ROW`]).
 #[inline]
 fn tet_face_opp_rank(order: usize, r: usize) -> usize {
-    (TET_WALK_ROW[order] >> (8 * r + 4)) as usize & 3
+    row_face(TET_WALK_ROW[order], r)
+}
+
+/// The face opposite the vertex of rank `r`, from a [`TET_WALK_ROW`] entry.
+#[inline(always)]
+fn row_face(row: u32, r: usize) -> usize {
+    (row >> (8 * r + 4)) as usize & 3
 }
 
 /// An exit triangle's t from its positive weights, clamped to its depth range: bitwise what

@@ -82,10 +82,16 @@ pub fn render_fragments(
     // crossing list per ray and cluster (the same segments; for A/B timing).
     let per_segment = std::env::var_os("SHELLMARCH_TRAVERSE_PER_SEGMENT").is_some();
     // `SHELLMARCH_TRAVERSE_LIST_MAX=n` (≤ 32): a smaller list, so tests reach the fallback.
-    let list_max = std::env::var("SHELLMARCH_TRAVERSE_LIST_MAX")
-        .ok()
-        .and_then(|v| v.parse::<usize>().ok())
-        .map_or(XINGS, |n| n.min(XINGS));
+    let list_max = match std::env::var("SHELLMARCH_TRAVERSE_LIST_MAX") {
+        Ok(v) => match v.parse::<usize>() {
+            Ok(n) => n.min(XINGS),
+            Err(_) => {
+                tracing::warn!("SHELLMARCH_TRAVERSE_LIST_MAX={v:?} is not a count; using {XINGS}");
+                XINGS
+            }
+        },
+        Err(_) => XINGS,
+    };
     static ONCE: std::sync::Once = std::sync::Once::new();
     if per_segment {
         ONCE.call_once(|| {
@@ -283,6 +289,24 @@ struct RayJob {
     exit_t: f64,
 }
 
+/// A segment's exit: an exit crossing after the previous exit `lo`, within the box (`hi`).
+#[inline]
+fn exit_in(t: f64, lo: f64, hi: f64) -> bool {
+    t > lo && t <= hi
+}
+
+/// A segment's entry candidates: entry crossings in [lo, hi).
+#[inline]
+fn entry_in(t: f64, lo: f64, hi: f64) -> bool {
+    t >= lo && t < hi
+}
+
+/// A crossing at `t` within `eps` of `at` (a touch, never a segment start).
+#[inline]
+fn touches(t: f64, at: f64, eps: f64) -> bool {
+    (t - at).abs() <= eps
+}
+
 /// Crossings kept per ray and cluster ([`Xings`]); more go to the per-segment queries.
 const XINGS: usize = 32;
 
@@ -324,40 +348,34 @@ impl Xings {
         &self.v[..self.n]
     }
 
-    /// Nearest exit with `lo < t ≤ hi` (ties: smaller triangle).
+    /// The first hit in [`Hit::before`] order among `hit(crossing)` over the list.
+    fn first(&self, hit: impl Fn(&Xing) -> Option<f64>) -> Option<Hit> {
+        let mut best: Option<Hit> = None;
+        for x in self.items() {
+            if let Some(t) = hit(x) {
+                let h = Hit { tri: x.tri, t };
+                if best.is_none_or(|b| h.before(&b)) {
+                    best = Some(h);
+                }
+            }
+        }
+        best
+    }
+
+    /// The segment's exit: [`exit_in`] (ties: smaller triangle).
     fn exit_after(&self, lo: f64, hi: f64) -> Option<Hit> {
-        let mut best: Option<Hit> = None;
-        for x in self.items() {
-            if x.exit && x.t > lo && x.t <= hi {
-                let (t, tri) = (x.t, x.tri);
-                if best.is_none_or(|b| t < b.t || (t == b.t && tri < b.tri)) {
-                    best = Some(Hit { tri, t });
-                }
-            }
-        }
-        best
+        self.first(|x| (x.exit && exit_in(x.t, lo, hi)).then_some(x.t))
     }
 
-    /// The entry with `lo ≤ t < hi` nearest `from` behind it, as distance `from − t` (ties:
-    /// smaller triangle).
+    /// The segment's entry: [`entry_in`], nearest `from` behind it, as distance `from − t`
+    /// (ties: smaller triangle).
     fn entry_before(&self, from: f64, lo: f64, hi: f64) -> Option<Hit> {
-        let mut best: Option<Hit> = None;
-        for x in self.items() {
-            if !x.exit && x.t >= lo && x.t < hi {
-                let (t, tri) = (from - x.t, x.tri);
-                if best.is_none_or(|b| t < b.t || (t == b.t && tri < b.tri)) {
-                    best = Some(Hit { tri, t });
-                }
-            }
-        }
-        best
+        self.first(|x| (!x.exit && entry_in(x.t, lo, hi)).then_some(from - x.t))
     }
 
-    /// Whether an entry lies within `eps` of `t`.
+    /// Whether an entry [`touches`] `t`.
     fn entry_near(&self, t: f64, eps: f64) -> bool {
-        self.items()
-            .iter()
-            .any(|x| !x.exit && (x.t - t).abs() <= eps)
+        self.items().iter().any(|x| !x.exit && touches(x.t, t, eps))
     }
 }
 
@@ -447,7 +465,7 @@ fn seek<'a>(
         let exit = if xs.off {
             pc.bvh
                 .trace_with_range(eye, d, t_prev, t_hi, |tri| match cross(tri) {
-                    Some((tt, Crossing::Exit)) if tt > t_prev && tt <= t_hi => Some(tt),
+                    Some((tt, Crossing::Exit)) if exit_in(tt, t_prev, t_hi) => Some(tt),
                     _ => None,
                 })
         } else {
@@ -474,7 +492,7 @@ fn seek<'a>(
                 0.0,
                 back_range,
                 |tri| match cross(tri) {
-                    Some((tt, Crossing::Entry)) if tt >= t_prev - eps && tt < exit.t - eps => {
+                    Some((tt, Crossing::Entry)) if entry_in(tt, t_prev - eps, exit.t - eps) => {
                         Some(exit.t - tt)
                     }
                     _ => None,
@@ -487,7 +505,7 @@ fn seek<'a>(
             let touch = if xs.off {
                 pc.bvh
                     .trace_with(pe, [-d[0], -d[1], -d[2]], |tri| match cross(tri) {
-                        Some((tt, Crossing::Entry)) if (tt - exit.t).abs() <= eps => {
+                        Some((tt, Crossing::Entry)) if touches(tt, exit.t, eps) => {
                             Some((exit.t - tt).abs())
                         }
                         _ => None,

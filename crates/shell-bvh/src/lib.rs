@@ -58,6 +58,15 @@ pub struct Hit {
     pub t: f64,
 }
 
+impl Hit {
+    /// The traversal's order of hits: nearer first, equal distances by triangle index (so the
+    /// result never depends on the order the tree is walked in).
+    #[inline]
+    pub fn before(&self, other: &Hit) -> bool {
+        self.t < other.t || (self.t == other.t && self.tri < other.tri)
+    }
+}
+
 struct Prim(Aabb);
 impl Boundable for Prim {
     fn aabb(&self) -> Aabb {
@@ -205,8 +214,9 @@ impl ShellBvh {
         self.bvh.ray_traverse(ray, &mut rh, |_r, id| {
             let tri = self.bvh.primitive_indices[id];
             if let Some(t) = test(tri) {
-                if best.is_none_or(|b| t < b.t || (t == b.t && tri < b.tri)) {
-                    best = Some(Hit { tri, t });
+                let h = Hit { tri, t };
+                if best.is_none_or(|b| h.before(&b)) {
+                    best = Some(h);
                 }
             }
             match best {
