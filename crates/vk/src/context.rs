@@ -123,6 +123,12 @@ pub(crate) struct Shared {
     queue: Mutex<vk::Queue>,
     pub(crate) allocator: ManuallyDrop<Mutex<Allocator>>,
     last_dispatch: Mutex<String>,
+    /// How long a submission may run before it is reported as hung, in ns
+    /// ([`Context::set_gpu_timeout`]).
+    gpu_timeout_ns: std::sync::atomic::AtomicU64,
+    /// A submission timed out: the device may still be executing it, so nothing may be
+    /// destroyed or waited for any more (objects are leaked instead of hanging the process).
+    hung: std::sync::atomic::AtomicBool,
     pub(crate) timestamp_mask: u64,
     pub(crate) features: Features,
     selection: DeviceSelection,
@@ -134,6 +140,13 @@ impl Drop for Shared {
     fn drop(&mut self) {
         // SAFETY: every Buffer/Pipeline holds an Arc<Shared>, so none is alive any more; after
         // wait-idle nothing is executing. The allocator must go before the device.
+        if self.hung.load(std::sync::atomic::Ordering::SeqCst) {
+            tracing::error!(
+                "Vulkan device {:?} timed out earlier; leaking the device instead of waiting on it",
+                self.features.device_name
+            );
+            return;
+        }
         let _serial = LIFECYCLE.lock().unwrap_or_else(|e| e.into_inner());
         unsafe {
             let _ = self.device.device_wait_idle();
@@ -247,6 +260,11 @@ impl PipelineBase {
 }
 
 impl Shared {
+    /// A submission timed out (see `hung`): objects are leaked from now on.
+    pub(crate) fn is_hung(&self) -> bool {
+        self.hung.load(Ordering::SeqCst)
+    }
+
     /// Checks the push-constant size against the device's limit (a multiple of 4 is required).
     pub(crate) fn check_push_constants(&self, entry: &str, bytes: u32) -> Result<(), VkError> {
         let max = self.features.max_push_constants_size;
@@ -499,6 +517,28 @@ unsafe extern "system" fn debug_callback(
         warn!("vulkan validation: {msg}");
     }
     vk::FALSE
+}
+
+/// Seconds one submission may run before it is reported as hung ([`VkError::Timeout`]):
+/// generous, since a big frame on lavapipe runs for minutes on two cores.
+pub const DEFAULT_GPU_TIMEOUT_S: f64 = 900.0;
+
+/// `SHELLMARCH_GPU_TIMEOUT_S` (seconds, > 0) or [`DEFAULT_GPU_TIMEOUT_S`], in ns.
+fn gpu_timeout_from_env() -> u64 {
+    let secs = match std::env::var("SHELLMARCH_GPU_TIMEOUT_S") {
+        Ok(v) => match v.trim().parse::<f64>() {
+            Ok(s) if s > 0.0 && s.is_finite() => s,
+            _ => {
+                tracing::warn!(
+                    "SHELLMARCH_GPU_TIMEOUT_S={v:?} is not a positive number of seconds; using \
+                     {DEFAULT_GPU_TIMEOUT_S}"
+                );
+                DEFAULT_GPU_TIMEOUT_S
+            }
+        },
+        Err(_) => DEFAULT_GPU_TIMEOUT_S,
+    };
+    (secs * 1e9).min(u64::MAX as f64) as u64
 }
 
 /// Serialises instance/device creation and destruction process-wide. With one context per
@@ -778,6 +818,8 @@ impl Context {
                 queue: Mutex::new(queue),
                 allocator: ManuallyDrop::new(Mutex::new(allocator)),
                 last_dispatch: Mutex::new(String::new()),
+                gpu_timeout_ns: std::sync::atomic::AtomicU64::new(gpu_timeout_from_env()),
+                hung: std::sync::atomic::AtomicBool::new(false),
                 timestamp_mask,
                 features: p.features.clone(),
                 selection,
@@ -793,6 +835,29 @@ impl Context {
     /// Which device was chosen, why, and which others exist.
     pub fn selection(&self) -> &DeviceSelection {
         &self.shared.selection
+    }
+
+    /// How long one submission may run before [`VkError::Timeout`] (default
+    /// [`DEFAULT_GPU_TIMEOUT_S`], or `SHELLMARCH_GPU_TIMEOUT_S` at context creation).
+    pub fn gpu_timeout(&self) -> std::time::Duration {
+        std::time::Duration::from_nanos(
+            self.shared
+                .gpu_timeout_ns
+                .load(std::sync::atomic::Ordering::Relaxed),
+        )
+    }
+
+    /// Sets the timeout of later submissions on this context.
+    pub fn set_gpu_timeout(&self, t: std::time::Duration) {
+        let ns = t.as_nanos().clamp(1, u64::MAX as u128) as u64;
+        self.shared
+            .gpu_timeout_ns
+            .store(ns, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// A submission timed out on this context (it is unusable: later work is refused).
+    pub fn is_hung(&self) -> bool {
+        self.shared.hung.load(std::sync::atomic::Ordering::SeqCst)
     }
 
     /// Label of the last submitted dispatch (what a device-lost error would name).
@@ -1397,15 +1462,37 @@ impl<'a> Submission<'a> {
             .map_err(|r| VkError::from_vk("vkEndCommandBuffer", r, label))?;
         let cmds = [self.cmd];
         let submit = [vk::SubmitInfo::default().command_buffers(&cmds)];
+        let timeout_ns = self.sh.gpu_timeout_ns.load(Ordering::Relaxed);
         {
             let queue = self.sh.queue.lock().unwrap();
+            if self.sh.hung.load(Ordering::SeqCst) {
+                return Err(VkError::Timeout {
+                    label: format!("{label} (refused: an earlier submission timed out)"),
+                    seconds: timeout_ns as f64 * 1e-9,
+                });
+            }
             *self.sh.last_dispatch.lock().unwrap() = label.to_owned();
             d.queue_submit(*queue, &submit, self.fence)
                 .map_err(|r| VkError::from_vk("vkQueueSubmit", r, label))?;
             self.submitted = true;
         }
-        d.wait_for_fences(&[self.fence], true, u64::MAX)
-            .map_err(|r| VkError::from_vk("vkWaitForFences", r, label))?;
+        // Bounded: a hung device or driver becomes an error naming the work, never a process
+        // that waits forever at 0 % CPU.
+        match d.wait_for_fences(&[self.fence], true, timeout_ns) {
+            Ok(()) => {}
+            Err(vk::Result::TIMEOUT) => {
+                self.sh.hung.store(true, Ordering::SeqCst);
+                tracing::error!(
+                    "GPU work {label:?} did not finish within {:.3} s; the context is now unusable",
+                    timeout_ns as f64 * 1e-9
+                );
+                return Err(VkError::Timeout {
+                    label: label.to_owned(),
+                    seconds: timeout_ns as f64 * 1e-9,
+                });
+            }
+            Err(r) => return Err(VkError::from_vk("vkWaitForFences", r, label)),
+        }
         self.completed = true;
         Ok(())
     }
@@ -1414,6 +1501,11 @@ impl<'a> Submission<'a> {
 impl Drop for Submission<'_> {
     fn drop(&mut self) {
         let d = &self.sh.device;
+        if self.submitted && !self.completed && self.sh.hung.load(Ordering::SeqCst) {
+            // The device may still run this work: leak its pool and fence rather than wait
+            // (forever) or free what it uses.
+            return;
+        }
         // SAFETY: if the work was submitted but not seen complete, wait for the device (it
         // returns at once when lost) before destroying what it may still use.
         unsafe {
@@ -1462,6 +1554,11 @@ impl Buffer {
 
 impl Drop for Buffer {
     fn drop(&mut self) {
+        if self.shared.is_hung() {
+            // A timed-out submission may still read or write it: leak it.
+            std::mem::forget(self.allocation.take());
+            return;
+        }
         // SAFETY: every submission that used this buffer waited for its fence before returning.
         unsafe {
             self.shared.device.destroy_buffer(self.raw, None);
@@ -1481,6 +1578,9 @@ impl Pipeline {
 
 impl Drop for Pipeline {
     fn drop(&mut self) {
+        if self.shared.is_hung() {
+            return; // may still be executing: leaked
+        }
         let d = &self.shared.device;
         // SAFETY: no submission is in flight (all wait before returning).
         unsafe {

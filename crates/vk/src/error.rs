@@ -46,6 +46,19 @@ pub enum VkError {
         /// Label(s) of the last submission, as passed to `dispatch`.
         last_dispatch: String,
     },
+    /// Submitted work did not finish within the context's GPU timeout (`SHELLMARCH_GPU_TIMEOUT_S`,
+    /// [`crate::Context::set_gpu_timeout`]): a hung device or driver. The context is left
+    /// unusable; its objects are leaked rather than waited for.
+    #[error(
+        "GPU work {label:?} did not finish within {seconds} s (SHELLMARCH_GPU_TIMEOUT_S); the \
+         device or driver may be hung"
+    )]
+    Timeout {
+        /// The submission's label(s).
+        label: String,
+        /// The timeout that passed.
+        seconds: f64,
+    },
     /// Out of host or device memory.
     #[error("out of memory allocating {bytes} bytes for {what}: {reason}")]
     OutOfMemory {

@@ -45,6 +45,10 @@
 //!   and binding sizes are within limits. Using a buffer of another context panics.
 //! - Queue submission is serialised by a mutex; `Context` is `Send + Sync`.
 //! - A lost device returns [`VkError::DeviceLost`] naming the last submitted dispatch(es).
+//! - No wait is unbounded: a submission that runs past the context's GPU timeout
+//!   (`SHELLMARCH_GPU_TIMEOUT_S`, default [`DEFAULT_GPU_TIMEOUT_S`]) returns
+//!   [`VkError::Timeout`] naming it; the context is then marked hung, refuses later work, and
+//!   leaks (rather than waits on) what the device may still use.
 //! - [`Context::raw`] and [`Buffer::raw`] hand out ash handles and are `unsafe`; their docs
 //!   state what the caller must uphold.
 
@@ -66,7 +70,7 @@ pub mod shaders {
 pub use big::BigBuffer;
 pub use context::{
     validation_error_count, Buffer, Context, Dispatch, Features, Pipeline, RawHandles, Timing,
-    Timings,
+    Timings, DEFAULT_GPU_TIMEOUT_S,
 };
 pub use error::VkError;
 pub use ops::{

@@ -71,6 +71,9 @@ impl AccelerationStructure {
 
 impl Drop for AccelerationStructure {
     fn drop(&mut self) {
+        if self.shared.is_hung() {
+            return; // a timed-out submission may still use it: leaked
+        }
         // SAFETY: every submission that used it waited for its fence before returning.
         if let Some(rt) = &self.shared.rt {
             unsafe { rt.accel.destroy_acceleration_structure(self.raw, None) };
@@ -125,6 +128,9 @@ pub struct RtPipeline {
 
 impl Drop for RtPipeline {
     fn drop(&mut self) {
+        if self.shared.is_hung() {
+            return; // may still be executing: leaked
+        }
         let d = &self.shared.device;
         // SAFETY: no submission is in flight (all wait before returning).
         unsafe {

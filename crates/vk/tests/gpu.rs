@@ -582,3 +582,49 @@ fn timings_are_reported() {
     assert!(all.total_ms() > 0.0);
     assert_no_validation_errors();
 }
+
+#[test]
+fn a_submission_past_the_timeout_is_an_error_not_a_hang() {
+    // Its own context: this one is left hung (and leaked) on purpose.
+    if gpu(
+        "a_submission_past_the_timeout_is_an_error_not_a_hang",
+        Needs::default(),
+    )
+    .is_none()
+    {
+        return;
+    }
+    let ctx = Context::new(&DeviceRequest::ANY).expect("a second context on the same device");
+    assert_eq!(
+        ctx.gpu_timeout(),
+        std::time::Duration::from_secs_f64(shellmarch_vk::DEFAULT_GPU_TIMEOUT_S)
+    );
+    let data: Vec<u32> = (0..8_000_000).map(|i| i % 7).collect();
+    let buf = ctx.upload(&data).unwrap();
+    let scanner = shellmarch_vk::Scanner::new(&ctx).unwrap();
+    // 1 ns: the wait right after the submission cannot see 8 M elements scanned.
+    ctx.set_gpu_timeout(std::time::Duration::from_nanos(1));
+    let e = scanner
+        .scan_in_place(&ctx, &buf, data.len() as u64)
+        .err()
+        .expect("a 1 ns timeout must expire");
+    let msg = e.to_string();
+    assert!(
+        // The label names the submission that timed out (the scan's scratch fill or a pass).
+        matches!(&e, VkError::Timeout { label, .. } if label.contains("scan") || label.contains("alloc")),
+        "{msg}"
+    );
+    assert!(
+        msg.contains("did not finish") && msg.contains("SHELLMARCH_GPU_TIMEOUT_S"),
+        "{msg}"
+    );
+    assert!(ctx.is_hung());
+    // Later work is refused at once, with the same error kind.
+    ctx.set_gpu_timeout(std::time::Duration::from_secs(60));
+    match exclusive_scan(&ctx, &[1, 2, 3]) {
+        Err(VkError::Timeout { label, .. }) => assert!(label.contains("refused"), "{label}"),
+        other => panic!("expected a refusal, got {other:?}"),
+    }
+    drop(buf);
+    drop(ctx); // leaks the device instead of waiting on it; must return
+}
