@@ -606,8 +606,7 @@ fn a_submission_past_the_timeout_is_an_error_not_a_hang() {
     ctx.set_gpu_timeout(std::time::Duration::from_nanos(1));
     let e = scanner
         .scan_in_place(&ctx, &buf, data.len() as u64)
-        .err()
-        .expect("a 1 ns timeout must expire");
+        .expect_err("a 1 ns timeout must expire");
     let msg = e.to_string();
     assert!(
         // The label names the submission that timed out (the scan's scratch fill or a pass).
