@@ -27,10 +27,40 @@ pub struct GpuScene {
     pub device_bytes: u64,
 }
 
-/// Opens a Vulkan device for this rank. Under `mpirun`, ranks on one host take GPUs by their
-/// local rank (`OMPI_COMM_WORLD_LOCAL_RANK`) unless `SHELLMARCH_DEVICE` names one; several
-/// ranks may share a GPU. `allow_software`: lavapipe is acceptable (only when asked for).
+/// Devices this process has opened, by what chose them: a process opens each device once and
+/// keeps it for later renders (an in-situ solver rendering every N steps, a test binary
+/// rendering many scenes). That also keeps the process at one device: the NVIDIA 580 driver
+/// crashed (SIGSEGV) with several devices created, used and destroyed by concurrent threads.
+static OPENED: std::sync::Mutex<Vec<(String, Context)>> = std::sync::Mutex::new(Vec::new());
+
+/// Opens a Vulkan device for this rank (or returns the one this process opened before with the
+/// same choice; a device whose work timed out is replaced). Under `mpirun`, ranks on one host
+/// take GPUs by their local rank (`OMPI_COMM_WORLD_LOCAL_RANK`) unless `SHELLMARCH_DEVICE`
+/// names one; several ranks may share a GPU. `allow_software`: lavapipe is acceptable (only
+/// when asked for).
 pub fn open_device(allow_software: bool) -> Result<Context, String> {
+    let env = |k: &str| std::env::var(k).ok();
+    let key = format!(
+        "software={allow_software} device={:?} local_rank={:?}",
+        env("SHELLMARCH_DEVICE"),
+        env("OMPI_COMM_WORLD_LOCAL_RANK")
+    );
+    let mut opened = OPENED.lock().unwrap_or_else(|e| e.into_inner());
+    opened.retain(|(_, c)| !c.is_hung());
+    if let Some((_, c)) = opened.iter().find(|(k, _)| *k == key) {
+        tracing::info!(
+            "Vulkan device {} ({}), opened earlier in this process, reused",
+            c.features().device_name,
+            c.features().driver_name
+        );
+        return Ok(c.clone());
+    }
+    let ctx = open_device_uncached(allow_software)?;
+    opened.push((key, ctx.clone()));
+    Ok(ctx)
+}
+
+fn open_device_uncached(allow_software: bool) -> Result<Context, String> {
     let req = DeviceRequest {
         allow_software,
         name_contains: None,

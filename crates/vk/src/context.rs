@@ -161,7 +161,8 @@ impl Drop for Shared {
 }
 
 /// A Vulkan device with one compute queue. Cheap to share: `Context` is `Send + Sync`;
-/// submissions are serialised internally.
+/// submissions are serialised internally; a clone is another handle on the same device.
+#[derive(Clone)]
 pub struct Context {
     pub(crate) shared: Arc<Shared>,
 }
@@ -541,11 +542,15 @@ fn gpu_timeout_from_env() -> u64 {
     (secs * 1e9).min(u64::MAX as f64) as u64
 }
 
-/// Serialises instance/device creation and destruction process-wide. With one context per
-/// thread created and dropped concurrently (the render tests with `--test-threads=4`), the
-/// NVIDIA 580 driver on an H100 segfaulted; lavapipe did not. Creation is rare and slow
-/// anyway, so this costs nothing measurable; work on existing contexts is not serialised.
-static LIFECYCLE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+/// Serialises instance/device creation and destruction and pipeline compilation (compute and
+/// ray tracing) process-wide. With one context per thread created and dropped concurrently
+/// (the render tests with `--test-threads=4`), the NVIDIA 580 driver on an H100 segfaulted;
+/// and with device creation serialised alone, one thread's `vkCreateDevice` and another's
+/// `vkCreateRayTracingPipelinesKHR` deadlocked inside the driver (eu-stack, session 5: both
+/// blocked on driver mutexes, 0 % CPU and GPU). lavapipe did neither. A process renders with
+/// one context and builds its pipelines once, so this costs nothing measurable; work on
+/// existing contexts (submissions) is not serialised.
+pub(crate) static LIFECYCLE: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 /// The system loader, opened once and kept for the life of the process (no `dlclose` of
 /// `libvulkan` — and with it the driver's libraries — while another thread may use them).
@@ -1087,7 +1092,10 @@ impl Context {
             let info = [vk::ComputePipelineCreateInfo::default()
                 .stage(stage)
                 .layout(layout)];
-            let created = d.create_compute_pipelines(vk::PipelineCache::null(), &info, None);
+            let created = {
+                let _serial = LIFECYCLE.lock().unwrap_or_else(|e| e.into_inner());
+                d.create_compute_pipelines(vk::PipelineCache::null(), &info, None)
+            };
             d.destroy_shader_module(module, None);
             match created {
                 Ok(p) => Ok(Pipeline {

@@ -240,7 +240,12 @@ impl Context {
             let info = [vk::ComputePipelineCreateInfo::default()
                 .stage(stage)
                 .layout(layout)];
-            let created = d.create_compute_pipelines(vk::PipelineCache::null(), &info, None);
+            let created = {
+                let _serial = crate::context::LIFECYCLE
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner());
+                d.create_compute_pipelines(vk::PipelineCache::null(), &info, None)
+            };
             d.destroy_shader_module(module, None);
             match created {
                 Ok(p) => Ok(RtPipeline {
@@ -568,12 +573,17 @@ impl Context {
                 .groups(&groups)
                 .max_pipeline_ray_recursion_depth(1)
                 .layout(layout)];
-            let created = rt.pipeline.create_ray_tracing_pipelines(
-                vk::DeferredOperationKHR::null(),
-                vk::PipelineCache::null(),
-                &info,
-                None,
-            );
+            let created = {
+                let _serial = crate::context::LIFECYCLE
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner());
+                rt.pipeline.create_ray_tracing_pipelines(
+                    vk::DeferredOperationKHR::null(),
+                    vk::PipelineCache::null(),
+                    &info,
+                    None,
+                )
+            };
             d.destroy_shader_module(module, None);
             let raw = match created {
                 Ok(p) => p[0],
