@@ -99,11 +99,24 @@ impl GpuScene {
             Some(want) => (
                 TraversalChoice {
                     traversal: want,
-                    reason: format!(
-                        "{} on {} (render.traversal)",
-                        want.name(),
-                        ctx.features().device_name
-                    ),
+                    reason: if want == Traversal::RtPipeline
+                        && !shellmarch_gpu::traverse::rt_pipeline_proven_on(ctx.features())
+                    {
+                        let why = format!(
+                            "rt_pipeline on {} (render.traversal; NOT validated on this device: \
+                             on NVIDIA it lost segments in the path-length checks, see \
+                             docs/performance.md; `auto` would pick the compute walk)",
+                            ctx.features().device_name
+                        );
+                        tracing::warn!("{why}");
+                        why
+                    } else {
+                        format!(
+                            "{} on {} (render.traversal)",
+                            want.name(),
+                            ctx.features().device_name
+                        )
+                    },
                 },
                 Traverser::with(&ctx, want).map_err(|e| e.to_string())?,
             ),
