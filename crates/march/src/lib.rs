@@ -63,16 +63,35 @@
 //! the march's transfer function and dt ([`MarchCluster::sample_table`]; the CPU frame does),
 //! else evaluate the transfer function and `powf` exactly.
 //!
+//! ## The SIMD walk (AVX-512)
+//! [`WalkBlock`] holds the walk state of up to [`WALK_LANES`] (16) lanes as a structure of
+//! arrays, with each lane's ray frame and the addresses of its cluster's arrays, and takes one
+//! walk step for all of them at once ([`WalkBlock::step`]): two vectors of eight lanes side by
+//! side (a step is a chain of three dependent gathers — record and order tag, the fourth
+//! vertex, the neighbour — so one half computes while the other waits). Per lane it is the
+//! same operations in the same order as `MarchCluster::tet_step` (no FMA; `minpd`/`maxpd`
+//! are its `mn`/`mx` exactly, `f64::max` only differs at ±0, which goes scalar), so the bits
+//! are the scalar walk's (`tests/simd_walk.rs`, and the render test of the CPU frame). A lane
+//! commits only where the scalar step would commit and move on to a tet; anything else — every
+//! `None` of `tet_step`, no or a non-tet neighbour, the step limit, t = t0 = 0 — leaves it
+//! unchanged and *evicts* it: [`WalkBlock::export`] writes the state back to its [`MarchLane`]
+//! and the scalar `lane_advance_one` takes that step. A step with samples commits and is
+//! *settled* per lane ([`WalkBlock::settle`]: the scalar sample loop, early termination). A
+//! lane moves in with [`MarchCluster::walk_import`] once it is on the walk with its first
+//! sample index known. Without AVX-512 (F, VL) there is no block: the scalar walk as before.
+//!
 //! This crate is the shared math and the CPU path; the compute shader in `shaders/` follows it.
 
 mod exact;
 mod optics;
 pub mod shape;
+mod simd;
 
 pub use exact::exact_linear;
 pub use optics::{Accum, SampleTable, TransferFunction, MAX_OPACITY};
 /// The compacted records the marcher reads (re-exported so users need no direct dependency).
 pub use shellmarch_compact as compact;
+pub use simd::{WalkBlock, WalkEvents, WALK_LANES};
 
 /// `entry_face` for a march that has no entry face (it starts at the ray origin).
 pub const NO_FACE: usize = usize::MAX;
@@ -550,7 +569,7 @@ impl ElemState {
     /// holding an id of `ids`, accepted when its ids are pairwise distinct (then, and only then,
     /// its vertex set equals `ids` as a multiset, and no other face can match); any other case
     /// falls back to the sorted comparison, so the answer is always `find_face`'s.
-    #[inline]
+    #[inline(always)]
     fn find_face_fast(&self, ids: &[u32]) -> Option<usize> {
         let t = self.elem_type();
         let mut m = 0u8;
@@ -1491,7 +1510,7 @@ impl<'a> MarchCluster<'a> {
 
     /// Tet `w.i` of a walk in VTK order, with its fourth vertex `d` (projected `pd`, field
     /// value `sd`) and order tag `order` (< 24).
-    #[inline]
+    #[inline(always)]
     fn tet_vtk(&self, w: &TetWalk, d: u32, pd: [f64; 3], sd: f64, order: usize) -> TetFast {
         let ids = [w.id[0], w.id[1], w.id[2], d];
         let qs = [w.q[0], w.q[1], w.q[2], [pd[0], pd[1], pd[2], sd]];

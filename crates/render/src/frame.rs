@@ -6,7 +6,7 @@ use rayon::prelude::*;
 use shellmarch_composite::{Fragment, FragmentPolicy, FragmentStore, PixelLists, RowMut};
 use shellmarch_march::{
     crossing, Crossing, MarchCluster, MarchLane, MarchParams, Mode, RayFrame, SampleTable,
-    SegmentResult,
+    SegmentResult, WalkBlock, WALK_LANES,
 };
 use shellmarch_shell_bvh::Hit;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -47,12 +47,27 @@ const MAX_SEGMENTS_PER_CLUSTER: usize = 100_000;
 /// Side of the square pixel tiles the CPU frame walks (rays of a tile share elements in cache).
 const TILE: usize = 8;
 
-/// Renders this rank's clusters into per-pixel fragment lists.
+/// Renders this rank's clusters into per-pixel fragment lists. The tet walk steps sixteen
+/// lanes at once where the CPU has AVX-512 (`shellmarch_march::WalkBlock`, the same bits);
+/// `SHELLMARCH_SCALAR_WALK=1` keeps it scalar (A/B timing).
 pub fn render_fragments(
     clusters: &[PreparedCluster],
     cam: &Camera,
     prm: &MarchParams,
     policy: FragmentPolicy,
+) -> (PixelLists, FrameDiag, FrameStats) {
+    let simd_walk = std::env::var_os("SHELLMARCH_SCALAR_WALK").is_none();
+    render_fragments_walk(clusters, cam, prm, policy, simd_walk)
+}
+
+/// [`render_fragments`] with the SIMD tet walk (where the CPU has AVX-512) or the scalar one
+/// (`simd_walk = false`): bitwise the same fragments.
+pub fn render_fragments_walk(
+    clusters: &[PreparedCluster],
+    cam: &Camera,
+    prm: &MarchParams,
+    policy: FragmentPolicy,
+    simd_walk: bool,
 ) -> (PixelLists, FrameDiag, FrameStats) {
     let w = cam.width as usize;
     let gen = cam.basis();
@@ -104,8 +119,11 @@ pub fn render_fragments(
     // Bands of TILE rows, walked in TILE × TILE tiles: neighbouring rays visit the same
     // elements, so a tile's rays find them in cache. Within a tile, LANES rays march at once,
     // one element each in turn, so the dependent loads of one ray's step overlap with another's
-    // (each lane computes exactly what a lone march would). Fragments go to their own pixel in
-    // that pixel's segment order, so neither order changes the result.
+    // (each lane computes exactly what a lone march would). Where the CPU has AVX-512,
+    // WALK_LANES rays march at once, those on the tet walk taking their steps together
+    // (`WalkBlock`, the same bits), and a finished lane takes the band's next pixel in tile
+    // order (`BandJob::run_simd`). Fragments go to their own pixel in that pixel's segment
+    // order, so neither order changes the result.
     store
         .par_rows_mut()
         .zip(steps.par_chunks_mut(w.max(1)))
@@ -119,6 +137,7 @@ pub fn render_fragments(
                 prm,
                 per_segment,
                 list_max,
+                simd_walk,
             };
             let c = job.run(&mut band);
             segs.fetch_add(c.seg, Ordering::Relaxed);
@@ -154,11 +173,18 @@ struct BandJob<'a, 'b> {
     per_segment: bool,
     /// Crossings a list holds before the ray and cluster fall back to per-segment queries.
     list_max: usize,
+    /// Step the lanes on the tet walk together ([`WalkBlock`], where the CPU has AVX-512).
+    simd_walk: bool,
 }
 
-impl BandJob<'_, '_> {
+impl<'a> BandJob<'a, '_> {
     /// Marches one band of TILE rows in TILE × TILE tiles, LANES rays at once.
     fn run(&self, band: &mut [(RowMut<'_>, &mut [u32])]) -> Counts {
+        if self.simd_walk {
+            if let Some(c) = self.run_simd(band) {
+                return c;
+            }
+        }
         self.run_any(band)
     }
 
@@ -256,9 +282,126 @@ impl BandJob<'_, '_> {
         }
         c
     }
+
+    /// [`BandJob::run_any`] with WALK_LANES lanes, those on the tet walk held in `blk` and
+    /// stepped together; lanes are refilled from the whole band in tile order, so the block
+    /// stays full until the band's last rays.
+    /// `None` where the CPU has no AVX-512. Out of line, so that the scalar loop compiles as
+    /// it does without it.
+    #[inline(never)]
+    fn run_simd(&self, band: &mut [(RowMut<'_>, &mut [u32])]) -> Option<Counts> {
+        let mut blk: WalkBlock<'a> = WalkBlock::new()?;
+        let (clusters, marchers, cam, gen, prm) =
+            (self.clusters, self.marchers, self.cam, self.gen, self.prm);
+        let mut c = Counts::default();
+        // One crossing list per lane (the ray in it, the cluster it is in).
+        let mut xs = [Xings::new(self.per_segment, self.list_max); WALK_LANES];
+        let mut pixels = Vec::with_capacity(band.len() * cam.width as usize);
+        // The band's pixels tile by tile; a lane that finishes takes the next one, also from
+        // the next tile (no lanes idle while a tile's last rays finish).
+        for x0 in (0..cam.width).step_by(TILE) {
+            for r in 0..band.len() {
+                for x in x0..(x0 + TILE as u32).min(cam.width) {
+                    pixels.push((r, x));
+                }
+            }
+        }
+        {
+            let mut next = 0;
+            let mut slots: [Option<(RayJob, MarchLane)>; WALK_LANES] = Default::default();
+            loop {
+                let mut active = false;
+                // The lanes held in the block take their walk step together; those it leaves
+                // (anything unusual) go back to their `MarchLane` and take it one by one.
+                let ev = blk.step(prm);
+                for (k, (slot, xs)) in slots.iter_mut().zip(xs.iter_mut()).enumerate() {
+                    if let Some((job, lane)) = slot {
+                        let mc = &marchers[job.ci];
+                        if blk.holds(k) {
+                            if ev.evict >> k & 1 != 0 {
+                                blk.export(k, lane);
+                            } else if ev.settle >> k & 1 == 0 || blk.settle(k, mc, lane, prm) {
+                                active = true;
+                                continue;
+                            }
+                        }
+                        if mc.lane_advance_one(lane, prm) {
+                            mc.walk_import(&mut blk, k, lane, prm);
+                            active = true;
+                            continue;
+                        }
+                        let r = mc.lane_result(lane, prm);
+                        finish(job, r, clusters, prm, &mut band[job.r].0, &mut c);
+                        match seek(
+                            job,
+                            xs,
+                            clusters,
+                            marchers,
+                            gen.eye,
+                            prm,
+                            &mut band[job.r].0,
+                            &mut c,
+                        ) {
+                            Some(l) => {
+                                *lane = l;
+                                active = true;
+                                continue;
+                            }
+                            None => {
+                                band[job.r].1[job.x as usize] = job.px_steps;
+                                *slot = None;
+                            }
+                        }
+                    }
+                    // Refill the free lane from the tile's next pixels.
+                    while next < pixels.len() {
+                        let (r, x) = pixels[next];
+                        next += 1;
+                        let d = gen.dir(x, band[r].0.y);
+                        let mut job = RayJob {
+                            x,
+                            r,
+                            ray: RayFrame::new(gen.eye, d),
+                            d,
+                            ci: 0,
+                            seg: 0,
+                            t: 0.0,
+                            tb1: 0.0,
+                            in_cluster: false,
+                            px_steps: 0,
+                            t_in: 0.0,
+                            exit_t: 0.0,
+                        };
+                        match seek(
+                            &mut job,
+                            xs,
+                            clusters,
+                            marchers,
+                            gen.eye,
+                            prm,
+                            &mut band[r].0,
+                            &mut c,
+                        ) {
+                            Some(l) => {
+                                *slot = Some((job, l));
+                                active = true;
+                                break;
+                            }
+                            None => band[r].1[x as usize] = job.px_steps,
+                        }
+                    }
+                }
+                if !active {
+                    break;
+                }
+            }
+        }
+        Some(c)
+    }
 }
 
-/// Rays marched at once per thread (see `render_fragments`).
+/// Rays marched at once per thread by the scalar walk (see `render_fragments`); with AVX-512,
+/// [`WALK_LANES`], a [`WalkBlock`]'s.
 const LANES: usize = 8;
 
 #[derive(Default)]
@@ -638,4 +781,93 @@ fn slab(b: &[f64; 6], o: [f64; 3], d: [f64; 3]) -> Option<(f64, f64)> {
         t1 = t1.min(a.max(c));
     }
     (t1 >= t0).then_some((t0, t1))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use shellmarch_generate::{hard_case, lander, LanderParams, Partition, HARD_CASES};
+    use shellmarch_march::TransferFunction;
+    use shellmarch_mesh::Mesh;
+
+    /// Fragments, per-pixel steps and counters as bits.
+    type Out = (Vec<u32>, Vec<(u32, [u32; 4], u32)>, Vec<u32>, [u64; 4]);
+
+    fn render(clusters: &[PreparedCluster], cam: &Camera, prm: &MarchParams, simd: bool) -> Out {
+        let (l, d, s) = render_fragments_walk(clusters, cam, prm, FragmentPolicy::All, simd);
+        let frags = l
+            .frags
+            .iter()
+            .map(|f| (f.depth.to_bits(), f.rgba.map(f32::to_bits), f.cluster))
+            .collect();
+        let counts = [s.segments, s.lost_segments, s.recovered_segments, s.nudges];
+        (l.offsets, frags, d.steps, counts)
+    }
+
+    /// The SIMD walk (where the CPU has AVX-512) renders the scalar walk's fragments, bit
+    /// for bit, on the lander (four types, several clusters) and on every hard case.
+    #[test]
+    fn simd_walk_renders_the_scalar_walks_fragments() {
+        let mut meshes: Vec<(String, Mesh, &str)> = vec![(
+            "lander".into(),
+            lander(&LanderParams {
+                elements: 20_000,
+                clusters: 3,
+                partition: Partition::Graph,
+                seed: 7,
+            })
+            .unwrap(),
+            "pressure",
+        )];
+        for &h in HARD_CASES {
+            meshes.push((h.into(), hard_case(h).unwrap(), "linear"));
+        }
+        for (name, m, field) in meshes {
+            let b = m.bounds().unwrap();
+            let mut cam = Camera::framing(&b, 64, 48);
+            cam.eye = [
+                cam.eye[0] + 0.17 * (b[3] - b[0]),
+                cam.eye[1] + 0.23 * (b[4] - b[1]),
+                cam.eye[2] + 0.11 * (b[5] - b[2]),
+            ];
+            let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+            for c in &m.clusters {
+                for &v in &c.field(field).unwrap().values {
+                    lo = lo.min(v);
+                    hi = hi.max(v);
+                }
+            }
+            let clusters: Vec<PreparedCluster> = m
+                .clusters
+                .iter()
+                .map(|c| PreparedCluster::new(c.clone(), field).unwrap())
+                .collect();
+            let diag =
+                ((b[3] - b[0]).powi(2) + (b[4] - b[1]).powi(2) + (b[5] - b[2]).powi(2)).sqrt();
+            for (div, et) in [(300.0, 0.99), (40.0, 0.99), (300.0, 0.4)] {
+                let prm = MarchParams {
+                    mode: Mode::Volume { dt: diag / div },
+                    tf: TransferFunction {
+                        range: [lo, hi],
+                        points: vec![
+                            [0.0, 0.1, 0.2, 0.9, 0.0],
+                            [0.3, 0.1, 0.3, 0.9, 0.2],
+                            [0.6, 0.9, 0.9, 0.9, 0.05],
+                            [1.0, 0.8, 0.05, 0.02, 0.6],
+                        ],
+                        unit_distance: diag / 20.0,
+                    },
+                    early_termination: et,
+                    max_steps: 1_000_000,
+                };
+                let a = render(&clusters, &cam, &prm, true);
+                let s = render(&clusters, &cam, &prm, false);
+                assert!(!s.1.is_empty(), "{name}: no fragments");
+                assert!(
+                    a == s,
+                    "{name}: dt = diag/{div}, et {et}: SIMD and scalar walks differ"
+                );
+            }
+        }
+    }
 }
