@@ -57,6 +57,17 @@ pub fn render_fragments(
     policy: FragmentPolicy,
 ) -> (PixelLists, FrameDiag, FrameStats) {
     let simd_walk = std::env::var_os("SHELLMARCH_SCALAR_WALK").is_none();
+    static WALK_LOG: std::sync::Once = std::sync::Once::new();
+    WALK_LOG.call_once(|| {
+        let avx512 = shellmarch_march::WalkBlock::new().is_some();
+        match (simd_walk, avx512) {
+            (true, true) => tracing::info!("CPU marcher: AVX-512 tet walk (16 lanes)"),
+            (true, false) => tracing::info!(
+                "CPU marcher: scalar tet walk (this CPU or build has no AVX-512 F+VL)"
+            ),
+            (false, _) => tracing::info!("CPU marcher: scalar tet walk (SHELLMARCH_SCALAR_WALK)"),
+        }
+    });
     render_fragments_walk(clusters, cam, prm, policy, simd_walk)
 }
 
