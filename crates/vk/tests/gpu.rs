@@ -602,11 +602,12 @@ fn a_submission_past_the_timeout_is_an_error_not_a_hang() {
     let data: Vec<u32> = (0..8_000_000).map(|i| i % 7).collect();
     let buf = ctx.upload(&data).unwrap();
     let scanner = shellmarch_vk::Scanner::new(&ctx).unwrap();
-    // 1 ns: the wait right after the submission cannot see 8 M elements scanned.
+    // 1 ns: the wait right after a submission should not see 8 M elements scanned. A fast GPU
+    // (H100) sometimes finishes before the host gets to the wait, so up to 200 tries.
     ctx.set_gpu_timeout(std::time::Duration::from_nanos(1));
-    let e = scanner
-        .scan_in_place(&ctx, &buf, data.len() as u64)
-        .expect_err("a 1 ns timeout must expire");
+    let e = (0..200)
+        .find_map(|_| scanner.scan_in_place(&ctx, &buf, data.len() as u64).err())
+        .expect("a 1 ns timeout must expire within 200 scans of 8 M elements");
     let msg = e.to_string();
     assert!(
         // The label names the submission that timed out (the scan's scratch fill or a pass).
