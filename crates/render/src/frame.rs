@@ -199,10 +199,85 @@ impl<'a> BandJob<'a, '_> {
         self.run_any(band)
     }
 
+    /// Ends `job`'s segment (its result into the pixel's fragments) and seeks the pixel's
+    /// next one; `None` when the pixel is done (its step count then written).
+    #[inline(always)]
+    fn next_segment(
+        &self,
+        job: &mut RayJob,
+        lane: &MarchLane,
+        xs: &mut Xings,
+        band: &mut [(RowMut<'_>, &mut [u32])],
+        c: &mut Counts,
+    ) -> Option<MarchLane> {
+        let r = self.marchers[job.ci].lane_result(lane, self.prm);
+        finish(job, r, self.clusters, self.prm, &mut band[job.r].0, c);
+        let next = seek(
+            job,
+            xs,
+            self.clusters,
+            self.marchers,
+            self.gen.eye,
+            self.prm,
+            &mut band[job.r].0,
+            c,
+        );
+        if next.is_none() {
+            band[job.r].1[job.x as usize] = job.px_steps;
+        }
+        next
+    }
+
+    /// The first segment of the first pixel from `pixels[*next..]` whose ray has one (pixels
+    /// passed over have their step counts written); `None` when the pixels run out.
+    #[inline(always)]
+    fn first_segment(
+        &self,
+        pixels: &[(usize, u32)],
+        next: &mut usize,
+        xs: &mut Xings,
+        band: &mut [(RowMut<'_>, &mut [u32])],
+        c: &mut Counts,
+    ) -> Option<(RayJob, MarchLane)> {
+        let gen = self.gen;
+        while *next < pixels.len() {
+            let (r, x) = pixels[*next];
+            *next += 1;
+            let d = gen.dir(x, band[r].0.y);
+            let mut job = RayJob {
+                x,
+                r,
+                ray: RayFrame::new(gen.eye, d),
+                d,
+                ci: 0,
+                seg: 0,
+                t: 0.0,
+                tb1: 0.0,
+                in_cluster: false,
+                px_steps: 0,
+                t_in: 0.0,
+                exit_t: 0.0,
+            };
+            match seek(
+                &mut job,
+                xs,
+                self.clusters,
+                self.marchers,
+                gen.eye,
+                self.prm,
+                &mut band[r].0,
+                c,
+            ) {
+                Some(l) => return Some((job, l)),
+                None => band[r].1[x as usize] = job.px_steps,
+            }
+        }
+        None
+    }
+
     #[inline(always)]
     fn run_any(&self, band: &mut [(RowMut<'_>, &mut [u32])]) -> Counts {
-        let (clusters, marchers, cam, gen, prm) =
-            (self.clusters, self.marchers, self.cam, self.gen, self.prm);
+        let (marchers, cam, prm) = (self.marchers, self.cam, self.prm);
         let mut c = Counts::default();
         // One crossing list per lane (the ray in it, the cluster it is in).
         let mut xs = [Xings::new(self.per_segment, self.list_max); LANES];
@@ -225,65 +300,19 @@ impl<'a> BandJob<'a, '_> {
                             active = true;
                             continue;
                         }
-                        let r = mc.lane_result(lane, prm);
-                        finish(job, r, clusters, prm, &mut band[job.r].0, &mut c);
-                        match seek(
-                            job,
-                            xs,
-                            clusters,
-                            marchers,
-                            gen.eye,
-                            prm,
-                            &mut band[job.r].0,
-                            &mut c,
-                        ) {
+                        match self.next_segment(job, lane, xs, band, &mut c) {
                             Some(l) => {
                                 *lane = l;
                                 active = true;
                                 continue;
                             }
-                            None => {
-                                band[job.r].1[job.x as usize] = job.px_steps;
-                                *slot = None;
-                            }
+                            None => *slot = None,
                         }
                     }
-                    // Refill the free lane from the tile's next pixels.
-                    while next < pixels.len() {
-                        let (r, x) = pixels[next];
-                        next += 1;
-                        let d = gen.dir(x, band[r].0.y);
-                        let mut job = RayJob {
-                            x,
-                            r,
-                            ray: RayFrame::new(gen.eye, d),
-                            d,
-                            ci: 0,
-                            seg: 0,
-                            t: 0.0,
-                            tb1: 0.0,
-                            in_cluster: false,
-                            px_steps: 0,
-                            t_in: 0.0,
-                            exit_t: 0.0,
-                        };
-                        match seek(
-                            &mut job,
-                            xs,
-                            clusters,
-                            marchers,
-                            gen.eye,
-                            prm,
-                            &mut band[r].0,
-                            &mut c,
-                        ) {
-                            Some(l) => {
-                                *slot = Some((job, l));
-                                active = true;
-                                break;
-                            }
-                            None => band[r].1[x as usize] = job.px_steps,
-                        }
+                    // Refill the free lane from the next pixels.
+                    if let Some(s) = self.first_segment(&pixels, &mut next, xs, band, &mut c) {
+                        *slot = Some(s);
+                        active = true;
                     }
                 }
                 if !active {
@@ -302,8 +331,7 @@ impl<'a> BandJob<'a, '_> {
     #[inline(never)]
     fn run_simd(&self, band: &mut [(RowMut<'_>, &mut [u32])]) -> Option<Counts> {
         let mut blk: WalkBlock<'a> = WalkBlock::new()?;
-        let (clusters, marchers, cam, gen, prm) =
-            (self.clusters, self.marchers, self.cam, self.gen, self.prm);
+        let (marchers, cam, prm) = (self.marchers, self.cam, self.prm);
         let mut c = Counts::default();
         // One crossing list per lane (the ray in it, the cluster it is in).
         let mut xs = [Xings::new(self.per_segment, self.list_max); WALK_LANES];
@@ -341,65 +369,19 @@ impl<'a> BandJob<'a, '_> {
                             active = true;
                             continue;
                         }
-                        let r = mc.lane_result(lane, prm);
-                        finish(job, r, clusters, prm, &mut band[job.r].0, &mut c);
-                        match seek(
-                            job,
-                            xs,
-                            clusters,
-                            marchers,
-                            gen.eye,
-                            prm,
-                            &mut band[job.r].0,
-                            &mut c,
-                        ) {
+                        match self.next_segment(job, lane, xs, band, &mut c) {
                             Some(l) => {
                                 *lane = l;
                                 active = true;
                                 continue;
                             }
-                            None => {
-                                band[job.r].1[job.x as usize] = job.px_steps;
-                                *slot = None;
-                            }
+                            None => *slot = None,
                         }
                     }
-                    // Refill the free lane from the tile's next pixels.
-                    while next < pixels.len() {
-                        let (r, x) = pixels[next];
-                        next += 1;
-                        let d = gen.dir(x, band[r].0.y);
-                        let mut job = RayJob {
-                            x,
-                            r,
-                            ray: RayFrame::new(gen.eye, d),
-                            d,
-                            ci: 0,
-                            seg: 0,
-                            t: 0.0,
-                            tb1: 0.0,
-                            in_cluster: false,
-                            px_steps: 0,
-                            t_in: 0.0,
-                            exit_t: 0.0,
-                        };
-                        match seek(
-                            &mut job,
-                            xs,
-                            clusters,
-                            marchers,
-                            gen.eye,
-                            prm,
-                            &mut band[r].0,
-                            &mut c,
-                        ) {
-                            Some(l) => {
-                                *slot = Some((job, l));
-                                active = true;
-                                break;
-                            }
-                            None => band[r].1[x as usize] = job.px_steps,
-                        }
+                    // Refill the free lane from the next pixels.
+                    if let Some(s) = self.first_segment(&pixels, &mut next, xs, band, &mut c) {
+                        *slot = Some(s);
+                        active = true;
                     }
                 }
                 if !active {
