@@ -23,16 +23,16 @@
 //! GPU traversals print `SKIP ...` when the device lacks them (`SHELLMARCH_REQUIRE_GPU=1` makes
 //! that a failure).
 
+mod common;
+
 use std::collections::HashMap;
 use std::path::Path;
-use std::time::Instant;
 
-use shellmarch_composite::LocalComm;
 use shellmarch_generate::{lander, LanderParams, Partition};
 use shellmarch_mesh::{ElemType, Mesh};
 use shellmarch_render::camera::Camera;
 use shellmarch_render::scene::Scene;
-use shellmarch_render::{render_clusters, RenderError, RenderOptions};
+use shellmarch_render::RenderError;
 
 /// Minimum distance (× scene diameter) between a tested pixel's ray and every boundary edge.
 const EDGE_CLEARANCE: f64 = 1e-4;
@@ -225,21 +225,8 @@ fn scene(cam: &Camera, render: &str) -> Scene {
 
 /// Renders; `Ok(None)` when the backend/traversal is unavailable here (then a SKIP line).
 fn render(mesh: &Mesh, sc: &Scene, what: &str) -> Option<(Vec<f32>, u64)> {
-    let dir = tempfile::tempdir().unwrap();
-    let exr = dir.path().join("o.exr");
-    let opts = RenderOptions {
-        exr: Some(exr.clone()),
-        ..Default::default()
-    };
-    let rep = match render_clusters(
-        mesh.clusters.clone(),
-        sc,
-        &LocalComm,
-        &opts,
-        None,
-        Instant::now(),
-    ) {
-        Ok(r) => r.unwrap(),
+    let (rep, ch) = match common::try_render(mesh, sc) {
+        Ok(r) => r,
         Err(RenderError::Unsupported(m)) => {
             let msg = format!("SKIP path_length_offset ({what}): {m}");
             if require_gpu() {
@@ -250,7 +237,6 @@ fn render(mesh: &Mesh, sc: &Scene, what: &str) -> Option<(Vec<f32>, u64)> {
         }
         Err(e) => panic!("{what}: {e}"),
     };
-    let (_w, _h, ch) = shellmarch_render::output::read_exr_channels(&exr).unwrap();
     Some((ch["R"].clone(), rep.lost_segments))
 }
 

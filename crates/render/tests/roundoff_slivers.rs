@@ -4,14 +4,13 @@
 //! through the four convex regions the mesh fills, clipped here in f64 from the generator's
 //! specification (planes), not from the mesh.
 
-use shellmarch_composite::LocalComm;
+mod common;
+
 use shellmarch_generate::{hard_case, ROUNDOFF_BOXES, ROUNDOFF_OFFSET, ROUNDOFF_TOP};
 use shellmarch_mesh::ElemType;
 use shellmarch_render::camera::Camera;
 use shellmarch_render::scene::Scene;
-use shellmarch_render::{render_clusters, RenderOptions};
 use std::path::Path;
-use std::time::Instant;
 
 fn scene(cam: &Camera) -> Scene {
     scene_with(cam, "")
@@ -83,23 +82,7 @@ fn check_scene(
     cm: &Camera,
     sc: &Scene,
 ) -> Result<(usize, f64), String> {
-    let dir = tempfile::tempdir().unwrap();
-    let exr = dir.path().join("o.exr");
-    let opts = RenderOptions {
-        exr: Some(exr.clone()),
-        ..Default::default()
-    };
-    let rep = render_clusters(
-        mesh.clusters.clone(),
-        sc,
-        &LocalComm,
-        &opts,
-        None,
-        Instant::now(),
-    )
-    .map_err(|e| format!("refused: {e}"))?
-    .unwrap();
-    let (_w, _h, ch) = shellmarch_render::output::read_exr_channels(&exr).unwrap();
+    let (rep, ch) = common::try_render(mesh, sc).map_err(|e| format!("refused: {e}"))?;
     let g = cm.basis();
     let eye = cm.eye.map(|x| x - ROUNDOFF_OFFSET);
     let (mut worst, mut met) = (0.0f64, 0);

@@ -6,15 +6,15 @@
 use shellmarch_composite::LocalComm;
 use shellmarch_mesh::Mesh;
 use shellmarch_render::scene::Scene;
-use shellmarch_render::{render_clusters, RenderOptions};
+use shellmarch_render::{render_clusters, RenderError, RenderOptions, Report};
 use std::collections::BTreeMap;
 use std::time::Instant;
 
 /// The EXR's channels by name.
 pub type Channels = BTreeMap<String, Vec<f32>>;
 
-/// Renders `mesh` with scene `sc`; the report (as its JSON) and the EXR's channels.
-pub fn render_exr(mesh: &Mesh, sc: &Scene) -> (serde_json::Value, Channels) {
+/// Renders `mesh` with scene `sc`: the report and the EXR's channels, or the renderer's refusal.
+pub fn try_render(mesh: &Mesh, sc: &Scene) -> Result<(Report, Channels), RenderError> {
     let dir = tempfile::tempdir().unwrap();
     let exr = dir.path().join("o.exr");
     let opts = RenderOptions {
@@ -28,10 +28,15 @@ pub fn render_exr(mesh: &Mesh, sc: &Scene) -> (serde_json::Value, Channels) {
         &opts,
         None,
         Instant::now(),
-    )
-    .unwrap()
-    .unwrap();
+    )?
+    .expect("one rank writes the report");
     let (_w, _h, ch) = shellmarch_render::output::read_exr_channels(&exr).unwrap();
+    Ok((rep, ch))
+}
+
+/// Renders `mesh` with scene `sc`; the report (as its JSON) and the EXR's channels.
+pub fn render_exr(mesh: &Mesh, sc: &Scene) -> (serde_json::Value, Channels) {
+    let (rep, ch) = try_render(mesh, sc).unwrap();
     (serde_json::to_value(&rep).unwrap(), ch)
 }
 
