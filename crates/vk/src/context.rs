@@ -3,7 +3,7 @@
 use std::collections::BTreeMap;
 use std::ffi::{CStr, CString};
 use std::mem::ManuallyDrop;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
@@ -125,10 +125,10 @@ pub(crate) struct Shared {
     last_dispatch: Mutex<String>,
     /// How long a submission may run before it is reported as hung, in ns
     /// ([`Context::set_gpu_timeout`]).
-    gpu_timeout_ns: std::sync::atomic::AtomicU64,
+    gpu_timeout_ns: AtomicU64,
     /// A submission timed out: the device may still be executing it, so nothing may be
     /// destroyed or waited for any more (objects are leaked instead of hanging the process).
-    hung: std::sync::atomic::AtomicBool,
+    hung: AtomicBool,
     pub(crate) timestamp_mask: u64,
     pub(crate) features: Features,
     selection: DeviceSelection,
@@ -140,7 +140,7 @@ impl Drop for Shared {
     fn drop(&mut self) {
         // SAFETY: every Buffer/Pipeline holds an Arc<Shared>, so none is alive any more; after
         // wait-idle nothing is executing. The allocator must go before the device.
-        if self.hung.load(std::sync::atomic::Ordering::SeqCst) {
+        if self.is_hung() {
             tracing::error!(
                 "Vulkan device {:?} timed out earlier; leaking the device instead of waiting on it",
                 self.features.device_name
@@ -823,8 +823,8 @@ impl Context {
                 queue: Mutex::new(queue),
                 allocator: ManuallyDrop::new(Mutex::new(allocator)),
                 last_dispatch: Mutex::new(String::new()),
-                gpu_timeout_ns: std::sync::atomic::AtomicU64::new(gpu_timeout_from_env()),
-                hung: std::sync::atomic::AtomicBool::new(false),
+                gpu_timeout_ns: AtomicU64::new(gpu_timeout_from_env()),
+                hung: AtomicBool::new(false),
                 timestamp_mask,
                 features: p.features.clone(),
                 selection,
@@ -845,24 +845,18 @@ impl Context {
     /// How long one submission may run before [`VkError::Timeout`] (default
     /// [`DEFAULT_GPU_TIMEOUT_S`], or `SHELLMARCH_GPU_TIMEOUT_S` at context creation).
     pub fn gpu_timeout(&self) -> std::time::Duration {
-        std::time::Duration::from_nanos(
-            self.shared
-                .gpu_timeout_ns
-                .load(std::sync::atomic::Ordering::Relaxed),
-        )
+        std::time::Duration::from_nanos(self.shared.gpu_timeout_ns.load(Ordering::Relaxed))
     }
 
     /// Sets the timeout of later submissions on this context.
     pub fn set_gpu_timeout(&self, t: std::time::Duration) {
         let ns = t.as_nanos().clamp(1, u64::MAX as u128) as u64;
-        self.shared
-            .gpu_timeout_ns
-            .store(ns, std::sync::atomic::Ordering::Relaxed);
+        self.shared.gpu_timeout_ns.store(ns, Ordering::Relaxed);
     }
 
     /// A submission timed out on this context (it is unusable: later work is refused).
     pub fn is_hung(&self) -> bool {
-        self.shared.hung.load(std::sync::atomic::Ordering::SeqCst)
+        self.shared.is_hung()
     }
 
     /// Label of the last submitted dispatch (what a device-lost error would name).
@@ -1473,7 +1467,7 @@ impl<'a> Submission<'a> {
         let timeout_ns = self.sh.gpu_timeout_ns.load(Ordering::Relaxed);
         {
             let queue = self.sh.queue.lock().unwrap();
-            if self.sh.hung.load(Ordering::SeqCst) {
+            if self.sh.is_hung() {
                 return Err(VkError::Timeout {
                     label: format!("{label} (refused: an earlier submission timed out)"),
                     seconds: timeout_ns as f64 * 1e-9,
@@ -1509,7 +1503,7 @@ impl<'a> Submission<'a> {
 impl Drop for Submission<'_> {
     fn drop(&mut self) {
         let d = &self.sh.device;
-        if self.submitted && !self.completed && self.sh.hung.load(Ordering::SeqCst) {
+        if self.submitted && !self.completed && self.sh.is_hung() {
             // The device may still run this work: leak its pool and fence rather than wait
             // (forever) or free what it uses.
             return;
