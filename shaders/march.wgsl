@@ -35,8 +35,8 @@
 // `max_samples`, Newton by 16 iterations, the transfer-function search by its point count.
 
 @group(0) @binding(0) var<storage, read> segments: array<Segment>;
-// One unit direction per pixel (xyz; w unused).
-@group(0) @binding(1) var<storage, read> dirs: array<vec4<f32>>;
+// One unit direction per pixel, 3 f32 each (the traversal's buffer: both see the same ray).
+@group(0) @binding(1) var<storage, read> dirs: array<f32>;
 // Vertex positions relative to the cluster origin, 3 floats per vertex.
 @group(0) @binding(2) var<storage, read> positions: array<f32>;
 // Rank of each vertex's global id among the cluster's vertices (order-preserving).
@@ -61,6 +61,9 @@
 @group(0) @binding(11) var<storage, read> shell_faces: array<u32>;
 // Eye-element ids of segments with face = NONE: 8 words each, indexed by the segment's pad0.
 @group(0) @binding(12) var<storage, read> origins: array<u32>;
+// This dispatch's segments: segments[seg_range[0] ..][.. seg_range[1]] (one cluster's range of
+// the frame's segment list, written on the device before an indirect dispatch).
+@group(0) @binding(13) var<storage, read> seg_range: array<u32>;
 
 // Push constants, 128 bytes (Rust twin: `MarchPush` in crates/gpu/src/march.rs).
 struct MarchPush {
@@ -95,22 +98,7 @@ struct MarchPush {
     elem_count: vec4<u32>,
 }
 
-// Per-segment diagnostics (Rust twin: `MarchResult`).
-struct MarchResult {
-    // Elements visited.
-    steps: u32,
-    // 0 ok, else LOST_* below.
-    lost: u32,
-    // Ray parameter where the march left the cluster (or stopped).
-    t_out: f32,
-    // Exits taken within rounding of a missed face (see `exit_face`).
-    nudges: u32,
-    // Elements left through a neighbour found by `recover` (no exit face at all).
-    recovered: u32,
-    pad0: u32,
-    pad1: u32,
-    pad2: u32,
-}
+// MarchResult (per-segment diagnostics) is in shared.wgsl: the compositor reads it too.
 
 var<immediate> prm: MarchPush;
 
@@ -1461,10 +1449,11 @@ fn main(
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) li: u32,
 ) {
-    let idx = linear_workgroup(wg, nwg) * 64u + li;
-    if idx >= prm.segment_count {
+    let local = linear_workgroup(wg, nwg) * 64u + li;
+    if local >= min(prm.segment_count, seg_range[1]) {
         return;
     }
+    let idx = seg_range[0] + local;
     let sg = segments[idx];
     acc_rgb = vec3<f32>(0.0);
     acc_trans = 1.0;
@@ -1517,7 +1506,7 @@ fn main(
         }
     }
     accept();
-    set_ray(prm.eye, dirs[sg.pixel].xyz);
+    set_ray(prm.eye, vec3<f32>(dirs[3u * sg.pixel], dirs[3u * sg.pixel + 1u], dirs[3u * sg.pixel + 2u]));
 
     var steps = 0u;
     var lost = 0u;

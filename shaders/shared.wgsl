@@ -174,3 +174,21 @@ fn edge_pos(a: vec3<f32>, b: vec3<f32>, ra: u32, rb: u32) -> bool {
     }
     return ra < rb;
 }
+
+// Per-segment diagnostics (Rust twin: `MarchResult` in crates/gpu/src/march.rs), written by
+// march.wgsl per segment and read by composite_frame.wgsl.
+struct MarchResult {
+    // Elements visited.
+    steps: u32,
+    // 0 ok, else LOST_* below.
+    lost: u32,
+    // Ray parameter where the march left the cluster (or stopped).
+    t_out: f32,
+    // Exits taken within rounding of a missed face (see `exit_face`).
+    nudges: u32,
+    // Elements left through a neighbour found by `recover` (no exit face at all).
+    recovered: u32,
+    pad0: u32,
+    pad1: u32,
+    pad2: u32,
+}

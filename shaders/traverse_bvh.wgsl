@@ -95,7 +95,7 @@ fn trace_pixel(pixel: u32, write: bool, base: u32, room: u32) -> u32 {
 // offset; total[1] counts slots where the write pass found a different number of segments than
 // the count pass: the two passes must compute bit for bit the same walk).
 fn pass_pixel(pixel: u32, write: bool) {
-    let slot = pixel * tp.n_clusters + tp.cluster;
+    let slot = slot_of(pixel);
     if !write {
         let n = trace_pixel(pixel, false, 0u, 0u);
         counts[slot] = n;

@@ -46,6 +46,20 @@ struct TravParams {
     tri_count: u32,
     pad0: u32,
     pad1: u32,
+    // Slot order of counts/offsets: 0 = (pixel, cluster), pixel-major; 1 = (cluster, pixel),
+    // cluster-major (the device frame: each cluster's segments contiguous, by pixel).
+    slot_layout: u32,
+    pad2: u32,
+    pad3: u32,
+    pad4: u32,
+}
+
+// The counts/offsets slot of (pixel, this dispatch's cluster) in the layout tp.slot_layout.
+fn slot_of(pixel: u32) -> u32 {
+    if tp.slot_layout == 1u {
+        return tp.cluster * tp.pixel_count + pixel;
+    }
+    return pixel * tp.n_clusters + tp.cluster;
 }
 
 const KIND_NONE: u32 = 0u;

@@ -8,7 +8,10 @@
 //!   [`shellmarch_vk::GpuSegment`]s.
 //! - [`walk_emu`]: the compute walk emulated on the CPU in f32, for diagnosis.
 //! - [`march`]: element marching of segments into fragments, the GPU twin of `shellmarch-march`.
+//! - [`frame`]: the whole frame of one rank on the device (traversal, scan, march, deep
+//!   compositing) in one submission.
 
+pub mod frame;
 pub mod march;
 pub mod traverse;
 pub mod traverse_rq;

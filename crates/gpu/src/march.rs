@@ -125,7 +125,7 @@ pub mod lost {
 }
 
 const MARCH_WORKGROUP: u32 = 64;
-const N_BINDINGS: usize = 13;
+const N_BINDINGS: usize = 14;
 
 /// Push constants of `shaders/march.wgsl` (WGSL `MarchPush`, 128 bytes).
 #[repr(C)]
@@ -445,8 +445,9 @@ pub struct GpuCamera {
     pub eye: [f64; 3],
     pub width: u32,
     pub height: u32,
-    /// Unit directions, cast to f32 (xyz, w = 0).
-    pub dirs: Vec<[f32; 4]>,
+    /// Unit directions cast to f32, 3 per pixel (pixel `p` at `3 · p`): the layout of
+    /// [`crate::traverse::Rays::dirs`], so traversal and marching read one buffer.
+    pub dirs: Vec<f32>,
 }
 
 impl GpuCamera {
@@ -458,20 +459,109 @@ impl GpuCamera {
         height: u32,
         dir: impl Fn(u32, u32) -> [f64; 3],
     ) -> GpuCamera {
-        let mut dirs = Vec::with_capacity(width as usize * height as usize);
-        for j in 0..height {
-            for i in 0..width {
-                let d = dir(i, j);
-                let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-                dirs.push([(d[0] / l) as f32, (d[1] / l) as f32, (d[2] / l) as f32, 0.0]);
-            }
-        }
         GpuCamera {
             eye,
             width,
             height,
-            dirs,
+            dirs: unit_dirs(width, height, dir),
         }
+    }
+}
+
+/// Directions `dir(i, j)` normalised in f64 (as `RayFrame::new` does), then cast to f32, 3 per
+/// pixel in row-major order: the one ray encoding of the GPU frame (traversal and marcher).
+pub fn unit_dirs(width: u32, height: u32, dir: impl Fn(u32, u32) -> [f64; 3]) -> Vec<f32> {
+    let mut dirs = Vec::with_capacity(3 * width as usize * height as usize);
+    for j in 0..height {
+        for i in 0..width {
+            let d = dir(i, j);
+            let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            dirs.extend([(d[0] / l) as f32, (d[1] / l) as f32, (d[2] / l) as f32]);
+        }
+    }
+    dirs
+}
+
+/// The march shader's mode code and its `dt` / `alpha_exp` push constants for `prm`.
+fn mode_codes(prm: &GpuMarchParams) -> (u32, f64, f64) {
+    match prm.mode {
+        Mode::Volume { dt } => (0u32, dt, dt / prm.tf.unit_distance),
+        Mode::PathLength => (1, 1.0, 1.0),
+        Mode::ElementCount => (2, 1.0, 1.0),
+        // The shader's exact mode reads unit_distance from `dt` and its inverse from
+        // `alpha_exp`.
+        Mode::Exact => (3, prm.tf.unit_distance, 1.0 / prm.tf.unit_distance),
+    }
+}
+
+/// The transfer function's points as the shader reads them (5 f32 each; one 0 if empty).
+pub(crate) fn tf_words(prm: &GpuMarchParams) -> Vec<f32> {
+    let mut tf: Vec<f32> = prm
+        .tf
+        .points
+        .iter()
+        .flat_map(|p| p.map(|x| x as f32))
+        .collect();
+    if tf.is_empty() {
+        tf.push(0.0);
+    }
+    tf
+}
+
+impl GpuCluster {
+    /// The march push constants of this cluster for eye `eye` (world, f64), `segment_count`
+    /// segments at most and `pixels` pixels.
+    pub(crate) fn push(
+        &self,
+        eye: [f64; 3],
+        segment_count: u32,
+        pixels: u32,
+        prm: &GpuMarchParams,
+    ) -> MarchPush {
+        let (mode, dt, alpha_exp) = mode_codes(prm);
+        let fr = &self.frame;
+        MarchPush {
+            eye: [
+                (eye[0] - fr.origin[0]) as f32,
+                (eye[1] - fr.origin[1]) as f32,
+                (eye[2] - fr.origin[2]) as f32,
+            ],
+            segment_count,
+            mode,
+            max_steps: prm.max_steps,
+            dt: dt as f32,
+            alpha_exp: alpha_exp as f32,
+            early_termination: prm.early_termination as f32,
+            tf_lo: (prm.tf.range[0] - self.scalar_ref) as f32,
+            tf_w: (prm.tf.range[1] - prm.tf.range[0]) as f32,
+            tf_count: prm.tf.points.len() as u32,
+            association: match self.association {
+                Association::Point => 0,
+                Association::Cell => 1,
+            },
+            pixel_count: pixels,
+            max_samples: prm.max_samples,
+            shell_count: self.shell_count,
+            rec_base: self.rec_base,
+            nb_base: self.nb_base,
+            cell_base: self.cell_base,
+            elem_count: self.elem_count,
+        }
+    }
+
+    /// The cluster's buffers in the march shader's binding order 2..=7 and 10, 11
+    /// (positions, gid ranks, records, neighbours, scalar; tags, shell faces).
+    pub(crate) fn buffers(&self) -> ([&Buffer; 5], [&Buffer; 2]) {
+        (
+            [
+                &self.positions,
+                &self.gid_rank,
+                &self.records,
+                &self.neighbors,
+                &self.scalar,
+            ],
+            [&self.tags, &self.shell],
+        )
     }
 }
 
@@ -497,7 +587,7 @@ pub struct MarchOutput {
 
 /// The march pipeline, built once and reused.
 pub struct Marcher {
-    pipeline: Pipeline,
+    pipeline: std::sync::Arc<Pipeline>,
 }
 
 impl Marcher {
@@ -509,7 +599,14 @@ impl Marcher {
             N_BINDINGS,
             size_of::<MarchPush>() as u32,
         )?;
-        Ok(Marcher { pipeline })
+        Ok(Marcher {
+            pipeline: std::sync::Arc::new(pipeline),
+        })
+    }
+
+    /// The march pipeline (shared with [`crate::frame::DeviceFrame`]: built once).
+    pub fn pipeline(&self) -> std::sync::Arc<Pipeline> {
+        self.pipeline.clone()
     }
 
     /// Marches `segments` (all of `cluster`, entering through shell faces) and integrates them
@@ -538,12 +635,12 @@ impl Marcher {
         cam: &GpuCamera,
         prm: &GpuMarchParams,
     ) -> Result<MarchOutput, MarchError> {
-        let pixels = cam.dirs.len();
-        if pixels != cam.width as usize * cam.height as usize {
+        let pixels = cam.width as usize * cam.height as usize;
+        if cam.dirs.len() != 3 * pixels {
             return Err(MarchError::Size {
-                what: "camera directions",
-                got: pixels,
-                want: cam.width as usize * cam.height as usize,
+                what: "camera directions (3 per pixel)",
+                got: cam.dirs.len(),
+                want: 3 * pixels,
             });
         }
         if let Some((k, s)) = segments
@@ -564,58 +661,15 @@ impl Marcher {
         let limit = ctx.features().max_storage_buffer_range;
         for (what, bytes) in [
             ("segments", n * 32),
-            ("camera directions", pixels as u64 * 16),
+            ("camera directions", pixels as u64 * 12),
             ("origins", origins.len() as u64 * 32),
         ] {
             if bytes > limit {
                 return Err(MarchError::TooLarge { what, bytes, limit });
             }
         }
-        let (mode, dt, alpha_exp) = match prm.mode {
-            Mode::Volume { dt } => (0u32, dt, dt / prm.tf.unit_distance),
-            Mode::PathLength => (1, 1.0, 1.0),
-            Mode::ElementCount => (2, 1.0, 1.0),
-            // The shader's exact mode reads unit_distance from `dt` and its inverse from
-            // `alpha_exp`.
-            Mode::Exact => (3, prm.tf.unit_distance, 1.0 / prm.tf.unit_distance),
-        };
-        let mut tf: Vec<f32> = prm
-            .tf
-            .points
-            .iter()
-            .flat_map(|p| p.map(|x| x as f32))
-            .collect();
-        if tf.is_empty() {
-            tf.push(0.0);
-        }
-        let fr = &cluster.frame;
-        let push = MarchPush {
-            eye: [
-                (cam.eye[0] - fr.origin[0]) as f32,
-                (cam.eye[1] - fr.origin[1]) as f32,
-                (cam.eye[2] - fr.origin[2]) as f32,
-            ],
-            segment_count: n as u32,
-            mode,
-            max_steps: prm.max_steps,
-            dt: dt as f32,
-            alpha_exp: alpha_exp as f32,
-            early_termination: prm.early_termination as f32,
-            tf_lo: (prm.tf.range[0] - cluster.scalar_ref) as f32,
-            tf_w: (prm.tf.range[1] - prm.tf.range[0]) as f32,
-            tf_count: prm.tf.points.len() as u32,
-            association: match cluster.association {
-                Association::Point => 0,
-                Association::Cell => 1,
-            },
-            pixel_count: pixels as u32,
-            max_samples: prm.max_samples,
-            shell_count: cluster.shell_count,
-            rec_base: cluster.rec_base,
-            nb_base: cluster.nb_base,
-            cell_base: cluster.cell_base,
-            elem_count: cluster.elem_count,
-        };
+        let tf = tf_words(prm);
+        let push = cluster.push(cam.eye, n as u32, pixels as u32, prm);
         let segs = ctx.upload(segments)?;
         // Empty: one row of NONE (never valid: the shader checks the count by arrayLength, and
         // the host uploads none unless asked).
@@ -628,6 +682,7 @@ impl Marcher {
         let tfb = ctx.upload(&tf)?;
         let frags = ctx.alloc(n * size_of::<GpuFragment>() as u64)?;
         let results = ctx.alloc(n * size_of::<MarchResult>() as u64)?;
+        let range = ctx.upload(&[0u32, n as u32, 0, 0][..])?;
         let timing = ctx.dispatch(
             &self.pipeline,
             &[
@@ -644,6 +699,7 @@ impl Marcher {
                 &cluster.tags,
                 &cluster.shell,
                 &origins_b,
+                &range,
             ],
             bytemuck::bytes_of(&push),
             ctx.groups_for(n, MARCH_WORKGROUP),

@@ -90,7 +90,7 @@ pub enum TraverseError {
     },
 }
 
-/// Push constants of `traverse_bvh.wgsl` (WGSL `TravParams`, 64 bytes).
+/// Push constants of the traversal shaders (WGSL `TravParams`, 80 bytes).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
 pub struct TravParams {
@@ -118,10 +118,17 @@ pub struct TravParams {
     pub node_count: u32,
     /// Triangles.
     pub tri_count: u32,
-    /// Padding.
+    /// Padding (the RT pipeline's diagnostics use it).
     pub pad: [u32; 2],
+    /// Slot order of the counts: 0 = (pixel, cluster), 1 = (cluster, pixel) (the device
+    /// frame's: each cluster's segments contiguous).
+    pub slot_layout: u32,
+    /// Padding.
+    pub pad_end: [u32; 3],
 }
-const _: () = assert!(size_of::<TravParams>() == 64);
+/// Bytes of [`TravParams`] (the push-constant block of the traversal shaders).
+pub const TRAV_PARAMS_BYTES: usize = 80;
+const _: () = assert!(size_of::<TravParams>() == TRAV_PARAMS_BYTES);
 const _: () = assert!(core::mem::offset_of!(TravParams, eye) == 32);
 
 /// One cluster's shell on the device: the flat BVH of [`GpuBvhLayout`].
@@ -273,16 +280,31 @@ impl GpuShell {
         params: &TraverseParams,
         capacity: u32,
     ) -> TravParams {
+        self.params_at(rays.eye, rays.width, rays.height, c, nc, params, capacity)
+    }
+
+    /// [`GpuShell::params`] for a frame of `width × height` rays from `eye` (world, f64).
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn params_at(
+        &self,
+        eye: [f64; 3],
+        width: u32,
+        height: u32,
+        c: u32,
+        nc: u32,
+        params: &TraverseParams,
+        capacity: u32,
+    ) -> TravParams {
         let eye = [
-            rays.eye[0] - self.origin[0],
-            rays.eye[1] - self.origin[1],
-            rays.eye[2] - self.origin[2],
+            eye[0] - self.origin[0],
+            eye[1] - self.origin[1],
+            eye[2] - self.origin[2],
         ];
         let far = eye.iter().fold(0f64, |m, x| m.max(x.abs()));
         TravParams {
-            width: rays.width,
-            height: rays.height,
-            pixel_count: rays.len() as u32,
+            width,
+            height,
+            pixel_count: width * height,
             cluster: c,
             n_clusters: nc,
             max_segments: params.max_segments,
@@ -295,6 +317,8 @@ impl GpuShell {
             node_count: self.n_nodes,
             tri_count: self.n_tris,
             pad: [0; 2],
+            slot_layout: 0,
+            pad_end: [0; 3],
         }
     }
 
@@ -384,8 +408,8 @@ impl Default for TraverseParams {
 /// pipelines when the traversal is [`Traversal::RtPipeline`], the ray-query compute pipelines
 /// when it is [`Traversal::RayQuery`].
 pub struct Traverser {
-    count: Pipeline,
-    write: Pipeline,
+    count: std::sync::Arc<Pipeline>,
+    write: std::sync::Arc<Pipeline>,
     scanner: Scanner,
     rt: Option<RtPipelines>,
     traversal: Traversal,
@@ -427,8 +451,18 @@ impl Traverser {
         let words = spirv_words(shaders::TRAVERSE_BVH);
         let push = size_of::<TravParams>() as u32;
         Ok(Traverser {
-            count: ctx.compute_pipeline(&words, split_entry("count_segments"), 6, push)?,
-            write: ctx.compute_pipeline(&words, split_entry("write_segments"), 6, push)?,
+            count: std::sync::Arc::new(ctx.compute_pipeline(
+                &words,
+                split_entry("count_segments"),
+                6,
+                push,
+            )?),
+            write: std::sync::Arc::new(ctx.compute_pipeline(
+                &words,
+                split_entry("write_segments"),
+                6,
+                push,
+            )?),
             scanner: Scanner::new(ctx)?,
             rt: match traversal {
                 Traversal::RtPipeline => Some(RtPipelines::new(ctx)?),
@@ -437,6 +471,12 @@ impl Traverser {
             },
             traversal,
         })
+    }
+
+    /// The compute walk's count and write pipelines (shared with
+    /// [`crate::frame::DeviceFrame`]: built once).
+    pub fn walk_pipelines(&self) -> (std::sync::Arc<Pipeline>, std::sync::Arc<Pipeline>) {
+        (self.count.clone(), self.write.clone())
     }
 
     /// The traversal [`Traverser::run`] uses.
@@ -509,13 +549,13 @@ impl Traverser {
         let total = ctx.alloc(8)?;
         let none = ctx.alloc(size_of::<GpuSegment>() as u64)?;
         let groups = ctx.groups_for(pixels, WG);
-        let push = |c: usize, capacity: u32| -> [u8; 64] {
+        let push = |c: usize, capacity: u32| -> [u8; TRAV_PARAMS_BYTES] {
             bytemuck::cast(shells[c].params(rays, c as u32, nc as u32, params, capacity))
         };
         let active: Vec<usize> = (0..shells.len())
             .filter(|&c| shells[c].n_tris > 0)
             .collect();
-        let count_push: Vec<[u8; 64]> = active.iter().map(|&c| push(c, 0)).collect();
+        let count_push: Vec<[u8; TRAV_PARAMS_BYTES]> = active.iter().map(|&c| push(c, 0)).collect();
         let bufs: Vec<[&Buffer; 6]> = active
             .iter()
             .map(|&c| {
@@ -556,7 +596,8 @@ impl Traverser {
             .iter()
             .for_each(|t| timings.add(t));
         let segs = ctx.alloc(seg_bytes)?;
-        let write_push: Vec<[u8; 64]> = active.iter().map(|&c| push(c, n as u32)).collect();
+        let write_push: Vec<[u8; TRAV_PARAMS_BYTES]> =
+            active.iter().map(|&c| push(c, n as u32)).collect();
         let bufs: Vec<[&Buffer; 6]> = active
             .iter()
             .map(|&c| {

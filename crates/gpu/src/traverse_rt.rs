@@ -31,7 +31,9 @@ use shellmarch_vk::{
     RtShaders, Scanner, Timings, TlasInstance, Trace, IDENTITY_3X4,
 };
 
-use crate::traverse::{GpuShell, Rays, TravParams, TraverseError, TraverseParams, TraverseStats};
+use crate::traverse::{
+    GpuShell, Rays, TravParams, TraverseError, TraverseParams, TraverseStats, TRAV_PARAMS_BYTES,
+};
 
 /// Hardware hits one search may skip before giving up (each skip passes one hit: the previous
 /// exit found again, or a graze the exact test rejects).
@@ -379,7 +381,7 @@ impl RtPipelines {
         } else {
             ([rays.width, rays.height, 1], ["rt.count", "rt.write"])
         };
-        let push = |c: usize, capacity: u32| -> [u8; 64] {
+        let push = |c: usize, capacity: u32| -> [u8; TRAV_PARAMS_BYTES] {
             let mut p = shells[c].params(rays, c as u32, nc as u32, params, capacity);
             p.max_iters = if self.ray_query {
                 crate::traverse_rq::max_candidates(shells[c].triangles())
@@ -392,7 +394,7 @@ impl RtPipelines {
             p.pad[1] = log_pixel.map_or(0, |x| x + 1);
             bytemuck::cast(p)
         };
-        let count_push: Vec<[u8; 64]> = active.iter().map(|&c| push(c, 0)).collect();
+        let count_push: Vec<[u8; TRAV_PARAMS_BYTES]> = active.iter().map(|&c| push(c, 0)).collect();
         let bufs: Vec<[&Buffer; 6]> = active
             .iter()
             .zip(&rts)
@@ -440,7 +442,8 @@ impl RtPipelines {
             .iter()
             .for_each(|t| timings.add(t));
         let segs = ctx.alloc(seg_bytes)?;
-        let write_push: Vec<[u8; 64]> = active.iter().map(|&c| push(c, n as u32)).collect();
+        let write_push: Vec<[u8; TRAV_PARAMS_BYTES]> =
+            active.iter().map(|&c| push(c, n as u32)).collect();
         let bufs: Vec<[&Buffer; 6]> = active
             .iter()
             .zip(&rts)

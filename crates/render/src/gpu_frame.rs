@@ -4,8 +4,9 @@
 use crate::camera::Camera;
 use crate::frame::{FrameDiag, FrameStats};
 use crate::prepare::PreparedCluster;
-use shellmarch_composite::{Fragment, FragmentPolicy, FragmentStore, PixelLists};
-use shellmarch_gpu::march::{GpuCamera, GpuCluster, GpuMarchParams, Marcher};
+use shellmarch_composite::{Fragment, FragmentPolicy, FragmentStore, Image, PixelLists};
+use shellmarch_gpu::frame::{DeviceFrame, FrameBuffers, FrameInputs, MAX_FRAME_CLUSTERS};
+use shellmarch_gpu::march::{unit_dirs, GpuCamera, GpuCluster, GpuMarchParams, Marcher};
 use shellmarch_gpu::traverse::{
     choose_for, GpuShell, Rays, Traversal, TraversalChoice, TraverseParams, Traverser,
     SEGMENT_EYE_INSIDE,
@@ -23,8 +24,28 @@ pub struct GpuScene {
     marcher: Marcher,
     shells: Vec<GpuShell>,
     clusters: Vec<GpuCluster>,
+    /// The whole-frame-on-the-device pipelines and their frame buffers (kept between frames).
+    device_frame: DeviceFrame,
+    frame_buffers: std::sync::Mutex<Option<FrameBuffers>>,
     pub upload_s: f64,
     pub device_bytes: u64,
+}
+
+/// What a device frame ([`GpuScene::render_image`]) adds to the report.
+#[derive(Clone, Debug, Default)]
+pub struct DeviceFrameReport {
+    /// Queue submissions of the frame (1, or 2 when the buffers were regrown).
+    pub submissions: u64,
+    /// Host wall time of the frame's submission, s.
+    pub frame_wall_s: f64,
+    /// Sum of the frame's GPU stage times, s.
+    pub frame_kernels_s: f64,
+    /// Frames redone with grown buffers.
+    pub regrown: u32,
+    /// The most element steps one segment took.
+    pub max_steps_per_segment: u32,
+    /// Device bytes of the frame buffers.
+    pub frame_buffer_bytes: u64,
 }
 
 /// Devices this process has opened, by what chose them: a process opens each device once and
@@ -155,6 +176,8 @@ impl GpuScene {
             device_bytes += gc.bytes();
             clusters.push(gc);
         }
+        let device_frame =
+            DeviceFrame::new(&ctx, &traverser, &marcher).map_err(|e| e.to_string())?;
         Ok(GpuScene {
             ctx,
             traversal,
@@ -162,9 +185,133 @@ impl GpuScene {
             marcher,
             shells,
             clusters,
+            device_frame,
+            frame_buffers: std::sync::Mutex::new(None),
             upload_s: t.elapsed().as_secs_f64(),
             device_bytes,
         })
+    }
+
+    /// Why this frame cannot run wholly on the device ([`GpuScene::render_image`]), or `None`.
+    pub fn device_frame_blocker(
+        &self,
+        prepared: &[PreparedCluster],
+        cam: &Camera,
+    ) -> Option<String> {
+        if self.traversal.traversal != Traversal::ComputeBvh {
+            return Some(format!(
+                "the device frame runs the compute walk; traversal {} runs the per-stage path",
+                self.traversal.traversal.name()
+            ));
+        }
+        if prepared.len() > MAX_FRAME_CLUSTERS {
+            return Some(format!(
+                "{} clusters on this rank, the device compositor merges at most {MAX_FRAME_CLUSTERS}",
+                prepared.len()
+            ));
+        }
+        let e = cam.eye;
+        if let Some(p) = prepared.iter().find(|p| {
+            let b = &p.bounds;
+            let pad = 1e-6 * (b[3] - b[0]).max(b[4] - b[1]).max(b[5] - b[2]).max(1e-300);
+            (0..3).all(|k| e[k] >= b[k] - pad && e[k] <= b[k + 3] + pad)
+        }) {
+            return Some(format!(
+                "the eye is inside cluster {}'s bounding box (its element is found by the host's backward walk)",
+                p.cluster.id
+            ));
+        }
+        None
+    }
+
+    /// Renders and composites this rank's clusters wholly on the device, in one submission
+    /// (`shellmarch_gpu::frame`), for a single rank with `fragments = "all"` and the deep
+    /// compositor; see [`GpuScene::device_frame_blocker`] for when it cannot.
+    pub fn render_image(
+        &self,
+        prepared: &[PreparedCluster],
+        cam: &Camera,
+        prm: &MarchParams,
+    ) -> Result<
+        (
+            Image,
+            FrameDiag,
+            FrameStats,
+            Vec<(String, f64)>,
+            DeviceFrameReport,
+        ),
+        String,
+    > {
+        let gen = cam.basis();
+        let (w, h) = (cam.width, cam.height);
+        let gprm = GpuMarchParams::new(prm).map_err(|e| e.to_string())?;
+        let t0 = Instant::now();
+        let dirs = unit_dirs(w, h, |x, y| gen.dir(x, y));
+        let ids: Vec<u32> = prepared.iter().map(|p| p.cluster.id).collect();
+        let mut bufs = self.frame_buffers.lock().unwrap_or_else(|e| e.into_inner());
+        let out = self
+            .device_frame
+            .render(
+                &self.ctx,
+                &mut bufs,
+                &FrameInputs {
+                    shells: &self.shells,
+                    clusters: &self.clusters,
+                    cluster_ids: &ids,
+                    eye: gen.eye,
+                    width: w,
+                    height: h,
+                    dirs: &dirs,
+                    march: &gprm,
+                    traverse: TraverseParams::default(),
+                },
+            )
+            .map_err(|e| e.to_string())?;
+        let frame_buffer_bytes = bufs.as_ref().map_or(0, |b| b.bytes());
+        drop(bufs);
+        let n = (w * h) as usize;
+        let mut img = Image {
+            width: w,
+            height: h,
+            rgba: Vec::with_capacity(n),
+            depth: Vec::with_capacity(n),
+            fragments: Vec::with_capacity(n),
+        };
+        let mut steps = Vec::with_capacity(n);
+        for p in &out.pixels {
+            img.rgba.push(p.rgba);
+            img.depth.push(p.depth);
+            img.fragments.push(p.fragments);
+            steps.push(p.steps);
+        }
+        let t = &out.totals;
+        let kernels_ms: f64 = out.stages_ms.iter().map(|(_, v)| v).sum();
+        let stage = |names: &[&str]| -> f64 {
+            out.stages_ms
+                .iter()
+                .filter(|(k, _)| names.contains(&k.as_str()))
+                .map(|(_, v)| v / 1e3)
+                .sum()
+        };
+        let stats = FrameStats {
+            segments: t.segments,
+            element_steps: t.element_steps,
+            lost_segments: t.lost + t.pass_mismatches + (t.segments - t.composited.min(t.segments)),
+            recovered_segments: t.recovered,
+            nudges: t.nudges,
+            traversal_lost_segments: t.pass_mismatches,
+            traversal_s: stage(&["traverse.count", "scan", "traverse.write"]),
+            marching_s: stage(&["march"]),
+        };
+        let rep = DeviceFrameReport {
+            submissions: out.submissions,
+            frame_wall_s: t0.elapsed().as_secs_f64(),
+            frame_kernels_s: kernels_ms / 1e3,
+            regrown: out.regrown,
+            max_steps_per_segment: t.max_steps_per_segment,
+            frame_buffer_bytes,
+        };
+        Ok((img, FrameDiag { steps }, stats, out.stages_ms, rep))
     }
 
     /// Renders this rank's clusters into per-pixel fragment lists on the GPU. Returns also the
@@ -180,7 +327,13 @@ impl GpuScene {
         let (w, h) = (cam.width, cam.height);
         let gprm = GpuMarchParams::new(prm).map_err(|e| e.to_string())?;
         let t0 = Instant::now();
-        let rays = Rays::from_fn(gen.eye, w, h, |x, y| gen.dir(x, y));
+        let dirs = unit_dirs(w, h, |x, y| gen.dir(x, y));
+        let rays = Rays {
+            eye: gen.eye,
+            width: w,
+            height: h,
+            dirs: dirs.clone(),
+        };
         let (mut segs, timings, tstats) = self
             .traverser
             .run_stats(&self.ctx, &self.shells, &rays, &TraverseParams::default())
@@ -235,7 +388,12 @@ impl GpuScene {
             }
         });
         let t1 = Instant::now();
-        let gcam = GpuCamera::from_fn(gen.eye, w, h, |x, y| gen.dir(x, y));
+        let gcam = GpuCamera {
+            eye: gen.eye,
+            width: w,
+            height: h,
+            dirs,
+        };
         let mut store = FragmentStore::new(w, h, policy);
         let mut steps = vec![0u32; (w * h) as usize];
         let mut element_steps = 0u64;

@@ -86,6 +86,18 @@ pub struct RankReport {
     pub composite: CompositeReport,
     /// Elements reoriented by `mesh.repair`.
     pub repaired_elements: u64,
+    /// Vulkan queue submissions of the last frame (0 on the CPU backend): counted by the device
+    /// frame itself; for a per-stage frame, the device's counter over the frame (work of other
+    /// threads on the same device included).
+    #[serde(default)]
+    pub submissions: u64,
+    /// Whether the last frame ran wholly on the device (one submission, GPU compositing), and
+    /// if not on the Vulkan backend, why not.
+    #[serde(default)]
+    pub device_frame: String,
+    /// The most element steps one segment took in the last frame (device frames).
+    #[serde(default)]
+    pub max_steps_per_segment: u32,
 }
 
 /// What this rank's compositing moved (last frame).
@@ -500,6 +512,63 @@ pub fn render_clusters(
             camera.orbit(opts.orbit_deg * f as f64 / opts.frames as f64)
         };
         let tf0 = Instant::now();
+        // One rank, every fragment, deep compositing: the whole frame on the device.
+        if let Some((g, _)) = &gpu {
+            let blocker = if size > 1 {
+                Some(format!(
+                    "{size} ranks: fragments go through the MPI compositor"
+                ))
+            } else if policy != FragmentPolicy::All {
+                Some("fragments with a maximum per pixel: the host's fragment store".into())
+            } else if cmode != CMode::Deep {
+                Some("compositor icet: the host's compositor".into())
+            } else {
+                g.device_frame_blocker(&prepared, &cam)
+            };
+            if let Some(why) = &blocker {
+                if f == 0 {
+                    info!("rank {rank}: frame in stages (GPU traversal and march, host compositing): {why}");
+                }
+                rr.device_frame = format!("no: {why}");
+            } else {
+                let (img, diag, stats, stages, dr) = g
+                    .render_image(&prepared, &cam, &prm)
+                    .map_err(|e| RenderError::Other(format!("rank {rank}: {e}")))?;
+                for (k, v) in stages {
+                    rr.stages_s.insert(format!("gpu.{k}"), v / 1000.0);
+                }
+                if f == 0 {
+                    info!(
+                        "rank {rank}: frame on the device: {} submission(s), {:.1} MiB of frame buffers",
+                        dr.submissions,
+                        dr.frame_buffer_bytes as f64 / 1048576.0
+                    );
+                }
+                rr.stages_s.insert("frame_wall_s".into(), dr.frame_wall_s);
+                rr.stages_s
+                    .insert("frame_kernels_s".into(), dr.frame_kernels_s);
+                rr.stages_s.insert("traversal".into(), stats.traversal_s);
+                rr.stages_s.insert("marching".into(), stats.marching_s);
+                rr.bytes
+                    .insert("device_frame_buffers".into(), dr.frame_buffer_bytes);
+                rr.submissions = dr.submissions;
+                rr.max_steps_per_segment = dr.max_steps_per_segment;
+                rr.device_frame = "yes".into();
+                last_counts = img.fragments.clone();
+                rr.fragments_max_per_pixel = img.fragments.iter().copied().max().unwrap_or(0);
+                rr.fragments_mean_per_pixel = img.fragments.iter().map(|&x| x as f64).sum::<f64>()
+                    / img.fragments.len().max(1) as f64;
+                rr.fragments_overflowed = 0;
+                rr.frame = stats;
+                composite_s = 0.0;
+                rr.composite = CompositeReport::default();
+                rr.stages_s.insert("compositing".into(), 0.0);
+                frame_times.push(tf0.elapsed().as_secs_f64());
+                result = Some((img, diag));
+                continue;
+            }
+        }
+        let s0 = gpu.as_ref().map_or(0, |(g, _)| g.ctx.submissions());
         let (lists, diag, stats) = match &gpu {
             None => frame::render_fragments(&prepared, &cam, &prm, policy),
             Some((g, _)) => {
@@ -526,6 +595,7 @@ pub fn render_clusters(
                 .insert("traversal_and_marching".into(), stats.traversal_s);
         }
         rr.frame = stats;
+        rr.submissions = gpu.as_ref().map_or(0, |(g, _)| g.ctx.submissions() - s0);
         // icet ordering key: this rank's clusters' nearest bounding-box distance to the eye.
         let key = prepared
             .iter()

@@ -44,6 +44,9 @@ pub struct Features {
     pub max_storage_buffer_range: u64,
     /// `maxMemoryAllocationSize`.
     pub max_memory_allocation_size: u64,
+    /// `minStorageBufferOffsetAlignment`: a binding's offset into a buffer is a multiple of it.
+    #[serde(default)]
+    pub min_storage_buffer_offset_alignment: u64,
     /// `maxComputeWorkGroupInvocations`.
     pub max_compute_workgroup_invocations: u32,
     /// `maxComputeWorkGroupCount`.
@@ -130,6 +133,8 @@ pub(crate) struct Shared {
     /// destroyed or waited for any more (objects are leaked instead of hanging the process).
     hung: AtomicBool,
     pub(crate) timestamp_mask: u64,
+    /// Queue submissions made so far (every one-shot call and every [`crate::Recording`]).
+    pub(crate) submissions: AtomicU64,
     pub(crate) features: Features,
     selection: DeviceSelection,
     /// Ray-tracing entry points and properties, when enabled.
@@ -178,13 +183,13 @@ pub struct Buffer {
 /// A compute pipeline: one entry point, one descriptor set of storage buffers (binding `i`
 /// holds `binding_counts[i]` buffers), and a push-constant block.
 pub struct Pipeline {
-    shared: Arc<Shared>,
-    raw: vk::Pipeline,
-    layout: vk::PipelineLayout,
-    set_layout: vk::DescriptorSetLayout,
-    binding_counts: Vec<u32>,
-    push_constant_bytes: u32,
-    entry: String,
+    pub(crate) shared: Arc<Shared>,
+    pub(crate) raw: vk::Pipeline,
+    pub(crate) layout: vk::PipelineLayout,
+    pub(crate) set_layout: vk::DescriptorSetLayout,
+    pub(crate) binding_counts: Vec<u32>,
+    pub(crate) push_constant_bytes: u32,
+    pub(crate) entry: String,
 }
 
 /// One dispatch of a batch submitted with [`Context::dispatch_many`].
@@ -456,6 +461,7 @@ unsafe fn probe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) 
         subgroup_size: subgroup.subgroup_size,
         max_storage_buffer_range: l.max_storage_buffer_range as u64,
         max_memory_allocation_size: maint3.max_memory_allocation_size,
+        min_storage_buffer_offset_alignment: l.min_storage_buffer_offset_alignment,
         max_compute_workgroup_invocations: l.max_compute_work_group_invocations,
         max_compute_workgroup_count: l.max_compute_work_group_count,
         max_push_constants_size: l.max_push_constants_size,
@@ -826,6 +832,7 @@ impl Context {
                 gpu_timeout_ns: AtomicU64::new(gpu_timeout_from_env()),
                 hung: AtomicBool::new(false),
                 timestamp_mask,
+                submissions: AtomicU64::new(0),
                 features: p.features.clone(),
                 selection,
             }),
@@ -952,8 +959,39 @@ impl Context {
     fn storage(&self, bytes: u64, name: &str) -> Result<Buffer, VkError> {
         let usage = vk::BufferUsageFlags::STORAGE_BUFFER
             | vk::BufferUsageFlags::TRANSFER_SRC
-            | vk::BufferUsageFlags::TRANSFER_DST;
+            | vk::BufferUsageFlags::TRANSFER_DST
+            | vk::BufferUsageFlags::INDIRECT_BUFFER;
         self.buffer(bytes, MemoryLocation::GpuOnly, usage, name)
+    }
+
+    /// A device-local storage buffer of `bytes` bytes named `name` (in allocation errors),
+    /// not initialised: for buffers a [`crate::Recording`] fills before use.
+    pub fn alloc_uninit(&self, bytes: u64, name: &str) -> Result<Buffer, VkError> {
+        self.storage(bytes, name)
+    }
+
+    /// A host-visible, persistently mapped buffer of `bytes` bytes for transfers recorded in a
+    /// [`crate::Recording`]: `to_device` for staging uploads (write it with
+    /// [`Buffer::write`]), else for downloads (read it with [`Buffer::read`] after the
+    /// recording's submission returned).
+    pub fn staging_buffer(
+        &self,
+        bytes: u64,
+        to_device: bool,
+        name: &str,
+    ) -> Result<Buffer, VkError> {
+        let (loc, usage) = if to_device {
+            (MemoryLocation::CpuToGpu, vk::BufferUsageFlags::TRANSFER_SRC)
+        } else {
+            (MemoryLocation::GpuToCpu, vk::BufferUsageFlags::TRANSFER_DST)
+        };
+        self.buffer(bytes, loc, usage, name)
+    }
+
+    /// Queue submissions this context has made so far (one per one-shot call, one per
+    /// [`crate::Recording`]).
+    pub fn submissions(&self) -> u64 {
+        self.shared.submissions.load(Ordering::Relaxed)
     }
 
     /// A zero-filled device-local storage buffer of `bytes` bytes.
@@ -1358,8 +1396,8 @@ pub(crate) struct Submission<'a> {
     fence: vk::Fence,
     pub(crate) descriptor_pool: vk::DescriptorPool,
     pub(crate) query_pool: vk::QueryPool,
-    submitted: bool,
-    completed: bool,
+    pub(crate) submitted: bool,
+    pub(crate) completed: bool,
 }
 
 impl<'a> Submission<'a> {
@@ -1458,6 +1496,10 @@ impl<'a> Submission<'a> {
         Ok((submit_ms, gpu_ms))
     }
 
+    pub(crate) fn shared(&self) -> &'a Shared {
+        self.sh
+    }
+
     pub(crate) unsafe fn submit_and_wait(&mut self, label: &str) -> Result<(), VkError> {
         let d = &self.sh.device;
         d.end_command_buffer(self.cmd)
@@ -1474,6 +1516,7 @@ impl<'a> Submission<'a> {
                 });
             }
             *self.sh.last_dispatch.lock().unwrap() = label.to_owned();
+            self.sh.submissions.fetch_add(1, Ordering::Relaxed);
             d.queue_submit(*queue, &submit, self.fence)
                 .map_err(|r| VkError::from_vk("vkQueueSubmit", r, label))?;
             self.submitted = true;
@@ -1539,6 +1582,31 @@ impl Buffer {
 
     fn mapped(&self) -> Option<&[u8]> {
         self.allocation.as_ref()?.mapped_slice()
+    }
+
+    /// Writes `data` at the start of a host-visible buffer ([`Context::staging_buffer`]).
+    ///
+    /// # Panics
+    /// If the buffer is not host-visible or smaller than `data`.
+    pub fn write<T: bytemuck::Pod>(&mut self, data: &[T]) {
+        let bytes: &[u8] = bytemuck::cast_slice(data);
+        let m = self
+            .mapped_mut()
+            .expect("Buffer::write needs a host-visible buffer (Context::staging_buffer)");
+        m[..bytes.len()].copy_from_slice(bytes);
+    }
+
+    /// Reads the first `n` elements of a host-visible buffer ([`Context::staging_buffer`]).
+    ///
+    /// # Panics
+    /// If the buffer is not host-visible or smaller than `n` elements.
+    pub fn read<T: bytemuck::Pod>(&self, n: usize) -> Vec<T> {
+        let m = self
+            .mapped()
+            .expect("Buffer::read needs a host-visible buffer (Context::staging_buffer)");
+        let mut out = vec![T::zeroed(); n];
+        bytemuck::cast_slice_mut::<T, u8>(&mut out).copy_from_slice(&m[..n * size_of::<T>()]);
+        out
     }
 
     pub(crate) fn mapped_mut(&mut self) -> Option<&mut [u8]> {

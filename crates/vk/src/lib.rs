@@ -21,10 +21,11 @@
 //!   overrides. See [`select_device`].
 //! - **Probe, don't assume**: [`Features`] records what the device has (ray queries exist on
 //!   lavapipe, not on an H100) for the renderer to choose a traversal and to put in reports.
-//! - **One compute queue, one-shot submissions**: every call records a fresh command buffer,
-//!   submits, and waits on a fence before returning. Slower than a frame graph, but no object
-//!   can be freed while the GPU uses it, which is most of the safety contract.
-//!   [`Context::dispatch_many`] puts several dispatches (with barriers) in one submission.
+//! - **One compute queue, one fence per submission**: every call records a fresh command
+//!   buffer, submits, and waits on a fence before returning, so no object can be freed while
+//!   the GPU uses it, which is most of the safety contract. A [`Recording`] puts a whole
+//!   frame (dispatches, indirect dispatches, fills, copies, timestamps) into one submission;
+//!   [`Context::submissions`] counts them.
 //! - **Memory through gpu-allocator**; buffers are storage buffers in device-local memory,
 //!   moved through staging buffers. Arrays beyond `maxStorageBufferRange` are split with
 //!   [`BigBuffer`] and bound as descriptor arrays.
@@ -58,6 +59,7 @@ mod big;
 mod context;
 mod error;
 mod ops;
+mod record;
 mod rt;
 mod select;
 mod shared;
@@ -74,9 +76,10 @@ pub use context::{
 };
 pub use error::VkError;
 pub use ops::{
-    exclusive_scan, fragment_offsets, resolve_fragments, resolve_fragments_with, Resolved, Scanner,
-    SCAN_BLOCK,
+    exclusive_scan, fragment_offsets, resolve_fragments, resolve_fragments_with, Resolved,
+    ScanScratch, Scanner, SCAN_BLOCK,
 };
+pub use record::{Bind, Recording, RecordingTimes, MAX_MARKS};
 pub use rt::{AccelerationStructure, RtPipeline, RtShaders, TlasInstance, Trace, IDENTITY_3X4};
 pub use select::{
     select_device, AdapterInfo, DeviceKind, DeviceRequest, DeviceSelection, DEVICE_ENV,

@@ -1,9 +1,43 @@
 //! GPU stages built on the context: prefix sums, fragment counting and fragment resolve.
 
 use crate::{
-    shaders, spirv_words, Buffer, Context, Dispatch, FrameParams, GpuFragment, Pipeline,
-    ScanParams, Timing, VkError,
+    shaders, spirv_words, Bind, Buffer, Context, Dispatch, FrameParams, GpuFragment, Pipeline,
+    Recording, ScanParams, Timing, VkError,
 };
+
+/// The block-sum buffers of a scan of up to `n` elements, made once and reused by
+/// [`Scanner::record`].
+pub struct ScanScratch {
+    n: u64,
+    counts: Vec<u64>,
+    sums: Vec<Buffer>,
+    dummy: Buffer,
+}
+
+impl ScanScratch {
+    /// Scratch for scans of up to `n` elements.
+    pub fn new(ctx: &Context, n: u64) -> Result<ScanScratch, VkError> {
+        let mut counts = vec![n.max(1)];
+        while *counts.last().unwrap() > SCAN_BLOCK {
+            counts.push(counts.last().unwrap().div_ceil(SCAN_BLOCK));
+        }
+        let mut sums = Vec::new();
+        for &c in &counts[1..] {
+            sums.push(ctx.alloc_uninit(c * 4, "scan block sums")?);
+        }
+        Ok(ScanScratch {
+            n,
+            counts,
+            sums,
+            dummy: ctx.alloc_uninit(4, "scan top sum")?,
+        })
+    }
+
+    /// The largest scan this scratch serves.
+    pub fn capacity(&self) -> u64 {
+        self.n
+    }
+}
 
 /// Elements one `scan_blocks` workgroup scans (`SCAN_BLOCK` in `shaders/scan.wgsl`).
 pub const SCAN_BLOCK: u64 = 1024;
@@ -24,6 +58,53 @@ impl Scanner {
             scan_blocks: ctx.compute_pipeline(&words, "scan_blocks", 2, push)?,
             add_offsets: ctx.compute_pipeline(&words, "add_block_offsets", 2, push)?,
         })
+    }
+
+    /// Records an exclusive scan of the first `scratch.capacity()` u32 of `data` into `rec`,
+    /// with barriers between its levels and after it.
+    pub fn record(
+        &self,
+        rec: &mut Recording,
+        data: &Buffer,
+        scratch: &ScanScratch,
+    ) -> Result<(), VkError> {
+        let counts = &scratch.counts;
+        let level = |k: usize| if k == 0 { data } else { &scratch.sums[k - 1] };
+        let sum_of = |k: usize| scratch.sums.get(k).unwrap_or(&scratch.dummy);
+        let push = |c: u64| -> [u8; 16] {
+            bytemuck::cast(ScanParams {
+                count: c as u32,
+                ..Default::default()
+            })
+        };
+        let groups = |c: u64| {
+            rec_groups(
+                c.div_ceil(SCAN_BLOCK) * SCAN_THREADS as u64,
+                SCAN_THREADS,
+                data,
+            )
+        };
+        for (k, &c) in counts.iter().enumerate() {
+            rec.dispatch(
+                &self.scan_blocks,
+                &[Bind::from(level(k)), Bind::from(sum_of(k))],
+                &push(c),
+                groups(c),
+                "scan.blocks",
+            )?;
+            rec.barrier();
+        }
+        for k in (0..counts.len() - 1).rev() {
+            rec.dispatch(
+                &self.add_offsets,
+                &[Bind::from(level(k)), Bind::from(sum_of(k))],
+                &push(counts[k]),
+                groups(counts[k]),
+                "scan.add_offsets",
+            )?;
+            rec.barrier();
+        }
+        Ok(())
     }
 
     /// Scans the first `n` u32 of `data` in place (exclusive, wrapping), in one submission:
@@ -204,4 +285,16 @@ pub fn resolve_fragments_with(
         ctx.download(&count)?,
         timing,
     ))
+}
+
+/// Workgroups covering `items` invocations (two-dimensional past 65535 groups), as
+/// [`Context::groups_for`] with the conservative limit every device meets.
+fn rec_groups(items: u64, workgroup_size: u32, _any: &Buffer) -> [u32; 3] {
+    let groups = items.div_ceil(workgroup_size as u64);
+    let max_x = 65_535u64;
+    if groups <= max_x {
+        [groups as u32, 1, 1]
+    } else {
+        [max_x as u32, groups.div_ceil(max_x) as u32, 1]
+    }
 }

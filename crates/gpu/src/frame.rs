@@ -1,0 +1,638 @@
+//! The frame on the device: traversal, marching and compositing of one rank's clusters in **one
+//! submission**, with no readback in between and one download of the final pixels.
+//!
+//! ```text
+//! upload   dirs (staging copy) · zero counts, totals, stats              │ one command buffer,
+//! traverse count pass, every cluster   counts[c · P + p]                 │ one fence
+//! scan     exclusive, on the device     -> offsets (cluster-major)       │
+//! traverse write pass, every cluster    segments, by (cluster, pixel, t) │
+//! args     per cluster: its range of the segment list, indirect args     │
+//! march    one indirect dispatch per cluster (no host filter)            │
+//! composite per pixel: k-way merge of the clusters' fragments by (depth, │
+//!          cluster id), front-to-back `over`; frame totals reduced       │
+//! download RGBA, depth, fragment count, steps per pixel + the totals     │
+//! ```
+//!
+//! The segment list has a capacity; the count pass's total is read back with the pixels, and a
+//! frame whose segments did not fit is redone once with the buffers grown (logged). Buffers are
+//! allocated once and kept while the image size and cluster count allow ([`FrameBuffers`]); the
+//! transfer function is re-uploaded only when it changes. The march and composite kernels see the
+//! same f32 ray per pixel as the traversal (one direction buffer).
+//!
+//! Scope: the compute-walk traversal ([`crate::traverse::Traversal::ComputeBvh`]), the eye
+//! outside every cluster (a segment from the eye inside needs the host's backward walk, see
+//! `shellmarch_render::gpu_frame`), at most [`MAX_FRAME_CLUSTERS`] clusters, and the deep
+//! compositor of one rank (under MPI the fragments go through the host compositor).
+
+use bytemuck::{Pod, Zeroable};
+use core::mem::size_of;
+
+use crate::march::{tf_words, GpuCluster, GpuMarchParams, MarchError};
+use crate::traverse::{GpuShell, TraverseParams, TRAV_PARAMS_BYTES};
+use shellmarch_vk::{
+    shaders, spirv_words, Bind, Buffer, Context, GpuSegment, Pipeline, ScanScratch, Scanner,
+    VkError,
+};
+use std::sync::Arc;
+
+/// Clusters one device frame composites (`MAX_CLUSTERS` in `shaders/composite_frame.wgsl`).
+pub const MAX_FRAME_CLUSTERS: usize = 64;
+const MARCH_WG: u32 = 64;
+const WG: u32 = 64;
+/// Words of the totals read back: the compositor's 8 (see [`FrameTotals`]), the scanned total of
+/// segments, and the traversal's two counters.
+const SMALL_WORDS: u64 = 11;
+/// Bytes of the transfer-function buffer: the largest table the marcher takes.
+const TF_BYTES: u64 = crate::march::MAX_TF_POINTS as u64 * 5 * 4;
+
+/// Why a device frame failed.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum FrameError {
+    /// The Vulkan layer failed.
+    #[error(transparent)]
+    Vk(#[from] VkError),
+    /// The march parameters were refused.
+    #[error(transparent)]
+    March(#[from] MarchError),
+    /// A frame buffer would exceed one binding (`maxStorageBufferRange`).
+    #[error("device frame: {what} needs {bytes} bytes, more than one binding may cover ({limit})")]
+    TooLarge {
+        /// Which buffer.
+        what: &'static str,
+        /// Its size.
+        bytes: u64,
+        /// The device limit.
+        limit: u64,
+    },
+    /// More clusters than the compositor merges.
+    #[error("device frame: {0} clusters on one rank, at most {MAX_FRAME_CLUSTERS}")]
+    TooManyClusters(usize),
+    /// Inputs that do not fit together (a bug in the caller).
+    #[error("device frame: {0}")]
+    Inputs(String),
+}
+
+/// Push constants of `shaders/frame_args.wgsl` (WGSL `FrameArgsPush`, 32 bytes).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct FrameArgsPush {
+    /// Pixels of the frame.
+    pub pixel_count: u32,
+    /// Clusters of the frame.
+    pub n_clusters: u32,
+    /// Segments the segment buffer holds.
+    pub capacity: u32,
+    /// Largest workgroup count per dimension.
+    pub max_groups_x: u32,
+    /// Words between two clusters' ranges.
+    pub range_stride: u32,
+    /// Invocations per march workgroup.
+    pub march_workgroup: u32,
+    /// Padding.
+    pub pad: [u32; 2],
+}
+const _: () = assert!(size_of::<FrameArgsPush>() == 32);
+
+/// Push constants of `shaders/composite_frame.wgsl` (WGSL `CompositePush`, 16 bytes).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct CompositePush {
+    /// Pixels of the frame.
+    pub pixel_count: u32,
+    /// Clusters of the frame.
+    pub n_clusters: u32,
+    /// Segments the segment buffer holds.
+    pub capacity: u32,
+    /// Padding.
+    pub pad: u32,
+}
+const _: () = assert!(size_of::<CompositePush>() == 16);
+
+/// One composited pixel (WGSL `PixelOut`, 32 bytes).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct PixelOut {
+    /// Premultiplied RGBA after front-to-back `over` of every fragment.
+    pub rgba: [f32; 4],
+    /// Nearest fragment depth (+∞ if none).
+    pub depth: f32,
+    /// Fragments composited.
+    pub fragments: u32,
+    /// Element steps of the pixel's segments (saturating).
+    pub steps: u32,
+    /// Padding.
+    pub pad: u32,
+}
+const _: () = assert!(size_of::<PixelOut>() == 32);
+
+/// The frame's totals, reduced on the device.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct FrameTotals {
+    /// Segments the traversal found (the count pass's total).
+    pub segments: u64,
+    /// Segments composited (≤ `segments`; equal unless the buffers were too small).
+    pub composited: u64,
+    /// Element steps of all segments.
+    pub element_steps: u64,
+    /// Segments the march lost.
+    pub lost: u64,
+    /// Segments the march recovered.
+    pub recovered: u64,
+    /// Nudged exits.
+    pub nudges: u64,
+    /// The most element steps one segment took.
+    pub max_steps_per_segment: u32,
+    /// (cluster, pixel) slots where the traversal's write pass found other segments than its
+    /// count pass.
+    pub pass_mismatches: u64,
+}
+
+/// One device frame's result.
+#[derive(Clone, Debug, Default)]
+pub struct FrameOutput {
+    /// Per pixel, row-major.
+    pub pixels: Vec<PixelOut>,
+    /// Totals.
+    pub totals: FrameTotals,
+    /// GPU time per stage in ms (`upload`, `traverse.count`, `scan`, `traverse.write`, `march`,
+    /// `composite`, `download`), of the submission that produced the frame.
+    pub stages_ms: Vec<(String, f64)>,
+    /// Host wall time of that submission, ms.
+    pub submit_ms: f64,
+    /// Frames redone with grown buffers before this one fitted.
+    pub regrown: u32,
+    /// Queue submissions this frame made: 1, or 2 when it was redone with grown buffers.
+    pub submissions: u64,
+}
+
+/// The frame-sized device buffers, kept from frame to frame while they fit.
+pub struct FrameBuffers {
+    width: u32,
+    height: u32,
+    n_clusters: usize,
+    capacity: u64,
+    dirs_host: Buffer,
+    dirs: Buffer,
+    counts: Buffer,
+    scratch: ScanScratch,
+    total: Buffer,
+    segments: Buffer,
+    fragments: Buffer,
+    results: Buffer,
+    ranges: Buffer,
+    range_stride_bytes: u64,
+    args: Buffer,
+    ids: Buffer,
+    ids_staging: Buffer,
+    ids_now: Option<Vec<u32>>,
+    origins: Buffer,
+    pixels: Buffer,
+    pixels_host: Buffer,
+    stats: Buffer,
+    small_host: Buffer,
+    tf: Buffer,
+    tf_staging: Buffer,
+    tf_now: Option<Vec<f32>>,
+}
+
+impl FrameBuffers {
+    /// Device bytes held.
+    pub fn bytes(&self) -> u64 {
+        [
+            &self.dirs,
+            &self.counts,
+            &self.total,
+            &self.segments,
+            &self.fragments,
+            &self.results,
+            &self.ranges,
+            &self.args,
+            &self.ids,
+            &self.pixels,
+            &self.stats,
+        ]
+        .iter()
+        .map(|b| b.len_bytes())
+        .sum()
+    }
+
+    /// Segments the buffers hold.
+    pub fn capacity(&self) -> u64 {
+        self.capacity
+    }
+
+    fn new(
+        ctx: &Context,
+        width: u32,
+        height: u32,
+        n_clusters: usize,
+        capacity: u64,
+    ) -> Result<FrameBuffers, FrameError> {
+        let pixels = width as u64 * height as u64;
+        let limit = ctx.features().max_storage_buffer_range;
+        let slots = n_clusters as u64 * pixels + 1;
+        for (what, bytes) in [
+            ("per-(cluster, pixel) segment counts", slots * 4),
+            ("segment list", capacity * size_of::<GpuSegment>() as u64),
+            ("pixel directions", pixels * 12),
+            ("composited pixels", pixels * size_of::<PixelOut>() as u64),
+        ] {
+            if bytes > limit {
+                return Err(FrameError::TooLarge { what, bytes, limit });
+            }
+        }
+        if slots > u32::MAX as u64 || capacity > u32::MAX as u64 {
+            return Err(FrameError::TooLarge {
+                what: "segment indices (32-bit)",
+                bytes: slots.max(capacity) * 4,
+                limit: u32::MAX as u64 * 4,
+            });
+        }
+        let align = ctx
+            .features()
+            .min_storage_buffer_offset_alignment
+            .max(16)
+            .next_power_of_two();
+        let nc = n_clusters.max(1) as u64;
+        Ok(FrameBuffers {
+            width,
+            height,
+            n_clusters,
+            capacity,
+            dirs_host: ctx.staging_buffer(pixels * 12, true, "frame directions (staging)")?,
+            dirs: ctx.alloc_uninit(pixels * 12, "frame directions")?,
+            counts: ctx.alloc_uninit(slots * 4, "frame segment counts")?,
+            scratch: ScanScratch::new(ctx, slots)?,
+            total: ctx.alloc_uninit(16, "frame traversal totals")?,
+            segments: ctx.alloc_uninit(capacity.max(1) * 32, "frame segments")?,
+            fragments: ctx.alloc_uninit(capacity.max(1) * 32, "frame fragments")?,
+            results: ctx.alloc_uninit(capacity.max(1) * 32, "frame march results")?,
+            ranges: ctx.alloc_uninit(nc * align, "frame cluster ranges")?,
+            range_stride_bytes: align,
+            args: ctx.alloc_uninit(nc * 16, "frame march dispatch arguments")?,
+            ids: ctx.alloc_uninit(nc * 4, "frame cluster ids")?,
+            ids_staging: ctx.staging_buffer(nc * 4, true, "frame cluster ids (staging)")?,
+            ids_now: None,
+            origins: ctx.alloc_uninit(32, "frame eye elements (none)")?,
+            pixels: ctx.alloc_uninit(pixels * 32, "frame pixels")?,
+            pixels_host: ctx.staging_buffer(pixels * 32, false, "frame pixels (readback)")?,
+            stats: ctx.alloc_uninit(32, "frame totals")?,
+            small_host: ctx.staging_buffer(SMALL_WORDS * 4, false, "frame totals (readback)")?,
+            tf: ctx.alloc_uninit(TF_BYTES, "frame transfer function")?,
+            tf_staging: ctx.staging_buffer(TF_BYTES, true, "frame transfer function (staging)")?,
+            tf_now: None,
+        })
+    }
+}
+
+/// The device frame's pipelines, made once per context.
+pub struct DeviceFrame {
+    count: Arc<Pipeline>,
+    write: Arc<Pipeline>,
+    scanner: Scanner,
+    march: Arc<Pipeline>,
+    args: Pipeline,
+    composite: Pipeline,
+}
+
+/// What one device frame renders.
+pub struct FrameInputs<'a> {
+    /// The clusters' shells (index = cluster index).
+    pub shells: &'a [GpuShell],
+    /// The clusters' marching data, same order.
+    pub clusters: &'a [GpuCluster],
+    /// The clusters' ids, same order (the compositor's tie order).
+    pub cluster_ids: &'a [u32],
+    /// World position of the eye.
+    pub eye: [f64; 3],
+    /// Image size.
+    pub width: u32,
+    /// Image size.
+    pub height: u32,
+    /// Unit directions, 3 f32 per pixel ([`crate::march::unit_dirs`]).
+    pub dirs: &'a [f32],
+    /// Marching parameters.
+    pub march: &'a GpuMarchParams,
+    /// Traversal bounds.
+    pub traverse: TraverseParams,
+}
+
+impl DeviceFrame {
+    /// Builds the frame's own pipelines (scan, arguments, compositor) around the compute walk's
+    /// and the marcher's, which the per-stage path built already.
+    pub fn new(
+        ctx: &Context,
+        traverser: &crate::traverse::Traverser,
+        marcher: &crate::march::Marcher,
+    ) -> Result<DeviceFrame, FrameError> {
+        let (count, write) = traverser.walk_pipelines();
+        Ok(DeviceFrame {
+            count,
+            write,
+            scanner: Scanner::new(ctx)?,
+            march: marcher.pipeline(),
+            args: ctx.compute_pipeline(
+                &spirv_words(shaders::FRAME_ARGS),
+                "march_args",
+                3,
+                size_of::<FrameArgsPush>() as u32,
+            )?,
+            composite: ctx.compute_pipeline(
+                &spirv_words(shaders::COMPOSITE_FRAME),
+                "composite",
+                6,
+                size_of::<CompositePush>() as u32,
+            )?,
+        })
+    }
+
+    /// Renders one frame in one submission (two if the segments outgrew the buffers: the
+    /// frame is then redone with them grown). `bufs` holds the frame buffers between calls.
+    pub fn render(
+        &self,
+        ctx: &Context,
+        bufs: &mut Option<FrameBuffers>,
+        inp: &FrameInputs,
+    ) -> Result<FrameOutput, FrameError> {
+        let nc = inp.shells.len();
+        if nc > MAX_FRAME_CLUSTERS {
+            return Err(FrameError::TooManyClusters(nc));
+        }
+        if inp.clusters.len() != nc || inp.cluster_ids.len() != nc {
+            return Err(FrameError::Inputs(format!(
+                "{nc} shells, {} clusters, {} ids",
+                inp.clusters.len(),
+                inp.cluster_ids.len()
+            )));
+        }
+        let pixels = inp.width as u64 * inp.height as u64;
+        if inp.dirs.len() as u64 != 3 * pixels {
+            return Err(FrameError::Inputs(format!(
+                "{} direction components for {pixels} pixels",
+                inp.dirs.len()
+            )));
+        }
+        let mut submissions = 0u64;
+        let limit_segments = ctx.features().max_storage_buffer_range / 32;
+        let mut regrown = 0;
+        loop {
+            let fits = bufs.as_ref().is_some_and(|b| {
+                b.width == inp.width && b.height == inp.height && b.n_clusters == nc
+            });
+            if !fits {
+                let cap = bufs
+                    .as_ref()
+                    .map_or(2 * pixels, |b| b.capacity)
+                    .clamp(1024, limit_segments.max(1024));
+                *bufs = None; // free the old ones first
+                *bufs = Some(FrameBuffers::new(ctx, inp.width, inp.height, nc, cap)?);
+            }
+            let b = bufs.as_mut().expect("allocated above");
+            let (mut out, total) = self.record_and_submit(ctx, b, inp)?;
+            submissions += 1;
+            if total <= b.capacity {
+                out.regrown = regrown;
+                out.submissions = submissions;
+                return Ok(out);
+            }
+            if regrown >= 2 || b.capacity >= limit_segments {
+                return Err(FrameError::TooLarge {
+                    what: "segment list",
+                    bytes: total * 32,
+                    limit: ctx.features().max_storage_buffer_range,
+                });
+            }
+            let cap = (total + total / 4).min(limit_segments);
+            tracing::info!(
+                segments = total,
+                old_capacity = b.capacity,
+                new_capacity = cap,
+                "shellmarch-gpu: device frame: segments outgrew the frame buffers; regrowing and redoing the frame"
+            );
+            let (w, h) = (b.width, b.height);
+            *bufs = None;
+            *bufs = Some(FrameBuffers::new(ctx, w, h, nc, cap)?);
+            regrown += 1;
+        }
+    }
+
+    fn record_and_submit(
+        &self,
+        ctx: &Context,
+        b: &mut FrameBuffers,
+        inp: &FrameInputs,
+    ) -> Result<(FrameOutput, u64), FrameError> {
+        let nc = inp.shells.len();
+        let (w, h) = (inp.width, inp.height);
+        let pixels = w * h;
+        let cap = b.capacity as u32;
+        // Host-side inputs of this frame, staged and copied in the frame's submission: the
+        // directions always, the cluster ids and the transfer function when they changed.
+        b.dirs_host.write(inp.dirs);
+        let ids_changed = b.ids_now.as_deref() != Some(inp.cluster_ids);
+        if ids_changed {
+            b.ids_staging.write(inp.cluster_ids);
+            b.ids_now = Some(inp.cluster_ids.to_vec());
+        }
+        let tf = tf_words(inp.march);
+        let tf_changed = b.tf_now.as_ref() != Some(&tf);
+        if tf_changed {
+            if tf.len() as u64 * 4 > TF_BYTES {
+                return Err(FrameError::Inputs(format!(
+                    "{} transfer-function words, at most {}",
+                    tf.len(),
+                    TF_BYTES / 4
+                )));
+            }
+            b.tf_staging.write(&tf);
+            b.tf_now = Some(tf);
+        }
+        let tf_buf = &b.tf;
+        let active: Vec<usize> = (0..nc).filter(|&c| inp.shells[c].triangles() > 0).collect();
+        let groups_px = ctx.groups_for(pixels as u64, WG);
+        let push_trav = |c: usize, capacity: u32| -> [u8; TRAV_PARAMS_BYTES] {
+            let mut p = inp.shells[c].params_at(
+                inp.eye,
+                w,
+                h,
+                c as u32,
+                nc as u32,
+                &inp.traverse,
+                capacity,
+            );
+            p.slot_layout = 1;
+            bytemuck::cast(p)
+        };
+
+        let mut rec = ctx.recording("device frame")?;
+        rec.copy(&b.dirs_host, 0, &b.dirs, 0, pixels as u64 * 12);
+        if ids_changed {
+            rec.copy(&b.ids_staging, 0, &b.ids, 0, nc as u64 * 4);
+        }
+        if tf_changed {
+            rec.copy(&b.tf_staging, 0, &b.tf, 0, TF_BYTES);
+        }
+        rec.fill(&b.origins, u32::MAX);
+        rec.fill(&b.counts, 0);
+        rec.fill(&b.total, 0);
+        rec.fill(&b.stats, 0);
+        rec.barrier();
+        rec.mark("upload");
+        for &c in &active {
+            let s = &inp.shells[c];
+            rec.dispatch(
+                &self.count,
+                &[
+                    Bind::from(s.nodes()),
+                    Bind::from(s.tris()),
+                    Bind::from(&b.dirs),
+                    Bind::from(&b.counts),
+                    Bind::from(&b.segments),
+                    Bind::from(&b.total),
+                ],
+                &push_trav(c, 0),
+                groups_px,
+                "traverse.count",
+            )?;
+        }
+        rec.barrier();
+        rec.mark("traverse.count");
+        self.scanner.record(&mut rec, &b.counts, &b.scratch)?;
+        rec.mark("scan");
+        for &c in &active {
+            let s = &inp.shells[c];
+            rec.dispatch(
+                &self.write,
+                &[
+                    Bind::from(s.nodes()),
+                    Bind::from(s.tris()),
+                    Bind::from(&b.dirs),
+                    Bind::from(&b.counts),
+                    Bind::from(&b.segments),
+                    Bind::from(&b.total),
+                ],
+                &push_trav(c, cap),
+                groups_px,
+                "traverse.write",
+            )?;
+        }
+        rec.barrier();
+        rec.mark("traverse.write");
+        let args_push = FrameArgsPush {
+            pixel_count: pixels,
+            n_clusters: nc as u32,
+            capacity: cap,
+            max_groups_x: ctx.features().max_compute_workgroup_count[0].min(65_535),
+            range_stride: (b.range_stride_bytes / 4) as u32,
+            march_workgroup: MARCH_WG,
+            pad: [0; 2],
+        };
+        rec.dispatch(
+            &self.args,
+            &[
+                Bind::from(&b.counts),
+                Bind::from(&b.ranges),
+                Bind::from(&b.args),
+            ],
+            bytemuck::bytes_of(&args_push),
+            ctx.groups_for(nc as u64, WG),
+            "march.args",
+        )?;
+        rec.barrier();
+        for &c in &active {
+            let gc = &inp.clusters[c];
+            let push = gc.push(inp.eye, cap, pixels, inp.march);
+            let (own, own2) = gc.buffers();
+            rec.dispatch_indirect(
+                &self.march,
+                &[
+                    Bind::from(&b.segments),
+                    Bind::from(&b.dirs),
+                    Bind::from(own[0]),
+                    Bind::from(own[1]),
+                    Bind::from(own[2]),
+                    Bind::from(own[3]),
+                    Bind::from(own[4]),
+                    Bind::from(tf_buf),
+                    Bind::from(&b.fragments),
+                    Bind::from(&b.results),
+                    Bind::from(own2[0]),
+                    Bind::from(own2[1]),
+                    Bind::from(&b.origins),
+                    Bind::range(&b.ranges, c as u64 * b.range_stride_bytes, 16),
+                ],
+                bytemuck::bytes_of(&push),
+                &b.args,
+                16 * c as u64,
+                "march",
+            )?;
+        }
+        rec.barrier();
+        rec.mark("march");
+        let cpush = CompositePush {
+            pixel_count: pixels,
+            n_clusters: nc as u32,
+            capacity: cap,
+            pad: 0,
+        };
+        rec.dispatch(
+            &self.composite,
+            &[
+                Bind::from(&b.counts),
+                Bind::from(&b.fragments),
+                Bind::from(&b.results),
+                Bind::from(&b.ids),
+                Bind::from(&b.pixels),
+                Bind::from(&b.stats),
+            ],
+            bytemuck::bytes_of(&cpush),
+            groups_px,
+            "composite",
+        )?;
+        rec.barrier();
+        rec.mark("composite");
+        rec.copy(&b.pixels, 0, &b.pixels_host, 0, pixels as u64 * 32);
+        rec.copy(&b.stats, 0, &b.small_host, 0, 32);
+        rec.copy(
+            &b.counts,
+            nc as u64 * pixels as u64 * 4,
+            &b.small_host,
+            32,
+            4,
+        );
+        rec.copy(&b.total, 0, &b.small_host, 36, 8);
+        rec.mark("download");
+        let times = rec.submit()?;
+
+        let small: Vec<u32> = b.small_host.read(SMALL_WORDS as usize);
+        let total = small[8] as u64;
+        let totals = FrameTotals {
+            segments: total,
+            composited: small[0] as u64,
+            element_steps: small[1] as u64 | (small[2] as u64) << 32,
+            lost: small[3] as u64,
+            recovered: small[4] as u64,
+            nudges: small[5] as u64 | (small[6] as u64) << 32,
+            max_steps_per_segment: small[7],
+            pass_mismatches: small[10] as u64,
+        };
+        let out = FrameOutput {
+            pixels: if total <= b.capacity {
+                b.pixels_host.read(pixels as usize)
+            } else {
+                Vec::new()
+            },
+            totals,
+            stages_ms: times
+                .stages
+                .iter()
+                .map(|(k, v)| (k.clone(), v.unwrap_or(0.0)))
+                .collect(),
+            submit_ms: times.wall_ms,
+            regrown: 0,
+            submissions: 0,
+        };
+        Ok((out, total))
+    }
+}
