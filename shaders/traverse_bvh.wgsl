@@ -126,7 +126,7 @@ fn traverse_segments(
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) li: u32,
 ) {
-    let pixel = linear_workgroup(wg, nwg) * 64u + li;
+    let pixel = dispatch_pixel(linear_workgroup(wg, nwg) * 64u + li);
     if pixel >= tp.pixel_count {
         return;
     }

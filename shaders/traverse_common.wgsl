@@ -49,9 +49,25 @@ struct TravParams {
     // Slot order of counts/offsets: 0 = (pixel, cluster), pixel-major; 1 = (cluster, pixel),
     // cluster-major (the device frame: each cluster's segments contiguous, by pixel).
     slot_layout: u32,
-    pad2: u32,
-    pad3: u32,
-    pad4: u32,
+    // The pixels this dispatch traces: rect_width = 0 for all of them, else the rectangle of
+    // rect_width × rect_height pixels from (rect_x0, rect_y0) (the cluster's projected box),
+    // one invocation each.
+    rect_x0y0: u32,
+    rect_width: u32,
+    rect_height: u32,
+}
+
+// The pixel of invocation `local` (or NONE past the dispatch's pixels).
+fn dispatch_pixel(local: u32) -> u32 {
+    if tp.rect_width == 0u {
+        return select(0xffffffffu, local, local < tp.pixel_count);
+    }
+    if local >= tp.rect_width * tp.rect_height {
+        return 0xffffffffu;
+    }
+    let x = (tp.rect_x0y0 & 0xffffu) + local % tp.rect_width;
+    let y = (tp.rect_x0y0 >> 16u) + local / tp.rect_width;
+    return y * tp.width + x;
 }
 
 // The counts/offsets slot of (pixel, this dispatch's cluster) in the layout tp.slot_layout.

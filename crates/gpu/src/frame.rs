@@ -316,6 +316,9 @@ pub struct FrameInputs<'a> {
     pub march: &'a GpuMarchParams,
     /// Traversal bounds.
     pub traverse: TraverseParams,
+    /// Per cluster, the pixels whose rays can meet its box (`[x0, y0, width, height]`, width 0:
+    /// none), or `None` for every pixel; `None` here: every pixel for every cluster.
+    pub pixel_rects: Option<&'a [Option<[u32; 4]>]>,
 }
 
 impl DeviceFrame {
@@ -449,8 +452,29 @@ impl DeviceFrame {
             b.tf_now = Some(tf);
         }
         let tf_buf = &b.tf;
-        let active: Vec<usize> = (0..nc).filter(|&c| inp.shells[c].triangles() > 0).collect();
+        if inp.pixel_rects.is_some_and(|r| r.len() != nc) {
+            return Err(FrameError::Inputs("one pixel rectangle per cluster".into()));
+        }
+        let rect = |c: usize| -> Option<[u32; 4]> {
+            let r = inp.pixel_rects.and_then(|r| r[c])?;
+            // Clamped to the image (x0, y0 below 2^16: the shader packs them).
+            let x0 = r[0].min(w);
+            let y0 = r[1].min(h);
+            Some([x0, y0, r[2].min(w - x0), r[3].min(h - y0)])
+        };
+        let active: Vec<usize> = (0..nc)
+            .filter(|&c| inp.shells[c].triangles() > 0 && rect(c).is_none_or(|r| r[2] * r[3] > 0))
+            .collect();
+        if w >= 1 << 16 || h >= 1 << 16 {
+            return Err(FrameError::Inputs(format!(
+                "image {w}x{h}: at most 65535 a side"
+            )));
+        }
         let groups_px = ctx.groups_for(pixels as u64, WG);
+        let groups_of = |c: usize| match rect(c) {
+            Some(r) => ctx.groups_for(r[2] as u64 * r[3] as u64, WG),
+            None => groups_px,
+        };
         let push_trav = |c: usize, capacity: u32| -> [u8; TRAV_PARAMS_BYTES] {
             let mut p = inp.shells[c].params_at(
                 inp.eye,
@@ -462,6 +486,11 @@ impl DeviceFrame {
                 capacity,
             );
             p.slot_layout = 1;
+            if let Some(r) = rect(c) {
+                p.rect_x0y0 = r[0] | r[1] << 16;
+                p.rect_width = r[2];
+                p.rect_height = r[3];
+            }
             bytemuck::cast(p)
         };
 
@@ -492,7 +521,7 @@ impl DeviceFrame {
                     Bind::from(&b.total),
                 ],
                 &push_trav(c, 0),
-                groups_px,
+                groups_of(c),
                 "traverse.count",
             )?;
         }
@@ -513,7 +542,7 @@ impl DeviceFrame {
                     Bind::from(&b.total),
                 ],
                 &push_trav(c, cap),
-                groups_px,
+                groups_of(c),
                 "traverse.write",
             )?;
         }

@@ -457,7 +457,7 @@ impl GpuCamera {
         eye: [f64; 3],
         width: u32,
         height: u32,
-        dir: impl Fn(u32, u32) -> [f64; 3],
+        dir: impl Fn(u32, u32) -> [f64; 3] + Sync,
     ) -> GpuCamera {
         GpuCamera {
             eye,
@@ -470,15 +470,19 @@ impl GpuCamera {
 
 /// Directions `dir(i, j)` normalised in f64 (as `RayFrame::new` does), then cast to f32, 3 per
 /// pixel in row-major order: the one ray encoding of the GPU frame (traversal and marcher).
-pub fn unit_dirs(width: u32, height: u32, dir: impl Fn(u32, u32) -> [f64; 3]) -> Vec<f32> {
-    let mut dirs = Vec::with_capacity(3 * width as usize * height as usize);
-    for j in 0..height {
-        for i in 0..width {
-            let d = dir(i, j);
-            let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-            dirs.extend([(d[0] / l) as f32, (d[1] / l) as f32, (d[2] / l) as f32]);
-        }
-    }
+/// Rows are made in parallel (rayon); the values do not depend on the thread count.
+pub fn unit_dirs(width: u32, height: u32, dir: impl Fn(u32, u32) -> [f64; 3] + Sync) -> Vec<f32> {
+    use rayon::prelude::*;
+    let mut dirs = vec![0f32; 3 * width as usize * height as usize];
+    dirs.par_chunks_mut(3 * width.max(1) as usize)
+        .enumerate()
+        .for_each(|(j, row)| {
+            for (i, px) in row.chunks_exact_mut(3).enumerate() {
+                let d = dir(i as u32, j as u32);
+                let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                px.copy_from_slice(&[(d[0] / l) as f32, (d[1] / l) as f32, (d[2] / l) as f32]);
+            }
+        });
     dirs
 }
 

@@ -123,8 +123,12 @@ pub struct TravParams {
     /// Slot order of the counts: 0 = (pixel, cluster), 1 = (cluster, pixel) (the device
     /// frame's: each cluster's segments contiguous).
     pub slot_layout: u32,
-    /// Padding.
-    pub pad_end: [u32; 3],
+    /// First pixel of the traced rectangle: x in the low 16 bits, y in the high 16.
+    pub rect_x0y0: u32,
+    /// Width of the traced rectangle; 0 = every pixel.
+    pub rect_width: u32,
+    /// Height of the traced rectangle.
+    pub rect_height: u32,
 }
 /// Bytes of [`TravParams`] (the push-constant block of the traversal shaders).
 pub const TRAV_PARAMS_BYTES: usize = 80;
@@ -318,7 +322,9 @@ impl GpuShell {
             tri_count: self.n_tris,
             pad: [0; 2],
             slot_layout: 0,
-            pad_end: [0; 3],
+            rect_x0y0: 0,
+            rect_width: 0,
+            rect_height: 0,
         }
     }
 

@@ -190,6 +190,15 @@ fn main() {
                 p.submissions,
                 r.device,
             );
+            let stages: Vec<String> = p
+                .stages_s
+                .iter()
+                .filter(|(k, _)| k.starts_with("gpu.") || k.starts_with("frame_"))
+                .map(|(k, v)| format!("{k} {:.2} ms", v * 1e3))
+                .collect();
+            if !stages.is_empty() {
+                println!("    last frame: {}", stages.join(", "));
+            }
             writeln!(
                 csv,
                 "{n},{clusters},{},\"{}\",{variant},{mean},{min},{kernels},{},{steps_per_s},{},{dev},{db},{},{}",

@@ -111,6 +111,55 @@ impl Camera {
     }
 }
 
+impl RayGen {
+    /// The pixels whose rays can meet the box `b` (`[xmin, ymin, zmin, xmax, ymax, zmax]`): the
+    /// rectangle `[x0, y0, width, height]` around the projections of its corners, widened by
+    /// `margin` pixels; `[0, 0, 0, 0]` when it lies off the image; `None` when a corner is not in
+    /// front of the eye (then every pixel may see it).
+    pub fn pixel_rect(&self, b: &[f64; 6], margin: f64) -> Option<[u32; 4]> {
+        let dot = |a: [f64; 3], c: [f64; 3]| a[0] * c[0] + a[1] * c[1] + a[2] * c[2];
+        let len2 = |a: [f64; 3]| dot(a, a);
+        let (rl2, ul2) = (len2(self.r), len2(self.u));
+        let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+        for k in 0..8 {
+            let p = [
+                b[if k & 1 == 0 { 0 } else { 3 }],
+                b[if k & 2 == 0 { 1 } else { 4 }],
+                b[if k & 4 == 0 { 2 } else { 5 }],
+            ];
+            let v = sub(p, self.eye);
+            let z = dot(v, self.f);
+            if !(z > 1e-9 * len2(v).sqrt()) {
+                return None;
+            }
+            // P = s (f + x r + y u) with f, r, u orthogonal: x = (v·r) / (|r|² z).
+            let x = dot(v, self.r) / (rl2 * z);
+            let y = dot(v, self.u) / (ul2 * z);
+            // Pixel rule of `dir`: x = 2 (i + 0.5) / w − 1, y = 1 − 2 (j + 0.5) / h.
+            let i = (x + 1.0) * 0.5 * self.w as f64 - 0.5;
+            let j = (1.0 - y) * 0.5 * self.h as f64 - 0.5;
+            x0 = x0.min(i);
+            x1 = x1.max(i);
+            y0 = y0.min(j);
+            y1 = y1.max(j);
+        }
+        let (w, h) = (self.w as f64, self.h as f64);
+        let lo_x = (x0 - margin).floor().max(0.0);
+        let hi_x = (x1 + margin).ceil().min(w - 1.0);
+        let lo_y = (y0 - margin).floor().max(0.0);
+        let hi_y = (y1 + margin).ceil().min(h - 1.0);
+        if !(lo_x <= hi_x && lo_y <= hi_y) {
+            return Some([0, 0, 0, 0]);
+        }
+        Some([
+            lo_x as u32,
+            lo_y as u32,
+            (hi_x - lo_x) as u32 + 1,
+            (hi_y - lo_y) as u32 + 1,
+        ])
+    }
+}
+
 /// Generates the primary rays of a frame.
 #[derive(Clone, Copy, Debug)]
 pub struct RayGen {

@@ -46,6 +46,12 @@ pub struct DeviceFrameReport {
     pub max_steps_per_segment: u32,
     /// Device bytes of the frame buffers.
     pub frame_buffer_bytes: u64,
+    /// Host time making the pixel directions, s.
+    pub host_dirs_s: f64,
+    /// Host wall time of the frame's submission (staging writes, submit, fence), s.
+    pub submit_s: f64,
+    /// Host time turning the downloaded pixels into the image, s.
+    pub host_image_s: f64,
 }
 
 /// Devices this process has opened, by what chose them: a process opens each device once and
@@ -247,7 +253,14 @@ impl GpuScene {
         let gprm = GpuMarchParams::new(prm).map_err(|e| e.to_string())?;
         let t0 = Instant::now();
         let dirs = unit_dirs(w, h, |x, y| gen.dir(x, y));
+        let host_dirs_s = t0.elapsed().as_secs_f64();
         let ids: Vec<u32> = prepared.iter().map(|p| p.cluster.id).collect();
+        // Rays are traced only where a cluster's box can be seen: 2 pixels of margin cover the
+        // f32 rounding of rays and the BVH's padded boxes many times over.
+        let rects: Vec<Option<[u32; 4]>> = prepared
+            .iter()
+            .map(|p| gen.pixel_rect(&p.bounds, 2.0))
+            .collect();
         let mut bufs = self.frame_buffers.lock().unwrap_or_else(|e| e.into_inner());
         let out = self
             .device_frame
@@ -264,26 +277,28 @@ impl GpuScene {
                     dirs: &dirs,
                     march: &gprm,
                     traverse: TraverseParams::default(),
+                    pixel_rects: Some(&rects),
                 },
             )
             .map_err(|e| e.to_string())?;
         let frame_buffer_bytes = bufs.as_ref().map_or(0, |b| b.bytes());
         drop(bufs);
-        let n = (w * h) as usize;
-        let mut img = Image {
-            width: w,
-            height: h,
-            rgba: Vec::with_capacity(n),
-            depth: Vec::with_capacity(n),
-            fragments: Vec::with_capacity(n),
+        let t_read = Instant::now();
+        let img = {
+            use rayon::prelude::*;
+            Image {
+                width: w,
+                height: h,
+                rgba: out.pixels.par_iter().map(|p| p.rgba).collect(),
+                depth: out.pixels.par_iter().map(|p| p.depth).collect(),
+                fragments: out.pixels.par_iter().map(|p| p.fragments).collect(),
+            }
         };
-        let mut steps = Vec::with_capacity(n);
-        for p in &out.pixels {
-            img.rgba.push(p.rgba);
-            img.depth.push(p.depth);
-            img.fragments.push(p.fragments);
-            steps.push(p.steps);
-        }
+        let steps: Vec<u32> = {
+            use rayon::prelude::*;
+            out.pixels.par_iter().map(|p| p.steps).collect()
+        };
+        let host_image_s = t_read.elapsed().as_secs_f64();
         let t = &out.totals;
         let kernels_ms: f64 = out.stages_ms.iter().map(|(_, v)| v).sum();
         let stage = |names: &[&str]| -> f64 {
@@ -310,6 +325,9 @@ impl GpuScene {
             regrown: out.regrown,
             max_steps_per_segment: t.max_steps_per_segment,
             frame_buffer_bytes,
+            host_dirs_s,
+            submit_s: out.submit_ms / 1e3,
+            host_image_s,
         };
         Ok((img, FrameDiag { steps }, stats, out.stages_ms, rep))
     }

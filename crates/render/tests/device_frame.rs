@@ -117,6 +117,10 @@ fn device_frame_equals_the_staged_frame_in_every_mode() {
                 let same = d.iter().zip(s).all(|(a, b)| a.to_bits() == b.to_bits());
                 assert!(same, "{mode}: channel {k} differs from the staged frame");
             } else {
+                let same = d.iter().zip(s).all(|(a, b)| a.to_bits() == b.to_bits());
+                eprintln!(
+                    "{mode}: channel {k}: bitwise equal to the staged frame on {driver}: {same}"
+                );
                 for (a, b) in d.iter().zip(s) {
                     assert!(
                         (a - b).abs() <= 1e-5 * a.abs().max(1.0) || a.to_bits() == b.to_bits(),
