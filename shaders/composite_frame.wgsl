@@ -1,8 +1,7 @@
 // The device frame's deep compositor for one rank: per pixel, the fragments of every cluster
 // merged in depth order and composited front to back, with the arithmetic of the CPU
 // compositor (crates/composite: `over` as a separate multiply and add, the same order), so a
-// single rank composited here and N ranks composited over MPI give the same bits where the
-// compiler does not contract `acc + t * c` into an FMA (lavapipe does not; see the tests).
+// single rank composited here and N ranks composited over MPI give the same bits.
 //
 // Order: depth by f32 total order (the bit key below), then cluster id; within one cluster the
 // traversal's order (increasing t). That is FragmentStore's stable sort and the MPI merge's order.
@@ -17,7 +16,8 @@ struct CompositePush {
     pixel_count: u32,
     n_clusters: u32,
     capacity: u32,
-    pad0: u32,
+    // Always 0 (see the `over` below).
+    zero: u32,
 }
 
 struct PixelOut {
@@ -149,9 +149,13 @@ fn composite(
             // Only fragments that contribute are kept (FragmentStore's rule): some channel > 0
             // and none NaN.
             if contributes(f.rgba) {
-                // Front-to-back over, as shellmarch_composite::over.
+                // Front-to-back over, as shellmarch_composite::over: the product rounded to
+                // f32 before the add. XOR with a zero the compiler cannot see (a push constant)
+                // keeps it from contracting the multiply and add into one FMA, which the CPU
+                // does not do (NVIDIA contracted them: other bits than the MPI compositor's).
                 let t = 1.0 - acc.a;
-                acc = acc + t * f.rgba;
+                let prod = bitcast<vec4<f32>>(bitcast<vec4<u32>>(t * f.rgba) ^ vec4<u32>(cp.zero));
+                acc = acc + prod;
                 if depth_key(f.depth) < depth_key(depth) {
                     depth = f.depth;
                 }

@@ -104,8 +104,9 @@ pub struct CompositePush {
     pub n_clusters: u32,
     /// Segments the segment buffer holds.
     pub capacity: u32,
-    /// Padding.
-    pub pad: u32,
+    /// Always 0: the shader XORs the `over` products with it so that no compiler contracts the
+    /// multiply and add into an FMA (the CPU compositor rounds the product).
+    pub zero: u32,
 }
 const _: () = assert!(size_of::<CompositePush>() == 16);
 
@@ -160,6 +161,10 @@ pub struct FrameOutput {
     pub stages_ms: Vec<(String, f64)>,
     /// Host wall time of that submission, ms.
     pub submit_ms: f64,
+    /// Host time before it (staging writes and recording), ms.
+    pub record_ms: f64,
+    /// Host time after it (reading the pixels and totals back), ms.
+    pub readback_ms: f64,
     /// Frames redone with grown buffers before this one fitted.
     pub regrown: u32,
     /// Queue submissions this frame made: 1, or 2 when it was redone with grown buffers.
@@ -310,8 +315,9 @@ pub struct FrameInputs<'a> {
     pub width: u32,
     /// Image size.
     pub height: u32,
-    /// Unit directions, 3 f32 per pixel ([`crate::march::unit_dirs`]).
-    pub dirs: &'a [f32],
+    /// Writes the unit directions, 3 f32 per pixel ([`crate::march::fill_unit_dirs`]), into the
+    /// frame's staging buffer.
+    pub dirs: &'a (dyn Fn(&mut [f32]) + Sync),
     /// Marching parameters.
     pub march: &'a GpuMarchParams,
     /// Traversal bounds.
@@ -370,12 +376,6 @@ impl DeviceFrame {
             )));
         }
         let pixels = inp.width as u64 * inp.height as u64;
-        if inp.dirs.len() as u64 != 3 * pixels {
-            return Err(FrameError::Inputs(format!(
-                "{} direction components for {pixels} pixels",
-                inp.dirs.len()
-            )));
-        }
         let mut submissions = 0u64;
         let limit_segments = ctx.features().max_storage_buffer_range / 32;
         let mut regrown = 0;
@@ -426,13 +426,14 @@ impl DeviceFrame {
         b: &mut FrameBuffers,
         inp: &FrameInputs,
     ) -> Result<(FrameOutput, u64), FrameError> {
+        let t_record = std::time::Instant::now();
         let nc = inp.shells.len();
         let (w, h) = (inp.width, inp.height);
         let pixels = w * h;
         let cap = b.capacity as u32;
         // Host-side inputs of this frame, staged and copied in the frame's submission: the
         // directions always, the cluster ids and the transfer function when they changed.
-        b.dirs_host.write(inp.dirs);
+        b.dirs_host.write_with(3 * pixels as usize, inp.dirs);
         let ids_changed = b.ids_now.as_deref() != Some(inp.cluster_ids);
         if ids_changed {
             b.ids_staging.write(inp.cluster_ids);
@@ -603,7 +604,7 @@ impl DeviceFrame {
             pixel_count: pixels,
             n_clusters: nc as u32,
             capacity: cap,
-            pad: 0,
+            zero: 0,
         };
         rec.dispatch(
             &self.composite,
@@ -632,7 +633,9 @@ impl DeviceFrame {
         );
         rec.copy(&b.total, 0, &b.small_host, 36, 8);
         rec.mark("download");
+        let record_ms = t_record.elapsed().as_secs_f64() * 1e3;
         let times = rec.submit()?;
+        let t_read = std::time::Instant::now();
 
         let small: Vec<u32> = b.small_host.read(SMALL_WORDS as usize);
         let total = small[8] as u64;
@@ -659,9 +662,13 @@ impl DeviceFrame {
                 .map(|(k, v)| (k.clone(), v.unwrap_or(0.0)))
                 .collect(),
             submit_ms: times.wall_ms,
+            record_ms,
+            readback_ms: 0.0,
             regrown: 0,
             submissions: 0,
         };
+        let mut out = out;
+        out.readback_ms = t_read.elapsed().as_secs_f64() * 1e3;
         Ok((out, total))
     }
 }

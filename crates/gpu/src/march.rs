@@ -472,8 +472,14 @@ impl GpuCamera {
 /// pixel in row-major order: the one ray encoding of the GPU frame (traversal and marcher).
 /// Rows are made in parallel (rayon); the values do not depend on the thread count.
 pub fn unit_dirs(width: u32, height: u32, dir: impl Fn(u32, u32) -> [f64; 3] + Sync) -> Vec<f32> {
-    use rayon::prelude::*;
     let mut dirs = vec![0f32; 3 * width as usize * height as usize];
+    fill_unit_dirs(&mut dirs, width, dir);
+    dirs
+}
+
+/// [`unit_dirs`] written into `dirs` (3 · width · height values, e.g. a mapped staging buffer).
+pub fn fill_unit_dirs(dirs: &mut [f32], width: u32, dir: impl Fn(u32, u32) -> [f64; 3] + Sync) {
+    use rayon::prelude::*;
     dirs.par_chunks_mut(3 * width.max(1) as usize)
         .enumerate()
         .for_each(|(j, row)| {
@@ -483,7 +489,6 @@ pub fn unit_dirs(width: u32, height: u32, dir: impl Fn(u32, u32) -> [f64; 3] + S
                 px.copy_from_slice(&[(d[0] / l) as f32, (d[1] / l) as f32, (d[2] / l) as f32]);
             }
         });
-    dirs
 }
 
 /// The march shader's mode code and its `dt` / `alpha_exp` push constants for `prm`.

@@ -1113,7 +1113,7 @@ fn perturbed_f32_rays_through_edge_planes_are_not_lost() {
                 let k = [w % 3 - 1, (w / 3) % 3 - 1, w / 9 - 1];
                 let mut gcam = cam.gpu();
                 if v < 27 {
-                    for d in &mut gcam.dirs {
+                    for d in gcam.dirs.chunks_exact_mut(3) {
                         for c in 0..3 {
                             d[c] = ulp_step(d[c], k[c]);
                         }

@@ -6,7 +6,9 @@ use crate::frame::{FrameDiag, FrameStats};
 use crate::prepare::PreparedCluster;
 use shellmarch_composite::{Fragment, FragmentPolicy, FragmentStore, Image, PixelLists};
 use shellmarch_gpu::frame::{DeviceFrame, FrameBuffers, FrameInputs, MAX_FRAME_CLUSTERS};
-use shellmarch_gpu::march::{unit_dirs, GpuCamera, GpuCluster, GpuMarchParams, Marcher};
+use shellmarch_gpu::march::{
+    fill_unit_dirs, unit_dirs, GpuCamera, GpuCluster, GpuMarchParams, Marcher,
+};
 use shellmarch_gpu::traverse::{
     choose_for, GpuShell, Rays, Traversal, TraversalChoice, TraverseParams, Traverser,
     SEGMENT_EYE_INSIDE,
@@ -46,12 +48,14 @@ pub struct DeviceFrameReport {
     pub max_steps_per_segment: u32,
     /// Device bytes of the frame buffers.
     pub frame_buffer_bytes: u64,
-    /// Host time making the pixel directions, s.
-    pub host_dirs_s: f64,
     /// Host wall time of the frame's submission (staging writes, submit, fence), s.
     pub submit_s: f64,
     /// Host time turning the downloaded pixels into the image, s.
     pub host_image_s: f64,
+    /// Host time staging (the pixel directions made in place) and recording the frame, s.
+    pub record_s: f64,
+    /// Host time reading the pixels back from the staging buffer, s.
+    pub readback_s: f64,
 }
 
 /// Devices this process has opened, by what chose them: a process opens each device once and
@@ -252,8 +256,7 @@ impl GpuScene {
         let (w, h) = (cam.width, cam.height);
         let gprm = GpuMarchParams::new(prm).map_err(|e| e.to_string())?;
         let t0 = Instant::now();
-        let dirs = unit_dirs(w, h, |x, y| gen.dir(x, y));
-        let host_dirs_s = t0.elapsed().as_secs_f64();
+        let dirs = |out: &mut [f32]| fill_unit_dirs(out, w, |x, y| gen.dir(x, y));
         let ids: Vec<u32> = prepared.iter().map(|p| p.cluster.id).collect();
         // Rays are traced only where a cluster's box can be seen: 2 pixels of margin cover the
         // f32 rounding of rays and the BVH's padded boxes many times over.
@@ -325,8 +328,9 @@ impl GpuScene {
             regrown: out.regrown,
             max_steps_per_segment: t.max_steps_per_segment,
             frame_buffer_bytes,
-            host_dirs_s,
             submit_s: out.submit_ms / 1e3,
+            record_s: out.record_ms / 1e3,
+            readback_s: out.readback_ms / 1e3,
             host_image_s,
         };
         Ok((img, FrameDiag { steps }, stats, out.stages_ms, rep))

@@ -544,9 +544,9 @@ pub fn render_clusters(
                         dr.frame_buffer_bytes as f64 / 1048576.0
                     );
                 }
-                rr.stages_s
-                    .insert("frame_host_dirs_s".into(), dr.host_dirs_s);
                 rr.stages_s.insert("frame_submit_s".into(), dr.submit_s);
+                rr.stages_s.insert("frame_record_s".into(), dr.record_s);
+                rr.stages_s.insert("frame_readback_s".into(), dr.readback_s);
                 rr.stages_s
                     .insert("frame_host_image_s".into(), dr.host_image_s);
                 rr.stages_s.insert("frame_wall_s".into(), dr.frame_wall_s);

@@ -1596,6 +1596,19 @@ impl Buffer {
         m[..bytes.len()].copy_from_slice(bytes);
     }
 
+    /// Lets `f` write the first `n` elements of a host-visible buffer in place
+    /// ([`Context::staging_buffer`]), without an intermediate copy.
+    ///
+    /// # Panics
+    /// If the buffer is not host-visible, smaller than `n` elements, or its mapping is not
+    /// aligned for `T`.
+    pub fn write_with<T: bytemuck::Pod>(&mut self, n: usize, f: impl FnOnce(&mut [T])) {
+        let m = self
+            .mapped_mut()
+            .expect("Buffer::write_with needs a host-visible buffer (Context::staging_buffer)");
+        f(bytemuck::cast_slice_mut(&mut m[..n * size_of::<T>()]));
+    }
+
     /// Reads the first `n` elements of a host-visible buffer ([`Context::staging_buffer`]).
     ///
     /// # Panics
