@@ -429,8 +429,8 @@ fn psnr(
 
 #[test]
 fn convert_ugrid_to_pvtu_keeps_the_reference_counts() {
-    // ../shared/data/hybrid.lb8.ugrid, written by meshio: counts from expected.json.
-    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/hybrid.lb8.ugrid");
+    // tests/data/hybrid.lb8.ugrid, written by meshio: counts from tests/data/expected.json.
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/data/hybrid.lb8.ugrid");
     let dir = tempfile::tempdir().unwrap();
     ok(&["convert", data.to_str().unwrap(), "h.pvtu"], dir.path());
     let v: serde_json::Value =

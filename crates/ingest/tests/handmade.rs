@@ -373,18 +373,14 @@ fn bad_paths_and_extensions() {
 }
 
 fn shared(name: &str) -> PathBuf {
-    let here = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
-    if here.join("expected.json").exists() {
-        return here.join(name);
-    }
-    let s =
-        std::env::var("SHELLMARCH_SHARED").expect("shared data not found: set SHELLMARCH_SHARED");
-    let p = PathBuf::from(s);
-    if p.join("data/expected.json").exists() {
-        p.join("data").join(name)
-    } else {
-        p.join(name)
-    }
+    // The reader fixtures live in the repository (tests/data, provenance in its README).
+    let here = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/data");
+    assert!(
+        here.join("expected.json").exists(),
+        "test fixtures not found: {} has no expected.json",
+        here.display()
+    );
+    here.join(name)
 }
 
 #[test]

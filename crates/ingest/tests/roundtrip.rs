@@ -5,18 +5,14 @@ use shellmarch_mesh::{Association, Cluster, Field, GlobalIdSource, Mesh};
 use std::path::PathBuf;
 
 fn data_dir() -> PathBuf {
-    let here = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
-    if here.join("expected.json").exists() {
-        return here;
-    }
-    let s =
-        std::env::var("SHELLMARCH_SHARED").expect("shared data not found: set SHELLMARCH_SHARED");
-    let p = PathBuf::from(s);
-    if p.join("data/expected.json").exists() {
-        p.join("data")
-    } else {
-        p
-    }
+    // The reader fixtures live in the repository (tests/data, provenance in its README).
+    let here = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/data");
+    assert!(
+        here.join("expected.json").exists(),
+        "test fixtures not found: {} has no expected.json",
+        here.display()
+    );
+    here
 }
 
 /// Exact equality including float bit patterns (PartialEq would equate -0.0 and 0.0).

@@ -10,23 +10,14 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 
 fn data_dir() -> PathBuf {
-    let here = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
-    if here.join("expected.json").exists() {
-        return here;
-    }
-    if let Ok(s) = std::env::var("SHELLMARCH_SHARED") {
-        let p = PathBuf::from(&s);
-        for c in [p.join("data"), p.clone()] {
-            if c.join("expected.json").exists() {
-                return c;
-            }
-        }
-        panic!("SHELLMARCH_SHARED={s} has no expected.json (neither in it nor in data/)");
-    }
-    panic!(
-        "shared reference data not found: expected {} (or set SHELLMARCH_SHARED to the shared data directory)",
+    // The reader fixtures live in the repository (tests/data, provenance in its README).
+    let here = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/data");
+    assert!(
+        here.join("expected.json").exists(),
+        "test fixtures not found: {} has no expected.json",
         here.display()
     );
+    here
 }
 
 fn expected() -> serde_json::Map<String, Value> {

@@ -15,18 +15,14 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 fn data_dir() -> PathBuf {
-    let here = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
-    if here.join("expected.json").exists() {
-        return here;
-    }
-    let s =
-        std::env::var("SHELLMARCH_SHARED").expect("shared data not found: set SHELLMARCH_SHARED");
-    let p = PathBuf::from(s);
-    if p.join("data/expected.json").exists() {
-        p.join("data")
-    } else {
-        p
-    }
+    // The reader fixtures live in the repository (tests/data, provenance in its README).
+    let here = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/data");
+    assert!(
+        here.join("expected.json").exists(),
+        "test fixtures not found: {} has no expected.json",
+        here.display()
+    );
+    here
 }
 
 fn expected(name: &str) -> Value {
