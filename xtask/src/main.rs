@@ -9,7 +9,10 @@
 //! - `scaling [--bin B] [--elements N] [--ranks 1,2,4,8] [--size 1024] [--backend auto] [--weak] [--out DIR]`:
 //!   strong (or weak) scaling under mpirun, see `scaling.rs`.
 //! - `test`: the README's test command.
+//! - `gpu-tests [--no-run] [--debug] [--out DIR]`: builds the GPU test binaries to carry to a GPU
+//!   machine with no Rust toolchain, with `.ci/gpu-tests.sh` to run them (see `gpu_tests.rs`).
 
+mod gpu_tests;
 mod scaling;
 
 use anyhow::{bail, Result};
@@ -44,7 +47,8 @@ fn main() -> Result<()> {
             cargo(&a)
         }
         (Some("scaling"), _) => scaling::run(&scaling::parse(&args[1..])?),
+        (Some("gpu-tests"), _) => gpu_tests::run(&args[1..]),
         (Some("test"), _) => cargo(&["test", "--workspace", "--features", "shellmarch/mpi"]),
-        _ => bail!("usage: cargo xtask bench <speed-error|generate|topology|composite|traversal|read> [args] | cargo xtask scaling [..] | cargo xtask test"),
+        _ => bail!("usage: cargo xtask bench <speed-error|generate|topology|composite|traversal|read> [args] | cargo xtask scaling [..] | cargo xtask gpu-tests [--no-run] [--debug] [--out DIR] | cargo xtask test"),
     }
 }

@@ -24,39 +24,32 @@ use shellmarch_march::{
 use shellmarch_mesh::{Association, Cluster, ElemType, GpuFrame, Mesh};
 use shellmarch_shell_bvh::ShellBvh;
 use shellmarch_topology::Topology;
-use shellmarch_vk::{Context, DeviceRequest, GpuSegment};
+use shellmarch_vk::{Context, GpuSegment};
 
 // ---------------------------------------------------------------------------------------------
 // Device and skips
 
-fn require_gpu() -> bool {
-    std::env::var("SHELLMARCH_REQUIRE_GPU").is_ok_and(|v| v == "1")
-}
-
-fn shared() -> &'static Result<(Context, Marcher), String> {
-    static CTX: OnceLock<Result<(Context, Marcher), String>> = OnceLock::new();
+/// The shared device (shellmarch-testkit) and the march pipeline built once on it.
+fn shared() -> &'static Result<(&'static Context, Marcher), String> {
+    static CTX: OnceLock<Result<(&'static Context, Marcher), String>> = OnceLock::new();
     CTX.get_or_init(|| {
-        let ctx = Context::new(&DeviceRequest::ANY).map_err(|e| e.to_string())?;
+        let ctx = shellmarch_testkit::context().map_err(str::to_string)?;
         log(format!(
             "device: {} (software: {})",
             ctx.features().device_name,
             ctx.features().is_software
         ));
-        let m = Marcher::new(&ctx).map_err(|e| format!("march pipeline: {e}"))?;
+        // The device exists: a pipeline that does not build is a failure, not a skip.
+        let m = Marcher::new(ctx).unwrap_or_else(|e| panic!("march pipeline: {e}"));
         Ok((ctx, m))
     })
 }
 
-fn gpu(test: &str) -> Option<&'static (Context, Marcher)> {
+fn gpu(test: &str) -> Option<(&'static Context, &'static Marcher)> {
     match shared() {
-        Ok(c) => Some(c),
+        Ok((c, m)) => Some((c, m)),
         Err(e) => {
-            let msg = format!("SKIP {test}: no Vulkan device: {e}");
-            if require_gpu() {
-                panic!("{msg}, and SHELLMARCH_REQUIRE_GPU=1");
-            }
-            use std::io::Write as _;
-            let _ = writeln!(std::io::stderr(), "{msg}");
+            shellmarch_testkit::skip_no_device(test, e);
             None
         }
     }

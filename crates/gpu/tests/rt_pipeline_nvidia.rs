@@ -17,7 +17,8 @@
 //! if any search gave up, or if a lost segment is not counted by the diagnostics.
 //!
 //! `SHELLMARCH_RT_DIAG_BIG=elements,clusters,width` adds a larger interleaved lander (square
-//! image) for real GPUs. GPU absent: prints SKIP (a failure with `SHELLMARCH_REQUIRE_GPU=1`).
+//! image) for real GPUs. GPU absent: prints SKIP (a failure with `SHELLMARCH_REQUIRE_GPU=1`);
+//! without the RT pipeline, SKIP.
 //!
 //! On the H100: build here with `cargo test --release -p shellmarch-gpu --test
 //! rt_pipeline_nvidia --no-run` (prints the binary's path), copy it, run it with
@@ -34,7 +35,7 @@ use shellmarch_mesh::{Cluster, GpuFrame, Mesh};
 use shellmarch_render::camera::Camera;
 use shellmarch_shell_bvh::ShellBvh;
 use shellmarch_topology::Topology;
-use shellmarch_vk::{Context, DeviceRequest, GpuSegment};
+use shellmarch_vk::{Context, GpuSegment};
 
 const SEGMENT_EYE_INSIDE: u32 = shellmarch_gpu::traverse::SEGMENT_EYE_INSIDE;
 
@@ -445,23 +446,12 @@ fn case(ctx: &Context, name: &str, mesh: Mesh, cam: &Camera, uncull: bool) -> Fo
 
 #[test]
 fn rt_pipeline_segments_equal_cpu_where_the_walk_does() {
-    let require = std::env::var("SHELLMARCH_REQUIRE_GPU").is_ok_and(|v| v == "1");
-    let ctx = match Context::new(&DeviceRequest::ANY) {
-        Ok(c) => c,
-        Err(e) => {
-            assert!(
-                !require,
-                "no Vulkan device ({e}) and SHELLMARCH_REQUIRE_GPU=1"
-            );
-            note(&format!("SKIP rt_pipeline_nvidia: no Vulkan device: {e}"));
-            return;
-        }
-    };
-    if let Some(why) = Traverser::unavailable(&ctx, Traversal::RtPipeline) {
-        assert!(!require, "{why}, and SHELLMARCH_REQUIRE_GPU=1");
-        note(&format!("SKIP rt_pipeline_nvidia: {why}"));
+    let Some(ctx) = shellmarch_testkit::gpu(
+        "rt_pipeline_segments_equal_cpu_where_the_walk_does",
+        &[shellmarch_testkit::Feature::RtPipeline],
+    ) else {
         return;
-    }
+    };
     let m = mesh(3000, 4);
     let out = outside_cam(&m, 40, 32);
     let mut cases = vec![
@@ -507,12 +497,9 @@ fn rt_pipeline_segments_equal_cpu_where_the_walk_does() {
 /// elsewhere compute_bvh, with the reason in the log line, unless asked for by name.
 #[test]
 fn choose_prefers_rt_pipeline_only_where_it_is_proven() {
-    let Ok(ctx) = Context::new(&DeviceRequest::ANY) else {
-        assert!(
-            !std::env::var("SHELLMARCH_REQUIRE_GPU").is_ok_and(|v| v == "1"),
-            "no Vulkan device and SHELLMARCH_REQUIRE_GPU=1"
-        );
-        note("SKIP choose_prefers_rt_pipeline_only_where_it_is_proven: no Vulkan device");
+    let Some(ctx) =
+        shellmarch_testkit::gpu("choose_prefers_rt_pipeline_only_where_it_is_proven", &[])
+    else {
         return;
     };
     use shellmarch_gpu::traverse::{choose, rt_pipeline_proven_on};

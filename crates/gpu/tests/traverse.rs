@@ -5,56 +5,30 @@
 //! device exists, unless `SHELLMARCH_REQUIRE_GPU=1`. The flat-layout test needs no GPU.
 
 use std::collections::BTreeMap;
-use std::sync::OnceLock;
 
 use shellmarch_generate::{hard_case, lander, LanderParams, Partition};
 use shellmarch_gpu::traverse::{
-    choose, unavailable_on, GpuShell, Rays, Traversal, TraverseParams, Traverser,
-    SEGMENT_EYE_INSIDE,
+    choose, rt_pipeline_proven_on, unavailable_on, GpuShell, Rays, Traversal, TraverseParams,
+    Traverser, SEGMENT_EYE_INSIDE,
 };
 use shellmarch_march::{crossing, Crossing, RayFrame};
 use shellmarch_mesh::{Cluster, GpuFrame, Mesh};
 use shellmarch_render::camera::Camera;
 use shellmarch_shell_bvh::ShellBvh;
+use shellmarch_testkit::{assert_no_validation_errors, note, skip_lacking, Feature};
 use shellmarch_topology::Topology;
-use shellmarch_vk::{Context, DeviceRequest, GpuSegment};
-
-fn require_gpu() -> bool {
-    std::env::var("SHELLMARCH_REQUIRE_GPU").is_ok_and(|v| v == "1")
-}
-
-fn skip(test: &str, reason: &str, adapter: &str) {
-    let msg = format!("SKIP {test}: {reason} (adapter: {adapter})");
-    if require_gpu() {
-        panic!("{msg}, and SHELLMARCH_REQUIRE_GPU=1");
-    }
-    use std::io::Write as _;
-    let _ = writeln!(std::io::stderr(), "{msg}");
-}
+use shellmarch_vk::{Context, GpuSegment};
 
 fn gpu(test: &str) -> Option<&'static Context> {
-    static CTX: OnceLock<Result<Context, String>> = OnceLock::new();
-    match CTX.get_or_init(|| Context::new(&DeviceRequest::ANY).map_err(|e| e.to_string())) {
-        Err(e) => {
-            skip(test, &format!("no Vulkan device: {e}"), "none");
-            None
-        }
-        Ok(ctx) => Some(ctx),
+    shellmarch_testkit::gpu(test, &[])
+}
+
+/// The feature a traversal needs, for its SKIP line.
+fn feature_of(t: Traversal) -> Feature {
+    match t {
+        Traversal::RayQuery => Feature::RayQuery,
+        _ => Feature::RtPipeline,
     }
-}
-
-/// With `SHELLMARCH_VALIDATION=1` (and the Khronos layer) the layer's errors are counted.
-fn assert_no_validation_errors() {
-    assert_eq!(
-        shellmarch_vk::validation_error_count(),
-        0,
-        "Vulkan validation errors"
-    );
-}
-
-fn note(msg: &str) {
-    use std::io::Write as _;
-    let _ = writeln!(std::io::stderr(), "{msg}");
 }
 
 /// One cluster prepared as the renderer does (topology, shell BVH over f64 positions) plus its
@@ -385,17 +359,18 @@ fn unit_cube_with(ctx: &Context, shells: &[GpuShell], tr: &Traverser) {
 }
 
 /// The traversals to test on this device: the compute walk always, the ray-tracing pipeline and
-/// ray queries where the device has them (lavapipe has both: a missing one is a visible skip, a
-/// failure with `SHELLMARCH_REQUIRE_GPU=1`).
+/// ray queries where the device has them (a missing one is a visible skip; CI, on lavapipe,
+/// which has both, makes it a failure with `SHELLMARCH_REQUIRE_FEATURES`).
 fn traversals(ctx: &Context, test: &str) -> Vec<Traversal> {
     let mut v = vec![Traversal::ComputeBvh];
     for t in [Traversal::RtPipeline, Traversal::RayQuery] {
         match Traverser::unavailable(ctx, t) {
             None => v.push(t),
-            Some(why) => skip(
+            Some(why) => skip_lacking(
                 &format!("{test} ({})", t.name()),
-                &why,
                 &ctx.features().device_name,
+                feature_of(t),
+                &why,
             ),
         }
     }
@@ -727,17 +702,11 @@ fn rt_vs_walk(
 
 #[test]
 fn rt_pipeline_equals_compute_walk() {
-    let Some(ctx) = gpu("rt_pipeline_equals_compute_walk") else {
+    let Some(ctx) =
+        shellmarch_testkit::gpu("rt_pipeline_equals_compute_walk", &[Feature::RtPipeline])
+    else {
         return;
     };
-    if !ctx.ray_tracing() {
-        skip(
-            "rt_pipeline_equals_compute_walk",
-            "the device has no ray-tracing pipeline",
-            &ctx.features().device_name,
-        );
-        return;
-    }
     let cube = Camera {
         eye: [0.5, 0.5, -2.0],
         target: [0.5, 0.5, 0.5],
@@ -794,7 +763,10 @@ fn traversal_choice_follows_the_probe() {
         return;
     };
     let mut f = ctx.features().clone();
-    // An H100: RT pipelines and acceleration structures, no ray queries.
+    // lavapipe without ray queries (RT pipelines and acceleration structures): the RT pipeline,
+    // which has passed the exactness checks there.
+    f.device_name = "llvmpipe (LLVM 15.0.6, 256 bits)".into();
+    f.driver_name = "llvmpipe".into();
     f.ray_query = false;
     f.ray_tracing_pipeline = true;
     f.acceleration_structure = true;
@@ -802,6 +774,17 @@ fn traversal_choice_follows_the_probe() {
     assert!(Traversal::RtPipeline.implemented());
     assert_eq!(c.traversal, Traversal::RtPipeline, "{}", c.reason);
     assert!(c.reason.contains("no ray_query"), "{}", c.reason);
+    // An H100 has the same features, but the RT pipeline is not proven on NVIDIA: the compute
+    // walk, unless the RT pipeline is asked for by name.
+    let mut nv = f.clone();
+    nv.device_name = "NVIDIA H100 80GB HBM3".into();
+    nv.driver_name = "NVIDIA".into();
+    let c = choose(&nv, None);
+    assert_eq!(c.traversal, Traversal::ComputeBvh, "{}", c.reason);
+    assert_eq!(
+        choose(&nv, Some("rt_pipeline")).traversal,
+        Traversal::RtPipeline
+    );
     // Nothing but compute.
     f.ray_tracing_pipeline = false;
     f.acceleration_structure = false;
@@ -848,7 +831,7 @@ fn traversal_choice_follows_the_probe() {
     let own = ctx.features();
     let want = if ctx.ray_query() {
         Traversal::RayQuery
-    } else if ctx.ray_tracing() {
+    } else if ctx.ray_tracing() && rt_pipeline_proven_on(own) {
         Traversal::RtPipeline
     } else {
         Traversal::ComputeBvh
@@ -871,10 +854,11 @@ fn traversal_choice_follows_the_probe() {
         );
     }
     if own.is_software && !ctx.ray_query() {
-        skip(
+        skip_lacking(
             "traversal_choice_follows_the_probe (ray_query on lavapipe)",
-            "lavapipe without VK_KHR_ray_query (Mesa < 25?)",
             &own.device_name,
+            Feature::RayQuery,
+            "lavapipe without VK_KHR_ray_query: Mesa < 25?",
         );
     }
     let forced = choose(own, Some("compute_bvh"));

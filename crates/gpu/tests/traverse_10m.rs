@@ -5,8 +5,8 @@
 //! vertex fans and otherwise taken at their plane t. Now every hit is confirmed by the compute
 //! walk's exact BVH walk, and the RT pipeline must give the compute walk's path length on every
 //! pixel. Only a few rays are traced (lavapipe is slow); generating the mesh takes ~1 GB and a
-//! few seconds in release. GPU tests print `SKIP` without a device unless
-//! `SHELLMARCH_REQUIRE_GPU=1`.
+//! few seconds in release. GPU tests print `SKIP` without a device (a failure
+//! with `SHELLMARCH_REQUIRE_GPU=1`) or without the RT pipeline.
 
 use shellmarch_generate::{lander, LanderParams, Partition};
 use shellmarch_gpu::traverse::{GpuShell, Rays, Traversal, TraverseParams, Traverser};
@@ -14,15 +14,7 @@ use shellmarch_gpu::traverse_rt::{run_with_diag, RT_MAX_SKIPS};
 use shellmarch_mesh::GpuFrame;
 use shellmarch_render::camera::Camera;
 use shellmarch_shell_bvh::ShellBvh;
-use shellmarch_vk::{Context, DeviceRequest};
-
-fn skip(test: &str, reason: &str) {
-    let msg = format!("SKIP {test}: {reason}");
-    if std::env::var("SHELLMARCH_REQUIRE_GPU").is_ok_and(|v| v == "1") {
-        panic!("{msg}, and SHELLMARCH_REQUIRE_GPU=1");
-    }
-    eprintln!("{msg}");
-}
+use shellmarch_testkit::Feature;
 
 /// (pixel, what the RT pipeline did there before the fix, measured on lavapipe).
 const PIXELS: [(u32, &str); 6] = [
@@ -37,13 +29,9 @@ const PIXELS: [(u32, &str); 6] = [
 #[test]
 fn rt_pipeline_equals_compute_walk_on_the_10m_lander() {
     let test = "rt_pipeline_equals_compute_walk_on_the_10m_lander";
-    let ctx = match Context::new(&DeviceRequest::ANY) {
-        Ok(c) => c,
-        Err(e) => return skip(test, &format!("no Vulkan device: {e}")),
+    let Some(ctx) = shellmarch_testkit::gpu(test, &[Feature::RtPipeline]) else {
+        return;
     };
-    if let Some(why) = Traverser::unavailable(&ctx, Traversal::RtPipeline) {
-        return skip(test, &why);
-    }
     let mesh = lander(&LanderParams {
         elements: 10_000_000,
         clusters: 32,

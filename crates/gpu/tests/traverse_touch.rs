@@ -4,40 +4,16 @@
 //! the face, so before the fix the entry behind the exit was taken by the *previous* segment's
 //! backward search (shortening it to a sliver) and the next exit had no entry (a hole: the
 //! segment dropped) — whole segments lost. `shellmarch_gpu::walk_emu` reproduces it on the CPU
-//! (no GPU needed); the GPU tests print `SKIP` without a device unless `SHELLMARCH_REQUIRE_GPU=1`.
-
-use std::sync::OnceLock;
+//! (no GPU needed); the GPU tests print `SKIP` without a device (a failure with `SHELLMARCH_REQUIRE_GPU=1`) or
+//! without the traversal's feature.
 
 use shellmarch_gpu::traverse::{GpuShell, Rays, Traversal, TraverseParams, Traverser};
 use shellmarch_gpu::walk_emu::{Fma, Walker};
 use shellmarch_march::{crossing, Crossing, RayFrame};
 use shellmarch_mesh::{Association, Cluster, Field, GlobalIdSource, GpuFrame, Mesh};
 use shellmarch_shell_bvh::ShellBvh;
+use shellmarch_testkit::{expect, Feature};
 use shellmarch_topology::Topology;
-use shellmarch_vk::{Context, DeviceRequest};
-
-fn require_gpu() -> bool {
-    std::env::var("SHELLMARCH_REQUIRE_GPU").is_ok_and(|v| v == "1")
-}
-
-fn skip(test: &str, reason: &str) {
-    let msg = format!("SKIP {test}: {reason}");
-    if require_gpu() {
-        panic!("{msg}, and SHELLMARCH_REQUIRE_GPU=1");
-    }
-    eprintln!("{msg}");
-}
-
-fn gpu(test: &str) -> Option<&'static Context> {
-    static CTX: OnceLock<Result<Context, String>> = OnceLock::new();
-    match CTX.get_or_init(|| Context::new(&DeviceRequest::ANY).map_err(|e| e.to_string())) {
-        Err(e) => {
-            skip(test, &format!("no Vulkan device: {e}"));
-            None
-        }
-        Ok(ctx) => Some(ctx),
-    }
-}
 
 /// The unit cube as ONE cluster of hexes (2×4×4 cells per half) whose halves x < ½ and x > ½
 /// share positions but not vertices at x = ½: the shell has two coincident, opposite sheets
@@ -215,11 +191,20 @@ fn emulated_walk_keeps_both_halves_of_a_self_touching_cluster() {
 }
 
 fn gpu_case(test: &str, t: Traversal) {
-    let Some(ctx) = gpu(test) else { return };
-    if let Some(why) = Traverser::unavailable(ctx, t) {
-        skip(test, &why);
+    let needs: &[Feature] = match t {
+        Traversal::RtPipeline => &[Feature::RtPipeline],
+        Traversal::RayQuery => &[Feature::RayQuery],
+        Traversal::ComputeBvh => &[],
+    };
+    let Some(ctx) = shellmarch_testkit::gpu(test, needs) else {
         return;
-    }
+    };
+    // A known failure on a listed driver (tests/gpu-expected-failures.toml) is an XFAIL.
+    expect(test, t.name(), ctx.features(), || touch_case(ctx, t));
+    shellmarch_testkit::assert_no_validation_errors();
+}
+
+fn touch_case(ctx: &shellmarch_vk::Context, t: Traversal) {
     let p = prepare(&touching_cube());
     let shells = vec![GpuShell::upload(ctx, &p.bvh, &p.cluster, &p.topo, &p.frame).unwrap()];
     let rays = Rays::from_fn(EYE, W, H, dir);

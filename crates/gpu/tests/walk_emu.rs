@@ -13,29 +13,21 @@ use shellmarch_gpu::walk_emu::{Fma, Walker};
 use shellmarch_mesh::GpuFrame;
 use shellmarch_render::camera::Camera;
 use shellmarch_shell_bvh::ShellBvh;
-use shellmarch_vk::{Context, DeviceRequest};
-
-fn skip(test: &str, reason: &str) {
-    let msg = format!("SKIP {test}: {reason}");
-    if std::env::var("SHELLMARCH_REQUIRE_GPU").is_ok_and(|v| v == "1") {
-        panic!("{msg}, and SHELLMARCH_REQUIRE_GPU=1");
-    }
-    eprintln!("{msg}");
-}
 
 #[test]
 fn emulated_walk_equals_the_compute_walk_on_lavapipe() {
     let test = "emulated_walk_equals_the_compute_walk_on_lavapipe";
-    let ctx = match Context::new(&DeviceRequest::ANY) {
-        Ok(c) => c,
-        Err(e) => return skip(test, &format!("no Vulkan device: {e}")),
+    let Some(ctx) = shellmarch_testkit::gpu(test, &[]) else {
+        return;
     };
     let f = ctx.features();
     let name = format!("{} {}", f.device_name, f.driver_name).to_ascii_lowercase();
     if !(name.contains("llvmpipe") || name.contains("lavapipe")) {
-        return skip(
+        // Not a missing feature: the comparison is with lavapipe's own f32 arithmetic.
+        return shellmarch_testkit::skip_not_applicable(
             test,
-            &format!("{}: not lavapipe (FMA contraction differs)", f.device_name),
+            &f.device_name,
+            "not lavapipe (FMA contraction differs, so bitwise equality is not expected)",
         );
     }
     let mesh = lander(&LanderParams {

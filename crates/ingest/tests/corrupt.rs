@@ -278,9 +278,8 @@ fn every_number_of_the_xml_headers_made_huge() {
 #[test]
 fn corpus_replays() {
     let d = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/corpus");
-    let Ok(rd) = std::fs::read_dir(&d) else {
-        return;
-    };
+    let rd = std::fs::read_dir(&d)
+        .unwrap_or_else(|e| panic!("the fuzz corpus {} cannot be read: {e}", d.display()));
     let dir = tempfile::tempdir().unwrap();
     let mut n = 0;
     for e in rd {
@@ -294,4 +293,6 @@ fn corpus_replays() {
         n += 1;
     }
     eprintln!("replayed {n} corpus inputs");
+    // The corpus is committed (tests/corpus): an empty or lost one would test nothing.
+    assert!(n > 0, "no corpus inputs in {}", d.display());
 }

@@ -92,7 +92,14 @@ fn block<'a>(
 #[test]
 fn walk_block_gives_the_scalar_walks_bits() {
     if WalkBlock::new().is_none() {
-        eprintln!("no AVX-512 on this CPU: the SIMD walk is not used here");
+        let msg = "SKIP walk_block_gives_the_scalar_walks_bits: no AVX-512 (F and VL) on this \
+                   CPU or in this build (rustc < 1.89): the SIMD walk is not used here";
+        assert!(
+            std::env::var("SHELLMARCH_REQUIRE_AVX512").as_deref() != Ok("1"),
+            "{msg}, and SHELLMARCH_REQUIRE_AVX512=1"
+        );
+        // Past libtest's capture, so that the skip shows in CI logs.
+        let _ = std::io::Write::write_fmt(&mut std::io::stderr(), format_args!("{msg}\n"));
         return;
     }
     let cs = cases();

@@ -801,6 +801,18 @@ mod tests {
     /// for bit, on the lander (four types, several clusters) and on every hard case.
     #[test]
     fn simd_walk_renders_the_scalar_walks_fragments() {
+        if shellmarch_march::WalkBlock::new().is_none() {
+            // Both renders would take the scalar walk: nothing compared.
+            let msg = "SKIP simd_walk_renders_the_scalar_walks_fragments: no AVX-512 (F and VL) \
+                       on this CPU or in this build (rustc < 1.89)";
+            assert!(
+                std::env::var("SHELLMARCH_REQUIRE_AVX512").as_deref() != Ok("1"),
+                "{msg}, and SHELLMARCH_REQUIRE_AVX512=1"
+            );
+            // Past libtest's capture, so that the skip shows in CI logs.
+            let _ = std::io::Write::write_fmt(&mut std::io::stderr(), format_args!("{msg}\n"));
+            return;
+        }
         let mut meshes: Vec<(String, Mesh, &str)> = vec![(
             "lander".into(),
             lander(&LanderParams {

@@ -13,10 +13,7 @@ fn gpu_available(test: &str) -> bool {
     match shellmarch_render::gpu_frame::open_device(true) {
         Ok(_) => true,
         Err(e) => {
-            if std::env::var("SHELLMARCH_REQUIRE_GPU").as_deref() == Ok("1") {
-                panic!("{test}: no Vulkan device ({e}) and SHELLMARCH_REQUIRE_GPU=1");
-            }
-            eprintln!("SKIP {test}: no Vulkan device: {e}");
+            shellmarch_testkit::skip_no_device(test, &e);
             false
         }
     }

@@ -20,8 +20,9 @@
 //! can change sides of a boundary edge between the reference and the renderer. Rays closer than
 //! that may legitimately differ (a silhouette graze counted or not).
 //!
-//! GPU traversals print `SKIP ...` when the device lacks them (`SHELLMARCH_REQUIRE_GPU=1` makes
-//! that a failure).
+//! GPU traversals print `SKIP ...` when the device lacks them; no Vulkan device at all is a
+//! failure with `SHELLMARCH_REQUIRE_GPU=1`. Known wrong results on a named driver are listed in
+//! `tests/gpu-expected-failures.toml` (XFAIL).
 
 mod common;
 
@@ -33,6 +34,7 @@ use shellmarch_mesh::{ElemType, Mesh};
 use shellmarch_render::camera::Camera;
 use shellmarch_render::scene::Scene;
 use shellmarch_render::RenderError;
+use shellmarch_testkit::Feature;
 
 /// Minimum distance (× scene diameter) between a tested pixel's ray and every boundary edge.
 const EDGE_CLEARANCE: f64 = 1e-4;
@@ -205,13 +207,13 @@ fn ray_segment_distance(o: V3, d: V3, a: V3, b: V3) -> f64 {
     dot(w, w).sqrt()
 }
 
-fn require_gpu() -> bool {
-    std::env::var("SHELLMARCH_REQUIRE_GPU").is_ok_and(|v| v == "1")
+fn note(msg: &str) {
+    shellmarch_testkit::note(msg);
 }
 
-fn note(msg: &str) {
-    use std::io::Write as _;
-    let _ = writeln!(std::io::stderr(), "{msg}");
+/// The renderer's own device (one per process), for its name and driver.
+fn device() -> Result<shellmarch_vk::Context, String> {
+    shellmarch_render::gpu_frame::open_device(true)
 }
 
 fn scene(cam: &Camera, render: &str) -> Scene {
@@ -228,11 +230,25 @@ fn render(mesh: &Mesh, sc: &Scene, what: &str) -> Option<(Vec<f32>, u64)> {
     let (rep, ch) = match common::try_render(mesh, sc) {
         Ok(r) => r,
         Err(RenderError::Unsupported(m)) => {
-            let msg = format!("SKIP path_length_offset ({what}): {m}");
-            if require_gpu() {
-                panic!("{msg}, and SHELLMARCH_REQUIRE_GPU=1");
+            let test = format!("path_length_offset ({what})");
+            // No device at all (a failure under SHELLMARCH_REQUIRE_GPU=1), or a device without
+            // this traversal (a SKIP naming the feature).
+            match device() {
+                Err(e) => shellmarch_testkit::skip_no_device(&test, &format!("{e}; {m}")),
+                Ok(ctx) => {
+                    let feature = if what.ends_with("ray_query") {
+                        Feature::RayQuery
+                    } else {
+                        Feature::RtPipeline
+                    };
+                    shellmarch_testkit::skip_lacking(
+                        &test,
+                        &ctx.features().device_name,
+                        feature,
+                        &m,
+                    )
+                }
             }
-            note(&msg);
             return None;
         }
         Err(e) => panic!("{what}: {e}"),
@@ -301,7 +317,9 @@ fn reference(b: &Boundary, cam: &Camera, diameter: f64) -> (Vec<Option<f64>>, us
     (out, inside)
 }
 
-fn check(name: &str, mesh: &Mesh, cam: &Camera, min_inside: usize) -> usize {
+/// Checks every traversal of this machine on `mesh` from `cam`; `test` (the test function) and
+/// the traversal name the case in tests/gpu-expected-failures.toml. Returns how many ran.
+fn check(test: &str, name: &str, mesh: &Mesh, cam: &Camera, min_inside: usize) -> usize {
     let bd = mesh.bounds().unwrap();
     let diameter = (0..3)
         .map(|k| (bd[k + 3] - bd[k]).powi(2))
@@ -328,30 +346,42 @@ fn check(name: &str, mesh: &Mesh, cam: &Camera, min_inside: usize) -> usize {
             continue;
         };
         ran += 1;
-        let mut worst = 0f64;
-        let mut worst_ratio = 0f64;
-        for (p, w) in want.iter().enumerate() {
-            let Some(w) = *w else { continue };
-            let got = img[p] as f64;
-            let err = (got - w).abs();
-            let tol = 1e-6 * diameter + 1e-5 * w;
-            worst = worst.max(err);
-            worst_ratio = worst_ratio.max(err / tol);
-            assert!(
-                err <= tol,
-                "{what}: pixel {p} ({}, {}): path length {got} vs chord {w} (|Δ| {err:.3e} > \
-                 {tol:.3e}); lost segments {lost}",
-                p as u32 % cam.width,
-                p as u32 / cam.width
-            );
+        let run = || compare(&what, &want, &img, lost, cam, diameter);
+        match device() {
+            Ok(ctx) if trav != "cpu" => shellmarch_testkit::expect(test, trav, ctx.features(), run),
+            _ => run(),
         }
         note(&format!(
             "{what}: {tested} pixels tested ({hitting} crossing the mesh, {excluded} within \
-             {EDGE_CLEARANCE}·diameter of an edge), max |Δ| {worst:.3e} (diameter {diameter:.3}), \
-             max |Δ|/tol {worst_ratio:.3}, lost segments {lost}"
+             {EDGE_CLEARANCE}·diameter of an edge)"
         ));
     }
     ran
+}
+
+/// Every tested pixel of `img` against its reference chord `want`.
+fn compare(what: &str, want: &[Option<f64>], img: &[f32], lost: u64, cam: &Camera, diameter: f64) {
+    let mut worst = 0f64;
+    let mut worst_ratio = 0f64;
+    for (p, w) in want.iter().enumerate() {
+        let Some(w) = *w else { continue };
+        let got = img[p] as f64;
+        let err = (got - w).abs();
+        let tol = 1e-6 * diameter + 1e-5 * w;
+        worst = worst.max(err);
+        worst_ratio = worst_ratio.max(err / tol);
+        assert!(
+            err <= tol,
+            "{what}: pixel {p} ({}, {}): path length {got} vs chord {w} (|Δ| {err:.3e} > \
+             {tol:.3e}); lost segments {lost}",
+            p as u32 % cam.width,
+            p as u32 / cam.width
+        );
+    }
+    note(&format!(
+        "{what}: max |Δ| {worst:.3e} (diameter {diameter:.3}), max |Δ|/tol {worst_ratio:.3}, \
+         lost segments {lost}"
+    ));
 }
 
 fn mesh() -> Mesh {
@@ -399,7 +429,15 @@ fn inside_cam(m: &Mesh) -> Camera {
 fn path_length_equals_the_boundary_chord_at_the_origin() {
     let m = mesh();
     let cam = outside_cam(&m);
-    assert!(check("lander, origin", &m, &cam, 40 * 32 / 4) >= 1);
+    assert!(
+        check(
+            "path_length_equals_the_boundary_chord_at_the_origin",
+            "lander, origin",
+            &m,
+            &cam,
+            40 * 32 / 4
+        ) >= 1
+    );
 }
 
 #[test]
@@ -409,6 +447,7 @@ fn path_length_equals_the_boundary_chord_translated_by_1e5() {
     let off = 1e5;
     assert!(
         check(
+            "path_length_equals_the_boundary_chord_translated_by_1e5",
             "lander, +1e5",
             &translated(&m, off),
             &shift(&cam, off),
@@ -427,11 +466,20 @@ fn path_length_equals_the_boundary_chord_with_the_eye_inside() {
     let d = g.dir(cam.width / 2, cam.height / 2);
     let n = b.tris.iter().filter_map(|t| hit(g.eye, d, t)).count();
     assert!(n % 2 == 1, "the eye is not inside the mesh ({n} hits)");
-    assert!(check("lander, eye inside", &m, &cam, 32 * 24 * 9 / 10) >= 1);
+    assert!(
+        check(
+            "path_length_equals_the_boundary_chord_with_the_eye_inside",
+            "lander, eye inside",
+            &m,
+            &cam,
+            32 * 24 * 9 / 10
+        ) >= 1
+    );
     // And translated.
     let off = 1e5;
     assert!(
         check(
+            "path_length_equals_the_boundary_chord_with_the_eye_inside",
             "lander, eye inside, +1e5",
             &translated(&m, off),
             &shift(&cam, off),
