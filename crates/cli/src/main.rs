@@ -10,6 +10,8 @@ use shellmarch_composite::Comm;
 use shellmarch_mesh::ElemType;
 use std::path::{Path, PathBuf};
 
+mod test_hooks;
+
 #[derive(Parser)]
 #[command(
     name = "shellmarch",
@@ -178,10 +180,10 @@ fn make_comm() -> Box<dyn Comm> {
     #[cfg(feature = "mpi")]
     {
         if let Some(c) = shellmarch_composite::MpiComm::init() {
-            return Box::new(c);
+            return test_hooks::wrap(Box::new(c));
         }
     }
-    Box::new(shellmarch_composite::LocalComm)
+    test_hooks::wrap(Box::new(shellmarch_composite::LocalComm))
 }
 
 fn cmd_render(a: &RenderArgs, comm: &dyn Comm) -> Result<()> {
