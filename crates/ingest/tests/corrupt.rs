@@ -8,18 +8,14 @@ use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 fn data_dir() -> PathBuf {
-    let here = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
-    if here.join("expected.json").exists() {
-        return here;
-    }
-    let s =
-        std::env::var("SHELLMARCH_SHARED").expect("shared data not found: set SHELLMARCH_SHARED");
-    let p = PathBuf::from(s);
-    if p.join("data/expected.json").exists() {
-        p.join("data")
-    } else {
-        p
-    }
+    // The reader fixtures live in the repository (tests/data, provenance in its README).
+    let here = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/data");
+    assert!(
+        here.join("expected.json").exists(),
+        "test fixtures not found: {} has no expected.json",
+        here.display()
+    );
+    here
 }
 
 /// (extension, bytes) of every real VTU/VTK file, pieces included.
@@ -282,9 +278,8 @@ fn every_number_of_the_xml_headers_made_huge() {
 #[test]
 fn corpus_replays() {
     let d = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/corpus");
-    let Ok(rd) = std::fs::read_dir(&d) else {
-        return;
-    };
+    let rd = std::fs::read_dir(&d)
+        .unwrap_or_else(|e| panic!("the fuzz corpus {} cannot be read: {e}", d.display()));
     let dir = tempfile::tempdir().unwrap();
     let mut n = 0;
     for e in rd {
@@ -298,4 +293,6 @@ fn corpus_replays() {
         n += 1;
     }
     eprintln!("replayed {n} corpus inputs");
+    // The corpus is committed (tests/corpus): an empty or lost one would test nothing.
+    assert!(n > 0, "no corpus inputs in {}", d.display());
 }
