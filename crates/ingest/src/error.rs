@@ -14,10 +14,12 @@ pub enum IngestError {
     /// The file extension or the file's declared type is not one this crate reads.
     #[error("{}: unsupported format: {msg}", path.display())]
     UnsupportedFormat { path: PathBuf, msg: String },
-    /// Malformed XML (VTU/PVTU/PVD).
-    #[error("{}: XML error at byte {offset}: {msg}", path.display())]
+    /// Malformed XML (VTU/PVTU/PVD): bad syntax, unbalanced or unclosed elements, a missing
+    /// `</VTKFile>`, trailing garbage. `line` is 1-based.
+    #[error("{}: XML error at line {line} (byte {offset}): {msg}", path.display())]
     Xml {
         path: PathBuf,
+        line: u64,
         offset: u64,
         msg: String,
     },

@@ -40,6 +40,7 @@ pub mod ugrid;
 mod vtk;
 mod vtu;
 mod write;
+mod xmltree;
 
 pub use convert::{convert, merge_clusters, ConvertOptions, ConvertReport, OutputFormat};
 pub use error::IngestError;

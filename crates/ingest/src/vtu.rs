@@ -10,6 +10,7 @@ use crate::binary::{
     B64Stream, BlockHeader, DType, DecodeError, HeaderFmt,
 };
 use crate::select::{self, ArrayInfo};
+use crate::xmltree::Tree;
 use crate::{IngestError, ReadOptions};
 use quick_xml::events::{BytesStart, Event};
 use quick_xml::Reader;
@@ -54,17 +55,13 @@ pub(crate) struct VtuDesc {
     pub pieces: Vec<PieceDesc>,
     /// Start of the appended data (just after `_`) and whether it is base64.
     pub appended: Option<(usize, bool)>,
+    /// End of the appended data: where its `</AppendedData>` starts (0 without appended data).
+    pub appended_end: usize,
     /// Field data of the grid (outside pieces).
     pub fdata: Vec<ArrDesc>,
 }
 
-pub(crate) fn xml_err(path: &Path, offset: u64, e: impl std::fmt::Display) -> IngestError {
-    IngestError::Xml {
-        path: path.into(),
-        offset,
-        msg: e.to_string(),
-    }
-}
+pub(crate) use crate::xmltree::xml_error as xml_err;
 
 /// Attributes of a tag as (name, value) strings.
 pub(crate) fn attrs(
@@ -74,7 +71,11 @@ pub(crate) fn attrs(
 ) -> Result<Vec<(String, String)>, IngestError> {
     let mut v = Vec::new();
     for a in e.attributes() {
-        let a = a.map_err(|er| xml_err(path, pos, er))?;
+        let a = a.map_err(|er| IngestError::Malformed {
+            path: path.into(),
+            offset: pos,
+            msg: format!("bad attribute: {er}"),
+        })?;
         let k = String::from_utf8_lossy(a.key.as_ref()).into_owned();
         let val = match a.unescape_value() {
             Ok(s) => s.into_owned(),
@@ -198,6 +199,7 @@ fn arr_desc(path: &Path, pos: usize, a: &[(String, String)]) -> Result<ArrDesc, 
 pub(crate) fn parse_vtu(path: &Path, data: &[u8]) -> Result<VtuDesc, IngestError> {
     let mut r = Reader::from_reader(data);
     r.config_mut().trim_text(false);
+    let mut tree = Tree::new(path, data);
     let mut stack: Vec<Vec<u8>> = Vec::new();
     let mut desc: Option<VtuDesc> = None;
     let mut grid_fdata: Vec<ArrDesc> = Vec::new();
@@ -206,13 +208,14 @@ pub(crate) fn parse_vtu(path: &Path, data: &[u8]) -> Result<VtuDesc, IngestError
         let before = r.buffer_position() as usize;
         let ev = r
             .read_event()
-            .map_err(|e| xml_err(path, r.error_position(), e))?;
+            .map_err(|e| xml_err(path, data, r.error_position(), e))?;
         let after = r.buffer_position() as usize;
         match ev {
             Event::Start(ref e) | Event::Empty(ref e) => {
                 let empty = matches!(ev, Event::Empty(_));
                 let name = e.local_name().as_ref().to_vec();
                 let parent = stack.last().map(|v| v.as_slice());
+                tree.start(&name, before, empty)?;
                 match name.as_slice() {
                     b"VTKFile" => {
                         let a = attrs(path, before as u64, e)?;
@@ -222,12 +225,13 @@ pub(crate) fn parse_vtu(path: &Path, data: &[u8]) -> Result<VtuDesc, IngestError
                             zlib,
                             pieces: Vec::new(),
                             appended: None,
+                            appended_end: 0,
                             fdata: Vec::new(),
                         });
                     }
                     b"Piece" if parent == Some(b"UnstructuredGrid") => {
                         let d = desc.as_mut().ok_or_else(|| {
-                            xml_err(path, before as u64, "<Piece> outside <VTKFile>")
+                            xml_err(path, data, before as u64, "<Piece> outside <VTKFile>")
                         })?;
                         let a = attrs(path, before as u64, e)?;
                         let npoints = num_attr(path, before, &a, "NumberOfPoints")?.unwrap_or(0);
@@ -269,9 +273,19 @@ pub(crate) fn parse_vtu(path: &Path, data: &[u8]) -> Result<VtuDesc, IngestError
                             }
                         };
                         let d = desc.as_mut().ok_or_else(|| {
-                            xml_err(path, before as u64, "<AppendedData> outside <VTKFile>")
+                            xml_err(
+                                path,
+                                data,
+                                before as u64,
+                                "<AppendedData> outside <VTKFile>",
+                            )
                         })?;
-                        if !empty {
+                        tree.check_appended_parent(before)?;
+                        if empty {
+                            // `<AppendedData/>`: no data; the rest is ordinary XML
+                            continue;
+                        }
+                        {
                             let mut k = after;
                             while k < data.len() && data[k].is_ascii_whitespace() {
                                 k += 1;
@@ -284,6 +298,7 @@ pub(crate) fn parse_vtu(path: &Path, data: &[u8]) -> Result<VtuDesc, IngestError
                                 });
                             }
                             d.appended = Some((k + 1, b64));
+                            d.appended_end = crate::xmltree::appended_end(path, data, k + 1)?;
                         }
                         break;
                     }
@@ -294,6 +309,7 @@ pub(crate) fn parse_vtu(path: &Path, data: &[u8]) -> Result<VtuDesc, IngestError
                 }
             }
             Event::End(_) => {
+                tree.end(before)?;
                 if let Some((_, depth, _)) = &cur {
                     if *depth == stack.len() {
                         let (ad, _, wh) = cur.take().unwrap_or_else(|| unreachable!());
@@ -304,21 +320,26 @@ pub(crate) fn parse_vtu(path: &Path, data: &[u8]) -> Result<VtuDesc, IngestError
                 }
                 stack.pop();
             }
-            Event::Text(_) => {
+            Event::Text(ref t) => {
+                tree.text(t, before)?;
                 if let Some((ad, depth, _)) = &mut cur {
                     if *depth == stack.len() {
                         ad.text.push((before, after));
                     }
                 }
             }
-            Event::CData(_) => {
+            Event::CData(ref t) => {
+                tree.text(t, before)?;
                 if let Some((ad, depth, _)) = &mut cur {
                     if *depth == stack.len() && after >= before + 12 {
                         ad.text.push((before + 9, after - 3));
                     }
                 }
             }
-            Event::Eof => break,
+            Event::Eof => {
+                tree.finish(data.len())?;
+                break;
+            }
             _ => {}
         }
     }
@@ -346,9 +367,11 @@ fn store(
     path: &Path,
     pos: usize,
 ) -> Result<(), IngestError> {
-    let d = desc
-        .as_mut()
-        .ok_or_else(|| xml_err(path, pos as u64, "<DataArray> outside <VTKFile>"))?;
+    let d = desc.as_mut().ok_or_else(|| IngestError::Malformed {
+        path: path.into(),
+        offset: pos as u64,
+        msg: "<DataArray> outside <VTKFile>".into(),
+    })?;
     let in_piece = stack.iter().any(|s| s == b"Piece");
     if !in_piece {
         if wh == 5 {
@@ -488,17 +511,21 @@ impl VtuDesc {
                         "format=\"appended\" but the file has no <AppendedData>".into(),
                     )
                 })?;
+                let end = self.appended_end.min(data.len());
                 let abs = usize::try_from(off)
                     .ok()
                     .and_then(|o| start.checked_add(o))
-                    .filter(|&x| x <= data.len())
+                    .filter(|&x| x <= end)
                     .ok_or_else(|| {
                         aerr(
-                            start,
-                            format!("appended offset {off} beyond the end of the file"),
+                            a.pos,
+                            format!(
+                                "appended offset {off} is past the end of the appended data ({} bytes, ending at byte {end})",
+                                end.saturating_sub(start)
+                            ),
                         )
                     })?;
-                let region = &data[abs..];
+                let region = &data[abs..end];
                 let b = if b64 {
                     let mut st = B64Stream::new(region);
                     self.stream_array(&mut st, expected_bytes)
@@ -911,6 +938,7 @@ pub(crate) struct PvtuDesc {
 
 pub(crate) fn parse_pvtu(path: &Path, data: &[u8]) -> Result<PvtuDesc, IngestError> {
     let mut r = Reader::from_reader(data);
+    let mut tree = Tree::new(path, data);
     let mut stack: Vec<Vec<u8>> = Vec::new();
     let mut seen_root = false;
     let mut out = PvtuDesc {
@@ -921,11 +949,12 @@ pub(crate) fn parse_pvtu(path: &Path, data: &[u8]) -> Result<PvtuDesc, IngestErr
         let before = r.buffer_position();
         let ev = r
             .read_event()
-            .map_err(|e| xml_err(path, r.error_position(), e))?;
+            .map_err(|e| xml_err(path, data, r.error_position(), e))?;
         match ev {
             Event::Start(ref e) | Event::Empty(ref e) => {
                 let name = e.local_name().as_ref().to_vec();
                 let parent = stack.last().map(|v| v.as_slice());
+                tree.start(&name, before as usize, matches!(ev, Event::Empty(_)))?;
                 match name.as_slice() {
                     b"VTKFile" => {
                         let a = attrs(path, before, e)?;
@@ -966,9 +995,15 @@ pub(crate) fn parse_pvtu(path: &Path, data: &[u8]) -> Result<PvtuDesc, IngestErr
                 }
             }
             Event::End(_) => {
+                tree.end(before as usize)?;
                 stack.pop();
             }
-            Event::Eof => break,
+            Event::Text(ref t) => tree.text(t, before as usize)?,
+            Event::CData(ref t) => tree.text(t, before as usize)?,
+            Event::Eof => {
+                tree.finish(data.len())?;
+                break;
+            }
             _ => {}
         }
     }
@@ -984,46 +1019,60 @@ pub(crate) fn parse_pvtu(path: &Path, data: &[u8]) -> Result<PvtuDesc, IngestErr
 /// `(timestep, part, file)` of each `<DataSet>` of a `.pvd`.
 pub(crate) fn parse_pvd(path: &Path, data: &[u8]) -> Result<Vec<(f64, u64, String)>, IngestError> {
     let mut r = Reader::from_reader(data);
+    let mut tree = Tree::new(path, data);
     let mut seen_root = false;
     let mut out = Vec::new();
     loop {
         let before = r.buffer_position();
         let ev = r
             .read_event()
-            .map_err(|e| xml_err(path, r.error_position(), e))?;
+            .map_err(|e| xml_err(path, data, r.error_position(), e))?;
         match ev {
-            Event::Start(ref e) | Event::Empty(ref e) => match e.local_name().as_ref() {
-                b"VTKFile" => {
-                    let a = attrs(path, before, e)?;
-                    if get(&a, "type") != Some("Collection") {
-                        return Err(IngestError::UnsupportedFormat {
-                            path: path.into(),
-                            msg: "a .pvd must be a VTKFile of type Collection".into(),
-                        });
+            Event::Start(ref e) | Event::Empty(ref e) => {
+                tree.start(
+                    e.local_name().as_ref(),
+                    before as usize,
+                    matches!(ev, Event::Empty(_)),
+                )?;
+                match e.local_name().as_ref() {
+                    b"VTKFile" => {
+                        let a = attrs(path, before, e)?;
+                        if get(&a, "type") != Some("Collection") {
+                            return Err(IngestError::UnsupportedFormat {
+                                path: path.into(),
+                                msg: "a .pvd must be a VTKFile of type Collection".into(),
+                            });
+                        }
+                        seen_root = true;
                     }
-                    seen_root = true;
+                    b"DataSet" => {
+                        let a = attrs(path, before, e)?;
+                        let mal = |msg: String| IngestError::Malformed {
+                            path: path.into(),
+                            offset: before,
+                            msg,
+                        };
+                        let file =
+                            get(&a, "file").ok_or_else(|| mal("<DataSet> without file".into()))?;
+                        let t = match get(&a, "timestep") {
+                            None => 0.0,
+                            Some(s) => s
+                                .parse::<f64>()
+                                .map_err(|_| mal(format!("timestep=\"{s}\"")))?,
+                        };
+                        let part = get(&a, "part").and_then(|s| s.parse().ok()).unwrap_or(0);
+                        out.push((t, part, file.to_string()));
+                    }
+                    _ => {}
                 }
-                b"DataSet" => {
-                    let a = attrs(path, before, e)?;
-                    let mal = |msg: String| IngestError::Malformed {
-                        path: path.into(),
-                        offset: before,
-                        msg,
-                    };
-                    let file =
-                        get(&a, "file").ok_or_else(|| mal("<DataSet> without file".into()))?;
-                    let t = match get(&a, "timestep") {
-                        None => 0.0,
-                        Some(s) => s
-                            .parse::<f64>()
-                            .map_err(|_| mal(format!("timestep=\"{s}\"")))?,
-                    };
-                    let part = get(&a, "part").and_then(|s| s.parse().ok()).unwrap_or(0);
-                    out.push((t, part, file.to_string()));
-                }
-                _ => {}
-            },
-            Event::Eof => break,
+            }
+            Event::End(_) => tree.end(before as usize)?,
+            Event::Text(ref t) => tree.text(t, before as usize)?,
+            Event::CData(ref t) => tree.text(t, before as usize)?,
+            Event::Eof => {
+                tree.finish(data.len())?;
+                break;
+            }
             _ => {}
         }
     }
