@@ -10,6 +10,8 @@ use shellmarch_composite::Comm;
 use shellmarch_mesh::ElemType;
 use std::path::{Path, PathBuf};
 
+mod topology_info;
+
 #[derive(Parser)]
 #[command(
     name = "shellmarch",
@@ -97,6 +99,10 @@ enum MeshCmd {
         /// Split a single file into clusters by this cell array.
         #[arg(long)]
         clusters_by: Option<String>,
+        /// Also build each cluster's connectivity and shell (in parallel) and report shell
+        /// faces and the bytes of the structures the render keeps, per cluster and summed.
+        #[arg(long)]
+        topology: bool,
     },
 }
 
@@ -157,8 +163,9 @@ fn main() {
                     path,
                     json,
                     clusters_by,
+                    topology,
                 },
-        } => cmd_info(&path, json, clusters_by),
+        } => cmd_info(&path, json, clusters_by, topology),
         Cmd::Generate(a) => cmd_generate(&a),
         Cmd::Demo(a) => cmd_demo(&a, comm.as_ref()),
         Cmd::Convert(a) => cmd_convert(&a),
@@ -260,7 +267,7 @@ fn summary(r: &shellmarch_render::Report) {
     eprintln!("  total {:.2}s", r.total_s);
 }
 
-fn cmd_info(path: &Path, as_json: bool, clusters_by: Option<String>) -> Result<()> {
+fn cmd_info(path: &Path, as_json: bool, clusters_by: Option<String>, topology: bool) -> Result<()> {
     let opts = shellmarch_ingest::ReadOptions {
         clusters_by,
         progress: !as_json,
@@ -294,7 +301,12 @@ fn cmd_info(path: &Path, as_json: bool, clusters_by: Option<String>) -> Result<(
         );
     }
     let b = mesh.bytes();
-    let out = json!({
+    let topo = if topology {
+        Some(topology_info::build(mesh).with_context(|| path.display().to_string())?)
+    } else {
+        None
+    };
+    let mut out = json!({
         "points": mesh.points(),
         "cells": cells,
         "clusters": mesh.clusters.len(),
@@ -316,6 +328,19 @@ fn cmd_info(path: &Path, as_json: bool, clusters_by: Option<String>) -> Result<(
         "global_ids": mesh.clusters.first().map(|c| json!(c.global_id_source)).unwrap_or(json!(null)),
         "bytes": {"positions": b.positions, "global_ids": b.global_ids, "elements": b.elements, "fields": b.fields, "total": b.total()},
     });
+    if let Some((t, wall)) = &topo {
+        let (total, detail) = topology_info::json(t, *wall);
+        for k in [
+            "elements_compact",
+            "elements_naive",
+            "connectivity",
+            "shell",
+        ] {
+            out["bytes"][k] = total["bytes"][k].clone();
+        }
+        out["topology"] = total;
+        out["clusters_detail"] = detail;
+    }
     if as_json {
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
@@ -352,6 +377,9 @@ fn cmd_info(path: &Path, as_json: bool, clusters_by: Option<String>) -> Result<(
             res.ghost_cells_dropped
         );
         println!("  bytes: {:.1} MiB", b.total() as f64 / 1048576.0);
+        if let Some((t, wall)) = &topo {
+            topology_info::print(t, *wall);
+        }
     }
     Ok(())
 }

@@ -110,11 +110,6 @@ impl<'a> Tree<'a> {
         Ok(())
     }
 
-    /// The names of the open elements, outermost first.
-    pub fn depth(&self) -> usize {
-        self.open.len()
-    }
-
     /// Everything opened is closed (at the end of the input, `end` = its length).
     pub fn finish(&self, end: usize) -> Result<(), IngestError> {
         if let Some((name, pos)) = self.open.last() {
