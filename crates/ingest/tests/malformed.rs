@@ -204,6 +204,34 @@ fn malformed_vtu_is_refused_with_file_and_place() {
     }
 }
 
+/// The same damage done to every real `.vtu` of the reader fixtures (VTK, meshio and
+/// ParaView-written files in `tests/data`; every encoding they hold).
+#[test]
+fn damaged_real_files_are_refused() {
+    let data = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/data");
+    let dir = tempfile::tempdir().unwrap();
+    let mut n = 0;
+    let mut names: Vec<PathBuf> = std::fs::read_dir(&data)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "vtu"))
+        .collect();
+    names.sort();
+    for p in names {
+        let src = std::fs::read(&p).unwrap();
+        if read(&p, &ReadOptions::default()).is_err() {
+            continue; // fixtures that are meant to be refused
+        }
+        let appended = src.windows(13).any(|w| w == b"<AppendedData");
+        let stem = p.file_stem().unwrap().to_string_lossy().into_owned();
+        for (case, bytes) in vtu_cases(&src, appended) {
+            assert_refused(dir.path(), &format!("{stem}-{case}.vtu"), &bytes);
+            n += 1;
+        }
+    }
+    assert!(n >= 40, "{n} damaged files");
+}
+
 #[test]
 fn the_reported_case_names_the_unclosed_piece_and_its_line() {
     let dir = tempfile::tempdir().unwrap();
