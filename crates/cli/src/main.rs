@@ -86,6 +86,10 @@ struct RenderArgs {
     /// Total orbit angle in degrees over the frames.
     #[arg(long, default_value_t = 0.0)]
     orbit: f64,
+    /// Load even when the memory estimate exceeds the memory available (the scene's
+    /// `mesh.memory_check = false`).
+    #[arg(long)]
+    no_memory_check: bool,
 }
 
 #[derive(Subcommand)]
@@ -192,7 +196,10 @@ fn make_comm() -> Box<dyn Comm> {
 }
 
 fn cmd_render(a: &RenderArgs, comm: &dyn Comm) -> Result<()> {
-    let scene = shellmarch_render::scene::Scene::load(&a.scene)?;
+    let mut scene = shellmarch_render::scene::Scene::load(&a.scene)?;
+    if a.no_memory_check {
+        scene.mesh.memory_check = false;
+    }
     if a.output.is_none() && a.png.is_none() && a.report.is_none() {
         bail!("nothing to write: give -o out.exr, --png out.png and/or --report report.json");
     }

@@ -493,8 +493,12 @@ impl BlockHeader {
 }
 
 /// Inflates the blocks of `data` (the compressed bytes following the header, possibly more)
-/// into `out`. Each block must inflate to exactly its announced size.
+/// into `out`. Each block must inflate to exactly its announced size. The blocks are
+/// independent zlib streams: they are inflated in parallel (rayon) into their places in `out`,
+/// which is sized once from the header after every block's announced size has been checked
+/// against what its compressed size can give.
 pub(crate) fn inflate_blocks(h: &BlockHeader, data: &[u8], out: &mut Vec<u8>) -> DResult<()> {
+    use rayon::prelude::*;
     let total = h.compressed_total()?;
     if total > data.len() as u64 {
         return Err(DecodeError::new(
@@ -505,7 +509,9 @@ pub(crate) fn inflate_blocks(h: &BlockHeader, data: &[u8], out: &mut Vec<u8>) ->
             ),
         ));
     }
-    let mut pos = 0usize;
+    // (compressed start, compressed size, uncompressed start, uncompressed size) per block
+    let mut blocks = Vec::with_capacity(h.csizes.len());
+    let (mut pos, mut upos) = (0usize, 0usize);
     for (k, &cs) in h.csizes.iter().enumerate() {
         let cs = cs as usize; // <= total <= data.len()
         let want = h.uncompressed_block(k);
@@ -519,19 +525,58 @@ pub(crate) fn inflate_blocks(h: &BlockHeader, data: &[u8], out: &mut Vec<u8>) ->
                 format!("zlib block {k}: {want} bytes cannot come from {cs} compressed bytes"),
             ));
         }
-        let block = &data[pos..pos + cs];
-        let before = out.len();
-        let mut dec = flate2::read::ZlibDecoder::new(block).take(want + 1);
-        dec.read_to_end(out)
-            .map_err(|e| DecodeError::new(pos, format!("zlib block {k}: {e}")))?;
-        let got = (out.len() - before) as u64;
-        if got != want {
-            return Err(DecodeError::new(
-                pos,
-                format!("zlib block {k} inflates to {got} bytes, header says {want}"),
-            ));
-        }
+        let want = want as usize; // bounded by cs * MAX_ZLIB_RATIO above
+        blocks.push((pos, cs, upos, want));
         pos += cs;
+        upos = upos
+            .checked_add(want)
+            .ok_or_else(|| DecodeError::new(pos, "zlib blocks: size overflow"))?;
+    }
+    let before = out.len();
+    out.try_reserve_exact(upos)
+        .map_err(|_| DecodeError::new(0, format!("zlib blocks: cannot allocate {upos} bytes")))?;
+    out.resize(before + upos, 0);
+    let dst = &mut out[before..];
+    // split `dst` into the blocks' own slices
+    let mut slices: Vec<(usize, &[u8], &mut [u8])> = Vec::with_capacity(blocks.len());
+    let mut rest = dst;
+    for (k, &(p, cs, _, want)) in blocks.iter().enumerate() {
+        let (mine, r) = rest.split_at_mut(want);
+        rest = r;
+        slices.push((k, &data[p..p + cs], mine));
+    }
+    let r: DResult<()> = slices
+        .into_par_iter()
+        .with_min_len(4)
+        .try_for_each(|(k, block, mine)| {
+            let at = blocks[k].0;
+            let mut dec = flate2::read::ZlibDecoder::new(block);
+            let mut got = 0;
+            while got < mine.len() {
+                match dec.read(&mut mine[got..]) {
+                    Ok(0) => break,
+                    Ok(n) => got += n,
+                    Err(e) => return Err(DecodeError::new(at, format!("zlib block {k}: {e}"))),
+                }
+            }
+            // exactly: nothing more may follow
+            let mut extra = [0u8; 1];
+            let more = got == mine.len() && matches!(dec.read(&mut extra), Ok(n) if n > 0);
+            if got != mine.len() || more {
+                let got = if more { "more than" } else { "fewer than" };
+                return Err(DecodeError::new(
+                    at,
+                    format!(
+                        "zlib block {k} inflates to {got} the {} bytes the header says",
+                        mine.len()
+                    ),
+                ));
+            }
+            Ok(())
+        });
+    if let Err(e) = r {
+        out.truncate(before);
+        return Err(e);
     }
     Ok(())
 }

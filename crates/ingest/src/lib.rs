@@ -33,8 +33,10 @@
 mod assemble;
 mod binary;
 pub mod convert;
+mod counts;
 mod error;
 pub mod fun3d;
+mod progress;
 mod select;
 pub mod ugrid;
 mod vtk;
@@ -43,6 +45,7 @@ mod write;
 mod xmltree;
 
 pub use convert::{convert, merge_clusters, ConvertOptions, ConvertReport, OutputFormat};
+pub use counts::{piece_counts, PieceCounts};
 pub use error::IngestError;
 pub use fun3d::{
     read_fun3d, read_fun3d_with, write_fun3d_dump, Fun3dReadOptions, Fun3dReport, Fun3dStep,
@@ -229,9 +232,19 @@ fn read_kind(path: &Path, opts: &ReadOptions, allow_pvd: bool) -> Result<ReadRes
     }
 }
 
-fn raw_single(path: &Path, opts: &ReadOptions) -> Result<(RawPiece, String), IngestError> {
+/// Reads and decodes one `.vtu`/`.vtk` file; `bar`: show a progress spinner for a large file
+/// (not inside a PVTU, whose bar counts pieces).
+fn raw_single(
+    path: &Path,
+    opts: &ReadOptions,
+    bar: bool,
+) -> Result<(RawPiece, String), IngestError> {
     let data = read_bytes(path)?;
-    let bar = progress_bar(opts, data.len() as u64, path);
+    let bar = if bar {
+        progress::file(opts, data.len() as u64, path)
+    } else {
+        None
+    };
     let r = match kind_of(path)? {
         Kind::Vtk => vtk::read_vtk_raw(path, &data, opts),
         _ => vtu::read_vtu_raw(path, &data, opts),
@@ -242,15 +255,13 @@ fn raw_single(path: &Path, opts: &ReadOptions) -> Result<(RawPiece, String), Ing
     r
 }
 
-fn progress_bar(opts: &ReadOptions, len: u64, path: &Path) -> Option<indicatif::ProgressBar> {
-    const LARGE: u64 = 64 << 20;
-    if !opts.progress || len < LARGE {
-        return None;
-    }
-    let b = indicatif::ProgressBar::new_spinner();
-    b.set_message(format!("reading {} ({} MiB)", path.display(), len >> 20));
-    b.enable_steady_tick(std::time::Duration::from_millis(200));
-    Some(b)
+/// A spinner for one large file (UGRID and other single-file readers).
+pub(crate) fn progress_bar(
+    opts: &ReadOptions,
+    len: u64,
+    path: &Path,
+) -> Option<indicatif::ProgressBar> {
+    progress::file(opts, len, path)
 }
 
 fn keep(opts: &ReadOptions, id: usize) -> bool {
@@ -265,7 +276,7 @@ fn read_single(path: &Path, opts: &ReadOptions) -> Result<ReadResult, IngestErro
         };
         return Ok(ReadResult::empty(label));
     }
-    let (raw, label) = raw_single(path, opts)?;
+    let (raw, label) = raw_single(path, opts, true)?;
     let mut a = assemble(path, raw, 0, opts.skip_unsupported)?;
     if opts.clusters_by.is_some() {
         a.clusters.retain(|c| keep(opts, c.id as usize));
@@ -285,14 +296,14 @@ fn relative(index: &Path, name: &str) -> PathBuf {
     }
 }
 
+/// Reads the selected pieces of a `.pvtu` in parallel (rayon, one piece per task; each task
+/// reads, decodes and assembles its file), then gathers the clusters in piece order.
 fn read_pvtu(path: &Path, opts: &ReadOptions) -> Result<ReadResult, IngestError> {
+    use rayon::prelude::*;
     let data = read_bytes(path)?;
     let d = vtu::parse_pvtu(path, &data)?;
     let n = d.sources.len();
-    let bar = (opts.progress && n > 1).then(|| indicatif::ProgressBar::new(n as u64));
-    let mut res = ReadResult::empty(String::new());
-    let mut inner = String::new();
-    let mut next_id: u32 = 0;
+    let mut todo: Vec<(usize, PathBuf)> = Vec::new();
     for (i, src) in d.sources.iter().enumerate() {
         let piece_path = relative(path, src);
         if kind_of(&piece_path)? != Kind::Vtu {
@@ -304,25 +315,41 @@ fn read_pvtu(path: &Path, opts: &ReadOptions) -> Result<ReadResult, IngestError>
         if opts.clusters_by.is_none() && !keep(opts, i) {
             continue;
         }
-        let (raw, label) = raw_single(&piece_path, opts)?;
+        todo.push((i, piece_path));
+    }
+    let bar = progress::pieces(opts, path, &todo);
+    let split = opts.clusters_by.is_some();
+    let done: Vec<Result<(Assembled, String), IngestError>> = todo
+        .par_iter()
+        .map(|(i, piece_path)| {
+            let (raw, label) = raw_single(piece_path, opts, false)?;
+            // with clusters_by, ids are renumbered in piece order below
+            let base = if split { 0 } else { *i as u32 };
+            let a = assemble(piece_path, raw, base, opts.skip_unsupported)?;
+            if let Some(b) = &bar {
+                b.inc(std::fs::metadata(piece_path).map_or(0, |m| m.len()));
+            }
+            Ok((a, label))
+        })
+        .collect();
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    let mut res = ReadResult::empty(String::new());
+    let mut inner = String::new();
+    let mut next_id: u32 = 0;
+    for r in done {
+        let (mut a, label) = r?;
         inner = label;
-        let base = if opts.clusters_by.is_some() {
-            next_id
-        } else {
-            i as u32
-        };
-        let mut a = assemble(&piece_path, raw, base, opts.skip_unsupported)?;
-        next_id = next_id.saturating_add(a.clusters.len() as u32);
-        if opts.clusters_by.is_some() {
+        if split {
+            let k = a.clusters.len() as u32;
+            for c in &mut a.clusters {
+                c.id = c.id.saturating_add(next_id);
+            }
+            next_id = next_id.saturating_add(k);
             a.clusters.retain(|c| keep(opts, c.id as usize));
         }
         res.absorb(a);
-        if let Some(b) = &bar {
-            b.inc(1);
-        }
-    }
-    if let Some(b) = bar {
-        b.finish_and_clear();
     }
     res.format = format!("pvtu ({n} pieces; {inner})");
     Ok(res)

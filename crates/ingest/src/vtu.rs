@@ -197,6 +197,17 @@ fn arr_desc(path: &Path, pos: usize, a: &[(String, String)]) -> Result<ArrDesc, 
 
 /// Scans the XML of a `.vtu` up to `<AppendedData>`.
 pub(crate) fn parse_vtu(path: &Path, data: &[u8]) -> Result<VtuDesc, IngestError> {
+    parse_vtu_with(path, data, true)
+}
+
+/// [`parse_vtu`] of the beginning of a file up to and including the `_` that starts its
+/// appended data (the tail is not there to check); `None` if that is not a valid head.
+pub(crate) fn parse_vtu_head(path: &Path, head: &[u8]) -> Option<VtuDesc> {
+    let d = parse_vtu_with(path, head, false).ok()?;
+    d.appended.is_some().then_some(d)
+}
+
+fn parse_vtu_with(path: &Path, data: &[u8], whole: bool) -> Result<VtuDesc, IngestError> {
     let mut r = Reader::from_reader(data);
     r.config_mut().trim_text(false);
     let mut tree = Tree::new(path, data);
@@ -298,7 +309,11 @@ pub(crate) fn parse_vtu(path: &Path, data: &[u8]) -> Result<VtuDesc, IngestError
                                 });
                             }
                             d.appended = Some((k + 1, b64));
-                            d.appended_end = crate::xmltree::appended_end(path, data, k + 1)?;
+                            d.appended_end = if whole {
+                                crate::xmltree::appended_end(path, data, k + 1)?
+                            } else {
+                                data.len()
+                            };
                         }
                         break;
                     }
@@ -402,9 +417,10 @@ fn store(
     Ok(())
 }
 
-/// Decoded array contents: raw bytes in file byte order, or ASCII text.
+/// Decoded array contents: raw bytes in file byte order (borrowed from the file where they
+/// are stored raw and uncompressed), or ASCII text.
 enum Content<'a> {
-    Bytes(Vec<u8>),
+    Bytes(Cow<'a, [u8]>),
     Text(Cow<'a, [u8]>),
 }
 
@@ -502,7 +518,7 @@ impl VtuDesc {
                 let b = self
                     .stream_array(&mut st, expected_bytes)
                     .map_err(|e| aerr(start + e.offset, e.msg))?;
-                Ok(Content::Bytes(b))
+                Ok(Content::Bytes(Cow::Owned(b)))
             }
             Fmt::Appended(off) => {
                 let (start, b64) = self.appended.ok_or_else(|| {
@@ -528,7 +544,7 @@ impl VtuDesc {
                 let region = &data[abs..end];
                 let b = if b64 {
                     let mut st = B64Stream::new(region);
-                    self.stream_array(&mut st, expected_bytes)
+                    self.stream_array(&mut st, expected_bytes).map(Cow::Owned)
                 } else {
                     self.raw_array(region, expected_bytes)
                 }
@@ -575,8 +591,8 @@ impl VtuDesc {
         }
     }
 
-    /// One array from raw appended bytes.
-    fn raw_array(&self, region: &[u8], expected: u64) -> Result<Vec<u8>, DecodeError> {
+    /// One array from raw appended bytes (borrowed when not compressed).
+    fn raw_array<'r>(&self, region: &'r [u8], expected: u64) -> Result<Cow<'r, [u8]>, DecodeError> {
         let f = self.header;
         let w = f.word;
         if self.zlib {
@@ -585,7 +601,7 @@ impl VtuDesc {
             let mut out = Vec::new();
             inflate_blocks(&h, &region[hs..], &mut out)
                 .map_err(|e| DecodeError::new(e.offset + hs, e.msg))?;
-            Ok(out)
+            Ok(Cow::Owned(out))
         } else {
             if region.len() < w {
                 return Err(DecodeError::new(0, "truncated size header"));
@@ -605,7 +621,7 @@ impl VtuDesc {
                         ),
                     )
                 })?;
-            Ok(region[w..end].to_vec())
+            Ok(Cow::Borrowed(&region[w..end]))
         }
     }
 
@@ -662,14 +678,15 @@ impl VtuDesc {
     /// Decodes `a` as exactly `count` values: binary content by `from_bytes`, text tokens by
     /// `parse` (a token it refuses is "not `what`"); too many or too few values are errors
     /// naming the array and the offset.
+    /// Large binary arrays are converted in parallel, [`PAR_BYTES`] at a time.
     #[allow(clippy::too_many_arguments)]
-    fn values<T>(
+    fn values<T: Send>(
         &self,
         path: &Path,
         data: &[u8],
         a: &ArrDesc,
         count: u64,
-        from_bytes: impl Fn(&[u8], DType, bool, &mut Vec<T>) -> Result<(), String>,
+        from_bytes: impl Fn(&[u8], DType, bool, &mut Vec<T>) -> Result<(), String> + Sync,
         parse: impl Fn(&[u8]) -> Option<T>,
         what: &str,
     ) -> Result<Vec<T>, IngestError> {
@@ -685,9 +702,29 @@ impl VtuDesc {
             .ok_or_else(|| aerr(a.pos, "size overflow".into()))?;
         match self.content(path, data, a, eb)? {
             Content::Bytes(b) => {
-                let mut v = Vec::new();
-                from_bytes(&b, dt, self.header.big, &mut v).map_err(|m| aerr(a.pos, m))?;
-                Ok(v)
+                let big = self.header.big;
+                let sequential = |b: &[u8]| {
+                    let mut v = Vec::with_capacity(b.len() / dt.size());
+                    from_bytes(b, dt, big, &mut v).map(|_| v)
+                };
+                if b.len() < 2 * PAR_BYTES {
+                    return sequential(&b).map_err(|m| aerr(a.pos, m));
+                }
+                use rayon::prelude::*;
+                let per = PAR_BYTES / dt.size() * dt.size();
+                let parts: Result<Vec<Vec<T>>, String> =
+                    b.par_chunks(per).map(|c| sequential(c)).collect();
+                match parts {
+                    Ok(parts) => {
+                        let mut v = Vec::with_capacity(b.len() / dt.size());
+                        for p in parts {
+                            v.extend(p);
+                        }
+                        Ok(v)
+                    }
+                    // the whole array again, for the message's element index
+                    Err(_) => sequential(&b).map_err(|m| aerr(a.pos, m)),
+                }
             }
             Content::Text(t) => {
                 let base = a.text.first().map_or(a.pos, |t| t.0);
@@ -750,7 +787,11 @@ impl PieceDesc {
 
 pub(crate) const CLUSTER_ID_ARRAY: &str = "ShellmarchClusterId";
 
-/// Decodes one `<Piece>` under the read plan.
+/// Binary arrays from twice this size on are converted in parallel, this many bytes a task.
+const PAR_BYTES: usize = 1 << 20;
+
+/// Decodes one `<Piece>` under the read plan: points, cells and the other arrays in parallel
+/// (rayon tasks; each array's conversion is parallel too, see [`VtuDesc::values`]).
 fn decode_piece(
     path: &Path,
     data: &[u8],
@@ -760,7 +801,6 @@ fn decode_piece(
 ) -> Result<RawPiece, IngestError> {
     let infos = p.infos();
     let plan = select::plan(path, &infos, opts)?;
-    let mut raw = RawPiece::default();
     let npts = p.npoints;
     if npts > u32::MAX as u64 {
         return Err(IngestError::TooLarge {
@@ -768,7 +808,41 @@ fn decode_piece(
             msg: format!("{npts} points in one piece (max 2^32-1)"),
         });
     }
-    // points
+    let (points, (cells, arrays)) = rayon::join(
+        || decode_points(path, data, d, p),
+        || {
+            rayon::join(
+                || decode_cells(path, data, d, p),
+                || decode_arrays(path, data, d, p, &infos, &plan),
+            )
+        },
+    );
+    let mut raw = arrays?;
+    raw.points = points?;
+    let (offsets, conn, types) = cells?;
+    raw.offsets = offsets;
+    raw.conn = conn;
+    raw.types = types;
+    // our own cluster id marker
+    if let Some(a) = p
+        .fdata
+        .iter()
+        .chain(&d.fdata)
+        .find(|a| a.name == CLUSTER_ID_ARRAY)
+    {
+        let v = d.u64s(path, data, a, 1)?;
+        raw.cluster_id = u32::try_from(v[0]).ok();
+    }
+    Ok(raw)
+}
+
+fn decode_points(
+    path: &Path,
+    data: &[u8],
+    d: &VtuDesc,
+    p: &PieceDesc,
+) -> Result<Vec<[f64; 3]>, IngestError> {
+    let npts = p.npoints;
     match &p.points {
         Some(a) => {
             if a.components != 3 {
@@ -780,86 +854,106 @@ fn decode_piece(
                 });
             }
             let v = d.f64s(path, data, a, npts.saturating_mul(3))?;
-            raw.points = v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+            Ok(v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
         }
-        None if npts == 0 => {}
-        None => {
-            return Err(IngestError::Malformed {
-                path: path.into(),
-                offset: 0,
-                msg: "piece without <Points>".into(),
-            })
-        }
+        None if npts == 0 => Ok(Vec::new()),
+        None => Err(IngestError::Malformed {
+            path: path.into(),
+            offset: 0,
+            msg: "piece without <Points>".into(),
+        }),
     }
-    // cells
-    let ncells = p.ncells;
+}
+
+type Cells = (Vec<usize>, Vec<u32>, Vec<u32>);
+
+fn decode_cells(
+    path: &Path,
+    data: &[u8],
+    d: &VtuDesc,
+    p: &PieceDesc,
+) -> Result<Cells, IngestError> {
+    let (npts, ncells) = (p.npoints, p.ncells);
     let find = |n: &str| p.cells.iter().find(|a| a.name == n);
-    match (find("connectivity"), find("offsets"), find("types")) {
-        (Some(ca), Some(oa), Some(ta)) => {
-            let offs = d.u64s(path, data, oa, ncells)?;
-            let mut prev = 0u64;
-            for (i, &o) in offs.iter().enumerate() {
-                if o < prev {
-                    return Err(IngestError::Cell {
-                        path: path.into(),
-                        cell: i,
-                        msg: format!("offsets decrease ({prev} then {o})"),
-                    });
-                }
-                prev = o;
-            }
-            let total = offs.last().copied().unwrap_or(0);
-            // connectivity length is the last offset (checked against the data when decoded)
-            let conn = d.u64s(path, data, ca, total)?;
-            raw.conn = Vec::new();
-            for (k, &v) in conn.iter().enumerate() {
-                if v >= npts {
-                    return Err(IngestError::Array {
-                        path: path.into(),
-                        array: "connectivity".into(),
-                        offset: ca.pos as u64,
-                        msg: format!("entry {k} = {v} is not below NumberOfPoints {npts}"),
-                    });
-                }
-                raw.conn.push(v as u32);
-            }
-            raw.offsets.push(0);
-            for (i, &o) in offs.iter().enumerate() {
-                let o = usize::try_from(o).map_err(|_| IngestError::Cell {
-                    path: path.into(),
-                    cell: i,
-                    msg: "offset overflow".into(),
-                })?;
-                raw.offsets.push(o);
-            }
-            let types = d.u64s(path, data, ta, ncells)?;
-            for (i, &t) in types.iter().enumerate() {
-                let t = u32::try_from(t).map_err(|_| IngestError::Cell {
-                    path: path.into(),
-                    cell: i,
-                    msg: format!("cell type {t}"),
-                })?;
-                raw.types.push(t);
-            }
+    let (Some(ca), Some(oa), Some(ta)) = (find("connectivity"), find("offsets"), find("types"))
+    else {
+        if ncells == 0 {
+            return Ok((vec![0], Vec::new(), Vec::new()));
         }
-        _ if ncells == 0 => raw.offsets.push(0),
-        _ => {
-            return Err(IngestError::Malformed {
+        return Err(IngestError::Malformed {
+            path: path.into(),
+            offset: 0,
+            msg: "<Cells> needs connectivity, offsets and types arrays".into(),
+        });
+    };
+    let (offs, types) = rayon::join(
+        || d.u64s(path, data, oa, ncells),
+        || d.u64s(path, data, ta, ncells),
+    );
+    let offs = offs?;
+    let mut prev = 0u64;
+    for (i, &o) in offs.iter().enumerate() {
+        if o < prev {
+            return Err(IngestError::Cell {
                 path: path.into(),
-                offset: 0,
-                msg: "<Cells> needs connectivity, offsets and types arrays".into(),
-            })
+                cell: i,
+                msg: format!("offsets decrease ({prev} then {o})"),
+            });
         }
+        prev = o;
     }
-    // arrays
+    let total = offs.last().copied().unwrap_or(0);
+    // connectivity length is the last offset (checked against the data when decoded)
+    let conn64 = d.u64s(path, data, ca, total)?;
+    if let Some((k, &v)) = conn64.iter().enumerate().find(|(_, &v)| v >= npts) {
+        return Err(IngestError::Array {
+            path: path.into(),
+            array: "connectivity".into(),
+            offset: ca.pos as u64,
+            msg: format!("entry {k} = {v} is not below NumberOfPoints {npts}"),
+        });
+    }
+    let conn: Vec<u32> = conn64.iter().map(|&v| v as u32).collect();
+    drop(conn64);
+    let mut offsets = Vec::with_capacity(offs.len() + 1);
+    offsets.push(0);
+    for (i, &o) in offs.iter().enumerate() {
+        offsets.push(usize::try_from(o).map_err(|_| IngestError::Cell {
+            path: path.into(),
+            cell: i,
+            msg: "offset overflow".into(),
+        })?);
+    }
+    let mut t32 = Vec::with_capacity(ncells as usize);
+    for (i, &t) in types?.iter().enumerate() {
+        t32.push(u32::try_from(t).map_err(|_| IngestError::Cell {
+            path: path.into(),
+            cell: i,
+            msg: format!("cell type {t}"),
+        })?);
+    }
+    Ok((offsets, conn, t32))
+}
+
+/// The point and cell arrays the plan needs (global ids, ghost flags, the split array and the
+/// requested fields), into a [`RawPiece`] without geometry.
+fn decode_arrays(
+    path: &Path,
+    data: &[u8],
+    d: &VtuDesc,
+    p: &PieceDesc,
+    infos: &[ArrayInfo],
+    plan: &select::Plan,
+) -> Result<RawPiece, IngestError> {
+    let mut raw = RawPiece::default();
     for (i, info) in infos.iter().enumerate() {
         if !plan.needed(i) {
             continue;
         }
         let a = p.arr(i);
         let n = match info.assoc {
-            Association::Point => npts,
-            Association::Cell => ncells,
+            Association::Point => p.npoints,
+            Association::Cell => p.ncells,
         };
         let count = n
             .checked_mul(a.components as u64)
@@ -890,16 +984,6 @@ fn decode_piece(
             raw.arrays
                 .extend(select::outputs(info, &plan.outputs[i], v));
         }
-    }
-    // our own cluster id marker
-    if let Some(a) = p
-        .fdata
-        .iter()
-        .chain(&d.fdata)
-        .find(|a| a.name == CLUSTER_ID_ARRAY)
-    {
-        let v = d.u64s(path, data, a, 1)?;
-        raw.cluster_id = u32::try_from(v[0]).ok();
     }
     Ok(raw)
 }

@@ -11,6 +11,7 @@
 pub mod camera;
 pub mod frame;
 pub mod gpu_frame;
+pub mod memory;
 pub mod output;
 pub mod prepare;
 pub mod presets;
@@ -153,24 +154,41 @@ pub fn assign_round_robin(n: usize, size: usize, rank: usize) -> Vec<usize> {
     (rank..n).step_by(size.max(1)).collect()
 }
 
-/// Bytes of input this rank will read: its pieces of a .pvtu (the `Source` files it lists), or
-/// its share of any other file.
-fn input_bytes(path: &std::path::Path, mine: &[usize], n_pieces: usize) -> u64 {
-    let size = |p: &std::path::Path| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0);
-    if path.extension().and_then(|e| e.to_str()) == Some("pvtu") {
-        if let Ok(text) = std::fs::read_to_string(path) {
-            let dir = path.parent().unwrap_or(std::path::Path::new("."));
-            let sources: Vec<&str> = text
-                .split("Source=\"")
-                .skip(1)
-                .filter_map(|r| r.split('"').next())
-                .collect();
-            if sources.len() == n_pieces {
-                return mine.iter().map(|&i| size(&dir.join(sources[i]))).sum();
-            }
-        }
+/// The memory estimate of this rank's pieces ([`memory::estimate`]) against the memory
+/// available: refused only when it cannot fit, naming the estimate's parts; logged either way.
+/// `mesh.memory_check = false` (or `--no-memory-check`) skips the refusal.
+fn check_memory(
+    scene: &Scene,
+    ropts: &shellmarch_ingest::ReadOptions,
+    rank: usize,
+) -> Result<(), RenderError> {
+    let path = &scene.mesh.path;
+    let pieces = shellmarch_ingest::piece_counts(path, ropts)?;
+    let pixels = scene
+        .camera
+        .as_ref()
+        .map_or(512 * 512, |c| c.width as u64 * c.height as u64);
+    let gpu = !matches!(choose_backend(scene)?, Plan::Cpu);
+    let est = memory::estimate(&pieces, rayon::current_num_threads(), pixels, gpu);
+    let avail = mem_available();
+    info!(
+        "rank {rank}: memory estimate {} at {} ({}){}",
+        memory::gib(est.bytes),
+        est.phase,
+        est.describe(),
+        avail.map_or(String::new(), |a| format!("; {} available", memory::gib(a)))
+    );
+    match avail {
+        Some(a) if est.bytes > a && scene.mesh.memory_check => Err(RenderError::Other(format!(
+            "rank {rank}: loading {} needs an estimated {} of host memory at its {} peak ({}), {} available; use more ranks, or set mesh.memory_check = false (--no-memory-check) if you know it fits",
+            path.display(),
+            memory::gib(est.bytes),
+            est.phase,
+            est.describe(),
+            memory::gib(a)
+        ))),
+        _ => Ok(()),
     }
-    size(path) * mine.len() as u64 / n_pieces.max(1) as u64
 }
 
 fn mem_available() -> Option<u64> {
@@ -237,20 +255,8 @@ pub fn render(
     };
     let n_pieces = shellmarch_ingest::count_pieces(path)?;
     let mine = assign_round_robin(n_pieces, size, rank);
-    // Memory estimate before loading: decoded meshes take at most ~12x their file bytes here
-    // (f64 positions, ids, elements, topology, BVH); stop early if that cannot fit.
-    let est = input_bytes(path, &mine, n_pieces).saturating_mul(12);
-    if let Some(avail) = mem_available() {
-        if est > avail {
-            return Err(RenderError::Other(format!(
-                "rank {rank}: loading {} needs an estimated {:.1} GiB of host memory, {:.1} GiB available; use more ranks",
-                path.display(),
-                est as f64 / 2f64.powi(30),
-                avail as f64 / 2f64.powi(30)
-            )));
-        }
-    }
     ropts.pieces = Some(mine.clone());
+    check_memory(scene, &ropts, rank)?;
     let mesh = if mine.is_empty() {
         shellmarch_mesh::Mesh::default()
     } else {

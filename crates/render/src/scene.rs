@@ -61,6 +61,14 @@ pub struct MeshSection {
     /// same either way; only memory locality (speed) changes.
     #[serde(default)]
     pub reorder: crate::prepare::Reorder,
+    /// Refuse to load when the memory estimate exceeds the memory available (default true);
+    /// `false` loads regardless.
+    #[serde(default = "default_true")]
+    pub memory_check: bool,
+}
+
+fn default_true() -> bool {
+    true
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Default)]
