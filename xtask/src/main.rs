@@ -1,19 +1,79 @@
-//! `cargo xtask <task>`: project automation.
+//! `cargo xtask <task>`: project automation. `cargo xtask --help` and `cargo xtask <task>
+//! --help` describe every task and option; an unknown task or option is an error naming it.
 //!
-//! - `bench speed-error [ELEMENTS SIZE]`: speed against error on the demo lander (CPU path).
-//! - `bench generate [SIZES...]`: lander generation time.
-//! - `bench topology`: connectivity, shell, compaction and total rates (tets, hexes, lander), bytes
-//!   per element, 16-bit connectivity estimates (env SIZES, REPS, MESHES, SORTS, SHRINK).
-//! - `bench composite`: deep compositing over virtual ranks.
-//! - `bench traversal [--elements N --size S ...]`: rays/s of every shell traversal.
-//! - `scaling [--bin B] [--elements N] [--ranks 1,2,4,8] [--size 1024] [--backend auto] [--weak] [--out DIR]`:
-//!   strong (or weak) scaling under mpirun, see `scaling.rs`.
+//! - `bench <name> [args]`: a benchmark (`cargo bench` of the crate that holds it); the args go
+//!   to the benchmark (each lists its own in `cargo xtask bench <name> --help`).
+//! - `scaling [...]`: strong (or weak) scaling under mpirun, see `scaling.rs`.
 //! - `test`: the README's test command.
 
 mod scaling;
 
 use anyhow::{bail, Result};
+use clap::{Parser, Subcommand};
 use std::process::Command;
+
+#[derive(Parser)]
+#[command(name = "cargo xtask", about = "shellmarch project automation")]
+struct Cli {
+    #[command(subcommand)]
+    task: Task,
+}
+
+/// Arguments handed to a benchmark unchanged.
+#[derive(clap::Args, Debug)]
+struct Pass {
+    /// Options of the benchmark (see above).
+    #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+    args: Vec<String>,
+}
+
+#[derive(Subcommand)]
+enum Bench {
+    /// Speed against error on the demo lander (CPU path). Args: [ELEMENTS SIZE].
+    SpeedError(Pass),
+    /// Lander generation time. Args: [SIZES...].
+    Generate(Pass),
+    /// Connectivity, shell, compaction and total rates (tets, hexes, lander), bytes per
+    /// element. Environment: SIZES, REPS, MESHES, SORTS, SHRINK.
+    Topology(Pass),
+    /// Deep compositing over virtual ranks.
+    Composite(Pass),
+    /// Rays/s of every shell traversal. Args: [--elements N --size S ...].
+    Traversal(Pass),
+    /// UGRID and Fun3D dump reading speed. Args: [--elements N].
+    Read(Pass),
+    /// Loading rate, one thread against all (interleaved), of PVTU appended raw / inline
+    /// base64 / zlib and UGRID, with topology and BVH rates. Args: [--elements N]
+    /// [--clusters K] [--reps R] [--dir D] [--only raw,base64,zlib,ugrid].
+    Load(Pass),
+}
+
+impl Bench {
+    fn target(&self) -> (&'static str, &'static str, &Pass) {
+        match self {
+            Bench::SpeedError(p) => ("shellmarch-render", "speed_error", p),
+            Bench::Generate(p) => ("shellmarch-generate", "lander", p),
+            Bench::Topology(p) => ("shellmarch-topology", "connectivity", p),
+            Bench::Composite(p) => ("shellmarch-composite", "composite", p),
+            Bench::Traversal(p) => ("shellmarch-gpu", "traversal", p),
+            Bench::Read(p) => ("shellmarch-ingest", "read", p),
+            Bench::Load(p) => ("shellmarch-ingest", "load", p),
+        }
+    }
+}
+
+#[derive(Subcommand)]
+enum Task {
+    /// Run a benchmark (release build).
+    Bench {
+        #[command(subcommand)]
+        bench: Bench,
+    },
+    /// Strong or weak scaling of `mpirun -np N shellmarch render`.
+    Scaling(scaling::Args),
+    /// The README's test command (`cargo test --workspace --features shellmarch/mpi`).
+    Test,
+}
 
 fn cargo(args: &[&str]) -> Result<()> {
     let status = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
@@ -26,25 +86,14 @@ fn cargo(args: &[&str]) -> Result<()> {
 }
 
 fn main() -> Result<()> {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let rest: Vec<&str> = args.iter().skip(2).map(|s| s.as_str()).collect();
-    match (args.first().map(|s| s.as_str()), args.get(1).map(|s| s.as_str())) {
-        (Some("bench"), Some(name)) => {
-            let (pkg, bench) = match name {
-                "speed-error" => ("shellmarch-render", "speed_error"),
-                "generate" => ("shellmarch-generate", "lander"),
-                "topology" => ("shellmarch-topology", "connectivity"),
-                "composite" => ("shellmarch-composite", "composite"),
-                "traversal" => ("shellmarch-gpu", "traversal"),
-                "read" => ("shellmarch-ingest", "read"),
-                other => bail!("unknown benchmark `{other}`: speed-error, generate, topology, composite, traversal, read"),
-            };
-            let mut a = vec!["bench", "-p", pkg, "--bench", bench, "--"];
-            a.extend(rest);
+    match Cli::parse().task {
+        Task::Bench { bench } => {
+            let (pkg, name, pass) = bench.target();
+            let mut a = vec!["bench", "-p", pkg, "--bench", name, "--"];
+            a.extend(pass.args.iter().map(|s| s.as_str()));
             cargo(&a)
         }
-        (Some("scaling"), _) => scaling::run(&scaling::parse(&args[1..])?),
-        (Some("test"), _) => cargo(&["test", "--workspace", "--features", "shellmarch/mpi"]),
-        _ => bail!("usage: cargo xtask bench <speed-error|generate|topology|composite|traversal|read> [args] | cargo xtask scaling [..] | cargo xtask test"),
+        Task::Scaling(a) => scaling::run(&a),
+        Task::Test => cargo(&["test", "--workspace", "--features", "shellmarch/mpi"]),
     }
 }

@@ -10,55 +10,33 @@ use anyhow::{bail, Context, Result};
 use std::path::PathBuf;
 use std::process::Command;
 
+/// Options of `cargo xtask scaling`.
+#[derive(clap::Args, Debug)]
 pub struct Args {
+    /// The `shellmarch` binary to run (prebuilt, e.g. on a GPU host without Rust).
+    #[arg(long, default_value = "target/release/shellmarch")]
     pub bin: PathBuf,
+    /// Elements of the generated lander.
+    #[arg(long, default_value_t = 1_000_000)]
     pub elements: usize,
+    /// Rank counts, comma separated.
+    #[arg(long, value_delimiter = ',', default_value = "1,2,4")]
     pub ranks: Vec<usize>,
+    /// Image width and height in pixels.
+    #[arg(long, default_value_t = 1024)]
     pub size: u32,
+    /// `render.backend` of the scenes (auto, cpu, vulkan).
+    #[arg(long, default_value = "auto")]
     pub backend: String,
+    /// Where the meshes, images and the table go.
+    #[arg(long, default_value = "target/scaling")]
     pub out: PathBuf,
+    /// Weak scaling: elements grow with the rank count.
+    #[arg(long)]
     pub weak: bool,
+    /// Frames per run (the first, warm-up frame is excluded).
+    #[arg(long, default_value_t = 2)]
     pub frames: usize,
-}
-
-pub fn parse(a: &[String]) -> Result<Args> {
-    let mut r = Args {
-        bin: PathBuf::from("target/release/shellmarch"),
-        elements: 1_000_000,
-        ranks: vec![1, 2, 4],
-        size: 1024,
-        backend: "auto".into(),
-        out: PathBuf::from("target/scaling"),
-        weak: false,
-        frames: 2,
-    };
-    let mut i = 0;
-    while i < a.len() {
-        let v = a.get(i + 1).cloned().unwrap_or_default();
-        match a[i].as_str() {
-            "--bin" => r.bin = v.into(),
-            "--elements" => r.elements = v.parse().context("--elements")?,
-            "--ranks" => {
-                r.ranks = v
-                    .split(',')
-                    .map(|x| x.parse())
-                    .collect::<Result<_, _>>()
-                    .context("--ranks")?
-            }
-            "--size" => r.size = v.parse().context("--size")?,
-            "--backend" => r.backend = v,
-            "--out" => r.out = v.into(),
-            "--frames" => r.frames = v.parse().context("--frames")?,
-            "--weak" => {
-                r.weak = true;
-                i += 1;
-                continue;
-            }
-            other => bail!("unknown option {other}"),
-        }
-        i += 2;
-    }
-    Ok(r)
 }
 
 fn sh(cmd: &mut Command) -> Result<String> {
