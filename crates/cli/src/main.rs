@@ -144,7 +144,27 @@ struct DemoArgs {
     output: PathBuf,
 }
 
+/// glibc's malloc raises its mmap threshold to the size of every large block freed, so the
+/// decode buffers freed by the loading threads stay in their arenas and the process keeps them
+/// (a 1 M-element render peaked at 131 MB instead of 87 MB). A fixed threshold of 1 MiB makes
+/// every large buffer its own mapping, returned to the system when freed.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn fixed_mmap_threshold() {
+    extern "C" {
+        fn mallopt(param: std::ffi::c_int, value: std::ffi::c_int) -> std::ffi::c_int;
+    }
+    const M_MMAP_THRESHOLD: std::ffi::c_int = -3;
+    // SAFETY: mallopt only changes allocator parameters; called before any other thread runs.
+    unsafe {
+        mallopt(M_MMAP_THRESHOLD, 1 << 20);
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn fixed_mmap_threshold() {}
+
 fn main() {
+    fixed_mmap_threshold();
     let cli = Cli::parse();
     let level = match cli.verbose {
         0 => "info",
@@ -408,7 +428,12 @@ fn generate_mesh(
             partition: part,
             seed,
         };
-        let bar = indicatif::ProgressBar::new(1000);
+        // a bar for generations that take more than about a second (drawn only on a terminal)
+        let bar = if elements >= 2_000_000 {
+            indicatif::ProgressBar::new(1000)
+        } else {
+            indicatif::ProgressBar::hidden()
+        };
         bar.set_style(
             indicatif::ProgressStyle::with_template("{msg:>12} [{bar:40}] {percent}% {elapsed}")
                 .unwrap(),

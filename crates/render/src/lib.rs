@@ -15,6 +15,7 @@ pub mod memory;
 pub mod output;
 pub mod prepare;
 pub mod presets;
+pub mod progress;
 pub mod scene;
 
 use camera::Camera;
@@ -249,6 +250,8 @@ pub fn render(
         component: Some(component.unwrap_or(shellmarch_mesh::Component::Magnitude)),
     }]);
     ropts.clusters_by = scene.mesh.clusters_by.clone();
+    // a bar on large inputs, drawn by rank 0 only (and only on a terminal)
+    ropts.progress = rank == 0;
     ropts.time_step = match scene.mesh.time_step {
         TimeStepKey::Index(k) => shellmarch_ingest::TimeStep::Index(k),
         _ => shellmarch_ingest::TimeStep::Last,
@@ -289,7 +292,9 @@ pub fn render_clusters(
     let mut prepared = Vec::with_capacity(clusters.len());
     let reorder = crate::prepare::Reorder::from_env_or(scene.mesh.reorder);
     let mut repaired = 0usize;
+    let bar = progress::prepare_bar(rank, &clusters);
     for mut c in clusters {
+        let n = c.elements.total() as u64;
         // Inverted elements would break the outward shell and the marcher's exit tests. Elements
         // whose volume is ≤ 0 only by round-off count as degenerate (not inverted) and are kept.
         let v = c.validate();
@@ -319,6 +324,12 @@ pub fn render_clusters(
                 }
             })?,
         );
+        if let Some(b) = &bar {
+            b.inc(n);
+        }
+    }
+    if let Some(b) = bar {
+        b.finish_and_clear();
     }
     if repaired > 0 {
         info!("rank {rank}: mesh.repair: reoriented {repaired} inverted elements");
