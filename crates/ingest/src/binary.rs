@@ -272,6 +272,9 @@ impl<'a> B64Stream<'a> {
         }
         let take = self.pending.len().min(n);
         out.extend(self.pending.drain(..take));
+        if self.pending.is_empty() {
+            self.plain_in_parallel(target - out.len(), out);
+        }
         while out.len() < target {
             match self.quantum()? {
                 None => {
@@ -292,6 +295,50 @@ impl<'a> B64Stream<'a> {
             }
         }
         Ok(())
+    }
+
+    /// Fast path for long runs: when the next `need / 3` quanta are plain symbols (no
+    /// whitespace, no padding), they are decoded in parallel chunks straight into `out` (sized
+    /// once: at most 3 bytes per 4 symbols present). Anything else (whitespace, padding inside,
+    /// an invalid symbol) leaves `out` and the position as they were for the quantum-by-quantum
+    /// path, which also produces the error messages.
+    fn plain_in_parallel(&mut self, need: usize, out: &mut Vec<u8>) {
+        use rayon::prelude::*;
+        const CHUNK_Q: usize = 1 << 16;
+        let full = need / 3;
+        if full < 4 * CHUNK_Q || self.src.len() - self.pos < 4 * full {
+            return;
+        }
+        let syms = &self.src[self.pos..self.pos + 4 * full];
+        let before = out.len();
+        out.resize(before + 3 * full, 0);
+        let ok = out[before..]
+            .par_chunks_mut(3 * CHUNK_Q)
+            .zip(syms.par_chunks(4 * CHUNK_Q))
+            .all(|(o, s)| {
+                for (q, b) in s.chunks_exact(4).zip(o.chunks_exact_mut(3)) {
+                    let v = [
+                        B64[q[0] as usize],
+                        B64[q[1] as usize],
+                        B64[q[2] as usize],
+                        B64[q[3] as usize],
+                    ];
+                    if v.iter().any(|&x| x >= 64) {
+                        return false;
+                    }
+                    let w = (v[0] as u32) << 18
+                        | (v[1] as u32) << 12
+                        | (v[2] as u32) << 6
+                        | v[3] as u32;
+                    b.copy_from_slice(&w.to_be_bytes()[1..]);
+                }
+                true
+            });
+        if ok {
+            self.pos += 4 * full;
+        } else {
+            out.truncate(before);
+        }
     }
 
     /// Decodes everything that is left.

@@ -3,6 +3,7 @@
 //! inflated in parallel, compared bit for bit against a one-thread pool. Also the header
 //! counts (`piece_counts`) against what is read.
 
+use base64::Engine;
 use shellmarch_generate::{lander, LanderParams, Partition};
 use shellmarch_ingest::{
     piece_counts, read, write_pvtu, write_vtu, ReadOptions, ReadResult, WriteOptions,
@@ -72,4 +73,91 @@ fn one_thread_and_several_read_the_same_bits() {
         vec![0, 2]
     );
     assert_eq!(piece_counts(&files[0], &sel).unwrap().len(), 2);
+}
+
+/// (The benchmark's converter, `benches/load.rs`.) Rewrites an appended-raw VTU written by
+/// this crate as inline base64 (`format="binary"`,
+/// header and data one base64 stream).
+fn to_inline_base64(src: &Path, dst: &Path, wrap: Option<usize>) {
+    let data = std::fs::read(src).unwrap();
+    let mark = data
+        .windows(13)
+        .position(|w| w == b"<AppendedData")
+        .unwrap();
+    let us = mark + data[mark..].iter().position(|&b| b == b'_').unwrap() + 1;
+    let end = data
+        .windows(15)
+        .rposition(|w| w == b"</AppendedData>")
+        .unwrap();
+    let app = &data[us..end];
+    let head = std::str::from_utf8(&data[..mark]).unwrap();
+    // offsets in order of appearance, to know where each array ends
+    let mut offs: Vec<usize> = head
+        .split("offset=\"")
+        .skip(1)
+        .map(|s| s.split('"').next().unwrap().parse().unwrap())
+        .collect();
+    offs.sort_unstable();
+    let mut out = String::with_capacity(app.len() * 4 / 3 + head.len());
+    let mut rest = head;
+    while let Some(i) = rest.find("format=\"appended\" offset=\"") {
+        out.push_str(&rest[..i]);
+        let after = &rest[i + 26..];
+        let q = after.find('"').unwrap();
+        let off: usize = after[..q].parse().unwrap();
+        let next = offs
+            .iter()
+            .copied()
+            .find(|&o| o > off)
+            .unwrap_or(app.len())
+            .min(app.len());
+        // the writer's arrays: a u64 byte count, then the bytes
+        let n = u64::from_le_bytes(app[off..off + 8].try_into().unwrap()) as usize;
+        assert!(off + 8 + n <= next);
+        let mut b64 = base64::engine::general_purpose::STANDARD.encode(&app[off..off + 8 + n]);
+        if let Some(w) = wrap {
+            // line breaks inside the data, as some writers emit
+            let lines: Vec<String> = b64
+                .as_bytes()
+                .chunks(w)
+                .map(|c| String::from_utf8(c.to_vec()).unwrap())
+                .collect();
+            b64 = lines.join("\n");
+        }
+        let close = after[q..].find("/>").unwrap();
+        out.push_str("format=\"binary\"");
+        out.push_str(&after[q + 1..q + close]);
+        out.push('>');
+        out.push_str(&b64);
+        out.push_str("</DataArray>");
+        rest = &after[q + close + 2..];
+    }
+    out.push_str(rest);
+    out.push_str("</VTKFile>\n");
+    std::fs::write(dst, out).unwrap();
+}
+
+#[test]
+fn inline_base64_reads_the_same_mesh_in_parallel_and_wrapped() {
+    // one 60 k-element cluster: connectivity ~2 MB, above the parallel base64 threshold
+    let m = lander(&LanderParams {
+        elements: 60_000,
+        clusters: 1,
+        partition: Partition::Graph,
+        seed: 4,
+    })
+    .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let raw = dir.path().join("raw.vtu");
+    write_vtu(&raw, &m.clusters[0], &WriteOptions::default()).unwrap();
+    let want = read(&raw, &ReadOptions::default()).unwrap().mesh;
+    for wrap in [None, Some(76)] {
+        let p = dir.path().join(format!("b64-{wrap:?}.vtu"));
+        to_inline_base64(&raw, &p, wrap);
+        let opts = ReadOptions::default();
+        let a = in_pool(1, &p, &opts);
+        assert!(a.format.contains("binary base64"), "{}", a.format);
+        assert_eq!(a.mesh, want, "{wrap:?}");
+        assert_eq!(in_pool(4, &p, &opts).mesh, want, "{wrap:?}");
+    }
 }
