@@ -158,7 +158,11 @@ fn sizes(p: &PieceCounts) -> Sizes {
             + DECODE_PER_ID * k
             + DECODE_PER_CELL * nc
             + DECODE_PER_POINT * np,
-        topology: TOPOLOGY_PER_FACE * faces + SHELL_BYTES_PER_TRI * tris,
+        // the cluster being prepared: its sort buffers beside its new connectivity, compacted
+        // records and shell (its element arrays are still counted as loaded)
+        topology: (TOPOLOGY_PER_FACE + 4.0) * faces
+            + compact_per_cell(v) * nc
+            + SHELL_BYTES_PER_TRI * tris,
     }
 }
 
@@ -225,7 +229,7 @@ pub fn estimate(pieces: &[PieceCounts], threads: usize, pixels: u64, gpu: bool) 
         part("connectivity", sum(&|x| x.connectivity, 0..k)),
         part("shell and shell BVH", sum(&|x| x.shell, 0..k)),
         part(
-            "topology and BVH build (one cluster)",
+            "preparing one cluster (topology, compaction, BVH)",
             s.get(k).map_or(0.0, |x| x.topology),
         ),
     ];
