@@ -23,6 +23,7 @@ pub const GPU_TESTS: &[(&str, &str)] = &[
     ("shellmarch-gpu", "rt_pipeline_nvidia"),
     ("shellmarch-render", "gpu_vs_cpu"),
     ("shellmarch-render", "path_length_offset"),
+    ("shellmarch-render", "device_frame"),
 ];
 
 struct Opts {

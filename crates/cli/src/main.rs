@@ -11,6 +11,7 @@ use shellmarch_mesh::ElemType;
 use std::path::{Path, PathBuf};
 
 mod test_hooks;
+mod topology_info;
 
 #[derive(Parser)]
 #[command(
@@ -86,6 +87,10 @@ struct RenderArgs {
     /// Total orbit angle in degrees over the frames.
     #[arg(long, default_value_t = 0.0)]
     orbit: f64,
+    /// Load even when the memory estimate exceeds the memory available (the scene's
+    /// `mesh.memory_check = false`).
+    #[arg(long)]
+    no_memory_check: bool,
 }
 
 #[derive(Subcommand)]
@@ -99,6 +104,10 @@ enum MeshCmd {
         /// Split a single file into clusters by this cell array.
         #[arg(long)]
         clusters_by: Option<String>,
+        /// Also build each cluster's connectivity and shell (in parallel) and report shell
+        /// faces and the bytes of the structures the render keeps, per cluster and summed.
+        #[arg(long)]
+        topology: bool,
     },
 }
 
@@ -136,7 +145,27 @@ struct DemoArgs {
     output: PathBuf,
 }
 
+/// glibc's malloc raises its mmap threshold to the size of every large block freed, so the
+/// decode buffers freed by the loading threads stay in their arenas and the process keeps them
+/// (a 1 M-element render peaked at 131 MB instead of 87 MB). A fixed threshold of 1 MiB makes
+/// every large buffer its own mapping, returned to the system when freed.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn fixed_mmap_threshold() {
+    extern "C" {
+        fn mallopt(param: std::ffi::c_int, value: std::ffi::c_int) -> std::ffi::c_int;
+    }
+    const M_MMAP_THRESHOLD: std::ffi::c_int = -3;
+    // SAFETY: mallopt only changes allocator parameters; called before any other thread runs.
+    unsafe {
+        mallopt(M_MMAP_THRESHOLD, 1 << 20);
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn fixed_mmap_threshold() {}
+
 fn main() {
+    fixed_mmap_threshold();
     let cli = Cli::parse();
     let level = match cli.verbose {
         0 => "info",
@@ -159,8 +188,9 @@ fn main() {
                     path,
                     json,
                     clusters_by,
+                    topology,
                 },
-        } => cmd_info(&path, json, clusters_by),
+        } => cmd_info(&path, json, clusters_by, topology),
         Cmd::Generate(a) => cmd_generate(&a),
         Cmd::Demo(a) => cmd_demo(&a, comm.as_ref()),
         Cmd::Convert(a) => cmd_convert(&a),
@@ -187,7 +217,10 @@ fn make_comm() -> Box<dyn Comm> {
 }
 
 fn cmd_render(a: &RenderArgs, comm: &dyn Comm) -> Result<()> {
-    let scene = shellmarch_render::scene::Scene::load(&a.scene)?;
+    let mut scene = shellmarch_render::scene::Scene::load(&a.scene)?;
+    if a.no_memory_check {
+        scene.mesh.memory_check = false;
+    }
     if a.output.is_none() && a.png.is_none() && a.report.is_none() {
         bail!("nothing to write: give -o out.exr, --png out.png and/or --report report.json");
     }
@@ -262,7 +295,7 @@ fn summary(r: &shellmarch_render::Report) {
     eprintln!("  total {:.2}s", r.total_s);
 }
 
-fn cmd_info(path: &Path, as_json: bool, clusters_by: Option<String>) -> Result<()> {
+fn cmd_info(path: &Path, as_json: bool, clusters_by: Option<String>, topology: bool) -> Result<()> {
     let opts = shellmarch_ingest::ReadOptions {
         clusters_by,
         progress: !as_json,
@@ -296,7 +329,12 @@ fn cmd_info(path: &Path, as_json: bool, clusters_by: Option<String>) -> Result<(
         );
     }
     let b = mesh.bytes();
-    let out = json!({
+    let topo = if topology {
+        Some(topology_info::build(mesh).with_context(|| path.display().to_string())?)
+    } else {
+        None
+    };
+    let mut out = json!({
         "points": mesh.points(),
         "cells": cells,
         "clusters": mesh.clusters.len(),
@@ -318,6 +356,19 @@ fn cmd_info(path: &Path, as_json: bool, clusters_by: Option<String>) -> Result<(
         "global_ids": mesh.clusters.first().map(|c| json!(c.global_id_source)).unwrap_or(json!(null)),
         "bytes": {"positions": b.positions, "global_ids": b.global_ids, "elements": b.elements, "fields": b.fields, "total": b.total()},
     });
+    if let Some((t, wall)) = &topo {
+        let (total, detail) = topology_info::json(t, *wall);
+        for k in [
+            "elements_compact",
+            "elements_naive",
+            "connectivity",
+            "shell",
+        ] {
+            out["bytes"][k] = total["bytes"][k].clone();
+        }
+        out["topology"] = total;
+        out["clusters_detail"] = detail;
+    }
     if as_json {
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
@@ -354,6 +405,9 @@ fn cmd_info(path: &Path, as_json: bool, clusters_by: Option<String>) -> Result<(
             res.ghost_cells_dropped
         );
         println!("  bytes: {:.1} MiB", b.total() as f64 / 1048576.0);
+        if let Some((t, wall)) = &topo {
+            topology_info::print(t, *wall);
+        }
     }
     Ok(())
 }
@@ -375,7 +429,12 @@ fn generate_mesh(
             partition: part,
             seed,
         };
-        let bar = indicatif::ProgressBar::new(1000);
+        // a bar for generations that take more than about a second (drawn only on a terminal)
+        let bar = if elements >= 2_000_000 {
+            indicatif::ProgressBar::new(1000)
+        } else {
+            indicatif::ProgressBar::hidden()
+        };
         bar.set_style(
             indicatif::ProgressStyle::with_template("{msg:>12} [{bar:40}] {percent}% {elapsed}")
                 .unwrap(),

@@ -272,6 +272,9 @@ impl<'a> B64Stream<'a> {
         }
         let take = self.pending.len().min(n);
         out.extend(self.pending.drain(..take));
+        if self.pending.is_empty() {
+            self.plain_in_parallel(target - out.len(), out);
+        }
         while out.len() < target {
             match self.quantum()? {
                 None => {
@@ -292,6 +295,50 @@ impl<'a> B64Stream<'a> {
             }
         }
         Ok(())
+    }
+
+    /// Fast path for long runs: when the next `need / 3` quanta are plain symbols (no
+    /// whitespace, no padding), they are decoded in parallel chunks straight into `out` (sized
+    /// once: at most 3 bytes per 4 symbols present). Anything else (whitespace, padding inside,
+    /// an invalid symbol) leaves `out` and the position as they were for the quantum-by-quantum
+    /// path, which also produces the error messages.
+    fn plain_in_parallel(&mut self, need: usize, out: &mut Vec<u8>) {
+        use rayon::prelude::*;
+        const CHUNK_Q: usize = 1 << 16;
+        let full = need / 3;
+        if full < 4 * CHUNK_Q || self.src.len() - self.pos < 4 * full {
+            return;
+        }
+        let syms = &self.src[self.pos..self.pos + 4 * full];
+        let before = out.len();
+        out.resize(before + 3 * full, 0);
+        let ok = out[before..]
+            .par_chunks_mut(3 * CHUNK_Q)
+            .zip(syms.par_chunks(4 * CHUNK_Q))
+            .all(|(o, s)| {
+                for (q, b) in s.chunks_exact(4).zip(o.chunks_exact_mut(3)) {
+                    let v = [
+                        B64[q[0] as usize],
+                        B64[q[1] as usize],
+                        B64[q[2] as usize],
+                        B64[q[3] as usize],
+                    ];
+                    if v.iter().any(|&x| x >= 64) {
+                        return false;
+                    }
+                    let w = (v[0] as u32) << 18
+                        | (v[1] as u32) << 12
+                        | (v[2] as u32) << 6
+                        | v[3] as u32;
+                    b.copy_from_slice(&w.to_be_bytes()[1..]);
+                }
+                true
+            });
+        if ok {
+            self.pos += 4 * full;
+        } else {
+            out.truncate(before);
+        }
     }
 
     /// Decodes everything that is left.
@@ -493,8 +540,12 @@ impl BlockHeader {
 }
 
 /// Inflates the blocks of `data` (the compressed bytes following the header, possibly more)
-/// into `out`. Each block must inflate to exactly its announced size.
+/// into `out`. Each block must inflate to exactly its announced size. The blocks are
+/// independent zlib streams: they are inflated in parallel (rayon) into their places in `out`,
+/// which is sized once from the header after every block's announced size has been checked
+/// against what its compressed size can give.
 pub(crate) fn inflate_blocks(h: &BlockHeader, data: &[u8], out: &mut Vec<u8>) -> DResult<()> {
+    use rayon::prelude::*;
     let total = h.compressed_total()?;
     if total > data.len() as u64 {
         return Err(DecodeError::new(
@@ -505,7 +556,9 @@ pub(crate) fn inflate_blocks(h: &BlockHeader, data: &[u8], out: &mut Vec<u8>) ->
             ),
         ));
     }
-    let mut pos = 0usize;
+    // (compressed start, compressed size, uncompressed start, uncompressed size) per block
+    let mut blocks = Vec::with_capacity(h.csizes.len());
+    let (mut pos, mut upos) = (0usize, 0usize);
     for (k, &cs) in h.csizes.iter().enumerate() {
         let cs = cs as usize; // <= total <= data.len()
         let want = h.uncompressed_block(k);
@@ -519,19 +572,58 @@ pub(crate) fn inflate_blocks(h: &BlockHeader, data: &[u8], out: &mut Vec<u8>) ->
                 format!("zlib block {k}: {want} bytes cannot come from {cs} compressed bytes"),
             ));
         }
-        let block = &data[pos..pos + cs];
-        let before = out.len();
-        let mut dec = flate2::read::ZlibDecoder::new(block).take(want + 1);
-        dec.read_to_end(out)
-            .map_err(|e| DecodeError::new(pos, format!("zlib block {k}: {e}")))?;
-        let got = (out.len() - before) as u64;
-        if got != want {
-            return Err(DecodeError::new(
-                pos,
-                format!("zlib block {k} inflates to {got} bytes, header says {want}"),
-            ));
-        }
+        let want = want as usize; // bounded by cs * MAX_ZLIB_RATIO above
+        blocks.push((pos, cs, upos, want));
         pos += cs;
+        upos = upos
+            .checked_add(want)
+            .ok_or_else(|| DecodeError::new(pos, "zlib blocks: size overflow"))?;
+    }
+    let before = out.len();
+    out.try_reserve_exact(upos)
+        .map_err(|_| DecodeError::new(0, format!("zlib blocks: cannot allocate {upos} bytes")))?;
+    out.resize(before + upos, 0);
+    let dst = &mut out[before..];
+    // split `dst` into the blocks' own slices
+    let mut slices: Vec<(usize, &[u8], &mut [u8])> = Vec::with_capacity(blocks.len());
+    let mut rest = dst;
+    for (k, &(p, cs, _, want)) in blocks.iter().enumerate() {
+        let (mine, r) = rest.split_at_mut(want);
+        rest = r;
+        slices.push((k, &data[p..p + cs], mine));
+    }
+    let r: DResult<()> = slices
+        .into_par_iter()
+        .with_min_len(4)
+        .try_for_each(|(k, block, mine)| {
+            let at = blocks[k].0;
+            let mut dec = flate2::read::ZlibDecoder::new(block);
+            let mut got = 0;
+            while got < mine.len() {
+                match dec.read(&mut mine[got..]) {
+                    Ok(0) => break,
+                    Ok(n) => got += n,
+                    Err(e) => return Err(DecodeError::new(at, format!("zlib block {k}: {e}"))),
+                }
+            }
+            // exactly: nothing more may follow
+            let mut extra = [0u8; 1];
+            let more = got == mine.len() && matches!(dec.read(&mut extra), Ok(n) if n > 0);
+            if got != mine.len() || more {
+                let got = if more { "more than" } else { "fewer than" };
+                return Err(DecodeError::new(
+                    at,
+                    format!(
+                        "zlib block {k} inflates to {got} the {} bytes the header says",
+                        mine.len()
+                    ),
+                ));
+            }
+            Ok(())
+        });
+    if let Err(e) = r {
+        out.truncate(before);
+        return Err(e);
     }
     Ok(())
 }

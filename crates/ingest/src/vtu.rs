@@ -10,6 +10,7 @@ use crate::binary::{
     B64Stream, BlockHeader, DType, DecodeError, HeaderFmt,
 };
 use crate::select::{self, ArrayInfo};
+use crate::xmltree::Tree;
 use crate::{IngestError, ReadOptions};
 use quick_xml::events::{BytesStart, Event};
 use quick_xml::Reader;
@@ -54,17 +55,13 @@ pub(crate) struct VtuDesc {
     pub pieces: Vec<PieceDesc>,
     /// Start of the appended data (just after `_`) and whether it is base64.
     pub appended: Option<(usize, bool)>,
+    /// End of the appended data: where its `</AppendedData>` starts (0 without appended data).
+    pub appended_end: usize,
     /// Field data of the grid (outside pieces).
     pub fdata: Vec<ArrDesc>,
 }
 
-pub(crate) fn xml_err(path: &Path, offset: u64, e: impl std::fmt::Display) -> IngestError {
-    IngestError::Xml {
-        path: path.into(),
-        offset,
-        msg: e.to_string(),
-    }
-}
+pub(crate) use crate::xmltree::xml_error as xml_err;
 
 /// Attributes of a tag as (name, value) strings.
 pub(crate) fn attrs(
@@ -74,7 +71,11 @@ pub(crate) fn attrs(
 ) -> Result<Vec<(String, String)>, IngestError> {
     let mut v = Vec::new();
     for a in e.attributes() {
-        let a = a.map_err(|er| xml_err(path, pos, er))?;
+        let a = a.map_err(|er| IngestError::Malformed {
+            path: path.into(),
+            offset: pos,
+            msg: format!("bad attribute: {er}"),
+        })?;
         let k = String::from_utf8_lossy(a.key.as_ref()).into_owned();
         let val = match a.unescape_value() {
             Ok(s) => s.into_owned(),
@@ -196,8 +197,20 @@ fn arr_desc(path: &Path, pos: usize, a: &[(String, String)]) -> Result<ArrDesc, 
 
 /// Scans the XML of a `.vtu` up to `<AppendedData>`.
 pub(crate) fn parse_vtu(path: &Path, data: &[u8]) -> Result<VtuDesc, IngestError> {
+    parse_vtu_with(path, data, true)
+}
+
+/// [`parse_vtu`] of the beginning of a file up to and including the `_` that starts its
+/// appended data (the tail is not there to check); `None` if that is not a valid head.
+pub(crate) fn parse_vtu_head(path: &Path, head: &[u8]) -> Option<VtuDesc> {
+    let d = parse_vtu_with(path, head, false).ok()?;
+    d.appended.is_some().then_some(d)
+}
+
+fn parse_vtu_with(path: &Path, data: &[u8], whole: bool) -> Result<VtuDesc, IngestError> {
     let mut r = Reader::from_reader(data);
     r.config_mut().trim_text(false);
+    let mut tree = Tree::new(path, data);
     let mut stack: Vec<Vec<u8>> = Vec::new();
     let mut desc: Option<VtuDesc> = None;
     let mut grid_fdata: Vec<ArrDesc> = Vec::new();
@@ -206,13 +219,14 @@ pub(crate) fn parse_vtu(path: &Path, data: &[u8]) -> Result<VtuDesc, IngestError
         let before = r.buffer_position() as usize;
         let ev = r
             .read_event()
-            .map_err(|e| xml_err(path, r.error_position(), e))?;
+            .map_err(|e| xml_err(path, data, r.error_position(), e))?;
         let after = r.buffer_position() as usize;
         match ev {
             Event::Start(ref e) | Event::Empty(ref e) => {
                 let empty = matches!(ev, Event::Empty(_));
                 let name = e.local_name().as_ref().to_vec();
                 let parent = stack.last().map(|v| v.as_slice());
+                tree.start(&name, before, empty)?;
                 match name.as_slice() {
                     b"VTKFile" => {
                         let a = attrs(path, before as u64, e)?;
@@ -222,12 +236,13 @@ pub(crate) fn parse_vtu(path: &Path, data: &[u8]) -> Result<VtuDesc, IngestError
                             zlib,
                             pieces: Vec::new(),
                             appended: None,
+                            appended_end: 0,
                             fdata: Vec::new(),
                         });
                     }
                     b"Piece" if parent == Some(b"UnstructuredGrid") => {
                         let d = desc.as_mut().ok_or_else(|| {
-                            xml_err(path, before as u64, "<Piece> outside <VTKFile>")
+                            xml_err(path, data, before as u64, "<Piece> outside <VTKFile>")
                         })?;
                         let a = attrs(path, before as u64, e)?;
                         let npoints = num_attr(path, before, &a, "NumberOfPoints")?.unwrap_or(0);
@@ -269,9 +284,19 @@ pub(crate) fn parse_vtu(path: &Path, data: &[u8]) -> Result<VtuDesc, IngestError
                             }
                         };
                         let d = desc.as_mut().ok_or_else(|| {
-                            xml_err(path, before as u64, "<AppendedData> outside <VTKFile>")
+                            xml_err(
+                                path,
+                                data,
+                                before as u64,
+                                "<AppendedData> outside <VTKFile>",
+                            )
                         })?;
-                        if !empty {
+                        tree.check_appended_parent(before)?;
+                        if empty {
+                            // `<AppendedData/>`: no data; the rest is ordinary XML
+                            continue;
+                        }
+                        {
                             let mut k = after;
                             while k < data.len() && data[k].is_ascii_whitespace() {
                                 k += 1;
@@ -284,6 +309,11 @@ pub(crate) fn parse_vtu(path: &Path, data: &[u8]) -> Result<VtuDesc, IngestError
                                 });
                             }
                             d.appended = Some((k + 1, b64));
+                            d.appended_end = if whole {
+                                crate::xmltree::appended_end(path, data, k + 1)?
+                            } else {
+                                data.len()
+                            };
                         }
                         break;
                     }
@@ -294,6 +324,7 @@ pub(crate) fn parse_vtu(path: &Path, data: &[u8]) -> Result<VtuDesc, IngestError
                 }
             }
             Event::End(_) => {
+                tree.end(before)?;
                 if let Some((_, depth, _)) = &cur {
                     if *depth == stack.len() {
                         let (ad, _, wh) = cur.take().unwrap_or_else(|| unreachable!());
@@ -304,21 +335,26 @@ pub(crate) fn parse_vtu(path: &Path, data: &[u8]) -> Result<VtuDesc, IngestError
                 }
                 stack.pop();
             }
-            Event::Text(_) => {
+            Event::Text(ref t) => {
+                tree.text(t, before)?;
                 if let Some((ad, depth, _)) = &mut cur {
                     if *depth == stack.len() {
                         ad.text.push((before, after));
                     }
                 }
             }
-            Event::CData(_) => {
+            Event::CData(ref t) => {
+                tree.text(t, before)?;
                 if let Some((ad, depth, _)) = &mut cur {
                     if *depth == stack.len() && after >= before + 12 {
                         ad.text.push((before + 9, after - 3));
                     }
                 }
             }
-            Event::Eof => break,
+            Event::Eof => {
+                tree.finish(data.len())?;
+                break;
+            }
             _ => {}
         }
     }
@@ -346,9 +382,11 @@ fn store(
     path: &Path,
     pos: usize,
 ) -> Result<(), IngestError> {
-    let d = desc
-        .as_mut()
-        .ok_or_else(|| xml_err(path, pos as u64, "<DataArray> outside <VTKFile>"))?;
+    let d = desc.as_mut().ok_or_else(|| IngestError::Malformed {
+        path: path.into(),
+        offset: pos as u64,
+        msg: "<DataArray> outside <VTKFile>".into(),
+    })?;
     let in_piece = stack.iter().any(|s| s == b"Piece");
     if !in_piece {
         if wh == 5 {
@@ -379,9 +417,10 @@ fn store(
     Ok(())
 }
 
-/// Decoded array contents: raw bytes in file byte order, or ASCII text.
+/// Decoded array contents: raw bytes in file byte order (borrowed from the file where they
+/// are stored raw and uncompressed), or ASCII text.
 enum Content<'a> {
-    Bytes(Vec<u8>),
+    Bytes(Cow<'a, [u8]>),
     Text(Cow<'a, [u8]>),
 }
 
@@ -479,7 +518,7 @@ impl VtuDesc {
                 let b = self
                     .stream_array(&mut st, expected_bytes)
                     .map_err(|e| aerr(start + e.offset, e.msg))?;
-                Ok(Content::Bytes(b))
+                Ok(Content::Bytes(Cow::Owned(b)))
             }
             Fmt::Appended(off) => {
                 let (start, b64) = self.appended.ok_or_else(|| {
@@ -488,20 +527,24 @@ impl VtuDesc {
                         "format=\"appended\" but the file has no <AppendedData>".into(),
                     )
                 })?;
+                let end = self.appended_end.min(data.len());
                 let abs = usize::try_from(off)
                     .ok()
                     .and_then(|o| start.checked_add(o))
-                    .filter(|&x| x <= data.len())
+                    .filter(|&x| x <= end)
                     .ok_or_else(|| {
                         aerr(
-                            start,
-                            format!("appended offset {off} beyond the end of the file"),
+                            a.pos,
+                            format!(
+                                "appended offset {off} is past the end of the appended data ({} bytes, ending at byte {end})",
+                                end.saturating_sub(start)
+                            ),
                         )
                     })?;
-                let region = &data[abs..];
+                let region = &data[abs..end];
                 let b = if b64 {
                     let mut st = B64Stream::new(region);
-                    self.stream_array(&mut st, expected_bytes)
+                    self.stream_array(&mut st, expected_bytes).map(Cow::Owned)
                 } else {
                     self.raw_array(region, expected_bytes)
                 }
@@ -548,8 +591,8 @@ impl VtuDesc {
         }
     }
 
-    /// One array from raw appended bytes.
-    fn raw_array(&self, region: &[u8], expected: u64) -> Result<Vec<u8>, DecodeError> {
+    /// One array from raw appended bytes (borrowed when not compressed).
+    fn raw_array<'r>(&self, region: &'r [u8], expected: u64) -> Result<Cow<'r, [u8]>, DecodeError> {
         let f = self.header;
         let w = f.word;
         if self.zlib {
@@ -558,7 +601,7 @@ impl VtuDesc {
             let mut out = Vec::new();
             inflate_blocks(&h, &region[hs..], &mut out)
                 .map_err(|e| DecodeError::new(e.offset + hs, e.msg))?;
-            Ok(out)
+            Ok(Cow::Owned(out))
         } else {
             if region.len() < w {
                 return Err(DecodeError::new(0, "truncated size header"));
@@ -578,7 +621,7 @@ impl VtuDesc {
                         ),
                     )
                 })?;
-            Ok(region[w..end].to_vec())
+            Ok(Cow::Borrowed(&region[w..end]))
         }
     }
 
@@ -635,14 +678,15 @@ impl VtuDesc {
     /// Decodes `a` as exactly `count` values: binary content by `from_bytes`, text tokens by
     /// `parse` (a token it refuses is "not `what`"); too many or too few values are errors
     /// naming the array and the offset.
+    /// Large binary arrays are converted in parallel, [`PAR_BYTES`] at a time.
     #[allow(clippy::too_many_arguments)]
-    fn values<T>(
+    fn values<T: Send>(
         &self,
         path: &Path,
         data: &[u8],
         a: &ArrDesc,
         count: u64,
-        from_bytes: impl Fn(&[u8], DType, bool, &mut Vec<T>) -> Result<(), String>,
+        from_bytes: impl Fn(&[u8], DType, bool, &mut Vec<T>) -> Result<(), String> + Sync,
         parse: impl Fn(&[u8]) -> Option<T>,
         what: &str,
     ) -> Result<Vec<T>, IngestError> {
@@ -658,9 +702,29 @@ impl VtuDesc {
             .ok_or_else(|| aerr(a.pos, "size overflow".into()))?;
         match self.content(path, data, a, eb)? {
             Content::Bytes(b) => {
-                let mut v = Vec::new();
-                from_bytes(&b, dt, self.header.big, &mut v).map_err(|m| aerr(a.pos, m))?;
-                Ok(v)
+                let big = self.header.big;
+                let sequential = |b: &[u8]| {
+                    let mut v = Vec::with_capacity(b.len() / dt.size());
+                    from_bytes(b, dt, big, &mut v).map(|_| v)
+                };
+                if b.len() < 2 * PAR_BYTES {
+                    return sequential(&b).map_err(|m| aerr(a.pos, m));
+                }
+                use rayon::prelude::*;
+                let per = PAR_BYTES / dt.size() * dt.size();
+                let parts: Result<Vec<Vec<T>>, String> =
+                    b.par_chunks(per).map(|c| sequential(c)).collect();
+                match parts {
+                    Ok(parts) => {
+                        let mut v = Vec::with_capacity(b.len() / dt.size());
+                        for p in parts {
+                            v.extend(p);
+                        }
+                        Ok(v)
+                    }
+                    // the whole array again, for the message's element index
+                    Err(_) => sequential(&b).map_err(|m| aerr(a.pos, m)),
+                }
             }
             Content::Text(t) => {
                 let base = a.text.first().map_or(a.pos, |t| t.0);
@@ -723,7 +787,11 @@ impl PieceDesc {
 
 pub(crate) const CLUSTER_ID_ARRAY: &str = "ShellmarchClusterId";
 
-/// Decodes one `<Piece>` under the read plan.
+/// Binary arrays from twice this size on are converted in parallel, this many bytes a task.
+const PAR_BYTES: usize = 1 << 20;
+
+/// Decodes one `<Piece>` under the read plan: points, cells and the other arrays in parallel
+/// (rayon tasks; each array's conversion is parallel too, see [`VtuDesc::values`]).
 fn decode_piece(
     path: &Path,
     data: &[u8],
@@ -733,7 +801,6 @@ fn decode_piece(
 ) -> Result<RawPiece, IngestError> {
     let infos = p.infos();
     let plan = select::plan(path, &infos, opts)?;
-    let mut raw = RawPiece::default();
     let npts = p.npoints;
     if npts > u32::MAX as u64 {
         return Err(IngestError::TooLarge {
@@ -741,7 +808,41 @@ fn decode_piece(
             msg: format!("{npts} points in one piece (max 2^32-1)"),
         });
     }
-    // points
+    let (points, (cells, arrays)) = rayon::join(
+        || decode_points(path, data, d, p),
+        || {
+            rayon::join(
+                || decode_cells(path, data, d, p),
+                || decode_arrays(path, data, d, p, &infos, &plan),
+            )
+        },
+    );
+    let mut raw = arrays?;
+    raw.points = points?;
+    let (offsets, conn, types) = cells?;
+    raw.offsets = offsets;
+    raw.conn = conn;
+    raw.types = types;
+    // our own cluster id marker
+    if let Some(a) = p
+        .fdata
+        .iter()
+        .chain(&d.fdata)
+        .find(|a| a.name == CLUSTER_ID_ARRAY)
+    {
+        let v = d.u64s(path, data, a, 1)?;
+        raw.cluster_id = u32::try_from(v[0]).ok();
+    }
+    Ok(raw)
+}
+
+fn decode_points(
+    path: &Path,
+    data: &[u8],
+    d: &VtuDesc,
+    p: &PieceDesc,
+) -> Result<Vec<[f64; 3]>, IngestError> {
+    let npts = p.npoints;
     match &p.points {
         Some(a) => {
             if a.components != 3 {
@@ -753,86 +854,106 @@ fn decode_piece(
                 });
             }
             let v = d.f64s(path, data, a, npts.saturating_mul(3))?;
-            raw.points = v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+            Ok(v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
         }
-        None if npts == 0 => {}
-        None => {
-            return Err(IngestError::Malformed {
-                path: path.into(),
-                offset: 0,
-                msg: "piece without <Points>".into(),
-            })
-        }
+        None if npts == 0 => Ok(Vec::new()),
+        None => Err(IngestError::Malformed {
+            path: path.into(),
+            offset: 0,
+            msg: "piece without <Points>".into(),
+        }),
     }
-    // cells
-    let ncells = p.ncells;
+}
+
+type Cells = (Vec<usize>, Vec<u32>, Vec<u32>);
+
+fn decode_cells(
+    path: &Path,
+    data: &[u8],
+    d: &VtuDesc,
+    p: &PieceDesc,
+) -> Result<Cells, IngestError> {
+    let (npts, ncells) = (p.npoints, p.ncells);
     let find = |n: &str| p.cells.iter().find(|a| a.name == n);
-    match (find("connectivity"), find("offsets"), find("types")) {
-        (Some(ca), Some(oa), Some(ta)) => {
-            let offs = d.u64s(path, data, oa, ncells)?;
-            let mut prev = 0u64;
-            for (i, &o) in offs.iter().enumerate() {
-                if o < prev {
-                    return Err(IngestError::Cell {
-                        path: path.into(),
-                        cell: i,
-                        msg: format!("offsets decrease ({prev} then {o})"),
-                    });
-                }
-                prev = o;
-            }
-            let total = offs.last().copied().unwrap_or(0);
-            // connectivity length is the last offset (checked against the data when decoded)
-            let conn = d.u64s(path, data, ca, total)?;
-            raw.conn = Vec::new();
-            for (k, &v) in conn.iter().enumerate() {
-                if v >= npts {
-                    return Err(IngestError::Array {
-                        path: path.into(),
-                        array: "connectivity".into(),
-                        offset: ca.pos as u64,
-                        msg: format!("entry {k} = {v} is not below NumberOfPoints {npts}"),
-                    });
-                }
-                raw.conn.push(v as u32);
-            }
-            raw.offsets.push(0);
-            for (i, &o) in offs.iter().enumerate() {
-                let o = usize::try_from(o).map_err(|_| IngestError::Cell {
-                    path: path.into(),
-                    cell: i,
-                    msg: "offset overflow".into(),
-                })?;
-                raw.offsets.push(o);
-            }
-            let types = d.u64s(path, data, ta, ncells)?;
-            for (i, &t) in types.iter().enumerate() {
-                let t = u32::try_from(t).map_err(|_| IngestError::Cell {
-                    path: path.into(),
-                    cell: i,
-                    msg: format!("cell type {t}"),
-                })?;
-                raw.types.push(t);
-            }
+    let (Some(ca), Some(oa), Some(ta)) = (find("connectivity"), find("offsets"), find("types"))
+    else {
+        if ncells == 0 {
+            return Ok((vec![0], Vec::new(), Vec::new()));
         }
-        _ if ncells == 0 => raw.offsets.push(0),
-        _ => {
-            return Err(IngestError::Malformed {
+        return Err(IngestError::Malformed {
+            path: path.into(),
+            offset: 0,
+            msg: "<Cells> needs connectivity, offsets and types arrays".into(),
+        });
+    };
+    let (offs, types) = rayon::join(
+        || d.u64s(path, data, oa, ncells),
+        || d.u64s(path, data, ta, ncells),
+    );
+    let offs = offs?;
+    let mut prev = 0u64;
+    for (i, &o) in offs.iter().enumerate() {
+        if o < prev {
+            return Err(IngestError::Cell {
                 path: path.into(),
-                offset: 0,
-                msg: "<Cells> needs connectivity, offsets and types arrays".into(),
-            })
+                cell: i,
+                msg: format!("offsets decrease ({prev} then {o})"),
+            });
         }
+        prev = o;
     }
-    // arrays
+    let total = offs.last().copied().unwrap_or(0);
+    // connectivity length is the last offset (checked against the data when decoded)
+    let conn64 = d.u64s(path, data, ca, total)?;
+    if let Some((k, &v)) = conn64.iter().enumerate().find(|(_, &v)| v >= npts) {
+        return Err(IngestError::Array {
+            path: path.into(),
+            array: "connectivity".into(),
+            offset: ca.pos as u64,
+            msg: format!("entry {k} = {v} is not below NumberOfPoints {npts}"),
+        });
+    }
+    let conn: Vec<u32> = conn64.iter().map(|&v| v as u32).collect();
+    drop(conn64);
+    let mut offsets = Vec::with_capacity(offs.len() + 1);
+    offsets.push(0);
+    for (i, &o) in offs.iter().enumerate() {
+        offsets.push(usize::try_from(o).map_err(|_| IngestError::Cell {
+            path: path.into(),
+            cell: i,
+            msg: "offset overflow".into(),
+        })?);
+    }
+    let mut t32 = Vec::with_capacity(ncells as usize);
+    for (i, &t) in types?.iter().enumerate() {
+        t32.push(u32::try_from(t).map_err(|_| IngestError::Cell {
+            path: path.into(),
+            cell: i,
+            msg: format!("cell type {t}"),
+        })?);
+    }
+    Ok((offsets, conn, t32))
+}
+
+/// The point and cell arrays the plan needs (global ids, ghost flags, the split array and the
+/// requested fields), into a [`RawPiece`] without geometry.
+fn decode_arrays(
+    path: &Path,
+    data: &[u8],
+    d: &VtuDesc,
+    p: &PieceDesc,
+    infos: &[ArrayInfo],
+    plan: &select::Plan,
+) -> Result<RawPiece, IngestError> {
+    let mut raw = RawPiece::default();
     for (i, info) in infos.iter().enumerate() {
         if !plan.needed(i) {
             continue;
         }
         let a = p.arr(i);
         let n = match info.assoc {
-            Association::Point => npts,
-            Association::Cell => ncells,
+            Association::Point => p.npoints,
+            Association::Cell => p.ncells,
         };
         let count = n
             .checked_mul(a.components as u64)
@@ -863,16 +984,6 @@ fn decode_piece(
             raw.arrays
                 .extend(select::outputs(info, &plan.outputs[i], v));
         }
-    }
-    // our own cluster id marker
-    if let Some(a) = p
-        .fdata
-        .iter()
-        .chain(&d.fdata)
-        .find(|a| a.name == CLUSTER_ID_ARRAY)
-    {
-        let v = d.u64s(path, data, a, 1)?;
-        raw.cluster_id = u32::try_from(v[0]).ok();
     }
     Ok(raw)
 }
@@ -911,6 +1022,7 @@ pub(crate) struct PvtuDesc {
 
 pub(crate) fn parse_pvtu(path: &Path, data: &[u8]) -> Result<PvtuDesc, IngestError> {
     let mut r = Reader::from_reader(data);
+    let mut tree = Tree::new(path, data);
     let mut stack: Vec<Vec<u8>> = Vec::new();
     let mut seen_root = false;
     let mut out = PvtuDesc {
@@ -921,11 +1033,12 @@ pub(crate) fn parse_pvtu(path: &Path, data: &[u8]) -> Result<PvtuDesc, IngestErr
         let before = r.buffer_position();
         let ev = r
             .read_event()
-            .map_err(|e| xml_err(path, r.error_position(), e))?;
+            .map_err(|e| xml_err(path, data, r.error_position(), e))?;
         match ev {
             Event::Start(ref e) | Event::Empty(ref e) => {
                 let name = e.local_name().as_ref().to_vec();
                 let parent = stack.last().map(|v| v.as_slice());
+                tree.start(&name, before as usize, matches!(ev, Event::Empty(_)))?;
                 match name.as_slice() {
                     b"VTKFile" => {
                         let a = attrs(path, before, e)?;
@@ -966,9 +1079,15 @@ pub(crate) fn parse_pvtu(path: &Path, data: &[u8]) -> Result<PvtuDesc, IngestErr
                 }
             }
             Event::End(_) => {
+                tree.end(before as usize)?;
                 stack.pop();
             }
-            Event::Eof => break,
+            Event::Text(ref t) => tree.text(t, before as usize)?,
+            Event::CData(ref t) => tree.text(t, before as usize)?,
+            Event::Eof => {
+                tree.finish(data.len())?;
+                break;
+            }
             _ => {}
         }
     }
@@ -984,46 +1103,60 @@ pub(crate) fn parse_pvtu(path: &Path, data: &[u8]) -> Result<PvtuDesc, IngestErr
 /// `(timestep, part, file)` of each `<DataSet>` of a `.pvd`.
 pub(crate) fn parse_pvd(path: &Path, data: &[u8]) -> Result<Vec<(f64, u64, String)>, IngestError> {
     let mut r = Reader::from_reader(data);
+    let mut tree = Tree::new(path, data);
     let mut seen_root = false;
     let mut out = Vec::new();
     loop {
         let before = r.buffer_position();
         let ev = r
             .read_event()
-            .map_err(|e| xml_err(path, r.error_position(), e))?;
+            .map_err(|e| xml_err(path, data, r.error_position(), e))?;
         match ev {
-            Event::Start(ref e) | Event::Empty(ref e) => match e.local_name().as_ref() {
-                b"VTKFile" => {
-                    let a = attrs(path, before, e)?;
-                    if get(&a, "type") != Some("Collection") {
-                        return Err(IngestError::UnsupportedFormat {
-                            path: path.into(),
-                            msg: "a .pvd must be a VTKFile of type Collection".into(),
-                        });
+            Event::Start(ref e) | Event::Empty(ref e) => {
+                tree.start(
+                    e.local_name().as_ref(),
+                    before as usize,
+                    matches!(ev, Event::Empty(_)),
+                )?;
+                match e.local_name().as_ref() {
+                    b"VTKFile" => {
+                        let a = attrs(path, before, e)?;
+                        if get(&a, "type") != Some("Collection") {
+                            return Err(IngestError::UnsupportedFormat {
+                                path: path.into(),
+                                msg: "a .pvd must be a VTKFile of type Collection".into(),
+                            });
+                        }
+                        seen_root = true;
                     }
-                    seen_root = true;
+                    b"DataSet" => {
+                        let a = attrs(path, before, e)?;
+                        let mal = |msg: String| IngestError::Malformed {
+                            path: path.into(),
+                            offset: before,
+                            msg,
+                        };
+                        let file =
+                            get(&a, "file").ok_or_else(|| mal("<DataSet> without file".into()))?;
+                        let t = match get(&a, "timestep") {
+                            None => 0.0,
+                            Some(s) => s
+                                .parse::<f64>()
+                                .map_err(|_| mal(format!("timestep=\"{s}\"")))?,
+                        };
+                        let part = get(&a, "part").and_then(|s| s.parse().ok()).unwrap_or(0);
+                        out.push((t, part, file.to_string()));
+                    }
+                    _ => {}
                 }
-                b"DataSet" => {
-                    let a = attrs(path, before, e)?;
-                    let mal = |msg: String| IngestError::Malformed {
-                        path: path.into(),
-                        offset: before,
-                        msg,
-                    };
-                    let file =
-                        get(&a, "file").ok_or_else(|| mal("<DataSet> without file".into()))?;
-                    let t = match get(&a, "timestep") {
-                        None => 0.0,
-                        Some(s) => s
-                            .parse::<f64>()
-                            .map_err(|_| mal(format!("timestep=\"{s}\"")))?,
-                    };
-                    let part = get(&a, "part").and_then(|s| s.parse().ok()).unwrap_or(0);
-                    out.push((t, part, file.to_string()));
-                }
-                _ => {}
-            },
-            Event::Eof => break,
+            }
+            Event::End(_) => tree.end(before as usize)?,
+            Event::Text(ref t) => tree.text(t, before as usize)?,
+            Event::CData(ref t) => tree.text(t, before as usize)?,
+            Event::Eof => {
+                tree.finish(data.len())?;
+                break;
+            }
             _ => {}
         }
     }
