@@ -15,7 +15,7 @@ Written with meshio (gmsh -> .msh -> meshio -> binary zlib VTU), as ParaView use
                   partition: NAME_p<k>.vtu with point array `GlobalNodeId` (gmsh's node tag)
   NAME.json       counts per element type and per piece
 
-Usage: make_bl.py NAME [--size small|medium|large] [--parts N] [--out DIR]
+Usage: make_bl.py NAME [--size small|medium|large] [--parts N] [--transition own|gmsh] [--out DIR]
   small   ~ 20-30 k elements   (committed)
   medium  ~ 50-60 k elements   (committed)
   large   ~ 1 M elements       (benchmarks only; not committed)
@@ -33,9 +33,10 @@ import numpy as np
 
 SIZES = {
     # h_body: surface size on the body; h_far: at the box; layers: BL cells; h_wall: first cell
-    "small": dict(h_body=0.12, h_far=2.5, layers=4, h_wall=0.01, growth=1.6),
-    "medium": dict(h_body=0.075, h_far=2.0, layers=5, h_wall=0.005, growth=1.7),
-    "large": dict(h_body=0.022, h_far=0.8, layers=8, h_wall=0.001, growth=1.5),
+    # apex: pyramid height over the layer's top quads, times the quad's mean edge
+    "small": dict(h_body=0.12, h_far=2.5, layers=4, h_wall=0.01, growth=1.6, apex=0.4),
+    "medium": dict(h_body=0.082, h_far=2.0, layers=5, h_wall=0.005, growth=1.7, apex=0.4),
+    "large": dict(h_body=0.022, h_far=0.8, layers=8, h_wall=0.001, growth=1.5, apex=0.4),
 }
 
 # VTK cell types of the volume elements meshio names.
@@ -43,11 +44,16 @@ SIZES = {
 # surfaces point into the body).
 SIGN = -1.0
 
+# The body's surfaces and the transition used (set by build).
+BODY = []
+TRANSITION = ["own"]
+
 VOLUME = ("tetra", "pyramid", "wedge", "hexahedron")
 
 
-def build(size, parts):
+def build(size, parts, transition="own"):
     p = SIZES[size]
+    TRANSITION[:] = [transition]
     gmsh.initialize(["gmsh", "-v", "2"])
     gmsh.option.setNumber("General.NumThreads", 1)
     gmsh.option.setNumber("Mesh.RandomSeed", 1)
@@ -79,6 +85,7 @@ def build(size, parts):
         geo.mesh.setRecombine(2, t)
     geo.synchronize()
     body = [s for s in gmsh.model.getEntities(2)]
+    BODY[:] = body
     body_tags = [t for _, t in body]
     # Boundary layer along the mesh normals, outward from the body (negative heights: gmsh's
     # normals of these revolved surfaces point into the body).
@@ -107,9 +114,10 @@ def build(size, parts):
         [ey[1], ez[3], -ey[3], -ez[1]],  # x hi
     ]
     box = [geo.addPlaneSurface([geo.addCurveLoop(f)]) for f in faces]
-    sl_box = geo.addSurfaceLoop(box)
-    sl_top = geo.addSurfaceLoop([t for _, t in top])
-    geo.addVolume([sl_box, sl_top])
+    if transition == "gmsh":
+        sl_box = geo.addSurfaceLoop(box)
+        sl_top = geo.addSurfaceLoop([t for _, t in top])
+        geo.addVolume([sl_box, sl_top])
     geo.synchronize()
     # Size field: grows with distance from the body.
     f = gmsh.model.mesh.field
@@ -127,10 +135,68 @@ def build(size, parts):
     gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
     gmsh.option.setNumber("Mesh.Algorithm3D", 1)
     gmsh.model.mesh.generate(3)
+    if transition == "own":
+        far_field(box, p)
     if parts > 1:
         gmsh.option.setNumber("Mesh.PartitionCreateTopology", 0)
         gmsh.option.setNumber("Mesh.PartitionCreatePhysicals", 0)
         gmsh.model.mesh.partition(parts)
+
+
+def far_field(box, p):
+    """Closes the layer's quad tops with pyramids and meshes the far field with tets.
+
+    gmsh's own transition (Delaunay 3D on a boundary with quads, `--transition gmsh`) leaves a
+    tet mesh that is not conforming: tets on the same side of a shared face, and faces shared by
+    four tets (see README.md). Here each top quad gets a pyramid whose apex stands on the quad's
+    centre along its normal (`apex` × the quad's mean edge); the far field is then meshed by
+    gmsh's Delaunay 3D inside the closed triangulated surface of prism tops, pyramid sides and
+    the box, a discrete volume."""
+    tags, coord, _ = gmsh.model.mesh.getNodes()
+    xyz = dict(zip((int(t) for t in tags), coord.reshape(-1, 3)))
+    faces = {}
+    nfaces = {6: [[0, 2, 1], [3, 4, 5], [0, 1, 4, 3], [1, 2, 5, 4], [2, 0, 3, 5]],
+              5: [[0, 4, 7, 3], [1, 2, 6, 5], [0, 1, 5, 4], [3, 7, 6, 2], [0, 3, 2, 1], [4, 5, 6, 7]]}
+    for dim, ent in gmsh.model.getEntities(3):
+        for et, _, nodes in zip(*gmsh.model.mesh.getElements(dim, ent)):
+            nv = {6: 6, 5: 8}[et]
+            for c in nodes.reshape(-1, nv):
+                for f in nfaces[et]:
+                    k = tuple(sorted(int(c[j]) for j in f))
+                    faces[k] = None if k in faces else [int(c[j]) for j in f]
+    body_nodes = set()
+    for dim, ent in BODY:
+        nt, _, _ = gmsh.model.mesh.getNodes(dim, ent, includeBoundary=True)
+        body_nodes.update(int(t) for t in nt)
+    tops = [f for f in faces.values() if f is not None and not all(n in body_nodes for n in f)]
+    next_tag = int(tags.max()) + 1
+    tris, pyr, apex_nodes = [], [], []
+    for f in tops:
+        if len(f) == 3:
+            tris.append(f)
+            continue
+        q = np.array([xyz[n] for n in f])
+        c = q.mean(0)
+        n = np.cross(q[2] - q[0], q[3] - q[1])
+        n /= np.linalg.norm(n)
+        edge = np.mean([np.linalg.norm(q[(k + 1) % 4] - q[k]) for k in range(4)])
+        e = c + p["apex"] * edge * n
+        xyz[next_tag] = e
+        apex_nodes.append((next_tag, e))
+        pyr.append(f + [next_tag])
+        for k in range(4):
+            tris.append([f[k], f[(k + 1) % 4], next_tag])
+        next_tag += 1
+    # Outward faces of the layer are the far field's inward faces; orientation is not needed
+    # by the mesher. The box's surface mesh comes from its geo surfaces.
+    s_in = gmsh.model.addDiscreteEntity(2)
+    gmsh.model.mesh.addNodes(2, s_in, [t for t, _ in apex_nodes], np.concatenate([e for _, e in apex_nodes]) if apex_nodes else [])
+    gmsh.model.mesh.addElementsByType(s_in, 2, [], np.array(tris, dtype=np.int64).ravel())
+    v_pyr = gmsh.model.addDiscreteEntity(3)
+    if pyr:
+        gmsh.model.mesh.addElementsByType(v_pyr, 7, [], np.array(pyr, dtype=np.int64).ravel())
+    v_far = gmsh.model.addDiscreteEntity(3, -1, [s_in] + box)
+    gmsh.model.mesh.generate(3)
 
 
 def volume_cells():
@@ -199,6 +265,7 @@ def write(name, out_dir, parts):
     info = {
         "writer": "gmsh %s (geo.extrudeBoundaryLayer, Delaunay 3D, METIS partitioner) + meshio %s"
         % (gmsh.__version__, meshio.__version__),
+        "transition": TRANSITION[0],
         "points": int(len(xyz)),
         "cells": {k: int(len(c)) for k, (c, _) in cells.items()},
         "elements": int(sum(len(c) for c, _ in cells.values())),
@@ -251,9 +318,12 @@ def main():
     ap.add_argument("name")
     ap.add_argument("--size", default="small", choices=sorted(SIZES))
     ap.add_argument("--parts", type=int, default=4)
+    ap.add_argument("--transition", default="own", choices=["own", "gmsh"],
+                    help="own: pyramids on the layer's quad tops, far field by Delaunay 3D inside "
+                    "them (conforming); gmsh: gmsh's Delaunay 3D on the quads (not conforming)")
     ap.add_argument("--out", default=os.path.dirname(os.path.abspath(__file__)))
     a = ap.parse_args()
-    build(a.size, a.parts)
+    build(a.size, a.parts, a.transition)
     info = write(a.name, a.out, a.parts)
     gmsh.finalize()
     print(json.dumps({k: info[k] for k in ("points", "cells", "elements")}))
