@@ -81,6 +81,9 @@ struct RenderArgs {
     /// Frames to render after the warm-up frame.
     #[arg(long, default_value_t = 0)]
     frames: usize,
+    /// Refuse meshes with inverted, mirrored or tangled elements (`mesh.validation = "strict"`).
+    #[arg(long)]
+    strict: bool,
     /// Total orbit angle in degrees over the frames.
     #[arg(long, default_value_t = 0.0)]
     orbit: f64,
@@ -185,7 +188,10 @@ fn make_comm() -> Box<dyn Comm> {
 }
 
 fn cmd_render(a: &RenderArgs, comm: &dyn Comm) -> Result<()> {
-    let scene = shellmarch_render::scene::Scene::load(&a.scene)?;
+    let mut scene = shellmarch_render::scene::Scene::load(&a.scene)?;
+    if a.strict {
+        scene.mesh.validation = shellmarch_render::scene::Validation::Strict;
+    }
     if a.output.is_none() && a.png.is_none() && a.report.is_none() {
         bail!("nothing to write: give -o out.exr, --png out.png and/or --report report.json");
     }
@@ -260,6 +266,15 @@ fn summary(r: &shellmarch_render::Report) {
     eprintln!("  total {:.2}s", r.total_s);
 }
 
+/// Counts per type as a JSON object keyed like `cells`.
+fn by_type(c: &shellmarch_mesh::TypeCounts) -> serde_json::Value {
+    let mut m = serde_json::Map::new();
+    for t in ElemType::ALL {
+        m.insert(t.name().into(), json!(c.get(t)));
+    }
+    serde_json::Value::Object(m)
+}
+
 fn cmd_info(path: &Path, as_json: bool, clusters_by: Option<String>) -> Result<()> {
     let opts = shellmarch_ingest::ReadOptions {
         clusters_by,
@@ -309,6 +324,12 @@ fn cmd_info(path: &Path, as_json: bool, clusters_by: Option<String>) -> Result<(
             "index_out_of_range": v.index_out_of_range,
             "inverted_by_type": inverted,
             "inverted_examples": v.inverted_examples.iter().map(|(c, t, i)| json!({"cluster": c, "type": t.name(), "index": i})).collect::<Vec<_>>(),
+            "mirrored": v.mirrored_total(),
+            "tangled": v.tangled_total(),
+            "mirrored_by_type": by_type(&v.mirrored),
+            "tangled_by_type": by_type(&v.tangled),
+            "mirrored_examples": v.mirrored_examples.iter().map(|(c, t, i)| json!({"cluster": c, "type": t.name(), "index": i})).collect::<Vec<_>>(),
+            "tangled_examples": v.tangled_examples.iter().map(|(c, t, i)| json!({"cluster": c, "type": t.name(), "index": i})).collect::<Vec<_>>(),
         },
         "skipped_by_kind": res.skipped_by_kind,
         "ghost_cells_dropped": res.ghost_cells_dropped,
@@ -343,8 +364,10 @@ fn cmd_info(path: &Path, as_json: bool, clusters_by: Option<String>) -> Result<(
             println!("  field {k}: {r}");
         }
         println!(
-            "  validation: {} inverted, {} degenerate, {} non-finite, {} out-of-range indices, {} skipped cells, {} ghost cells dropped",
+            "  validation: {} inverted, {} mirrored, {} tangled, {} degenerate, {} non-finite, {} out-of-range indices, {} skipped cells, {} ghost cells dropped",
             v.inverted_total(),
+            v.mirrored_total(),
+            v.tangled_total(),
             v.degenerate_total(),
             v.nonfinite,
             v.index_out_of_range,

@@ -186,8 +186,27 @@ impl ElemType {
     }
 }
 
+/// The quad diagonal rule shared by topology and marching: quad `(q0, q1, q2, q3)` (local ids,
+/// cyclic order) is split along the diagonal through the vertex with the smallest **global** id
+/// (`gid[q]`); with that vertex at `k` the triangles are `[qk, qk+1, qk+2]` and `[qk, qk+2, qk+3]`,
+/// both with the quad's orientation. A seam quad seen reversed from the other side has the same
+/// smallest vertex, hence the same diagonal and the reversed triangles.
+pub fn split_quad(q: [u32; 4], gid: &[u64]) -> [[u32; 3]; 2] {
+    let mut k = 0;
+    for j in 1..4 {
+        if gid[q[j] as usize] < gid[q[k] as usize] {
+            k = j;
+        }
+    }
+    let a = q[k];
+    let b = q[(k + 1) & 3];
+    let c = q[(k + 2) & 3];
+    let d = q[(k + 3) & 3];
+    [[a, b, c], [a, c, d]]
+}
+
 #[inline]
-fn triple(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> f64 {
+pub(crate) fn triple(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> f64 {
     a[0] * (b[1] * c[2] - b[2] * c[1])
         + a[1] * (b[2] * c[0] - b[0] * c[2])
         + a[2] * (b[0] * c[1] - b[1] * c[0])

@@ -32,10 +32,10 @@ mod frame;
 mod reorder;
 mod validate;
 
-pub use elem::{ElemType, FACE_NONE};
+pub use elem::{split_quad, ElemType, FACE_NONE};
 pub use frame::GpuFrame;
 pub use reorder::{morton_code, Key as ReorderKey, Reordering};
-pub use validate::{TypeCounts, ValidationReport};
+pub use validate::{Orientation, TypeCounts, ValidationReport};
 
 use serde::Serialize;
 

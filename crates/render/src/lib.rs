@@ -86,6 +86,82 @@ pub struct RankReport {
     pub composite: CompositeReport,
     /// Elements reoriented by `mesh.repair`.
     pub repaired_elements: u64,
+    /// What `mesh.validation` found and did on this rank.
+    #[serde(default)]
+    pub validation: ValidationSummary,
+}
+
+/// Per rank: elements reoriented because they were mirrored as a whole, and tangled elements
+/// rendered as they are (`mesh.validation = "render"`), with up to 4 examples each
+/// (`"cluster C type I"`).
+#[derive(Clone, Debug, Serialize, serde::Deserialize, Default, PartialEq)]
+pub struct ValidationSummary {
+    pub mirrored: u64,
+    pub tangled: u64,
+    pub mirrored_examples: Vec<String>,
+    pub tangled_examples: Vec<String>,
+}
+
+fn examples(ex: &[(u32, shellmarch_mesh::ElemType, usize)]) -> Vec<String> {
+    ex.iter()
+        .take(4)
+        .map(|(cl, t, i)| format!("cluster {cl} {} {i}", t.name()))
+        .collect()
+}
+
+/// Applies `mesh.repair` and `mesh.validation` to one cluster before it is prepared: the
+/// explicit repair reorients inverted elements; `strict` refuses inverted, mirrored or tangled
+/// elements; `render` reorients elements mirrored as a whole and keeps tangled ones.
+fn check_orientation(
+    c: &mut shellmarch_mesh::Cluster,
+    scene: &Scene,
+    sum: &mut ValidationSummary,
+    repaired: &mut usize,
+) -> Result<(), RenderError> {
+    use crate::scene::Validation;
+    let path = &scene.mesh.path;
+    // Elements whose volume is ≤ 0 only by round-off count as degenerate (not inverted) and are
+    // kept.
+    let mut v = c.validate();
+    if v.inverted_total() > 0 && scene.mesh.repair {
+        *repaired += c.reorient_inverted();
+        v = c.validate();
+    }
+    let strict = scene.mesh.validation == Validation::Strict;
+    if strict && v.inverted_total() > 0 {
+        return Err(RenderError::Other(format!(
+            "{}: {} inverted elements (e.g. {}); set mesh.repair = true to reorient them, or fix the mesh",
+            path.display(),
+            v.inverted_total(),
+            examples(&v.inverted_examples).join(", ")
+        )));
+    }
+    if strict && v.mirrored_total() + v.tangled_total() > 0 {
+        return Err(RenderError::Other(format!(
+            "{}: {} mirrored and {} tangled elements as the marcher sees them (e.g. {}); mesh.validation = \"strict\" refuses them (\"render\" reorients mirrored ones and renders tangled ones as they are)",
+            path.display(),
+            v.mirrored_total(),
+            v.tangled_total(),
+            examples(&[v.mirrored_examples.clone(), v.tangled_examples.clone()].concat())
+                .join(", ")
+        )));
+    }
+    if v.mirrored_total() > 0 {
+        let n = c.reorient_mirrored();
+        sum.mirrored += n as u64;
+        for e in examples(&v.mirrored_examples) {
+            if sum.mirrored_examples.len() < 4 {
+                sum.mirrored_examples.push(e);
+            }
+        }
+    }
+    sum.tangled += v.tangled_total() as u64;
+    for e in examples(&v.tangled_examples) {
+        if sum.tangled_examples.len() < 4 {
+            sum.tangled_examples.push(e);
+        }
+    }
+    Ok(())
 }
 
 /// What this rank's compositing moved (last frame).
@@ -283,28 +359,9 @@ pub fn render_clusters(
     let mut prepared = Vec::with_capacity(clusters.len());
     let reorder = crate::prepare::Reorder::from_env_or(scene.mesh.reorder);
     let mut repaired = 0usize;
+    let mut checked = ValidationSummary::default();
     for mut c in clusters {
-        // Inverted elements would break the outward shell and the marcher's exit tests. Elements
-        // whose volume is ≤ 0 only by round-off count as degenerate (not inverted) and are kept.
-        let v = c.validate();
-        if v.inverted_total() > 0 {
-            if scene.mesh.repair {
-                repaired += c.reorient_inverted();
-            } else {
-                let ex: Vec<String> = v
-                    .inverted_examples
-                    .iter()
-                    .take(4)
-                    .map(|(cl, t, i)| format!("cluster {cl} {} {i}", t.name()))
-                    .collect();
-                return Err(RenderError::Other(format!(
-                    "{}: {} inverted elements (e.g. {}); set mesh.repair = true to reorient them, or fix the mesh",
-                    path.display(),
-                    v.inverted_total(),
-                    ex.join(", ")
-                )));
-            }
-        }
+        check_orientation(&mut c, scene, &mut checked, &mut repaired)?;
         prepared.push(
             PreparedCluster::with_reorder(c, &scene.mesh.field, reorder).map_err(|source| {
                 RenderError::Prepare {
@@ -317,7 +374,22 @@ pub fn render_clusters(
     if repaired > 0 {
         info!("rank {rank}: mesh.repair: reoriented {repaired} inverted elements");
     }
+    if checked.mirrored > 0 {
+        info!(
+            "rank {rank}: mesh.validation = \"render\": reoriented {} elements mirrored as a whole (e.g. {})",
+            checked.mirrored,
+            checked.mirrored_examples.join(", ")
+        );
+    }
+    if checked.tangled > 0 {
+        info!(
+            "rank {rank}: mesh.validation = \"render\": {} tangled elements rendered as they are (e.g. {})",
+            checked.tangled,
+            checked.tangled_examples.join(", ")
+        );
+    }
     rr.repaired_elements = repaired as u64;
+    rr.validation = checked;
     let (mut topo_s, mut bvh_s) = (0.0, 0.0);
     for p in &prepared {
         topo_s += p.topology_s;

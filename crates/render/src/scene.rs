@@ -52,8 +52,11 @@ pub struct MeshSection {
     /// Cell array that splits a single file into clusters (e.g. "part").
     #[serde(default)]
     pub clusters_by: Option<String>,
-    /// Reorient inverted elements (negative signed volume) before rendering. Without it a mesh
-    /// with inverted elements is refused with a message naming them.
+    /// What to do with elements that are not positively oriented (see [`Validation`]).
+    #[serde(default)]
+    pub validation: Validation,
+    /// Reorient every inverted element (negative signed volume by VTK's measure) before
+    /// rendering: the explicit full reorientation, under either validation policy.
     #[serde(default)]
     pub repair: bool,
     /// Renumber each cluster's vertices and elements along a Morton curve before rendering
@@ -61,6 +64,19 @@ pub struct MeshSection {
     /// same either way; only memory locality (speed) changes.
     #[serde(default)]
     pub reorder: crate::prepare::Reorder,
+}
+
+/// `mesh.validation`: how elements that are not positively oriented are handled
+/// (classes in `shellmarch_mesh::Orientation`, counted per cluster before rendering).
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum Validation {
+    /// Elements mirrored as a whole are reoriented; tangled and warped ones are rendered as
+    /// they are; counts and examples go to the log and the report.
+    #[default]
+    Render,
+    /// A mesh with inverted, mirrored or tangled elements is refused, naming examples.
+    Strict,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Default)]

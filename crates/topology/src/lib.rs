@@ -90,24 +90,9 @@ pub fn unpack(rec: u32) -> (ElemType, u32) {
     (ElemType::from_code(rec & 3), rec >> 2)
 }
 
-/// The quad diagonal rule shared by topology and marching: quad `(q0, q1, q2, q3)` (local ids,
-/// cyclic order) is split along the diagonal through the vertex with the smallest **global** id
-/// (`gid[q]`); with that vertex at `k` the triangles are `[qk, qk+1, qk+2]` and `[qk, qk+2, qk+3]`,
-/// both with the quad's orientation. A seam quad seen reversed from the other side has the same
-/// smallest vertex, hence the same diagonal and the reversed triangles.
-pub fn split_quad(q: [u32; 4], gid: &[u64]) -> [[u32; 3]; 2] {
-    let mut k = 0;
-    for j in 1..4 {
-        if gid[q[j] as usize] < gid[q[k] as usize] {
-            k = j;
-        }
-    }
-    let a = q[k];
-    let b = q[(k + 1) & 3];
-    let c = q[(k + 2) & 3];
-    let d = q[(k + 3) & 3];
-    [[a, b, c], [a, c, d]]
-}
+/// The quad diagonal rule shared by topology and marching (defined in `shellmarch-mesh`, where
+/// validation classifies elements by the same triangulated faces).
+pub use shellmarch_mesh::split_quad;
 
 /// Neighbour across every element face.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
