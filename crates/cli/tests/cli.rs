@@ -549,3 +549,54 @@ fn binary_exact_mode_constant_opacity_matches_beer_lambert_over_independent_chor
     }
     assert!(hit > 100, "the cube fills part of the image ({hit})");
 }
+
+#[test]
+fn a_gmsh_boundary_layer_mesh_renders_by_default_and_strict_refuses_it() {
+    // tests/data/boundary_layer/bl_gmsh_small.vtu, written by gmsh 4.15.2 + meshio: 5 pyramids
+    // on warped quads are inverted by VTK's centroid-fan volume (counted by the script that made
+    // the file, see its README), and tangled as the marcher splits them.
+    let data = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../tests/data/boundary_layer/bl_gmsh_small.vtu");
+    let dir = tempfile::tempdir().unwrap();
+    let v: serde_json::Value = serde_json::from_str(&ok(
+        &["mesh", "info", data.to_str().unwrap(), "--json"],
+        dir.path(),
+    ))
+    .unwrap();
+    assert_eq!(v["cells"]["pyramid"], 768);
+    assert_eq!(v["validation"]["inverted"], 5);
+    assert_eq!(v["validation"]["inverted_by_type"]["pyramid"], 5);
+    assert_eq!(v["validation"]["mirrored"], 0);
+    assert!(
+        v["validation"]["tangled_by_type"]["pyramid"]
+            .as_u64()
+            .unwrap()
+            >= 5,
+        "{v}"
+    );
+    std::fs::write(
+        dir.path().join("s.toml"),
+        format!(
+            "[mesh]\npath = {:?}\nfield = \"radius\"\n[camera]\neye = [-14.0, -17.0, 9.0]\ntarget = [1.3, 0.0, 0.0]\nfovy_deg = 9.0\nwidth = 16\nheight = 16\n[render]\nmode = \"path_length\"\nbackend = \"cpu\"\n",
+            data.to_str().unwrap()
+        ),
+    )
+    .unwrap();
+    ok(&["render", "s.toml", "--report", "r.json"], dir.path());
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("r.json")).unwrap()).unwrap();
+    assert!(
+        r["per_rank"][0]["validation"]["tangled"].as_u64().unwrap() >= 5,
+        "{r}"
+    );
+    let o = run(
+        &["render", "s.toml", "--report", "r2.json", "--strict"],
+        dir.path(),
+    );
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("5 inverted") && err.contains("pyramid"),
+        "{err}"
+    );
+}

@@ -239,7 +239,12 @@ fn marcher_volumes(t: ElemType, p: &[[f64; 3]], v: &[u32], gid: &[u64]) -> (f64,
             cone(f[0] as usize, f[1] as usize, f[2] as usize);
         } else {
             // Split by the global ids of the face's vertices; map the ids back to slots.
-            let q = [v[f[0] as usize], v[f[1] as usize], v[f[2] as usize], v[f[3] as usize]];
+            let q = [
+                v[f[0] as usize],
+                v[f[1] as usize],
+                v[f[2] as usize],
+                v[f[3] as usize],
+            ];
             for tri in split_quad(q, gid) {
                 let slot = |id: u32| f[q.iter().position(|&x| x == id).unwrap_or(0)] as usize;
                 cone(slot(tri[0]), slot(tri[1]), slot(tri[2]));

@@ -62,3 +62,65 @@ fn a_flat_tet_far_from_the_origin_is_degenerate_whatever_its_sign() {
     assert_eq!(c.reorient_inverted(), 0);
     assert_eq!(c.elements.tets, vec![[0, 1, 2, 3], [0, 2, 1, 3]]);
 }
+
+/// One pyramid over the unit square, apex `apex`, global ids 0..5 (the base's diagonal is
+/// 0–2: vertex 0 has the smallest id).
+fn pyramid(base_z: [f64; 4], apex: [f64; 3]) -> Cluster {
+    let mut c = Cluster::new(0);
+    c.positions = vec![
+        [0.0, 0.0, base_z[0]],
+        [1.0, 0.0, base_z[1]],
+        [1.0, 1.0, base_z[2]],
+        [0.0, 1.0, base_z[3]],
+        apex,
+    ];
+    c.global_ids = (0..5).collect();
+    c.elements.pyramids.push([0, 1, 2, 3, 4]);
+    c
+}
+
+#[test]
+fn orientation_classes_as_the_marcher_sees_them() {
+    use shellmarch_mesh::Orientation;
+    // Every reference element is positive; its vertex order mirrored, it is mirrored as a whole,
+    // and `reorient_mirrored` gives the original order back.
+    for t in ElemType::ALL {
+        let mut c = Cluster::new(0);
+        c.positions = t.reference_points().to_vec();
+        c.global_ids = (0..c.positions.len() as u64).collect();
+        let mut v: Vec<u32> = (0..t.num_vertices() as u32).collect();
+        let orig = v.clone();
+        t.reorient(&mut v);
+        match t {
+            ElemType::Tet => c.elements.tets.push(v.clone().try_into().unwrap()),
+            ElemType::Pyramid => c.elements.pyramids.push(v.clone().try_into().unwrap()),
+            ElemType::Wedge => c.elements.wedges.push(v.clone().try_into().unwrap()),
+            ElemType::Hex => c.elements.hexes.push(v.clone().try_into().unwrap()),
+        }
+        assert_eq!(c.orientation(t, 0), Orientation::Mirrored, "{t:?}");
+        assert_eq!(c.validate().mirrored.get(t), 1, "{t:?}");
+        assert_eq!(c.reorient_mirrored(), 1);
+        assert_eq!(c.elements.vertices(t, 0), &orig[..], "{t:?}");
+        assert_eq!(c.orientation(t, 0), Orientation::Positive, "{t:?}");
+        assert_eq!(
+            c.validate().mirrored.total() + c.validate().tangled.total(),
+            0
+        );
+    }
+    // A pyramid on a warped base (corners 1 and 3 raised by 0.2) with its apex at height 0.05
+    // over the centre. The marcher's split (diagonal 0–2) is a valley, at height 0 over the
+    // centre; the other split (diagonal 1–3) a ridge at 0.2. The apex is above the one and below
+    // the other: the corner tets at 0 and 2 (base triangles of the 1–3 split) are negative, the
+    // others positive. Tangled, not mirrored, and left as it is.
+    let mut c = pyramid([0.0, 0.2, 0.0, 0.2], [0.5, 0.5, 0.05]);
+    assert_eq!(c.orientation(ElemType::Pyramid, 0), Orientation::Tangled);
+    let r = c.validate();
+    assert_eq!((r.tangled.pyramid, r.mirrored.pyramid), (1, 0));
+    assert_eq!(c.reorient_mirrored(), 0);
+    // The same base with the apex well above it: positive.
+    let c = pyramid([0.0, 0.2, 0.0, 0.2], [0.5, 0.5, 1.0]);
+    assert_eq!(c.orientation(ElemType::Pyramid, 0), Orientation::Positive);
+    // Flat: the apex on a planar base.
+    let c = pyramid([0.0; 4], [0.5, 0.5, 0.0]);
+    assert_eq!(c.orientation(ElemType::Pyramid, 0), Orientation::Flat);
+}

@@ -256,7 +256,7 @@ fn hard_cases_lose_no_rays_and_agree_across_partitions() {
 }
 
 #[test]
-fn inverted_elements_are_refused_or_repaired() {
+fn inverted_elements_are_refused_strictly_or_reoriented() {
     let mesh = hard_case("inverted").unwrap();
     let cam = Camera {
         eye: [3.0, -4.0, 3.0],
@@ -266,10 +266,16 @@ fn inverted_elements_are_refused_or_repaired() {
         width: 32,
         height: 32,
     };
-    let sc = scene("[render]\nmode = \"path_length\"\n", &cam, "linear");
+    let with = |extra: &str| {
+        let text = format!(
+            "[mesh]\npath = \"memory\"\nfield = \"linear\"\n{extra}[camera]\neye = {:?}\ntarget = {:?}\nwidth = 32\nheight = 32\nfovy_deg = 45.0\n[render]\nmode = \"path_length\"\n",
+            cam.eye, cam.target
+        );
+        Scene::parse(&text, Path::new("inverted.toml")).unwrap()
+    };
     let err = render_clusters(
         mesh.clusters.clone(),
-        &sc,
+        &with("validation = \"strict\"\n"),
         &LocalComm,
         &RenderOptions::default(),
         None,
@@ -282,12 +288,12 @@ fn inverted_elements_are_refused_or_repaired() {
         msg.contains("inverted") && msg.contains("mesh.repair"),
         "{msg}"
     );
-    let text = format!(
-        "[mesh]\npath = \"memory\"\nfield = \"linear\"\nrepair = true\n[camera]\neye = {:?}\ntarget = {:?}\nwidth = 32\nheight = 32\nfovy_deg = 45.0\n[render]\nmode = \"path_length\"\n",
-        cam.eye, cam.target
-    );
-    let sc = Scene::parse(&text, Path::new("repair.toml")).unwrap();
-    let (img, _, lost) = render(&mesh, &sc);
-    assert_eq!(lost, 0, "repaired mesh loses no segments");
+    // The hard case's inverted elements are whole elements with their vertex order mirrored:
+    // the default policy reorients them, and so does the explicit repair; both render the same.
+    let (img, _, lost) = render(&mesh, &with(""));
+    assert_eq!(lost, 0, "reoriented mesh loses no segments");
     assert!(img.iter().filter(|p| p[3] > 0.0).count() > 100);
+    let (img2, _, lost2) = render(&mesh, &with("repair = true\n"));
+    assert_eq!(lost2, 0, "repaired mesh loses no segments");
+    assert_eq!(img, img2, "default reorientation = explicit repair here");
 }

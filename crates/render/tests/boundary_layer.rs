@@ -16,7 +16,9 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 fn data(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/data/boundary_layer").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../tests/data/boundary_layer")
+        .join(name)
 }
 
 fn load(name: &str, clusters_by: Option<&str>) -> Mesh {
@@ -34,8 +36,20 @@ fn load(name: &str, clusters_by: Option<&str>) -> Mesh {
 fn faces(t: ElemType) -> &'static [&'static [usize]] {
     match t {
         ElemType::Tet => &[&[0, 1, 3], &[1, 2, 3], &[2, 0, 3], &[0, 2, 1]],
-        ElemType::Pyramid => &[&[0, 3, 2, 1], &[0, 1, 4], &[1, 2, 4], &[2, 3, 4], &[3, 0, 4]],
-        ElemType::Wedge => &[&[0, 2, 1], &[3, 4, 5], &[0, 1, 4, 3], &[1, 2, 5, 4], &[2, 0, 3, 5]],
+        ElemType::Pyramid => &[
+            &[0, 3, 2, 1],
+            &[0, 1, 4],
+            &[1, 2, 4],
+            &[2, 3, 4],
+            &[3, 0, 4],
+        ],
+        ElemType::Wedge => &[
+            &[0, 2, 1],
+            &[3, 4, 5],
+            &[0, 1, 4, 3],
+            &[1, 2, 5, 4],
+            &[2, 0, 3, 5],
+        ],
         ElemType::Hex => &[
             &[0, 4, 7, 3],
             &[1, 2, 6, 5],
@@ -57,8 +71,7 @@ fn boundary(mesh: &Mesh) -> Vec<[[f64; 3]; 3]> {
                 let v = c.elements.vertices(t, i);
                 for f in faces(t) {
                     let g: Vec<u64> = f.iter().map(|&k| c.global_ids[v[k] as usize]).collect();
-                    let p: Vec<[f64; 3]> =
-                        f.iter().map(|&k| c.positions[v[k] as usize]).collect();
+                    let p: Vec<[f64; 3]> = f.iter().map(|&k| c.positions[v[k] as usize]).collect();
                     let mut key = g.clone();
                     key.sort_unstable();
                     seen.entry(key).or_insert((0, p, g)).0 += 1;
@@ -230,7 +243,10 @@ fn tangled_elements_are_reported_in_the_report() {
     let n = v["tangled"].as_u64().unwrap();
     assert!(n > 0, "{v}");
     let ex = v["tangled_examples"].as_array().unwrap();
-    assert!(!ex.is_empty() && ex[0].as_str().unwrap().contains("hexahedron"), "{v}");
+    assert!(
+        !ex.is_empty() && ex[0].as_str().unwrap().contains("hexahedron"),
+        "{v}"
+    );
 }
 
 #[test]
@@ -287,7 +303,10 @@ fn mirrored_on_purpose_renders_the_same() {
         mirrored += 1;
     }
     let cam = &cameras()[0];
-    for mode in ["mode = \"path_length\"\n", "mode = \"volume\"\nstep = 0.02\n"] {
+    for mode in [
+        "mode = \"path_length\"\n",
+        "mode = \"volume\"\nstep = 0.02\n",
+    ] {
         let sc = scene(cam, "", mode);
         let (r0, a) = common::render_exr(&mesh, &sc);
         let (r1, b) = common::render_exr(&bad, &sc);
@@ -309,11 +328,17 @@ fn strict_refuses_naming_examples() {
         .err()
         .expect("refused")
         .to_string();
-    assert!(err.contains("tangled") && err.contains("hexahedron"), "{err}");
+    assert!(
+        err.contains("tangled") && err.contains("hexahedron"),
+        "{err}"
+    );
     let err = common::try_render(&load("bl_gmsh_small.vtu", None), &sc)
         .err()
         .expect("refused")
         .to_string();
     // Today's message for the pyramids that VTK's centroid-fan volume calls inverted.
-    assert!(err.contains("5 inverted") && err.contains("pyramid") && err.contains("mesh.repair"), "{err}");
+    assert!(
+        err.contains("5 inverted") && err.contains("pyramid") && err.contains("mesh.repair"),
+        "{err}"
+    );
 }

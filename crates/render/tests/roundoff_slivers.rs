@@ -202,8 +202,9 @@ fn roundoff_slivers_shallow_rays_through_flat_elements() {
     assert!(errors.is_empty(), "{}", errors.join("\n"));
 }
 
-/// Grossly inverted elements among the flat ones are still refused without `mesh.repair`, and
-/// with it the repair reorients only them: the path lengths are the chords again.
+/// Grossly inverted elements among the flat ones are refused under `mesh.validation =
+/// "strict"`; by default (mirrored as a whole) they are reoriented, and `mesh.repair` reorients
+/// only them: the path lengths are the chords again either way.
 #[test]
 fn a_grossly_inverted_element_among_flat_ones_is_refused_or_repaired() {
     let mut mesh = hard_case("roundoff_slivers").unwrap();
@@ -212,11 +213,14 @@ fn a_grossly_inverted_element_among_flat_ones_is_refused_or_repaired() {
     ElemType::Hex.reorient(&mut e.hexes[3]);
     ElemType::Pyramid.reorient(&mut e.pyramids[7]);
     let cm = cam([-6.0, -9.0, 7.0], [15.0, 2.0, 1.0], [0.0, 0.0, 1.0], 60.0);
-    let err = check_camera(&mesh, &cm).expect_err("refused");
+    let err = check_scene(&mesh, &cm, &scene_with(&cm, "validation = \"strict\"\n"))
+        .expect_err("refused");
     assert!(
         err.contains("refused") && err.contains("2 inverted") && err.contains("mesh.repair"),
         "{err}"
     );
+    let (met, _) = check_camera(&mesh, &cm).unwrap_or_else(|e| panic!("{e}"));
+    assert!(met > 100, "{met} pixels see the mesh");
     let repaired = scene_with(&cm, "repair = true\n");
     let (met, _) = check_scene(&mesh, &cm, &repaired).unwrap_or_else(|e| panic!("{e}"));
     assert!(met > 100, "{met} pixels see the mesh");
