@@ -150,6 +150,10 @@ fn chord(tris: &[[[f64; 3]; 3]], o: [f64; 3], d: [f64; 3]) -> f64 {
     len
 }
 
+/// `volume` with a transfer function that keeps most rays below full opacity: the layer, the
+/// transition and the far field all show.
+const VOLUME: &str = "mode = \"volume\"\nstep = 0.02\n[transfer_function]\nrange = [1.0, 4.0]\nunit_distance = 8.0\n";
+
 fn scene(cam: &Camera, mesh_extra: &str, render_extra: &str) -> Scene {
     let text = format!(
         "[mesh]\npath = \"bl\"\nfield = \"radius\"\n{mesh_extra}[camera]\neye = {:?}\ntarget = {:?}\nfovy_deg = {}\nwidth = {}\nheight = {}\n[render]\nbackend = \"cpu\"\n{render_extra}",
@@ -260,7 +264,7 @@ fn one_and_eight_clusters_agree() {
     // split segment (each cluster's part stopping on its own) leaves elsewhere.
     for mode in [
         "mode = \"path_length\"\n",
-        "mode = \"volume\"\nstep = 0.02\nearly_termination = 1.0\n",
+        &format!("early_termination = 1.0\n{VOLUME}"),
     ] {
         let sc = scene(cam, "", mode);
         let (r1, a) = common::render_exr(&one, &sc);
@@ -341,4 +345,101 @@ fn strict_refuses_naming_examples() {
         err.contains("5 inverted") && err.contains("pyramid") && err.contains("mesh.repair"),
         "{err}"
     );
+}
+
+fn gpu_available(test: &str) -> bool {
+    match shellmarch_render::gpu_frame::open_device(true) {
+        Ok(_) => true,
+        Err(e) => {
+            if std::env::var("SHELLMARCH_REQUIRE_GPU").as_deref() == Ok("1") {
+                panic!("{test}: no Vulkan device ({e}) and SHELLMARCH_REQUIRE_GPU=1");
+            }
+            eprintln!("SKIP {test}: no Vulkan device: {e}");
+            false
+        }
+    }
+}
+
+/// PSNR in dB of `a` against `b`, RGBA, peak 1.
+fn psnr(a: &[[f32; 4]], b: &[[f32; 4]]) -> f64 {
+    let mut se = 0.0f64;
+    for (x, y) in a.iter().zip(b) {
+        for k in 0..4 {
+            se += ((x[k] - y[k]) as f64).powi(2);
+        }
+    }
+    let mse = se / (4 * a.len()) as f64;
+    if mse == 0.0 {
+        f64::INFINITY
+    } else {
+        10.0 * (1.0 / mse).log10()
+    }
+}
+
+#[test]
+fn vulkan_renders_the_fixtures_like_the_cpu() {
+    if !gpu_available("vulkan_renders_the_fixtures_like_the_cpu") {
+        return;
+    }
+    let mesh = load("bl_small.pvtu", None);
+    // Lavapipe runs the GPU path at CPU speed: smaller images.
+    for cam in cameras().map(|c| Camera {
+        width: 24,
+        height: 24,
+        ..c
+    }) {
+        let path = |backend: &str| {
+            let mut sc = scene(&cam, "", "mode = \"path_length\"\n");
+            sc.render.backend = serde_json::from_value(serde_json::json!(backend)).unwrap();
+            let (rep, ch) = common::render_exr(&mesh, &sc);
+            (rep, common::rgba(&ch))
+        };
+        let (rg, g) = path("vulkan");
+        let (_, c) = path("cpu");
+        assert_eq!(rg["backend"], "vulkan");
+        assert_eq!(
+            rg["lost_segments"], 0,
+            "Vulkan path length, eye {:?}",
+            cam.eye
+        );
+        let mut worst = 0.0f32;
+        for (x, y) in g.iter().zip(&c) {
+            worst = worst.max((x[0] - y[0]).abs() / y[0].max(1.0));
+        }
+        // f32 positions and rays on the GPU against f64 on the CPU: chords through a layer of
+        // cells 1e-2 thick at coordinates ~10 agree to ~1e-5 (vs 1e-5 on the unit cube,
+        // gpu_vs_cpu.rs); the bound is 1e-4 relative.
+        assert!(
+            worst < 1e-4,
+            "eye {:?}: worst path length difference {worst}",
+            cam.eye
+        );
+        let vol = |backend: &str| {
+            let mut sc = scene(&cam, "", VOLUME);
+            sc.render.backend = serde_json::from_value(serde_json::json!(backend)).unwrap();
+            let (rep, ch) = common::render_exr(&mesh, &sc);
+            (rep, common::rgba(&ch))
+        };
+        let (rg, g) = vol("vulkan");
+        let (_, c) = vol("cpu");
+        assert_eq!(rg["lost_segments"], 0);
+        let lit = c.iter().filter(|p| p[3] > 0.05).count();
+        let amax = c.iter().map(|p| p[3]).fold(0.0f32, f32::max);
+        eprintln!(
+            "eye {:?}: {lit} pixels with opacity > 0.05, max {amax}",
+            cam.eye
+        );
+        assert!(
+            lit > 100,
+            "eye {:?}: the volume is visible ({lit} pixels)",
+            cam.eye
+        );
+        let db = psnr(&g, &c);
+        eprintln!("eye {:?}: Vulkan vs CPU volume {db:.1} dB", cam.eye);
+        assert!(
+            db >= 60.0,
+            "eye {:?}: Vulkan vs CPU volume {db:.1} dB",
+            cam.eye
+        );
+    }
 }
