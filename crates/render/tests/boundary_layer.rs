@@ -186,8 +186,12 @@ fn cameras() -> [Camera; 2] {
 
 /// Renders `mesh` in `path_length` mode and compares every pixel with the chord; returns the
 /// report's JSON.
-fn check_chords(name: &str, mesh: &Mesh, cam: &Camera) -> serde_json::Value {
-    let tris = boundary(mesh);
+fn check_chords(
+    name: &str,
+    mesh: &Mesh,
+    tris: &[[[f64; 3]; 3]],
+    cam: &Camera,
+) -> serde_json::Value {
     let (rep, ch) = common::render_exr(mesh, &scene(cam, "", "mode = \"path_length\"\n"));
     assert_eq!(rep["lost_segments"], 0, "{name}: lost segments");
     let g = cam.basis();
@@ -196,7 +200,7 @@ fn check_chords(name: &str, mesh: &Mesh, cam: &Camera) -> serde_json::Value {
     for j in 0..cam.height {
         for i in 0..cam.width {
             let p = (j * cam.width + i) as usize;
-            let want = chord(&tris, cam.eye, g.dir(i, j));
+            let want = chord(tris, cam.eye, g.dir(i, j));
             let got = ch["R"][p] as f64;
             // f32 fragments summed over a few segments: path lengths up to ~30, a few ulp of
             // f32 each (ulp(32) = 3.8e-6); the same tolerance as the other chord tests.
@@ -226,8 +230,9 @@ fn fixtures_render_by_default_with_the_exact_chords() {
         ("bl_medium.vtu", Some("part")),
     ] {
         let mesh = load(name, by);
+        let tris = boundary(&mesh);
         for cam in cameras() {
-            let rep = check_chords(name, &mesh, &cam);
+            let rep = check_chords(name, &mesh, &tris, &cam);
             let v = &rep["per_rank"][0]["validation"];
             // Every element of these files is positive by VTK's measure (and by its corner
             // tets, checked when the files were written): nothing to reorient.
