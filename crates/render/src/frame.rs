@@ -32,6 +32,10 @@ pub struct FrameStats {
     /// path only; 0 on the CPU path).
     #[serde(default)]
     pub traversal_lost_segments: u64,
+    /// The most element steps one segment took (bounded by the step limit,
+    /// `shellmarch_march::step_limit`).
+    #[serde(default)]
+    pub max_segment_steps: u32,
     pub traversal_s: f64,
     pub marching_s: f64,
 }
@@ -88,6 +92,7 @@ pub fn render_fragments_walk(
     let lost = AtomicU64::new(0);
     let rec = AtomicU64::new(0);
     let nudges = AtomicU64::new(0);
+    let max_steps = std::sync::atomic::AtomicU32::new(0);
     // `volume` samples take colour and opacity from a table at this frame's dt (no `powf` per
     // sample; error ≤ 1e-8 per sample, see `SampleTable`).
     let table = match prm.mode {
@@ -155,6 +160,7 @@ pub fn render_fragments_walk(
             lost.fetch_add(c.lost, Ordering::Relaxed);
             rec.fetch_add(c.rec, Ordering::Relaxed);
             nudges.fetch_add(c.nudges, Ordering::Relaxed);
+            max_steps.fetch_max(c.max_steps, Ordering::Relaxed);
         });
     let elapsed = t0.elapsed().as_secs_f64();
     let element_steps = steps.iter().map(|&s| s as u64).sum();
@@ -166,6 +172,7 @@ pub fn render_fragments_walk(
         recovered_segments: rec.into_inner(),
         nudges: nudges.into_inner(),
         traversal_lost_segments: 0,
+        max_segment_steps: max_steps.into_inner(),
         // Traversal and marching are interleaved per ray on the CPU path; reported together.
         traversal_s: elapsed,
         marching_s: elapsed,
@@ -403,6 +410,7 @@ struct Counts {
     lost: u64,
     rec: u64,
     nudges: u64,
+    max_steps: u32,
 }
 
 /// One pixel's ray between segments: which cluster and where along the ray it is.
@@ -657,6 +665,7 @@ fn seek<'a>(
                 {
                     let r = mc.march_from_origin(&ray, &st0, prm);
                     c.seg += 1;
+                    c.max_steps = c.max_steps.max(r.steps);
                     job.px_steps = job.px_steps.saturating_add(r.steps);
                     c.lost += r.lost as u64;
                     c.rec += (r.recovered > 0) as u64;
@@ -725,6 +734,7 @@ fn finish(
     let pc = &clusters[job.ci];
     let (t_in, exit_t) = (job.t_in, job.exit_t);
     c.seg += 1;
+    c.max_steps = c.max_steps.max(r.steps);
     c.nudges += r.nudges as u64;
     job.px_steps = job.px_steps.saturating_add(r.steps);
     if r.lost {

@@ -239,6 +239,7 @@ impl GpuScene {
         let mut store = FragmentStore::new(w, h, policy);
         let mut steps = vec![0u32; (w * h) as usize];
         let mut element_steps = 0u64;
+        let mut max_segment_steps = 0u32;
         let mut n_seg = 0u64;
         let mut recovered = 0u64;
         let mut nudges = 0u64;
@@ -267,6 +268,7 @@ impl GpuScene {
                 store.push(s.pixel as usize, Fragment::new(s.t_in, f.rgba, id));
                 steps[s.pixel as usize] = steps[s.pixel as usize].saturating_add(out.steps[k]);
                 element_steps += out.steps[k] as u64;
+                max_segment_steps = max_segment_steps.max(out.steps[k]);
                 lost += (out.lost[k] != 0) as u64;
                 recovered += (out.recovered[k] != 0) as u64;
                 nudges += out.nudges[k] as u64;
@@ -281,6 +283,7 @@ impl GpuScene {
             recovered_segments: recovered,
             nudges,
             traversal_lost_segments: traversal_lost,
+            max_segment_steps,
             traversal_s,
             marching_s,
         };

@@ -200,6 +200,15 @@ pub struct Report {
     pub total_s: f64,
 }
 
+/// The default `render.max_steps`: `max(4096, 64·⌈n^(1/3)⌉)` for the largest cluster's `n`
+/// elements (over all ranks, so the limit is the same whatever the rank count). A ray crosses
+/// about `c·n^(1/3)` elements of a cluster (c ≈ 4 on the boundary-layer fixtures, measured:
+/// docs/performance.md); a march that needs 16× more is cycling or lost, and stops.
+pub fn default_step_limit(n: usize) -> u32 {
+    let c = (n as f64).cbrt().ceil();
+    (64.0 * c).clamp(4096.0, u32::MAX as f64) as u32
+}
+
 /// Union of f64 min/max vectors over ranks (`mins` reduced by min, `maxs` by max), through the
 /// communicator's Alltoallv (every rank sends its values to every rank).
 pub fn all_reduce_minmax(comm: &dyn Comm, mins: &mut [f64], maxs: &mut [f64]) {
@@ -411,9 +420,11 @@ pub fn render_clusters(
     rr.stages_s.insert("bvh_build".into(), bvh_s);
 
     // Agree on bounds, field range and the default step with every rank.
-    let mut mins = [f64::INFINITY; 5];
-    let mut maxs = [f64::NEG_INFINITY; 5];
+    let mut mins = [f64::INFINITY; 6];
+    let mut maxs = [f64::NEG_INFINITY; 6];
     for p in &prepared {
+        // The largest cluster's element count (for the default step limit).
+        maxs[5] = maxs[5].max(p.elements() as f64);
         for k in 0..3 {
             mins[k] = mins[k].min(p.bounds[k]);
             maxs[k] = maxs[k].max(p.bounds[k + 3]);
@@ -468,7 +479,10 @@ pub fn render_clusters(
         mode,
         tf,
         early_termination: scene.render.early_termination,
-        max_steps: scene.render.max_steps,
+        max_steps: scene
+            .render
+            .max_steps
+            .unwrap_or_else(|| default_step_limit(maxs[5].max(0.0) as usize)),
     };
     let policy = match &scene.render.fragments {
         FragmentsKey::All(_) => FragmentPolicy::All,

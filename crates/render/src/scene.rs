@@ -237,16 +237,14 @@ pub struct RenderSection {
     pub backend: BackendKey,
     #[serde(default)]
     pub traversal: TraversalKey,
-    /// Elements visited per segment before the march gives up (counted as lost rays).
-    #[serde(default = "default_max_steps")]
-    pub max_steps: u32,
+    /// Elements visited per segment before the march gives up (counted as lost rays); `None`:
+    /// from the largest cluster's size (`crate::default_step_limit`).
+    #[serde(default)]
+    pub max_steps: Option<u32>,
 }
 
 fn default_et() -> f64 {
     0.99
-}
-fn default_max_steps() -> u32 {
-    1_000_000
 }
 
 impl Default for RenderSection {
@@ -260,7 +258,7 @@ impl Default for RenderSection {
             fragments: FragmentsKey::default(),
             backend: BackendKey::Auto,
             traversal: TraversalKey::Auto,
-            max_steps: default_max_steps(),
+            max_steps: None,
         }
     }
 }
@@ -435,7 +433,7 @@ impl Scene {
             }
             _ => {}
         }
-        if r.max_steps == 0 {
+        if r.max_steps == Some(0) {
             return bad("render.max_steps", "must be > 0".into());
         }
         Ok(())

@@ -194,6 +194,22 @@ fn check_chords(
 ) -> serde_json::Value {
     let (rep, ch) = common::render_exr(mesh, &scene(cam, "", "mode = \"path_length\"\n"));
     assert_eq!(rep["lost_segments"], 0, "{name}: lost segments");
+    // No segment takes more than a small multiple of the cluster's element count^(1/3) steps
+    // (about 4× measured; 8× allowed).
+    let n = mesh
+        .clusters
+        .iter()
+        .map(|c| c.elements.total())
+        .max()
+        .unwrap() as f64;
+    let most = rep["per_rank"][0]["frame"]["max_segment_steps"]
+        .as_f64()
+        .unwrap();
+    assert!(
+        most > 0.0 && most <= 8.0 * n.cbrt(),
+        "{name}: {most} steps in one segment, n^(1/3) = {:.0}",
+        n.cbrt()
+    );
     let g = cam.basis();
     let mut bad = Vec::new();
     let mut met = 0;
