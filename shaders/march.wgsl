@@ -182,6 +182,13 @@ var<private> e_nudge_tol: f32;
 var<private> nudges: u32;
 // Lost-ray recoveries among the neighbours in this segment.
 var<private> recoveries: u32;
+// Mailbox (the CPU's `MAILBOX`): the last 4 elements visited and the t each was entered at. A
+// revisit with no progress along the ray is a cycle (inconsistent winding, nudges that
+// ping-pong between two elements): treated as no exit, so the march recovers or stops within
+// a few steps instead of running to the step limit.
+var<private> mbox: array<u32, 4>;
+var<private> mbox_t: array<f32, 4>;
+var<private> mbox_pos: u32;
 // While probing candidates in `recover`: only exits by the exact test, no fallbacks.
 var<private> strict_exit: bool;
 
@@ -1035,6 +1042,31 @@ fn integrate(t0: f32, t1: f32) -> bool {
 
 // ---- lost-ray recovery among the neighbours ----
 
+fn mbox_reset() {
+    for (var k = 0u; k < 4u; k++) {
+        mbox[k] = NONE;
+        mbox_t[k] = 0.0;
+    }
+    mbox_pos = 0u;
+}
+
+// Whether element `rec`, entered at t0, was visited within the last 4 steps with no progress
+// since (a cycle); records the visit either way.
+fn mbox_cycle(rec: u32, t0: f32) -> bool {
+    var cycle = false;
+    for (var k = 0u; k < 4u; k++) {
+        cycle = cycle || (mbox[k] == rec && t0 <= mbox_t[k]);
+    }
+    mbox[mbox_pos] = rec;
+    mbox_t[mbox_pos] = t0;
+    mbox_pos = (mbox_pos + 1u) & 3u;
+    return cycle;
+}
+
+fn in_mbox(rec: u32) -> bool {
+    return mbox[0] == rec || mbox[1] == rec || mbox[2] == rec || mbox[3] == rec;
+}
+
 // The face (of the loaded element) through which the ray enters it, by the exact test on the
 // reversed triangles, with the largest t <= t_max; NONE if none.
 fn entry_face_upto(t_max: f32) -> Exit {
@@ -1076,7 +1108,8 @@ fn crosses_at(t0: f32) -> u32 {
 // The march found no exit in element (t, i) (ids in e_ids) at t0, not even within rounding:
 // the f32 ray does not cross it (it was handed an entry found with other arithmetic, or a
 // rounding decision sent it here). Looks among the element's face neighbours and theirs (two
-// rings, at most 6 + 36 elements), skipping `avoid` (the element it came from), for one the ray
+// rings, at most 6 + 36 elements), skipping `avoid` (the element it came from) and the mailbox's
+// elements (as the CPU's `recover` does), for one the ray
 // crosses at t0; on success that element is loaded (e_*), and its packed record and entry face
 // are returned; else (NONE, NONE).
 fn recover(t: u32, i: u32, t0: f32, avoid: u32) -> vec2<u32> {
@@ -1092,7 +1125,7 @@ fn recover(t: u32, i: u32, t0: f32, avoid: u32) -> vec2<u32> {
                 break;
             }
             let nb = neighbors[prm.nb_base[t] + i * nf0 + f0];
-            if nb == NONE || nb == avoid {
+            if nb == NONE || nb == avoid || in_mbox(nb) {
                 continue;
             }
             let nt = nb & 3u;
@@ -1129,7 +1162,7 @@ fn recover(t: u32, i: u32, t0: f32, avoid: u32) -> vec2<u32> {
                     break;
                 }
                 let nb2 = neighbors[prm.nb_base[nt] + ni * nf1 + f1];
-                if nb2 == NONE || nb2 == avoid || nb2 == here {
+                if nb2 == NONE || nb2 == avoid || nb2 == here || in_mbox(nb2) {
                     continue;
                 }
                 let mt = nb2 & 3u;
@@ -1524,6 +1557,7 @@ fn main(
     // The element the march came from (never a recovery's target).
     var prev = NONE;
     strict_exit = false;
+    mbox_reset();
     loop {
         if steps >= prm.max_steps {
             lost = LOST_STEP_LIMIT;
@@ -1531,7 +1565,10 @@ fn main(
         }
         steps += 1u;
         load(t, i);
-        var ex = exit_face(entry, t0);
+        var ex = Exit(NONE, 0.0);
+        if !mbox_cycle((i << 2u) | t, t0) {
+            ex = exit_face(entry, t0);
+        }
         if ex.face == NONE {
             // Not crossed by the f32 ray: go on in a neighbour it does cross, if any.
             let r = recover(t, i, t0, prev);
