@@ -97,9 +97,82 @@ pub struct RankReport {
     /// if not on the Vulkan backend, why not.
     #[serde(default)]
     pub device_frame: String,
-    /// The most element steps one segment took in the last frame (device frames).
+    /// What `mesh.validation` found and did on this rank.
     #[serde(default)]
-    pub max_steps_per_segment: u32,
+    pub validation: ValidationSummary,
+}
+
+/// Per rank: elements reoriented because they were mirrored as a whole, and tangled elements
+/// rendered as they are (`mesh.validation = "render"`), with up to 4 examples each
+/// (`"cluster C type I"`).
+#[derive(Clone, Debug, Serialize, serde::Deserialize, Default, PartialEq)]
+pub struct ValidationSummary {
+    pub mirrored: u64,
+    pub tangled: u64,
+    pub mirrored_examples: Vec<String>,
+    pub tangled_examples: Vec<String>,
+}
+
+fn examples(ex: &[(u32, shellmarch_mesh::ElemType, usize)]) -> Vec<String> {
+    ex.iter()
+        .take(4)
+        .map(|(cl, t, i)| format!("cluster {cl} {} {i}", t.name()))
+        .collect()
+}
+
+/// Applies `mesh.repair` and `mesh.validation` to one cluster before it is prepared: the
+/// explicit repair reorients inverted elements; `strict` refuses inverted, mirrored or tangled
+/// elements; `render` reorients elements mirrored as a whole and keeps tangled ones.
+fn check_orientation(
+    c: &mut shellmarch_mesh::Cluster,
+    scene: &Scene,
+    sum: &mut ValidationSummary,
+    repaired: &mut usize,
+) -> Result<(), RenderError> {
+    use crate::scene::Validation;
+    let path = &scene.mesh.path;
+    // Elements whose volume is ≤ 0 only by round-off count as degenerate (not inverted) and are
+    // kept.
+    let mut v = c.validate();
+    if v.inverted_total() > 0 && scene.mesh.repair {
+        *repaired += c.reorient_inverted();
+        v = c.validate();
+    }
+    let strict = scene.mesh.validation == Validation::Strict;
+    if strict && v.inverted_total() > 0 {
+        return Err(RenderError::Other(format!(
+            "{}: {} inverted elements (e.g. {}); set mesh.repair = true to reorient them, or fix the mesh",
+            path.display(),
+            v.inverted_total(),
+            examples(&v.inverted_examples).join(", ")
+        )));
+    }
+    if strict && v.mirrored_total() + v.tangled_total() > 0 {
+        return Err(RenderError::Other(format!(
+            "{}: {} mirrored and {} tangled elements as the marcher sees them (e.g. {}); mesh.validation = \"strict\" refuses them (\"render\" reorients mirrored ones and renders tangled ones as they are)",
+            path.display(),
+            v.mirrored_total(),
+            v.tangled_total(),
+            examples(&[v.mirrored_examples.clone(), v.tangled_examples.clone()].concat())
+                .join(", ")
+        )));
+    }
+    if v.mirrored_total() > 0 {
+        let n = c.reorient_mirrored();
+        sum.mirrored += n as u64;
+        for e in examples(&v.mirrored_examples) {
+            if sum.mirrored_examples.len() < 4 {
+                sum.mirrored_examples.push(e);
+            }
+        }
+    }
+    sum.tangled += v.tangled_total() as u64;
+    for e in examples(&v.tangled_examples) {
+        if sum.tangled_examples.len() < 4 {
+            sum.tangled_examples.push(e);
+        }
+    }
+    Ok(())
 }
 
 /// What this rank's compositing moved (last frame).
@@ -136,6 +209,15 @@ pub struct Report {
     pub composite_s: f64,
     pub frame_times_s: Vec<f64>,
     pub total_s: f64,
+}
+
+/// The default `render.max_steps`: `max(4096, 64·⌈n^(1/3)⌉)` for the largest cluster's `n`
+/// elements (over all ranks, so the limit is the same whatever the rank count). A ray crosses
+/// about `c·n^(1/3)` elements of a cluster (c ≈ 4 on the boundary-layer fixtures, measured:
+/// docs/performance.md); a march that needs 16× more is cycling or lost, and stops.
+pub fn default_step_limit(n: usize) -> u32 {
+    let c = (n as f64).cbrt().ceil();
+    (64.0 * c).clamp(4096.0, u32::MAX as f64) as u32
 }
 
 /// Union of f64 min/max vectors over ranks (`mins` reduced by min, `maxs` by max), through the
@@ -305,29 +387,10 @@ pub fn render_clusters(
     let reorder = crate::prepare::Reorder::from_env_or(scene.mesh.reorder);
     let mut repaired = 0usize;
     let bar = progress::prepare_bar(rank, &clusters);
+    let mut checked = ValidationSummary::default();
     for mut c in clusters {
         let n = c.elements.total() as u64;
-        // Inverted elements would break the outward shell and the marcher's exit tests. Elements
-        // whose volume is ≤ 0 only by round-off count as degenerate (not inverted) and are kept.
-        let v = c.validate();
-        if v.inverted_total() > 0 {
-            if scene.mesh.repair {
-                repaired += c.reorient_inverted();
-            } else {
-                let ex: Vec<String> = v
-                    .inverted_examples
-                    .iter()
-                    .take(4)
-                    .map(|(cl, t, i)| format!("cluster {cl} {} {i}", t.name()))
-                    .collect();
-                return Err(RenderError::Other(format!(
-                    "{}: {} inverted elements (e.g. {}); set mesh.repair = true to reorient them, or fix the mesh",
-                    path.display(),
-                    v.inverted_total(),
-                    ex.join(", ")
-                )));
-            }
-        }
+        check_orientation(&mut c, scene, &mut checked, &mut repaired)?;
         prepared.push(
             PreparedCluster::with_reorder(c, &scene.mesh.field, reorder).map_err(|source| {
                 RenderError::Prepare {
@@ -346,7 +409,22 @@ pub fn render_clusters(
     if repaired > 0 {
         info!("rank {rank}: mesh.repair: reoriented {repaired} inverted elements");
     }
+    if checked.mirrored > 0 {
+        info!(
+            "rank {rank}: mesh.validation = \"render\": reoriented {} elements mirrored as a whole (e.g. {})",
+            checked.mirrored,
+            checked.mirrored_examples.join(", ")
+        );
+    }
+    if checked.tangled > 0 {
+        info!(
+            "rank {rank}: mesh.validation = \"render\": {} tangled elements rendered as they are (e.g. {})",
+            checked.tangled,
+            checked.tangled_examples.join(", ")
+        );
+    }
     rr.repaired_elements = repaired as u64;
+    rr.validation = checked;
     let (mut topo_s, mut bvh_s) = (0.0, 0.0);
     for p in &prepared {
         topo_s += p.topology_s;
@@ -368,9 +446,11 @@ pub fn render_clusters(
     rr.stages_s.insert("bvh_build".into(), bvh_s);
 
     // Agree on bounds, field range and the default step with every rank.
-    let mut mins = [f64::INFINITY; 5];
-    let mut maxs = [f64::NEG_INFINITY; 5];
+    let mut mins = [f64::INFINITY; 6];
+    let mut maxs = [f64::NEG_INFINITY; 6];
     for p in &prepared {
+        // The largest cluster's element count (for the default step limit).
+        maxs[5] = maxs[5].max(p.elements() as f64);
         for k in 0..3 {
             mins[k] = mins[k].min(p.bounds[k]);
             maxs[k] = maxs[k].max(p.bounds[k + 3]);
@@ -425,7 +505,10 @@ pub fn render_clusters(
         mode,
         tf,
         early_termination: scene.render.early_termination,
-        max_steps: scene.render.max_steps,
+        max_steps: scene
+            .render
+            .max_steps
+            .unwrap_or_else(|| default_step_limit(maxs[5].max(0.0) as usize)),
     };
     let policy = match &scene.render.fragments {
         FragmentsKey::All(_) => FragmentPolicy::All,
@@ -574,7 +657,6 @@ pub fn render_clusters(
                 rr.bytes
                     .insert("device_frame_buffers".into(), dr.frame_buffer_bytes);
                 rr.submissions = dr.submissions;
-                rr.max_steps_per_segment = dr.max_steps_per_segment;
                 rr.device_frame = "yes".into();
                 last_counts = img.fragments.clone();
                 rr.fragments_max_per_pixel = img.fragments.iter().copied().max().unwrap_or(0);

@@ -52,8 +52,11 @@ pub struct MeshSection {
     /// Cell array that splits a single file into clusters (e.g. "part").
     #[serde(default)]
     pub clusters_by: Option<String>,
-    /// Reorient inverted elements (negative signed volume) before rendering. Without it a mesh
-    /// with inverted elements is refused with a message naming them.
+    /// What to do with elements that are not positively oriented (see [`Validation`]).
+    #[serde(default)]
+    pub validation: Validation,
+    /// Reorient every inverted element (negative signed volume by VTK's measure) before
+    /// rendering: the explicit full reorientation, under either validation policy.
     #[serde(default)]
     pub repair: bool,
     /// Renumber each cluster's vertices and elements along a Morton curve before rendering
@@ -69,6 +72,19 @@ pub struct MeshSection {
 
 fn default_true() -> bool {
     true
+}
+
+/// `mesh.validation`: how elements that are not positively oriented are handled
+/// (classes in `shellmarch_mesh::Orientation`, counted per cluster before rendering).
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum Validation {
+    /// Elements mirrored as a whole are reoriented; tangled and warped ones are rendered as
+    /// they are; counts and examples go to the log and the report.
+    #[default]
+    Render,
+    /// A mesh with inverted, mirrored or tangled elements is refused, naming examples.
+    Strict,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Default)]
@@ -229,16 +245,14 @@ pub struct RenderSection {
     pub backend: BackendKey,
     #[serde(default)]
     pub traversal: TraversalKey,
-    /// Elements visited per segment before the march gives up (counted as lost rays).
-    #[serde(default = "default_max_steps")]
-    pub max_steps: u32,
+    /// Elements visited per segment before the march gives up (counted as lost rays); `None`:
+    /// from the largest cluster's size (`crate::default_step_limit`).
+    #[serde(default)]
+    pub max_steps: Option<u32>,
 }
 
 fn default_et() -> f64 {
     0.99
-}
-fn default_max_steps() -> u32 {
-    1_000_000
 }
 
 impl Default for RenderSection {
@@ -252,7 +266,7 @@ impl Default for RenderSection {
             fragments: FragmentsKey::default(),
             backend: BackendKey::Auto,
             traversal: TraversalKey::Auto,
-            max_steps: default_max_steps(),
+            max_steps: None,
         }
     }
 }
@@ -427,7 +441,7 @@ impl Scene {
             }
             _ => {}
         }
-        if r.max_steps == 0 {
+        if r.max_steps == Some(0) {
             return bad("render.max_steps", "must be > 0".into());
         }
         Ok(())
