@@ -130,6 +130,8 @@ fn device_frame_equals_the_staged_frame_in_every_mode() {
             }
         }
     }
+    // With SHELLMARCH_VALIDATION=1 (CI runs these tests so), no validation error.
+    shellmarch_testkit::assert_no_validation_errors();
 }
 
 #[test]
@@ -161,6 +163,8 @@ fn device_frame_matches_the_cpu_backend() {
     // f32 positions and rays: chords agree to ~1e-6 of the lander's size (~30); a ray within
     // rounding of a shell edge may gain or lose a sliver, bounded here by 1e-3.
     assert!(worst < 1e-3, "worst chord difference {worst}");
+    // With SHELLMARCH_VALIDATION=1 (CI runs these tests so), no validation error.
+    shellmarch_testkit::assert_no_validation_errors();
 }
 
 #[test]
@@ -185,6 +189,8 @@ fn eye_inside_a_cluster_runs_in_stages_and_matches() {
     assert!(drep["lost_segments"] == 0, "{}", drep["lost_segments"]);
     // As above (f32 against f64 chords).
     assert!(worst < 1e-3, "worst chord difference {worst}");
+    // With SHELLMARCH_VALIDATION=1 (CI runs these tests so), no validation error.
+    shellmarch_testkit::assert_no_validation_errors();
 }
 
 #[test]
@@ -204,4 +210,6 @@ fn submissions_per_frame_do_not_grow_with_the_cluster_count() {
         let s = srep["per_rank"][0]["submissions"].as_u64().unwrap();
         assert!(s > clusters as u64, "staged frame: {s} submissions");
     }
+    // With SHELLMARCH_VALIDATION=1 (CI runs these tests so), no validation error.
+    shellmarch_testkit::assert_no_validation_errors();
 }
