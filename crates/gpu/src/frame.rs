@@ -650,8 +650,16 @@ impl DeviceFrame {
             pass_mismatches: small[10] as u64,
         };
         let out = FrameOutput {
+            // Read back in parallel: the readback memory is uncached on some devices (NVIDIA:
+            // 32 MB took 17-25 ms on one thread).
             pixels: if total <= b.capacity {
-                b.pixels_host.read(pixels as usize)
+                use rayon::prelude::*;
+                let src: &[PixelOut] = b.pixels_host.mapped_as(pixels as usize);
+                let mut v = vec![PixelOut::default(); src.len()];
+                v.par_chunks_mut(16384)
+                    .zip(src.par_chunks(16384))
+                    .for_each(|(d, s)| d.copy_from_slice(s));
+                v
             } else {
                 Vec::new()
             },

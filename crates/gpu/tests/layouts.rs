@@ -25,7 +25,8 @@ fn module(file: &str) -> naga::Module {
         .lines()
         .partition(|l| l.trim_start().starts_with("enable "));
     let src = format!("{}\n{prefix}\n{}", enables.join("\n"), body.join("\n"));
-    naga::front::wgsl::parse_str(&src).unwrap_or_else(|e| panic!("{file}: {}", e.emit_to_string(&src)))
+    naga::front::wgsl::parse_str(&src)
+        .unwrap_or_else(|e| panic!("{file}: {}", e.emit_to_string(&src)))
 }
 
 fn check(m: &naga::Module, name: &str, size: usize, fields: &[(&str, usize)]) {
@@ -43,7 +44,11 @@ fn check(m: &naga::Module, name: &str, size: usize, fields: &[(&str, usize)]) {
             .iter()
             .find(|x| x.name.as_deref() == Some(f))
             .unwrap_or_else(|| panic!("{name} has no member {f}"));
-        assert_eq!(mem.offset as usize, off, "{name}.{f}: WGSL offset {}, Rust {off}", mem.offset);
+        assert_eq!(
+            mem.offset as usize, off,
+            "{name}.{f}: WGSL offset {}, Rust {off}",
+            mem.offset
+        );
     }
     // Every WGSL member but padding is checked (none added on one side only; padding is
     // covered by the sizes).

@@ -1609,6 +1609,19 @@ impl Buffer {
         f(bytemuck::cast_slice_mut(&mut m[..n * size_of::<T>()]));
     }
 
+    /// The first `n` elements of a host-visible buffer ([`Context::staging_buffer`]) in place,
+    /// without a copy (read them after the submission that wrote them returned).
+    ///
+    /// # Panics
+    /// If the buffer is not host-visible, smaller than `n` elements, or its mapping is not
+    /// aligned for `T`.
+    pub fn mapped_as<T: bytemuck::Pod>(&self, n: usize) -> &[T] {
+        let m = self
+            .mapped()
+            .expect("Buffer::mapped_as needs a host-visible buffer (Context::staging_buffer)");
+        bytemuck::cast_slice(&m[..n * size_of::<T>()])
+    }
+
     /// Reads the first `n` elements of a host-visible buffer ([`Context::staging_buffer`]).
     ///
     /// # Panics
