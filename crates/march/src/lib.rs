@@ -985,6 +985,50 @@ impl<'a> MarchCluster<'a> {
         self.locate_origin_from(ray, st, face, t_exit, max_steps)
     }
 
+    /// Whether `p` lies strictly inside every face plane of element `st` (quads split by the
+    /// global-id rule), each by more than `1e-9` of the element's size: then `p` is in the
+    /// element's kernel, so every ray from `p` starts in it and [`MarchCluster::locate_origin`]
+    /// would find it for any direction (in a conforming mesh). Frames locate the eye's element
+    /// once per cluster with it instead of once per ray.
+    pub fn strictly_contains(&self, st: &ElemState, p: [f64; 3]) -> bool {
+        let t = st.elem_type();
+        let n = t.num_vertices();
+        let mut q = [[0.0; 3]; 8];
+        for (qk, &id) in q.iter_mut().zip(&st.ids[..n]) {
+            let Some(&x) = self.positions.get(id as usize) else {
+                return false;
+            };
+            *qk = [x[0] - p[0], x[1] - p[1], x[2] - p[2]];
+        }
+        let h = q[1..n]
+            .iter()
+            .flat_map(|qk| (0..3).map(move |j| (qk[j] - q[0][j]).abs()))
+            .fold(0.0f64, f64::max);
+        // Outward (counter-clockwise from outside) triangle (a, b, c): p is inside its plane
+        // when det(a − p, b − p, c − p) > 0, here by more than 1e-9·h³.
+        let inside = |a: usize, b: usize, c: usize| {
+            let (a, b, c) = (q[a], q[b], q[c]);
+            let det = a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
+                + a[2] * (b[0] * c[1] - b[1] * c[0]);
+            det > 1e-9 * h * h * h
+        };
+        t.faces().iter().all(|fv| {
+            if fv.len() == 3 {
+                inside(fv[0] as usize, fv[1] as usize, fv[2] as usize)
+            } else {
+                let slots = [
+                    fv[0] as usize,
+                    fv[1] as usize,
+                    fv[2] as usize,
+                    fv[3] as usize,
+                ];
+                split_slots(slots, &st.ids, self.global_ids)
+                    .iter()
+                    .all(|tri| inside(tri[0], tri[1], tri[2]))
+            }
+        })
+    }
+
     /// [`MarchCluster::locate_origin`] from a shell exit named by its element's state (e.g.
     /// reconstructed from [`ShellFaces`]) and face.
     pub fn locate_origin_from(
@@ -1096,7 +1140,11 @@ impl<'a> MarchCluster<'a> {
         t_in: f64,
         prm: &MarchParams,
     ) -> SegmentResult {
-        self.march_visit(ray, start, entry_face, t_in, prm, |_| {})
+        // No visitor: `lane_advance_one`, which skips rebuilding each tet of the fast path in
+        // VTK order for the visitor (the same results).
+        let mut lane = self.lane(ray, start, entry_face, t_in, prm);
+        while self.lane_advance_one(&mut lane, prm) {}
+        self.lane_result(&lane, prm)
     }
 
     /// [`MarchCluster::march_state`] calling `visit` with the march state of every element

@@ -5,8 +5,8 @@ use crate::prepare::PreparedCluster;
 use rayon::prelude::*;
 use shellmarch_composite::{Fragment, FragmentPolicy, FragmentStore, PixelLists, RowMut};
 use shellmarch_march::{
-    crossing, Crossing, MarchCluster, MarchLane, MarchParams, Mode, RayFrame, SampleTable,
-    SegmentResult, WalkBlock, WALK_LANES,
+    crossing, Crossing, ElemState, MarchCluster, MarchLane, MarchParams, Mode, RayFrame,
+    SampleTable, SegmentResult, WalkBlock, WALK_LANES,
 };
 use shellmarch_shell_bvh::Hit;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -75,6 +75,49 @@ pub fn render_fragments(
     render_fragments_walk(clusters, cam, prm, policy, simd_walk)
 }
 
+/// Per cluster, the element holding the eye when the eye is strictly inside one
+/// ([`MarchCluster::strictly_contains`]): then every ray that starts in that cluster starts
+/// there, and the frame need not walk back from each ray's exit. Found from one fixed ray (the
+/// centre pixel's), before the rays run, so the choice never depends on thread timing.
+fn eye_elements(
+    clusters: &[PreparedCluster],
+    marchers: &[MarchCluster<'_>],
+    cam: &Camera,
+    gen: &crate::camera::RayGen,
+    prm: &MarchParams,
+) -> Vec<Option<ElemState>> {
+    let eye = gen.eye;
+    let d = gen.dir(cam.width / 2, cam.height / 2);
+    let ray = RayFrame::new(eye, d);
+    clusters
+        .iter()
+        .zip(marchers)
+        .map(|(pc, mc)| {
+            let (t0, t1) = slab(&pc.bounds, eye, d)?;
+            if t0 > 0.0 {
+                return None;
+            }
+            let gid = &pc.cluster.global_ids;
+            let exit = pc
+                .bvh
+                .trace_with_range(eye, d, 0.0, t1 * (1.0 + 1e-9) + 1e-9, |tri| {
+                    let st = pc.topo.shell.tris[tri as usize];
+                    let g = [
+                        gid[st.v[0] as usize],
+                        gid[st.v[1] as usize],
+                        gid[st.v[2] as usize],
+                    ];
+                    match crossing(&ray, *pc.bvh.triangle(tri), g) {
+                        Some((t, Crossing::Exit)) if t >= 0.0 => Some(t),
+                        _ => None,
+                    }
+                })?;
+            let st = mc.locate_origin(&ray, exit.tri as usize, exit.t, prm.max_steps)?;
+            mc.strictly_contains(&st, eye).then_some(st)
+        })
+        .collect()
+}
+
 /// [`render_fragments`] with the SIMD tet walk (where the CPU has AVX-512) or the scalar one
 /// (`simd_walk = false`): bitwise the same fragments.
 pub fn render_fragments_walk(
@@ -109,6 +152,7 @@ pub fn render_fragments_walk(
             m
         })
         .collect();
+    let eye_elem = eye_elements(clusters, &marchers, cam, &gen, prm);
     // `SHELLMARCH_TRAVERSE_PER_SEGMENT=1`: two BVH queries per segment instead of one
     // crossing list per ray and cluster (the same segments; for A/B timing).
     let per_segment = std::env::var_os("SHELLMARCH_TRAVERSE_PER_SEGMENT").is_some();
@@ -148,6 +192,7 @@ pub fn render_fragments_walk(
             let job = BandJob {
                 clusters,
                 marchers: &marchers,
+                eye_elem: &eye_elem,
                 cam,
                 gen: &gen,
                 prm,
@@ -184,6 +229,8 @@ pub fn render_fragments_walk(
 struct BandJob<'a, 'b> {
     clusters: &'a [PreparedCluster],
     marchers: &'b [MarchCluster<'a>],
+    /// Per cluster: the element holding the eye, where it is strictly inside one.
+    eye_elem: &'b [Option<ElemState>],
     cam: &'a Camera,
     gen: &'a crate::camera::RayGen,
     prm: &'a MarchParams,
@@ -224,6 +271,7 @@ impl<'a> BandJob<'a, '_> {
             xs,
             self.clusters,
             self.marchers,
+            self.eye_elem,
             self.gen.eye,
             self.prm,
             &mut band[job.r].0,
@@ -270,6 +318,7 @@ impl<'a> BandJob<'a, '_> {
                 xs,
                 self.clusters,
                 self.marchers,
+                self.eye_elem,
                 gen.eye,
                 self.prm,
                 &mut band[r].0,
@@ -532,6 +581,7 @@ fn seek<'a>(
     xs: &mut Xings,
     clusters: &[PreparedCluster],
     marchers: &[MarchCluster<'a>],
+    eye_elem: &[Option<ElemState>],
     eye: [f64; 3],
     prm: &MarchParams,
     row: &mut RowMut<'_>,
@@ -661,8 +711,11 @@ fn seek<'a>(
             if touch.is_none() && t_prev == 0.0 {
                 // No entry face before the first exit: the eye is inside the cluster. Find its
                 // element by walking back from the exit, and march from the eye.
-                if let Some(st0) = mc.locate_origin(&ray, exit.tri as usize, exit.t, prm.max_steps)
-                {
+                // The eye's element: found once per cluster where the eye is strictly inside
+                // it (every ray starts there), else per ray.
+                let st0 = eye_elem[job.ci]
+                    .or_else(|| mc.locate_origin(&ray, exit.tri as usize, exit.t, prm.max_steps));
+                if let Some(st0) = st0 {
                     let r = mc.march_from_origin(&ray, &st0, prm);
                     c.seg += 1;
                     c.max_steps = c.max_steps.max(r.steps);

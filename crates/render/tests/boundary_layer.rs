@@ -64,7 +64,9 @@ fn faces(t: ElemType) -> &'static [&'static [usize]] {
 /// The boundary polyhedron: faces seen once over the whole mesh (keyed by global ids), quads split
 /// along the diagonal through the vertex with the smallest global id; triangles outward.
 fn boundary(mesh: &Mesh) -> Vec<[[f64; 3]; 3]> {
-    let mut seen: HashMap<Vec<u64>, (usize, Vec<[f64; 3]>, Vec<u64>)> = HashMap::new();
+    // Sorted global ids -> (times seen, positions and global ids in the first face's order).
+    type Seen = HashMap<Vec<u64>, (usize, Vec<[f64; 3]>, Vec<u64>)>;
+    let mut seen: Seen = HashMap::new();
     for c in &mesh.clusters {
         for t in ElemType::ALL {
             for i in 0..c.elements.count(t) {
@@ -350,16 +352,14 @@ fn strict_refuses_naming_examples() {
     let cam = &cameras()[0];
     let sc = scene(cam, "validation = \"strict\"\n", "mode = \"path_length\"\n");
     let err = common::try_render(&load("bl_small.vtu", None), &sc)
-        .err()
-        .expect("refused")
+        .expect_err("refused")
         .to_string();
     assert!(
         err.contains("tangled") && err.contains("hexahedron"),
         "{err}"
     );
     let err = common::try_render(&load("bl_gmsh_small.vtu", None), &sc)
-        .err()
-        .expect("refused")
+        .expect_err("refused")
         .to_string();
     // Today's message for the pyramids that VTK's centroid-fan volume calls inverted.
     assert!(
@@ -461,6 +461,44 @@ fn vulkan_renders_the_fixtures_like_the_cpu() {
             db >= 60.0,
             "eye {:?}: Vulkan vs CPU volume {db:.1} dB",
             cam.eye
+        );
+    }
+}
+
+/// gmsh's own transition (not conforming: tets overlapping across shared faces, faces shared by
+/// four tets) loses segments on both paths (no walk is exact through it), but no march cycles to
+/// the step limit: the CPU's mailbox and the GPU's catch a revisit without progress within a
+/// few steps, so every segment stays within a small multiple of n^(1/3) steps.
+#[test]
+fn a_non_conforming_gmsh_mesh_never_runs_to_the_step_limit() {
+    let mesh = load("bl_gmsh_small.vtu", None);
+    let n = mesh.clusters[0].elements.total() as f64;
+    let mut backends = vec!["cpu"];
+    if gpu_available("a_non_conforming_gmsh_mesh_never_runs_to_the_step_limit") {
+        backends.push("vulkan");
+    }
+    let cam = Camera {
+        width: 24,
+        height: 24,
+        ..cameras()[0]
+    };
+    for backend in backends {
+        let mut sc = scene(&cam, "", "mode = \"path_length\"\n");
+        sc.render.backend = serde_json::from_value(serde_json::json!(backend)).unwrap();
+        let (rep, _) = common::render_exr(&mesh, &sc);
+        let f = &rep["per_rank"][0]["frame"];
+        let most = f["max_segment_steps"].as_f64().unwrap();
+        let segs = f["segments"].as_f64().unwrap();
+        let lost = f["lost_segments"].as_f64().unwrap();
+        eprintln!("{backend}: {segs} segments, {lost} lost, at most {most} steps per segment");
+        assert!(
+            most <= 8.0 * n.cbrt(),
+            "{backend}: {most} steps in one segment"
+        );
+        // The overlaps are local: most segments get through (measured: under 1 % lost).
+        assert!(
+            lost <= 0.05 * segs,
+            "{backend}: {lost} of {segs} segments lost"
         );
     }
 }
