@@ -51,7 +51,12 @@ fn refuses_what_cannot_fit_and_the_override_skips_it() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success());
     assert!(err.contains("needs an estimated"), "{err}");
-    for part in ["positions", "global_ids", "elements", "preparing one cluster"] {
+    for part in [
+        "positions",
+        "global_ids",
+        "elements",
+        "preparing one cluster",
+    ] {
         assert!(err.contains(part), "the refusal names {part}: {err}");
     }
     assert!(err.contains("--no-memory-check"), "{err}");
