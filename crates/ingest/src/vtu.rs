@@ -713,7 +713,7 @@ impl VtuDesc {
                 use rayon::prelude::*;
                 let per = PAR_BYTES / dt.size() * dt.size();
                 let parts: Result<Vec<Vec<T>>, String> =
-                    b.par_chunks(per).map(|c| sequential(c)).collect();
+                    b.par_chunks(per).map(&sequential).collect();
                 match parts {
                     Ok(parts) => {
                         let mut v = Vec::with_capacity(b.len() / dt.size());

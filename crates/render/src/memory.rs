@@ -68,7 +68,7 @@ impl Estimate {
     /// `name 1.2 GiB, name 0.3 GiB, …` (largest first).
     pub fn describe(&self) -> String {
         let mut p = self.parts.clone();
-        p.sort_by(|a, b| b.bytes.cmp(&a.bytes));
+        p.sort_by_key(|x| std::cmp::Reverse(x.bytes));
         p.iter()
             .filter(|x| x.bytes > 0)
             .map(|x| format!("{} {}", x.name, gib(x.bytes)))
@@ -210,8 +210,8 @@ pub fn estimate(pieces: &[PieceCounts], threads: usize, pixels: u64, gpu: bool) 
     common(&mut load);
     // prepare: the cluster k at which before + after + its transient is largest
     let mut best = (0.0, 0usize);
-    for k in 0..n {
-        let v = sum(&|x| x.prepared(), 0..k) + sum(&|x| x.loaded(), k..n) + s[k].topology;
+    for (k, x) in s.iter().enumerate() {
+        let v = sum(&|x| x.prepared(), 0..k) + sum(&|x| x.loaded(), k..n) + x.topology;
         if v > best.0 {
             best = (v, k);
         }
