@@ -579,9 +579,10 @@ pub fn read_fun3d_with(
                 .is_none_or(|p| p.contains(&(r as usize - 1)))
         })
         .collect();
-    let bar = (opts.progress && chosen.len() > 1)
-        .then(|| indicatif::ProgressBar::new(chosen.len() as u64));
-    for &rank in &chosen {
+    // The rank files are independent: each is read, checked and turned into its cluster in a
+    // rayon task; the results are gathered (and the time steps compared) in rank order.
+    use rayon::prelude::*;
+    let one = |rank: u32| -> Result<RankRead, IngestError> {
         let mp = dump.mesh_path(rank);
         let meta = parse_meta(&dump.meta_path(rank))?;
         let fh = File::open(&mp).map_err(|e| io(&mp, e))?;
@@ -621,22 +622,13 @@ pub fn read_fun3d_with(
         cl.elements.pyramids = parsed.pyramids;
         cl.elements.wedges = parsed.prisms;
         cl.elements.hexes = parsed.hexes;
+        let mut names = None;
         match vd {
             Some(v) => {
                 cl.global_ids = v.ids;
                 cl.global_id_source = GlobalIdSource::File;
                 cl.fields = v.fields;
-                if rep.ranks.is_empty() {
-                    rep.variables = v.names;
-                    rep.time_steps = v.steps;
-                    rep.time_step = v.step;
-                } else if rep.time_step != v.step {
-                    return Err(IngestError::TimeStep {
-                        path: dump.data_path(data_dir.as_deref().unwrap_or(Path::new("")), rank),
-                        requested: format!("{:?} (as for the first rank read)", rep.time_step),
-                        available: v.steps.iter().map(|s| s.to_string()).collect(),
-                    });
-                }
+                names = Some((v.names, v.steps, v.step));
             }
             None => cl.derive_global_ids_from_positions(),
         }
@@ -647,33 +639,71 @@ pub fn read_fun3d_with(
             total[2] - meta[2],
             total[3] - meta[3],
         ];
-        res.ghost_cells_dropped += ghosts.iter().sum::<u64>() as usize;
-        for (k, n) in [
-            ("triangle", parsed.skipped_tris),
-            ("quad", parsed.skipped_quads),
-        ] {
-            if n > 0 {
-                res.skipped_cells += n as usize;
-                *res.skipped_by_kind.entry(k.into()).or_default() += n as usize;
+        Ok(RankRead {
+            cl,
+            names,
+            skipped: [parsed.skipped_tris as usize, parsed.skipped_quads as usize],
+            report: Fun3dRankReport {
+                rank,
+                ugrid: parsed.report,
+                owned: meta,
+                ghosts,
+                ghost_only_vertices: dropped,
+            },
+        })
+    };
+    let bar = (opts.progress && chosen.len() > 1)
+        .then(|| indicatif::ProgressBar::new(chosen.len() as u64));
+    let done: Vec<Result<RankRead, IngestError>> = chosen
+        .par_iter()
+        .map(|&rank| {
+            let r = one(rank);
+            if let Some(b) = &bar {
+                b.inc(1);
             }
-        }
-        rep.ranks.push(Fun3dRankReport {
-            rank,
-            ugrid: parsed.report,
-            owned: meta,
-            ghosts,
-            ghost_only_vertices: dropped,
-        });
-        res.mesh.clusters.push(cl);
-        if let Some(b) = &bar {
-            b.inc(1);
-        }
-    }
+            r
+        })
+        .collect();
     if let Some(b) = bar {
         b.finish_and_clear();
     }
+    for r in done {
+        let r = r?;
+        let rank = r.report.rank;
+        if let Some((names, steps, step)) = r.names {
+            if rep.ranks.is_empty() {
+                rep.variables = names;
+                rep.time_steps = steps;
+                rep.time_step = step;
+            } else if rep.time_step != step {
+                return Err(IngestError::TimeStep {
+                    path: dump.data_path(data_dir.as_deref().unwrap_or(Path::new("")), rank),
+                    requested: format!("{:?} (as for the first rank read)", rep.time_step),
+                    available: steps.iter().map(|s| s.to_string()).collect(),
+                });
+            }
+        }
+        res.ghost_cells_dropped += r.report.ghosts.iter().sum::<u64>() as usize;
+        for (k, n) in [("triangle", r.skipped[0]), ("quad", r.skipped[1])] {
+            if n > 0 {
+                res.skipped_cells += n;
+                *res.skipped_by_kind.entry(k.into()).or_default() += n;
+            }
+        }
+        rep.ranks.push(r.report);
+        res.mesh.clusters.push(r.cl);
+    }
     res.format = format_label(&rep);
     Ok((res, rep))
+}
+
+/// One rank file read: its cluster, its volume data's (names, time steps, chosen step), the
+/// skipped surface triangles and quads, and its report.
+struct RankRead {
+    cl: Cluster,
+    names: Option<(Vec<String>, Vec<u32>, Option<u32>)>,
+    skipped: [usize; 2],
+    report: Fun3dRankReport,
 }
 
 /// The variable names of the dump's volume data (first rank, newest data directory).

@@ -161,3 +161,31 @@ fn inline_base64_reads_the_same_mesh_in_parallel_and_wrapped() {
         assert_eq!(in_pool(4, &p, &opts).mesh, want, "{wrap:?}");
     }
 }
+
+#[test]
+fn fun3d_rank_files_read_in_parallel_give_the_one_thread_result() {
+    let m = lander(&LanderParams {
+        elements: 20_000,
+        clusters: 4,
+        partition: Partition::Graph,
+        seed: 6,
+    })
+    .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = dir.path().join("dump");
+    shellmarch_ingest::write_fun3d_dump(&prefix, &m, &[], &Default::default()).unwrap();
+    let opts = ReadOptions::default();
+    let go = |threads: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| shellmarch_ingest::read_fun3d(&prefix, &opts).unwrap())
+    };
+    let (a, ra) = go(1);
+    let (b, rb) = go(4);
+    assert_eq!(a, b);
+    assert_eq!(ra, rb);
+    assert_eq!(a.mesh.clusters.len(), 4);
+    assert_eq!(a.mesh.elements(), m.elements());
+}
