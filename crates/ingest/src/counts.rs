@@ -116,11 +116,22 @@ fn ugrid_counts(path: &Path) -> Result<PieceCounts, IngestError> {
 fn vtu_counts(path: &Path) -> Result<PieceCounts, IngestError> {
     let mut f = std::fs::File::open(path).map_err(|e| io(path, e))?;
     let len = f.metadata().map_err(|e| io(path, e))?.len();
+    // read 64 KiB at a time until the `_` that starts the appended data (a few KiB into a
+    // file with appended data), the end of the file, or HEAD bytes
     let mut head = Vec::new();
-    (&mut f)
-        .take(HEAD as u64)
-        .read_to_end(&mut head)
-        .map_err(|e| io(path, e))?;
+    loop {
+        let before = head.len();
+        (&mut f)
+            .take(64 << 10)
+            .read_to_end(&mut head)
+            .map_err(|e| io(path, e))?;
+        let from = before.saturating_sub(16);
+        let found =
+            find(&head[from..], b"<AppendedData").is_some_and(|a| head[from + a..].contains(&b'_'));
+        if found || head.len() == before || head.len() >= HEAD {
+            break;
+        }
+    }
     let whole = head.len() as u64 == len;
     let mut out = PieceCounts {
         file: path.into(),
