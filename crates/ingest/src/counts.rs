@@ -3,8 +3,9 @@
 //!
 //! A `.vtu` piece is read up to its `<AppendedData>` mark (at most [`HEAD`] bytes) and, for
 //! appended arrays, the few header bytes of its `connectivity` array; inline files small enough
-//! are parsed whole; a binary UGRID's seven header integers give exact counts. Formats without
-//! such headers (legacy `.vtk`, Fun3D dumps, inline `.vtu` larger than [`HEAD`]) report only
+//! are parsed whole; a binary UGRID's seven header integers give exact counts; a `.pvd` gives
+//! the counts of its chosen time step's files. Formats without such headers (legacy `.vtk`,
+//! Fun3D dumps — one entry per rank file —, inline `.vtu` larger than [`HEAD`]) report only
 //! their file size (`from_header == false`).
 
 use crate::binary::{B64Stream, DType, HeaderFmt};
@@ -53,7 +54,8 @@ pub fn piece_counts(path: &Path, opts: &ReadOptions) -> Result<Vec<PieceCounts>,
         })
     };
     let kind = kind_of(path)?;
-    if kind != Kind::Pvtu && opts.clusters_by.is_none() && !crate::keep(opts, 0) {
+    let several = matches!(kind, Kind::Pvtu | Kind::Pvd | Kind::Fun3d);
+    if !several && opts.clusters_by.is_none() && !crate::keep(opts, 0) {
         return Ok(Vec::new());
     }
     match kind {
@@ -70,7 +72,37 @@ pub fn piece_counts(path: &Path, opts: &ReadOptions) -> Result<Vec<PieceCounts>,
             Ok(out)
         }
         Kind::Ugrid => Ok(vec![ugrid_counts(path).or_else(|_| unknown(path))?]),
-        Kind::Vtk | Kind::Pvd | Kind::Fun3d => Ok(vec![unknown(path)?]),
+        Kind::Vtk => Ok(vec![unknown(path)?]),
+        Kind::Pvd => {
+            // the files of the chosen time step, each as `read` reads it
+            let sets = vtu::parse_pvd(path, &crate::read_bytes(path)?)?;
+            let (_, files) = crate::pvd_select(path, &sets, opts.time_step)?;
+            let mut out = Vec::new();
+            for f in files {
+                let fp = relative(path, &f);
+                if kind_of(&fp)? == Kind::Pvd {
+                    return Err(IngestError::UnsupportedFormat {
+                        path: path.into(),
+                        msg: "a .pvd inside a .pvd".into(),
+                    });
+                }
+                out.extend(piece_counts(&fp, opts)?);
+            }
+            Ok(out)
+        }
+        Kind::Fun3d => {
+            // the selected ranks' mesh files, sizes only
+            let Some(dump) = crate::fun3d::find_dump(path) else {
+                return Ok(Vec::new());
+            };
+            let mut out = Vec::new();
+            for &r in &dump.ranks {
+                if crate::keep(opts, r as usize - 1) {
+                    out.push(unknown(&dump.mesh_path(r))?);
+                }
+            }
+            Ok(out)
+        }
     }
 }
 

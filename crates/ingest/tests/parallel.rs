@@ -73,6 +73,17 @@ fn one_thread_and_several_read_the_same_bits() {
         vec![0, 2]
     );
     assert_eq!(piece_counts(&files[0], &sel).unwrap().len(), 2);
+    // a .pvd's counts are those of its time step's files
+    let pvd = dir.path().join("m.pvd");
+    std::fs::write(
+        &pvd,
+        "<VTKFile type=\"Collection\"><Collection><DataSet timestep=\"0\" file=\"m-false.pvtu\"/></Collection></VTKFile>\n",
+    )
+    .unwrap();
+    assert_eq!(
+        piece_counts(&pvd, &ReadOptions::default()).unwrap(),
+        piece_counts(&files[0], &ReadOptions::default()).unwrap()
+    );
 }
 
 /// (The benchmark's converter, `benches/load.rs`.) Rewrites an appended-raw VTU written by
@@ -188,4 +199,8 @@ fn fun3d_rank_files_read_in_parallel_give_the_one_thread_result() {
     assert_eq!(ra, rb);
     assert_eq!(a.mesh.clusters.len(), 4);
     assert_eq!(a.mesh.elements(), m.elements());
+    // no counts in a dump's headers here: one entry per rank file, its size only
+    let c = piece_counts(&prefix, &opts).unwrap();
+    assert_eq!(c.len(), 4);
+    assert!(c.iter().all(|p| !p.from_header && p.file_bytes > 0));
 }
