@@ -176,6 +176,35 @@ fn topology_json_matches_faces_seen_once_and_the_render_report() {
 }
 
 #[test]
+fn topology_of_other_formats_matches_faces_seen_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = lander(dir.path());
+    for out in ["lander.lb8.ugrid", "one.vtu"] {
+        let o = dir.path().join(out);
+        let mut args = vec!["convert", m.to_str().unwrap(), o.to_str().unwrap()];
+        if out.ends_with(".vtu") {
+            args.extend(["--repartition", "1"]);
+        }
+        ok(&args, dir.path());
+        let v: Value = serde_json::from_str(&ok(
+            &["mesh", "info", o.to_str().unwrap(), "--topology", "--json"],
+            dir.path(),
+        ))
+        .unwrap();
+        let mesh = shellmarch_ingest::read(&o, &Default::default())
+            .unwrap()
+            .mesh;
+        let detail = v["clusters_detail"].as_array().unwrap();
+        assert_eq!(detail.len(), mesh.clusters.len(), "{out}");
+        for (c, d) in mesh.clusters.iter().zip(detail) {
+            let (nt, nq) = faces_seen_once(c);
+            assert_eq!(d["shell"]["triangles"], nt, "{out}");
+            assert_eq!(d["shell"]["quads"], nq, "{out}");
+        }
+    }
+}
+
+#[test]
 fn malformed_file_exits_non_zero_naming_file_and_line() {
     let dir = tempfile::tempdir().unwrap();
     let m = lander(dir.path());
