@@ -35,8 +35,8 @@
 // `max_samples`, Newton by 16 iterations, the transfer-function search by its point count.
 
 @group(0) @binding(0) var<storage, read> segments: array<Segment>;
-// One unit direction per pixel (xyz; w unused).
-@group(0) @binding(1) var<storage, read> dirs: array<vec4<f32>>;
+// One unit direction per pixel, 3 f32 each (the traversal's buffer: both see the same ray).
+@group(0) @binding(1) var<storage, read> dirs: array<f32>;
 // Vertex positions relative to the cluster origin, 3 floats per vertex.
 @group(0) @binding(2) var<storage, read> positions: array<f32>;
 // Rank of each vertex's global id among the cluster's vertices (order-preserving).
@@ -61,6 +61,9 @@
 @group(0) @binding(11) var<storage, read> shell_faces: array<u32>;
 // Eye-element ids of segments with face = NONE: 8 words each, indexed by the segment's pad0.
 @group(0) @binding(12) var<storage, read> origins: array<u32>;
+// This dispatch's segments: segments[seg_range[0] ..][.. seg_range[1]] (one cluster's range of
+// the frame's segment list, written on the device before an indirect dispatch).
+@group(0) @binding(13) var<storage, read> seg_range: array<u32>;
 
 // Push constants, 128 bytes (Rust twin: `MarchPush` in crates/gpu/src/march.rs).
 struct MarchPush {
@@ -95,22 +98,7 @@ struct MarchPush {
     elem_count: vec4<u32>,
 }
 
-// Per-segment diagnostics (Rust twin: `MarchResult`).
-struct MarchResult {
-    // Elements visited.
-    steps: u32,
-    // 0 ok, else LOST_* below.
-    lost: u32,
-    // Ray parameter where the march left the cluster (or stopped).
-    t_out: f32,
-    // Exits taken within rounding of a missed face (see `exit_face`).
-    nudges: u32,
-    // Elements left through a neighbour found by `recover` (no exit face at all).
-    recovered: u32,
-    pad0: u32,
-    pad1: u32,
-    pad2: u32,
-}
+// MarchResult (per-segment diagnostics) is in shared.wgsl: the compositor reads it too.
 
 var<immediate> prm: MarchPush;
 
@@ -182,6 +170,13 @@ var<private> e_nudge_tol: f32;
 var<private> nudges: u32;
 // Lost-ray recoveries among the neighbours in this segment.
 var<private> recoveries: u32;
+// Mailbox (the CPU's `MAILBOX`): the last 4 elements visited and the t each was entered at. A
+// revisit with no progress along the ray is a cycle (inconsistent winding, nudges that
+// ping-pong between two elements): treated as no exit, so the march recovers or stops within
+// a few steps instead of running to the step limit.
+var<private> mbox: array<u32, 4>;
+var<private> mbox_t: array<f32, 4>;
+var<private> mbox_pos: u32;
 // While probing candidates in `recover`: only exits by the exact test, no fallbacks.
 var<private> strict_exit: bool;
 
@@ -1035,6 +1030,31 @@ fn integrate(t0: f32, t1: f32) -> bool {
 
 // ---- lost-ray recovery among the neighbours ----
 
+fn mbox_reset() {
+    for (var k = 0u; k < 4u; k++) {
+        mbox[k] = NONE;
+        mbox_t[k] = 0.0;
+    }
+    mbox_pos = 0u;
+}
+
+// Whether element `rec`, entered at t0, was visited within the last 4 steps with no progress
+// since (a cycle); records the visit either way.
+fn mbox_cycle(rec: u32, t0: f32) -> bool {
+    var cycle = false;
+    for (var k = 0u; k < 4u; k++) {
+        cycle = cycle || (mbox[k] == rec && t0 <= mbox_t[k]);
+    }
+    mbox[mbox_pos] = rec;
+    mbox_t[mbox_pos] = t0;
+    mbox_pos = (mbox_pos + 1u) & 3u;
+    return cycle;
+}
+
+fn in_mbox(rec: u32) -> bool {
+    return mbox[0] == rec || mbox[1] == rec || mbox[2] == rec || mbox[3] == rec;
+}
+
 // The face (of the loaded element) through which the ray enters it, by the exact test on the
 // reversed triangles, with the largest t <= t_max; NONE if none.
 fn entry_face_upto(t_max: f32) -> Exit {
@@ -1076,7 +1096,8 @@ fn crosses_at(t0: f32) -> u32 {
 // The march found no exit in element (t, i) (ids in e_ids) at t0, not even within rounding:
 // the f32 ray does not cross it (it was handed an entry found with other arithmetic, or a
 // rounding decision sent it here). Looks among the element's face neighbours and theirs (two
-// rings, at most 6 + 36 elements), skipping `avoid` (the element it came from), for one the ray
+// rings, at most 6 + 36 elements), skipping `avoid` (the element it came from) and the mailbox's
+// elements (as the CPU's `recover` does), for one the ray
 // crosses at t0; on success that element is loaded (e_*), and its packed record and entry face
 // are returned; else (NONE, NONE).
 fn recover(t: u32, i: u32, t0: f32, avoid: u32) -> vec2<u32> {
@@ -1092,7 +1113,7 @@ fn recover(t: u32, i: u32, t0: f32, avoid: u32) -> vec2<u32> {
                 break;
             }
             let nb = neighbors[prm.nb_base[t] + i * nf0 + f0];
-            if nb == NONE || nb == avoid {
+            if nb == NONE || nb == avoid || in_mbox(nb) {
                 continue;
             }
             let nt = nb & 3u;
@@ -1129,7 +1150,7 @@ fn recover(t: u32, i: u32, t0: f32, avoid: u32) -> vec2<u32> {
                     break;
                 }
                 let nb2 = neighbors[prm.nb_base[nt] + ni * nf1 + f1];
-                if nb2 == NONE || nb2 == avoid || nb2 == here {
+                if nb2 == NONE || nb2 == avoid || nb2 == here || in_mbox(nb2) {
                     continue;
                 }
                 let mt = nb2 & 3u;
@@ -1461,10 +1482,11 @@ fn main(
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) li: u32,
 ) {
-    let idx = linear_workgroup(wg, nwg) * 64u + li;
-    if idx >= prm.segment_count {
+    let local = linear_workgroup(wg, nwg) * 64u + li;
+    if local >= min(prm.segment_count, seg_range[1]) {
         return;
     }
+    let idx = seg_range[0] + local;
     let sg = segments[idx];
     acc_rgb = vec3<f32>(0.0);
     acc_trans = 1.0;
@@ -1517,13 +1539,14 @@ fn main(
         }
     }
     accept();
-    set_ray(prm.eye, dirs[sg.pixel].xyz);
+    set_ray(prm.eye, vec3<f32>(dirs[3u * sg.pixel], dirs[3u * sg.pixel + 1u], dirs[3u * sg.pixel + 2u]));
 
     var steps = 0u;
     var lost = 0u;
     // The element the march came from (never a recovery's target).
     var prev = NONE;
     strict_exit = false;
+    mbox_reset();
     loop {
         if steps >= prm.max_steps {
             lost = LOST_STEP_LIMIT;
@@ -1531,7 +1554,10 @@ fn main(
         }
         steps += 1u;
         load(t, i);
-        var ex = exit_face(entry, t0);
+        var ex = Exit(NONE, 0.0);
+        if !mbox_cycle((i << 2u) | t, t0) {
+            ex = exit_face(entry, t0);
+        }
         if ex.face == NONE {
             // Not crossed by the f32 ray: go on in a neighbour it does cross, if any.
             let r = recover(t, i, t0, prev);

@@ -95,7 +95,7 @@ fn trace_pixel(pixel: u32, write: bool, base: u32, room: u32) -> u32 {
 // offset; total[1] counts slots where the write pass found a different number of segments than
 // the count pass: the two passes must compute bit for bit the same walk).
 fn pass_pixel(pixel: u32, write: bool) {
-    let slot = pixel * tp.n_clusters + tp.cluster;
+    let slot = slot_of(pixel);
     if !write {
         let n = trace_pixel(pixel, false, 0u, 0u);
         counts[slot] = n;
@@ -126,7 +126,7 @@ fn traverse_segments(
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) li: u32,
 ) {
-    let pixel = linear_workgroup(wg, nwg) * 64u + li;
+    let pixel = dispatch_pixel(linear_workgroup(wg, nwg) * 64u + li);
     if pixel >= tp.pixel_count {
         return;
     }

@@ -5,7 +5,10 @@
 //!   to the benchmark (each lists its own in `cargo xtask bench <name> --help`).
 //! - `scaling [...]`: strong (or weak) scaling under mpirun, see `scaling.rs`.
 //! - `test`: the README's test command.
+//! - `gpu-tests [--no-run] [--debug] [--out DIR]`: builds the GPU test binaries to carry to a GPU
+//!   machine with no Rust toolchain, with `.ci/gpu-tests.sh` to run them (see `gpu_tests.rs`).
 
+mod gpu_tests;
 mod scaling;
 
 use anyhow::{bail, Result};
@@ -46,6 +49,10 @@ enum Bench {
     /// base64 / zlib and UGRID, with topology and BVH rates. Args: [--elements N]
     /// [--clusters K] [--reps R] [--dir D] [--only raw,base64,zlib,ugrid].
     Load(Pass),
+    /// Whole GPU frames against their kernels and the CPU backend on the lander (`--help` of
+    /// the benchmark: `cargo xtask bench gpu-frame -- --help`). Args: [--elements N,..]
+    /// [--size S] [--frames F] [--baseline-cli PATH] [--csv FILE].
+    GpuFrame(Pass),
 }
 
 impl Bench {
@@ -58,6 +65,7 @@ impl Bench {
             Bench::Traversal(p) => ("shellmarch-gpu", "traversal", p),
             Bench::Read(p) => ("shellmarch-ingest", "read", p),
             Bench::Load(p) => ("shellmarch-ingest", "load", p),
+            Bench::GpuFrame(p) => ("shellmarch-render", "gpu_frame", p),
         }
     }
 }
@@ -71,6 +79,9 @@ enum Task {
     },
     /// Strong or weak scaling of `mpirun -np N shellmarch render`.
     Scaling(scaling::Args),
+    /// Build the GPU test binaries to carry to a GPU machine with no Rust toolchain, with
+    /// `.ci/gpu-tests.sh` to run them. Args: [--no-run] [--debug] [--out DIR].
+    GpuTests(Pass),
     /// The README's test command (`cargo test --workspace --features shellmarch/mpi`).
     Test,
 }
@@ -94,6 +105,7 @@ fn main() -> Result<()> {
             cargo(&a)
         }
         Task::Scaling(a) => scaling::run(&a),
+        Task::GpuTests(p) => gpu_tests::run(&p.args),
         Task::Test => cargo(&["test", "--workspace", "--features", "shellmarch/mpi"]),
     }
 }

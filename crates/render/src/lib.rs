@@ -88,6 +88,91 @@ pub struct RankReport {
     pub composite: CompositeReport,
     /// Elements reoriented by `mesh.repair`.
     pub repaired_elements: u64,
+    /// Vulkan queue submissions of the last frame (0 on the CPU backend): counted by the device
+    /// frame itself; for a per-stage frame, the device's counter over the frame (work of other
+    /// threads on the same device included).
+    #[serde(default)]
+    pub submissions: u64,
+    /// Whether the last frame ran wholly on the device (one submission, GPU compositing), and
+    /// if not on the Vulkan backend, why not.
+    #[serde(default)]
+    pub device_frame: String,
+    /// What `mesh.validation` found and did on this rank.
+    #[serde(default)]
+    pub validation: ValidationSummary,
+}
+
+/// Per rank: elements reoriented because they were mirrored as a whole, and tangled elements
+/// rendered as they are (`mesh.validation = "render"`), with up to 4 examples each
+/// (`"cluster C type I"`).
+#[derive(Clone, Debug, Serialize, serde::Deserialize, Default, PartialEq)]
+pub struct ValidationSummary {
+    pub mirrored: u64,
+    pub tangled: u64,
+    pub mirrored_examples: Vec<String>,
+    pub tangled_examples: Vec<String>,
+}
+
+fn examples(ex: &[(u32, shellmarch_mesh::ElemType, usize)]) -> Vec<String> {
+    ex.iter()
+        .take(4)
+        .map(|(cl, t, i)| format!("cluster {cl} {} {i}", t.name()))
+        .collect()
+}
+
+/// Applies `mesh.repair` and `mesh.validation` to one cluster before it is prepared: the
+/// explicit repair reorients inverted elements; `strict` refuses inverted, mirrored or tangled
+/// elements; `render` reorients elements mirrored as a whole and keeps tangled ones.
+fn check_orientation(
+    c: &mut shellmarch_mesh::Cluster,
+    scene: &Scene,
+    sum: &mut ValidationSummary,
+    repaired: &mut usize,
+) -> Result<(), RenderError> {
+    use crate::scene::Validation;
+    let path = &scene.mesh.path;
+    // Elements whose volume is ≤ 0 only by round-off count as degenerate (not inverted) and are
+    // kept.
+    let mut v = c.validate();
+    if v.inverted_total() > 0 && scene.mesh.repair {
+        *repaired += c.reorient_inverted();
+        v = c.validate();
+    }
+    let strict = scene.mesh.validation == Validation::Strict;
+    if strict && v.inverted_total() > 0 {
+        return Err(RenderError::Other(format!(
+            "{}: {} inverted elements (e.g. {}); set mesh.repair = true to reorient them, or fix the mesh",
+            path.display(),
+            v.inverted_total(),
+            examples(&v.inverted_examples).join(", ")
+        )));
+    }
+    if strict && v.mirrored_total() + v.tangled_total() > 0 {
+        return Err(RenderError::Other(format!(
+            "{}: {} mirrored and {} tangled elements as the marcher sees them (e.g. {}); mesh.validation = \"strict\" refuses them (\"render\" reorients mirrored ones and renders tangled ones as they are)",
+            path.display(),
+            v.mirrored_total(),
+            v.tangled_total(),
+            examples(&[v.mirrored_examples.clone(), v.tangled_examples.clone()].concat())
+                .join(", ")
+        )));
+    }
+    if v.mirrored_total() > 0 {
+        let n = c.reorient_mirrored();
+        sum.mirrored += n as u64;
+        for e in examples(&v.mirrored_examples) {
+            if sum.mirrored_examples.len() < 4 {
+                sum.mirrored_examples.push(e);
+            }
+        }
+    }
+    sum.tangled += v.tangled_total() as u64;
+    for e in examples(&v.tangled_examples) {
+        if sum.tangled_examples.len() < 4 {
+            sum.tangled_examples.push(e);
+        }
+    }
+    Ok(())
 }
 
 /// What this rank's compositing moved (last frame).
@@ -124,6 +209,15 @@ pub struct Report {
     pub composite_s: f64,
     pub frame_times_s: Vec<f64>,
     pub total_s: f64,
+}
+
+/// The default `render.max_steps`: `max(4096, 64·⌈n^(1/3)⌉)` for the largest cluster's `n`
+/// elements (over all ranks, so the limit is the same whatever the rank count). A ray crosses
+/// about `c·n^(1/3)` elements of a cluster (c ≈ 4 on the boundary-layer fixtures, measured:
+/// docs/performance.md); a march that needs 16× more is cycling or lost, and stops.
+pub fn default_step_limit(n: usize) -> u32 {
+    let c = (n as f64).cbrt().ceil();
+    (64.0 * c).clamp(4096.0, u32::MAX as f64) as u32
 }
 
 /// Union of f64 min/max vectors over ranks (`mins` reduced by min, `maxs` by max), through the
@@ -293,29 +387,10 @@ pub fn render_clusters(
     let reorder = crate::prepare::Reorder::from_env_or(scene.mesh.reorder);
     let mut repaired = 0usize;
     let bar = progress::prepare_bar(rank, &clusters);
+    let mut checked = ValidationSummary::default();
     for mut c in clusters {
         let n = c.elements.total() as u64;
-        // Inverted elements would break the outward shell and the marcher's exit tests. Elements
-        // whose volume is ≤ 0 only by round-off count as degenerate (not inverted) and are kept.
-        let v = c.validate();
-        if v.inverted_total() > 0 {
-            if scene.mesh.repair {
-                repaired += c.reorient_inverted();
-            } else {
-                let ex: Vec<String> = v
-                    .inverted_examples
-                    .iter()
-                    .take(4)
-                    .map(|(cl, t, i)| format!("cluster {cl} {} {i}", t.name()))
-                    .collect();
-                return Err(RenderError::Other(format!(
-                    "{}: {} inverted elements (e.g. {}); set mesh.repair = true to reorient them, or fix the mesh",
-                    path.display(),
-                    v.inverted_total(),
-                    ex.join(", ")
-                )));
-            }
-        }
+        check_orientation(&mut c, scene, &mut checked, &mut repaired)?;
         prepared.push(
             PreparedCluster::with_reorder(c, &scene.mesh.field, reorder).map_err(|source| {
                 RenderError::Prepare {
@@ -334,7 +409,22 @@ pub fn render_clusters(
     if repaired > 0 {
         info!("rank {rank}: mesh.repair: reoriented {repaired} inverted elements");
     }
+    if checked.mirrored > 0 {
+        info!(
+            "rank {rank}: mesh.validation = \"render\": reoriented {} elements mirrored as a whole (e.g. {})",
+            checked.mirrored,
+            checked.mirrored_examples.join(", ")
+        );
+    }
+    if checked.tangled > 0 {
+        info!(
+            "rank {rank}: mesh.validation = \"render\": {} tangled elements rendered as they are (e.g. {})",
+            checked.tangled,
+            checked.tangled_examples.join(", ")
+        );
+    }
     rr.repaired_elements = repaired as u64;
+    rr.validation = checked;
     let (mut topo_s, mut bvh_s) = (0.0, 0.0);
     for p in &prepared {
         topo_s += p.topology_s;
@@ -356,9 +446,11 @@ pub fn render_clusters(
     rr.stages_s.insert("bvh_build".into(), bvh_s);
 
     // Agree on bounds, field range and the default step with every rank.
-    let mut mins = [f64::INFINITY; 5];
-    let mut maxs = [f64::NEG_INFINITY; 5];
+    let mut mins = [f64::INFINITY; 6];
+    let mut maxs = [f64::NEG_INFINITY; 6];
     for p in &prepared {
+        // The largest cluster's element count (for the default step limit).
+        maxs[5] = maxs[5].max(p.elements() as f64);
         for k in 0..3 {
             mins[k] = mins[k].min(p.bounds[k]);
             maxs[k] = maxs[k].max(p.bounds[k + 3]);
@@ -413,7 +505,10 @@ pub fn render_clusters(
         mode,
         tf,
         early_termination: scene.render.early_termination,
-        max_steps: scene.render.max_steps,
+        max_steps: scene
+            .render
+            .max_steps
+            .unwrap_or_else(|| default_step_limit(maxs[5].max(0.0) as usize)),
     };
     let policy = match &scene.render.fragments {
         FragmentsKey::All(_) => FragmentPolicy::All,
@@ -517,6 +612,67 @@ pub fn render_clusters(
             camera.orbit(opts.orbit_deg * f as f64 / opts.frames as f64)
         };
         let tf0 = Instant::now();
+        // One rank, every fragment, deep compositing: the whole frame on the device.
+        if let Some((g, _)) = &gpu {
+            let blocker = if size > 1 {
+                Some(format!(
+                    "{size} ranks: fragments go through the MPI compositor"
+                ))
+            } else if policy != FragmentPolicy::All {
+                Some("fragments with a maximum per pixel: the host's fragment store".into())
+            } else if cmode != CMode::Deep {
+                Some("compositor icet: the host's compositor".into())
+            } else {
+                g.device_frame_blocker(&prepared, &cam)
+            };
+            if let Some(why) = &blocker {
+                if f == 0 {
+                    info!("rank {rank}: frame in stages (GPU traversal and march, host compositing): {why}");
+                }
+                rr.device_frame = format!("no: {why}");
+            } else {
+                let (img, diag, stats, stages, dr) = g
+                    .render_image(&prepared, &cam, &prm)
+                    .map_err(|e| RenderError::Other(format!("rank {rank}: {e}")))?;
+                for (k, v) in stages {
+                    rr.stages_s.insert(format!("gpu.{k}"), v / 1000.0);
+                }
+                if f == 0 {
+                    info!(
+                        "rank {rank}: frame on the device: {} submission(s), {:.1} MiB of frame buffers",
+                        dr.submissions,
+                        dr.frame_buffer_bytes as f64 / 1048576.0
+                    );
+                }
+                rr.stages_s.insert("frame_submit_s".into(), dr.submit_s);
+                rr.stages_s.insert("frame_record_s".into(), dr.record_s);
+                rr.stages_s.insert("frame_readback_s".into(), dr.readback_s);
+                rr.stages_s
+                    .insert("frame_host_image_s".into(), dr.host_image_s);
+                rr.stages_s.insert("frame_wall_s".into(), dr.frame_wall_s);
+                rr.stages_s
+                    .insert("frame_kernels_s".into(), dr.frame_kernels_s);
+                rr.stages_s.insert("traversal".into(), stats.traversal_s);
+                rr.stages_s.insert("marching".into(), stats.marching_s);
+                rr.bytes
+                    .insert("device_frame_buffers".into(), dr.frame_buffer_bytes);
+                rr.submissions = dr.submissions;
+                rr.device_frame = "yes".into();
+                last_counts = img.fragments.clone();
+                rr.fragments_max_per_pixel = img.fragments.iter().copied().max().unwrap_or(0);
+                rr.fragments_mean_per_pixel = img.fragments.iter().map(|&x| x as f64).sum::<f64>()
+                    / img.fragments.len().max(1) as f64;
+                rr.fragments_overflowed = 0;
+                rr.frame = stats;
+                composite_s = 0.0;
+                rr.composite = CompositeReport::default();
+                rr.stages_s.insert("compositing".into(), 0.0);
+                frame_times.push(tf0.elapsed().as_secs_f64());
+                result = Some((img, diag));
+                continue;
+            }
+        }
+        let s0 = gpu.as_ref().map_or(0, |(g, _)| g.ctx.submissions());
         let (lists, diag, stats) = match &gpu {
             None => frame::render_fragments(&prepared, &cam, &prm, policy),
             Some((g, _)) => {
@@ -543,6 +699,7 @@ pub fn render_clusters(
                 .insert("traversal_and_marching".into(), stats.traversal_s);
         }
         rr.frame = stats;
+        rr.submissions = gpu.as_ref().map_or(0, |(g, _)| g.ctx.submissions() - s0);
         // icet ordering key: this rank's clusters' nearest bounding-box distance to the eye.
         let key = prepared
             .iter()
