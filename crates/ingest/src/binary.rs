@@ -4,6 +4,8 @@
 //! Every function here checks sizes against the bytes actually present before it allocates, and
 //! reports failures as a [`DecodeError`] (a message plus a byte offset relative to the input it
 //! was given); callers add the file path and the absolute offset.
+//!
+//! (Over 800 lines with its unit tests, which exercise the private decoders directly.)
 
 use std::io::Read;
 

@@ -14,6 +14,8 @@
 //! Every rank becomes one cluster (id = rank − 1). Ghost elements are dropped and so are the
 //! vertices only they use; global ids come from the volume data ([`GlobalIdSource::File`]),
 //! or from positions when there is none.
+//!
+//! (Over 800 lines: the dump reader and writer share the file layout, kept in one place.)
 
 use crate::ugrid::{self, UgridConvention, UgridReadOptions, UgridReport, UgridVariant};
 use crate::{FieldSelection, IngestError, ReadOptions, ReadResult, TimeStep};

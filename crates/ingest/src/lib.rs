@@ -41,6 +41,7 @@ mod select;
 pub mod ugrid;
 mod vtk;
 mod vtu;
+mod vtu_piece;
 mod write;
 mod xmltree;
 
