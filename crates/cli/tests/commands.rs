@@ -8,6 +8,7 @@
 //! `SHELLMARCH_REQUIRE_MPI=1`).
 
 use std::collections::BTreeMap;
+use std::os::unix::process::CommandExt as _;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
@@ -705,13 +706,17 @@ fn a_rank_failing_mid_render_stops_every_rank_with_a_message() {
         .args(["render", s.to_str().unwrap(), "-o", "bad.exr"])
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
+        // Its own process group, so that a hang is ended with every rank, not only mpirun.
+        .process_group(0)
         .spawn()
         .unwrap();
     // Bounded: a hang is a failure, not a stuck test run.
     let limit = Duration::from_secs(90);
     while child.try_wait().unwrap().is_none() {
         if t.elapsed() > limit {
-            let _ = child.kill();
+            let _ = Command::new("kill")
+                .args(["-KILL", &format!("-{}", child.id())])
+                .status();
             let o = child.wait_with_output().unwrap();
             panic!(
                 "still running after {limit:?}: the other rank hangs\n{}",

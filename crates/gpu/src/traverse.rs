@@ -22,8 +22,10 @@
 //!   what the device exposes *and* this build implements, overridable with
 //!   [`TRAVERSAL_ENV`], logged with its reason. All three are implemented (`rt_pipeline` in
 //!   [`crate::traverse_rt`], `ray_query` in [`crate::traverse_rq`]), so lavapipe (both
-//!   extensions) runs ray queries and an H100 (RT pipelines, no ray queries) the ray-tracing
-//!   pipeline; `SHELLMARCH_TRAVERSAL=compute_bvh` forces the walk. [`Traverser::new`] follows
+//!   extensions) runs ray queries. `rt_pipeline` is preferred only where it has passed the
+//!   exactness checks ([`rt_pipeline_proven_on`]: lavapipe); elsewhere, e.g. an NVIDIA H100 (RT
+//!   pipelines, no ray queries), `auto` gives the compute walk and `rt_pipeline` only when asked
+//!   for by name. `SHELLMARCH_TRAVERSAL=compute_bvh` forces the walk. [`Traverser::new`] follows
 //!   the choice, [`Traverser::with`] takes one explicitly.
 //! - **Limits**: one binding each for a cluster's triangles (64 B each), the per-pixel,
 //!   per-cluster counts (4 B each) and the segment list (32 B each), so all must fit

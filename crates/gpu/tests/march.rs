@@ -511,8 +511,12 @@ fn path_length_unit_cube_matches_analytic_chord() {
 /// near-tie edge test may send the f32 ray through a different element sequence. Measured on
 /// lavapipe (Mesa 25.0.7 llvmpipe, 40×32 rays): max |ΔRGBA| 2.7e-6 (lander, point pressure),
 /// 2.0e-6 (lander, cell scalar), 1.6e-6 (nonplanar_hex), p99 ≤ 2.6e-6, step counts equal for
-/// 100 %. Asserted with margin for other GPUs' f32 (FMA contraction, different pow/exp): ≤ 2e-3
-/// for every segment and ≤ 1e-4 for 99 % of them, steps equal for ≥ 99 %, nothing lost.
+/// 100 %. Bounds (the same in `exact_gpu_matches_cpu`), from the worst values measured on
+/// lavapipe over every per-segment march test (max 7.6e-6, in the transparent-bump and exact
+/// tests; p99 4.1e-6, exact thick pieces): ≤ 1e-4 for every segment (13× the worst; other GPUs'
+/// f32 contract products into FMAs and round pow/exp differently, a few ulps per operation over
+/// ~100 operations per sample) and ≤ 1e-5 for 99 % (2.4× the worst p99); steps equal for ≥ 99 %,
+/// nothing lost. A GPU that exceeds them prints its measured values (see docs/testing.md).
 #[test]
 fn volume_gpu_matches_cpu() {
     let Some((ctx, m)) = gpu("volume_gpu_matches_cpu") else {
@@ -565,7 +569,7 @@ fn volume_gpu_matches_cpu() {
                 .map(|q| (g[q] as f64 - c.rgba[q]).abs())
                 .fold(0.0, f64::max);
             assert!(
-                d <= 2e-3,
+                d <= 1e-4,
                 "{name}: segment {k} GPU {g:?} vs CPU {:?}",
                 c.rgba
             );
@@ -586,7 +590,7 @@ fn volume_gpu_matches_cpu() {
             100.0 * frac,
             gpu.nudges.iter().filter(|&&n| n > 0).count()
         ));
-        assert!(p99 <= 1e-4, "{name}: p99 |ΔRGBA| {p99}");
+        assert!(p99 <= 1e-5, "{name}: p99 |ΔRGBA| {p99}");
         assert!(frac >= 0.99, "{name}: steps equal for only {frac}");
         assert!(
             opaque * 5 > segs.len(),
@@ -779,9 +783,9 @@ fn finite_fragment(g: [f32; 4]) -> bool {
 /// and rays (~1e-7 of the eye distance), its scalars at them by f32 inverse maps (~1e-6 of the
 /// range), and a near-tie edge test may send the f32 ray through another element sequence; the
 /// optical model itself is evaluated to ~1e-6 relative in f32 (series forms, see the shader).
-/// Measured on lavapipe (Mesa 25.0.7 llvmpipe, 40×32 rays): see the log line; asserted with the
-/// volume test's margins for other GPUs' f32: ≤ 2e-3 for every segment, ≤ 1e-4 for 99 %, steps
-/// equal for ≥ 99 %, nothing lost.
+/// Measured on lavapipe (Mesa 25.0.7 llvmpipe, 40×32 rays): max 7.3e-6 (nonplanar_hex), p99
+/// ≤ 2.6e-6; asserted with the volume test's bounds: ≤ 1e-4 for every segment, ≤ 1e-5 for 99 %,
+/// steps equal for ≥ 99 %, nothing lost.
 #[test]
 fn exact_gpu_matches_cpu() {
     let Some((ctx, m)) = gpu("exact_gpu_matches_cpu") else {
@@ -829,7 +833,7 @@ fn exact_gpu_matches_cpu() {
             assert!(finite_fragment(g), "{name}: segment {k}: {g:?}");
             let d = max_abs4(g, c.rgba);
             assert!(
-                d <= 2e-3,
+                d <= 1e-4,
                 "{name}: segment {k} GPU {g:?} vs CPU {:?}",
                 c.rgba
             );
@@ -849,7 +853,7 @@ fn exact_gpu_matches_cpu() {
             100.0 * frac,
             gpu.nudges.iter().filter(|&&n| n > 0).count()
         ));
-        assert!(p99 <= 1e-4, "{name}: p99 |ΔRGBA| {p99}");
+        assert!(p99 <= 1e-5, "{name}: p99 |ΔRGBA| {p99}");
         assert!(frac >= 0.99, "{name}: steps equal for only {frac}");
         assert!(
             opaque * 5 > segs.len(),

@@ -72,10 +72,14 @@ fn vulkan_volume_image_matches_the_cpu_image() {
             worst = worst.max((g[k] - c[k]).abs());
         }
     }
-    // Measured on lavapipe: per-segment RGBA within ~3e-6 (crates/gpu/tests/march.rs); a sample
-    // within f32 rounding of a face may land in the neighbour element, so the image bound is
-    // looser: 1e-3 of full scale.
-    assert!(worst < 1e-3, "worst RGBA difference GPU vs CPU: {worst}");
+    shellmarch_testkit::note(&format!(
+        "vulkan volume vs cpu volume: worst |ΔRGBA| {worst:.2e}"
+    ));
+    // Measured on lavapipe: image within 2.3e-6 (per segment ≤ 7.6e-6, crates/gpu/tests/march.rs,
+    // whose per-segment bound is 1e-4). A pixel composites a few fragments, each within the
+    // per-segment bound, and `over` does not amplify their errors beyond their sum, so the image
+    // bound is the per-segment one: 1e-4 (43× the worst measured image difference).
+    assert!(worst < 1e-4, "worst RGBA difference GPU vs CPU: {worst}");
     let lit = cpu.iter().filter(|p| p[3] > 0.0).count();
     assert!(lit > 300, "the lander is visible ({lit})");
 }
@@ -102,9 +106,8 @@ fn vulkan_with_the_eye_inside_the_mesh() {
 /// `mode = "exact"` through the whole Vulkan pipeline (GPU traversal + GPU exact marcher + deep
 /// compositing) against the CPU path's exact image, on an interleaved 4-cluster lander (all four
 /// element types, many re-entries). Per segment the two agree to ~1e-5 (crates/gpu/tests/
-/// march.rs, `exact_gpu_matches_cpu`); in the image a near-tie edge decision can move an f32 ray
-/// through other elements than the f64 one, so the bound is the volume test's 1e-3 of full
-/// scale.
+/// march.rs, `exact_gpu_matches_cpu`); measured in the image 2.3e-6 on lavapipe; the bound is
+/// the volume image test's 1e-4 (the per-segment bound).
 #[test]
 fn vulkan_exact_image_matches_the_cpu_image() {
     if !gpu_available("vulkan_exact_image_matches_the_cpu_image") {
@@ -131,8 +134,10 @@ fn vulkan_exact_image_matches_the_cpu_image() {
             worst = worst.max((g[k] - c[k]).abs());
         }
     }
-    eprintln!("vulkan exact vs cpu exact: worst |ΔRGBA| {worst:.2e}");
-    assert!(worst < 1e-3, "worst RGBA difference GPU vs CPU: {worst}");
+    shellmarch_testkit::note(&format!(
+        "vulkan exact vs cpu exact: worst |ΔRGBA| {worst:.2e}"
+    ));
+    assert!(worst < 1e-4, "worst RGBA difference GPU vs CPU: {worst}");
     let lit = cpu.iter().filter(|p| p[3] > 0.05).count();
     assert!(lit > 300, "the lander is visible ({lit})");
 }
