@@ -2,7 +2,7 @@
 //! C stream or Fortran unformatted records), a streaming writer, and per-type detection of the
 //! pyramid and prism vertex conventions.
 //!
-//! Layout (see `shared/formats.md`): 7 counts `nnodes ntri nquad ntet npyr nprism nhex`; `xyz`
+//! Layout (the AFLR3 UGRID convention): 7 counts `nnodes ntri nquad ntet npyr nprism nhex`; `xyz`
 //! interleaved; boundary triangles (×3) and quads (×4), 1-based; one surface id per boundary
 //! face; tets (×4), pyramids (×5), prisms (×6), hexes (×8), 1-based; optional trailing data.
 //!
