@@ -336,10 +336,9 @@ fn clusters_by_splits_one_file_by_its_cell_array() {
     );
 }
 
-/// Known bug: with `mesh.clusters_by` the renderer asks the reader for piece 0 of a file that
-/// `count_pieces` counts as 1, and renders only the first part (348 of 1395 elements here).
+/// With `mesh.clusters_by` every part is rendered (the renderer once asked the reader for
+/// piece 0 of the one file and rendered only the first part: 348 of 1395 elements here).
 #[test]
-#[ignore = "known bug: mesh.clusters_by renders only the first part"]
 fn render_with_clusters_by_renders_every_part() {
     let dir = tempfile::tempdir().unwrap();
     let f = data("hybrid_parts.vtu");

@@ -350,14 +350,29 @@ pub fn render(
         TimeStepKey::Index(k) => shellmarch_ingest::TimeStep::Index(k),
         _ => shellmarch_ingest::TimeStep::Last,
     };
-    let n_pieces = shellmarch_ingest::count_pieces(path)?;
-    let mine = assign_round_robin(n_pieces, size, rank);
-    ropts.pieces = Some(mine.clone());
-    check_memory(scene, &ropts, rank)?;
-    let mesh = if mine.is_empty() {
-        shellmarch_mesh::Mesh::default()
+    let mesh = if scene.mesh.clusters_by.is_some() {
+        // The split's clusters are known only once the file is read: every rank reads it and
+        // keeps its share of the clusters (round robin by position, as pieces are dealt).
+        ropts.pieces = None;
+        check_memory(scene, &ropts, rank)?;
+        let mut m = shellmarch_ingest::read(path, &ropts)?.mesh;
+        let mine = assign_round_robin(m.clusters.len(), size, rank);
+        let mut k = 0usize;
+        m.clusters.retain(|_| {
+            k += 1;
+            mine.contains(&(k - 1))
+        });
+        m
     } else {
-        shellmarch_ingest::read(path, &ropts)?.mesh
+        let n_pieces = shellmarch_ingest::count_pieces(path)?;
+        let mine = assign_round_robin(n_pieces, size, rank);
+        ropts.pieces = Some(mine.clone());
+        check_memory(scene, &ropts, rank)?;
+        if mine.is_empty() {
+            shellmarch_mesh::Mesh::default()
+        } else {
+            shellmarch_ingest::read(path, &ropts)?.mesh
+        }
     };
     let load_s = t_load.elapsed().as_secs_f64();
     render_clusters(mesh.clusters, scene, comm, opts, Some(load_s), t_total)
