@@ -103,6 +103,8 @@ struct MarchPush {
 var<immediate> prm: MarchPush;
 
 const NONE: u32 = 0xffffffffu;
+// Flag on a segment's face: the eye is inside the cluster (traverse_common.wgsl's EYE_INSIDE).
+const SEG_EYE_INSIDE: u32 = 0x80000000u;
 const LOST_NO_EXIT: u32 = 1u;
 const LOST_NO_MATCH: u32 = 2u;
 const LOST_STEP_LIMIT: u32 = 3u;
@@ -1465,6 +1467,101 @@ fn integrate_exact(t0: f32, t1: f32) {
     }
 }
 
+const CROSS_OK: u32 = 0u;
+// The face is on the cluster's shell: no neighbour.
+const CROSS_BOUNDARY: u32 = 1u;
+// The neighbour's record or face does not match (a corrupt table): the segment is lost.
+const CROSS_NO_MATCH: u32 = 2u;
+
+// Steps from the loaded element (t, i) through its face `f` into the face neighbour: on
+// CROSS_OK its ids are in e_ids (accepted) and (CROSS_OK, type, index, entry face) is returned.
+fn cross_face(t: u32, i: u32, f: u32) -> vec4<u32> {
+    let nb = neighbors[prm.nb_base[t] + i * num_faces(t) + f];
+    if nb == NONE {
+        return vec4<u32>(CROSS_BOUNDARY, 0u, 0u, 0u);
+    }
+    let nt = nb & 3u;
+    let ni = nb >> 2u;
+    if ni >= prm.elem_count[nt] {
+        return vec4<u32>(CROSS_NO_MATCH, 0u, 0u, 0u);
+    }
+    // The shared face's ids, from the current element; the neighbour from its record.
+    let s = face_slots(t, f);
+    let quad = s.w != 255u;
+    var fv = vec4<u32>(e_ids[s.x], e_ids[s.y], e_ids[s.z], NONE);
+    if quad {
+        fv.w = e_ids[s.w];
+    }
+    if !reconstruct(nt, ni, fv, select(3u, 4u, quad)) {
+        return vec4<u32>(CROSS_NO_MATCH, 0u, 0u, 0u);
+    }
+    let nf = matching_face(sort4(fv), quad, nt);
+    if nf == NONE {
+        return vec4<u32>(CROSS_NO_MATCH, 0u, 0u, 0u);
+    }
+    accept();
+    return vec4<u32>(CROSS_OK, nt, ni, nf);
+}
+
+// The element holding the ray origin (the eye), found by walking the REVERSED ray (set_ray(eye,
+// −d) before the call) back from the shell: element (t, i), ids in e_ids, is entered on the
+// reversed ray through face `f` (the forward ray's exit from the cluster) at s = −t_exit. The
+// walk ends in the element the reversed ray leaves at s >= 0 (the origin lies in it), with the
+// march's mailbox and recovery (CPU twin: `MarchCluster::locate_origin_from`). Returns its packed
+// record with its ids in e_ids, or NONE. At most prm.max_steps elements.
+fn locate_eye(t_start: u32, i_start: u32, f: u32, t_exit: f32) -> u32 {
+    var t = t_start;
+    var i = i_start;
+    var entry = f;
+    var s0 = -t_exit;
+    var prev = NONE;
+    mbox_reset();
+    for (var step = 0u; step < prm.max_steps; step++) {
+        load(t, i);
+        var ex = Exit(NONE, 0.0);
+        if !mbox_cycle((i << 2u) | t, s0) {
+            ex = exit_face(entry, s0);
+        }
+        if ex.face == NONE {
+            let r = recover(t, i, s0, prev);
+            if r.x == NONE {
+                return NONE;
+            }
+            // `recover` left that element's ids in e_ids.
+            t = r.x & 3u;
+            i = r.x >> 2u;
+            entry = r.y;
+            continue;
+        }
+        if ex.t >= 0.0 {
+            return (i << 2u) | t;
+        }
+        s0 = max(ex.t, s0);
+        let c = cross_face(t, i, ex.face);
+        if c.x == CROSS_BOUNDARY {
+            // Leaving the cluster within rounding of the origin (an eye on a shell face): the
+            // origin is here.
+            if ex.t >= -1e-6 * (abs(ex.t) + 1.0) - e_nudge_tol {
+                return (i << 2u) | t;
+            }
+            return NONE;
+        }
+        if c.x != CROSS_OK {
+            return NONE;
+        }
+        prev = (i << 2u) | t;
+        t = c.y;
+        i = c.z;
+        entry = c.w;
+    }
+    return NONE;
+}
+
+// The f32 unit direction of pixel `p` (the traversal's, from the frame's direction buffer).
+fn pixel_dir(p: u32) -> vec3<f32> {
+    return vec3<f32>(dirs[3u * p], dirs[3u * p + 1u], dirs[3u * p + 2u]);
+}
+
 fn finish(idx: u32, sg: Segment, steps: u32, lost: u32, t_out: f32) {
     var rgba: vec4<f32>;
     if prm.mode == MODE_VOLUME || prm.mode == MODE_EXACT {
@@ -1501,13 +1598,26 @@ fn main(
     var t0 = sg.t_in;
     // face = NONE: the segment starts at the eye inside element `rec` (no entry face), whose
     // ids are origins[8 · pad0 ..].
-    if sg.rec == NONE || i >= prm.elem_count[t] || (entry >= num_faces(t) && entry != NONE)
+    if sg.rec == NONE || i >= prm.elem_count[t]
+        || ((entry & ~SEG_EYE_INSIDE) >= num_faces(t) && entry != NONE)
         || sg.pixel >= prm.pixel_count
         || !is_finite(t0) {
         finish(idx, sg, 0u, LOST_BAD_INPUT, t0);
         return;
     }
     let nv = arrayLength(&gid_rank);
+    let d = pixel_dir(sg.pixel);
+    // EYE_INSIDE | face: the eye is inside the cluster; the segment names the shell face through
+    // which the ray leaves it (t_exit), and the eye's element is found by walking back from
+    // there (`locate_eye`).
+    let eye_inside = entry != NONE && (entry & SEG_EYE_INSIDE) != 0u;
+    if eye_inside {
+        entry = entry & ~SEG_EYE_INSIDE;
+        if entry >= num_faces(t) || !is_finite(sg.t_exit) {
+            finish(idx, sg, 0u, LOST_BAD_INPUT, t0);
+            return;
+        }
+    }
     if entry == NONE {
         let o = 8u * sg.pad0;
         if o + 8u > arrayLength(&origins) {
@@ -1518,7 +1628,8 @@ fn main(
             r_ids[k] = origins[o + k];
         }
     } else {
-        // A shell entry: the whole face's ids from the shell-face table.
+        // A shell face (the entry, or the exit of an eye-inside segment): the whole face's ids
+        // from the shell-face table.
         let row = shell_row(sg.rec, entry);
         if row == NONE {
             finish(idx, sg, 0u, LOST_BAD_INPUT, t0);
@@ -1539,7 +1650,20 @@ fn main(
         }
     }
     accept();
-    set_ray(prm.eye, vec3<f32>(dirs[3u * sg.pixel], dirs[3u * sg.pixel + 1u], dirs[3u * sg.pixel + 2u]));
+    if eye_inside {
+        set_ray(prm.eye, -d);
+        let o = locate_eye(t, i, entry, sg.t_exit);
+        if o == NONE {
+            finish(idx, sg, 0u, LOST_NO_EXIT, t0);
+            return;
+        }
+        // From the eye's element (ids in e_ids), t from 0, no entry face.
+        t = o & 3u;
+        i = o >> 2u;
+        entry = NONE;
+        t0 = 0.0;
+    }
+    set_ray(prm.eye, d);
 
     var steps = 0u;
     var lost = 0u;
@@ -1587,37 +1711,18 @@ fn main(
         if opacity() >= prm.early_termination {
             break;
         }
-        let nb = neighbors[prm.nb_base[t] + i * num_faces(t) + ex.face];
-        if nb == NONE {
+        let c = cross_face(t, i, ex.face);
+        if c.x == CROSS_BOUNDARY {
             break;
         }
-        let nt = nb & 3u;
-        let ni = nb >> 2u;
-        if ni >= prm.elem_count[nt] {
+        if c.x != CROSS_OK {
             lost = LOST_NO_MATCH;
             break;
         }
-        // The shared face's ids, from the current element; the neighbour from its record.
-        let s = face_slots(t, ex.face);
-        let quad = s.w != 255u;
-        var fv = vec4<u32>(e_ids[s.x], e_ids[s.y], e_ids[s.z], NONE);
-        if quad {
-            fv.w = e_ids[s.w];
-        }
-        if !reconstruct(nt, ni, fv, select(3u, 4u, quad)) {
-            lost = LOST_NO_MATCH;
-            break;
-        }
-        let nf = matching_face(sort4(fv), quad, nt);
-        if nf == NONE {
-            lost = LOST_NO_MATCH;
-            break;
-        }
-        accept();
         prev = (i << 2u) | t;
-        t = nt;
-        i = ni;
-        entry = nf;
+        t = c.y;
+        i = c.z;
+        entry = c.w;
     }
     finish(idx, sg, steps, lost, t0);
 }

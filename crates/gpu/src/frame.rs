@@ -19,10 +19,13 @@
 //! transfer function is re-uploaded only when it changes. The march and composite kernels see the
 //! same f32 ray per pixel as the traversal (one direction buffer).
 //!
-//! Scope: the compute-walk traversal ([`crate::traverse::Traversal::ComputeBvh`]), the eye
-//! outside every cluster (a segment from the eye inside needs the host's backward walk, see
-//! `shellmarch_render::gpu_frame`), at most [`MAX_FRAME_CLUSTERS`] clusters, and the deep
-//! compositor of one rank (under MPI the fragments go through the host compositor).
+//! An eye inside a cluster needs no host work: the traversal flags the segment with the shell
+//! face its ray leaves by, and the marcher walks back from there to the eye's element
+//! (`locate_eye` in `shaders/march.wgsl`).
+//!
+//! Scope: the compute-walk traversal ([`crate::traverse::Traversal::ComputeBvh`]), at most
+//! [`MAX_FRAME_CLUSTERS`] clusters, and the deep compositor of one rank (under MPI the fragments
+//! go through the host compositor).
 
 use bytemuck::{Pod, Zeroable};
 use core::mem::size_of;

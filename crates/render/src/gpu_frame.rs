@@ -11,9 +11,8 @@ use shellmarch_gpu::march::{
 };
 use shellmarch_gpu::traverse::{
     choose_for, GpuShell, Rays, Traversal, TraversalChoice, TraverseParams, Traverser,
-    SEGMENT_EYE_INSIDE,
 };
-use shellmarch_march::{MarchCluster, MarchParams, RayFrame};
+use shellmarch_march::MarchParams;
 use shellmarch_mesh::GpuFrame;
 use shellmarch_vk::{Context, DeviceRequest};
 use std::time::Instant;
@@ -203,11 +202,7 @@ impl GpuScene {
     }
 
     /// Why this frame cannot run wholly on the device ([`GpuScene::render_image`]), or `None`.
-    pub fn device_frame_blocker(
-        &self,
-        prepared: &[PreparedCluster],
-        cam: &Camera,
-    ) -> Option<String> {
+    pub fn device_frame_blocker(&self, prepared: &[PreparedCluster]) -> Option<String> {
         if self.traversal.traversal != Traversal::ComputeBvh {
             return Some(format!(
                 "the device frame runs the compute walk; traversal {} runs the per-stage path",
@@ -218,17 +213,6 @@ impl GpuScene {
             return Some(format!(
                 "{} clusters on this rank, the device compositor merges at most {MAX_FRAME_CLUSTERS}",
                 prepared.len()
-            ));
-        }
-        let e = cam.eye;
-        if let Some(p) = prepared.iter().find(|p| {
-            let b = &p.bounds;
-            let pad = 1e-6 * (b[3] - b[0]).max(b[4] - b[1]).max(b[5] - b[2]).max(1e-300);
-            (0..3).all(|k| e[k] >= b[k] - pad && e[k] <= b[k + 3] + pad)
-        }) {
-            return Some(format!(
-                "the eye is inside cluster {}'s bounding box (its element is found by the host's backward walk)",
-                p.cluster.id
             ));
         }
         None
@@ -357,7 +341,7 @@ impl GpuScene {
             height: h,
             dirs: dirs.clone(),
         };
-        let (mut segs, timings, tstats) = self
+        let (segs, timings, tstats) = self
             .traverser
             .run_stats(&self.ctx, &self.shells, &rays, &TraverseParams::default())
             .map_err(|e| e.to_string())?;
@@ -369,47 +353,10 @@ impl GpuScene {
         // so do slots whose write pass disagreed with the count pass (segments shifted/dropped).
         let traversal_lost = tstats.lost + tstats.pass_mismatches;
         let mut lost = traversal_lost;
-        // Eye inside a cluster: the traversal flags the segment; its element is found on the
-        // host by the same backward walk as the CPU path, then the GPU marches from the eye.
-        let marchers: Vec<MarchCluster> = prepared.iter().map(PreparedCluster::marcher).collect();
-        // The eye elements' ids (the march state the GPU starts from), per cluster; a segment
-        // names its row in pad[0].
-        let mut origins: Vec<Vec<[u32; 8]>> = vec![Vec::new(); prepared.len()];
-        segs.retain_mut(|s| {
-            if s.face & SEGMENT_EYE_INSIDE == 0 {
-                return true;
-            }
-            let (x, y) = (s.pixel % w, s.pixel / w);
-            let ray = RayFrame::new(gen.eye, gen.dir(x, y));
-            let mc = &marchers[s.cluster as usize];
-            let face = (s.face & !SEGMENT_EYE_INSIDE) as usize;
-            // The exit face's vertex ids from the shell, then the walk back to the eye.
-            let found = self.clusters[s.cluster as usize]
-                .shell_faces()
-                .get(s.rec, face)
-                .and_then(|(v, n)| {
-                    let (t, i) = shellmarch_topology::unpack(s.rec);
-                    mc.reconstruct(t, i as usize, &v[..n])
-                })
-                .and_then(|st| {
-                    mc.locate_origin_from(&ray, st, face, s.t_exit as f64, prm.max_steps)
-                });
-            match found {
-                Some(st) => {
-                    let o = &mut origins[s.cluster as usize];
-                    s.pad[0] = o.len() as u32;
-                    o.push(st.ids);
-                    s.rec = st.rec;
-                    s.face = u32::MAX;
-                    s.t_in = 0.0;
-                    true
-                }
-                None => {
-                    lost += 1;
-                    false
-                }
-            }
-        });
+        // Eye inside a cluster: the traversal flags the segment (SEGMENT_EYE_INSIDE with the
+        // shell face the ray leaves by) and the marcher walks back from there to the eye's
+        // element on the device, then marches from the eye.
+        let origins: Vec<[u32; 8]> = Vec::new();
         let t1 = Instant::now();
         let gcam = GpuCamera {
             eye: gen.eye,
@@ -436,7 +383,7 @@ impl GpuScene {
             }
             let out = self
                 .marcher
-                .march_with_origins(&self.ctx, gc, &mine, &origins[ci], &gcam, &gprm)
+                .march_with_origins(&self.ctx, gc, &mine, &origins, &gcam, &gprm)
                 .map_err(|e| format!("cluster {}: march: {e}", prepared[ci].cluster.id))?;
             if let Some(t) = &out.timing {
                 if let Some(ms) = t.gpu_ms {

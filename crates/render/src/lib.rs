@@ -638,7 +638,7 @@ pub fn render_clusters(
             } else if cmode != CMode::Deep {
                 Some("compositor icet: the host's compositor".into())
             } else {
-                g.device_frame_blocker(&prepared, &cam)
+                g.device_frame_blocker(&prepared)
             };
             if let Some(why) = &blocker {
                 if f == 0 {

@@ -38,6 +38,10 @@ fn mesh(clusters: usize) -> Mesh {
 
 const CAMERA: &str =
     "[camera]\neye = [18.0, -22.0, 9.0]\ntarget = [2.0, 0.0, 0.0]\nwidth = 48\nheight = 40\n";
+/// The eye inside the mesh (in the far field beside the body): every cluster whose box holds it
+/// gets segments that start at the eye.
+const INSIDE: &str =
+    "[camera]\neye = [6.0, 0.5, 0.3]\ntarget = [0.0, 0.0, 0.0]\nwidth = 40\nheight = 32\n";
 const TF: &str = "[transfer_function]\npoints = [[0.0, 0.1, 0.2, 0.9, 0.05], [0.5, 0.9, 0.9, 0.9, 0.2], [1.0, 0.8, 0.05, 0.02, 0.9]]\nunit_distance = 2.0\n";
 
 /// Renders with `render_keys` appended to the `[render]` table: the report and the EXR channels.
@@ -83,9 +87,17 @@ fn device_frame_equals_the_staged_frame_in_every_mode() {
         return;
     };
     let m = mesh(4);
-    for mode in ["volume", "exact", "path_length", "element_count"] {
-        let (drep, dch) = render(&m, CAMERA, &format!("mode = \"{mode}\"\n{DEVICE}"));
-        let (srep, sch) = render(&m, CAMERA, &format!("mode = \"{mode}\"\n{STAGED}"));
+    for (mode, camera) in ["volume", "exact", "path_length", "element_count"]
+        .into_iter()
+        .flat_map(|m| [(m, CAMERA), (m, INSIDE)])
+    {
+        let (drep, dch) = render(&m, camera, &format!("mode = \"{mode}\"\n{DEVICE}"));
+        let (srep, sch) = render(&m, camera, &format!("mode = \"{mode}\"\n{STAGED}"));
+        let mode = if camera == INSIDE {
+            format!("{mode}, eye inside")
+        } else {
+            mode.to_owned()
+        };
         let d0 = &drep["per_rank"][0];
         assert_eq!(d0["device_frame"], "yes", "{mode}: {}", d0["device_frame"]);
         assert!(
@@ -142,14 +154,7 @@ fn device_frame_matches_the_cpu_backend() {
     let m = mesh(4);
     let (_, dch) = render(&m, CAMERA, &format!("mode = \"volume\"\n{DEVICE}"));
     let (_, cch) = render(&m, CAMERA, "mode = \"volume\"\nbackend = \"cpu\"");
-    let (d, c) = (common::rgba(&dch), common::rgba(&cch));
-    let mse: f64 = d
-        .iter()
-        .zip(&c)
-        .flat_map(|(a, b)| (0..4).map(move |k| ((a[k] - b[k]) as f64).powi(2)))
-        .sum::<f64>()
-        / (4 * d.len()) as f64;
-    let psnr = 10.0 * (1.0 / mse.max(1e-30)).log10();
+    let psnr = common::psnr(&common::rgba(&dch), &common::rgba(&cch));
     eprintln!("device frame vs CPU backend: {psnr:.1} dB");
     // The bar for the Vulkan image against the CPU image (f32 against f64 marching; the
     // per-stage path measured 66-70 dB on such scenes).
@@ -168,20 +173,17 @@ fn device_frame_matches_the_cpu_backend() {
 }
 
 #[test]
-fn eye_inside_a_cluster_runs_in_stages_and_matches() {
-    if gpu("eye_inside_a_cluster_runs_in_stages_and_matches").is_none() {
+fn eye_inside_a_cluster_runs_on_the_device_and_matches_the_cpu() {
+    if gpu("eye_inside_a_cluster_runs_on_the_device_and_matches_the_cpu").is_none() {
         return;
     }
     let m = mesh(4);
-    let inside =
-        "[camera]\neye = [6.0, 0.5, 0.3]\ntarget = [0.0, 0.0, 0.0]\nwidth = 40\nheight = 32\n";
-    let (drep, dch) = render(&m, inside, &format!("mode = \"path_length\"\n{DEVICE}"));
-    let why = drep["per_rank"][0]["device_frame"]
-        .as_str()
-        .unwrap()
-        .to_owned();
-    assert!(why.contains("eye is inside"), "{why}");
-    let (_, cch) = render(&m, inside, "mode = \"path_length\"\nbackend = \"cpu\"");
+    let (drep, dch) = render(&m, INSIDE, &format!("mode = \"path_length\"\n{DEVICE}"));
+    // The eye's element is found by the marcher's backward walk on the device: no host work,
+    // the frame stays on the device.
+    assert_eq!(drep["per_rank"][0]["device_frame"], "yes");
+    assert_eq!(drep["per_rank"][0]["submissions"], 1);
+    let (_, cch) = render(&m, INSIDE, "mode = \"path_length\"\nbackend = \"cpu\"");
     let mut worst = 0.0f32;
     for (a, b) in dch["R"].iter().zip(&cch["R"]) {
         worst = worst.max((a - b).abs());
@@ -189,6 +191,12 @@ fn eye_inside_a_cluster_runs_in_stages_and_matches() {
     assert!(drep["lost_segments"] == 0, "{}", drep["lost_segments"]);
     // As above (f32 against f64 chords).
     assert!(worst < 1e-3, "worst chord difference {worst}");
+    let (_, dv) = render(&m, INSIDE, &format!("mode = \"volume\"\n{DEVICE}"));
+    let (_, cv) = render(&m, INSIDE, "mode = \"volume\"\nbackend = \"cpu\"");
+    let psnr = common::psnr(&common::rgba(&dv), &common::rgba(&cv));
+    eprintln!("device frame vs CPU backend, eye inside: {psnr:.1} dB");
+    // The 60 dB bar, as for the eye outside.
+    assert!(psnr >= 60.0, "PSNR {psnr:.1} dB");
     // With SHELLMARCH_VALIDATION=1 (CI runs these tests so), no validation error.
     shellmarch_testkit::assert_no_validation_errors();
 }

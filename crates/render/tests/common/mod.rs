@@ -53,3 +53,14 @@ pub fn bits(ch: &Channels) -> BTreeMap<String, Vec<u32>> {
         .map(|(k, v)| (k.clone(), v.iter().map(|x| x.to_bits()).collect()))
         .collect()
 }
+
+/// PSNR in dB of premultiplied RGBA `a` against `b` (peak 1; all four channels).
+pub fn psnr(a: &[[f32; 4]], b: &[[f32; 4]]) -> f64 {
+    let mse: f64 = a
+        .iter()
+        .zip(b)
+        .flat_map(|(x, y)| (0..4).map(move |k| ((x[k] - y[k]) as f64).powi(2)))
+        .sum::<f64>()
+        / (4 * a.len().max(1)) as f64;
+    10.0 * (1.0 / mse.max(1e-30)).log10()
+}
