@@ -1,3 +1,5 @@
+enable wgpu_binding_array;
+
 // GPU element marcher: one invocation per ray segment, the twin of crates/march/src/lib.rs
 // (`MarchCluster::march`). From the segment's entry element and face it walks element to element
 // through the neighbour table, finds each element's exit face with 2-D orientation tests in the
@@ -38,37 +40,74 @@
 // One unit direction per pixel, 3 f32 each (the traversal's buffer: both see the same ray).
 @group(0) @binding(1) var<storage, read> dirs: array<f32>;
 // Vertex positions relative to the cluster origin, 3 floats per vertex.
-@group(0) @binding(2) var<storage, read> positions: array<f32>;
+@group(0) @binding(2) var<storage, read> positions: binding_array<F32s, MAX_MARCH_CLUSTERS>;
 // Rank of each vertex's global id among the cluster's vertices (order-preserving).
-@group(0) @binding(3) var<storage, read> gid_rank: array<u32>;
+@group(0) @binding(3) var<storage, read> gid_rank: binding_array<U32s, MAX_MARCH_CLUSTERS>;
 // Compacted element records, all types in one array: type t starts at word rec_base[t] and has
 // 1 / 4 / 4 / 8 words per element (tet vx; pyramid dx, diag[2], top; wedge dx[2], diag[2];
 // hex v[8]).
-@group(0) @binding(4) var<storage, read> records: array<u32>;
-// Flat neighbour table: neighbors[nb_base[t] + i * num_faces(t) + f] (packed record or NONE).
-@group(0) @binding(5) var<storage, read> neighbors: array<u32>;
+@group(0) @binding(4) var<storage, read> records: binding_array<U32s, MAX_MARCH_CLUSTERS>;
+// Flat neighbour table: neighbors[cl].data[nb_base[t] + i * num_faces(t) + f] (packed record or NONE).
+@group(0) @binding(5) var<storage, read> neighbors: binding_array<U32s, MAX_MARCH_CLUSTERS>;
 // The scalar per vertex (Point) or per element in element order (Cell).
-@group(0) @binding(6) var<storage, read> scalars: array<f32>;
+@group(0) @binding(6) var<storage, read> scalars: binding_array<F32s, MAX_MARCH_CLUSTERS>;
 // Transfer-function control points, 5 floats each: normalised s, r, g, b, a.
 @group(0) @binding(7) var<storage, read> tf_points: array<f32>;
 @group(0) @binding(8) var<storage, read_write> out_fragments: array<Fragment>;
 @group(0) @binding(9) var<storage, read_write> out_results: array<MarchResult>;
 // Order tags, one byte per tet, pyramid and wedge in element order (byte cell_base[t] + i),
 // four to a word, little-endian.
-@group(0) @binding(10) var<storage, read> tags: array<u32>;
+@group(0) @binding(10) var<storage, read> tags: binding_array<U32s, MAX_MARCH_CLUSTERS>;
 // Shell faces: 6 words each, [rec, face, v0, v1, v2, v3 (NONE for a triangle)], sorted by
-// (rec, face); prm.shell_count rows.
-@group(0) @binding(11) var<storage, read> shell_faces: array<u32>;
+// (rec, face); cp.shell_count rows.
+@group(0) @binding(11) var<storage, read> shell_faces: binding_array<U32s, MAX_MARCH_CLUSTERS>;
 // Eye-element ids of segments with face = NONE: 8 words each, indexed by the segment's pad0.
 @group(0) @binding(12) var<storage, read> origins: array<u32>;
-// This dispatch's segments: segments[seg_range[0] ..][.. seg_range[1]] (one cluster's range of
-// the frame's segment list, written on the device before an indirect dispatch).
+// This dispatch's segments: with a fixed slot, segments[seg_range[0] ..][.. seg_range[1]];
+// otherwise per cluster c at words 4c: first segment, count, first workgroup (frame_args.wgsl).
 @group(0) @binding(13) var<storage, read> seg_range: array<u32>;
+// Per-cluster parameters, indexed like the binding arrays above.
+@group(0) @binding(14) var<storage, read> cluster_params: array<ClusterParams>;
 
-// Push constants, 128 bytes (Rust twin: `MarchPush` in crates/gpu/src/march.rs).
-struct MarchPush {
+// The per-cluster buffers are descriptor arrays, so that one dispatch marches the segments of
+// every cluster: a workgroup's cluster picks the slot (`cl`; a workgroup never spans two
+// clusters, so the index is uniform), or every segment uses slot `prm.fixed_slot` (a dispatch
+// for one cluster, whose buffers fill every slot).
+const MAX_MARCH_CLUSTERS: u32 = 64u;
+
+struct F32s {
+    data: array<f32>,
+}
+
+struct U32s {
+    data: array<u32>,
+}
+
+// One cluster's part of the march parameters (Rust twin: `ClusterParams` in
+// crates/gpu/src/march.rs), 96 bytes.
+struct ClusterParams {
     // Ray origin (eye) relative to the cluster origin.
     eye: vec3<f32>,
+    // Rows of `shell_faces`.
+    shell_count: u32,
+    // Word offset of each type's records.
+    rec_base: vec4<u32>,
+    nb_base: vec4<u32>,
+    // Element-order offset of each type (cell scalars, order tags).
+    cell_base: vec4<u32>,
+    // elem_count.w: hexes.
+    elem_count: vec4<u32>,
+    // Low end of the transfer-function range, relative to the cluster's scalar reference.
+    tf_lo: f32,
+    // 0 point, 1 cell.
+    association: u32,
+    // Vertices of the cluster (entries of `gid_rank`).
+    vertex_count: u32,
+    pad0: u32,
+}
+
+// Push constants, 48 bytes (Rust twin: `MarchPush` in crates/gpu/src/march.rs).
+struct MarchPush {
     segment_count: u32,
     // 0 volume, 1 path length, 2 element count, 3 exact.
     mode: u32,
@@ -78,29 +117,25 @@ struct MarchPush {
     // Volume: dt / unit_distance; exact: 1 / unit_distance.
     alpha_exp: f32,
     early_termination: f32,
-    tf_lo: f32,
     // hi − lo of the transfer-function range (<= 0: every scalar normalises to 0.5).
     tf_w: f32,
     tf_count: u32,
-    // 0 point, 1 cell.
-    association: u32,
     pixel_count: u32,
     // Upper bound on samples per segment (Volume).
     max_samples: u32,
-    // Rows of `shell_faces`.
-    shell_count: u32,
-    // Word offset of each type's records.
-    rec_base: vec4<u32>,
-    nb_base: vec4<u32>,
-    // Element-order offset of each type (cell scalars, order tags).
-    cell_base: vec4<u32>,
-    // elem_count.w: hexes; the origin count is `arrayLength(&origins) / 8` (host-checked).
-    elem_count: vec4<u32>,
+    // NONE: the segments of `cluster_count` clusters, cluster c in slot c of the binding arrays
+    // and `cluster_params` (seg_range holds the clusters' ranges and first workgroups);
+    // otherwise the one slot every segment of this dispatch uses.
+    fixed_slot: u32,
+    cluster_count: u32,
 }
 
 // MarchResult (per-segment diagnostics) is in shared.wgsl: the compositor reads it too.
 
 var<immediate> prm: MarchPush;
+// This thread's cluster slot and its parameters.
+var<private> cl: u32;
+var<private> cp: ClusterParams;
 
 const NONE: u32 = 0xffffffffu;
 // Flag on a segment's face: the eye is inside the cluster (traverse_common.wgsl's EYE_INSIDE).
@@ -193,7 +228,7 @@ fn is_finite(x: f32) -> bool {
 }
 
 fn position(v: u32) -> vec3<f32> {
-    return vec3<f32>(positions[3u * v], positions[3u * v + 1u], positions[3u * v + 2u]);
+    return vec3<f32>(positions[cl].data[3u * v], positions[cl].data[3u * v + 1u], positions[cl].data[3u * v + 2u]);
 }
 
 // Duff et al.'s branchless orthonormal basis (RayFrame::new).
@@ -242,7 +277,7 @@ fn load(t: u32, i: u32) {
         }
         let v = e_ids[k];
         let p = position(v);
-        e_rank[k] = gid_rank[v];
+        e_rank[k] = gid_rank[cl].data[v];
         e_p[k] = flush_subnormal(project(p));
         far = max(far, length(e_p[k]));
         // Exact: both are f32 on the same snapped grid, close to each other.
@@ -281,8 +316,8 @@ fn distinct_n(n: u32) -> bool {
 }
 
 fn tag_of(t: u32, i: u32) -> u32 {
-    let byte = prm.cell_base[t] + i;
-    return (tags[byte >> 2u] >> (8u * (byte & 3u))) & 0xffu;
+    let byte = cp.cell_base[t] + i;
+    return (tags[cl].data[byte >> 2u] >> (8u * (byte & 3u))) & 0xffu;
 }
 
 // (smaller, larger) when bit is 0, else (larger, smaller).
@@ -318,7 +353,7 @@ fn reconstruct(t: u32, i: u32, s: vec4<u32>, n: u32) -> bool {
     for (var k = 0u; k < 8u; k++) {
         r_ids[k] = 0u;
     }
-    let b = prm.rec_base[t];
+    let b = cp.rec_base[t];
     switch t {
         case 0u {
             if n != 3u {
@@ -328,7 +363,7 @@ fn reconstruct(t: u32, i: u32, s: vec4<u32>, n: u32) -> bool {
             if tag >= 24u {
                 return false;
             }
-            let d = records[b + i] ^ s.x ^ s.y ^ s.z;
+            let d = records[cl].data[b + i] ^ s.x ^ s.y ^ s.z;
             let q = sort4(vec4<u32>(s.x, s.y, s.z, d));
             if q.x == q.y || q.y == q.z || q.z == q.w {
                 return false;
@@ -342,10 +377,10 @@ fn reconstruct(t: u32, i: u32, s: vec4<u32>, n: u32) -> bool {
         }
         case 1u {
             let w = b + 4u * i;
-            let dx = records[w];
-            let v1 = records[w + 1u];
-            let v3 = records[w + 2u];
-            let top = records[w + 3u];
+            let dx = records[cl].data[w];
+            let v1 = records[cl].data[w + 1u];
+            let v3 = records[cl].data[w + 2u];
+            let top = records[cl].data[w + 3u];
             let tag = tag_of(t, i);
             var pq: vec2<u32>;
             if n == 4u {
@@ -390,10 +425,10 @@ fn reconstruct(t: u32, i: u32, s: vec4<u32>, n: u32) -> bool {
         }
         case 2u {
             let w = b + 4u * i;
-            let d0 = records[w];
-            let d1 = records[w + 1u];
-            let v0 = records[w + 2u];
-            let v4 = records[w + 3u];
+            let d0 = records[cl].data[w];
+            let d1 = records[cl].data[w + 1u];
+            let v0 = records[cl].data[w + 2u];
+            let v4 = records[cl].data[w + 3u];
             let tag = tag_of(t, i);
             let h0 = has4(s, n, v0);
             let h4 = has4(s, n, v4);
@@ -482,7 +517,7 @@ fn reconstruct(t: u32, i: u32, s: vec4<u32>, n: u32) -> bool {
             }
             let w = b + 8u * i;
             for (var k = 0u; k < 8u; k++) {
-                r_ids[k] = records[w + k];
+                r_ids[k] = records[cl].data[w + k];
             }
             let want = sort4(s);
             for (var f = 0u; f < 6u; f++) {
@@ -528,21 +563,21 @@ fn accept() {
 // Row of the shell-face table for (rec, face), or NONE (binary search).
 fn shell_row(rec: u32, face: u32) -> u32 {
     var lo = 0u;
-    var hi = prm.shell_count;
+    var hi = cp.shell_count;
     for (var it = 0u; it < 40u; it++) {
         if lo >= hi {
             break;
         }
         let mid = (lo + hi) / 2u;
-        let r = shell_faces[6u * mid];
-        let f = shell_faces[6u * mid + 1u];
+        let r = shell_faces[cl].data[6u * mid];
+        let f = shell_faces[cl].data[6u * mid + 1u];
         if r < rec || (r == rec && f < face) {
             lo = mid + 1u;
         } else {
             hi = mid;
         }
     }
-    if lo < prm.shell_count && shell_faces[6u * lo] == rec && shell_faces[6u * lo + 1u] == face {
+    if lo < cp.shell_count && shell_faces[cl].data[6u * lo] == rec && shell_faces[cl].data[6u * lo + 1u] == face {
         return lo;
     }
     return NONE;
@@ -896,8 +931,8 @@ fn locate(t: u32, q: vec3<f32>) {
 }
 
 fn scalar_at(ts: f32) -> f32 {
-    if prm.association == 1u {
-        return scalars[prm.cell_base[e_type] + e_index];
+    if cp.association == 1u {
+        return scalars[cl].data[cp.cell_base[e_type] + e_index];
     }
     let q = (ray_o - e_origin) + ts * ray_d;
     locate(e_type, q);
@@ -907,7 +942,7 @@ fn scalar_at(ts: f32) -> f32 {
         if k >= n {
             break;
         }
-        s += sh_w[k] * scalars[e_ids[k]];
+        s += sh_w[k] * scalars[cl].data[e_ids[k]];
     }
     return s;
 }
@@ -930,7 +965,7 @@ fn tf_eval(s: f32) -> vec4<f32> {
     }
     var x = 0.5;
     if prm.tf_w > 0.0 {
-        x = (s - prm.tf_lo) / prm.tf_w;
+        x = (s - cp.tf_lo) / prm.tf_w;
     }
     var out: vec4<f32>;
     if x <= tf_x(0u) || !is_finite(x) {
@@ -989,7 +1024,7 @@ fn integrate(t0: f32, t1: f32) -> bool {
     k = max(k, 1);
     // In a tet a point field is linear along the chord: two inverse maps per element (at the
     // chord's ends, made only when a sample falls in it), as the CPU does.
-    let linear = e_type == 0u && prm.association == 0u;
+    let linear = e_type == 0u && cp.association == 0u;
     var have_ends = false;
     var sa = 0.0;
     var sb = 0.0;
@@ -1114,13 +1149,13 @@ fn recover(t: u32, i: u32, t0: f32, avoid: u32) -> vec2<u32> {
             if f0 >= nf0 {
                 break;
             }
-            let nb = neighbors[prm.nb_base[t] + i * nf0 + f0];
+            let nb = neighbors[cl].data[cp.nb_base[t] + i * nf0 + f0];
             if nb == NONE || nb == avoid || in_mbox(nb) {
                 continue;
             }
             let nt = nb & 3u;
             let ni = nb >> 2u;
-            if ni >= prm.elem_count[nt] {
+            if ni >= cp.elem_count[nt] {
                 continue;
             }
             let s0 = face_slots(t, f0);
@@ -1151,13 +1186,13 @@ fn recover(t: u32, i: u32, t0: f32, avoid: u32) -> vec2<u32> {
                 if f1 >= nf1 {
                     break;
                 }
-                let nb2 = neighbors[prm.nb_base[nt] + ni * nf1 + f1];
+                let nb2 = neighbors[cl].data[cp.nb_base[nt] + ni * nf1 + f1];
                 if nb2 == NONE || nb2 == avoid || nb2 == here || in_mbox(nb2) {
                     continue;
                 }
                 let mt = nb2 & 3u;
                 let mi = nb2 >> 2u;
-                if mi >= prm.elem_count[mt] {
+                if mi >= cp.elem_count[mt] {
                     continue;
                 }
                 let s1 = face_slots(nt, f1);
@@ -1232,7 +1267,7 @@ fn mean_neg_log1m(p: f32, q: f32) -> f32 {
 // Normalised scalar (CPU: TransferFunction::normalise).
 fn tf_norm(s: f32) -> f32 {
     if prm.tf_w > 0.0 {
-        return (s - prm.tf_lo) / prm.tf_w;
+        return (s - cp.tf_lo) / prm.tf_w;
     }
     return 0.5;
 }
@@ -1293,18 +1328,18 @@ fn transparent_element() -> bool {
     }
     var lo: f32;
     var hi: f32;
-    if prm.association == 1u {
-        lo = scalars[prm.cell_base[e_type] + e_index];
+    if cp.association == 1u {
+        lo = scalars[cl].data[cp.cell_base[e_type] + e_index];
         hi = lo;
     } else {
-        lo = scalars[e_ids[0]];
+        lo = scalars[cl].data[e_ids[0]];
         hi = lo;
         let n = num_vertices(e_type);
         for (var k = 1u; k < 8u; k++) {
             if k >= n {
                 break;
             }
-            let v = scalars[e_ids[k]];
+            let v = scalars[cl].data[e_ids[k]];
             lo = min(lo, v);
             hi = max(hi, v);
         }
@@ -1447,7 +1482,7 @@ fn integrate_exact(t0: f32, t1: f32) {
         return;
     }
     var pieces = 4u;
-    if e_type == 0u || prm.association == 1u {
+    if e_type == 0u || cp.association == 1u {
         pieces = 1u;
     }
     var ta = t0;
@@ -1476,13 +1511,13 @@ const CROSS_NO_MATCH: u32 = 2u;
 // Steps from the loaded element (t, i) through its face `f` into the face neighbour: on
 // CROSS_OK its ids are in e_ids (accepted) and (CROSS_OK, type, index, entry face) is returned.
 fn cross_face(t: u32, i: u32, f: u32) -> vec4<u32> {
-    let nb = neighbors[prm.nb_base[t] + i * num_faces(t) + f];
+    let nb = neighbors[cl].data[cp.nb_base[t] + i * num_faces(t) + f];
     if nb == NONE {
         return vec4<u32>(CROSS_BOUNDARY, 0u, 0u, 0u);
     }
     let nt = nb & 3u;
     let ni = nb >> 2u;
-    if ni >= prm.elem_count[nt] {
+    if ni >= cp.elem_count[nt] {
         return vec4<u32>(CROSS_NO_MATCH, 0u, 0u, 0u);
     }
     // The shared face's ids, from the current element; the neighbour from its record.
@@ -1579,12 +1614,54 @@ fn main(
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) li: u32,
 ) {
-    let local = linear_workgroup(wg, nwg) * 64u + li;
-    if local >= min(prm.segment_count, seg_range[1]) {
+    let w = linear_workgroup(wg, nwg);
+    var idx = 0u;
+    if prm.fixed_slot == NONE {
+        // Every cluster's segments: the workgroup's cluster is the last one whose first
+        // workgroup is at or before it (seg_range: per cluster first segment, count, first
+        // workgroup; the total of workgroups after the last cluster).
+        let nc = min(prm.cluster_count, MAX_MARCH_CLUSTERS);
+        if w >= seg_range[4u * nc + 2u] {
+            return;
+        }
+        var lo = 0u;
+        var hi = nc;
+        for (var it = 0u; it < 8u; it++) {
+            if lo + 1u >= hi {
+                break;
+            }
+            let mid = (lo + hi) / 2u;
+            if seg_range[4u * mid + 2u] <= w {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        cl = lo;
+        let local = (w - seg_range[4u * cl + 2u]) * 64u + li;
+        if local >= seg_range[4u * cl + 1u] {
+            return;
+        }
+        idx = seg_range[4u * cl] + local;
+        if idx >= prm.segment_count {
+            return;
+        }
+    } else {
+        let local = w * 64u + li;
+        if local >= min(prm.segment_count, seg_range[1]) {
+            return;
+        }
+        idx = seg_range[0] + local;
+        cl = prm.fixed_slot;
+    }
+    let sg = segments[idx];
+    if cl >= min(MAX_MARCH_CLUSTERS, arrayLength(&cluster_params))
+        || (prm.fixed_slot == NONE && sg.cluster != cl) {
+        out_fragments[idx] = Fragment(vec4<f32>(0.0), sg.t_in, sg.cluster, 0u, 0u);
+        out_results[idx] = MarchResult(0u, LOST_BAD_INPUT, sg.t_in, 0u, 0u, 0u, 0u, 0u);
         return;
     }
-    let idx = seg_range[0] + local;
-    let sg = segments[idx];
+    cp = cluster_params[cl];
     acc_rgb = vec3<f32>(0.0);
     acc_trans = 1.0;
     acc_value = 0.0;
@@ -1598,14 +1675,14 @@ fn main(
     var t0 = sg.t_in;
     // face = NONE: the segment starts at the eye inside element `rec` (no entry face), whose
     // ids are origins[8 · pad0 ..].
-    if sg.rec == NONE || i >= prm.elem_count[t]
+    if sg.rec == NONE || i >= cp.elem_count[t]
         || ((entry & ~SEG_EYE_INSIDE) >= num_faces(t) && entry != NONE)
         || sg.pixel >= prm.pixel_count
         || !is_finite(t0) {
         finish(idx, sg, 0u, LOST_BAD_INPUT, t0);
         return;
     }
-    let nv = arrayLength(&gid_rank);
+    let nv = cp.vertex_count;
     let d = pixel_dir(sg.pixel);
     // EYE_INSIDE | face: the eye is inside the cluster; the segment names the shell face through
     // which the ray leaves it (t_exit), and the eye's element is found by walking back from
@@ -1636,7 +1713,7 @@ fn main(
             return;
         }
         let b = 6u * row;
-        let fv = vec4<u32>(shell_faces[b + 2u], shell_faces[b + 3u], shell_faces[b + 4u], shell_faces[b + 5u]);
+        let fv = vec4<u32>(shell_faces[cl].data[b + 2u], shell_faces[cl].data[b + 3u], shell_faces[cl].data[b + 4u], shell_faces[cl].data[b + 5u]);
         let n = select(4u, 3u, fv.w == NONE);
         if !reconstruct(t, i, fv, n) || matching_face(sort4(fv), n == 4u, t) != entry {
             finish(idx, sg, 0u, LOST_BAD_INPUT, t0);
@@ -1651,7 +1728,7 @@ fn main(
     }
     accept();
     if eye_inside {
-        set_ray(prm.eye, -d);
+        set_ray(cp.eye, -d);
         let o = locate_eye(t, i, entry, sg.t_exit);
         if o == NONE {
             finish(idx, sg, 0u, LOST_NO_EXIT, t0);
@@ -1663,7 +1740,7 @@ fn main(
         entry = NONE;
         t0 = 0.0;
     }
-    set_ray(prm.eye, d);
+    set_ray(cp.eye, d);
 
     var steps = 0u;
     var lost = 0u;

@@ -6,8 +6,9 @@
 //! traverse count pass, every cluster   counts[c · P + p]                 │ one fence
 //! scan     exclusive, on the device     -> offsets (cluster-major)       │
 //! traverse write pass, every cluster    segments, by (cluster, pixel, t) │
-//! args     per cluster: its range of the segment list, indirect args     │
-//! march    one indirect dispatch per cluster (no host filter)            │
+//! args     the segment list's length, the march's indirect arguments   │
+//! march    ONE indirect dispatch over every cluster's segments (per-     │
+//!          cluster buffers as descriptor arrays, no host filter)        │
 //! composite per pixel: k-way merge of the clusters' fragments by (depth, │
 //!          cluster id), front-to-back `over`; frame totals reduced       │
 //! download RGBA, depth, fragment count, steps per pixel + the totals     │
@@ -30,7 +31,9 @@
 use bytemuck::{Pod, Zeroable};
 use core::mem::size_of;
 
-use crate::march::{tf_words, GpuCluster, GpuMarchParams, MarchError};
+use crate::march::{
+    march_binds, tf_words, ClusterParams, GpuCluster, GpuMarchParams, MarchError, SLOT_BY_SEGMENT,
+};
 use crate::traverse::{GpuShell, TraverseParams, TRAV_PARAMS_BYTES};
 use shellmarch_vk::{
     shaders, spirv_words, Bind, Buffer, Context, GpuSegment, Pipeline, ScanScratch, Scanner,
@@ -45,6 +48,8 @@ const WG: u32 = 64;
 /// Words of the totals read back: the compositor's 8 (see [`FrameTotals`]), the scanned total of
 /// segments, and the traversal's two counters.
 const SMALL_WORDS: u64 = 11;
+/// Bytes of one cluster's march parameters.
+const CPARAMS_BYTES: u64 = size_of::<ClusterParams>() as u64;
 /// Bytes of the transfer-function buffer: the largest table the marcher takes.
 const TF_BYTES: u64 = crate::march::MAX_TF_POINTS as u64 * 5 * 4;
 
@@ -88,12 +93,10 @@ pub struct FrameArgsPush {
     pub capacity: u32,
     /// Largest workgroup count per dimension.
     pub max_groups_x: u32,
-    /// Words between two clusters' ranges.
-    pub range_stride: u32,
     /// Invocations per march workgroup.
     pub march_workgroup: u32,
     /// Padding.
-    pub pad: [u32; 2],
+    pub pad: [u32; 3],
 }
 const _: () = assert!(size_of::<FrameArgsPush>() == 32);
 
@@ -189,8 +192,10 @@ pub struct FrameBuffers {
     fragments: Buffer,
     results: Buffer,
     ranges: Buffer,
-    range_stride_bytes: u64,
     args: Buffer,
+    /// Per cluster slot, the march's `ClusterParams` (written each frame: they hold the eye).
+    cparams: Buffer,
+    cparams_staging: Buffer,
     ids: Buffer,
     ids_staging: Buffer,
     ids_now: Option<Vec<u32>>,
@@ -257,11 +262,6 @@ impl FrameBuffers {
                 limit: u32::MAX as u64 * 4,
             });
         }
-        let align = ctx
-            .features()
-            .min_storage_buffer_offset_alignment
-            .max(16)
-            .next_power_of_two();
         let nc = n_clusters.max(1) as u64;
         Ok(FrameBuffers {
             width,
@@ -276,9 +276,14 @@ impl FrameBuffers {
             segments: ctx.alloc_uninit(capacity.max(1) * 32, "frame segments")?,
             fragments: ctx.alloc_uninit(capacity.max(1) * 32, "frame fragments")?,
             results: ctx.alloc_uninit(capacity.max(1) * 32, "frame march results")?,
-            ranges: ctx.alloc_uninit(nc * align, "frame cluster ranges")?,
-            range_stride_bytes: align,
-            args: ctx.alloc_uninit(nc * 16, "frame march dispatch arguments")?,
+            ranges: ctx.alloc_uninit((nc + 1) * 16, "frame march ranges")?,
+            args: ctx.alloc_uninit(16, "frame march dispatch arguments")?,
+            cparams: ctx.alloc_uninit(nc * CPARAMS_BYTES, "frame cluster parameters")?,
+            cparams_staging: ctx.staging_buffer(
+                nc * CPARAMS_BYTES,
+                true,
+                "frame cluster parameters (staging)",
+            )?,
             ids: ctx.alloc_uninit(nc * 4, "frame cluster ids")?,
             ids_staging: ctx.staging_buffer(nc * 4, true, "frame cluster ids (staging)")?,
             ids_now: None,
@@ -455,6 +460,12 @@ impl DeviceFrame {
             b.tf_staging.write(&tf);
             b.tf_now = Some(tf);
         }
+        let cparams: Vec<ClusterParams> = inp
+            .clusters
+            .iter()
+            .map(|c| c.params(inp.eye, inp.march))
+            .collect();
+        b.cparams_staging.write(&cparams);
         let tf_buf = &b.tf;
         if inp.pixel_rects.is_some_and(|r| r.len() != nc) {
             return Err(FrameError::Inputs("one pixel rectangle per cluster".into()));
@@ -500,6 +511,13 @@ impl DeviceFrame {
 
         let mut rec = ctx.recording("device frame")?;
         rec.copy(&b.dirs_host, 0, &b.dirs, 0, pixels as u64 * 12);
+        rec.copy(
+            &b.cparams_staging,
+            0,
+            &b.cparams,
+            0,
+            nc as u64 * CPARAMS_BYTES,
+        );
         if ids_changed {
             rec.copy(&b.ids_staging, 0, &b.ids, 0, nc as u64 * 4);
         }
@@ -557,9 +575,8 @@ impl DeviceFrame {
             n_clusters: nc as u32,
             capacity: cap,
             max_groups_x: ctx.features().max_compute_workgroup_count[0].min(65_535),
-            range_stride: (b.range_stride_bytes / 4) as u32,
             march_workgroup: MARCH_WG,
-            pad: [0; 2],
+            pad: [0; 3],
         };
         rec.dispatch(
             &self.args,
@@ -569,35 +586,28 @@ impl DeviceFrame {
                 Bind::from(&b.args),
             ],
             bytemuck::bytes_of(&args_push),
-            ctx.groups_for(nc as u64, WG),
+            [1, 1, 1],
             "march.args",
         )?;
         rec.barrier();
-        for &c in &active {
-            let gc = &inp.clusters[c];
-            let push = gc.push(inp.eye, cap, pixels, inp.march);
-            let (own, own2) = gc.buffers();
+        // One dispatch over every cluster's segments: cluster c in slot c, each workgroup within
+        // one cluster.
+        if !active.is_empty() {
+            let push = GpuCluster::push(cap, pixels, inp.march, SLOT_BY_SEGMENT, nc as u32);
+            let clusters: Vec<&GpuCluster> = inp.clusters.iter().collect();
+            let bufs = march_binds(
+                [&b.segments, &b.dirs],
+                &clusters,
+                [tf_buf, &b.fragments, &b.results],
+                [&b.origins, &b.ranges, &b.cparams],
+            );
+            let binds: Vec<Bind> = bufs.into_iter().map(Bind::from).collect();
             rec.dispatch_indirect(
                 &self.march,
-                &[
-                    Bind::from(&b.segments),
-                    Bind::from(&b.dirs),
-                    Bind::from(own[0]),
-                    Bind::from(own[1]),
-                    Bind::from(own[2]),
-                    Bind::from(own[3]),
-                    Bind::from(own[4]),
-                    Bind::from(tf_buf),
-                    Bind::from(&b.fragments),
-                    Bind::from(&b.results),
-                    Bind::from(own2[0]),
-                    Bind::from(own2[1]),
-                    Bind::from(&b.origins),
-                    Bind::range(&b.ranges, c as u64 * b.range_stride_bytes, 16),
-                ],
+                &binds,
                 bytemuck::bytes_of(&push),
                 &b.args,
-                16 * c as u64,
+                0,
                 "march",
             )?;
         }

@@ -125,25 +125,48 @@ pub mod lost {
 }
 
 const MARCH_WORKGROUP: u32 = 64;
-const N_BINDINGS: usize = 14;
+/// Slots of the march shader's per-cluster descriptor arrays (`MAX_MARCH_CLUSTERS` in
+/// `shaders/march.wgsl`): one dispatch marches the segments of at most this many clusters.
+pub const MAX_MARCH_CLUSTERS: usize = 64;
+/// Descriptors per binding of the march pipeline: bindings 2-6, 10 and 11 are the per-cluster
+/// descriptor arrays.
+const BINDING_COUNTS: [u32; 15] = {
+    let m = MAX_MARCH_CLUSTERS as u32;
+    [1, 1, m, m, m, m, m, 1, 1, 1, m, m, 1, 1, 1]
+};
+/// `MarchPush::fixed_slot` for a dispatch whose segments choose their slot by their cluster.
+pub const SLOT_BY_SEGMENT: u32 = u32::MAX;
 
-/// Push constants of `shaders/march.wgsl` (WGSL `MarchPush`, 128 bytes).
+/// Push constants of `shaders/march.wgsl` (WGSL `MarchPush`, 48 bytes): the parameters every
+/// cluster of a dispatch shares.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
 pub struct MarchPush {
-    pub eye: [f32; 3],
     pub segment_count: u32,
     pub mode: u32,
     pub max_steps: u32,
     pub dt: f32,
     pub alpha_exp: f32,
     pub early_termination: f32,
-    pub tf_lo: f32,
     pub tf_w: f32,
     pub tf_count: u32,
-    pub association: u32,
     pub pixel_count: u32,
     pub max_samples: u32,
+    /// [`SLOT_BY_SEGMENT`] (the segments of `cluster_count` clusters), or the one
+    /// descriptor-array slot every segment uses.
+    pub fixed_slot: u32,
+    /// Clusters of a [`SLOT_BY_SEGMENT`] dispatch.
+    pub cluster_count: u32,
+}
+const _: () = assert!(size_of::<MarchPush>() == 48);
+
+/// One cluster's march parameters (WGSL `ClusterParams`, 96 bytes), in the march shader's
+/// `cluster_params` at the cluster's slot.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct ClusterParams {
+    /// The eye relative to the cluster's origin (f64 on the host, then f32).
+    pub eye: [f32; 3],
     /// Rows of the shell-face table.
     pub shell_count: u32,
     /// Word offset of each type's compact records.
@@ -151,9 +174,17 @@ pub struct MarchPush {
     pub nb_base: [u32; 4],
     pub cell_base: [u32; 4],
     pub elem_count: [u32; 4],
+    /// Low end of the transfer-function range relative to the cluster's scalar reference.
+    pub tf_lo: f32,
+    /// 0 point, 1 cell.
+    pub association: u32,
+    /// Vertices of the cluster.
+    pub vertex_count: u32,
+    pub pad0: u32,
 }
-const _: () = assert!(size_of::<MarchPush>() == 128);
-const _: () = assert!(core::mem::offset_of!(MarchPush, rec_base) == 64);
+const _: () = assert!(size_of::<ClusterParams>() == 96);
+const _: () = assert!(core::mem::offset_of!(ClusterParams, rec_base) == 16);
+const _: () = assert!(core::mem::offset_of!(ClusterParams, tf_lo) == 80);
 
 /// Per-segment diagnostics written by the shader (WGSL `MarchResult`, 32 bytes).
 #[repr(C)]
@@ -520,57 +551,54 @@ pub(crate) fn tf_words(prm: &GpuMarchParams) -> Vec<f32> {
 impl GpuCluster {
     /// The march push constants of this cluster for eye `eye` (world, f64), `segment_count`
     /// segments at most and `pixels` pixels.
+    /// The push constants every cluster of a dispatch shares (`fixed_slot`: see
+    /// [`MarchPush::fixed_slot`]).
     pub(crate) fn push(
-        &self,
-        eye: [f64; 3],
         segment_count: u32,
         pixels: u32,
         prm: &GpuMarchParams,
+        fixed_slot: u32,
+        cluster_count: u32,
     ) -> MarchPush {
         let (mode, dt, alpha_exp) = mode_codes(prm);
-        let fr = &self.frame;
         MarchPush {
-            eye: [
-                (eye[0] - fr.origin[0]) as f32,
-                (eye[1] - fr.origin[1]) as f32,
-                (eye[2] - fr.origin[2]) as f32,
-            ],
             segment_count,
             mode,
             max_steps: prm.max_steps,
             dt: dt as f32,
             alpha_exp: alpha_exp as f32,
             early_termination: prm.early_termination as f32,
-            tf_lo: (prm.tf.range[0] - self.scalar_ref) as f32,
             tf_w: (prm.tf.range[1] - prm.tf.range[0]) as f32,
             tf_count: prm.tf.points.len() as u32,
-            association: match self.association {
-                Association::Point => 0,
-                Association::Cell => 1,
-            },
             pixel_count: pixels,
             max_samples: prm.max_samples,
+            fixed_slot,
+            cluster_count,
+        }
+    }
+
+    /// This cluster's parameters for an eye at `eye` (f64, world coordinates).
+    pub(crate) fn params(&self, eye: [f64; 3], prm: &GpuMarchParams) -> ClusterParams {
+        let fr = &self.frame;
+        ClusterParams {
+            eye: [
+                (eye[0] - fr.origin[0]) as f32,
+                (eye[1] - fr.origin[1]) as f32,
+                (eye[2] - fr.origin[2]) as f32,
+            ],
             shell_count: self.shell_count,
             rec_base: self.rec_base,
             nb_base: self.nb_base,
             cell_base: self.cell_base,
             elem_count: self.elem_count,
+            tf_lo: (prm.tf.range[0] - self.scalar_ref) as f32,
+            association: match self.association {
+                Association::Point => 0,
+                Association::Cell => 1,
+            },
+            vertex_count: self.vertices as u32,
+            pad0: 0,
         }
-    }
-
-    /// The cluster's buffers in the march shader's binding order 2..=7 and 10, 11
-    /// (positions, gid ranks, records, neighbours, scalar; tags, shell faces).
-    pub(crate) fn buffers(&self) -> ([&Buffer; 5], [&Buffer; 2]) {
-        (
-            [
-                &self.positions,
-                &self.gid_rank,
-                &self.records,
-                &self.neighbors,
-                &self.scalar,
-            ],
-            [&self.tags, &self.shell],
-        )
     }
 }
 
@@ -602,10 +630,10 @@ pub struct Marcher {
 impl Marcher {
     /// Builds the pipeline of `shaders/march.wgsl`.
     pub fn new(ctx: &Context) -> Result<Marcher, MarchError> {
-        let pipeline = ctx.compute_pipeline(
+        let pipeline = ctx.compute_pipeline_with_arrays(
             &spirv_words(shaders::MARCH),
             "main",
-            N_BINDINGS,
+            &BINDING_COUNTS,
             size_of::<MarchPush>() as u32,
         )?;
         Ok(Marcher {
@@ -678,7 +706,10 @@ impl Marcher {
             }
         }
         let tf = tf_words(prm);
-        let push = cluster.push(cam.eye, n as u32, pixels as u32, prm);
+        // This cluster's buffers fill every slot of the descriptor arrays; every segment uses
+        // slot 0 of `cluster_params`.
+        let push = GpuCluster::push(n as u32, pixels as u32, prm, 0, 1);
+        let cparams = ctx.upload(&[cluster.params(cam.eye, prm)][..])?;
         let segs = ctx.upload(segments)?;
         // Empty: one row of NONE (never valid: the shader checks the count by arrayLength, and
         // the host uploads none unless asked).
@@ -694,22 +725,12 @@ impl Marcher {
         let range = ctx.upload(&[0u32, n as u32, 0, 0][..])?;
         let timing = ctx.dispatch(
             &self.pipeline,
-            &[
-                &segs,
-                &dirs,
-                &cluster.positions,
-                &cluster.gid_rank,
-                &cluster.records,
-                &cluster.neighbors,
-                &cluster.scalar,
-                &tfb,
-                &frags,
-                &results,
-                &cluster.tags,
-                &cluster.shell,
-                &origins_b,
-                &range,
-            ],
+            &march_binds(
+                [&segs, &dirs],
+                &[cluster],
+                [&tfb, &frags, &results],
+                [&origins_b, &range, &cparams],
+            ),
             bytemuck::bytes_of(&push),
             ctx.groups_for(n, MARCH_WORKGROUP),
             "march",
@@ -726,6 +747,33 @@ impl Marcher {
             timing: Some(timing),
         })
     }
+}
+
+/// The march pipeline's buffers in binding order: `head` (segments, directions), each per-cluster
+/// descriptor array filled from `clusters` (slot k = `clusters[k]`, the last one repeated into
+/// the unused slots), `mid` (transfer function, fragments, results), and `tail` (origins,
+/// segment range, cluster parameters).
+pub(crate) fn march_binds<'a>(
+    head: [&'a Buffer; 2],
+    clusters: &[&'a GpuCluster],
+    mid: [&'a Buffer; 3],
+    tail: [&'a Buffer; 3],
+) -> Vec<&'a Buffer> {
+    let slot = |k: usize| clusters[k.min(clusters.len() - 1)];
+    let array = |f: fn(&'a GpuCluster) -> &'a Buffer| -> Vec<&'a Buffer> {
+        (0..MAX_MARCH_CLUSTERS).map(|k| f(slot(k))).collect()
+    };
+    let mut b: Vec<&Buffer> = head.to_vec();
+    b.extend(array(|c| &c.positions));
+    b.extend(array(|c| &c.gid_rank));
+    b.extend(array(|c| &c.records));
+    b.extend(array(|c| &c.neighbors));
+    b.extend(array(|c| &c.scalar));
+    b.extend(mid);
+    b.extend(array(|c| &c.tags));
+    b.extend(array(|c| &c.shell));
+    b.extend(tail);
+    b
 }
 
 /// One-shot [`Marcher::march`] (builds the pipeline each call; keep a [`Marcher`] for frames).

@@ -4,7 +4,7 @@
 
 use naga::TypeInner;
 use shellmarch_gpu::frame::{CompositePush, FrameArgsPush, PixelOut};
-use shellmarch_gpu::march::{MarchPush, MarchResult};
+use shellmarch_gpu::march::{ClusterParams, MarchPush, MarchResult};
 use shellmarch_gpu::traverse::TravParams;
 use shellmarch_shell_bvh::gpu::{BvhNode, BvhTri};
 use shellmarch_vk::{GpuFragment, GpuSegment, ScanParams};
@@ -74,13 +74,14 @@ fn every_shared_struct_has_the_layout_of_its_rust_twin() {
     twin!(shared, "Segment", GpuSegment, ["pixel" => pixel, "cluster" => cluster, "rec" => rec, "face" => face, "t_in" => t_in, "t_exit" => t_exit, "pad0" => pad]);
     twin!(shared, "MarchResult", MarchResult, ["steps" => steps, "lost" => lost, "t_out" => t_out, "nudges" => nudges, "recovered" => recovered, "pad0" => pad]);
     twin!(shared, "ScanParams", ScanParams, ["count" => count, "pixels" => pixels, "pad0" => pad]);
-    twin!(shared, "FrameArgsPush", FrameArgsPush, ["pixel_count" => pixel_count, "n_clusters" => n_clusters, "capacity" => capacity, "max_groups_x" => max_groups_x, "range_stride" => range_stride, "march_workgroup" => march_workgroup, "pad0" => pad]);
+    twin!(shared, "FrameArgsPush", FrameArgsPush, ["pixel_count" => pixel_count, "n_clusters" => n_clusters, "capacity" => capacity, "max_groups_x" => max_groups_x, "march_workgroup" => march_workgroup, "pad0" => pad]);
     let trav = module("traverse_bvh.wgsl");
     twin!(trav, "TravParams", TravParams, ["width" => width, "height" => height, "pixel_count" => pixel_count, "cluster" => cluster, "n_clusters" => n_clusters, "max_segments" => max_segments, "max_iters" => max_iters, "capacity" => capacity, "eye" => eye, "ray_pad" => ray_pad, "node_count" => node_count, "tri_count" => tri_count, "pad0" => pad, "slot_layout" => slot_layout, "rect_x0y0" => rect_x0y0, "rect_width" => rect_width, "rect_height" => rect_height]);
     twin!(trav, "BvhNode", BvhNode, ["lo" => lo, "count" => count, "hi" => hi, "first" => first]);
     twin!(trav, "BvhTri", BvhTri, ["v0" => v0, "g0" => g0, "v1" => v1, "g1" => g1, "v2" => v2, "g2" => g2, "rec" => rec, "face" => face, "shell" => shell, "pad" => pad]);
     let march = module("march.wgsl");
-    twin!(march, "MarchPush", MarchPush, ["eye" => eye, "segment_count" => segment_count, "mode" => mode, "max_steps" => max_steps, "dt" => dt, "alpha_exp" => alpha_exp, "early_termination" => early_termination, "tf_lo" => tf_lo, "tf_w" => tf_w, "tf_count" => tf_count, "association" => association, "pixel_count" => pixel_count, "max_samples" => max_samples, "shell_count" => shell_count, "rec_base" => rec_base, "nb_base" => nb_base, "cell_base" => cell_base, "elem_count" => elem_count]);
+    twin!(march, "MarchPush", MarchPush, ["segment_count" => segment_count, "mode" => mode, "max_steps" => max_steps, "dt" => dt, "alpha_exp" => alpha_exp, "early_termination" => early_termination, "tf_w" => tf_w, "tf_count" => tf_count, "pixel_count" => pixel_count, "max_samples" => max_samples, "fixed_slot" => fixed_slot, "cluster_count" => cluster_count]);
+    twin!(march, "ClusterParams", ClusterParams, ["eye" => eye, "shell_count" => shell_count, "rec_base" => rec_base, "nb_base" => nb_base, "cell_base" => cell_base, "elem_count" => elem_count, "tf_lo" => tf_lo, "association" => association, "vertex_count" => vertex_count, "pad0" => pad0]);
     let comp = module("composite_frame.wgsl");
     twin!(comp, "CompositePush", CompositePush, ["pixel_count" => pixel_count, "n_clusters" => n_clusters, "capacity" => capacity, "zero" => zero]);
     twin!(comp, "PixelOut", PixelOut, ["rgba" => rgba, "depth" => depth, "fragments" => fragments, "steps" => steps, "pad0" => pad]);
