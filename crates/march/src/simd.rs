@@ -1,7 +1,9 @@
 //! The tet walk of `MarchCluster::tet_step` for sixteen lanes at once (AVX-512, two vectors
 //! of eight): see the crate doc, "The SIMD walk".
 
-use super::{sample_linear_slow, MarchCluster, MarchLane, MarchParams, MAILBOX, TET_WALK_ROW};
+use crate::integrate::sample_linear_slow;
+use crate::tet::TET_WALK_ROW;
+use crate::{MarchCluster, MarchLane, MarchParams, MAILBOX};
 use std::marker::PhantomData;
 
 /// Lanes a [`WalkBlock`] holds.
@@ -217,11 +219,11 @@ impl<'a> MarchCluster<'a> {
         s.k[k] = lane.k_next;
         s.dt[k] = lane.dt;
         let r = &lane.ray;
-        s.tol_abs[k] = r.tol_abs;
+        s.tol_abs[k] = r.tol_abs();
         for c in 0..3 {
             s.o[c][k] = r.o[c];
-            s.u[c][k] = r.u[c];
-            s.v[c][k] = r.v[c];
+            s.u[c][k] = r.u()[c];
+            s.v[c][k] = r.v()[c];
             s.d[c][k] = r.d[c];
         }
         for m in 0..MAILBOX {

@@ -29,11 +29,13 @@
 
 mod elem;
 mod frame;
+pub mod ray;
 mod reorder;
 mod validate;
 
 pub use elem::{split_quad, ElemType, FACE_NONE};
 pub use frame::GpuFrame;
+pub use ray::{crossing, edge_pos, Crossing, RayFrame};
 pub use reorder::{morton_code, Key as ReorderKey, Reordering};
 pub use validate::{Orientation, TypeCounts, ValidationReport};
 
