@@ -6,6 +6,16 @@ use serde::Serialize;
 /// (hex) with index 2³⁰−1, which [`ElemType::MAX_PER_TYPE`] makes invalid.
 pub const FACE_NONE: u32 = u32::MAX;
 
+/// Packed element record: `(index << 2) | type code`. `index` must be below 2³⁰.
+pub const fn pack(t: ElemType, index: u32) -> u32 {
+    (index << 2) | t as u32
+}
+
+/// Inverse of [`pack`]. Do not call on [`FACE_NONE`].
+pub fn unpack(rec: u32) -> (ElemType, u32) {
+    (ElemType::from_code(rec & 3), rec >> 2)
+}
+
 /// The four volume element types, in the order used everywhere (2-bit codes).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
 #[repr(u8)]

@@ -33,7 +33,7 @@ pub mod ray;
 mod reorder;
 mod validate;
 
-pub use elem::{split_quad, ElemType, FACE_NONE};
+pub use elem::{pack, split_quad, unpack, ElemType, FACE_NONE};
 pub use frame::GpuFrame;
 pub use ray::{crossing, edge_pos, Crossing, RayFrame};
 pub use reorder::{morton_code, Key as ReorderKey, Reordering};

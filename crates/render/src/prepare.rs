@@ -232,7 +232,7 @@ fn restore_shell_order(shell: &mut shellmarch_topology::Shell, perm: &Reordering
     let n = shell.tris.len();
     let mut keys: Vec<(u64, u32)> = (0..n)
         .map(|j| {
-            let (t, i) = shellmarch_topology::unpack(shell.tris[j].rec);
+            let (t, i) = shellmarch_mesh::unpack(shell.tris[j].rec);
             let old = perm.elements[t as usize][i as usize] as u64;
             let quad = shell.is_quad_half(j);
             let half = if quad { (j & 1) as u64 } else { 0 };
