@@ -14,23 +14,6 @@ struct Fragment {
     pad1: u32,
 }
 
-// Per-frame parameters, passed as push constants (`var<immediate>`). 32 bytes.
-struct FrameParams {
-    width: u32,
-    height: u32,
-    // width * height, or the pixels of this rank's region.
-    pixel_count: u32,
-    // Length of the fragment array; offsets past it are clamped.
-    fragment_count: u32,
-    // Upper bound on fragments composited per pixel: every per-pixel loop stops here.
-    max_steps: u32,
-    // Stop compositing once accumulated alpha reaches this (1.0 is exact: later fragments
-    // would add nothing).
-    opaque_alpha: f32,
-    pad0: u32,
-    pad1: u32,
-}
-
 // Parameters of the scan / count dispatches (push constants). 16 bytes.
 struct ScanParams {
     // Elements to scan (or fragments to count).

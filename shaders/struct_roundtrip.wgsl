@@ -3,9 +3,8 @@
 // gets values 1000 * (i + 1) + field number.
 
 @group(0) @binding(0) var<storage, read_write> fragments: array<Fragment>;
-@group(0) @binding(1) var<storage, read_write> frames: array<FrameParams>;
-@group(0) @binding(2) var<storage, read_write> scans: array<ScanParams>;
-@group(0) @binding(3) var<storage, read_write> bigs: array<BigParams>;
+@group(0) @binding(1) var<storage, read_write> scans: array<ScanParams>;
+@group(0) @binding(2) var<storage, read_write> bigs: array<BigParams>;
 
 // `count` = how many elements of each array to write (the host leaves one more as a canary).
 var<immediate> params: ScanParams;
@@ -24,7 +23,6 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         b + 7u,
         b + 8u,
     );
-    frames[i] = FrameParams(b + 1u, b + 2u, b + 3u, b + 4u, b + 5u, f32(b + 6u), b + 7u, b + 8u);
     scans[i] = ScanParams(b + 1u, b + 2u, b + 3u, b + 4u);
     bigs[i] = BigParams(b + 1u, b + 2u, b + 3u, b + 4u);
 }

@@ -1,8 +1,7 @@
 //! shellmarch-vk: the Vulkan backend of shellmarch — the one crate with unsafe `ash` code.
 //!
 //! It loads Vulkan at run time, picks a device, and offers storage buffers, compute pipelines
-//! from SPIR-V and timed dispatches, plus the GPU stages built on them (prefix sum, fragment
-//! counting, fragment resolve). Algorithm crates above it stay safe and see no ash types.
+//! from SPIR-V and timed dispatches, plus the GPU prefix sum built on them. Algorithm crates above it stay safe and see no ash types.
 //!
 //! ```no_run
 //! use shellmarch_vk::{exclusive_scan, Context, DeviceRequest};
@@ -75,17 +74,14 @@ pub use context::{
     Timings, DEFAULT_GPU_TIMEOUT_S,
 };
 pub use error::VkError;
-pub use ops::{
-    exclusive_scan, fragment_offsets, resolve_fragments, resolve_fragments_with, Resolved,
-    ScanScratch, Scanner, SCAN_BLOCK,
-};
+pub use ops::{exclusive_scan, ScanScratch, Scanner, SCAN_BLOCK};
 pub use record::{Bind, Recording, RecordingTimes, MAX_MARKS};
 pub use rt::{AccelerationStructure, RtPipeline, RtShaders, TlasInstance, Trace, IDENTITY_3X4};
 pub use select::{
     select_device, AdapterInfo, DeviceKind, DeviceRequest, DeviceSelection, DEVICE_ENV,
     VENDOR_NVIDIA,
 };
-pub use shared::{BigParams, FrameParams, GpuFragment, GpuSegment, ScanParams};
+pub use shared::{BigParams, GpuFragment, GpuSegment, ScanParams};
 
 /// SPIR-V bytes (as embedded with `include_bytes!`) to words, whatever their alignment.
 ///

@@ -1,8 +1,8 @@
-//! GPU stages built on the context: prefix sums, fragment counting and fragment resolve.
+//! GPU prefix sums built on the context.
 
 use crate::{
-    shaders, spirv_words, Bind, Buffer, Context, Dispatch, FrameParams, GpuFragment, Pipeline,
-    Recording, ScanParams, Timing, VkError,
+    shaders, spirv_words, Bind, Buffer, Context, Dispatch, Pipeline, Recording, ScanParams, Timing,
+    VkError,
 };
 
 /// The block-sum buffers of a scan of up to `n` elements, made once and reused by
@@ -179,112 +179,6 @@ pub fn exclusive_scan(ctx: &Context, data: &[u32]) -> Result<Vec<u32>, VkError> 
     let buf = ctx.upload(data)?;
     Scanner::new(ctx)?.scan_in_place(ctx, &buf, data.len() as u64)?;
     ctx.download(&buf)
-}
-
-/// Two-pass fragment storage, first half: counts the fragments of each pixel on the GPU
-/// (`shaders/count_fragments.wgsl`) and scans the counts into CSR offsets of length
-/// `pixels + 1` (the last is the total). Pixel ids `>= pixels` are ignored.
-pub fn fragment_offsets(
-    ctx: &Context,
-    pixel_of_fragment: &[u32],
-    pixels: u32,
-) -> Result<Vec<u32>, VkError> {
-    let ids = ctx.upload(pixel_of_fragment)?;
-    let counts = ctx.alloc((pixels as u64 + 1) * 4)?;
-    let count = ctx.compute_pipeline(
-        &spirv_words(shaders::COUNT_FRAGMENTS),
-        "main",
-        2,
-        size_of::<ScanParams>() as u32,
-    )?;
-    let params = ScanParams {
-        count: pixel_of_fragment.len() as u32,
-        pixels,
-        pad: [0; 2],
-    };
-    ctx.dispatch(
-        &count,
-        &[&ids, &counts],
-        bytemuck::bytes_of(&params),
-        ctx.groups_for(pixel_of_fragment.len() as u64, 64),
-        "count_fragments",
-    )?;
-    Scanner::new(ctx)?.scan_in_place(ctx, &counts, pixels as u64 + 1)?;
-    ctx.download(&counts)
-}
-
-/// Per-pixel output of [`resolve_fragments`]: premultiplied RGBA, first depth (+inf for an
-/// empty list), fragments composited, and the dispatch's timing.
-pub type Resolved = (Vec<[f32; 4]>, Vec<f32>, Vec<u32>, Timing);
-
-/// Composites depth-sorted per-pixel fragment lists front to back (premultiplied `over`) on
-/// the GPU. `offsets` is CSR with `width * height + 1` entries; each list is composited in
-/// full (`max_steps` = longest list, `opaque_alpha` = 1).
-///
-/// # Panics
-/// If `offsets` has the wrong length or is not non-decreasing up to `frags.len()`.
-pub fn resolve_fragments(
-    ctx: &Context,
-    offsets: &[u32],
-    frags: &[GpuFragment],
-    width: u32,
-    height: u32,
-) -> Result<Resolved, VkError> {
-    let pixels = width as usize * height as usize;
-    assert_eq!(
-        offsets.len(),
-        pixels + 1,
-        "offsets must have width*height+1 entries"
-    );
-    assert!(
-        offsets.windows(2).all(|w| w[0] <= w[1]) && offsets[pixels] as usize <= frags.len(),
-        "offsets must be non-decreasing and end within the fragment array"
-    );
-    let longest = offsets.windows(2).map(|w| w[1] - w[0]).max().unwrap_or(0);
-    let params = FrameParams {
-        width,
-        height,
-        pixel_count: pixels as u32,
-        fragment_count: frags.len() as u32,
-        max_steps: longest,
-        opaque_alpha: 1.0,
-        pad: [0; 2],
-    };
-    resolve_fragments_with(ctx, offsets, frags, &params)
-}
-
-/// As [`resolve_fragments`] with explicit parameters (step limit, early-out alpha).
-pub fn resolve_fragments_with(
-    ctx: &Context,
-    offsets: &[u32],
-    frags: &[GpuFragment],
-    params: &FrameParams,
-) -> Result<Resolved, VkError> {
-    let pixels = params.pixel_count as u64;
-    let pipeline = ctx.compute_pipeline(
-        &spirv_words(shaders::RESOLVE_FRAGMENTS),
-        "main",
-        5,
-        size_of::<FrameParams>() as u32,
-    )?;
-    let off = ctx.upload(offsets)?;
-    let fr = ctx.upload(frags)?;
-    let rgba = ctx.alloc(pixels * 16)?;
-    let depth = ctx.alloc(pixels * 4)?;
-    let count = ctx.alloc(pixels * 4)?;
-    let timing = ctx.dispatch(
-        &pipeline,
-        &[&off, &fr, &rgba, &depth, &count],
-        bytemuck::bytes_of(params),
-        ctx.groups_for(pixels, 64),
-        "resolve_fragments",
-    )?;
-    Ok((
-        ctx.download(&rgba)?,
-        ctx.download(&depth)?,
-        ctx.download(&count)?,
-        timing,
-    ))
 }
 
 /// Workgroups covering `items` invocations (two-dimensional past 65535 groups), as

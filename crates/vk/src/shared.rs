@@ -25,28 +25,6 @@ const _: () = assert!(size_of::<GpuFragment>() == 32);
 const _: () = assert!(offset_of!(GpuFragment, depth) == 16);
 const _: () = assert!(offset_of!(GpuFragment, cluster) == 20);
 
-/// Per-frame parameters, pushed as push constants (WGSL `FrameParams`, 32 bytes).
-#[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable, Serialize, Deserialize)]
-pub struct FrameParams {
-    /// Image width in pixels.
-    pub width: u32,
-    /// Image height in pixels.
-    pub height: u32,
-    /// Pixels resolved (width * height, or a rank's region).
-    pub pixel_count: u32,
-    /// Length of the fragment array.
-    pub fragment_count: u32,
-    /// Upper bound on fragments composited per pixel (every per-pixel loop stops here).
-    pub max_steps: u32,
-    /// Compositing stops once accumulated alpha reaches this; 1.0 loses nothing.
-    pub opaque_alpha: f32,
-    /// Padding.
-    pub pad: [u32; 2],
-}
-const _: () = assert!(size_of::<FrameParams>() == 32);
-const _: () = assert!(offset_of!(FrameParams, opaque_alpha) == 20);
-
 /// Parameters of the scan and count dispatches (WGSL `ScanParams`, 16 bytes).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable, Serialize, Deserialize)]

@@ -4,9 +4,8 @@
 
 use shellmarch_testkit::{assert_no_validation_errors, Feature};
 use shellmarch_vk::{
-    exclusive_scan, fragment_offsets, resolve_fragments, resolve_fragments_with, shaders,
-    spirv_words, BigBuffer, BigParams, Context, DeviceKind, DeviceRequest, Features, FrameParams,
-    GpuFragment, ScanParams, VkError,
+    exclusive_scan, shaders, spirv_words, BigBuffer, BigParams, Context, DeviceKind, DeviceRequest,
+    Features, GpuFragment, ScanParams, VkError,
 };
 
 /// The shared context (shellmarch-testkit: one device per process) if it has every feature
@@ -38,9 +37,6 @@ impl Rng {
         self.0 ^= self.0 >> 7;
         self.0 ^= self.0 << 17;
         (self.0 >> 32) as u32
-    }
-    fn unit(&mut self) -> f32 {
-        (self.next_u32() >> 8) as f32 / (1u32 << 24) as f32
     }
 }
 
@@ -153,11 +149,10 @@ fn struct_roundtrip() {
             .unwrap()
     };
     let fr = fill(size_of::<GpuFragment>());
-    let fp = fill(size_of::<FrameParams>());
     let sp = fill(size_of::<ScanParams>());
     let bp = fill(size_of::<BigParams>());
     let pipe = ctx
-        .compute_pipeline(&spirv_words(shaders::STRUCT_ROUNDTRIP), "main", 4, 16)
+        .compute_pipeline(&spirv_words(shaders::STRUCT_ROUNDTRIP), "main", 3, 16)
         .unwrap();
     let params = ScanParams {
         count: WRITTEN as u32,
@@ -165,14 +160,13 @@ fn struct_roundtrip() {
     };
     ctx.dispatch(
         &pipe,
-        &[&fr, &fp, &sp, &bp],
+        &[&fr, &sp, &bp],
         bytemuck::bytes_of(&params),
         [WRITTEN as u32, 1, 1],
         "struct_roundtrip",
     )
     .unwrap();
     let frags: Vec<GpuFragment> = ctx.download(&fr).unwrap();
-    let frames: Vec<FrameParams> = ctx.download(&fp).unwrap();
     let scans: Vec<ScanParams> = ctx.download(&sp).unwrap();
     let bigs: Vec<BigParams> = ctx.download(&bp).unwrap();
     for i in 0..WRITTEN {
@@ -184,18 +178,6 @@ fn struct_roundtrip() {
                 rgba: [f(1), f(2), f(3), f(4)],
                 depth: f(5),
                 cluster: b + 6,
-                pad: [b + 7, b + 8],
-            }
-        );
-        assert_eq!(
-            frames[i],
-            FrameParams {
-                width: b + 1,
-                height: b + 2,
-                pixel_count: b + 3,
-                fragment_count: b + 4,
-                max_steps: b + 5,
-                opaque_alpha: f(6),
                 pad: [b + 7, b + 8],
             }
         );
@@ -215,9 +197,6 @@ fn struct_roundtrip() {
     }
     // The canary element after the written ones is untouched: strides agree.
     assert!(bytemuck::cast_slice::<_, u32>(&frags[WRITTEN..])
-        .iter()
-        .all(|&w| w == canary));
-    assert!(bytemuck::cast_slice::<_, u32>(&frames[WRITTEN..])
         .iter()
         .all(|&w| w == canary));
     assert!(bytemuck::cast_slice::<_, u32>(&scans[WRITTEN..])
@@ -247,169 +226,6 @@ fn exclusive_scan_matches_cpu() {
     let v = vec![u32::MAX / 3; 5000];
     assert_eq!(exclusive_scan(ctx, &v).unwrap(), cpu_exclusive_scan(&v));
     assert!(exclusive_scan(ctx, &[]).unwrap().is_empty());
-    assert_no_validation_errors();
-}
-
-#[test]
-fn fragment_offsets_match_cpu() {
-    let Some(ctx) = gpu("fragment_offsets_match_cpu", &[]) else {
-        return;
-    };
-    let mut rng = Rng(7);
-    let pixels = 5000u32;
-    // Some ids out of range: they must be ignored.
-    let ids: Vec<u32> = (0..40_000)
-        .map(|_| rng.next_u32() % (pixels + 50))
-        .collect();
-    let mut counts = vec![0u32; pixels as usize + 1];
-    for &p in &ids {
-        if p < pixels {
-            counts[p as usize] += 1;
-        }
-    }
-    let want = cpu_exclusive_scan(&counts);
-    let got = fragment_offsets(ctx, &ids, pixels).unwrap();
-    assert_eq!(got, want);
-    assert_eq!(
-        *got.last().unwrap() as usize,
-        ids.iter().filter(|&&p| p < pixels).count()
-    );
-    assert_no_validation_errors();
-}
-
-/// Front-to-back premultiplied `over`, written here independently of the shader but in the
-/// same f32 operation order: t = 1 - A; C_c = C_c + t * c_c for the four channels.
-fn cpu_resolve(
-    offsets: &[u32],
-    frags: &[GpuFragment],
-    max_steps: u32,
-    opaque_alpha: f32,
-) -> (Vec<[f32; 4]>, Vec<f32>, Vec<u32>) {
-    let mut rgba = Vec::new();
-    let mut depth = Vec::new();
-    let mut count = Vec::new();
-    for w in offsets.windows(2) {
-        let list = &frags[w[0] as usize..w[1] as usize];
-        let mut acc = [0.0f32; 4];
-        let mut n = 0;
-        for f in list.iter().take(max_steps as usize) {
-            if acc[3] >= opaque_alpha {
-                break;
-            }
-            let t = 1.0 - acc[3];
-            for (a, c) in acc.iter_mut().zip(f.rgba) {
-                *a += t * c;
-            }
-            n += 1;
-        }
-        rgba.push(acc);
-        depth.push(list.first().map_or(f32::INFINITY, |f| f.depth));
-        count.push(n);
-    }
-    (rgba, depth, count)
-}
-
-fn random_lists(rng: &mut Rng, pixels: usize, max_len: u32) -> (Vec<u32>, Vec<GpuFragment>) {
-    let mut offsets = vec![0u32];
-    let mut frags = Vec::new();
-    for p in 0..pixels {
-        let n = rng.next_u32() % (max_len + 1);
-        let mut d = rng.unit();
-        for _ in 0..n {
-            d += 0.01 + rng.unit();
-            // Every 7th pixel gets fully opaque fragments to exercise the early exit.
-            let a = if p % 7 == 0 { 1.0 } else { rng.unit() };
-            frags.push(GpuFragment {
-                rgba: [a * rng.unit(), a * rng.unit(), a * rng.unit(), a],
-                depth: d,
-                cluster: rng.next_u32() % 16,
-                pad: [0; 2],
-            });
-        }
-        offsets.push(frags.len() as u32);
-    }
-    (offsets, frags)
-}
-
-fn max_abs_diff(a: &[[f32; 4]], b: &[[f32; 4]]) -> f32 {
-    a.iter()
-        .flatten()
-        .zip(b.iter().flatten())
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
-}
-
-#[test]
-fn resolve_fragments_matches_cpu() {
-    let Some(ctx) = gpu("resolve_fragments_matches_cpu", &[]) else {
-        return;
-    };
-    let (w, h) = (67u32, 45u32); // not a multiple of the 64-wide workgroup
-    let mut rng = Rng(0xfeed);
-    let (offsets, frags) = random_lists(&mut rng, (w * h) as usize, 12);
-    let (rgba, depth, count, timing) = resolve_fragments(ctx, &offsets, &frags, w, h).unwrap();
-    let (want_rgba, want_depth, want_count) = cpu_resolve(&offsets, &frags, u32::MAX, 1.0);
-    let diff = max_abs_diff(&rgba, &want_rgba);
-    let bitwise = rgba
-        .iter()
-        .flatten()
-        .zip(want_rgba.iter().flatten())
-        .all(|(x, y)| x.to_bits() == y.to_bits());
-    eprintln!(
-        "resolve {w}x{h}, {} fragments on {}: max |diff| = {diff:e}, bitwise = {bitwise}, {:.3} ms",
-        frags.len(),
-        ctx.features().device_name,
-        timing.ms()
-    );
-    // Tolerance: the shader and the reference do the same f32 operations in the same order,
-    // so the only freedom left to the compiler is fusing `acc + t * c` into one FMA (SPIR-V
-    // without NoContraction allows it). One fused rounding per step of at most 2^-24 relative
-    // on values <= 1, summed over <= 12 steps, stays below 1e-6.
-    assert!(diff <= 1e-6, "max |diff| {diff}");
-    if ctx.features().driver_name.contains("llvmpipe") {
-        // Measured on lavapipe (Mesa 25.0.7): identical bits, i.e. no contraction.
-        assert!(
-            bitwise,
-            "lavapipe used to match bit for bit; max |diff| {diff}"
-        );
-    }
-    assert_eq!(count, want_count);
-    let same_depth = depth
-        .iter()
-        .zip(&want_depth)
-        .all(|(a, b)| a.to_bits() == b.to_bits());
-    assert!(same_depth, "first depths differ");
-    assert!(rgba
-        .iter()
-        .all(|p| p[3] <= 1.0 && p.iter().all(|c| c.is_finite())));
-
-    // Step limit and early-out alpha are honoured.
-    let params = FrameParams {
-        width: w,
-        height: h,
-        pixel_count: w * h,
-        fragment_count: frags.len() as u32,
-        max_steps: 3,
-        opaque_alpha: 0.9,
-        pad: [0; 2],
-    };
-    let (rgba, _, count, _) = resolve_fragments_with(ctx, &offsets, &frags, &params).unwrap();
-    let (want_rgba, _, want_count) = cpu_resolve(&offsets, &frags, 3, 0.9);
-    assert_eq!(count, want_count);
-    assert!(count.iter().all(|&n| n <= 3));
-    assert!(max_abs_diff(&rgba, &want_rgba) <= 1e-6);
-    assert_no_validation_errors();
-}
-
-#[test]
-fn resolve_empty_image_lists() {
-    let Some(ctx) = gpu("resolve_empty_image_lists", &[]) else {
-        return;
-    };
-    let (rgba, depth, count, _) = resolve_fragments(ctx, &[0; 5], &[], 2, 2).unwrap();
-    assert_eq!(rgba, vec![[0.0; 4]; 4]);
-    assert!(depth.iter().all(|d| *d == f32::INFINITY));
-    assert_eq!(count, vec![0; 4]);
     assert_no_validation_errors();
 }
 
