@@ -1,7 +1,8 @@
-// Host/device structs shared by every shader in this folder. build.rs pastes this file in front
-// of each shader (naga has no #include). The Rust twins live in crates/vk/src/shared.rs, in the
-// same order, with the same fields and asserted sizes; tests/gpu.rs::struct_roundtrip writes
-// every field from a shader and compares on the host. Change both files together.
+// Host/device structs shared by every shader in this folder. crates/gpu/build.rs pastes this file
+// in front of each shader (naga has no #include). The Rust twins live in crates/gpu/src/shared.rs,
+// in the same order, with the same fields and asserted sizes; crates/gpu/tests/stages.rs
+// (struct_roundtrip) writes every field from a shader and compares on the host. Change both
+// files together.
 
 // One ray segment's integrated colour: `rgba` is premultiplied (associated) colour and opacity,
 // `depth` the segment's entry distance along the ray, `cluster` the cluster that made it.

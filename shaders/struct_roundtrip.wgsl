@@ -1,5 +1,5 @@
 // Writes every field of every shared struct with a distinct value so the host can check the
-// layout (offsets, strides, padding) matches crates/vk/src/shared.rs. Element `i` of each array
+// layout (offsets, strides, padding) matches crates/gpu/src/shared.rs. Element `i` of each array
 // gets values 1000 * (i + 1) + field number.
 
 @group(0) @binding(0) var<storage, read_write> fragments: array<Fragment>;

@@ -1,4 +1,4 @@
-// Included in front of every `traverse_*.wgsl` shader (after shared.wgsl) by crates/vk/build.rs:
+// Included in front of every `traverse_*.wgsl` shader (after shared.wgsl) by crates/gpu/build.rs:
 // what the compute-BVH walk, the ray-tracing pipeline and ray queries share — the BVH node and
 // triangle layouts, the push constants, the ray-centric frame, the exact crossing test and the
 // exact BVH walk (`exact_walk`; every shader declares `nodes`, `tris` and `tp`).

@@ -15,6 +15,7 @@ use std::process::Command;
 /// (package, test target) of every GPU test binary.
 pub const GPU_TESTS: &[(&str, &str)] = &[
     ("shellmarch-vk", "gpu"),
+    ("shellmarch-gpu", "stages"),
     ("shellmarch-gpu", "march"),
     ("shellmarch-gpu", "traverse"),
     ("shellmarch-gpu", "traverse_touch"),

@@ -54,13 +54,14 @@ use rayon::prelude::*;
 use shellmarch_generate::{lander, LanderParams, Partition};
 use shellmarch_gpu::traverse::{GpuShell, Rays, Traversal, TraverseParams, Traverser};
 use shellmarch_gpu::walk_emu::{Fma, Walker};
+use shellmarch_gpu::GpuSegment;
 use shellmarch_march::{crossing, Crossing, RayFrame};
 use shellmarch_mesh::{Cluster, GpuFrame};
 use shellmarch_render::camera::{Camera, RayGen};
 use shellmarch_shell_bvh::gpu::GpuBvhLayout;
 use shellmarch_shell_bvh::ShellBvh;
 use shellmarch_topology::Topology;
-use shellmarch_vk::{Context, DeviceRequest, GpuSegment};
+use shellmarch_vk::{Context, DeviceRequest};
 
 struct Args {
     elements: usize,

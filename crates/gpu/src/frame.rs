@@ -29,10 +29,8 @@ use core::mem::size_of;
 
 use crate::march::{tf_words, GpuCluster, GpuMarchParams, MarchError};
 use crate::traverse::{GpuShell, TraverseParams, TRAV_PARAMS_BYTES};
-use shellmarch_vk::{
-    shaders, spirv_words, Bind, Buffer, Context, GpuSegment, Pipeline, ScanScratch, Scanner,
-    VkError,
-};
+use crate::{shaders, GpuSegment, ScanScratch, Scanner};
+use shellmarch_vk::{spirv_words, Bind, Buffer, Context, Pipeline, VkError};
 use std::sync::Arc;
 
 /// Clusters one device frame composites (`MAX_CLUSTERS` in `shaders/composite_frame.wgsl`).

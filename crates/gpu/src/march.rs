@@ -58,12 +58,11 @@
 //! them, they are to be split with [`shellmarch_vk::BigBuffer`]; rays generated in the shader from the camera basis instead of one
 //! uploaded direction per pixel.
 
+use crate::{shaders, GpuFragment, GpuSegment};
 use bytemuck::{Pod, Zeroable};
 use shellmarch_march::{MarchCluster, MarchParams, Mode, ShellFaces, TransferFunction};
 use shellmarch_mesh::{Association, ElemType, GpuFrame};
-use shellmarch_vk::{
-    shaders, spirv_words, Buffer, Context, GpuFragment, GpuSegment, Pipeline, Timing, VkError,
-};
+use shellmarch_vk::{spirv_words, Buffer, Context, Pipeline, Timing, VkError};
 
 /// Errors of the GPU marcher.
 #[derive(Debug, thiserror::Error)]

@@ -8,7 +8,7 @@
 //!   test is `shellmarch_march::crossing` ported to f32 (same tie rule, global-id ranks), so the
 //!   GPU agrees with the marcher on rays through shell edges and vertices.
 //! - **Two passes, no sort**: a count pass writes `counts[pixel · n_clusters + cluster]`, an
-//!   exclusive scan ([`shellmarch_vk::Scanner`]) turns them into offsets, and a write pass (the
+//!   exclusive scan ([`crate::Scanner`]) turns them into offsets, and a write pass (the
 //!   same walk again) stores each ray's segments at its offset in increasing t. The list is
 //!   therefore sorted by (pixel, cluster, t_in) and deterministic.
 //! - **Rays**: the host uploads one f32 direction per pixel ([`Rays::from_fn`], e.g. with
@@ -37,14 +37,12 @@ use core::mem::size_of;
 use std::sync::OnceLock;
 
 use crate::traverse_rt::{RtPipelines, RtShell};
+use crate::{shaders, GpuSegment, Scanner};
 use shellmarch_mesh::{Cluster, GpuFrame};
 use shellmarch_shell_bvh::gpu::{gid_ranks, BvhTri, GpuBvhLayout, TriAttrs};
 use shellmarch_shell_bvh::ShellBvh;
 use shellmarch_topology::Topology;
-use shellmarch_vk::{
-    shaders, spirv_words, Buffer, Context, Dispatch, Features, GpuSegment, Pipeline, Scanner,
-    Timings, VkError,
-};
+use shellmarch_vk::{spirv_words, Buffer, Context, Dispatch, Features, Pipeline, Timings, VkError};
 
 /// Flag in [`GpuSegment::face`]: the eye is inside the cluster (no entry face before the first
 /// exit, and not a touch). Such a segment starts at `t_in = 0` and carries the *exit* triangle's

@@ -13,16 +13,17 @@
 //!   bounded by the previous exit or the eye. With the eye inside,
 //!   the segment starts at the eye and carries [`crate::traverse::SEGMENT_EYE_INSIDE`], as the
 //!   other traversals do.
-//! - **Passes**: count (compute, ray queries) → [`shellmarch_vk::Scanner`] → write, timings
+//! - **Passes**: count (compute, ray queries) → [`crate::Scanner`] → write, timings
 //!   under `rq.count`, `scan.*`, `rq.write` (and `rt.build_blas` / `rt.build_tlas` once per
 //!   shell).
 //! - **Devices**: lavapipe (Mesa 25) has ray queries; an NVIDIA H100 does not (its driver
 //!   exposes RT pipelines only), where [`crate::traverse::Traversal::RayQuery`] is an error that
 //!   names the device and the missing extension.
 
+use crate::shaders;
 #[cfg(doc)]
-use shellmarch_vk::GpuSegment;
-use shellmarch_vk::{shaders, spirv_words, Context};
+use crate::GpuSegment;
+use shellmarch_vk::{spirv_words, Context};
 
 use crate::traverse::{TravParams, TraverseError};
 use crate::traverse_rt::RtPipelines;

@@ -25,10 +25,11 @@
 
 use core::mem::size_of;
 
+use crate::{shaders, GpuSegment, Scanner};
 use shellmarch_shell_bvh::gpu::BvhTri;
 use shellmarch_vk::{
-    shaders, spirv_words, AccelerationStructure, Buffer, Context, GpuSegment, RtPipeline,
-    RtShaders, Scanner, Timings, TlasInstance, Trace, IDENTITY_3X4,
+    spirv_words, AccelerationStructure, Buffer, Context, RtPipeline, RtShaders, Timings,
+    TlasInstance, Trace, IDENTITY_3X4,
 };
 
 use crate::traverse::{

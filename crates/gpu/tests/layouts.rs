@@ -1,13 +1,13 @@
 //! Every struct the shaders share with the host has one Rust twin with the same layout: for each,
 //! the WGSL struct's member offsets and size (as naga lays them out, parsing the shaders the way
-//! `crates/vk/build.rs` assembles them) equal the Rust `offset_of!` and `size_of`. No device needed.
+//! `crates/gpu/build.rs` assembles them) equal the Rust `offset_of!` and `size_of`. No device needed.
 
 use naga::TypeInner;
 use shellmarch_gpu::frame::{CompositePush, FrameArgsPush, PixelOut};
 use shellmarch_gpu::march::{MarchPush, MarchResult};
 use shellmarch_gpu::traverse::TravParams;
+use shellmarch_gpu::{GpuFragment, GpuSegment, ScanParams};
 use shellmarch_shell_bvh::gpu::{BvhNode, BvhTri};
-use shellmarch_vk::{GpuFragment, GpuSegment, ScanParams};
 use std::mem::{offset_of, size_of};
 use std::path::Path;
 

@@ -17,6 +17,7 @@ use shellmarch_generate::{hard_case, lander, LanderParams, Partition};
 use shellmarch_gpu::march::{
     lost, GpuCamera, GpuCluster, GpuMarchParams, MarchOutput, Marcher, MAX_TF_POINTS,
 };
+use shellmarch_gpu::GpuSegment;
 use shellmarch_march::compact::{compact, Compacted};
 use shellmarch_march::{
     crossing, Crossing, MarchCluster, MarchParams, Mode, RayFrame, SegmentResult, TransferFunction,
@@ -24,7 +25,7 @@ use shellmarch_march::{
 use shellmarch_mesh::{Association, Cluster, ElemType, GpuFrame, Mesh};
 use shellmarch_shell_bvh::ShellBvh;
 use shellmarch_topology::Topology;
-use shellmarch_vk::{Context, GpuSegment};
+use shellmarch_vk::Context;
 
 // ---------------------------------------------------------------------------------------------
 // Device and skips

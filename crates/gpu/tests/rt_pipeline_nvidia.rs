@@ -30,12 +30,13 @@ use rayon::prelude::*;
 use shellmarch_generate::{lander, LanderParams, Partition};
 use shellmarch_gpu::traverse::{GpuShell, Rays, Traversal, TraverseParams, Traverser};
 use shellmarch_gpu::traverse_rt::{run_with_diag, RtDiag, RT_MAX_SKIPS};
+use shellmarch_gpu::GpuSegment;
 use shellmarch_march::{crossing, Crossing, RayFrame};
 use shellmarch_mesh::{Cluster, GpuFrame, Mesh};
 use shellmarch_render::camera::Camera;
 use shellmarch_shell_bvh::ShellBvh;
 use shellmarch_topology::Topology;
-use shellmarch_vk::{Context, GpuSegment};
+use shellmarch_vk::Context;
 
 const SEGMENT_EYE_INSIDE: u32 = shellmarch_gpu::traverse::SEGMENT_EYE_INSIDE;
 

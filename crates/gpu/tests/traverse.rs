@@ -11,13 +11,14 @@ use shellmarch_gpu::traverse::{
     choose, rt_pipeline_proven_on, unavailable_on, GpuShell, Rays, Traversal, TraverseParams,
     Traverser, SEGMENT_EYE_INSIDE,
 };
+use shellmarch_gpu::GpuSegment;
 use shellmarch_march::{crossing, Crossing, RayFrame};
 use shellmarch_mesh::{Cluster, GpuFrame, Mesh};
 use shellmarch_render::camera::Camera;
 use shellmarch_shell_bvh::ShellBvh;
 use shellmarch_testkit::{assert_no_validation_errors, note, skip_lacking, Feature};
 use shellmarch_topology::Topology;
-use shellmarch_vk::{Context, GpuSegment};
+use shellmarch_vk::Context;
 
 fn gpu(test: &str) -> Option<&'static Context> {
     shellmarch_testkit::gpu(test, &[])

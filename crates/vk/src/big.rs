@@ -2,7 +2,7 @@
 
 use std::ops::Range;
 
-use crate::{BigParams, Buffer, Context, VkError};
+use crate::{Buffer, Context, VkError};
 
 /// One logical array split into chunk buffers, each at most a byte limit
 /// (`maxStorageBufferRange`: 128 MiB on lavapipe, 4 GiB on an H100), bound to a shader as a
@@ -109,16 +109,6 @@ impl BigBuffer {
             .chain(std::iter::repeat(last))
             .take(slots)
             .collect()
-    }
-
-    /// Chunk geometry for a shader (`count` left for the caller).
-    pub fn params(&self) -> BigParams {
-        BigParams {
-            chunk_elems: u32::try_from(self.chunk_elems).unwrap_or(u32::MAX),
-            chunk_count: self.chunks.len() as u32,
-            count: 0,
-            pad: 0,
-        }
     }
 
     /// Downloads all chunks into one vector.

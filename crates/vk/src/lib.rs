@@ -1,13 +1,17 @@
-//! shellmarch-vk: the Vulkan backend of shellmarch — the one crate with unsafe `ash` code.
+//! shellmarch-vk: the unsafe Vulkan layer of shellmarch — the one crate with `ash` code.
 //!
-//! It loads Vulkan at run time, picks a device, and offers storage buffers, compute pipelines
-//! from SPIR-V and timed dispatches, plus the GPU prefix sum built on them. Algorithm crates above it stay safe and see no ash types.
+//! It loads Vulkan at run time, picks a device, and offers storage buffers, compute and
+//! ray-tracing pipelines from SPIR-V, timed dispatches, command recording and acceleration
+//! structures. It knows no shader and no domain type: the shaders, their host twins and the
+//! stages built on them (scan, traversal, marching, the frame) are `shellmarch-gpu`'s. Crates
+//! above it stay safe and see no ash types.
 //!
 //! ```no_run
-//! use shellmarch_vk::{exclusive_scan, Context, DeviceRequest};
+//! use shellmarch_vk::{Context, DeviceRequest};
 //! let ctx = Context::new(&DeviceRequest::ANY)?;
 //! println!("{} ({})", ctx.features().device_name, ctx.selection().reason);
-//! assert_eq!(exclusive_scan(&ctx, &[3, 1, 4])?, vec![0, 3, 4]);
+//! let buf = ctx.upload(&[3u32, 1, 4])?;
+//! assert_eq!(ctx.download::<u32>(&buf)?, vec![3, 1, 4]);
 //! # Ok::<(), shellmarch_vk::VkError>(())
 //! ```
 //!
@@ -28,10 +32,9 @@
 //! - **Memory through gpu-allocator**; buffers are storage buffers in device-local memory,
 //!   moved through staging buffers. Arrays beyond `maxStorageBufferRange` are split with
 //!   [`BigBuffer`] and bound as descriptor arrays.
-//! - **Shaders are WGSL** in `shaders/`, compiled and validated by naga in `build.rs`
-//!   (no external compiler); structs shared with the host live in `shaders/shared.wgsl` and
-//!   [`shared`](crate::GpuFragment) side by side. Push constants carry per-dispatch
-//!   parameters. Every shader loop is bounded, and indices are clamped (naga `Restrict`).
+//! - **Pipelines take SPIR-V words** ([`spirv_words`] turns embedded bytes into them); the
+//!   WGSL shaders and their build live in `shellmarch-gpu`. Push constants carry per-dispatch
+//!   parameters.
 //!
 //! # Safety contract
 //! The public API is safe. Internally:
@@ -57,16 +60,9 @@
 mod big;
 mod context;
 mod error;
-mod ops;
 mod record;
 mod rt;
 mod select;
-mod shared;
-
-/// SPIR-V of the shaders in `shaders/`, compiled by `build.rs`.
-pub mod shaders {
-    include!(concat!(env!("OUT_DIR"), "/shaders.rs"));
-}
 
 pub use big::BigBuffer;
 pub use context::{
@@ -74,14 +70,12 @@ pub use context::{
     Timings, DEFAULT_GPU_TIMEOUT_S,
 };
 pub use error::VkError;
-pub use ops::{exclusive_scan, ScanScratch, Scanner, SCAN_BLOCK};
 pub use record::{Bind, Recording, RecordingTimes, MAX_MARKS};
 pub use rt::{AccelerationStructure, RtPipeline, RtShaders, TlasInstance, Trace, IDENTITY_3X4};
 pub use select::{
     select_device, AdapterInfo, DeviceKind, DeviceRequest, DeviceSelection, DEVICE_ENV,
     VENDOR_NVIDIA,
 };
-pub use shared::{BigParams, GpuFragment, GpuSegment, ScanParams};
 
 /// SPIR-V bytes (as embedded with `include_bytes!`) to words, whatever their alignment.
 ///

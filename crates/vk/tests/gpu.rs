@@ -4,8 +4,7 @@
 
 use shellmarch_testkit::{assert_no_validation_errors, Feature};
 use shellmarch_vk::{
-    exclusive_scan, shaders, spirv_words, BigBuffer, BigParams, Context, DeviceKind, DeviceRequest,
-    Features, GpuFragment, ScanParams, VkError,
+    BigBuffer, Buffer, Context, DeviceKind, DeviceRequest, Features, Pipeline, VkError,
 };
 
 /// The shared context (shellmarch-testkit: one device per process) if it has every feature
@@ -18,26 +17,55 @@ fn gpu(test: &str, needs: &[Feature]) -> Option<&'static Context> {
     shellmarch_testkit::gpu(test, needs)
 }
 
-fn cpu_exclusive_scan(v: &[u32]) -> Vec<u32> {
-    let mut acc = 0u32;
-    v.iter()
-        .map(|&x| {
-            let r = acc;
-            acc = acc.wrapping_add(x);
-            r
-        })
-        .collect()
+/// A test kernel: `out[i] = value + i` for `i < count` (2-D grids past 65535 groups), with a
+/// second, unused binding so the pipeline has the two-buffer layout the dispatch checks test.
+const FILL: &str = r#"
+struct Push { count: u32, value: u32, pad0: u32, pad1: u32 }
+@group(0) @binding(0) var<storage, read_write> out: array<u32>;
+@group(0) @binding(1) var<storage, read_write> unused: array<u32>;
+var<immediate> push: Push;
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) n: vec3<u32>) {
+    let i = gid.x + gid.y * n.x * 64u;
+    if i < push.count {
+        out[i] = push.value + i;
+    }
+}
+"#;
+
+/// SPIR-V of a WGSL test kernel, compiled here with naga: this crate has no shaders of its own
+/// (they and their build are shellmarch-gpu's).
+fn test_shader(wgsl: &str) -> Vec<u32> {
+    use naga::valid::{Capabilities, ValidationFlags, Validator};
+    let module = naga::front::wgsl::parse_str(wgsl).expect("test WGSL parses");
+    let info = Validator::new(ValidationFlags::all(), Capabilities::IMMEDIATES)
+        .validate(&module)
+        .expect("test WGSL validates");
+    let options = naga::back::spv::Options {
+        lang_version: (1, 3),
+        ..Default::default()
+    };
+    naga::back::spv::write_vec(&module, &info, &options, None).expect("SPIR-V output")
 }
 
-/// Small deterministic generator (xorshift), so tests need no dependency and repeat exactly.
-struct Rng(u64);
-impl Rng {
-    fn next_u32(&mut self) -> u32 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        (self.0 >> 32) as u32
-    }
+/// One dispatch of [`FILL`] over the first `count` u32 of `out`.
+fn run_fill(
+    ctx: &Context,
+    pipe: &Pipeline,
+    out: &Buffer,
+    count: u32,
+    value: u32,
+    label: &str,
+) -> Result<(), VkError> {
+    let push: [u32; 4] = [count, value, 0, 0];
+    ctx.dispatch(
+        pipe,
+        &[out, out],
+        bytemuck::bytes_of(&push),
+        ctx.groups_for(count as u64, 64),
+        label,
+    )
+    .map(|_| ())
 }
 
 #[test]
@@ -138,103 +166,8 @@ fn override_child() {
 }
 
 #[test]
-fn struct_roundtrip() {
-    let Some(ctx) = gpu("struct_roundtrip", &[]) else {
-        return;
-    };
-    const WRITTEN: usize = 2; // one more element stays untouched as a canary
-    let canary = 0xdead_beefu32;
-    let fill = |bytes: usize| {
-        ctx.upload(&vec![canary; (WRITTEN + 1) * bytes / 4])
-            .unwrap()
-    };
-    let fr = fill(size_of::<GpuFragment>());
-    let sp = fill(size_of::<ScanParams>());
-    let bp = fill(size_of::<BigParams>());
-    let pipe = ctx
-        .compute_pipeline(&spirv_words(shaders::STRUCT_ROUNDTRIP), "main", 3, 16)
-        .unwrap();
-    let params = ScanParams {
-        count: WRITTEN as u32,
-        ..Default::default()
-    };
-    ctx.dispatch(
-        &pipe,
-        &[&fr, &sp, &bp],
-        bytemuck::bytes_of(&params),
-        [WRITTEN as u32, 1, 1],
-        "struct_roundtrip",
-    )
-    .unwrap();
-    let frags: Vec<GpuFragment> = ctx.download(&fr).unwrap();
-    let scans: Vec<ScanParams> = ctx.download(&sp).unwrap();
-    let bigs: Vec<BigParams> = ctx.download(&bp).unwrap();
-    for i in 0..WRITTEN {
-        let b = 1000 * (i as u32 + 1);
-        let f = |k: u32| (b + k) as f32;
-        assert_eq!(
-            frags[i],
-            GpuFragment {
-                rgba: [f(1), f(2), f(3), f(4)],
-                depth: f(5),
-                cluster: b + 6,
-                pad: [b + 7, b + 8],
-            }
-        );
-        let s = ScanParams {
-            count: b + 1,
-            pixels: b + 2,
-            pad: [b + 3, b + 4],
-        };
-        assert_eq!(scans[i], s);
-        let g = BigParams {
-            chunk_elems: b + 1,
-            chunk_count: b + 2,
-            count: b + 3,
-            pad: b + 4,
-        };
-        assert_eq!(bigs[i], g);
-    }
-    // The canary element after the written ones is untouched: strides agree.
-    assert!(bytemuck::cast_slice::<_, u32>(&frags[WRITTEN..])
-        .iter()
-        .all(|&w| w == canary));
-    assert!(bytemuck::cast_slice::<_, u32>(&scans[WRITTEN..])
-        .iter()
-        .all(|&w| w == canary));
-    assert!(bytemuck::cast_slice::<_, u32>(&bigs[WRITTEN..])
-        .iter()
-        .all(|&w| w == canary));
-    assert_no_validation_errors();
-}
-
-#[test]
-fn exclusive_scan_matches_cpu() {
-    let Some(ctx) = gpu("exclusive_scan_matches_cpu", &[]) else {
-        return;
-    };
-    let mut rng = Rng(0x9e37_79b9_7f4a_7c15);
-    for n in [1usize, 255, 256, 257, 1023, 1024, 1025, 100_000, 1_000_003] {
-        let v: Vec<u32> = (0..n).map(|_| rng.next_u32() % 1000).collect();
-        assert_eq!(
-            exclusive_scan(ctx, &v).unwrap(),
-            cpu_exclusive_scan(&v),
-            "n = {n}"
-        );
-    }
-    // Wrapping: totals past u32::MAX wrap like u32::wrapping_add.
-    let v = vec![u32::MAX / 3; 5000];
-    assert_eq!(exclusive_scan(ctx, &v).unwrap(), cpu_exclusive_scan(&v));
-    assert!(exclusive_scan(ctx, &[]).unwrap().is_empty());
-    assert_no_validation_errors();
-}
-
-#[test]
 fn big_buffer_chunks_with_small_limit() {
-    let Some(ctx) = gpu(
-        "big_buffer_chunks_with_small_limit",
-        &[Feature::NonUniformIndexing],
-    ) else {
+    let Some(ctx) = gpu("big_buffer_chunks_with_small_limit", &[]) else {
         return;
     };
     // 1000 u32 under a 1000-byte "maxStorageBufferRange": 4 chunks of 250.
@@ -253,33 +186,6 @@ fn big_buffer_chunks_with_small_limit() {
     assert_eq!(big3.chunks()[0].len_bytes(), 96);
     assert_eq!(big3.download::<[u32; 3]>(ctx).unwrap(), triples);
 
-    // Gather through the descriptor array on the GPU, chunk boundaries included.
-    let mut rng = Rng(3);
-    let mut idx: Vec<u32> = vec![0, 249, 250, 251, 499, 500, 749, 750, 999];
-    idx.extend((0..500).map(|_| rng.next_u32() % 1000));
-    let ib = ctx.upload(&idx).unwrap();
-    let out = ctx.alloc(idx.len() as u64 * 4).unwrap();
-    let pipe = ctx
-        .compute_pipeline_with_arrays(&spirv_words(shaders::BIG_GATHER), "main", &[4, 1, 1], 16)
-        .unwrap();
-    let params = BigParams {
-        count: idx.len() as u32,
-        ..big.params()
-    };
-    let mut bufs = big.bindings(4);
-    bufs.extend([&ib, &out]);
-    ctx.dispatch(
-        &pipe,
-        &bufs,
-        bytemuck::bytes_of(&params),
-        ctx.groups_for(idx.len() as u64, 64),
-        "big_gather",
-    )
-    .unwrap();
-    let got: Vec<u32> = ctx.download(&out).unwrap();
-    let want: Vec<u32> = idx.iter().map(|&i| data[i as usize]).collect();
-    assert_eq!(got, want);
-
     // Two chunks bound to four slots (padding with the last chunk).
     let small = BigBuffer::upload_with_limit(ctx, &data[..300], 1000).unwrap();
     assert_eq!(small.bindings(4).len(), 4);
@@ -291,9 +197,8 @@ fn bad_dispatch_is_rejected_with_its_label() {
     let Some(ctx) = gpu("bad_dispatch_is_rejected_with_its_label", &[]) else {
         return;
     };
-    let pipe = ctx
-        .compute_pipeline(&spirv_words(shaders::SCAN), "scan_blocks", 2, 16)
-        .unwrap();
+    let fill = test_shader(FILL);
+    let pipe = ctx.compute_pipeline(&fill, "main", 2, 16).unwrap();
     let a = ctx.alloc(64).unwrap();
     let push = [0u8; 16];
     type Case<'a> = (&'a [&'a shellmarch_vk::Buffer], &'a [u8], [u32; 3], &'a str);
@@ -311,36 +216,13 @@ fn bad_dispatch_is_rejected_with_its_label() {
         assert!(e.to_string().contains(label));
     }
     // Bad SPIR-V and unknown entry points are typed errors, not crashes.
-    assert!(ctx
-        .compute_pipeline(&spirv_words(shaders::SCAN), "a\0b", 2, 16)
-        .is_err());
-    assert!(ctx
-        .compute_pipeline(&spirv_words(shaders::SCAN), "main", 2, 6)
-        .is_err());
+    assert!(ctx.compute_pipeline(&fill, "a\0b", 2, 16).is_err());
+    assert!(ctx.compute_pipeline(&fill, "main", 2, 6).is_err());
     // The context still works after rejections; rejected dispatches were never submitted.
-    assert_eq!(exclusive_scan(ctx, &[1, 2]).unwrap(), vec![0, 1]);
+    let out = ctx.alloc(8).unwrap();
+    run_fill(ctx, &pipe, &out, 2, 5, "fill after rejections").unwrap();
+    assert_eq!(ctx.download::<u32>(&out).unwrap(), vec![5, 6]);
     assert!(!ctx.last_dispatch().contains("too many groups"));
-    assert_no_validation_errors();
-}
-
-#[test]
-fn timings_are_reported() {
-    let Some(ctx) = gpu("timings_are_reported", &[]) else {
-        return;
-    };
-    let data: Vec<u32> = (0..200_000).collect();
-    let buf = ctx.upload(&data).unwrap();
-    let scanner = shellmarch_vk::Scanner::new(ctx).unwrap();
-    let t = scanner.scan_in_place(ctx, &buf, data.len() as u64).unwrap();
-    // 200 000 > 1024^1: two levels down, one back up.
-    let labels: Vec<&str> = t.iter().map(|t| t.label.as_str()).collect();
-    assert_eq!(labels, ["scan.blocks", "scan.blocks", "scan.add_offsets"]);
-    let all: shellmarch_vk::Timings = t.iter().collect();
-    eprintln!("scan of 200k on {}: {:?}", ctx.features().device_name, all);
-    if ctx.features().timestamps {
-        assert!(t.iter().all(|t| t.gpu_ms.is_some_and(|ms| ms >= 0.0)));
-    }
-    assert!(all.total_ms() > 0.0);
     assert_no_validation_errors();
 }
 
@@ -355,19 +237,21 @@ fn a_submission_past_the_timeout_is_an_error_not_a_hang() {
         ctx.gpu_timeout(),
         std::time::Duration::from_secs_f64(shellmarch_vk::DEFAULT_GPU_TIMEOUT_S)
     );
-    let data: Vec<u32> = (0..8_000_000).map(|i| i % 7).collect();
-    let buf = ctx.upload(&data).unwrap();
-    let scanner = shellmarch_vk::Scanner::new(&ctx).unwrap();
-    // 1 ns: the wait right after a submission should not see 8 M elements scanned. A fast GPU
+    const N: u32 = 8_000_000;
+    let buf = ctx.alloc(N as u64 * 4).unwrap();
+    let pipe = ctx
+        .compute_pipeline(&test_shader(FILL), "main", 2, 16)
+        .unwrap();
+    // 1 ns: the wait right after a submission should not see 8 M elements written. A fast GPU
     // (H100) sometimes finishes before the host gets to the wait, so up to 200 tries.
     ctx.set_gpu_timeout(std::time::Duration::from_nanos(1));
     let e = (0..200)
-        .find_map(|_| scanner.scan_in_place(&ctx, &buf, data.len() as u64).err())
-        .expect("a 1 ns timeout must expire within 200 scans of 8 M elements");
+        .find_map(|_| run_fill(&ctx, &pipe, &buf, N, 1, "fill 8M").err())
+        .expect("a 1 ns timeout must expire within 200 fills of 8 M elements");
     let msg = e.to_string();
     assert!(
-        // The label names the submission that timed out (the scan's scratch fill or a pass).
-        matches!(&e, VkError::Timeout { label, .. } if label.contains("scan") || label.contains("alloc")),
+        // The label names the submission that timed out.
+        matches!(&e, VkError::Timeout { label, .. } if label.contains("fill 8M")),
         "{msg}"
     );
     assert!(
@@ -377,10 +261,11 @@ fn a_submission_past_the_timeout_is_an_error_not_a_hang() {
     assert!(ctx.is_hung());
     // Later work is refused at once, with the same error kind.
     ctx.set_gpu_timeout(std::time::Duration::from_secs(60));
-    match exclusive_scan(&ctx, &[1, 2, 3]) {
+    match run_fill(&ctx, &pipe, &buf, 3, 0, "fill after the timeout") {
         Err(VkError::Timeout { label, .. }) => assert!(label.contains("refused"), "{label}"),
         other => panic!("expected a refusal, got {other:?}"),
     }
+    drop(pipe);
     drop(buf);
     drop(ctx); // leaks the device instead of waiting on it; must return
 }

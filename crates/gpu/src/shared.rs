@@ -1,16 +1,17 @@
 //! Host twins of the structs in `shaders/shared.wgsl`, field for field, in the same order.
 //!
 //! Each is `#[repr(C)]` + [`bytemuck::Pod`] with explicit padding; the size and field-offset
-//! asserts below fail the build if a field moves, and `tests/gpu.rs::struct_roundtrip` checks
-//! on a device that the shader sees the same layout. Change both files together.
+//! asserts below fail the build if a field moves, `tests/layouts.rs` compares them with naga's
+//! layout of the WGSL, and `tests/stages.rs::struct_roundtrip` checks on a device that the
+//! shader sees the same layout. Change both files together.
 
 use bytemuck::{Pod, Zeroable};
 use core::mem::{offset_of, size_of};
-use serde::{Deserialize, Serialize};
+use shellmarch_vk::BigBuffer;
 
 /// One ray segment's integrated colour (WGSL `Fragment`, 32 bytes, 16-byte aligned there).
 #[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
 pub struct GpuFragment {
     /// Premultiplied (associated) colour and opacity.
     pub rgba: [f32; 4],
@@ -27,7 +28,7 @@ const _: () = assert!(offset_of!(GpuFragment, cluster) == 20);
 
 /// Parameters of the scan and count dispatches (WGSL `ScanParams`, 16 bytes).
 #[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
 pub struct ScanParams {
     /// Elements scanned, or fragments counted.
     pub count: u32,
@@ -38,9 +39,9 @@ pub struct ScanParams {
 }
 const _: () = assert!(size_of::<ScanParams>() == 16);
 
-/// Parameters of a gather through a [`crate::BigBuffer`] (WGSL `BigParams`, 16 bytes).
+/// Parameters of a gather through a [`BigBuffer`] (WGSL `BigParams`, 16 bytes).
 #[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
 pub struct BigParams {
     /// Elements per chunk (all chunks but the last are full).
     pub chunk_elems: u32,
@@ -53,9 +54,21 @@ pub struct BigParams {
 }
 const _: () = assert!(size_of::<BigParams>() == 16);
 
+impl BigParams {
+    /// The chunk geometry of `big` for a shader (`count` left for the caller).
+    pub fn of(big: &BigBuffer) -> BigParams {
+        BigParams {
+            chunk_elems: u32::try_from(big.chunk_elems()).unwrap_or(u32::MAX),
+            chunk_count: big.chunks().len() as u32,
+            count: 0,
+            pad: 0,
+        }
+    }
+}
+
 /// One ray segment through one cluster, from shell traversal to marching (WGSL `Segment`, 32 B).
 #[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
 pub struct GpuSegment {
     /// Pixel index `y * width + x`.
     pub pixel: u32,

@@ -1,9 +1,10 @@
-//! GPU prefix sums built on the context.
+//! Exclusive prefix sums on the GPU (`shaders/scan.wgsl`), recorded into a frame or submitted alone.
 
-use crate::{
-    shaders, spirv_words, Bind, Buffer, Context, Dispatch, Pipeline, Recording, ScanParams, Timing,
-    VkError,
+use shellmarch_vk::{
+    spirv_words, Bind, Buffer, Context, Dispatch, Pipeline, Recording, Timing, VkError,
 };
+
+use crate::{shaders, ScanParams};
 
 /// The block-sum buffers of a scan of up to `n` elements, made once and reused by
 /// [`Scanner::record`].
