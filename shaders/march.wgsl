@@ -35,8 +35,8 @@
 // `max_samples`, Newton by 16 iterations, the transfer-function search by its point count.
 
 @group(0) @binding(0) var<storage, read> segments: array<Segment>;
-// One unit direction per pixel, 3 f32 each (the traversal's buffer: both see the same ray).
-@group(0) @binding(1) var<storage, read> dirs: array<f32>;
+// The frame's pixel rule (shared.wgsl's pixel_dir, as in the traversal: both see the same ray).
+@group(0) @binding(1) var<storage, read> camera: RayCamera;
 // Vertex positions relative to the cluster origin, 3 floats per vertex.
 @group(0) @binding(2) var<storage, read> positions: array<f32>;
 // Rank of each vertex's global id among the cluster's vertices (order-preserving).
@@ -1539,7 +1539,7 @@ fn main(
         }
     }
     accept();
-    set_ray(prm.eye, vec3<f32>(dirs[3u * sg.pixel], dirs[3u * sg.pixel + 1u], dirs[3u * sg.pixel + 2u]));
+    set_ray(prm.eye, pixel_dir(camera, sg.pixel));
 
     var steps = 0u;
     var lost = 0u;

@@ -192,3 +192,43 @@ struct MarchResult {
     pad1: u32,
     pad2: u32,
 }
+
+// ---- Primary rays, generated here for the traversal shaders and the marcher alike (Rust twin:
+// `RayCamera` in crates/gpu/src/rays.rs, whose `RayCamera::dir` is `pixel_dir` bit for bit where
+// +, ·, / and sqrt are correctly rounded). The eye is not here: it is relative to each cluster's
+// origin, computed in f64 on the host, and comes with each dispatch's push constants.
+
+struct RayCamera {
+    // Direction of the image centre (not necessarily unit).
+    forward: vec3<f32>,
+    width: u32,
+    // The right vector over the width: pixel i adds (2i + 1 − width) of it.
+    right_step: vec3<f32>,
+    height: u32,
+    // The up vector over the height: pixel j adds (height − 2j − 1) of it.
+    up_step: vec3<f32>,
+    // Always 0 (see `ray_keep`).
+    zero: u32,
+}
+
+// x unchanged, but opaque to the compiler (XOR with a zero it cannot see): a product passed
+// through here is rounded before it is added (no fused multiply-add), and a square root is not
+// folded into a division as a reciprocal square root, so every shader rounds the same way.
+fn ray_keep(x: vec3<f32>, zero: u32) -> vec3<f32> {
+    return bitcast<vec3<f32>>(bitcast<vec3<u32>>(x) ^ vec3<u32>(zero));
+}
+
+// The f32 unit direction of pixel y · width + x: normalize(forward + (2x + 1 − w) right_step +
+// (h − 2y − 1) up_step), the pixel rule of the CPU's RayGen::dir with the divisions by the image
+// size folded into the steps on the host.
+fn pixel_dir(cam: RayCamera, pixel: u32) -> vec3<f32> {
+    let w = max(cam.width, 1u);
+    let i = pixel % w;
+    let j = pixel / w;
+    let a = f32(i32(2u * i + 1u) - i32(cam.width));
+    let b = f32(i32(cam.height) - i32(2u * j + 1u));
+    let d = cam.forward + ray_keep(a * cam.right_step, cam.zero) + ray_keep(b * cam.up_step, cam.zero);
+    let sq = ray_keep(d * d, cam.zero);
+    let l = ray_keep(vec3<f32>(sqrt(sq.x + sq.y + sq.z)), cam.zero).x;
+    return d / l;
+}

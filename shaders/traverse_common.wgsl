@@ -1,7 +1,19 @@
 // Included in front of every `traverse_*.wgsl` shader (after shared.wgsl) by crates/vk/build.rs:
 // what the compute-BVH walk, the ray-tracing pipeline and ray queries share — the BVH node and
-// triangle layouts, the push constants, the ray-centric frame, the exact crossing test and the
-// exact BVH walk (`exact_walk`; every shader declares `nodes`, `tris` and `tp`).
+// triangle layouts, the push constants, the ray-centric frame, the exact crossing test, the
+// exact BVH walk (`exact_walk`), and the per-pixel loop and passes (`trace_pixel`,
+// `pass_pixel`, at the end).
+//
+// Every shader declares the bindings `nodes`, `tris`, `camera` (RayCamera), `counts`,
+// `segments`, `total`, `hits`, `hit_at` and the push constants `tp`, and defines what differs:
+//   search(r, mode, t_lo, t_hi) -> Best   the exit / entry search (exact walk, or hardware hits
+//                                         confirmed by the exact walk);
+//   eye_inside(r) -> bool                 confirms an entry-less first exit as the eye inside;
+//   HW_HINTS                              whether `search` can miss an entry (then a failed
+//                                         entry search after an exit walks the window exactly);
+//   diag(event), count_begin(pixel), count_end(slot)   diagnostics (traverse_rt.wgsl only);
+//   TOTAL_MISMATCH, TOTAL_HITS            its words of `total` for pass mismatches and the
+//                                         hit-list cursor.
 
 struct BvhNode {
     lo: vec3<f32>,
@@ -274,3 +286,159 @@ fn exact_walk(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
     return best;
 }
 
+
+// ---- The per-pixel loop and the two passes, shared by the three traversals.
+
+// Diagnostic events (counted by traverse_rt.wgsl, whose `diag` sets bit b of a slot's flags and
+// counter total[2 + b]; a no-op elsewhere).
+// An exit search that ended at max_iters (hardware hits skipped, none accepted).
+const DIAG_EXIT_GAVE_UP: u32 = 0u;
+// An entry search that ended at max_iters.
+const DIAG_ENTRY_GAVE_UP: u32 = 1u;
+// An exit after the first with no entry between it and the previous exit: dropped (lost).
+const DIAG_DROPPED_EXIT: u32 = 2u;
+// A first exit with no entry, no touch, and eye_inside false: dropped (lost).
+const DIAG_DROPPED_FIRST: u32 = 3u;
+// (4: a hardware hit accepted without an exact owner — no longer raised: hits are only hints.)
+// An entry the hardware search missed, found by the exact walk over the whole window.
+const DIAG_FAN_RESCUE: u32 = 5u;
+// A skip (tmin = next_up(t)) after which the hardware reported the SAME primitive again.
+const DIAG_SAME_AGAIN: u32 = 6u;
+// A skip after which the hardware reported a hit at t below the new tmin.
+const DIAG_BELOW_TMIN: u32 = 7u;
+// An exit search that broke on tmin > tmax or a miss after at least one skip.
+const DIAG_SKIPPED_TO_MISS: u32 = 8u;
+// A first exit with no entry taken as eye inside.
+const DIAG_EYE_INSIDE: u32 = 9u;
+
+// Segments one invocation keeps from its count pass for the write pass (a slot with more is
+// walked again by the write pass).
+const KEEP: u32 = 8u;
+var<private> kept: array<Segment, KEEP>;
+
+// Segment n of this ray: written at base + n (write pass; at most `room`, never past
+// tp.capacity), or kept (count pass; the first KEEP).
+fn emit(write: bool, n: u32, base: u32, room: u32, s: Segment) {
+    if write {
+        if n < room && base + n < tp.capacity {
+            segments[base + n] = s;
+        }
+    } else if n < KEEP {
+        kept[n] = s;
+    }
+}
+
+// Shell traversal of one pixel ray through this dispatch's cluster (paper §III-B, the GPU twin
+// of the CPU loop in crates/render/src/frame.rs): the nearest EXIT crossing with t > t_prev,
+// then the farthest ENTRY crossing in [t_prev − eps, t_exit − eps) (the "trace back"), one
+// segment, on past the exit. Returns the number of segments (see `emit`).
+fn trace_pixel(pixel: u32, write: bool, base: u32, room: u32) -> u32 {
+    let r = make_ray(tp.eye, pixel_dir(camera, pixel));
+    var t_prev = 0.0;
+    var prev_exit = NONE;
+    var n = 0u;
+    for (var s = 0u; s < tp.max_segments; s++) {
+        let ex = search(r, KIND_EXIT, t_prev, INF);
+        if ex.tri == NONE {
+            break;
+        }
+        // Crossings at one point (a ray through a shell vertex or edge where the shell touches
+        // itself) get t values from different triangles that differ by a few ulps: an entry
+        // within eps of this exit is a zero-length touch, never a segment's start; one within
+        // eps before the previous exit still counts (the CPU rule, eps 2-4 f32 ulps of t: segments
+        // shorter than that are dropped).
+        let eps = 2.5e-7 * max(abs(ex.t), 1.0);
+        var en = search(r, KIND_ENTRY, t_prev - eps, ex.t - eps);
+        if HW_HINTS && en.tri == NONE && prev_exit != NONE {
+            // The hardware can miss an entry face hinged on the previous exit face (a fold of the
+            // shell at an edge the ray grazes, where it sees the ray on the culled face's side):
+            // the exact walk over the whole window.
+            en = exact_walk(r, KIND_ENTRY, t_prev - eps, ex.t - eps);
+            if en.tri != NONE {
+                diag(DIAG_FAN_RESCUE);
+            }
+        }
+        if en.tri != NONE {
+            let tri = tris[en.tri];
+            let t_in = min(max(en.t, t_prev), ex.t);
+            emit(write, n, base, room, Segment(pixel, tp.cluster, tri.rec, tri.face, t_in, ex.t, 0u, 0u));
+            n += 1u;
+        } else if t_prev == 0.0 {
+            // No entry before the first exit: unless that is a touch, the eye is inside the
+            // cluster. Emit a segment from t = 0 flagged EYE_INSIDE, carrying the EXIT triangle's
+            // element and face, from which the marcher locates the eye's element (as the CPU's
+            // locate_origin walks back from the exit).
+            let touch = search(r, KIND_ENTRY, ex.t - eps, ex.t + eps);
+            if touch.tri == NONE && eye_inside(r) {
+                let tri = tris[ex.tri];
+                emit(write, n, base, room, Segment(pixel, tp.cluster, tri.rec, EYE_INSIDE | tri.face, 0.0, ex.t, 0u, 0u));
+                n += 1u;
+                diag(DIAG_EYE_INSIDE);
+            } else if touch.tri == NONE {
+                // Neither an entry, nor a touch, nor the eye inside: lost.
+                diag(DIAG_DROPPED_FIRST);
+            }
+            // else: a zero-length touch, not a segment.
+        } else {
+            // No entry between two exits (a hole in the shell, or a missed entry): lost.
+            diag(DIAG_DROPPED_EXIT);
+        }
+        t_prev = ex.t;
+        prev_exit = ex.tri;
+    }
+    return n;
+}
+
+// One pass for one pixel, one walk per ray and cluster:
+//   count (write = false): counts[slot] = n, total[0] += n; a ray with at most KEEP segments
+//     stores them in `hits` (a list in no particular order: a cursor in total[TOTAL_HITS], at
+//     most arrayLength(&hits)) and its first index in hit_at[slot], else hit_at[slot] = NONE;
+//   write: at the scanned offset counts[slot], the kept segments copied from `hits`, or for
+//     hit_at[slot] = NONE the walk again (total[TOTAL_MISMATCH] counts slots where it found a
+//     different number of segments than the count pass: the two must compute bit for bit the
+//     same walk).
+// So the segment list comes out in slot order and, per slot, in increasing t, whatever order
+// the count pass appended to `hits` in.
+fn pass_pixel(pixel: u32, write: bool) {
+    let slot = slot_of(pixel);
+    if !write {
+        count_begin(pixel);
+        let n = trace_pixel(pixel, false, 0u, 0u);
+        counts[slot] = n;
+        count_end(slot);
+        if n == 0u {
+            return;
+        }
+        atomicAdd(&total[0], n);
+        var at = NONE;
+        if n <= KEEP {
+            let b = atomicAdd(&total[TOTAL_HITS], n);
+            if b <= arrayLength(&hits) && n <= arrayLength(&hits) - b {
+                for (var k = 0u; k < n; k++) {
+                    hits[b + k] = kept[k];
+                }
+                at = b;
+            }
+        }
+        hit_at[slot] = at;
+        return;
+    }
+    let base = counts[slot];
+    let room = counts[slot + 1u] - base;
+    if room == 0u {
+        return;
+    }
+    let at = hit_at[slot];
+    if at != NONE {
+        for (var k = 0u; k < room; k++) {
+            if base + k < tp.capacity {
+                segments[base + k] = hits[at + k];
+            }
+        }
+        return;
+    }
+    let n = trace_pixel(pixel, true, base, room);
+    if n != room {
+        atomicAdd(&total[TOTAL_MISMATCH], 1u);
+    }
+}

@@ -17,14 +17,12 @@
 // then candidates were re-decided on their edge neighbours and vertex fans, with the flaw that
 // lost whole segments in the RT pipeline on the 10 M lander.)
 //
-// Two passes as the walk: count_segments writes counts[pixel * n_clusters + cluster] (+
-// total[0]); the host scans; write_segments stores the segments at the offsets, in increasing t.
-// total[1] counts queries whose ray naga's initialization guard would have rejected, and
-// candidate loops cut off by tp.max_iters (both must stay 0).
+// Passes, the per-pixel loop and the segment rule are traverse_common.wgsl's (`pass_pixel`,
+// `trace_pixel`), as for the walk. total[1] counts queries whose ray naga's initialization
+// guard would have rejected, and candidate loops cut off by tp.max_iters (both must stay 0).
 //
-// Host twins: BvhTri in crates/shell-bvh/src/gpu.rs, TravParams in crates/gpu/src/traverse.rs;
-// the host side in
-// crates/gpu/src/traverse_rq.rs.
+// Host twins: BvhTri in crates/shell-bvh/src/gpu.rs, TravParams in crates/gpu/src/shell.rs;
+// the host side in crates/gpu/src/traverse_rq.rs.
 
 enable wgpu_ray_query;
 
@@ -32,16 +30,24 @@ enable wgpu_ray_query;
 @group(0) @binding(1) var<storage, read> tris: array<BvhTri>;
 // The cluster's flat shell BVH, for the exact walk that confirms each candidate.
 @group(0) @binding(2) var<storage, read> nodes: array<BvhNode>;
-@group(0) @binding(3) var<storage, read> dirs: array<f32>;
+// The frame's pixel rule (shared.wgsl's pixel_dir).
+@group(0) @binding(3) var<storage, read> camera: RayCamera;
 @group(0) @binding(4) var<storage, read_write> counts: array<u32>;
 @group(0) @binding(5) var<storage, read_write> segments: array<Segment>;
 @group(0) @binding(6) var<storage, read_write> total: array<atomic<u32>>;
+// The count pass's kept segments and per slot the index of its first one (traverse_common.wgsl).
+@group(0) @binding(7) var<storage, read_write> hits: array<Segment>;
+@group(0) @binding(8) var<storage, read_write> hit_at: array<u32>;
 
 var<immediate> tp: TravParams;
 
+const HW_HINTS: bool = true;
+const TOTAL_MISMATCH: u32 = 14u;
+const TOTAL_HITS: u32 = 15u;
 
-
-
+fn diag(event: u32) {}
+fn count_begin(pixel: u32) {}
+fn count_end(slot: u32) {}
 
 
 fn valid_ray(o: vec3<f32>, d: vec3<f32>, tmin: f32, tmax: f32) -> bool {
@@ -138,47 +144,19 @@ fn eye_inside(r: Ray) -> bool {
     return h.kind == RAY_QUERY_INTERSECTION_TRIANGLE && h.primitive_index < tp.tri_count && !h.front_face;
 }
 
-fn trace_pixel(pixel: u32, write: bool, base: u32, room: u32) -> u32 {
-    let d = vec3<f32>(dirs[3u * pixel], dirs[3u * pixel + 1u], dirs[3u * pixel + 2u]);
-    let r = make_ray(tp.eye, d);
-    var t_prev = 0.0;
-    var prev_exit = NONE;
-    var n = 0u;
-    for (var s = 0u; s < tp.max_segments; s++) {
-        let ex = search(r, KIND_EXIT, t_prev, INF);
-        if ex.tri == NONE {
-            break;
-        }
-        let eps = 2.5e-7 * max(abs(ex.t), 1.0);
-        var en = search(r, KIND_ENTRY, t_prev - eps, ex.t - eps);
-        if en.tri == NONE && prev_exit != NONE {
-            // The hardware can miss an entry face hinged on the previous exit face (a fold of the
-            // shell at an edge the ray grazes, where it sees the ray on the culled face's side):
-            // the exact walk over the whole window.
-            en = exact_walk(r, KIND_ENTRY, t_prev - eps, ex.t - eps);
-        }
-        if en.tri != NONE {
-            if write && n < room && base + n < tp.capacity {
-                let tri = tris[en.tri];
-                let t_in = min(max(en.t, t_prev), ex.t);
-                segments[base + n] = Segment(pixel, tp.cluster, tri.rec, tri.face, t_in, ex.t, 0u, 0u);
-            }
-            n += 1u;
-        } else if t_prev == 0.0 {
-            let touch = search(r, KIND_ENTRY, ex.t - eps, ex.t + eps);
-            if touch.tri == NONE && eye_inside(r) {
-                if write && n < room && base + n < tp.capacity {
-                    let tri = tris[ex.tri];
-                    segments[base + n] = Segment(pixel, tp.cluster, tri.rec, EYE_INSIDE | tri.face, 0.0, ex.t, 0u, 0u);
-                }
-                n += 1u;
-            }
-        }
-        // else: a touch, or no entry between two exits (a hole in the shell): lost.
-        t_prev = ex.t;
-        prev_exit = ex.tri;
+// Both passes through one entry point (the write pass has tp.capacity > 0), as the walk's;
+// count_segments and write_segments remain for A/B runs (TraversalOptions::split_passes).
+@compute @workgroup_size(64)
+fn traverse_segments(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) li: u32,
+) {
+    let pixel = dispatch_pixel(linear_workgroup(wg, nwg) * 64u + li);
+    if pixel >= tp.pixel_count {
+        return;
     }
-    return n;
+    pass_pixel(pixel, tp.capacity != 0u);
 }
 
 @compute @workgroup_size(64)
@@ -187,15 +165,11 @@ fn count_segments(
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) li: u32,
 ) {
-    let pixel = linear_workgroup(wg, nwg) * 64u + li;
+    let pixel = dispatch_pixel(linear_workgroup(wg, nwg) * 64u + li);
     if pixel >= tp.pixel_count {
         return;
     }
-    let n = trace_pixel(pixel, false, 0u, 0u);
-    counts[pixel * tp.n_clusters + tp.cluster] = n;
-    if n > 0u {
-        atomicAdd(&total[0], n);
-    }
+    pass_pixel(pixel, false);
 }
 
 @compute @workgroup_size(64)
@@ -204,15 +178,9 @@ fn write_segments(
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) li: u32,
 ) {
-    let pixel = linear_workgroup(wg, nwg) * 64u + li;
+    let pixel = dispatch_pixel(linear_workgroup(wg, nwg) * 64u + li);
     if pixel >= tp.pixel_count {
         return;
     }
-    let slot = pixel * tp.n_clusters + tp.cluster;
-    let base = counts[slot];
-    let room = counts[slot + 1u] - base;
-    if room == 0u {
-        return;
-    }
-    trace_pixel(pixel, true, base, room);
+    pass_pixel(pixel, true);
 }

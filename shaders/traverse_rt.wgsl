@@ -13,24 +13,20 @@
 // the hardware sees the ray on the culled face's side). The RT pipeline therefore returns the
 // compute walk's segments; the hardware prunes the exact walk to short windows.
 //
-// Two passes as the walk: count_rg writes counts[pixel * n_clusters + cluster] (+ total[0]);
-// the host scans; write_rg stores the segments at the offsets, in increasing t. total[1] counts
-// traces that naga's argument guard skipped (must stay 0).
+// Passes, the per-pixel loop and the segment rule are traverse_common.wgsl's (`pass_pixel`,
+// `trace_pixel`), as for the walk, through one raygen. total[1] counts traces that naga's
+// argument guard skipped (must stay 0).
 //
-// Diagnostics (count pass only, so every event is counted once): total[2..16] are event counters
-// (DIAG_* below: searches that gave up at max_iters, exits dropped with no entry, hits accepted
+// Diagnostics (count pass only, so every event is counted once): total[2..12] are event counters
+// (DIAG_* in traverse_common.wgsl: searches that gave up at max_iters, exits dropped with no entry, hits accepted
 // without an exact owner, ...), and total[16 + pixel * n_clusters + cluster] ORs the DIAG bits of
 // that (pixel, cluster) when tp.pad0 != 0 (the host allocates them only then). The host (crates/gpu/src/traverse_rt.rs, RtDiag) reads them back; dropped
 // exits and give-ups are reported as lost segments.
 //
-// Host twins: BvhTri in crates/shell-bvh/src/gpu.rs, TravParams in crates/gpu/src/traverse.rs.
+// Host twins: BvhTri in crates/shell-bvh/src/gpu.rs, TravParams in crates/gpu/src/shell.rs.
 
 enable wgpu_ray_tracing_pipeline;
 enable primitive_index;
-
-
-
-
 
 
 @group(0) @binding(0) var tlas: acceleration_structure;
@@ -38,12 +34,22 @@ enable primitive_index;
 // The cluster's flat shell BVH (the compute walk's, crates/shell-bvh/src/gpu.rs), for the exact
 // walk that confirms each hardware hit.
 @group(0) @binding(2) var<storage, read> nodes: array<BvhNode>;
-@group(0) @binding(3) var<storage, read> dirs: array<f32>;
+// The frame's pixel rule (shared.wgsl's pixel_dir).
+@group(0) @binding(3) var<storage, read> camera: RayCamera;
 @group(0) @binding(4) var<storage, read_write> counts: array<u32>;
 @group(0) @binding(5) var<storage, read_write> segments: array<Segment>;
 @group(0) @binding(6) var<storage, read_write> total: array<atomic<u32>>;
+// The count pass's kept segments and per slot the index of its first one (traverse_common.wgsl).
+@group(0) @binding(7) var<storage, read_write> hits: array<Segment>;
+@group(0) @binding(8) var<storage, read_write> hit_at: array<u32>;
 
 var<immediate> tp: TravParams;
+
+const HW_HINTS: bool = true;
+// total[14] (counter 12): slots where the write pass found a different number of segments than
+// the count pass (the two must compute bit for bit the same traversal).
+const TOTAL_MISMATCH: u32 = 14u;
+const TOTAL_HITS: u32 = 15u;
 
 struct HitPayload {
     // Hardware distance of the closest (non-culled) hit.
@@ -60,26 +66,8 @@ var<incoming_ray_payload> inc: HitPayload;
 
 const SKIPPED: u32 = 0xfffffffeu;
 
-// Diagnostic events: bit b of a slot's flags, counter total[2 + b].
-// An exit search that ended at max_iters (hardware hits skipped, none accepted).
-const DIAG_EXIT_GAVE_UP: u32 = 0u;
-// An entry search that ended at max_iters.
-const DIAG_ENTRY_GAVE_UP: u32 = 1u;
-// An exit after the first with no entry between it and the previous exit: dropped (lost).
-const DIAG_DROPPED_EXIT: u32 = 2u;
-// A first exit with no entry, no touch, and eye_inside false: dropped (lost).
-const DIAG_DROPPED_FIRST: u32 = 3u;
-// (4: a hardware hit accepted without an exact owner — no longer raised: hits are only hints.)
-// An entry the hardware search missed, found by the exact walk over the whole window.
-const DIAG_FAN_RESCUE: u32 = 5u;
-// A skip (tmin = next_up(t)) after which the hardware reported the SAME primitive again.
-const DIAG_SAME_AGAIN: u32 = 6u;
-// A skip after which the hardware reported a hit at t below the new tmin.
-const DIAG_BELOW_TMIN: u32 = 7u;
-// An exit search that broke on tmin > tmax or a miss after at least one skip.
-const DIAG_SKIPPED_TO_MISS: u32 = 8u;
-// A first exit with no entry taken as eye inside.
-const DIAG_EYE_INSIDE: u32 = 9u;
+// Diagnostic events (DIAG_* in traverse_common.wgsl): bit b of a slot's flags, counter
+// total[2 + b].
 const DIAG_BASE: u32 = 16u;
 
 // tp.pad0 bits: per-slot diagnostic flags (and the trace log); uncull traces (experimental).
@@ -123,10 +111,6 @@ fn diag(event: u32) {
         atomicAdd(&total[2u + event], 1u);
     }
 }
-
-
-
-
 
 
 // The next f32 up (finite, non-negative inputs).
@@ -239,59 +223,6 @@ fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
     return best;
 }
 
-fn trace_pixel(pixel: u32, write: bool, base: u32, room: u32) -> u32 {
-    let d = vec3<f32>(dirs[3u * pixel], dirs[3u * pixel + 1u], dirs[3u * pixel + 2u]);
-    let r = make_ray(tp.eye, d);
-    var t_prev = 0.0;
-    var prev_exit = NONE;
-    var n = 0u;
-    for (var s = 0u; s < tp.max_segments; s++) {
-        let ex = search(r, KIND_EXIT, t_prev, INF);
-        if ex.tri == NONE {
-            break;
-        }
-        let eps = 2.5e-7 * max(abs(ex.t), 1.0);
-        var en = search(r, KIND_ENTRY, t_prev - eps, ex.t - eps);
-        if en.tri == NONE && prev_exit != NONE {
-            // The hardware can miss an entry face hinged on the previous exit face (a fold of the
-            // shell at an edge the ray grazes, where it sees the ray on the culled face's side):
-            // the exact walk over the whole window.
-            en = exact_walk(r, KIND_ENTRY, t_prev - eps, ex.t - eps);
-            if en.tri != NONE {
-                diag(DIAG_FAN_RESCUE);
-            }
-        }
-        if en.tri != NONE {
-            if write && n < room && base + n < tp.capacity {
-                let tri = tris[en.tri];
-                let t_in = min(max(en.t, t_prev), ex.t);
-                segments[base + n] = Segment(pixel, tp.cluster, tri.rec, tri.face, t_in, ex.t, 0u, 0u);
-            }
-            n += 1u;
-        } else if t_prev == 0.0 {
-            let touch = search(r, KIND_ENTRY, ex.t - eps, ex.t + eps);
-            if touch.tri == NONE && eye_inside(r) {
-                if write && n < room && base + n < tp.capacity {
-                    let tri = tris[ex.tri];
-                    segments[base + n] = Segment(pixel, tp.cluster, tri.rec, EYE_INSIDE | tri.face, 0.0, ex.t, 0u, 0u);
-                }
-                n += 1u;
-                diag(DIAG_EYE_INSIDE);
-            } else if touch.tri == NONE {
-                // Neither an entry, nor a touch, nor the eye inside: lost.
-                diag(DIAG_DROPPED_FIRST);
-            }
-        } else {
-            // No entry between two exits (a hole in the shell, or a missed entry): lost.
-            diag(DIAG_DROPPED_EXIT);
-        }
-        // else (first exit, touch found): a zero-length touch, not a segment.
-        t_prev = ex.t;
-        prev_exit = ex.tri;
-    }
-    return n;
-}
-
 // Confirms that the eye is inside the cluster when the primary ray finds an exit with no entry
 // before it: the hardware may miss the entry of a ray grazing a shell vertex or edge (where the
 // exact test sees a touch). A second ray from the eye in a generic direction, without culling,
@@ -306,46 +237,27 @@ fn pixel_of(id: vec3<u32>, size: vec3<u32>) -> u32 {
     return id.x + id.y * size.x;
 }
 
-// total[14] (counter 12): slots where the write pass found a different number of segments than
-// the count pass (the two must compute bit for bit the same traversal).
-const PASS_MISMATCH: u32 = 14u;
+// Count pass only: diagnostics on, this pixel's trace log if asked for (tp.pad1 = pixel + 1).
+fn count_begin(pixel: u32) {
+    diag_on = true;
+    diag_bits = 0u;
+    log_on = (tp.pad0 & OPT_DIAG) != 0u && tp.pad1 == pixel + 1u;
+}
 
-fn pass_pixel(pixel: u32, write: bool) {
-    let slot = pixel * tp.n_clusters + tp.cluster;
-    if !write {
-        diag_on = true;
-        diag_bits = 0u;
-        log_on = (tp.pad0 & OPT_DIAG) != 0u && tp.pad1 == pixel + 1u;
-        let n = trace_pixel(pixel, false, 0u, 0u);
-        counts[slot] = n;
-        if diag_bits != 0u && (tp.pad0 & OPT_DIAG) != 0u {
-            atomicOr(&total[DIAG_BASE + slot], diag_bits);
-        }
-        if n > 0u {
-            atomicAdd(&total[0], n);
-        }
-        return;
-    }
-    diag_on = false;
-    log_on = false;
-    let base = counts[slot];
-    let room = counts[slot + 1u] - base;
-    if room == 0u {
-        return;
-    }
-    let n = trace_pixel(pixel, true, base, room);
-    if n != room {
-        atomicAdd(&total[PASS_MISMATCH], 1u);
+// Count pass only: the slot's DIAG bits into its per-slot flags (when allocated).
+fn count_end(slot: u32) {
+    if diag_bits != 0u && (tp.pad0 & OPT_DIAG) != 0u {
+        atomicOr(&total[DIAG_BASE + slot], diag_bits);
     }
 }
 
 // Both passes through ONE raygen (the write pass has tp.capacity > 0), so the same machine code
 // computes the count and the segments (with two, a compiler may round them differently and a
 // ray decided differently in the two passes gets its segments shifted or dropped); count_rg and
-// write_rg remain for A/B runs (SHELLMARCH_TRAVERSE_SPLIT=1).
+// write_rg remain for A/B runs (TraversalOptions::split_passes).
 @ray_generation
 fn traverse_rg(@builtin(ray_invocation_id) id: vec3<u32>, @builtin(num_ray_invocations) size: vec3<u32>) {
-    let pixel = pixel_of(id, size);
+    let pixel = dispatch_pixel(pixel_of(id, size));
     if pixel >= tp.pixel_count {
         return;
     }
@@ -354,7 +266,7 @@ fn traverse_rg(@builtin(ray_invocation_id) id: vec3<u32>, @builtin(num_ray_invoc
 
 @ray_generation
 fn count_rg(@builtin(ray_invocation_id) id: vec3<u32>, @builtin(num_ray_invocations) size: vec3<u32>) {
-    let pixel = pixel_of(id, size);
+    let pixel = dispatch_pixel(pixel_of(id, size));
     if pixel >= tp.pixel_count {
         return;
     }
@@ -363,7 +275,7 @@ fn count_rg(@builtin(ray_invocation_id) id: vec3<u32>, @builtin(num_ray_invocati
 
 @ray_generation
 fn write_rg(@builtin(ray_invocation_id) id: vec3<u32>, @builtin(num_ray_invocations) size: vec3<u32>) {
-    let pixel = pixel_of(id, size);
+    let pixel = dispatch_pixel(pixel_of(id, size));
     if pixel >= tp.pixel_count {
         return;
     }

@@ -209,6 +209,12 @@ fn main() {
     }
 }
 
+/// The GPU options the environment sets: the one place the GPU variables are read (docs/cli.md
+/// lists them); the libraries read none.
+fn gpu_env() -> shellmarch_render::TraversalOptions {
+    shellmarch_render::TraversalOptions::from_env()
+}
+
 fn make_comm() -> Box<dyn Comm> {
     #[cfg(feature = "mpi")]
     {
@@ -238,6 +244,7 @@ fn cmd_render(a: &RenderArgs, comm: &dyn Comm) -> Result<()> {
         frames: a.frames,
         orbit_deg: a.orbit,
         default_size: None,
+        traversal: gpu_env(),
     };
     let report = shellmarch_render::render(&scene, comm, &opts)?;
     if let Some(r) = report {
@@ -546,6 +553,7 @@ fn cmd_demo(a: &DemoArgs, comm: &dyn Comm) -> Result<()> {
         png: Some(a.output.clone()),
         exr: Some(a.output.with_extension("exr")),
         default_size: Some((a.size, a.size)),
+        traversal: gpu_env(),
         ..Default::default()
     };
     if let Some(r) = shellmarch_render::render(&scene, comm, &opts)? {

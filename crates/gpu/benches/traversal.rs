@@ -17,8 +17,9 @@
 //!   point unless `SHELLMARCH_TRAVERSE_SPLIT=1`), and the traversal's own lost count.
 //! - `--pixels FILE` (pixel indices `y·width + x`, whitespace or comma separated, `#` comments)
 //!   or `--rect X,Y,W,H` traces only those pixels of the full-size camera (every traversal, the
-//!   reference too), `--around R` adds the (2R+1)² neighbourhood of each; the GPU then sees one
-//!   row of the selected rays (same f32 directions as in the full image).
+//!   reference too), `--around R` adds the (2R+1)² neighbourhood of each; the GPU generates its
+//!   rays from the camera and traces the full image, of which only the selected pixels'
+//!   segments are compared.
 //! - `--cpu-variants`: extra CPU rows compared like the GPU rows: `f32in` = the f64 CPU traversal
 //!   on exactly the inputs the GPU gets (per cluster the eye `origin + f32(eye − origin)`, the
 //!   f32 direction, the vertices snapped by `GpuFrame`), `emu` = `traverse_bvh.wgsl` emulated
@@ -995,16 +996,10 @@ fn main() {
                             .expect("shell upload")
                     })
                     .collect();
-                // The selected pixels' rays as one row (the full image when all are selected).
+                // The shaders generate the rays of the full image; segments of pixels not selected
+                // are dropped before the comparison.
                 let full = sel.len() as u64 == a.width as u64 * a.height as u64;
-                let rays = if full {
-                    Rays::from_fn(g.eye, cam.width, cam.height, |x, y| g.dir(x, y))
-                } else {
-                    Rays::from_fn(g.eye, sel.len() as u32, 1, |i, _| {
-                        let p = sel[i as usize];
-                        g.dir(p % a.width, p / a.width)
-                    })
-                };
+                let rays: Rays = g.gpu_rays();
                 for name in gpu_names {
                     let t = match name.as_str() {
                         "compute_bvh" => Traversal::ComputeBvh,
@@ -1054,8 +1049,9 @@ fn main() {
                     );
                     let got: Vec<Seg> = segs
                         .iter()
+                        .filter(|s| full || sel.binary_search(&s.pixel).is_ok())
                         .map(|s| Seg {
-                            pixel: if full { s.pixel } else { sel[s.pixel as usize] },
+                            pixel: s.pixel,
                             cluster: s.cluster,
                             t_in: s.t_in as f64,
                             t_exit: s.t_exit as f64,
@@ -1079,11 +1075,7 @@ fn main() {
                         let (_, mism) = compare(&want, &got);
                         let nc = shells.len() as u32;
                         for m in &mism {
-                            let ray = if full {
-                                Some(m.pixel)
-                            } else {
-                                sel.binary_search(&m.pixel).ok().map(|k| k as u32)
-                            };
+                            let ray = Some(m.pixel);
                             if let Some(f) =
                                 ray.and_then(|r| diag.flags.get((r * nc + m.cluster) as usize))
                             {

@@ -2,10 +2,10 @@
 //! submission**, with no readback in between and one download of the final pixels.
 //!
 //! ```text
-//! upload   dirs (staging copy) · zero counts, totals, stats              │ one command buffer,
-//! traverse count pass, every cluster   counts[c · P + p]                 │ one fence
+//! upload   camera (staging copy) · zero counts, totals, stats            │ one command buffer,
+//! traverse count pass, every cluster   counts[c · P + p], hits kept      │ one fence
 //! scan     exclusive, on the device     -> offsets (cluster-major)       │
-//! traverse write pass, every cluster    segments, by (cluster, pixel, t) │
+//! traverse write pass, every cluster    hits copied, by (cluster, pixel) │
 //! args     per cluster: its range of the segment list, indirect args     │
 //! march    one indirect dispatch per cluster (no host filter)            │
 //! composite per pixel: k-way merge of the clusters' fragments by (depth, │
@@ -16,8 +16,8 @@
 //! The segment list has a capacity; the count pass's total is read back with the pixels, and a
 //! frame whose segments did not fit is redone once with the buffers grown (logged). Buffers are
 //! allocated once and kept while the image size and cluster count allow ([`FrameBuffers`]); the
-//! transfer function is re-uploaded only when it changes. The march and composite kernels see the
-//! same f32 ray per pixel as the traversal (one direction buffer).
+//! transfer function is re-uploaded only when it changes. Rays are generated in the shaders from
+//! the camera's pixel rule ([`crate::rays`]): the march sees the traversal's f32 ray per pixel.
 //!
 //! Scope: the compute-walk traversal ([`crate::traverse::Traversal::ComputeBvh`]), the eye
 //! outside every cluster (a segment from the eye inside needs the host's backward walk, see
@@ -28,7 +28,8 @@ use bytemuck::{Pod, Zeroable};
 use core::mem::size_of;
 
 use crate::march::{tf_words, GpuCluster, GpuMarchParams, MarchError};
-use crate::traverse::{GpuShell, TraverseParams, TRAV_PARAMS_BYTES};
+use crate::rays::{RayCamera, RAY_CAMERA_BYTES};
+use crate::traverse::{GpuShell, TraverseParams, TRAV_PARAMS_BYTES, WALK_TOTAL_WORDS};
 use shellmarch_vk::{
     shaders, spirv_words, Bind, Buffer, Context, GpuSegment, Pipeline, ScanScratch, Scanner,
     VkError,
@@ -177,9 +178,11 @@ pub struct FrameBuffers {
     height: u32,
     n_clusters: usize,
     capacity: u64,
-    dirs_host: Buffer,
-    dirs: Buffer,
+    camera_host: Buffer,
+    camera: Buffer,
     counts: Buffer,
+    hits: Buffer,
+    hit_at: Buffer,
     scratch: ScanScratch,
     total: Buffer,
     segments: Buffer,
@@ -205,8 +208,10 @@ impl FrameBuffers {
     /// Device bytes held.
     pub fn bytes(&self) -> u64 {
         [
-            &self.dirs,
+            &self.camera,
             &self.counts,
+            &self.hits,
+            &self.hit_at,
             &self.total,
             &self.segments,
             &self.fragments,
@@ -240,7 +245,6 @@ impl FrameBuffers {
         for (what, bytes) in [
             ("per-(cluster, pixel) segment counts", slots * 4),
             ("segment list", capacity * size_of::<GpuSegment>() as u64),
-            ("pixel directions", pixels * 12),
             ("composited pixels", pixels * size_of::<PixelOut>() as u64),
         ] {
             if bytes > limit {
@@ -265,11 +269,19 @@ impl FrameBuffers {
             height,
             n_clusters,
             capacity,
-            dirs_host: ctx.staging_buffer(pixels * 12, true, "frame directions (staging)")?,
-            dirs: ctx.alloc_uninit(pixels * 12, "frame directions")?,
+            camera_host: ctx.staging_buffer(
+                RAY_CAMERA_BYTES as u64,
+                true,
+                "frame camera (staging)",
+            )?,
+            camera: ctx.alloc_uninit(RAY_CAMERA_BYTES as u64, "frame camera")?,
             counts: ctx.alloc_uninit(slots * 4, "frame segment counts")?,
+            // The traversal's count pass keeps each ray's segments here for the write pass; the
+            // frame's capacity holds every segment of a frame that fits.
+            hits: ctx.alloc_uninit(capacity.max(1) * 32, "frame traversal hits")?,
+            hit_at: ctx.alloc_uninit(slots * 4, "frame traversal hit index")?,
             scratch: ScanScratch::new(ctx, slots)?,
-            total: ctx.alloc_uninit(16, "frame traversal totals")?,
+            total: ctx.alloc_uninit(4 * WALK_TOTAL_WORDS, "frame traversal totals")?,
             segments: ctx.alloc_uninit(capacity.max(1) * 32, "frame segments")?,
             fragments: ctx.alloc_uninit(capacity.max(1) * 32, "frame fragments")?,
             results: ctx.alloc_uninit(capacity.max(1) * 32, "frame march results")?,
@@ -315,9 +327,8 @@ pub struct FrameInputs<'a> {
     pub width: u32,
     /// Image size.
     pub height: u32,
-    /// Writes the unit directions, 3 f32 per pixel ([`crate::march::fill_unit_dirs`]), into the
-    /// frame's staging buffer.
-    pub dirs: &'a (dyn Fn(&mut [f32]) + Sync),
+    /// The pixel rule of the frame's rays (`width × height`, [`crate::rays::Rays::camera`]).
+    pub camera: RayCamera,
     /// Marching parameters.
     pub march: &'a GpuMarchParams,
     /// Traversal bounds.
@@ -432,8 +443,14 @@ impl DeviceFrame {
         let pixels = w * h;
         let cap = b.capacity as u32;
         // Host-side inputs of this frame, staged and copied in the frame's submission: the
-        // directions always, the cluster ids and the transfer function when they changed.
-        b.dirs_host.write_with(3 * pixels as usize, inp.dirs);
+        // camera always, the cluster ids and the transfer function when they changed.
+        if inp.camera.width != w || inp.camera.height != h {
+            return Err(FrameError::Inputs(format!(
+                "camera of {}x{} for an image of {w}x{h}",
+                inp.camera.width, inp.camera.height
+            )));
+        }
+        b.camera_host.write(&[inp.camera]);
         let ids_changed = b.ids_now.as_deref() != Some(inp.cluster_ids);
         if ids_changed {
             b.ids_staging.write(inp.cluster_ids);
@@ -496,7 +513,7 @@ impl DeviceFrame {
         };
 
         let mut rec = ctx.recording("device frame")?;
-        rec.copy(&b.dirs_host, 0, &b.dirs, 0, pixels as u64 * 12);
+        rec.copy(&b.camera_host, 0, &b.camera, 0, RAY_CAMERA_BYTES as u64);
         if ids_changed {
             rec.copy(&b.ids_staging, 0, &b.ids, 0, nc as u64 * 4);
         }
@@ -516,10 +533,12 @@ impl DeviceFrame {
                 &[
                     Bind::from(s.nodes()),
                     Bind::from(s.tris()),
-                    Bind::from(&b.dirs),
+                    Bind::from(&b.camera),
                     Bind::from(&b.counts),
                     Bind::from(&b.segments),
                     Bind::from(&b.total),
+                    Bind::from(&b.hits),
+                    Bind::from(&b.hit_at),
                 ],
                 &push_trav(c, 0),
                 groups_of(c),
@@ -537,10 +556,12 @@ impl DeviceFrame {
                 &[
                     Bind::from(s.nodes()),
                     Bind::from(s.tris()),
-                    Bind::from(&b.dirs),
+                    Bind::from(&b.camera),
                     Bind::from(&b.counts),
                     Bind::from(&b.segments),
                     Bind::from(&b.total),
+                    Bind::from(&b.hits),
+                    Bind::from(&b.hit_at),
                 ],
                 &push_trav(c, cap),
                 groups_of(c),
@@ -578,7 +599,7 @@ impl DeviceFrame {
                 &self.march,
                 &[
                     Bind::from(&b.segments),
-                    Bind::from(&b.dirs),
+                    Bind::from(&b.camera),
                     Bind::from(own[0]),
                     Bind::from(own[1]),
                     Bind::from(own[2]),

@@ -6,6 +6,9 @@
 //!   ray-tracing pipeline, [`traverse_rt`], or ray queries, [`traverse_rq`], where the device
 //!   has them) producing
 //!   [`shellmarch_vk::GpuSegment`]s.
+//! - [`rays`]: the frame's rays, generated in the shaders from a pinhole rule; [`shell`]: what
+//!   the traversals share (a cluster's shell on the device, push constants, errors);
+//!   [`options`]: the traversal options, read from the environment by the CLI only.
 //! - [`walk_emu`]: the compute walk emulated on the CPU in f32, for diagnosis.
 //! - [`march`]: element marching of segments into fragments, the GPU twin of `shellmarch-march`.
 //! - [`frame`]: the whole frame of one rank on the device (traversal, scan, march, deep
@@ -13,6 +16,9 @@
 
 pub mod frame;
 pub mod march;
+pub mod options;
+pub mod rays;
+pub mod shell;
 pub mod traverse;
 pub mod traverse_rq;
 pub mod traverse_rt;

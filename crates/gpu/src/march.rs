@@ -4,13 +4,14 @@
 //! ```text
 //! GpuCluster::upload(ctx, cluster_id, &march_cluster, frame)           // once per cluster
 //! GpuMarchParams::new(&march_params)?                                  // any Mode
-//! GpuCamera::from_fn(eye, w, h, |i, j| ray_gen.dir(i, j))              // the CPU's rays, per pixel
+//! Rays::pinhole(eye, w, h, forward, right, up)                        // the camera's pixel rule
 //! Marcher::new(ctx)?.march(ctx, &gpu_cluster, &segments, &camera, &params)?  // -> MarchOutput
 //! ```
 //!
 //! Precision: positions go to the device as f32 relative to the cluster's [`GpuFrame`] origin
 //! (snapped, so seam vertices agree between clusters); the ray origin `eye − origin` is computed
-//! in f64 here and then cast; directions are the host's f64 unit directions cast to f32. The tie
+//! in f64 here and then cast; directions come from the camera's pixel rule evaluated in f32 in
+//! the shader (`pixel_dir`, [`crate::rays`]), the traversal's own. The tie
 //! rules are the CPU's and exact in f32 (see the shader's header), so the GPU march is
 //! watertight on its own; against the f64 CPU march it differs only where f32 rounding moves a
 //! ray across an edge or a sample across an element boundary (see `tests/march.rs`).
@@ -439,57 +440,9 @@ impl GpuMarchParams {
     }
 }
 
-/// The frame's rays: the eye (f64, world) and one unit direction per pixel (`y * width + x`).
-#[derive(Clone, Debug)]
-pub struct GpuCamera {
-    pub eye: [f64; 3],
-    pub width: u32,
-    pub height: u32,
-    /// Unit directions cast to f32, 3 per pixel (pixel `p` at `3 · p`): the layout of
-    /// [`crate::traverse::Rays::dirs`], so traversal and marching read one buffer.
-    pub dirs: Vec<f32>,
-}
-
-impl GpuCamera {
-    /// Directions from `dir(i, j)` (e.g. `shellmarch_render`'s `RayGen::dir`), normalised in f64
-    /// as `RayFrame::new` does, then cast.
-    pub fn from_fn(
-        eye: [f64; 3],
-        width: u32,
-        height: u32,
-        dir: impl Fn(u32, u32) -> [f64; 3] + Sync,
-    ) -> GpuCamera {
-        GpuCamera {
-            eye,
-            width,
-            height,
-            dirs: unit_dirs(width, height, dir),
-        }
-    }
-}
-
-/// Directions `dir(i, j)` normalised in f64 (as `RayFrame::new` does), then cast to f32, 3 per
-/// pixel in row-major order: the one ray encoding of the GPU frame (traversal and marcher).
-/// Rows are made in parallel (rayon); the values do not depend on the thread count.
-pub fn unit_dirs(width: u32, height: u32, dir: impl Fn(u32, u32) -> [f64; 3] + Sync) -> Vec<f32> {
-    let mut dirs = vec![0f32; 3 * width as usize * height as usize];
-    fill_unit_dirs(&mut dirs, width, dir);
-    dirs
-}
-
-/// [`unit_dirs`] written into `dirs` (3 · width · height values, e.g. a mapped staging buffer).
-pub fn fill_unit_dirs(dirs: &mut [f32], width: u32, dir: impl Fn(u32, u32) -> [f64; 3] + Sync) {
-    use rayon::prelude::*;
-    dirs.par_chunks_mut(3 * width.max(1) as usize)
-        .enumerate()
-        .for_each(|(j, row)| {
-            for (i, px) in row.chunks_exact_mut(3).enumerate() {
-                let d = dir(i as u32, j as u32);
-                let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-                px.copy_from_slice(&[(d[0] / l) as f32, (d[1] / l) as f32, (d[2] / l) as f32]);
-            }
-        });
-}
+/// The frame's rays as the marcher sees them: [`crate::rays::Rays`] (eye, f64, world, and the
+/// pixel rule the shader evaluates), the traversal's.
+pub type GpuCamera = crate::rays::Rays;
 
 /// The march shader's mode code and its `dt` / `alpha_exp` push constants for `prm`.
 fn mode_codes(prm: &GpuMarchParams) -> (u32, f64, f64) {
@@ -645,13 +598,6 @@ impl Marcher {
         prm: &GpuMarchParams,
     ) -> Result<MarchOutput, MarchError> {
         let pixels = cam.width as usize * cam.height as usize;
-        if cam.dirs.len() != 3 * pixels {
-            return Err(MarchError::Size {
-                what: "camera directions (3 per pixel)",
-                got: cam.dirs.len(),
-                want: 3 * pixels,
-            });
-        }
         if let Some((k, s)) = segments
             .iter()
             .enumerate()
@@ -668,11 +614,7 @@ impl Marcher {
         }
         let n = segments.len() as u64;
         let limit = ctx.features().max_storage_buffer_range;
-        for (what, bytes) in [
-            ("segments", n * 32),
-            ("camera directions", pixels as u64 * 12),
-            ("origins", origins.len() as u64 * 32),
-        ] {
+        for (what, bytes) in [("segments", n * 32), ("origins", origins.len() as u64 * 32)] {
             if bytes > limit {
                 return Err(MarchError::TooLarge { what, bytes, limit });
             }
@@ -687,7 +629,7 @@ impl Marcher {
         } else {
             ctx.upload(origins)?
         };
-        let dirs = ctx.upload(&cam.dirs)?;
+        let camera = ctx.upload(&[cam.camera][..])?;
         let tfb = ctx.upload(&tf)?;
         let frags = ctx.alloc(n * size_of::<GpuFragment>() as u64)?;
         let results = ctx.alloc(n * size_of::<MarchResult>() as u64)?;
@@ -696,7 +638,7 @@ impl Marcher {
             &self.pipeline,
             &[
                 &segs,
-                &dirs,
+                &camera,
                 &cluster.positions,
                 &cluster.gid_rank,
                 &cluster.records,

@@ -7,20 +7,23 @@
 //!   walk for the farthest entry crossing in [t_prev, t_exit], then on past the exit. The crossing
 //!   test is `shellmarch_march::crossing` ported to f32 (same tie rule, global-id ranks), so the
 //!   GPU agrees with the marcher on rays through shell edges and vertices.
-//! - **Two passes, no sort**: a count pass writes `counts[pixel · n_clusters + cluster]`, an
-//!   exclusive scan ([`shellmarch_vk::Scanner`]) turns them into offsets, and a write pass (the
-//!   same walk again) stores each ray's segments at its offset in increasing t. The list is
-//!   therefore sorted by (pixel, cluster, t_in) and deterministic.
-//! - **Rays**: the host uploads one f32 direction per pixel ([`Rays::from_fn`], e.g. with
-//!   `RayGen::dir` of the CPU camera), so the GPU rays are the CPU rays rounded to f32, not a
-//!   reimplementation. Per cluster the eye is taken relative to the cluster's GPU origin in f64 on
-//!   the host, then rounded to f32.
+//! - **Two passes, one walk, no sort**: a count pass walks every ray, writes
+//!   `counts[slot]` (slot = (pixel, cluster) or (cluster, pixel)) and keeps the ray's segments
+//!   (up to `KEEP` = 8 per ray) in an unordered hit list; an exclusive scan
+//!   ([`shellmarch_vk::Scanner`]) turns the counts into offsets, and a write pass copies each
+//!   ray's kept segments to its offset, walking again only rays with more segments (or whose
+//!   segments did not fit the hit list). The list is therefore sorted by (pixel, cluster, t_in)
+//!   and deterministic. The per-pixel loop and both passes are `trace_pixel` / `pass_pixel` of
+//!   `shaders/traverse_common.wgsl`, shared by the three traversals.
+//! - **Rays** ([`Rays`], [`crate::rays`]): generated in the shaders from the camera's pinhole
+//!   rule (`pixel_dir` in `shaders/shared.wgsl`, the marcher's too); per cluster the eye is taken
+//!   relative to the cluster's GPU origin in f64 on the host, then rounded to f32.
 //! - **Bounds**: segments per ray and cluster ([`TraverseParams::max_segments`]), nodes per walk
 //!   (the node count: each node is pushed at most once per walk), stack depth 64 (checked on
 //!   upload).
 //! - **Choice** ([`choose`], [`choose_for`]): `ray_query` > `rt_pipeline` > `compute_bvh` among
-//!   what the device exposes *and* this build implements, overridable with
-//!   [`TRAVERSAL_ENV`], logged with its reason. All three are implemented (`rt_pipeline` in
+//!   what the device exposes *and* this build implements, overridable by name
+//!   ([`TraversalOptions::traversal`], from [`TRAVERSAL_ENV`] in the CLI), logged with its reason. All three are implemented (`rt_pipeline` in
 //!   [`crate::traverse_rt`], `ray_query` in [`crate::traverse_rq`]), so lavapipe (both
 //!   extensions) runs ray queries. `rt_pipeline` is preferred only where it has passed the
 //!   exactness checks ([`rt_pipeline_proven_on`]: lavapipe); elsewhere, e.g. an NVIDIA H100 (RT
@@ -32,385 +35,36 @@
 //!   `maxStorageBufferRange` (128 MiB on lavapipe, 4 GiB on an H100); [`TraverseError::TooLarge`]
 //!   says which did not.
 
-use bytemuck::{Pod, Zeroable};
 use core::mem::size_of;
-use std::sync::OnceLock;
 
-use crate::traverse_rt::{RtPipelines, RtShell};
-use shellmarch_mesh::{Cluster, GpuFrame};
-use shellmarch_shell_bvh::gpu::{gid_ranks, BvhTri, GpuBvhLayout, TriAttrs};
-use shellmarch_shell_bvh::ShellBvh;
-use shellmarch_topology::Topology;
+use crate::traverse_rt::RtPipelines;
 use shellmarch_vk::{
     shaders, spirv_words, Buffer, Context, Dispatch, Features, GpuSegment, Pipeline, Scanner,
     Timings, VkError,
 };
 
-/// Flag in [`GpuSegment::face`]: the eye is inside the cluster (no entry face before the first
-/// exit, and not a touch). Such a segment starts at `t_in = 0` and carries the *exit* triangle's
-/// element (`rec`) and face (`face & !SEGMENT_EYE_INSIDE`), from which the marcher locates the
-/// eye's element by walking back (the CPU path's `locate_origin`).
-pub const SEGMENT_EYE_INSIDE: u32 = 1 << 31;
+pub use crate::options::{TraversalOptions, TRAVERSAL_ENV, TRAVERSE_SPLIT_ENV};
+pub use crate::rays::{RayCamera, Rays};
+pub use crate::shell::{
+    GpuShell, TravParams, TraverseError, TraverseParams, TraverseStats, SEGMENT_EYE_INSIDE,
+    TRAV_PARAMS_BYTES, WALK_STACK,
+};
 
-/// Stack entries of the shader's walk (`STACK` in `shaders/traverse_bvh.wgsl`).
-pub const WALK_STACK: u32 = 64;
+/// Bindings of the compute walk (`shaders/traverse_bvh.wgsl`): nodes, triangles, camera,
+/// counts, segments, totals, hit list, hit index.
+pub(crate) const WALK_BINDINGS: usize = 8;
+/// Words of the compute walk's totals: segments, pass mismatches, the hit-list cursor, spare.
+pub(crate) const WALK_TOTAL_WORDS: u64 = 4;
+/// Hit-list entries a traversal allocates for `pixels` rays when it cannot know the segment
+/// count yet: four per pixel (all clusters together), at most `limit` bytes. Rays whose segments
+/// do not fit are walked again by the write pass (slower, the same segments).
+pub(crate) fn hit_capacity(pixels: u64, limit: u64) -> u64 {
+    (4 * pixels)
+        .min(limit / size_of::<GpuSegment>() as u64)
+        .max(1)
+}
+
 const WG: u32 = 64;
-
-/// Why traversal failed.
-#[derive(Debug, thiserror::Error)]
-#[non_exhaustive]
-pub enum TraverseError {
-    /// A Vulkan call failed.
-    #[error(transparent)]
-    Vk(#[from] VkError),
-    /// The shell's BVH is deeper than the shader's stack.
-    #[error("cluster {cluster}: shell BVH depth {depth} exceeds the GPU walk's stack of {max}")]
-    TooDeep {
-        /// Cluster id.
-        cluster: u32,
-        /// Tree depth.
-        depth: u32,
-        /// Stack size.
-        max: u32,
-    },
-    /// A buffer would exceed the device's `maxStorageBufferRange`.
-    #[error("{what} needs {bytes} bytes, more than one binding may cover ({limit})")]
-    TooLarge {
-        /// Which buffer.
-        what: &'static str,
-        /// Its size.
-        bytes: u64,
-        /// The device limit.
-        limit: u64,
-    },
-    /// Ray-tracing traces were skipped by the shader's argument guard (a bug: non-finite ray,
-    /// tmin > tmax, ...).
-    #[error("{count} ray-tracing traces were skipped by naga's traceRay argument guard")]
-    SkippedTraces {
-        /// How many.
-        count: u32,
-    },
-}
-
-/// Push constants of the traversal shaders (WGSL `TravParams`, 80 bytes).
-#[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
-pub struct TravParams {
-    /// Image width.
-    pub width: u32,
-    /// Image height.
-    pub height: u32,
-    /// Rays (width · height).
-    pub pixel_count: u32,
-    /// This dispatch's cluster (index in the frame's list).
-    pub cluster: u32,
-    /// Clusters in the frame.
-    pub n_clusters: u32,
-    /// Bound on exits visited per ray and cluster.
-    pub max_segments: u32,
-    /// Bound on nodes popped per walk.
-    pub max_iters: u32,
-    /// Segments the output holds.
-    pub capacity: u32,
-    /// Eye relative to the cluster's origin.
-    pub eye: [f32; 3],
-    /// Absolute box padding against rounding of the f32 ray.
-    pub ray_pad: f32,
-    /// Nodes in the cluster's BVH.
-    pub node_count: u32,
-    /// Triangles.
-    pub tri_count: u32,
-    /// Padding (the RT pipeline's diagnostics use it).
-    pub pad: [u32; 2],
-    /// Slot order of the counts: 0 = (pixel, cluster), 1 = (cluster, pixel) (the device
-    /// frame's: each cluster's segments contiguous).
-    pub slot_layout: u32,
-    /// First pixel of the traced rectangle: x in the low 16 bits, y in the high 16.
-    pub rect_x0y0: u32,
-    /// Width of the traced rectangle; 0 = every pixel.
-    pub rect_width: u32,
-    /// Height of the traced rectangle.
-    pub rect_height: u32,
-}
-/// Bytes of [`TravParams`] (the push-constant block of the traversal shaders).
-pub const TRAV_PARAMS_BYTES: usize = 80;
-const _: () = assert!(size_of::<TravParams>() == TRAV_PARAMS_BYTES);
-const _: () = assert!(core::mem::offset_of!(TravParams, eye) == 32);
-
-/// One cluster's shell on the device: the flat BVH of [`GpuBvhLayout`].
-pub struct GpuShell {
-    nodes: Buffer,
-    tris: Buffer,
-    origin: [f64; 3],
-    n_nodes: u32,
-    n_tris: u32,
-    /// Largest |coordinate| of a box corner (relative to the origin), for the ray padding.
-    extent: f64,
-    /// The cluster's id.
-    pub cluster_id: u32,
-    /// Host copy of the triangles (leaf order) where the device can ray trace, for the
-    /// acceleration structures built on the first ray-tracing traversal.
-    host_tris: Option<Vec<BvhTri>>,
-    rt: OnceLock<RtShell>,
-}
-
-impl GpuShell {
-    /// The flat layout of cluster `cluster`'s shell BVH `bvh` (built over the cluster's positions
-    /// and `topo.shell`), f32 relative to `frame`'s origin (positions snapped by the frame).
-    pub fn layout(
-        bvh: &ShellBvh,
-        cluster: &Cluster,
-        topo: &Topology,
-        frame: &GpuFrame,
-    ) -> GpuBvhLayout {
-        let rank = gid_ranks(&cluster.global_ids);
-        let shell = &topo.shell;
-        GpuBvhLayout::build(
-            bvh,
-            frame.origin,
-            |p| frame.to_gpu(p),
-            |j| {
-                let t = shell.tris[j as usize];
-                TriAttrs {
-                    gid_rank: t.v.map(|v| rank[v as usize]),
-                    rec: t.rec,
-                    face: shell.face[j as usize] as u32,
-                }
-            },
-        )
-    }
-
-    /// Builds the layout and uploads it.
-    pub fn upload(
-        ctx: &Context,
-        bvh: &ShellBvh,
-        cluster: &Cluster,
-        topo: &Topology,
-        frame: &GpuFrame,
-    ) -> Result<GpuShell, TraverseError> {
-        GpuShell::from_layout(
-            ctx,
-            &GpuShell::layout(bvh, cluster, topo, frame),
-            cluster.id,
-        )
-    }
-
-    /// Uploads a layout.
-    pub fn from_layout(
-        ctx: &Context,
-        layout: &GpuBvhLayout,
-        cluster_id: u32,
-    ) -> Result<GpuShell, TraverseError> {
-        if layout.depth > WALK_STACK - 1 {
-            return Err(TraverseError::TooDeep {
-                cluster: cluster_id,
-                depth: layout.depth,
-                max: WALK_STACK - 1,
-            });
-        }
-        let limit = ctx.features().max_storage_buffer_range;
-        let tri_bytes = std::mem::size_of_val(layout.tris.as_slice()) as u64;
-        if tri_bytes > limit {
-            return Err(TraverseError::TooLarge {
-                what: "shell triangles",
-                bytes: tri_bytes,
-                limit,
-            });
-        }
-        let extent = layout
-            .nodes
-            .first()
-            .map(|n| {
-                n.lo.iter()
-                    .chain(&n.hi)
-                    .fold(0f64, |m, &x| m.max((x as f64).abs()))
-            })
-            .unwrap_or(0.0);
-        // Zero-length buffers are padded by the context; keep one element so indices clamp.
-        let nodes = if layout.nodes.is_empty() {
-            ctx.alloc(32)?
-        } else {
-            ctx.upload(&layout.nodes)?
-        };
-        let tris = if layout.tris.is_empty() {
-            ctx.alloc(64)?
-        } else {
-            ctx.upload(&layout.tris)?
-        };
-        Ok(GpuShell {
-            nodes,
-            tris,
-            origin: layout.origin,
-            n_nodes: layout.nodes.len() as u32,
-            n_tris: layout.tris.len() as u32,
-            extent,
-            cluster_id,
-            host_tris: ctx.ray_tracing().then(|| layout.tris.clone()),
-            rt: OnceLock::new(),
-        })
-    }
-
-    /// The triangle buffer (leaf order).
-    pub(crate) fn tris(&self) -> &Buffer {
-        &self.tris
-    }
-
-    /// The flat BVH node buffer.
-    pub(crate) fn nodes(&self) -> &Buffer {
-        &self.nodes
-    }
-
-    /// The acceleration structures, built on first use (build timings then, empty after).
-    pub(crate) fn rt(&self, ctx: &Context) -> Result<(&RtShell, Timings), TraverseError> {
-        if let Some(r) = self.rt.get() {
-            return Ok((r, Timings::default()));
-        }
-        let tris = self.host_tris.as_ref().ok_or_else(|| {
-            TraverseError::Vk(VkError::Unsupported {
-                what:
-                    "ray-tracing traversal: the shell was uploaded to a device without ray tracing"
-                        .into(),
-            })
-        })?;
-        let (r, t) = RtShell::build(ctx, tris)?;
-        let _ = self.rt.set(r);
-        Ok((self.rt.get().expect("just set"), t))
-    }
-
-    /// The push constants of one dispatch over this shell (cluster index `c` of `nc`).
-    pub(crate) fn params(
-        &self,
-        rays: &Rays,
-        c: u32,
-        nc: u32,
-        params: &TraverseParams,
-        capacity: u32,
-    ) -> TravParams {
-        self.params_at(rays.eye, rays.width, rays.height, c, nc, params, capacity)
-    }
-
-    /// [`GpuShell::params`] for a frame of `width × height` rays from `eye` (world, f64).
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn params_at(
-        &self,
-        eye: [f64; 3],
-        width: u32,
-        height: u32,
-        c: u32,
-        nc: u32,
-        params: &TraverseParams,
-        capacity: u32,
-    ) -> TravParams {
-        let eye = [
-            eye[0] - self.origin[0],
-            eye[1] - self.origin[1],
-            eye[2] - self.origin[2],
-        ];
-        let far = eye.iter().fold(0f64, |m, x| m.max(x.abs()));
-        TravParams {
-            width,
-            height,
-            pixel_count: width * height,
-            cluster: c,
-            n_clusters: nc,
-            max_segments: params.max_segments,
-            max_iters: self.n_nodes.max(1),
-            capacity,
-            eye: eye.map(|x| x as f32),
-            // f32 rounding of the eye and direction moves the ray by ~1e-7 of the distances
-            // involved; pad boxes by ten times that.
-            ray_pad: (1e-6 * (2.0 * far + 2.0 * self.extent)) as f32,
-            node_count: self.n_nodes,
-            tri_count: self.n_tris,
-            pad: [0; 2],
-            slot_layout: 0,
-            rect_x0y0: 0,
-            rect_width: 0,
-            rect_height: 0,
-        }
-    }
-
-    /// Triangles in the shell.
-    pub fn triangles(&self) -> u32 {
-        self.n_tris
-    }
-}
-
-/// The primary rays of a frame: one eye, one unit direction per pixel (f32, row-major).
-#[derive(Clone, Debug, PartialEq)]
-pub struct Rays {
-    /// World position of the eye (f64).
-    pub eye: [f64; 3],
-    /// Image width.
-    pub width: u32,
-    /// Image height.
-    pub height: u32,
-    /// `3 · width · height` direction components, pixel `y · width + x` at `3 · pixel`.
-    pub dirs: Vec<f32>,
-}
-
-impl Rays {
-    /// Rays from `eye` with direction `dir(x, y)` (unit, f64), e.g. `|x, y| raygen.dir(x, y)`.
-    pub fn from_fn(
-        eye: [f64; 3],
-        width: u32,
-        height: u32,
-        dir: impl Fn(u32, u32) -> [f64; 3],
-    ) -> Rays {
-        let mut dirs = Vec::with_capacity(3 * width as usize * height as usize);
-        for y in 0..height {
-            for x in 0..width {
-                let d = dir(x, y);
-                dirs.extend([d[0] as f32, d[1] as f32, d[2] as f32]);
-            }
-        }
-        Rays {
-            eye,
-            width,
-            height,
-            dirs,
-        }
-    }
-
-    /// Number of rays.
-    pub fn len(&self) -> usize {
-        self.width as usize * self.height as usize
-    }
-
-    /// Whether there are no rays.
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-}
-
-/// What a traversal counted besides its segments ([`Traverser::run_stats`]).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct TraverseStats {
-    /// Segments the traversal knows it lost: for the ray-tracing pipeline
-    /// [`crate::traverse_rt::RtDiag::lost`] (exits dropped with no entry, searches that gave
-    /// up, missed exits); 0 for the compute walk and ray queries, which count none (the compute
-    /// walk drops only exits with no entry within 2.5e-7·t before them: sub-ε slivers).
-    pub lost: u64,
-    /// (pixel, cluster) slots where the write pass found a different number of segments than the
-    /// count pass (their segments are shifted or dropped; 0 unless the two passes compute
-    /// differently, see [`TRAVERSE_SPLIT_ENV`]). Compute walk and RT pipeline.
-    pub pass_mismatches: u64,
-}
-
-/// Knobs of a traversal.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct TraverseParams {
-    /// Exit crossings visited per ray and cluster (the CPU path's `MAX_SEGMENTS_PER_CLUSTER`).
-    pub max_segments: u32,
-}
-
-impl Default for TraverseParams {
-    fn default() -> Self {
-        TraverseParams {
-            max_segments: 100_000,
-        }
-    }
-}
 
 /// The traversal pipelines, made once per context: the compute walk always, the ray-tracing
 /// pipelines when the traversal is [`Traversal::RtPipeline`], the ray-query compute pipelines
@@ -424,11 +78,10 @@ pub struct Traverser {
 }
 
 impl Traverser {
-    /// The traversal [`choose`] picks for this device (and [`TRAVERSAL_ENV`]), without logging
-    /// (the renderer logs [`choose_for`]).
-    pub fn new(ctx: &Context) -> Result<Traverser, TraverseError> {
-        let wanted = std::env::var(TRAVERSAL_ENV).ok();
-        let mut t = choose(ctx.features(), wanted.as_deref()).traversal;
+    /// The traversal [`choose`] picks for this device and `opts` (a traversal asked for by
+    /// name), without logging (the renderer logs [`choose_for`]).
+    pub fn new(ctx: &Context, opts: &TraversalOptions) -> Result<Traverser, TraverseError> {
+        let mut t = choose(ctx.features(), opts.traversal.as_deref()).traversal;
         if t == Traversal::RayQuery && !ctx.ray_query() {
             // Extensions listed but a required feature (e.g. rayQuery) missing.
             t = Traversal::RtPipeline;
@@ -437,7 +90,7 @@ impl Traverser {
             // Extensions listed but a required feature (e.g. buffer device address) missing.
             t = Traversal::ComputeBvh;
         }
-        Traverser::with(ctx, t)
+        Traverser::with_options(ctx, t, opts)
     }
 
     /// Why `traversal` cannot run on this context (`None` if it can): names the device and the
@@ -451,30 +104,42 @@ impl Traverser {
         )
     }
 
-    /// A given traversal; one this build or device cannot run is an error.
+    /// A given traversal with the default options; one this build or device cannot run is an
+    /// error.
     pub fn with(ctx: &Context, traversal: Traversal) -> Result<Traverser, TraverseError> {
+        Traverser::with_options(ctx, traversal, &TraversalOptions::default())
+    }
+
+    /// A given traversal, run as `opts` says ([`TraversalOptions::split_passes`],
+    /// [`TraversalOptions::rt_uncull`]; its `traversal` name is not looked at here).
+    pub fn with_options(
+        ctx: &Context,
+        traversal: Traversal,
+        opts: &TraversalOptions,
+    ) -> Result<Traverser, TraverseError> {
         if let Some(what) = Traverser::unavailable(ctx, traversal) {
             return Err(TraverseError::Vk(VkError::Unsupported { what }));
         }
         let words = spirv_words(shaders::TRAVERSE_BVH);
         let push = size_of::<TravParams>() as u32;
+        let split = opts.split_passes;
         Ok(Traverser {
             count: std::sync::Arc::new(ctx.compute_pipeline(
                 &words,
-                split_entry("count_segments"),
-                6,
+                pass_entry("count_segments", split),
+                WALK_BINDINGS,
                 push,
             )?),
             write: std::sync::Arc::new(ctx.compute_pipeline(
                 &words,
-                split_entry("write_segments"),
-                6,
+                pass_entry("write_segments", split),
+                WALK_BINDINGS,
                 push,
             )?),
             scanner: Scanner::new(ctx)?,
             rt: match traversal {
-                Traversal::RtPipeline => Some(RtPipelines::new(ctx)?),
-                Traversal::RayQuery => Some(RtPipelines::new_ray_query(ctx)?),
+                Traversal::RtPipeline => Some(RtPipelines::new(ctx, opts)?),
+                Traversal::RayQuery => Some(RtPipelines::new_ray_query(ctx, opts)?),
                 Traversal::ComputeBvh => None,
             },
             traversal,
@@ -533,14 +198,9 @@ impl Traverser {
         let mut timings = Timings::default();
         let pixels = rays.len() as u64;
         let nc = shells.len() as u64;
-        if pixels == 0 || shells.iter().all(|s| s.n_tris == 0) {
+        if pixels == 0 || shells.iter().all(|s| s.triangles() == 0) {
             return Ok((Vec::new(), timings, TraverseStats::default()));
         }
-        assert_eq!(
-            rays.dirs.len() as u64,
-            3 * pixels,
-            "one direction per pixel"
-        );
         let limit = ctx.features().max_storage_buffer_range;
         let slots = pixels * nc + 1;
         if slots * 4 > limit || slots > u32::MAX as u64 {
@@ -550,30 +210,34 @@ impl Traverser {
                 limit,
             });
         }
-        let dirs = ctx.upload(&rays.dirs)?;
+        let camera = ctx.upload(&[rays.camera][..])?;
         let counts = ctx.alloc(slots * 4)?;
-        // total[0]: segments (count pass); total[1]: slots where the write pass found another
-        // number of segments than the count pass.
-        let total = ctx.alloc(8)?;
+        // traverse_bvh.wgsl's totals: segments (count pass), slots where the write pass found
+        // another number of segments than the count pass, the hit-list cursor.
+        let total = ctx.alloc(4 * WALK_TOTAL_WORDS)?;
+        let hits = ctx.alloc(hit_capacity(pixels, limit) * size_of::<GpuSegment>() as u64)?;
+        let hit_at = ctx.alloc(slots * 4)?;
         let none = ctx.alloc(size_of::<GpuSegment>() as u64)?;
         let groups = ctx.groups_for(pixels, WG);
         let push = |c: usize, capacity: u32| -> [u8; TRAV_PARAMS_BYTES] {
             bytemuck::cast(shells[c].params(rays, c as u32, nc as u32, params, capacity))
         };
         let active: Vec<usize> = (0..shells.len())
-            .filter(|&c| shells[c].n_tris > 0)
+            .filter(|&c| shells[c].triangles() > 0)
             .collect();
         let count_push: Vec<[u8; TRAV_PARAMS_BYTES]> = active.iter().map(|&c| push(c, 0)).collect();
-        let bufs: Vec<[&Buffer; 6]> = active
+        let bufs: Vec<[&Buffer; WALK_BINDINGS]> = active
             .iter()
             .map(|&c| {
                 [
-                    &shells[c].nodes,
-                    &shells[c].tris,
-                    &dirs,
+                    shells[c].nodes(),
+                    shells[c].tris(),
+                    &camera,
                     &counts,
                     &none,
                     &total,
+                    &hits,
+                    &hit_at,
                 ]
             })
             .collect();
@@ -606,16 +270,18 @@ impl Traverser {
         let segs = ctx.alloc(seg_bytes)?;
         let write_push: Vec<[u8; TRAV_PARAMS_BYTES]> =
             active.iter().map(|&c| push(c, n as u32)).collect();
-        let bufs: Vec<[&Buffer; 6]> = active
+        let bufs: Vec<[&Buffer; WALK_BINDINGS]> = active
             .iter()
             .map(|&c| {
                 [
-                    &shells[c].nodes,
-                    &shells[c].tris,
-                    &dirs,
+                    shells[c].nodes(),
+                    shells[c].tris(),
+                    &camera,
                     &counts,
                     &segs,
                     &total,
+                    &hits,
+                    &hit_at,
                 ]
             })
             .collect();
@@ -640,15 +306,10 @@ impl Traverser {
     }
 }
 
-/// Set (to 1) to run the traversals' count and write passes through their two separate entry
-/// points (`count_segments` / `write_segments`, `count_rg` / `write_rg`) instead of the one
-/// entry point both share by default, for A/B runs on a device whose compiler may round the
-/// two differently.
-pub const TRAVERSE_SPLIT_ENV: &str = "SHELLMARCH_TRAVERSE_SPLIT";
-
-/// `split` (a pass's own entry point) under [`TRAVERSE_SPLIT_ENV`], else the shared one.
-pub(crate) fn split_entry(split: &'static str) -> &'static str {
-    if std::env::var(TRAVERSE_SPLIT_ENV).is_ok_and(|v| v == "1") {
+/// The entry point of pass `split` (`count_segments`, `write_segments`, `count_rg`,
+/// `write_rg`): its own with `split_passes`, else the one both passes share.
+pub(crate) fn pass_entry(split: &'static str, split_passes: bool) -> &'static str {
+    if split_passes {
         return split;
     }
     match split {
@@ -739,10 +400,6 @@ pub fn unavailable_on(
     ))
 }
 
-/// Environment variable naming a traversal (`ray_query`, `rt_pipeline`, `compute_bvh`) to use
-/// instead of the probe-based choice, if the device and this build can run it.
-pub const TRAVERSAL_ENV: &str = "SHELLMARCH_TRAVERSAL";
-
 /// The traversal chosen for a device and why.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct TraversalChoice {
@@ -754,8 +411,7 @@ pub struct TraversalChoice {
 
 /// Picks the best traversal the device exposes and this build implements, in the order
 /// `ray_query` > `rt_pipeline` > `compute_bvh`; `wanted` (e.g. from [`TRAVERSAL_ENV`]) asks for
-/// one by name and is honoured when possible. Pure: [`choose_for`] adds the environment and the
-/// log line.
+/// one by name and is honoured when possible. Pure: [`choose_for`] adds the log line.
 pub fn choose(f: &Features, wanted: Option<&str>) -> TraversalChoice {
     let order = [
         Traversal::RayQuery,
@@ -821,20 +477,24 @@ pub fn rt_pipeline_proven_on(f: &Features) -> bool {
     lavapipe(&f.device_name) || lavapipe(&f.driver_name)
 }
 
-/// [`choose`] with [`TRAVERSAL_ENV`], logged at info level.
-pub fn choose_for(ctx: &Context) -> TraversalChoice {
-    let wanted = std::env::var(TRAVERSAL_ENV).ok();
-    let c = choose(ctx.features(), wanted.as_deref());
+/// [`choose`] with the traversal `opts` asks for by name, logged at info level.
+pub fn choose_for(ctx: &Context, opts: &TraversalOptions) -> TraversalChoice {
+    let c = choose(ctx.features(), opts.traversal.as_deref());
     tracing::info!(traversal = c.traversal.name(), reason = %c.reason, "shellmarch-gpu: shell traversal");
     c
 }
 
-/// One-shot traversal with the chosen traversal ([`Traverser::new`]): builds the pipelines, runs
-/// [`Traverser::run`].
+/// One-shot traversal with the probe's choice ([`Traverser::new`], default options): builds the
+/// pipelines, runs [`Traverser::run`].
 pub fn traverse(
     ctx: &Context,
     shells: &[GpuShell],
     rays: &Rays,
 ) -> Result<(Vec<GpuSegment>, Timings), TraverseError> {
-    Traverser::new(ctx)?.run(ctx, shells, rays, &TraverseParams::default())
+    Traverser::new(ctx, &TraversalOptions::default())?.run(
+        ctx,
+        shells,
+        rays,
+        &TraverseParams::default(),
+    )
 }

@@ -13,7 +13,8 @@
 //!   bounded by the previous exit or the eye. With the eye inside,
 //!   the segment starts at the eye and carries [`crate::traverse::SEGMENT_EYE_INSIDE`], as the
 //!   other traversals do.
-//! - **Passes**: count (compute, ray queries) → [`shellmarch_vk::Scanner`] → write, timings
+//! - **Passes**: count (compute, ray queries; the segments kept) → [`shellmarch_vk::Scanner`]
+//!   → write (the kept segments copied; `pass_pixel` of `shaders/traverse_common.wgsl`), timings
 //!   under `rq.count`, `scan.*`, `rq.write` (and `rt.build_blas` / `rt.build_tlas` once per
 //!   shell).
 //! - **Devices**: lavapipe (Mesa 25) has ray queries; an NVIDIA H100 does not (its driver
@@ -24,8 +25,9 @@
 use shellmarch_vk::GpuSegment;
 use shellmarch_vk::{shaders, spirv_words, Context};
 
-use crate::traverse::{TravParams, TraverseError};
-use crate::traverse_rt::RtPipelines;
+use crate::options::TraversalOptions;
+use crate::shell::{TravParams, TraverseError};
+use crate::traverse_rt::{RtPipelines, RT_BINDINGS};
 
 /// Pixels per workgroup of `traverse_rq.wgsl`.
 pub(crate) const RQ_WG: u32 = 64;
@@ -38,14 +40,20 @@ pub(crate) fn max_candidates(triangles: u32) -> u32 {
 }
 
 impl RtPipelines {
-    /// The two ray-query compute pipelines (`count_segments`, `write_segments`).
-    pub(crate) fn new_ray_query(ctx: &Context) -> Result<RtPipelines, TraverseError> {
+    /// The ray-query compute pipelines of both passes (one entry point, `traverse_segments`, or
+    /// `count_segments` and `write_segments` with [`TraversalOptions::split_passes`]).
+    pub(crate) fn new_ray_query(
+        ctx: &Context,
+        opts: &TraversalOptions,
+    ) -> Result<RtPipelines, TraverseError> {
         let words = spirv_words(shaders::TRAVERSE_RQ);
         let push = core::mem::size_of::<TravParams>() as u32;
+        let entry = |e| crate::traverse::pass_entry(e, opts.split_passes);
         Ok(RtPipelines {
-            count: ctx.ray_query_pipeline(&words, "count_segments", 6, push)?,
-            write: ctx.ray_query_pipeline(&words, "write_segments", 6, push)?,
+            count: ctx.ray_query_pipeline(&words, entry("count_segments"), RT_BINDINGS, push)?,
+            write: ctx.ray_query_pipeline(&words, entry("write_segments"), RT_BINDINGS, push)?,
             ray_query: true,
+            uncull: false,
         })
     }
 }

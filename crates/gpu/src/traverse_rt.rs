@@ -9,8 +9,9 @@
 //!   one cluster (no 8-bit mask limit) and the backward ray cannot hit a coincident seam face of
 //!   a neighbour. The eye is taken relative to the cluster origin in f64 on the host, as for the
 //!   walk: no precision is lost to a common frame origin.
-//! - **Stages**: two ray-generation shaders (`count_rg`, `write_rg`: the exit/entry loop), one
-//!   miss, one closest hit (records `primitive_index` and the hit distance); geometry is opaque.
+//! - **Stages**: one ray-generation shader for both passes (`traverse_rg`; `count_rg` and
+//!   `write_rg` for A/B runs), running `trace_pixel` / `pass_pixel` of
+//!   `shaders/traverse_common.wgsl`, one miss, one closest hit (records `primitive_index` and the hit distance); geometry is opaque.
 //!   The raygen confirms every hardware hit with the compute walk's exact BVH walk
 //!   (`exact_walk`, over the flat layout bound at binding 2) between the search's start and the
 //!   hit plus slack, so the crossing it stands for is decided by the exact test on whichever
@@ -25,15 +26,20 @@
 
 use core::mem::size_of;
 
-use shellmarch_shell_bvh::gpu::BvhTri;
 use shellmarch_vk::{
-    shaders, spirv_words, AccelerationStructure, Buffer, Context, GpuSegment, RtPipeline,
-    RtShaders, Scanner, Timings, TlasInstance, Trace, IDENTITY_3X4,
+    shaders, spirv_words, Buffer, Context, GpuSegment, RtPipeline, RtShaders, Scanner, Timings,
+    Trace,
 };
 
-use crate::traverse::{
-    GpuShell, Rays, TravParams, TraverseError, TraverseParams, TraverseStats, TRAV_PARAMS_BYTES,
+use crate::options::TraversalOptions;
+use crate::rays::Rays;
+use crate::shell::{
+    GpuShell, RtShell, TravParams, TraverseError, TraverseParams, TraverseStats, TRAV_PARAMS_BYTES,
 };
+
+/// Bindings after the TLAS of `shaders/traverse_rt.wgsl` and `shaders/traverse_rq.wgsl`:
+/// triangles, nodes, camera, counts, segments, totals, hit list, hit index.
+pub(crate) const RT_BINDINGS: usize = 8;
 
 /// Hardware hits one search may skip before giving up (each skip passes one hit: the previous
 /// exit found again, or a graze the exact test rejects).
@@ -198,7 +204,7 @@ impl RtDiag {
 /// (`crates/gpu/tests/rt_pipeline_nvidia.rs`), with per-slot flags and, for `log_pixel`, the
 /// trace log of that pixel. `max_skips` overrides [`RT_MAX_SKIPS`]; `uncull` selects the
 /// experimental traces without `RAY_FLAG_CULL_FRONT_FACING` (the exact test decides the kind;
-/// also `SHELLMARCH_RT_UNCULL=1` for [`crate::traverse::Traverser::run`]).
+/// also [`TraversalOptions::rt_uncull`] for [`crate::traverse::Traverser::run`]).
 pub fn run_with_diag(
     ctx: &Context,
     shells: &[GpuShell],
@@ -208,7 +214,7 @@ pub fn run_with_diag(
     log_pixel: Option<u32>,
     uncull: bool,
 ) -> Result<(Vec<GpuSegment>, Timings, RtDiag), TraverseError> {
-    let p = RtPipelines::new(ctx)?;
+    let p = RtPipelines::new(ctx, &TraversalOptions::default())?;
     let scanner = Scanner::new(ctx)?;
     p.run_diag(
         ctx,
@@ -220,36 +226,6 @@ pub fn run_with_diag(
     )
 }
 
-/// A cluster's acceleration structures.
-pub(crate) struct RtShell {
-    _blas: AccelerationStructure,
-    pub(crate) tlas: AccelerationStructure,
-}
-
-impl RtShell {
-    /// Builds the BLAS (leaf order) and the one-instance TLAS.
-    pub(crate) fn build(
-        ctx: &Context,
-        tris: &[BvhTri],
-    ) -> Result<(RtShell, Timings), TraverseError> {
-        let mut timings = Timings::default();
-        let positions: Vec<[f32; 3]> = tris.iter().flat_map(|t| [t.v0, t.v1, t.v2]).collect();
-        let indices: Vec<[u32; 3]> = (0..tris.len() as u32)
-            .map(|k| [3 * k, 3 * k + 1, 3 * k + 2])
-            .collect();
-        let (blas, t) = ctx.build_blas(&positions, &indices)?;
-        timings.add(&t);
-        let (tlas, t) = ctx.build_tlas(&[TlasInstance {
-            blas: &blas,
-            custom_index: 0,
-            mask: 0xff,
-            transform: IDENTITY_3X4,
-        }])?;
-        timings.add(&t);
-        Ok((RtShell { _blas: blas, tlas }, timings))
-    }
-}
-
 /// The two ray-tracing pipelines of `shaders/traverse_rt.wgsl`, or the two ray-query compute
 /// pipelines of `shaders/traverse_rq.wgsl` ([`crate::traverse_rq`]): same bindings, same passes.
 pub(crate) struct RtPipelines {
@@ -257,10 +233,15 @@ pub(crate) struct RtPipelines {
     pub(crate) write: RtPipeline,
     /// Ray-query compute pipelines (launched in workgroups of 64 pixels) instead of raygen.
     pub(crate) ray_query: bool,
+    /// Traces without front-face culling (experimental, [`TraversalOptions::rt_uncull`]).
+    pub(crate) uncull: bool,
 }
 
 impl RtPipelines {
-    pub(crate) fn new(ctx: &Context) -> Result<RtPipelines, TraverseError> {
+    pub(crate) fn new(
+        ctx: &Context,
+        opts: &TraversalOptions,
+    ) -> Result<RtPipelines, TraverseError> {
         let words = spirv_words(shaders::TRAVERSE_RT);
         let push = size_of::<TravParams>() as u32;
         let hit = [(Some("closest"), None)];
@@ -272,14 +253,16 @@ impl RtPipelines {
                     miss: &["miss"],
                     hit_groups: &hit,
                 },
-                6,
+                RT_BINDINGS,
                 push,
             )
         };
+        let split = opts.split_passes;
         Ok(RtPipelines {
-            count: make(crate::traverse::split_entry("count_rg"))?,
-            write: make(crate::traverse::split_entry("write_rg"))?,
+            count: make(crate::traverse::pass_entry("count_rg", split))?,
+            write: make(crate::traverse::pass_entry("write_rg", split))?,
             ray_query: false,
+            uncull: opts.rt_uncull,
         })
     }
 
@@ -329,12 +312,9 @@ impl RtPipelines {
         let per_slot = diagnose.is_some();
         let max_skips = diagnose.map(|d| d.0);
         let log_pixel = diagnose.and_then(|d| d.1);
-        // Experimental uncull traces: asked for by the diagnostic, or by SHELLMARCH_RT_UNCULL=1
-        // (A/B runs of the renderer's tests on a device).
-        let uncull = diagnose.map_or_else(
-            || std::env::var("SHELLMARCH_RT_UNCULL").is_ok_and(|v| v == "1"),
-            |d| d.2,
-        );
+        // Experimental uncull traces: asked for by the diagnostic, or by the options (A/B runs
+        // of the renderer's tests on a device).
+        let uncull = diagnose.map_or(self.uncull, |d| d.2);
         let mut timings = Timings::default();
         let pixels = rays.len() as u64;
         let nc = shells.len() as u64;
@@ -344,11 +324,6 @@ impl RtPipelines {
         if pixels == 0 || active.is_empty() {
             return Ok((Vec::new(), timings, RtDiag::default()));
         }
-        assert_eq!(
-            rays.dirs.len() as u64,
-            3 * pixels,
-            "one direction per pixel"
-        );
         let limit = ctx.features().max_storage_buffer_range;
         let slots = pixels * nc + 1;
         if slots * 4 > limit || slots > u32::MAX as u64 {
@@ -364,12 +339,15 @@ impl RtPipelines {
             timings.0.extend(t.0);
             rts.push(rt);
         }
-        let dirs = ctx.upload(&rays.dirs)?;
+        let camera = ctx.upload(&[rays.camera][..])?;
         let counts = ctx.alloc(slots * 4)?;
-        // total[0] segments, total[1] skipped traces, [2..16) diagnostic counters, then the
-        // per-slot diagnostic flags.
+        // total[0] segments, total[1] skipped traces, [2..12) diagnostic counters, [14] pass
+        // mismatches, [15] the hit-list cursor, then the per-slot diagnostic flags.
         let total =
             ctx.alloc(4 * (DIAG_BASE + if per_slot { slots + 1 + 8 * LOG_CAP } else { 0 }))?;
+        let hits = ctx
+            .alloc(crate::traverse::hit_capacity(pixels, limit) * size_of::<GpuSegment>() as u64)?;
+        let hit_at = ctx.alloc(slots * 4)?;
         let none = ctx.alloc(size_of::<GpuSegment>() as u64)?;
         // Raygen: launch rows of `width` (2-D), so the raygen's pixel is id.x + id.y * width.
         // Ray queries: workgroups of 64 pixels, linear.
@@ -395,17 +373,19 @@ impl RtPipelines {
             bytemuck::cast(p)
         };
         let count_push: Vec<[u8; TRAV_PARAMS_BYTES]> = active.iter().map(|&c| push(c, 0)).collect();
-        let bufs: Vec<[&Buffer; 6]> = active
+        let bufs: Vec<[&Buffer; RT_BINDINGS]> = active
             .iter()
             .zip(&rts)
             .map(|(&c, rt)| {
                 [
                     shells[c].tris(),
                     self.table(shells, c, rt),
-                    &dirs,
+                    &camera,
                     &counts,
                     &none,
                     &total,
+                    &hits,
+                    &hit_at,
                 ]
             })
             .collect();
@@ -444,17 +424,19 @@ impl RtPipelines {
         let segs = ctx.alloc(seg_bytes)?;
         let write_push: Vec<[u8; TRAV_PARAMS_BYTES]> =
             active.iter().map(|&c| push(c, n as u32)).collect();
-        let bufs: Vec<[&Buffer; 6]> = active
+        let bufs: Vec<[&Buffer; RT_BINDINGS]> = active
             .iter()
             .zip(&rts)
             .map(|(&c, rt)| {
                 [
                     shells[c].tris(),
                     self.table(shells, c, rt),
-                    &dirs,
+                    &camera,
                     &counts,
                     &segs,
                     &total,
+                    &hits,
+                    &hit_at,
                 ]
             })
             .collect();
@@ -472,7 +454,7 @@ impl RtPipelines {
         let mut out: Vec<GpuSegment> = ctx.download(&segs)?;
         out.truncate(n as usize);
         let mut diag = diag;
-        // Counter 12, written by the write pass (RT pipeline; 0 for ray queries).
+        // Counter 12, written by the write pass.
         diag.pass_mismatches = ctx.download::<u32>(&total)?.get(14).copied().unwrap_or(0);
         Ok((out, timings, diag))
     }

@@ -99,7 +99,7 @@ impl Pinhole {
         self.gen.dir(i, j)
     }
     fn gpu(&self) -> GpuCamera {
-        GpuCamera::from_fn(self.eye, self.w, self.h, |i, j| self.dir(i, j))
+        self.gen.gpu_rays()
     }
 }
 
@@ -1103,17 +1103,19 @@ fn perturbed_f32_rays_through_edge_planes_are_not_lost() {
             let segs = sc.segments(cam);
             let (gs, origins) = gpu_segments(&segs);
             let (mut lost_n, mut nudged, mut recovered, mut worst) = (0, 0, 0, 0.0f64);
-            // 27 direction variants, then 26 eye variants (the f32 eye relative to the
-            // cluster origin moved by ±1 ulp per component, direction as rounded).
+            // 27 direction variants (the camera's f32 forward vector moved by ±1 ulp per
+            // component), then 26 eye variants (the f32 eye relative to the cluster origin moved
+            // by ±1 ulp per component, directions as generated).
             for v in 0..53 {
                 let w = if v < 27 { v } else { v - 26 };
                 let k = [w % 3 - 1, (w / 3) % 3 - 1, w / 9 - 1];
                 let mut gcam = cam.gpu();
                 if v < 27 {
-                    for d in gcam.dirs.chunks_exact_mut(3) {
-                        for c in 0..3 {
-                            d[c] = ulp_step(d[c], k[c]);
-                        }
+                    // The rays are generated in the shader: move the camera's forward vector,
+                    // which moves every pixel's direction by about an ulp.
+                    let f = &mut gcam.camera.forward;
+                    for c in 0..3 {
+                        f[c] = ulp_step(f[c], k[c]);
                     }
                 } else {
                     let o = gc.frame.origin;

@@ -28,7 +28,7 @@ use std::collections::BTreeMap;
 
 use rayon::prelude::*;
 use shellmarch_generate::{lander, LanderParams, Partition};
-use shellmarch_gpu::traverse::{GpuShell, Rays, Traversal, TraverseParams, Traverser};
+use shellmarch_gpu::traverse::{GpuShell, Traversal, TraverseParams, Traverser};
 use shellmarch_gpu::traverse_rt::{run_with_diag, RtDiag, RT_MAX_SKIPS};
 use shellmarch_march::{crossing, Crossing, RayFrame};
 use shellmarch_mesh::{Cluster, GpuFrame, Mesh};
@@ -291,7 +291,7 @@ fn case(ctx: &Context, name: &str, mesh: Mesh, cam: &Camera, uncull: bool) -> Fo
         .map(|c| GpuShell::upload(ctx, &c.bvh, &c.cluster, &c.topo, &c.frame).unwrap())
         .collect();
     let g = cam.basis();
-    let rays = Rays::from_fn(g.eye, cam.width, cam.height, |x, y| g.dir(x, y));
+    let rays = g.gpu_rays();
     let params = TraverseParams::default();
     let (walk, _) = Traverser::with(ctx, Traversal::ComputeBvh)
         .unwrap()

@@ -8,8 +8,8 @@ use std::collections::BTreeMap;
 
 use shellmarch_generate::{hard_case, lander, LanderParams, Partition};
 use shellmarch_gpu::traverse::{
-    choose, rt_pipeline_proven_on, unavailable_on, GpuShell, Rays, Traversal, TraverseParams,
-    Traverser, SEGMENT_EYE_INSIDE,
+    choose, rt_pipeline_proven_on, unavailable_on, GpuShell, Rays, Traversal, TraversalOptions,
+    TraverseParams, Traverser, SEGMENT_EYE_INSIDE,
 };
 use shellmarch_march::{crossing, Crossing, RayFrame};
 use shellmarch_mesh::{Cluster, GpuFrame, Mesh};
@@ -286,13 +286,18 @@ fn unit_cube_with(ctx: &Context, shells: &[GpuShell], tr: &Traverser) {
         height: 31,
     };
     let g = cam.basis();
-    let pinhole = Rays::from_fn(g.eye, cam.width, cam.height, |x, y| g.dir(x, y));
-    let aimed = Rays::from_fn(cam.eye, 13, 13, |x, y| {
-        let t = [(x as f64 - 2.0) * 0.125, (y as f64 - 2.0) * 0.125, 0.0];
-        let d = [t[0] - cam.eye[0], t[1] - cam.eye[1], t[2] - cam.eye[2]];
-        let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-        d.map(|c| c / l)
-    });
+    let pinhole = g.gpu_rays();
+    // Pixel (x, y) of 13 × 13 looks at ((x − 2) / 8, (y − 2) / 8, 0) from the eye: the pinhole
+    // rule's x = 2 (x + ½) / 13 − 1 times right (13/16, 0, 0) plus forward (0, 0, 2) gives
+    // x / 8 − 3/4, the same with up (0, −13/16, 0) for rows (exact in f32, as the steps are).
+    let aimed = Rays::pinhole(
+        cam.eye,
+        13,
+        13,
+        [0.0, 0.0, 2.0],
+        [13.0 / 16.0, 0.0, 0.0],
+        [0.0, -13.0 / 16.0, 0.0],
+    );
     for (name, rays) in [("pinhole", &pinhole), ("aimed", &aimed)] {
         let (segs, _) = tr
             .run(ctx, shells, rays, &TraverseParams::default())
@@ -302,7 +307,7 @@ fn unit_cube_with(ctx: &Context, shells: &[GpuShell], tr: &Traverser) {
         let mut worst = 0f64;
         for p in 0..rays.len() as u32 {
             // The ray as the GPU sees it: the f32 direction.
-            let d: [f64; 3] = std::array::from_fn(|k| rays.dirs[3 * p as usize + k] as f64);
+            let d: [f64; 3] = rays.dir_at(p).map(|c| c as f64);
             let (mut t0, mut t1) = (f64::NEG_INFINITY, f64::INFINITY);
             #[allow(clippy::needless_range_loop)] // three axes of two arrays
             for k in 0..3 {
@@ -400,7 +405,7 @@ fn compare_with(
     let preps = prepare(mesh);
     let shells = upload(ctx, &preps);
     let g = cam.basis();
-    let rays = Rays::from_fn(g.eye, cam.width, cam.height, |x, y| g.dir(x, y));
+    let rays = g.gpu_rays();
     let t0 = std::time::Instant::now();
     let (segs, timings) = Traverser::with(ctx, traversal)
         .unwrap()
@@ -560,7 +565,7 @@ fn eye_inside_gives_a_flagged_segment_from_the_eye() {
         height: 20,
     };
     let g = cam.basis();
-    let rays = Rays::from_fn(g.eye, cam.width, cam.height, |x, y| g.dir(x, y));
+    let rays = g.gpu_rays();
     for t in traversals(ctx, "eye_inside_gives_a_flagged_segment_from_the_eye") {
         eye_inside_with(ctx, t, &preps, &shells, &cam, &rays);
         let a = compare_with(
@@ -592,7 +597,7 @@ fn eye_inside_with(
     for (p, s) in segs.iter().enumerate() {
         assert_eq!(s.pixel, p as u32);
         assert!(s.face & SEGMENT_EYE_INSIDE != 0 && s.t_in == 0.0, "{s:?}");
-        let d: [f64; 3] = std::array::from_fn(|k| rays.dirs[3 * p + k] as f64);
+        let d: [f64; 3] = rays.dir_at(p as u32).map(|c| c as f64);
         let t1 = (0..3)
             .map(|k| ((if d[k] > 0.0 { 1.0 } else { 0.0 }) - cam.eye[k]) / d[k])
             .fold(f64::INFINITY, f64::min);
@@ -648,7 +653,7 @@ fn rt_vs_walk(
     let preps = prepare(mesh);
     let shells = upload(ctx, &preps);
     let g = cam.basis();
-    let rays = Rays::from_fn(g.eye, cam.width, cam.height, |x, y| g.dir(x, y));
+    let rays = g.gpu_rays();
     let run = |t| {
         let t0 = std::time::Instant::now();
         let (segs, timings) = Traverser::with(ctx, t)
@@ -841,7 +846,11 @@ fn traversal_choice_follows_the_probe() {
     if env.is_none() {
         assert_eq!(env_choice, want, "{}", choose(own, None).reason);
     }
-    assert_eq!(Traverser::new(ctx).unwrap().traversal(), env_choice);
+    let opts = TraversalOptions {
+        traversal: env.clone(),
+        ..Default::default()
+    };
+    assert_eq!(Traverser::new(ctx, &opts).unwrap().traversal(), env_choice);
     if !ctx.ray_query() {
         // Asking for ray queries where there are none is an error naming device and extension.
         let e = Traverser::with(ctx, Traversal::RayQuery)
@@ -865,6 +874,6 @@ fn traversal_choice_follows_the_probe() {
     assert_eq!(forced.traversal, Traversal::ComputeBvh, "{}", forced.reason);
     note(&format!(
         "traversal on this device: {}",
-        shellmarch_gpu::traverse::choose_for(ctx).reason
+        shellmarch_gpu::traverse::choose_for(ctx, &TraversalOptions::default()).reason
     ));
 }

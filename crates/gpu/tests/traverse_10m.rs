@@ -55,42 +55,51 @@ fn rt_pipeline_equals_compute_walk_on_the_10m_lander() {
     drop(mesh);
     let cam = Camera::framing(&b, 1024, 1024);
     let g = cam.basis();
-    let rays = Rays::from_fn(g.eye, PIXELS.len() as u32, 1, |i, _| {
-        let p = PIXELS[i as usize].0;
-        g.dir(p % 1024, p / 1024)
-    });
+    // One 1 × 1 frame per pixel, looking along that pixel's f64 direction (rounded to f32):
+    // the rays the fix was measured on, not the f32 pinhole rule's (a few ulps away).
+    let rays: Vec<Rays> = PIXELS
+        .iter()
+        .map(|&(p, _)| Rays::single(g.eye, g.dir(p % 1024, p / 1024)))
+        .collect();
     let path = |t: Traversal| {
-        let (segs, _, stats) = Traverser::with(&ctx, t)
-            .unwrap()
-            .run_stats(&ctx, &shells, &rays, &TraverseParams::default())
-            .unwrap();
-        let mut len = vec![0.0f64; PIXELS.len()];
-        for s in &segs {
-            len[s.pixel as usize] += (s.t_exit - s.t_in) as f64;
+        let tr = Traverser::with(&ctx, t).unwrap();
+        let (mut len, mut lost) = (vec![0.0f64; PIXELS.len()], 0);
+        for (k, r) in rays.iter().enumerate() {
+            let (segs, _, stats) = tr
+                .run_stats(&ctx, &shells, r, &TraverseParams::default())
+                .unwrap();
+            for s in &segs {
+                len[k] += (s.t_exit - s.t_in) as f64;
+            }
+            // Both passes run one entry point: they must agree on every slot.
+            assert_eq!(
+                stats.pass_mismatches,
+                0,
+                "{}: count/write passes disagree",
+                t.name()
+            );
+            lost += stats.lost;
         }
-        // Both passes run one entry point: they must agree on every slot.
-        assert_eq!(
-            stats.pass_mismatches,
-            0,
-            "{}: count/write passes disagree",
-            t.name()
-        );
-        (len, stats.lost)
+        (len, lost)
     };
     let (walk, _) = path(Traversal::ComputeBvh);
     let (rt, rt_lost) = path(Traversal::RtPipeline);
     // The lost count the renderer reports is the shader's own (RtDiag::lost).
-    let (_, _, diag) = run_with_diag(
-        &ctx,
-        &shells,
-        &rays,
-        &TraverseParams::default(),
-        RT_MAX_SKIPS,
-        None,
-        false,
-    )
-    .unwrap();
-    assert_eq!(rt_lost, diag.lost(), "{}", diag.summary());
+    let mut diag_lost = 0;
+    for r in &rays {
+        let (_, _, diag) = run_with_diag(
+            &ctx,
+            &shells,
+            r,
+            &TraverseParams::default(),
+            RT_MAX_SKIPS,
+            None,
+            false,
+        )
+        .unwrap();
+        diag_lost += diag.lost();
+    }
+    assert_eq!(rt_lost, diag_lost, "RtDiag::lost over the pixels");
     for (k, (p, before)) in PIXELS.iter().enumerate() {
         assert!(
             walk[k] > 1.0,

@@ -109,12 +109,25 @@ const EYE: [f64; 3] = [0.497, -3.0, 0.5];
 const W: u32 = 32;
 const H: u32 = 32;
 
-/// Rays from [`EYE`] crossing x = ½ inside the cube at |cos| 0.00076 … 0.00098 to its normal.
+/// The image plane of the rays: forward, right and up of the pinhole rule (x = 2 (i + ½) / W − 1,
+/// y = 1 − 2 (j + ½) / H, direction ∝ forward + x · right + y · up).
+const FORWARD: [f64; 3] = [0.000868, 1.0, 0.0];
+const RIGHT: [f64; 3] = [0.0000991, 0.0, 0.0];
+const UP: [f64; 3] = [0.0, 0.0, -0.08];
+
+/// Rays from [`EYE`] crossing x = ½ inside the cube at |cos| 0.00077 … 0.00096 to its normal
+/// (the f64 rule; the GPU evaluates it in f32, [`rays`]).
 fn dir(i: u32, j: u32) -> [f64; 3] {
-    let sx = 0.003 / (3.1 + 0.8 * (i as f64 + 0.5) / W as f64);
-    let sz = -0.08 + 0.16 * (j as f64 + 0.5) / H as f64;
-    let l = (sx * sx + 1.0 + sz * sz).sqrt();
-    [sx / l, 1.0 / l, sz / l]
+    let x = 2.0 * (i as f64 + 0.5) / W as f64 - 1.0;
+    let y = 1.0 - 2.0 * (j as f64 + 0.5) / H as f64;
+    let d: [f64; 3] = std::array::from_fn(|k| FORWARD[k] + x * RIGHT[k] + y * UP[k]);
+    let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+    d.map(|c| c / l)
+}
+
+/// The GPU's rays: the same pinhole.
+fn rays() -> Rays {
+    Rays::pinhole(EYE, W, H, FORWARD, RIGHT, UP)
 }
 
 /// Path length of the f64 CPU traversal (the loop of `render_fragments`).
@@ -177,7 +190,7 @@ fn emulated_walk_keeps_both_halves_of_a_self_touching_cluster() {
     for fma in [Fma::None, Fma::Contract] {
         let w = Walker::new(&layout, EYE, fma);
         let (e, i, j) = worst(&p, |i, j| {
-            w.trace(dir(i, j).map(|x| x as f32))
+            w.trace(rays().dir(i, j))
                 .iter()
                 .map(|s| (s.t_exit - s.t_in) as f64)
                 .sum()
@@ -185,7 +198,7 @@ fn emulated_walk_keeps_both_halves_of_a_self_touching_cluster() {
         assert!(
             e <= TOL,
             "{fma:?}: path length off by {e:.3e} at pixel ({i}, {j}): {:?}",
-            w.trace(dir(i, j).map(|x| x as f32))
+            w.trace(rays().dir(i, j))
         );
     }
 }
@@ -207,7 +220,7 @@ fn gpu_case(test: &str, t: Traversal) {
 fn touch_case(ctx: &shellmarch_vk::Context, t: Traversal) {
     let p = prepare(&touching_cube());
     let shells = vec![GpuShell::upload(ctx, &p.bvh, &p.cluster, &p.topo, &p.frame).unwrap()];
-    let rays = Rays::from_fn(EYE, W, H, dir);
+    let rays = rays();
     let (segs, _) = Traverser::with(ctx, t)
         .unwrap()
         .run(ctx, &shells, &rays, &TraverseParams::default())

@@ -172,6 +172,12 @@ pub struct RayGen {
 }
 
 impl RayGen {
+    /// The same pinhole for the GPU, whose shaders generate the rays (`pixel_dir`): this basis
+    /// rounded to f32, the pixel rule of [`RayGen::dir`] evaluated in f32.
+    pub fn gpu_rays(&self) -> shellmarch_gpu::rays::Rays {
+        shellmarch_gpu::rays::Rays::pinhole(self.eye, self.w, self.h, self.f, self.r, self.u)
+    }
+
     /// Unit direction of pixel (i, j).
     pub fn dir(&self, i: u32, j: u32) -> [f64; 3] {
         let x = 2.0 * (i as f64 + 0.5) / self.w as f64 - 1.0;

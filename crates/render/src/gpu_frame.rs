@@ -6,12 +6,10 @@ use crate::frame::{FrameDiag, FrameStats};
 use crate::prepare::PreparedCluster;
 use shellmarch_composite::{Fragment, FragmentPolicy, FragmentStore, Image, PixelLists};
 use shellmarch_gpu::frame::{DeviceFrame, FrameBuffers, FrameInputs, MAX_FRAME_CLUSTERS};
-use shellmarch_gpu::march::{
-    fill_unit_dirs, unit_dirs, GpuCamera, GpuCluster, GpuMarchParams, Marcher,
-};
+use shellmarch_gpu::march::{GpuCluster, GpuMarchParams, Marcher};
+use shellmarch_gpu::options::TraversalOptions;
 use shellmarch_gpu::traverse::{
-    choose_for, GpuShell, Rays, Traversal, TraversalChoice, TraverseParams, Traverser,
-    SEGMENT_EYE_INSIDE,
+    choose_for, GpuShell, Traversal, TraversalChoice, TraverseParams, Traverser, SEGMENT_EYE_INSIDE,
 };
 use shellmarch_march::{MarchCluster, MarchParams, RayFrame};
 use shellmarch_mesh::GpuFrame;
@@ -118,12 +116,14 @@ fn open_device_uncached(allow_software: bool) -> Result<Context, String> {
 
 impl GpuScene {
     /// Uploads every prepared cluster (shell BVH layout and marching data). `traversal`: the one
-    /// the scene names (`render.traversal`), or `None` for the probe's choice ([`choose_for`]).
+    /// the scene names (`render.traversal`), or `None` for the probe's choice ([`choose_for`],
+    /// with the traversal `opts` names); `opts` also says how it runs.
     pub fn new(
         ctx: Context,
         prepared: &[PreparedCluster],
         quantum_exp: i32,
         traversal: Option<Traversal>,
+        opts: &TraversalOptions,
     ) -> Result<GpuScene, String> {
         let t = Instant::now();
         let (traversal, traverser) = match traversal {
@@ -149,11 +149,11 @@ impl GpuScene {
                         )
                     },
                 },
-                Traverser::with(&ctx, want).map_err(|e| e.to_string())?,
+                Traverser::with_options(&ctx, want, opts).map_err(|e| e.to_string())?,
             ),
             None => {
-                let c = choose_for(&ctx);
-                let tr = Traverser::new(&ctx).map_err(|e| e.to_string())?;
+                let c = choose_for(&ctx, opts);
+                let tr = Traverser::new(&ctx, opts).map_err(|e| e.to_string())?;
                 let c = if tr.traversal() == c.traversal {
                     c
                 } else {
@@ -256,7 +256,6 @@ impl GpuScene {
         let (w, h) = (cam.width, cam.height);
         let gprm = GpuMarchParams::new(prm).map_err(|e| e.to_string())?;
         let t0 = Instant::now();
-        let dirs = |out: &mut [f32]| fill_unit_dirs(out, w, |x, y| gen.dir(x, y));
         let ids: Vec<u32> = prepared.iter().map(|p| p.cluster.id).collect();
         // Rays are traced only where a cluster's box can be seen: 2 pixels of margin cover the
         // f32 rounding of rays and the BVH's padded boxes many times over.
@@ -277,7 +276,7 @@ impl GpuScene {
                     eye: gen.eye,
                     width: w,
                     height: h,
-                    dirs: &dirs,
+                    camera: gen.gpu_rays().camera,
                     march: &gprm,
                     traverse: TraverseParams::default(),
                     pixel_rects: Some(&rects),
@@ -350,13 +349,7 @@ impl GpuScene {
         let (w, h) = (cam.width, cam.height);
         let gprm = GpuMarchParams::new(prm).map_err(|e| e.to_string())?;
         let t0 = Instant::now();
-        let dirs = unit_dirs(w, h, |x, y| gen.dir(x, y));
-        let rays = Rays {
-            eye: gen.eye,
-            width: w,
-            height: h,
-            dirs: dirs.clone(),
-        };
+        let rays = gen.gpu_rays();
         let (mut segs, timings, tstats) = self
             .traverser
             .run_stats(&self.ctx, &self.shells, &rays, &TraverseParams::default())
@@ -411,12 +404,7 @@ impl GpuScene {
             }
         });
         let t1 = Instant::now();
-        let gcam = GpuCamera {
-            eye: gen.eye,
-            width: w,
-            height: h,
-            dirs,
-        };
+        let gcam = rays;
         let mut store = FragmentStore::new(w, h, policy);
         let mut steps = vec![0u32; (w * h) as usize];
         let mut element_steps = 0u64;

@@ -54,6 +54,8 @@ pub enum RenderError {
     Other(String),
 }
 
+pub use shellmarch_gpu::options::TraversalOptions;
+
 /// Where outputs go and how many frames to render.
 #[derive(Clone, Debug, Default)]
 pub struct RenderOptions {
@@ -66,6 +68,9 @@ pub struct RenderOptions {
     pub orbit_deg: f64,
     /// Image size when the scene has no `[camera]` (default 512 × 512).
     pub default_size: Option<(u32, u32)>,
+    /// How the GPU shell traversal is chosen and run (the CLI reads them from the environment,
+    /// `TraversalOptions::from_env`).
+    pub traversal: TraversalOptions,
 }
 
 /// Per-rank facts for the report.
@@ -572,9 +577,10 @@ pub fn render_clusters(
                         wanted.map_or("?", |t| t.name())
                     )));
                 }
-                let g = gpu_frame::GpuScene::new(ctx, &prepared, qe, wanted).map_err(|e| {
-                    RenderError::Other(format!("rank {rank}: GPU setup on {name}: {e}"))
-                })?;
+                let g = gpu_frame::GpuScene::new(ctx, &prepared, qe, wanted, &opts.traversal)
+                    .map_err(|e| {
+                        RenderError::Other(format!("rank {rank}: GPU setup on {name}: {e}"))
+                    })?;
                 info!(
                     "rank {rank}: backend vulkan on {name}: {}; {:.1} MiB on the device",
                     g.traversal.reason,
