@@ -37,8 +37,8 @@ enable wgpu_binding_array;
 // `max_samples`, Newton by 16 iterations, the transfer-function search by its point count.
 
 @group(0) @binding(0) var<storage, read> segments: array<Segment>;
-// One unit direction per pixel, 3 f32 each (the traversal's buffer: both see the same ray).
-@group(0) @binding(1) var<storage, read> dirs: array<f32>;
+// The frame's pixel rule (shared.wgsl's pixel_dir, as in the traversal: both see the same ray).
+@group(0) @binding(1) var<storage, read> camera: RayCamera;
 // Vertex positions relative to the cluster origin, 3 floats per vertex.
 @group(0) @binding(2) var<storage, read> positions: binding_array<F32s, MAX_MARCH_CLUSTERS>;
 // Rank of each vertex's global id among the cluster's vertices (order-preserving).
@@ -1592,11 +1592,6 @@ fn locate_eye(t_start: u32, i_start: u32, f: u32, t_exit: f32) -> u32 {
     return NONE;
 }
 
-// The f32 unit direction of pixel `p` (the traversal's, from the frame's direction buffer).
-fn pixel_dir(p: u32) -> vec3<f32> {
-    return vec3<f32>(dirs[3u * p], dirs[3u * p + 1u], dirs[3u * p + 2u]);
-}
-
 fn finish(idx: u32, sg: Segment, steps: u32, lost: u32, t_out: f32) {
     var rgba: vec4<f32>;
     if prm.mode == MODE_VOLUME || prm.mode == MODE_EXACT {
@@ -1683,7 +1678,7 @@ fn main(
         return;
     }
     let nv = cp.vertex_count;
-    let d = pixel_dir(sg.pixel);
+    let d = pixel_dir(camera, sg.pixel);
     // EYE_INSIDE | face: the eye is inside the cluster; the segment names the shell face through
     // which the ray leaves it (t_exit), and the eye's element is found by walking back from
     // there (`locate_eye`).
