@@ -394,6 +394,31 @@ impl GpuCluster {
     pub fn shell_faces(&self) -> &ShellFaces {
         &self.shell_faces
     }
+
+    /// Replaces the scalar (same length and association as uploaded), relative to the midpoint
+    /// of the new values' range as [`GpuCluster::upload`] makes it.
+    pub fn set_scalar(&mut self, ctx: &Context, scalar: &[f64]) -> Result<(), MarchError> {
+        let want = match self.association {
+            Association::Point => self.vertices,
+            Association::Cell => self.elem_count.iter().map(|&n| n as usize).sum(),
+        };
+        if scalar.len() != want {
+            return Err(MarchError::Size {
+                what: "scalar",
+                got: scalar.len(),
+                want,
+            });
+        }
+        let scalar_ref =
+            shellmarch_mesh::finite_range(scalar).map_or(0.0, |(lo, hi)| 0.5 * (lo + hi));
+        let mut v: Vec<f32> = scalar.iter().map(|&s| (s - scalar_ref) as f32).collect();
+        if v.is_empty() {
+            v.push(0.0);
+        }
+        self.scalar = ctx.upload(&v)?;
+        self.scalar_ref = scalar_ref;
+        Ok(())
+    }
 }
 
 /// Frame parameters for the GPU march, built from the CPU's [`MarchParams`].

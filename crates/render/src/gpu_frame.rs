@@ -471,3 +471,15 @@ impl GpuScene {
         Ok((store.finish(), FrameDiag { steps }, stats, gpu_ms))
     }
 }
+
+impl GpuScene {
+    /// Replaces cluster `i`'s scalar on the device (as many values as uploaded, same
+    /// association); nothing else is uploaded again.
+    pub fn set_scalar(&mut self, i: usize, scalar: &[f64]) -> Result<(), String> {
+        let c = self
+            .clusters
+            .get_mut(i)
+            .ok_or_else(|| format!("no uploaded cluster {i}"))?;
+        c.set_scalar(&self.ctx, scalar).map_err(|e| e.to_string())
+    }
+}

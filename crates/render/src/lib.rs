@@ -5,9 +5,11 @@
 //! EXR / PNG / JSON report`. The same code runs alone ([`shellmarch_composite::LocalComm`]) and
 //! under `mpirun` (`MpiComm`, feature `mpi`); clusters are assigned to ranks round-robin.
 //!
-//! The CPU path (obvhs traversal + the CPU marcher) is what runs today; the Vulkan stages plug in
-//! behind the same [`frame`] interface. `backend = "auto"` logs what it chose and why.
+//! Both backends, the CPU path (obvhs traversal + the CPU marcher) and the Vulkan path, sit
+//! behind one trait ([`backend::Backend`]) driven by [`backend::PreparedScene`], which
+//! `shellmarch render` and embedding solvers share. `backend = "auto"` logs what it chose and why.
 
+pub mod backend;
 pub mod camera;
 pub mod frame;
 pub mod gpu_frame;
@@ -18,40 +20,104 @@ pub mod presets;
 pub mod progress;
 pub mod scene;
 
-use camera::Camera;
-use prepare::PreparedCluster;
-use scene::{
-    BackendKey, ComponentKey, CompositorKey, FragmentsKey, ModeKey, OverflowKey, Scene,
-    TimeStepKey, TraversalKey,
-};
+use scene::{ComponentKey, Scene, TimeStepKey};
 use serde::Serialize;
-use shellmarch_composite::{Comm, FragmentPolicy, Image, Mode as CMode, Overflow};
-use shellmarch_march::{MarchParams, Mode, TransferFunction};
+use shellmarch_composite::{Comm, FragmentPolicy, Image};
+use shellmarch_march::{Mode, TransferFunction};
 use std::path::PathBuf;
 use std::time::Instant;
 use tracing::info;
 
+/// What can go wrong rendering. Variants that wrap another error name only the context in
+/// their message; the source's text comes from [`std::error::Error::source`] (the CLI prints the
+/// chain).
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum RenderError {
     #[error(transparent)]
     Scene(#[from] scene::SceneError),
-    #[error("{0}")]
+    #[error("reading the mesh")]
     Ingest(#[from] shellmarch_ingest::IngestError),
-    #[error("{path}: {source}")]
+    #[error("{path}")]
     Prepare {
         path: PathBuf,
         source: prepare::PrepareError,
     },
     #[error(transparent)]
     Output(#[from] output::OutputError),
-    #[error("{0}")]
-    Composite(String),
+    #[error("rank {rank}: compositing")]
+    Composite {
+        rank: usize,
+        source: shellmarch_composite::CompositeError,
+    },
+    /// A Vulkan call failed (device setup, upload or a frame).
+    #[error("rank {rank}: GPU {stage} on {device}")]
+    Device {
+        rank: usize,
+        device: String,
+        stage: &'static str,
+        source: backend::DeviceError,
+    },
     /// The scene asks for something this build or device cannot do.
     #[error("{0}")]
     Unsupported(String),
-    #[error("{0}")]
-    Other(String),
+    /// `mesh.validation = "strict"` and the mesh has inverted elements.
+    #[error("{path}: {count} inverted elements (e.g. {examples}); set mesh.repair = true to reorient them, or fix the mesh", path = path.display())]
+    Inverted {
+        path: PathBuf,
+        count: usize,
+        examples: String,
+    },
+    /// `mesh.validation = "strict"` and the mesh has mirrored or tangled elements.
+    #[error("{path}: {mirrored} mirrored and {tangled} tangled elements as the marcher sees them (e.g. {examples}); mesh.validation = \"strict\" refuses them (\"render\" reorients mirrored ones and renders tangled ones as they are)", path = path.display())]
+    MirroredOrTangled {
+        path: PathBuf,
+        mirrored: usize,
+        tangled: usize,
+        examples: String,
+    },
+    /// No rank has a volume element.
+    #[error("{path}: the mesh has no volume elements", path = path.display())]
+    NoVolume { path: PathBuf },
+    /// The memory estimate exceeds the memory available.
+    #[error("rank {}: loading {} needs an estimated {} of host memory at its {} peak ({}), {} available; use more ranks, or set mesh.memory_check = false (--no-memory-check) if you know it fits", .0.rank, .0.path.display(), .0.needed, .0.phase, .0.parts, .0.available)]
+    Memory(Box<MemoryRefusal>),
+    /// Another rank failed; its message.
+    #[error("rank {rank} failed: {message}")]
+    OtherRank { rank: usize, message: String },
+    /// A cluster index past this rank's clusters.
+    #[error("cluster index {index}: this rank has {count} clusters")]
+    NoSuchCluster { index: usize, count: usize },
+    /// New positions of a cluster, not as many as it has vertices.
+    #[error("cluster {cluster}: {got} positions, the cluster has {want} vertices")]
+    PositionCount {
+        cluster: u32,
+        got: usize,
+        want: usize,
+    },
+    /// The report could not be written.
+    #[error("{path}: cannot write report", path = path.display())]
+    Report {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    /// A rank's report could not be encoded or decoded.
+    #[error("report of rank {rank}")]
+    ReportJson {
+        rank: usize,
+        source: serde_json::Error,
+    },
+}
+
+/// A refused load: the estimate, its peak phase and parts, and the memory available.
+#[derive(Debug)]
+pub struct MemoryRefusal {
+    pub rank: usize,
+    pub path: PathBuf,
+    pub needed: String,
+    pub phase: String,
+    pub parts: String,
+    pub available: String,
 }
 
 /// Where outputs go and how many frames to render.
@@ -111,68 +177,6 @@ pub struct ValidationSummary {
     pub tangled: u64,
     pub mirrored_examples: Vec<String>,
     pub tangled_examples: Vec<String>,
-}
-
-fn examples(ex: &[(u32, shellmarch_mesh::ElemType, usize)]) -> Vec<String> {
-    ex.iter()
-        .take(4)
-        .map(|(cl, t, i)| format!("cluster {cl} {} {i}", t.name()))
-        .collect()
-}
-
-/// Applies `mesh.repair` and `mesh.validation` to one cluster before it is prepared: the
-/// explicit repair reorients inverted elements; `strict` refuses inverted, mirrored or tangled
-/// elements; `render` reorients elements mirrored as a whole and keeps tangled ones.
-fn check_orientation(
-    c: &mut shellmarch_mesh::Cluster,
-    scene: &Scene,
-    sum: &mut ValidationSummary,
-    repaired: &mut usize,
-) -> Result<(), RenderError> {
-    use crate::scene::Validation;
-    let path = &scene.mesh.path;
-    // Elements whose volume is ≤ 0 only by round-off count as degenerate (not inverted) and are
-    // kept.
-    let mut v = c.validate();
-    if v.inverted_total() > 0 && scene.mesh.repair {
-        *repaired += c.reorient_inverted();
-        v = c.validate();
-    }
-    let strict = scene.mesh.validation == Validation::Strict;
-    if strict && v.inverted_total() > 0 {
-        return Err(RenderError::Other(format!(
-            "{}: {} inverted elements (e.g. {}); set mesh.repair = true to reorient them, or fix the mesh",
-            path.display(),
-            v.inverted_total(),
-            examples(&v.inverted_examples).join(", ")
-        )));
-    }
-    if strict && v.mirrored_total() + v.tangled_total() > 0 {
-        return Err(RenderError::Other(format!(
-            "{}: {} mirrored and {} tangled elements as the marcher sees them (e.g. {}); mesh.validation = \"strict\" refuses them (\"render\" reorients mirrored ones and renders tangled ones as they are)",
-            path.display(),
-            v.mirrored_total(),
-            v.tangled_total(),
-            examples(&[v.mirrored_examples.clone(), v.tangled_examples.clone()].concat())
-                .join(", ")
-        )));
-    }
-    if v.mirrored_total() > 0 {
-        let n = c.reorient_mirrored();
-        sum.mirrored += n as u64;
-        for e in examples(&v.mirrored_examples) {
-            if sum.mirrored_examples.len() < 4 {
-                sum.mirrored_examples.push(e);
-            }
-        }
-    }
-    sum.tangled += v.tangled_total() as u64;
-    for e in examples(&v.tangled_examples) {
-        if sum.tangled_examples.len() < 4 {
-            sum.tangled_examples.push(e);
-        }
-    }
-    Ok(())
 }
 
 /// What this rank's compositing moved (last frame).
@@ -263,7 +267,10 @@ fn check_memory(
         .camera
         .as_ref()
         .map_or(512 * 512, |c| c.width as u64 * c.height as u64);
-    let gpu = !matches!(choose_backend(scene)?, Plan::Cpu);
+    let gpu = !matches!(
+        backend::choose_backend(scene.render.backend, scene.render.traversal)?,
+        backend::Plan::Cpu
+    );
     let est = memory::estimate(&pieces, rayon::current_num_threads(), pixels, gpu);
     let avail = mem_available();
     info!(
@@ -274,14 +281,16 @@ fn check_memory(
         avail.map_or(String::new(), |a| format!("; {} available", memory::gib(a)))
     );
     match avail {
-        Some(a) if est.bytes > a && scene.mesh.memory_check => Err(RenderError::Other(format!(
-            "rank {rank}: loading {} needs an estimated {} of host memory at its {} peak ({}), {} available; use more ranks, or set mesh.memory_check = false (--no-memory-check) if you know it fits",
-            path.display(),
-            memory::gib(est.bytes),
-            est.phase,
-            est.describe(),
-            memory::gib(a)
-        ))),
+        Some(a) if est.bytes > a && scene.mesh.memory_check => {
+            Err(RenderError::Memory(Box::new(MemoryRefusal {
+                rank,
+                path: path.clone(),
+                needed: memory::gib(est.bytes),
+                phase: est.phase.to_string(),
+                parts: est.describe(),
+                available: memory::gib(a),
+            })))
+        }
         _ => Ok(()),
     }
 }
@@ -327,7 +336,7 @@ pub fn render(
     let (rank, size) = (comm.rank(), comm.size());
 
     // Fail before loading if the scene asks for a backend combination that does not exist.
-    choose_backend(scene)?;
+    backend::choose_backend(scene.render.backend, scene.render.traversal)?;
 
     // Load only this rank's clusters and only the rendered field.
     let t_load = Instant::now();
@@ -389,217 +398,17 @@ pub fn render_clusters(
     t_total: Instant,
 ) -> Result<Option<Report>, RenderError> {
     let (rank, size) = (comm.rank(), comm.size());
-    let plan = choose_backend(scene)?;
-    let mut rr = RankReport {
-        rank,
-        ..Default::default()
-    };
-    let path = &scene.mesh.path;
-    if let Some(l) = load_s {
-        rr.stages_s.insert("load".into(), l);
-    }
-    let mut prepared = Vec::with_capacity(clusters.len());
     let reorder = crate::prepare::Reorder::from_env_or(scene.mesh.reorder);
-    let mut repaired = 0usize;
-    let bar = progress::prepare_bar(rank, &clusters);
-    let mut checked = ValidationSummary::default();
-    for mut c in clusters {
-        let n = c.elements.total() as u64;
-        check_orientation(&mut c, scene, &mut checked, &mut repaired)?;
-        prepared.push(
-            PreparedCluster::with_reorder(c, &scene.mesh.field, reorder).map_err(|source| {
-                RenderError::Prepare {
-                    path: path.clone(),
-                    source,
-                }
-            })?,
-        );
-        if let Some(b) = &bar {
-            b.inc(n);
-        }
+    let mut ps = backend::PreparedScene::new(
+        clusters,
+        backend::PrepareSpec::from_scene(scene, reorder),
+        comm,
+    )?;
+    if let Some(l) = load_s {
+        ps.report.stages_s.insert("load".into(), l);
     }
-    if let Some(b) = bar {
-        b.finish_and_clear();
-    }
-    if repaired > 0 {
-        info!("rank {rank}: mesh.repair: reoriented {repaired} inverted elements");
-    }
-    if checked.mirrored > 0 {
-        info!(
-            "rank {rank}: mesh.validation = \"render\": reoriented {} elements mirrored as a whole (e.g. {})",
-            checked.mirrored,
-            checked.mirrored_examples.join(", ")
-        );
-    }
-    if checked.tangled > 0 {
-        info!(
-            "rank {rank}: mesh.validation = \"render\": {} tangled elements rendered as they are (e.g. {})",
-            checked.tangled,
-            checked.tangled_examples.join(", ")
-        );
-    }
-    rr.repaired_elements = repaired as u64;
-    rr.validation = checked;
-    let (mut topo_s, mut bvh_s) = (0.0, 0.0);
-    for p in &prepared {
-        topo_s += p.topology_s;
-        bvh_s += p.bvh_s;
-        rr.clusters.push(p.cluster.id);
-        rr.elements += p.elements() as u64;
-        rr.points += p.cluster.positions.len() as u64;
-        rr.shell_triangles += p.topo.shell.tris.len() as u64;
-        // Positions, global ids and fields left in the cluster (element arrays are dropped).
-        *rr.bytes.entry("mesh".into()).or_default() += p.cluster.bytes().total() as u64;
-        *rr.bytes.entry("elements_compacted".into()).or_default() += p.compact.bytes() as u64;
-        *rr.bytes.entry("connectivity".into()).or_default() +=
-            p.topo.conn.neighbors.len() as u64 * 4;
-        *rr.bytes.entry("shell".into()).or_default() += p.topo.shell.tris.len() as u64 * 17;
-        *rr.bytes.entry("shell_bvh".into()).or_default() += p.bvh.bytes() as u64;
-        *rr.bytes.entry("scalar".into()).or_default() += p.scalar.len() as u64 * 8;
-    }
-    rr.stages_s.insert("topology".into(), topo_s);
-    rr.stages_s.insert("bvh_build".into(), bvh_s);
-
-    // Agree on bounds, field range and the default step with every rank.
-    let mut mins = [f64::INFINITY; 6];
-    let mut maxs = [f64::NEG_INFINITY; 6];
-    for p in &prepared {
-        // The largest cluster's element count (for the default step limit).
-        maxs[5] = maxs[5].max(p.elements() as f64);
-        for k in 0..3 {
-            mins[k] = mins[k].min(p.bounds[k]);
-            maxs[k] = maxs[k].max(p.bounds[k + 3]);
-        }
-        if let Some((lo, hi)) = p.scalar_range {
-            mins[3] = mins[3].min(lo);
-            maxs[3] = maxs[3].max(hi);
-        }
-        if let Some(m) = p.median_edge() {
-            // Smallest per-cluster median edge (as −max of −x).
-            maxs[4] = maxs[4].max(-m);
-        }
-    }
-    all_reduce_minmax(comm, &mut mins, &mut maxs);
-    if !(mins[0] <= maxs[0]) {
-        return Err(RenderError::Other(format!(
-            "{}: the mesh has no volume elements",
-            path.display()
-        )));
-    }
-    let bounds = [mins[0], mins[1], mins[2], maxs[0], maxs[1], maxs[2]];
-    let field_range = if mins[3] <= maxs[3] {
-        (mins[3], maxs[3])
-    } else {
-        (0.0, 1.0)
-    };
-    let median_edge = -maxs[4];
-    let tf = transfer_function(scene, field_range);
-    let mode = match scene.render.mode {
-        ModeKey::Volume => {
-            let dt = scene.render.step.unwrap_or(0.5 * median_edge);
-            Mode::Volume { dt }
-        }
-        ModeKey::Exact => Mode::Exact,
-        ModeKey::PathLength => Mode::PathLength,
-        ModeKey::ElementCount => Mode::ElementCount,
-    };
-    // Model only what the scene needs: clusters the transfer function makes fully transparent.
-    if matches!(mode, Mode::Volume { .. } | Mode::Exact) {
-        let (keep, skip): (Vec<_>, Vec<_>) = prepared.into_iter().partition(|p| !p.invisible(&tf));
-        rr.clusters_skipped_empty = skip.iter().map(|p| p.cluster.id).collect();
-        prepared = keep;
-    }
-    let camera = match &scene.camera {
-        Some(c) => Camera::from_section(c),
-        None => {
-            let (w, h) = opts.default_size.unwrap_or((512, 512));
-            Camera::framing(&bounds, w, h)
-        }
-    };
-    let prm = MarchParams {
-        mode,
-        tf,
-        early_termination: scene.render.early_termination,
-        max_steps: scene
-            .render
-            .max_steps
-            .unwrap_or_else(|| default_step_limit(maxs[5].max(0.0) as usize)),
-    };
-    let policy = match &scene.render.fragments {
-        FragmentsKey::All(_) => FragmentPolicy::All,
-        FragmentsKey::Fixed { max, overflow } => FragmentPolicy::Fixed {
-            max: *max,
-            overflow: match overflow {
-                OverflowKey::Merge => Overflow::Merge,
-                OverflowKey::Drop => Overflow::Drop,
-            },
-        },
-    };
-    let cmode = match scene.render.compositor {
-        CompositorKey::Deep => CMode::Deep,
-        CompositorKey::Icet => CMode::Icet,
-    };
-    // The device: opened after loading, so a rank that has no GPU still knows its clusters.
-    let cpu_name = format!("CPU ({} threads)", rayon::current_num_threads());
-    let gpu = match plan {
-        Plan::Cpu => {
-            if rank == 0 {
-                info!("backend cpu: obvhs shell traversal and the CPU marcher on {cpu_name}");
-            }
-            None
-        }
-        Plan::Gpu {
-            required,
-            allow_software,
-        } => match gpu_frame::open_device(allow_software) {
-            Ok(ctx) => {
-                let name = format!(
-                    "{} ({})",
-                    ctx.features().device_name,
-                    ctx.features().driver_name
-                );
-                let qe = shellmarch_mesh::GpuFrame::quantum_exp_for_extent(
-                    (bounds[3] - bounds[0])
-                        .max(bounds[4] - bounds[1])
-                        .max(bounds[5] - bounds[2]),
-                );
-                let wanted = gpu_traversal(scene.render.traversal);
-                if let Some(why) =
-                    wanted.and_then(|t| shellmarch_gpu::traverse::Traverser::unavailable(&ctx, t))
-                {
-                    return Err(RenderError::Unsupported(format!(
-                        "rank {rank}: render.traversal = {:?}: {why}",
-                        wanted.map_or("?", |t| t.name())
-                    )));
-                }
-                let g = gpu_frame::GpuScene::new(ctx, &prepared, qe, wanted).map_err(|e| {
-                    RenderError::Other(format!("rank {rank}: GPU setup on {name}: {e}"))
-                })?;
-                info!(
-                    "rank {rank}: backend vulkan on {name}: {}; {:.1} MiB on the device",
-                    g.traversal.reason,
-                    g.device_bytes as f64 / 1048576.0
-                );
-                rr.stages_s.insert("gpu_upload".into(), g.upload_s);
-                rr.bytes.insert("device".into(), g.device_bytes);
-                Some((g, name))
-            }
-            Err(e) if required => {
-                return Err(RenderError::Unsupported(format!(
-                    "rank {rank}: render.backend = \"vulkan\": no usable Vulkan device: {e}"
-                )))
-            }
-            Err(e) => {
-                info!("rank {rank}: backend auto: no hardware GPU ({e}); using obvhs traversal and the CPU marcher on {cpu_name}");
-                None
-            }
-        },
-    };
-    let (backend, traversal, device) = match &gpu {
-        Some((g, name)) => ("vulkan", g.traversal.traversal.name(), name.clone()),
-        None => ("cpu", "cpu", cpu_name),
-    };
-    rr.device = device.clone();
+    let spec = ps.frame_spec(scene, opts.default_size.unwrap_or((512, 512)), comm)?;
+    let (camera, prm, policy, cmode) = (spec.camera, &spec.params, spec.policy, spec.compositor);
     if rank == 0 {
         info!(
             "rendering {}x{} on {size} rank(s), mode {:?}, {} fragments, compositor {:?}",
@@ -620,127 +429,27 @@ pub fn render_clusters(
     let mut composite_s = 0.0;
     let mut last_counts: Vec<u32> = Vec::new();
     let n_frames = 1 + opts.frames;
+    let mut fs = spec.clone();
     for f in 0..n_frames {
-        let cam = if f == 0 || opts.frames == 0 {
+        fs.camera = if f == 0 || opts.frames == 0 {
             camera
         } else {
             camera.orbit(opts.orbit_deg * f as f64 / opts.frames as f64)
         };
         let tf0 = Instant::now();
-        // One rank, every fragment, deep compositing: the whole frame on the device.
-        if let Some((g, _)) = &gpu {
-            let blocker = if size > 1 {
-                Some(format!(
-                    "{size} ranks: fragments go through the MPI compositor"
-                ))
-            } else if policy != FragmentPolicy::All {
-                Some("fragments with a maximum per pixel: the host's fragment store".into())
-            } else if cmode != CMode::Deep {
-                Some("compositor icet: the host's compositor".into())
-            } else {
-                g.device_frame_blocker(&prepared, &cam)
-            };
-            if let Some(why) = &blocker {
-                if f == 0 {
-                    info!("rank {rank}: frame in stages (GPU traversal and march, host compositing): {why}");
-                }
-                rr.device_frame = format!("no: {why}");
-            } else {
-                let (img, diag, stats, stages, dr) = g
-                    .render_image(&prepared, &cam, &prm)
-                    .map_err(|e| RenderError::Other(format!("rank {rank}: {e}")))?;
-                for (k, v) in stages {
-                    rr.stages_s.insert(format!("gpu.{k}"), v / 1000.0);
-                }
-                if f == 0 {
-                    info!(
-                        "rank {rank}: frame on the device: {} submission(s), {:.1} MiB of frame buffers",
-                        dr.submissions,
-                        dr.frame_buffer_bytes as f64 / 1048576.0
-                    );
-                }
-                rr.stages_s.insert("frame_submit_s".into(), dr.submit_s);
-                rr.stages_s.insert("frame_record_s".into(), dr.record_s);
-                rr.stages_s.insert("frame_readback_s".into(), dr.readback_s);
-                rr.stages_s
-                    .insert("frame_host_image_s".into(), dr.host_image_s);
-                rr.stages_s.insert("frame_wall_s".into(), dr.frame_wall_s);
-                rr.stages_s
-                    .insert("frame_kernels_s".into(), dr.frame_kernels_s);
-                rr.stages_s.insert("traversal".into(), stats.traversal_s);
-                rr.stages_s.insert("marching".into(), stats.marching_s);
-                rr.bytes
-                    .insert("device_frame_buffers".into(), dr.frame_buffer_bytes);
-                rr.submissions = dr.submissions;
-                rr.device_frame = "yes".into();
-                last_counts = img.fragments.clone();
-                rr.fragments_max_per_pixel = img.fragments.iter().copied().max().unwrap_or(0);
-                rr.fragments_mean_per_pixel = img.fragments.iter().map(|&x| x as f64).sum::<f64>()
-                    / img.fragments.len().max(1) as f64;
-                rr.fragments_overflowed = 0;
-                rr.frame = stats;
-                composite_s = 0.0;
-                rr.composite = CompositeReport::default();
-                rr.stages_s.insert("compositing".into(), 0.0);
-                frame_times.push(tf0.elapsed().as_secs_f64());
-                result = Some((img, diag));
-                continue;
-            }
-        }
-        let s0 = gpu.as_ref().map_or(0, |(g, _)| g.ctx.submissions());
-        let (lists, diag, stats) = match &gpu {
-            None => frame::render_fragments(&prepared, &cam, &prm, policy),
-            Some((g, _)) => {
-                let (l, d, st, gpu_ms) = g
-                    .render_fragments(&prepared, &cam, &prm, policy)
-                    .map_err(|e| RenderError::Other(format!("rank {rank}: {e}")))?;
-                for (k, v) in gpu_ms {
-                    rr.stages_s.insert(format!("gpu.{k}"), v / 1000.0);
-                }
-                (l, d, st)
-            }
-        };
-        last_counts = lists.offsets.windows(2).map(|w| w[1] - w[0]).collect();
-        rr.fragments_max_per_pixel = lists.max_list();
-        rr.fragments_mean_per_pixel =
-            lists.frags.len() as f64 / (lists.offsets.len().max(2) - 1) as f64;
-        rr.fragments_overflowed = lists.overflowed;
-        if gpu.is_some() {
-            rr.stages_s.insert("traversal".into(), stats.traversal_s);
-            rr.stages_s.insert("marching".into(), stats.marching_s);
-        } else {
-            // Interleaved per ray on the CPU path.
-            rr.stages_s
-                .insert("traversal_and_marching".into(), stats.traversal_s);
-        }
-        rr.frame = stats;
-        rr.submissions = gpu.as_ref().map_or(0, |(g, _)| g.ctx.submissions() - s0);
-        // icet ordering key: this rank's clusters' nearest bounding-box distance to the eye.
-        let key = prepared
-            .iter()
-            .map(|p| box_distance(&p.bounds, cam.eye))
-            .fold(f64::INFINITY, f64::min);
-        let tc = Instant::now();
-        let (img, cstats) = shellmarch_composite::composite(comm, &lists, cmode, key)
-            .map_err(|e| RenderError::Composite(e.to_string()))?;
-        composite_s = tc.elapsed().as_secs_f64();
-        rr.composite = CompositeReport {
-            bytes_sent: cstats.bytes_sent,
-            bytes_received: cstats.bytes_received,
-            host_copies: cstats.host_copies,
-            host_copy_bytes: cstats.host_copy_bytes,
-            counter_bits: cstats.counter_bits,
-            fragments_sent: cstats.fragments_sent,
-            fragments_received: cstats.fragments_received,
-            exchange_s: cstats.seconds_exchange,
-            merge_s: cstats.seconds_merge,
-        };
-        rr.stages_s.insert("compositing".into(), composite_s);
+        let out = ps.render(&fs, comm)?;
+        composite_s = out.composite_s;
+        last_counts = out.counts;
         frame_times.push(tf0.elapsed().as_secs_f64());
-        if let Some(img) = img {
-            result = Some((img, diag));
+        if let Some(r) = out.image {
+            result = Some(r);
         }
     }
+    let rr = ps.report.clone();
+    let (backend, traversal, device) = {
+        let b = ps.backend();
+        (b.name(), b.traversal(), b.device().to_string())
+    };
 
     // Per-rank fragment heat maps (paper Fig. 15): every rank's counts gathered on rank 0.
     let rank_counts = if opts.heatmap.is_some() {
@@ -749,7 +458,8 @@ pub fn render_clusters(
         None
     };
     // Gather every rank's report on rank 0.
-    let mine_json = serde_json::to_vec(&rr).map_err(|e| RenderError::Other(e.to_string()))?;
+    let mine_json =
+        serde_json::to_vec(&rr).map_err(|source| RenderError::ReportJson { rank, source })?;
     let per_rank = gather_reports(comm, &mine_json)?;
     let Some((mut img, diag)) = result else {
         return Ok(None);
@@ -816,66 +526,17 @@ pub fn render_clusters(
         total_s: t_total.elapsed().as_secs_f64(),
     };
     if let Some(p) = &opts.report {
-        let text =
-            serde_json::to_string_pretty(&report).map_err(|e| RenderError::Other(e.to_string()))?;
+        let text = serde_json::to_string_pretty(&report)
+            .map_err(|source| RenderError::ReportJson { rank, source })?;
         let tmp = p.with_extension("json.tmp");
         std::fs::write(&tmp, text)
             .and_then(|_| std::fs::rename(&tmp, p))
-            .map_err(|e| {
-                RenderError::Other(format!("{}: cannot write report: {e}", p.display()))
+            .map_err(|source| RenderError::Report {
+                path: p.clone(),
+                source,
             })?;
     }
     Ok(Some(report))
-}
-
-/// What the scene asks of the backend, checked before loading.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Plan {
-    Cpu,
-    /// Vulkan: `required` when the scene says `backend = "vulkan"` (then a software device is
-    /// acceptable too, since it was asked for); otherwise (`auto`) a hardware GPU or the CPU.
-    Gpu {
-        required: bool,
-        allow_software: bool,
-    },
-}
-
-/// Backend choice: validated here, logged when made, never silent.
-fn choose_backend(scene: &Scene) -> Result<Plan, RenderError> {
-    let unsupported = |m: String| Err(RenderError::Unsupported(m));
-    match (scene.render.backend, scene.render.traversal) {
-        (BackendKey::Cpu, t @ (TraversalKey::ComputeBvh | TraversalKey::RtPipeline | TraversalKey::RayQuery)) => {
-            unsupported(format!("render.traversal = \"{}\" runs on the GPU: it needs render.backend = \"vulkan\" or \"auto\"", gpu_traversal(t).map_or("?", |t| t.name())))
-        }
-        (BackendKey::Vulkan, TraversalKey::Cpu) => unsupported(
-            "render.traversal = \"cpu\" with render.backend = \"vulkan\": CPU traversal feeding GPU marching is not built; use backend = \"cpu\" or traversal = \"auto\"".into(),
-        ),
-        (BackendKey::Cpu, _) | (BackendKey::Auto, TraversalKey::Cpu) => Ok(Plan::Cpu),
-        (BackendKey::Vulkan, _) => Ok(Plan::Gpu { required: true, allow_software: true }),
-        (BackendKey::Auto, TraversalKey::Auto) => Ok(Plan::Gpu { required: false, allow_software: false }),
-        // A GPU traversal named explicitly asks for a GPU: no silent fall-back to the CPU.
-        (BackendKey::Auto, _) => Ok(Plan::Gpu { required: true, allow_software: true }),
-    }
-}
-
-/// The GPU traversal a scene's `render.traversal` names, if it names one.
-fn gpu_traversal(t: TraversalKey) -> Option<shellmarch_gpu::traverse::Traversal> {
-    use shellmarch_gpu::traverse::Traversal;
-    match t {
-        TraversalKey::RayQuery => Some(Traversal::RayQuery),
-        TraversalKey::RtPipeline => Some(Traversal::RtPipeline),
-        TraversalKey::ComputeBvh => Some(Traversal::ComputeBvh),
-        TraversalKey::Auto | TraversalKey::Cpu => None,
-    }
-}
-
-fn box_distance(b: &[f64; 6], p: [f64; 3]) -> f64 {
-    let mut d2 = 0.0;
-    for k in 0..3 {
-        let e = (b[k] - p[k]).max(0.0).max(p[k] - b[k + 3]);
-        d2 += e * e;
-    }
-    d2.sqrt()
 }
 
 /// Every rank's per-pixel counts on rank 0 (empty on the others).
@@ -918,8 +579,12 @@ fn gather_reports(comm: &dyn Comm, mine: &[u8]) -> Result<Vec<RankReport>, Rende
         let mut off = 0;
         for s in sizes {
             out.push(
-                serde_json::from_slice(&buf[off..off + s])
-                    .map_err(|e| RenderError::Other(e.to_string()))?,
+                serde_json::from_slice(&buf[off..off + s]).map_err(|source| {
+                    RenderError::ReportJson {
+                        rank: out.len(),
+                        source,
+                    }
+                })?,
             );
             off += s;
         }

@@ -194,6 +194,11 @@ impl PreparedCluster {
         self.median_edge
     }
 
+    /// Replaces the median edge (after the positions moved).
+    pub fn set_median_edge(&mut self, m: Option<f64>) {
+        self.median_edge = m;
+    }
+
     /// The CPU marcher's view of this cluster: compacted records, connectivity, shell,
     /// positions, global ids and the scalar (not the element arrays).
     pub fn marcher(&self) -> MarchCluster<'_> {

@@ -1,0 +1,683 @@
+//! [`PreparedScene`]: a rank's clusters prepared once, rendered by a [`Backend`] any number of
+//! times; scalars and positions replaced in place.
+
+use super::{
+    agree, choose_backend, Backend, Counters, CpuBackend, FrameImage, FrameSpec, Globals, Plan,
+    VulkanBackend,
+};
+use crate::camera::Camera;
+use crate::gpu_frame;
+use crate::prepare::{PreparedCluster, Reorder};
+use crate::scene::{
+    BackendKey, CompositorKey, FragmentsKey, ModeKey, OverflowKey, Scene, TraversalKey, Validation,
+};
+use crate::{CompositeReport, RankReport, RenderError, ValidationSummary};
+use shellmarch_composite::{Comm, FragmentPolicy, Mode as CMode, Overflow};
+use shellmarch_march::{MarchParams, Mode};
+use shellmarch_mesh::{Association, Cluster, ElemType};
+use shellmarch_shell_bvh::ShellBvh;
+use std::path::PathBuf;
+use std::time::Instant;
+use tracing::info;
+/// What preparation takes from a scene: the mesh section's policies and the backend choice.
+#[derive(Clone, Debug)]
+pub struct PrepareSpec {
+    /// The mesh (used in messages only).
+    pub path: PathBuf,
+    /// The field to render (moved out of each cluster).
+    pub field: String,
+    pub reorder: Reorder,
+    pub repair: bool,
+    pub validation: Validation,
+    pub backend: BackendKey,
+    pub traversal: TraversalKey,
+}
+
+impl PrepareSpec {
+    /// The scene's mesh section and backend, with `reorder` (the scene's or an override).
+    pub fn from_scene(scene: &Scene, reorder: Reorder) -> PrepareSpec {
+        PrepareSpec {
+            path: scene.mesh.path.clone(),
+            field: scene.mesh.field.clone(),
+            reorder,
+            repair: scene.mesh.repair,
+            validation: scene.mesh.validation,
+            backend: scene.render.backend,
+            traversal: scene.render.traversal,
+        }
+    }
+}
+
+/// A rank's clusters ready to render any number of frames.
+pub struct PreparedScene {
+    /// This rank's clusters: those the current transfer function can show first (the backend's
+    /// uploaded set is `clusters[..shown]`), each group in the order given.
+    clusters: Vec<PreparedCluster>,
+    /// `order[k]`: the position cluster `k` had in the list given to [`PreparedScene::new`].
+    order: Vec<usize>,
+    shown: usize,
+    uploaded: bool,
+    backend: Box<dyn Backend>,
+    /// Facts of preparation and of the last frame, for the report.
+    pub report: RankReport,
+    pub counters: Counters,
+    globals: Option<Globals>,
+    spec: PrepareSpec,
+    /// Per cluster (given order), the vertex pairs whose lengths give the median edge.
+    edge_samples: Vec<Vec<[u32; 2]>>,
+    /// Seconds of the last [`PreparedScene::set_positions`], by stage.
+    pub positions_s: std::collections::BTreeMap<String, f64>,
+}
+
+/// The vertex pairs [`crate::prepare::median_edge`] measures: the first face's edges of every
+/// `⌈n/4096⌉`-th element.
+fn edge_sample(c: &Cluster) -> Vec<[u32; 2]> {
+    let n = c.elements.total();
+    let stride = n.div_ceil(4096).max(1);
+    let mut out = Vec::new();
+    let mut k = 0;
+    for t in ElemType::ALL {
+        for i in 0..c.elements.count(t) {
+            if k % stride == 0 {
+                let v = c.elements.vertices(t, i);
+                let f = t.faces()[0];
+                for e in 0..f.len() {
+                    out.push([v[f[e] as usize], v[f[(e + 1) % f.len()] as usize]]);
+                }
+            }
+            k += 1;
+        }
+    }
+    out
+}
+
+fn median_of_pairs(p: &[[f64; 3]], pairs: &[[u32; 2]]) -> Option<f64> {
+    let mut lens: Vec<f64> = pairs
+        .iter()
+        .map(|&[a, b]| {
+            let (a, b) = (p[a as usize], p[b as usize]);
+            ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+        })
+        .filter(|x| x.is_finite() && *x > 0.0)
+        .collect();
+    if lens.is_empty() {
+        return None;
+    }
+    lens.sort_by(|a, b| a.total_cmp(b));
+    Some(lens[lens.len() / 2])
+}
+
+fn examples(ex: &[(u32, ElemType, usize)]) -> Vec<String> {
+    ex.iter()
+        .take(4)
+        .map(|(cl, t, i)| format!("cluster {cl} {} {i}", t.name()))
+        .collect()
+}
+
+/// Applies `mesh.repair` and `mesh.validation` to one cluster before it is prepared: the
+/// explicit repair reorients inverted elements; `strict` refuses inverted, mirrored or tangled
+/// elements; `render` reorients elements mirrored as a whole and keeps tangled ones.
+fn check_orientation(
+    c: &mut Cluster,
+    spec: &PrepareSpec,
+    sum: &mut ValidationSummary,
+    repaired: &mut usize,
+) -> Result<(), RenderError> {
+    // Elements whose volume is ≤ 0 only by round-off count as degenerate (not inverted) and are
+    // kept.
+    let mut v = c.validate();
+    if v.inverted_total() > 0 && spec.repair {
+        *repaired += c.reorient_inverted();
+        v = c.validate();
+    }
+    let strict = spec.validation == Validation::Strict;
+    if strict && v.inverted_total() > 0 {
+        return Err(RenderError::Inverted {
+            path: spec.path.clone(),
+            count: v.inverted_total(),
+            examples: examples(&v.inverted_examples).join(", "),
+        });
+    }
+    if strict && v.mirrored_total() + v.tangled_total() > 0 {
+        return Err(RenderError::MirroredOrTangled {
+            path: spec.path.clone(),
+            mirrored: v.mirrored_total(),
+            tangled: v.tangled_total(),
+            examples: examples(&[v.mirrored_examples.clone(), v.tangled_examples.clone()].concat())
+                .join(", "),
+        });
+    }
+    if v.mirrored_total() > 0 {
+        let n = c.reorient_mirrored();
+        sum.mirrored += n as u64;
+        for e in examples(&v.mirrored_examples) {
+            if sum.mirrored_examples.len() < 4 {
+                sum.mirrored_examples.push(e);
+            }
+        }
+    }
+    sum.tangled += v.tangled_total() as u64;
+    for e in examples(&v.tangled_examples) {
+        if sum.tangled_examples.len() < 4 {
+            sum.tangled_examples.push(e);
+        }
+    }
+    Ok(())
+}
+
+impl PreparedScene {
+    /// Validates and prepares this rank's clusters (topology, compaction, shell BVH, the
+    /// scalar `spec.field`) and opens the backend; collective (every rank calls it, and an
+    /// error on one rank is returned on all). The device upload happens with the first frame.
+    pub fn new(
+        clusters: Vec<Cluster>,
+        spec: PrepareSpec,
+        comm: &dyn Comm,
+    ) -> Result<PreparedScene, RenderError> {
+        let rank = comm.rank();
+        let plan = agree(comm, choose_backend(spec.backend, spec.traversal))?;
+        let local = Self::prepare_local(clusters, &spec, rank);
+        let (prepared, report, edge_samples) = agree(comm, local)?;
+        let n = prepared.len() as u64;
+        // The device: opened after preparation, so a rank that has no GPU still knows its
+        // clusters.
+        let backend: Result<Box<dyn Backend>, RenderError> = match plan {
+            Plan::Cpu => {
+                let b = CpuBackend::new();
+                if rank == 0 {
+                    info!(
+                        "backend cpu: obvhs shell traversal and the CPU marcher on {}",
+                        b.device()
+                    );
+                }
+                Ok(Box::new(b))
+            }
+            Plan::Gpu {
+                required,
+                allow_software,
+            } => match gpu_frame::open_device(allow_software) {
+                Ok(ctx) => VulkanBackend::with_context(ctx, spec.traversal, rank)
+                    .map(|b| Box::new(b) as Box<dyn Backend>),
+                Err(e) if required => Err(RenderError::Unsupported(format!(
+                    "rank {rank}: render.backend = \"vulkan\": no usable Vulkan device: {e}"
+                ))),
+                Err(e) => {
+                    let b = CpuBackend::new();
+                    info!("rank {rank}: backend auto: no hardware GPU ({e}); using obvhs traversal and the CPU marcher on {}", b.device());
+                    Ok(Box::new(b))
+                }
+            },
+        };
+        let backend = agree(comm, backend)?;
+        let mut report = report;
+        report.device = backend.device().to_string();
+        let mut ps = PreparedScene {
+            order: (0..prepared.len()).collect(),
+            shown: prepared.len(),
+            clusters: prepared,
+            uploaded: false,
+            backend,
+            report,
+            counters: Counters {
+                topology_builds: n,
+                bvh_builds: n,
+                ..Default::default()
+            },
+            globals: None,
+            spec,
+            edge_samples,
+            positions_s: Default::default(),
+        };
+        ps.globals = Some(ps.agree_globals(comm)?);
+        Ok(ps)
+    }
+
+    #[allow(clippy::type_complexity)]
+    fn prepare_local(
+        clusters: Vec<Cluster>,
+        spec: &PrepareSpec,
+        rank: usize,
+    ) -> Result<(Vec<PreparedCluster>, RankReport, Vec<Vec<[u32; 2]>>), RenderError> {
+        let mut rr = RankReport {
+            rank,
+            ..Default::default()
+        };
+        let mut prepared = Vec::with_capacity(clusters.len());
+        let mut samples = Vec::with_capacity(clusters.len());
+        let mut repaired = 0usize;
+        let bar = crate::progress::prepare_bar(rank, &clusters);
+        let mut checked = ValidationSummary::default();
+        for mut c in clusters {
+            let n = c.elements.total() as u64;
+            check_orientation(&mut c, spec, &mut checked, &mut repaired)?;
+            let sample = edge_sample(&c);
+            let p =
+                PreparedCluster::with_reorder(c, &spec.field, spec.reorder).map_err(|source| {
+                    RenderError::Prepare {
+                        path: spec.path.clone(),
+                        source,
+                    }
+                })?;
+            // In the renumbered cluster's vertex numbering.
+            let sample = match &p.reordering {
+                Some(r) => {
+                    let mut inv = vec![0u32; r.vertices.len()];
+                    for (new, &old) in r.vertices.iter().enumerate() {
+                        inv[old as usize] = new as u32;
+                    }
+                    sample
+                        .iter()
+                        .map(|&[a, b]| [inv[a as usize], inv[b as usize]])
+                        .collect()
+                }
+                None => sample,
+            };
+            samples.push(sample);
+            prepared.push(p);
+            if let Some(b) = &bar {
+                b.inc(n);
+            }
+        }
+        if let Some(b) = bar {
+            b.finish_and_clear();
+        }
+        if repaired > 0 {
+            info!("rank {rank}: mesh.repair: reoriented {repaired} inverted elements");
+        }
+        if checked.mirrored > 0 {
+            info!(
+                "rank {rank}: mesh.validation = \"render\": reoriented {} elements mirrored as a whole (e.g. {})",
+                checked.mirrored,
+                checked.mirrored_examples.join(", ")
+            );
+        }
+        if checked.tangled > 0 {
+            info!(
+                "rank {rank}: mesh.validation = \"render\": {} tangled elements rendered as they are (e.g. {})",
+                checked.tangled,
+                checked.tangled_examples.join(", ")
+            );
+        }
+        rr.repaired_elements = repaired as u64;
+        rr.validation = checked;
+        let (mut topo_s, mut bvh_s) = (0.0, 0.0);
+        for p in &prepared {
+            topo_s += p.topology_s;
+            bvh_s += p.bvh_s;
+            rr.clusters.push(p.cluster.id);
+            rr.elements += p.elements() as u64;
+            rr.points += p.cluster.positions.len() as u64;
+            rr.shell_triangles += p.topo.shell.tris.len() as u64;
+        }
+        rr.bytes = bytes_of(&prepared);
+        rr.stages_s.insert("topology".into(), topo_s);
+        rr.stages_s.insert("bvh_build".into(), bvh_s);
+        Ok((prepared, rr, samples))
+    }
+
+    /// Bounds, field range, median edge and largest cluster over all ranks (collective).
+    fn agree_globals(&self, comm: &dyn Comm) -> Result<Globals, RenderError> {
+        let mut mins = [f64::INFINITY; 6];
+        let mut maxs = [f64::NEG_INFINITY; 6];
+        for p in &self.clusters {
+            // The largest cluster's element count (for the default step limit).
+            maxs[5] = maxs[5].max(p.elements() as f64);
+            for k in 0..3 {
+                mins[k] = mins[k].min(p.bounds[k]);
+                maxs[k] = maxs[k].max(p.bounds[k + 3]);
+            }
+            if let Some((lo, hi)) = p.scalar_range {
+                mins[3] = mins[3].min(lo);
+                maxs[3] = maxs[3].max(hi);
+            }
+            if let Some(m) = p.median_edge() {
+                // Smallest per-cluster median edge (as −max of −x).
+                maxs[4] = maxs[4].max(-m);
+            }
+        }
+        crate::all_reduce_minmax(comm, &mut mins, &mut maxs);
+        if mins[0].partial_cmp(&maxs[0]).is_none_or(|o| o.is_gt()) {
+            return Err(RenderError::NoVolume {
+                path: self.spec.path.clone(),
+            });
+        }
+        Ok(Globals {
+            bounds: [mins[0], mins[1], mins[2], maxs[0], maxs[1], maxs[2]],
+            field_range: if mins[3] <= maxs[3] {
+                (mins[3], maxs[3])
+            } else {
+                (0.0, 1.0)
+            },
+            median_edge: -maxs[4],
+            max_cluster_elements: maxs[5].max(0.0) as usize,
+        })
+    }
+
+    /// What every rank agreed on (recomputed, collectively, after a scalar or position change).
+    pub fn globals(&mut self, comm: &dyn Comm) -> Result<Globals, RenderError> {
+        if let Some(g) = self.globals {
+            return Ok(g);
+        }
+        let g = self.agree_globals(comm)?;
+        self.globals = Some(g);
+        Ok(g)
+    }
+
+    /// The backend that renders.
+    pub fn backend(&self) -> &dyn Backend {
+        self.backend.as_ref()
+    }
+
+    /// This rank's prepared clusters, in the order given to [`PreparedScene::new`].
+    pub fn clusters(&self) -> Vec<&PreparedCluster> {
+        let mut v: Vec<(usize, &PreparedCluster)> =
+            self.order.iter().copied().zip(&self.clusters).collect();
+        v.sort_by_key(|&(k, _)| k);
+        v.into_iter().map(|(_, p)| p).collect()
+    }
+
+    fn position_of(&self, k: usize) -> Option<usize> {
+        self.order.iter().position(|&o| o == k)
+    }
+
+    /// Replaces the scalar of cluster `k` (its position in the list given to
+    /// [`PreparedScene::new`]): `values` per vertex or per element (in the numbering the
+    /// cluster was given in), with `association`. Recomputes the cluster's scalar range; uploads
+    /// only the scalar to the device. Local (no collective).
+    pub fn set_scalar(
+        &mut self,
+        k: usize,
+        association: Association,
+        values: &[f64],
+    ) -> Result<(), RenderError> {
+        let i = self.position_of(k).ok_or(RenderError::NoSuchCluster {
+            index: k,
+            count: self.clusters.len(),
+        })?;
+        let p = &mut self.clusters[i];
+        let want = match association {
+            Association::Point => p.cluster.positions.len(),
+            Association::Cell => p.elements(),
+        };
+        if values.len() != want {
+            return Err(RenderError::Prepare {
+                path: self.spec.path.clone(),
+                source: crate::prepare::PrepareError::FieldSize {
+                    cluster: p.cluster.id,
+                    field: self.spec.field.clone(),
+                    got: values.len(),
+                    want,
+                },
+            });
+        }
+        p.scalar.clear();
+        match (&p.reordering, association) {
+            (None, _) => p.scalar.extend_from_slice(values),
+            (Some(r), Association::Point) => p
+                .scalar
+                .extend(r.vertices.iter().map(|&old| values[old as usize])),
+            (Some(r), Association::Cell) => {
+                // Cell values come per type in order; renumbered within each type.
+                let mut base = 0usize;
+                for t in ElemType::ALL {
+                    let n = p.element_counts[t as usize];
+                    p.scalar.extend(
+                        r.elements[t as usize]
+                            .iter()
+                            .map(|&old| values[base + old as usize]),
+                    );
+                    base += n;
+                }
+            }
+        }
+        p.association = association;
+        p.scalar_range = shellmarch_mesh::finite_range(&p.scalar);
+        self.counters.scalar_updates += 1;
+        self.globals = None;
+        if self.uploaded && i < self.shown {
+            self.backend.set_scalar(&self.clusters, i)?;
+            self.counters.device_scalar_uploads += 1;
+        }
+        Ok(())
+    }
+
+    /// Moves the vertices of cluster `k` (topology unchanged): recomputes its bounds, the
+    /// median edge and the shell triangles' BVH (no topology rebuild), and re-uploads the
+    /// rank's clusters to the device before the next frame. `positions` are in the numbering
+    /// the cluster was given in. Orientation checks are the caller's (they need the element
+    /// arrays, which the prepared cluster no longer holds). Local (no collective).
+    pub fn set_positions(&mut self, k: usize, positions: &[[f64; 3]]) -> Result<(), RenderError> {
+        let i = self.position_of(k).ok_or(RenderError::NoSuchCluster {
+            index: k,
+            count: self.clusters.len(),
+        })?;
+        let p = &mut self.clusters[i];
+        if positions.len() != p.cluster.positions.len() {
+            return Err(RenderError::PositionCount {
+                cluster: p.cluster.id,
+                got: positions.len(),
+                want: p.cluster.positions.len(),
+            });
+        }
+        let t0 = Instant::now();
+        match &p.reordering {
+            None => p.cluster.positions.copy_from_slice(positions),
+            Some(r) => {
+                for (dst, &old) in p.cluster.positions.iter_mut().zip(&r.vertices) {
+                    *dst = positions[old as usize];
+                }
+            }
+        }
+        p.bounds = p.cluster.bounds().unwrap_or([0.0; 6]);
+        let copy_s = t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let me = median_of_pairs(&p.cluster.positions, &self.edge_samples[self.order[i]]);
+        p.set_median_edge(me);
+        let median_s = t1.elapsed().as_secs_f64();
+        let t2 = Instant::now();
+        let tris: Vec<[u32; 3]> = p.topo.shell.tris.iter().map(|t| t.v).collect();
+        p.bvh = ShellBvh::build(&p.cluster.positions, &tris);
+        p.bvh_s = t2.elapsed().as_secs_f64();
+        self.counters.bvh_builds += 1;
+        self.counters.position_updates += 1;
+        self.positions_s
+            .insert("positions_and_bounds".into(), copy_s);
+        self.positions_s.insert("median_edge".into(), median_s);
+        self.positions_s.insert("bvh_build".into(), p.bvh_s);
+        self.globals = None;
+        self.uploaded = false;
+        Ok(())
+    }
+
+    /// Puts the clusters `visible` says yes to first (each group in the given order) and makes
+    /// the backend's state match them.
+    fn show(
+        &mut self,
+        visible: impl Fn(&PreparedCluster) -> bool,
+        bounds: &[f64; 6],
+    ) -> Result<(), RenderError> {
+        let mut keys: Vec<(bool, usize, usize)> = self
+            .clusters
+            .iter()
+            .enumerate()
+            .map(|(i, p)| (!visible(p), self.order[i], i))
+            .collect();
+        keys.sort_unstable();
+        let shown = keys.iter().filter(|k| !k.0).count();
+        let same = keys.iter().enumerate().all(|(j, k)| k.2 == j);
+        if !same {
+            let mut slots: Vec<Option<PreparedCluster>> =
+                self.clusters.drain(..).map(Some).collect();
+            self.clusters = keys
+                .iter()
+                .map(|k| slots[k.2].take().expect("each cluster once"))
+                .collect();
+            self.order = keys.iter().map(|k| k.1).collect();
+        }
+        if !same || shown != self.shown || !self.uploaded {
+            self.shown = shown;
+            self.report.clusters_skipped_empty = self.clusters[shown..]
+                .iter()
+                .map(|p| p.cluster.id)
+                .collect();
+            let t = Instant::now();
+            self.backend
+                .upload(&self.clusters[..shown], bounds, &mut self.report)?;
+            if self.backend.name() != "cpu" {
+                self.counters.device_uploads += 1;
+                self.report
+                    .stages_s
+                    .insert("upload".into(), t.elapsed().as_secs_f64());
+            }
+            self.uploaded = true;
+        }
+        Ok(())
+    }
+
+    /// The march parameters, fragment policy and compositor of `scene` over these clusters'
+    /// agreed bounds and range; `camera`: the scene's, or one framing the bounds at
+    /// `default_size`.
+    pub fn frame_spec(
+        &mut self,
+        scene: &Scene,
+        default_size: (u32, u32),
+        comm: &dyn Comm,
+    ) -> Result<FrameSpec, RenderError> {
+        let g = self.globals(comm)?;
+        let tf = crate::transfer_function(scene, g.field_range);
+        let mode = match scene.render.mode {
+            ModeKey::Volume => Mode::Volume {
+                dt: scene.render.step.unwrap_or(0.5 * g.median_edge),
+            },
+            ModeKey::Exact => Mode::Exact,
+            ModeKey::PathLength => Mode::PathLength,
+            ModeKey::ElementCount => Mode::ElementCount,
+        };
+        let camera = match &scene.camera {
+            Some(c) => Camera::from_section(c),
+            None => Camera::framing(&g.bounds, default_size.0, default_size.1),
+        };
+        Ok(FrameSpec {
+            camera,
+            params: MarchParams {
+                mode,
+                tf,
+                early_termination: scene.render.early_termination,
+                max_steps: scene
+                    .render
+                    .max_steps
+                    .unwrap_or_else(|| crate::default_step_limit(g.max_cluster_elements)),
+            },
+            policy: match &scene.render.fragments {
+                FragmentsKey::All(_) => FragmentPolicy::All,
+                FragmentsKey::Fixed { max, overflow } => FragmentPolicy::Fixed {
+                    max: *max,
+                    overflow: match overflow {
+                        OverflowKey::Merge => Overflow::Merge,
+                        OverflowKey::Drop => Overflow::Drop,
+                    },
+                },
+            },
+            compositor: match scene.render.compositor {
+                CompositorKey::Deep => CMode::Deep,
+                CompositorKey::Icet => CMode::Icet,
+            },
+        })
+    }
+
+    /// Renders and composites one frame (collective): the image on rank 0. Clusters the
+    /// transfer function makes fully transparent are skipped in volume and exact modes.
+    pub fn render(&mut self, f: &FrameSpec, comm: &dyn Comm) -> Result<FrameImage, RenderError> {
+        let (rank, size) = (comm.rank(), comm.size());
+        let g = self.globals(comm)?;
+        let skip = matches!(f.params.mode, Mode::Volume { .. } | Mode::Exact);
+        let tf = &f.params.tf;
+        let shown = self.show(|p| !skip || !p.invisible(tf), &g.bounds);
+        agree(comm, shown)?;
+        let clusters = &self.clusters[..self.shown];
+        let rr = &mut self.report;
+        let s0 = self.backend.submissions();
+        let local = self.backend.image(clusters, f, size, rr);
+        if let Some((img, diag, stats)) = agree(comm, local)? {
+            // A device frame happens only on one rank: nothing to composite.
+            let counts = img.fragments.clone();
+            rr.fragments_max_per_pixel = img.fragments.iter().copied().max().unwrap_or(0);
+            rr.fragments_mean_per_pixel = img.fragments.iter().map(|&x| x as f64).sum::<f64>()
+                / img.fragments.len().max(1) as f64;
+            rr.fragments_overflowed = 0;
+            rr.frame = stats;
+            rr.composite = CompositeReport::default();
+            rr.stages_s.insert("compositing".into(), 0.0);
+            self.counters.frames += 1;
+            return Ok(FrameImage {
+                image: Some((img, diag)),
+                composite_s: 0.0,
+                counts,
+            });
+        }
+        let local = self.backend.fragments(clusters, f, rr);
+        let (lists, diag, stats) = agree(comm, local)?;
+        let counts: Vec<u32> = lists.offsets.windows(2).map(|w| w[1] - w[0]).collect();
+        rr.fragments_max_per_pixel = lists.max_list();
+        rr.fragments_mean_per_pixel =
+            lists.frags.len() as f64 / (lists.offsets.len().max(2) - 1) as f64;
+        rr.fragments_overflowed = lists.overflowed;
+        rr.frame = stats;
+        rr.submissions = self.backend.submissions() - s0;
+        // icet ordering key: this rank's clusters' nearest bounding-box distance to the eye.
+        let key = clusters
+            .iter()
+            .map(|p| box_distance(&p.bounds, f.camera.eye))
+            .fold(f64::INFINITY, f64::min);
+        let tc = Instant::now();
+        let (img, cstats) = shellmarch_composite::composite(comm, &lists, f.compositor, key)
+            .map_err(|source| RenderError::Composite { rank, source })?;
+        let composite_s = tc.elapsed().as_secs_f64();
+        rr.composite = CompositeReport {
+            bytes_sent: cstats.bytes_sent,
+            bytes_received: cstats.bytes_received,
+            host_copies: cstats.host_copies,
+            host_copy_bytes: cstats.host_copy_bytes,
+            counter_bits: cstats.counter_bits,
+            fragments_sent: cstats.fragments_sent,
+            fragments_received: cstats.fragments_received,
+            exchange_s: cstats.seconds_exchange,
+            merge_s: cstats.seconds_merge,
+        };
+        rr.stages_s.insert("compositing".into(), composite_s);
+        self.counters.frames += 1;
+        Ok(FrameImage {
+            image: img.map(|i| (i, diag)),
+            composite_s,
+            counts,
+        })
+    }
+
+    /// Host bytes this rank's prepared clusters hold, by structure.
+    pub fn bytes(&self) -> std::collections::BTreeMap<String, u64> {
+        bytes_of(&self.clusters)
+    }
+}
+
+fn bytes_of(prepared: &[PreparedCluster]) -> std::collections::BTreeMap<String, u64> {
+    let mut b = std::collections::BTreeMap::<String, u64>::new();
+    for p in prepared {
+        // Positions, global ids and fields left in the cluster (element arrays are dropped).
+        *b.entry("mesh".into()).or_default() += p.cluster.bytes().total() as u64;
+        *b.entry("elements_compacted".into()).or_default() += p.compact.bytes() as u64;
+        *b.entry("connectivity".into()).or_default() += p.topo.conn.neighbors.len() as u64 * 4;
+        *b.entry("shell".into()).or_default() += p.topo.shell.tris.len() as u64 * 17;
+        *b.entry("shell_bvh".into()).or_default() += p.bvh.bytes() as u64;
+        *b.entry("scalar".into()).or_default() += p.scalar.len() as u64 * 8;
+    }
+    b
+}
+
+fn box_distance(b: &[f64; 6], p: [f64; 3]) -> f64 {
+    let mut d2 = 0.0;
+    for k in 0..3 {
+        let e = (b[k] - p[k]).max(0.0).max(p[k] - b[k + 3]);
+        d2 += e * e;
+    }
+    d2.sqrt()
+}
