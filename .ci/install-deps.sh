@@ -5,6 +5,7 @@
 #   - the Khronos validation layer (bookworm's vulkan-validationlayers; CI runs some GPU tests
 #     with SHELLMARCH_VALIDATION=1, where its errors fail them)
 #   - Open MPI 4.1 and libclang (bindgen for the `mpi` crate), pkg-config
+#   - gfortran (the in-situ crate's Fortran module test)
 # Other systems: install a Vulkan loader + a Vulkan driver (Mesa >= 24 lavapipe works),
 # Open MPI or MPICH development files, libclang and pkg-config.
 set -euo pipefail
@@ -24,7 +25,7 @@ if ! grep -rqs bookworm-backports /etc/apt/sources.list /etc/apt/sources.list.d/
 fi
 $SUDO apt-get update -qq
 DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends \
-  libvulkan1 vulkan-tools vulkan-validationlayers spirv-tools libclang-dev clang libopenmpi-dev openmpi-bin pkg-config >/dev/null
+  libvulkan1 vulkan-tools vulkan-validationlayers spirv-tools libclang-dev clang libopenmpi-dev openmpi-bin pkg-config gfortran >/dev/null
 DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends \
   -t bookworm-backports mesa-vulkan-drivers >/dev/null
 echo "installed: $(dpkg-query -W -f='${Package} ${Version}\n' mesa-vulkan-drivers vulkan-validationlayers libopenmpi-dev libclang-dev | tr '\n' ';')"

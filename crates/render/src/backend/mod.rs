@@ -82,7 +82,7 @@ pub struct FrameImage {
 
 /// One way of rendering a rank's prepared clusters. The CPU path and the Vulkan path implement
 /// it; [`PreparedScene`] drives either through it, and compositing is shared.
-pub trait Backend {
+pub trait Backend: Send + Sync {
     /// `"cpu"` or `"vulkan"`.
     fn name(&self) -> &'static str;
     /// The traversal that runs (`"cpu"`, `"compute_bvh"`, ...).
@@ -424,6 +424,19 @@ fn gpu_traversal(t: TraversalKey) -> Option<shellmarch_gpu::traverse::Traversal>
 /// lowest failing rank's message. One `all_reduce_max_u32`, plus one exchange of the messages
 /// when something failed.
 pub fn agree<T>(comm: &dyn Comm, local: Result<T, RenderError>) -> Result<T, RenderError> {
+    agree_with(comm, local, |rank, message| RenderError::OtherRank {
+        rank,
+        message,
+    })
+}
+
+/// [`agree`] for any error type: `other(rank, message)` makes the error the ranks that did not
+/// fail return (`rank`: the lowest failing rank; `message`: its error with its sources).
+pub fn agree_with<T, E: std::error::Error>(
+    comm: &dyn Comm,
+    local: Result<T, E>,
+    other: impl FnOnce(usize, String) -> E,
+) -> Result<T, E> {
     if comm.size() == 1 {
         return local;
     }
@@ -432,7 +445,8 @@ pub fn agree<T>(comm: &dyn Comm, local: Result<T, RenderError>) -> Result<T, Ren
         return local;
     }
     let mine = match &local {
-        Err(e) => error_chain(e).into_bytes(),
+        // A failing rank always sends at least one byte, so a zero length means "no failure".
+        Err(e) => format!(" {}", error_chain(e)).into_bytes(),
         Ok(_) => Vec::new(),
     };
     let n = comm.size();
@@ -448,21 +462,18 @@ pub fn agree<T>(comm: &dyn Comm, local: Result<T, RenderError>) -> Result<T, Ren
     let send: Vec<u8> = (0..n).flat_map(|_| mine.iter().copied()).collect();
     let mut recv = vec![0u8; sizes.iter().sum()];
     comm.all_to_all_v(&send, &vec![mine.len(); n], &mut recv, &sizes);
-    local?;
+    let local = local?;
     let mut off = 0;
     for (r, &s) in sizes.iter().enumerate() {
         if s > 0 {
-            return Err(RenderError::OtherRank {
-                rank: r,
-                message: String::from_utf8_lossy(&recv[off..off + s]).into_owned(),
-            });
+            let m = String::from_utf8_lossy(&recv[off + 1..off + s]).into_owned();
+            return Err(other(r, m));
         }
         off += s;
     }
-    Err(RenderError::OtherRank {
-        rank: usize::MAX,
-        message: "a rank failed without a message".into(),
-    })
+    // Unreachable: some rank failed, so some length is non-zero.
+    drop(local);
+    Err(other(usize::MAX, "a rank failed without a message".into()))
 }
 
 /// `e` and its sources, joined by `: `.

@@ -31,6 +31,20 @@ pub struct PrepareSpec {
     pub validation: Validation,
     pub backend: BackendKey,
     pub traversal: TraversalKey,
+    /// The thread pool that runs this rank's work (`None`: the current one). Collectives
+    /// stay on the calling thread.
+    pub pool: Option<std::sync::Arc<rayon::ThreadPool>>,
+}
+
+/// Runs `f` in `pool`, or here.
+fn run<R: Send>(
+    pool: &Option<std::sync::Arc<rayon::ThreadPool>>,
+    f: impl FnOnce() -> R + Send,
+) -> R {
+    match pool {
+        Some(p) => p.install(f),
+        None => f(),
+    }
 }
 
 impl PrepareSpec {
@@ -44,6 +58,7 @@ impl PrepareSpec {
             validation: scene.mesh.validation,
             backend: scene.render.backend,
             traversal: scene.render.traversal,
+            pool: None,
         }
     }
 }
@@ -176,14 +191,14 @@ impl PreparedScene {
     ) -> Result<PreparedScene, RenderError> {
         let rank = comm.rank();
         let plan = agree(comm, choose_backend(spec.backend, spec.traversal))?;
-        let local = Self::prepare_local(clusters, &spec, rank);
+        let local = run(&spec.pool, || Self::prepare_local(clusters, &spec, rank));
         let (prepared, report, edge_samples) = agree(comm, local)?;
         let n = prepared.len() as u64;
         // The device: opened after preparation, so a rank that has no GPU still knows its
         // clusters.
         let backend: Result<Box<dyn Backend>, RenderError> = match plan {
             Plan::Cpu => {
-                let b = CpuBackend::new();
+                let b = run(&spec.pool, CpuBackend::new);
                 if rank == 0 {
                     info!(
                         "backend cpu: obvhs shell traversal and the CPU marcher on {}",
@@ -202,7 +217,7 @@ impl PreparedScene {
                     "rank {rank}: render.backend = \"vulkan\": no usable Vulkan device: {e}"
                 ))),
                 Err(e) => {
-                    let b = CpuBackend::new();
+                    let b = run(&spec.pool, CpuBackend::new);
                     info!("rank {rank}: backend auto: no hardware GPU ({e}); using obvhs traversal and the CPU marcher on {}", b.device());
                     Ok(Box::new(b))
                 }
@@ -435,7 +450,8 @@ impl PreparedScene {
         self.counters.scalar_updates += 1;
         self.globals = None;
         if self.uploaded && i < self.shown {
-            self.backend.set_scalar(&self.clusters, i)?;
+            let (b, c) = (&mut self.backend, &self.clusters);
+            run(&self.spec.pool, || b.set_scalar(c, i))?;
             self.counters.device_scalar_uploads += 1;
         }
         Ok(())
@@ -476,7 +492,8 @@ impl PreparedScene {
         let median_s = t1.elapsed().as_secs_f64();
         let t2 = Instant::now();
         let tris: Vec<[u32; 3]> = p.topo.shell.tris.iter().map(|t| t.v).collect();
-        p.bvh = ShellBvh::build(&p.cluster.positions, &tris);
+        let positions = &p.cluster.positions;
+        p.bvh = run(&self.spec.pool, || ShellBvh::build(positions, &tris));
         p.bvh_s = t2.elapsed().as_secs_f64();
         self.counters.bvh_builds += 1;
         self.counters.position_updates += 1;
@@ -521,8 +538,8 @@ impl PreparedScene {
                 .map(|p| p.cluster.id)
                 .collect();
             let t = Instant::now();
-            self.backend
-                .upload(&self.clusters[..shown], bounds, &mut self.report)?;
+            let (b, c, rr) = (&mut self.backend, &self.clusters[..shown], &mut self.report);
+            run(&self.spec.pool, || b.upload(c, bounds, rr))?;
             if self.backend.name() != "cpu" {
                 self.counters.device_uploads += 1;
                 self.report
@@ -597,7 +614,9 @@ impl PreparedScene {
         let clusters = &self.clusters[..self.shown];
         let rr = &mut self.report;
         let s0 = self.backend.submissions();
-        let local = self.backend.image(clusters, f, size, rr);
+        let backend = &self.backend;
+        let pool = &self.spec.pool;
+        let local = run(pool, || backend.image(clusters, f, size, rr));
         if let Some((img, diag, stats)) = agree(comm, local)? {
             // A device frame happens only on one rank: nothing to composite.
             let counts = img.fragments.clone();
@@ -615,7 +634,7 @@ impl PreparedScene {
                 counts,
             });
         }
-        let local = self.backend.fragments(clusters, f, rr);
+        let local = run(pool, || backend.fragments(clusters, f, rr));
         let (lists, diag, stats) = agree(comm, local)?;
         let counts: Vec<u32> = lists.offsets.windows(2).map(|w| w[1] - w[0]).collect();
         rr.fragments_max_per_pixel = lists.max_list();
