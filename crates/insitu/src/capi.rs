@@ -193,15 +193,21 @@ pub unsafe extern "C" fn shellmarch_session_new(
 ) -> i32 {
     new_session(out, || {
         use mpi::raw::FromRaw;
-        use mpi::topology::{Communicator, SimpleCommunicator};
         if !mpi::environment::is_initialized() || mpi::environment::is_finalized() {
             return Err(usage("MPI is not initialised (or already finalised)"));
         }
-        let raw = mpi::ffi::MPI_Comm_f2c(comm);
-        // The solver's communicator, borrowed: duplicated, then never freed here.
-        let theirs = std::mem::ManuallyDrop::new(SimpleCommunicator::from_raw(raw));
-        let mine = shellmarch_composite::MpiComm::from_world(theirs.duplicate());
-        Session::with_comm(Box::new(mine), config(backend, threads)?).map_err(err)
+        let cfg = config(backend, threads)?;
+        // The solver's communicator is only read: duplicated here, the duplicate owned (and
+        // freed) by the session.
+        let theirs = mpi::ffi::MPI_Comm_f2c(comm);
+        let mut dup = std::mem::MaybeUninit::<mpi::ffi::MPI_Comm>::uninit();
+        if mpi::ffi::MPI_Comm_dup(theirs, dup.as_mut_ptr()) != 0 {
+            return Err(usage(&format!("MPI_Comm_dup of communicator {comm} failed")));
+        }
+        let mine = shellmarch_composite::MpiComm::from_world(
+            mpi::topology::SimpleCommunicator::from_raw(dup.assume_init()),
+        );
+        Session::with_comm(Box::new(mine), cfg).map_err(err)
     })
 }
 

@@ -136,18 +136,18 @@ pub enum Error {
 /// `mpi`, any rsmpi `SimpleCommunicator`).
 pub trait SessionComm {
     #[doc(hidden)]
-    fn duplicate(&self) -> Box<dyn Comm>;
+    fn dup_for_session(&self) -> Box<dyn Comm>;
 }
 
 impl SessionComm for LocalComm {
-    fn duplicate(&self) -> Box<dyn Comm> {
+    fn dup_for_session(&self) -> Box<dyn Comm> {
         Box::new(LocalComm)
     }
 }
 
 #[cfg(feature = "mpi")]
 impl SessionComm for mpi::topology::SimpleCommunicator {
-    fn duplicate(&self) -> Box<dyn Comm> {
+    fn dup_for_session(&self) -> Box<dyn Comm> {
         use mpi::topology::Communicator;
         Box::new(shellmarch_composite::MpiComm::from_world(
             Communicator::duplicate(self),
@@ -225,7 +225,7 @@ impl Session {
     /// A session on a duplicate of `comm` (collective over it). MPI must be initialised by the
     /// solver and is left as it is; drop the session before finalising MPI.
     pub fn new(comm: &dyn SessionComm, cfg: Config) -> Result<Session, Error> {
-        Self::with_comm(comm.duplicate(), cfg)
+        Self::with_comm(comm.dup_for_session(), cfg)
     }
 
     /// A session on a communicator this crate already wraps (used by the C ABI).
