@@ -54,6 +54,10 @@ struct Args {
     /// Write the state of this step to a PVTU and check a frame of it against the file path.
     #[arg(long)]
     dump_step: Option<usize>,
+    /// This rank hands over bad input first (a NaN position, an index out of range, a short
+    /// field); every rank prints the error it gets and goes on.
+    #[arg(long)]
+    bad_input_rank: Option<usize>,
     /// Threads of the session's pool (0: one per core).
     #[arg(long, default_value_t = 0)]
     threads: usize,
@@ -312,6 +316,55 @@ fn main() {
             )
         })
         .collect();
+    let report = |what: &str, r: Result<(), shellmarch_insitu::Error>| {
+        let e = r.expect_err("bad input on one rank fails on every rank");
+        let mut msg = e.to_string();
+        let mut src = std::error::Error::source(&e);
+        while let Some(s) = src {
+            msg.push_str(&format!(": {s}"));
+            src = s.source();
+        }
+        println!("heat: bad input ({what}) rank {rank}: {msg}");
+    };
+    if let Some(bad) = a.bad_input_rank {
+        // A NaN coordinate in the first part's vertex 3.
+        let mut xyz = parts[0].xyz.clone();
+        xyz[3 * 3 + 1] = f64::NAN;
+        let mut tets = parts[0].tets.clone();
+        if let Some(t) = tets.first_mut() {
+            *t = parts[0].cluster.positions.len() as u32;
+        }
+        for (what, field) in [("nan", false), ("index", false), ("short field", true)] {
+            if field {
+                session.set_mesh(&mesh_parts).expect("set_mesh");
+                let short = &parts[0].temp[..parts[0].temp.len() - usize::from(rank == bad)];
+                let mut values: Vec<&[f64]> = parts.iter().map(|p| &p.temp[..]).collect();
+                values[0] = short;
+                report(what, session.set_field("T", Association::Point, &values));
+                continue;
+            }
+            let mut bad_parts = mesh_parts.clone();
+            if rank == bad {
+                if what == "nan" {
+                    bad_parts[0].positions = Positions::F64(&xyz);
+                } else if let Connectivity::ByType {
+                    pyramids,
+                    wedges,
+                    hexes,
+                    ..
+                } = bad_parts[0].connectivity
+                {
+                    bad_parts[0].connectivity = Connectivity::ByType {
+                        tets: &tets,
+                        pyramids,
+                        wedges,
+                        hexes,
+                    };
+                }
+            }
+            report(what, session.set_mesh(&bad_parts));
+        }
+    }
     session.set_mesh(&mesh_parts).expect("set_mesh");
     drop(mesh_parts);
     let c = [

@@ -202,7 +202,9 @@ pub unsafe extern "C" fn shellmarch_session_new(
         let theirs = mpi::ffi::MPI_Comm_f2c(comm);
         let mut dup = std::mem::MaybeUninit::<mpi::ffi::MPI_Comm>::uninit();
         if mpi::ffi::MPI_Comm_dup(theirs, dup.as_mut_ptr()) != 0 {
-            return Err(usage(&format!("MPI_Comm_dup of communicator {comm} failed")));
+            return Err(usage(&format!(
+                "MPI_Comm_dup of communicator {comm} failed"
+            )));
         }
         let mine = shellmarch_composite::MpiComm::from_world(
             mpi::topology::SimpleCommunicator::from_raw(dup.assume_init()),

@@ -31,7 +31,12 @@ fn mpirun(test: &str) -> Option<PathBuf> {
 
 fn heat_exe() -> PathBuf {
     let exe = std::env::current_exe().unwrap();
-    let p = exe.parent().unwrap().parent().unwrap().join("examples/heat");
+    let p = exe
+        .parent()
+        .unwrap()
+        .parent()
+        .unwrap()
+        .join("examples/heat");
     assert!(
         p.exists(),
         "{}: the heat example is not built (cargo test builds examples; with --test, run \
@@ -47,10 +52,20 @@ fn run(test: &str, backend: &str, dump: bool) -> Option<(Vec<String>, tempfile::
     let dir = tempfile::tempdir().unwrap();
     let mut c = Command::new(mpirun);
     c.args(["--oversubscribe", "-np", "2"]).arg(heat_exe());
-    c.args(["--steps", "20", "--every", "10", "--elements", "6000", "--size", "64"]);
-    c.args(["--threads", "1", "--backend", backend, "--out"]).arg(dir.path());
+    c.args([
+        "--steps",
+        "20",
+        "--every",
+        "10",
+        "--elements",
+        "6000",
+        "--size",
+        "64",
+    ]);
+    c.args(["--threads", "1", "--backend", backend, "--out"])
+        .arg(dir.path());
     if dump {
-        c.args(["--dump-step", "10"]);
+        c.args(["--dump-step", "10", "--bad-input-rank", "1"]);
     }
     c.env("OMPI_ALLOW_RUN_AS_ROOT", "1")
         .env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
@@ -82,7 +97,11 @@ fn check_frames_and_counters(test: &str, lines: &[String]) {
         assert_ne!(w[0], w[1], "{test}: a frame did not change\n{lines:?}");
     }
     let ranks: Vec<&String> = lines.iter().filter(|l| l.contains(" clusters ")).collect();
-    assert_eq!(ranks.len(), 2, "{test}: one counter line per rank\n{lines:?}");
+    assert_eq!(
+        ranks.len(),
+        2,
+        "{test}: one counter line per rank\n{lines:?}"
+    );
     for l in ranks {
         let w: Vec<&str> = l.split_whitespace().collect();
         let get = |k: &str| -> u64 {
@@ -105,7 +124,10 @@ fn heat_on_two_ranks_cpu_matches_the_file_path() {
         return;
     };
     check_frames_and_counters(test, &lines);
-    assert!(lines.iter().any(|l| l == "heat: dumped step 10"), "{lines:?}");
+    assert!(
+        lines.iter().any(|l| l == "heat: dumped step 10"),
+        "{lines:?}"
+    );
     let read = |name: &str| {
         shellmarch_render::output::read_exr_channels(&dir.path().join(name))
             .unwrap_or_else(|e| panic!("{name}: {e}"))
@@ -119,6 +141,25 @@ fn heat_on_two_ranks_cpu_matches_the_file_path() {
         assert_eq!(bits(&a), bits(&b), "{test}: channel {ch} differs");
     }
     assert!(a["A"].iter().any(|&x| x > 0.0), "{test}: empty image");
+
+    // Bad input on rank 1 only: an error naming the array on both ranks, and the session
+    // goes on (the frames above came after it).
+    for (what, needle) in [
+        ("nan", "array `positions`, vertex 3: not a finite number"),
+        ("index", "array `tets`, element 0: vertex index"),
+        ("short field", "field `T`: part 0:"),
+    ] {
+        for rank in 0..2 {
+            let l = lines
+                .iter()
+                .find(|l| l.starts_with(&format!("heat: bad input ({what}) rank {rank}:")))
+                .unwrap_or_else(|| panic!("{test}: no {what} error on rank {rank}\n{lines:?}"));
+            assert!(l.contains(needle), "{test}: {l}");
+            if rank == 0 {
+                assert!(l.contains("rank 1 failed"), "{test}: {l}");
+            }
+        }
+    }
 }
 
 #[test]
