@@ -53,6 +53,10 @@ enum Bench {
     /// the benchmark: `cargo xtask bench gpu-frame -- --help`). Args: [--elements N,..]
     /// [--size S] [--frames F] [--baseline-cli PATH] [--csv FILE].
     GpuFrame(Pass),
+    /// In-situ session costs on the lander: first set_mesh, set_field + frame against a plain
+    /// frame, set_positions, host bytes per element. Args: [--elements N,..] [--size S]
+    /// [--frames F] [--backend cpu|vulkan|auto] [--csv FILE].
+    Insitu(Pass),
 }
 
 impl Bench {
@@ -66,6 +70,7 @@ impl Bench {
             Bench::Read(p) => ("shellmarch-ingest", "read", p),
             Bench::Load(p) => ("shellmarch-ingest", "load", p),
             Bench::GpuFrame(p) => ("shellmarch-render", "gpu_frame", p),
+            Bench::Insitu(p) => ("shellmarch-insitu", "insitu", p),
         }
     }
 }
