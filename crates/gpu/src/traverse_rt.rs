@@ -27,9 +27,7 @@
 use core::mem::size_of;
 
 use crate::{shaders, GpuSegment, Scanner};
-use shellmarch_vk::{
-    spirv_words, Buffer, Context, RtPipeline, RtShaders, Timings, Trace,
-};
+use shellmarch_vk::{spirv_words, Buffer, Context, RtPipeline, RtShaders, Timings, Trace};
 
 use crate::options::TraversalOptions;
 use crate::rays::Rays;
