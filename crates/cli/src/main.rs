@@ -183,8 +183,12 @@ fn main() {
         .with_target(false)
         .init();
     let comm = make_comm();
+    // The GPU crates read no environment: the device variables are read here, once.
+    let device = shellmarch_vk::ContextOptions::from_env();
     let res = match cli.cmd {
-        Cmd::Render(a) => cmd_render(&a, comm.as_ref()),
+        Cmd::Render(a) => device
+            .map_err(Into::into)
+            .and_then(|d| cmd_render(&a, comm.as_ref(), d)),
         Cmd::Mesh {
             cmd:
                 MeshCmd::Info {
@@ -195,7 +199,9 @@ fn main() {
                 },
         } => cmd_info(&path, json, clusters_by, topology),
         Cmd::Generate(a) => cmd_generate(&a),
-        Cmd::Demo(a) => cmd_demo(&a, comm.as_ref()),
+        Cmd::Demo(a) => device
+            .map_err(Into::into)
+            .and_then(|d| cmd_demo(&a, comm.as_ref(), d)),
         Cmd::Convert(a) => cmd_convert(&a),
     };
     if let Err(e) = res {
@@ -219,7 +225,11 @@ fn make_comm() -> Box<dyn Comm> {
     test_hooks::wrap(Box::new(shellmarch_composite::LocalComm))
 }
 
-fn cmd_render(a: &RenderArgs, comm: &dyn Comm) -> Result<()> {
+fn cmd_render(
+    a: &RenderArgs,
+    comm: &dyn Comm,
+    device: shellmarch_vk::ContextOptions,
+) -> Result<()> {
     let mut scene = shellmarch_render::scene::Scene::load(&a.scene)?;
     if a.no_memory_check {
         scene.mesh.memory_check = false;
@@ -238,6 +248,7 @@ fn cmd_render(a: &RenderArgs, comm: &dyn Comm) -> Result<()> {
         frames: a.frames,
         orbit_deg: a.orbit,
         default_size: None,
+        device,
     };
     let report = shellmarch_render::render(&scene, comm, &opts)?;
     if let Some(r) = report {
@@ -511,7 +522,7 @@ fn cmd_generate(a: &GenerateArgs) -> Result<()> {
     Ok(())
 }
 
-fn cmd_demo(a: &DemoArgs, comm: &dyn Comm) -> Result<()> {
+fn cmd_demo(a: &DemoArgs, comm: &dyn Comm, device: shellmarch_vk::ContextOptions) -> Result<()> {
     std::fs::create_dir_all(&a.cache)
         .with_context(|| format!("{}: cannot create cache folder", a.cache.display()))?;
     let mesh_path = a
@@ -546,6 +557,7 @@ fn cmd_demo(a: &DemoArgs, comm: &dyn Comm) -> Result<()> {
         png: Some(a.output.clone()),
         exr: Some(a.output.with_extension("exr")),
         default_size: Some((a.size, a.size)),
+        device,
         ..Default::default()
     };
     if let Some(r) = shellmarch_render::render(&scene, comm, &opts)? {

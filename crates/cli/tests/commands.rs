@@ -105,7 +105,7 @@ fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
 /// Whether a Vulkan device exists for the renderer; otherwise a SKIP line (a failure with
 /// `SHELLMARCH_REQUIRE_GPU=1`).
 fn vulkan(test: &str) -> bool {
-    match shellmarch_render::gpu_frame::open_device(true) {
+    match shellmarch_render::gpu_frame::open_device(true, &shellmarch_testkit::device_options()) {
         Ok(_) => true,
         Err(e) => {
             shellmarch_testkit::skip_no_device(test, &e);

@@ -49,7 +49,9 @@ fn vulkan_one_rank_on_the_device_equals_four_mpi_ranks() {
     }) else {
         return skip("mpirun not found", "SHELLMARCH_REQUIRE_MPI");
     };
-    if let Err(e) = shellmarch_render::gpu_frame::open_device(true) {
+    if let Err(e) =
+        shellmarch_render::gpu_frame::open_device(true, &shellmarch_testkit::device_options())
+    {
         return skip(&format!("no Vulkan device: {e}"), "SHELLMARCH_REQUIRE_GPU");
     }
     let dir = tempfile::tempdir().unwrap();

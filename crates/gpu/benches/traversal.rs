@@ -981,7 +981,7 @@ fn main() {
 
     let gpu_names: Vec<&String> = a.traversals.iter().filter(|t| *t != "cpu").collect();
     if !gpu_names.is_empty() && !a.no_gpu {
-        match Context::new(&DeviceRequest::ANY) {
+        match Context::with_options(&DeviceRequest::ANY, &shellmarch_testkit::device_options()) {
             Err(e) => println!("SKIP gpu traversals: no Vulkan device: {e}"),
             Ok(ctx) => {
                 let dev = format!(

@@ -145,6 +145,7 @@ fn main() {
                 exr: Some(exr_of(variant)),
                 frames: a.frames,
                 orbit_deg: 0.0,
+                device: shellmarch_testkit::device_options(),
                 ..Default::default()
             };
             render_clusters(

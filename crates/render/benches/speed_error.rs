@@ -77,6 +77,7 @@ fn main() {
         let opts = RenderOptions {
             exr: Some(exr.clone()),
             frames: 1,
+            device: shellmarch_testkit::device_options(),
             ..Default::default()
         };
         let rep = render_clusters(

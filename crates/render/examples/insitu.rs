@@ -49,6 +49,8 @@ fn main() {
         let t = Instant::now();
         let opts = RenderOptions {
             png: Some(out.clone()),
+            // The program, not the library, reads the device variables (SHELLMARCH_DEVICE, ...).
+            device: shellmarch_vk::ContextOptions::from_env().unwrap(),
             ..Default::default()
         };
         render_clusters(clusters, &scene, &LocalComm, &opts, None, Instant::now()).unwrap();

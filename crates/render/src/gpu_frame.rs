@@ -15,7 +15,7 @@ use shellmarch_gpu::traverse::{
 };
 use shellmarch_march::{MarchCluster, MarchParams, RayFrame};
 use shellmarch_mesh::GpuFrame;
-use shellmarch_vk::{Context, DeviceRequest};
+use shellmarch_vk::{Context, ContextOptions, DeviceRequest};
 use std::time::Instant;
 
 /// Device and per-cluster device data, made once per loaded mesh.
@@ -66,16 +66,11 @@ static OPENED: std::sync::Mutex<Vec<(String, Context)>> = std::sync::Mutex::new(
 
 /// Opens a Vulkan device for this rank (or returns the one this process opened before with the
 /// same choice; a device whose work timed out is replaced). Under `mpirun`, ranks on one host
-/// take GPUs by their local rank (`OMPI_COMM_WORLD_LOCAL_RANK`) unless `SHELLMARCH_DEVICE`
-/// names one; several ranks may share a GPU. `allow_software`: lavapipe is acceptable (only
-/// when asked for).
-pub fn open_device(allow_software: bool) -> Result<Context, String> {
-    let env = |k: &str| std::env::var(k).ok();
-    let key = format!(
-        "software={allow_software} device={:?} local_rank={:?}",
-        env("SHELLMARCH_DEVICE"),
-        env("OMPI_COMM_WORLD_LOCAL_RANK")
-    );
+/// take GPUs by their local rank ([`ContextOptions::local_rank`]) unless `options.device` names
+/// one; several ranks may share a GPU. `allow_software`: lavapipe is acceptable (only when
+/// asked for). `options` come from [`ContextOptions::from_env`] in the program.
+pub fn open_device(allow_software: bool, options: &ContextOptions) -> Result<Context, String> {
+    let key = format!("software={allow_software} {options:?}");
     let mut opened = OPENED.lock().unwrap_or_else(|e| e.into_inner());
     opened.retain(|(_, c)| !c.is_hung());
     if let Some((_, c)) = opened.iter().find(|(k, _)| *k == key) {
@@ -86,34 +81,32 @@ pub fn open_device(allow_software: bool) -> Result<Context, String> {
         );
         return Ok(c.clone());
     }
-    let ctx = open_device_uncached(allow_software)?;
+    let ctx = open_device_uncached(allow_software, options)?;
     opened.push((key, ctx.clone()));
     Ok(ctx)
 }
 
-fn open_device_uncached(allow_software: bool) -> Result<Context, String> {
+fn open_device_uncached(allow_software: bool, options: &ContextOptions) -> Result<Context, String> {
     let req = DeviceRequest {
         allow_software,
         name_contains: None,
     };
-    if std::env::var_os("SHELLMARCH_DEVICE").is_none() {
-        if let Ok(lr) = std::env::var("OMPI_COMM_WORLD_LOCAL_RANK") {
-            if let Ok(ctx) = Context::with_override(&req, Some(&lr)) {
+    if let (None, Some(lr)) = (&options.device, options.local_rank) {
+        // Device index = local rank; with fewer GPUs than local ranks the index wraps down
+        // onto a shared GPU.
+        for k in (0..=lr).rev() {
+            let by_rank = ContextOptions {
+                device: Some(k.to_string()),
+                ..options.clone()
+            };
+            if let Ok(ctx) = Context::with_options(&req, &by_rank) {
                 if !ctx.features().is_software || allow_software {
                     return Ok(ctx);
                 }
             }
-            // Fewer GPUs than local ranks: the index wraps onto a shared GPU.
-            for k in (0..lr.parse::<usize>().unwrap_or(0)).rev() {
-                if let Ok(ctx) = Context::with_override(&req, Some(&k.to_string())) {
-                    if !ctx.features().is_software || allow_software {
-                        return Ok(ctx);
-                    }
-                }
-            }
         }
     }
-    Context::new(&req).map_err(|e| e.to_string())
+    Context::with_options(&req, options).map_err(|e| e.to_string())
 }
 
 impl GpuScene {

@@ -66,6 +66,8 @@ pub struct RenderOptions {
     pub orbit_deg: f64,
     /// Image size when the scene has no `[camera]` (default 512 × 512).
     pub default_size: Option<(u32, u32)>,
+    /// How to open the Vulkan device (the program reads them: `ContextOptions::from_env`).
+    pub device: shellmarch_vk::ContextOptions,
 }
 
 /// Per-rank facts for the report.
@@ -551,7 +553,7 @@ pub fn render_clusters(
         Plan::Gpu {
             required,
             allow_software,
-        } => match gpu_frame::open_device(allow_software) {
+        } => match gpu_frame::open_device(allow_software, &opts.device) {
             Ok(ctx) => {
                 let name = format!(
                     "{} ({})",

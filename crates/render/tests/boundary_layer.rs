@@ -369,7 +369,7 @@ fn strict_refuses_naming_examples() {
 }
 
 fn gpu_available(test: &str) -> bool {
-    match shellmarch_render::gpu_frame::open_device(true) {
+    match shellmarch_render::gpu_frame::open_device(true, &shellmarch_testkit::device_options()) {
         Ok(_) => true,
         Err(e) => {
             if std::env::var("SHELLMARCH_REQUIRE_GPU").as_deref() == Ok("1") {

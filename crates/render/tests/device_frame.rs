@@ -14,7 +14,7 @@ use std::path::Path;
 use std::time::Instant;
 
 fn gpu(test: &str) -> Option<String> {
-    match shellmarch_render::gpu_frame::open_device(true) {
+    match shellmarch_render::gpu_frame::open_device(true, &shellmarch_testkit::device_options()) {
         Ok(ctx) => Some(ctx.features().driver_name.clone()),
         Err(e) => {
             if std::env::var("SHELLMARCH_REQUIRE_GPU").as_deref() == Ok("1") {
@@ -54,6 +54,7 @@ fn render(mesh: &Mesh, camera: &str, render_keys: &str) -> (serde_json::Value, c
         exr: Some(exr.clone()),
         frames: 1,
         orbit_deg: 0.0,
+        device: shellmarch_testkit::device_options(),
         ..Default::default()
     };
     let rep = render_clusters(

@@ -10,7 +10,7 @@ use shellmarch_render::scene::Scene;
 use std::path::Path;
 
 fn gpu_available(test: &str) -> bool {
-    match shellmarch_render::gpu_frame::open_device(true) {
+    match shellmarch_render::gpu_frame::open_device(true, &shellmarch_testkit::device_options()) {
         Ok(_) => true,
         Err(e) => {
             shellmarch_testkit::skip_no_device(test, &e);

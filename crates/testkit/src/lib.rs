@@ -10,8 +10,8 @@
 //! - [`expect`]: runs one check; where `tests/gpu-expected-failures.toml` lists it for this
 //!   device and driver, a failure prints `XFAIL ...` with the listed gap and passes, and a pass
 //!   prints `XPASS ...` and fails (so the list cannot rot: remove the entry).
-//! - `SHELLMARCH_VALIDATION=1` (read by shellmarch-vk, which then enables the Khronos validation
-//!   layer): [`gpu`] fails when the layer is not installed, and
+//! - `SHELLMARCH_VALIDATION=1` (read by [`device_options`], with which the shared context
+//!   enables the Khronos validation layer): [`gpu`] fails when the layer is not installed, and
 //!   [`assert_no_validation_errors`] fails on any error the layer reported.
 //!
 //! This crate exists for tests only; unlike the libraries it reads environment variables.
@@ -21,7 +21,7 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::OnceLock;
 
 use serde::Deserialize;
-use shellmarch_vk::{Context, DeviceRequest, Features};
+use shellmarch_vk::{Context, ContextOptions, DeviceRequest, Features};
 
 /// The expected-failure list, compiled in so that carried test binaries need no data file.
 const EXPECTED_FAILURES: &str = include_str!("../../../tests/gpu-expected-failures.toml");
@@ -156,8 +156,19 @@ pub fn validation_layer_installed() -> bool {
         .any(|l| l.layer_name_as_c_str() == Ok(c"VK_LAYER_KHRONOS_validation"))
 }
 
+/// The device options of this process's environment (`SHELLMARCH_DEVICE`,
+/// `SHELLMARCH_VALIDATION`, `SHELLMARCH_GPU_TIMEOUT_S`, `OMPI_COMM_WORLD_LOCAL_RANK`), read by
+/// [`ContextOptions::from_env`] as the CLI reads them.
+///
+/// # Panics
+/// If a variable's value does not parse (the message names it).
+pub fn device_options() -> ContextOptions {
+    ContextOptions::from_env().unwrap_or_else(|e| panic!("{e}"))
+}
+
 /// The shared context of this test binary (one device per process: device creation costs, and
-/// several devices at once have crashed drivers), or why there is none.
+/// several devices at once have crashed drivers), or why there is none. Opened with
+/// [`device_options`].
 pub fn context() -> Result<&'static Context, &'static str> {
     static CTX: OnceLock<Result<Context, String>> = OnceLock::new();
     CTX.get_or_init(|| {
@@ -168,7 +179,7 @@ pub fn context() -> Result<&'static Context, &'static str> {
                  (Debian: vulkan-validationlayers)"
             );
         }
-        Context::new(&DeviceRequest::ANY).map_err(|e| e.to_string())
+        Context::with_options(&DeviceRequest::ANY, &device_options()).map_err(|e| e.to_string())
     })
     .as_ref()
     .map_err(String::as_str)

@@ -79,17 +79,34 @@ pub enum VkError {
     },
     /// A buffer is larger than one storage-buffer binding may be (`maxStorageBufferRange`).
     #[error(
-        "dispatch {label:?}: buffer {binding} is {bytes} bytes, more than maxStorageBufferRange \
-         ({limit}); split it with BigBuffer"
+        "dispatch {label:?}: binding {binding} (buffer {buffer:?}) is {bytes} bytes, more than \
+         maxStorageBufferRange ({limit}); split it with BigBuffer or bind it in ranges"
     )]
     BindingTooLarge {
         /// The dispatch's label.
         label: String,
         /// Position of the buffer in the dispatch's buffer list.
         binding: usize,
+        /// The buffer's name.
+        buffer: String,
         /// The buffer's size.
         bytes: u64,
         /// The device limit.
+        limit: u64,
+    },
+    /// A buffer larger than the device allows one allocation to be.
+    #[error(
+        "buffer {name:?} of {bytes} bytes is larger than the device's {limit_name} ({limit} \
+         bytes); split it (BigBuffer) or use smaller pieces"
+    )]
+    BufferTooLarge {
+        /// The buffer's name.
+        name: String,
+        /// Requested size.
+        bytes: u64,
+        /// The Vulkan limit exceeded.
+        limit_name: &'static str,
+        /// Its value.
         limit: u64,
     },
     /// The driver rejected a shader module or pipeline.
@@ -100,6 +117,24 @@ pub enum VkError {
         /// Driver message or result.
         reason: String,
     },
+    /// A device option (an environment variable, see [`crate::ContextOptions::from_env`]) has a
+    /// value that does not parse.
+    #[error("{name}={value:?}: {reason}")]
+    BadOption {
+        /// The variable.
+        name: &'static str,
+        /// Its value.
+        value: String,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// The validation layer was asked for ([`crate::ContextOptions::validation`],
+    /// `SHELLMARCH_VALIDATION=1`) but is not installed.
+    #[error(
+        "SHELLMARCH_VALIDATION=1 but VK_LAYER_KHRONOS_validation is not installed (Debian: \
+         vulkan-validationlayers)"
+    )]
+    ValidationLayerMissing,
     /// The device (or this context) lacks what the call needs, e.g. ray tracing.
     #[error("unsupported: {what}")]
     Unsupported {

@@ -20,8 +20,11 @@
 //!   binaries start (and report [`VkError::LoaderMissing`]) on machines without Vulkan.
 //! - **Device choice is explicit and logged**: hardware before software, discrete >
 //!   integrated > virtual, NVIDIA among equals, enumeration order last; an installed Mesa
-//!   lavapipe never takes an NVIDIA GPU's place. `SHELLMARCH_DEVICE` (index or name substring)
-//!   overrides. See [`select_device`].
+//!   lavapipe never takes an NVIDIA GPU's place. [`ContextOptions::device`] (index or name
+//!   substring; `SHELLMARCH_DEVICE`) overrides. See [`select_device`].
+//! - **No environment**: the crate reads no variable; a program calls
+//!   [`ContextOptions::from_env`] once (device override, validation layer, GPU timeout, MPI
+//!   local rank) and passes the options to [`Context::with_options`].
 //! - **Probe, don't assume**: [`Features`] records what the device has (ray queries exist on
 //!   lavapipe, not on an H100) for the renderer to choose a traversal and to put in reports.
 //! - **One compute queue, one fence per submission**: every call records a fresh command
@@ -49,7 +52,7 @@
 //! - Queue submission is serialised by a mutex; `Context` is `Send + Sync`.
 //! - A lost device returns [`VkError::DeviceLost`] naming the last submitted dispatch(es).
 //! - No wait is unbounded: a submission that runs past the context's GPU timeout
-//!   (`SHELLMARCH_GPU_TIMEOUT_S`, default [`DEFAULT_GPU_TIMEOUT_S`]) returns
+//!   ([`ContextOptions::gpu_timeout_s`], default [`DEFAULT_GPU_TIMEOUT_S`]) returns
 //!   [`VkError::Timeout`] naming it; the context is then marked hung, refuses later work, and
 //!   leaks (rather than waits on) what the device may still use.
 //! - [`Context::raw`] and [`Buffer::raw`] hand out ash handles and are `unsafe`; their docs
@@ -57,25 +60,38 @@
 
 #![warn(missing_docs)]
 
+// Modules, each depending only on those above it: error, select, options → features →
+// device (Shared: instance and device creation, ray-tracing entry points) → submit → buffer,
+// context → big, record, rt.
 mod big;
+mod buffer;
 mod context;
+mod device;
 mod error;
+mod features;
+mod options;
 mod record;
 mod rt;
 mod select;
+mod submit;
+mod timing;
 
 pub use big::BigBuffer;
-pub use context::{
-    validation_error_count, Buffer, Context, Dispatch, Features, Pipeline, RawHandles, Timing,
-    Timings, DEFAULT_GPU_TIMEOUT_S,
-};
+pub use buffer::Buffer;
+pub use context::{Context, Dispatch, Pipeline, RawHandles};
+pub use device::validation_error_count;
 pub use error::VkError;
+pub use features::Features;
+pub use options::{
+    ContextOptions, DEFAULT_GPU_TIMEOUT_S, DEVICE_ENV, GPU_TIMEOUT_ENV, LOCAL_RANK_ENV,
+    VALIDATION_ENV,
+};
 pub use record::{Bind, Recording, RecordingTimes, MAX_MARKS};
 pub use rt::{AccelerationStructure, RtPipeline, RtShaders, TlasInstance, Trace, IDENTITY_3X4};
 pub use select::{
-    select_device, AdapterInfo, DeviceKind, DeviceRequest, DeviceSelection, DEVICE_ENV,
-    VENDOR_NVIDIA,
+    select_device, AdapterInfo, DeviceKind, DeviceRequest, DeviceSelection, VENDOR_NVIDIA,
 };
+pub use timing::{Timing, Timings};
 
 /// SPIR-V bytes (as embedded with `include_bytes!`) to words, whatever their alignment.
 ///

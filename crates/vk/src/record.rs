@@ -16,7 +16,8 @@
 
 use ash::vk;
 
-use crate::context::{vkerr, Submission};
+use crate::device::vkerr;
+use crate::submit::Submission;
 use crate::{Buffer, Context, Pipeline, VkError};
 use std::sync::Arc;
 use std::time::Instant;
@@ -210,6 +211,7 @@ impl<'a> Recording<'a> {
                 return Err(VkError::BindingTooLarge {
                     label: label.to_owned(),
                     binding: i,
+                    buffer: b.buffer.name.clone(),
                     bytes: b.len(),
                     limit: f.max_storage_buffer_range,
                 });

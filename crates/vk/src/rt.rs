@@ -29,29 +29,9 @@ use std::time::Instant;
 use ash::vk;
 use gpu_allocator::MemoryLocation;
 
-use crate::context::{binding, pipeline_error, vkerr, PipelineBase, Shared, Submission};
+use crate::device::{binding, pipeline_error, vkerr, PipelineBase, RtFns, Shared};
+use crate::submit::Submission;
 use crate::{Buffer, Context, Timing, VkError};
-
-/// Ray-tracing properties read at device creation.
-#[derive(Clone, Copy, Debug)]
-pub(crate) struct RtProps {
-    pub handle_size: u32,
-    pub handle_alignment: u32,
-    pub base_alignment: u32,
-    #[allow(dead_code)] // read for reports; the pipeline needs depth 1 only
-    pub max_recursion: u32,
-    pub scratch_alignment: u32,
-    pub max_dispatch: u32,
-}
-
-/// Extension entry points plus properties.
-pub(crate) struct RtFns {
-    pub props: RtProps,
-    /// `VK_KHR_ray_query` enabled too (compute pipelines may bind the TLAS).
-    pub ray_query: bool,
-    pub accel: ash::khr::acceleration_structure::Device,
-    pub pipeline: ash::khr::ray_tracing_pipeline::Device,
-}
 
 /// A bottom- or top-level acceleration structure. Freed on drop.
 pub struct AccelerationStructure {
@@ -241,7 +221,7 @@ impl Context {
                 .stage(stage)
                 .layout(layout)];
             let created = {
-                let _serial = crate::context::LIFECYCLE
+                let _serial = crate::device::LIFECYCLE
                     .lock()
                     .unwrap_or_else(|e| e.into_inner());
                 d.create_compute_pipelines(vk::PipelineCache::null(), &info, None)
@@ -574,7 +554,7 @@ impl Context {
                 .max_pipeline_ray_recursion_depth(1)
                 .layout(layout)];
             let created = {
-                let _serial = crate::context::LIFECYCLE
+                let _serial = crate::device::LIFECYCLE
                     .lock()
                     .unwrap_or_else(|e| e.into_inner());
                 rt.pipeline.create_ray_tracing_pipelines(
@@ -744,6 +724,7 @@ impl Context {
                     return Err(VkError::BindingTooLarge {
                         label: t.label.to_owned(),
                         binding: i + 1,
+                        buffer: b.name.clone(),
                         bytes: b.len_bytes(),
                         limit: f.max_storage_buffer_range,
                     });

@@ -2,16 +2,13 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::VkError;
+use crate::{VkError, DEVICE_ENV};
 
 /// PCI vendor id of NVIDIA.
 pub const VENDOR_NVIDIA: u32 = 0x10de;
 
-/// Environment variable that overrides device selection: a device index (enumeration order)
-/// or a case-insensitive substring of the device or driver name.
-pub const DEVICE_ENV: &str = "SHELLMARCH_DEVICE";
-
-/// What the caller wants. The `SHELLMARCH_DEVICE` environment variable overrides it.
+/// What the caller wants. A device override ([`crate::ContextOptions::device`],
+/// `SHELLMARCH_DEVICE`) beats it.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct DeviceRequest {
     /// Accept a software rasteriser (lavapipe, SwiftShader) when no hardware GPU exists.

@@ -4,7 +4,8 @@
 
 use shellmarch_testkit::{assert_no_validation_errors, Feature};
 use shellmarch_vk::{
-    BigBuffer, Buffer, Context, DeviceKind, DeviceRequest, Features, Pipeline, VkError,
+    BigBuffer, Buffer, Context, ContextOptions, DeviceKind, DeviceRequest, Features, Pipeline,
+    VkError,
 };
 
 /// The shared context (shellmarch-testkit: one device per process) if it has every feature
@@ -151,7 +152,8 @@ fn override_child() {
     let Ok(expect) = std::env::var("SHELLMARCH_OVERRIDE_CHILD") else {
         return;
     };
-    match Context::new(&DeviceRequest::HARDWARE_ONLY) {
+    let options = ContextOptions::from_env().expect("the child's variables parse");
+    match Context::with_options(&DeviceRequest::HARDWARE_ONLY, &options) {
         Ok(ctx) if expect != "!" => {
             assert_eq!(ctx.features().device_name, expect);
             assert!(ctx.selection().reason.contains(shellmarch_vk::DEVICE_ENV));
@@ -223,6 +225,61 @@ fn bad_dispatch_is_rejected_with_its_label() {
     run_fill(ctx, &pipe, &out, 2, 5, "fill after rejections").unwrap();
     assert_eq!(ctx.download::<u32>(&out).unwrap(), vec![5, 6]);
     assert!(!ctx.last_dispatch().contains("too many groups"));
+    assert_no_validation_errors();
+}
+
+/// A buffer past the device's limits is an error naming the buffer and the limit: an allocation
+/// past `maxMemoryAllocationSize` when it is made, a binding past `maxStorageBufferRange`
+/// (128 MiB on lavapipe) when it is dispatched.
+#[test]
+fn buffers_past_the_device_limits_are_errors_naming_them() {
+    let Some(ctx) = gpu("buffers_past_the_device_limits_are_errors_naming_them", &[]) else {
+        return;
+    };
+    let f = ctx.features().clone();
+    // Rejected before any memory is asked for.
+    let e = ctx
+        .alloc_uninit(f.max_memory_allocation_size + 4, "huge test array")
+        .unwrap_err();
+    let msg = e.to_string();
+    assert!(
+        matches!(&e, VkError::BufferTooLarge { name, limit, .. }
+            if name == "huge test array" && *limit == f.max_memory_allocation_size),
+        "{msg}"
+    );
+    assert!(
+        msg.contains("huge test array") && msg.contains("maxMemoryAllocationSize"),
+        "{msg}"
+    );
+
+    // One word past one binding's range: the buffer can exist, but not be bound whole.
+    let range = f.max_storage_buffer_range;
+    if range + 4 > f.max_memory_allocation_size {
+        shellmarch_testkit::note(&format!(
+            "SKIP buffers_past_the_device_limits_are_errors_naming_them (binding part): \
+             maxStorageBufferRange {range} is not below maxMemoryAllocationSize"
+        ));
+        return;
+    }
+    let big = ctx.alloc_uninit(range + 4, "wider than a binding").unwrap();
+    let small = ctx.alloc(4).unwrap();
+    let pipe = ctx
+        .compute_pipeline(&test_shader(FILL), "main", 2, 16)
+        .unwrap();
+    let e = ctx
+        .dispatch(&pipe, &[&small, &big], &[0; 16], [1, 1, 1], "limit test")
+        .unwrap_err();
+    let msg = e.to_string();
+    assert!(
+        matches!(&e, VkError::BindingTooLarge { binding: 1, buffer, limit, .. }
+            if buffer == "wider than a binding" && *limit == range),
+        "{msg}"
+    );
+    assert!(
+        msg.contains("wider than a binding") && msg.contains("maxStorageBufferRange"),
+        "{msg}"
+    );
+    assert!(!ctx.last_dispatch().contains("limit test"));
     assert_no_validation_errors();
 }
 
@@ -317,7 +374,9 @@ fn validation_child() {
     if std::env::var("SHELLMARCH_VALIDATION_CHILD").as_deref() != Ok("1") {
         return;
     }
-    let ctx = Context::new(&DeviceRequest::ANY).expect("a device");
+    let options = ContextOptions::from_env().expect("the child's variables parse");
+    assert!(options.validation);
+    let ctx = Context::with_options(&DeviceRequest::ANY, &options).expect("a device");
     assert_eq!(shellmarch_vk::validation_error_count(), 0);
     let info = ash::vk::BufferCreateInfo::default()
         .size(0)

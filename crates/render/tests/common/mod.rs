@@ -19,6 +19,7 @@ pub fn try_render(mesh: &Mesh, sc: &Scene) -> Result<(Report, Channels), RenderE
     let exr = dir.path().join("o.exr");
     let opts = RenderOptions {
         exr: Some(exr.clone()),
+        device: shellmarch_testkit::device_options(),
         ..Default::default()
     };
     let rep = render_clusters(
