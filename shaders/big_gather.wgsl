@@ -4,7 +4,7 @@ enable wgpu_binding_array;
 // array) at given global indices: out[i] = big[indices[i]]. Exercises the chunk arithmetic the
 // renderer's big mesh buffers use.
 
-const BIG_MAX_CHUNKS: u32 = 4u;
+// BIG_MAX_CHUNKS comes from the generated prelude.
 
 struct U32Chunk {
     data: array<u32>,

@@ -42,8 +42,7 @@ struct PixelOut {
 
 var<immediate> cp: CompositePush;
 
-// Clusters one pixel merges (the host composites on the CPU beyond it).
-const MAX_CLUSTERS: u32 = 64u;
+// MAX_CLUSTERS (prelude): clusters one pixel merges (the host composites on the CPU beyond it).
 
 var<workgroup> w_segments: atomic<u32>;
 var<workgroup> w_steps: atomic<u32>;

@@ -102,18 +102,8 @@ struct MarchPush {
 
 var<immediate> prm: MarchPush;
 
-const NONE: u32 = 0xffffffffu;
-const LOST_NO_EXIT: u32 = 1u;
-const LOST_NO_MATCH: u32 = 2u;
-const LOST_STEP_LIMIT: u32 = 3u;
-const LOST_BAD_INPUT: u32 = 4u;
-const LOST_SAMPLE_LIMIT: u32 = 5u;
-
-const MODE_VOLUME: u32 = 0u;
-const MODE_PATH_LENGTH: u32 = 1u;
-const MODE_ELEMENT_COUNT: u32 = 2u;
-// `exact`: dt holds unit_distance, alpha_exp 1 / unit_distance.
-const MODE_EXACT: u32 = 3u;
+// NONE, LOST_*, MODE_*, FACES and TET_PERMS come from the generated prelude
+// (crates/gpu/src/consts.rs). In MODE_EXACT, dt holds unit_distance, alpha_exp 1 / unit_distance.
 
 // The CPU clamps opacity to 1 − 1e-9; in f32 that is kept as a floor on 1 − a.
 const MIN_TRANSMIT: f32 = 1e-9;
@@ -121,18 +111,8 @@ const MIN_TRANSMIT: f32 = 1e-9;
 // Relative tolerance of the nudged exit (≈ 64 f32 ulps).
 const NUDGE_REL: f32 = 4e-6;
 
-// Faces in VTK order, counter-clockwise seen from outside (crates/mesh/src/elem.rs); a
-// triangle has 255 in its 4th slot. Tets at 0, pyramids at 4, wedges at 9, hexes at 14.
-const FACES = array<vec4<u32>, 20>(
-    vec4<u32>(0u, 1u, 3u, 255u), vec4<u32>(1u, 2u, 3u, 255u),
-    vec4<u32>(2u, 0u, 3u, 255u), vec4<u32>(0u, 2u, 1u, 255u),
-    vec4<u32>(0u, 3u, 2u, 1u), vec4<u32>(0u, 1u, 4u, 255u), vec4<u32>(1u, 2u, 4u, 255u),
-    vec4<u32>(2u, 3u, 4u, 255u), vec4<u32>(3u, 0u, 4u, 255u),
-    vec4<u32>(0u, 2u, 1u, 255u), vec4<u32>(3u, 4u, 5u, 255u), vec4<u32>(0u, 1u, 4u, 3u),
-    vec4<u32>(1u, 2u, 5u, 4u), vec4<u32>(2u, 0u, 3u, 5u),
-    vec4<u32>(0u, 4u, 7u, 3u), vec4<u32>(1u, 2u, 6u, 5u), vec4<u32>(0u, 1u, 5u, 4u),
-    vec4<u32>(3u, 7u, 6u, 2u), vec4<u32>(0u, 3u, 2u, 1u), vec4<u32>(4u, 5u, 6u, 7u),
-);
+// FACES (prelude): faces in VTK order, counter-clockwise seen from outside; a triangle has 255
+// in its 4th slot. Tets at 0, pyramids at 4, wedges at 9, hexes at 14.
 
 fn face_start(t: u32) -> u32 {
     return select(select(select(14u, 9u, t == 2u), 4u, t == 1u), 0u, t == 0u);
@@ -251,12 +231,9 @@ fn load(t: u32, i: u32) {
 
 // ---- reconstruction from the compact record (crates/compact/src/lib.rs) ----
 
-// The 24 permutations of 0..4 in lexicographic order (shellmarch_compact::TET_PERMS), two bits
-// per slot: tag p means v[k] = sorted[(TET_PERMS[p] >> 2k) & 3].
-const TET_PERMS = array<u32, 24>(
-    228u, 180u, 216u, 120u, 156u, 108u, 225u, 177u, 201u, 57u, 141u, 45u,
-    210u, 114u, 198u, 54u, 78u, 30u, 147u, 99u, 135u, 39u, 75u, 27u,
-);
+// TET_PERMS (prelude): the 24 permutations of 0..4 in lexicographic order
+// (shellmarch_compact::TET_PERMS), two bits per slot: tag p means
+// v[k] = sorted[(TET_PERMS[p] >> 2k) & 3].
 
 var<private> r_ids: array<u32, 8>;
 

@@ -7,9 +7,8 @@
 //
 // Every loop has a constant trip count.
 
-const SCAN_THREADS: u32 = 256u;
-const SCAN_ITEMS: u32 = 4u;
-const SCAN_BLOCK: u32 = 1024u; // SCAN_THREADS * SCAN_ITEMS
+// SCAN_THREADS, SCAN_ITEMS and SCAN_BLOCK (= SCAN_THREADS * SCAN_ITEMS) come from the
+// generated prelude (crates/gpu/src/consts.rs).
 
 @group(0) @binding(0) var<storage, read_write> data: array<u32>;
 @group(0) @binding(1) var<storage, read_write> block_sums: array<u32>;

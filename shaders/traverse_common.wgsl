@@ -82,9 +82,7 @@ const KIND_NONE: u32 = 0u;
 const KIND_EXIT: u32 = 1u;
 const KIND_ENTRY: u32 = 2u;
 const INF: f32 = 3.0e38;
-const EYE_INSIDE: u32 = 0x80000000u;
-// No triangle.
-const NONE: u32 = 0xffffffffu;
+// EYE_INSIDE and NONE (no triangle) come from the generated prelude.
 
 struct Ray {
     o: vec3<f32>,

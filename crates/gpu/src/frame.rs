@@ -34,7 +34,7 @@ use shellmarch_vk::{spirv_words, Bind, Buffer, Context, Pipeline, VkError};
 use std::sync::Arc;
 
 /// Clusters one device frame composites (`MAX_CLUSTERS` in `shaders/composite_frame.wgsl`).
-pub const MAX_FRAME_CLUSTERS: usize = 64;
+pub const MAX_FRAME_CLUSTERS: usize = crate::consts::MAX_CLUSTERS as usize;
 const MARCH_WG: u32 = 64;
 const WG: u32 = 64;
 /// Words of the totals read back: the compositor's 8 (see [`FrameTotals`]), the scanned total of

@@ -3,6 +3,7 @@
 //! Safe code only: cluster data goes to the device through `shellmarch-vk` buffers, and the
 //! WGSL shaders in `shaders/` (compiled and validated by naga in this crate's `build.rs`, no
 //! external compiler) do the work.
+//! - [`consts`]: the constants shared with the shaders (written into their generated prelude).
 //! - [`shaders`]: the SPIR-V of every shader; [`shared`]: the host twins of the structs in
 //!   `shaders/shared.wgsl` ([`GpuSegment`], [`GpuFragment`], [`ScanParams`], [`BigParams`]).
 //! - [`scan`]: the exclusive prefix sum ([`Scanner`], [`ScanScratch`], [`exclusive_scan`]).
@@ -17,6 +18,7 @@
 //! Every shader loop is bounded, and indices are clamped (naga `Restrict`), so an indexing bug
 //! gives wrong numbers in a test instead of a lost device.
 
+pub mod consts;
 pub mod frame;
 pub mod march;
 pub mod scan;

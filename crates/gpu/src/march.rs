@@ -110,18 +110,7 @@ pub const MAX_TF_POINTS: usize = 4096;
 pub const DEFAULT_MAX_SAMPLES: u32 = 1 << 20;
 
 /// Why a segment was lost (the `lost` output; 0 = not lost).
-pub mod lost {
-    /// No exit face found (numerical failure or a broken element).
-    pub const NO_EXIT: u32 = 1;
-    /// The neighbour across the exit face has no face with that face's vertex set.
-    pub const NO_MATCH: u32 = 2;
-    /// `max_steps` elements visited and the segment not done.
-    pub const STEP_LIMIT: u32 = 3;
-    /// The segment's record, face, pixel or t_in is invalid.
-    pub const BAD_INPUT: u32 = 4;
-    /// `max_samples` samples taken and the segment not done.
-    pub const SAMPLE_LIMIT: u32 = 5;
-}
+pub use crate::consts::lost;
 
 const MARCH_WORKGROUP: u32 = 64;
 const N_BINDINGS: usize = 14;
@@ -492,13 +481,18 @@ pub fn fill_unit_dirs(dirs: &mut [f32], width: u32, dir: impl Fn(u32, u32) -> [f
 
 /// The march shader's mode code and its `dt` / `alpha_exp` push constants for `prm`.
 fn mode_codes(prm: &GpuMarchParams) -> (u32, f64, f64) {
+    use crate::consts::mode;
     match prm.mode {
-        Mode::Volume { dt } => (0u32, dt, dt / prm.tf.unit_distance),
-        Mode::PathLength => (1, 1.0, 1.0),
-        Mode::ElementCount => (2, 1.0, 1.0),
+        Mode::Volume { dt } => (mode::VOLUME, dt, dt / prm.tf.unit_distance),
+        Mode::PathLength => (mode::PATH_LENGTH, 1.0, 1.0),
+        Mode::ElementCount => (mode::ELEMENT_COUNT, 1.0, 1.0),
         // The shader's exact mode reads unit_distance from `dt` and its inverse from
         // `alpha_exp`.
-        Mode::Exact => (3, prm.tf.unit_distance, 1.0 / prm.tf.unit_distance),
+        Mode::Exact => (
+            mode::EXACT,
+            prm.tf.unit_distance,
+            1.0 / prm.tf.unit_distance,
+        ),
     }
 }
 

@@ -40,9 +40,9 @@ impl ScanScratch {
     }
 }
 
-/// Elements one `scan_blocks` workgroup scans (`SCAN_BLOCK` in `shaders/scan.wgsl`).
-pub const SCAN_BLOCK: u64 = 1024;
-const SCAN_THREADS: u32 = 256;
+/// Elements one `scan_blocks` workgroup scans (`SCAN_BLOCK` of `shaders/scan.wgsl`).
+pub const SCAN_BLOCK: u64 = crate::consts::SCAN_BLOCK as u64;
+const SCAN_THREADS: u32 = crate::consts::SCAN_THREADS;
 
 /// The two scan pipelines, made once and reused.
 pub struct Scanner {

@@ -48,7 +48,7 @@ use shellmarch_vk::{spirv_words, Buffer, Context, Dispatch, Features, Pipeline, 
 /// exit, and not a touch). Such a segment starts at `t_in = 0` and carries the *exit* triangle's
 /// element (`rec`) and face (`face & !SEGMENT_EYE_INSIDE`), from which the marcher locates the
 /// eye's element by walking back (the CPU path's `locate_origin`).
-pub const SEGMENT_EYE_INSIDE: u32 = 1 << 31;
+pub const SEGMENT_EYE_INSIDE: u32 = crate::consts::EYE_INSIDE;
 
 /// Stack entries of the shader's walk (`STACK` in `shaders/traverse_bvh.wgsl`).
 pub const WALK_STACK: u32 = 64;
