@@ -96,8 +96,13 @@ impl Pinhole {
     fn framing(b: &[f64; 6], w: u32, h: u32) -> Self {
         Self::from(shellmarch_render::camera::Camera::framing(b, w, h))
     }
+    /// The direction the shaders generate for pixel (i, j) (`pixel_dir`, f32), widened: the CPU
+    /// reference marches the same ray as the GPU, so the comparison isolates the marchers'
+    /// arithmetic (the f32 pinhole rule itself differs from the f64 one by ~1e-7 in direction,
+    /// enough to move a volume sample across a segment end at these step sizes).
     fn dir(&self, i: u32, j: u32) -> [f64; 3] {
-        self.gen.dir(i, j)
+        let d = self.gen.gpu_rays().dir(i, j);
+        [d[0] as f64, d[1] as f64, d[2] as f64]
     }
     fn gpu(&self) -> GpuCamera {
         self.gen.gpu_rays()

@@ -295,6 +295,7 @@ impl Session {
             backend: self.cfg.backend_key(),
             traversal: self.cfg.traversal_key(),
             traversal_options: Default::default(),
+            device_options: Default::default(),
             pool: Some(self.pool.clone()),
         };
         let t1 = Instant::now();

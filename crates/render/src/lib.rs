@@ -137,6 +137,8 @@ pub struct RenderOptions {
     /// How the GPU shell traversal is chosen and run (the CLI reads them from the environment,
     /// `TraversalOptions::from_env`).
     pub traversal: TraversalOptions,
+    /// How to open the Vulkan device (the program reads them: `ContextOptions::from_env`).
+    pub device: shellmarch_vk::ContextOptions,
 }
 
 /// Per-rank facts for the report.
@@ -408,6 +410,7 @@ pub fn render_clusters(
         clusters,
         backend::PrepareSpec {
             traversal_options: opts.traversal.clone(),
+            device_options: opts.device.clone(),
             ..backend::PrepareSpec::from_scene(scene, reorder)
         },
         comm,

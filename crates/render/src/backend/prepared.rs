@@ -33,6 +33,8 @@ pub struct PrepareSpec {
     pub traversal: TraversalKey,
     /// How the GPU traversal is chosen and run (the CLI reads them from the environment).
     pub traversal_options: crate::TraversalOptions,
+    /// How to open the Vulkan device (the program reads them: `ContextOptions::from_env`).
+    pub device_options: shellmarch_vk::ContextOptions,
     /// The thread pool that runs this rank's work (`None`: the current one). Collectives
     /// stay on the calling thread.
     pub pool: Option<std::sync::Arc<rayon::ThreadPool>>,
@@ -61,6 +63,7 @@ impl PrepareSpec {
             backend: scene.render.backend,
             traversal: scene.render.traversal,
             traversal_options: Default::default(),
+            device_options: Default::default(),
             pool: None,
         }
     }
@@ -213,7 +216,7 @@ impl PreparedScene {
             Plan::Gpu {
                 required,
                 allow_software,
-            } => match gpu_frame::open_device(allow_software) {
+            } => match gpu_frame::open_device(allow_software, &spec.device_options) {
                 Ok(ctx) => VulkanBackend::with_context(
                     ctx,
                     spec.traversal,
