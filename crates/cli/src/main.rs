@@ -183,8 +183,10 @@ fn main() {
         .with_target(false)
         .init();
     let comm = make_comm();
+    // The one place the CPU frame's options are read from the environment (docs/cli.md).
+    let cpu = shellmarch_render::frame::CpuOptions::from_env();
     let res = match cli.cmd {
-        Cmd::Render(a) => cmd_render(&a, comm.as_ref()),
+        Cmd::Render(a) => cmd_render(&a, comm.as_ref(), cpu),
         Cmd::Mesh {
             cmd:
                 MeshCmd::Info {
@@ -195,11 +197,11 @@ fn main() {
                 },
         } => cmd_info(&path, json, clusters_by, topology),
         Cmd::Generate(a) => cmd_generate(&a),
-        Cmd::Demo(a) => cmd_demo(&a, comm.as_ref()),
+        Cmd::Demo(a) => cmd_demo(&a, comm.as_ref(), cpu),
         Cmd::Convert(a) => cmd_convert(&a),
     };
     if let Err(e) = res {
-        let msg = format!("error: {e:#}");
+        let msg = format!("error: {}", error_chain(&e));
         if comm.size() > 1 {
             // Other ranks may be waiting in a collective: stop them all.
             comm.abort(&format!("rank {}: {msg}", comm.rank()));
@@ -219,7 +221,11 @@ fn make_comm() -> Box<dyn Comm> {
     test_hooks::wrap(Box::new(shellmarch_composite::LocalComm))
 }
 
-fn cmd_render(a: &RenderArgs, comm: &dyn Comm) -> Result<()> {
+fn cmd_render(
+    a: &RenderArgs,
+    comm: &dyn Comm,
+    cpu: shellmarch_render::frame::CpuOptions,
+) -> Result<()> {
     let mut scene = shellmarch_render::scene::Scene::load(&a.scene)?;
     if a.no_memory_check {
         scene.mesh.memory_check = false;
@@ -238,12 +244,31 @@ fn cmd_render(a: &RenderArgs, comm: &dyn Comm) -> Result<()> {
         frames: a.frames,
         orbit_deg: a.orbit,
         default_size: None,
+        cpu,
     };
     let report = shellmarch_render::render(&scene, comm, &opts)?;
     if let Some(r) = report {
         summary(&r);
     }
     Ok(())
+}
+
+/// The error and its causes, outermost first, joined by ": ", each cause once: a cause whose
+/// text the message already holds (an error whose `Display` includes its source's) is not
+/// repeated.
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if text.is_empty() || out.contains(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
 }
 
 /// One screen of human summary on stderr.
@@ -511,7 +536,11 @@ fn cmd_generate(a: &GenerateArgs) -> Result<()> {
     Ok(())
 }
 
-fn cmd_demo(a: &DemoArgs, comm: &dyn Comm) -> Result<()> {
+fn cmd_demo(
+    a: &DemoArgs,
+    comm: &dyn Comm,
+    cpu: shellmarch_render::frame::CpuOptions,
+) -> Result<()> {
     std::fs::create_dir_all(&a.cache)
         .with_context(|| format!("{}: cannot create cache folder", a.cache.display()))?;
     let mesh_path = a
@@ -546,6 +575,7 @@ fn cmd_demo(a: &DemoArgs, comm: &dyn Comm) -> Result<()> {
         png: Some(a.output.clone()),
         exr: Some(a.output.with_extension("exr")),
         default_size: Some((a.size, a.size)),
+        cpu,
         ..Default::default()
     };
     if let Some(r) = shellmarch_render::render(&scene, comm, &opts)? {

@@ -31,7 +31,7 @@
 //!   [`ElemState`] (ids included), from which [`MarchCluster::march_from_origin`] starts with no
 //!   entry face.
 //!
-//! ## Robustness (issue 6)
+//! ## Robustness
 //! - The exit tolerance behind `t_in` is `1e-12·(|t_in| + 1)` plus `1e-13·max |o_k|` (projected
 //!   coordinates are differences of world coordinates of about the eye's magnitude); exit t is
 //!   clamped to the exit triangle's depth range.

@@ -1,4 +1,4 @@
-//! Lost-ray recovery and the mailbox (issue 6 item 5): a march started in an element the ray
+//! Lost-ray recovery and the mailbox: a march started in an element the ray
 //! does not cross goes on in the neighbour it does cross (counted in `recovered`) with the
 //! right chord; an element with inconsistent winding never hangs a march (cycles are caught by
 //! the mailbox, then recovered or counted lost).

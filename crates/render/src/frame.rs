@@ -1,14 +1,17 @@
-//! One frame on the CPU path: shell traversal per cluster, marching per segment, fragments.
+//! One frame on the CPU path: per ray, the shell traversal of each cluster
+//! (`shellmarch_shell_bvh::traverse`), marching per segment, fragments.
 
 use crate::camera::Camera;
-use crate::prepare::PreparedCluster;
+use crate::prepare::{PreparedCluster, Reorder};
 use rayon::prelude::*;
 use shellmarch_composite::{Fragment, FragmentPolicy, FragmentStore, PixelLists, RowMut};
 use shellmarch_march::{
-    crossing, Crossing, ElemState, MarchCluster, MarchLane, MarchParams, Mode, RayFrame,
-    SampleTable, SegmentResult, WalkBlock, WALK_LANES,
+    ElemState, MarchCluster, MarchLane, MarchParams, Mode, SampleTable, SegmentResult, WalkBlock,
+    WALK_LANES,
 };
-use shellmarch_shell_bvh::Hit;
+use shellmarch_shell_bvh::traverse::{
+    slab, Crossings, Step, TraversalRay, TraverseOptions, MAX_CROSSINGS, MAX_STEPS_PER_CLUSTER,
+};
 use std::sync::atomic::{AtomicU64, Ordering};
 
 /// Counters of one frame on one rank.
@@ -33,7 +36,7 @@ pub struct FrameStats {
     #[serde(default)]
     pub traversal_lost_segments: u64,
     /// The most element steps one segment took (bounded by the step limit,
-    /// `shellmarch_march::step_limit`).
+    /// `shellmarch_render::default_step_limit`, or `render.max_steps`).
     #[serde(default)]
     pub max_segment_steps: u32,
     pub traversal_s: f64,
@@ -45,34 +48,124 @@ pub struct FrameDiag {
     pub steps: Vec<u32>,
 }
 
-/// Segments per ray and cluster are bounded: a corrupt shell can never hang a frame.
-const MAX_SEGMENTS_PER_CLUSTER: usize = 100_000;
-
 /// Side of the square pixel tiles the CPU frame walks (rays of a tile share elements in cache).
 const TILE: usize = 8;
 
+/// Options of the CPU frame and of the preparation of its clusters: data, with presets; the
+/// CLI reads them from the environment once ([`CpuOptions::from_env`], the variables of
+/// `docs/cli.md`), the library never does.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CpuOptions {
+    /// Overrides the scene's `mesh.reorder` (`None`: the scene's).
+    pub reorder: Option<Reorder>,
+    /// The scalar tet walk even where the CPU has AVX-512 (the same bits; A/B timing).
+    pub scalar_walk: bool,
+    /// How the shell traversal finds segments (crossing lists or two queries per segment).
+    pub traverse: TraverseOptions,
+    /// Print each lost segment (pixel, cluster, t) to stderr.
+    pub debug_lost: bool,
+}
+
+impl Default for CpuOptions {
+    fn default() -> Self {
+        CpuOptions::FAST
+    }
+}
+
+impl CpuOptions {
+    /// The default: the SIMD tet walk where the CPU has AVX-512, one crossing list per ray and
+    /// cluster.
+    pub const FAST: CpuOptions = CpuOptions {
+        reorder: None,
+        scalar_walk: false,
+        traverse: TraverseOptions {
+            per_segment: false,
+            list_max: MAX_CROSSINGS,
+        },
+        debug_lost: false,
+    };
+    /// The plain paths the fast ones must match bit for bit: the scalar walk and two BVH
+    /// queries per segment.
+    pub const REFERENCE: CpuOptions = CpuOptions {
+        scalar_walk: true,
+        traverse: TraverseOptions {
+            per_segment: true,
+            list_max: MAX_CROSSINGS,
+        },
+        ..CpuOptions::FAST
+    };
+    /// [`CpuOptions::FAST`], printing each lost segment.
+    pub const DEBUG: CpuOptions = CpuOptions {
+        debug_lost: true,
+        ..CpuOptions::FAST
+    };
+
+    /// [`CpuOptions::FAST`] with the environment's overrides: `SHELLMARCH_REORDER`
+    /// (`none` / `morton` / `shuffle`), `SHELLMARCH_SCALAR_WALK`,
+    /// `SHELLMARCH_TRAVERSE_PER_SEGMENT`, `SHELLMARCH_TRAVERSE_LIST_MAX=n`,
+    /// `SHELLMARCH_DEBUG_LOST` (set = on). Values that do not parse are ignored with a warning.
+    /// For the CLI and for tests that want the variables; the library never calls it.
+    pub fn from_env() -> CpuOptions {
+        let set = |k: &str| std::env::var_os(k).is_some();
+        let mut o = CpuOptions::FAST;
+        o.reorder = match std::env::var("SHELLMARCH_REORDER").as_deref() {
+            Ok("none") => Some(Reorder::None),
+            Ok("morton") => Some(Reorder::Morton),
+            Ok("shuffle") => Some(Reorder::Shuffle),
+            Ok(other) => {
+                tracing::warn!(
+                    "SHELLMARCH_REORDER={other:?} is not none, morton or shuffle: ignored, \
+                     mesh.reorder applies"
+                );
+                None
+            }
+            Err(_) => None,
+        };
+        o.scalar_walk = set("SHELLMARCH_SCALAR_WALK");
+        o.traverse.per_segment = set("SHELLMARCH_TRAVERSE_PER_SEGMENT");
+        if let Ok(v) = std::env::var("SHELLMARCH_TRAVERSE_LIST_MAX") {
+            match v.parse::<usize>() {
+                Ok(n) => o.traverse.list_max = n.min(MAX_CROSSINGS),
+                Err(_) => tracing::warn!(
+                    "SHELLMARCH_TRAVERSE_LIST_MAX={v:?} is not a count; using {MAX_CROSSINGS}"
+                ),
+            }
+        }
+        o.debug_lost = set("SHELLMARCH_DEBUG_LOST");
+        o
+    }
+}
+
 /// Renders this rank's clusters into per-pixel fragment lists. The tet walk steps sixteen
-/// lanes at once where the CPU has AVX-512 (`shellmarch_march::WalkBlock`, the same bits);
-/// `SHELLMARCH_SCALAR_WALK=1` keeps it scalar (A/B timing).
+/// lanes at once where the CPU has AVX-512 (`shellmarch_march::WalkBlock`) unless
+/// `opts.scalar_walk` (the same bits).
 pub fn render_fragments(
     clusters: &[PreparedCluster],
     cam: &Camera,
     prm: &MarchParams,
     policy: FragmentPolicy,
+    opts: &CpuOptions,
 ) -> (PixelLists, FrameDiag, FrameStats) {
-    let simd_walk = std::env::var_os("SHELLMARCH_SCALAR_WALK").is_none();
     static WALK_LOG: std::sync::Once = std::sync::Once::new();
     WALK_LOG.call_once(|| {
         let avx512 = shellmarch_march::WalkBlock::new().is_some();
-        match (simd_walk, avx512) {
+        match (!opts.scalar_walk, avx512) {
             (true, true) => tracing::info!("CPU marcher: AVX-512 tet walk (16 lanes)"),
             (true, false) => tracing::info!(
                 "CPU marcher: scalar tet walk (this CPU or build has no AVX-512 F+VL)"
             ),
-            (false, _) => tracing::info!("CPU marcher: scalar tet walk (SHELLMARCH_SCALAR_WALK)"),
+            (false, _) => tracing::info!("CPU marcher: scalar tet walk (CpuOptions::scalar_walk)"),
         }
     });
-    render_fragments_walk(clusters, cam, prm, policy, simd_walk)
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    if opts.traverse.per_segment {
+        ONCE.call_once(|| {
+            tracing::info!(
+                "CPU traversal: two BVH queries per segment (TraverseOptions::per_segment)"
+            )
+        });
+    }
+    render_fragments_walk(clusters, cam, prm, policy, opts)
 }
 
 /// Per cluster, the element holding the eye when the eye is strictly inside one
@@ -88,7 +181,7 @@ fn eye_elements(
 ) -> Vec<Option<ElemState>> {
     let eye = gen.eye;
     let d = gen.dir(cam.width / 2, cam.height / 2);
-    let ray = RayFrame::new(eye, d);
+    let ray = TraversalRay::new(eye, d);
     clusters
         .iter()
         .zip(marchers)
@@ -97,35 +190,20 @@ fn eye_elements(
             if t0 > 0.0 {
                 return None;
             }
-            let gid = &pc.cluster.global_ids;
-            let exit = pc
-                .bvh
-                .trace_with_range(eye, d, 0.0, t1 * (1.0 + 1e-9) + 1e-9, |tri| {
-                    let st = pc.topo.shell.tris[tri as usize];
-                    let g = [
-                        gid[st.v[0] as usize],
-                        gid[st.v[1] as usize],
-                        gid[st.v[2] as usize],
-                    ];
-                    match crossing(&ray, *pc.bvh.triangle(tri), g) {
-                        Some((t, Crossing::Exit)) if t >= 0.0 => Some(t),
-                        _ => None,
-                    }
-                })?;
-            let st = mc.locate_origin(&ray, exit.tri as usize, exit.t, prm.max_steps)?;
+            let exit = pc.shell_view().first_exit(&ray, t1)?;
+            let st = mc.locate_origin(&ray.frame, exit.tri as usize, exit.t, prm.max_steps)?;
             mc.strictly_contains(&st, eye).then_some(st)
         })
         .collect()
 }
 
-/// [`render_fragments`] with the SIMD tet walk (where the CPU has AVX-512) or the scalar one
-/// (`simd_walk = false`): bitwise the same fragments.
-pub fn render_fragments_walk(
+/// [`render_fragments`] without its log lines.
+fn render_fragments_walk(
     clusters: &[PreparedCluster],
     cam: &Camera,
     prm: &MarchParams,
     policy: FragmentPolicy,
-    simd_walk: bool,
+    opts: &CpuOptions,
 ) -> (PixelLists, FrameDiag, FrameStats) {
     let w = cam.width as usize;
     let gen = cam.basis();
@@ -153,28 +231,6 @@ pub fn render_fragments_walk(
         })
         .collect();
     let eye_elem = eye_elements(clusters, &marchers, cam, &gen, prm);
-    // `SHELLMARCH_TRAVERSE_PER_SEGMENT=1`: two BVH queries per segment instead of one
-    // crossing list per ray and cluster (the same segments; for A/B timing).
-    let per_segment = std::env::var_os("SHELLMARCH_TRAVERSE_PER_SEGMENT").is_some();
-    // `SHELLMARCH_TRAVERSE_LIST_MAX=n` (≤ 32): a smaller list, so tests reach the fallback.
-    let list_max = match std::env::var("SHELLMARCH_TRAVERSE_LIST_MAX") {
-        Ok(v) => match v.parse::<usize>() {
-            Ok(n) => n.min(XINGS),
-            Err(_) => {
-                tracing::warn!("SHELLMARCH_TRAVERSE_LIST_MAX={v:?} is not a count; using {XINGS}");
-                XINGS
-            }
-        },
-        Err(_) => XINGS,
-    };
-    static ONCE: std::sync::Once = std::sync::Once::new();
-    if per_segment {
-        ONCE.call_once(|| {
-            tracing::info!(
-                "CPU traversal: two BVH queries per segment (SHELLMARCH_TRAVERSE_PER_SEGMENT)"
-            )
-        });
-    }
     let t0 = std::time::Instant::now();
     // Bands of TILE rows, walked in TILE × TILE tiles: neighbouring rays visit the same
     // elements, so a tile's rays find them in cache. Within a tile, LANES rays march at once,
@@ -196,9 +252,9 @@ pub fn render_fragments_walk(
                 cam,
                 gen: &gen,
                 prm,
-                per_segment,
-                list_max,
-                simd_walk,
+                traverse: opts.traverse,
+                simd_walk: !opts.scalar_walk,
+                debug_lost: opts.debug_lost,
             };
             let c = job.run(&mut band);
             segs.fetch_add(c.seg, Ordering::Relaxed);
@@ -234,12 +290,12 @@ struct BandJob<'a, 'b> {
     cam: &'a Camera,
     gen: &'a crate::camera::RayGen,
     prm: &'a MarchParams,
-    /// Find each segment with two BVH queries (the method before crossing lists; A/B).
-    per_segment: bool,
-    /// Crossings a list holds before the ray and cluster fall back to per-segment queries.
-    list_max: usize,
+    /// How the shell traversal finds segments (crossing lists or per-segment queries).
+    traverse: TraverseOptions,
     /// Step the lanes on the tet walk together ([`WalkBlock`], where the CPU has AVX-512).
     simd_walk: bool,
+    /// Print each lost segment to stderr.
+    debug_lost: bool,
 }
 
 impl<'a> BandJob<'a, '_> {
@@ -260,22 +316,30 @@ impl<'a> BandJob<'a, '_> {
         &self,
         job: &mut RayJob,
         lane: &MarchLane,
-        xs: &mut Xings,
+        xs: &mut Crossings,
         band: &mut [(RowMut<'_>, &mut [u32])],
         c: &mut Counts,
     ) -> Option<MarchLane> {
         let r = self.marchers[job.ci].lane_result(lane, self.prm);
-        finish(job, r, self.clusters, self.prm, &mut band[job.r].0, c);
+        finish(
+            job,
+            r,
+            self.clusters,
+            self.prm,
+            &mut band[job.r].0,
+            c,
+            self.debug_lost,
+        );
         let next = seek(
             job,
             xs,
             self.clusters,
             self.marchers,
             self.eye_elem,
-            self.gen.eye,
             self.prm,
             &mut band[job.r].0,
             c,
+            self.debug_lost,
         );
         if next.is_none() {
             band[job.r].1[job.x as usize] = job.px_steps;
@@ -290,7 +354,7 @@ impl<'a> BandJob<'a, '_> {
         &self,
         pixels: &[(usize, u32)],
         next: &mut usize,
-        xs: &mut Xings,
+        xs: &mut Crossings,
         band: &mut [(RowMut<'_>, &mut [u32])],
         c: &mut Counts,
     ) -> Option<(RayJob, MarchLane)> {
@@ -302,12 +366,10 @@ impl<'a> BandJob<'a, '_> {
             let mut job = RayJob {
                 x,
                 r,
-                ray: RayFrame::new(gen.eye, d),
-                d,
+                ray: TraversalRay::new(gen.eye, d),
                 ci: 0,
                 seg: 0,
                 t: 0.0,
-                tb1: 0.0,
                 in_cluster: false,
                 px_steps: 0,
                 t_in: 0.0,
@@ -319,10 +381,10 @@ impl<'a> BandJob<'a, '_> {
                 self.clusters,
                 self.marchers,
                 self.eye_elem,
-                gen.eye,
                 self.prm,
                 &mut band[r].0,
                 c,
+                self.debug_lost,
             ) {
                 Some(l) => return Some((job, l)),
                 None => band[r].1[x as usize] = job.px_steps,
@@ -336,7 +398,7 @@ impl<'a> BandJob<'a, '_> {
         let (marchers, cam, prm) = (self.marchers, self.cam, self.prm);
         let mut c = Counts::default();
         // One crossing list per lane (the ray in it, the cluster it is in).
-        let mut xs = [Xings::new(self.per_segment, self.list_max); LANES];
+        let mut xs = [Crossings::new(self.traverse); LANES];
         let mut pixels = Vec::with_capacity(TILE * TILE);
         for x0 in (0..cam.width).step_by(TILE) {
             pixels.clear();
@@ -390,7 +452,7 @@ impl<'a> BandJob<'a, '_> {
         let (marchers, cam, prm) = (self.marchers, self.cam, self.prm);
         let mut c = Counts::default();
         // One crossing list per lane (the ray in it, the cluster it is in).
-        let mut xs = [Xings::new(self.per_segment, self.list_max); WALK_LANES];
+        let mut xs = [Crossings::new(self.traverse); WALK_LANES];
         let mut pixels = Vec::with_capacity(band.len() * cam.width as usize);
         // The band's pixels tile by tile; a lane that finishes takes the next one, also from
         // the next tile (no lanes idle while a tile's last rays finish).
@@ -467,109 +529,17 @@ struct RayJob {
     x: u32,
     /// Row within the band.
     r: usize,
-    ray: RayFrame,
-    d: [f64; 3],
-    /// Cluster being traversed, segments found in it so far, the search position and the end
-    /// of the cluster's box along the ray (valid once `in_cluster`).
+    ray: TraversalRay,
+    /// Cluster being traversed, traversal steps taken in it so far and the search position
+    /// (valid once `in_cluster`).
     ci: usize,
     seg: usize,
     t: f64,
-    tb1: f64,
     in_cluster: bool,
     px_steps: u32,
     /// The segment being marched: entry t and the shell exit t.
     t_in: f64,
     exit_t: f64,
-}
-
-/// A segment's exit: an exit crossing after the previous exit `lo`, within the box (`hi`).
-#[inline]
-fn exit_in(t: f64, lo: f64, hi: f64) -> bool {
-    t > lo && t <= hi
-}
-
-/// A segment's entry candidates: entry crossings in [lo, hi).
-#[inline]
-fn entry_in(t: f64, lo: f64, hi: f64) -> bool {
-    t >= lo && t < hi
-}
-
-/// A crossing at `t` within `eps` of `at` (a touch, never a segment start).
-#[inline]
-fn touches(t: f64, at: f64, eps: f64) -> bool {
-    (t - at).abs() <= eps
-}
-
-/// Crossings kept per ray and cluster ([`Xings`]); more go to the per-segment queries.
-const XINGS: usize = 32;
-
-/// One exact crossing of a ray with a shell triangle.
-#[derive(Clone, Copy, Default)]
-struct Xing {
-    t: f64,
-    tri: u32,
-    exit: bool,
-}
-
-/// A ray's crossings of the current cluster's shell, all found in one BVH walk when the ray
-/// enters the cluster's box; each segment is then picked from the list with the very filters
-/// and tie rules of the two BVH queries it replaces (nearest exit after the previous one, ties
-/// by triangle; latest entry before it; touches), so the segments are the same. More than
-/// [`XINGS`] crossings (or `per_segment`) fall back to those queries.
-#[derive(Clone, Copy)]
-struct Xings {
-    n: usize,
-    cap: usize,
-    /// The list is not usable for this ray and cluster: query per segment.
-    off: bool,
-    per_segment: bool,
-    v: [Xing; XINGS],
-}
-
-impl Xings {
-    fn new(per_segment: bool, cap: usize) -> Xings {
-        Xings {
-            n: 0,
-            cap: cap.min(XINGS),
-            off: true,
-            per_segment,
-            v: [Xing::default(); XINGS],
-        }
-    }
-
-    fn items(&self) -> &[Xing] {
-        &self.v[..self.n]
-    }
-
-    /// The first hit in [`Hit::before`] order among `hit(crossing)` over the list.
-    fn first(&self, hit: impl Fn(&Xing) -> Option<f64>) -> Option<Hit> {
-        let mut best: Option<Hit> = None;
-        for x in self.items() {
-            if let Some(t) = hit(x) {
-                let h = Hit { tri: x.tri, t };
-                if best.is_none_or(|b| h.before(&b)) {
-                    best = Some(h);
-                }
-            }
-        }
-        best
-    }
-
-    /// The segment's exit: [`exit_in`] (ties: smaller triangle).
-    fn exit_after(&self, lo: f64, hi: f64) -> Option<Hit> {
-        self.first(|x| (x.exit && exit_in(x.t, lo, hi)).then_some(x.t))
-    }
-
-    /// The segment's entry: [`entry_in`], nearest `from` behind it, as distance `from − t`
-    /// (ties: smaller triangle).
-    fn entry_before(&self, from: f64, lo: f64, hi: f64) -> Option<Hit> {
-        self.first(|x| (!x.exit && entry_in(x.t, lo, hi)).then_some(from - x.t))
-    }
-
-    /// Whether an entry [`touches`] `t`.
-    fn entry_near(&self, t: f64, eps: f64) -> bool {
-        self.items().iter().any(|x| !x.exit && touches(x.t, t, eps))
-    }
 }
 
 /// Advances `job` through its clusters' shells to the next segment to march and returns its
@@ -578,185 +548,91 @@ impl Xings {
 #[allow(clippy::too_many_arguments)]
 fn seek<'a>(
     job: &mut RayJob,
-    xs: &mut Xings,
+    xs: &mut Crossings,
     clusters: &[PreparedCluster],
     marchers: &[MarchCluster<'a>],
     eye_elem: &[Option<ElemState>],
-    eye: [f64; 3],
     prm: &MarchParams,
     row: &mut RowMut<'_>,
     c: &mut Counts,
+    debug_lost: bool,
 ) -> Option<MarchLane> {
-    let (ray, d) = (job.ray, job.d);
+    let ray = job.ray;
     while job.ci < clusters.len() {
         let (pc, mc) = (&clusters[job.ci], &marchers[job.ci]);
-        let entering = !job.in_cluster;
+        let shell = pc.shell_view();
         if !job.in_cluster {
-            match slab(&pc.bounds, eye, d) {
-                Some((_, tb1)) => {
-                    job.tb1 = tb1;
-                    job.t = 0.0;
-                    job.seg = 0;
-                    job.in_cluster = true;
-                }
-                None => {
-                    job.ci += 1;
-                    continue;
-                }
+            if !xs.enter(&shell, &ray) {
+                job.ci += 1;
+                continue;
             }
+            job.t = 0.0;
+            job.seg = 0;
+            job.in_cluster = true;
         }
-        if job.seg >= MAX_SEGMENTS_PER_CLUSTER {
+        if job.seg >= MAX_STEPS_PER_CLUSTER {
             job.in_cluster = false;
             job.ci += 1;
             continue;
         }
         job.seg += 1;
-        let (tb1, i, y) = (job.tb1, job.x, row.y);
-        // Exact crossings with the marcher's edge rule, so both agree on rays through shell
-        // edges and vertices.
-        let gid = &pc.cluster.global_ids;
-        let cross = |tri: u32| {
-            let st = pc.topo.shell.tris[tri as usize];
-            let g = [
-                gid[st.v[0] as usize],
-                gid[st.v[1] as usize],
-                gid[st.v[2] as usize],
-            ];
-            crossing(&ray, *pc.bvh.triangle(tri), g)
-        };
-        let t_prev = job.t;
-        let t_hi = tb1 * (1.0 + 1e-9) + 1e-9;
-        if entering {
-            // All of this ray's crossings of the cluster's shell in one walk (from a little
-            // behind the eye to a little past the box: every triangle the queries below could
-            // accept, touches included).
-            xs.n = 0;
-            xs.off = xs.per_segment;
-            if !xs.off {
-                let back = 1e-6 * tb1.abs().max(1.0);
-                let o = [
-                    eye[0] - back * d[0],
-                    eye[1] - back * d[1],
-                    eye[2] - back * d[2],
-                ];
-                pc.bvh
-                    .visit_range(o, d, 0.0, t_hi * (1.0 + 1e-9) + 1e-9 + back, |tri| {
-                        if let Some((t, k)) = cross(tri) {
-                            if xs.n >= xs.cap {
-                                xs.off = true;
-                            } else {
-                                xs.v[xs.n] = Xing {
-                                    t,
-                                    tri,
-                                    exit: k == Crossing::Exit,
-                                };
-                                xs.n += 1;
-                            }
-                        }
-                    });
-            }
-        }
-        let exit = if xs.off {
-            pc.bvh
-                .trace_with_range(eye, d, t_prev, t_hi, |tri| match cross(tri) {
-                    Some((tt, Crossing::Exit)) if exit_in(tt, t_prev, t_hi) => Some(tt),
-                    _ => None,
-                })
-        } else {
-            xs.exit_after(t_prev, t_hi)
-        };
-        let Some(exit) = exit else {
+        let (i, y) = (job.x, row.y);
+        let Some(step) = xs.next(&shell, &ray, job.t) else {
             job.in_cluster = false;
             job.ci += 1;
             continue;
         };
-        let pe = ray.at(exit.t);
-        // Trace back from the exit: the nearest entry face in [t_prev, exit.t). Crossings at
-        // one point (a ray through a shell vertex or edge where the shell touches itself) get
-        // t values from different triangles' barycentrics that may differ by a few ulps, so
-        // both ends have a tolerance `eps`: an entry within `eps` of this exit is a zero-length
-        // touch and is never the segment's start, and an entry within `eps` before the
-        // previous exit still counts.
-        let eps = 1e-10 * exit.t.abs().max(1.0);
-        let back_range = (exit.t - t_prev + eps).max(0.0);
-        let back = if xs.off {
-            pc.bvh.trace_with_range(
-                pe,
-                [-d[0], -d[1], -d[2]],
-                0.0,
-                back_range,
-                |tri| match cross(tri) {
-                    Some((tt, Crossing::Entry)) if entry_in(tt, t_prev - eps, exit.t - eps) => {
-                        Some(exit.t - tt)
-                    }
-                    _ => None,
-                },
-            )
-        } else {
-            xs.entry_before(exit.t, t_prev - eps, exit.t - eps)
-        };
-        let Some(back) = back else {
-            let touch = if xs.off {
-                pc.bvh
-                    .trace_with(pe, [-d[0], -d[1], -d[2]], |tri| match cross(tri) {
-                        Some((tt, Crossing::Entry)) if touches(tt, exit.t, eps) => {
-                            Some((exit.t - tt).abs())
-                        }
-                        _ => None,
-                    })
-                    .map(|_| ())
-            } else {
-                xs.entry_near(exit.t, eps).then_some(())
-            };
-            if touch.is_none() && t_prev == 0.0 {
-                // No entry face before the first exit: the eye is inside the cluster. Find its
-                // element by walking back from the exit, and march from the eye.
-                // The eye's element: found once per cluster where the eye is strictly inside
-                // it (every ray starts there), else per ray.
-                let st0 = eye_elem[job.ci]
-                    .or_else(|| mc.locate_origin(&ray, exit.tri as usize, exit.t, prm.max_steps));
-                if let Some(st0) = st0 {
-                    let r = mc.march_from_origin(&ray, &st0, prm);
-                    c.seg += 1;
-                    c.max_steps = c.max_steps.max(r.steps);
-                    job.px_steps = job.px_steps.saturating_add(r.steps);
-                    c.lost += r.lost as u64;
-                    c.rec += (r.recovered > 0) as u64;
-                    c.nudges += r.nudges as u64;
-                    let rgba = [
-                        r.rgba[0] as f32,
-                        r.rgba[1] as f32,
-                        r.rgba[2] as f32,
-                        r.rgba[3] as f32,
-                    ];
-                    row.push(i, Fragment::new(0.0, rgba, pc.cluster.id));
-                    job.t = exit.t.max(r.t_out);
-                    continue;
-                }
+        let (back, exit) = match step {
+            Step::Segment { t_in, entry, exit } => ((t_in, entry), exit),
+            Step::Touch { exit } => {
+                job.t = exit.t;
+                continue;
             }
-            if touch.is_none() {
+            Step::EyeInside { exit } | Step::Hole { exit } => {
+                if matches!(step, Step::EyeInside { .. }) {
+                    // The eye is inside the cluster. Its element: found once per cluster where
+                    // the eye is strictly inside it (every ray starts there), else per ray by
+                    // walking back from the exit; the segment is marched from the eye.
+                    let st0 = eye_elem[job.ci].or_else(|| {
+                        mc.locate_origin(&ray.frame, exit.tri as usize, exit.t, prm.max_steps)
+                    });
+                    if let Some(st0) = st0 {
+                        let r = mc.march_from_origin(&ray.frame, &st0, prm);
+                        c.seg += 1;
+                        c.max_steps = c.max_steps.max(r.steps);
+                        job.px_steps = job.px_steps.saturating_add(r.steps);
+                        c.lost += r.lost as u64;
+                        c.rec += (r.recovered > 0) as u64;
+                        c.nudges += r.nudges as u64;
+                        let rgba = [
+                            r.rgba[0] as f32,
+                            r.rgba[1] as f32,
+                            r.rgba[2] as f32,
+                            r.rgba[3] as f32,
+                        ];
+                        row.push(i, Fragment::new(0.0, rgba, pc.cluster.id));
+                        job.t = exit.t.max(r.t_out);
+                        continue;
+                    }
+                }
                 // No entry face between the previous exit and this one, and the eye is not
                 // inside this cluster: the shell has a hole.
                 c.lost += 1;
-                if std::env::var_os("SHELLMARCH_DEBUG_LOST").is_some() {
+                if debug_lost {
                     eprintln!(
                         "lost: no entry face, pixel ({i},{y}), cluster {}, exit t {}",
                         pc.cluster.id, exit.t
                     );
                 }
+                job.t = exit.t;
+                continue;
             }
-            job.t = exit.t;
-            continue;
         };
-        // The entry's own t (not exit − distance) so segments abut exactly.
-        let t_in = cross(back.tri)
-            .map_or(exit.t - back.t, |c| c.0)
-            .max(t_prev)
-            .min(exit.t);
+        let (t_in, entry) = back;
         job.t_in = t_in;
         job.exit_t = exit.t;
         // The entry face's vertex ids come from the shell (the whole face).
-        match mc.lane_shell(&ray, back.tri as usize, t_in, prm) {
+        match mc.lane_shell(&ray.frame, entry as usize, t_in, prm) {
             Some(lane) => return Some(lane),
             None => {
                 let r = SegmentResult {
@@ -767,7 +643,7 @@ fn seek<'a>(
                     nudges: 0,
                     recovered: 0,
                 };
-                finish(job, r, clusters, prm, row, c);
+                finish(job, r, clusters, prm, row, c, debug_lost);
             }
         }
     }
@@ -776,6 +652,7 @@ fn seek<'a>(
 
 /// Records the marched segment of `job` (fragment, counters) and sets where its next search
 /// starts.
+#[allow(clippy::too_many_arguments)]
 fn finish(
     job: &mut RayJob,
     r: SegmentResult,
@@ -783,6 +660,7 @@ fn finish(
     prm: &MarchParams,
     row: &mut RowMut<'_>,
     c: &mut Counts,
+    debug_lost: bool,
 ) {
     let pc = &clusters[job.ci];
     let (t_in, exit_t) = (job.t_in, job.exit_t);
@@ -792,7 +670,7 @@ fn finish(
     job.px_steps = job.px_steps.saturating_add(r.steps);
     if r.lost {
         c.lost += 1;
-        if std::env::var_os("SHELLMARCH_DEBUG_LOST").is_some() {
+        if debug_lost {
             eprintln!(
                 "lost: march, pixel ({},{}), cluster {}, t_in {t_in}, t_out {}, exit t {exit_t}, steps {}",
                 job.x, row.y, pc.cluster.id, r.t_out, r.steps
@@ -816,29 +694,6 @@ fn finish(
     job.t = if went_past { r.t_out } else { exit_t };
 }
 
-/// Ray/box slab test: the (t0, t1) interval inside bounds `b`, if any with t1 > 0.
-fn slab(b: &[f64; 6], o: [f64; 3], d: [f64; 3]) -> Option<(f64, f64)> {
-    let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
-    for k in 0..3 {
-        let pad = 1e-9
-            * (b[k + 3] - b[k])
-                .abs()
-                .max(b[k].abs().max(b[k + 3].abs()) * 1e-6);
-        let (lo, hi) = (b[k] - pad, b[k + 3] + pad);
-        if d[k] == 0.0 {
-            if o[k] < lo || o[k] > hi {
-                return None;
-            }
-            continue;
-        }
-        let a = (lo - o[k]) / d[k];
-        let c = (hi - o[k]) / d[k];
-        t0 = t0.max(a.min(c));
-        t1 = t1.min(a.max(c));
-    }
-    (t1 >= t0).then_some((t0, t1))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -850,7 +705,11 @@ mod tests {
     type Out = (Vec<u32>, Vec<(u32, [u32; 4], u32)>, Vec<u32>, [u64; 4]);
 
     fn render(clusters: &[PreparedCluster], cam: &Camera, prm: &MarchParams, simd: bool) -> Out {
-        let (l, d, s) = render_fragments_walk(clusters, cam, prm, FragmentPolicy::All, simd);
+        let opts = CpuOptions {
+            scalar_walk: !simd,
+            ..CpuOptions::FAST
+        };
+        let (l, d, s) = render_fragments_walk(clusters, cam, prm, FragmentPolicy::All, &opts);
         let frags = l
             .frags
             .iter()

@@ -66,6 +66,8 @@ pub struct RenderOptions {
     pub orbit_deg: f64,
     /// Image size when the scene has no `[camera]` (default 512 × 512).
     pub default_size: Option<(u32, u32)>,
+    /// The CPU frame's options (the CLI reads them from the environment).
+    pub cpu: frame::CpuOptions,
 }
 
 /// Per-rank facts for the report.
@@ -399,7 +401,13 @@ pub fn render_clusters(
         rr.stages_s.insert("load".into(), l);
     }
     let mut prepared = Vec::with_capacity(clusters.len());
-    let reorder = crate::prepare::Reorder::from_env_or(scene.mesh.reorder);
+    let reorder = match opts.cpu.reorder {
+        Some(r) => {
+            tracing::info!("CpuOptions::reorder overrides mesh.reorder: {r:?}");
+            r
+        }
+        None => scene.mesh.reorder,
+    };
     let mut repaired = 0usize;
     let bar = progress::prepare_bar(rank, &clusters);
     let mut checked = ValidationSummary::default();
@@ -689,7 +697,7 @@ pub fn render_clusters(
         }
         let s0 = gpu.as_ref().map_or(0, |(g, _)| g.ctx.submissions());
         let (lists, diag, stats) = match &gpu {
-            None => frame::render_fragments(&prepared, &cam, &prm, policy),
+            None => frame::render_fragments(&prepared, &cam, &prm, policy, &opts.cpu),
             Some((g, _)) => {
                 let (l, d, st, gpu_ms) = g
                     .render_fragments(&prepared, &cam, &prm, policy)

@@ -3,6 +3,7 @@
 use shellmarch_march::compact::{compact, Compacted};
 use shellmarch_march::{MarchCluster, TransferFunction};
 use shellmarch_mesh::{Association, Cluster, ElemType, Reordering};
+use shellmarch_shell_bvh::traverse::ShellView;
 use shellmarch_shell_bvh::ShellBvh;
 use shellmarch_topology::Topology;
 use std::time::Instant;
@@ -46,31 +47,10 @@ pub enum Reorder {
     /// to the file numbering's, so images are bitwise the same.
     Morton,
     /// Spatially random numbering (a hash of the position / centroid), for measuring how much
-    /// locality matters; only through `SHELLMARCH_REORDER=shuffle`.
+    /// locality matters; only through the CLI's `SHELLMARCH_REORDER=shuffle`
+    /// (`CpuOptions::reorder`).
     #[serde(skip)]
     Shuffle,
-}
-
-impl Reorder {
-    /// `scene` (the scene's `mesh.reorder`), unless `SHELLMARCH_REORDER` (`none` / `morton` /
-    /// `shuffle`) overrides it (for A/B runs with one scene file).
-    pub fn from_env_or(scene: Reorder) -> Reorder {
-        let r = match std::env::var("SHELLMARCH_REORDER").as_deref() {
-            Ok("none") => Reorder::None,
-            Ok("morton") => Reorder::Morton,
-            Ok("shuffle") => Reorder::Shuffle,
-            Ok(other) => {
-                tracing::warn!(
-                    "SHELLMARCH_REORDER={other:?} is not none, morton or shuffle: ignored, \
-                     mesh.reorder = {scene:?} applies"
-                );
-                return scene;
-            }
-            Err(_) => return scene,
-        };
-        tracing::info!("SHELLMARCH_REORDER overrides mesh.reorder: {r:?}");
-        r
-    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -90,10 +70,9 @@ pub enum PrepareError {
 }
 
 impl PreparedCluster {
-    /// [`PreparedCluster::with_reorder`] with the default order unless `SHELLMARCH_REORDER`
-    /// says otherwise ([`Reorder::from_env_or`]).
+    /// [`PreparedCluster::with_reorder`] with the default order.
     pub fn new(cluster: Cluster, field: &str) -> Result<PreparedCluster, PrepareError> {
-        Self::with_reorder(cluster, field, Reorder::from_env_or(Reorder::default()))
+        Self::with_reorder(cluster, field, Reorder::default())
     }
 
     /// Renumbers the cluster as `reorder` says, builds topology and shell BVH; moves the named
@@ -206,6 +185,16 @@ impl PreparedCluster {
             &self.scalar,
             self.association,
         )
+    }
+
+    /// The cluster's shell as the traversal reads it.
+    pub fn shell_view(&self) -> ShellView<'_> {
+        ShellView {
+            bvh: &self.bvh,
+            tris: &self.topo.shell.tris,
+            global_ids: &self.cluster.global_ids,
+            bounds: &self.bounds,
+        }
     }
 
     /// Elements in this cluster.

@@ -33,6 +33,7 @@
 //! ```
 
 pub mod gpu;
+pub mod traverse;
 
 use glam::Vec3A;
 use obvhs::aabb::Aabb;

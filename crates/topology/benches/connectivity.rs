@@ -1,4 +1,4 @@
-//! Issue 4's load-time pipeline, side by side: connectivity, shell, XOR compaction and their
+//! The load-time pipeline, side by side: connectivity, shell, XOR compaction and their
 //! total, in elements/s, for tets only (Kuhn-split block), hexes only (block) and the mixed
 //! lander (one cluster, all four types), plus bytes per element (compacted element +
 //! connectivity) against the paper's 20 B per tet, and an estimate of a smaller connectivity

@@ -17,8 +17,10 @@ pub type Channels = BTreeMap<String, Vec<f32>>;
 pub fn try_render(mesh: &Mesh, sc: &Scene) -> Result<(Report, Channels), RenderError> {
     let dir = tempfile::tempdir().unwrap();
     let exr = dir.path().join("o.exr");
+    // The tests that set the CLI's variables (reorder, traversal) read them as the CLI does.
     let opts = RenderOptions {
         exr: Some(exr.clone()),
+        cpu: shellmarch_render::frame::CpuOptions::from_env(),
         ..Default::default()
     };
     let rep = render_clusters(

@@ -1,0 +1,141 @@
+//! The wording of the common errors of `shellmarch render` and `shellmarch mesh info`, pinned:
+//! exit status 1 and one line `error: <message>: <cause>…` on stderr in which every cause
+//! appears once (an error whose text already holds its source's is not followed by the source
+//! again). Expected lines are written out here by hand, not taken from the code under test.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_shellmarch"))
+}
+
+/// Runs `shellmarch args` in `dir`; asserts it fails with status 1 and returns the last line of
+/// stderr (the error; log lines come before it).
+fn error_line(args: &[&str], dir: &Path) -> String {
+    let o = Command::new(bin())
+        .args(args)
+        .current_dir(dir)
+        .env_remove("RUST_LOG")
+        .output()
+        .expect("run shellmarch");
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "shellmarch {args:?}:\n{stderr}");
+    stderr
+        .lines()
+        .last()
+        .unwrap_or_else(|| panic!("shellmarch {args:?}: nothing on stderr"))
+        .to_string()
+}
+
+fn tmp() -> tempfile::TempDir {
+    tempfile::tempdir().expect("temp dir")
+}
+
+#[test]
+fn a_missing_scene_file_is_named_once_with_its_cause() {
+    let dir = tmp();
+    let scene = dir.path().join("nope.toml");
+    let line = error_line(
+        &["render", scene.to_str().unwrap(), "-o", "out.exr"],
+        dir.path(),
+    );
+    assert_eq!(
+        line,
+        format!(
+            "error: {}: cannot read scene file: No such file or directory (os error 2)",
+            scene.display()
+        )
+    );
+}
+
+#[test]
+fn a_missing_field_is_named_once_with_the_fields_there_are() {
+    let dir = tmp();
+    // One tet with a point field `p`.
+    let vtu = r#"<?xml version="1.0"?>
+<VTKFile type="UnstructuredGrid" version="1.0" byte_order="LittleEndian">
+  <UnstructuredGrid>
+    <Piece NumberOfPoints="4" NumberOfCells="1">
+      <PointData>
+        <DataArray type="Float64" Name="p" format="ascii">0 1 2 3</DataArray>
+      </PointData>
+      <Points>
+        <DataArray type="Float64" NumberOfComponents="3" format="ascii">0 0 0 1 0 0 0 1 0 0 0 1</DataArray>
+      </Points>
+      <Cells>
+        <DataArray type="Int64" Name="connectivity" format="ascii">0 1 2 3</DataArray>
+        <DataArray type="Int64" Name="offsets" format="ascii">4</DataArray>
+        <DataArray type="UInt8" Name="types" format="ascii">10</DataArray>
+      </Cells>
+    </Piece>
+  </UnstructuredGrid>
+</VTKFile>
+"#;
+    let mesh = dir.path().join("tet.vtu");
+    std::fs::write(&mesh, vtu).unwrap();
+    let scene = dir.path().join("scene.toml");
+    std::fs::write(
+        &scene,
+        "[mesh]\npath = \"tet.vtu\"\nfield = \"nope\"\n[render]\nbackend = \"cpu\"\n",
+    )
+    .unwrap();
+    let line = error_line(
+        &["render", scene.to_str().unwrap(), "-o", "out.exr"],
+        dir.path(),
+    );
+    assert_eq!(
+        line,
+        format!(
+            "error: {}: no field named 'nope'; available: [p]",
+            mesh.display()
+        )
+    );
+}
+
+#[test]
+fn a_mesh_file_that_is_not_a_mesh_is_named_once_with_the_place() {
+    let dir = tmp();
+    let mesh = dir.path().join("bad.vtu");
+    std::fs::write(&mesh, "garbage\n").unwrap();
+    let want = format!(
+        "error: {}: XML error at line 1 (byte 0): text before the root element",
+        mesh.display()
+    );
+    // Read by `mesh info` and by `render`: the same line.
+    let info = error_line(&["mesh", "info", mesh.to_str().unwrap()], dir.path());
+    assert_eq!(info, want);
+    let scene = dir.path().join("scene.toml");
+    std::fs::write(
+        &scene,
+        "[mesh]\npath = \"bad.vtu\"\nfield = \"p\"\n[render]\nbackend = \"cpu\"\n",
+    )
+    .unwrap();
+    let line = error_line(
+        &["render", scene.to_str().unwrap(), "-o", "out.exr"],
+        dir.path(),
+    );
+    assert_eq!(line, want);
+}
+
+#[test]
+fn a_missing_mesh_file_is_named_once_with_its_cause() {
+    let dir = tmp();
+    let scene = dir.path().join("scene.toml");
+    std::fs::write(
+        &scene,
+        "[mesh]\npath = \"missing.vtu\"\nfield = \"p\"\n[render]\nbackend = \"cpu\"\n",
+    )
+    .unwrap();
+    let line = error_line(
+        &["render", scene.to_str().unwrap(), "-o", "out.exr"],
+        dir.path(),
+    );
+    assert_eq!(
+        line,
+        format!(
+            "error: {}: I/O error: No such file or directory (os error 2)",
+            dir.path().join("missing.vtu").display()
+        )
+    );
+}
