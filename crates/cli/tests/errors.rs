@@ -32,6 +32,18 @@ fn tmp() -> tempfile::TempDir {
     tempfile::tempdir().expect("temp dir")
 }
 
+/// The error line of `shellmarch render` on a CPU scene in `dir` reading `mesh` (relative to
+/// the scene) and its field `field`.
+fn render_error(dir: &Path, mesh: &str, field: &str) -> String {
+    let scene = dir.join("scene.toml");
+    std::fs::write(
+        &scene,
+        format!("[mesh]\npath = \"{mesh}\"\nfield = \"{field}\"\n[render]\nbackend = \"cpu\"\n"),
+    )
+    .unwrap();
+    error_line(&["render", scene.to_str().unwrap(), "-o", "out.exr"], dir)
+}
+
 #[test]
 fn a_missing_scene_file_is_named_once_with_its_cause() {
     let dir = tmp();
@@ -74,16 +86,7 @@ fn a_missing_field_is_named_once_with_the_fields_there_are() {
 "#;
     let mesh = dir.path().join("tet.vtu");
     std::fs::write(&mesh, vtu).unwrap();
-    let scene = dir.path().join("scene.toml");
-    std::fs::write(
-        &scene,
-        "[mesh]\npath = \"tet.vtu\"\nfield = \"nope\"\n[render]\nbackend = \"cpu\"\n",
-    )
-    .unwrap();
-    let line = error_line(
-        &["render", scene.to_str().unwrap(), "-o", "out.exr"],
-        dir.path(),
-    );
+    let line = render_error(dir.path(), "tet.vtu", "nope");
     assert_eq!(
         line,
         format!(
@@ -105,32 +108,13 @@ fn a_mesh_file_that_is_not_a_mesh_is_named_once_with_the_place() {
     // Read by `mesh info` and by `render`: the same line.
     let info = error_line(&["mesh", "info", mesh.to_str().unwrap()], dir.path());
     assert_eq!(info, want);
-    let scene = dir.path().join("scene.toml");
-    std::fs::write(
-        &scene,
-        "[mesh]\npath = \"bad.vtu\"\nfield = \"p\"\n[render]\nbackend = \"cpu\"\n",
-    )
-    .unwrap();
-    let line = error_line(
-        &["render", scene.to_str().unwrap(), "-o", "out.exr"],
-        dir.path(),
-    );
-    assert_eq!(line, want);
+    assert_eq!(render_error(dir.path(), "bad.vtu", "p"), want);
 }
 
 #[test]
 fn a_missing_mesh_file_is_named_once_with_its_cause() {
     let dir = tmp();
-    let scene = dir.path().join("scene.toml");
-    std::fs::write(
-        &scene,
-        "[mesh]\npath = \"missing.vtu\"\nfield = \"p\"\n[render]\nbackend = \"cpu\"\n",
-    )
-    .unwrap();
-    let line = error_line(
-        &["render", scene.to_str().unwrap(), "-o", "out.exr"],
-        dir.path(),
-    );
+    let line = render_error(dir.path(), "missing.vtu", "p");
     assert_eq!(
         line,
         format!(

@@ -58,8 +58,13 @@ pub enum Reorder {
 pub enum PrepareError {
     #[error("cluster {cluster}: field `{field}` is missing")]
     MissingField { cluster: u32, field: String },
-    #[error("cluster {cluster}: topology: {message}")]
-    Topology { cluster: u32, message: String },
+    /// The cluster's topology could not be built (the cause says why).
+    #[error("cluster {cluster}: topology")]
+    Topology {
+        cluster: u32,
+        #[source]
+        source: shellmarch_topology::TopologyError,
+    },
     #[error("cluster {cluster}: field `{field}` has {got} values, expected {want}")]
     FieldSize {
         cluster: u32,
@@ -118,9 +123,9 @@ impl PreparedCluster {
         let reorder_s = t0.elapsed().as_secs_f64();
         let t0 = Instant::now();
         let mut topo =
-            shellmarch_topology::build(&cluster).map_err(|e| PrepareError::Topology {
+            shellmarch_topology::build(&cluster).map_err(|source| PrepareError::Topology {
                 cluster: cluster.id,
-                message: e.to_string(),
+                source,
             })?;
         if let Some(p) = &perm {
             restore_shell_order(&mut topo.shell, p);
