@@ -253,6 +253,8 @@ impl ElemState {
 }
 
 impl<'a> MarchCluster<'a> {
+    // The first n of eight slots, two arrays indexed alike.
+    #[allow(clippy::needless_range_loop)]
     pub(crate) fn load(&self, ray: &RayFrame, st: &ElemState) -> Elem {
         let (t, i) = (st.elem_type(), st.index());
         let n = t.num_vertices();

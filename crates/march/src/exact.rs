@@ -101,6 +101,8 @@ fn mean_nl(p: f64, np: f64, q: f64, nq: f64) -> f64 {
 
 /// The transfer-function segment containing normalised `x`: `Some(k)` for [x_k, x_{k+1}],
 /// `None` outside the points (constant extension of the nearer end point).
+// `!(x > …)` on purpose: NaN lies in no segment.
+#[allow(clippy::neg_cmp_op_on_partial_ord)]
 fn region(tf: &TransferFunction, x: f64) -> Option<usize> {
     let p = &tf.points;
     if p.len() < 2 || !(x > p[0][0]) || x >= p[p.len() - 1][0] {
@@ -148,6 +150,8 @@ fn eval_in(tf: &TransferFunction, r: Option<usize>, x: f64) -> ([f64; 3], f64) {
 }
 
 /// One piece of length `l` over which c and a go linearly from (ca, aa) to (cb, ab).
+// Colour channels of several arrays indexed alike.
+#[allow(clippy::needless_range_loop)]
 fn piece(ca: [f64; 3], aa: f64, cb: [f64; 3], ab: f64, l: f64, u: f64, acc: &mut Accum) {
     let lu = l / u;
     let (na, nb) = (neg_log1m(aa), neg_log1m(ab));

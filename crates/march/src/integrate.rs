@@ -43,6 +43,8 @@ impl<'a> MarchCluster<'a> {
     }
 
     /// The point field at world point `q` in `e` (inverse map of its own type).
+    // The first n of eight slots, two arrays indexed alike.
+    #[allow(clippy::needless_range_loop)]
     pub(crate) fn scalar_at_point(&self, e: &Elem, q: [f64; 3]) -> f64 {
         let mut pw = [[0.0; 3]; 8];
         for k in 0..e.n {
@@ -55,6 +57,8 @@ impl<'a> MarchCluster<'a> {
     /// along the chord (tets), so no inverse map is needed.
     #[allow(clippy::too_many_arguments)]
     #[inline]
+    // The first n of eight slots, two arrays indexed alike.
+    #[allow(clippy::needless_range_loop)]
     pub(crate) fn integrate(
         &self,
         ray: &RayFrame,

@@ -173,6 +173,8 @@ fn clamp_reference(t: ElemType, r: [f64; 3]) -> [f64; 3] {
 }
 
 /// Solves `j · x = f` by Cramer's rule; `None` when singular.
+// `!(|d| > …)` on purpose: a NaN determinant is singular too.
+#[allow(clippy::neg_cmp_op_on_partial_ord)]
 pub fn solve3(j: &[[f64; 3]; 3], f: [f64; 3]) -> Option<[f64; 3]> {
     let det = |m: &[[f64; 3]; 3]| {
         m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])

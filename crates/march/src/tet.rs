@@ -229,6 +229,8 @@ impl<'a> MarchCluster<'a> {
     /// Tet `w.i` of a walk in VTK order, with its fourth vertex `d` (projected `pd`, field
     /// value `sd`) and order tag `order` (< 24).
     #[inline(always)]
+    // VTK slot k of several arrays indexed alike.
+    #[allow(clippy::needless_range_loop)]
     pub(crate) fn tet_vtk(
         &self,
         w: &TetWalk,

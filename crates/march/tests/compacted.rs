@@ -149,6 +149,8 @@ fn normal(p: [[f64; 3]; 3]) -> [f64; 3] {
 /// Rays into every shell triangle (a sample of them on big shells), inward through its
 /// centroid: every visited element is the original one, and no march is lost.
 #[test]
+// `!(l > 0.0)` on purpose: a NaN normal is skipped too.
+#[allow(clippy::neg_cmp_op_on_partial_ord)]
 fn shell_entries_and_steps_reconstruct_the_original_elements() {
     let prm = count_params();
     for c in cases() {
@@ -229,6 +231,8 @@ fn shell_faces_by_record_and_face() {
 /// The eye at an element's centroid: the walk back from the exit shell face finds that element
 /// with its ids, and the march from the eye leaves where the shell says.
 #[test]
+// Coordinates of two arrays indexed alike.
+#[allow(clippy::needless_range_loop)]
 fn eye_inside_locates_the_original_element() {
     let prm = count_params();
     for c in cases() {
