@@ -183,12 +183,14 @@ fn main() {
         .with_target(false)
         .init();
     let comm = make_comm();
-    // The GPU crates read no environment: the device variables are read here, once.
+    // The GPU crates read no environment: the device variables are read here, once; so are the
+    // CPU frame's options (docs/cli.md).
     let device = shellmarch_vk::ContextOptions::from_env();
+    let cpu = shellmarch_render::frame::CpuOptions::from_env();
     let res = match cli.cmd {
         Cmd::Render(a) => device
             .map_err(Into::into)
-            .and_then(|d| cmd_render(&a, comm.as_ref(), d)),
+            .and_then(|d| cmd_render(&a, comm.as_ref(), d, cpu)),
         Cmd::Mesh {
             cmd:
                 MeshCmd::Info {
@@ -201,11 +203,11 @@ fn main() {
         Cmd::Generate(a) => cmd_generate(&a),
         Cmd::Demo(a) => device
             .map_err(Into::into)
-            .and_then(|d| cmd_demo(&a, comm.as_ref(), d)),
+            .and_then(|d| cmd_demo(&a, comm.as_ref(), d, cpu)),
         Cmd::Convert(a) => cmd_convert(&a),
     };
     if let Err(e) = res {
-        let msg = format!("error: {e:#}");
+        let msg = format!("error: {}", error_chain(&e));
         if comm.size() > 1 {
             // Other ranks may be waiting in a collective: stop them all.
             comm.abort(&format!("rank {}: {msg}", comm.rank()));
@@ -235,6 +237,7 @@ fn cmd_render(
     a: &RenderArgs,
     comm: &dyn Comm,
     device: shellmarch_vk::ContextOptions,
+    cpu: shellmarch_render::frame::CpuOptions,
 ) -> Result<()> {
     let mut scene = shellmarch_render::scene::Scene::load(&a.scene)?;
     if a.no_memory_check {
@@ -256,12 +259,31 @@ fn cmd_render(
         default_size: None,
         traversal: gpu_env(),
         device,
+        cpu,
     };
     let report = shellmarch_render::render(&scene, comm, &opts)?;
     if let Some(r) = report {
         summary(&r);
     }
     Ok(())
+}
+
+/// The error and its causes, outermost first, joined by ": ", each cause once: a cause whose
+/// text the message already holds (an error whose `Display` includes its source's) is not
+/// repeated.
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if text.is_empty() || out.contains(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
 }
 
 /// One screen of human summary on stderr.
@@ -529,7 +551,12 @@ fn cmd_generate(a: &GenerateArgs) -> Result<()> {
     Ok(())
 }
 
-fn cmd_demo(a: &DemoArgs, comm: &dyn Comm, device: shellmarch_vk::ContextOptions) -> Result<()> {
+fn cmd_demo(
+    a: &DemoArgs,
+    comm: &dyn Comm,
+    device: shellmarch_vk::ContextOptions,
+    cpu: shellmarch_render::frame::CpuOptions,
+) -> Result<()> {
     std::fs::create_dir_all(&a.cache)
         .with_context(|| format!("{}: cannot create cache folder", a.cache.display()))?;
     let mesh_path = a
@@ -566,6 +593,7 @@ fn cmd_demo(a: &DemoArgs, comm: &dyn Comm, device: shellmarch_vk::ContextOptions
         default_size: Some((a.size, a.size)),
         traversal: gpu_env(),
         device,
+        cpu,
         ..Default::default()
     };
     if let Some(r) = shellmarch_render::render(&scene, comm, &opts)? {

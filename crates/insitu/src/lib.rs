@@ -296,6 +296,7 @@ impl Session {
             traversal: self.cfg.traversal_key(),
             traversal_options: Default::default(),
             device_options: Default::default(),
+            cpu_options: Default::default(),
             pool: Some(self.pool.clone()),
         };
         let t1 = Instant::now();

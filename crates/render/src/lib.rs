@@ -139,6 +139,8 @@ pub struct RenderOptions {
     pub traversal: TraversalOptions,
     /// How to open the Vulkan device (the program reads them: `ContextOptions::from_env`).
     pub device: shellmarch_vk::ContextOptions,
+    /// The CPU frame's options (the CLI reads them from the environment).
+    pub cpu: frame::CpuOptions,
 }
 
 /// Per-rank facts for the report.
@@ -405,12 +407,19 @@ pub fn render_clusters(
     t_total: Instant,
 ) -> Result<Option<Report>, RenderError> {
     let (rank, size) = (comm.rank(), comm.size());
-    let reorder = crate::prepare::Reorder::from_env_or(scene.mesh.reorder);
+    let reorder = match opts.cpu.reorder {
+        Some(r) => {
+            tracing::info!("CpuOptions::reorder overrides mesh.reorder: {r:?}");
+            r
+        }
+        None => scene.mesh.reorder,
+    };
     let mut ps = backend::PreparedScene::new(
         clusters,
         backend::PrepareSpec {
             traversal_options: opts.traversal.clone(),
             device_options: opts.device.clone(),
+            cpu_options: opts.cpu.clone(),
             ..backend::PrepareSpec::from_scene(scene, reorder)
         },
         comm,

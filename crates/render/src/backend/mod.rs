@@ -124,12 +124,19 @@ pub trait Backend: Send + Sync {
 /// The CPU backend: obvhs shell traversal and the CPU marcher on the rayon pool.
 pub struct CpuBackend {
     device: String,
+    options: crate::frame::CpuOptions,
 }
 
 impl CpuBackend {
     pub fn new() -> CpuBackend {
+        Self::with_options(Default::default())
+    }
+
+    /// The backend with the CPU frame's options `options` (walk, traversal, diagnostics).
+    pub fn with_options(options: crate::frame::CpuOptions) -> CpuBackend {
         CpuBackend {
             device: format!("CPU ({} threads)", rayon::current_num_threads()),
+            options,
         }
     }
 }
@@ -177,7 +184,7 @@ impl Backend for CpuBackend {
         rr: &mut RankReport,
     ) -> Result<(PixelLists, FrameDiag, FrameStats), RenderError> {
         let (lists, diag, stats) =
-            crate::frame::render_fragments(clusters, &f.camera, &f.params, f.policy);
+            crate::frame::render_fragments(clusters, &f.camera, &f.params, f.policy, &self.options);
         // Interleaved per ray on the CPU path.
         rr.stages_s
             .insert("traversal_and_marching".into(), stats.traversal_s);

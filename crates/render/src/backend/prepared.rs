@@ -35,6 +35,8 @@ pub struct PrepareSpec {
     pub traversal_options: crate::TraversalOptions,
     /// How to open the Vulkan device (the program reads them: `ContextOptions::from_env`).
     pub device_options: shellmarch_vk::ContextOptions,
+    /// The CPU frame's options (the CLI reads them from the environment).
+    pub cpu_options: crate::frame::CpuOptions,
     /// The thread pool that runs this rank's work (`None`: the current one). Collectives
     /// stay on the calling thread.
     pub pool: Option<std::sync::Arc<rayon::ThreadPool>>,
@@ -64,6 +66,7 @@ impl PrepareSpec {
             traversal: scene.render.traversal,
             traversal_options: Default::default(),
             device_options: Default::default(),
+            cpu_options: Default::default(),
             pool: None,
         }
     }
@@ -204,7 +207,9 @@ impl PreparedScene {
         // clusters.
         let backend: Result<Box<dyn Backend>, RenderError> = match plan {
             Plan::Cpu => {
-                let b = run(&spec.pool, CpuBackend::new);
+                let b = run(&spec.pool, || {
+                    CpuBackend::with_options(spec.cpu_options.clone())
+                });
                 if rank == 0 {
                     info!(
                         "backend cpu: obvhs shell traversal and the CPU marcher on {}",
@@ -228,7 +233,9 @@ impl PreparedScene {
                     "rank {rank}: render.backend = \"vulkan\": no usable Vulkan device: {e}"
                 ))),
                 Err(e) => {
-                    let b = run(&spec.pool, CpuBackend::new);
+                    let b = run(&spec.pool, || {
+                        CpuBackend::with_options(spec.cpu_options.clone())
+                    });
                     info!("rank {rank}: backend auto: no hardware GPU ({e}); using obvhs traversal and the CPU marcher on {}", b.device());
                     Ok(Box::new(b))
                 }
