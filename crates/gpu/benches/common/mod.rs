@@ -13,13 +13,14 @@ use rayon::prelude::*;
 use shellmarch_generate::{lander, LanderParams, Partition};
 use shellmarch_gpu::traverse::{GpuShell, Rays, Traversal, TraverseParams, Traverser};
 use shellmarch_gpu::walk_emu::{Fma, Walker};
+use shellmarch_gpu::GpuSegment;
 use shellmarch_mesh::{Cluster, GpuFrame};
 use shellmarch_render::camera::{Camera, RayGen};
 use shellmarch_shell_bvh::gpu::GpuBvhLayout;
 use shellmarch_shell_bvh::traverse::{steps, ShellView, Step, TraversalRay, TraverseOptions};
 use shellmarch_shell_bvh::ShellBvh;
 use shellmarch_topology::Topology;
-use shellmarch_vk::{Context, DeviceRequest, GpuSegment};
+use shellmarch_vk::{Context, ContextOptions, DeviceRequest};
 
 fn partition(s: &str) -> Result<Partition, String> {
     Partition::ALL
@@ -577,7 +578,10 @@ pub fn gpu_rows(s: &Setup, a: &Args, want: &[Seg]) -> Vec<Row> {
     if gpu_names.is_empty() || a.no_gpu {
         return rows;
     }
-    let ctx = match Context::new(&DeviceRequest::ANY) {
+    let ctx = match Context::with_options(
+        &DeviceRequest::ANY,
+        &ContextOptions::from_env().unwrap_or_default(),
+    ) {
         Err(e) => {
             println!("SKIP gpu traversals: no Vulkan device: {e}");
             return rows;
@@ -596,16 +600,10 @@ pub fn gpu_rows(s: &Setup, a: &Args, want: &[Seg]) -> Vec<Row> {
             GpuShell::upload(&ctx, &p.bvh, &p.cluster, &p.topo, &p.frame).expect("shell upload")
         })
         .collect();
-    // The selected pixels' rays as one row (the full image when all are selected).
-    let (g, sel, width, full) = (&s.g, &s.sel, s.cam.width, s.full());
-    let rays = if full {
-        Rays::from_fn(g.eye, s.cam.width, s.cam.height, |x, y| g.dir(x, y))
-    } else {
-        Rays::from_fn(g.eye, sel.len() as u32, 1, |i, _| {
-            let p = sel[i as usize];
-            g.dir(p % width, p / width)
-        })
-    };
+    // The shaders generate the rays of the full image (the pinhole rule in f32); segments of
+    // pixels not selected are dropped before the comparison.
+    let (g, sel) = (&s.g, &s.sel);
+    let rays: Rays = g.gpu_rays();
     for name in gpu_names {
         let t = match name.as_str() {
             "compute_bvh" => Traversal::ComputeBvh,
@@ -654,8 +652,9 @@ pub fn gpu_rows(s: &Setup, a: &Args, want: &[Seg]) -> Vec<Row> {
         );
         let got: Vec<Seg> = segs
             .iter()
+            .filter(|s| sel.binary_search(&s.pixel).is_ok())
             .map(|s| Seg {
-                pixel: if full { s.pixel } else { sel[s.pixel as usize] },
+                pixel: s.pixel,
                 cluster: s.cluster,
                 t_in: s.t_in as f64,
                 t_exit: s.t_exit as f64,
@@ -664,7 +663,7 @@ pub fn gpu_rows(s: &Setup, a: &Args, want: &[Seg]) -> Vec<Row> {
             })
             .collect();
         if t == Traversal::RtPipeline {
-            rt_diag(&ctx, &shells, &rays, &prm, want, &got, sel, full);
+            rt_diag(&ctx, &shells, &rays, &prm, want, &got, sel, true);
         }
         rows.push(Row {
             name: name.clone(),
