@@ -65,6 +65,8 @@ pub struct Globals {
 /// What one frame is: camera, how to march, fragments and compositor.
 #[derive(Clone, Debug)]
 pub struct FrameSpec {
+    /// All ranks' bounds when the spec was made (the device frame's quantisation uses them).
+    pub bounds: [f64; 6],
     pub camera: Camera,
     pub params: MarchParams,
     pub policy: FragmentPolicy,

@@ -368,7 +368,7 @@ impl PreparedScene {
         })
     }
 
-    /// What every rank agreed on (recomputed, collectively, after a scalar or position change).
+    /// What every rank agreed on (collective; recomputed after a scalar or position change).
     pub fn globals(&mut self, comm: &dyn Comm) -> Result<Globals, RenderError> {
         if let Some(g) = self.globals {
             return Ok(g);
@@ -560,7 +560,10 @@ impl PreparedScene {
         default_size: (u32, u32),
         comm: &dyn Comm,
     ) -> Result<FrameSpec, RenderError> {
-        let g = self.globals(comm)?;
+        // Always agreed here (one small exchange), so a rank whose scalars changed and one
+        // whose did not make the same collective calls.
+        let g = self.agree_globals(comm)?;
+        self.globals = Some(g);
         let tf = crate::transfer_function(scene, g.field_range);
         let mode = match scene.render.mode {
             ModeKey::Volume => Mode::Volume {
@@ -575,6 +578,7 @@ impl PreparedScene {
             None => Camera::framing(&g.bounds, default_size.0, default_size.1),
         };
         Ok(FrameSpec {
+            bounds: g.bounds,
             camera,
             params: MarchParams {
                 mode,
@@ -602,14 +606,14 @@ impl PreparedScene {
         })
     }
 
-    /// Renders and composites one frame (collective): the image on rank 0. Clusters the
-    /// transfer function makes fully transparent are skipped in volume and exact modes.
+    /// Renders and composites one frame of `f` (from [`PreparedScene::frame_spec`] after the
+    /// last scalar or position change; collective): the image on rank 0. Clusters the transfer
+    /// function makes fully transparent are skipped in volume and exact modes.
     pub fn render(&mut self, f: &FrameSpec, comm: &dyn Comm) -> Result<FrameImage, RenderError> {
         let (rank, size) = (comm.rank(), comm.size());
-        let g = self.globals(comm)?;
         let skip = matches!(f.params.mode, Mode::Volume { .. } | Mode::Exact);
         let tf = &f.params.tf;
-        let shown = self.show(|p| !skip || !p.invisible(tf), &g.bounds);
+        let shown = self.show(|p| !skip || !p.invisible(tf), &f.bounds);
         agree(comm, shown)?;
         let clusters = &self.clusters[..self.shown];
         let rr = &mut self.report;
