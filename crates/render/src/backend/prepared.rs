@@ -445,8 +445,13 @@ impl PreparedScene {
                 }
             }
         }
+        // A change between point and cell values changes the device layout: uploaded again.
+        let relayout = p.association != association;
         p.association = association;
         p.scalar_range = shellmarch_mesh::finite_range(&p.scalar);
+        if relayout {
+            self.uploaded = false;
+        }
         self.counters.scalar_updates += 1;
         self.globals = None;
         if self.uploaded && i < self.shown {
