@@ -10,7 +10,7 @@
 //! - **Two passes, one walk, no sort**: a count pass walks every ray, writes
 //!   `counts[slot]` (slot = (pixel, cluster) or (cluster, pixel)) and keeps the ray's segments
 //!   (up to `KEEP` = 8 per ray) in an unordered hit list; an exclusive scan
-//!   ([`shellmarch_vk::Scanner`]) turns the counts into offsets, and a write pass copies each
+//!   ([`crate::Scanner`]) turns the counts into offsets, and a write pass copies each
 //!   ray's kept segments to its offset, walking again only rays with more segments (or whose
 //!   segments did not fit the hit list). The list is therefore sorted by (pixel, cluster, t_in)
 //!   and deterministic. The per-pixel loop and both passes are `trace_pixel` / `pass_pixel` of
@@ -38,10 +38,8 @@
 use core::mem::size_of;
 
 use crate::traverse_rt::RtPipelines;
-use shellmarch_vk::{
-    shaders, spirv_words, Buffer, Context, Dispatch, Features, GpuSegment, Pipeline, Scanner,
-    Timings, VkError,
-};
+use crate::{shaders, GpuSegment, Scanner};
+use shellmarch_vk::{spirv_words, Buffer, Context, Dispatch, Features, Pipeline, Timings, VkError};
 
 pub use crate::options::{TraversalOptions, TRAVERSAL_ENV, TRAVERSE_SPLIT_ENV};
 pub use crate::rays::{RayCamera, Rays};

@@ -26,10 +26,8 @@
 
 use core::mem::size_of;
 
-use shellmarch_vk::{
-    shaders, spirv_words, Buffer, Context, GpuSegment, RtPipeline, RtShaders, Scanner, Timings,
-    Trace,
-};
+use crate::{shaders, GpuSegment, Scanner};
+use shellmarch_vk::{spirv_words, Buffer, Context, RtPipeline, RtShaders, Timings, Trace};
 
 use crate::options::TraversalOptions;
 use crate::rays::Rays;

@@ -4,9 +4,7 @@
 
 use shellmarch_testkit::{assert_no_validation_errors, Feature};
 use shellmarch_vk::{
-    exclusive_scan, fragment_offsets, resolve_fragments, resolve_fragments_with, shaders,
-    spirv_words, BigBuffer, BigParams, Context, DeviceKind, DeviceRequest, Features, FrameParams,
-    GpuFragment, ScanParams, VkError,
+    BigBuffer, Buffer, Context, DeviceKind, DeviceRequest, Features, Pipeline, VkError,
 };
 
 /// The shared context (shellmarch-testkit: one device per process) if it has every feature
@@ -19,29 +17,55 @@ fn gpu(test: &str, needs: &[Feature]) -> Option<&'static Context> {
     shellmarch_testkit::gpu(test, needs)
 }
 
-fn cpu_exclusive_scan(v: &[u32]) -> Vec<u32> {
-    let mut acc = 0u32;
-    v.iter()
-        .map(|&x| {
-            let r = acc;
-            acc = acc.wrapping_add(x);
-            r
-        })
-        .collect()
+/// A test kernel: `out[i] = value + i` for `i < count` (2-D grids past 65535 groups), with a
+/// second, unused binding so the pipeline has the two-buffer layout the dispatch checks test.
+const FILL: &str = r#"
+struct Push { count: u32, value: u32, pad0: u32, pad1: u32 }
+@group(0) @binding(0) var<storage, read_write> out: array<u32>;
+@group(0) @binding(1) var<storage, read_write> unused: array<u32>;
+var<immediate> push: Push;
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) n: vec3<u32>) {
+    let i = gid.x + gid.y * n.x * 64u;
+    if i < push.count {
+        out[i] = push.value + i;
+    }
+}
+"#;
+
+/// SPIR-V of a WGSL test kernel, compiled here with naga: this crate has no shaders of its own
+/// (they and their build are shellmarch-gpu's).
+fn test_shader(wgsl: &str) -> Vec<u32> {
+    use naga::valid::{Capabilities, ValidationFlags, Validator};
+    let module = naga::front::wgsl::parse_str(wgsl).expect("test WGSL parses");
+    let info = Validator::new(ValidationFlags::all(), Capabilities::IMMEDIATES)
+        .validate(&module)
+        .expect("test WGSL validates");
+    let options = naga::back::spv::Options {
+        lang_version: (1, 3),
+        ..Default::default()
+    };
+    naga::back::spv::write_vec(&module, &info, &options, None).expect("SPIR-V output")
 }
 
-/// Small deterministic generator (xorshift), so tests need no dependency and repeat exactly.
-struct Rng(u64);
-impl Rng {
-    fn next_u32(&mut self) -> u32 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        (self.0 >> 32) as u32
-    }
-    fn unit(&mut self) -> f32 {
-        (self.next_u32() >> 8) as f32 / (1u32 << 24) as f32
-    }
+/// One dispatch of [`FILL`] over the first `count` u32 of `out`.
+fn run_fill(
+    ctx: &Context,
+    pipe: &Pipeline,
+    out: &Buffer,
+    count: u32,
+    value: u32,
+    label: &str,
+) -> Result<(), VkError> {
+    let push: [u32; 4] = [count, value, 0, 0];
+    ctx.dispatch(
+        pipe,
+        &[out, out],
+        bytemuck::bytes_of(&push),
+        ctx.groups_for(count as u64, 64),
+        label,
+    )
+    .map(|_| ())
 }
 
 #[test]
@@ -142,283 +166,8 @@ fn override_child() {
 }
 
 #[test]
-fn struct_roundtrip() {
-    let Some(ctx) = gpu("struct_roundtrip", &[]) else {
-        return;
-    };
-    const WRITTEN: usize = 2; // one more element stays untouched as a canary
-    let canary = 0xdead_beefu32;
-    let fill = |bytes: usize| {
-        ctx.upload(&vec![canary; (WRITTEN + 1) * bytes / 4])
-            .unwrap()
-    };
-    let fr = fill(size_of::<GpuFragment>());
-    let fp = fill(size_of::<FrameParams>());
-    let sp = fill(size_of::<ScanParams>());
-    let bp = fill(size_of::<BigParams>());
-    let pipe = ctx
-        .compute_pipeline(&spirv_words(shaders::STRUCT_ROUNDTRIP), "main", 4, 16)
-        .unwrap();
-    let params = ScanParams {
-        count: WRITTEN as u32,
-        ..Default::default()
-    };
-    ctx.dispatch(
-        &pipe,
-        &[&fr, &fp, &sp, &bp],
-        bytemuck::bytes_of(&params),
-        [WRITTEN as u32, 1, 1],
-        "struct_roundtrip",
-    )
-    .unwrap();
-    let frags: Vec<GpuFragment> = ctx.download(&fr).unwrap();
-    let frames: Vec<FrameParams> = ctx.download(&fp).unwrap();
-    let scans: Vec<ScanParams> = ctx.download(&sp).unwrap();
-    let bigs: Vec<BigParams> = ctx.download(&bp).unwrap();
-    for i in 0..WRITTEN {
-        let b = 1000 * (i as u32 + 1);
-        let f = |k: u32| (b + k) as f32;
-        assert_eq!(
-            frags[i],
-            GpuFragment {
-                rgba: [f(1), f(2), f(3), f(4)],
-                depth: f(5),
-                cluster: b + 6,
-                pad: [b + 7, b + 8],
-            }
-        );
-        assert_eq!(
-            frames[i],
-            FrameParams {
-                width: b + 1,
-                height: b + 2,
-                pixel_count: b + 3,
-                fragment_count: b + 4,
-                max_steps: b + 5,
-                opaque_alpha: f(6),
-                pad: [b + 7, b + 8],
-            }
-        );
-        let s = ScanParams {
-            count: b + 1,
-            pixels: b + 2,
-            pad: [b + 3, b + 4],
-        };
-        assert_eq!(scans[i], s);
-        let g = BigParams {
-            chunk_elems: b + 1,
-            chunk_count: b + 2,
-            count: b + 3,
-            pad: b + 4,
-        };
-        assert_eq!(bigs[i], g);
-    }
-    // The canary element after the written ones is untouched: strides agree.
-    assert!(bytemuck::cast_slice::<_, u32>(&frags[WRITTEN..])
-        .iter()
-        .all(|&w| w == canary));
-    assert!(bytemuck::cast_slice::<_, u32>(&frames[WRITTEN..])
-        .iter()
-        .all(|&w| w == canary));
-    assert!(bytemuck::cast_slice::<_, u32>(&scans[WRITTEN..])
-        .iter()
-        .all(|&w| w == canary));
-    assert!(bytemuck::cast_slice::<_, u32>(&bigs[WRITTEN..])
-        .iter()
-        .all(|&w| w == canary));
-    assert_no_validation_errors();
-}
-
-#[test]
-fn exclusive_scan_matches_cpu() {
-    let Some(ctx) = gpu("exclusive_scan_matches_cpu", &[]) else {
-        return;
-    };
-    let mut rng = Rng(0x9e37_79b9_7f4a_7c15);
-    for n in [1usize, 255, 256, 257, 1023, 1024, 1025, 100_000, 1_000_003] {
-        let v: Vec<u32> = (0..n).map(|_| rng.next_u32() % 1000).collect();
-        assert_eq!(
-            exclusive_scan(ctx, &v).unwrap(),
-            cpu_exclusive_scan(&v),
-            "n = {n}"
-        );
-    }
-    // Wrapping: totals past u32::MAX wrap like u32::wrapping_add.
-    let v = vec![u32::MAX / 3; 5000];
-    assert_eq!(exclusive_scan(ctx, &v).unwrap(), cpu_exclusive_scan(&v));
-    assert!(exclusive_scan(ctx, &[]).unwrap().is_empty());
-    assert_no_validation_errors();
-}
-
-#[test]
-fn fragment_offsets_match_cpu() {
-    let Some(ctx) = gpu("fragment_offsets_match_cpu", &[]) else {
-        return;
-    };
-    let mut rng = Rng(7);
-    let pixels = 5000u32;
-    // Some ids out of range: they must be ignored.
-    let ids: Vec<u32> = (0..40_000)
-        .map(|_| rng.next_u32() % (pixels + 50))
-        .collect();
-    let mut counts = vec![0u32; pixels as usize + 1];
-    for &p in &ids {
-        if p < pixels {
-            counts[p as usize] += 1;
-        }
-    }
-    let want = cpu_exclusive_scan(&counts);
-    let got = fragment_offsets(ctx, &ids, pixels).unwrap();
-    assert_eq!(got, want);
-    assert_eq!(
-        *got.last().unwrap() as usize,
-        ids.iter().filter(|&&p| p < pixels).count()
-    );
-    assert_no_validation_errors();
-}
-
-/// Front-to-back premultiplied `over`, written here independently of the shader but in the
-/// same f32 operation order: t = 1 - A; C_c = C_c + t * c_c for the four channels.
-fn cpu_resolve(
-    offsets: &[u32],
-    frags: &[GpuFragment],
-    max_steps: u32,
-    opaque_alpha: f32,
-) -> (Vec<[f32; 4]>, Vec<f32>, Vec<u32>) {
-    let mut rgba = Vec::new();
-    let mut depth = Vec::new();
-    let mut count = Vec::new();
-    for w in offsets.windows(2) {
-        let list = &frags[w[0] as usize..w[1] as usize];
-        let mut acc = [0.0f32; 4];
-        let mut n = 0;
-        for f in list.iter().take(max_steps as usize) {
-            if acc[3] >= opaque_alpha {
-                break;
-            }
-            let t = 1.0 - acc[3];
-            for (a, c) in acc.iter_mut().zip(f.rgba) {
-                *a += t * c;
-            }
-            n += 1;
-        }
-        rgba.push(acc);
-        depth.push(list.first().map_or(f32::INFINITY, |f| f.depth));
-        count.push(n);
-    }
-    (rgba, depth, count)
-}
-
-fn random_lists(rng: &mut Rng, pixels: usize, max_len: u32) -> (Vec<u32>, Vec<GpuFragment>) {
-    let mut offsets = vec![0u32];
-    let mut frags = Vec::new();
-    for p in 0..pixels {
-        let n = rng.next_u32() % (max_len + 1);
-        let mut d = rng.unit();
-        for _ in 0..n {
-            d += 0.01 + rng.unit();
-            // Every 7th pixel gets fully opaque fragments to exercise the early exit.
-            let a = if p % 7 == 0 { 1.0 } else { rng.unit() };
-            frags.push(GpuFragment {
-                rgba: [a * rng.unit(), a * rng.unit(), a * rng.unit(), a],
-                depth: d,
-                cluster: rng.next_u32() % 16,
-                pad: [0; 2],
-            });
-        }
-        offsets.push(frags.len() as u32);
-    }
-    (offsets, frags)
-}
-
-fn max_abs_diff(a: &[[f32; 4]], b: &[[f32; 4]]) -> f32 {
-    a.iter()
-        .flatten()
-        .zip(b.iter().flatten())
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
-}
-
-#[test]
-fn resolve_fragments_matches_cpu() {
-    let Some(ctx) = gpu("resolve_fragments_matches_cpu", &[]) else {
-        return;
-    };
-    let (w, h) = (67u32, 45u32); // not a multiple of the 64-wide workgroup
-    let mut rng = Rng(0xfeed);
-    let (offsets, frags) = random_lists(&mut rng, (w * h) as usize, 12);
-    let (rgba, depth, count, timing) = resolve_fragments(ctx, &offsets, &frags, w, h).unwrap();
-    let (want_rgba, want_depth, want_count) = cpu_resolve(&offsets, &frags, u32::MAX, 1.0);
-    let diff = max_abs_diff(&rgba, &want_rgba);
-    let bitwise = rgba
-        .iter()
-        .flatten()
-        .zip(want_rgba.iter().flatten())
-        .all(|(x, y)| x.to_bits() == y.to_bits());
-    eprintln!(
-        "resolve {w}x{h}, {} fragments on {}: max |diff| = {diff:e}, bitwise = {bitwise}, {:.3} ms",
-        frags.len(),
-        ctx.features().device_name,
-        timing.ms()
-    );
-    // Tolerance: the shader and the reference do the same f32 operations in the same order,
-    // so the only freedom left to the compiler is fusing `acc + t * c` into one FMA (SPIR-V
-    // without NoContraction allows it). One fused rounding per step of at most 2^-24 relative
-    // on values <= 1, summed over <= 12 steps, stays below 1e-6.
-    assert!(diff <= 1e-6, "max |diff| {diff}");
-    if ctx.features().driver_name.contains("llvmpipe") {
-        // Measured on lavapipe (Mesa 25.0.7): identical bits, i.e. no contraction.
-        assert!(
-            bitwise,
-            "lavapipe used to match bit for bit; max |diff| {diff}"
-        );
-    }
-    assert_eq!(count, want_count);
-    let same_depth = depth
-        .iter()
-        .zip(&want_depth)
-        .all(|(a, b)| a.to_bits() == b.to_bits());
-    assert!(same_depth, "first depths differ");
-    assert!(rgba
-        .iter()
-        .all(|p| p[3] <= 1.0 && p.iter().all(|c| c.is_finite())));
-
-    // Step limit and early-out alpha are honoured.
-    let params = FrameParams {
-        width: w,
-        height: h,
-        pixel_count: w * h,
-        fragment_count: frags.len() as u32,
-        max_steps: 3,
-        opaque_alpha: 0.9,
-        pad: [0; 2],
-    };
-    let (rgba, _, count, _) = resolve_fragments_with(ctx, &offsets, &frags, &params).unwrap();
-    let (want_rgba, _, want_count) = cpu_resolve(&offsets, &frags, 3, 0.9);
-    assert_eq!(count, want_count);
-    assert!(count.iter().all(|&n| n <= 3));
-    assert!(max_abs_diff(&rgba, &want_rgba) <= 1e-6);
-    assert_no_validation_errors();
-}
-
-#[test]
-fn resolve_empty_image_lists() {
-    let Some(ctx) = gpu("resolve_empty_image_lists", &[]) else {
-        return;
-    };
-    let (rgba, depth, count, _) = resolve_fragments(ctx, &[0; 5], &[], 2, 2).unwrap();
-    assert_eq!(rgba, vec![[0.0; 4]; 4]);
-    assert!(depth.iter().all(|d| *d == f32::INFINITY));
-    assert_eq!(count, vec![0; 4]);
-    assert_no_validation_errors();
-}
-
-#[test]
 fn big_buffer_chunks_with_small_limit() {
-    let Some(ctx) = gpu(
-        "big_buffer_chunks_with_small_limit",
-        &[Feature::NonUniformIndexing],
-    ) else {
+    let Some(ctx) = gpu("big_buffer_chunks_with_small_limit", &[]) else {
         return;
     };
     // 1000 u32 under a 1000-byte "maxStorageBufferRange": 4 chunks of 250.
@@ -437,33 +186,6 @@ fn big_buffer_chunks_with_small_limit() {
     assert_eq!(big3.chunks()[0].len_bytes(), 96);
     assert_eq!(big3.download::<[u32; 3]>(ctx).unwrap(), triples);
 
-    // Gather through the descriptor array on the GPU, chunk boundaries included.
-    let mut rng = Rng(3);
-    let mut idx: Vec<u32> = vec![0, 249, 250, 251, 499, 500, 749, 750, 999];
-    idx.extend((0..500).map(|_| rng.next_u32() % 1000));
-    let ib = ctx.upload(&idx).unwrap();
-    let out = ctx.alloc(idx.len() as u64 * 4).unwrap();
-    let pipe = ctx
-        .compute_pipeline_with_arrays(&spirv_words(shaders::BIG_GATHER), "main", &[4, 1, 1], 16)
-        .unwrap();
-    let params = BigParams {
-        count: idx.len() as u32,
-        ..big.params()
-    };
-    let mut bufs = big.bindings(4);
-    bufs.extend([&ib, &out]);
-    ctx.dispatch(
-        &pipe,
-        &bufs,
-        bytemuck::bytes_of(&params),
-        ctx.groups_for(idx.len() as u64, 64),
-        "big_gather",
-    )
-    .unwrap();
-    let got: Vec<u32> = ctx.download(&out).unwrap();
-    let want: Vec<u32> = idx.iter().map(|&i| data[i as usize]).collect();
-    assert_eq!(got, want);
-
     // Two chunks bound to four slots (padding with the last chunk).
     let small = BigBuffer::upload_with_limit(ctx, &data[..300], 1000).unwrap();
     assert_eq!(small.bindings(4).len(), 4);
@@ -475,9 +197,8 @@ fn bad_dispatch_is_rejected_with_its_label() {
     let Some(ctx) = gpu("bad_dispatch_is_rejected_with_its_label", &[]) else {
         return;
     };
-    let pipe = ctx
-        .compute_pipeline(&spirv_words(shaders::SCAN), "scan_blocks", 2, 16)
-        .unwrap();
+    let fill = test_shader(FILL);
+    let pipe = ctx.compute_pipeline(&fill, "main", 2, 16).unwrap();
     let a = ctx.alloc(64).unwrap();
     let push = [0u8; 16];
     type Case<'a> = (&'a [&'a shellmarch_vk::Buffer], &'a [u8], [u32; 3], &'a str);
@@ -495,36 +216,13 @@ fn bad_dispatch_is_rejected_with_its_label() {
         assert!(e.to_string().contains(label));
     }
     // Bad SPIR-V and unknown entry points are typed errors, not crashes.
-    assert!(ctx
-        .compute_pipeline(&spirv_words(shaders::SCAN), "a\0b", 2, 16)
-        .is_err());
-    assert!(ctx
-        .compute_pipeline(&spirv_words(shaders::SCAN), "main", 2, 6)
-        .is_err());
+    assert!(ctx.compute_pipeline(&fill, "a\0b", 2, 16).is_err());
+    assert!(ctx.compute_pipeline(&fill, "main", 2, 6).is_err());
     // The context still works after rejections; rejected dispatches were never submitted.
-    assert_eq!(exclusive_scan(ctx, &[1, 2]).unwrap(), vec![0, 1]);
+    let out = ctx.alloc(8).unwrap();
+    run_fill(ctx, &pipe, &out, 2, 5, "fill after rejections").unwrap();
+    assert_eq!(ctx.download::<u32>(&out).unwrap(), vec![5, 6]);
     assert!(!ctx.last_dispatch().contains("too many groups"));
-    assert_no_validation_errors();
-}
-
-#[test]
-fn timings_are_reported() {
-    let Some(ctx) = gpu("timings_are_reported", &[]) else {
-        return;
-    };
-    let data: Vec<u32> = (0..200_000).collect();
-    let buf = ctx.upload(&data).unwrap();
-    let scanner = shellmarch_vk::Scanner::new(ctx).unwrap();
-    let t = scanner.scan_in_place(ctx, &buf, data.len() as u64).unwrap();
-    // 200 000 > 1024^1: two levels down, one back up.
-    let labels: Vec<&str> = t.iter().map(|t| t.label.as_str()).collect();
-    assert_eq!(labels, ["scan.blocks", "scan.blocks", "scan.add_offsets"]);
-    let all: shellmarch_vk::Timings = t.iter().collect();
-    eprintln!("scan of 200k on {}: {:?}", ctx.features().device_name, all);
-    if ctx.features().timestamps {
-        assert!(t.iter().all(|t| t.gpu_ms.is_some_and(|ms| ms >= 0.0)));
-    }
-    assert!(all.total_ms() > 0.0);
     assert_no_validation_errors();
 }
 
@@ -539,19 +237,21 @@ fn a_submission_past_the_timeout_is_an_error_not_a_hang() {
         ctx.gpu_timeout(),
         std::time::Duration::from_secs_f64(shellmarch_vk::DEFAULT_GPU_TIMEOUT_S)
     );
-    let data: Vec<u32> = (0..8_000_000).map(|i| i % 7).collect();
-    let buf = ctx.upload(&data).unwrap();
-    let scanner = shellmarch_vk::Scanner::new(&ctx).unwrap();
-    // 1 ns: the wait right after a submission should not see 8 M elements scanned. A fast GPU
+    const N: u32 = 8_000_000;
+    let buf = ctx.alloc(N as u64 * 4).unwrap();
+    let pipe = ctx
+        .compute_pipeline(&test_shader(FILL), "main", 2, 16)
+        .unwrap();
+    // 1 ns: the wait right after a submission should not see 8 M elements written. A fast GPU
     // (H100) sometimes finishes before the host gets to the wait, so up to 200 tries.
     ctx.set_gpu_timeout(std::time::Duration::from_nanos(1));
     let e = (0..200)
-        .find_map(|_| scanner.scan_in_place(&ctx, &buf, data.len() as u64).err())
-        .expect("a 1 ns timeout must expire within 200 scans of 8 M elements");
+        .find_map(|_| run_fill(&ctx, &pipe, &buf, N, 1, "fill 8M").err())
+        .expect("a 1 ns timeout must expire within 200 fills of 8 M elements");
     let msg = e.to_string();
     assert!(
-        // The label names the submission that timed out (the scan's scratch fill or a pass).
-        matches!(&e, VkError::Timeout { label, .. } if label.contains("scan") || label.contains("alloc")),
+        // The label names the submission that timed out.
+        matches!(&e, VkError::Timeout { label, .. } if label.contains("fill 8M")),
         "{msg}"
     );
     assert!(
@@ -561,10 +261,11 @@ fn a_submission_past_the_timeout_is_an_error_not_a_hang() {
     assert!(ctx.is_hung());
     // Later work is refused at once, with the same error kind.
     ctx.set_gpu_timeout(std::time::Duration::from_secs(60));
-    match exclusive_scan(&ctx, &[1, 2, 3]) {
+    match run_fill(&ctx, &pipe, &buf, 3, 0, "fill after the timeout") {
         Err(VkError::Timeout { label, .. }) => assert!(label.contains("refused"), "{label}"),
         other => panic!("expected a refusal, got {other:?}"),
     }
+    drop(pipe);
     drop(buf);
     drop(ctx); // leaks the device instead of waiting on it; must return
 }
