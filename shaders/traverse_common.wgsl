@@ -314,6 +314,9 @@ const DIAG_EYE_INSIDE: u32 = 9u;
 // Segments one invocation keeps from its count pass for the write pass (a slot with more is
 // walked again by the write pass).
 const KEEP: u32 = 8u;
+// tp.pad0 bit: keep nothing, the write pass walks every ray again (A/B runs; bits 0 and 1 are
+// traverse_rt.wgsl's diagnostics).
+const OPT_REWALK: u32 = 4u;
 var<private> kept: array<Segment, KEEP>;
 
 // Segment n of this ray: written at base + n (write pass; at most `room`, never past
@@ -411,7 +414,7 @@ fn pass_pixel(pixel: u32, write: bool) {
         }
         atomicAdd(&total[0], n);
         var at = NONE;
-        if n <= KEEP {
+        if n <= KEEP && (tp.pad0 & OPT_REWALK) == 0u {
             let b = atomicAdd(&total[TOTAL_HITS], n);
             if b <= arrayLength(&hits) && n <= arrayLength(&hits) - b {
                 for (var k = 0u; k < n; k++) {

@@ -9,6 +9,9 @@ pub const TRAVERSAL_ENV: &str = "SHELLMARCH_TRAVERSAL";
 /// entry point both share by default, for A/B runs on a device whose compiler may round the
 /// two differently.
 pub const TRAVERSE_SPLIT_ENV: &str = "SHELLMARCH_TRAVERSE_SPLIT";
+/// Set (to 1) for the traversals' write pass to walk every ray again instead of copying the
+/// segments the count pass kept (the traversal before the hit list; A/B runs).
+pub const TRAVERSE_REWALK_ENV: &str = "SHELLMARCH_TRAVERSE_REWALK";
 /// Set (to 1) for the ray-tracing pipeline's experimental traces without
 /// `RAY_FLAG_CULL_FRONT_FACING` (the exact test decides the kind), for A/B runs.
 pub const RT_UNCULL_ENV: &str = "SHELLMARCH_RT_UNCULL";
@@ -23,11 +26,14 @@ pub struct TraversalOptions {
     pub split_passes: bool,
     /// Ray-tracing pipeline traces without front-face culling ([`RT_UNCULL_ENV`]).
     pub rt_uncull: bool,
+    /// The write pass walks every ray again ([`TRAVERSE_REWALK_ENV`],
+    /// `crate::traverse::TraverseParams::rewalk`).
+    pub rewalk: bool,
 }
 
 impl TraversalOptions {
-    /// The options from [`TRAVERSAL_ENV`], [`TRAVERSE_SPLIT_ENV`] and [`RT_UNCULL_ENV`] (the
-    /// flags are on only for the value `1`).
+    /// The options from [`TRAVERSAL_ENV`], [`TRAVERSE_SPLIT_ENV`], [`RT_UNCULL_ENV`] and
+    /// [`TRAVERSE_REWALK_ENV`] (the flags are on only for the value `1`).
     pub fn from_env() -> TraversalOptions {
         TraversalOptions::from_lookup(|k| std::env::var(k).ok())
     }
@@ -39,6 +45,7 @@ impl TraversalOptions {
             traversal: var(TRAVERSAL_ENV).filter(|v| !v.is_empty()),
             split_passes: on(TRAVERSE_SPLIT_ENV),
             rt_uncull: on(RT_UNCULL_ENV),
+            rewalk: on(TRAVERSE_REWALK_ENV),
         }
     }
 }
@@ -53,11 +60,13 @@ mod tests {
             "SHELLMARCH_TRAVERSAL" => Some("compute_bvh".into()),
             "SHELLMARCH_TRAVERSE_SPLIT" => Some("1".into()),
             "SHELLMARCH_RT_UNCULL" => Some("yes".into()),
+            "SHELLMARCH_TRAVERSE_REWALK" => Some("1".into()),
             _ => None,
         });
         assert_eq!(o.traversal.as_deref(), Some("compute_bvh"));
         assert!(o.split_passes);
         assert!(!o.rt_uncull, "only 1 turns a flag on");
+        assert!(o.rewalk);
         assert_eq!(
             TraversalOptions::from_lookup(|_| None),
             TraversalOptions::default()

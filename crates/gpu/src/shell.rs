@@ -91,7 +91,8 @@ pub struct TravParams {
     pub node_count: u32,
     /// Triangles.
     pub tri_count: u32,
-    /// Padding (the RT pipeline's diagnostics use it).
+    /// Options: `pad[0]` bit 2 [`TraverseParams::rewalk`]; bits 0 and 1 and `pad[1]` the RT
+    /// pipeline's diagnostics.
     pub pad: [u32; 2],
     /// Slot order of the counts: 0 = (pixel, cluster), 1 = (cluster, pixel) (the device
     /// frame's: each cluster's segments contiguous).
@@ -293,7 +294,7 @@ impl GpuShell {
             ray_pad: (1e-6 * (2.0 * far + 2.0 * self.extent)) as f32,
             node_count: self.n_nodes,
             tri_count: self.n_tris,
-            pad: [0; 2],
+            pad: [if params.rewalk { TRAV_OPT_REWALK } else { 0 }, 0],
             slot_layout: 0,
             rect_x0y0: 0,
             rect_width: 0,
@@ -326,15 +327,24 @@ pub struct TraverseStats {
 pub struct TraverseParams {
     /// Exit crossings visited per ray and cluster (the CPU path's `MAX_SEGMENTS_PER_CLUSTER`).
     pub max_segments: u32,
+    /// The write pass walks every ray again instead of copying what the count pass kept (the
+    /// traversal before the hit list; the same segments, for A/B runs:
+    /// [`crate::options::TraversalOptions::rewalk`]).
+    pub rewalk: bool,
 }
 
 impl Default for TraverseParams {
     fn default() -> Self {
         TraverseParams {
             max_segments: 100_000,
+            rewalk: false,
         }
     }
 }
+
+/// `TravParams.pad[0]` bit: keep nothing in the count pass, walk again in the write pass
+/// (`OPT_REWALK` in `shaders/traverse_common.wgsl`).
+pub(crate) const TRAV_OPT_REWALK: u32 = 4;
 
 /// A cluster's acceleration structures.
 pub(crate) struct RtShell {

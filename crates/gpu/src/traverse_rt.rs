@@ -365,7 +365,7 @@ impl RtPipelines {
                 max_skips.unwrap_or(RT_MAX_SKIPS)
             };
             // traverse_rt.wgsl: pad0 != 0 enables the per-slot diagnostic flags.
-            p.pad[0] = per_slot as u32 | (uncull as u32) << 1;
+            p.pad[0] |= per_slot as u32 | (uncull as u32) << 1;
             // pad1 = pixel + 1: log that pixel's traces.
             p.pad[1] = log_pixel.map_or(0, |x| x + 1);
             bytemuck::cast(p)

@@ -145,6 +145,8 @@ fn main() {
                 exr: Some(exr_of(variant)),
                 frames: a.frames,
                 orbit_deg: 0.0,
+                // The GPU variables (SHELLMARCH_TRAVERSE_REWALK=1 for the two-walk traversal).
+                traversal: shellmarch_render::TraversalOptions::from_env(),
                 ..Default::default()
             };
             render_clusters(

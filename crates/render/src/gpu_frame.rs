@@ -21,6 +21,8 @@ pub struct GpuScene {
     pub ctx: Context,
     pub traversal: TraversalChoice,
     traverser: Traverser,
+    /// The traversal's knobs (`TraversalOptions::rewalk`).
+    traverse: TraverseParams,
     marcher: Marcher,
     shells: Vec<GpuShell>,
     clusters: Vec<GpuCluster>,
@@ -192,6 +194,10 @@ impl GpuScene {
             ctx,
             traversal,
             traverser,
+            traverse: TraverseParams {
+                rewalk: opts.rewalk,
+                ..TraverseParams::default()
+            },
             marcher,
             shells,
             clusters,
@@ -263,7 +269,7 @@ impl GpuScene {
                     height: h,
                     camera: gen.gpu_rays().camera,
                     march: &gprm,
-                    traverse: TraverseParams::default(),
+                    traverse: self.traverse,
                     pixel_rects: Some(&rects),
                 },
             )
@@ -337,7 +343,7 @@ impl GpuScene {
         let rays = gen.gpu_rays();
         let (segs, timings, tstats) = self
             .traverser
-            .run_stats(&self.ctx, &self.shells, &rays, &TraverseParams::default())
+            .run_stats(&self.ctx, &self.shells, &rays, &self.traverse)
             .map_err(|e| e.to_string())?;
         let traversal_s = t0.elapsed().as_secs_f64();
         let mut gpu_ms: Vec<(String, f64)> =
