@@ -130,7 +130,7 @@ fn shader_pixel_rule_equals_the_host_twin_on_lavapipe() {
     let g = cam.basis();
     let rays = g.gpu_rays();
     let n = rays.len() as u32;
-    let words = shellmarch_vk::spirv_words(shellmarch_vk::shaders::TRAVERSE_BVH);
+    let words = shellmarch_vk::spirv_words(shellmarch_gpu::shaders::TRAVERSE_BVH);
     let pipe = ctx
         .compute_pipeline(&words, "ray_dirs", 8, 80)
         .expect("probe pipeline");
