@@ -472,10 +472,10 @@ fn rt_pipeline_segments_equal_cpu_where_the_walk_does() {
     let mut all = Vec::new();
     for (name, mesh, cam) in cases {
         if other {
-            let f = case(&ctx, name, mesh.clone(), &cam, true);
+            let f = case(ctx, name, mesh.clone(), &cam, true);
             note(&format!("{name} [uncull]: {f:?}"));
         }
-        let f = case(&ctx, name, mesh, &cam, false);
+        let f = case(ctx, name, mesh, &cam, false);
         all.push((name, f));
     }
     for (name, f) in &all {

@@ -49,7 +49,7 @@ fn rt_pipeline_equals_compute_walk_on_the_10m_lander() {
             let tris: Vec<[u32; 3]> = topo.shell.tris.iter().map(|t| t.v).collect();
             let bvh = ShellBvh::build(&c.positions, &tris);
             let frame = GpuFrame::for_cluster(&c.bounds().unwrap(), qe);
-            GpuShell::upload(&ctx, &bvh, c, &topo, &frame).unwrap()
+            GpuShell::upload(ctx, &bvh, c, &topo, &frame).unwrap()
         })
         .collect();
     drop(mesh);
@@ -62,11 +62,11 @@ fn rt_pipeline_equals_compute_walk_on_the_10m_lander() {
         .map(|&(p, _)| Rays::single(g.eye, g.dir(p % 1024, p / 1024)))
         .collect();
     let path = |t: Traversal| {
-        let tr = Traverser::with(&ctx, t).unwrap();
+        let tr = Traverser::with(ctx, t).unwrap();
         let (mut len, mut lost) = (vec![0.0f64; PIXELS.len()], 0);
         for (k, r) in rays.iter().enumerate() {
             let (segs, _, stats) = tr
-                .run_stats(&ctx, &shells, r, &TraverseParams::default())
+                .run_stats(ctx, &shells, r, &TraverseParams::default())
                 .unwrap();
             for s in &segs {
                 len[k] += (s.t_exit - s.t_in) as f64;
@@ -88,7 +88,7 @@ fn rt_pipeline_equals_compute_walk_on_the_10m_lander() {
     let mut diag_lost = 0;
     for r in &rays {
         let (_, _, diag) = run_with_diag(
-            &ctx,
+            ctx,
             &shells,
             r,
             &TraverseParams::default(),

@@ -49,13 +49,13 @@ fn emulated_walk_equals_the_compute_walk_on_lavapipe() {
         let bvh = ShellBvh::build(&c.positions, &tris);
         let frame = GpuFrame::for_cluster(&c.bounds().unwrap(), qe);
         let layout = GpuShell::layout(&bvh, c, &topo, &frame);
-        shells.push(GpuShell::from_layout(&ctx, &layout, c.id).unwrap());
+        shells.push(GpuShell::from_layout(ctx, &layout, c.id).unwrap());
         layouts.push(layout);
     }
     let rays = g.gpu_rays();
-    let (segs, _) = Traverser::with(&ctx, Traversal::ComputeBvh)
+    let (segs, _) = Traverser::with(ctx, Traversal::ComputeBvh)
         .unwrap()
-        .run(&ctx, &shells, &rays, &TraverseParams::default())
+        .run(ctx, &shells, &rays, &TraverseParams::default())
         .unwrap();
     let mut gpu: BTreeMap<(u32, u32), Vec<(u32, u32)>> = BTreeMap::new();
     for s in &segs {
