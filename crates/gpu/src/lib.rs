@@ -9,8 +9,7 @@
 //! - [`scan`]: the exclusive prefix sum ([`Scanner`], [`ScanScratch`], [`exclusive_scan`]).
 //! - [`traverse`]: shell traversal on the GPU (compute-shader BVH walk everywhere; a
 //!   ray-tracing pipeline, [`traverse_rt`], or ray queries, [`traverse_rq`], where the device
-//!   has them) producing
-//!   [`GpuSegment`]s.
+//!   has them) producing [`GpuSegment`]s.
 //! - [`rays`]: the frame's rays, generated in the shaders from a pinhole rule; [`shell`]: what
 //!   the traversals share (a cluster's shell on the device, push constants, errors);
 //!   [`options`]: the traversal options, read from the environment by the CLI only.

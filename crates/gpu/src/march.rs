@@ -56,8 +56,7 @@
 //! smallest-gid quad diagonal and the last edge tie-break are the CPU's.
 //!
 //! Not done yet (each a later step): arrays beyond `maxStorageBufferRange` (128 MiB on lavapipe) — [`GpuCluster::upload`] refuses
-//! them, they are to be split with [`shellmarch_vk::BigBuffer`]; rays generated in the shader from the camera basis instead of one
-//! uploaded direction per pixel.
+//! them, they are to be split with [`shellmarch_vk::BigBuffer`].
 
 use crate::{shaders, GpuFragment, GpuSegment};
 use bytemuck::{Pod, Zeroable};

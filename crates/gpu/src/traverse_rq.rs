@@ -13,8 +13,8 @@
 //!   bounded by the previous exit or the eye. With the eye inside,
 //!   the segment starts at the eye and carries [`crate::traverse::SEGMENT_EYE_INSIDE`], as the
 //!   other traversals do.
-//! - **Passes**: count (compute, ray queries; the segments kept) → [`crate::Scanner`]
-//!   → write (the kept segments copied; `pass_pixel` of `shaders/traverse_common.wgsl`), timings
+//! - **Passes**: count (compute, ray queries; the segments kept) → [`crate::Scanner`] → write
+//!   (the kept segments copied; `pass_pixel` of `shaders/traverse_common.wgsl`), timings
 //!   under `rq.count`, `scan.*`, `rq.write` (and `rt.build_blas` / `rt.build_tlas` once per
 //!   shell).
 //! - **Devices**: lavapipe (Mesa 25) has ray queries; an NVIDIA H100 does not (its driver

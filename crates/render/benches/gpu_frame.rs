@@ -146,6 +146,8 @@ fn main() {
                 frames: a.frames,
                 orbit_deg: 0.0,
                 device: shellmarch_testkit::device_options(),
+                // The GPU variables (SHELLMARCH_TRAVERSE_REWALK=1 for the two-walk traversal).
+                traversal: shellmarch_render::TraversalOptions::from_env(),
                 ..Default::default()
             };
             render_clusters(
