@@ -122,6 +122,8 @@ impl<'a> MarchCluster<'a> {
             if let Some(h) = self.exit_tet(e, entry, t_in, tol, strict) {
                 return h;
             }
+        } else if let Some(h) = self.exit_poly(e, entry, t_in, tol, strict) {
+            return h;
         }
         let mut pick = ExitPick::default();
         let g = self.global_ids;
@@ -254,6 +256,89 @@ impl<'a> MarchCluster<'a> {
                 nudge: false,
             };
             pick.offer(h, t_in, tol);
+        }
+        Some(pick.finish(strict))
+    }
+}
+
+impl<'a> MarchCluster<'a> {
+    /// [`MarchCluster::exit_face_hit`] for a pyramid, wedge or hex without the tie rule: each
+    /// quad face's split is its rotation from the slot of the smallest global id
+    /// (`split_quad`'s rule, read from the element's own ids once: no id searches per face),
+    /// each triangle's three edge functions are computed once and tested together. The faces
+    /// and triangles are offered in the general loop's order with bitwise its weights and t, so
+    /// the pick is the general loop's. `None` (decide with the general path) when an edge
+    /// function is exactly zero: the symbolic-perturbation tie rule lives there.
+    #[inline]
+    pub(crate) fn exit_poly(
+        &self,
+        e: &Elem,
+        entry: usize,
+        t_in: f64,
+        tol: f64,
+        strict: bool,
+    ) -> Option<Option<ExitHit>> {
+        let g = self.global_ids;
+        let mut gv = [0u64; 8];
+        for k in 0..e.n {
+            gv[k] = *g.get(e.ids[k] as usize)?;
+        }
+        let p = &e.p;
+        let ed = |x: usize, y: usize| p[x][0] * p[y][1] - p[x][1] * p[y][0];
+        let mut pick = ExitPick::default();
+        for (f, fv) in e.t.faces().iter().enumerate() {
+            let mut tris = [[0usize; 3]; 2];
+            let nt = if fv.len() == 3 {
+                if f == entry {
+                    continue;
+                }
+                tris[0] = [fv[0] as usize, fv[1] as usize, fv[2] as usize];
+                1
+            } else {
+                let s = [
+                    fv[0] as usize,
+                    fv[1] as usize,
+                    fv[2] as usize,
+                    fv[3] as usize,
+                ];
+                // `split_quad`: the first slot of the smallest id, strictly smaller wins.
+                let mut k = 0;
+                for j in 1..4 {
+                    if gv[s[j]] < gv[s[k]] {
+                        k = j;
+                    }
+                }
+                let (a, b, c, d) = (s[k], s[(k + 1) & 3], s[(k + 2) & 3], s[(k + 3) & 3]);
+                tris = [[a, b, c], [a, c, d]];
+                2
+            };
+            for &[a, b, c] in &tris[..nt] {
+                let (wc, wa, wb) = (ed(a, b), ed(b, c), ed(c, a));
+                if (wa == 0.0) | (wb == 0.0) | (wc == 0.0) {
+                    return None;
+                }
+                if !((wa > 0.0) & (wb > 0.0) & (wc > 0.0)) {
+                    continue;
+                }
+                let s = wa + wb + wc;
+                let t = if s > 0.0 {
+                    let (za, zb, zc) = (p[a][2], p[b][2], p[c][2]);
+                    ((wa * za + wb * zb + wc * zc) / s)
+                        .max(za.min(zb).min(zc))
+                        .min(za.max(zb).max(zc))
+                } else {
+                    p[a][2].max(p[b][2]).max(p[c][2])
+                };
+                let h = ExitHit {
+                    f,
+                    t,
+                    tri: [a, b, c],
+                    w: [wa, wb, wc],
+                    ws: s,
+                    nudge: false,
+                };
+                pick.offer(h, t_in, tol);
+            }
         }
         Some(pick.finish(strict))
     }

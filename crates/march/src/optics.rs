@@ -134,8 +134,11 @@ impl Accum {
 /// with h = 1/[`SampleTable::CELLS`] (|α''| = q |q − 1| (1 − a)^(q−2) a'²). Measured on the
 /// benchmark's transfer function (`tests/fast_path.rs`): max |Δα| 7.0e-10 at q = 0.98 (its
 /// 4 × default dt), 1.3e-8 at q = 0.245 (default dt), 5.1e-8 at q = 2.5. Cells that contain a
-/// break point, scalars outside the range (or NaN), and transfer functions whose opacities need
-/// clamping take the exact path ([`TransferFunction::eval`] and `powf`).
+/// break point, NaN and infinite scalars, and transfer functions whose opacities need clamping
+/// take the exact path ([`TransferFunction::eval`] and `powf`). Finite scalars below or above
+/// the range (a far field past the transfer function's end) take the exact path's value there,
+/// which is constant (the first or last point, when no point lies outside [0, 1]): computed
+/// once by that path, so bitwise the same, with no `powf` per sample.
 #[derive(Clone, Debug)]
 pub struct SampleTable {
     tf: TransferFunction,
@@ -144,6 +147,10 @@ pub struct SampleTable {
     rows: Vec<[f64; 4]>,
     /// Cells to take exactly.
     exact: Vec<bool>,
+    /// The exact path's colour and α for every finite normalised scalar < 0 / ≥ 1, where it is
+    /// constant (`None`: where it is not).
+    below: Option<([f64; 3], f64)>,
+    above: Option<([f64; 3], f64)>,
 }
 
 impl SampleTable {
@@ -168,11 +175,34 @@ impl SampleTable {
                 clamped || tf.points.iter().any(|p| p[0] > x0 && p[0] < x1)
             })
             .collect();
+        // `eval_normalised` returns the first point for x <= p[0].x and the last for
+        // x >= p[last].x; below 0 (above 1) that is every x when p[0].x >= 0 (when
+        // p[0].x < 1 and p[last].x <= 1).
+        let exact_at = |x: f64| {
+            let (c, a) = tf.eval_normalised(x);
+            (
+                c,
+                if a > 0.0 {
+                    1.0 - (1.0 - a).powf(q)
+                } else {
+                    0.0
+                },
+            )
+        };
+        let (below, above) = match (tf.points.first(), tf.points.last()) {
+            (Some(p0), Some(pl)) => (
+                (p0[0] >= 0.0).then(|| exact_at(-1.0)),
+                (p0[0] < 1.0 && pl[0] <= 1.0).then(|| exact_at(1.0)),
+            ),
+            _ => (None, None),
+        };
         SampleTable {
             tf: tf.clone(),
             q,
             rows,
             exact,
+            below,
+            above,
         }
     }
 
@@ -184,7 +214,8 @@ impl SampleTable {
     /// Colour and α at scalar `s` (`tf` and `q` are the ones the table was built for).
     #[inline]
     pub fn sample(&self, tf: &TransferFunction, q: f64, s: f64) -> ([f64; 3], f64) {
-        let x = tf.normalise(s) * Self::CELLS as f64;
+        let n = tf.normalise(s);
+        let x = n * Self::CELLS as f64;
         if x >= 0.0 && x < Self::CELLS as f64 {
             let i = x as usize;
             if !self.exact[i] {
@@ -192,6 +223,11 @@ impl SampleTable {
                 let (r0, r1) = (&self.rows[i], &self.rows[i + 1]);
                 let l = |k: usize| r0[k] + f * (r1[k] - r0[k]);
                 return ([l(0), l(1), l(2)], l(3));
+            }
+        } else if n.is_finite() {
+            // Outside the range (x < CELLS exactly when n < 1: the product is exact).
+            if let Some(v) = if n >= 1.0 { self.above } else { self.below } {
+                return v;
             }
         }
         let (c, a) = tf.eval(s);

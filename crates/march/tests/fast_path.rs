@@ -182,3 +182,45 @@ fn sample_table_error_is_below_1e_7() {
         assert!(worst_a > 0.0, "the table path must have been taken");
     }
 }
+
+/// Far outside the scalar range (a far field past the transfer function's end) the table gives
+/// bitwise what the exact path gives, also where that value is not constant (points outside
+/// [0, 1]) and for infinite and NaN scalars.
+#[test]
+fn sample_table_outside_the_range_is_the_exact_path_bitwise() {
+    let base = params(1.0).tf;
+    let mut outside = base.clone();
+    // Points below 0 and above 1: the value outside the range is not constant there.
+    outside.points.insert(0, [-0.5, 0.3, 0.3, 0.3, 0.4]);
+    outside.points.push([1.7, 0.2, 0.7, 0.1, 0.9]);
+    let mut zero_end = base.clone();
+    zero_end.points.last_mut().unwrap()[4] = 0.0;
+    for tf in [base, outside, zero_end] {
+        for q in [0.245, 2.5] {
+            let t = SampleTable::new(&tf, q);
+            let mut ss = vec![
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+                f64::NAN,
+                1.0,
+                1e300,
+                -1e300,
+            ];
+            for k in 0..2000 {
+                ss.push(1.0 + k as f64 * 0.01);
+                ss.push(-k as f64 * 0.01 - 1e-9);
+            }
+            for s in ss {
+                let (c, a) = tf.eval(s);
+                let want = if a > 0.0 {
+                    1.0 - (1.0 - a).powf(q)
+                } else {
+                    0.0
+                };
+                let (tc, ta) = t.sample(&tf, q, s);
+                let bits = |c: [f64; 3], a: f64| [c[0], c[1], c[2], a].map(f64::to_bits);
+                assert_eq!(bits(tc, ta), bits(c, want), "s = {s:e}, q = {q}");
+            }
+        }
+    }
+}
