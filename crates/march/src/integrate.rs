@@ -94,25 +94,27 @@ impl<'a> MarchCluster<'a> {
                     *k_next = k;
                     return;
                 }
-                let alpha_exp = dt / prm.tf.unit_distance;
                 // In a tet a point field is linear, so along the chord it is linear in t
-                // between the values at the chord's ends (`ends`).
-                let pw = if ends.is_none() {
-                    gather()
-                } else {
-                    [[0.0; 3]; 8]
-                };
+                // between the values at the chord's ends (`ends`): the tet walk's loop.
+                if let Some((sa, sb)) = ends {
+                    sample_linear_slow(dt, t0, t1, sa, sb, prm, acc, k_next, k, table);
+                    return;
+                }
+                let alpha_exp = dt / prm.tf.unit_distance;
+                let pw = gather();
+                // A pyramid's, wedge's or hex's point field: each sample's inverse map starts
+                // from the previous sample's parametric point (the first from the centre), a
+                // few Newton steps fewer than from the centre each time.
+                let warm = self.association == Association::Point && e.t != ElemType::Tet;
+                let mut r_prev = shape::centre(e.t);
                 while k * dt < t1 {
                     let ts = k * dt;
-                    let s = match ends {
-                        Some((sa, sb)) => {
-                            if t1 > t0 {
-                                sa + (sb - sa) * ((ts - t0) / (t1 - t0))
-                            } else {
-                                sa
-                            }
-                        }
-                        None => self.scalar_at(e, ray.at(ts), &pw[..n]),
+                    let s = if warm {
+                        let (w, r) = shape::locate_from(e.t, &pw[..n], ray.at(ts), r_prev);
+                        r_prev = r;
+                        (0..n).map(|k| w[k] * self.scalar[e.ids[k] as usize]).sum()
+                    } else {
+                        self.scalar_at(e, ray.at(ts), &pw[..n])
                     };
                     k += 1.0;
                     if sample_add(&prm.tf, alpha_exp, s, table, acc)
@@ -194,13 +196,11 @@ pub(crate) fn sample_linear_slow(
     table: Option<&SampleTable>,
 ) {
     let alpha_exp = dt / prm.tf.unit_distance;
+    // The field's slope along the chord, once per element (no division per sample).
+    let g = if t1 > t0 { (sb - sa) / (t1 - t0) } else { 0.0 };
     while k * dt < t1 {
         let ts = k * dt;
-        let s = if t1 > t0 {
-            sa + (sb - sa) * ((ts - t0) / (t1 - t0))
-        } else {
-            sa
-        };
+        let s = sa + g * (ts - t0);
         k += 1.0;
         if sample_add(&prm.tf, alpha_exp, s, table, acc) && acc.opacity() >= prm.early_termination {
             *k_next = k;

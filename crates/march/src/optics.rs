@@ -138,7 +138,9 @@ impl Accum {
 /// take the exact path ([`TransferFunction::eval`] and `powf`). Finite scalars below or above
 /// the range (a far field past the transfer function's end) take the exact path's value there,
 /// which is constant (the first or last point, when no point lies outside [0, 1]): computed
-/// once by that path, so bitwise the same, with no `powf` per sample.
+/// once by that path, so the same (bitwise, but within rounding of the range's ends, where the
+/// cell coordinate `(s − lo) · CELLS / (hi − lo)` may round across them), with no `powf` per
+/// sample.
 #[derive(Clone, Debug)]
 pub struct SampleTable {
     tf: TransferFunction,
@@ -151,6 +153,9 @@ pub struct SampleTable {
     /// constant (`None`: where it is not).
     below: Option<([f64; 3], f64)>,
     above: Option<([f64; 3], f64)>,
+    /// Cells per unit of the scalar (`CELLS / (range[1] − range[0])`; 0 for an empty range):
+    /// a sample's cell coordinate is one multiplication, no division.
+    scale: f64,
 }
 
 impl SampleTable {
@@ -203,6 +208,15 @@ impl SampleTable {
             exact,
             below,
             above,
+            scale: {
+                let w = tf.range[1] - tf.range[0];
+                let sc = n as f64 / w;
+                if w > 0.0 && sc.is_finite() {
+                    sc
+                } else {
+                    0.0
+                }
+            },
         }
     }
 
@@ -214,8 +228,11 @@ impl SampleTable {
     /// Colour and α at scalar `s` (`tf` and `q` are the ones the table was built for).
     #[inline]
     pub fn sample(&self, tf: &TransferFunction, q: f64, s: f64) -> ([f64; 3], f64) {
-        let n = tf.normalise(s);
-        let x = n * Self::CELLS as f64;
+        let x = if self.scale > 0.0 {
+            (s - tf.range[0]) * self.scale
+        } else {
+            tf.normalise(s) * Self::CELLS as f64
+        };
         if x >= 0.0 && x < Self::CELLS as f64 {
             let i = x as usize;
             if !self.exact[i] {
@@ -224,9 +241,13 @@ impl SampleTable {
                 let l = |k: usize| r0[k] + f * (r1[k] - r0[k]);
                 return ([l(0), l(1), l(2)], l(3));
             }
-        } else if n.is_finite() {
-            // Outside the range (x < CELLS exactly when n < 1: the product is exact).
-            if let Some(v) = if n >= 1.0 { self.above } else { self.below } {
+        } else if x.is_finite() {
+            // Outside the range.
+            if let Some(v) = if x >= Self::CELLS as f64 {
+                self.above
+            } else {
+                self.below
+            } {
                 return v;
             }
         }

@@ -87,7 +87,7 @@ pub fn derivatives(t: ElemType, r: [f64; 3]) -> [[f64; 3]; 8] {
 }
 
 /// Parametric centre used as the Newton start.
-fn centre(t: ElemType) -> [f64; 3] {
+pub(crate) fn centre(t: ElemType) -> [f64; 3] {
     match t {
         ElemType::Tet => [0.25, 0.25, 0.25],
         ElemType::Pyramid => [0.5, 0.5, 0.2],
@@ -114,8 +114,15 @@ pub fn locate(t: ElemType, p: &[[f64; 3]], q: [f64; 3]) -> [f64; 8] {
             return weights(t, clamp_reference(t, x));
         }
     }
+    locate_from(t, p, q, centre(t)).0
+}
+
+/// [`locate`] for a pyramid, wedge or hex from the start `r0` (the parametric point of a nearby
+/// point: the previous sample of the same chord), with the same iteration and stopping rule;
+/// also returns the parametric point found (clamped to the reference element), the next start.
+pub fn locate_from(t: ElemType, p: &[[f64; 3]], q: [f64; 3], r0: [f64; 3]) -> ([f64; 8], [f64; 3]) {
     let n = t.num_vertices();
-    let mut r = centre(t);
+    let mut r = r0;
     for _ in 0..16 {
         let wts = weights(t, r);
         let der = derivatives(t, r);
@@ -145,7 +152,8 @@ pub fn locate(t: ElemType, p: &[[f64; 3]], q: [f64; 3]) -> [f64; 8] {
             break;
         }
     }
-    weights(t, clamp_reference(t, r))
+    let r = clamp_reference(t, r);
+    (weights(t, r), r)
 }
 
 fn clamp_reference(t: ElemType, r: [f64; 3]) -> [f64; 3] {

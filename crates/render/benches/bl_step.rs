@@ -4,7 +4,7 @@
 //! `cargo bench -p shellmarch-render --bench bl_step [-- MESH SIZE [CLUSTERS_BY]]`: MESH defaults
 //! to tests/data/boundary_layer/bl_medium.vtu split by `part` (8 clusters); SIZE to 128. Prints
 //! one line per variant: dt, frame time (second frame), element steps, PSNR of RGB (premultiplied,
-//! linear, clamped to [0, 1]).
+//! linear, clamped to [0, 1]). `… -- compare A.exr B.exr …`: PSNR of B (and more) against A.
 
 use shellmarch_composite::LocalComm;
 use shellmarch_ingest::{read, ReadOptions};
@@ -27,11 +27,44 @@ fn psnr(a: &[f32], b: &[f32]) -> f64 {
     }
 }
 
+/// RGB (R, then G, then B planes) of an EXR written by `shellmarch render -o`.
+fn exr_rgb(path: &Path) -> Vec<f32> {
+    let ch = shellmarch_render::output::read_exr_channels(path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+        .2;
+    ch["R"]
+        .iter()
+        .chain(&ch["G"])
+        .chain(&ch["B"])
+        .copied()
+        .collect()
+}
+
 fn main() {
     let args: Vec<String> = std::env::args()
         .skip(1)
         .filter(|a| !a.starts_with('-'))
         .collect();
+    // `compare A.exr B.exr [C.exr …]`: PSNR of each later image against the first (images of
+    // two builds of the renderer, or against a converged reference).
+    if args.first().map(String::as_str) == Some("compare") && args.len() >= 3 {
+        let a = exr_rgb(Path::new(&args[1]));
+        for b in &args[2..] {
+            let img = exr_rgb(Path::new(b));
+            assert_eq!(img.len(), a.len(), "{b}: not the size of {}", args[1]);
+            let dmax = a
+                .iter()
+                .zip(&img)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0f32, f32::max);
+            println!(
+                "{b} vs {}: {:.1} dB, max |d| {dmax:.3e}",
+                args[1],
+                psnr(&img, &a)
+            );
+        }
+        return;
+    }
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/data/boundary_layer");
     let (path, by) = match args.first() {
         Some(p) => (PathBuf::from(p), args.get(2).cloned()),
@@ -78,15 +111,7 @@ fn main() {
         )
         .unwrap()
         .unwrap();
-        let ch = shellmarch_render::output::read_exr_channels(&exr)
-            .unwrap()
-            .2;
-        let rgb: Vec<f32> = ch["R"]
-            .iter()
-            .chain(&ch["G"])
-            .chain(&ch["B"])
-            .copied()
-            .collect();
+        let rgb = exr_rgb(&exr);
         let steps = rep.per_rank.iter().map(|r| r.frame.element_steps).sum();
         (rep.frame_times_s[1], steps, rep.step, rgb)
     };
