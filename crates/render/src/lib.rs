@@ -17,6 +17,7 @@ pub mod prepare;
 pub mod presets;
 pub mod progress;
 pub mod scene;
+pub mod step;
 
 use camera::Camera;
 use prepare::PreparedCluster;
@@ -496,7 +497,7 @@ pub fn render_clusters(
     let tf = transfer_function(scene, field_range);
     let mode = match scene.render.mode {
         ModeKey::Volume => {
-            let dt = scene.render.step.unwrap_or(0.5 * median_edge);
+            let dt = scene.render.step.unwrap_or(step::default_dt(median_edge));
             Mode::Volume { dt }
         }
         ModeKey::Exact => Mode::Exact,
