@@ -46,6 +46,13 @@
 //!   cycle from inconsistent winding or nudges) is treated as no exit (recovery, else lost);
 //!   `max_steps` stays the last resort. [`MarchCluster::locate_origin`] follows the same rules.
 //!
+//! ## Pyramids, wedges and hexes
+//! Their exit is found by one test of three edge functions per face triangle, each quad's split
+//! (`split_quad`: the diagonal through its smallest global id) read from the element's own ids
+//! once; an exactly zero edge function sends the element to the general loop, where the tie
+//! rule lives (the same choice and t either way). With a point field their `volume` samples
+//! invert the isoparametric map, each starting from the previous sample's parametric point.
+//!
 //! ## The tet fast path (CPU)
 //! Most steps of a `volume` march with a point field go tet to tet. There [`MarchCluster::lane_step`]
 //! runs a dedicated step, a *walk* on the entry face: three slots (x, y, z and the field value)

@@ -1,14 +1,18 @@
 //! The default step on a boundary-layer mesh: `volume` images at multiples of the default dt,
-//! and `exact`, against a converged reference (`volume` at dt = default/16), CPU path.
+//! and `exact`, against a converged reference (`volume` at a fine dt), CPU path.
 //!
-//! `cargo bench -p shellmarch-render --bench bl_step [-- MESH SIZE [CLUSTERS_BY]]`: MESH defaults
-//! to tests/data/boundary_layer/bl_medium.vtu split by `part` (8 clusters); SIZE to 128. Prints
+//! `cargo bench -p shellmarch-render --bench bl_step [-- MESH SIZE [CLUSTERS_BY]] [ref=DT]
+//! [dt=DT …]`: MESH defaults to tests/data/boundary_layer/bl_medium.vtu split by `part` (8
+//! clusters), seen by the boundary-layer camera; a scene file (`.toml`) instead gives its own mesh,
+//! field, camera and transfer function. SIZE defaults to 128 (not for scene files). `ref=DT`: the
+//! reference's step (default: the default dt / 16), checked against its half unless `half=no`;
+//! `dt=DT`: extra rows at these steps. Prints
 //! one line per variant: dt, frame time (second frame), element steps, PSNR of RGB (premultiplied,
 //! linear, clamped to [0, 1]). `… -- compare A.exr B.exr …`: PSNR of B (and more) against A.
 
 use shellmarch_composite::LocalComm;
 use shellmarch_ingest::{read, ReadOptions};
-use shellmarch_render::scene::Scene;
+use shellmarch_render::scene::{BackendKey, ModeKey, Scene};
 use shellmarch_render::{render_clusters, RenderOptions};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -65,12 +69,40 @@ fn main() {
         }
         return;
     }
+    // `ref=DT`: the reference's step (default: the default dt / 16), so that two builds with
+    // different default steps are measured against the same reference.
+    let ref_dt: Option<f64> = args
+        .iter()
+        .find_map(|a| a.strip_prefix("ref=").and_then(|v| v.parse().ok()));
+    // `half=no`: skip the reference's own convergence check (its half step: slow on big meshes).
+    let skip_half = args.iter().any(|a| a == "half=no");
+    // `dt=X` (repeatable): rows at these steps too (e.g. another build's default).
+    let extra: Vec<f64> = args
+        .iter()
+        .filter_map(|a| a.strip_prefix("dt=").and_then(|v| v.parse().ok()))
+        .collect();
+    let args: Vec<String> = args.into_iter().filter(|a| !a.contains('=')).collect();
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/data/boundary_layer");
-    let (path, by) = match args.first() {
-        Some(p) => (PathBuf::from(p), args.get(2).cloned()),
-        None => (root.join("bl_medium.vtu"), Some("part".to_string())),
-    };
     let size: u32 = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(128);
+    // A scene file (its mesh, field, camera and transfer function), or a mesh file seen by the
+    // boundary-layer camera.
+    let (path, by, scene) = match args.first() {
+        Some(p) if p.ends_with(".toml") => {
+            let sc = Scene::load(Path::new(p)).unwrap();
+            (sc.mesh.path.clone(), sc.mesh.clusters_by.clone(), sc)
+        }
+        first => {
+            let (path, by) = match first {
+                Some(p) => (PathBuf::from(p), args.get(2).cloned()),
+                None => (root.join("bl_medium.vtu"), Some("part".to_string())),
+            };
+            let base = format!(
+                "[mesh]\npath = \"bench\"\nfield = \"radius\"\n[camera]\neye = [-2.0, -3.0, 1.5]\ntarget = [1.3, 0.0, 0.0]\nfovy_deg = 50.0\nwidth = {size}\nheight = {size}\n[transfer_function]\nrange = [1.0, 4.0]\nunit_distance = 8.0\n"
+            );
+            let sc = Scene::parse(&base, Path::new("bench.toml")).unwrap();
+            (path, by, sc)
+        }
+    };
     let t = Instant::now();
     let opts = ReadOptions {
         clusters_by: by,
@@ -86,15 +118,11 @@ fn main() {
     );
     let dir = std::env::temp_dir().join(format!("shellmarch-blstep-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let base = format!(
-        "[mesh]\npath = \"bench\"\nfield = \"radius\"\n[camera]\neye = [-2.0, -3.0, 1.5]\ntarget = [1.3, 0.0, 0.0]\nfovy_deg = 50.0\nwidth = {size}\nheight = {size}\n[transfer_function]\nrange = [1.0, 4.0]\nunit_distance = 8.0\n"
-    );
-    let run = |render: &str| -> (f64, u64, Option<f64>, Vec<f32>) {
-        let sc = Scene::parse(
-            &format!("{base}[render]\nbackend = \"cpu\"\n{render}\n"),
-            Path::new("bench.toml"),
-        )
-        .unwrap();
+    let run = |mode: ModeKey, step: Option<f64>| -> (f64, u64, Option<f64>, Vec<f32>) {
+        let mut sc = scene.clone();
+        sc.render.backend = BackendKey::Cpu;
+        sc.render.mode = mode;
+        sc.render.step = step;
         let exr = dir.join("b.exr");
         let opts = RenderOptions {
             exr: Some(exr.clone()),
@@ -115,23 +143,36 @@ fn main() {
         let steps = rep.per_rank.iter().map(|r| r.frame.element_steps).sum();
         (rep.frame_times_s[1], steps, rep.step, rgb)
     };
-    let (_, _, dt0, _) = run("mode = \"volume\"");
+    let vol = ModeKey::Volume;
+    let (_, _, dt0, _) = run(vol, None);
     let dt0 = dt0.unwrap();
-    let (t_ref, _, _, reference) = run(&format!("mode = \"volume\"\nstep = {}", dt0 / 16.0));
-    let (_, _, _, ref32) = run(&format!("mode = \"volume\"\nstep = {}", dt0 / 32.0));
-    println!(
-        "default dt {dt0:.4e}; reference dt/16 ({t_ref:.2}s); dt/32 vs dt/16: {:.1} dB",
-        psnr(&ref32, &reference)
-    );
+    let r = ref_dt.unwrap_or(dt0 / 16.0);
+    let (t_ref, _, _, reference) = run(vol, Some(r));
+    if skip_half {
+        println!("default dt {dt0:.4e}; reference dt {r:.4e} ({t_ref:.2}s)");
+    } else {
+        let (_, _, _, ref2) = run(vol, Some(r / 2.0));
+        println!(
+            "default dt {dt0:.4e}; reference dt {r:.4e} ({t_ref:.2}s); its half vs it: {:.1} dB",
+            psnr(&ref2, &reference)
+        );
+    }
     println!("variant,dt,frame_s,element_steps,psnr_db");
     for f in [1.0, 2.0, 4.0, 8.0, 16.0, 32.0] {
-        let (t, steps, _, img) = run(&format!("mode = \"volume\"\nstep = {}", dt0 * f));
+        let (t, steps, _, img) = run(vol, Some(dt0 * f));
         println!(
             "volume {f}x default,{:.4e},{t:.3},{steps},{:.1}",
             dt0 * f,
             psnr(&img, &reference)
         );
     }
-    let (t, steps, _, img) = run("mode = \"exact\"");
+    for &d in &extra {
+        let (t, steps, _, img) = run(vol, Some(d));
+        println!(
+            "volume at dt={d},{d:.4e},{t:.3},{steps},{:.1}",
+            psnr(&img, &reference)
+        );
+    }
+    let (t, steps, _, img) = run(ModeKey::Exact, None);
     println!("exact,-,{t:.3},{steps},{:.1}", psnr(&img, &reference));
 }
