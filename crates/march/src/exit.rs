@@ -125,6 +125,19 @@ impl<'a> MarchCluster<'a> {
         } else if let Some(h) = self.exit_poly(e, entry, t_in, tol, strict) {
             return h;
         }
+        self.exit_general(e, entry, t_in, tol, strict)
+    }
+
+    /// The general exit loop of [`MarchCluster::exit_face_hit`]: every face triangle by
+    /// [`MarchCluster::exit_tri`], with the tie rule.
+    pub(crate) fn exit_general(
+        &self,
+        e: &Elem,
+        entry: usize,
+        t_in: f64,
+        tol: f64,
+        strict: bool,
+    ) -> Option<ExitHit> {
         let mut pick = ExitPick::default();
         let g = self.global_ids;
         for (f, fv) in e.t.faces().iter().enumerate() {
@@ -280,8 +293,8 @@ impl<'a> MarchCluster<'a> {
     ) -> Option<Option<ExitHit>> {
         let g = self.global_ids;
         let mut gv = [0u64; 8];
-        for k in 0..e.n {
-            gv[k] = *g.get(e.ids[k] as usize)?;
+        for (gk, &id) in gv.iter_mut().zip(&e.ids[..e.n]) {
+            *gk = *g.get(id as usize)?;
         }
         let p = &e.p;
         let ed = |x: usize, y: usize| p[x][0] * p[y][1] - p[x][1] * p[y][0];
@@ -358,4 +371,97 @@ pub(crate) fn split_slots(s: [usize; 4], ids: &[u32; 8], gid: &[u64]) -> [[usize
         [slot(tris[0][0]), slot(tris[0][1]), slot(tris[0][2])],
         [slot(tris[1][0]), slot(tris[1][1]), slot(tris[1][2])],
     ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use shellmarch_compact::Compacted;
+    use shellmarch_mesh::Association;
+    use shellmarch_topology::{Connectivity, Shell};
+
+    /// `exit_poly` against the general loop on random pyramids, wedges and hexes in the ray
+    /// frame — coordinates on a coarse grid so that exact zeros (ties) and folded, warped
+    /// elements occur —, every entry face, t_in and strictness: wherever `exit_poly` decides, it
+    /// decides bitwise what the general loop decides (elsewhere the general loop decides).
+    #[test]
+    fn exit_poly_is_the_general_loop() {
+        let (compact, conn, shell) = (
+            Compacted::default(),
+            Connectivity::default(),
+            Shell::default(),
+        );
+        let mut x = 0x2545_f491_4f6c_dd1du64;
+        let mut rnd = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x
+        };
+        let gids: Vec<u64> = (0..64).map(|_| rnd() % 1000).collect();
+        // A grid of 5 values per axis around the ray (the origin of x, y).
+        let c = |r: u64| (r % 5) as f64 - 2.0;
+        let coords: Vec<[f64; 3]> = (0..64)
+            .map(|_| [c(rnd()), c(rnd()), (rnd() % 9) as f64 * 0.25])
+            .collect();
+        let positions = vec![[0.0; 3]; 64];
+        let mc = MarchCluster::new(
+            &positions,
+            &gids,
+            &compact,
+            &conn,
+            &shell,
+            &[],
+            Association::Point,
+        );
+        let (mut decided, mut declined, mut exits) = (0, 0, 0);
+        for case in 0..30_000 {
+            let t = [ElemType::Pyramid, ElemType::Wedge, ElemType::Hex][case % 3];
+            let n = t.num_vertices();
+            let mut ids = [0u32; 8];
+            let mut p = [[0.0; 3]; 8];
+            // A vertex's ray-frame coordinates depend on the vertex only (repeated ids, as
+            // in a degenerate element, share them).
+            for k in 0..n {
+                ids[k] = (rnd() % 64) as u32;
+                p[k] = coords[ids[k] as usize];
+            }
+            let e = Elem {
+                t,
+                i: 0,
+                n,
+                ids,
+                p,
+                sv: [0.0; 4],
+                has_sv: false,
+                tol_abs: 1e-13,
+            };
+            let entry = (rnd() % (t.num_faces() as u64 + 1)) as usize;
+            let t_in = (rnd() % 5) as f64 * 0.25;
+            let strict = rnd() % 2 == 0;
+            let tol = 1e-12 * (t_in + 1.0) + e.tol_abs;
+            let general = mc.exit_general(&e, entry, t_in, tol, strict);
+            match mc.exit_poly(&e, entry, t_in, tol, strict) {
+                Some(h) => {
+                    decided += 1;
+                    exits += h.is_some() as u32;
+                    // The exit triangle by its vertex ids (with repeated ids, slots holding the
+                    // same id are the same vertex).
+                    let key = |h: Option<ExitHit>| {
+                        h.map(|h| {
+                            let tri = h.tri.map(|k| ids[k]);
+                            (h.f, h.t.to_bits(), tri, h.w.map(f64::to_bits), h.nudge)
+                        })
+                    };
+                    assert_eq!(key(h), key(general), "case {case}: {t:?} {ids:?} {p:?}");
+                }
+                None => declined += 1,
+            }
+        }
+        // Both outcomes must have been exercised.
+        assert!(
+            decided > 3000 && declined > 3000 && exits > 1000,
+            "{decided} {declined} {exits}"
+        );
+    }
 }

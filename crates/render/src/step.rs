@@ -24,9 +24,9 @@ pub fn cluster_size(c: &Cluster) -> Option<f64> {
         for i in 0..c.elements.count(t) {
             let v = c.elements.vertices(t, i);
             let mut ok = v.len() == n;
-            for k in 0..n.min(v.len()) {
-                match c.positions.get(v[k] as usize) {
-                    Some(&q) => p[k] = q,
+            for (pk, &vk) in p.iter_mut().zip(v) {
+                match c.positions.get(vk as usize) {
+                    Some(&q) => *pk = q,
                     None => ok = false,
                 }
             }
@@ -64,9 +64,7 @@ pub fn default_dt(smallest_cluster_size: f64) -> f64 {
 fn weighted_median(mut hv: Vec<(f64, f64)>) -> Option<f64> {
     hv.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
     let total: f64 = hv.iter().map(|x| x.1).sum();
-    if !(total > 0.0) || !total.is_finite() {
-        return None;
-    }
+    (total.is_finite() && total > 0.0).then_some(())?;
     let mut acc = 0.0;
     for &(h, w) in &hv {
         acc += w;
