@@ -122,7 +122,22 @@ impl<'a> MarchCluster<'a> {
             if let Some(h) = self.exit_tet(e, entry, t_in, tol, strict) {
                 return h;
             }
+        } else if let Some(h) = self.exit_poly(e, entry, t_in, tol, strict) {
+            return h;
         }
+        self.exit_general(e, entry, t_in, tol, strict)
+    }
+
+    /// The general exit loop of [`MarchCluster::exit_face_hit`]: every face triangle by
+    /// [`MarchCluster::exit_tri`], with the tie rule.
+    pub(crate) fn exit_general(
+        &self,
+        e: &Elem,
+        entry: usize,
+        t_in: f64,
+        tol: f64,
+        strict: bool,
+    ) -> Option<ExitHit> {
         let mut pick = ExitPick::default();
         let g = self.global_ids;
         for (f, fv) in e.t.faces().iter().enumerate() {
@@ -259,6 +274,89 @@ impl<'a> MarchCluster<'a> {
     }
 }
 
+impl<'a> MarchCluster<'a> {
+    /// [`MarchCluster::exit_face_hit`] for a pyramid, wedge or hex without the tie rule: each
+    /// quad face's split is its rotation from the slot of the smallest global id
+    /// (`split_quad`'s rule, read from the element's own ids once: no id searches per face),
+    /// each triangle's three edge functions are computed once and tested together. The faces
+    /// and triangles are offered in the general loop's order with bitwise its weights and t, so
+    /// the pick is the general loop's. `None` (decide with the general path) when an edge
+    /// function is exactly zero: the symbolic-perturbation tie rule lives there.
+    #[inline]
+    pub(crate) fn exit_poly(
+        &self,
+        e: &Elem,
+        entry: usize,
+        t_in: f64,
+        tol: f64,
+        strict: bool,
+    ) -> Option<Option<ExitHit>> {
+        let g = self.global_ids;
+        let mut gv = [0u64; 8];
+        for (gk, &id) in gv.iter_mut().zip(&e.ids[..e.n]) {
+            *gk = *g.get(id as usize)?;
+        }
+        let p = &e.p;
+        let ed = |x: usize, y: usize| p[x][0] * p[y][1] - p[x][1] * p[y][0];
+        let mut pick = ExitPick::default();
+        for (f, fv) in e.t.faces().iter().enumerate() {
+            let mut tris = [[0usize; 3]; 2];
+            let nt = if fv.len() == 3 {
+                if f == entry {
+                    continue;
+                }
+                tris[0] = [fv[0] as usize, fv[1] as usize, fv[2] as usize];
+                1
+            } else {
+                let s = [
+                    fv[0] as usize,
+                    fv[1] as usize,
+                    fv[2] as usize,
+                    fv[3] as usize,
+                ];
+                // `split_quad`: the first slot of the smallest id, strictly smaller wins.
+                let mut k = 0;
+                for j in 1..4 {
+                    if gv[s[j]] < gv[s[k]] {
+                        k = j;
+                    }
+                }
+                let (a, b, c, d) = (s[k], s[(k + 1) & 3], s[(k + 2) & 3], s[(k + 3) & 3]);
+                tris = [[a, b, c], [a, c, d]];
+                2
+            };
+            for &[a, b, c] in &tris[..nt] {
+                let (wc, wa, wb) = (ed(a, b), ed(b, c), ed(c, a));
+                if (wa == 0.0) | (wb == 0.0) | (wc == 0.0) {
+                    return None;
+                }
+                if !((wa > 0.0) & (wb > 0.0) & (wc > 0.0)) {
+                    continue;
+                }
+                let s = wa + wb + wc;
+                let t = if s > 0.0 {
+                    let (za, zb, zc) = (p[a][2], p[b][2], p[c][2]);
+                    ((wa * za + wb * zb + wc * zc) / s)
+                        .max(za.min(zb).min(zc))
+                        .min(za.max(zb).max(zc))
+                } else {
+                    p[a][2].max(p[b][2]).max(p[c][2])
+                };
+                let h = ExitHit {
+                    f,
+                    t,
+                    tri: [a, b, c],
+                    w: [wa, wb, wc],
+                    ws: s,
+                    nudge: false,
+                };
+                pick.offer(h, t_in, tol);
+            }
+        }
+        Some(pick.finish(strict))
+    }
+}
+
 /// Splits a quad face given by element slots with the shared diagonal rule, in slot space.
 #[inline]
 pub(crate) fn split_slots(s: [usize; 4], ids: &[u32; 8], gid: &[u64]) -> [[usize; 3]; 2] {
@@ -273,4 +371,97 @@ pub(crate) fn split_slots(s: [usize; 4], ids: &[u32; 8], gid: &[u64]) -> [[usize
         [slot(tris[0][0]), slot(tris[0][1]), slot(tris[0][2])],
         [slot(tris[1][0]), slot(tris[1][1]), slot(tris[1][2])],
     ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use shellmarch_compact::Compacted;
+    use shellmarch_mesh::Association;
+    use shellmarch_topology::{Connectivity, Shell};
+
+    /// `exit_poly` against the general loop on random pyramids, wedges and hexes in the ray
+    /// frame — coordinates on a coarse grid so that exact zeros (ties) and folded, warped
+    /// elements occur —, every entry face, t_in and strictness: wherever `exit_poly` decides, it
+    /// decides bitwise what the general loop decides (elsewhere the general loop decides).
+    #[test]
+    fn exit_poly_is_the_general_loop() {
+        let (compact, conn, shell) = (
+            Compacted::default(),
+            Connectivity::default(),
+            Shell::default(),
+        );
+        let mut x = 0x2545_f491_4f6c_dd1du64;
+        let mut rnd = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x
+        };
+        let gids: Vec<u64> = (0..64).map(|_| rnd() % 1000).collect();
+        // A grid of 5 values per axis around the ray (the origin of x, y).
+        let c = |r: u64| (r % 5) as f64 - 2.0;
+        let coords: Vec<[f64; 3]> = (0..64)
+            .map(|_| [c(rnd()), c(rnd()), (rnd() % 9) as f64 * 0.25])
+            .collect();
+        let positions = vec![[0.0; 3]; 64];
+        let mc = MarchCluster::new(
+            &positions,
+            &gids,
+            &compact,
+            &conn,
+            &shell,
+            &[],
+            Association::Point,
+        );
+        let (mut decided, mut declined, mut exits) = (0, 0, 0);
+        for case in 0..30_000 {
+            let t = [ElemType::Pyramid, ElemType::Wedge, ElemType::Hex][case % 3];
+            let n = t.num_vertices();
+            let mut ids = [0u32; 8];
+            let mut p = [[0.0; 3]; 8];
+            // A vertex's ray-frame coordinates depend on the vertex only (repeated ids, as
+            // in a degenerate element, share them).
+            for k in 0..n {
+                ids[k] = (rnd() % 64) as u32;
+                p[k] = coords[ids[k] as usize];
+            }
+            let e = Elem {
+                t,
+                i: 0,
+                n,
+                ids,
+                p,
+                sv: [0.0; 4],
+                has_sv: false,
+                tol_abs: 1e-13,
+            };
+            let entry = (rnd() % (t.num_faces() as u64 + 1)) as usize;
+            let t_in = (rnd() % 5) as f64 * 0.25;
+            let strict = rnd() % 2 == 0;
+            let tol = 1e-12 * (t_in + 1.0) + e.tol_abs;
+            let general = mc.exit_general(&e, entry, t_in, tol, strict);
+            match mc.exit_poly(&e, entry, t_in, tol, strict) {
+                Some(h) => {
+                    decided += 1;
+                    exits += h.is_some() as u32;
+                    // The exit triangle by its vertex ids (with repeated ids, slots holding the
+                    // same id are the same vertex).
+                    let key = |h: Option<ExitHit>| {
+                        h.map(|h| {
+                            let tri = h.tri.map(|k| ids[k]);
+                            (h.f, h.t.to_bits(), tri, h.w.map(f64::to_bits), h.nudge)
+                        })
+                    };
+                    assert_eq!(key(h), key(general), "case {case}: {t:?} {ids:?} {p:?}");
+                }
+                None => declined += 1,
+            }
+        }
+        // Both outcomes must have been exercised.
+        assert!(
+            decided > 3000 && declined > 3000 && exits > 1000,
+            "{decided} {declined} {exits}"
+        );
+    }
 }
