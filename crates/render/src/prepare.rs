@@ -108,8 +108,8 @@ impl PreparedCluster {
                 want,
             });
         }
-        // The cluster's size for the default dt (`crate::step`), before any renumbering.
-        let median_edge = crate::step::cluster_size(&cluster);
+        // Sampled over the file's element order: the default dt must not depend on the numbering.
+        let median_edge = median_edge(&cluster);
         let t0 = Instant::now();
         let mut perm = None;
         if reorder != Reorder::None {
@@ -172,8 +172,8 @@ impl PreparedCluster {
         }
     }
 
-    /// The cluster's volume-weighted median element size, [`crate::step::cluster_size`] (the
-    /// default sampling step is half the smallest over clusters).
+    /// Median edge length over a deterministic sample of at most 4096 elements (first edge of
+    /// each), used for the default sampling step.
     pub fn median_edge(&self) -> Option<f64> {
         self.median_edge
     }
@@ -248,8 +248,6 @@ fn restore_shell_order(shell: &mut shellmarch_topology::Shell, perm: &Reordering
     shell.face = keys.iter().map(|&(_, j)| shell.face[j as usize]).collect();
 }
 
-/// Median edge length over a deterministic sample of at most 4096 elements (all edges of each
-/// one's first face): the default step's statistic before `crate::step` (benchmarks use it).
 pub fn median_edge(c: &Cluster) -> Option<f64> {
     let n = c.elements.total();
     if n == 0 {
