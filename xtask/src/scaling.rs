@@ -54,7 +54,7 @@ fn sh(cmd: &mut Command) -> Result<String> {
 fn lcm(a: usize, b: usize) -> usize {
     let g = (1..=a.min(b))
         .rev()
-        .find(|d| a % d == 0 && b % d == 0)
+        .find(|d| a.is_multiple_of(*d) && b.is_multiple_of(*d))
         .unwrap_or(1);
     a / g * b
 }

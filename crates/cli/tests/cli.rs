@@ -141,7 +141,7 @@ fn render_writes_exr_png_and_report() {
     let r: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("r.json")).unwrap()).unwrap();
     assert_eq!(r["backend"], "cpu");
-    assert_eq!(r["per_rank"][0]["elements"].as_u64().unwrap() > 7000, true);
+    assert!(r["per_rank"][0]["elements"].as_u64().unwrap() > 7000);
     // The documented frame counters (docs/cli.md) are all there; the CPU path's traversal
     // reports nothing lost of its own, and the top-level lost count is the ranks' sum.
     let f = &r["per_rank"][0]["frame"];

@@ -197,7 +197,7 @@ fn malformed_vtu_is_refused_with_file_and_place() {
             if case.starts_with("offset_") {
                 assert!(matches!(e, IngestError::Array { .. }), "{name}: {e}");
                 assert!(e.to_string().contains("past the end"), "{name}: {e}");
-            } else if !(case == "truncated" && !appended) {
+            } else if case != "truncated" || appended {
                 assert!(matches!(e, IngestError::Xml { .. }), "{name}: {e}");
             }
         }
@@ -286,11 +286,9 @@ fn malformed_pvtu_and_pvd_indexes_are_refused() {
         let e = assert_refused(dir.path(), &format!("m-{case}.pvtu"), &bytes);
         assert!(matches!(e, IngestError::Xml { .. }), "{case}: {e}");
     }
-    let pvd = format!(
-        "<?xml version=\"1.0\"?>\n<VTKFile type=\"Collection\" version=\"0.1\">\n<Collection>\n<DataSet timestep=\"0\" file=\"ok.pvtu\"/>\n</Collection>\n</VTKFile>\n"
-    );
+    let pvd = "<?xml version=\"1.0\"?>\n<VTKFile type=\"Collection\" version=\"0.1\">\n<Collection>\n<DataSet timestep=\"0\" file=\"ok.pvtu\"/>\n</Collection>\n</VTKFile>\n";
     let pvd_ok = dir.path().join("ok.pvd");
-    std::fs::write(&pvd_ok, &pvd).unwrap();
+    std::fs::write(&pvd_ok, pvd).unwrap();
     assert_eq!(
         read(&pvd_ok, &ReadOptions::default())
             .unwrap()

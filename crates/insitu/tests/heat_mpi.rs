@@ -165,7 +165,9 @@ fn heat_on_two_ranks_cpu_matches_the_file_path() {
 #[test]
 fn heat_on_two_ranks_vulkan() {
     let test = "heat_on_two_ranks_vulkan";
-    if shellmarch_render::gpu_frame::open_device(true).is_err() {
+    if shellmarch_render::gpu_frame::open_device(true, &shellmarch_testkit::device_options())
+        .is_err()
+    {
         let why = "no Vulkan device";
         assert!(
             std::env::var("SHELLMARCH_REQUIRE_GPU").as_deref() != Ok("1"),

@@ -419,7 +419,7 @@ pub fn render_clusters(
         backend::PrepareSpec {
             traversal_options: opts.traversal.clone(),
             device_options: opts.device.clone(),
-            cpu_options: opts.cpu.clone(),
+            cpu_options: opts.cpu,
             ..backend::PrepareSpec::from_scene(scene, reorder)
         },
         comm,

@@ -214,8 +214,8 @@ fn hard_cases_lose_no_rays_and_agree_across_partitions() {
             0.5 * (b[2] + b[5]),
         ];
         let r = ((b[3] - b[0]).powi(2) + (b[4] - b[1]).powi(2) + (b[5] - b[2]).powi(2)).sqrt();
-        for dir in [[1.0, -1.5, 0.75], [0.0, 0.0, 1.0], [1.0, 1.0, 1.0]] {
-            let l = (dir[0] * dir[0] + dir[1] * dir[1] + dir[2] * dir[2]) as f64;
+        for dir in [[1.0f64, -1.5, 0.75], [0.0, 0.0, 1.0], [1.0, 1.0, 1.0]] {
+            let l = dir[0] * dir[0] + dir[1] * dir[1] + dir[2] * dir[2];
             let l = l.sqrt();
             let eye = [
                 c[0] + 1.5 * r * dir[0] / l,
@@ -281,8 +281,7 @@ fn inverted_elements_are_refused_strictly_or_reoriented() {
         None,
         Instant::now(),
     )
-    .err()
-    .expect("refused");
+    .expect_err("refused");
     let msg = err.to_string();
     assert!(
         msg.contains("inverted") && msg.contains("mesh.repair"),

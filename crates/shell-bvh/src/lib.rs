@@ -183,7 +183,7 @@ impl ShellBvh {
         tmax: f64,
         mut test: impl FnMut(u32) -> Option<f64>,
     ) -> Option<Hit> {
-        if self.tris.is_empty() || !(tmin <= tmax) {
+        if self.tris.is_empty() || tmin.partial_cmp(&tmax).is_none_or(|o| o.is_gt()) {
             return None;
         }
         let f32_origin = |p: [f64; 3]| {

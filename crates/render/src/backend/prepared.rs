@@ -207,9 +207,7 @@ impl PreparedScene {
         // clusters.
         let backend: Result<Box<dyn Backend>, RenderError> = match plan {
             Plan::Cpu => {
-                let b = run(&spec.pool, || {
-                    CpuBackend::with_options(spec.cpu_options.clone())
-                });
+                let b = run(&spec.pool, || CpuBackend::with_options(spec.cpu_options));
                 if rank == 0 {
                     info!(
                         "backend cpu: obvhs shell traversal and the CPU marcher on {}",
@@ -233,9 +231,7 @@ impl PreparedScene {
                     "rank {rank}: render.backend = \"vulkan\": no usable Vulkan device: {e}"
                 ))),
                 Err(e) => {
-                    let b = run(&spec.pool, || {
-                        CpuBackend::with_options(spec.cpu_options.clone())
-                    });
+                    let b = run(&spec.pool, || CpuBackend::with_options(spec.cpu_options));
                     info!("rank {rank}: backend auto: no hardware GPU ({e}); using obvhs traversal and the CPU marcher on {}", b.device());
                     Ok(Box::new(b))
                 }
