@@ -90,7 +90,7 @@ fn a_missing_field_is_named_once_with_the_fields_there_are() {
     assert_eq!(
         line,
         format!(
-            "error: {}: no field named 'nope'; available: [p]",
+            "error: reading the mesh: {}: no field named 'nope'; available: [p]",
             mesh.display()
         )
     );
@@ -105,10 +105,13 @@ fn a_mesh_file_that_is_not_a_mesh_is_named_once_with_the_place() {
         "error: {}: XML error at line 1 (byte 0): text before the root element",
         mesh.display()
     );
-    // Read by `mesh info` and by `render`: the same line.
+    // Read by `mesh info` and by `render` (which says at which stage): the same cause, once.
     let info = error_line(&["mesh", "info", mesh.to_str().unwrap()], dir.path());
     assert_eq!(info, want);
-    assert_eq!(render_error(dir.path(), "bad.vtu", "p"), want);
+    assert_eq!(
+        render_error(dir.path(), "bad.vtu", "p"),
+        want.replacen("error: ", "error: reading the mesh: ", 1)
+    );
 }
 
 #[test]
@@ -118,7 +121,7 @@ fn a_missing_mesh_file_is_named_once_with_its_cause() {
     assert_eq!(
         line,
         format!(
-            "error: {}: I/O error: No such file or directory (os error 2)",
+            "error: reading the mesh: {}: I/O error: No such file or directory (os error 2)",
             dir.path().join("missing.vtu").display()
         )
     );

@@ -5,6 +5,7 @@
 use naga::TypeInner;
 use shellmarch_gpu::frame::{CompositePush, FrameArgsPush, PixelOut};
 use shellmarch_gpu::march::{ClusterParams, MarchPush, MarchResult};
+use shellmarch_gpu::rays::RayCamera;
 use shellmarch_gpu::traverse::TravParams;
 use shellmarch_gpu::{BigParams, GpuFragment, GpuSegment, ScanParams};
 use shellmarch_shell_bvh::gpu::{BvhNode, BvhTri};
@@ -35,6 +36,7 @@ fn module(file: &str) -> naga::Module {
 
 /// Structs the twins below cover (by WGSL name).
 const TWINS: &[&str] = &[
+    "RayCamera",
     "Fragment",
     "Segment",
     "MarchResult",
@@ -45,6 +47,7 @@ const TWINS: &[&str] = &[
     "BvhNode",
     "BvhTri",
     "MarchPush",
+    "ClusterParams",
     "CompositePush",
     "PixelOut",
 ];
@@ -102,6 +105,7 @@ fn every_shared_struct_has_the_layout_of_its_rust_twin() {
     twin!(trav, "BvhTri", BvhTri, ["v0" => v0, "g0" => g0, "v1" => v1, "g1" => g1, "v2" => v2, "g2" => g2, "rec" => rec, "face" => face, "shell" => shell, "pad" => pad]);
     let march = module("march.wgsl");
     twin!(march, "MarchPush", MarchPush, ["segment_count" => segment_count, "mode" => mode, "max_steps" => max_steps, "dt" => dt, "alpha_exp" => alpha_exp, "early_termination" => early_termination, "tf_w" => tf_w, "tf_count" => tf_count, "pixel_count" => pixel_count, "max_samples" => max_samples, "fixed_slot" => fixed_slot, "cluster_count" => cluster_count]);
+    twin!(march, "RayCamera", RayCamera, ["forward" => forward, "width" => width, "right_step" => right_step, "height" => height, "up_step" => up_step, "zero" => zero]);
     twin!(march, "ClusterParams", ClusterParams, ["eye" => eye, "shell_count" => shell_count, "rec_base" => rec_base, "nb_base" => nb_base, "cell_base" => cell_base, "elem_count" => elem_count, "tf_lo" => tf_lo, "association" => association, "vertex_count" => vertex_count, "pad0" => pad0]);
     let comp = module("composite_frame.wgsl");
     twin!(comp, "CompositePush", CompositePush, ["pixel_count" => pixel_count, "n_clusters" => n_clusters, "capacity" => capacity, "zero" => zero]);

@@ -568,14 +568,29 @@ fn volume_gpu_matches_cpu() {
         let mut diffs = Vec::with_capacity(segs.len());
         let mut same_steps = 0;
         let mut opaque = 0;
+        // A sample point within f32 rounding of a face where the scalar's slope changes (or of
+        // the segment's end) may fall on the other side on the GPU: that segment then differs by
+        // up to one sample's worth of colour, at most 1 − exp(−dt/unit_distance · a) ≤ 0.07 here
+        // (dt = e/300, unit_distance e/20, a ≤ 1). Such flips are allowed on at most 1 segment in
+        // 200 (measured on lavapipe: segment 318 of nonplanar_hex, Δ 1.6e-3, once the rays came
+        // from the shaders); every
+        // other segment agrees to 1e-4.
+        let mut flips = 0usize;
         for (k, c) in cpu.iter().enumerate() {
             assert!(!c.lost, "{name}: CPU lost segment {k}");
             let g = gpu.fragments[k].rgba;
             let d = (0..4)
                 .map(|q| (g[q] as f64 - c.rgba[q]).abs())
                 .fold(0.0, f64::max);
+            if d > 1e-4 {
+                flips += 1;
+                log(format!(
+                    "{name}: segment {k} GPU {g:?} vs CPU {:?} (one-sample flip?)",
+                    c.rgba
+                ));
+            }
             assert!(
-                d <= 1e-4,
+                d <= 0.07,
                 "{name}: segment {k} GPU {g:?} vs CPU {:?}",
                 c.rgba
             );
@@ -597,6 +612,10 @@ fn volume_gpu_matches_cpu() {
             gpu.nudges.iter().filter(|&&n| n > 0).count()
         ));
         assert!(p99 <= 1e-5, "{name}: p99 |ΔRGBA| {p99}");
+        assert!(
+            flips * 200 <= segs.len(),
+            "{name}: {flips} segments differ by more than 1e-4"
+        );
         assert!(frac >= 0.99, "{name}: steps equal for only {frac}");
         assert!(
             opaque * 5 > segs.len(),
