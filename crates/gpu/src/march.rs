@@ -616,9 +616,11 @@ impl Marcher {
         self.pipeline.clone()
     }
 
-    /// Marches `segments` (all of `cluster`, entering through shell faces) and integrates them
-    /// into fragments. A segment from the eye (`face = u32::MAX`) needs
-    /// [`Marcher::march_with_origins`]; here it is lost as [`lost::BAD_INPUT`].
+    /// Marches `segments` (all of `cluster`: entering through shell faces, or flagged
+    /// `SEGMENT_EYE_INSIDE` with the shell face the ray leaves by, whose start the marcher finds
+    /// by walking back to the eye) and integrates them into fragments. A segment that names its
+    /// eye element itself (`face = u32::MAX`) needs [`Marcher::march_with_origins`]; here it is
+    /// lost as [`lost::BAD_INPUT`].
     pub fn march(
         &self,
         ctx: &Context,

@@ -349,7 +349,6 @@ impl GpuScene {
         // Eye inside a cluster: the traversal flags the segment (SEGMENT_EYE_INSIDE with the
         // shell face the ray leaves by) and the marcher walks back from there to the eye's
         // element on the device, then marches from the eye.
-        let origins: Vec<[u32; 8]> = Vec::new();
         let t1 = Instant::now();
         let gcam = rays;
         let mut store = FragmentStore::new(w, h, policy);
@@ -371,7 +370,7 @@ impl GpuScene {
             }
             let out = self
                 .marcher
-                .march_with_origins(&self.ctx, gc, &mine, &origins, &gcam, &gprm)
+                .march(&self.ctx, gc, &mine, &gcam, &gprm)
                 .map_err(|e| format!("cluster {}: march: {e}", prepared[ci].cluster.id))?;
             if let Some(t) = &out.timing {
                 if let Some(ms) = t.gpu_ms {
