@@ -31,9 +31,9 @@ use shellmarch_generate::{lander, LanderParams, Partition};
 use shellmarch_gpu::traverse::{GpuShell, Traversal, TraverseParams, Traverser};
 use shellmarch_gpu::traverse_rt::{run_with_diag, RtDiag, RT_MAX_SKIPS};
 use shellmarch_gpu::GpuSegment;
-use shellmarch_march::{crossing, Crossing, RayFrame};
 use shellmarch_mesh::{Cluster, GpuFrame, Mesh};
 use shellmarch_render::camera::Camera;
+use shellmarch_shell_bvh::traverse::{steps, ShellView, Step, TraversalRay, TraverseOptions};
 use shellmarch_shell_bvh::ShellBvh;
 use shellmarch_topology::Topology;
 use shellmarch_vk::Context;
@@ -83,97 +83,36 @@ struct Seg {
     t_exit: f64,
 }
 
-fn slab(b: &[f64; 6], o: [f64; 3], d: [f64; 3]) -> Option<(f64, f64)> {
-    let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
-    for k in 0..3 {
-        let pad = 1e-9
-            * (b[k + 3] - b[k])
-                .abs()
-                .max(b[k].abs().max(b[k + 3].abs()) * 1e-6);
-        let (lo, hi) = (b[k] - pad, b[k + 3] + pad);
-        if d[k] == 0.0 {
-            if o[k] < lo || o[k] > hi {
-                return None;
-            }
-            continue;
-        }
-        let a = (lo - o[k]) / d[k];
-        let c = (hi - o[k]) / d[k];
-        t0 = t0.max(a.min(c));
-        t1 = t1.min(a.max(c));
-    }
-    (t1 >= t0).then_some((t0, t1))
-}
-
-/// The CPU traversal loop (as crates/gpu/tests/traverse.rs `cpu_segments`).
+/// The renderer's CPU traversal (as crates/gpu/tests/traverse.rs `cpu_segments`).
 fn cpu_segments(pc: &Prep, eye: [f64; 3], d: [f64; 3]) -> Vec<Seg> {
-    let mut out = Vec::new();
-    let Some((_, tb1)) = slab(&pc.bounds, eye, d) else {
-        return out;
+    let shell = ShellView {
+        bvh: &pc.bvh,
+        tris: &pc.topo.shell.tris,
+        global_ids: &pc.cluster.global_ids,
+        bounds: &pc.bounds,
     };
-    let ray = RayFrame::new(eye, d);
-    let gid = &pc.cluster.global_ids;
-    let cross = |tri: u32| {
-        let st = pc.topo.shell.tris[tri as usize];
-        let g = [
-            gid[st.v[0] as usize],
-            gid[st.v[1] as usize],
-            gid[st.v[2] as usize],
-        ];
-        crossing(&ray, *pc.bvh.triangle(tri), g)
-    };
-    let mut t = 0.0f64;
-    for _ in 0..100_000 {
-        let t_prev = t;
-        let exit = pc.bvh.trace_with(eye, d, |tri| match cross(tri) {
-            Some((tt, Crossing::Exit)) if tt > t_prev && tt <= tb1 * (1.0 + 1e-9) + 1e-9 => {
-                Some(tt)
-            }
-            _ => None,
-        });
-        let Some(exit) = exit else { break };
-        let pe = ray.at(exit.t);
-        let eps = 1e-10 * exit.t.abs().max(1.0);
-        let back = pc
-            .bvh
-            .trace_with(pe, [-d[0], -d[1], -d[2]], |tri| match cross(tri) {
-                Some((tt, Crossing::Entry)) if tt >= t_prev - eps && tt < exit.t - eps => {
-                    Some(exit.t - tt)
-                }
-                _ => None,
-            });
-        if let Some(back) = back {
-            let t_in = cross(back.tri)
-                .map_or(exit.t - back.t, |c| c.0)
-                .max(t_prev)
-                .min(exit.t);
-            out.push(Seg {
-                rec: pc.topo.shell.tris[back.tri as usize].rec,
-                face: pc.topo.shell.face[back.tri as usize] as u32,
+    let ray = TraversalRay::new(eye, d);
+    let sh = &pc.topo.shell;
+    steps(&shell, &ray, TraverseOptions::default())
+        .into_iter()
+        .filter_map(|s| match s {
+            Step::Segment { t_in, entry, exit } => Some(Seg {
+                rec: sh.tris[entry as usize].rec,
+                face: sh.face[entry as usize] as u32,
                 t_in,
                 t_exit: exit.t,
-            });
-        } else if t_prev == 0.0 {
-            let touch = pc
-                .bvh
-                .trace_with(pe, [-d[0], -d[1], -d[2]], |tri| match cross(tri) {
-                    Some((tt, Crossing::Entry)) if (tt - exit.t).abs() <= eps => {
-                        Some((exit.t - tt).abs())
-                    }
-                    _ => None,
-                });
-            if touch.is_none() {
-                out.push(Seg {
-                    rec: pc.topo.shell.tris[exit.tri as usize].rec,
-                    face: SEGMENT_EYE_INSIDE | pc.topo.shell.face[exit.tri as usize] as u32,
-                    t_in: 0.0,
-                    t_exit: exit.t,
-                });
-            }
-        }
-        t = exit.t;
-    }
-    out
+            }),
+            // The eye is inside: the segment starts at the eye, flagged, with the exit's
+            // element and face (the renderer locates the eye's element from there).
+            Step::EyeInside { exit } => Some(Seg {
+                rec: sh.tris[exit.tri as usize].rec,
+                face: SEGMENT_EYE_INSIDE | sh.face[exit.tri as usize] as u32,
+                t_in: 0.0,
+                t_exit: exit.t,
+            }),
+            Step::Touch { .. } | Step::Hole { .. } => None,
+        })
+        .collect()
 }
 
 fn group(segs: &[GpuSegment]) -> BTreeMap<(u32, u32), Vec<Seg>> {
