@@ -39,8 +39,9 @@ const TOTAL_MISMATCH: u32 = 1u;
 const TOTAL_HITS: u32 = 2u;
 
 // EXIT mode: the nearest exit crossing with t > t_lo. ENTRY mode: the farthest entry crossing with
-// t_lo <= t < t_hi. traverse_common.wgsl's exact walk.
-fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
+// t_lo <= t < t_hi. traverse_common.wgsl's exact walk (which always covers the whole window:
+// `whole` changes nothing).
+fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32, whole: bool) -> Best {
     return exact_walk(r, mode, t_lo, t_hi);
 }
 

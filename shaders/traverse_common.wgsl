@@ -6,8 +6,9 @@
 //
 // Every shader declares the bindings `nodes`, `tris`, `camera` (RayCamera), `counts`,
 // `segments`, `total`, `hits`, `hit_at` and the push constants `tp`, and defines what differs:
-//   search(r, mode, t_lo, t_hi) -> Best   the exit / entry search (exact walk, or hardware hits
-//                                         confirmed by the exact walk);
+//   search(r, mode, t_lo, t_hi, whole) -> Best   the exit / entry search (exact walk, or
+//                                         hardware hits confirmed by the exact walk; whole: the
+//                                         exact walk over the whole window);
 //   eye_inside(r) -> bool                 confirms an entry-less first exit as the eye inside;
 //   HW_HINTS                              whether `search` can miss an entry (then a failed
 //                                         entry search after an exit walks the window exactly);
@@ -308,6 +309,33 @@ const DIAG_BELOW_TMIN: u32 = 7u;
 const DIAG_SKIPPED_TO_MISS: u32 = 8u;
 // A first exit with no entry taken as eye inside.
 const DIAG_EYE_INSIDE: u32 = 9u;
+// A search whose hardware hits were all skipped, one of them away from the window's start, that
+// the exact walk over the whole window answered (see wide_rescue).
+const DIAG_WIDE_RESCUE: u32 = 10u;
+
+// Whether a skipped hardware hit at hw_t lies away from where its search starts (for exits past
+// t_lo + slack, for entries before t_hi − slack): not the previous exit (entry) found again, but
+// a crossing the exact test placed outside the hit's window or rejected.
+fn far_hint(mode: u32, hw_t: f32, t_lo: f32, t_hi: f32) -> bool {
+    if mode == KIND_EXIT {
+        return hw_t > t_lo + slack(t_lo);
+    }
+    return hw_t < t_hi - slack(t_hi);
+}
+
+// The hardware searches' fallback when every hit was skipped and one of them was a far hint: the
+// exact walk over the whole window [t_lo, t_hi]. At a grazing crossing the hardware's t and the
+// exact t differ by about an ulp over the cosine of the angle between ray and face, which can
+// exceed the slack (on lavapipe, 4.8e-4 at t = 37, 1.3e-5 relative): the exact crossing then lies
+// outside the hit's window, the hit is skipped, and the hardware finds nothing further. The walk
+// gives the compute walk's answer; searches that accept a hit (nearly all) never run it.
+fn wide_rescue(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
+    let b = exact_walk(r, mode, t_lo, t_hi);
+    if b.tri != NONE {
+        diag(DIAG_WIDE_RESCUE);
+    }
+    return b;
+}
 
 // Segments one invocation keeps from its count pass for the write pass (a slot with more is
 // walked again by the write pass).
@@ -329,63 +357,115 @@ fn emit(write: bool, n: u32, base: u32, room: u32, s: Segment) {
     }
 }
 
+// The searches of trace_pixel, one per iteration of its loop.
+// The nearest exit past the previous one.
+const STEP_EXIT: u32 = 0u;
+// The farthest entry before that exit.
+const STEP_ENTRY: u32 = 1u;
+// The same window again with the exact walk (after a hardware entry search found nothing).
+const STEP_FAN: u32 = 2u;
+// A touch at the first exit (no entry before it).
+const STEP_TOUCH: u32 = 3u;
+
 // Shell traversal of one pixel ray through this dispatch's cluster (paper §III-B, the GPU twin
-// of the CPU loop in crates/render/src/frame.rs): the nearest EXIT crossing with t > t_prev,
-// then the farthest ENTRY crossing in [t_prev − eps, t_exit − eps) (the "trace back"), one
-// segment, on past the exit. Returns the number of segments (see `emit`).
+// of the CPU traversal in crates/shell-bvh/src/traverse.rs): the nearest EXIT crossing with
+// t > t_prev, then the farthest ENTRY crossing in [t_prev − eps, t_exit − eps) (the "trace
+// back"), one segment, on past the exit. Returns the number of segments (see `emit`).
+//
+// Written as a loop with ONE `search` call and ONE `emit` (each iteration runs the search of
+// `step`): compilers that inline every call (lavapipe's RT pipelines, where each inlined copy of
+// the search and its exact walk multiplied the JIT time) compile the search once.
 fn trace_pixel(pixel: u32, write: bool, base: u32, room: u32) -> u32 {
     let r = make_ray(tp.eye, pixel_dir(camera, pixel));
     var t_prev = 0.0;
     var prev_exit = NONE;
     var n = 0u;
-    for (var s = 0u; s < tp.max_segments; s++) {
-        let ex = search(r, KIND_EXIT, t_prev, INF);
-        if ex.tri == NONE {
-            break;
-        }
-        // Crossings at one point (a ray through a shell vertex or edge where the shell touches
-        // itself) get t values from different triangles that differ by a few ulps: an entry
-        // within eps of this exit is a zero-length touch, never a segment's start; one within
-        // eps before the previous exit still counts (the CPU rule, eps 2-4 f32 ulps of t: segments
-        // shorter than that are dropped).
-        let eps = 2.5e-7 * max(abs(ex.t), 1.0);
-        var en = search(r, KIND_ENTRY, t_prev - eps, ex.t - eps);
-        if HW_HINTS && en.tri == NONE && prev_exit != NONE {
-            // The hardware can miss an entry face hinged on the previous exit face (a fold of the
-            // shell at an edge the ray grazes, where it sees the ray on the culled face's side):
-            // the exact walk over the whole window.
-            en = exact_walk(r, KIND_ENTRY, t_prev - eps, ex.t - eps);
-            if en.tri != NONE {
-                diag(DIAG_FAN_RESCUE);
+    var exits = 0u;
+    var ex = Best(INF, NONE, NONE);
+    var eps = 0.0;
+    var step = STEP_EXIT;
+    // At most 3 searches per exit (exit, entry, then fan or touch).
+    let bound = select(4u * tp.max_segments + 4u, 0xffffffffu, tp.max_segments > 0x3fffffffu);
+    for (var k = 0u; k < bound; k++) {
+        var mode = KIND_ENTRY;
+        var lo = t_prev - eps;
+        var hi = ex.t - eps;
+        if step == STEP_EXIT {
+            if exits >= tp.max_segments {
+                break;
             }
+            mode = KIND_EXIT;
+            lo = t_prev;
+            hi = INF;
+        } else if step == STEP_TOUCH {
+            lo = ex.t - eps;
+            hi = ex.t + eps;
         }
-        if en.tri != NONE {
-            let tri = tris[en.tri];
-            let t_in = min(max(en.t, t_prev), ex.t);
-            emit(write, n, base, room, Segment(pixel, tp.cluster, tri.rec, tri.face, t_in, ex.t, 0u, 0u));
-            n += 1u;
-        } else if t_prev == 0.0 {
-            // No entry before the first exit: unless that is a touch, the eye is inside the
-            // cluster. Emit a segment from t = 0 flagged EYE_INSIDE, carrying the EXIT triangle's
-            // element and face, from which the marcher locates the eye's element (as the CPU's
-            // locate_origin walks back from the exit).
-            let touch = search(r, KIND_ENTRY, ex.t - eps, ex.t + eps);
-            if touch.tri == NONE && eye_inside(r) {
+        let b = search(r, mode, lo, hi, step == STEP_FAN);
+        if step == STEP_EXIT {
+            if b.tri == NONE {
+                break;
+            }
+            ex = b;
+            exits += 1u;
+            // Crossings at one point (a ray through a shell vertex or edge where the shell
+            // touches itself) get t values from different triangles that differ by a few ulps:
+            // an entry within eps of this exit is a zero-length touch, never a segment's start;
+            // one within eps before the previous exit still counts (the CPU rule, eps 2-4 f32
+            // ulps of t: segments shorter than that are dropped).
+            eps = 2.5e-7 * max(abs(ex.t), 1.0);
+            step = STEP_ENTRY;
+            continue;
+        }
+        // Past the exit's entry (or its absence): the segment to emit, if any.
+        var seg = Segment(pixel, tp.cluster, 0u, 0u, 0.0, ex.t, 0u, 0u);
+        var has_seg = false;
+        if step == STEP_TOUCH {
+            if b.tri == NONE && eye_inside(r) {
+                // No entry before the first exit and no touch: the eye is inside the cluster.
+                // A segment from t = 0 flagged EYE_INSIDE, carrying the EXIT triangle's element
+                // and face, from which the marcher locates the eye's element (as the CPU's
+                // locate_origin walks back from the exit).
                 let tri = tris[ex.tri];
-                emit(write, n, base, room, Segment(pixel, tp.cluster, tri.rec, EYE_INSIDE | tri.face, 0.0, ex.t, 0u, 0u));
-                n += 1u;
+                seg.rec = tri.rec;
+                seg.face = EYE_INSIDE | tri.face;
+                has_seg = true;
                 diag(DIAG_EYE_INSIDE);
-            } else if touch.tri == NONE {
+            } else if b.tri == NONE {
                 // Neither an entry, nor a touch, nor the eye inside: lost.
                 diag(DIAG_DROPPED_FIRST);
             }
             // else: a zero-length touch, not a segment.
+        } else if b.tri != NONE {
+            if step == STEP_FAN {
+                diag(DIAG_FAN_RESCUE);
+            }
+            let tri = tris[b.tri];
+            seg.rec = tri.rec;
+            seg.face = tri.face;
+            seg.t_in = min(max(b.t, t_prev), ex.t);
+            has_seg = true;
+        } else if HW_HINTS && step == STEP_ENTRY && prev_exit != NONE {
+            // The hardware can miss an entry face hinged on the previous exit face (a fold of the
+            // shell at an edge the ray grazes, where it sees the ray on the culled face's side):
+            // the exact walk over the whole window.
+            step = STEP_FAN;
+            continue;
+        } else if t_prev == 0.0 {
+            // No entry before the first exit: unless that is a touch, the eye is inside.
+            step = STEP_TOUCH;
+            continue;
         } else {
             // No entry between two exits (a hole in the shell, or a missed entry): lost.
             diag(DIAG_DROPPED_EXIT);
         }
+        if has_seg {
+            emit(write, n, base, room, seg);
+            n += 1u;
+        }
         t_prev = ex.t;
         prev_exit = ex.tri;
+        step = STEP_EXIT;
     }
     return n;
 }

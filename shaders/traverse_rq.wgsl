@@ -61,7 +61,7 @@ fn valid_ray(o: vec3<f32>, d: vec3<f32>, tmin: f32, tmax: f32) -> bool {
 
 // EXIT mode: the nearest exit crossing with t > t_lo, querying forward from the eye. ENTRY
 // mode: the farthest entry crossing in [t_lo, t_hi), querying back from just past t_hi.
-fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
+fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32, whole: bool) -> Best {
     var best = Best(INF, NONE, NONE);
     var o = r.o;
     var d = r.d;
@@ -77,41 +77,65 @@ fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
         // Bounded by the previous exit (less the slack) or by the eye.
         tmax = t_o - max(t_lo - slack(t_lo), 0.0);
     }
-    if !valid_ray(o, d, tmin, tmax) {
-        if tmin <= tmax {
-            atomicAdd(&total[1], 1u);
-        }
-        return best;
-    }
+    // The exact walk over the whole window: asked for, or the rescue after the candidates ran
+    // out with a far hint skipped (wide_rescue's reason). One exact_walk call site below.
+    var wide = whole;
+    var far_skip = false;
     var rq: ray_query;
-    rayQueryInitialize(&rq, tlas, RayDesc(RAY_FLAG_CULL_FRONT_FACING | RAY_FLAG_FORCE_NO_OPAQUE, 0xFFu, tmin, tmax, o, d));
-    var done = false;
+    var done = true;
     var found = false;
-    for (var it = 0u; it < tp.max_iters; it++) {
-        if !rayQueryProceed(&rq) {
-            done = true;
-            break;
+    if !wide {
+        if !valid_ray(o, d, tmin, tmax) {
+            if tmin <= tmax {
+                atomicAdd(&total[1], 1u);
+            }
+            return best;
         }
-        let cand = rayQueryGetCandidateIntersection(&rq);
-        if cand.kind != RAY_QUERY_INTERSECTION_TRIANGLE || cand.primitive_index >= tp.tri_count {
-            continue;
+        rayQueryInitialize(&rq, tlas, RayDesc(RAY_FLAG_CULL_FRONT_FACING | RAY_FLAG_FORCE_NO_OPAQUE, 0xFFu, tmin, tmax, o, d));
+        done = false;
+    }
+    for (var it = 0u; it <= tp.max_iters; it++) {
+        var lo = t_lo;
+        var hi = t_hi;
+        var hw_t = 0.0;
+        if !wide {
+            if it == tp.max_iters {
+                break;
+            }
+            if !rayQueryProceed(&rq) {
+                done = true;
+                if !far_skip {
+                    break;
+                }
+                wide = true;
+            } else {
+                let cand = rayQueryGetCandidateIntersection(&rq);
+                if cand.kind != RAY_QUERY_INTERSECTION_TRIANGLE || cand.primitive_index >= tp.tri_count {
+                    continue;
+                }
+                // The candidate only says where to look: the exact walk over the window between
+                // the search's start and the candidate (plus slack) finds the nearest exit
+                // (farthest entry) there, which is then the answer; a candidate with none is
+                // skipped.
+                hw_t = cand.t;
+                if mode == KIND_EXIT {
+                    hi = hw_t + slack(hw_t);
+                } else {
+                    hw_t = t_o - cand.t;
+                    lo = max(t_lo, hw_t - slack(hw_t));
+                }
+            }
         }
-        // The candidate only says where to look: the exact walk over the window between the
-        // search's start and the candidate (plus slack) finds the nearest exit (farthest entry)
-        // there, which is then the answer; a candidate with none is skipped.
-        var hw_t = cand.t;
-        var b: Best;
-        if mode == KIND_EXIT {
-            b = exact_walk(r, KIND_EXIT, t_lo, hw_t + slack(hw_t));
-        } else {
-            hw_t = t_o - cand.t;
-            b = exact_walk(r, KIND_ENTRY, max(t_lo, hw_t - slack(hw_t)), t_hi);
-        }
+        let b = exact_walk(r, mode, lo, hi);
         if b.tri != NONE {
             best = b;
             found = true;
             break;
         }
+        if wide {
+            break;
+        }
+        far_skip = far_skip || far_hint(mode, hw_t, t_lo, t_hi);
     }
     if !done {
         rayQueryTerminate(&rq);

@@ -17,7 +17,7 @@
 // `trace_pixel`), as for the walk, through one raygen. total[1] counts traces that naga's
 // argument guard skipped (must stay 0).
 //
-// Diagnostics (count pass only, so every event is counted once): total[2..12] are event counters
+// Diagnostics (count pass only, so every event is counted once): total[2..13] are event counters
 // (DIAG_* in traverse_common.wgsl: searches that gave up at max_iters, exits dropped with no entry, hits accepted
 // without an exact owner, ...), and total[16 + pixel * n_clusters + cluster] ORs the DIAG bits of
 // that (pixel, cluster) when tp.pad0 != 0 (the host allocates them only then). The host (crates/gpu/src/traverse_rt.rs, RtDiag) reads them back; dropped
@@ -146,7 +146,7 @@ fn trace_flags(flags: u32, o: vec3<f32>, d: vec3<f32>, tmin: f32, tmax: f32) -> 
 // exact test rejects) is skipped. (Before, the hit was re-decided on its edge neighbours and
 // vertex fans only and accepted at its plane t when none owned it: on the 10 M lander that lost
 // whole segments and cut others short, on lavapipe as on the H100.)
-fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
+fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32, whole: bool) -> Best {
     var best = Best(INF, NONE, NONE);
     var o = r.o;
     var d = r.d;
@@ -163,53 +163,76 @@ fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
         tmax = t_o - max(t_lo - slack(t_lo), 0.0);
     }
     var last_prim = NONE;
-    var gave_up = true;
+    var gave_up = !whole;
+    // A hit skipped away from the window's start (see far_hint).
+    var far_skip = false;
+    // The exact walk over the whole window: asked for, or the rescue after the hardware ran out
+    // of hits with a far hint skipped (wide_rescue's reason). One exact_walk call site below, so
+    // that compilers which inline every call (lavapipe's RT pipelines) see one copy.
+    var wide = whole;
     // Traces cull front faces, unless OPT_UNCULL (experimental, for A/B runs: no culling, the
     // exact walk decides the kind).
     let cull = (tp.pad0 & OPT_UNCULL) == 0u;
-    for (var it = 0u; it < tp.max_iters; it++) {
-        if tmin > tmax {
-            gave_up = false;
-            break;
-        }
-        var h: HitPayload;
-        if cull {
-            h = trace_hw(o, d, tmin, tmax);
-        } else {
-            h = trace_flags(0u, o, d, tmin, tmax);
-        }
-        log_event(mode, tmin, tmax, h.t, h.prim, h.kind, it);
-        if h.prim >= tp.tri_count {
-            if it > 0u && mode == KIND_EXIT {
-                diag(DIAG_SKIPPED_TO_MISS);
+    for (var it = 0u; it <= tp.max_iters; it++) {
+        var lo = t_lo;
+        var hi = t_hi;
+        var h = HitPayload(0.0, NONE, 0u, 0u);
+        var hw_t = 0.0;
+        if !wide {
+            if it == tp.max_iters {
+                break;
             }
-            gave_up = false;
-            break;
-        }
-        if it > 0u {
-            if h.prim == last_prim {
-                diag(DIAG_SAME_AGAIN);
+            var miss = tmin > tmax;
+            if !miss {
+                if cull {
+                    h = trace_hw(o, d, tmin, tmax);
+                } else {
+                    h = trace_flags(0u, o, d, tmin, tmax);
+                }
+                log_event(mode, tmin, tmax, h.t, h.prim, h.kind, it);
+                miss = h.prim >= tp.tri_count;
+                if miss && it > 0u && mode == KIND_EXIT {
+                    diag(DIAG_SKIPPED_TO_MISS);
+                }
             }
-            if h.t < tmin {
-                diag(DIAG_BELOW_TMIN);
+            if miss {
+                gave_up = false;
+                if !far_skip {
+                    break;
+                }
+                wide = true;
+            } else {
+                if it > 0u {
+                    if h.prim == last_prim {
+                        diag(DIAG_SAME_AGAIN);
+                    }
+                    if h.t < tmin {
+                        diag(DIAG_BELOW_TMIN);
+                    }
+                }
+                last_prim = h.prim;
+                hw_t = h.t;
+                if mode == KIND_ENTRY {
+                    hw_t = t_o - h.t;
+                    lo = max(t_lo, hw_t - slack(hw_t));
+                } else {
+                    hi = hw_t + slack(hw_t);
+                }
             }
         }
-        last_prim = h.prim;
-        var hw_t = h.t;
-        if mode == KIND_ENTRY {
-            hw_t = t_o - h.t;
-        }
-        var b: Best;
-        if mode == KIND_EXIT {
-            b = exact_walk(r, KIND_EXIT, t_lo, hw_t + slack(hw_t));
-        } else {
-            b = exact_walk(r, KIND_ENTRY, max(t_lo, hw_t - slack(hw_t)), t_hi);
-        }
+        let b = exact_walk(r, mode, lo, hi);
         if b.tri != NONE {
             best = b;
             gave_up = false;
+            if wide && !whole {
+                diag(DIAG_WIDE_RESCUE);
+            }
             break;
         }
+        if wide {
+            break;
+        }
+        far_skip = far_skip || far_hint(mode, hw_t, t_lo, t_hi);
         tmin = next_up(h.t);
     }
     log_event(16u + mode, t_lo, t_hi, best.t, best.tri, 0u, 0u);

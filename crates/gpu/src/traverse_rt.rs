@@ -72,13 +72,17 @@ pub struct RtDiag {
     pub skipped_to_miss: u32,
     /// First exits taken as "eye inside".
     pub eye_inside: u32,
+    /// Searches whose hardware hits were all skipped, one away from the window's start, answered
+    /// by the exact walk over the whole window (a grazing crossing whose hardware t lies farther
+    /// than the slack from the exact one).
+    pub wide_rescues: u32,
     /// Slots where the write pass found a different number of segments than the count pass
     /// (RT pipeline; see `crate::traverse::TraverseStats::pass_mismatches`).
     pub pass_mismatches: u32,
     /// With a log pixel: every hardware trace and search result of that pixel's count pass.
     pub log: Vec<RtLogEntry>,
     /// Per (pixel, cluster) slot (`pixel * n_clusters + cluster`): OR of `1 << event`, events
-    /// numbered as [`RtDiag::EVENTS`] (0 = exit_gave_up ... 9 = eye_inside; 4 is unused since
+    /// numbered as [`RtDiag::EVENTS`] (0 = exit_gave_up ... 10 = wide_rescue; 4 is unused since
     /// hardware hits are only hints).
     pub flags: Vec<u32>,
 }
@@ -111,7 +115,7 @@ const LOG_CAP: u64 = 4096;
 
 impl RtDiag {
     /// Names of the flag bits, bit 0 first (bit 4, "accepted as is", is no longer raised).
-    pub const EVENTS: [&'static str; 10] = [
+    pub const EVENTS: [&'static str; 11] = [
         "exit_gave_up",
         "entry_gave_up",
         "dropped_exit",
@@ -122,6 +126,7 @@ impl RtDiag {
         "below_tmin",
         "skipped_to_miss",
         "eye_inside",
+        "wide_rescue",
     ];
 
     fn from_total(total: &[u32], slots: usize) -> RtDiag {
@@ -152,6 +157,7 @@ impl RtDiag {
             below_tmin: c(7),
             skipped_to_miss: c(8),
             eye_inside: c(9),
+            wide_rescues: c(10),
             pass_mismatches: 0,
             log,
             flags: total
@@ -182,7 +188,7 @@ impl RtDiag {
         format!(
             "exit_gave_up {} entry_gave_up {} dropped_exits {} dropped_first_exits {} \
              fan_rescues {} same_again {} below_tmin {} skipped_to_miss {} eye_inside {} \
-             pass_mismatches {}",
+             wide_rescues {} pass_mismatches {}",
             self.exit_gave_up,
             self.entry_gave_up,
             self.dropped_exits,
@@ -192,6 +198,7 @@ impl RtDiag {
             self.below_tmin,
             self.skipped_to_miss,
             self.eye_inside,
+            self.wide_rescues,
             self.pass_mismatches
         )
     }
@@ -339,7 +346,7 @@ impl RtPipelines {
         }
         let camera = ctx.upload(&[rays.camera][..])?;
         let counts = ctx.alloc(slots * 4)?;
-        // total[0] segments, total[1] skipped traces, [2..12) diagnostic counters, [14] pass
+        // total[0] segments, total[1] skipped traces, [2..13) diagnostic counters, [14] pass
         // mismatches, [15] the hit-list cursor, then the per-slot diagnostic flags.
         let total =
             ctx.alloc(4 * (DIAG_BASE + if per_slot { slots + 1 + 8 * LOG_CAP } else { 0 }))?;
