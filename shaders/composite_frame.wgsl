@@ -6,6 +6,10 @@
 // Order: depth by f32 total order (the bit key below), then cluster id; within one cluster the
 // traversal's order (increasing t). That is FragmentStore's stable sort and the MPI merge's order.
 //
+// The lists ending (cp.lists = 1, under MPI): `list_count` counts each pixel's kept fragments,
+// the host's scan turns the counts into offsets, and `composite` also writes the kept fragments
+// in merge order at those offsets — the MPI compositor's exchange layout (PixelLists).
+//
 // Also per pixel: the march steps of its segments (saturating), and per frame, reduced per
 // workgroup then added atomically: segments, element steps (64-bit as two words), lost and
 // recovered segments, nudges (64-bit), and the most steps any one segment took.
@@ -18,6 +22,13 @@ struct CompositePush {
     capacity: u32,
     // Always 0 (see the `over` below).
     zero: u32,
+    // 1: also write each pixel's kept fragments, in merge order, at list_offsets[p] (the lists
+    // ending, for the MPI compositor); 0: only composite.
+    lists: u32,
+    // Fragments `lists` holds.
+    list_capacity: u32,
+    pad0: u32,
+    pad1: u32,
 }
 
 struct PixelOut {
@@ -39,6 +50,12 @@ struct PixelOut {
 // [0] segments, [1..2] element steps (lo, hi), [3] lost, [4] recovered, [5..6] nudges (lo, hi),
 // [7] most steps of one segment.
 @group(0) @binding(5) var<storage, read_write> stats: array<atomic<u32>>;
+
+// The lists ending: per pixel the count of kept fragments (list_count), scanned in place into
+// offsets (width · height + 1 words); the fragments in shellmarch_composite::Fragment's layout,
+// 6 words each: depth, rgba, cluster id. Unused (one-word buffers) when cp.lists = 0.
+@group(0) @binding(6) var<storage, read_write> list_offsets: array<u32>;
+@group(0) @binding(7) var<storage, read_write> lists: array<u32>;
 
 var<immediate> cp: CompositePush;
 
@@ -158,6 +175,18 @@ fn composite(
                 if depth_key(f.depth) < depth_key(depth) {
                     depth = f.depth;
                 }
+                if cp.lists != 0u {
+                    let at = list_offsets[p] + kept;
+                    if at < cp.list_capacity {
+                        let w = 6u * at;
+                        lists[w] = bitcast<u32>(f.depth);
+                        lists[w + 1u] = bitcast<u32>(f.rgba.x);
+                        lists[w + 2u] = bitcast<u32>(f.rgba.y);
+                        lists[w + 3u] = bitcast<u32>(f.rgba.z);
+                        lists[w + 4u] = bitcast<u32>(f.rgba.w);
+                        lists[w + 5u] = bid;
+                    }
+                }
                 kept += 1u;
             }
             let r = results[i];
@@ -185,4 +214,29 @@ fn composite(
         add64(5u, atomicLoad(&w_nudges));
         atomicMax(&stats[7], atomicLoad(&w_max));
     }
+}
+
+// The lists ending's first pass: per pixel, the fragments `composite` keeps (those that
+// contribute, over every cluster), into list_offsets[p] for the scan.
+@compute @workgroup_size(64)
+fn list_count(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) li: u32,
+) {
+    let p = linear_workgroup(wg, nwg) * 64u + li;
+    if p >= cp.pixel_count {
+        return;
+    }
+    let nc = min(cp.n_clusters, MAX_CLUSTERS);
+    var n = 0u;
+    for (var c = 0u; c < nc; c++) {
+        let s = c * cp.pixel_count + p;
+        let a = min(offsets[s], cp.capacity);
+        let b = max(min(offsets[s + 1u], cp.capacity), a);
+        for (var i = a; i < b; i++) {
+            n += u32(contributes(fragments[i].rgba));
+        }
+    }
+    list_offsets[p] = n;
 }

@@ -1,5 +1,6 @@
 //! The Vulkan backend alone and under `mpirun`: one rank composites on the device
-//! (`shellmarch_gpu::frame`), four ranks through the MPI deep compositor, and with
+//! (`shellmarch_gpu::frame`), four ranks render on the device ending in fragment lists and
+//! composite through the MPI deep compositor, and with
 //! `fragments = "all"` the images are the same bits (same fragments, same merge order, the same
 //! `over` arithmetic), on lavapipe in CI.
 
@@ -110,10 +111,12 @@ fn vulkan_one_rank_on_the_device_equals_four_mpi_ranks() {
     );
     let four = report(d, "four.json");
     assert_eq!(four["ranks"], 4);
-    assert!(four["per_rank"][0]["device_frame"]
-        .as_str()
-        .unwrap()
-        .starts_with("no:"));
+    // Four ranks: the frame on the device ending in fragment lists for the MPI compositor.
+    let ranks = four["per_rank"].as_array().unwrap();
+    assert_eq!(ranks.len(), 4);
+    for r in ranks {
+        assert_eq!(r["device_frame"], "yes: fragment lists");
+    }
     assert_eq!(one["lost_segments"], 0);
     assert_eq!(four["lost_segments"], 0);
     let read = |n: &str| {

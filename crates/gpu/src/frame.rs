@@ -14,6 +14,13 @@
 //! download RGBA, depth, fragment count, steps per pixel + the totals     │
 //! ```
 //!
+//! Under MPI the frame ends in **fragment lists** instead ([`FrameInputs::lists`]): a count pass
+//! gives each pixel's kept fragments, a device scan their offsets, and the compositor's merge
+//! writes them in depth order (then cluster id) — the exchange layout of
+//! `shellmarch_composite::PixelLists`: per pixel, sorted, pixels in order, so each destination
+//! rank's pixel range is contiguous. One download of offsets and fragments goes to the MPI
+//! compositor; the composited pixels are still written (steps per pixel, the frame's totals).
+//!
 //! The segment list has a capacity; the count pass's total is read back with the pixels, and a
 //! frame whose segments did not fit is redone once with the buffers grown (logged). Buffers are
 //! allocated once and kept while the image size and cluster count allow ([`FrameBuffers`]); the
@@ -25,8 +32,7 @@
 //! (`locate_eye` in `shaders/march.wgsl`).
 //!
 //! Scope: the compute-walk traversal ([`crate::traverse::Traversal::ComputeBvh`]), at most
-//! [`MAX_FRAME_CLUSTERS`] clusters, and the deep compositor of one rank (under MPI the fragments
-//! go through the host compositor).
+//! [`MAX_FRAME_CLUSTERS`] clusters, and every fragment kept (`fragments = "all"`).
 
 use bytemuck::{Pod, Zeroable};
 use core::mem::size_of;
@@ -99,7 +105,7 @@ pub struct FrameArgsPush {
 }
 const _: () = assert!(size_of::<FrameArgsPush>() == 32);
 
-/// Push constants of `shaders/composite_frame.wgsl` (WGSL `CompositePush`, 16 bytes).
+/// Push constants of `shaders/composite_frame.wgsl` (WGSL `CompositePush`, 32 bytes).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
 pub struct CompositePush {
@@ -112,8 +118,39 @@ pub struct CompositePush {
     /// Always 0: the shader XORs the `over` products with it so that no compiler contracts the
     /// multiply and add into an FMA (the CPU compositor rounds the product).
     pub zero: u32,
+    /// 1: also write the fragment lists (the lists ending); 0: only composite.
+    pub lists: u32,
+    /// Fragments the list buffer holds.
+    pub list_capacity: u32,
+    /// Padding.
+    pub pad: [u32; 2],
 }
-const _: () = assert!(size_of::<CompositePush>() == 16);
+const _: () = assert!(size_of::<CompositePush>() == 32);
+
+/// One fragment of the lists ending, in `shellmarch_composite::Fragment`'s layout (24 bytes):
+/// the segment's entry t, its premultiplied colour, its cluster's id.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct ListFragment {
+    /// Ray parameter of the segment's entry.
+    pub depth: f32,
+    /// Premultiplied RGBA.
+    pub rgba: [f32; 4],
+    /// Cluster id.
+    pub cluster: u32,
+}
+const _: () = assert!(size_of::<ListFragment>() == 24);
+
+/// The lists ending's result: pixel `p`'s fragments are
+/// `fragments[offsets[p] as usize..offsets[p + 1] as usize]`, in depth order then cluster id
+/// (the order of `shellmarch_composite::PixelLists`).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct FrameLists {
+    /// `width · height + 1` prefix sums of the list lengths.
+    pub offsets: Vec<u32>,
+    /// Every pixel's fragments, back to back.
+    pub fragments: Vec<ListFragment>,
+}
 
 /// One composited pixel (WGSL `PixelOut`, 32 bytes).
 #[repr(C)]
@@ -159,6 +196,8 @@ pub struct FrameTotals {
 pub struct FrameOutput {
     /// Per pixel, row-major.
     pub pixels: Vec<PixelOut>,
+    /// The fragment lists, when [`FrameInputs::lists`] asked for them.
+    pub lists: Option<FrameLists>,
     /// Totals.
     pub totals: FrameTotals,
     /// GPU time per stage in ms (`upload`, `traverse.count`, `scan`, `traverse.write`, `march`,
@@ -208,6 +247,50 @@ pub struct FrameBuffers {
     tf: Buffer,
     tf_staging: Buffer,
     tf_now: Option<Vec<f32>>,
+    /// The lists ending's buffers, made on the first frame that asks for lists.
+    lists: Option<ListBuffers>,
+    /// A one-word stand-in bound where a frame without lists binds no list buffers.
+    no_lists: Buffer,
+}
+
+/// Buffers of the lists ending.
+struct ListBuffers {
+    /// Per pixel the kept fragments, then (scanned in place) their offsets; `pixels + 1` words.
+    offsets: Buffer,
+    scratch: ScanScratch,
+    /// The fragments, 24 bytes each, as many as the segment list holds.
+    fragments: Buffer,
+    offsets_host: Buffer,
+    fragments_host: Buffer,
+}
+
+impl ListBuffers {
+    fn new(ctx: &Context, pixels: u64, capacity: u64) -> Result<ListBuffers, FrameError> {
+        let bytes = capacity.max(1) * size_of::<ListFragment>() as u64;
+        let limit = ctx.features().max_storage_buffer_range;
+        if bytes > limit {
+            return Err(FrameError::TooLarge {
+                what: "fragment lists",
+                bytes,
+                limit,
+            });
+        }
+        Ok(ListBuffers {
+            offsets: ctx.alloc_uninit((pixels + 1) * 4, "frame list offsets")?,
+            scratch: ScanScratch::new(ctx, pixels + 1)?,
+            fragments: ctx.alloc_uninit(bytes, "frame fragment lists")?,
+            offsets_host: ctx.staging_buffer(
+                (pixels + 1) * 4,
+                false,
+                "frame list offsets (readback)",
+            )?,
+            fragments_host: ctx.staging_buffer(bytes, false, "frame fragment lists (readback)")?,
+        })
+    }
+
+    fn bytes(&self) -> u64 {
+        self.offsets.len_bytes() + self.fragments.len_bytes()
+    }
 }
 
 impl FrameBuffers {
@@ -230,7 +313,8 @@ impl FrameBuffers {
         ]
         .iter()
         .map(|b| b.len_bytes())
-        .sum()
+        .sum::<u64>()
+            + self.lists.as_ref().map_or(0, ListBuffers::bytes)
     }
 
     /// Segments the buffers hold.
@@ -305,6 +389,8 @@ impl FrameBuffers {
             tf: ctx.alloc_uninit(TF_BYTES, "frame transfer function")?,
             tf_staging: ctx.staging_buffer(TF_BYTES, true, "frame transfer function (staging)")?,
             tf_now: None,
+            lists: None,
+            no_lists: ctx.alloc_uninit(16, "frame lists (none)")?,
         })
     }
 }
@@ -317,6 +403,7 @@ pub struct DeviceFrame {
     march: Arc<Pipeline>,
     args: Pipeline,
     composite: Pipeline,
+    list_count: Pipeline,
 }
 
 /// What one device frame renders.
@@ -342,6 +429,9 @@ pub struct FrameInputs<'a> {
     /// Per cluster, the pixels whose rays can meet its box (`[x0, y0, width, height]`, width 0:
     /// none), or `None` for every pixel; `None` here: every pixel for every cluster.
     pub pixel_rects: Option<&'a [Option<[u32; 4]>]>,
+    /// End in fragment lists for the MPI compositor ([`FrameOutput::lists`]) as well as the
+    /// composited pixels.
+    pub lists: bool,
 }
 
 impl DeviceFrame {
@@ -367,7 +457,13 @@ impl DeviceFrame {
             composite: ctx.compute_pipeline(
                 &spirv_words(shaders::COMPOSITE_FRAME),
                 "composite",
-                6,
+                8,
+                size_of::<CompositePush>() as u32,
+            )?,
+            list_count: ctx.compute_pipeline(
+                &spirv_words(shaders::COMPOSITE_FRAME),
+                "list_count",
+                8,
                 size_of::<CompositePush>() as u32,
             )?,
         })
@@ -481,6 +577,9 @@ impl DeviceFrame {
             .map(|c| c.params(inp.eye, inp.march))
             .collect();
         b.cparams_staging.write(&cparams);
+        if inp.lists && b.lists.is_none() {
+            b.lists = Some(ListBuffers::new(ctx, pixels as u64, b.capacity)?);
+        }
         let tf_buf = &b.tf;
         if inp.pixel_rects.is_some_and(|r| r.len() != nc) {
             return Err(FrameError::Inputs("one pixel rectangle per cluster".into()));
@@ -637,23 +736,57 @@ impl DeviceFrame {
             n_clusters: nc as u32,
             capacity: cap,
             zero: 0,
+            lists: inp.lists as u32,
+            list_capacity: if inp.lists { cap } else { 0 },
+            pad: [0; 2],
         };
+        let (list_offsets, list_frags) = match &b.lists {
+            Some(l) if inp.lists => (&l.offsets, &l.fragments),
+            _ => (&b.no_lists, &b.no_lists),
+        };
+        let comp_binds = [
+            Bind::from(&b.counts),
+            Bind::from(&b.fragments),
+            Bind::from(&b.results),
+            Bind::from(&b.ids),
+            Bind::from(&b.pixels),
+            Bind::from(&b.stats),
+            Bind::from(list_offsets),
+            Bind::from(list_frags),
+        ];
+        if let (true, Some(l)) = (inp.lists, &b.lists) {
+            rec.fill(&l.offsets, 0);
+            rec.barrier();
+            rec.dispatch(
+                &self.list_count,
+                &comp_binds,
+                bytemuck::bytes_of(&cpush),
+                groups_px,
+                "lists.count",
+            )?;
+            rec.barrier();
+            self.scanner.record(&mut rec, &l.offsets, &l.scratch)?;
+            rec.mark("lists.scan");
+        }
         rec.dispatch(
             &self.composite,
-            &[
-                Bind::from(&b.counts),
-                Bind::from(&b.fragments),
-                Bind::from(&b.results),
-                Bind::from(&b.ids),
-                Bind::from(&b.pixels),
-                Bind::from(&b.stats),
-            ],
+            &comp_binds,
             bytemuck::bytes_of(&cpush),
             groups_px,
             "composite",
         )?;
         rec.barrier();
         rec.mark("composite");
+        if let (true, Some(l)) = (inp.lists, &b.lists) {
+            rec.copy(&l.offsets, 0, &l.offsets_host, 0, (pixels as u64 + 1) * 4);
+            rec.copy(
+                &l.fragments,
+                0,
+                &l.fragments_host,
+                0,
+                l.fragments.len_bytes(),
+            );
+        }
         rec.copy(&b.pixels, 0, &b.pixels_host, 0, pixels as u64 * 32);
         rec.copy(&b.stats, 0, &b.small_host, 0, 32);
         rec.copy(
@@ -681,7 +814,25 @@ impl DeviceFrame {
             max_steps_per_segment: small[7],
             pass_mismatches: small[10] as u64,
         };
+        let lists = match &b.lists {
+            Some(l) if inp.lists && total <= b.capacity => {
+                let offsets: Vec<u32> = l.offsets_host.read(pixels as usize + 1);
+                let n = (offsets[pixels as usize] as u64).min(b.capacity) as usize;
+                let src: &[ListFragment] = l.fragments_host.mapped_as(n);
+                let mut fragments = vec![ListFragment::default(); n];
+                {
+                    use rayon::prelude::*;
+                    fragments
+                        .par_chunks_mut(16384)
+                        .zip(src.par_chunks(16384))
+                        .for_each(|(d, s)| d.copy_from_slice(s));
+                }
+                Some(FrameLists { offsets, fragments })
+            }
+            _ => None,
+        };
         let out = FrameOutput {
+            lists,
             // Read back in parallel: the readback memory is uncached on some devices (NVIDIA:
             // 32 MB took 17-25 ms on one thread).
             pixels: if total <= b.capacity {

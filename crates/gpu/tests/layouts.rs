@@ -108,7 +108,7 @@ fn every_shared_struct_has_the_layout_of_its_rust_twin() {
     twin!(march, "RayCamera", RayCamera, ["forward" => forward, "width" => width, "right_step" => right_step, "height" => height, "up_step" => up_step, "zero" => zero]);
     twin!(march, "ClusterParams", ClusterParams, ["eye" => eye, "shell_count" => shell_count, "rec_base" => rec_base, "nb_base" => nb_base, "cell_base" => cell_base, "elem_count" => elem_count, "tf_lo" => tf_lo, "association" => association, "vertex_count" => vertex_count, "pad0" => pad0]);
     let comp = module("composite_frame.wgsl");
-    twin!(comp, "CompositePush", CompositePush, ["pixel_count" => pixel_count, "n_clusters" => n_clusters, "capacity" => capacity, "zero" => zero]);
+    twin!(comp, "CompositePush", CompositePush, ["pixel_count" => pixel_count, "n_clusters" => n_clusters, "capacity" => capacity, "zero" => zero, "lists" => lists, "list_capacity" => list_capacity, "pad0" => pad]);
     twin!(comp, "PixelOut", PixelOut, ["rgba" => rgba, "depth" => depth, "fragments" => fragments, "steps" => steps, "pad0" => pad]);
 }
 

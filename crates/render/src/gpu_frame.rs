@@ -16,6 +16,8 @@ use shellmarch_mesh::GpuFrame;
 use shellmarch_vk::{Context, ContextOptions, DeviceRequest};
 use std::time::Instant;
 
+mod lists;
+
 /// Device and per-cluster device data, made once per loaded mesh.
 pub struct GpuScene {
     pub ctx: Context,
@@ -264,6 +266,7 @@ impl GpuScene {
                     march: &gprm,
                     traverse: self.traverse,
                     pixel_rects: Some(&rects),
+                    lists: false,
                 },
             )
             .map_err(|e| e.to_string())?;

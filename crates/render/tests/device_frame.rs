@@ -222,3 +222,53 @@ fn submissions_per_frame_do_not_grow_with_the_cluster_count() {
     // With SHELLMARCH_VALIDATION=1 (CI runs these tests so), no validation error.
     shellmarch_testkit::assert_no_validation_errors();
 }
+
+/// The device frame ending in fragment lists (what it does under MPI; here the icet compositor
+/// on one rank takes the same path) against the per-stage path's host fragment store: the same
+/// lists, so the same image bits and fragment counts, with the eye outside and inside.
+#[test]
+fn device_fragment_lists_equal_the_host_fragment_store() {
+    if gpu("device_fragment_lists_equal_the_host_fragment_store").is_none() {
+        return;
+    }
+    let m = mesh(4);
+    for (mode, camera) in [("volume", CAMERA), ("path_length", INSIDE)] {
+        let icet = "compositor = \"icet\"";
+        let (drep, dch) = render(&m, camera, &format!("mode = \"{mode}\"\n{DEVICE}\n{icet}"));
+        let (srep, sch) = render(&m, camera, &format!("mode = \"{mode}\"\n{STAGED}\n{icet}"));
+        let d0 = &drep["per_rank"][0];
+        assert_eq!(d0["device_frame"], "yes: fragment lists", "{mode}");
+        assert_eq!(d0["submissions"], 1, "{mode}");
+        assert!(srep["per_rank"][0]["device_frame"]
+            .as_str()
+            .unwrap()
+            .starts_with("no:"));
+        assert_eq!(drep["lost_segments"], 0, "{mode}");
+        assert_eq!(
+            d0["frame"]["element_steps"],
+            srep["per_rank"][0]["frame"]["element_steps"]
+        );
+        assert!(
+            d0["fragments_max_per_pixel"].as_u64().unwrap() >= 2,
+            "{mode}: too few fragments to test the order"
+        );
+        assert_eq!(
+            d0["fragments_max_per_pixel"],
+            srep["per_rank"][0]["fragments_max_per_pixel"]
+        );
+        // Both run the same compositor on the lists: equal lists (order and bits) give equal
+        // channels on any device.
+        for (k, d) in &dch {
+            let same = d
+                .iter()
+                .zip(&sch[k])
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(
+                same,
+                "{mode}: channel {k} differs from the host fragment store's"
+            );
+        }
+    }
+    // With SHELLMARCH_VALIDATION=1 (CI runs these tests so), no validation error.
+    shellmarch_testkit::assert_no_validation_errors();
+}

@@ -316,27 +316,14 @@ impl Backend for VulkanBackend {
         rr: &mut RankReport,
     ) -> Result<Option<(Image, FrameDiag, FrameStats)>, RenderError> {
         let g = self.scene()?;
-        // One rank, every fragment, deep compositing: the whole frame on the device.
-        let blocker = if ranks > 1 {
-            Some(format!(
-                "{ranks} ranks: fragments go through the MPI compositor"
-            ))
-        } else if f.policy != FragmentPolicy::All {
-            Some("fragments with a maximum per pixel: the host's fragment store".into())
-        } else if f.compositor != CMode::Deep {
-            Some("compositor icet: the host's compositor".into())
-        } else {
-            g.device_frame_blocker(clusters)
-        };
-        if let Some(why) = blocker {
-            let no = format!("no: {why}");
-            if rr.device_frame != no {
-                info!(
-                    "rank {}: frame in stages (GPU traversal and march, host compositing): {why}",
-                    self.rank
-                );
-            }
-            rr.device_frame = no;
+        // One rank, every fragment, deep compositing: the whole frame on the device. Otherwise
+        // `fragments` runs the frame (on the device ending in fragment lists where it can) and
+        // says how.
+        if ranks > 1
+            || f.policy != FragmentPolicy::All
+            || f.compositor != CMode::Deep
+            || g.device_frame_blocker(clusters).is_some()
+        {
             return Ok(None);
         }
         let (img, diag, stats, stages, dr) = g
@@ -377,8 +364,59 @@ impl Backend for VulkanBackend {
         f: &FrameSpec,
         rr: &mut RankReport,
     ) -> Result<(PixelLists, FrameDiag, FrameStats), RenderError> {
-        let (l, d, st, gpu_ms) = self
-            .scene()?
+        let g = self.scene()?;
+        // Every fragment kept: the frame on the device, ending in fragment lists in the MPI
+        // compositor's exchange layout (one submission, one download).
+        let blocker = if f.policy != FragmentPolicy::All {
+            Some("fragments with a maximum per pixel: the host's fragment store".into())
+        } else {
+            g.device_frame_blocker(clusters)
+        };
+        if blocker.is_none() {
+            let dl = g
+                .render_lists(clusters, &f.camera, &f.params)
+                .map_err(|e| self.err("device frame", e))?;
+            for (k, v) in &dl.stages_ms {
+                rr.stages_s.insert(format!("gpu.{k}"), v / 1000.0);
+            }
+            if rr.device_frame != DEVICE_FRAME_LISTS {
+                info!(
+                    "rank {}: frame on the device, ending in fragment lists for the MPI compositor: {} submission(s), {:.1} MiB of frame buffers",
+                    self.rank,
+                    dl.report.submissions,
+                    dl.report.frame_buffer_bytes as f64 / 1048576.0
+                );
+            }
+            let dr = &dl.report;
+            for (k, v) in [
+                ("frame_submit_s", dr.submit_s),
+                ("frame_record_s", dr.record_s),
+                ("frame_readback_s", dr.readback_s),
+                ("frame_host_image_s", dr.host_image_s),
+                ("frame_wall_s", dr.frame_wall_s),
+                ("frame_kernels_s", dr.frame_kernels_s),
+                ("traversal", dl.stats.traversal_s),
+                ("marching", dl.stats.marching_s),
+            ] {
+                rr.stages_s.insert(k.into(), v);
+            }
+            rr.bytes
+                .insert("device_frame_buffers".into(), dr.frame_buffer_bytes);
+            rr.submissions = dr.submissions;
+            rr.device_frame = DEVICE_FRAME_LISTS.into();
+            return Ok((dl.lists, dl.diag, dl.stats));
+        }
+        if let Some(why) = blocker {
+            let no = format!("no: {why}");
+            if rr.device_frame != no {
+                info!(
+                    "rank {}: frame in stages (GPU traversal and march, host fragment store): {why}",
+                    self.rank
+                );
+            }
+            rr.device_frame = no;
+        }
+        let (l, d, st, gpu_ms) = g
             .render_fragments(clusters, &f.camera, &f.params, f.policy)
             .map_err(|e| self.err("frame", e))?;
         for (k, v) in gpu_ms {
@@ -389,6 +427,10 @@ impl Backend for VulkanBackend {
         Ok((l, d, st))
     }
 }
+
+/// The report's `device_frame` for a frame that ran on the device and ended in fragment lists
+/// for the MPI compositor.
+pub const DEVICE_FRAME_LISTS: &str = "yes: fragment lists";
 
 /// What the scene asks of the backend, checked before loading.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -1,0 +1,151 @@
+//! The device frame ending in fragment lists, for the MPI compositor: traversal, march and the
+//! per-pixel depth merge on the device in one submission, and one download of the lists in the
+//! exchange layout ([`PixelLists`]: per pixel, sorted by depth then cluster id, pixels in order,
+//! so each destination rank's pixel range is contiguous).
+
+use super::{DeviceFrameReport, GpuScene};
+use crate::camera::Camera;
+use crate::frame::{FrameDiag, FrameStats};
+use crate::prepare::PreparedCluster;
+use shellmarch_composite::{Fragment, PixelLists};
+use shellmarch_gpu::frame::{FrameInputs, ListFragment};
+use shellmarch_gpu::march::GpuMarchParams;
+use shellmarch_march::MarchParams;
+use std::time::Instant;
+
+// The device writes shellmarch_composite::Fragment's layout.
+const _: () = {
+    assert!(core::mem::size_of::<ListFragment>() == core::mem::size_of::<Fragment>());
+    assert!(core::mem::offset_of!(ListFragment, depth) == core::mem::offset_of!(Fragment, depth));
+    assert!(core::mem::offset_of!(ListFragment, rgba) == core::mem::offset_of!(Fragment, rgba));
+    assert!(
+        core::mem::offset_of!(ListFragment, cluster) == core::mem::offset_of!(Fragment, cluster)
+    );
+};
+
+/// A device frame's fragment lists and what the report needs of it.
+pub struct DeviceLists {
+    /// This rank's lists, in the MPI compositor's exchange layout.
+    pub lists: PixelLists,
+    /// Per pixel march steps.
+    pub diag: FrameDiag,
+    /// The frame's counters.
+    pub stats: FrameStats,
+    /// GPU time per stage, ms.
+    pub stages_ms: Vec<(String, f64)>,
+    /// Submissions, wall and host times.
+    pub report: DeviceFrameReport,
+}
+
+impl GpuScene {
+    /// Renders this rank's clusters on the device in one submission ending in fragment lists
+    /// for the MPI compositor (`fragments = "all"`; see [`GpuScene::device_frame_blocker`] for
+    /// what else it needs). The lists equal the per-stage path's ([`GpuScene::render_fragments`]
+    /// with [`shellmarch_composite::FragmentPolicy::All`]) bit for bit: the same march, and the
+    /// merge order of the fragment store.
+    pub fn render_lists(
+        &self,
+        prepared: &[PreparedCluster],
+        cam: &Camera,
+        prm: &MarchParams,
+    ) -> Result<DeviceLists, String> {
+        let gen = cam.basis();
+        let (w, h) = (cam.width, cam.height);
+        let gprm = GpuMarchParams::new(prm).map_err(|e| e.to_string())?;
+        let t0 = Instant::now();
+        let ids: Vec<u32> = prepared.iter().map(|p| p.cluster.id).collect();
+        // As in render_image: rays only where a cluster's box can be seen.
+        let rects: Vec<Option<[u32; 4]>> = prepared
+            .iter()
+            .map(|p| gen.pixel_rect(&p.bounds, 2.0))
+            .collect();
+        let mut bufs = self.frame_buffers.lock().unwrap_or_else(|e| e.into_inner());
+        let out = self
+            .device_frame
+            .render(
+                &self.ctx,
+                &mut bufs,
+                &FrameInputs {
+                    shells: &self.shells,
+                    clusters: &self.clusters,
+                    cluster_ids: &ids,
+                    eye: gen.eye,
+                    width: w,
+                    height: h,
+                    camera: gen.gpu_rays().camera,
+                    march: &gprm,
+                    traverse: self.traverse,
+                    pixel_rects: Some(&rects),
+                    lists: true,
+                },
+            )
+            .map_err(|e| e.to_string())?;
+        let frame_buffer_bytes = bufs.as_ref().map_or(0, |b| b.bytes());
+        drop(bufs);
+        let t_host = Instant::now();
+        let dl = out
+            .lists
+            .ok_or_else(|| "device frame: no fragment lists came back".to_string())?;
+        let lists = {
+            use rayon::prelude::*;
+            PixelLists {
+                width: w,
+                height: h,
+                offsets: dl.offsets,
+                frags: dl
+                    .fragments
+                    .par_iter()
+                    .map(|f| Fragment::new(f.depth, f.rgba, f.cluster))
+                    .collect(),
+                overflowed: 0,
+            }
+        };
+        lists
+            .validate()
+            .map_err(|e| format!("device frame: fragment lists: {e}"))?;
+        let steps: Vec<u32> = {
+            use rayon::prelude::*;
+            out.pixels.par_iter().map(|p| p.steps).collect()
+        };
+        let host_image_s = t_host.elapsed().as_secs_f64();
+        let t = &out.totals;
+        let kernels_ms: f64 = out.stages_ms.iter().map(|(_, v)| v).sum();
+        let stage = |names: &[&str]| -> f64 {
+            out.stages_ms
+                .iter()
+                .filter(|(k, _)| names.contains(&k.as_str()))
+                .map(|(_, v)| v / 1e3)
+                .sum()
+        };
+        let stats = FrameStats {
+            segments: t.segments,
+            element_steps: t.element_steps,
+            lost_segments: t.lost + t.pass_mismatches + (t.segments - t.composited.min(t.segments)),
+            recovered_segments: t.recovered,
+            nudges: t.nudges,
+            traversal_lost_segments: t.pass_mismatches,
+            max_segment_steps: t.max_steps_per_segment,
+            traversal_s: stage(&["traverse.count", "scan", "traverse.write"]),
+            marching_s: stage(&["march"]),
+        };
+        let report = DeviceFrameReport {
+            submissions: out.submissions,
+            frame_wall_s: t0.elapsed().as_secs_f64(),
+            frame_kernels_s: kernels_ms / 1e3,
+            regrown: out.regrown,
+            max_steps_per_segment: t.max_steps_per_segment,
+            frame_buffer_bytes,
+            submit_s: out.submit_ms / 1e3,
+            record_s: out.record_ms / 1e3,
+            readback_s: out.readback_ms / 1e3,
+            host_image_s,
+        };
+        Ok(DeviceLists {
+            lists,
+            diag: FrameDiag { steps },
+            stats,
+            stages_ms: out.stages_ms,
+            report,
+        })
+    }
+}
