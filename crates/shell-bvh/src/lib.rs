@@ -33,7 +33,10 @@
 //! ```
 
 pub mod gpu;
+mod refit;
 pub mod traverse;
+
+pub use refit::RefitError;
 
 use glam::Vec3A;
 use obvhs::aabb::Aabb;
