@@ -204,13 +204,19 @@ fn main() {
         let frame_after_positions_s = t.elapsed().as_secs_f64();
         let k = s.counters();
         assert_eq!(k.topology_builds as usize, own.len(), "topology rebuilt");
+        assert_eq!(
+            k.bvh_builds as usize,
+            own.len(),
+            "BVH rebuilt, not refitted"
+        );
+        assert_eq!(k.bvh_refits as usize, own.len(), "BVH not refitted");
         let bytes = s.bytes();
         let held: u64 = bytes.values().sum();
         let (pm, pmin) = stats(&plain);
         let (fm, fmin) = stats(&with_field);
         let (sm, _) = stats(&set_field);
         println!(
-            "insitu: {elements} elements, {} clusters, {}², backend {}: set_mesh {set_mesh_s:.3} s (topology {:.3}, bvh {:.3}), first frame {first_frame_s:.3} s (first upload {first_upload_s:.3} s); frame {pm:.4} s (min {pmin:.4}); set_field + frame {fm:.4} s (min {fmin:.4}; set_field alone {sm:.4}); ratio {:.3} (min/min {:.3}); set_positions {set_positions_s:.3} s (bvh {:.3}), next frame {frame_after_positions_s:.3} s; held {:.1} B/element ({}), RSS growth {:.1} B/element",
+            "insitu: {elements} elements, {} clusters, {}², backend {}: set_mesh {set_mesh_s:.3} s (topology {:.3}, bvh {:.3}), first frame {first_frame_s:.3} s (first upload {first_upload_s:.3} s); frame {pm:.4} s (min {pmin:.4}); set_field + frame {fm:.4} s (min {fmin:.4}; set_field alone {sm:.4}); ratio {:.3} (min/min {:.3}); set_positions {set_positions_s:.3} s (bvh refit {:.3}), next frame {frame_after_positions_s:.3} s; held {:.1} B/element ({}), RSS growth {:.1} B/element",
             own.len(),
             a.size,
             s.backend().unwrap_or("?"),
@@ -218,7 +224,7 @@ fn main() {
             s.timings().get("set_mesh.bvh_build").copied().unwrap_or(0.0),
             fm / pm,
             fmin / pmin,
-            s.timings().get("set_positions.bvh_build").copied().unwrap_or(0.0),
+            s.timings().get("set_positions.bvh_refit").copied().unwrap_or(0.0),
             held as f64 / elements as f64,
             bytes
                 .iter()

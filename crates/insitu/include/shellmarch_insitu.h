@@ -68,7 +68,7 @@ int32_t shellmarch_session_set_positions(shellmarch_session *s);
  * Collective. */
 int32_t shellmarch_session_set_field(shellmarch_session *s, const char *name, int32_t association,
                                      const double *values, int64_t n);
-/* Counter name: topology_builds, bvh_builds, scalar_updates, position_updates, device_uploads,
+/* Counter name: topology_builds, bvh_builds, bvh_refits, scalar_updates, position_updates, device_uploads,
  * device_scalar_uploads, frames. -1 if unknown. */
 int64_t shellmarch_session_counter(const shellmarch_session *s, const char *name);
 void shellmarch_session_free(shellmarch_session *s);

@@ -406,7 +406,7 @@ pub unsafe extern "C" fn shellmarch_session_set_field(
     })
 }
 
-/// The value of counter `name` (`topology_builds`, `bvh_builds`, `scalar_updates`,
+/// The value of counter `name` (`topology_builds`, `bvh_builds`, `bvh_refits`, `scalar_updates`,
 /// `position_updates`, `device_uploads`, `device_scalar_uploads`, `frames`), or -1.
 #[no_mangle]
 pub unsafe extern "C" fn shellmarch_session_counter(
@@ -421,6 +421,7 @@ pub unsafe extern "C" fn shellmarch_session_counter(
     match CStr::from_ptr(name).to_str().unwrap_or("") {
         "topology_builds" => c.topology_builds as i64,
         "bvh_builds" => c.bvh_builds as i64,
+        "bvh_refits" => c.bvh_refits as i64,
         "scalar_updates" => c.scalar_updates as i64,
         "position_updates" => c.position_updates as i64,
         "device_uploads" => c.device_uploads as i64,

@@ -385,9 +385,10 @@ impl Session {
     }
 
     /// Moves the mesh's vertices (collective): the same parts as [`Session::set_mesh`] with
-    /// new positions and the same connectivity (checked). Rebuilds only what depends on
-    /// positions: bounds, the median edge (the default step), orientation checks and the
-    /// shell BVH; the device copy is uploaded again before the next frame. Timed in
+    /// new positions and the same connectivity (checked). Recomputes only what depends on
+    /// positions: bounds, the median edge (the default step), orientation checks, and refits
+    /// the shell BVH (its tree kept, boxes recomputed bottom-up; `counters().bvh_refits`); the
+    /// device copy is uploaded again before the next frame. Timed in
     /// [`Session::timings`] (`set_positions.*`).
     pub fn set_positions(&mut self, parts: &[Part<'_>]) -> Result<(), Error> {
         let t0 = Instant::now();

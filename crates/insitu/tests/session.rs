@@ -173,8 +173,9 @@ fn set_positions_equals_a_fresh_mesh() {
     let n = own.len() as u64;
     let k = s.counters();
     assert_eq!(k.topology_builds, n, "topology rebuilt by set_positions");
-    assert_eq!((k.bvh_builds, k.position_updates), (2 * n, n));
-    assert!(s.timings().contains_key("set_positions.bvh_build"));
+    // The tree is refitted, not rebuilt (the image equals a fresh set_mesh's, above).
+    assert_eq!((k.bvh_builds, k.bvh_refits, k.position_updates), (n, n, n));
+    assert!(s.timings().contains_key("set_positions.bvh_refit"));
     // Different connectivity is refused, naming the part, and the session goes on.
     let mut other = parts(&own, Some(&moved));
     other[1].connectivity = other[0].connectivity;

@@ -36,8 +36,11 @@ pub struct DeviceError(pub String);
 pub struct Counters {
     /// Clusters whose topology (connectivity, shell) was built.
     pub topology_builds: u64,
-    /// Clusters whose shell BVH was built (at preparation and by `set_positions`).
+    /// Clusters whose shell BVH was built (at preparation; by `set_positions` only when a
+    /// refit is refused).
     pub bvh_builds: u64,
+    /// Clusters whose shell BVH was refitted to moved vertices (`set_positions`).
+    pub bvh_refits: u64,
     /// Scalar replacements ([`PreparedScene::set_scalar`]), per cluster.
     pub scalar_updates: u64,
     /// Position replacements ([`PreparedScene::set_positions`]), per cluster.

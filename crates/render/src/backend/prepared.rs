@@ -477,7 +477,7 @@ impl PreparedScene {
     }
 
     /// Moves the vertices of cluster `k` (topology unchanged): recomputes its bounds, the
-    /// median edge and the shell triangles' BVH (no topology rebuild), and re-uploads the
+    /// median edge and refits the shell triangles' BVH (no topology or tree rebuild), and re-uploads the
     /// rank's clusters to the device before the next frame. `positions` are in the numbering
     /// the cluster was given in. Orientation checks are the caller's (they need the element
     /// arrays, which the prepared cluster no longer holds). Local (no collective).
@@ -512,14 +512,19 @@ impl PreparedScene {
         let t2 = Instant::now();
         let tris: Vec<[u32; 3]> = p.topo.shell.tris.iter().map(|t| t.v).collect();
         let positions = &p.cluster.positions;
-        p.bvh = run(&self.spec.pool, || ShellBvh::build(positions, &tris));
-        p.bvh_s = t2.elapsed().as_secs_f64();
-        self.counters.bvh_builds += 1;
+        // The shell is unchanged, so the tree is refitted; a rebuild only if it is refused.
+        if p.bvh.refit(positions, &tris).is_ok() {
+            self.counters.bvh_refits += 1;
+        } else {
+            p.bvh = run(&self.spec.pool, || ShellBvh::build(positions, &tris));
+            self.counters.bvh_builds += 1;
+        }
+        let bvh_s = t2.elapsed().as_secs_f64();
         self.counters.position_updates += 1;
         self.positions_s
             .insert("positions_and_bounds".into(), copy_s);
         self.positions_s.insert("median_edge".into(), median_s);
-        self.positions_s.insert("bvh_build".into(), p.bvh_s);
+        self.positions_s.insert("bvh_refit".into(), bvh_s);
         self.globals = None;
         self.uploaded = false;
         Ok(())
