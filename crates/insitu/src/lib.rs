@@ -172,8 +172,6 @@ pub struct Session {
     scene: Option<PreparedScene>,
     parts: Vec<PartInfo>,
     field: String,
-    /// Scratch for cell values in element order.
-    scratch: Vec<f64>,
     timings: BTreeMap<String, f64>,
 }
 
@@ -243,7 +241,6 @@ impl Session {
             scene: None,
             parts: Vec::new(),
             field: "field".into(),
-            scratch: Vec::new(),
             timings: BTreeMap::new(),
         })
     }
@@ -358,18 +355,20 @@ impl Session {
         let t0 = Instant::now();
         let ps = self.scene.as_mut().expect("checked");
         let result = (|| -> Result<(), Error> {
+            // Cell values in element order, only while they are handed over (not kept).
+            let mut scratch = Vec::new();
             for (k, v) in values.iter().enumerate() {
                 let vals: &[f64] = match (association, &self.parts[k].cell_to_element) {
                     (Association::Cell, Some(map)) => {
                         let n = map.iter().filter(|&&m| m != u32::MAX).count();
-                        self.scratch.clear();
-                        self.scratch.resize(n, 0.0);
+                        scratch.clear();
+                        scratch.resize(n, 0.0);
                         for (c, &m) in map.iter().enumerate() {
                             if m != u32::MAX {
-                                self.scratch[m as usize] = v[c];
+                                scratch[m as usize] = v[c];
                             }
                         }
-                        &self.scratch
+                        &scratch
                     }
                     _ => v,
                 };
@@ -518,7 +517,27 @@ impl Session {
             .map(|p| p.cell_to_element.as_ref().map_or(0, |m| m.len() as u64 * 4))
             .sum();
         b.insert("cell_map".into(), maps);
-        b.insert("scratch".into(), self.scratch.capacity() as u64 * 8);
+        // Allocated beyond the lengths counted above, where the vectors are reachable.
+        let unused: u64 = self
+            .scene
+            .iter()
+            .flat_map(|s| s.clusters())
+            .map(|p| {
+                let (c, t, k) = (&p.cluster, &p.topo, &p.compact);
+                slack(&c.positions)
+                    + slack(&c.global_ids)
+                    + slack(&t.conn.neighbors)
+                    + slack(&t.shell.tris)
+                    + slack(&t.shell.face)
+                    + slack(&p.scalar)
+                    + slack(&k.tets)
+                    + slack(&k.pyramids)
+                    + slack(&k.wedges)
+                    + slack(&k.hexes)
+                    + k.order.iter().map(slack).sum::<u64>()
+            })
+            .sum();
+        b.insert("unused_capacity".into(), unused);
         b
     }
 
@@ -526,6 +545,11 @@ impl Session {
     pub fn backend(&self) -> Option<&'static str> {
         self.scene.as_ref().map(|s| s.backend().name())
     }
+}
+
+/// Bytes a vector has allocated beyond its length.
+fn slack<T>(v: &Vec<T>) -> u64 {
+    ((v.capacity() - v.len()) * std::mem::size_of::<T>()) as u64
 }
 
 fn agree<T>(comm: &dyn Comm, r: Result<T, Error>) -> Result<T, Error> {

@@ -144,6 +144,19 @@ impl PreparedCluster {
         // so the full element arrays are dropped.
         let element_counts = ElemType::ALL.map(|t| cluster.elements.count(t));
         cluster.elements = Default::default();
+        // What is kept for the scene's lifetime holds no growth slack.
+        cluster.positions.shrink_to_fit();
+        cluster.global_ids.shrink_to_fit();
+        topo.conn.neighbors.shrink_to_fit();
+        topo.shell.tris.shrink_to_fit();
+        topo.shell.face.shrink_to_fit();
+        let mut compact = compact;
+        compact.tets.shrink_to_fit();
+        compact.pyramids.shrink_to_fit();
+        compact.wedges.shrink_to_fit();
+        compact.hexes.shrink_to_fit();
+        compact.order.iter_mut().for_each(Vec::shrink_to_fit);
+        f.values.shrink_to_fit();
         Ok(PreparedCluster {
             element_counts,
             cluster,
