@@ -49,6 +49,10 @@ enum Bench {
     /// base64 / zlib and UGRID, with topology and BVH rates. Args: [--elements N]
     /// [--clusters K] [--reps R] [--dir D] [--only raw,base64,zlib,ugrid].
     Load(Pass),
+    /// Shell-BVH build of the lander's clusters, one thread against all (interleaved), with
+    /// SAH cost and tests per ray. Args: [--elements N] [--clusters K] [--reps R]
+    /// [--threads 1,2] [--dir D].
+    Bvh(Pass),
     /// Whole GPU frames against their kernels and the CPU backend on the lander (`--help` of
     /// the benchmark: `cargo xtask bench gpu-frame -- --help`). Args: [--elements N,..]
     /// [--size S] [--frames F] [--baseline-cli PATH] [--csv FILE].
@@ -69,6 +73,7 @@ impl Bench {
             Bench::Traversal(p) => ("shellmarch-gpu", "traversal", p),
             Bench::Read(p) => ("shellmarch-ingest", "read", p),
             Bench::Load(p) => ("shellmarch-ingest", "load", p),
+            Bench::Bvh(p) => ("shellmarch-shell-bvh", "build", p),
             Bench::GpuFrame(p) => ("shellmarch-render", "gpu_frame", p),
             Bench::Insitu(p) => ("shellmarch-insitu", "insitu", p),
         }

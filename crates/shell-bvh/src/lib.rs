@@ -32,15 +32,13 @@
 //! assert!(bvh.trace([0.2, 0.2, 1.0], [0.0, 0.0, -1.0], 0.0, f64::INFINITY, Cull::FrontFacing).is_none());
 //! ```
 
+mod build;
 pub mod gpu;
 pub mod traverse;
 
 use glam::Vec3A;
-use obvhs::aabb::Aabb;
 use obvhs::bvh2::Bvh2;
 use obvhs::ray::{Ray, RayHit};
-use obvhs::{Boundable, BvhBuildParams};
-use std::time::Duration;
 
 /// Which faces a trace ignores.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -68,13 +66,6 @@ impl Hit {
     }
 }
 
-struct Prim(Aabb);
-impl Boundable for Prim {
-    fn aabb(&self) -> Aabb {
-        self.0
-    }
-}
-
 /// BVH over one cluster's shell.
 pub struct ShellBvh {
     bvh: Bvh2,
@@ -84,65 +75,6 @@ pub struct ShellBvh {
 }
 
 impl ShellBvh {
-    /// Builds over triangles `tris` (indices into `positions`), counter-clockwise seen from outside.
-    pub fn build(positions: &[[f64; 3]], tris: &[[u32; 3]]) -> ShellBvh {
-        let tv: Vec<[[f64; 3]; 3]> = tris
-            .iter()
-            .map(|t| {
-                [
-                    positions[t[0] as usize],
-                    positions[t[1] as usize],
-                    positions[t[2] as usize],
-                ]
-            })
-            .collect();
-        let mut origin = [0.0; 3];
-        if let Some(first) = tv.first() {
-            origin = first[0];
-        }
-        let prims: Vec<Prim> = tv
-            .iter()
-            .map(|t| {
-                let mut lo = [f64::INFINITY; 3];
-                let mut hi = [f64::NEG_INFINITY; 3];
-                for p in t {
-                    for k in 0..3 {
-                        let x = p[k] - origin[k];
-                        lo[k] = lo[k].min(x);
-                        hi[k] = hi[k].max(x);
-                    }
-                }
-                // Pad by a relative amount well above f32 rounding so no triangle can be pruned.
-                let pad = |x: f64| 1e-5 * x.abs().max(1e-30) + 1e-30;
-                let l = Vec3A::new(
-                    (lo[0] - pad(lo[0]) - pad(hi[0] - lo[0])) as f32,
-                    (lo[1] - pad(lo[1]) - pad(hi[1] - lo[1])) as f32,
-                    (lo[2] - pad(lo[2]) - pad(hi[2] - lo[2])) as f32,
-                );
-                let h = Vec3A::new(
-                    (hi[0] + pad(hi[0]) + pad(hi[0] - lo[0])) as f32,
-                    (hi[1] + pad(hi[1]) + pad(hi[1] - lo[1])) as f32,
-                    (hi[2] + pad(hi[2]) + pad(hi[2] - lo[2])) as f32,
-                );
-                Prim(Aabb::new(l, h))
-            })
-            .collect();
-        let bvh = if prims.is_empty() {
-            Bvh2::default()
-        } else {
-            obvhs::bvh2::builder::build_bvh2(
-                &prims,
-                BvhBuildParams::fast_build(),
-                &mut Duration::default(),
-            )
-        };
-        ShellBvh {
-            bvh,
-            tris: tv,
-            origin,
-        }
-    }
-
     pub fn len(&self) -> usize {
         self.tris.len()
     }
