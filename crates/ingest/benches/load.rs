@@ -5,9 +5,10 @@
 //! and whether the page cache was warm (every file is read once, untimed, first; so it is warm
 //! unless the files exceed the free memory).
 //!
-//! `cargo xtask bench load [--elements N] [--clusters K] [--reps R] [--dir D] [--only raw,base64,zlib,ugrid]`
-//! (defaults: 10⁷ elements, 16 clusters, 3 repetitions, `target/bench-load`; the files are kept
-//! there and reused when the same size is asked again).
+//! `cargo xtask bench load [--elements N] [--clusters K] [--reps R] [--dir D] [--only raw,base64,zlib,ugrid] [--threads 1,2]`
+//! (defaults: 10⁷ elements, 16 clusters, 3 repetitions, `target/bench-load`, threads 1 and
+//! all; only the asked encodings are written; the files are kept there and reused when the same
+//! size is asked again).
 
 use base64::Engine;
 use rayon::prelude::*;
@@ -22,6 +23,7 @@ struct Args {
     reps: usize,
     dir: PathBuf,
     only: Vec<String>,
+    threads: Vec<usize>,
 }
 
 fn args() -> Args {
@@ -34,6 +36,10 @@ fn args() -> Args {
         only: ["raw", "base64", "zlib", "ugrid"]
             .map(String::from)
             .to_vec(),
+        threads: vec![
+            1,
+            std::thread::available_parallelism().map_or(1, |n| n.get()),
+        ],
     };
     let mut i = 1;
     while i < a.len() {
@@ -44,12 +50,18 @@ fn args() -> Args {
             "--reps" => r.reps = v.parse().expect("--reps R"),
             "--dir" => r.dir = v.into(),
             "--only" => r.only = v.split(',').map(String::from).collect(),
+            "--threads" => {
+                r.threads = v
+                    .split(',')
+                    .map(|s| s.parse().expect("--threads 1,2"))
+                    .collect()
+            }
             "--bench" => {
                 i += 1;
                 continue;
             }
             other => {
-                panic!("unknown option {other} (--elements, --clusters, --reps, --dir, --only)")
+                panic!("unknown option {other} (--elements, --clusters, --reps, --dir, --only, --threads)")
             }
         }
         i += 2;
@@ -153,7 +165,13 @@ fn main() {
     let zlib = dir.join("zlib").join("zlib.pvtu");
     let b64 = dir.join("base64").join("base64.pvtu");
     let ug = dir.join("lander.lb8.ugrid");
-    if !(raw.exists() && zlib.exists() && b64.exists() && ug.exists()) {
+    let want = |k: &str| a.only.iter().any(|o| o == k);
+    // raw is written whenever base64 is asked (base64 is rewritten from it)
+    let missing = (want("raw") || want("base64")) && !raw.exists()
+        || want("zlib") && !zlib.exists()
+        || want("base64") && !b64.exists()
+        || want("ugrid") && !ug.exists();
+    if missing {
         let t = Instant::now();
         let m = lander(&LanderParams {
             elements: a.elements,
@@ -163,26 +181,44 @@ fn main() {
         })
         .unwrap();
         eprintln!("generated {} elements in {:.1?}", m.elements(), t.elapsed());
-        write_pvtu(&raw, &m, &WriteOptions { zlib: false }).unwrap();
-        std::fs::create_dir_all(zlib.parent().unwrap()).unwrap();
-        write_pvtu(&zlib, &m, &WriteOptions { zlib: true }).unwrap();
-        write_ugrid(&ug, &m, &Default::default()).unwrap();
-        // inline base64: the raw pieces rewritten, the index copied with its sources
-        std::fs::create_dir_all(b64.parent().unwrap()).unwrap();
-        let files = pvtu_files(&raw);
-        for f in &files[1..] {
-            to_inline_base64(f, &b64.parent().unwrap().join(f.file_name().unwrap()));
+        if (want("raw") || want("base64")) && !raw.exists() {
+            write_pvtu(&raw, &m, &WriteOptions { zlib: false }).unwrap();
         }
-        let idx = std::fs::read_to_string(&raw).unwrap();
-        std::fs::write(&b64, idx).unwrap();
+        if want("zlib") && !zlib.exists() {
+            std::fs::create_dir_all(zlib.parent().unwrap()).unwrap();
+            write_pvtu(&zlib, &m, &WriteOptions { zlib: true }).unwrap();
+        }
+        if want("ugrid") && !ug.exists() {
+            write_ugrid(&ug, &m, &Default::default()).unwrap();
+        }
+        if want("base64") && !b64.exists() {
+            // inline base64: the raw pieces rewritten, the index copied with its sources
+            std::fs::create_dir_all(b64.parent().unwrap()).unwrap();
+            let files = pvtu_files(&raw);
+            for f in &files[1..] {
+                to_inline_base64(f, &b64.parent().unwrap().join(f.file_name().unwrap()));
+            }
+            let idx = std::fs::read_to_string(&raw).unwrap();
+            std::fs::write(&b64, idx).unwrap();
+        }
         eprintln!("wrote the files in {:.1?}", t.elapsed());
     }
-    let cases: Vec<(&str, PathBuf, Vec<PathBuf>)> = vec![
-        ("raw", raw.clone(), pvtu_files(&raw)),
-        ("base64", b64.clone(), pvtu_files(&b64)),
-        ("zlib", zlib.clone(), pvtu_files(&zlib)),
-        ("ugrid", ug.clone(), vec![ug.clone()]),
-    ];
+    let mut cases: Vec<(&str, PathBuf, Vec<PathBuf>)> = Vec::new();
+    for (name, p) in [
+        ("raw", &raw),
+        ("base64", &b64),
+        ("zlib", &zlib),
+        ("ugrid", &ug),
+    ] {
+        if want(name) {
+            let files = if name == "ugrid" {
+                vec![p.clone()]
+            } else {
+                pvtu_files(p)
+            };
+            cases.push((name, p.clone(), files));
+        }
+    }
     println!(
         "machine: {all} threads available; lander {} elements, {} clusters; page cache warm (each file read once, untimed, before timing)",
         a.elements, a.clusters
@@ -207,7 +243,7 @@ fn main() {
         drop(load(name, p)); // warm the page cache
         let mut rows: Vec<(usize, f64, f64)> = Vec::new();
         for _ in 0..a.reps {
-            for threads in [1, all] {
+            for &threads in &a.threads {
                 let pl = pool(threads);
                 let (c0, t) = (cpu_s(), Instant::now());
                 let m = pl.install(|| load(name, p));
@@ -232,18 +268,28 @@ fn main() {
                 .map(|r| r.1)
                 .fold(f64::INFINITY, f64::min)
         };
-        println!(
-            "{name:<10} best of {}: 1 thread {:.3} s, {all} threads {:.3} s: {:.2}x",
-            a.reps,
-            best(1),
-            best(all),
-            best(1) / best(all)
-        );
+        let base = a.threads[0];
+        for &th in &a.threads[1..] {
+            println!(
+                "{name:<10} best of {}: {base} thread(s) {:.3} s, {th} threads {:.3} s: {:.2}x",
+                a.reps,
+                best(base),
+                best(th),
+                best(base) / best(th)
+            );
+        }
+        if a.threads.len() == 1 {
+            println!(
+                "{name:<10} best of {}: {base} thread(s) {:.3} s",
+                a.reps,
+                best(base)
+            );
+        }
     }
     // topology and BVH rates of the loaded PVTU clusters, beside
     let Some(m) = last_mesh else { return };
     let el = m.elements() as f64;
-    for threads in [1, all] {
+    for &threads in &a.threads {
         let pl = pool(threads);
         let t = Instant::now();
         let topos: Vec<_> = pl.install(|| {

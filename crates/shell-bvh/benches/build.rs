@@ -9,6 +9,7 @@
 //! (defaults: 10⁷ elements, 16 clusters, 3 repetitions, threads 1 and all; the shells are
 //! kept in `D` (default `target/bench-bvh`) and reused when the same size is asked again).
 
+use rayon::prelude::*;
 use shellmarch_generate::{lander, LanderParams, Partition};
 use shellmarch_shell_bvh::ShellBvh;
 use std::hash::Hasher;
@@ -110,7 +111,7 @@ fn shells(a: &Args, path: &Path) -> Vec<Shell> {
     eprintln!("generated {} elements in {:.1?}", m.elements(), t.elapsed());
     let out: Vec<Shell> = m
         .clusters
-        .iter()
+        .par_iter()
         .map(|c| {
             let topo = shellmarch_topology::build(c).unwrap();
             let tris = topo.shell.tris.iter().map(|t| t.v).collect();
