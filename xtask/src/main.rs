@@ -47,7 +47,7 @@ enum Bench {
     Read(Pass),
     /// Loading rate, one thread against all (interleaved), of PVTU appended raw / inline
     /// base64 / zlib and UGRID, with topology and BVH rates. Args: [--elements N]
-    /// [--clusters K] [--reps R] [--dir D] [--only raw,base64,zlib,ugrid].
+    /// [--clusters K] [--reps R] [--dir D] [--only raw,base64,zlib,ugrid] [--threads 1,16].
     Load(Pass),
     /// Shell-BVH build of the lander's clusters, one thread against all (interleaved), with
     /// SAH cost and tests per ray. Args: [--elements N] [--clusters K] [--reps R]
