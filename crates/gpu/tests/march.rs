@@ -1,8 +1,8 @@
 //! GPU element marcher (`shaders/march.wgsl`) against the analytic chord and the CPU marcher.
 //!
-//! Segments are made on the CPU exactly as `crates/render/src/frame.rs` makes them (exit trace
-//! with the marcher's `crossing()`, trace back to the entry, the shell triangle's `rec` and
-//! `face`), then marched by both `MarchCluster::march_shell` (f64) and the GPU (f32).
+//! Segments are made on the CPU by the renderer's f64 traversal (`shellmarch_shell_bvh::traverse`:
+//! the entry's shell triangle, its `rec` and `face`), then marched by both
+//! `MarchCluster::march_shell` (f64) and the GPU (f32).
 //!
 //! Both marchers work from the XOR-compacted records only: each scene's cluster has its element
 //! arrays **cleared** once topology and compaction are built, before anything is marched or
@@ -20,9 +20,10 @@ use shellmarch_gpu::march::{
 use shellmarch_gpu::GpuSegment;
 use shellmarch_march::compact::{compact, Compacted};
 use shellmarch_march::{
-    crossing, Crossing, MarchCluster, MarchParams, Mode, RayFrame, SegmentResult, TransferFunction,
+    MarchCluster, MarchParams, Mode, RayFrame, SegmentResult, TransferFunction,
 };
 use shellmarch_mesh::{Association, Cluster, ElemType, GpuFrame, Mesh};
+use shellmarch_shell_bvh::traverse::{steps, ShellView, Step, TraversalRay, TraverseOptions};
 use shellmarch_shell_bvh::ShellBvh;
 use shellmarch_topology::Topology;
 use shellmarch_vk::Context;
@@ -173,64 +174,43 @@ impl Scene {
         GpuCluster::upload(ctx, self.cluster.id, &self.marcher(), &self.frame).expect("upload")
     }
 
-    /// Segments of every pixel, as `render_fragments` finds them (one cluster, f64).
+    /// Segments of every pixel, as the renderer finds them: the library's f64 traversal
+    /// (`shellmarch_shell_bvh::traverse`, one cluster).
     fn segments(&self, cam: &Pinhole) -> Vec<Seg> {
-        let gid = &self.cluster.global_ids;
+        let shell = ShellView {
+            bvh: &self.bvh,
+            tris: &self.topo.shell.tris,
+            global_ids: &self.cluster.global_ids,
+            bounds: &self.bounds,
+        };
+        let sh = &self.topo.shell;
+        let mc = self.marcher();
         let mut out = Vec::new();
         for j in 0..cam.h {
             for i in 0..cam.w {
-                let d = cam.dir(i, j);
-                let ray = RayFrame::new(cam.eye, d);
-                let cross = |tri: u32| {
-                    let st = self.topo.shell.tris[tri as usize];
-                    let g = [
-                        gid[st.v[0] as usize],
-                        gid[st.v[1] as usize],
-                        gid[st.v[2] as usize],
-                    ];
-                    crossing(&ray, *self.bvh.triangle(tri), g)
-                };
-                let mut t = 0.0f64;
-                for _ in 0..1000 {
-                    let t_prev = t;
-                    let exit = self.bvh.trace_with(cam.eye, d, |tri| match cross(tri) {
-                        Some((tt, Crossing::Exit)) if tt > t_prev => Some(tt),
-                        _ => None,
-                    });
-                    let Some(exit) = exit else { break };
-                    let pe = ray.at(exit.t);
-                    // frame.rs: the nearest entry in [t_prev, exit.t), with the `eps` tolerance
-                    // for coincident crossings at shell vertices and edges.
-                    let eps = 1e-10 * exit.t.abs().max(1.0);
-                    let back =
-                        self.bvh
-                            .trace_with(pe, [-d[0], -d[1], -d[2]], |tri| match cross(tri) {
-                                Some((tt, Crossing::Entry))
-                                    if tt >= t_prev - eps && tt < exit.t - eps =>
-                                {
-                                    Some(exit.t - tt)
-                                }
-                                _ => None,
-                            });
-                    let Some(back) = back else {
-                        let touch =
-                            self.bvh.trace_with(pe, [-d[0], -d[1], -d[2]], |tri| {
-                                match cross(tri) {
-                                    Some((tt, Crossing::Entry)) if (tt - exit.t).abs() <= eps => {
-                                        Some((exit.t - tt).abs())
-                                    }
-                                    _ => None,
-                                }
-                            });
-                        if touch.is_none() && t_prev == 0.0 {
-                            // The eye is inside the cluster: a segment from the eye, no entry face.
-                            let mc = self.marcher();
+                let ray = TraversalRay::new(cam.eye, cam.dir(i, j));
+                let pixel = j * cam.w + i;
+                for step in steps(&shell, &ray, TraverseOptions::default()) {
+                    match step {
+                        Step::Segment { t_in, entry, exit } => out.push(Seg {
+                            pixel,
+                            ray: ray.frame,
+                            rec: sh.tris[entry as usize].rec,
+                            tri: entry as usize,
+                            origin: [0; 8],
+                            face: sh.face[entry as usize] as u32,
+                            t_in,
+                            t_exit: exit.t,
+                        }),
+                        // The eye is inside the cluster: a segment from the eye, no entry face;
+                        // its element is located from the exit, as the renderer does.
+                        Step::EyeInside { exit } => {
                             if let Some(st) =
-                                mc.locate_origin(&ray, exit.tri as usize, exit.t, 100_000)
+                                mc.locate_origin(&ray.frame, exit.tri as usize, exit.t, 100_000)
                             {
                                 out.push(Seg {
-                                    pixel: j * cam.w + i,
-                                    ray,
+                                    pixel,
+                                    ray: ray.frame,
                                     rec: st.rec,
                                     tri: usize::MAX,
                                     origin: st.ids,
@@ -240,26 +220,8 @@ impl Scene {
                                 });
                             }
                         }
-                        t = exit.t;
-                        continue;
-                    };
-                    let t_in = cross(back.tri)
-                        .map_or(exit.t - back.t, |c| c.0)
-                        .max(t_prev)
-                        .min(exit.t);
-                    let tri = self.topo.shell.tris[back.tri as usize];
-                    let face = self.topo.shell.face[back.tri as usize] as u32;
-                    out.push(Seg {
-                        pixel: j * cam.w + i,
-                        ray,
-                        rec: tri.rec,
-                        tri: back.tri as usize,
-                        origin: [0; 8],
-                        face,
-                        t_in,
-                        t_exit: exit.t,
-                    });
-                    t = exit.t;
+                        Step::Touch { .. } | Step::Hole { .. } => {}
+                    }
                 }
             }
         }

@@ -1,4 +1,4 @@
-//! A cluster whose shell touches itself along a face, crossed at grazing angles (issue 5): the
+//! A cluster whose shell touches itself along a face, crossed at grazing angles: the
 //! f32 t's of the exit face and of the coincident entry face behind it come out in either order,
 //! by far more than the traversal's touch epsilon (2.5e-7·t) when the ray is nearly parallel to
 //! the face, so before the fix the entry behind the exit was taken by the *previous* segment's
@@ -9,8 +9,8 @@
 
 use shellmarch_gpu::traverse::{GpuShell, Rays, Traversal, TraverseParams, Traverser};
 use shellmarch_gpu::walk_emu::{Fma, Walker};
-use shellmarch_march::{crossing, Crossing, RayFrame};
 use shellmarch_mesh::{Association, Cluster, Field, GlobalIdSource, GpuFrame, Mesh};
+use shellmarch_shell_bvh::traverse::{steps, ShellView, Step, TraversalRay, TraverseOptions};
 use shellmarch_shell_bvh::ShellBvh;
 use shellmarch_testkit::{expect, Feature};
 use shellmarch_topology::Topology;
@@ -85,6 +85,7 @@ struct Prep {
     cluster: Cluster,
     topo: Topology,
     bvh: ShellBvh,
+    bounds: [f64; 6],
     frame: GpuFrame,
 }
 
@@ -93,14 +94,13 @@ fn prepare(m: &Mesh) -> Prep {
     let topo = shellmarch_topology::build(&cluster).unwrap();
     let tris: Vec<[u32; 3]> = topo.shell.tris.iter().map(|t| t.v).collect();
     let bvh = ShellBvh::build(&cluster.positions, &tris);
-    let frame = GpuFrame::for_cluster(
-        &cluster.bounds().unwrap(),
-        GpuFrame::quantum_exp_for_extent(1.0),
-    );
+    let bounds = cluster.bounds().unwrap();
+    let frame = GpuFrame::for_cluster(&bounds, GpuFrame::quantum_exp_for_extent(1.0));
     Prep {
         cluster,
         topo,
         bvh,
+        bounds,
         frame,
     }
 }
@@ -130,50 +130,64 @@ fn rays() -> Rays {
     Rays::pinhole(EYE, W, H, FORWARD, RIGHT, UP)
 }
 
-/// Path length of the f64 CPU traversal (the loop of `render_fragments`).
-fn cpu_path(p: &Prep, d: [f64; 3]) -> (f64, usize) {
-    let ray = RayFrame::new(EYE, d);
-    let gid = &p.cluster.global_ids;
-    let cross = |tri: u32| {
-        let st = p.topo.shell.tris[tri as usize];
-        crossing(&ray, *p.bvh.triangle(tri), st.v.map(|v| gid[v as usize]))
+/// Path length and segment count of the library's f64 CPU traversal
+/// (`shellmarch_shell_bvh::traverse`, the renderer's).
+fn cpu_path(p: &Prep, d: [f64; 3]) -> CpuPath {
+    let shell = ShellView {
+        bvh: &p.bvh,
+        tris: &p.topo.shell.tris,
+        global_ids: &p.cluster.global_ids,
+        bounds: &p.bounds,
     };
-    let (mut t, mut len, mut n) = (0.0f64, 0.0, 0);
-    loop {
-        let t_prev = t;
-        let Some(exit) = p.bvh.trace_with(EYE, d, |tri| match cross(tri) {
-            Some((tt, Crossing::Exit)) if tt > t_prev => Some(tt),
-            _ => None,
-        }) else {
-            break;
+    let ray = TraversalRay::new(EYE, d);
+    let mut path = CpuPath {
+        length: 0.0,
+        segments: 0,
+    };
+    for s in steps(&shell, &ray, TraverseOptions::default()) {
+        let t_in = match s {
+            Step::Segment { t_in, .. } => t_in,
+            Step::EyeInside { .. } => 0.0,
+            Step::Touch { .. } | Step::Hole { .. } => continue,
         };
-        let eps = 1e-10 * exit.t.max(1.0);
-        let pe = ray.at(exit.t);
-        let back = p.bvh.trace_with(pe, d.map(|x| -x), |tri| match cross(tri) {
-            Some((tt, Crossing::Entry)) if tt >= t_prev - eps && tt < exit.t - eps => {
-                Some(exit.t - tt)
-            }
-            _ => None,
-        });
-        if let Some(b) = back {
-            len += exit.t - (exit.t - b.t).max(t_prev);
-            n += 1;
-        }
-        t = exit.t;
+        path.length += s.exit().t - t_in;
+        path.segments += 1;
     }
-    (len, n)
+    path
+}
+
+/// What [`cpu_path`] finds along one ray.
+struct CpuPath {
+    /// Sum of the segments' lengths.
+    length: f64,
+    /// Segments found.
+    segments: usize,
+}
+
+/// The largest |path length − CPU path length| over the image, at which pixel.
+struct Worst {
+    error: f64,
+    i: u32,
+    j: u32,
 }
 
 /// Largest |path length − CPU path length| over the image, and the pixel.
-fn worst(p: &Prep, got: impl Fn(u32, u32) -> f64) -> (f64, u32, u32) {
-    let mut w = (0.0, 0, 0);
+fn worst(p: &Prep, got: impl Fn(u32, u32) -> f64) -> Worst {
+    let mut w = Worst {
+        error: 0.0,
+        i: 0,
+        j: 0,
+    };
     for j in 0..H {
         for i in 0..W {
-            let (want, n) = cpu_path(p, dir(i, j));
-            assert_eq!(n, 2, "pixel ({i}, {j}): the CPU sees both halves");
-            let e = (got(i, j) - want).abs();
-            if e > w.0 {
-                w = (e, i, j);
+            let want = cpu_path(p, dir(i, j));
+            assert_eq!(
+                want.segments, 2,
+                "pixel ({i}, {j}): the CPU sees both halves"
+            );
+            let error = (got(i, j) - want.length).abs();
+            if error > w.error {
+                w = Worst { error, i, j };
             }
         }
     }
@@ -189,7 +203,7 @@ fn emulated_walk_keeps_both_halves_of_a_self_touching_cluster() {
     let layout = GpuShell::layout(&p.bvh, &p.cluster, &p.topo, &p.frame);
     for fma in [Fma::None, Fma::Contract] {
         let w = Walker::new(&layout, EYE, fma);
-        let (e, i, j) = worst(&p, |i, j| {
+        let Worst { error: e, i, j } = worst(&p, |i, j| {
             w.trace(rays().dir(i, j))
                 .iter()
                 .map(|s| (s.t_exit - s.t_in) as f64)
@@ -229,7 +243,7 @@ fn touch_case(ctx: &shellmarch_vk::Context, t: Traversal) {
     for s in &segs {
         len[s.pixel as usize] += (s.t_exit - s.t_in) as f64;
     }
-    let (e, i, j) = worst(&p, |i, j| len[(j * W + i) as usize]);
+    let Worst { error: e, i, j } = worst(&p, |i, j| len[(j * W + i) as usize]);
     let px: Vec<_> = segs
         .iter()
         .filter(|s| s.pixel == j * W + i)
