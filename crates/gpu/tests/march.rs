@@ -188,7 +188,12 @@ impl Scene {
         let mut out = Vec::new();
         for j in 0..cam.h {
             for i in 0..cam.w {
-                let ray = TraversalRay::new(cam.eye, cam.dir(i, j));
+                // The traversal takes a unit direction (the box's far end and the crossings
+                // share its t); the widened f32 direction is off unit length by ~1e-7, enough
+                // to put an exit past the box.
+                let d = cam.dir(i, j);
+                let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                let ray = TraversalRay::new(cam.eye, d.map(|c| c / l));
                 let pixel = j * cam.w + i;
                 for step in steps(&shell, &ray, TraverseOptions::default()) {
                     match step {
