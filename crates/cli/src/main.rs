@@ -268,14 +268,13 @@ fn cmd_render(
     Ok(())
 }
 
-/// The error and its causes, outermost first, joined by ": ", each cause once: a cause whose
-/// text the message already holds (an error whose `Display` includes its source's) is not
-/// repeated.
+/// The error and its causes, outermost first, joined by ": " (each error's `Display` says only
+/// its own part, so every cause appears once).
 fn error_chain(e: &anyhow::Error) -> String {
     let mut out = String::new();
     for cause in e.chain() {
         let text = cause.to_string();
-        if text.is_empty() || out.contains(&text) {
+        if text.is_empty() {
             continue;
         }
         if !out.is_empty() {

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 #[non_exhaustive]
 #[derive(thiserror::Error, Debug)]
 pub enum IngestError {
-    #[error("{}: I/O error: {source}", path.display())]
+    #[error("{}: I/O error", path.display())]
     Io {
         path: PathBuf,
         #[source]

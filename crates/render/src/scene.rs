@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 #[non_exhaustive]
 pub enum SceneError {
     /// The file could not be read.
-    #[error("{path}: cannot read scene file: {source}")]
+    #[error("{path}: cannot read scene file")]
     Io {
         path: PathBuf,
         source: std::io::Error,
