@@ -158,9 +158,7 @@ pub fn run(a: &Args) -> Result<()> {
                 .iter()
                 .map(|p| p["device"].as_str().unwrap_or("").to_string())
                 .collect();
-            let ch = shellmarch_render::output::read_exr_channels(&exr)
-                .map_err(|e| anyhow::anyhow!(e))?
-                .2;
+            let ch = shellmarch_render::output::read_exr_channels(&exr)?.channels;
             let img: Vec<f32> = ["R", "G", "B", "A"]
                 .iter()
                 .flat_map(|c| ch[*c].clone())

@@ -29,7 +29,7 @@ fn ok(args: &[&str], dir: &Path) -> String {
 fn exr(path: &Path) -> std::collections::BTreeMap<String, Vec<f32>> {
     shellmarch_render::output::read_exr_channels(path)
         .unwrap()
-        .2
+        .channels
 }
 
 /// A small interleaved lander (rays re-enter clusters) with 4 clusters, shared by the tests.

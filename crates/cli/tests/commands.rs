@@ -42,7 +42,7 @@ fn stdout(o: &Output) -> String {
 fn exr(path: &Path) -> BTreeMap<String, Vec<f32>> {
     shellmarch_render::output::read_exr_channels(path)
         .unwrap()
-        .2
+        .channels
 }
 
 fn json(path: &Path) -> serde_json::Value {
@@ -108,7 +108,7 @@ fn vulkan(test: &str) -> bool {
     match shellmarch_render::gpu_frame::open_device(true, &shellmarch_testkit::device_options()) {
         Ok(_) => true,
         Err(e) => {
-            shellmarch_testkit::skip_no_device(test, &e);
+            shellmarch_testkit::skip_no_device(test, &e.to_string());
             false
         }
     }

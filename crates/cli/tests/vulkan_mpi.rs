@@ -119,7 +119,7 @@ fn vulkan_one_rank_on_the_device_equals_four_mpi_ranks() {
     let read = |n: &str| {
         shellmarch_render::output::read_exr_channels(&d.join(n))
             .unwrap()
-            .2
+            .channels
     };
     let (a, b) = (read("one.exr"), read("four.exr"));
     for c in ["R", "G", "B", "A", "Z", "fragments"] {

@@ -60,14 +60,20 @@ fn main() {
                         encoding,
                         merge,
                     };
-                    let mut best: Option<(Image, CompositeStats)> = None;
+                    let mut best: Option<Composited<Image>> = None;
                     for _ in 0..reps {
                         let r = composite_virtual_with(&ranks, &params, &[]).unwrap();
-                        if best.as_ref().is_none_or(|b| r.1.seconds < b.1.seconds) {
+                        if best
+                            .as_ref()
+                            .is_none_or(|b| r.stats.seconds < b.stats.seconds)
+                        {
                             best = Some(r);
                         }
                     }
-                    let (img, st) = best.unwrap();
+                    let Composited {
+                        image: img,
+                        stats: st,
+                    } = best.unwrap();
                     let err = max_abs_diff(&img, &full);
                     if encoding == Encoding::Full {
                         assert_eq!(err, 0.0, "merge algorithms must agree bitwise");
@@ -100,7 +106,10 @@ fn main() {
         let ranks = scene.all_ranks(nr, FragmentPolicy::All);
         let keys: Vec<f64> = (0..nr).map(|r| r as f64).collect();
         let full = composite_virtual(&ranks, Mode::Deep, &[]);
-        let (img, st) = composite_virtual_with(&ranks, &CompositeParams::icet(), &keys).unwrap();
+        let Composited {
+            image: img,
+            stats: st,
+        } = composite_virtual_with(&ranks, &CompositeParams::icet(), &keys).unwrap();
         println!(
             "icet R={nr} F={f}: {:.1} ms, network {:.2} MB, max |IceT - Deep| = {:.3} (interleaved clusters)",
             st.seconds * 1e3,

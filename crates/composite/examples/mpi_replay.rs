@@ -71,7 +71,7 @@ fn parse() -> Result<Args, String> {
 fn lists_of(a: &Args, rank: usize, nranks: usize) -> Result<PixelLists, String> {
     match &a.dumps {
         Some(dir) => {
-            let (l, info) = load_with_info(dir.join(format!("rank{rank}.smfrags")))
+            let Dump { lists: l, info } = load_with_info(dir.join(format!("rank{rank}.smfrags")))
                 .map_err(|e| e.to_string())?;
             if (info.rank as usize, info.nranks as usize) != (rank, nranks) {
                 return Err(format!(
@@ -163,12 +163,16 @@ fn main() -> ExitCode {
                     encoding,
                     merge,
                 };
-                let (img, st) = composite_with(&comm, &lists, &params, icet_key)
+                let Composited {
+                    image: img,
+                    stats: st,
+                } = composite_with(&comm, &lists, &params, icet_key)
                     .unwrap_or_else(|e| comm.abort(&e.to_string()));
                 let Some(all) = &all else { continue };
                 let img = img.expect("rank 0 gets the image");
-                let (want, _) = composite_virtual_with(all, &params, &keys)
-                    .unwrap_or_else(|e| comm.abort(&e.to_string()));
+                let want = composite_virtual_with(all, &params, &keys)
+                    .unwrap_or_else(|e| comm.abort(&e.to_string()))
+                    .image;
                 let mut verdict = same_bits(&img, &want).map_err(|e| format!("vs virtual: {e}"));
                 // One rank holding every cluster: the same bits (deep, full precision, where
                 // the per-rank lists are not truncated).
@@ -181,7 +185,7 @@ fn main() -> ExitCode {
                     let union = args.scene.rank_lists(0, 1, FragmentPolicy::All);
                     let one = composite(&LocalComm, &union, Mode::Deep, 0.0)
                         .unwrap()
-                        .0
+                        .image
                         .unwrap();
                     verdict = same_bits(&img, &one).map_err(|e| format!("vs 1 rank: {e}"));
                 }

@@ -188,6 +188,15 @@ pub fn pixel_range(p: usize, r: usize, d: usize) -> Range<usize> {
     at(d)..at(d + 1)
 }
 
+/// A composited frame and what compositing it cost: `image` is an `Option<Image>` from
+/// [`composite`] / [`composite_with`] (the image on rank 0, `None` elsewhere) and an [`Image`]
+/// from [`composite_virtual_with`].
+#[derive(Clone, Debug)]
+pub struct Composited<I> {
+    pub image: I,
+    pub stats: CompositeStats,
+}
+
 /// Composites all ranks' lists into one image on rank 0, with full-precision fragments and the
 /// automatic merge. `icet_key` is this rank's clusters' bounding-box distance to the camera,
 /// used only by [`Mode::Icet`]. See [`composite_with`].
@@ -196,7 +205,7 @@ pub fn composite(
     lists: &PixelLists,
     mode: Mode,
     icet_key: f64,
-) -> Result<(Option<Image>, CompositeStats), CompositeError> {
+) -> Result<Composited<Option<Image>>, CompositeError> {
     composite_with(
         comm,
         lists,
@@ -225,7 +234,7 @@ pub fn composite_with(
     lists: &PixelLists,
     params: &CompositeParams,
     icet_key: f64,
-) -> Result<(Option<Image>, CompositeStats), CompositeError> {
+) -> Result<Composited<Option<Image>>, CompositeError> {
     let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
         composite_ranked(comm, lists, params, icet_key)
     }));
@@ -248,7 +257,7 @@ fn composite_ranked(
     lists: &PixelLists,
     params: &CompositeParams,
     icet_key: f64,
-) -> Result<(Option<Image>, CompositeStats), CompositeError> {
+) -> Result<Composited<Option<Image>>, CompositeError> {
     let t0 = Instant::now();
     let nr = comm.size();
     let me = comm.rank();
@@ -256,7 +265,7 @@ fn composite_ranked(
     let mut st = CompositeStats::default();
 
     // Agreed input checks.
-    let bad = lists.validate().err();
+    let bad = lists.validate().err().map(|e| e.to_string());
     let bad_rank = comm.all_reduce_max_u32(bad.as_ref().map_or(0, |_| me as u32 + 1));
     let (w, h) = (lists.width, lists.height);
     let (wmax, hmax) = (comm.all_reduce_max_u32(w), comm.all_reduce_max_u32(h));
@@ -399,7 +408,7 @@ fn composite_ranked(
         None
     };
     st.seconds = t0.elapsed().as_secs_f64();
-    Ok((image, st))
+    Ok(Composited { image, stats: st })
 }
 
 /// Merges several ranks' lists locally, without communication, as [`composite`] would over
@@ -414,7 +423,7 @@ pub fn composite_virtual(ranks: &[PixelLists], mode: Mode, icet_keys: &[f64]) ->
         ..CompositeParams::deep()
     };
     match composite_virtual_with(ranks, &params, icet_keys) {
-        Ok((image, _)) => image,
+        Ok(c) => c.image,
         Err(e) => panic!("composite_virtual: {e}"),
     }
 }
@@ -427,7 +436,7 @@ pub fn composite_virtual_with(
     ranks: &[PixelLists],
     params: &CompositeParams,
     icet_keys: &[f64],
-) -> Result<(Image, CompositeStats), CompositeError> {
+) -> Result<Composited<Image>, CompositeError> {
     let t0 = Instant::now();
     assert!(
         !ranks.is_empty(),
@@ -445,8 +454,10 @@ pub fn composite_virtual_with(
         });
     }
     for (rank, l) in ranks.iter().enumerate() {
-        l.validate()
-            .map_err(|reason| CompositeError::InvalidLists { rank, reason })?;
+        l.validate().map_err(|e| CompositeError::InvalidLists {
+            rank,
+            reason: e.to_string(),
+        })?;
     }
     let order = match params.mode {
         Mode::Deep => None,
@@ -555,7 +566,7 @@ pub fn composite_virtual_with(
     let image = image_from(w, h, &out);
     st.seconds_exchange = seconds_exchange;
     st.seconds = t0.elapsed().as_secs_f64();
-    Ok((image, st))
+    Ok(Composited { image, stats: st })
 }
 
 /// What a virtual rank sends: packed counters, their block sizes, encoded fragments.

@@ -15,6 +15,15 @@ pub const DUMP_VERSION: u32 = 1;
 /// Bytes before the offsets.
 pub const DUMP_HEADER_BYTES: usize = 48;
 
+/// A dump as read ([`load_with_info`]): the lists and the header information.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Dump {
+    /// The fragment lists.
+    pub lists: PixelLists,
+    /// Where they came from and how they were stored.
+    pub info: DumpInfo,
+}
+
 /// Where a dump came from and how its fragments are stored.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct DumpInfo {
@@ -41,7 +50,7 @@ impl Default for DumpInfo {
 #[non_exhaustive]
 pub enum DumpError {
     /// The file could not be opened, read or written.
-    #[error("{}: {source}", path.display())]
+    #[error("{}", path.display())]
     Io {
         /// The dump.
         path: PathBuf,
@@ -85,7 +94,7 @@ pub fn save_with(
         path: path.to_owned(),
         reason,
     };
-    lists.validate().map_err(invalid)?;
+    lists.validate().map_err(|e| invalid(e.to_string()))?;
     if info.nranks == 0 || info.rank >= info.nranks {
         return Err(invalid(format!(
             "rank {} of {} ranks",
@@ -131,12 +140,12 @@ pub fn save_with(
 
 /// Reads a dump written by [`save`] or [`save_with`].
 pub fn load(path: impl AsRef<Path>) -> Result<PixelLists, DumpError> {
-    load_with_info(path).map(|(l, _)| l)
+    load_with_info(path).map(|d| d.lists)
 }
 
 /// Reads a dump and its header information. Every size in the header is checked against the
 /// file's length before anything is allocated, and the lists are validated.
-pub fn load_with_info(path: impl AsRef<Path>) -> Result<(PixelLists, DumpInfo), DumpError> {
+pub fn load_with_info(path: impl AsRef<Path>) -> Result<Dump, DumpError> {
     let path = path.as_ref();
     let io = |source| DumpError::Io {
         path: path.to_owned(),
@@ -232,16 +241,16 @@ pub fn load_with_info(path: impl AsRef<Path>) -> Result<(PixelLists, DumpInfo), 
         frags,
         overflowed,
     };
-    lists.validate().map_err(|reason| DumpError::Invalid {
+    lists.validate().map_err(|e| DumpError::Invalid {
         path: path.to_owned(),
-        reason,
+        reason: e.to_string(),
     })?;
-    Ok((
+    Ok(Dump {
         lists,
-        DumpInfo {
+        info: DumpInfo {
             rank,
             nranks,
             encoding,
         },
-    ))
+    })
 }

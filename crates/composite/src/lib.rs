@@ -107,12 +107,13 @@ pub use comm::MpiComm;
 pub use comm::{Comm, LocalComm};
 pub use composite::{
     composite, composite_virtual, composite_virtual_with, composite_with, pixel_range,
-    CompositeError, CompositeParams, CompositeStats, Image, Merge, Mode, SCAN_MAX_LISTS,
+    CompositeError, CompositeParams, CompositeStats, Composited, Image, Merge, Mode,
+    SCAN_MAX_LISTS,
 };
 pub use counters::{counter_bits, pack_counts, packed_len, unpack_counts};
 pub use dump::{
-    load, load_with_info, save, save_with, DumpError, DumpInfo, DUMP_HEADER_BYTES, DUMP_MAGIC,
-    DUMP_VERSION,
+    load, load_with_info, save, save_with, Dump, DumpError, DumpInfo, DUMP_HEADER_BYTES,
+    DUMP_MAGIC, DUMP_VERSION,
 };
 pub use fragment::{over, Encoding, Fragment};
-pub use store::{FragmentPolicy, FragmentStore, Overflow, PixelLists, RowMut};
+pub use store::{FragmentPolicy, FragmentStore, ListsError, Overflow, PixelLists, RowMut};

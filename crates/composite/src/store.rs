@@ -355,43 +355,76 @@ impl PixelLists {
 
     /// Checks the invariants the compositor relies on: offsets length, monotone, ending at
     /// `frags.len()`, and every list in (depth, cluster) order. Returns what is wrong.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ListsError> {
         let pixels = self.pixels();
         if self.offsets.len() != pixels + 1 {
-            return Err(format!(
-                "{} offsets for {}x{} pixels (expected {})",
-                self.offsets.len(),
-                self.width,
-                self.height,
-                pixels + 1
-            ));
+            return Err(ListsError::OffsetCount {
+                offsets: self.offsets.len(),
+                width: self.width,
+                height: self.height,
+                expected: pixels + 1,
+            });
         }
         if self.offsets[0] != 0 {
-            return Err(format!("offsets[0] = {} (expected 0)", self.offsets[0]));
+            return Err(ListsError::FirstOffset(self.offsets[0]));
         }
         if *self.offsets.last().unwrap() as usize != self.frags.len() {
-            return Err(format!(
-                "offsets end at {} but there are {} fragments",
-                self.offsets.last().unwrap(),
-                self.frags.len()
-            ));
+            return Err(ListsError::OffsetsEnd {
+                end: *self.offsets.last().unwrap(),
+                fragments: self.frags.len(),
+            });
         }
         if let Some(p) = self.offsets.windows(2).position(|w| w[1] < w[0]) {
-            return Err(format!("offsets decrease at pixel {p}"));
+            return Err(ListsError::OffsetsDecrease { pixel: p });
         }
         for (p, w) in self.offsets.windows(2).enumerate() {
             let l = &self.frags[w[0] as usize..w[1] as usize];
             if let Some(i) = l.windows(2).position(|f| list_order(&f[0], &f[1]).is_gt()) {
-                return Err(format!(
-                    "pixel {p}: fragment {} (depth {}, cluster {}) is behind the next one (depth {}, cluster {})",
-                    i,
-                    l[i].depth,
-                    l[i].cluster,
-                    l[i + 1].depth,
-                    l[i + 1].cluster
-                ));
+                return Err(ListsError::OutOfOrder {
+                    pixel: p,
+                    index: i,
+                    depth: l[i].depth,
+                    cluster: l[i].cluster,
+                    next_depth: l[i + 1].depth,
+                    next_cluster: l[i + 1].cluster,
+                });
             }
         }
         Ok(())
     }
+}
+
+/// An invariant of [`PixelLists`] that a frame's lists break ([`PixelLists::validate`]).
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum ListsError {
+    /// Not `width · height + 1` offsets.
+    #[error("{offsets} offsets for {width}x{height} pixels (expected {expected})")]
+    OffsetCount {
+        offsets: usize,
+        width: u32,
+        height: u32,
+        expected: usize,
+    },
+    /// The first offset is not 0.
+    #[error("offsets[0] = {0} (expected 0)")]
+    FirstOffset(u32),
+    /// The last offset is not the number of fragments.
+    #[error("offsets end at {end} but there are {fragments} fragments")]
+    OffsetsEnd { end: u32, fragments: usize },
+    /// An offset smaller than the one before it.
+    #[error("offsets decrease at pixel {pixel}")]
+    OffsetsDecrease { pixel: usize },
+    /// A fragment behind the next one of its list in (depth, cluster) order.
+    #[error(
+        "pixel {pixel}: fragment {index} (depth {depth}, cluster {cluster}) is behind the next one (depth {next_depth}, cluster {next_cluster})"
+    )]
+    OutOfOrder {
+        pixel: usize,
+        index: usize,
+        depth: f32,
+        cluster: u32,
+        next_depth: f32,
+        next_cluster: u32,
+    },
 }

@@ -368,7 +368,10 @@ fn virtual_ranks_equal_sorted_reference_bitwise() {
                 merge,
                 ..CompositeParams::deep()
             };
-            let (img, st) = composite_virtual_with(&ranks, &params, &[]).unwrap();
+            let Composited {
+                image: img,
+                stats: st,
+            } = composite_virtual_with(&ranks, &params, &[]).unwrap();
             assert_bitwise(&img, &reference, &format!("R={nr} {merge:?}"));
             assert_eq!(
                 st.fragments_composited,
@@ -377,7 +380,10 @@ fn virtual_ranks_equal_sorted_reference_bitwise() {
         }
         // One real (local) rank holding every cluster gives the same bits.
         let union = s.rank_lists(0, 1, FragmentPolicy::All);
-        let (one, st) = composite(&LocalComm, &union, Mode::Deep, 0.0).unwrap();
+        let Composited {
+            image: one,
+            stats: st,
+        } = composite(&LocalComm, &union, Mode::Deep, 0.0).unwrap();
         assert_bitwise(&one.unwrap(), &reference, &format!("1 rank vs R={nr}"));
         assert_eq!(st.bytes_sent, 0);
     }
@@ -405,7 +411,10 @@ fn compact8_equals_reference_on_quantized_fragments() {
                 merge,
                 ..CompositeParams::deep()
             };
-            let (img, st) = composite_virtual_with(&ranks, &params, &[]).unwrap();
+            let Composited {
+                image: img,
+                stats: st,
+            } = composite_virtual_with(&ranks, &params, &[]).unwrap();
             assert_bitwise(&img, &reference, &format!("Compact8 R={nr}"));
             if nr > 1 {
                 assert!(st.host_copies > 0);
@@ -427,7 +436,7 @@ fn compact8_error_is_small_without_ties() {
         encoding: Encoding::Compact8,
         ..CompositeParams::deep()
     };
-    let c8 = composite_virtual_with(&ranks, &p, &[]).unwrap().0;
+    let c8 = composite_virtual_with(&ranks, &p, &[]).unwrap().image;
     let err = max_abs_diff(&c8, &full);
     // C = Σ c_i Π_{j<i} (1 − a_j) is 1-Lipschitz in each c_i and each a_j (in the max norm,
     // summed), and rounding moves each by ≤ 1/510, so |ΔC| ≤ 2·F/510 for F fragments.
@@ -457,7 +466,7 @@ fn equal_depth_ties_follow_cluster_id_not_rank() {
                 merge,
                 ..CompositeParams::deep()
             };
-            let img = composite_virtual_with(&ranks, &p, &[]).unwrap().0;
+            let img = composite_virtual_with(&ranks, &p, &[]).unwrap().image;
             assert_eq!(img.rgba[0], want);
         }
     }
@@ -469,7 +478,7 @@ fn equal_depth_ties_follow_cluster_id_not_rank() {
         }
         let img = composite(&LocalComm, &s.finish(), Mode::Deep, 0.0)
             .unwrap()
-            .0
+            .image
             .unwrap();
         assert_eq!(img.rgba[0], want);
     }
@@ -570,7 +579,10 @@ fn counter_width_follows_longest_list_end_to_end() {
             r1.push(1, frag(i as f32, [0.0, 0.01, 0.0, 0.01], 1));
         }
         let ranks = [r0.finish(), r1.finish()];
-        let (img, st) = composite_virtual_with(&ranks, &CompositeParams::deep(), &[]).unwrap();
+        let Composited {
+            image: img,
+            stats: st,
+        } = composite_virtual_with(&ranks, &CompositeParams::deep(), &[]).unwrap();
         assert_eq!((st.max_list, st.counter_bits), (n.max(1), bits));
         assert_eq!(img.fragments, vec![0, n, 1]);
         assert_bitwise(&img, &reference_image(&ranks), &format!("n={n}"));
@@ -624,7 +636,10 @@ fn bad_input_gives_errors() {
 #[test]
 fn empty_frame_and_empty_pixels() {
     let e = PixelLists::empty(4, 2);
-    let (img, st) = composite(&LocalComm, &e, Mode::Deep, 0.0).unwrap();
+    let Composited {
+        image: img,
+        stats: st,
+    } = composite(&LocalComm, &e, Mode::Deep, 0.0).unwrap();
     let img = img.unwrap();
     assert_eq!(img.rgba, vec![[0.0; 4]; 8]);
     assert!(img.depth.iter().all(|d| *d == f32::INFINITY));
@@ -659,9 +674,9 @@ fn dump_round_trip() {
         len,
         (DUMP_HEADER_BYTES + 4 * (lists.pixels() + 1) + 24 * lists.frags.len()) as u64
     );
-    let (back, got) = load_with_info(&path).unwrap();
-    assert_eq!(back, lists);
-    assert_eq!(got, info);
+    let back = load_with_info(&path).unwrap();
+    assert_eq!(back.lists, lists);
+    assert_eq!(back.info, info);
 
     let cpath = dir.path().join("c.smfrags");
     save_with(

@@ -131,7 +131,7 @@ fn heat_on_two_ranks_cpu_matches_the_file_path() {
     let read = |name: &str| {
         shellmarch_render::output::read_exr_channels(&dir.path().join(name))
             .unwrap_or_else(|e| panic!("{name}: {e}"))
-            .2
+            .channels
     };
     let (a, b) = (read("session_10.exr"), read("file_10.exr"));
     for ch in ["R", "G", "B", "A", "Z"] {

@@ -35,7 +35,7 @@ fn psnr(a: &[f32], b: &[f32]) -> f64 {
 fn exr_rgb(path: &Path) -> Vec<f32> {
     let ch = shellmarch_render::output::read_exr_channels(path)
         .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
-        .2;
+        .channels;
     ch["R"]
         .iter()
         .chain(&ch["G"])

@@ -80,7 +80,9 @@ fn psnr(a: &[f32], b: &[f32]) -> f64 {
 }
 
 fn rgba(path: &Path) -> Vec<f32> {
-    let (_, _, ch) = shellmarch_render::output::read_exr_channels(path).unwrap();
+    let ch = shellmarch_render::output::read_exr_channels(path)
+        .unwrap()
+        .channels;
     (0..ch["R"].len())
         .flat_map(|i| [ch["R"][i], ch["G"][i], ch["B"][i], ch["A"][i]])
         .collect()

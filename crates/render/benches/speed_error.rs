@@ -92,7 +92,7 @@ fn main() {
         .unwrap();
         let ch = shellmarch_render::output::read_exr_channels(&exr)
             .unwrap()
-            .2;
+            .channels;
         let rgb: Vec<f32> = ch["R"]
             .iter()
             .chain(&ch["G"])

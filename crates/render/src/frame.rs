@@ -4,7 +4,7 @@
 use crate::camera::Camera;
 use crate::prepare::{PreparedCluster, Reorder};
 use rayon::prelude::*;
-use shellmarch_composite::{Fragment, FragmentPolicy, FragmentStore, PixelLists, RowMut};
+use shellmarch_composite::{Fragment, FragmentPolicy, FragmentStore, Image, PixelLists, RowMut};
 use shellmarch_march::{
     ElemState, MarchCluster, MarchLane, MarchParams, Mode, SampleTable, SegmentResult, WalkBlock,
     WALK_LANES,
@@ -46,6 +46,22 @@ pub struct FrameStats {
 /// Per-pixel diagnostics of one rank.
 pub struct FrameDiag {
     pub steps: Vec<u32>,
+}
+
+/// One rank's frame as per-pixel fragment lists (compositing follows), with its diagnostics and
+/// counts.
+pub struct FrameFragments {
+    pub lists: PixelLists,
+    pub diag: FrameDiag,
+    pub stats: FrameStats,
+}
+
+/// One rank's frame rendered and composited (the whole frame on the device), with its
+/// diagnostics and counts.
+pub struct RankImage {
+    pub image: Image,
+    pub diag: FrameDiag,
+    pub stats: FrameStats,
 }
 
 /// Side of the square pixel tiles the CPU frame walks (rays of a tile share elements in cache).
@@ -145,7 +161,7 @@ pub fn render_fragments(
     prm: &MarchParams,
     policy: FragmentPolicy,
     opts: &CpuOptions,
-) -> (PixelLists, FrameDiag, FrameStats) {
+) -> FrameFragments {
     static WALK_LOG: std::sync::Once = std::sync::Once::new();
     WALK_LOG.call_once(|| {
         let avx512 = shellmarch_march::WalkBlock::new().is_some();
@@ -204,7 +220,7 @@ fn render_fragments_walk(
     prm: &MarchParams,
     policy: FragmentPolicy,
     opts: &CpuOptions,
-) -> (PixelLists, FrameDiag, FrameStats) {
+) -> FrameFragments {
     let w = cam.width as usize;
     let gen = cam.basis();
     let mut store = FragmentStore::new(cam.width, cam.height, policy);
@@ -278,7 +294,11 @@ fn render_fragments_walk(
         traversal_s: elapsed,
         marching_s: elapsed,
     };
-    (lists, FrameDiag { steps }, stats)
+    FrameFragments {
+        lists,
+        diag: FrameDiag { steps },
+        stats,
+    }
 }
 
 /// What one band of TILE rows needs ([`render_fragments`]).
@@ -709,7 +729,11 @@ mod tests {
             scalar_walk: !simd,
             ..CpuOptions::FAST
         };
-        let (l, d, s) = render_fragments_walk(clusters, cam, prm, FragmentPolicy::All, &opts);
+        let FrameFragments {
+            lists: l,
+            diag: d,
+            stats: s,
+        } = render_fragments_walk(clusters, cam, prm, FragmentPolicy::All, &opts);
         let frags = l
             .frags
             .iter()

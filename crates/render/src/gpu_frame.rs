@@ -5,16 +5,71 @@ use crate::camera::Camera;
 use crate::frame::{FrameDiag, FrameStats};
 use crate::prepare::PreparedCluster;
 use shellmarch_composite::{Fragment, FragmentPolicy, FragmentStore, Image, PixelLists};
-use shellmarch_gpu::frame::{DeviceFrame, FrameBuffers, FrameInputs, MAX_FRAME_CLUSTERS};
-use shellmarch_gpu::march::{GpuCluster, GpuMarchParams, Marcher};
+use shellmarch_gpu::frame::{
+    DeviceFrame, FrameBuffers, FrameError, FrameInputs, MAX_FRAME_CLUSTERS,
+};
+use shellmarch_gpu::march::{GpuCluster, GpuMarchParams, MarchError, Marcher};
 use shellmarch_gpu::options::TraversalOptions;
 use shellmarch_gpu::traverse::{
-    choose_for, GpuShell, Traversal, TraversalChoice, TraverseParams, Traverser,
+    choose_for, GpuShell, Traversal, TraversalChoice, TraverseError, TraverseParams, Traverser,
 };
 use shellmarch_march::MarchParams;
 use shellmarch_mesh::GpuFrame;
-use shellmarch_vk::{Context, ContextOptions, DeviceRequest};
+use shellmarch_vk::{Context, ContextOptions, DeviceRequest, VkError};
 use std::time::Instant;
+
+/// Why opening the device, uploading a scene or rendering a frame on it failed. Each variant's
+/// text says only its own part; the error it wraps is its source.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum GpuFrameError {
+    /// The Vulkan layer failed (opening the device).
+    #[error(transparent)]
+    Vk(#[from] VkError),
+    /// The traversal failed (its pipelines or a traversal run).
+    #[error(transparent)]
+    Traverse(#[from] TraverseError),
+    /// The marcher failed (its pipeline, the march parameters, a scalar replacement).
+    #[error(transparent)]
+    March(#[from] MarchError),
+    /// The whole-frame-on-the-device path failed.
+    #[error(transparent)]
+    Frame(#[from] FrameError),
+    /// A cluster's shell (BVH layout) could not be uploaded.
+    #[error("cluster {cluster}: shell upload")]
+    ShellUpload { cluster: u32, source: TraverseError },
+    /// A cluster's marching data could not be uploaded.
+    #[error("cluster {cluster}: upload")]
+    ClusterUpload { cluster: u32, source: MarchError },
+    /// Marching a cluster's segments failed.
+    #[error("cluster {cluster}: march")]
+    ClusterMarch { cluster: u32, source: MarchError },
+    /// A cluster index past the uploaded clusters.
+    #[error("no uploaded cluster {0}")]
+    NoCluster(usize),
+    /// A frame was asked for before any cluster was uploaded.
+    #[error("no clusters uploaded")]
+    NotUploaded,
+}
+
+/// A frame rendered and composited wholly on the device ([`GpuScene::render_image`]).
+pub struct DeviceImage {
+    pub image: Image,
+    pub diag: FrameDiag,
+    pub stats: FrameStats,
+    /// GPU stage times (ms) by name.
+    pub stages_ms: Vec<(String, f64)>,
+    pub report: DeviceFrameReport,
+}
+
+/// This rank's fragment lists from the GPU ([`GpuScene::render_fragments`]).
+pub struct GpuFragments {
+    pub lists: PixelLists,
+    pub diag: FrameDiag,
+    pub stats: FrameStats,
+    /// GPU stage times (ms) by name.
+    pub stages_ms: Vec<(String, f64)>,
+}
 
 /// Device and per-cluster device data, made once per loaded mesh.
 pub struct GpuScene {
@@ -60,8 +115,8 @@ pub struct DeviceFrameReport {
 
 /// Devices this process has opened, by what chose them: a process opens each device once and
 /// keeps it for later renders (an in-situ solver rendering every N steps, a test binary
-/// rendering many scenes). That also keeps the process at one device: the NVIDIA 580 driver
-/// crashed (SIGSEGV) with several devices created, used and destroyed by concurrent threads.
+/// rendering many scenes). That also keeps the process at one device: a driver has crashed
+/// (SIGSEGV) with several devices created, used and destroyed by concurrent threads.
 static OPENED: std::sync::Mutex<Vec<(String, Context)>> = std::sync::Mutex::new(Vec::new());
 
 /// Opens a Vulkan device for this rank (or returns the one this process opened before with the
@@ -69,7 +124,10 @@ static OPENED: std::sync::Mutex<Vec<(String, Context)>> = std::sync::Mutex::new(
 /// take GPUs by their local rank ([`ContextOptions::local_rank`]) unless `options.device` names
 /// one; several ranks may share a GPU. `allow_software`: lavapipe is acceptable (only when
 /// asked for). `options` come from [`ContextOptions::from_env`] in the program.
-pub fn open_device(allow_software: bool, options: &ContextOptions) -> Result<Context, String> {
+pub fn open_device(
+    allow_software: bool,
+    options: &ContextOptions,
+) -> Result<Context, GpuFrameError> {
     let key = format!("software={allow_software} {options:?}");
     let mut opened = OPENED.lock().unwrap_or_else(|e| e.into_inner());
     opened.retain(|(_, c)| !c.is_hung());
@@ -86,7 +144,10 @@ pub fn open_device(allow_software: bool, options: &ContextOptions) -> Result<Con
     Ok(ctx)
 }
 
-fn open_device_uncached(allow_software: bool, options: &ContextOptions) -> Result<Context, String> {
+fn open_device_uncached(
+    allow_software: bool,
+    options: &ContextOptions,
+) -> Result<Context, GpuFrameError> {
     let req = DeviceRequest {
         allow_software,
         name_contains: None,
@@ -106,7 +167,7 @@ fn open_device_uncached(allow_software: bool, options: &ContextOptions) -> Resul
             }
         }
     }
-    Context::with_options(&req, options).map_err(|e| e.to_string())
+    Ok(Context::with_options(&req, options)?)
 }
 
 impl GpuScene {
@@ -119,7 +180,7 @@ impl GpuScene {
         quantum_exp: i32,
         traversal: Option<Traversal>,
         opts: &TraversalOptions,
-    ) -> Result<GpuScene, String> {
+    ) -> Result<GpuScene, GpuFrameError> {
         let t = Instant::now();
         let (traversal, traverser) = match traversal {
             Some(want) => (
@@ -144,11 +205,11 @@ impl GpuScene {
                         )
                     },
                 },
-                Traverser::with_options(&ctx, want, opts).map_err(|e| e.to_string())?,
+                Traverser::with_options(&ctx, want, opts)?,
             ),
             None => {
                 let c = choose_for(&ctx, opts);
-                let tr = Traverser::new(&ctx, opts).map_err(|e| e.to_string())?;
+                let tr = Traverser::new(&ctx, opts)?;
                 let c = if tr.traversal() == c.traversal {
                     c
                 } else {
@@ -165,24 +226,32 @@ impl GpuScene {
                 (c, tr)
             }
         };
-        let marcher = Marcher::new(&ctx).map_err(|e| e.to_string())?;
+        let marcher = Marcher::new(&ctx)?;
         let mut shells = Vec::new();
         let mut clusters = Vec::new();
         let mut device_bytes = 0;
         for p in prepared {
             let frame = GpuFrame::for_cluster(&p.bounds, quantum_exp);
             shells.push(
-                GpuShell::upload(&ctx, &p.bvh, &p.cluster, &p.topo, &frame)
-                    .map_err(|e| format!("cluster {}: shell upload: {e}", p.cluster.id))?,
+                GpuShell::upload(&ctx, &p.bvh, &p.cluster, &p.topo, &frame).map_err(|source| {
+                    GpuFrameError::ShellUpload {
+                        cluster: p.cluster.id,
+                        source,
+                    }
+                })?,
             );
             // The compacted records, connectivity and shell faces; no element arrays.
-            let gc = GpuCluster::upload(&ctx, p.cluster.id, &p.marcher(), &frame)
-                .map_err(|e| format!("cluster {}: upload: {e}", p.cluster.id))?;
+            let gc =
+                GpuCluster::upload(&ctx, p.cluster.id, &p.marcher(), &frame).map_err(|source| {
+                    GpuFrameError::ClusterUpload {
+                        cluster: p.cluster.id,
+                        source,
+                    }
+                })?;
             device_bytes += gc.bytes();
             clusters.push(gc);
         }
-        let device_frame =
-            DeviceFrame::new(&ctx, &traverser, &marcher).map_err(|e| e.to_string())?;
+        let device_frame = DeviceFrame::new(&ctx, &traverser, &marcher)?;
         Ok(GpuScene {
             ctx,
             traversal,
@@ -226,19 +295,10 @@ impl GpuScene {
         prepared: &[PreparedCluster],
         cam: &Camera,
         prm: &MarchParams,
-    ) -> Result<
-        (
-            Image,
-            FrameDiag,
-            FrameStats,
-            Vec<(String, f64)>,
-            DeviceFrameReport,
-        ),
-        String,
-    > {
+    ) -> Result<DeviceImage, GpuFrameError> {
         let gen = cam.basis();
         let (w, h) = (cam.width, cam.height);
-        let gprm = GpuMarchParams::new(prm).map_err(|e| e.to_string())?;
+        let gprm = GpuMarchParams::new(prm)?;
         let t0 = Instant::now();
         let ids: Vec<u32> = prepared.iter().map(|p| p.cluster.id).collect();
         // Rays are traced only where a cluster's box can be seen: 2 pixels of margin cover the
@@ -248,25 +308,22 @@ impl GpuScene {
             .map(|p| gen.pixel_rect(&p.bounds, 2.0))
             .collect();
         let mut bufs = self.frame_buffers.lock().unwrap_or_else(|e| e.into_inner());
-        let out = self
-            .device_frame
-            .render(
-                &self.ctx,
-                &mut bufs,
-                &FrameInputs {
-                    shells: &self.shells,
-                    clusters: &self.clusters,
-                    cluster_ids: &ids,
-                    eye: gen.eye,
-                    width: w,
-                    height: h,
-                    camera: gen.gpu_rays().camera,
-                    march: &gprm,
-                    traverse: self.traverse,
-                    pixel_rects: Some(&rects),
-                },
-            )
-            .map_err(|e| e.to_string())?;
+        let out = self.device_frame.render(
+            &self.ctx,
+            &mut bufs,
+            &FrameInputs {
+                shells: &self.shells,
+                clusters: &self.clusters,
+                cluster_ids: &ids,
+                eye: gen.eye,
+                width: w,
+                height: h,
+                camera: gen.gpu_rays().camera,
+                march: &gprm,
+                traverse: self.traverse,
+                pixel_rects: Some(&rects),
+            },
+        )?;
         let frame_buffer_bytes = bufs.as_ref().map_or(0, |b| b.bytes());
         drop(bufs);
         let t_read = Instant::now();
@@ -317,7 +374,13 @@ impl GpuScene {
             readback_s: out.readback_ms / 1e3,
             host_image_s,
         };
-        Ok((img, FrameDiag { steps }, stats, out.stages_ms, rep))
+        Ok(DeviceImage {
+            image: img,
+            diag: FrameDiag { steps },
+            stats,
+            stages_ms: out.stages_ms,
+            report: rep,
+        })
     }
 
     /// Renders this rank's clusters into per-pixel fragment lists on the GPU. Returns also the
@@ -328,16 +391,15 @@ impl GpuScene {
         cam: &Camera,
         prm: &MarchParams,
         policy: FragmentPolicy,
-    ) -> Result<(PixelLists, FrameDiag, FrameStats, Vec<(String, f64)>), String> {
+    ) -> Result<GpuFragments, GpuFrameError> {
         let gen = cam.basis();
         let (w, h) = (cam.width, cam.height);
-        let gprm = GpuMarchParams::new(prm).map_err(|e| e.to_string())?;
+        let gprm = GpuMarchParams::new(prm)?;
         let t0 = Instant::now();
         let rays = gen.gpu_rays();
-        let (segs, timings, tstats) = self
-            .traverser
-            .run_stats(&self.ctx, &self.shells, &rays, &self.traverse)
-            .map_err(|e| e.to_string())?;
+        let (segs, timings, tstats) =
+            self.traverser
+                .run_stats(&self.ctx, &self.shells, &rays, &self.traverse)?;
         let traversal_s = t0.elapsed().as_secs_f64();
         let mut gpu_ms: Vec<(String, f64)> =
             timings.0.iter().map(|(k, v)| (k.clone(), *v)).collect();
@@ -371,7 +433,10 @@ impl GpuScene {
             let out = self
                 .marcher
                 .march(&self.ctx, gc, &mine, &gcam, &gprm)
-                .map_err(|e| format!("cluster {}: march: {e}", prepared[ci].cluster.id))?;
+                .map_err(|source| GpuFrameError::ClusterMarch {
+                    cluster: prepared[ci].cluster.id,
+                    source,
+                })?;
             if let Some(t) = &out.timing {
                 if let Some(ms) = t.gpu_ms {
                     gpu_ms.push((format!("march.cluster{}", prepared[ci].cluster.id), ms));
@@ -402,18 +467,23 @@ impl GpuScene {
             traversal_s,
             marching_s,
         };
-        Ok((store.finish(), FrameDiag { steps }, stats, gpu_ms))
+        Ok(GpuFragments {
+            lists: store.finish(),
+            diag: FrameDiag { steps },
+            stats,
+            stages_ms: gpu_ms,
+        })
     }
 }
 
 impl GpuScene {
     /// Replaces cluster `i`'s scalar on the device (as many values as uploaded, same
     /// association); nothing else is uploaded again.
-    pub fn set_scalar(&mut self, i: usize, scalar: &[f64]) -> Result<(), String> {
+    pub fn set_scalar(&mut self, i: usize, scalar: &[f64]) -> Result<(), GpuFrameError> {
         let c = self
             .clusters
             .get_mut(i)
-            .ok_or_else(|| format!("no uploaded cluster {i}"))?;
-        c.set_scalar(&self.ctx, scalar).map_err(|e| e.to_string())
+            .ok_or(GpuFrameError::NoCluster(i))?;
+        Ok(c.set_scalar(&self.ctx, scalar)?)
     }
 }

@@ -8,6 +8,22 @@ use std::path::{Path, PathBuf};
 pub enum OutputError {
     #[error("{path}: cannot write: {message}")]
     Write { path: PathBuf, message: String },
+    /// An EXR could not be read ([`read_exr_channels`]).
+    #[error("{path}: cannot read EXR")]
+    ReadExr {
+        path: PathBuf,
+        source: exr::error::Error,
+    },
+    /// An EXR with no layer.
+    #[error("{path}: no layer")]
+    NoLayer { path: PathBuf },
+}
+
+/// The channels of an EXR ([`read_exr_channels`]), by name.
+pub struct ExrChannels {
+    pub width: usize,
+    pub height: usize,
+    pub channels: std::collections::BTreeMap<String, Vec<f32>>,
 }
 
 /// Extra per-pixel channels written beside RGBA and Z.
@@ -82,16 +98,16 @@ pub fn write_exr(path: &Path, img: &Image, diag: &Diagnostics) -> Result<(), Out
 }
 
 /// Reads the named f32 channels of an EXR written by [`write_exr`] (for tests and tools).
-pub fn read_exr_channels(
-    path: &Path,
-) -> Result<(usize, usize, std::collections::BTreeMap<String, Vec<f32>>), String> {
+pub fn read_exr_channels(path: &Path) -> Result<ExrChannels, OutputError> {
     use exr::prelude::*;
-    let img =
-        read_all_flat_layers_from_file(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let img = read_all_flat_layers_from_file(path).map_err(|source| OutputError::ReadExr {
+        path: path.into(),
+        source,
+    })?;
     let layer = img
         .layer_data
         .first()
-        .ok_or_else(|| format!("{}: no layer", path.display()))?;
+        .ok_or_else(|| OutputError::NoLayer { path: path.into() })?;
     let size = layer.size;
     let mut out = std::collections::BTreeMap::new();
     for c in &layer.channel_data.list {
@@ -102,7 +118,11 @@ pub fn read_exr_channels(
         };
         out.insert(c.name.to_string(), v);
     }
-    Ok((size.0, size.1, out))
+    Ok(ExrChannels {
+        width: size.0,
+        height: size.1,
+        channels: out,
+    })
 }
 
 /// PNG: composited over `background` (straight RGBA, linear), sRGB-encoded, 8-bit RGBA.
@@ -217,7 +237,11 @@ mod tests {
             }
             first = Some(ba);
         }
-        let (bw, bh, back) = read_exr_channels(&a).unwrap();
+        let ExrChannels {
+            width: bw,
+            height: bh,
+            channels: back,
+        } = read_exr_channels(&a).unwrap();
         assert_eq!((bw, bh), (w as usize, h as usize));
         for (k, name) in ["R", "G", "B", "A"].iter().enumerate() {
             let want: Vec<f32> = img.rgba.iter().map(|p| p[k]).collect();

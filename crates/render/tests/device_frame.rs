@@ -71,7 +71,9 @@ fn render(mesh: &Mesh, camera: &str, render_keys: &str) -> (serde_json::Value, c
     )
     .unwrap()
     .expect("one rank writes the report");
-    let (_w, _h, ch) = shellmarch_render::output::read_exr_channels(&exr).unwrap();
+    let ch = shellmarch_render::output::read_exr_channels(&exr)
+        .unwrap()
+        .channels;
     (serde_json::to_value(&rep).unwrap(), ch)
 }
 

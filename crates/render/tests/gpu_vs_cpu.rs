@@ -13,7 +13,7 @@ fn gpu_available(test: &str) -> bool {
     match shellmarch_render::gpu_frame::open_device(true, &shellmarch_testkit::device_options()) {
         Ok(_) => true,
         Err(e) => {
-            shellmarch_testkit::skip_no_device(test, &e);
+            shellmarch_testkit::skip_no_device(test, &e.to_string());
             false
         }
     }

@@ -214,6 +214,7 @@ fn note(msg: &str) {
 /// The renderer's own device (one per process), for its name and driver.
 fn device() -> Result<shellmarch_vk::Context, String> {
     shellmarch_render::gpu_frame::open_device(true, &shellmarch_testkit::device_options())
+        .map_err(|e| e.to_string())
 }
 
 fn scene(cam: &Camera, render: &str) -> Scene {

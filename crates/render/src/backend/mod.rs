@@ -16,19 +16,14 @@ mod prepared;
 pub use prepared::{PrepareSpec, PreparedScene};
 
 use crate::camera::Camera;
-use crate::frame::{FrameDiag, FrameStats};
-use crate::gpu_frame::GpuScene;
+use crate::frame::{FrameDiag, FrameFragments, RankImage};
+use crate::gpu_frame::{DeviceImage, GpuFragments, GpuFrameError, GpuScene};
 use crate::prepare::PreparedCluster;
 use crate::scene::{BackendKey, TraversalKey};
 use crate::{RankReport, RenderError};
-use shellmarch_composite::{Comm, FragmentPolicy, Image, Mode as CMode, PixelLists};
+use shellmarch_composite::{Comm, FragmentPolicy, Image, Mode as CMode};
 use shellmarch_march::MarchParams;
 use tracing::info;
-
-/// A message from a device, kept as the source of a [`RenderError`].
-#[derive(Debug, thiserror::Error)]
-#[error("{0}")]
-pub struct DeviceError(pub String);
 
 /// How often the prepared scene rebuilt or replaced each structure (for embedding solvers and
 /// tests that check nothing is rebuilt per step).
@@ -109,14 +104,14 @@ pub trait Backend: Send + Sync {
         frame: &FrameSpec,
         ranks: usize,
         rr: &mut RankReport,
-    ) -> Result<Option<(Image, FrameDiag, FrameStats)>, RenderError>;
+    ) -> Result<Option<RankImage>, RenderError>;
     /// This rank's fragment lists (compositing follows, shared by the backends).
     fn fragments(
         &self,
         clusters: &[PreparedCluster],
         frame: &FrameSpec,
         rr: &mut RankReport,
-    ) -> Result<(PixelLists, FrameDiag, FrameStats), RenderError>;
+    ) -> Result<FrameFragments, RenderError>;
     /// Queue submissions made so far (0 where there is no device).
     fn submissions(&self) -> u64 {
         0
@@ -176,7 +171,7 @@ impl Backend for CpuBackend {
         _: &FrameSpec,
         _: usize,
         _: &mut RankReport,
-    ) -> Result<Option<(Image, FrameDiag, FrameStats)>, RenderError> {
+    ) -> Result<Option<RankImage>, RenderError> {
         Ok(None)
     }
     fn fragments(
@@ -184,13 +179,13 @@ impl Backend for CpuBackend {
         clusters: &[PreparedCluster],
         f: &FrameSpec,
         rr: &mut RankReport,
-    ) -> Result<(PixelLists, FrameDiag, FrameStats), RenderError> {
-        let (lists, diag, stats) =
+    ) -> Result<FrameFragments, RenderError> {
+        let frame =
             crate::frame::render_fragments(clusters, &f.camera, &f.params, f.policy, &self.options);
         // Interleaved per ray on the CPU path.
         rr.stages_s
-            .insert("traversal_and_marching".into(), stats.traversal_s);
-        Ok((lists, diag, stats))
+            .insert("traversal_and_marching".into(), frame.stats.traversal_s);
+        Ok(frame)
     }
 }
 
@@ -243,16 +238,16 @@ impl VulkanBackend {
             rank: self.rank,
             device: self.device.clone(),
             stage: "frame",
-            source: DeviceError("no clusters uploaded".into()),
+            source: GpuFrameError::NotUploaded,
         })
     }
 
-    fn err(&self, stage: &'static str, e: String) -> RenderError {
+    fn err(&self, stage: &'static str, e: GpuFrameError) -> RenderError {
         RenderError::Device {
             rank: self.rank,
             device: self.device.clone(),
             stage,
-            source: DeviceError(e),
+            source: e,
         }
     }
 }
@@ -314,7 +309,7 @@ impl Backend for VulkanBackend {
         f: &FrameSpec,
         ranks: usize,
         rr: &mut RankReport,
-    ) -> Result<Option<(Image, FrameDiag, FrameStats)>, RenderError> {
+    ) -> Result<Option<RankImage>, RenderError> {
         let g = self.scene()?;
         // One rank, every fragment, deep compositing: the whole frame on the device.
         let blocker = if ranks > 1 {
@@ -339,7 +334,13 @@ impl Backend for VulkanBackend {
             rr.device_frame = no;
             return Ok(None);
         }
-        let (img, diag, stats, stages, dr) = g
+        let DeviceImage {
+            image: img,
+            diag,
+            stats,
+            stages_ms: stages,
+            report: dr,
+        } = g
             .render_image(clusters, &f.camera, &f.params)
             .map_err(|e| self.err("device frame", e))?;
         for (k, v) in stages {
@@ -369,15 +370,24 @@ impl Backend for VulkanBackend {
             .insert("device_frame_buffers".into(), dr.frame_buffer_bytes);
         rr.submissions = dr.submissions;
         rr.device_frame = "yes".into();
-        Ok(Some((img, diag, stats)))
+        Ok(Some(RankImage {
+            image: img,
+            diag,
+            stats,
+        }))
     }
     fn fragments(
         &self,
         clusters: &[PreparedCluster],
         f: &FrameSpec,
         rr: &mut RankReport,
-    ) -> Result<(PixelLists, FrameDiag, FrameStats), RenderError> {
-        let (l, d, st, gpu_ms) = self
+    ) -> Result<FrameFragments, RenderError> {
+        let GpuFragments {
+            lists: l,
+            diag: d,
+            stats: st,
+            stages_ms: gpu_ms,
+        } = self
             .scene()?
             .render_fragments(clusters, &f.camera, &f.params, f.policy)
             .map_err(|e| self.err("frame", e))?;
@@ -386,7 +396,11 @@ impl Backend for VulkanBackend {
         }
         rr.stages_s.insert("traversal".into(), st.traversal_s);
         rr.stages_s.insert("marching".into(), st.marching_s);
-        Ok((l, d, st))
+        Ok(FrameFragments {
+            lists: l,
+            diag: d,
+            stats: st,
+        })
     }
 }
 

@@ -6,6 +6,7 @@ use super::{
     VulkanBackend,
 };
 use crate::camera::Camera;
+use crate::frame::{FrameFragments, RankImage};
 use crate::gpu_frame;
 use crate::prepare::{PreparedCluster, Reorder};
 use crate::scene::{
@@ -640,7 +641,12 @@ impl PreparedScene {
         let backend = &self.backend;
         let pool = &self.spec.pool;
         let local = run(pool, || backend.image(clusters, f, size, rr));
-        if let Some((img, diag, stats)) = agree(comm, local)? {
+        if let Some(RankImage {
+            image: img,
+            diag,
+            stats,
+        }) = agree(comm, local)?
+        {
             // A device frame happens only on one rank: nothing to composite.
             let counts = img.fragments.clone();
             rr.fragments_max_per_pixel = img.fragments.iter().copied().max().unwrap_or(0);
@@ -658,7 +664,7 @@ impl PreparedScene {
             });
         }
         let local = run(pool, || backend.fragments(clusters, f, rr));
-        let (lists, diag, stats) = agree(comm, local)?;
+        let FrameFragments { lists, diag, stats } = agree(comm, local)?;
         let counts: Vec<u32> = lists.offsets.windows(2).map(|w| w[1] - w[0]).collect();
         rr.fragments_max_per_pixel = lists.max_list();
         rr.fragments_mean_per_pixel =
@@ -672,7 +678,10 @@ impl PreparedScene {
             .map(|p| box_distance(&p.bounds, f.camera.eye))
             .fold(f64::INFINITY, f64::min);
         let tc = Instant::now();
-        let (img, cstats) = shellmarch_composite::composite(comm, &lists, f.compositor, key)
+        let shellmarch_composite::Composited {
+            image: img,
+            stats: cstats,
+        } = shellmarch_composite::composite(comm, &lists, f.compositor, key)
             .map_err(|source| RenderError::Composite { rank, source })?;
         let composite_s = tc.elapsed().as_secs_f64();
         rr.composite = CompositeReport {

@@ -33,7 +33,9 @@ pub fn try_render(mesh: &Mesh, sc: &Scene) -> Result<(Report, Channels), RenderE
         Instant::now(),
     )?
     .expect("one rank writes the report");
-    let (_w, _h, ch) = shellmarch_render::output::read_exr_channels(&exr).unwrap();
+    let ch = shellmarch_render::output::read_exr_channels(&exr)
+        .unwrap()
+        .channels;
     Ok((rep, ch))
 }
 
