@@ -202,12 +202,12 @@ fn library_errors_do_not_repeat_their_source() {
         .expect_err("no scene file");
     assert!(std::error::Error::source(&scene).is_some(), "{scene}");
     assert_no_display_repeats_its_source(&scene);
-    let mesh = shellmarch_ingest::read(
+    let Err(mesh) = shellmarch_ingest::read(
         &missing.with_extension("vtu"),
         &shellmarch_ingest::ReadOptions::default(),
-    )
-    .err()
-    .expect("no mesh file");
+    ) else {
+        panic!("no mesh file, yet it was read");
+    };
     assert!(std::error::Error::source(&mesh).is_some(), "{mesh}");
     assert_no_display_repeats_its_source(&mesh);
     let dump =

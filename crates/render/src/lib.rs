@@ -56,7 +56,7 @@ pub enum RenderError {
         rank: usize,
         device: String,
         stage: &'static str,
-        source: gpu_frame::GpuFrameError,
+        source: Box<gpu_frame::GpuFrameError>,
     },
     /// The scene asks for something this build or device cannot do.
     #[error("{0}")]

@@ -238,7 +238,7 @@ impl VulkanBackend {
             rank: self.rank,
             device: self.device.clone(),
             stage: "frame",
-            source: GpuFrameError::NotUploaded,
+            source: Box::new(GpuFrameError::NotUploaded),
         })
     }
 
@@ -247,7 +247,7 @@ impl VulkanBackend {
             rank: self.rank,
             device: self.device.clone(),
             stage,
-            source: e,
+            source: Box::new(e),
         }
     }
 }
