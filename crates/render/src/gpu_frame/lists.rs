@@ -3,7 +3,7 @@
 //! exchange layout ([`PixelLists`]: per pixel, sorted by depth then cluster id, pixels in order,
 //! so each destination rank's pixel range is contiguous).
 
-use super::{DeviceFrameReport, GpuScene};
+use super::{DeviceFrameReport, GpuFrameError, GpuScene};
 use crate::camera::Camera;
 use crate::frame::{FrameDiag, FrameStats};
 use crate::prepare::PreparedCluster;
@@ -48,10 +48,10 @@ impl GpuScene {
         prepared: &[PreparedCluster],
         cam: &Camera,
         prm: &MarchParams,
-    ) -> Result<DeviceLists, String> {
+    ) -> Result<DeviceLists, GpuFrameError> {
         let gen = cam.basis();
         let (w, h) = (cam.width, cam.height);
-        let gprm = GpuMarchParams::new(prm).map_err(|e| e.to_string())?;
+        let gprm = GpuMarchParams::new(prm)?;
         let t0 = Instant::now();
         let ids: Vec<u32> = prepared.iter().map(|p| p.cluster.id).collect();
         // As in render_image: rays only where a cluster's box can be seen.
@@ -60,32 +60,27 @@ impl GpuScene {
             .map(|p| gen.pixel_rect(&p.bounds, 2.0))
             .collect();
         let mut bufs = self.frame_buffers.lock().unwrap_or_else(|e| e.into_inner());
-        let out = self
-            .device_frame
-            .render(
-                &self.ctx,
-                &mut bufs,
-                &FrameInputs {
-                    shells: &self.shells,
-                    clusters: &self.clusters,
-                    cluster_ids: &ids,
-                    eye: gen.eye,
-                    width: w,
-                    height: h,
-                    camera: gen.gpu_rays().camera,
-                    march: &gprm,
-                    traverse: self.traverse,
-                    pixel_rects: Some(&rects),
-                    lists: true,
-                },
-            )
-            .map_err(|e| e.to_string())?;
+        let out = self.device_frame.render(
+            &self.ctx,
+            &mut bufs,
+            &FrameInputs {
+                shells: &self.shells,
+                clusters: &self.clusters,
+                cluster_ids: &ids,
+                eye: gen.eye,
+                width: w,
+                height: h,
+                camera: gen.gpu_rays().camera,
+                march: &gprm,
+                traverse: self.traverse,
+                pixel_rects: Some(&rects),
+                lists: true,
+            },
+        )?;
         let frame_buffer_bytes = bufs.as_ref().map_or(0, |b| b.bytes());
         drop(bufs);
         let t_host = Instant::now();
-        let dl = out
-            .lists
-            .ok_or_else(|| "device frame: no fragment lists came back".to_string())?;
+        let dl = out.lists.ok_or(GpuFrameError::NoLists)?;
         let lists = {
             use rayon::prelude::*;
             PixelLists {
@@ -100,9 +95,7 @@ impl GpuScene {
                 overflowed: 0,
             }
         };
-        lists
-            .validate()
-            .map_err(|e| format!("device frame: fragment lists: {e}"))?;
+        lists.validate().map_err(GpuFrameError::Lists)?;
         let steps: Vec<u32> = {
             use rayon::prelude::*;
             out.pixels.par_iter().map(|p| p.steps).collect()
