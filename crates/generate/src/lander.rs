@@ -15,6 +15,9 @@
 //!
 //! Vertex ids are `layer · Ns + surface vertex` (then the centre vertices), and every quad that is
 //! cut into triangles is cut through its smallest id (see `split`), so neighbours always agree.
+//!
+//! (Over 800 lines: the body, the far-field grid, the layers and the partitions share the
+//! generator's private column layout and id scheme, kept in one place.)
 
 use crate::partition::{assign, build_clusters, grow, splitmix64, Global};
 use crate::split::{hex_centre_split, hex_to_tets, hex_to_wedges};

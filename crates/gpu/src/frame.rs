@@ -33,6 +33,9 @@
 //!
 //! Scope: the compute-walk traversal ([`crate::traverse::Traversal::ComputeBvh`]), at most
 //! [`MAX_FRAME_CLUSTERS`] clusters, and every fragment kept (`fragments = "all"`).
+//!
+//! (Over 800 lines: the frame buffers, the recording of the one submission and the readback
+//! bind the same buffers in one order; split they would need that order in two places.)
 
 use bytemuck::{Pod, Zeroable};
 use core::mem::size_of;

@@ -10,6 +10,9 @@
 //!
 //! Convention of `crates/vk/tests/gpu.rs`: without a Vulkan device each test prints
 //! `SKIP <test>: <reason>` to stderr and passes, unless `SHELLMARCH_REQUIRE_GPU=1`.
+//!
+//! (Over 800 lines: one test binary for the GPU marcher, whose cases share the scene builders,
+//! the CPU reference marching and the comparison helpers.)
 
 use std::sync::OnceLock;
 

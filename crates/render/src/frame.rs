@@ -1,5 +1,8 @@
 //! One frame on the CPU path: per ray, the shell traversal of each cluster
 //! (`shellmarch_shell_bvh::traverse`), marching per segment, fragments.
+//!
+//! (Over 800 lines: the tiles, the scalar and SIMD lanes, the per-segment fallback and the frame
+//! counters share the frame's private per-ray state.)
 
 use crate::camera::Camera;
 use crate::prepare::{PreparedCluster, Reorder};

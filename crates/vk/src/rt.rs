@@ -21,6 +21,9 @@
 //!   [`Context::ray_query_pipeline`] makes a compute pipeline with the same descriptor layout
 //!   (TLAS at binding 0, storage buffers after it), dispatched by the same
 //!   [`Context::trace_many`] (`Trace::size` is then workgroup counts).
+//!
+//! (Over 800 lines: acceleration structures, pipelines and the shader binding table share the
+//! extension loaders and the handle and address layout, kept in one place.)
 
 use std::ffi::CString;
 use std::sync::Arc;
