@@ -79,6 +79,49 @@ pub struct GpuFragments {
     pub stages_ms: Vec<(String, f64)>,
 }
 
+/// A device frame's counters and report entries, from its totals and stage times (`t0`: when
+/// the frame began; `host_s`: host time turning the download into the frame's result).
+fn frame_accounts(
+    out: &shellmarch_gpu::frame::FrameOutput,
+    t0: Instant,
+    frame_buffer_bytes: u64,
+    host_s: f64,
+) -> (FrameStats, DeviceFrameReport) {
+    let t = &out.totals;
+    let kernels_ms: f64 = out.stages_ms.iter().map(|(_, v)| v).sum();
+    let stage = |names: &[&str]| -> f64 {
+        out.stages_ms
+            .iter()
+            .filter(|(k, _)| names.contains(&k.as_str()))
+            .map(|(_, v)| v / 1e3)
+            .sum()
+    };
+    let stats = FrameStats {
+        segments: t.segments,
+        element_steps: t.element_steps,
+        lost_segments: t.lost + t.pass_mismatches + (t.segments - t.composited.min(t.segments)),
+        recovered_segments: t.recovered,
+        nudges: t.nudges,
+        traversal_lost_segments: t.pass_mismatches,
+        max_segment_steps: t.max_steps_per_segment,
+        traversal_s: stage(&["traverse.count", "scan", "traverse.write"]),
+        marching_s: stage(&["march"]),
+    };
+    let report = DeviceFrameReport {
+        submissions: out.submissions,
+        frame_wall_s: t0.elapsed().as_secs_f64(),
+        frame_kernels_s: kernels_ms / 1e3,
+        regrown: out.regrown,
+        max_steps_per_segment: t.max_steps_per_segment,
+        frame_buffer_bytes,
+        submit_s: out.submit_ms / 1e3,
+        record_s: out.record_ms / 1e3,
+        readback_s: out.readback_ms / 1e3,
+        host_image_s: host_s,
+    };
+    (stats, report)
+}
+
 /// Device and per-cluster device data, made once per loaded mesh.
 pub struct GpuScene {
     pub ctx: Context,
@@ -351,38 +394,7 @@ impl GpuScene {
             out.pixels.par_iter().map(|p| p.steps).collect()
         };
         let host_image_s = t_read.elapsed().as_secs_f64();
-        let t = &out.totals;
-        let kernels_ms: f64 = out.stages_ms.iter().map(|(_, v)| v).sum();
-        let stage = |names: &[&str]| -> f64 {
-            out.stages_ms
-                .iter()
-                .filter(|(k, _)| names.contains(&k.as_str()))
-                .map(|(_, v)| v / 1e3)
-                .sum()
-        };
-        let stats = FrameStats {
-            segments: t.segments,
-            element_steps: t.element_steps,
-            lost_segments: t.lost + t.pass_mismatches + (t.segments - t.composited.min(t.segments)),
-            recovered_segments: t.recovered,
-            nudges: t.nudges,
-            traversal_lost_segments: t.pass_mismatches,
-            max_segment_steps: t.max_steps_per_segment,
-            traversal_s: stage(&["traverse.count", "scan", "traverse.write"]),
-            marching_s: stage(&["march"]),
-        };
-        let rep = DeviceFrameReport {
-            submissions: out.submissions,
-            frame_wall_s: t0.elapsed().as_secs_f64(),
-            frame_kernels_s: kernels_ms / 1e3,
-            regrown: out.regrown,
-            max_steps_per_segment: t.max_steps_per_segment,
-            frame_buffer_bytes,
-            submit_s: out.submit_ms / 1e3,
-            record_s: out.record_ms / 1e3,
-            readback_s: out.readback_ms / 1e3,
-            host_image_s,
-        };
+        let (stats, rep) = frame_accounts(&out, t0, frame_buffer_bytes, host_image_s);
         Ok(DeviceImage {
             image: img,
             diag: FrameDiag { steps },

@@ -60,7 +60,7 @@ impl GpuScene {
             .map(|p| gen.pixel_rect(&p.bounds, 2.0))
             .collect();
         let mut bufs = self.frame_buffers.lock().unwrap_or_else(|e| e.into_inner());
-        let out = self.device_frame.render(
+        let mut out = self.device_frame.render(
             &self.ctx,
             &mut bufs,
             &FrameInputs {
@@ -80,7 +80,7 @@ impl GpuScene {
         let frame_buffer_bytes = bufs.as_ref().map_or(0, |b| b.bytes());
         drop(bufs);
         let t_host = Instant::now();
-        let dl = out.lists.ok_or(GpuFrameError::NoLists)?;
+        let dl = out.lists.take().ok_or(GpuFrameError::NoLists)?;
         let lists = {
             use rayon::prelude::*;
             PixelLists {
@@ -101,38 +101,7 @@ impl GpuScene {
             out.pixels.par_iter().map(|p| p.steps).collect()
         };
         let host_image_s = t_host.elapsed().as_secs_f64();
-        let t = &out.totals;
-        let kernels_ms: f64 = out.stages_ms.iter().map(|(_, v)| v).sum();
-        let stage = |names: &[&str]| -> f64 {
-            out.stages_ms
-                .iter()
-                .filter(|(k, _)| names.contains(&k.as_str()))
-                .map(|(_, v)| v / 1e3)
-                .sum()
-        };
-        let stats = FrameStats {
-            segments: t.segments,
-            element_steps: t.element_steps,
-            lost_segments: t.lost + t.pass_mismatches + (t.segments - t.composited.min(t.segments)),
-            recovered_segments: t.recovered,
-            nudges: t.nudges,
-            traversal_lost_segments: t.pass_mismatches,
-            max_segment_steps: t.max_steps_per_segment,
-            traversal_s: stage(&["traverse.count", "scan", "traverse.write"]),
-            marching_s: stage(&["march"]),
-        };
-        let report = DeviceFrameReport {
-            submissions: out.submissions,
-            frame_wall_s: t0.elapsed().as_secs_f64(),
-            frame_kernels_s: kernels_ms / 1e3,
-            regrown: out.regrown,
-            max_steps_per_segment: t.max_steps_per_segment,
-            frame_buffer_bytes,
-            submit_s: out.submit_ms / 1e3,
-            record_s: out.record_ms / 1e3,
-            readback_s: out.readback_ms / 1e3,
-            host_image_s,
-        };
+        let (stats, report) = super::frame_accounts(&out, t0, frame_buffer_bytes, host_image_s);
         Ok(DeviceLists {
             lists,
             diag: FrameDiag { steps },
