@@ -668,6 +668,9 @@ impl PreparedScene {
                 counts,
             });
         }
+        // A device frame ending in lists reports its own submissions (exact even while other
+        // renders share the device); the per-stage path's are counted on the context.
+        rr.submissions = 0;
         let local = run(pool, || backend.fragments(clusters, f, rr));
         let FrameFragments { lists, diag, stats } = agree(comm, local)?;
         let counts: Vec<u32> = lists.offsets.windows(2).map(|w| w[1] - w[0]).collect();
@@ -676,7 +679,9 @@ impl PreparedScene {
             lists.frags.len() as f64 / (lists.offsets.len().max(2) - 1) as f64;
         rr.fragments_overflowed = lists.overflowed;
         rr.frame = stats;
-        rr.submissions = self.backend.submissions() - s0;
+        if rr.submissions == 0 {
+            rr.submissions = self.backend.submissions() - s0;
+        }
         // icet ordering key: this rank's clusters' nearest bounding-box distance to the eye.
         let key = clusters
             .iter()
