@@ -19,8 +19,9 @@ impl Boundable for Prim {
 }
 
 /// The f32 box of triangle `t` relative to `origin`, padded by a relative amount well above f32
-/// rounding so no triangle can be pruned by the f32 traversal.
-fn padded_box(t: &[[f64; 3]; 3], origin: [f64; 3]) -> Aabb {
+/// rounding so no triangle can be pruned by the f32 traversal. [`ShellBvh::refit`] pads with it
+/// too.
+pub(crate) fn padded_box(t: &[[f64; 3]; 3], origin: [f64; 3]) -> Aabb {
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
     for p in t {

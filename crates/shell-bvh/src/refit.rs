@@ -8,8 +8,8 @@
 //! ties go to the smaller triangle index, so a refitted tree answers every query as a freshly
 //! built one does.
 
+use crate::build::padded_box;
 use crate::ShellBvh;
-use glam::Vec3A;
 use obvhs::aabb::Aabb;
 
 /// Why a refit was refused (the BVH is left as it was).
@@ -41,32 +41,6 @@ impl std::fmt::Display for RefitError {
 }
 
 impl std::error::Error for RefitError {}
-
-/// The padded f32 box of triangle `t` relative to `origin`, exactly as [`ShellBvh::build`]
-/// pads it (a relative 1e-5 of the coordinates and of the extent, far above f32 rounding).
-fn padded_box(t: &[[f64; 3]; 3], origin: [f64; 3]) -> Aabb {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in t {
-        for k in 0..3 {
-            let x = p[k] - origin[k];
-            lo[k] = lo[k].min(x);
-            hi[k] = hi[k].max(x);
-        }
-    }
-    let pad = |x: f64| 1e-5 * x.abs().max(1e-30) + 1e-30;
-    let l = Vec3A::new(
-        (lo[0] - pad(lo[0]) - pad(hi[0] - lo[0])) as f32,
-        (lo[1] - pad(lo[1]) - pad(hi[1] - lo[1])) as f32,
-        (lo[2] - pad(lo[2]) - pad(hi[2] - lo[2])) as f32,
-    );
-    let h = Vec3A::new(
-        (hi[0] + pad(hi[0]) + pad(hi[0] - lo[0])) as f32,
-        (hi[1] + pad(hi[1]) + pad(hi[1] - lo[1])) as f32,
-        (hi[2] + pad(hi[2]) + pad(hi[2] - lo[2])) as f32,
-    );
-    Aabb::new(l, h)
-}
 
 impl ShellBvh {
     /// Refits the tree to moved vertices: `tris` must be the triangles it was built over (same
