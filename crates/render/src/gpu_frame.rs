@@ -338,19 +338,17 @@ impl GpuScene {
         None
     }
 
-    /// Renders and composites this rank's clusters wholly on the device, in one submission
-    /// (`shellmarch_gpu::frame`), for a single rank with `fragments = "all"` and the deep
-    /// compositor; see [`GpuScene::device_frame_blocker`] for when it cannot.
-    pub fn render_image(
+    /// One device frame of this rank's clusters (`lists`: ending in fragment lists as well),
+    /// and the bytes of the frame buffers it used.
+    fn run_device_frame(
         &self,
         prepared: &[PreparedCluster],
         cam: &Camera,
         prm: &MarchParams,
-    ) -> Result<DeviceImage, GpuFrameError> {
+        lists: bool,
+    ) -> Result<(shellmarch_gpu::frame::FrameOutput, u64), GpuFrameError> {
         let gen = cam.basis();
-        let (w, h) = (cam.width, cam.height);
         let gprm = GpuMarchParams::new(prm)?;
-        let t0 = Instant::now();
         let ids: Vec<u32> = prepared.iter().map(|p| p.cluster.id).collect();
         // Rays are traced only where a cluster's box can be seen: 2 pixels of margin cover the
         // f32 rounding of rays and the BVH's padded boxes many times over.
@@ -367,17 +365,30 @@ impl GpuScene {
                 clusters: &self.clusters,
                 cluster_ids: &ids,
                 eye: gen.eye,
-                width: w,
-                height: h,
+                width: cam.width,
+                height: cam.height,
                 camera: gen.gpu_rays().camera,
                 march: &gprm,
                 traverse: self.traverse,
                 pixel_rects: Some(&rects),
-                lists: false,
+                lists,
             },
         )?;
-        let frame_buffer_bytes = bufs.as_ref().map_or(0, |b| b.bytes());
-        drop(bufs);
+        Ok((out, bufs.as_ref().map_or(0, |b| b.bytes())))
+    }
+
+    /// Renders and composites this rank's clusters wholly on the device, in one submission
+    /// (`shellmarch_gpu::frame`), for a single rank with `fragments = "all"` and the deep
+    /// compositor; see [`GpuScene::device_frame_blocker`] for when it cannot.
+    pub fn render_image(
+        &self,
+        prepared: &[PreparedCluster],
+        cam: &Camera,
+        prm: &MarchParams,
+    ) -> Result<DeviceImage, GpuFrameError> {
+        let (w, h) = (cam.width, cam.height);
+        let t0 = Instant::now();
+        let (out, frame_buffer_bytes) = self.run_device_frame(prepared, cam, prm, false)?;
         let t_read = Instant::now();
         let img = {
             use rayon::prelude::*;

@@ -16,8 +16,8 @@ mod prepared;
 pub use prepared::{PrepareSpec, PreparedScene};
 
 use crate::camera::Camera;
-use crate::frame::{FrameDiag, FrameFragments, RankImage};
-use crate::gpu_frame::{DeviceImage, GpuFragments, GpuFrameError, GpuScene};
+use crate::frame::{FrameDiag, FrameFragments, FrameStats, RankImage};
+use crate::gpu_frame::{DeviceFrameReport, DeviceImage, GpuFragments, GpuFrameError, GpuScene};
 use crate::prepare::PreparedCluster;
 use crate::scene::{BackendKey, TraversalKey};
 use crate::{RankReport, RenderError};
@@ -333,33 +333,7 @@ impl Backend for VulkanBackend {
         } = g
             .render_image(clusters, &f.camera, &f.params)
             .map_err(|e| self.err("device frame", e))?;
-        for (k, v) in stages {
-            rr.stages_s.insert(format!("gpu.{k}"), v / 1000.0);
-        }
-        if rr.device_frame != "yes" {
-            info!(
-                "rank {}: frame on the device: {} submission(s), {:.1} MiB of frame buffers",
-                self.rank,
-                dr.submissions,
-                dr.frame_buffer_bytes as f64 / 1048576.0
-            );
-        }
-        for (k, v) in [
-            ("frame_submit_s", dr.submit_s),
-            ("frame_record_s", dr.record_s),
-            ("frame_readback_s", dr.readback_s),
-            ("frame_host_image_s", dr.host_image_s),
-            ("frame_wall_s", dr.frame_wall_s),
-            ("frame_kernels_s", dr.frame_kernels_s),
-            ("traversal", stats.traversal_s),
-            ("marching", stats.marching_s),
-        ] {
-            rr.stages_s.insert(k.into(), v);
-        }
-        rr.bytes
-            .insert("device_frame_buffers".into(), dr.frame_buffer_bytes);
-        rr.submissions = dr.submissions;
-        rr.device_frame = "yes".into();
+        report_device_frame(self.rank, rr, "yes", "", &stages, &stats, &dr);
         Ok(Some(RankImage {
             image: img,
             diag,
@@ -380,54 +354,33 @@ impl Backend for VulkanBackend {
         } else {
             g.device_frame_blocker(clusters)
         };
-        if blocker.is_none() {
+        let Some(why) = blocker else {
             let dl = g
                 .render_lists(clusters, &f.camera, &f.params)
                 .map_err(|e| self.err("device frame", e))?;
-            for (k, v) in &dl.stages_ms {
-                rr.stages_s.insert(format!("gpu.{k}"), v / 1000.0);
-            }
-            if rr.device_frame != DEVICE_FRAME_LISTS {
-                info!(
-                    "rank {}: frame on the device, ending in fragment lists for the MPI compositor: {} submission(s), {:.1} MiB of frame buffers",
-                    self.rank,
-                    dl.report.submissions,
-                    dl.report.frame_buffer_bytes as f64 / 1048576.0
-                );
-            }
-            let dr = &dl.report;
-            for (k, v) in [
-                ("frame_submit_s", dr.submit_s),
-                ("frame_record_s", dr.record_s),
-                ("frame_readback_s", dr.readback_s),
-                ("frame_host_image_s", dr.host_image_s),
-                ("frame_wall_s", dr.frame_wall_s),
-                ("frame_kernels_s", dr.frame_kernels_s),
-                ("traversal", dl.stats.traversal_s),
-                ("marching", dl.stats.marching_s),
-            ] {
-                rr.stages_s.insert(k.into(), v);
-            }
-            rr.bytes
-                .insert("device_frame_buffers".into(), dr.frame_buffer_bytes);
-            rr.submissions = dr.submissions;
-            rr.device_frame = DEVICE_FRAME_LISTS.into();
+            report_device_frame(
+                self.rank,
+                rr,
+                DEVICE_FRAME_LISTS,
+                ", ending in fragment lists for the compositor",
+                &dl.stages_ms,
+                &dl.stats,
+                &dl.report,
+            );
             return Ok(FrameFragments {
                 lists: dl.lists,
                 diag: dl.diag,
                 stats: dl.stats,
             });
+        };
+        let no = format!("no: {why}");
+        if rr.device_frame != no {
+            info!(
+                "rank {}: frame in stages (GPU traversal and march, host fragment store): {why}",
+                self.rank
+            );
         }
-        if let Some(why) = blocker {
-            let no = format!("no: {why}");
-            if rr.device_frame != no {
-                info!(
-                    "rank {}: frame in stages (GPU traversal and march, host fragment store): {why}",
-                    self.rank
-                );
-            }
-            rr.device_frame = no;
-        }
+        rr.device_frame = no;
         let GpuFragments {
             lists: l,
             diag: d,
@@ -447,6 +400,45 @@ impl Backend for VulkanBackend {
             stats: st,
         })
     }
+}
+
+/// A device frame's entries in the rank's report (GPU stage times, host times, frame-buffer
+/// bytes, submissions, `device_frame = kind`), logged when `kind` changes.
+fn report_device_frame(
+    rank: usize,
+    rr: &mut RankReport,
+    kind: &str,
+    ending: &str,
+    stages_ms: &[(String, f64)],
+    stats: &FrameStats,
+    dr: &DeviceFrameReport,
+) {
+    for (k, v) in stages_ms {
+        rr.stages_s.insert(format!("gpu.{k}"), v / 1000.0);
+    }
+    if rr.device_frame != kind {
+        info!(
+            "rank {rank}: frame on the device{ending}: {} submission(s), {:.1} MiB of frame buffers",
+            dr.submissions,
+            dr.frame_buffer_bytes as f64 / 1048576.0
+        );
+    }
+    for (k, v) in [
+        ("frame_submit_s", dr.submit_s),
+        ("frame_record_s", dr.record_s),
+        ("frame_readback_s", dr.readback_s),
+        ("frame_host_image_s", dr.host_image_s),
+        ("frame_wall_s", dr.frame_wall_s),
+        ("frame_kernels_s", dr.frame_kernels_s),
+        ("traversal", stats.traversal_s),
+        ("marching", stats.marching_s),
+    ] {
+        rr.stages_s.insert(k.into(), v);
+    }
+    rr.bytes
+        .insert("device_frame_buffers".into(), dr.frame_buffer_bytes);
+    rr.submissions = dr.submissions;
+    rr.device_frame = kind.into();
 }
 
 /// The report's `device_frame` for a frame that ran on the device and ended in fragment lists

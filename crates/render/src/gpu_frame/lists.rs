@@ -8,8 +8,7 @@ use crate::camera::Camera;
 use crate::frame::{FrameDiag, FrameStats};
 use crate::prepare::PreparedCluster;
 use shellmarch_composite::{Fragment, PixelLists};
-use shellmarch_gpu::frame::{FrameInputs, ListFragment};
-use shellmarch_gpu::march::GpuMarchParams;
+use shellmarch_gpu::frame::ListFragment;
 use shellmarch_march::MarchParams;
 use std::time::Instant;
 
@@ -49,36 +48,9 @@ impl GpuScene {
         cam: &Camera,
         prm: &MarchParams,
     ) -> Result<DeviceLists, GpuFrameError> {
-        let gen = cam.basis();
         let (w, h) = (cam.width, cam.height);
-        let gprm = GpuMarchParams::new(prm)?;
         let t0 = Instant::now();
-        let ids: Vec<u32> = prepared.iter().map(|p| p.cluster.id).collect();
-        // As in render_image: rays only where a cluster's box can be seen.
-        let rects: Vec<Option<[u32; 4]>> = prepared
-            .iter()
-            .map(|p| gen.pixel_rect(&p.bounds, 2.0))
-            .collect();
-        let mut bufs = self.frame_buffers.lock().unwrap_or_else(|e| e.into_inner());
-        let mut out = self.device_frame.render(
-            &self.ctx,
-            &mut bufs,
-            &FrameInputs {
-                shells: &self.shells,
-                clusters: &self.clusters,
-                cluster_ids: &ids,
-                eye: gen.eye,
-                width: w,
-                height: h,
-                camera: gen.gpu_rays().camera,
-                march: &gprm,
-                traverse: self.traverse,
-                pixel_rects: Some(&rects),
-                lists: true,
-            },
-        )?;
-        let frame_buffer_bytes = bufs.as_ref().map_or(0, |b| b.bytes());
-        drop(bufs);
+        let (mut out, frame_buffer_bytes) = self.run_device_frame(prepared, cam, prm, true)?;
         let t_host = Instant::now();
         let dl = out.lists.take().ok_or(GpuFrameError::NoLists)?;
         let lists = {
