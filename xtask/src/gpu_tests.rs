@@ -25,6 +25,7 @@ pub const GPU_TESTS: &[(&str, &str)] = &[
     ("shellmarch-render", "gpu_vs_cpu"),
     ("shellmarch-render", "path_length_offset"),
     ("shellmarch-render", "device_frame"),
+    ("shellmarch-render", "boundary_layer"),
 ];
 
 struct Opts {

@@ -40,9 +40,10 @@ struct Args {
     /// Frames after the warm-up frame.
     #[arg(long, default_value_t = 3)]
     frames: usize,
-    /// Traversal of the Vulkan backend.
-    #[arg(long, default_value = "compute_bvh")]
-    traversal: String,
+    /// Traversals of the Vulkan backend, comma-separated, rendered side by side on the same mesh
+    /// (the first is the `vulkan` row; others are `vulkan-<traversal>` rows).
+    #[arg(long, value_delimiter = ',', default_value = "compute_bvh")]
+    traversal: Vec<String>,
     /// Skip the CPU backend (then no PSNR).
     #[arg(long)]
     no_cpu: bool,
@@ -163,7 +164,8 @@ fn main() {
             .unwrap()
             .expect("one rank")
         };
-        let vk = format!("backend = \"vulkan\"\ntraversal = \"{}\"", a.traversal);
+        let vk_of = |t: &str| format!("backend = \"vulkan\"\ntraversal = \"{t}\"");
+        let vk = vk_of(&a.traversal[0]);
         let cpu = (!a.no_cpu).then(|| render("cpu", "backend = \"cpu\""));
         let gpu = render("vulkan", &vk);
         let cpu_img = cpu.as_ref().map(|_| rgba(&exr_of("cpu")));
@@ -184,8 +186,16 @@ fn main() {
                 (Some(c), Some(g)) => psnr(c, &g),
                 _ => f64::NAN,
             };
+            let segments_vs_cpu = cpu.as_ref().map_or(String::new(), |c| {
+                format!(
+                    " | segments {} (CPU {}, traversal lost {})",
+                    p.frame.segments,
+                    c.per_rank[0].frame.segments,
+                    p.frame.traversal_lost_segments
+                )
+            });
             println!(
-                "{n:>11} el {clusters:>3} cl {}² {variant:<10} wall {mean:.4} s (min {min:.4}) kernels {kernels:.4} s ratio {:.2} | march {:.3} G steps/s | {:.1} M rays/s | device {:.2} GiB | PSNR vs CPU {db:.1} dB | lost {} | submissions {} | {}",
+                "{n:>11} el {clusters:>3} cl {}² {variant:<10} wall {mean:.4} s (min {min:.4}) kernels {kernels:.4} s ratio {:.2} | march {:.3} G steps/s | {:.1} M rays/s | device {:.2} GiB | PSNR vs CPU {db:.1} dB | lost {} | submissions {}{segments_vs_cpu} | {}",
                 a.size,
                 mean / kernels,
                 steps_per_s / 1e9,
@@ -221,6 +231,12 @@ fn main() {
         }
         let gimg = rgba(&exr_of("vulkan"));
         row("vulkan", &gpu, Some(gimg));
+        for t in &a.traversal[1..] {
+            let v = format!("vulkan-{t}");
+            let r = render(&v, &vk_of(t));
+            let img = rgba(&exr_of(&v));
+            row(&v, &r, Some(img));
+        }
         if let Some(cli) = &a.baseline_cli {
             // The older binary reads files: write the mesh and the scene once.
             let pvtu = dir.join("lander.pvtu");
