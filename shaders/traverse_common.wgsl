@@ -91,11 +91,9 @@ fn slot_of(pixel: u32) -> u32 {
     return pixel * tp.n_clusters + tp.cluster;
 }
 
-const KIND_NONE: u32 = 0u;
-const KIND_EXIT: u32 = 1u;
-const KIND_ENTRY: u32 = 2u;
 const INF: f32 = 3.0e38;
-// EYE_INSIDE and NONE (no triangle) come from the generated prelude.
+// KIND_NONE / KIND_EXIT / KIND_ENTRY (a search's result), EYE_INSIDE and NONE (no triangle) come
+// from the generated prelude (`consts`).
 
 struct Ray {
     o: vec3<f32>,
@@ -288,30 +286,8 @@ fn exact_walk(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
 
 // ---- The per-pixel loop and the two passes, shared by the three traversals.
 
-// Diagnostic events (counted by traverse_rt.wgsl, whose `diag` sets bit b of a slot's flags and
-// counter total[2 + b]; a no-op elsewhere).
-// An exit search that ended at max_iters (hardware hits skipped, none accepted).
-const DIAG_EXIT_GAVE_UP: u32 = 0u;
-// An entry search that ended at max_iters.
-const DIAG_ENTRY_GAVE_UP: u32 = 1u;
-// An exit after the first with no entry between it and the previous exit: dropped (lost).
-const DIAG_DROPPED_EXIT: u32 = 2u;
-// A first exit with no entry, no touch, and eye_inside false: dropped (lost).
-const DIAG_DROPPED_FIRST: u32 = 3u;
-// (4: a hardware hit accepted without an exact owner — no longer raised: hits are only hints.)
-// An entry the hardware search missed, found by the exact walk over the whole window.
-const DIAG_FAN_RESCUE: u32 = 5u;
-// A skip (tmin = next_up(t)) after which the hardware reported the SAME primitive again.
-const DIAG_SAME_AGAIN: u32 = 6u;
-// A skip after which the hardware reported a hit at t below the new tmin.
-const DIAG_BELOW_TMIN: u32 = 7u;
-// An exit search that broke on tmin > tmax or a miss after at least one skip.
-const DIAG_SKIPPED_TO_MISS: u32 = 8u;
-// A first exit with no entry taken as eye inside.
-const DIAG_EYE_INSIDE: u32 = 9u;
-// A search whose hardware hits were all skipped, one of them away from the window's start, that
-// the exact walk over the whole window answered (see wide_rescue).
-const DIAG_WIDE_RESCUE: u32 = 10u;
+// Diagnostic events DIAG_* (the prelude, `consts::diag`), counted by traverse_rt.wgsl, whose
+// `diag` sets bit b of a slot's flags and counter total[2 + b]; a no-op elsewhere.
 
 // Whether a skipped hardware hit at hw_t lies away from where its search starts (for exits past
 // t_lo + slack, for entries before t_hi − slack): not the previous exit (entry) found again, but
@@ -323,26 +299,48 @@ fn far_hint(mode: u32, hw_t: f32, t_lo: f32, t_hi: f32) -> bool {
     return hw_t < t_hi - slack(t_hi);
 }
 
-// The hardware searches' fallback when every hit was skipped and one of them was a far hint: the
-// exact walk over the whole window [t_lo, t_hi]. At a grazing crossing the hardware's t and the
-// exact t differ by about an ulp over the cosine of the angle between ray and face, which can
-// exceed the slack (on lavapipe, 4.8e-4 at t = 37, 1.3e-5 relative): the exact crossing then lies
-// outside the hit's window, the hit is skipped, and the hardware finds nothing further. The walk
-// gives the compute walk's answer; searches that accept a hit (nearly all) never run it.
-fn wide_rescue(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> Best {
-    let b = exact_walk(r, mode, t_lo, t_hi);
-    if b.tri != NONE {
-        diag(DIAG_WIDE_RESCUE);
+// The hardware ray of a hinted search (ray queries, RT pipeline). EXIT: forward from the eye over
+// [t_lo − slack, ∞). ENTRY: backward from just past t_hi (t_o = t_hi + slack), bounded by the
+// previous exit (less the slack) or by the eye.
+struct HintRay {
+    o: vec3<f32>,
+    d: vec3<f32>,
+    tmin: f32,
+    tmax: f32,
+    t_o: f32,
+}
+
+fn hint_ray(r: Ray, mode: u32, t_lo: f32, t_hi: f32) -> HintRay {
+    let lo = max(t_lo - slack(t_lo), 0.0);
+    if mode == KIND_ENTRY {
+        let t_o = t_hi + slack(t_hi);
+        return HintRay(r.o + r.d * t_o, -r.d, 0.0, t_o - lo, t_o);
     }
-    return b;
+    return HintRay(r.o, r.d, lo, INF, 0.0);
+}
+
+// The exact walk's window for a hardware hit at distance h_t along hint ray w: EXIT from t_lo to
+// the hit (plus slack), ENTRY from the hit (less slack) to t_hi; z is the hit's t along r. The
+// hit only says where to look: the exact walk over that window decides. When every hit was
+// skipped and one of them was a far hint, the search walks the whole window [t_lo, t_hi]
+// instead (its "wide rescue"): at a grazing crossing the hardware's t and the exact t differ by
+// about an ulp over the cosine of the angle between ray and face, which can exceed the slack (on
+// lavapipe, 4.8e-4 at t = 37, 1.3e-5 relative), so the exact crossing lies outside the hit's
+// window, the hit is skipped, and the hardware finds nothing further. Searches that accept a hit
+// (nearly all) never walk the whole window.
+fn hint_window(mode: u32, w: HintRay, h_t: f32, t_lo: f32, t_hi: f32) -> vec3<f32> {
+    if mode == KIND_ENTRY {
+        let t = w.t_o - h_t;
+        return vec3<f32>(max(t_lo, t - slack(t)), t_hi, t);
+    }
+    return vec3<f32>(t_lo, h_t + slack(h_t), h_t);
 }
 
 // Segments one invocation keeps from its count pass for the write pass (a slot with more is
 // walked again by the write pass).
 const KEEP: u32 = 8u;
-// tp.pad0 bit: keep nothing, the write pass walks every ray again (A/B runs; bits 0 and 1 are
-// traverse_rt.wgsl's diagnostics).
-const OPT_REWALK: u32 = 4u;
+// tp.pad0 bit OPT_REWALK (the prelude): keep nothing, the write pass walks every ray again (A/B
+// runs; bits 0 and 1 are traverse_rt.wgsl's diagnostics).
 var<private> kept: array<Segment, KEEP>;
 
 // Segment n of this ray: written at base + n (write pass; at most `room`, never past

@@ -63,35 +63,25 @@ fn valid_ray(o: vec3<f32>, d: vec3<f32>, tmin: f32, tmax: f32) -> bool {
 // mode: the farthest entry crossing in [t_lo, t_hi), querying back from just past t_hi.
 fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32, whole: bool) -> Best {
     var best = Best(INF, NONE, NONE);
-    var o = r.o;
-    var d = r.d;
-    var tmin = max(t_lo - slack(t_lo), 0.0);
-    var tmax = INF;
-    var t_o = 0.0;
     if mode == KIND_ENTRY {
         best.t = -INF;
-        t_o = t_hi + slack(t_hi);
-        o = r.o + r.d * t_o;
-        d = -r.d;
-        tmin = 0.0;
-        // Bounded by the previous exit (less the slack) or by the eye.
-        tmax = t_o - max(t_lo - slack(t_lo), 0.0);
     }
+    let w = hint_ray(r, mode, t_lo, t_hi);
     // The exact walk over the whole window: asked for, or the rescue after the candidates ran
-    // out with a far hint skipped (wide_rescue's reason). One exact_walk call site below.
+    // out with a far hint skipped (hint_window's reason). One exact_walk call site below.
     var wide = whole;
     var far_skip = false;
     var rq: ray_query;
     var done = true;
     var found = false;
     if !wide {
-        if !valid_ray(o, d, tmin, tmax) {
-            if tmin <= tmax {
+        if !valid_ray(w.o, w.d, w.tmin, w.tmax) {
+            if w.tmin <= w.tmax {
                 atomicAdd(&total[1], 1u);
             }
             return best;
         }
-        rayQueryInitialize(&rq, tlas, RayDesc(RAY_FLAG_CULL_FRONT_FACING | RAY_FLAG_FORCE_NO_OPAQUE, 0xFFu, tmin, tmax, o, d));
+        rayQueryInitialize(&rq, tlas, RayDesc(RAY_FLAG_CULL_FRONT_FACING | RAY_FLAG_FORCE_NO_OPAQUE, 0xFFu, w.tmin, w.tmax, w.o, w.d));
         done = false;
     }
     for (var it = 0u; it <= tp.max_iters; it++) {
@@ -113,17 +103,13 @@ fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32, whole: bool) -> Best {
                 if cand.kind != RAY_QUERY_INTERSECTION_TRIANGLE || cand.primitive_index >= tp.tri_count {
                     continue;
                 }
-                // The candidate only says where to look: the exact walk over the window between
-                // the search's start and the candidate (plus slack) finds the nearest exit
-                // (farthest entry) there, which is then the answer; a candidate with none is
-                // skipped.
-                hw_t = cand.t;
-                if mode == KIND_EXIT {
-                    hi = hw_t + slack(hw_t);
-                } else {
-                    hw_t = t_o - cand.t;
-                    lo = max(t_lo, hw_t - slack(hw_t));
-                }
+                // The candidate only says where to look (hint_window): the exact walk there
+                // finds the nearest exit (farthest entry), which is then the answer; a candidate
+                // with none is skipped.
+                let win = hint_window(mode, w, cand.t, t_lo, t_hi);
+                lo = win.x;
+                hi = win.y;
+                hw_t = win.z;
             }
         }
         let b = exact_walk(r, mode, lo, hi);

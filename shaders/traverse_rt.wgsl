@@ -66,13 +66,9 @@ var<incoming_ray_payload> inc: HitPayload;
 
 const SKIPPED: u32 = 0xfffffffeu;
 
-// Diagnostic events (DIAG_* in traverse_common.wgsl): bit b of a slot's flags, counter
-// total[2 + b].
-const DIAG_BASE: u32 = 16u;
-
-// tp.pad0 bits: per-slot diagnostic flags (and the trace log); uncull traces (experimental).
-const OPT_DIAG: u32 = 1u;
-const OPT_UNCULL: u32 = 2u;
+// Diagnostic events (DIAG_*, the prelude): bit b of a slot's flags, counter total[2 + b]; the
+// per-slot flags start at DIAG_BASE. tp.pad0 bits (the prelude): OPT_DIAG per-slot diagnostic
+// flags (and the trace log), OPT_UNCULL uncull traces (experimental).
 
 // Set by count_rg: diagnostics are counted in the count pass only.
 var<private> diag_on: bool;
@@ -82,8 +78,7 @@ var<private> diag_bits: u32;
 // Trace log of one pixel (tp.pad1 = pixel + 1, per-slot flags on): after the flags, a counter
 // and LOG_CAP entries of 8 words: (cluster, code, tmin, tmax, t, prim, kind, iteration) with code
 // = mode for a hardware trace (t, prim, kind: its hit), 16 + mode for the search's result (t,
-// prim: the accepted crossing and triangle, NONE if none), floats as bits.
-const LOG_CAP: u32 = 4096u;
+// prim: the accepted crossing and triangle, NONE if none), floats as bits. LOG_CAP: the prelude.
 var<private> log_on: bool;
 
 fn log_event(code: u32, tmin: f32, tmax: f32, t: f32, prim: u32, kind: u32, it: u32) {
@@ -148,26 +143,17 @@ fn trace_flags(flags: u32, o: vec3<f32>, d: vec3<f32>, tmin: f32, tmax: f32) -> 
 // whole segments and cut others short, on lavapipe as on the H100.)
 fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32, whole: bool) -> Best {
     var best = Best(INF, NONE, NONE);
-    var o = r.o;
-    var d = r.d;
-    var tmin = max(t_lo - slack(t_lo), 0.0);
-    var tmax = INF;
-    var t_o = 0.0;
     if mode == KIND_ENTRY {
         best.t = -INF;
-        t_o = t_hi + slack(t_hi);
-        o = r.o + r.d * t_o;
-        d = -r.d;
-        tmin = 0.0;
-        // Bounded by the previous exit (less the slack) or by the eye.
-        tmax = t_o - max(t_lo - slack(t_lo), 0.0);
     }
+    let w = hint_ray(r, mode, t_lo, t_hi);
+    var tmin = w.tmin;
     var last_prim = NONE;
     var gave_up = !whole;
     // A hit skipped away from the window's start (see far_hint).
     var far_skip = false;
     // The exact walk over the whole window: asked for, or the rescue after the hardware ran out
-    // of hits with a far hint skipped (wide_rescue's reason). One exact_walk call site below, so
+    // of hits with a far hint skipped (hint_window's reason). One exact_walk call site below, so
     // that compilers which inline every call (lavapipe's RT pipelines) see one copy.
     var wide = whole;
     // Traces cull front faces, unless OPT_UNCULL (experimental, for A/B runs: no culling, the
@@ -182,14 +168,14 @@ fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32, whole: bool) -> Best {
             if it == tp.max_iters {
                 break;
             }
-            var miss = tmin > tmax;
+            var miss = tmin > w.tmax;
             if !miss {
                 if cull {
-                    h = trace_hw(o, d, tmin, tmax);
+                    h = trace_hw(w.o, w.d, tmin, w.tmax);
                 } else {
-                    h = trace_flags(0u, o, d, tmin, tmax);
+                    h = trace_flags(0u, w.o, w.d, tmin, w.tmax);
                 }
-                log_event(mode, tmin, tmax, h.t, h.prim, h.kind, it);
+                log_event(mode, tmin, w.tmax, h.t, h.prim, h.kind, it);
                 miss = h.prim >= tp.tri_count;
                 if miss && it > 0u && mode == KIND_EXIT {
                     diag(DIAG_SKIPPED_TO_MISS);
@@ -211,13 +197,10 @@ fn search(r: Ray, mode: u32, t_lo: f32, t_hi: f32, whole: bool) -> Best {
                     }
                 }
                 last_prim = h.prim;
-                hw_t = h.t;
-                if mode == KIND_ENTRY {
-                    hw_t = t_o - h.t;
-                    lo = max(t_lo, hw_t - slack(hw_t));
-                } else {
-                    hi = hw_t + slack(hw_t);
-                }
+                let win = hint_window(mode, w, h.t, t_lo, t_hi);
+                lo = win.x;
+                hi = win.y;
+                hw_t = win.z;
             }
         }
         let b = exact_walk(r, mode, lo, hi);

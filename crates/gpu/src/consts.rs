@@ -51,6 +51,69 @@ pub const SCAN_BLOCK: u32 = SCAN_THREADS * SCAN_ITEMS;
 /// Descriptor-array slots of `big_gather.wgsl` (chunks of a `BigBuffer`).
 pub const BIG_MAX_CHUNKS: u32 = 4;
 
+/// The traversal searches' kinds (`traverse_common.wgsl`; the host's emulation in `walk_emu`).
+pub mod search {
+    /// No crossing found.
+    pub const KIND_NONE: u32 = 0;
+    /// A crossing leaving the cluster along the ray (an exit face).
+    pub const KIND_EXIT: u32 = 1;
+    /// A crossing entering the cluster along the ray (an entry face).
+    pub const KIND_ENTRY: u32 = 2;
+}
+
+/// The RT-pipeline traversal's diagnostics (`traverse_rt.wgsl`, read back by
+/// `traverse_rt::RtDiag`): event bit b of a slot's flags and counter `total[2 + b]`.
+pub mod diag {
+    /// An exit search that ended at max_iters (hardware hits skipped, none accepted).
+    pub const EXIT_GAVE_UP: u32 = 0;
+    /// An entry search that ended at max_iters.
+    pub const ENTRY_GAVE_UP: u32 = 1;
+    /// An exit after the first with no entry between it and the previous exit: dropped (lost).
+    pub const DROPPED_EXIT: u32 = 2;
+    /// A first exit with no entry, no touch, and the eye not inside: dropped (lost).
+    pub const DROPPED_FIRST: u32 = 3;
+    /// (4: a hardware hit accepted without an exact owner; no longer raised.)
+    pub const ACCEPTED_AS_IS: u32 = 4;
+    /// An entry the hardware search missed, found by the exact walk over the whole window.
+    pub const FAN_RESCUE: u32 = 5;
+    /// A skip after which the hardware reported the same primitive again.
+    pub const SAME_AGAIN: u32 = 6;
+    /// A skip after which the hardware reported a hit below the new tmin.
+    pub const BELOW_TMIN: u32 = 7;
+    /// An exit search that broke on tmin > tmax or a miss after at least one skip.
+    pub const SKIPPED_TO_MISS: u32 = 8;
+    /// A first exit with no entry taken as eye inside.
+    pub const EYE_INSIDE: u32 = 9;
+    /// A search whose hardware hits were all skipped, one away from the window's start, that
+    /// the exact walk over the whole window answered.
+    pub const WIDE_RESCUE: u32 = 10;
+    /// Names of the events, bit 0 first.
+    pub const EVENTS: [&str; 11] = [
+        "exit_gave_up",
+        "entry_gave_up",
+        "dropped_exit",
+        "dropped_first_exit",
+        "accepted_as_is",
+        "fan_rescue",
+        "same_again",
+        "below_tmin",
+        "skipped_to_miss",
+        "eye_inside",
+        "wide_rescue",
+    ];
+    /// Words of the diagnostic buffer before the per-slot flags.
+    pub const BASE: u32 = 16;
+    /// Capacity of the per-pixel trace log, entries of 8 words.
+    pub const LOG_CAP: u32 = 4096;
+    /// `TravParams.pad0` bit: per-slot flags and the trace log on.
+    pub const OPT_DIAG: u32 = 1;
+    /// `TravParams.pad0` bit: traces without front-face culling (experimental).
+    pub const OPT_UNCULL: u32 = 2;
+    /// `TravParams.pad0` bit: the write pass walks every ray again instead of copying the count
+    /// pass's kept segments (A/B runs; every traversal).
+    pub const OPT_REWALK: u32 = 4;
+}
+
 /// Every `u32` constant of the WGSL prelude, by its WGSL name.
 pub const WGSL_U32: &[(&str, u32)] = &[
     ("NONE", NONE),
@@ -69,4 +132,22 @@ pub const WGSL_U32: &[(&str, u32)] = &[
     ("SCAN_ITEMS", SCAN_ITEMS),
     ("SCAN_BLOCK", SCAN_BLOCK),
     ("BIG_MAX_CHUNKS", BIG_MAX_CHUNKS),
+    ("KIND_NONE", search::KIND_NONE),
+    ("KIND_EXIT", search::KIND_EXIT),
+    ("KIND_ENTRY", search::KIND_ENTRY),
+    ("DIAG_EXIT_GAVE_UP", diag::EXIT_GAVE_UP),
+    ("DIAG_ENTRY_GAVE_UP", diag::ENTRY_GAVE_UP),
+    ("DIAG_DROPPED_EXIT", diag::DROPPED_EXIT),
+    ("DIAG_DROPPED_FIRST", diag::DROPPED_FIRST),
+    ("DIAG_FAN_RESCUE", diag::FAN_RESCUE),
+    ("DIAG_SAME_AGAIN", diag::SAME_AGAIN),
+    ("DIAG_BELOW_TMIN", diag::BELOW_TMIN),
+    ("DIAG_SKIPPED_TO_MISS", diag::SKIPPED_TO_MISS),
+    ("DIAG_EYE_INSIDE", diag::EYE_INSIDE),
+    ("DIAG_WIDE_RESCUE", diag::WIDE_RESCUE),
+    ("DIAG_BASE", diag::BASE),
+    ("LOG_CAP", diag::LOG_CAP),
+    ("OPT_DIAG", diag::OPT_DIAG),
+    ("OPT_UNCULL", diag::OPT_UNCULL),
+    ("OPT_REWALK", diag::OPT_REWALK),
 ];

@@ -343,8 +343,8 @@ impl Default for TraverseParams {
 }
 
 /// `TravParams.pad[0]` bit: keep nothing in the count pass, walk again in the write pass
-/// (`OPT_REWALK` in `shaders/traverse_common.wgsl`).
-pub(crate) const TRAV_OPT_REWALK: u32 = 4;
+/// (`OPT_REWALK` in the shaders' prelude).
+pub(crate) const TRAV_OPT_REWALK: u32 = crate::consts::diag::OPT_REWALK;
 
 /// A cluster's acceleration structures.
 pub(crate) struct RtShell {

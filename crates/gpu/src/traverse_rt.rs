@@ -45,7 +45,7 @@ pub const RT_MAX_SKIPS: u32 = 32;
 
 /// First word of the per-(pixel, cluster) diagnostic flags in the `total` buffer (words 2..16
 /// are event counters, see [`RtDiag`]).
-const DIAG_BASE: u64 = 16;
+const DIAG_BASE: u64 = crate::consts::diag::BASE as u64;
 
 /// Diagnostics of one ray-tracing-pipeline traversal, counted by `shaders/traverse_rt.wgsl` in
 /// the count pass (each event once). `exit_gave_up`, `entry_gave_up`, `dropped_exits` and
@@ -110,24 +110,12 @@ pub struct RtLogEntry {
     pub it: u32,
 }
 
-/// Capacity of the trace log (entries), as LOG_CAP in the shader.
-const LOG_CAP: u64 = 4096;
+/// Capacity of the trace log (entries; LOG_CAP in the shader's prelude).
+const LOG_CAP: u64 = crate::consts::diag::LOG_CAP as u64;
 
 impl RtDiag {
     /// Names of the flag bits, bit 0 first (bit 4, "accepted as is", is no longer raised).
-    pub const EVENTS: [&'static str; 11] = [
-        "exit_gave_up",
-        "entry_gave_up",
-        "dropped_exit",
-        "dropped_first_exit",
-        "accepted_as_is",
-        "fan_rescue",
-        "same_again",
-        "below_tmin",
-        "skipped_to_miss",
-        "eye_inside",
-        "wide_rescue",
-    ];
+    pub const EVENTS: [&'static str; 11] = crate::consts::diag::EVENTS;
 
     fn from_total(total: &[u32], slots: usize) -> RtDiag {
         let c = |k: usize| total.get(2 + k).copied().unwrap_or(0);
@@ -372,7 +360,8 @@ impl RtPipelines {
                 max_skips.unwrap_or(RT_MAX_SKIPS)
             };
             // traverse_rt.wgsl: pad0 != 0 enables the per-slot diagnostic flags.
-            p.pad[0] |= per_slot as u32 | (uncull as u32) << 1;
+            use crate::consts::diag::{OPT_DIAG, OPT_UNCULL};
+            p.pad[0] |= (if per_slot { OPT_DIAG } else { 0 }) | (if uncull { OPT_UNCULL } else { 0 });
             // pad1 = pixel + 1: log that pixel's traces.
             p.pad[1] = log_pixel.map_or(0, |x| x + 1);
             bytemuck::cast(p)

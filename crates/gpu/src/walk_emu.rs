@@ -16,9 +16,7 @@ use shellmarch_shell_bvh::gpu::{BvhNode, BvhTri, GpuBvhLayout};
 
 /// `INF` of the shader.
 pub const INF: f32 = 3.0e38;
-const KIND_NONE: u32 = 0;
-const KIND_EXIT: u32 = 1;
-const KIND_ENTRY: u32 = 2;
+use crate::consts::search::{KIND_ENTRY, KIND_EXIT, KIND_NONE};
 const STACK: usize = 64;
 
 /// Whether products feeding sums are fused.

@@ -12,13 +12,21 @@
 //! in f64 with every boundary triangle, the hits sorted, and the inside intervals summed (parity:
 //! an odd count means the eye is inside, the first interval starts at the eye).
 //!
-//! Tolerance (issue 5): |Δ| ≤ 1e-6·diameter + 1e-5·chord, for every pixel whose ray passes no
+//! Tolerance: |Δ| ≤ 1e-6·diameter + 1e-5·chord + spread, for every pixel whose ray passes no
 //! closer than `EDGE_CLEARANCE`·diameter to every boundary edge (quad diagonals included),
-//! computed here by a segment-to-ray distance. Why that clearance: the GPU traces f32 rays
-//! (direction rounded, ~6e-8 relative, i.e. ≲ 2e-7·diameter of lateral offset at these distances)
-//! against vertices snapped to the GPU frame's grid; 1e-4·diameter is 500× that, so no tested ray
-//! can change sides of a boundary edge between the reference and the renderer. Rays closer than
-//! that may legitimately differ (a silhouette graze counted or not).
+//! computed here by a segment-to-ray distance. `spread` is the chord's own sensitivity to the
+//! ray's direction: the largest change of the f64 chord when the direction is tilted by
+//! `DIR_EPS` in four directions perpendicular to it. Why: the GPU traces the pixel rule evaluated
+//! in f32 in the shader (basis rounded to f32, a few products and sums, one division and one
+//! inverse square root, which Vulkan allows to be 2.5 and 2 ulps off: not correctly rounded on
+//! NVIDIA), so its direction lies within a few f32 ulps of the f64 ray's, ≲ 1e-6·diameter of
+//! lateral offset at these distances. Where a ray crosses faces at a grazing angle near the
+//! silhouette the chord changes by ~50× that offset (a 0.38-long chord on the capsule's flank,
+//! measured on an H200: 3.4e-5 from the f64 chord); `spread` admits that there and is far
+//! below the other terms elsewhere (at most 5 % of the tested pixels may have a spread above
+//! 1e-6·diameter, asserted, so the widened tolerance stays the exception). The clearance: 1e-4·diameter is ≥ 100× the offset, so no tested ray can change
+//! sides of a boundary edge between the reference and the renderer. Rays closer than that may
+//! legitimately differ (a silhouette graze counted or not).
 //!
 //! GPU traversals print `SKIP ...` when the device lacks them; no Vulkan device at all is a
 //! failure with `SHELLMARCH_REQUIRE_GPU=1`. Known wrong results on a named driver are listed in
@@ -38,6 +46,10 @@ use shellmarch_testkit::Feature;
 
 /// Minimum distance (× scene diameter) between a tested pixel's ray and every boundary edge.
 const EDGE_CLEARANCE: f64 = 1e-4;
+
+/// Tilt of the ray direction (radians) over which the reference's sensitivity is measured: 4 f32
+/// ulps of a unit vector's components (2⁻²⁴ ≈ 6e-8 each), the GPU pixel rule's error bound.
+const DIR_EPS: f64 = 2.5e-7;
 
 type V3 = [f64; 3];
 
@@ -292,9 +304,27 @@ const TRAVERSALS: [(&str, &str); 4] = [
     ),
 ];
 
-/// Per pixel: the reference chord, or `None` where the ray passes within the clearance of a
-/// boundary edge.
-fn reference(b: &Boundary, cam: &Camera, diameter: f64) -> (Vec<Option<f64>>, usize) {
+/// The largest change of the chord along (o, d) when d is tilted by `DIR_EPS` towards ±u and ±v
+/// (an orthonormal pair perpendicular to d).
+fn spread(b: &Boundary, o: V3, d: V3, c: f64) -> f64 {
+    let a = if d[0].abs() < 0.9 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
+    let u = cross(d, a);
+    let nu = dot(u, u).sqrt();
+    let u = [u[0] / nu, u[1] / nu, u[2] / nu];
+    let v = cross(d, u);
+    [u, v]
+        .iter()
+        .flat_map(|w| [1.0, -1.0].map(|s| add_scaled(d, *w, s * DIR_EPS)))
+        .map(|dt| {
+            let n = dot(dt, dt).sqrt();
+            (chord(b, o, [dt[0] / n, dt[1] / n, dt[2] / n]) - c).abs()
+        })
+        .fold(0.0, f64::max)
+}
+
+/// Per pixel: the reference chord and its `spread`, or `None` where the ray passes within the
+/// clearance of a boundary edge.
+fn reference(b: &Boundary, cam: &Camera, diameter: f64) -> (Vec<Option<(f64, f64)>>, usize) {
     let g = cam.basis();
     let mut out = Vec::new();
     let mut inside = 0;
@@ -312,7 +342,7 @@ fn reference(b: &Boundary, cam: &Camera, diameter: f64) -> (Vec<Option<f64>>, us
             }
             let c = chord(b, g.eye, d);
             inside += (c > 0.0) as usize;
-            out.push(Some(c));
+            out.push(Some((c, spread(b, g.eye, d, c))));
         }
     }
     (out, inside)
@@ -330,6 +360,15 @@ fn check(test: &str, name: &str, mesh: &Mesh, cam: &Camera, min_inside: usize) -
     let (want, hitting) = reference(&b, cam, diameter);
     let tested = want.iter().filter(|w| w.is_some()).count();
     let excluded = want.len() - tested;
+    let sensitive = want
+        .iter()
+        .flatten()
+        .filter(|w| w.1 > 1e-6 * diameter)
+        .count();
+    assert!(
+        sensitive * 20 <= tested,
+        "{name}: {sensitive} of {tested} tested pixels have a chord spread above 1e-6·diameter"
+    );
     // The clearance leaves most of the image to test, and the image sees the mesh.
     assert!(
         tested * 10 >= want.len() * 9,
@@ -354,21 +393,29 @@ fn check(test: &str, name: &str, mesh: &Mesh, cam: &Camera, min_inside: usize) -
         }
         note(&format!(
             "{what}: {tested} pixels tested ({hitting} crossing the mesh, {excluded} within \
-             {EDGE_CLEARANCE}·diameter of an edge)"
+             {EDGE_CLEARANCE}·diameter of an edge, {sensitive} with a chord spread above \
+             1e-6·diameter)"
         ));
     }
     ran
 }
 
-/// Every tested pixel of `img` against its reference chord `want`.
-fn compare(what: &str, want: &[Option<f64>], img: &[f32], lost: u64, cam: &Camera, diameter: f64) {
+/// Every tested pixel of `img` against its reference chord `want` (chord, spread).
+fn compare(
+    what: &str,
+    want: &[Option<(f64, f64)>],
+    img: &[f32],
+    lost: u64,
+    cam: &Camera,
+    diameter: f64,
+) {
     let mut worst = 0f64;
     let mut worst_ratio = 0f64;
     for (p, w) in want.iter().enumerate() {
-        let Some(w) = *w else { continue };
+        let Some((w, spread)) = *w else { continue };
         let got = img[p] as f64;
         let err = (got - w).abs();
-        let tol = 1e-6 * diameter + 1e-5 * w;
+        let tol = 1e-6 * diameter + 1e-5 * w + spread;
         worst = worst.max(err);
         worst_ratio = worst_ratio.max(err / tol);
         assert!(
