@@ -1513,60 +1513,6 @@ fn cross_face(t: u32, i: u32, f: u32) -> vec4<u32> {
     return vec4<u32>(CROSS_OK, nt, ni, nf);
 }
 
-// The element holding the ray origin (the eye), found by walking the REVERSED ray (set_ray(eye,
-// −d) before the call) back from the shell: element (t, i), ids in e_ids, is entered on the
-// reversed ray through face `f` (the forward ray's exit from the cluster) at s = −t_exit. The
-// walk ends in the element the reversed ray leaves at s >= 0 (the origin lies in it), with the
-// march's mailbox and recovery (CPU twin: `MarchCluster::locate_origin_from`). Returns its packed
-// record with its ids in e_ids, or NONE. At most prm.max_steps elements.
-fn locate_eye(t_start: u32, i_start: u32, f: u32, t_exit: f32) -> u32 {
-    var t = t_start;
-    var i = i_start;
-    var entry = f;
-    var s0 = -t_exit;
-    var prev = NONE;
-    mbox_reset();
-    for (var step = 0u; step < prm.max_steps; step++) {
-        load(t, i);
-        var ex = Exit(NONE, 0.0);
-        if !mbox_cycle((i << 2u) | t, s0) {
-            ex = exit_face(entry, s0);
-        }
-        if ex.face == NONE {
-            let r = recover(t, i, s0, prev);
-            if r.x == NONE {
-                return NONE;
-            }
-            // `recover` left that element's ids in e_ids.
-            t = r.x & 3u;
-            i = r.x >> 2u;
-            entry = r.y;
-            continue;
-        }
-        if ex.t >= 0.0 {
-            return (i << 2u) | t;
-        }
-        s0 = max(ex.t, s0);
-        let c = cross_face(t, i, ex.face);
-        if c.x == CROSS_BOUNDARY {
-            // Leaving the cluster within rounding of the origin (an eye on a shell face): the
-            // origin is here.
-            if ex.t >= -1e-6 * (abs(ex.t) + 1.0) - e_nudge_tol {
-                return (i << 2u) | t;
-            }
-            return NONE;
-        }
-        if c.x != CROSS_OK {
-            return NONE;
-        }
-        prev = (i << 2u) | t;
-        t = c.y;
-        i = c.z;
-        entry = c.w;
-    }
-    return NONE;
-}
-
 fn finish(idx: u32, sg: Segment, steps: u32, lost: u32, t_out: f32) {
     var rgba: vec4<f32>;
     if prm.mode == MODE_VOLUME || prm.mode == MODE_EXACT {
@@ -1656,7 +1602,7 @@ fn main(
     let d = pixel_dir(camera, sg.pixel);
     // EYE_INSIDE | face: the eye is inside the cluster; the segment names the shell face through
     // which the ray leaves it (t_exit), and the eye's element is found by walking back from
-    // there (`locate_eye`).
+    // there (the walk's locating phase, below).
     let eye_inside = entry != NONE && (entry & EYE_INSIDE) != 0u;
     if eye_inside {
         entry = entry & ~EYE_INSIDE;
@@ -1697,37 +1643,60 @@ fn main(
         }
     }
     accept();
-    if eye_inside {
-        set_ray(cp.eye, -d);
-        let o = locate_eye(t, i, entry, sg.t_exit);
-        if o == NONE {
-            finish(idx, sg, 0u, LOST_NO_EXIT, t0);
-            return;
-        }
-        // From the eye's element (ids in e_ids), t from 0, no entry face.
-        t = o & 3u;
-        i = o >> 2u;
-        entry = NONE;
-        t0 = 0.0;
-    }
-    set_ray(cp.eye, d);
 
+    // One walk for both phases, so that the stepping code (load, exit test, recovery, crossing)
+    // has one call site each (GPU compilers inline every call; two copies doubled the kernel's
+    // code and halved its speed):
+    // - locating (eye inside): the element holding the eye, found by walking the REVERSED ray
+    //   back from the shell: element (t, i) is entered on the reversed ray through face `entry`
+    //   (the forward ray's exit from the cluster) at s = −t_exit; the walk ends in the element the
+    //   reversed ray leaves at s >= 0 (the eye lies in it), with the march's mailbox and recovery
+    //   (CPU twin: `MarchCluster::locate_origin_from`), at most prm.max_steps elements, steps not
+    //   counted; then the march starts there at t = 0 with no entry face;
+    // - marching: element by element along the ray from t0, integrating each element's piece.
+    var locating = eye_inside;
+    if locating {
+        set_ray(cp.eye, -d);
+        t0 = -sg.t_exit;
+    } else {
+        set_ray(cp.eye, d);
+    }
     var steps = 0u;
+    var located_steps = 0u;
     var lost = 0u;
-    // The element the march came from (never a recovery's target).
+    // The element the walk came from (never a recovery's target).
     var prev = NONE;
+    // The march recovered into (t, i), which `recover` left loaded: only its exit test remains.
+    var recovered = false;
     strict_exit = false;
     mbox_reset();
     loop {
-        if steps >= prm.max_steps {
-            lost = LOST_STEP_LIMIT;
-            break;
-        }
-        steps += 1u;
-        load(t, i);
         var ex = Exit(NONE, 0.0);
-        if !mbox_cycle((i << 2u) | t, t0) {
+        if recovered {
+            recovered = false;
             ex = exit_face(entry, t0);
+            if ex.face == NONE {
+                lost = LOST_NO_EXIT;
+                break;
+            }
+        } else {
+            if locating {
+                if located_steps >= prm.max_steps {
+                    lost = LOST_NO_EXIT;
+                    break;
+                }
+                located_steps += 1u;
+            } else {
+                if steps >= prm.max_steps {
+                    lost = LOST_STEP_LIMIT;
+                    break;
+                }
+                steps += 1u;
+            }
+            load(t, i);
+            if !mbox_cycle((i << 2u) | t, t0) {
+                ex = exit_face(entry, t0);
+            }
         }
         if ex.face == NONE {
             // Not crossed by the f32 ray: go on in a neighbour it does cross, if any.
@@ -1736,40 +1705,67 @@ fn main(
                 lost = LOST_NO_EXIT;
                 break;
             }
-            recoveries += 1u;
             t = r.x & 3u;
             i = r.x >> 2u;
             entry = r.y;
-            // `recover` left that element loaded.
-            ex = exit_face(entry, t0);
-            if ex.face == NONE {
-                lost = LOST_NO_EXIT;
+            // Marching: `recover` left that element loaded; locating: it is walked as entered.
+            if !locating {
+                recoveries += 1u;
+                recovered = true;
+            }
+            continue;
+        }
+        // Locating: the reversed ray leaves this element at s >= 0, so the eye lies in it.
+        var found = locating && ex.t >= 0.0;
+        if !found {
+            if locating {
+                t0 = max(ex.t, t0);
+            } else {
+                let t1 = max(ex.t, t0);
+                if (prm.mode == MODE_VOLUME || prm.mode == MODE_EXACT) && transparent_element() {
+                    // Crossed without sampling (adds nothing); the march goes on.
+                } else if !integrate(t0, t1) {
+                    lost = LOST_SAMPLE_LIMIT;
+                    break;
+                }
+                t0 = t1;
+                if opacity() >= prm.early_termination {
+                    break;
+                }
+            }
+            let c = cross_face(t, i, ex.face);
+            if c.x == CROSS_BOUNDARY {
+                // Locating: the reversed ray left the cluster at the eye (within rounding).
+                found = locating && ex.t >= -1e-6 * (abs(ex.t) + 1.0) - e_nudge_tol;
+                if !found {
+                    if locating {
+                        lost = LOST_NO_EXIT;
+                    }
+                    break;
+                }
+            } else if c.x != CROSS_OK {
+                lost = select(LOST_NO_MATCH, LOST_NO_EXIT, locating);
                 break;
+            } else {
+                prev = (i << 2u) | t;
+                t = c.y;
+                i = c.z;
+                entry = c.w;
+                continue;
             }
         }
-        let t1 = max(ex.t, t0);
-        if (prm.mode == MODE_VOLUME || prm.mode == MODE_EXACT) && transparent_element() {
-            // Crossed without sampling (adds nothing); the march goes on.
-        } else if !integrate(t0, t1) {
-            lost = LOST_SAMPLE_LIMIT;
-            break;
-        }
-        t0 = t1;
-        if opacity() >= prm.early_termination {
-            break;
-        }
-        let c = cross_face(t, i, ex.face);
-        if c.x == CROSS_BOUNDARY {
-            break;
-        }
-        if c.x != CROSS_OK {
-            lost = LOST_NO_MATCH;
-            break;
-        }
-        prev = (i << 2u) | t;
-        t = c.y;
-        i = c.z;
-        entry = c.w;
+        // Found the eye's element (t, i): the march starts there, t from 0, no entry face.
+        locating = false;
+        entry = NONE;
+        t0 = 0.0;
+        set_ray(cp.eye, d);
+        prev = NONE;
+        strict_exit = false;
+        mbox_reset();
+    }
+    if locating {
+        finish(idx, sg, 0u, lost, sg.t_in);
+        return;
     }
     finish(idx, sg, steps, lost, t0);
 }

@@ -29,7 +29,7 @@
 //!
 //! An eye inside a cluster needs no host work: the traversal flags the segment with the shell
 //! face its ray leaves by, and the marcher walks back from there to the eye's element
-//! (`locate_eye` in `shaders/march.wgsl`).
+//! (the march's locating phase in `shaders/march.wgsl`).
 //!
 //! Scope: the compute-walk traversal ([`crate::traverse::Traversal::ComputeBvh`]), at most
 //! [`MAX_FRAME_CLUSTERS`] clusters, and every fragment kept (`fragments = "all"`).
