@@ -25,10 +25,11 @@
 //!   what the device exposes *and* this build implements, overridable by name
 //!   ([`TraversalOptions::traversal`], from [`TRAVERSAL_ENV`] in the CLI), logged with its reason. All three are implemented (`rt_pipeline` in
 //!   [`crate::traverse_rt`], `ray_query` in [`crate::traverse_rq`]), so lavapipe (both
-//!   extensions) runs ray queries. `rt_pipeline` is preferred only where it has passed the
-//!   exactness checks ([`rt_pipeline_proven_on`]: lavapipe); elsewhere, e.g. an NVIDIA H100 (RT
-//!   pipelines, no ray queries), `auto` gives the compute walk and `rt_pipeline` only when asked
-//!   for by name. `SHELLMARCH_TRAVERSAL=compute_bvh` forces the walk. [`Traverser::new`] follows
+//!   extensions) runs ray queries. `rt_pipeline` is preferred only on lavapipe
+//!   ([`rt_pipeline_proven_on`]); on an NVIDIA H100/H200 (RT pipelines, no ray queries) it passes
+//!   the GPU tests but its kernels take 5.6–16× the compute walk's and it runs outside the
+//!   one-submission device frame, so `auto` gives the compute walk there and `rt_pipeline` only
+//!   when asked for by name. `SHELLMARCH_TRAVERSAL=compute_bvh` forces the walk. [`Traverser::new`] follows
 //!   the choice, [`Traverser::with`] takes one explicitly.
 //! - **Limits**: one binding each for a cluster's triangles (64 B each), the per-pixel,
 //!   per-cluster counts (4 B each) and the segment list (32 B each), so all must fit
@@ -440,11 +441,13 @@ pub fn choose(f: &Features, wanted: Option<&str>) -> TraversalChoice {
             continue;
         }
         if t == Traversal::RtPipeline && !rt_pipeline_proven_on(f) {
-            // Proven on lavapipe only: on an H100 it lost/shortened segments (path_length_offset.rs,
-            // crates/gpu/tests/rt_pipeline_nvidia.rs). Still available by TRAVERSAL_ENV.
+            // Preferred on lavapipe only, where it is proven exact (and CI exercises it). On
+            // NVIDIA it passes the GPU tests but is slower than the compute walk and outside the
+            // one-submission device frame (docs/performance.md). Still available by name.
             notes.push(format!(
-                "rt_pipeline not chosen on {}: rt_pipeline failed the path-length check on NVIDIA, \
-                 see docs/performance.md",
+                "rt_pipeline not chosen on {}: rt_pipeline is slower than the compute walk on \
+                 NVIDIA (its traversal kernels 5.6-16x the walk's on an H200) and runs outside \
+                 the device frame, see docs/performance.md",
                 f.device_name
             ));
             continue;
@@ -465,8 +468,9 @@ pub fn choose(f: &Features, wanted: Option<&str>) -> TraversalChoice {
     unreachable!("compute_bvh is always supported and implemented")
 }
 
-/// Whether the ray-tracing-pipeline traversal has passed the exactness checks on this kind of
-/// device (lavapipe only so far), so that [`choose`] may prefer it without being asked.
+/// Whether [`choose`] may prefer the ray-tracing-pipeline traversal on this kind of device
+/// without being asked: lavapipe only (proven exact there). On NVIDIA it is exact in the GPU
+/// tests but slower than the compute walk (docs/performance.md).
 pub fn rt_pipeline_proven_on(f: &Features) -> bool {
     let lavapipe = |s: &str| {
         let s = s.to_ascii_lowercase();

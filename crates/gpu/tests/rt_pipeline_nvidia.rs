@@ -433,8 +433,9 @@ fn rt_pipeline_segments_equal_cpu_where_the_walk_does() {
     }
 }
 
-/// Until rt_pipeline passes this diagnostic on NVIDIA, `choose` prefers it on lavapipe only:
-/// elsewhere compute_bvh, with the reason in the log line, unless asked for by name.
+/// `choose` prefers rt_pipeline on lavapipe only: on NVIDIA it is slower than the compute walk
+/// (docs/performance.md), so compute_bvh, with the reason in the log line, unless asked for by
+/// name.
 #[test]
 fn choose_prefers_rt_pipeline_only_where_it_is_proven() {
     let Some(ctx) =
@@ -458,7 +459,7 @@ fn choose_prefers_rt_pipeline_only_where_it_is_proven() {
     assert_eq!(c.traversal, Traversal::ComputeBvh, "{}", c.reason);
     assert!(
         c.reason.contains(
-            "rt_pipeline failed the path-length check on NVIDIA, see docs/performance.md"
+            "rt_pipeline is slower than the compute walk on NVIDIA"
         ),
         "{}",
         c.reason

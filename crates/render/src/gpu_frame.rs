@@ -241,9 +241,11 @@ impl GpuScene {
                         && !shellmarch_gpu::traverse::rt_pipeline_proven_on(ctx.features())
                     {
                         let why = format!(
-                            "rt_pipeline on {} (render.traversal; NOT validated on this device: \
-                             on NVIDIA it lost segments in the path-length checks, see \
-                             docs/performance.md; `auto` would pick the compute walk)",
+                            "rt_pipeline on {} (render.traversal; not preferred on this device: \
+                             on NVIDIA it is slower than the compute walk, runs outside the \
+                             device frame and differs from the CPU traversal on a few segments \
+                             per million at scale, see docs/performance.md; `auto` would pick \
+                             the compute walk)",
                             ctx.features().device_name
                         );
                         tracing::warn!("{why}");
