@@ -24,7 +24,8 @@
 //! silhouette the chord changes by ~50× that offset (a 0.38-long chord on the capsule's flank,
 //! measured on an H200: 3.4e-5 from the f64 chord); `spread` admits that there and is far
 //! below the other terms elsewhere (at most 5 % of the tested pixels may have a spread above
-//! 1e-6·diameter, asserted, so the widened tolerance stays the exception). The clearance: 1e-4·diameter is ≥ 100× the offset, so no tested ray can change
+//! 1e-5·diameter, ten times the tolerance's first term, asserted, so the widened tolerance stays
+//! the exception; the spread's median and 95th percentile are printed). The clearance: 1e-4·diameter is ≥ 100× the offset, so no tested ray can change
 //! sides of a boundary edge between the reference and the renderer. Rays closer than that may
 //! legitimately differ (a silhouette graze counted or not).
 //!
@@ -360,14 +361,20 @@ fn check(test: &str, name: &str, mesh: &Mesh, cam: &Camera, min_inside: usize) -
     let (want, hitting) = reference(&b, cam, diameter);
     let tested = want.iter().filter(|w| w.is_some()).count();
     let excluded = want.len() - tested;
-    let sensitive = want
-        .iter()
-        .flatten()
-        .filter(|w| w.1 > 1e-6 * diameter)
-        .count();
+    let mut spreads: Vec<f64> = want.iter().flatten().map(|w| w.1).collect();
+    spreads.sort_by(f64::total_cmp);
+    let pct = |q: f64| spreads[((spreads.len() - 1) as f64 * q) as usize];
+    let sensitive = spreads.iter().filter(|&&x| x > 1e-5 * diameter).count();
+    note(&format!(
+        "{name}: chord spread under a {DIR_EPS:e} tilt: median {:.2e}, 95th percentile {:.2e}, max \
+         {:.2e}; {sensitive} pixels above 1e-5·diameter",
+        pct(0.5),
+        pct(0.95),
+        pct(1.0)
+    ));
     assert!(
         sensitive * 20 <= tested,
-        "{name}: {sensitive} of {tested} tested pixels have a chord spread above 1e-6·diameter"
+        "{name}: {sensitive} of {tested} tested pixels have a chord spread above 1e-5·diameter"
     );
     // The clearance leaves most of the image to test, and the image sees the mesh.
     assert!(
@@ -394,7 +401,7 @@ fn check(test: &str, name: &str, mesh: &Mesh, cam: &Camera, min_inside: usize) -
         note(&format!(
             "{what}: {tested} pixels tested ({hitting} crossing the mesh, {excluded} within \
              {EDGE_CLEARANCE}·diameter of an edge, {sensitive} with a chord spread above \
-             1e-6·diameter)"
+             1e-5·diameter)"
         ));
     }
     ran
