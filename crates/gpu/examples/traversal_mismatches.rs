@@ -26,6 +26,7 @@ use clap::Parser;
 use common::{compare, cpu_variant_rows, gpu_rows, reference, Mismatch, Prep, Seg, Setup};
 use rayon::prelude::*;
 use shellmarch_render::camera::RayGen;
+use shellmarch_shell_bvh::corners;
 
 #[derive(Parser)]
 #[command(about = "Classifies the disagreements of shell traversals with the CPU reference")]
@@ -207,6 +208,7 @@ fn classify(
     c.t_in = s.t_in;
     c.t_exit = s.t_exit;
     let pc = &preps[m.cluster as usize];
+    let triangle = |t: u32| corners(&pc.cluster.positions, pc.topo.shell.tris[t as usize].v);
     let (p0, p1) = (at(s.t_in), at(s.t_exit));
     let edges_of = |tri: &[[f64; 3]; 3], q0: [f64; 3], q1: [f64; 3]| {
         (0..3)
@@ -214,7 +216,7 @@ fn classify(
             .fold(f64::INFINITY, f64::min)
     };
     c.edge_any = (0..pc.bvh.len() as u32)
-        .map(|t| edges_of(pc.bvh.triangle(t), p0, p1))
+        .map(|t| edges_of(&triangle(t), p0, p1))
         .fold(f64::INFINITY, f64::min)
         / diam;
     let span = 1e-3 * diam;
@@ -230,12 +232,12 @@ fn classify(
         ((n[0] * d[0] + n[1] * d[1] + n[2] * d[2]) / l).abs()
     };
     if s.tri_in != u32::MAX {
-        let tri = pc.bvh.triangle(s.tri_in);
+        let tri = &triangle(s.tri_in);
         c.edge_in = edges_of(tri, at(s.t_in - span), at(s.t_in + span)) / diam;
         c.cos_in = cosn(tri);
     }
     if s.tri_exit != u32::MAX {
-        let tri = pc.bvh.triangle(s.tri_exit);
+        let tri = &triangle(s.tri_exit);
         c.edge_out = edges_of(tri, at(s.t_exit - span), at(s.t_exit + span)) / diam;
         c.cos_out = cosn(tri);
     }

@@ -12,7 +12,7 @@ use std::sync::OnceLock;
 use crate::rays::Rays;
 use shellmarch_mesh::{Cluster, GpuFrame};
 use shellmarch_shell_bvh::gpu::{gid_ranks, BvhTri, GpuBvhLayout, TriAttrs};
-use shellmarch_shell_bvh::ShellBvh;
+use shellmarch_shell_bvh::{corners, ShellBvh};
 use shellmarch_topology::Topology;
 use shellmarch_vk::{
     AccelerationStructure, Buffer, Context, Timings, TlasInstance, VkError, IDENTITY_3X4,
@@ -139,6 +139,7 @@ impl GpuShell {
         let shell = &topo.shell;
         GpuBvhLayout::build(
             bvh,
+            |j| corners(&cluster.positions, shell.tris[j as usize].v),
             frame.origin,
             |p| frame.to_gpu(p),
             |j| {

@@ -182,6 +182,7 @@ impl Scene {
     fn segments(&self, cam: &Pinhole) -> Vec<Seg> {
         let shell = ShellView {
             bvh: &self.bvh,
+            positions: &self.cluster.positions,
             tris: &self.topo.shell.tris,
             global_ids: &self.cluster.global_ids,
             bounds: &self.bounds,

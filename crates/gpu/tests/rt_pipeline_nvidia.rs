@@ -87,6 +87,7 @@ struct Seg {
 fn cpu_segments(pc: &Prep, eye: [f64; 3], d: [f64; 3]) -> Vec<Seg> {
     let shell = ShellView {
         bvh: &pc.bvh,
+        positions: &pc.cluster.positions,
         tris: &pc.topo.shell.tris,
         global_ids: &pc.cluster.global_ids,
         bounds: &pc.bounds,

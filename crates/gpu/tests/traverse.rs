@@ -16,7 +16,7 @@ use shellmarch_march::{crossing, Crossing, RayFrame};
 use shellmarch_mesh::{Cluster, GpuFrame, Mesh};
 use shellmarch_render::camera::Camera;
 use shellmarch_shell_bvh::traverse::{steps, ShellView, Step, TraversalRay, TraverseOptions};
-use shellmarch_shell_bvh::ShellBvh;
+use shellmarch_shell_bvh::{corners, ShellBvh};
 use shellmarch_testkit::{assert_no_validation_errors, note, skip_lacking, Feature};
 use shellmarch_topology::Topology;
 use shellmarch_vk::Context;
@@ -85,6 +85,7 @@ struct CpuSeg {
 fn cpu_segments(pc: &Prep, eye: [f64; 3], d: [f64; 3]) -> Vec<CpuSeg> {
     let shell = ShellView {
         bvh: &pc.bvh,
+        positions: &pc.cluster.positions,
         tris: &pc.topo.shell.tris,
         global_ids: &pc.cluster.global_ids,
         bounds: &pc.bounds,
@@ -172,7 +173,7 @@ fn flat_layout_walk_equals_obvhs_walk_on_random_rays() {
                 let test = |tri: u32| {
                     let st = pc.topo.shell.tris[tri as usize];
                     let g = st.v.map(|v| gid[v as usize]);
-                    match crossing(&ray, *pc.bvh.triangle(tri), g) {
+                    match crossing(&ray, corners(&pc.cluster.positions, st.v), g) {
                         Some((t, k)) if k == want_kind && t > 0.0 => Some(t),
                         _ => None,
                     }

@@ -135,6 +135,7 @@ fn rays() -> Rays {
 fn cpu_path(p: &Prep, d: [f64; 3]) -> CpuPath {
     let shell = ShellView {
         bvh: &p.bvh,
+        positions: &p.cluster.positions,
         tris: &p.topo.shell.tris,
         global_ids: &p.cluster.global_ids,
         bounds: &p.bounds,

@@ -388,7 +388,7 @@ impl Session {
     /// positions: bounds, the median edge (the default step), orientation checks, and refits
     /// the shell BVH (its tree kept, boxes recomputed bottom-up; `counters().bvh_refits`); the
     /// device copy is uploaded again before the next frame. Timed in
-    /// [`Session::timings`] (`set_positions.*`).
+    /// [`Session::timings`] (`set_positions.*`, each stage summed over the parts).
     pub fn set_positions(&mut self, parts: &[Part<'_>]) -> Result<(), Error> {
         let t0 = Instant::now();
         let comm = self.comm.as_ref();
@@ -425,16 +425,21 @@ impl Session {
         let positions = agree(comm, checked)?;
         let check_s = t0.elapsed().as_secs_f64();
         let ps = self.scene.as_mut().expect("checked");
+        // The scene times each part's update by stage; the session reports their sums.
+        let mut stage_s = BTreeMap::<String, f64>::new();
         let r = (|| -> Result<(), Error> {
             for (k, p) in positions.iter().enumerate() {
                 ps.set_positions(k, p)?;
+                for (name, v) in &ps.positions_s {
+                    *stage_s.entry(name.clone()).or_default() += v;
+                }
             }
             Ok(())
         })();
         agree(comm, r)?;
         self.timings.insert("set_positions.check".into(), check_s);
-        for (k, v) in &ps.positions_s {
-            self.timings.insert(format!("set_positions.{k}"), *v);
+        for (k, v) in stage_s {
+            self.timings.insert(format!("set_positions.{k}"), v);
         }
         self.timings
             .insert("set_positions".into(), t0.elapsed().as_secs_f64());

@@ -296,6 +296,43 @@ fn view_from_toml_equals_the_builder() {
     assert!(View::builder().range(1.0, 0.0).build().is_err());
 }
 
+/// The session's host bytes by structure, against the shell triangles counted apart (the
+/// topology of the solver's clusters): the shell holds 17 B per triangle (vertex ids and
+/// element record, 16, and the face, 1); the shell BVH its tree only, no copy of the
+/// triangles' vertices (that alone was 72 B per triangle). The tree is about 0.45 nodes of
+/// 48 B per triangle plus a 4-byte index (25 B per triangle on the 1 M-element lander, 26 on
+/// a 20 000-triangle sphere); 40 leaves room for small shells. A `set_positions` (a refit)
+/// keeps no more.
+#[test]
+fn counted_bytes_hold_the_shell_once() {
+    let m = lander(&LanderParams {
+        elements: 3000,
+        clusters: 3,
+        partition: Partition::Graph,
+        seed: 1,
+    })
+    .unwrap();
+    let tris: u64 = m
+        .clusters
+        .iter()
+        .map(|c| shellmarch_topology::build(c).unwrap().shell.tris.len() as u64)
+        .sum();
+    let (own, _) = solver();
+    let mut s = session();
+    s.set_mesh(&parts(&own, None)).unwrap();
+    let b = s.bytes();
+    println!("{tris} shell triangles: {b:?}");
+    assert_eq!(b["shell"], 17 * tris);
+    assert!(b["shell_bvh"] > 0 && b["shell_bvh"] <= 40 * tris, "{b:?}");
+    let moved: Vec<Vec<f64>> = own
+        .iter()
+        .map(|o| o.xyz.iter().map(|x| 1.01 * x + 0.02).collect())
+        .collect();
+    s.set_positions(&parts(&own, Some(&moved))).unwrap();
+    assert_eq!(s.counters().bvh_refits, own.len() as u64);
+    assert_eq!(s.bytes(), b, "set_positions changed the bytes held");
+}
+
 #[test]
 fn bad_input_names_the_array_and_leaves_the_session_usable() {
     let (own, b) = solver();

@@ -214,6 +214,7 @@ impl PreparedCluster {
     pub fn shell_view(&self) -> ShellView<'_> {
         ShellView {
             bvh: &self.bvh,
+            positions: &self.cluster.positions,
             tris: &self.topo.shell.tris,
             global_ids: &self.cluster.global_ids,
             bounds: &self.bounds,

@@ -1,9 +1,8 @@
-//! Building the shell BVH: triangle copies and padded f32 boxes (in parallel over the
-//! triangles), then obvhs's PLOC builder (parallel inside through rayon: Morton codes, radix
+//! Building the shell BVH: padded f32 boxes of the triangles (in parallel over them), then obvhs's PLOC builder (parallel inside through rayon: Morton codes, radix
 //! sort, the clustering passes, reinsertion and leaf collapse). All of it runs on the current
 //! rayon pool, so a caller's `ThreadPool::install` sets the thread count.
 
-use crate::ShellBvh;
+use crate::{corners, ShellBvh};
 use glam::Vec3A;
 use obvhs::aabb::Aabb;
 use obvhs::bvh2::Bvh2;
@@ -45,33 +44,23 @@ pub(crate) fn padded_box(t: &[[f64; 3]; 3], origin: [f64; 3]) -> Aabb {
     Aabb::new(l, h)
 }
 
-/// Below this many triangles the copies and boxes are made on the calling thread (splitting
+/// Below this many triangles the boxes are made on the calling thread (splitting
 /// costs more than it saves).
 const SERIAL_BELOW: usize = 1 << 14;
 
 impl ShellBvh {
     /// Builds over triangles `tris` (indices into `positions`), counter-clockwise seen from outside.
-    /// Runs on the current rayon pool; the tree does not depend on the thread count.
+    /// Runs on the current rayon pool; the tree does not depend on the thread count. The tree
+    /// keeps no copy of the triangles: queries read them from `positions` through `tris`.
     pub fn build(positions: &[[f64; 3]], tris: &[[u32; 3]]) -> ShellBvh {
-        let corners = |t: &[u32; 3]| {
-            [
-                positions[t[0] as usize],
-                positions[t[1] as usize],
-                positions[t[2] as usize],
-            ]
-        };
-        let tv: Vec<[[f64; 3]; 3]> = if tris.len() < SERIAL_BELOW {
-            tris.iter().map(corners).collect()
+        let origin = tris.first().map_or([0.0; 3], |t| positions[t[0] as usize]);
+        let prim = |t: &[u32; 3]| Prim(padded_box(&corners(positions, *t), origin));
+        let prims: Vec<Prim> = if tris.len() < SERIAL_BELOW {
+            tris.iter().map(prim).collect()
         } else {
-            tris.par_iter().map(corners).collect()
+            tris.par_iter().map(prim).collect()
         };
-        let origin = tv.first().map_or([0.0; 3], |t| t[0]);
-        let prims: Vec<Prim> = if tv.len() < SERIAL_BELOW {
-            tv.iter().map(|t| Prim(padded_box(t, origin))).collect()
-        } else {
-            tv.par_iter().map(|t| Prim(padded_box(t, origin))).collect()
-        };
-        let bvh = if prims.is_empty() {
+        let mut bvh = if prims.is_empty() {
             Bvh2::default()
         } else {
             obvhs::bvh2::builder::build_bvh2(
@@ -80,11 +69,15 @@ impl ShellBvh {
                 &mut Duration::default(),
             )
         };
-        ShellBvh {
-            bvh,
-            tris: tv,
-            origin,
-        }
+        // The builder leaves its parent map's storage (4 bytes per node it ever made, about 8
+        // per triangle) allocated; traversal and refit use neither it nor the other optional
+        // maps, and obvhs treats empty maps as not initialised.
+        bvh.parents = Vec::new();
+        bvh.primitives_to_nodes = Vec::new();
+        bvh.primitive_indices_freelist = Vec::new();
+        bvh.nodes.shrink_to_fit();
+        bvh.primitive_indices.shrink_to_fit();
+        ShellBvh { bvh, origin }
     }
 
     /// Surface-area-heuristic cost of the tree (interior node and triangle test both cost 1,

@@ -129,16 +129,20 @@ fn pad(lo: f64, hi: f64) -> (f32, f32) {
 }
 
 impl GpuBvhLayout {
-    /// Flattens `bvh` with positions mapped by `to_gpu` (world → f32 relative to `origin`, e.g.
-    /// `GpuFrame::to_gpu`) and per-triangle attributes from `attrs(shell index)`.
+    /// Flattens `bvh` with the world positions of shell triangle j's vertices from
+    /// `triangle(j)` (the positions and triangles the tree was built over, e.g.
+    /// `|j| corners(positions, tris[j as usize])`), mapped by `to_gpu` (world → f32 relative
+    /// to `origin`, e.g. `GpuFrame::to_gpu`), and per-triangle attributes from
+    /// `attrs(shell index)`.
     pub fn build(
         bvh: &ShellBvh,
+        triangle: impl Fn(u32) -> [[f64; 3]; 3],
         origin: [f64; 3],
         to_gpu: impl Fn([f64; 3]) -> [f32; 3],
         attrs: impl Fn(u32) -> TriAttrs,
     ) -> GpuBvhLayout {
         let b = &bvh.bvh;
-        if bvh.tris.is_empty() || b.nodes.is_empty() {
+        if bvh.is_empty() || b.nodes.is_empty() {
             return GpuBvhLayout {
                 origin,
                 ..Default::default()
@@ -148,7 +152,7 @@ impl GpuBvhLayout {
             .primitive_indices
             .iter()
             .map(|&j| {
-                let p = &bvh.tris[j as usize];
+                let p = triangle(j);
                 let a = attrs(j);
                 BvhTri {
                     v0: to_gpu(p[0]),
@@ -307,7 +311,7 @@ impl GpuBvhLayout {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::{intersect, Cull};
+    use crate::{corners, intersect, Cull};
 
     #[test]
     fn f32_steps_are_one_ulp() {
@@ -365,7 +369,8 @@ mod tests {
                 (x[2] - origin[2]) as f32,
             ]
         };
-        let flat = GpuBvhLayout::build(&bvh, origin, to_gpu, |_| TriAttrs::default());
+        let tri = |j: u32| corners(&p, t[j as usize]);
+        let flat = GpuBvhLayout::build(&bvh, tri, origin, to_gpu, |_| TriAttrs::default());
         assert_eq!(flat.tris.len(), t.len());
         let mut s = 99u64;
         let mut rnd = || {
@@ -386,7 +391,7 @@ mod tests {
             let l = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
             d.iter_mut().for_each(|x| *x /= l);
             for cull in [Cull::FrontFacing, Cull::BackFacing, Cull::None] {
-                let test = |tri: u32| intersect(bvh.triangle(tri), o, d, cull).filter(|&t| t > 0.0);
+                let test = |j: u32| intersect(&tri(j), o, d, cull).filter(|&t| t > 0.0);
                 let want = bvh.trace_with(o, d, test);
                 let got = flat.trace_with(o, d, |k| test(flat.tris[k as usize].shell));
                 assert_eq!(got, want, "ray {o:?} {d:?} {cull:?}");

@@ -10,6 +10,9 @@
 //!   origin, each box padded by a few ulps so rounding can never drop a triangle from the
 //!   traversal. The triangle test itself runs in **f64 in camera-relative coordinates**, so the
 //!   f32 tree only prunes and never decides a hit.
+//! - The tree holds no copy of the triangles: a query's test reads a triangle's vertices from
+//!   the shell's own f64 positions through its vertex ids ([`corners`],
+//!   [`traverse::ShellView::triangle`]), so the BVH costs its nodes and triangle order only.
 //! - Culling convention (the same as Vulkan's, measured on lavapipe, see TOOLCHAIN.md): a triangle
 //!   is *front-facing* when `dot(dir, (v1−v0)×(v2−v0)) < 0`. Shell triangles are counter-clockwise
 //!   seen from outside, so front faces are where a ray enters the cluster.
@@ -20,16 +23,19 @@
 //! built from the same triangles by `shellmarch-gpu`).
 //!
 //! ```
-//! use shellmarch_shell_bvh::{ShellBvh, Cull};
+//! use shellmarch_shell_bvh::{corners, ShellBvh, Cull};
 //! // One triangle in the z = 0 plane, normal +z (counter-clockwise seen from +z).
 //! let pos = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]];
-//! let bvh = ShellBvh::build(&pos, &[[0, 1, 2]]);
+//! let tris = [[0, 1, 2]];
+//! let bvh = ShellBvh::build(&pos, &tris);
+//! // The tree holds no triangles: the queries read them from the shell's positions.
+//! let tri = |j: u32| corners(&pos, tris[j as usize]);
 //! // A ray going +z leaves through it (normal along the ray: back-facing, kept by front culling).
-//! let hit = bvh.trace([0.2, 0.2, -1.0], [0.0, 0.0, 1.0], 0.0, f64::INFINITY, Cull::FrontFacing);
+//! let hit = bvh.trace(tri, [0.2, 0.2, -1.0], [0.0, 0.0, 1.0], 0.0, f64::INFINITY, Cull::FrontFacing);
 //! assert_eq!(hit.map(|h| h.tri), Some(0));
 //! assert!((hit.unwrap().t - 1.0).abs() < 1e-12);
 //! // Going −z it would enter through it: culled.
-//! assert!(bvh.trace([0.2, 0.2, 1.0], [0.0, 0.0, -1.0], 0.0, f64::INFINITY, Cull::FrontFacing).is_none());
+//! assert!(bvh.trace(tri, [0.2, 0.2, 1.0], [0.0, 0.0, -1.0], 0.0, f64::INFINITY, Cull::FrontFacing).is_none());
 //! ```
 
 mod build;
@@ -69,27 +75,43 @@ impl Hit {
     }
 }
 
-/// BVH over one cluster's shell.
+/// The world positions of triangle `t`'s vertices (`t` indexes `positions`).
+#[inline]
+pub fn corners(positions: &[[f64; 3]], t: [u32; 3]) -> [[f64; 3]; 3] {
+    [
+        positions[t[0] as usize],
+        positions[t[1] as usize],
+        positions[t[2] as usize],
+    ]
+}
+
+/// BVH over one cluster's shell. It holds the tree only (boxes and triangle order), no copy of
+/// the triangles: the queries read the triangles' vertices from the shell's own positions and
+/// vertex ids (the ones the tree was built or last refitted over), through the caller's test.
 pub struct ShellBvh {
     bvh: Bvh2,
-    /// Triangle vertices in f64, world coordinates, in shell order.
-    tris: Vec<[[f64; 3]; 3]>,
     origin: [f64; 3],
 }
 
 impl ShellBvh {
+    /// Number of triangles the tree was built over.
     pub fn len(&self) -> usize {
-        self.tris.len()
+        self.bvh.primitive_indices.len()
     }
     pub fn is_empty(&self) -> bool {
-        self.tris.is_empty()
+        self.bvh.primitive_indices.is_empty()
     }
 
-    /// Bytes held (nodes, indices, triangle copies).
+    /// Heap bytes held: the nodes and the triangle order (allocated capacity, with obvhs'
+    /// optional maps, which the build leaves empty); the triangles themselves are the shell's.
     pub fn bytes(&self) -> usize {
-        self.bvh.nodes.len() * std::mem::size_of::<obvhs::bvh2::node::Bvh2Node>()
-            + self.bvh.primitive_indices.len() * 4
-            + self.tris.len() * 72
+        let b = &self.bvh;
+        b.nodes.capacity() * std::mem::size_of::<obvhs::bvh2::node::Bvh2Node>()
+            + (b.primitive_indices.capacity()
+                + b.primitive_indices_freelist.capacity()
+                + b.primitives_to_nodes.capacity()
+                + b.parents.capacity())
+                * 4
     }
 
     /// Nearest hit along `o + t·d` as decided by `test(tri) -> Option<distance>`: the BVH only
@@ -118,7 +140,7 @@ impl ShellBvh {
         tmax: f64,
         mut test: impl FnMut(u32) -> Option<f64>,
     ) -> Option<Hit> {
-        if self.tris.is_empty() || tmin.partial_cmp(&tmax).is_none_or(|o| o.is_gt()) {
+        if self.is_empty() || tmin.partial_cmp(&tmax).is_none_or(|o| o.is_gt()) {
             return None;
         }
         let f32_origin = |p: [f64; 3]| {
@@ -184,15 +206,21 @@ impl ShellBvh {
         });
     }
 
-    /// World positions of shell triangle `tri`.
-    pub fn triangle(&self, tri: u32) -> &[[f64; 3]; 3] {
-        &self.tris[tri as usize]
-    }
-
-    /// Nearest hit with `tmin < t < tmax` along `o + t·d` (world coordinates, f64).
-    pub fn trace(&self, o: [f64; 3], d: [f64; 3], tmin: f64, tmax: f64, cull: Cull) -> Option<Hit> {
+    /// Nearest hit with `tmin < t < tmax` along `o + t·d` (world coordinates, f64) by
+    /// [`intersect`], the triangles' vertices given by `triangle(shell index)` (e.g.
+    /// `|j| corners(positions, tris[j as usize])` over the positions and triangles the tree was
+    /// built over).
+    pub fn trace(
+        &self,
+        triangle: impl Fn(u32) -> [[f64; 3]; 3],
+        o: [f64; 3],
+        d: [f64; 3],
+        tmin: f64,
+        tmax: f64,
+        cull: Cull,
+    ) -> Option<Hit> {
         self.trace_with(o, d, |tri| {
-            intersect(&self.tris[tri as usize], o, d, cull).filter(|&t| t > tmin && t < tmax)
+            intersect(&triangle(tri), o, d, cull).filter(|&t| t > tmin && t < tmax)
         })
     }
 }
@@ -270,6 +298,7 @@ mod tests {
     fn exit_and_entry_of_a_cube_match_the_analytic_chord() {
         let (p, t) = cube();
         let bvh = ShellBvh::build(&p, &t);
+        let tri = |j: u32| corners(&p, t[j as usize]);
         let mut state = 12345u64;
         let mut rnd = || {
             state = state
@@ -292,7 +321,7 @@ mod tests {
                 t1 = t1.min(a.max(b));
             }
             let exit = bvh
-                .trace(o, d, 0.0, f64::INFINITY, Cull::FrontFacing)
+                .trace(tri, o, d, 0.0, f64::INFINITY, Cull::FrontFacing)
                 .expect("ray aimed at the cube");
             assert!((exit.t - t1).abs() < 1e-12, "exit {} vs {}", exit.t, t1);
             let po = [
@@ -301,7 +330,14 @@ mod tests {
                 o[2] + exit.t * d[2],
             ];
             let back = bvh
-                .trace(po, [-d[0], -d[1], -d[2]], 0.0, exit.t, Cull::FrontFacing)
+                .trace(
+                    tri,
+                    po,
+                    [-d[0], -d[1], -d[2]],
+                    0.0,
+                    exit.t,
+                    Cull::FrontFacing,
+                )
                 .expect("entry");
             assert!(
                 (exit.t - back.t - t0).abs() < 1e-12,
@@ -316,6 +352,7 @@ mod tests {
     fn rays_through_shared_edges_and_vertices_still_hit() {
         let (p, t) = cube();
         let bvh = ShellBvh::build(&p, &t);
+        let tri = |j: u32| corners(&p, t[j as usize]);
         // Through the diagonal edge of the x = 1 face and through corner-adjacent edges.
         for target in [
             [1.0, 0.5, 0.5],
@@ -327,7 +364,7 @@ mod tests {
             let d0 = [target[0] - o[0], target[1] - o[1], target[2] - o[2]];
             let l = (d0.iter().map(|x| x * x).sum::<f64>()).sqrt();
             let d = [d0[0] / l, d0[1] / l, d0[2] / l];
-            let h = bvh.trace(o, d, 0.0, f64::INFINITY, Cull::FrontFacing);
+            let h = bvh.trace(tri, o, d, 0.0, f64::INFINITY, Cull::FrontFacing);
             assert!(
                 h.is_some_and(|h| (h.t - l).abs() < 1e-12),
                 "missed {target:?}: {h:?}"
@@ -344,9 +381,17 @@ mod tests {
             }
         }
         let bvh = ShellBvh::build(&p, &t);
+        let tri = |j: u32| corners(&p, t[j as usize]);
         let o = [1e5 - 3.0, 1e5 + 0.3, 1e5 + 0.7];
         let h = bvh
-            .trace(o, [1.0, 0.0, 0.0], 0.0, f64::INFINITY, Cull::FrontFacing)
+            .trace(
+                tri,
+                o,
+                [1.0, 0.0, 0.0],
+                0.0,
+                f64::INFINITY,
+                Cull::FrontFacing,
+            )
             .unwrap();
         assert!((h.t - 4.0).abs() < 1e-9, "{}", h.t);
     }
@@ -369,6 +414,7 @@ mod tests {
                 }
             }
             let bvh = ShellBvh::build(&p, &t);
+            let tri = |j: u32| corners(&p, t[j as usize]);
             let mut x = 0x2545_f491_4f6c_dd1du64;
             let mut rnd = || {
                 x ^= x << 13;
@@ -385,8 +431,8 @@ mod tests {
                 let mut tmin = 0.0;
                 for _ in 0..100 {
                     let tmax = tmin + 10.0 * rnd() + 0.5;
-                    let filt = |tri: u32| {
-                        intersect(&p_tri(&p, &t, tri), o, d, Cull::BackFacing)
+                    let filt = |j: u32| {
+                        intersect(&tri(j), o, d, Cull::BackFacing)
                             .filter(|&tt| tt > tmin && tt <= tmax)
                     };
                     let full = bvh.trace_with(o, d, filt);
@@ -410,10 +456,5 @@ mod tests {
             }
             assert!(hits > 2000, "only {hits} hits: the test would prove little");
         }
-    }
-
-    fn p_tri(p: &[[f64; 3]], t: &[[u32; 3]], tri: u32) -> [[f64; 3]; 3] {
-        let v = t[tri as usize];
-        [p[v[0] as usize], p[v[1] as usize], p[v[2] as usize]]
     }
 }

@@ -1,5 +1,5 @@
 //! Refitting a shell BVH after the vertices moved: the tree's topology is kept, only the
-//! triangles' f64 copies and the boxes change (leaves from their triangles, inner nodes
+//! origin and the boxes change (leaves from their triangles, inner nodes
 //! bottom-up as the union of their children). A moving mesh with unchanged connectivity pays
 //! this linear pass instead of a rebuild.
 //!
@@ -9,7 +9,7 @@
 //! built one does.
 
 use crate::build::padded_box;
-use crate::ShellBvh;
+use crate::{corners, ShellBvh};
 use obvhs::aabb::Aabb;
 
 /// Why a refit was refused (the BVH is left as it was).
@@ -44,15 +44,16 @@ impl std::error::Error for RefitError {}
 
 impl ShellBvh {
     /// Refits the tree to moved vertices: `tris` must be the triangles it was built over (same
-    /// count and order), `positions` the new vertex positions. Recomputes the triangles' f64
-    /// copies, the origin (the first triangle's first vertex, as [`ShellBvh::build`] picks it),
-    /// every leaf's box from its triangles and every inner node's from its children. No
-    /// allocation besides obvhs' refit order, no rebuild. On a mismatch nothing is changed.
+    /// count and order), `positions` the new vertex positions (the ones the queries read from
+    /// now on). Recomputes the origin (the first triangle's first vertex, as
+    /// [`ShellBvh::build`] picks it), every leaf's box from its triangles and every inner
+    /// node's from its children. No allocation besides obvhs' refit order, no rebuild. On a
+    /// mismatch nothing is changed.
     pub fn refit(&mut self, positions: &[[f64; 3]], tris: &[[u32; 3]]) -> Result<(), RefitError> {
-        if tris.len() != self.tris.len() {
+        if tris.len() != self.len() {
             return Err(RefitError::TriangleCount {
                 got: tris.len(),
-                want: self.tris.len(),
+                want: self.len(),
             });
         }
         for (i, t) in tris.iter().enumerate() {
@@ -64,22 +65,15 @@ impl ShellBvh {
                 });
             }
         }
-        for (dst, t) in self.tris.iter_mut().zip(tris) {
-            *dst = [
-                positions[t[0] as usize],
-                positions[t[1] as usize],
-                positions[t[2] as usize],
-            ];
-        }
-        self.origin = self.tris.first().map_or([0.0; 3], |t| t[0]);
+        self.origin = tris.first().map_or([0.0; 3], |t| positions[t[0] as usize]);
         let origin = self.origin;
-        let (nodes, prims, tv) = (&mut self.bvh.nodes, &self.bvh.primitive_indices, &self.tris);
+        let (nodes, prims) = (&mut self.bvh.nodes, &self.bvh.primitive_indices);
         for node in nodes.iter_mut().filter(|n| n.is_leaf()) {
             let first = node.first_index as usize;
             let n = node.prim_count as usize;
             let b = prims[first..first + n]
                 .iter()
-                .map(|&tri| padded_box(&tv[tri as usize], origin))
+                .map(|&tri| padded_box(&corners(positions, tris[tri as usize]), origin))
                 .fold(Aabb::empty(), |a, b| a.union(&b));
             node.set_aabb(b);
         }
@@ -91,7 +85,7 @@ impl ShellBvh {
 #[cfg(test)]
 mod tests {
     use crate::traverse::{steps, ShellView, TraversalRay, TraverseOptions};
-    use crate::{Cull, RefitError, ShellBvh};
+    use crate::{corners, Cull, RefitError, ShellBvh};
     use shellmarch_mesh::Cluster;
 
     /// An n³ grid of unit hexahedra (VTK order), global ids from the positions' bits.
@@ -201,6 +195,7 @@ mod tests {
         }
         let view = |bvh| ShellView {
             bvh,
+            positions: &moved,
             tris: &topo.shell.tris,
             global_ids: &c.global_ids,
             bounds: &b,
@@ -239,8 +234,9 @@ mod tests {
                 segments += a.len();
             }
             for cull in [Cull::FrontFacing, Cull::BackFacing, Cull::None] {
-                let a = refit.trace(o, d, 0.0, f64::INFINITY, cull);
-                let f = fresh.trace(o, d, 0.0, f64::INFINITY, cull);
+                let tri = |j: u32| corners(&moved, tris[j as usize]);
+                let a = refit.trace(tri, o, d, 0.0, f64::INFINITY, cull);
+                let f = fresh.trace(tri, o, d, 0.0, f64::INFINITY, cull);
                 assert_eq!(
                     a.map(|h| (h.tri, h.t.to_bits())),
                     f.map(|h| (h.tri, h.t.to_bits())),
@@ -258,7 +254,15 @@ mod tests {
         let topo = shellmarch_topology::build(&c).unwrap();
         let tris: Vec<[u32; 3]> = topo.shell.tris.iter().map(|t| t.v).collect();
         let mut bvh = ShellBvh::build(&c.positions, &tris);
-        let before = bvh.triangle(0).to_owned();
+        let tree = |b: &ShellBvh| {
+            let nodes: Vec<u8> = bytemuck::cast_slice(&b.bvh.nodes).to_vec();
+            (
+                nodes,
+                b.bvh.primitive_indices.clone(),
+                b.origin.map(f64::to_bits),
+            )
+        };
+        let before = tree(&bvh);
         assert_eq!(
             bvh.refit(&c.positions, &tris[1..]),
             Err(RefitError::TriangleCount {
@@ -271,6 +275,6 @@ mod tests {
             bvh.refit(&moved, &tris),
             Err(RefitError::Vertex { limit: 5, .. })
         ));
-        assert_eq!(bvh.triangle(0), &before);
+        assert!(tree(&bvh) == before, "a refused refit changed the tree");
     }
 }

@@ -23,7 +23,7 @@
 //! segments are the same; more than [`TraverseOptions::list_max`] crossings (or
 //! [`TraverseOptions::per_segment`]) fall back to those queries for that ray and cluster.
 
-use crate::{Hit, ShellBvh};
+use crate::{corners, Hit, ShellBvh};
 use shellmarch_mesh::{crossing, Crossing, RayFrame};
 use shellmarch_topology::ShellTri;
 
@@ -56,8 +56,11 @@ impl Default for TraverseOptions {
 /// One cluster's shell as the traversal reads it.
 #[derive(Clone, Copy)]
 pub struct ShellView<'a> {
-    /// The BVH over the shell triangles (world positions).
+    /// The BVH over the shell triangles, built (or last refitted) over `positions` and `tris`.
     pub bvh: &'a ShellBvh,
+    /// World position of every vertex of the cluster (the triangles' vertices are read from
+    /// here: the BVH keeps no copy).
+    pub positions: &'a [[f64; 3]],
     /// The shell triangles' vertex ids, in the BVH's triangle order.
     pub tris: &'a [ShellTri],
     /// Global id of every vertex of the cluster (ties of the exact crossing test).
@@ -67,6 +70,12 @@ pub struct ShellView<'a> {
 }
 
 impl ShellView<'_> {
+    /// World positions of shell triangle `tri`'s vertices.
+    #[inline]
+    pub fn triangle(&self, tri: u32) -> [[f64; 3]; 3] {
+        corners(self.positions, self.tris[tri as usize].v)
+    }
+
     /// The exact crossing of `ray` with shell triangle `tri`: t and whether the ray leaves or
     /// enters there.
     #[inline]
@@ -78,7 +87,7 @@ impl ShellView<'_> {
             gid[st.v[1] as usize],
             gid[st.v[2] as usize],
         ];
-        crossing(ray, *self.bvh.triangle(tri), g)
+        crossing(ray, corners(self.positions, st.v), g)
     }
 
     /// The first exit of `ray` from the shell at t ≥ 0 within the box's far end `t_far`
@@ -205,6 +214,15 @@ impl Crossings {
     /// little behind the eye to a little past the box: every triangle the per-segment queries
     /// could accept, touches included.
     pub fn enter(&mut self, shell: &ShellView<'_>, ray: &TraversalRay) -> bool {
+        // The tree's origin is the first triangle's first vertex of the positions it was built
+        // or refitted over: a view over other positions would test other triangles.
+        debug_assert!(
+            shell
+                .tris
+                .first()
+                .is_none_or(|t| shell.positions[t.v[0] as usize] == shell.bvh.origin),
+            "shell view: positions are not the ones the BVH was built over"
+        );
         let Some((_, t_box)) = slab(shell.bounds, ray.frame.o, ray.d) else {
             return false;
         };

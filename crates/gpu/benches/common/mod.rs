@@ -225,12 +225,13 @@ impl Setup {
 }
 
 /// The CPU traversal of one ray through one cluster (the renderer's, without marching) over
-/// `bvh` (that cluster's shell, world coordinates, bounds `bounds`): pushes its segments,
+/// `bvh` (that cluster's shell over `positions`, world coordinates, bounds `bounds`): pushes its segments,
 /// returns the holes (exits with no entry, not the first, not a touch).
 #[allow(clippy::too_many_arguments)]
 fn cpu_ray(
     pc: &Prep,
     bvh: &ShellBvh,
+    positions: &[[f64; 3]],
     bounds: &[f64; 6],
     c: u32,
     pixel: u32,
@@ -240,6 +241,7 @@ fn cpu_ray(
 ) -> u64 {
     let shell = ShellView {
         bvh,
+        positions,
         tris: &pc.topo.shell.tris,
         global_ids: &pc.cluster.global_ids,
         bounds,
@@ -273,7 +275,7 @@ pub enum How<'a> {
     /// The reference: f64 rays, f64 positions.
     F64,
     /// f64 arithmetic on the GPU's inputs: per cluster the snapped shell (and its bounds).
-    F32In(&'a [(ShellBvh, [f64; 6])]),
+    F32In(&'a [(ShellBvh, [f64; 6], Vec<[f64; 3]>)]),
     /// `traverse_bvh.wgsl` emulated in f32, one walker per cluster.
     Emu(&'a [Walker<'a>]),
 }
@@ -294,7 +296,8 @@ pub fn cpu_traverse(s: &Setup, how: &How<'_>) -> (Vec<Seg>, u64) {
                     let c32 = c as u32;
                     match how {
                         How::F64 => {
-                            holes += cpu_ray(pc, &pc.bvh, &pc.bounds, c32, p, g.eye, d, &mut out)
+                            let (bvh, pos, b) = (&pc.bvh, &pc.cluster.positions, &pc.bounds);
+                            holes += cpu_ray(pc, bvh, pos, b, c32, p, g.eye, d, &mut out)
                         }
                         How::F32In(sn) => {
                             let o = pc.frame.origin;
@@ -304,8 +307,8 @@ pub fn cpu_traverse(s: &Setup, how: &How<'_>) -> (Vec<Seg>, u64) {
                             let d32 = d.map(|x| (x as f32) as f64);
                             let l = (d32[0] * d32[0] + d32[1] * d32[1] + d32[2] * d32[2]).sqrt();
                             let d32 = d32.map(|x| x / l);
-                            let (bvh, b) = &sn[c];
-                            holes += cpu_ray(pc, bvh, b, c32, p, e, d32, &mut out);
+                            let (bvh, b, pos) = &sn[c];
+                            holes += cpu_ray(pc, bvh, pos, b, c32, p, e, d32, &mut out);
                         }
                         How::Emu(w) => {
                             let (segs, st) = w[c].trace_stats(d.map(|x| x as f32));
@@ -505,7 +508,7 @@ pub fn cpu_variant_rows(s: &Setup, a: &Args) -> Vec<Row> {
         let t = Instant::now();
         let (got, _) = match v.as_str() {
             "f32in" => {
-                let snapped: Vec<(ShellBvh, [f64; 6])> = s
+                let snapped: Vec<(ShellBvh, [f64; 6], Vec<[f64; 3]>)> = s
                     .preps
                     .par_iter()
                     .map(|p| {
@@ -534,7 +537,7 @@ pub fn cpu_variant_rows(s: &Setup, a: &Args) -> Vec<Row> {
                                 b[k + 3] = b[k + 3].max(q[k]);
                             }
                         }
-                        (ShellBvh::build(&pos, &tris), b)
+                        (ShellBvh::build(&pos, &tris), b, pos)
                     })
                     .collect();
                 cpu_traverse(s, &How::F32In(&snapped))
