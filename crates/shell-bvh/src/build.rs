@@ -1,5 +1,6 @@
-//! Building the shell BVH: padded f32 boxes of the triangles (in parallel over them), then obvhs's PLOC builder (parallel inside through rayon: Morton codes, radix
-//! sort, the clustering passes, reinsertion and leaf collapse). All of it runs on the current
+//! Building the shell BVH: padded f32 boxes of the triangles (in parallel over them), then
+//! obvhs's PLOC builder (parallel inside through rayon: Morton codes, radix sort, the
+//! clustering passes, reinsertion and leaf collapse). All of it runs on the current
 //! rayon pool, so a caller's `ThreadPool::install` sets the thread count.
 
 use crate::{corners, ShellBvh};
@@ -44,8 +45,8 @@ pub(crate) fn padded_box(t: &[[f64; 3]; 3], origin: [f64; 3]) -> Aabb {
     Aabb::new(l, h)
 }
 
-/// Below this many triangles the boxes are made on the calling thread (splitting
-/// costs more than it saves).
+/// Below this many triangles the boxes are made on the calling thread (splitting costs more
+/// than it saves).
 const SERIAL_BELOW: usize = 1 << 14;
 
 impl ShellBvh {
