@@ -1,7 +1,7 @@
 //! `shellmarch` — render huge unstructured meshes where they are.
 //!
-//! Subcommands: `render`, `mesh info`, `generate`, `demo`. Logs go to stderr (`RUST_LOG` or
-//! `-v` for more); machine-readable output goes to stdout (`--json`) or files.
+//! Subcommands: `render`, `mesh info`, `generate`, `demo`, `convert`, `view`. Logs go to stderr
+//! (`RUST_LOG` or `-v` for more); machine-readable output goes to stdout (`--json`) or files.
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
@@ -42,6 +42,39 @@ enum Cmd {
     Demo(DemoArgs),
     /// Convert between formats (.vtu .pvtu .vtk .pvd, UGRID variants, Fun3D dumps).
     Convert(ConvertArgs),
+    /// Interactive viewer (wgpu): a scene, or the demo lander; scripted and headless runs.
+    View(ViewArgs),
+}
+
+#[derive(Args)]
+struct ViewArgs {
+    /// Scene file; without it, the demo lander (generated into --cache as `demo` does).
+    scene: Option<PathBuf>,
+    /// No window and no display: the same wgpu passes into an offscreen texture.
+    #[arg(long)]
+    headless: bool,
+    /// Play this script (keyframes, transfer-function changes, waits; docs/cli.md), then exit.
+    #[arg(long)]
+    script: Option<PathBuf>,
+    /// Save every scripted frame at full quality, without the panel, as DIR/frame_0000.png, ...
+    #[arg(long)]
+    screenshot: Option<PathBuf>,
+    /// Print the run's summary (frame rates, time to full quality) as JSON on stdout.
+    #[arg(long)]
+    json: bool,
+    /// While the view moves, render at 1/N of the size per axis.
+    #[arg(long, default_value_t = 4)]
+    reduce: u32,
+    /// Where the save key writes view_NNNN.png, .exr and .toml.
+    #[arg(long, default_value = ".")]
+    save_dir: PathBuf,
+    /// Demo lander (no scene): cache folder, elements and image size, as for `demo`.
+    #[arg(long, default_value = "demo-cache")]
+    cache: PathBuf,
+    #[arg(long, default_value_t = 200_000)]
+    elements: usize,
+    #[arg(long, default_value_t = 384)]
+    size: u32,
 }
 
 #[derive(Args)]
@@ -205,6 +238,9 @@ fn main() {
             .map_err(Into::into)
             .and_then(|d| cmd_demo(&a, comm.as_ref(), d, cpu)),
         Cmd::Convert(a) => cmd_convert(&a),
+        Cmd::View(a) => device
+            .map_err(Into::into)
+            .and_then(|d| cmd_view(&a, comm.as_ref(), d, cpu)),
     };
     if let Err(e) = res {
         let msg = format!("error: {}", error_chain(&e));
@@ -550,42 +586,49 @@ fn cmd_generate(a: &GenerateArgs) -> Result<()> {
     Ok(())
 }
 
-fn cmd_demo(
-    a: &DemoArgs,
+/// The demo lander's scene (generated into `cache` on first use, by rank 0), as `demo` renders
+/// it and `view` opens it; writes `cache/demo.toml`.
+fn demo_scene(
+    cache: &Path,
+    elements: usize,
+    size: u32,
     comm: &dyn Comm,
-    device: shellmarch_vk::ContextOptions,
-    cpu: shellmarch_render::frame::CpuOptions,
-) -> Result<()> {
-    std::fs::create_dir_all(&a.cache)
-        .with_context(|| format!("{}: cannot create cache folder", a.cache.display()))?;
-    let mesh_path = a
-        .cache
-        .join(format!("lander_{}_8_graph_1.pvtu", a.elements));
+) -> Result<shellmarch_render::scene::Scene> {
+    std::fs::create_dir_all(cache)
+        .with_context(|| format!("{}: cannot create cache folder", cache.display()))?;
+    let mesh_path = cache.join(format!("lander_{elements}_8_graph_1.pvtu"));
     if comm.rank() == 0 && !mesh_path.exists() {
         tracing::info!(
-            "generating the demo lander ({} elements) into {}",
-            a.elements,
+            "generating the demo lander ({elements} elements) into {}",
             mesh_path.display()
         );
-        let mesh = generate_mesh("lander", a.elements, 8, "graph", 1)?;
+        let mesh = generate_mesh("lander", elements, 8, "graph", 1)?;
         write_mesh(&mesh, &mesh_path, false)?;
     }
-    let scene_path = a.cache.join("demo.toml");
+    let scene_path = cache.join("demo.toml");
     // The lander's far field is the box [-4, 10] x [-5, 5]^2 with the capsule near the origin,
     // flow towards +x: look at the bow shock from upstream. The transfer function makes only
     // the shock layer (the middle of the `shock` field's range) visible.
     let scene_text = format!(
         "# Written by `shellmarch demo`.\n[mesh]\npath = \"{}\"\nfield = \"shock\"\n\n[camera]\neye = [-14.0, -16.0, 8.0]\ntarget = [1.0, 0.0, 0.0]\nfovy_deg = 40.0\nwidth = {size}\nheight = {size}\n\n[transfer_function]\npoints = [[0.0, 0.2, 0.4, 1.0, 0.0], [0.3, 0.2, 0.4, 1.0, 0.0], [0.5, 1.0, 0.7, 0.2, 0.5], [0.7, 0.9, 0.2, 0.1, 0.02], [1.0, 0.9, 0.1, 0.1, 0.02]]\nunit_distance = 0.5\n\n[render]\nmode = \"volume\"\nbackground = [0.02, 0.02, 0.03, 1.0]\n",
         mesh_path.file_name().unwrap().to_string_lossy(),
-        size = a.size,
     );
     if comm.rank() == 0 {
         std::fs::write(&scene_path, &scene_text)
             .with_context(|| format!("{}: cannot write", scene_path.display()))?;
     }
-    let scene = shellmarch_render::scene::Scene::parse(&scene_text, &scene_path)?;
-    let mut scene = scene;
-    scene.mesh.path = a.cache.join(&scene.mesh.path);
+    let mut scene = shellmarch_render::scene::Scene::parse(&scene_text, &scene_path)?;
+    scene.mesh.path = cache.join(&scene.mesh.path);
+    Ok(scene)
+}
+
+fn cmd_demo(
+    a: &DemoArgs,
+    comm: &dyn Comm,
+    device: shellmarch_vk::ContextOptions,
+    cpu: shellmarch_render::frame::CpuOptions,
+) -> Result<()> {
+    let scene = demo_scene(&a.cache, a.elements, a.size, comm)?;
     let opts = shellmarch_render::RenderOptions {
         png: Some(a.output.clone()),
         exr: Some(a.output.with_extension("exr")),
@@ -602,6 +645,57 @@ fn cmd_demo(
             a.output.display(),
             a.output.with_extension("exr").display()
         );
+    }
+    Ok(())
+}
+
+fn cmd_view(
+    a: &ViewArgs,
+    comm: &dyn Comm,
+    device: shellmarch_vk::ContextOptions,
+    cpu: shellmarch_render::frame::CpuOptions,
+) -> Result<()> {
+    let scene = match &a.scene {
+        Some(p) => shellmarch_render::scene::Scene::load(p)?,
+        None => demo_scene(&a.cache, a.elements, a.size, comm)?,
+    };
+    let script = match &a.script {
+        Some(p) => Some((shellmarch_view::script::Script::load(p)?, p.clone())),
+        None => None,
+    };
+    if a.screenshot.is_some() && script.is_none() {
+        tracing::info!(
+            "--screenshot without --script: the opening view is saved as frame_0000.png"
+        );
+    }
+    let opts = shellmarch_view::ViewOptions {
+        scene,
+        script,
+        screenshot: a.screenshot.clone(),
+        headless: a.headless,
+        reduce: a.reduce.clamp(1, 64),
+        save_dir: a.save_dir.clone(),
+        traversal: gpu_env(),
+        device,
+        cpu,
+    };
+    if let Some(s) = shellmarch_view::run(comm, opts)? {
+        eprintln!(
+            "shellmarch view: {}x{} px, {} rank(s), backend {} ({}), traversal {}, wgpu {}",
+            s.width, s.height, s.ranks, s.backend, s.device, s.traversal, s.wgpu_adapter
+        );
+        eprintln!(
+            "  {} full-quality frame(s), {} moving frame(s) at {}; time to full quality {}; {} screenshot(s); lost segments {}",
+            s.frames,
+            s.moving_frames,
+            s.moving_fps.map(|f| format!("{f:.1} fps")).unwrap_or_else(|| "-".into()),
+            s.full_quality_s.map(|t| format!("{t:.3}s mean, {:.3}s max", s.full_quality_s_max.unwrap_or(t))).unwrap_or_else(|| "-".into()),
+            s.screenshots,
+            s.lost_segments
+        );
+        if a.json {
+            println!("{}", serde_json::to_string_pretty(&s)?);
+        }
     }
     Ok(())
 }

@@ -32,6 +32,35 @@ pub trait Comm {
     fn max_message_bytes(&self) -> usize {
         usize::MAX
     }
+    /// Rank 0's `data` on every rank (`MPI_Bcast`); the other ranks' `data` is ignored. Built
+    /// on [`Comm::all_reduce_max_u32`] (the length) and [`Comm::all_to_all_v`] (rank 0 sends
+    /// its block to every rank); payloads are limited to `u32::MAX` bytes.
+    fn broadcast(&self, data: &[u8]) -> Vec<u8> {
+        let (rank, size) = (self.rank(), self.size());
+        if size <= 1 {
+            return data.to_vec();
+        }
+        let mine = if rank == 0 {
+            u32::try_from(data.len()).expect("a broadcast carries at most u32::MAX bytes")
+        } else {
+            0
+        };
+        let n = self.all_reduce_max_u32(mine) as usize;
+        let mut send_counts = vec![0usize; size];
+        let mut recv_counts = vec![0usize; size];
+        if rank == 0 {
+            send_counts.fill(n);
+        }
+        recv_counts[0] = n;
+        let send: Vec<u8> = if rank == 0 {
+            (0..size).flat_map(|_| data.iter().copied()).collect()
+        } else {
+            Vec::new()
+        };
+        let mut recv = vec![0u8; n];
+        self.all_to_all_v(&send, &send_counts, &mut recv, &recv_counts);
+        recv
+    }
 }
 
 /// The one-process communicator (size 1). [`Comm::abort`] panics with the message.

@@ -342,11 +342,19 @@ pub fn render(
     opts: &RenderOptions,
 ) -> Result<Option<Report>, RenderError> {
     let t_total = Instant::now();
-    let (rank, size) = (comm.rank(), comm.size());
-
     // Fail before loading if the scene asks for a backend combination that does not exist.
     backend::choose_backend(scene.render.backend, scene.render.traversal)?;
+    let (clusters, load_s) = load_rank_clusters(scene, comm)?;
+    render_clusters(clusters, scene, comm, opts, Some(load_s), t_total)
+}
 
+/// Loads this rank's share of the scene's clusters (round robin by piece) with only the
+/// rendered field, as [`render`] does; returns them and the seconds it took.
+pub fn load_rank_clusters(
+    scene: &Scene,
+    comm: &dyn Comm,
+) -> Result<(Vec<shellmarch_mesh::Cluster>, f64), RenderError> {
+    let (rank, size) = (comm.rank(), comm.size());
     // Load only this rank's clusters and only the rendered field.
     let t_load = Instant::now();
     let path = &scene.mesh.path;
@@ -392,8 +400,7 @@ pub fn render(
             shellmarch_ingest::read(path, &ropts)?.mesh
         }
     };
-    let load_s = t_load.elapsed().as_secs_f64();
-    render_clusters(mesh.clusters, scene, comm, opts, Some(load_s), t_total)
+    Ok((mesh.clusters, t_load.elapsed().as_secs_f64()))
 }
 
 /// Renders clusters already in memory (what an embedding solver calls every N steps): the

@@ -127,6 +127,23 @@ pub fn read_exr_channels(path: &Path) -> Result<ExrChannels, OutputError> {
 
 /// PNG: composited over `background` (straight RGBA, linear), sRGB-encoded, 8-bit RGBA.
 pub fn write_png(path: &Path, img: &Image, background: [f64; 4]) -> Result<(), OutputError> {
+    let buf = png_rgba8(img, background);
+    atomic(path, |tmp| {
+        image::save_buffer_with_format(
+            tmp,
+            &buf,
+            img.width,
+            img.height,
+            image::ColorType::Rgba8,
+            image::ImageFormat::Png,
+        )
+        .map_err(|e| e.to_string())
+    })
+}
+
+/// The pixels [`write_png`] writes: composited over `background`, sRGB-encoded, 8-bit RGBA,
+/// rows from the top.
+pub fn png_rgba8(img: &Image, background: [f64; 4]) -> Vec<u8> {
     let mut buf = Vec::with_capacity(img.rgba.len() * 4);
     for p in &img.rgba {
         let a = p[3] as f64;
@@ -139,17 +156,7 @@ pub fn write_png(path: &Path, img: &Image, background: [f64; 4]) -> Result<(), O
         }
         buf.push((out_a * 255.0 + 0.5).clamp(0.0, 255.0) as u8);
     }
-    atomic(path, |tmp| {
-        image::save_buffer_with_format(
-            tmp,
-            &buf,
-            img.width,
-            img.height,
-            image::ColorType::Rgba8,
-            image::ImageFormat::Png,
-        )
-        .map_err(|e| e.to_string())
-    })
+    buf
 }
 
 /// A heat map PNG of per-pixel counts (black = 0, through red and yellow to white = max).

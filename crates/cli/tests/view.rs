@@ -1,0 +1,263 @@
+//! `shellmarch view` scripted with `--screenshot`: headless, in a real window under Xvfb, and
+//! under `mpirun -np 2`. The last saved frame (8-bit sRGB, no panel) must equal the PNG that
+//! `shellmarch render` writes for a scene of the same final view, and the viewer must exit 0 at
+//! the end of the script. One small lander (8000 elements, 4 clusters) at 64×48 on the Vulkan
+//! backend (lavapipe in CI), so wgpu's device and the render backend's ash device coexist.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_shellmarch"))
+}
+
+fn ok(o: Output, what: &str) -> Output {
+    assert!(
+        o.status.success(),
+        "{what} failed ({}):\n{}",
+        o.status,
+        String::from_utf8_lossy(&o.stderr)
+    );
+    o
+}
+
+fn shellmarch(args: &[&str], dir: &Path) -> Output {
+    let o = Command::new(bin())
+        .args(args)
+        .current_dir(dir)
+        .output()
+        .unwrap();
+    ok(o, &format!("shellmarch {args:?}"))
+}
+
+fn on_path(name: &str) -> Option<PathBuf> {
+    std::env::var_os("PATH").and_then(|p| {
+        std::env::split_paths(&p)
+            .map(|d| d.join(name))
+            .find(|p| p.exists())
+    })
+}
+
+fn skip(test: &str, why: &str, var: &str) {
+    if !var.is_empty() && std::env::var(var).as_deref() == Ok("1") {
+        panic!("{test}: {why} and {var}=1");
+    }
+    eprintln!("SKIP {test}: {why}");
+}
+
+const MESH_AND_RENDER: &str = "[mesh]\npath = \"m.pvtu\"\nfield = \"pressure\"\n[render]\nbackend = \"vulkan\"\ntraversal = \"compute_bvh\"\nfragments = \"all\"\ncompositor = \"deep\"\nbackground = [0.1, 0.1, 0.15, 1.0]\n";
+const TF: &str = "[transfer_function]\npoints = [[0.0, 0.1, 0.2, 0.9, 0.05], [0.5, 0.9, 0.9, 0.9, 0.2], [1.0, 0.8, 0.05, 0.02, 0.9]]\n";
+
+/// The mesh, the opening scene, the script and the scene of the script's last view, in a
+/// temporary folder; `None` (after SKIP) without a Vulkan device.
+fn setup(test: &str) -> Option<tempfile::TempDir> {
+    if let Err(e) =
+        shellmarch_render::gpu_frame::open_device(true, &shellmarch_testkit::device_options())
+    {
+        skip(
+            test,
+            &format!("no Vulkan device: {e}"),
+            "SHELLMARCH_REQUIRE_GPU",
+        );
+        return None;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    shellmarch(
+        &[
+            "generate",
+            "lander",
+            "--elements",
+            "8000",
+            "--clusters",
+            "4",
+            "--partition",
+            "interleaved",
+            "--seed",
+            "5",
+            "-o",
+            "m.pvtu",
+        ],
+        d,
+    );
+    std::fs::write(
+        d.join("s.toml"),
+        format!("{MESH_AND_RENDER}[camera]\neye = [18.0, -22.0, 9.0]\ntarget = [2.0, 0.0, 0.0]\nwidth = 64\nheight = 48\n{TF}unit_distance = 2.0\n"),
+    )
+    .unwrap();
+    // Two camera frames towards a new eye, then the opacity doubled (unit distance 2 → 1).
+    std::fs::write(
+        d.join("path.toml"),
+        "[[keyframe]]\neye = [22.0, -14.0, 12.0]\nframes = 2\n\n[[keyframe]]\nopacity_scale = 2.0\n",
+    )
+    .unwrap();
+    std::fs::write(
+        d.join("last.toml"),
+        format!("{MESH_AND_RENDER}[camera]\neye = [22.0, -14.0, 12.0]\ntarget = [2.0, 0.0, 0.0]\nwidth = 64\nheight = 48\n{TF}unit_distance = 1.0\n"),
+    )
+    .unwrap();
+    shellmarch(&["render", "last.toml", "--png", "ref.png"], d);
+    Some(dir)
+}
+
+fn rgba(p: &Path) -> image::RgbaImage {
+    image::open(p)
+        .unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+        .to_rgba8()
+}
+
+/// The run's screenshots: three (one per scripted frame), the last equal to `ref.png`.
+fn check_frames(d: &Path, shots: &str) {
+    let names: Vec<PathBuf> = (0..3)
+        .map(|i| d.join(shots).join(format!("frame_{i:04}.png")))
+        .collect();
+    for n in &names {
+        assert!(n.exists(), "{} missing", n.display());
+    }
+    assert!(
+        !d.join(shots).join("frame_0003.png").exists(),
+        "more frames than the script has"
+    );
+    let last = rgba(&names[2]);
+    let want = rgba(&d.join("ref.png"));
+    assert_eq!(last.dimensions(), (64, 48));
+    assert_eq!(last.dimensions(), want.dimensions());
+    // Same prepared pipeline on the same device as `shellmarch render`, and the wgpu pass
+    // copies texels (textureLoad into an RGBA8 UNORM target, read back unchanged): the bytes
+    // are expected to be identical. Tolerance 0 levels.
+    let worst = last
+        .as_raw()
+        .iter()
+        .zip(want.as_raw())
+        .map(|(a, b)| a.abs_diff(*b))
+        .max()
+        .unwrap();
+    assert_eq!(
+        worst, 0,
+        "{shots}: the last frame differs from `shellmarch render` by {worst} levels"
+    );
+    // The script moved the view: the first frame is another picture.
+    let first = rgba(&names[0]);
+    let changed = first
+        .as_raw()
+        .iter()
+        .zip(want.as_raw())
+        .filter(|(a, b)| a != b)
+        .count();
+    assert!(
+        changed > 100,
+        "{shots}: the first frame is (nearly) the last one: {changed} bytes differ"
+    );
+}
+
+fn summary(o: &Output) -> serde_json::Value {
+    serde_json::from_slice(&o.stdout)
+        .unwrap_or_else(|e| panic!("--json: {e}: {}", String::from_utf8_lossy(&o.stdout)))
+}
+
+#[test]
+fn view_headless_script_ends_on_the_render_frame() {
+    let Some(dir) = setup("view_headless_script_ends_on_the_render_frame") else {
+        return;
+    };
+    let d = dir.path();
+    let o = shellmarch(
+        &[
+            "view",
+            "s.toml",
+            "--headless",
+            "--script",
+            "path.toml",
+            "--screenshot",
+            "shots",
+            "--json",
+        ],
+        d,
+    );
+    check_frames(d, "shots");
+    let s = summary(&o);
+    assert_eq!(s["screenshots"], 3);
+    assert_eq!(s["frames"], 3);
+    // One moving frame (the first camera frame) at the reduced size before its full frame.
+    assert_eq!(s["moving_frames"], 1);
+    assert_eq!(s["backend"], "vulkan");
+    assert_eq!(s["lost_segments"], 0);
+    assert!(s["full_quality_s"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn view_in_a_window_under_xvfb() {
+    let test = "view_in_a_window_under_xvfb";
+    let Some(xvfb) = on_path("xvfb-run") else {
+        return skip(test, "xvfb-run not found (apt-get install xvfb)", "");
+    };
+    let Some(dir) = setup(test) else {
+        return;
+    };
+    let d = dir.path();
+    let o = Command::new(xvfb)
+        .args(["-a", "-s", "-screen 0 640x480x24"])
+        .arg(bin())
+        .args([
+            "view",
+            "s.toml",
+            "--script",
+            "path.toml",
+            "--screenshot",
+            "shots",
+            "--json",
+        ])
+        .current_dir(d)
+        .output()
+        .unwrap();
+    let o = ok(o, "xvfb-run shellmarch view");
+    check_frames(d, "shots");
+    assert_eq!(summary(&o)["screenshots"], 3);
+}
+
+#[test]
+fn view_under_mpirun_two_ranks() {
+    let test = "view_under_mpirun_two_ranks";
+    if !cfg!(feature = "mpi") {
+        return skip(
+            test,
+            "the binary was built without the `mpi` feature",
+            "SHELLMARCH_REQUIRE_MPI",
+        );
+    }
+    let Some(mpirun) = on_path("mpirun") else {
+        return skip(test, "mpirun not found", "SHELLMARCH_REQUIRE_MPI");
+    };
+    let Some(dir) = setup(test) else {
+        return;
+    };
+    let d = dir.path();
+    let o = Command::new(mpirun)
+        .args(["--oversubscribe", "-np", "2"])
+        .arg(bin())
+        .args([
+            "view",
+            "s.toml",
+            "--headless",
+            "--script",
+            "path.toml",
+            "--screenshot",
+            "shots",
+            "--json",
+        ])
+        .env("OMPI_ALLOW_RUN_AS_ROOT", "1")
+        .env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
+        .env("OMPI_MCA_mpi_yield_when_idle", "1")
+        .env("OMPI_MCA_btl", "self,vader")
+        .env("RAYON_NUM_THREADS", "1")
+        .current_dir(d)
+        .output()
+        .unwrap();
+    let o = ok(o, "mpirun -np 2 shellmarch view");
+    // With fragments = "all" the deep compositor over two ranks gives the one-rank image's
+    // bits (the same fragments merged in the same order), so the same tolerance of 0 holds.
+    check_frames(d, "shots");
+    let s = summary(&o);
+    assert_eq!(s["ranks"], 2);
+    assert_eq!(s["screenshots"], 3);
+}

@@ -1,0 +1,396 @@
+//! # shellmarch-view — the interactive viewer
+//!
+//! `shellmarch view` opens a scene (or the demo lander) and shows frames of the library's own
+//! pipeline through wgpu: in a winit window with an egui panel ([`window`]), or offscreen
+//! (`--headless`). One [`server::Server`] per rank holds the prepared scene for the whole run,
+//! so moving the camera or editing the transfer function never rebuilds mesh state; it runs on
+//! the calling thread (where the communicator lives) while rank 0's front end runs on its own
+//! thread and never waits for a frame in flight. Under MPI rank 0 broadcasts every request
+//! ([`shellmarch_composite::Comm::broadcast`]); all ranks render and the deep compositor
+//! assembles the frame on rank 0.
+//!
+//! While the view moves, frames are rendered at `1/reduce` of the size (bilinear upscaling);
+//! once it stops, the full frame follows ([`Player`] for scripts, the window's own loop
+//! otherwise).
+
+mod panel;
+pub mod present;
+pub mod script;
+pub mod server;
+pub mod state;
+mod window;
+
+use script::{Script, ScriptFrame};
+use serde::Serialize;
+use server::{Info, Msg, Rendered, Reply, Server};
+use shellmarch_composite::Comm;
+use shellmarch_render::backend::PrepareSpec;
+use shellmarch_render::scene::Scene;
+use state::ViewState;
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{Receiver, Sender};
+use std::time::{Duration, Instant};
+
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ViewError {
+    #[error(transparent)]
+    Render(#[from] shellmarch_render::RenderError),
+    #[error(transparent)]
+    Script(#[from] script::ScriptError),
+    #[error("wgpu: {0}")]
+    Wgpu(String),
+    #[error("window: {0}")]
+    Window(String),
+    #[error("{path}: {message}")]
+    Write { path: PathBuf, message: String },
+    #[error("rank {rank}: {message}")]
+    Rank { rank: usize, message: String },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// How to run the viewer.
+pub struct ViewOptions {
+    pub scene: Scene,
+    /// A script and its path (for messages): played, then the viewer exits.
+    pub script: Option<(Script, PathBuf)>,
+    /// Save every scripted frame, at full quality and without the panel, as
+    /// `DIR/frame_0000.png`, ….
+    pub screenshot: Option<PathBuf>,
+    /// No window: the same wgpu passes into an offscreen texture.
+    pub headless: bool,
+    /// While the view moves, frames are rendered at `1/reduce` of the size per axis.
+    pub reduce: u32,
+    /// Where the save key writes `view_NNNN.{png,exr,toml}`.
+    pub save_dir: PathBuf,
+    pub traversal: shellmarch_render::TraversalOptions,
+    pub device: shellmarch_vk::ContextOptions,
+    pub cpu: shellmarch_render::frame::CpuOptions,
+}
+
+/// What a run measured (rank 0), printed by `shellmarch view --json`.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Summary {
+    pub width: u32,
+    pub height: u32,
+    pub ranks: usize,
+    pub elements: u64,
+    pub backend: String,
+    pub traversal: String,
+    pub device: String,
+    pub wgpu_adapter: String,
+    /// Seconds to load and prepare the scene (rank 0).
+    pub prepare_s: f64,
+    /// Full-quality frames shown.
+    pub frames: usize,
+    /// Reduced frames shown while the view moved, and their rate (request to shown).
+    pub moving_frames: usize,
+    pub moving_fps: Option<f64>,
+    /// Seconds from the view stopping to its full-quality frame shown: mean and largest.
+    pub full_quality_s: Option<f64>,
+    pub full_quality_s_max: Option<f64>,
+    /// Lost segments of the last full frame (all ranks).
+    pub lost_segments: u64,
+    pub screenshots: usize,
+}
+
+#[derive(Default)]
+struct Stats {
+    moving: Vec<f64>,
+    full_after_stop: Vec<f64>,
+    frames: usize,
+    screenshots: usize,
+    lost: u64,
+}
+
+impl Stats {
+    fn summary(&self, info: &Info, adapter: &str, size: (u32, u32)) -> Summary {
+        let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+        Summary {
+            width: size.0,
+            height: size.1,
+            ranks: info.ranks,
+            elements: info.elements,
+            backend: info.backend.clone(),
+            traversal: info.traversal.clone(),
+            device: info.device.clone(),
+            wgpu_adapter: adapter.into(),
+            prepare_s: info.prepare_s,
+            frames: self.frames,
+            moving_frames: self.moving.len(),
+            moving_fps: mean(&self.moving).map(|m| 1.0 / m.max(1e-12)),
+            full_quality_s: mean(&self.full_after_stop),
+            full_quality_s_max: self.full_after_stop.iter().copied().reduce(f64::max),
+            lost_segments: self.lost,
+            screenshots: self.screenshots,
+        }
+    }
+}
+
+/// Rank 0's handle on the server: requests out, replies in.
+struct Client {
+    tx: Sender<Msg>,
+    rx: Receiver<Reply>,
+    next_id: u64,
+}
+
+impl Client {
+    fn send(&mut self, state: &ViewState, reduce: u32) -> u64 {
+        self.next_id += 1;
+        let _ = self.tx.send(Msg::Frame {
+            id: self.next_id,
+            state: state.clone(),
+            reduce,
+        });
+        self.next_id
+    }
+
+    /// Renders and waits (the headless front end has nothing else to do meanwhile).
+    fn frame(&mut self, state: &ViewState, reduce: u32) -> Result<Rendered, ViewError> {
+        let id = self.send(state, reduce);
+        loop {
+            match self.rx.recv() {
+                Ok(Reply::Frame(r)) if r.id == id => return Ok(*r),
+                Ok(Reply::Frame(_)) | Ok(Reply::Bounds(_)) => continue,
+                Ok(Reply::Failed(e)) => return Err(ViewError::Invalid(e)),
+                Err(_) => return Err(ViewError::Invalid("the render server stopped".into())),
+            }
+        }
+    }
+}
+
+/// A script's frames in order: each moving frame at the interactive quality (and also at full
+/// quality when every frame is saved), each keyframe's last frame at full quality.
+pub struct Player {
+    frames: Vec<ScriptFrame>,
+    k: usize,
+    full_phase: bool,
+    save_all: bool,
+    reduce: u32,
+}
+
+/// What to do once a frame is shown.
+pub(crate) struct Shown {
+    /// Save it as screenshot number `n`.
+    pub shot: Option<usize>,
+    pub wait: Duration,
+}
+
+impl Player {
+    pub fn new(frames: Vec<ScriptFrame>, save_all: bool, reduce: u32) -> Player {
+        Player {
+            frames,
+            k: 0,
+            full_phase: false,
+            save_all,
+            reduce: reduce.max(1),
+        }
+    }
+
+    /// The next frame to render (`state`, `reduce`), or `None` at the end.
+    pub fn next(&self) -> Option<(&ViewState, u32)> {
+        let f = self.frames.get(self.k)?;
+        if f.moving && !self.full_phase && self.reduce > 1 {
+            Some((&f.state, self.reduce))
+        } else {
+            Some((&f.state, 1))
+        }
+    }
+
+    /// The frame [`Player::next`] gave was shown after `elapsed` seconds.
+    fn shown(&mut self, reduce: u32, elapsed: f64, stats: &mut Stats) -> Shown {
+        let f = &self.frames[self.k];
+        if reduce > 1 {
+            stats.moving.push(elapsed);
+            if self.save_all {
+                self.full_phase = true;
+            } else {
+                self.k += 1;
+            }
+            return Shown {
+                shot: None,
+                wait: Duration::ZERO,
+            };
+        }
+        if !f.moving {
+            stats.full_after_stop.push(elapsed);
+        }
+        stats.frames += 1;
+        let shot = self.save_all.then_some(stats.screenshots);
+        let wait = Duration::from_secs_f64(f.wait_s);
+        self.k += 1;
+        self.full_phase = false;
+        Shown { shot, wait }
+    }
+}
+
+fn write_png(path: &Path, w: u32, h: u32, rgba: &[u8]) -> Result<(), ViewError> {
+    image::save_buffer_with_format(
+        path,
+        rgba,
+        w,
+        h,
+        image::ColorType::Rgba8,
+        image::ImageFormat::Png,
+    )
+    .map_err(|e| ViewError::Write {
+        path: path.into(),
+        message: e.to_string(),
+    })
+}
+
+/// Saves screenshot `n` (the view texture, no panel) in `dir`.
+fn screenshot(dir: &Path, n: usize, w: u32, h: u32, rgba: &[u8]) -> Result<PathBuf, ViewError> {
+    let p = dir.join(format!("frame_{n:04}.png"));
+    write_png(&p, w, h, rgba)?;
+    Ok(p)
+}
+
+/// The save key: the frame as PNG and EXR (as `shellmarch render` writes them) and the view
+/// as a scene TOML that renders it, named `view_NNNN.*` with the first unused number.
+pub fn save_view(dir: &Path, base: &Scene, r: &Rendered) -> Result<PathBuf, ViewError> {
+    let werr = |path: &Path, e: &dyn std::fmt::Display| ViewError::Write {
+        path: path.into(),
+        message: e.to_string(),
+    };
+    std::fs::create_dir_all(dir).map_err(|e| werr(dir, &e))?;
+    let stem = (0..10_000)
+        .map(|i| dir.join(format!("view_{i:04}")))
+        .find(|s| !s.with_extension("toml").exists())
+        .ok_or_else(|| werr(dir, &"view_0000 … view_9999 all exist"))?;
+    let mut state = r.state.clone();
+    (state.width, state.height) = (r.width, r.height);
+    let png = stem.with_extension("png");
+    shellmarch_render::output::write_png(&png, &r.image, base.render.background)
+        .map_err(|e| werr(&png, &e))?;
+    let exr = stem.with_extension("exr");
+    shellmarch_render::output::write_exr(
+        &exr,
+        &r.image,
+        &shellmarch_render::output::Diagnostics { steps: None },
+    )
+    .map_err(|e| werr(&exr, &e))?;
+    let toml_path = stem.with_extension("toml");
+    let text = state::scene_toml(base, &state).map_err(|e| werr(&toml_path, &e))?;
+    std::fs::write(&toml_path, text).map_err(|e| werr(&toml_path, &e))?;
+    tracing::info!(
+        "view: saved {}, {} and {}",
+        png.display(),
+        exr.display(),
+        toml_path.display()
+    );
+    Ok(toml_path)
+}
+
+/// What the front end starts from.
+pub(crate) struct Start {
+    pub info: Info,
+    pub base: Scene,
+    pub state: ViewState,
+}
+
+/// Runs the viewer on every rank of `comm` (collective): rank 0 returns the summary.
+pub fn run(comm: &dyn Comm, opts: ViewOptions) -> Result<Option<Summary>, ViewError> {
+    let spec = PrepareSpec {
+        traversal_options: opts.traversal.clone(),
+        device_options: opts.device.clone(),
+        cpu_options: opts.cpu,
+        ..PrepareSpec::from_scene(&opts.scene, opts.scene.mesh.reorder)
+    };
+    let mut server = Server::new(&opts.scene, comm, spec)?;
+    if comm.rank() != 0 {
+        server.serve_other(comm)?;
+        return Ok(None);
+    }
+    let info = server.info.clone();
+    tracing::info!(
+        "view: {} elements on {} rank(s), backend {} ({}), traversal {}; prepared in {:.2}s",
+        info.elements,
+        info.ranks,
+        info.backend,
+        info.device,
+        info.traversal,
+        info.prepare_s
+    );
+    let state = ViewState::from_scene(&opts.scene, &server.camera, info.field_range);
+    let start = Start {
+        info,
+        base: server.base().clone(),
+        state,
+    };
+    let (req_tx, req_rx) = std::sync::mpsc::channel();
+    let (rep_tx, rep_rx) = std::sync::mpsc::channel();
+    // The front end starts only now: the render backend's device already exists.
+    let front = std::thread::Builder::new()
+        .name("shellmarch-view".into())
+        .spawn(move || {
+            let client = Client {
+                tx: req_tx,
+                rx: rep_rx,
+                next_id: 0,
+            };
+            if opts.headless {
+                headless(start, client, &opts)
+            } else {
+                window::run(start, client, &opts)
+            }
+        })
+        .map_err(|e| ViewError::Window(format!("cannot start the front-end thread: {e}")))?;
+    // Serves until the front end sends quit or ends (its request channel closes).
+    let served = server.serve_root(comm, req_rx, rep_tx);
+    let front = front
+        .join()
+        .map_err(|_| ViewError::Window("the front-end thread panicked".into()))?;
+    served?;
+    front.map(Some)
+}
+
+/// The script's frames, or the opening view alone.
+fn script_frames(opts: &ViewOptions, start: &ViewState) -> Result<Vec<ScriptFrame>, ViewError> {
+    Ok(match &opts.script {
+        Some((s, path)) => s.frames(start, path)?,
+        None => vec![ScriptFrame {
+            state: start.clone(),
+            moving: false,
+            wait_s: 0.0,
+        }],
+    })
+}
+
+/// No window: plays the script (or shows the opening view once) into the offscreen texture.
+fn headless(start: Start, mut client: Client, opts: &ViewOptions) -> Result<Summary, ViewError> {
+    let instance = present::Gpu::instance(opts.device.validation);
+    let gpu = present::Gpu::new(instance, None, &start.info.device)?;
+    let mut presenter = present::Presenter::new(&gpu.device);
+    let frames = script_frames(opts, &start.state)?;
+    let mut player = Player::new(frames, opts.screenshot.is_some(), opts.reduce);
+    if let Some(d) = &opts.screenshot {
+        std::fs::create_dir_all(d).map_err(|e| ViewError::Write {
+            path: d.clone(),
+            message: e.to_string(),
+        })?;
+    }
+    let mut stats = Stats::default();
+    let mut size = (start.state.width, start.state.height);
+    while let Some((state, reduce)) = player.next() {
+        let state = state.clone();
+        let t = Instant::now();
+        let r = client.frame(&state, reduce)?;
+        size = (state.width, state.height);
+        presenter.show(&gpu, &r.rgba8, r.width, r.height, size);
+        let _ = gpu.device.poll(wgpu::PollType::wait_indefinitely());
+        let shown = player.shown(reduce, t.elapsed().as_secs_f64(), &mut stats);
+        if reduce == 1 {
+            stats.lost = r.lost_segments;
+        }
+        if let (Some(n), Some(dir)) = (shown.shot, &opts.screenshot) {
+            let (w, h, px) = presenter.read_view(&gpu)?;
+            screenshot(dir, n, w, h, &px)?;
+            stats.screenshots += 1;
+        }
+        std::thread::sleep(shown.wait);
+    }
+    let _ = client.tx.send(Msg::Quit);
+    Ok(stats.summary(&start.info, &gpu.adapter_info, size))
+}

@@ -1,0 +1,355 @@
+//! What the viewer shows: camera, transfer function and render settings, the scene they make
+//! (the frame's input, and the TOML the save key writes), and the mouse's camera moves.
+
+use serde::{Deserialize, Serialize};
+use shellmarch_render::scene::{CameraSection, ModeKey, Scene};
+
+/// The state every frame is rendered from (broadcast to every rank under MPI).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ViewState {
+    pub eye: [f64; 3],
+    pub target: [f64; 3],
+    pub up: [f64; 3],
+    pub fovy_deg: f64,
+    /// Full-quality frame size in pixels.
+    pub width: u32,
+    pub height: u32,
+    /// `[s, r, g, b, a]` control points over s in [0, 1].
+    pub points: Vec<[f64; 5]>,
+    /// Scalar values mapped to s = 0 and s = 1.
+    pub range: [f64; 2],
+    /// The scene's transfer-function unit distance (before the opacity scale).
+    pub unit_distance: f64,
+    /// Multiplies every point's extinction: the frame's unit distance is
+    /// `unit_distance / opacity_scale` (the march's extinction is −ln(1 − a) / unit distance).
+    pub opacity_scale: f64,
+    pub mode: ModeKey,
+    /// Volume step; `None`: the library's default (half the median edge).
+    pub step: Option<f64>,
+}
+
+fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+fn add(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
+}
+fn scale(a: [f64; 3], s: f64) -> [f64; 3] {
+    [a[0] * s, a[1] * s, a[2] * s]
+}
+fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+fn norm(a: [f64; 3]) -> [f64; 3] {
+    let l = dot(a, a).sqrt();
+    if l > 0.0 {
+        scale(a, 1.0 / l)
+    } else {
+        a
+    }
+}
+/// `v` rotated by `rad` about the unit axis `k` (Rodrigues).
+fn rotate(v: [f64; 3], k: [f64; 3], rad: f64) -> [f64; 3] {
+    let (s, c) = rad.sin_cos();
+    let kxv = cross(k, v);
+    let kdv = dot(k, v);
+    [
+        v[0] * c + kxv[0] * s + k[0] * kdv * (1.0 - c),
+        v[1] * c + kxv[1] * s + k[1] * kdv * (1.0 - c),
+        v[2] * c + kxv[2] * s + k[2] * kdv * (1.0 - c),
+    ]
+}
+
+/// Linear interpolation of `a` to `b` at `t`.
+pub(crate) fn lerp3(a: [f64; 3], b: [f64; 3], t: f64) -> [f64; 3] {
+    add(a, scale(sub(b, a), t))
+}
+
+impl ViewState {
+    /// The state a scene describes, with `camera` (the scene's, or one the caller chose when
+    /// the scene has none) and the field range `field_range` for a scene without a range.
+    pub fn from_scene(scene: &Scene, camera: &CameraSection, field_range: (f64, f64)) -> Self {
+        let tf = shellmarch_render::transfer_function(scene, field_range);
+        ViewState {
+            eye: camera.eye,
+            target: camera.target,
+            up: camera.up,
+            fovy_deg: camera.fovy_deg,
+            width: camera.width,
+            height: camera.height,
+            points: tf.points,
+            range: tf.range,
+            unit_distance: tf.unit_distance,
+            opacity_scale: 1.0,
+            mode: scene.render.mode,
+            step: scene.render.step,
+        }
+    }
+
+    /// `base` with this state's camera, transfer function and mode, rendering at
+    /// `1/reduce` of the full size (at least one pixel) with the same field of view.
+    pub fn scene(&self, base: &Scene, reduce: u32) -> Scene {
+        let mut s = base.clone();
+        let r = reduce.max(1);
+        s.camera = Some(CameraSection {
+            eye: self.eye,
+            target: self.target,
+            up: self.up,
+            fovy_deg: self.fovy_deg,
+            width: self.width.div_ceil(r).max(1),
+            height: self.height.div_ceil(r).max(1),
+        });
+        s.transfer_function.points = Some(self.points.clone());
+        s.transfer_function.preset = None;
+        s.transfer_function.range = Some(self.range);
+        s.transfer_function.unit_distance = self.unit_distance / self.opacity_scale;
+        s.render.mode = self.mode;
+        s.render.step = self.step;
+        s
+    }
+
+    /// Rotates the eye about the target: `dx` radians about the up axis, `dy` about the
+    /// camera's right axis (kept short of the poles).
+    pub fn orbit(&mut self, dx: f64, dy: f64) {
+        let up = norm(self.up);
+        let v = sub(self.eye, self.target);
+        let v = rotate(v, up, -dx);
+        let right = norm(cross(v, up));
+        let v2 = rotate(v, right, dy);
+        // Refuse a pitch that would pass over the pole (the view would flip).
+        let keep = dot(norm(v2), up).abs() < 0.995;
+        self.eye = add(self.target, if keep { v2 } else { v });
+    }
+
+    /// The eye rotated by `deg` degrees about the up axis through the target.
+    pub fn orbited_eye(&self, deg: f64) -> [f64; 3] {
+        let v = sub(self.eye, self.target);
+        add(self.target, rotate(v, norm(self.up), deg.to_radians()))
+    }
+
+    /// Moves eye and target across the view by `dx`, `dy` pixels of the full frame.
+    pub fn pan(&mut self, dx: f64, dy: f64) {
+        let v = sub(self.target, self.eye);
+        let dist = dot(v, v).sqrt();
+        let f = norm(v);
+        let r = norm(cross(f, self.up));
+        let u = cross(r, f);
+        let per_px = 2.0 * dist * (self.fovy_deg.to_radians() * 0.5).tan() / self.height as f64;
+        let m = add(scale(r, -dx * per_px), scale(u, dy * per_px));
+        self.eye = add(self.eye, m);
+        self.target = add(self.target, m);
+    }
+
+    /// Moves the eye towards the target: the distance is multiplied by `factor`.
+    pub fn zoom(&mut self, factor: f64) {
+        let f = factor.clamp(1e-3, 1e3);
+        self.eye = add(self.target, scale(sub(self.eye, self.target), f));
+    }
+
+    /// Keeps the view direction and frames the box `b` (its bounding sphere fits the narrower
+    /// field of view with a 5 % margin).
+    pub fn fit(&mut self, b: &[f64; 6]) {
+        let c = [
+            0.5 * (b[0] + b[3]),
+            0.5 * (b[1] + b[4]),
+            0.5 * (b[2] + b[5]),
+        ];
+        let d = sub([b[3], b[4], b[5]], [b[0], b[1], b[2]]);
+        let r = 0.5 * dot(d, d).sqrt();
+        let half_v = (self.fovy_deg.to_radians() * 0.5).tan();
+        let aspect = self.width as f64 / self.height.max(1) as f64;
+        let half = half_v.min(half_v * aspect);
+        let dist = r.max(1e-300) / half.atan().sin() * 1.05;
+        let dir = norm(sub(self.eye, self.target));
+        self.target = c;
+        self.eye = add(c, scale(dir, dist));
+    }
+
+    /// Checks what a script or the panel may set: finite numbers, a positive size and scale.
+    pub fn check(&self) -> Result<(), String> {
+        let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
+        if !finite(&self.eye) || !finite(&self.target) || !finite(&self.up) {
+            return Err("camera eye, target and up must be finite".into());
+        }
+        if dot(sub(self.eye, self.target), sub(self.eye, self.target)) == 0.0 {
+            return Err("camera eye and target coincide".into());
+        }
+        if !(self.fovy_deg > 0.0 && self.fovy_deg < 180.0) {
+            return Err(format!("fovy_deg {} is not in (0, 180)", self.fovy_deg));
+        }
+        if self.width == 0 || self.height == 0 || self.width > 16384 || self.height > 16384 {
+            return Err(format!(
+                "size {}x{} is not in 1..=16384",
+                self.width, self.height
+            ));
+        }
+        if !(self.opacity_scale > 0.0 && self.opacity_scale.is_finite()) {
+            return Err(format!(
+                "opacity_scale {} must be positive",
+                self.opacity_scale
+            ));
+        }
+        if !finite(&self.range) || self.range[1] < self.range[0] {
+            return Err(format!(
+                "range {:?} must be finite and increasing",
+                self.range
+            ));
+        }
+        if self.points.is_empty() || self.points.iter().any(|p| !finite(p)) {
+            return Err("transfer-function points must be non-empty and finite".into());
+        }
+        if let Some(s) = self.step {
+            if !(s > 0.0 && s.is_finite()) {
+                return Err(format!("step {s} must be positive"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The scene TOML that `shellmarch render` reproduces this view with: the mesh section as
+/// `base` has it (the mesh path made absolute), camera, transfer function and render settings
+/// from `state`.
+pub fn scene_toml(base: &Scene, state: &ViewState) -> Result<String, String> {
+    let mut s = state.scene(base, 1);
+    if s.mesh.path.is_relative() {
+        if let Ok(abs) = std::path::absolute(&s.mesh.path) {
+            s.mesh.path = abs;
+        }
+    }
+    let mut out =
+        String::from("# Written by `shellmarch view`: render it with `shellmarch render`.\n");
+    // The mesh section by hand: its "default" enum variants have no TOML spelling.
+    let m = &s.mesh;
+    out.push_str("[mesh]\n");
+    out.push_str(&format!("path = {}\n", toml_str(&m.path.to_string_lossy())));
+    out.push_str(&format!("field = {}\n", toml_str(&m.field)));
+    match &m.component {
+        shellmarch_render::scene::ComponentKey::Default => {}
+        shellmarch_render::scene::ComponentKey::Index(k) => {
+            out.push_str(&format!("component = {k}\n"))
+        }
+        shellmarch_render::scene::ComponentKey::Name(n) => {
+            out.push_str(&format!("component = {}\n", toml_str(n)))
+        }
+    }
+    match &m.time_step {
+        shellmarch_render::scene::TimeStepKey::Default => {}
+        shellmarch_render::scene::TimeStepKey::Index(k) => {
+            out.push_str(&format!("time_step = {k}\n"))
+        }
+        shellmarch_render::scene::TimeStepKey::Name(n) => {
+            out.push_str(&format!("time_step = {}\n", toml_str(n)))
+        }
+    }
+    if let Some(c) = &m.clusters_by {
+        out.push_str(&format!("clusters_by = {}\n", toml_str(c)));
+    }
+    out.push_str(&format!("validation = {}\n", value_text(&m.validation)));
+    out.push_str(&format!("repair = {}\n", m.repair));
+    out.push_str(&format!("reorder = {}\n", value_text(&m.reorder)));
+    out.push_str(&format!("memory_check = {}\n", m.memory_check));
+    #[derive(Serialize)]
+    struct Rest<'a> {
+        camera: &'a Option<CameraSection>,
+        transfer_function: &'a shellmarch_render::scene::TfSection,
+        render: &'a shellmarch_render::scene::RenderSection,
+    }
+    let rest = toml::to_string(&Rest {
+        camera: &s.camera,
+        transfer_function: &s.transfer_function,
+        render: &s.render,
+    })
+    .map_err(|e| e.to_string())?;
+    out.push('\n');
+    out.push_str(&rest);
+    Ok(out)
+}
+
+fn toml_str(s: &str) -> String {
+    toml::Value::String(s.to_string()).to_string()
+}
+
+/// A value as one TOML value (the enums of the mesh section).
+fn value_text<T: Serialize>(v: &T) -> String {
+    toml::Value::try_from(v)
+        .map(|v| v.to_string())
+        .unwrap_or_else(|_| "\"\"".into())
+}
+
+/// ModeKey as the scene spells it.
+pub fn mode_name(m: ModeKey) -> &'static str {
+    match m {
+        ModeKey::Volume => "volume",
+        ModeKey::Exact => "exact",
+        ModeKey::PathLength => "path_length",
+        ModeKey::ElementCount => "element_count",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn state() -> ViewState {
+        ViewState {
+            eye: [10.0, 0.0, 0.0],
+            target: [0.0, 0.0, 0.0],
+            up: [0.0, 0.0, 1.0],
+            fovy_deg: 40.0,
+            width: 64,
+            height: 48,
+            points: vec![[0.0, 1.0, 0.0, 0.0, 0.5], [1.0, 0.0, 0.0, 1.0, 0.5]],
+            range: [0.0, 1.0],
+            unit_distance: 0.5,
+            opacity_scale: 2.0,
+            mode: ModeKey::Volume,
+            step: Some(0.1),
+        }
+    }
+
+    #[test]
+    fn orbit_keeps_distance_and_zoom_scales_it() {
+        let mut s = state();
+        s.orbit(std::f64::consts::FRAC_PI_2, 0.0);
+        // A quarter turn about +z takes +x to ±y at the same distance (1e-12: rounding of
+        // sin/cos of π/2).
+        assert!((s.eye[0]).abs() < 1e-12 && (s.eye[1].abs() - 10.0).abs() < 1e-12);
+        s.zoom(0.5);
+        let d = dot(s.eye, s.eye).sqrt();
+        assert!((d - 5.0).abs() < 1e-12, "{d}");
+    }
+
+    #[test]
+    fn opacity_scale_divides_the_unit_distance() {
+        let base = Scene::parse(
+            "[mesh]\npath = \"m.vtu\"\nfield = \"f\"\n",
+            "t.toml".as_ref(),
+        )
+        .unwrap();
+        let s = state().scene(&base, 4);
+        assert_eq!(s.transfer_function.unit_distance, 0.25);
+        let c = s.camera.unwrap();
+        assert_eq!((c.width, c.height), (16, 12));
+    }
+
+    #[test]
+    fn saved_scene_parses_back_to_the_same_view() {
+        let base = Scene::parse(
+            "[mesh]\npath = \"/x/m.vtu\"\nfield = \"f\"\n",
+            "t.toml".as_ref(),
+        )
+        .unwrap();
+        let st = state();
+        let text = scene_toml(&base, &st).unwrap();
+        let back = Scene::parse(&text, "saved.toml".as_ref()).unwrap();
+        assert_eq!(back, st.scene(&base, 1), "{text}");
+    }
+}
