@@ -6,6 +6,8 @@
 #     with SHELLMARCH_VALIDATION=1, where its errors fail them)
 #   - Open MPI 4.1 and libclang (bindgen for the `mpi` crate), pkg-config
 #   - gfortran (the in-situ crate's Fortran module test)
+#   - Xvfb and xauth (`xvfb-run`: the viewer's test in a real X11 window) and the X11 libraries
+#     winit loads at run time (libX11, libXcursor, libXi, libXrandr, libxkbcommon-x11)
 # Other systems: install a Vulkan loader + a Vulkan driver (Mesa >= 24 lavapipe works),
 # Open MPI or MPICH development files, libclang and pkg-config.
 set -euo pipefail
@@ -25,7 +27,8 @@ if ! grep -rqs bookworm-backports /etc/apt/sources.list /etc/apt/sources.list.d/
 fi
 $SUDO apt-get update -qq
 DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends \
-  libvulkan1 vulkan-tools vulkan-validationlayers spirv-tools libclang-dev clang libopenmpi-dev openmpi-bin pkg-config gfortran >/dev/null
+  libvulkan1 vulkan-tools vulkan-validationlayers spirv-tools libclang-dev clang libopenmpi-dev openmpi-bin pkg-config gfortran \
+  xvfb xauth libx11-6 libx11-xcb1 libxcursor1 libxi6 libxrandr2 libxkbcommon-x11-0 >/dev/null
 DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends \
   -t bookworm-backports mesa-vulkan-drivers >/dev/null
 echo "installed: $(dpkg-query -W -f='${Package} ${Version}\n' mesa-vulkan-drivers vulkan-validationlayers libopenmpi-dev libclang-dev | tr '\n' ';')"

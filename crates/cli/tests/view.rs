@@ -1,8 +1,9 @@
 //! `shellmarch view` scripted with `--screenshot`: headless, in a real window under Xvfb, and
 //! under `mpirun -np 2`. The last saved frame (8-bit sRGB, no panel) must equal the PNG that
 //! `shellmarch render` writes for a scene of the same final view, and the viewer must exit 0 at
-//! the end of the script. One small lander (8000 elements, 4 clusters) at 64×48 on the Vulkan
-//! backend (lavapipe in CI), so wgpu's device and the render backend's ash device coexist.
+//! the end of the script. One small lander (8000 elements, 4 clusters) at 64×48; the headless
+//! run on the Vulkan backend (lavapipe in CI: wgpu's device beside the backend's ash device),
+//! the others on the CPU backend (wgpu still presents through Vulkan).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -45,12 +46,22 @@ fn skip(test: &str, why: &str, var: &str) {
     eprintln!("SKIP {test}: {why}");
 }
 
-const MESH_AND_RENDER: &str = "[mesh]\npath = \"m.pvtu\"\nfield = \"pressure\"\n[render]\nbackend = \"vulkan\"\ntraversal = \"compute_bvh\"\nfragments = \"all\"\ncompositor = \"deep\"\nbackground = [0.1, 0.1, 0.15, 1.0]\n";
+const MESH: &str = "[mesh]\npath = \"m.pvtu\"\nfield = \"pressure\"\n";
+/// The render section: the Vulkan backend (lavapipe in CI: wgpu's device and the backend's ash
+/// device in one process) or the CPU one (ten times faster there).
+fn render_section(vulkan: bool) -> String {
+    let (b, t) = if vulkan {
+        ("vulkan", "compute_bvh")
+    } else {
+        ("cpu", "cpu")
+    };
+    format!("[render]\nbackend = \"{b}\"\ntraversal = \"{t}\"\nfragments = \"all\"\ncompositor = \"deep\"\nbackground = [0.1, 0.1, 0.15, 1.0]\n")
+}
 const TF: &str = "[transfer_function]\npoints = [[0.0, 0.1, 0.2, 0.9, 0.05], [0.5, 0.9, 0.9, 0.9, 0.2], [1.0, 0.8, 0.05, 0.02, 0.9]]\n";
 
 /// The mesh, the opening scene, the script and the scene of the script's last view, in a
 /// temporary folder; `None` (after SKIP) without a Vulkan device.
-fn setup(test: &str) -> Option<tempfile::TempDir> {
+fn setup(test: &str, vulkan: bool) -> Option<tempfile::TempDir> {
     if let Err(e) =
         shellmarch_render::gpu_frame::open_device(true, &shellmarch_testkit::device_options())
     {
@@ -82,7 +93,7 @@ fn setup(test: &str) -> Option<tempfile::TempDir> {
     );
     std::fs::write(
         d.join("s.toml"),
-        format!("{MESH_AND_RENDER}[camera]\neye = [18.0, -22.0, 9.0]\ntarget = [2.0, 0.0, 0.0]\nwidth = 64\nheight = 48\n{TF}unit_distance = 2.0\n"),
+        format!("{MESH}{}[camera]\neye = [18.0, -22.0, 9.0]\ntarget = [2.0, 0.0, 0.0]\nwidth = 64\nheight = 48\n{TF}unit_distance = 2.0\n", render_section(vulkan)),
     )
     .unwrap();
     // Two camera frames towards a new eye, then the opacity doubled (unit distance 2 → 1).
@@ -93,7 +104,7 @@ fn setup(test: &str) -> Option<tempfile::TempDir> {
     .unwrap();
     std::fs::write(
         d.join("last.toml"),
-        format!("{MESH_AND_RENDER}[camera]\neye = [22.0, -14.0, 12.0]\ntarget = [2.0, 0.0, 0.0]\nwidth = 64\nheight = 48\n{TF}unit_distance = 1.0\n"),
+        format!("{MESH}{}[camera]\neye = [22.0, -14.0, 12.0]\ntarget = [2.0, 0.0, 0.0]\nwidth = 64\nheight = 48\n{TF}unit_distance = 1.0\n", render_section(vulkan)),
     )
     .unwrap();
     shellmarch(&["render", "last.toml", "--png", "ref.png"], d);
@@ -157,7 +168,7 @@ fn summary(o: &Output) -> serde_json::Value {
 
 #[test]
 fn view_headless_script_ends_on_the_render_frame() {
-    let Some(dir) = setup("view_headless_script_ends_on_the_render_frame") else {
+    let Some(dir) = setup("view_headless_script_ends_on_the_render_frame", true) else {
         return;
     };
     let d = dir.path();
@@ -191,7 +202,7 @@ fn view_in_a_window_under_xvfb() {
     let Some(xvfb) = on_path("xvfb-run") else {
         return skip(test, "xvfb-run not found (apt-get install xvfb)", "");
     };
-    let Some(dir) = setup(test) else {
+    let Some(dir) = setup(test, false) else {
         return;
     };
     let d = dir.path();
@@ -228,7 +239,7 @@ fn view_under_mpirun_two_ranks() {
     let Some(mpirun) = on_path("mpirun") else {
         return skip(test, "mpirun not found", "SHELLMARCH_REQUIRE_MPI");
     };
-    let Some(dir) = setup(test) else {
+    let Some(dir) = setup(test, false) else {
         return;
     };
     let d = dir.path();

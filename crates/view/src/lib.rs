@@ -163,6 +163,9 @@ impl Client {
 /// A script's frames in order: each moving frame at the interactive quality (and also at full
 /// quality when every frame is saved), each keyframe's last frame at full quality.
 pub struct Player {
+    /// The opening view, rendered once at full quality before the script and not counted
+    /// (device uploads and pipeline builds happen in it).
+    warm_up: Option<ViewState>,
     frames: Vec<ScriptFrame>,
     k: usize,
     full_phase: bool,
@@ -178,8 +181,9 @@ pub(crate) struct Shown {
 }
 
 impl Player {
-    pub fn new(frames: Vec<ScriptFrame>, save_all: bool, reduce: u32) -> Player {
+    pub fn new(start: &ViewState, frames: Vec<ScriptFrame>, save_all: bool, reduce: u32) -> Player {
         Player {
+            warm_up: Some(start.clone()),
             frames,
             k: 0,
             full_phase: false,
@@ -190,6 +194,9 @@ impl Player {
 
     /// The next frame to render (`state`, `reduce`), or `None` at the end.
     pub fn next(&self) -> Option<(&ViewState, u32)> {
+        if let Some(w) = &self.warm_up {
+            return Some((w, 1));
+        }
         let f = self.frames.get(self.k)?;
         if f.moving && !self.full_phase && self.reduce > 1 {
             Some((&f.state, self.reduce))
@@ -200,6 +207,12 @@ impl Player {
 
     /// The frame [`Player::next`] gave was shown after `elapsed` seconds.
     fn shown(&mut self, reduce: u32, elapsed: f64, stats: &mut Stats) -> Shown {
+        if self.warm_up.take().is_some() {
+            return Shown {
+                shot: None,
+                wait: Duration::ZERO,
+            };
+        }
         let f = &self.frames[self.k];
         if reduce > 1 {
             stats.moving.push(elapsed);
@@ -364,7 +377,7 @@ fn headless(start: Start, mut client: Client, opts: &ViewOptions) -> Result<Summ
     let gpu = present::Gpu::new(instance, None, &start.info.device)?;
     let mut presenter = present::Presenter::new(&gpu.device);
     let frames = script_frames(opts, &start.state)?;
-    let mut player = Player::new(frames, opts.screenshot.is_some(), opts.reduce);
+    let mut player = Player::new(&start.state, frames, opts.screenshot.is_some(), opts.reduce);
     if let Some(d) = &opts.screenshot {
         std::fs::create_dir_all(d).map_err(|e| ViewError::Write {
             path: d.clone(),

@@ -77,6 +77,7 @@ pub(crate) fn run(start: Start, client: Client, opts: &ViewOptions) -> Result<Su
         .map_err(|e| ViewError::Window(e.to_string()))?;
     let player = match &opts.script {
         Some((s, path)) => Some(Player::new(
+            &start.state,
             s.frames(&start.state, path)?,
             opts.screenshot.is_some(),
             opts.reduce,
@@ -289,7 +290,8 @@ impl App<'_> {
             self.stats.moving.push(elapsed);
         } else {
             self.stats.frames += 1;
-            if r.state == self.state {
+            // The opening frame (uploads, pipeline builds) is not a stop.
+            if r.state == self.state && self.shown.is_some() {
                 self.stats
                     .full_after_stop
                     .push(self.changed_at.elapsed().as_secs_f64());
