@@ -607,10 +607,14 @@ fn demo_scene(
     }
     let scene_path = cache.join("demo.toml");
     // The lander's far field is the box [-4, 10] x [-5, 5]^2 with the capsule near the origin,
-    // flow towards +x: look at the bow shock from upstream. The transfer function makes only
-    // the shock layer (the middle of the `shock` field's range) visible.
+    // flow towards +x. The view is from the side and a little upstream, far enough that the
+    // whole post-shock cone (it reaches the box's downstream end) fits with a margin. The field
+    // is `pressure` (its shock is smeared over about two elements, so its linear interpolation
+    // reads as a smooth layer; `shock` is a step thinner than an element and shows the facets):
+    // a broad opacity peak on the shock front and the wake (normalised pressure about 0.3), the
+    // uniform post-shock region clear, the stagnation region red.
     let scene_text = format!(
-        "# Written by `shellmarch demo`.\n[mesh]\npath = \"{}\"\nfield = \"shock\"\n\n[camera]\neye = [-14.0, -16.0, 8.0]\ntarget = [1.0, 0.0, 0.0]\nfovy_deg = 40.0\nwidth = {size}\nheight = {size}\n\n[transfer_function]\npoints = [[0.0, 0.2, 0.4, 1.0, 0.0], [0.3, 0.2, 0.4, 1.0, 0.0], [0.5, 1.0, 0.7, 0.2, 0.5], [0.7, 0.9, 0.2, 0.1, 0.02], [1.0, 0.9, 0.1, 0.1, 0.02]]\nunit_distance = 0.5\n\n[render]\nmode = \"volume\"\nbackground = [0.02, 0.02, 0.03, 1.0]\n",
+        "# Written by `shellmarch demo`.\n[mesh]\npath = \"{}\"\nfield = \"pressure\"\n\n[camera]\neye = [-1.0, -26.0, 8.0]\ntarget = [4.5, 0.0, 0.0]\nfovy_deg = 40.0\nwidth = {size}\nheight = {size}\n\n[transfer_function]\npoints = [[0.0, 0.1, 0.2, 0.6, 0.0], [0.15, 0.1, 0.3, 0.9, 0.0], [0.3, 0.3, 0.7, 1.0, 0.3], [0.45, 0.6, 0.8, 0.9, 0.0], [0.7, 1.0, 0.7, 0.2, 0.0], [0.85, 1.0, 0.5, 0.1, 0.3], [1.0, 1.0, 0.15, 0.05, 0.9]]\nunit_distance = 0.5\n\n[render]\nmode = \"volume\"\nbackground = [0.02, 0.02, 0.03, 1.0]\n",
         mesh_path.file_name().unwrap().to_string_lossy(),
     );
     if comm.rank() == 0 {

@@ -272,3 +272,90 @@ fn view_under_mpirun_two_ranks() {
     assert_eq!(s["ranks"], 2);
     assert_eq!(s["screenshots"], 3);
 }
+
+/// Premultiplied RGBA of an EXR `render` wrote.
+fn exr_rgba(p: &Path) -> Vec<[f32; 4]> {
+    let ch = shellmarch_render::output::read_exr_channels(p)
+        .unwrap()
+        .channels;
+    (0..ch["A"].len())
+        .map(|i| [ch["R"][i], ch["G"][i], ch["B"][i], ch["A"][i]])
+        .collect()
+}
+
+#[test]
+fn demo_frames_the_whole_shock_layer_and_its_step_is_converged() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    shellmarch(
+        &[
+            "demo",
+            "--elements",
+            "20000",
+            "--size",
+            "64",
+            "--cache",
+            "cache",
+            "-o",
+            "d.png",
+        ],
+        d,
+    );
+    let img = exr_rgba(&d.join("d.exr"));
+    let (w, h) = (64usize, 64usize);
+    // Uncut, with a margin: nothing visible on the outer two pixel rows and columns
+    // (opacity 0.01: below one 8-bit level over the dark background's contrast).
+    let mut edge_max = 0.0f32;
+    for y in 0..h {
+        for x in 0..w {
+            if x < 2 || y < 2 || x >= w - 2 || y >= h - 2 {
+                edge_max = edge_max.max(img[y * w + x][3]);
+            }
+        }
+    }
+    assert!(
+        edge_max < 0.01,
+        "the demo's layer reaches the image edge (opacity {edge_max})"
+    );
+    let seen = img.iter().filter(|p| p[3] > 0.02).count();
+    assert!(seen * 10 >= img.len(), "only {seen} pixels show the layer");
+    // The default step against a sixteenth of it: the layers are resolved (PSNR of the
+    // premultiplied linear RGBA, peak 1).
+    shellmarch(
+        &[
+            "render",
+            "cache/demo.toml",
+            "--report",
+            "r.json",
+            "-o",
+            "a.exr",
+        ],
+        d,
+    );
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("r.json")).unwrap()).unwrap();
+    let step = r["step"].as_f64().unwrap();
+    let text = std::fs::read_to_string(d.join("cache/demo.toml")).unwrap();
+    let fine = text.replace(
+        "mode = \"volume\"",
+        &format!("mode = \"volume\"\nstep = {}", step / 16.0),
+    );
+    assert_ne!(fine, text);
+    std::fs::write(d.join("cache/fine.toml"), fine).unwrap();
+    shellmarch(&["render", "cache/fine.toml", "-o", "f.exr"], d);
+    let (a, b) = (exr_rgba(&d.join("a.exr")), exr_rgba(&d.join("f.exr")));
+    let mse = a
+        .iter()
+        .zip(&b)
+        .flat_map(|(x, y)| (0..4).map(move |k| ((x[k] - y[k]) as f64).powi(2)))
+        .sum::<f64>()
+        / (4 * a.len()) as f64;
+    let psnr = 10.0 * (1.0 / mse.max(1e-30)).log10();
+    eprintln!(
+        "demo at 64x64, 20000 elements: default step {step:.4e}, PSNR vs step/16 {psnr:.1} dB"
+    );
+    assert!(
+        psnr >= 45.0,
+        "the demo's default step is not converged: {psnr:.1} dB vs step/16"
+    );
+}

@@ -84,7 +84,8 @@ pub struct Summary {
     pub prepare_s: f64,
     /// Full-quality frames shown.
     pub frames: usize,
-    /// Reduced frames shown while the view moved, and their rate (request to shown).
+    /// Frames shown while the view moved (reduced, or full with `reduce` 1) and their rate
+    /// (request to shown).
     pub moving_frames: usize,
     pub moving_fps: Option<f64>,
     /// Seconds from the view stopping to its full-quality frame shown: mean and largest.
@@ -228,6 +229,9 @@ impl Player {
         }
         if !f.moving {
             stats.full_after_stop.push(elapsed);
+        } else if self.reduce == 1 {
+            // No reduction: the moving frames are full frames.
+            stats.moving.push(elapsed);
         }
         stats.frames += 1;
         let shot = self.save_all.then_some(stats.screenshots);
