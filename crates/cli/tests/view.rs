@@ -359,3 +359,55 @@ fn demo_frames_the_whole_shock_layer_and_its_step_is_converged() {
         "the demo's default step is not converged: {psnr:.1} dB vs step/16"
     );
 }
+
+#[test]
+fn view_without_a_camera_frames_what_the_transfer_function_shows() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    shellmarch(
+        &[
+            "generate",
+            "lander",
+            "--elements",
+            "8000",
+            "--clusters",
+            "4",
+            "-o",
+            "m.pvtu",
+        ],
+        d,
+    );
+    // Only the top of the pressure range (the stagnation region at the capsule's nose) is
+    // opaque; the whole box's centre is x = 3.
+    let tf_top = "[transfer_function]\npoints = [[0.0, 1.0, 1.0, 1.0, 0.0], [0.9, 1.0, 1.0, 1.0, 0.0], [1.0, 1.0, 0.0, 0.0, 1.0]]\n";
+    let all =
+        "[transfer_function]\npoints = [[0.0, 1.0, 1.0, 1.0, 0.5], [1.0, 1.0, 0.0, 0.0, 0.5]]\n";
+    let mut target_x = Vec::new();
+    for (name, tf) in [("top.toml", tf_top), ("all.toml", all)] {
+        std::fs::write(d.join(name), format!("{MESH}{}{tf}", render_section(false))).unwrap();
+        let o = Command::new(bin())
+            .args(["view", name, "--headless", "--json"])
+            .current_dir(d)
+            .output()
+            .unwrap();
+        if !o.status.success() {
+            let err = String::from_utf8_lossy(&o.stderr);
+            if err.contains("no wgpu adapter") {
+                return skip(
+                    "view_without_a_camera_frames_what_the_transfer_function_shows",
+                    &err,
+                    "SHELLMARCH_REQUIRE_GPU",
+                );
+            }
+            panic!("view {name} failed:\n{err}");
+        }
+        target_x.push(summary(&o)["target"][0].as_f64().unwrap());
+    }
+    eprintln!("opening targets x: {target_x:?}");
+    // The whole box: its centre, x = 3 (-4 … 10). The nose region: well upstream of it.
+    assert!((target_x[1] - 3.0).abs() < 1e-9, "{target_x:?}");
+    assert!(
+        target_x[0] < 1.0,
+        "the camera does not frame the visible region: {target_x:?}"
+    );
+}

@@ -94,6 +94,10 @@ pub struct Summary {
     /// Lost segments of the last full frame (all ranks).
     pub lost_segments: u64,
     pub screenshots: usize,
+    /// The camera at the end (after the script, or where the user left it).
+    pub eye: [f64; 3],
+    pub target: [f64; 3],
+    pub up: [f64; 3],
 }
 
 #[derive(Default)]
@@ -106,7 +110,8 @@ struct Stats {
 }
 
 impl Stats {
-    fn summary(&self, info: &Info, adapter: &str, size: (u32, u32)) -> Summary {
+    fn summary(&self, info: &Info, adapter: &str, last: &ViewState) -> Summary {
+        let size = (last.width, last.height);
         let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
         Summary {
             width: size.0,
@@ -125,6 +130,9 @@ impl Stats {
             full_quality_s_max: self.full_after_stop.iter().copied().reduce(f64::max),
             lost_segments: self.lost,
             screenshots: self.screenshots,
+            eye: last.eye,
+            target: last.target,
+            up: last.up,
         }
     }
 }
@@ -389,13 +397,19 @@ fn headless(start: Start, mut client: Client, opts: &ViewOptions) -> Result<Summ
         })?;
     }
     let mut stats = Stats::default();
-    let mut size = (start.state.width, start.state.height);
+    let mut last = start.state.clone();
     while let Some((state, reduce)) = player.next() {
         let state = state.clone();
         let t = Instant::now();
         let r = client.frame(&state, reduce)?;
-        size = (state.width, state.height);
-        presenter.show(&gpu, &r.rgba8, r.width, r.height, size);
+        presenter.show(
+            &gpu,
+            &r.rgba8,
+            r.width,
+            r.height,
+            (state.width, state.height),
+        );
+        last = state;
         let _ = gpu.device.poll(wgpu::PollType::wait_indefinitely());
         let shown = player.shown(reduce, t.elapsed().as_secs_f64(), &mut stats);
         if reduce == 1 {
@@ -409,5 +423,5 @@ fn headless(start: Start, mut client: Client, opts: &ViewOptions) -> Result<Summ
         std::thread::sleep(shown.wait);
     }
     let _ = client.tx.send(Msg::Quit);
-    Ok(stats.summary(&start.info, &gpu.adapter_info, size))
+    Ok(stats.summary(&start.info, &gpu.adapter_info, &last))
 }

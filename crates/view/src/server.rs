@@ -96,8 +96,14 @@ impl Server {
             .sum::<u64>();
         let mut ps = PreparedScene::new(clusters, spec, comm)?;
         let g = ps.globals(comm)?;
+        // Without a camera: frame what the transfer function shows (collective).
+        let shown = match scene.camera {
+            Some(_) => None,
+            None => visible_bounds(&ps, comm, scene, g.field_range)?,
+        };
         let camera = scene.camera.clone().unwrap_or_else(|| {
-            let c = shellmarch_render::camera::Camera::framing(&g.bounds, 512, 512);
+            let b = shown.unwrap_or(g.bounds);
+            let c = shellmarch_render::camera::Camera::framing(&b, 512, 512);
             CameraSection {
                 eye: c.eye,
                 target: c.target,
@@ -184,8 +190,7 @@ impl Server {
         }))
     }
 
-    /// The box around the vertices whose value the transfer function of `state` gives a
-    /// non-zero opacity (cell fields: the clusters it does not make invisible), all ranks.
+    /// The box around what `state`'s transfer function shows, all ranks, on rank 0.
     fn visible_bounds(
         &mut self,
         comm: &dyn Comm,
@@ -193,64 +198,7 @@ impl Server {
     ) -> Result<Option<[f64; 6]>, ViewError> {
         let scene = state.scene(&self.base, 1);
         let g = self.ps.globals(comm)?;
-        let tf = shellmarch_render::transfer_function(&scene, g.field_range);
-        let mut b = [
-            f64::INFINITY,
-            f64::INFINITY,
-            f64::INFINITY,
-            f64::NEG_INFINITY,
-            f64::NEG_INFINITY,
-            f64::NEG_INFINITY,
-        ];
-        let mut grow = |p: &[f64; 3]| {
-            for k in 0..3 {
-                b[k] = b[k].min(p[k]);
-                b[k + 3] = b[k + 3].max(p[k]);
-            }
-        };
-        for c in self.ps.clusters() {
-            if c.invisible(&tf) {
-                continue;
-            }
-            if c.association == shellmarch_mesh::Association::Point
-                && c.scalar.len() == c.cluster.positions.len()
-            {
-                for (p, &s) in c.cluster.positions.iter().zip(&c.scalar) {
-                    if tf.eval(s).1 > 0.0 {
-                        grow(p);
-                    }
-                }
-            } else {
-                grow(&[c.bounds[0], c.bounds[1], c.bounds[2]]);
-                grow(&[c.bounds[3], c.bounds[4], c.bounds[5]]);
-            }
-        }
-        // Every rank's box on rank 0.
-        let mine: Vec<u8> = b.iter().flat_map(|x| x.to_le_bytes()).collect();
-        let size = comm.size();
-        let all = if comm.rank() == 0 {
-            let mut recv = vec![0u8; 48 * size];
-            comm.gather_v(&mine, Some((&mut recv, &vec![48; size])));
-            recv
-        } else {
-            comm.gather_v(&mine, None);
-            return Ok(None);
-        };
-        let mut out = [
-            f64::INFINITY,
-            f64::INFINITY,
-            f64::INFINITY,
-            f64::NEG_INFINITY,
-            f64::NEG_INFINITY,
-            f64::NEG_INFINITY,
-        ];
-        for r in all.chunks_exact(48) {
-            for k in 0..6 {
-                let v = f64::from_le_bytes(r[8 * k..8 * k + 8].try_into().expect("8 bytes"));
-                out[k] = if k < 3 { out[k].min(v) } else { out[k].max(v) };
-            }
-        }
-        Ok((out[0] <= out[3]).then_some(out))
+        visible_bounds(&self.ps, comm, &scene, g.field_range)
     }
 
     /// Rank 0: serves `requests` (the newest frame first; older queued frames are dropped)
@@ -381,4 +329,73 @@ fn histogram(ps: &PreparedScene, range: (f64, f64), comm: &dyn Comm) -> Vec<u64>
         comm.gather_v(&mine, None);
         h
     }
+}
+
+/// The box around the vertices whose value the transfer function of `scene` gives a non-zero
+/// opacity (cell fields: the clusters it does not make invisible), all ranks, on rank 0
+/// (collective; `None` elsewhere and when nothing is visible).
+fn visible_bounds(
+    ps: &PreparedScene,
+    comm: &dyn Comm,
+    scene: &Scene,
+    field_range: (f64, f64),
+) -> Result<Option<[f64; 6]>, ViewError> {
+    let tf = shellmarch_render::transfer_function(scene, field_range);
+    let mut b = [
+        f64::INFINITY,
+        f64::INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::NEG_INFINITY,
+        f64::NEG_INFINITY,
+    ];
+    let mut grow = |p: &[f64; 3]| {
+        for k in 0..3 {
+            b[k] = b[k].min(p[k]);
+            b[k + 3] = b[k + 3].max(p[k]);
+        }
+    };
+    for c in ps.clusters() {
+        if c.invisible(&tf) {
+            continue;
+        }
+        if c.association == shellmarch_mesh::Association::Point
+            && c.scalar.len() == c.cluster.positions.len()
+        {
+            for (p, &s) in c.cluster.positions.iter().zip(&c.scalar) {
+                if tf.eval(s).1 > 0.0 {
+                    grow(p);
+                }
+            }
+        } else {
+            grow(&[c.bounds[0], c.bounds[1], c.bounds[2]]);
+            grow(&[c.bounds[3], c.bounds[4], c.bounds[5]]);
+        }
+    }
+    // Every rank's box on rank 0.
+    let mine: Vec<u8> = b.iter().flat_map(|x| x.to_le_bytes()).collect();
+    let size = comm.size();
+    let all = if comm.rank() == 0 {
+        let mut recv = vec![0u8; 48 * size];
+        comm.gather_v(&mine, Some((&mut recv, &vec![48; size])));
+        recv
+    } else {
+        comm.gather_v(&mine, None);
+        return Ok(None);
+    };
+    let mut out = [
+        f64::INFINITY,
+        f64::INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::NEG_INFINITY,
+        f64::NEG_INFINITY,
+    ];
+    for r in all.chunks_exact(48) {
+        for k in 0..6 {
+            let v = f64::from_le_bytes(r[8 * k..8 * k + 8].try_into().expect("8 bytes"));
+            out[k] = if k < 3 { out[k].min(v) } else { out[k].max(v) };
+        }
+    }
+    Ok((out[0] <= out[3]).then_some(out))
 }

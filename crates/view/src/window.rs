@@ -126,11 +126,7 @@ pub(crate) fn run(start: Start, client: Client, opts: &ViewOptions) -> Result<Su
         .as_ref()
         .map(|u| u.gpu.adapter_info.clone())
         .unwrap_or_default();
-    Ok(app.stats.summary(
-        &app.start.info,
-        &adapter,
-        (app.state.width, app.state.height),
-    ))
+    Ok(app.stats.summary(&app.start.info, &adapter, &app.state))
 }
 
 impl App<'_> {
