@@ -168,11 +168,18 @@ fn legend(ui: &mut egui::Ui, s: &ViewState, field: &str) {
 }
 
 /// Draws the panel; returns the state the user edited, if any.
-pub fn show(root: &mut egui::Ui, data: &mut PanelData, state: &ViewState, info: &Info) -> Action {
+pub fn show(
+    root: &mut egui::Ui,
+    width_pt: f32,
+    data: &mut PanelData,
+    state: &ViewState,
+    info: &Info,
+) -> Action {
     let mut s = state.clone();
     let mut fit = false;
     egui::Panel::left("shellmarch panel")
-        .default_size(300.0)
+        .resizable(false)
+        .exact_size(width_pt)
         .show(root, |ui| {
             egui::ScrollArea::vertical().show(ui, |ui| {
                 ui.heading("shellmarch view");

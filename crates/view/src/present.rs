@@ -306,7 +306,7 @@ impl Presenter {
         let mut enc = device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
             label: Some("view"),
         });
-        blit(&mut enc, target, &self.pipelines[pi].2, &bind);
+        blit(&mut enc, target, &self.pipelines[pi].2, &bind, None);
         gpu.queue.submit([enc.finish()]);
     }
 
@@ -327,20 +327,35 @@ impl Presenter {
         })
     }
 
-    /// Encodes the view texture drawn over `target` (a surface of `format`), scaled to fit.
+    /// Encodes the view texture drawn into the rectangle `area` (x, y, width, height in
+    /// pixels) of `target` (a surface of `format`), as large as fits at its aspect ratio,
+    /// centred; the rest of `target` is cleared to black.
     pub fn draw_to(
         &mut self,
         device: &wgpu::Device,
         enc: &mut wgpu::CommandEncoder,
         target: &wgpu::TextureView,
         format: wgpu::TextureFormat,
+        area: [f32; 4],
     ) {
-        let Some(view) = self.view.as_ref().map(|t| t.view.clone()) else {
+        let Some((view, w, h)) = self
+            .view
+            .as_ref()
+            .map(|t| (t.view.clone(), t.width, t.height))
+        else {
             return;
         };
+        let scale = (area[2] / w as f32).min(area[3] / h as f32);
+        let (vw, vh) = (w as f32 * scale, h as f32 * scale);
+        let vp = [
+            area[0] + 0.5 * (area[2] - vw),
+            area[1] + 0.5 * (area[3] - vh),
+            vw,
+            vh,
+        ];
         let pi = self.pipeline(device, format, false);
         let bind = self.bind(device, &view);
-        blit(enc, target, &self.pipelines[pi].2, &bind);
+        blit(enc, target, &self.pipelines[pi].2, &bind, Some(vp));
     }
 
     /// The view texture's pixels (8-bit RGBA, rows from the top), read back from the device.
@@ -415,6 +430,7 @@ fn blit(
     target: &wgpu::TextureView,
     p: &wgpu::RenderPipeline,
     bind: &wgpu::BindGroup,
+    viewport: Option<[f32; 4]>,
 ) {
     let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
         label: Some("view blit"),
@@ -432,6 +448,11 @@ fn blit(
         occlusion_query_set: None,
         multiview_mask: None,
     });
+    if let Some([x, y, w, h]) = viewport {
+        if w >= 1.0 && h >= 1.0 {
+            pass.set_viewport(x, y, w, h, 0.0, 1.0);
+        }
+    }
     pass.set_pipeline(p);
     pass.set_bind_group(0, bind, &[]);
     pass.draw(0..3, 0..1);

@@ -29,6 +29,9 @@ struct Surface {
     egui_renderer: egui_wgpu::Renderer,
 }
 
+/// The panel's width in points.
+const PANEL_PT: f32 = 320.0;
+
 struct App<'a> {
     opts: &'a ViewOptions,
     start: Start,
@@ -138,13 +141,52 @@ impl App<'_> {
         el.exit();
     }
 
+    /// The panel's width in pixels (0 when hidden).
+    fn panel_px(&self) -> u32 {
+        let scale = self
+            .ui
+            .as_ref()
+            .map(|u| u.window.scale_factor())
+            .unwrap_or(1.0);
+        if self.show_panel {
+            (PANEL_PT as f64 * scale).round() as u32
+        } else {
+            0
+        }
+    }
+
+    /// Interactive: the frame size follows the window's picture area (right of the panel).
+    fn follow_window(&mut self) {
+        let Some(ui) = self.ui.as_ref() else {
+            return;
+        };
+        if self.player.is_some() {
+            return;
+        }
+        let sz = ui.window.inner_size();
+        let w = sz.width.saturating_sub(self.panel_px());
+        if w > 0 && sz.height > 0 {
+            let mut s = self.state.clone();
+            (s.width, s.height) = (w, sz.height);
+            self.changed(s);
+        }
+    }
+
     fn open(&mut self, el: &ActiveEventLoop) -> Result<(), ViewError> {
+        // A script keeps the scene's size (the window shows it letterboxed); interactive views
+        // get a picture area of at least 640 x 480, which the frame size then follows.
+        let (w, h) = if self.player.is_some() {
+            (self.state.width, self.state.height)
+        } else {
+            (self.state.width.max(640), self.state.height.max(480))
+        };
+        let size = PhysicalSize::new(w + self.panel_px(), h.max(480));
         let attrs = Window::default_attributes()
             .with_title(format!(
                 "shellmarch view — {}",
                 self.start.base.mesh.path.display()
             ))
-            .with_inner_size(PhysicalSize::new(self.state.width, self.state.height));
+            .with_inner_size(size);
         let window = Arc::new(
             el.create_window(attrs)
                 .map_err(|e| ViewError::Window(e.to_string()))?,
@@ -328,7 +370,10 @@ impl App<'_> {
                     state: self.state.clone(),
                 });
             }
-            "h" => self.show_panel = !self.show_panel,
+            "h" => {
+                self.show_panel = !self.show_panel;
+                self.follow_window();
+            }
             "s" => match &self.last_full {
                 Some(r) => match crate::save_view(&self.opts.save_dir, &self.start.base, r) {
                     Ok(p) => {
@@ -366,8 +411,19 @@ impl App<'_> {
         let mut enc = device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
             label: Some("window"),
         });
+        let px = if self.show_panel {
+            (PANEL_PT * ui.window.scale_factor() as f32).round()
+        } else {
+            0.0
+        };
+        let area = [
+            px,
+            0.0,
+            (ui.config.width as f32 - px).max(1.0),
+            ui.config.height as f32,
+        ];
         ui.presenter
-            .draw_to(device, &mut enc, &target, ui.config.format);
+            .draw_to(device, &mut enc, &target, ui.config.format, area);
         let mut edited = None;
         let mut fit = false;
         if self.show_panel {
@@ -376,7 +432,7 @@ impl App<'_> {
             let panel = &mut self.panel;
             let state = &self.state;
             let out = self.egui_ctx.run_ui(input, |root| {
-                let act = panel::show(root, panel, state, info);
+                let act = panel::show(root, PANEL_PT, panel, state, info);
                 if act.state.is_some() {
                     edited = act.state;
                 }
@@ -480,11 +536,7 @@ impl ApplicationHandler<Reply> for App<'_> {
                 ui.config.width = sz.width.max(1);
                 ui.config.height = sz.height.max(1);
                 ui.surface.configure(&ui.gpu.device, &ui.config);
-                if self.player.is_none() && sz.width > 0 && sz.height > 0 {
-                    let mut s = self.state.clone();
-                    (s.width, s.height) = (sz.width, sz.height);
-                    self.changed(s);
-                }
+                self.follow_window();
             }
             WindowEvent::RedrawRequested => {
                 if let Err(e) = self.redraw() {
