@@ -65,9 +65,18 @@ struct ViewArgs {
     /// While the view moves, render at 1/N of the size per axis.
     #[arg(long, default_value_t = 4)]
     reduce: u32,
-    /// Where the save key writes view_NNNN.png, .exr and .toml.
+    /// Where the save key writes view_NNNN.png, .exr, .toml and .json (ParaView colormap).
     #[arg(long, default_value = ".")]
     save_dir: PathBuf,
+    /// Start with this ParaView colormap JSON as the transfer function (points and range).
+    #[arg(long)]
+    colormap: Option<PathBuf>,
+    /// Start with the [camera] of this TOML (a saved camera_NNNN.toml or a scene).
+    #[arg(long)]
+    camera: Option<PathBuf>,
+    /// Draw the colour legend (a scalar bar with the range) into every --screenshot frame.
+    #[arg(long)]
+    legend: bool,
     /// Demo lander (no scene): cache folder, elements and image size, as for `demo`.
     #[arg(long, default_value = "demo-cache")]
     cache: PathBuf,
@@ -667,6 +676,16 @@ fn cmd_view(
         Some(p) => Some((shellmarch_view::script::Script::load(p)?, p.clone())),
         None => None,
     };
+    let colormap = a
+        .colormap
+        .as_deref()
+        .map(shellmarch_view::load_colormap)
+        .transpose()?;
+    let camera = a
+        .camera
+        .as_deref()
+        .map(shellmarch_view::load_camera)
+        .transpose()?;
     if a.screenshot.is_some() && script.is_none() {
         tracing::info!(
             "--screenshot without --script: the opening view is saved as frame_0000.png"
@@ -679,6 +698,9 @@ fn cmd_view(
         headless: a.headless,
         reduce: a.reduce.clamp(1, 64),
         save_dir: a.save_dir.clone(),
+        colormap,
+        camera,
+        legend: a.legend,
         traversal: gpu_env(),
         device,
         cpu,

@@ -3,7 +3,8 @@
 //! `shellmarch render` writes for a scene of the same final view, and the viewer must exit 0 at
 //! the end of the script. One small lander (8000 elements, 4 clusters) at 64×48; the headless
 //! run on the Vulkan backend (lavapipe in CI: wgpu's device beside the backend's ash device),
-//! the others on the CPU backend (wgpu still presents through Vulkan).
+//! the others on the CPU backend (wgpu still presents through Vulkan). With `--legend` only the
+//! legend's rows change, and `--camera` opens on a scene file's camera.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -410,4 +411,57 @@ fn view_without_a_camera_frames_what_the_transfer_function_shows() {
         target_x[0] < 1.0,
         "the camera does not frame the visible region: {target_x:?}"
     );
+}
+
+#[test]
+fn view_legend_and_camera_file_in_a_headless_screenshot() {
+    let Some(dir) = setup(
+        "view_legend_and_camera_file_in_a_headless_screenshot",
+        false,
+    ) else {
+        return;
+    };
+    let d = dir.path();
+    // The camera of last.toml (a scene file's [camera]) and one keyframe doubling the opacity:
+    // the one frame is last.toml's view, whose `render` PNG is ref.png.
+    std::fs::write(d.join("op.toml"), "[[keyframe]]\nopacity_scale = 2.0\n").unwrap();
+    let o = shellmarch(
+        &[
+            "view",
+            "s.toml",
+            "--headless",
+            "--camera",
+            "last.toml",
+            "--script",
+            "op.toml",
+            "--legend",
+            "--screenshot",
+            "shots",
+            "--json",
+        ],
+        d,
+    );
+    assert_eq!(summary(&o)["eye"], serde_json::json!([22.0, -14.0, 12.0]));
+    let got = rgba(&d.join("shots/frame_0000.png"));
+    let want = rgba(&d.join("ref.png"));
+    assert_eq!(got.dimensions(), (64, 48));
+    // 64 × 48: the legend's frame starts at row 36 (docs/cli.md, crates/view/src/legend.rs):
+    // every row above it is render's bytes exactly (tolerance 0, as in check_frames).
+    let above = 4 * 64 * 36;
+    assert_eq!(
+        got.as_raw()[..above],
+        want.as_raw()[..above],
+        "the legend run changed the picture outside the legend"
+    );
+    // The bar's middle row (38) across columns 12 … 51: the transfer function's colours, not
+    // the picture (a near-background blue-grey there).
+    let changed = (12..52)
+        .filter(|&x| got.get_pixel(x, 38) != want.get_pixel(x, 38))
+        .count();
+    assert!(
+        changed >= 30,
+        "only {changed} of 40 bar pixels differ from the picture"
+    );
+    // The frame's top edge is white.
+    assert_eq!(got.get_pixel(30, 36).0, [255, 255, 255, 255]);
 }

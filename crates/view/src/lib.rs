@@ -13,6 +13,8 @@
 //! once it stops, the full frame follows ([`Player`] for scripts, the window's own loop
 //! otherwise).
 
+pub mod colormap;
+pub mod legend;
 mod panel;
 pub mod present;
 pub mod script;
@@ -38,6 +40,8 @@ pub enum ViewError {
     Render(#[from] shellmarch_render::RenderError),
     #[error(transparent)]
     Script(#[from] script::ScriptError),
+    #[error(transparent)]
+    Colormap(#[from] colormap::ColormapError),
     #[error("wgpu: {0}")]
     Wgpu(String),
     #[error("window: {0}")]
@@ -62,8 +66,16 @@ pub struct ViewOptions {
     pub headless: bool,
     /// While the view moves, frames are rendered at `1/reduce` of the size per axis.
     pub reduce: u32,
-    /// Where the save key writes `view_NNNN.{png,exr,toml}`.
+    /// Where the save key writes `view_NNNN.{png,exr,toml,json}`.
     pub save_dir: PathBuf,
+    /// Transfer-function points and range that replace the scene's (a ParaView colormap,
+    /// [`colormap::import`]).
+    pub colormap: Option<(Vec<[f64; 5]>, [f64; 2])>,
+    /// The opening camera (eye, target, up, field of view) instead of the scene's
+    /// ([`state::parse_camera`]).
+    pub camera: Option<shellmarch_render::scene::CameraSection>,
+    /// Draw the colour legend ([`legend`]) into every screenshot.
+    pub legend: bool,
     pub traversal: shellmarch_render::TraversalOptions,
     pub device: shellmarch_vk::ContextOptions,
     pub cpu: shellmarch_render::frame::CpuOptions,
@@ -265,15 +277,63 @@ fn write_png(path: &Path, w: u32, h: u32, rgba: &[u8]) -> Result<(), ViewError> 
     })
 }
 
-/// Saves screenshot `n` (the view texture, no panel) in `dir`.
-fn screenshot(dir: &Path, n: usize, w: u32, h: u32, rgba: &[u8]) -> Result<PathBuf, ViewError> {
+/// Saves screenshot `n` (the view texture, no panel) in `dir`, with the colour legend of
+/// `legend` drawn in when given.
+fn screenshot(
+    dir: &Path,
+    n: usize,
+    (w, h, mut rgba): (u32, u32, Vec<u8>),
+    legend: Option<&ViewState>,
+) -> Result<PathBuf, ViewError> {
+    if let Some(s) = legend {
+        legend::draw(&mut rgba, w, h, &s.points, s.range);
+    }
     let p = dir.join(format!("frame_{n:04}.png"));
-    write_png(&p, w, h, rgba)?;
+    write_png(&p, w, h, &rgba)?;
     Ok(p)
 }
 
-/// The save key: the frame as PNG and EXR (as `shellmarch render` writes them) and the view
-/// as a scene TOML that renders it, named `view_NNNN.*` with the first unused number.
+/// The first unused `dir/{prefix}_NNNN.{ext}`.
+fn unused_name(dir: &Path, prefix: &str, ext: &str) -> Result<PathBuf, ViewError> {
+    (0..10_000)
+        .map(|i| dir.join(format!("{prefix}_{i:04}.{ext}")))
+        .find(|p| !p.exists())
+        .ok_or_else(|| ViewError::Write {
+            path: dir.into(),
+            message: format!("{prefix}_0000 … {prefix}_9999 all exist"),
+        })
+}
+
+/// The camera-save key: the camera as a `[camera]` TOML, `dir/camera_NNNN.toml` with the
+/// first unused number.
+pub fn save_camera(dir: &Path, state: &ViewState) -> Result<PathBuf, ViewError> {
+    let werr = |path: &Path, e: &dyn std::fmt::Display| ViewError::Write {
+        path: path.into(),
+        message: e.to_string(),
+    };
+    std::fs::create_dir_all(dir).map_err(|e| werr(dir, &e))?;
+    let p = unused_name(dir, "camera", "toml")?;
+    std::fs::write(&p, state::camera_toml(state)).map_err(|e| werr(&p, &e))?;
+    Ok(p)
+}
+
+/// Reads a camera file (or a scene's `[camera]`): what `--camera` and the camera-load key do.
+pub fn load_camera(path: &Path) -> Result<shellmarch_render::scene::CameraSection, ViewError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| ViewError::Invalid(format!("{}: cannot read: {e}", path.display())))?;
+    state::parse_camera(&text, path).map_err(ViewError::Invalid)
+}
+
+/// Reads a ParaView colormap JSON: what `--colormap` and the panel's import do.
+pub fn load_colormap(path: &Path) -> Result<(Vec<[f64; 5]>, [f64; 2]), ViewError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| ViewError::Invalid(format!("{}: cannot read: {e}", path.display())))?;
+    Ok(colormap::import(&text, path)?)
+}
+
+/// The save key: the frame as PNG and EXR (as `shellmarch render` writes them), the view as a
+/// scene TOML that renders it and the transfer function as a ParaView colormap JSON, named
+/// `view_NNNN.*` with the first unused number.
 pub fn save_view(dir: &Path, base: &Scene, r: &Rendered) -> Result<PathBuf, ViewError> {
     let werr = |path: &Path, e: &dyn std::fmt::Display| ViewError::Write {
         path: path.into(),
@@ -299,6 +359,13 @@ pub fn save_view(dir: &Path, base: &Scene, r: &Rendered) -> Result<PathBuf, View
     let toml_path = stem.with_extension("toml");
     let text = state::scene_toml(base, &state).map_err(|e| werr(&toml_path, &e))?;
     std::fs::write(&toml_path, text).map_err(|e| werr(&toml_path, &e))?;
+    let json_path = stem.with_extension("json");
+    let name = stem.file_name().unwrap_or_default().to_string_lossy();
+    std::fs::write(
+        &json_path,
+        colormap::export(&state.render_points(), state.range, &name),
+    )
+    .map_err(|e| werr(&json_path, &e))?;
     tracing::info!(
         "view: saved {}, {} and {}",
         png.display(),
@@ -338,7 +405,14 @@ pub fn run(comm: &dyn Comm, opts: ViewOptions) -> Result<Option<Summary>, ViewEr
         info.traversal,
         info.prepare_s
     );
-    let state = ViewState::from_scene(&opts.scene, &server.camera, info.field_range);
+    let mut state = ViewState::from_scene(&opts.scene, &server.camera, info.field_range);
+    if let Some((points, range)) = &opts.colormap {
+        state.points = points.clone();
+        state.range = *range;
+    }
+    if let Some(c) = &opts.camera {
+        state = state.with_camera(c);
+    }
     let start = Start {
         info,
         base: server.base().clone(),
@@ -409,19 +483,60 @@ fn headless(start: Start, mut client: Client, opts: &ViewOptions) -> Result<Summ
             r.height,
             (state.width, state.height),
         );
-        last = state;
         let _ = gpu.device.poll(wgpu::PollType::wait_indefinitely());
         let shown = player.shown(reduce, t.elapsed().as_secs_f64(), &mut stats);
         if reduce == 1 {
             stats.lost = r.lost_segments;
         }
         if let (Some(n), Some(dir)) = (shown.shot, &opts.screenshot) {
-            let (w, h, px) = presenter.read_view(&gpu)?;
-            screenshot(dir, n, w, h, &px)?;
+            screenshot(
+                dir,
+                n,
+                presenter.read_view(&gpu)?,
+                opts.legend.then_some(&state),
+            )?;
             stats.screenshots += 1;
         }
+        last = state;
         std::thread::sleep(shown.wait);
     }
     let _ = client.tx.send(Msg::Quit);
     Ok(stats.summary(&start.info, &gpu.adapter_info, &last))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use shellmarch_render::scene::ModeKey;
+
+    #[test]
+    fn the_camera_key_writes_numbered_files_that_load_back() {
+        let dir = tempfile::tempdir().unwrap();
+        let st = ViewState {
+            eye: [4.0, -3.0, 2.0],
+            target: [1.0, 0.5, 0.0],
+            up: [0.0, 0.0, 1.0],
+            fovy_deg: 42.0,
+            width: 32,
+            height: 24,
+            points: vec![[0.0, 1.0, 1.0, 1.0, 0.5]],
+            range: [0.0, 1.0],
+            unit_distance: 1.0,
+            opacity_scale: 1.0,
+            log_opacity: false,
+            mode: ModeKey::Volume,
+            step: None,
+        };
+        let a = save_camera(dir.path(), &st).unwrap();
+        let b = save_camera(dir.path(), &st).unwrap();
+        assert_eq!(a, dir.path().join("camera_0000.toml"));
+        assert_eq!(b, dir.path().join("camera_0001.toml"));
+        let c = load_camera(&b).unwrap();
+        assert_eq!(
+            (c.eye, c.target, c.fovy_deg),
+            ([4.0, -3.0, 2.0], [1.0, 0.5, 0.0], 42.0)
+        );
+        let e = load_camera(&dir.path().join("none.toml")).unwrap_err();
+        assert!(e.to_string().contains("none.toml"), "{e}");
+    }
 }

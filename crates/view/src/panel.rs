@@ -1,9 +1,9 @@
 //! The egui panel: transfer function (control points over the field's histogram, opacity
-//! scale, range), mode and step, backend and traversal, the last frame's figures, a colour
-//! legend.
+//! scale, range, log-scale opacity), mode and step, backend and traversal, the last frame's
+//! figures, a colour legend, camera and colormap files.
 
 use crate::server::{Info, Rendered};
-use crate::state::{mode_name, ViewState};
+use crate::state::{colour_at, mode_name, ViewState};
 use egui::{Color32, Pos2, Rect, Sense, Stroke, Vec2};
 use shellmarch_render::scene::ModeKey;
 use std::collections::BTreeMap;
@@ -18,16 +18,40 @@ pub struct PanelData {
     frags: (u32, f64),
     /// The step typed while "default" is off.
     step: f64,
+    /// The camera file that load reads (the last one saved, or typed).
+    pub camera_path: String,
+    /// The ParaView colormap JSON that import reads and export writes.
+    pub colormap_path: String,
+}
+
+/// File buttons pressed this pass.
+#[derive(Default)]
+pub struct Files {
+    pub save_camera: bool,
+    pub load_camera: bool,
+    pub import_colormap: bool,
+    pub export_colormap: bool,
+}
+
+impl Files {
+    /// Adds the presses of `o`.
+    pub fn or(&mut self, o: Files) {
+        self.save_camera |= o.save_camera;
+        self.load_camera |= o.load_camera;
+        self.import_colormap |= o.import_colormap;
+        self.export_colormap |= o.export_colormap;
+    }
 }
 
 /// What the user changed this pass.
 pub struct Action {
     pub state: Option<ViewState>,
     pub fit: bool,
+    pub files: Files,
 }
 
 impl PanelData {
-    pub fn new(s: &ViewState) -> PanelData {
+    pub fn new(s: &ViewState, save_dir: &std::path::Path) -> PanelData {
         PanelData {
             message: String::new(),
             size: (s.width, s.height),
@@ -36,6 +60,8 @@ impl PanelData {
             lost: 0,
             frags: (0, 0.0),
             step: s.step.unwrap_or(0.01),
+            camera_path: String::new(),
+            colormap_path: save_dir.join("colormap.json").display().to_string(),
         }
     }
 
@@ -51,33 +77,6 @@ impl PanelData {
 fn c32(p: &[f64; 5], alpha: bool) -> Color32 {
     let b = |x: f64| (x.clamp(0.0, 1.0) * 255.0).round() as u8;
     Color32::from_rgba_unmultiplied(b(p[1]), b(p[2]), b(p[3]), if alpha { b(p[4]) } else { 255 })
-}
-
-/// The transfer function's colour at normalised `s` (linear between points).
-fn colour_at(points: &[[f64; 5]], s: f64) -> [f64; 5] {
-    let first = points[0];
-    let last = points[points.len() - 1];
-    if s <= first[0] {
-        return first;
-    }
-    if s >= last[0] {
-        return last;
-    }
-    for w in points.windows(2) {
-        if s <= w[1][0] {
-            let t = if w[1][0] > w[0][0] {
-                (s - w[0][0]) / (w[1][0] - w[0][0])
-            } else {
-                0.0
-            };
-            let mut out = [s; 5];
-            for k in 1..5 {
-                out[k] = w[0][k] + (w[1][k] - w[0][k]) * t;
-            }
-            return out;
-        }
-    }
-    last
 }
 
 /// The transfer-function editor: histogram bars (log counts), the opacity curve, points
@@ -177,6 +176,7 @@ pub fn show(
 ) -> Action {
     let mut s = state.clone();
     let mut fit = false;
+    let mut files = Files::default();
     egui::Panel::left("shellmarch panel")
         .resizable(false)
         .exact_size(width_pt)
@@ -213,6 +213,15 @@ pub fn show(
                     egui::Slider::new(&mut s.opacity_scale, 0.01..=100.0)
                         .logarithmic(true)
                         .text("opacity scale"),
+                );
+                let positive = s.range[0] > 0.0 && s.range[1] > s.range[0];
+                ui.add_enabled(
+                    positive || s.log_opacity,
+                    egui::Checkbox::new(&mut s.log_opacity, "log-scale opacity"),
+                )
+                .on_hover_text(
+                    "the points' opacities on a logarithmic scalar axis (colours stay linear); \
+                     needs a positive range",
                 );
                 egui::CollapsingHeader::new("points [s, r, g, b, a]").show(ui, |ui| {
                     let mut remove = None;
@@ -276,6 +285,26 @@ pub fn show(
                     fit = true;
                 }
                 ui.separator();
+                ui.strong("Files");
+                ui.horizontal(|ui| {
+                    ui.label("camera");
+                    ui.add(egui::TextEdit::singleline(&mut data.camera_path).desired_width(220.0));
+                });
+                ui.horizontal(|ui| {
+                    files.save_camera = ui.button("save camera (c)").clicked();
+                    files.load_camera = ui.button("load camera (l)").clicked();
+                });
+                ui.horizontal(|ui| {
+                    ui.label("colormap");
+                    ui.add(
+                        egui::TextEdit::singleline(&mut data.colormap_path).desired_width(200.0),
+                    );
+                });
+                ui.horizontal(|ui| {
+                    files.import_colormap = ui.button("import ParaView JSON").clicked();
+                    files.export_colormap = ui.button("export").clicked();
+                });
+                ui.separator();
                 ui.strong("Last frame");
                 ui.label(format!(
                     "{}x{}{}",
@@ -297,7 +326,7 @@ pub fn show(
                 }
                 ui.separator();
                 ui.label("drag: orbit · right/shift drag: pan · wheel: zoom");
-                ui.label("r reset · f fit · s save · h panel · q quit");
+                ui.label("r reset · f fit · s save · c/l camera · h panel · q quit");
                 if !data.message.is_empty() {
                     ui.label(egui::RichText::new(&data.message).italics());
                 }
@@ -306,5 +335,6 @@ pub fn show(
     Action {
         state: (s != *state).then_some(s),
         fit,
+        files,
     }
 }

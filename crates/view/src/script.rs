@@ -30,6 +30,8 @@ pub struct Keyframe {
     pub points: Option<Vec<[f64; 5]>>,
     pub range: Option<[f64; 2]>,
     pub opacity_scale: Option<f64>,
+    /// Opacity on a logarithmic scalar axis ([`ViewState::log_opacity`]).
+    pub log_opacity: Option<bool>,
     pub mode: Option<ModeKey>,
     pub step: Option<f64>,
     /// Frames from the previous keyframe to this one (eye, target, up, fovy, range and
@@ -145,6 +147,7 @@ impl Script {
             goal.range = k.range.unwrap_or(goal.range);
             goal.opacity_scale = k.opacity_scale.unwrap_or(goal.opacity_scale);
             goal.mode = k.mode.unwrap_or(goal.mode);
+            goal.log_opacity = k.log_opacity.unwrap_or(goal.log_opacity);
             if k.step.is_some() {
                 goal.step = k.step;
             }
@@ -206,6 +209,7 @@ mod tests {
             range: [0.0, 1.0],
             unit_distance: 1.0,
             opacity_scale: 1.0,
+            log_opacity: false,
             mode: ModeKey::Volume,
             step: None,
         }

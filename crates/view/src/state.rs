@@ -23,6 +23,11 @@ pub struct ViewState {
     /// Multiplies every point's extinction: the frame's unit distance is
     /// `unit_distance / opacity_scale` (the march's extinction is −ln(1 − a) / unit distance).
     pub opacity_scale: f64,
+    /// The points' opacities lie on a logarithmic scalar axis (a point at s holds the opacity
+    /// of the scalar `lo·(hi/lo)^s`); colours stay on the linear one. The scene carries the
+    /// result as linear points ([`log_opacity_points`]), so `shellmarch render` reproduces it.
+    #[serde(default)]
+    pub log_opacity: bool,
     pub mode: ModeKey,
     /// Volume step; `None`: the library's default (half the median edge).
     pub step: Option<f64>,
@@ -88,6 +93,7 @@ impl ViewState {
             range: tf.range,
             unit_distance: tf.unit_distance,
             opacity_scale: 1.0,
+            log_opacity: false,
             mode: scene.render.mode,
             step: scene.render.step,
         }
@@ -106,13 +112,47 @@ impl ViewState {
             width: self.width.div_ceil(r).max(1),
             height: self.height.div_ceil(r).max(1),
         });
-        s.transfer_function.points = Some(self.points.clone());
+        s.transfer_function.points = Some(self.render_points());
         s.transfer_function.preset = None;
         s.transfer_function.range = Some(self.range);
         s.transfer_function.unit_distance = self.unit_distance / self.opacity_scale;
         s.render.mode = self.mode;
         s.render.step = self.step;
         s
+    }
+
+    /// The control points the renderer gets: the points, or with [`ViewState::log_opacity`]
+    /// their linear resampling.
+    pub fn render_points(&self) -> Vec<[f64; 5]> {
+        if self.log_opacity {
+            log_opacity_points(&self.points, self.range)
+        } else {
+            self.points.clone()
+        }
+    }
+
+    /// This state with the camera of `c` (eye, target, up and field of view; the frame size
+    /// stays).
+    pub fn with_camera(&self, c: &CameraSection) -> ViewState {
+        ViewState {
+            eye: c.eye,
+            target: c.target,
+            up: c.up,
+            fovy_deg: c.fovy_deg,
+            ..self.clone()
+        }
+    }
+
+    /// The camera as the scene's `[camera]` section (at the full frame size).
+    pub fn camera(&self) -> CameraSection {
+        CameraSection {
+            eye: self.eye,
+            target: self.target,
+            up: self.up,
+            fovy_deg: self.fovy_deg,
+            width: self.width,
+            height: self.height,
+        }
     }
 
     /// Rotates the eye about the target: `dx` radians about the up axis, `dy` about the
@@ -202,6 +242,12 @@ impl ViewState {
                 self.range
             ));
         }
+        if self.log_opacity && !(self.range[0] > 0.0 && self.range[1] > self.range[0]) {
+            return Err(format!(
+                "log-scale opacity needs a positive, increasing range, not {:?}",
+                self.range
+            ));
+        }
         if self.points.is_empty() || self.points.iter().any(|p| !finite(p)) {
             return Err("transfer-function points must be non-empty and finite".into());
         }
@@ -212,6 +258,116 @@ impl ViewState {
         }
         Ok(())
     }
+}
+
+/// The transfer function's value at normalised `s`: linear between points, clamped to the
+/// first and last point outside them (as the renderer evaluates it).
+pub fn colour_at(points: &[[f64; 5]], s: f64) -> [f64; 5] {
+    let first = points[0];
+    let last = points[points.len() - 1];
+    if s <= first[0] {
+        return [s, first[1], first[2], first[3], first[4]];
+    }
+    if s >= last[0] {
+        return [s, last[1], last[2], last[3], last[4]];
+    }
+    for w in points.windows(2) {
+        if s <= w[1][0] {
+            let t = if w[1][0] > w[0][0] {
+                (s - w[0][0]) / (w[1][0] - w[0][0])
+            } else {
+                0.0
+            };
+            let mut out = [s; 5];
+            for k in 1..5 {
+                out[k] = w[0][k] + (w[1][k] - w[0][k]) * t;
+            }
+            return out;
+        }
+    }
+    [s, last[1], last[2], last[3], last[4]]
+}
+
+/// Positions on the logarithmic axis sampled evenly by [`log_opacity_points`].
+pub const LOG_SAMPLES: usize = 256;
+
+/// Linear control points for a transfer function whose opacity follows `points` on a
+/// logarithmic scalar axis over `range` (`0 < lo < hi`): at the scalar x, the colour is the
+/// points' at the linear s = (x − lo)/(hi − lo) and the opacity the points' at the logarithmic
+/// t = ln(x/lo)/ln(hi/lo). Sampled at the points' own positions, at their positions mapped from
+/// t to s, and at [`LOG_SAMPLES`] + 1 positions evenly spaced in t (the colour is exact, the
+/// opacity linear between samples).
+pub fn log_opacity_points(points: &[[f64; 5]], range: [f64; 2]) -> Vec<[f64; 5]> {
+    let [lo, hi] = range;
+    if points.is_empty() || !(lo > 0.0 && hi > lo) {
+        return points.to_vec();
+    }
+    let ratio = (hi / lo).ln();
+    // The ends map exactly (exp(ln(hi/lo)) need not give hi/lo back).
+    let s_of_t = |t: f64| {
+        if t <= 0.0 {
+            0.0
+        } else if t >= 1.0 {
+            1.0
+        } else {
+            ((lo * (t * ratio).exp() - lo) / (hi - lo)).clamp(0.0, 1.0)
+        }
+    };
+    let t_of_s = |s: f64| ((lo + s * (hi - lo)) / lo).ln() / ratio;
+    let mut xs: Vec<f64> = points
+        .iter()
+        .map(|p| p[0].clamp(0.0, 1.0))
+        .chain(points.iter().map(|p| s_of_t(p[0])))
+        .chain((0..=LOG_SAMPLES).map(|i| s_of_t(i as f64 / LOG_SAMPLES as f64)))
+        .collect();
+    xs.sort_by(f64::total_cmp);
+    xs.dedup();
+    xs.iter()
+        .map(|&s| {
+            let c = colour_at(points, s);
+            [s, c[1], c[2], c[3], colour_at(points, t_of_s(s))[4]]
+        })
+        .collect()
+}
+
+/// The camera file the camera-save key writes: the scene's `[camera]` section.
+pub fn camera_toml(state: &ViewState) -> String {
+    #[derive(Serialize)]
+    struct File {
+        camera: CameraSection,
+    }
+    let body = toml::to_string(&File {
+        camera: state.camera(),
+    })
+    .expect("numbers serialise");
+    format!(
+        "# Written by `shellmarch view`: a scene's [camera] section (--camera reads it).\n{body}"
+    )
+}
+
+/// The `[camera]` section of a TOML file (a camera file or a whole scene: other tables are
+/// ignored), checked: finite, eye off the target, field of view in (0, 180).
+pub fn parse_camera(text: &str, path: &std::path::Path) -> Result<CameraSection, String> {
+    #[derive(Deserialize)]
+    struct File {
+        camera: Option<CameraSection>,
+    }
+    let named = |m: String| format!("{}: {m}", path.display());
+    let f: File = toml::from_str(text).map_err(|e| named(e.to_string().trim_end().into()))?;
+    let c = f.camera.ok_or_else(|| named("no [camera] table".into()))?;
+    let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
+    if !finite(&c.eye) || !finite(&c.target) || !finite(&c.up) || !c.fovy_deg.is_finite() {
+        return Err(named(
+            "camera eye, target, up and fovy_deg must be finite".into(),
+        ));
+    }
+    if c.eye == c.target {
+        return Err(named("camera eye and target coincide".into()));
+    }
+    if !(c.fovy_deg > 0.0 && c.fovy_deg < 180.0) {
+        return Err(named(format!("fovy_deg {} is not in (0, 180)", c.fovy_deg)));
+    }
+    Ok(c)
 }
 
 /// The scene TOML that `shellmarch render` reproduces this view with: the mesh section as
@@ -310,6 +466,7 @@ mod tests {
             range: [0.0, 1.0],
             unit_distance: 0.5,
             opacity_scale: 2.0,
+            log_opacity: false,
             mode: ModeKey::Volume,
             step: Some(0.1),
         }
@@ -351,5 +508,104 @@ mod tests {
         let text = scene_toml(&base, &st).unwrap();
         let back = Scene::parse(&text, "saved.toml".as_ref()).unwrap();
         assert_eq!(back, st.scene(&base, 1), "{text}");
+    }
+
+    #[test]
+    fn log_opacity_puts_the_opacities_on_a_log_axis() {
+        // Red, transparent at 1 to blue, opaque at 100: on the log axis the opacity at the
+        // scalar x is log10(x) / 2, the colour stays linear in x.
+        let pts = [[0.0, 1.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 1.0, 1.0]];
+        let lin = log_opacity_points(&pts, [1.0, 100.0]);
+        // Ends kept; sorted positions.
+        assert_eq!(lin[0], [0.0, 1.0, 0.0, 0.0, 0.0]);
+        assert_eq!(*lin.last().unwrap(), [1.0, 0.0, 0.0, 1.0, 1.0]);
+        assert!(lin.windows(2).all(|w| w[0][0] < w[1][0]));
+        // Scalar 10 (s = 9/99 = 1/11): opacity 0.5, red 10/11, blue 1/11. It is a sample
+        // (t = 1/2 of 256 steps), so only rounding of exp/ln remains: 1e-12.
+        let a = colour_at(&lin, 1.0 / 11.0);
+        for (k, want) in [(1, 10.0 / 11.0), (3, 1.0 / 11.0), (4, 0.5)] {
+            assert!((a[k] - want).abs() < 1e-12, "{k}: {a:?}");
+        }
+        // Scalar 50.5 (s = 1/2): opacity log10(50.5)/2 = 0.851645689, red 1/2. Between samples
+        // the opacity is linear in s: the error is at most |a''| ds² / 8 with a'' ≈ -0.84 and
+        // ds ≈ 0.0092 there, about 1e-5: tolerance 1e-4.
+        let a = colour_at(&lin, 0.5);
+        assert!((a[4] - 0.851645689).abs() < 1e-4, "{a:?}");
+        assert!((a[1] - 0.5).abs() < 1e-12, "{a:?}");
+        // Linear opacity would be 1/2 there: the mapping changed something.
+        assert!(a[4] > 0.8);
+    }
+
+    #[test]
+    fn log_opacity_reaches_the_scene_and_needs_a_positive_range() {
+        let base = Scene::parse(
+            "[mesh]\npath = \"/x/m.vtu\"\nfield = \"f\"\n",
+            "t.toml".as_ref(),
+        )
+        .unwrap();
+        let mut st = state();
+        st.range = [1.0, 100.0];
+        st.log_opacity = true;
+        assert_eq!(st.check(), Ok(()));
+        let pts = st.scene(&base, 1).transfer_function.points.unwrap();
+        // 2 points + their 2 log positions (the same ends) + 257 samples, ends shared.
+        assert_eq!(pts.len(), 257);
+        // The constant opacity 0.5 stays 0.5 everywhere (exact: equal endpoints).
+        assert!(pts.iter().all(|p| p[4] == 0.5), "{pts:?}");
+        // The saved scene carries the resampled points: `render` draws the same.
+        let text = scene_toml(&base, &st).unwrap();
+        let back = Scene::parse(&text, "saved.toml".as_ref()).unwrap();
+        assert_eq!(back, st.scene(&base, 1));
+        st.range = [0.0, 1.0];
+        assert!(st.check().unwrap_err().contains("log-scale"));
+    }
+
+    #[test]
+    fn a_saved_camera_reads_back_as_written() {
+        let mut st = state();
+        st.eye = [1.5, -2.25, 3.0];
+        st.target = [0.5, 0.0, -1.0];
+        st.up = [0.0, 1.0, 0.0];
+        st.fovy_deg = 27.5;
+        let text = camera_toml(&st);
+        assert!(text.contains("[camera]"), "{text}");
+        let c = parse_camera(&text, "camera_0000.toml".as_ref()).unwrap();
+        assert_eq!(c.eye, [1.5, -2.25, 3.0]);
+        assert_eq!(c.target, [0.5, 0.0, -1.0]);
+        assert_eq!(c.up, [0.0, 1.0, 0.0]);
+        assert_eq!(c.fovy_deg, 27.5);
+        assert_eq!((c.width, c.height), (64, 48));
+        // Restoring keeps the frame size and everything but the camera.
+        let mut other = state();
+        (other.width, other.height) = (100, 80);
+        let back = other.with_camera(&c);
+        assert_eq!((back.eye, back.fovy_deg), ([1.5, -2.25, 3.0], 27.5));
+        assert_eq!((back.width, back.height), (100, 80));
+        assert_eq!(back.points, other.points);
+        // A scene file's camera is read too; bad files name themselves.
+        let scene = "[mesh]\npath = \"m.vtu\"\nfield = \"f\"\n[camera]\neye = [0.0, 0.0, 5.0]\ntarget = [0.0, 0.0, 0.0]\n";
+        let c = parse_camera(scene, "s.toml".as_ref()).unwrap();
+        assert_eq!(
+            (c.eye, c.up, c.fovy_deg),
+            ([0.0, 0.0, 5.0], [0.0, 0.0, 1.0], 35.0)
+        );
+        for (text, want) in [
+            ("[mesh]\n", "no [camera]"),
+            (
+                "[camera]\neye = [1.0, 1.0, 1.0]\ntarget = [1.0, 1.0, 1.0]\n",
+                "coincide",
+            ),
+            (
+                "[camera]\neye = [1.0, 0.0, 0.0]\ntarget = [0.0, 0.0, 0.0]\nfovy_deg = 180.0\n",
+                "fovy_deg",
+            ),
+            (
+                "[camera]\neye = [1.0, 0.0, 0.0]\ntarget = [0.0, 0.0, 0.0]\nzoom = 2\n",
+                "unknown field",
+            ),
+        ] {
+            let e = parse_camera(text, "c.toml".as_ref()).unwrap_err();
+            assert!(e.contains(want) && e.contains("c.toml"), "{text}: {e}");
+        }
     }
 }

@@ -2,13 +2,15 @@
 //!
 //! Mouse: left drag orbits, right (or shift + left) drag pans, the wheel zooms. Keys: `r`
 //! resets the view, `f` fits what the transfer function shows, `s` saves the view (PNG, EXR,
-//! scene TOML), `h` hides the panel, `q` or Escape quits.
+//! scene TOML, colormap JSON), `c` saves the camera, `l` loads the camera file named in the
+//! panel, `h` hides the panel, `q` or Escape quits.
 
 use crate::panel::{self, PanelData};
 use crate::present::{Gpu, Presenter};
 use crate::server::{Msg, Rendered, Reply};
 use crate::state::ViewState;
 use crate::{screenshot, Client, Player, Start, Stats, Summary, ViewError, ViewOptions};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 use winit::application::ApplicationHandler;
@@ -95,7 +97,7 @@ pub(crate) fn run(start: Start, client: Client, opts: &ViewOptions) -> Result<Su
     }
     let mut app = App {
         opts,
-        panel: PanelData::new(&start.state),
+        panel: PanelData::new(&start.state, &opts.save_dir),
         state: start.state.clone(),
         home: start.state.clone(),
         start,
@@ -315,7 +317,7 @@ impl App<'_> {
                 let res = ui
                     .presenter
                     .read_view(&ui.gpu)
-                    .and_then(|(w, h, px)| screenshot(dir, n, w, h, &px));
+                    .and_then(|f| screenshot(dir, n, f, self.opts.legend.then_some(&r.state)));
                 if let Err(e) = res {
                     return self.fail(el, e);
                 }
@@ -374,11 +376,15 @@ impl App<'_> {
                 self.show_panel = !self.show_panel;
                 self.follow_window();
             }
+            "c" => self.save_camera(),
+            "l" => self.load_camera(),
             "s" => match &self.last_full {
                 Some(r) => match crate::save_view(&self.opts.save_dir, &self.start.base, r) {
                     Ok(p) => {
-                        self.panel.message =
-                            format!("saved {}", p.with_extension("{png,exr,toml}").display())
+                        self.panel.message = format!(
+                            "saved {}",
+                            p.with_extension("{png,exr,toml,json}").display()
+                        )
                     }
                     Err(e) => self.panel.message = e.to_string(),
                 },
@@ -386,6 +392,60 @@ impl App<'_> {
             },
             _ => {}
         }
+    }
+
+    /// Writes the camera to `camera_NNNN.toml` in the save folder; the panel's camera path
+    /// follows it.
+    fn save_camera(&mut self) {
+        self.panel.message = match crate::save_camera(&self.opts.save_dir, &self.state) {
+            Ok(p) => {
+                self.panel.camera_path = p.display().to_string();
+                format!("saved {}", p.display())
+            }
+            Err(e) => e.to_string(),
+        };
+    }
+
+    /// Restores the camera of the panel's camera path (the frame size stays).
+    fn load_camera(&mut self) {
+        let p = PathBuf::from(self.panel.camera_path.trim());
+        self.panel.message = match crate::load_camera(&p) {
+            Ok(c) => {
+                self.changed(self.state.with_camera(&c));
+                format!("camera from {}", p.display())
+            }
+            Err(e) => e.to_string(),
+        };
+    }
+
+    /// Replaces the transfer function's points and range with the panel's colormap file's.
+    fn import_colormap(&mut self) {
+        let p = PathBuf::from(self.panel.colormap_path.trim());
+        self.panel.message = match crate::load_colormap(&p) {
+            Ok((points, range)) => {
+                let mut s = self.state.clone();
+                (s.points, s.range) = (points, range);
+                match s.check() {
+                    Ok(()) => {
+                        self.changed(s);
+                        format!("colormap from {}", p.display())
+                    }
+                    Err(e) => format!("{}: {e}", p.display()),
+                }
+            }
+            Err(e) => e.to_string(),
+        };
+    }
+
+    /// Writes the transfer function the renderer gets to the panel's colormap path.
+    fn export_colormap(&mut self) {
+        let p = PathBuf::from(self.panel.colormap_path.trim());
+        let name = p.file_stem().unwrap_or_default().to_string_lossy();
+        let text = crate::colormap::export(&self.state.render_points(), self.state.range, &name);
+        self.panel.message = match std::fs::write(&p, text) {
+            Ok(()) => format!("wrote {}", p.display()),
+            Err(e) => format!("{}: {e}", p.display()),
+        };
     }
 
     fn redraw(&mut self) -> Result<(), ViewError> {
@@ -426,6 +486,7 @@ impl App<'_> {
             .draw_to(device, &mut enc, &target, ui.config.format, area);
         let mut edited = None;
         let mut fit = false;
+        let mut files = panel::Files::default();
         if self.show_panel {
             let input = ui.egui_state.take_egui_input(&ui.window);
             let info = &self.start.info;
@@ -437,6 +498,7 @@ impl App<'_> {
                     edited = act.state;
                 }
                 fit |= act.fit;
+                files.or(act.files);
             });
             ui.egui_state
                 .handle_platform_output(&ui.window, out.platform_output);
@@ -490,6 +552,18 @@ impl App<'_> {
             let _ = self.tx.send(Msg::VisibleBounds {
                 state: self.state.clone(),
             });
+        }
+        if files.save_camera {
+            self.save_camera();
+        }
+        if files.load_camera {
+            self.load_camera();
+        }
+        if files.import_colormap {
+            self.import_colormap();
+        }
+        if files.export_colormap {
+            self.export_colormap();
         }
         Ok(())
     }
