@@ -79,18 +79,56 @@ fn c32(p: &[f64; 5], alpha: bool) -> Color32 {
     Color32::from_rgba_unmultiplied(b(p[1]), b(p[2]), b(p[3]), if alpha { b(p[4]) } else { 255 })
 }
 
-/// The transfer-function editor: histogram bars (log counts), the opacity curve, points
-/// dragged in s and opacity. Returns whether a point moved.
-fn tf_editor(ui: &mut egui::Ui, s: &mut ViewState, histogram: &[u64]) -> bool {
+/// Where the scalar `x` lies on the points' axis: s over `range`, linear, or logarithmic with
+/// log-scale opacity (the axis the opacities are read on); `None` off a valid axis.
+fn axis_position(x: f64, range: [f64; 2], log: bool) -> Option<f64> {
+    let [lo, hi] = range;
+    if !(hi > lo) {
+        return None;
+    }
+    if log {
+        (lo > 0.0).then(|| {
+            if x > 0.0 {
+                (x / lo).ln() / (hi / lo).ln()
+            } else {
+                f64::NEG_INFINITY
+            }
+        })
+    } else {
+        Some((x - lo) / (hi - lo))
+    }
+}
+
+/// The transfer-function editor: histogram bars (log counts, each bin where its scalars lie on
+/// the points' axis), the opacity curve, points dragged in s and opacity. Returns whether a
+/// point moved.
+fn tf_editor(
+    ui: &mut egui::Ui,
+    s: &mut ViewState,
+    histogram: &[u64],
+    field_range: (f64, f64),
+) -> bool {
     let (rect, _) = ui.allocate_exact_size(Vec2::new(ui.available_width(), 110.0), Sense::hover());
     let painter = ui.painter_at(rect);
     painter.rect_filled(rect, 2.0, Color32::from_gray(24));
     let max = histogram.iter().copied().max().unwrap_or(0).max(1) as f64;
     let n = histogram.len().max(1) as f32;
+    let fw = (field_range.1 - field_range.0) as f32;
     for (k, &c) in histogram.iter().enumerate() {
         let h = ((1.0 + c as f64).ln() / (1.0 + max).ln()) as f32 * rect.height();
-        let x0 = rect.left() + rect.width() * k as f32 / n;
-        let x1 = rect.left() + rect.width() * (k + 1) as f32 / n;
+        let at = |j: usize| {
+            let x = field_range.0 + (fw * j as f32 / n) as f64;
+            axis_position(x, s.range, s.log_opacity).unwrap_or(j as f64 / n as f64)
+        };
+        let (a, b) = (
+            at(k).clamp(0.0, 1.0) as f32,
+            at(k + 1).clamp(0.0, 1.0) as f32,
+        );
+        if b <= a {
+            continue;
+        }
+        let x0 = rect.left() + rect.width() * a;
+        let x1 = rect.left() + rect.width() * b;
         painter.rect_filled(
             Rect::from_min_max(
                 Pos2::new(x0, rect.bottom() - h),
@@ -194,7 +232,7 @@ pub fn show(
                 ));
                 ui.separator();
                 ui.strong("Transfer function");
-                tf_editor(ui, &mut s, &info.histogram);
+                tf_editor(ui, &mut s, &info.histogram, info.field_range);
                 legend(ui, &s, &info.field);
                 ui.horizontal(|ui| {
                     ui.label("range");
@@ -336,5 +374,27 @@ pub fn show(
         state: (s != *state).then_some(s),
         fit,
         files,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn histogram_bins_sit_where_their_scalars_are_on_the_axis() {
+        // Linear over [2, 6]: the scalar 3 is a quarter along; outside the range, off the ends.
+        assert_eq!(axis_position(3.0, [2.0, 6.0], false), Some(0.25));
+        assert_eq!(axis_position(8.0, [2.0, 6.0], false), Some(1.5));
+        // Logarithmic over [1, 100]: the scalar 10 is halfway (1e-15: rounding of ln).
+        let t = axis_position(10.0, [1.0, 100.0], true).unwrap();
+        assert!((t - 0.5).abs() < 1e-15, "{t}");
+        assert_eq!(
+            axis_position(-1.0, [1.0, 100.0], true),
+            Some(f64::NEG_INFINITY)
+        );
+        // No axis: an empty range, or a log axis over a non-positive range.
+        assert_eq!(axis_position(1.0, [2.0, 2.0], false), None);
+        assert_eq!(axis_position(1.0, [0.0, 2.0], true), None);
     }
 }
