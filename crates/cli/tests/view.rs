@@ -465,3 +465,42 @@ fn view_legend_and_camera_file_in_a_headless_screenshot() {
     // The frame's top edge is white.
     assert_eq!(got.get_pixel(30, 36).0, [255, 255, 255, 255]);
 }
+
+#[test]
+fn view_refuses_bad_colormap_and_camera_files_naming_them() {
+    // Read before the mesh is loaded: no mesh, no device needed.
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(
+        d.join("s.toml"),
+        "[mesh]\npath = \"none.vtu\"\nfield = \"f\"\n",
+    )
+    .unwrap();
+    std::fs::write(
+        d.join("bad.json"),
+        r#"[{"RGBPoints": [1, 0, 0, 0, 0, 1, 1, 1]}]"#,
+    )
+    .unwrap();
+    std::fs::write(
+        d.join("cam.toml"),
+        "[camera]\neye = [1.0, 1.0, 1.0]\ntarget = [1.0, 1.0, 1.0]\n",
+    )
+    .unwrap();
+    for (flag, file, want) in [
+        ("--colormap", "bad.json", "not increasing"),
+        ("--camera", "cam.toml", "coincide"),
+        ("--camera", "missing.toml", "cannot read"),
+    ] {
+        let o = Command::new(bin())
+            .args(["view", "s.toml", "--headless", flag, file])
+            .current_dir(d)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{flag} {file} was accepted");
+        assert!(
+            err.contains(file) && err.contains(want),
+            "{flag} {file}: {err}"
+        );
+    }
+}
