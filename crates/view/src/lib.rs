@@ -539,4 +539,75 @@ mod tests {
         let e = load_camera(&dir.path().join("none.toml")).unwrap_err();
         assert!(e.to_string().contains("none.toml"), "{e}");
     }
+
+    #[test]
+    fn the_save_key_writes_a_scene_and_a_colormap_of_the_view() {
+        let dir = tempfile::tempdir().unwrap();
+        let base = Scene::parse(
+            "[mesh]\npath = \"/x/m.vtu\"\nfield = \"f\"\n",
+            "t.toml".as_ref(),
+        )
+        .unwrap();
+        // Log-scale opacity over [1, 100]: the files carry the resampled linear points.
+        let state = ViewState {
+            eye: [4.0, -3.0, 2.0],
+            target: [1.0, 0.5, 0.0],
+            up: [0.0, 0.0, 1.0],
+            fovy_deg: 42.0,
+            width: 8,
+            height: 4,
+            points: vec![[0.0, 1.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 1.0, 1.0]],
+            range: [1.0, 100.0],
+            unit_distance: 1.0,
+            opacity_scale: 1.0,
+            log_opacity: true,
+            mode: ModeKey::Volume,
+            step: None,
+        };
+        let image = shellmarch_composite::Image {
+            width: 2,
+            height: 1,
+            rgba: vec![[0.5, 0.0, 0.0, 0.5], [0.0; 4]],
+            depth: vec![1.0, f32::INFINITY],
+            fragments: vec![1, 0],
+        };
+        let r = Rendered {
+            id: 1,
+            reduce: 1,
+            state: state.clone(),
+            width: 2,
+            height: 1,
+            rgba8: vec![0; 8],
+            image,
+            timings: Default::default(),
+            lost_segments: 0,
+            fragments_max: 1,
+            fragments_mean: 0.5,
+        };
+        let p = save_view(dir.path(), &base, &r).unwrap();
+        assert_eq!(p, dir.path().join("view_0000.toml"));
+        for ext in ["png", "exr", "json"] {
+            assert!(p.with_extension(ext).exists(), "{ext} missing");
+        }
+        // The scene renders the view at the frame's size.
+        let scene = Scene::load(&p).unwrap();
+        let cam = scene.camera.clone().unwrap();
+        assert_eq!((cam.eye, cam.width, cam.height), ([4.0, -3.0, 2.0], 2, 1));
+        let pts = scene.transfer_function.points.clone().unwrap();
+        // 257 samples on the log axis, the two points' positions among them.
+        assert_eq!(pts.len(), 257);
+        // The colormap has the same points over the same range.
+        let text = std::fs::read_to_string(p.with_extension("json")).unwrap();
+        let (cm, range) = colormap::import(&text, &p.with_extension("json")).unwrap();
+        assert_eq!(range, [1.0, 100.0]);
+        assert_eq!(cm.len(), pts.len());
+        for (a, b) in cm.iter().zip(&pts) {
+            for k in 0..5 {
+                // s goes through x = 1 + 99 s and back: 1e-12 covers the rounding.
+                assert!((a[k] - b[k]).abs() < 1e-12, "{a:?} vs {b:?}");
+            }
+        }
+        let q = save_view(dir.path(), &base, &r).unwrap();
+        assert_eq!(q, dir.path().join("view_0001.toml"));
+    }
 }
