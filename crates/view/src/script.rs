@@ -268,4 +268,17 @@ mod tests {
         let e = s.frames(&start(), p).unwrap_err().to_string();
         assert!(e.contains("coincide"), "{e}");
     }
+
+    #[test]
+    fn log_opacity_key_sets_the_mapping_and_needs_a_positive_range() {
+        let p: &Path = "s.toml".as_ref();
+        let s =
+            Script::parse("[[keyframe]]\nrange = [1.0, 10.0]\nlog_opacity = true\n", p).unwrap();
+        let f = s.frames(&start(), p).unwrap();
+        assert!(f[0].state.log_opacity);
+        // The start's range [0, 1] has no logarithmic axis.
+        let s = Script::parse("[[keyframe]]\nlog_opacity = true\n", p).unwrap();
+        let e = s.frames(&start(), p).unwrap_err().to_string();
+        assert!(e.contains("keyframe 0") && e.contains("log-scale"), "{e}");
+    }
 }
