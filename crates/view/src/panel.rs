@@ -1,9 +1,9 @@
 //! The egui panel: transfer function (control points over the field's histogram, opacity
-//! scale, range), mode and step, backend and traversal, the last frame's figures, a colour
-//! legend.
+//! scale, range, log-scale opacity), mode and step, backend and traversal, the last frame's
+//! figures, a colour legend, camera and colormap files.
 
 use crate::server::{Info, Rendered};
-use crate::state::{mode_name, ViewState};
+use crate::state::{colour_at, mode_name, ViewState};
 use egui::{Color32, Pos2, Rect, Sense, Stroke, Vec2};
 use shellmarch_render::scene::ModeKey;
 use std::collections::BTreeMap;
@@ -18,16 +18,40 @@ pub struct PanelData {
     frags: (u32, f64),
     /// The step typed while "default" is off.
     step: f64,
+    /// The camera file that load reads (the last one saved, or typed).
+    pub camera_path: String,
+    /// The ParaView colormap JSON that import reads and export writes.
+    pub colormap_path: String,
+}
+
+/// File buttons pressed this pass.
+#[derive(Default)]
+pub struct Files {
+    pub save_camera: bool,
+    pub load_camera: bool,
+    pub import_colormap: bool,
+    pub export_colormap: bool,
+}
+
+impl Files {
+    /// Adds the presses of `o`.
+    pub fn or(&mut self, o: Files) {
+        self.save_camera |= o.save_camera;
+        self.load_camera |= o.load_camera;
+        self.import_colormap |= o.import_colormap;
+        self.export_colormap |= o.export_colormap;
+    }
 }
 
 /// What the user changed this pass.
 pub struct Action {
     pub state: Option<ViewState>,
     pub fit: bool,
+    pub files: Files,
 }
 
 impl PanelData {
-    pub fn new(s: &ViewState) -> PanelData {
+    pub fn new(s: &ViewState, save_dir: &std::path::Path) -> PanelData {
         PanelData {
             message: String::new(),
             size: (s.width, s.height),
@@ -36,6 +60,8 @@ impl PanelData {
             lost: 0,
             frags: (0, 0.0),
             step: s.step.unwrap_or(0.01),
+            camera_path: String::new(),
+            colormap_path: save_dir.join("colormap.json").display().to_string(),
         }
     }
 
@@ -53,45 +79,56 @@ fn c32(p: &[f64; 5], alpha: bool) -> Color32 {
     Color32::from_rgba_unmultiplied(b(p[1]), b(p[2]), b(p[3]), if alpha { b(p[4]) } else { 255 })
 }
 
-/// The transfer function's colour at normalised `s` (linear between points).
-fn colour_at(points: &[[f64; 5]], s: f64) -> [f64; 5] {
-    let first = points[0];
-    let last = points[points.len() - 1];
-    if s <= first[0] {
-        return first;
+/// Where the scalar `x` lies on the points' axis: s over `range`, linear, or logarithmic with
+/// log-scale opacity (the axis the opacities are read on); `None` off a valid axis.
+fn axis_position(x: f64, range: [f64; 2], log: bool) -> Option<f64> {
+    let [lo, hi] = range;
+    if !(hi > lo) {
+        return None;
     }
-    if s >= last[0] {
-        return last;
-    }
-    for w in points.windows(2) {
-        if s <= w[1][0] {
-            let t = if w[1][0] > w[0][0] {
-                (s - w[0][0]) / (w[1][0] - w[0][0])
+    if log {
+        (lo > 0.0).then(|| {
+            if x > 0.0 {
+                (x / lo).ln() / (hi / lo).ln()
             } else {
-                0.0
-            };
-            let mut out = [s; 5];
-            for k in 1..5 {
-                out[k] = w[0][k] + (w[1][k] - w[0][k]) * t;
+                f64::NEG_INFINITY
             }
-            return out;
-        }
+        })
+    } else {
+        Some((x - lo) / (hi - lo))
     }
-    last
 }
 
-/// The transfer-function editor: histogram bars (log counts), the opacity curve, points
-/// dragged in s and opacity. Returns whether a point moved.
-fn tf_editor(ui: &mut egui::Ui, s: &mut ViewState, histogram: &[u64]) -> bool {
+/// The transfer-function editor: histogram bars (log counts, each bin where its scalars lie on
+/// the points' axis), the opacity curve, points dragged in s and opacity. Returns whether a
+/// point moved.
+fn tf_editor(
+    ui: &mut egui::Ui,
+    s: &mut ViewState,
+    histogram: &[u64],
+    field_range: (f64, f64),
+) -> bool {
     let (rect, _) = ui.allocate_exact_size(Vec2::new(ui.available_width(), 110.0), Sense::hover());
     let painter = ui.painter_at(rect);
     painter.rect_filled(rect, 2.0, Color32::from_gray(24));
     let max = histogram.iter().copied().max().unwrap_or(0).max(1) as f64;
     let n = histogram.len().max(1) as f32;
+    let fw = (field_range.1 - field_range.0) as f32;
     for (k, &c) in histogram.iter().enumerate() {
         let h = ((1.0 + c as f64).ln() / (1.0 + max).ln()) as f32 * rect.height();
-        let x0 = rect.left() + rect.width() * k as f32 / n;
-        let x1 = rect.left() + rect.width() * (k + 1) as f32 / n;
+        let at = |j: usize| {
+            let x = field_range.0 + (fw * j as f32 / n) as f64;
+            axis_position(x, s.range, s.log_opacity).unwrap_or(j as f64 / n as f64)
+        };
+        let (a, b) = (
+            at(k).clamp(0.0, 1.0) as f32,
+            at(k + 1).clamp(0.0, 1.0) as f32,
+        );
+        if b <= a {
+            continue;
+        }
+        let x0 = rect.left() + rect.width() * a;
+        let x1 = rect.left() + rect.width() * b;
         painter.rect_filled(
             Rect::from_min_max(
                 Pos2::new(x0, rect.bottom() - h),
@@ -177,6 +214,7 @@ pub fn show(
 ) -> Action {
     let mut s = state.clone();
     let mut fit = false;
+    let mut files = Files::default();
     egui::Panel::left("shellmarch panel")
         .resizable(false)
         .exact_size(width_pt)
@@ -194,7 +232,7 @@ pub fn show(
                 ));
                 ui.separator();
                 ui.strong("Transfer function");
-                tf_editor(ui, &mut s, &info.histogram);
+                tf_editor(ui, &mut s, &info.histogram, info.field_range);
                 legend(ui, &s, &info.field);
                 ui.horizontal(|ui| {
                     ui.label("range");
@@ -213,6 +251,15 @@ pub fn show(
                     egui::Slider::new(&mut s.opacity_scale, 0.01..=100.0)
                         .logarithmic(true)
                         .text("opacity scale"),
+                );
+                let positive = s.range[0] > 0.0 && s.range[1] > s.range[0];
+                ui.add_enabled(
+                    positive || s.log_opacity,
+                    egui::Checkbox::new(&mut s.log_opacity, "log-scale opacity"),
+                )
+                .on_hover_text(
+                    "the points' opacities on a logarithmic scalar axis (colours stay linear); \
+                     needs a positive range",
                 );
                 egui::CollapsingHeader::new("points [s, r, g, b, a]").show(ui, |ui| {
                     let mut remove = None;
@@ -276,6 +323,26 @@ pub fn show(
                     fit = true;
                 }
                 ui.separator();
+                ui.strong("Files");
+                ui.horizontal(|ui| {
+                    ui.label("camera");
+                    ui.add(egui::TextEdit::singleline(&mut data.camera_path).desired_width(220.0));
+                });
+                ui.horizontal(|ui| {
+                    files.save_camera = ui.button("save camera (c)").clicked();
+                    files.load_camera = ui.button("load camera (l)").clicked();
+                });
+                ui.horizontal(|ui| {
+                    ui.label("colormap");
+                    ui.add(
+                        egui::TextEdit::singleline(&mut data.colormap_path).desired_width(200.0),
+                    );
+                });
+                ui.horizontal(|ui| {
+                    files.import_colormap = ui.button("import ParaView JSON").clicked();
+                    files.export_colormap = ui.button("export").clicked();
+                });
+                ui.separator();
                 ui.strong("Last frame");
                 ui.label(format!(
                     "{}x{}{}",
@@ -297,7 +364,7 @@ pub fn show(
                 }
                 ui.separator();
                 ui.label("drag: orbit · right/shift drag: pan · wheel: zoom");
-                ui.label("r reset · f fit · s save · h panel · q quit");
+                ui.label("r reset · f fit · s save · c/l camera · h panel · q quit");
                 if !data.message.is_empty() {
                     ui.label(egui::RichText::new(&data.message).italics());
                 }
@@ -306,5 +373,28 @@ pub fn show(
     Action {
         state: (s != *state).then_some(s),
         fit,
+        files,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn histogram_bins_sit_where_their_scalars_are_on_the_axis() {
+        // Linear over [2, 6]: the scalar 3 is a quarter along; outside the range, off the ends.
+        assert_eq!(axis_position(3.0, [2.0, 6.0], false), Some(0.25));
+        assert_eq!(axis_position(8.0, [2.0, 6.0], false), Some(1.5));
+        // Logarithmic over [1, 100]: the scalar 10 is halfway (1e-15: rounding of ln).
+        let t = axis_position(10.0, [1.0, 100.0], true).unwrap();
+        assert!((t - 0.5).abs() < 1e-15, "{t}");
+        assert_eq!(
+            axis_position(-1.0, [1.0, 100.0], true),
+            Some(f64::NEG_INFINITY)
+        );
+        // No axis: an empty range, or a log axis over a non-positive range.
+        assert_eq!(axis_position(1.0, [2.0, 2.0], false), None);
+        assert_eq!(axis_position(1.0, [0.0, 2.0], true), None);
     }
 }

@@ -30,6 +30,8 @@ pub struct Keyframe {
     pub points: Option<Vec<[f64; 5]>>,
     pub range: Option<[f64; 2]>,
     pub opacity_scale: Option<f64>,
+    /// Opacity on a logarithmic scalar axis ([`ViewState::log_opacity`]).
+    pub log_opacity: Option<bool>,
     pub mode: Option<ModeKey>,
     pub step: Option<f64>,
     /// Frames from the previous keyframe to this one (eye, target, up, fovy, range and
@@ -145,6 +147,7 @@ impl Script {
             goal.range = k.range.unwrap_or(goal.range);
             goal.opacity_scale = k.opacity_scale.unwrap_or(goal.opacity_scale);
             goal.mode = k.mode.unwrap_or(goal.mode);
+            goal.log_opacity = k.log_opacity.unwrap_or(goal.log_opacity);
             if k.step.is_some() {
                 goal.step = k.step;
             }
@@ -206,6 +209,7 @@ mod tests {
             range: [0.0, 1.0],
             unit_distance: 1.0,
             opacity_scale: 1.0,
+            log_opacity: false,
             mode: ModeKey::Volume,
             step: None,
         }
@@ -263,5 +267,18 @@ mod tests {
         let s = Script::parse("[[keyframe]]\neye = [0.0, 0.0, 0.0]\n", p).unwrap();
         let e = s.frames(&start(), p).unwrap_err().to_string();
         assert!(e.contains("coincide"), "{e}");
+    }
+
+    #[test]
+    fn log_opacity_key_sets_the_mapping_and_needs_a_positive_range() {
+        let p: &Path = "s.toml".as_ref();
+        let s =
+            Script::parse("[[keyframe]]\nrange = [1.0, 10.0]\nlog_opacity = true\n", p).unwrap();
+        let f = s.frames(&start(), p).unwrap();
+        assert!(f[0].state.log_opacity);
+        // The start's range [0, 1] has no logarithmic axis.
+        let s = Script::parse("[[keyframe]]\nlog_opacity = true\n", p).unwrap();
+        let e = s.frames(&start(), p).unwrap_err().to_string();
+        assert!(e.contains("keyframe 0") && e.contains("log-scale"), "{e}");
     }
 }
