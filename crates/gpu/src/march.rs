@@ -417,6 +417,13 @@ impl GpuCluster {
     /// Replaces the scalar (same length and association as uploaded), relative to the midpoint
     /// of the new values' range as [`GpuCluster::upload`] makes it.
     pub fn set_scalar(&mut self, ctx: &Context, scalar: &[f64]) -> Result<(), MarchError> {
+        update_scalars(ctx, &mut [(self, scalar)])
+    }
+
+    /// The device form of a new scalar: f32 values relative to the f64 midpoint of their
+    /// range (at least one value), and that midpoint; the length checked against the
+    /// cluster's vertices or elements.
+    fn scalar_values(&self, scalar: &[f64]) -> Result<(Vec<f32>, f64), MarchError> {
         let want = match self.association {
             Association::Point => self.vertices,
             Association::Cell => self.elem_count.iter().map(|&n| n as usize).sum(),
@@ -434,10 +441,58 @@ impl GpuCluster {
         if v.is_empty() {
             v.push(0.0);
         }
-        self.scalar = ctx.upload(&v)?;
-        self.scalar_ref = scalar_ref;
-        Ok(())
+        Ok((v, scalar_ref))
     }
+}
+
+/// Replaces the scalars of several clusters (each as [`GpuCluster::set_scalar`]), written in
+/// place into their device buffers through one staging buffer and one submission (a buffer
+/// whose size would change is replaced by a new upload). Nothing else is uploaded; the
+/// buffers keep their identity, so descriptor sets that name them stay valid.
+pub fn update_scalars(
+    ctx: &Context,
+    updates: &mut [(&mut GpuCluster, &[f64])],
+) -> Result<(), MarchError> {
+    let mut values = Vec::with_capacity(updates.len());
+    for (c, s) in updates.iter() {
+        values.push(c.scalar_values(s)?);
+    }
+    let in_place = |c: &GpuCluster, v: &[f32]| c.scalar.len_bytes() == (v.len() * 4) as u64;
+    let total: usize = updates
+        .iter()
+        .zip(&values)
+        .filter(|((c, _), (v, _))| in_place(c, v))
+        .map(|(_, (v, _))| v.len())
+        .sum();
+    if total > 0 {
+        let mut staging = ctx.staging_buffer(total as u64 * 4, true, "scalar update (staging)")?;
+        staging.write_with(total, |dst: &mut [f32]| {
+            let mut at = 0;
+            for ((c, _), (v, _)) in updates.iter().zip(&values) {
+                if in_place(c, v) {
+                    dst[at..at + v.len()].copy_from_slice(v);
+                    at += v.len();
+                }
+            }
+        });
+        let mut rec = ctx.recording("scalar update")?;
+        let mut at = 0u64;
+        for ((c, _), (v, _)) in updates.iter().zip(&values) {
+            if in_place(c, v) {
+                let bytes = v.len() as u64 * 4;
+                rec.copy(&staging, at, &c.scalar, 0, bytes);
+                at += bytes;
+            }
+        }
+        rec.submit()?;
+    }
+    for ((c, _), (v, scalar_ref)) in updates.iter_mut().zip(values) {
+        if !in_place(c, &v) {
+            c.scalar = ctx.upload(&v)?;
+        }
+        c.scalar_ref = scalar_ref;
+    }
+    Ok(())
 }
 
 /// Frame parameters for the GPU march, built from the CPU's [`MarchParams`].

@@ -120,9 +120,6 @@ pub struct GpuShell {
     extent: f64,
     /// The cluster's id.
     pub cluster_id: u32,
-    /// Host copy of the triangles (leaf order) where the device can ray trace, for the
-    /// acceleration structures built on the first ray-tracing traversal.
-    host_tris: Option<Vec<BvhTri>>,
     rt: OnceLock<RtShell>,
 }
 
@@ -218,7 +215,6 @@ impl GpuShell {
             n_tris: layout.tris.len() as u32,
             extent,
             cluster_id,
-            host_tris: ctx.ray_tracing().then(|| layout.tris.clone()),
             rt: OnceLock::new(),
         })
     }
@@ -233,19 +229,22 @@ impl GpuShell {
         &self.nodes
     }
 
-    /// The acceleration structures, built on first use (build timings then, empty after).
+    /// The acceleration structures, built on first use from the triangle buffer (build
+    /// timings then, empty after).
     pub(crate) fn rt(&self, ctx: &Context) -> Result<(&RtShell, Timings), TraverseError> {
         if let Some(r) = self.rt.get() {
             return Ok((r, Timings::default()));
         }
-        let tris = self.host_tris.as_ref().ok_or_else(|| {
-            TraverseError::Vk(VkError::Unsupported {
-                what:
-                    "ray-tracing traversal: the shell was uploaded to a device without ray tracing"
-                        .into(),
-            })
-        })?;
-        let (r, t) = RtShell::build(ctx, tris)?;
+        if !ctx.ray_tracing() {
+            return Err(TraverseError::Vk(VkError::Unsupported {
+                what: "ray-tracing traversal: the device has no ray tracing".into(),
+            }));
+        }
+        // The triangles come back from the device buffer (leaf order) once, for the build:
+        // no host copy is kept for a traversal that may never run.
+        let mut tris: Vec<BvhTri> = ctx.download(&self.tris)?;
+        tris.truncate(self.n_tris as usize);
+        let (r, t) = RtShell::build(ctx, &tris)?;
         let _ = self.rt.set(r);
         Ok((self.rt.get().expect("just set"), t))
     }

@@ -361,7 +361,8 @@ impl RtPipelines {
             };
             // traverse_rt.wgsl: pad0 != 0 enables the per-slot diagnostic flags.
             use crate::consts::diag::{OPT_DIAG, OPT_UNCULL};
-            p.pad[0] |= (if per_slot { OPT_DIAG } else { 0 }) | (if uncull { OPT_UNCULL } else { 0 });
+            p.pad[0] |=
+                (if per_slot { OPT_DIAG } else { 0 }) | (if uncull { OPT_UNCULL } else { 0 });
             // pad1 = pixel + 1: log that pixel's traces.
             p.pad[1] = log_pixel.map_or(0, |x| x + 1);
             bytemuck::cast(p)

@@ -459,9 +459,8 @@ fn choose_prefers_rt_pipeline_only_where_it_is_proven() {
     let c = choose(&f, None);
     assert_eq!(c.traversal, Traversal::ComputeBvh, "{}", c.reason);
     assert!(
-        c.reason.contains(
-            "rt_pipeline is slower than the compute walk on NVIDIA"
-        ),
+        c.reason
+            .contains("rt_pipeline is slower than the compute walk on NVIDIA"),
         "{}",
         c.reason
     );

@@ -1,7 +1,8 @@
 //! One-process session checks on a small lander (CPU backend): state built once across field
 //! updates and views, `set_positions` equal to a fresh `set_mesh` of the moved mesh, f32 and
 //! VTK-style input equal to f64 per-type input, views from code equal to views from TOML, and
-//! bad input refused with the array named, leaving the session usable.
+//! bad input refused with the array named, leaving the session usable; on Vulkan, a field update
+//! equal to a fresh session with that field.
 
 use shellmarch_generate::{lander, LanderParams, Partition};
 use shellmarch_insitu::{
@@ -396,4 +397,58 @@ fn bad_input_names_the_array_and_leaves_the_session_usable() {
     // Still the same session: same mesh, same field, same image.
     assert_eq!(bits(&s.render(&view(&b, 0.0)).unwrap()), good);
     assert_eq!(s.counters().topology_builds, own.len() as u64);
+}
+
+/// On Vulkan, a new field goes to the device in place (every changed cluster in one upload
+/// before the next frame): the frame after it equals, bit for bit, the frame of a fresh
+/// session given that field from the start (the same backend and device), and differs from
+/// the frame before it. Skips without a Vulkan device (a failure under
+/// `SHELLMARCH_REQUIRE_GPU=1`).
+#[test]
+fn vulkan_field_update_equals_a_fresh_session() {
+    let test = "vulkan_field_update_equals_a_fresh_session";
+    if shellmarch_render::gpu_frame::open_device(true, &shellmarch_testkit::device_options())
+        .is_err()
+    {
+        let why = "no Vulkan device";
+        assert!(
+            std::env::var("SHELLMARCH_REQUIRE_GPU").as_deref() != Ok("1"),
+            "{test}: {why} and SHELLMARCH_REQUIRE_GPU=1"
+        );
+        println!("SKIP {test}: {why}");
+        return;
+    }
+    let (own, b) = solver();
+    let vk = || {
+        let cfg = Config {
+            backend: Backend::Vulkan,
+            threads: Some(2),
+            ..Config::default()
+        };
+        let mut s = Session::new(&LocalComm, cfg).unwrap();
+        s.set_mesh(&parts(&own, None)).unwrap();
+        s
+    };
+    let v = view(&b, 0.0);
+    let (f1, f2) = (fields(&own, 1.0), fields(&own, 1.6));
+    let mut a = vk();
+    set(&mut a, &f1);
+    let first = bits(&a.render(&v).unwrap());
+    set(&mut a, &f2);
+    let updated = bits(&a.render(&v).unwrap());
+    let mut fresh = vk();
+    set(&mut fresh, &f2);
+    let want = bits(&fresh.render(&v).unwrap());
+    assert_ne!(
+        first, updated,
+        "{test}: the field changed, the image did not"
+    );
+    assert!(
+        updated == want,
+        "{test}: the updated field's frame differs from a fresh session's"
+    );
+    let k = a.counters();
+    let n = own.len() as u64;
+    assert_eq!(k.device_uploads, 1, "{test}: mesh uploaded again: {k:?}");
+    assert_eq!(k.device_scalar_uploads, n, "{test}: {k:?}");
 }

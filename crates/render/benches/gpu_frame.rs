@@ -189,9 +189,7 @@ fn main() {
             let segments_vs_cpu = cpu.as_ref().map_or(String::new(), |c| {
                 format!(
                     " | segments {} (CPU {}, traversal lost {})",
-                    p.frame.segments,
-                    c.per_rank[0].frame.segments,
-                    p.frame.traversal_lost_segments
+                    p.frame.segments, c.per_rank[0].frame.segments, p.frame.traversal_lost_segments
                 )
             });
             println!(

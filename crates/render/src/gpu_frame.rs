@@ -511,13 +511,23 @@ impl GpuScene {
 }
 
 impl GpuScene {
-    /// Replaces cluster `i`'s scalar on the device (as many values as uploaded, same
-    /// association); nothing else is uploaded again.
-    pub fn set_scalar(&mut self, i: usize, scalar: &[f64]) -> Result<(), GpuFrameError> {
-        let c = self
+    /// Replaces the scalars of clusters `updates[..].0` on the device (as many values as
+    /// uploaded, same association), in place and in one submission; nothing else is uploaded
+    /// again.
+    pub fn set_scalars(&mut self, updates: &[(usize, &[f64])]) -> Result<(), GpuFrameError> {
+        let n = self.clusters.len();
+        let mut new: Vec<Option<&[f64]>> = vec![None; n];
+        for &(i, s) in updates {
+            *new.get_mut(i).ok_or(GpuFrameError::NoCluster(i))? = Some(s);
+        }
+        let mut batch: Vec<(&mut GpuCluster, &[f64])> = self
             .clusters
-            .get_mut(i)
-            .ok_or(GpuFrameError::NoCluster(i))?;
-        Ok(c.set_scalar(&self.ctx, scalar)?)
+            .iter_mut()
+            .zip(new)
+            .filter_map(|(c, s)| s.map(|s| (c, s)))
+            .collect();
+        Ok(shellmarch_gpu::march::update_scalars(
+            &self.ctx, &mut batch,
+        )?)
     }
 }

@@ -144,18 +144,25 @@ pub fn write_png(path: &Path, img: &Image, background: [f64; 4]) -> Result<(), O
 /// The pixels [`write_png`] writes: composited over `background`, sRGB-encoded, 8-bit RGBA,
 /// rows from the top.
 pub fn png_rgba8(img: &Image, background: [f64; 4]) -> Vec<u8> {
-    let mut buf = Vec::with_capacity(img.rgba.len() * 4);
-    for p in &img.rgba {
-        let a = p[3] as f64;
-        let ba = background[3];
-        let out_a = a + (1.0 - a) * ba;
-        for k in 0..3 {
-            let c = p[k] as f64 + (1.0 - a) * background[k] * ba;
-            let straight = if out_a > 0.0 { c / out_a } else { 0.0 };
-            buf.push((srgb(straight) * 255.0 + 0.5).clamp(0.0, 255.0) as u8);
-        }
-        buf.push((out_a * 255.0 + 0.5).clamp(0.0, 255.0) as u8);
-    }
+    use rayon::prelude::*;
+    let mut buf = vec![0u8; img.rgba.len() * 4];
+    // Each pixel's four bytes depend on that pixel alone: rows of pixels in parallel give the
+    // same bytes as one loop.
+    buf.par_chunks_mut(4 * 4096)
+        .zip(img.rgba.par_chunks(4096))
+        .for_each(|(out, px)| {
+            for (o, p) in out.chunks_exact_mut(4).zip(px) {
+                let a = p[3] as f64;
+                let ba = background[3];
+                let out_a = a + (1.0 - a) * ba;
+                for k in 0..3 {
+                    let c = p[k] as f64 + (1.0 - a) * background[k] * ba;
+                    let straight = if out_a > 0.0 { c / out_a } else { 0.0 };
+                    o[k] = (srgb(straight) * 255.0 + 0.5).clamp(0.0, 255.0) as u8;
+                }
+                o[3] = (out_a * 255.0 + 0.5).clamp(0.0, 255.0) as u8;
+            }
+        });
     buf
 }
 

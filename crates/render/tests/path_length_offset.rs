@@ -308,7 +308,11 @@ const TRAVERSALS: [(&str, &str); 4] = [
 /// The largest change of the chord along (o, d) when d is tilted by `DIR_EPS` towards ±u and ±v
 /// (an orthonormal pair perpendicular to d).
 fn spread(b: &Boundary, o: V3, d: V3, c: f64) -> f64 {
-    let a = if d[0].abs() < 0.9 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
+    let a = if d[0].abs() < 0.9 {
+        [1.0, 0.0, 0.0]
+    } else {
+        [0.0, 1.0, 0.0]
+    };
     let u = cross(d, a);
     let nu = dot(u, u).sqrt();
     let u = [u[0] / nu, u[1] / nu, u[2] / nu];

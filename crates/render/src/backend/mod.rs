@@ -42,7 +42,8 @@ pub struct Counters {
     pub position_updates: u64,
     /// Whole uploads of the rank's clusters to the device (0 on the CPU backend).
     pub device_uploads: u64,
-    /// Scalar uploads of one cluster to the device (0 on the CPU backend).
+    /// Clusters whose new scalar went to the device (0 on the CPU backend); the changed
+    /// clusters of a frame go in one upload before it.
     pub device_scalar_uploads: u64,
     /// Frames rendered.
     pub frames: u64,
@@ -97,8 +98,13 @@ pub trait Backend: Send + Sync {
         bounds: &[f64; 6],
         rr: &mut RankReport,
     ) -> Result<(), RenderError>;
-    /// Cluster `i` of the uploaded set has a new scalar.
-    fn set_scalar(&mut self, clusters: &[PreparedCluster], i: usize) -> Result<(), RenderError>;
+    /// Clusters `changed` (positions in the uploaded set) have new scalars: the backend's
+    /// copies are replaced, all together.
+    fn set_scalars(
+        &mut self,
+        clusters: &[PreparedCluster],
+        changed: &[usize],
+    ) -> Result<(), RenderError>;
     /// Renders and composites the whole frame on the device, if this frame can
     /// (`Ok(None)`: it cannot, `rr.device_frame` says why when that matters).
     fn image(
@@ -165,7 +171,7 @@ impl Backend for CpuBackend {
     ) -> Result<(), RenderError> {
         Ok(())
     }
-    fn set_scalar(&mut self, _: &[PreparedCluster], _: usize) -> Result<(), RenderError> {
+    fn set_scalars(&mut self, _: &[PreparedCluster], _: &[usize]) -> Result<(), RenderError> {
         Ok(())
     }
     fn image(
@@ -299,11 +305,19 @@ impl Backend for VulkanBackend {
         self.gpu = Some(g);
         Ok(())
     }
-    fn set_scalar(&mut self, clusters: &[PreparedCluster], i: usize) -> Result<(), RenderError> {
+    fn set_scalars(
+        &mut self,
+        clusters: &[PreparedCluster],
+        changed: &[usize],
+    ) -> Result<(), RenderError> {
         let Some(g) = self.gpu.as_mut() else {
             return Ok(());
         };
-        let r = g.set_scalar(i, &clusters[i].scalar);
+        let updates: Vec<(usize, &[f64])> = changed
+            .iter()
+            .map(|&i| (i, clusters[i].scalar.as_slice()))
+            .collect();
+        let r = g.set_scalars(&updates);
         r.map_err(|e| self.err("scalar upload", e))
     }
     fn image(

@@ -82,6 +82,9 @@ pub struct PreparedScene {
     order: Vec<usize>,
     shown: usize,
     uploaded: bool,
+    /// Positions in `clusters[..shown]` whose new scalar the backend has not yet: uploaded
+    /// together before the next frame.
+    stale_scalars: Vec<usize>,
     backend: Box<dyn Backend>,
     /// Facts of preparation and of the last frame, for the report.
     pub report: RankReport,
@@ -246,6 +249,7 @@ impl PreparedScene {
             shown: prepared.len(),
             clusters: prepared,
             uploaded: false,
+            stale_scalars: Vec::new(),
             backend,
             report,
             counters: Counters {
@@ -412,8 +416,9 @@ impl PreparedScene {
 
     /// Replaces the scalar of cluster `k` (its position in the list given to
     /// [`PreparedScene::new`]): `values` per vertex or per element (in the numbering the
-    /// cluster was given in), with `association`. Recomputes the cluster's scalar range; uploads
-    /// only the scalar to the device. Local (no collective).
+    /// cluster was given in), with `association`. Recomputes the cluster's scalar range; before
+    /// the next frame, only the changed scalars go to the device (all in one upload). Local (no
+    /// collective).
     pub fn set_scalar(
         &mut self,
         k: usize,
@@ -469,10 +474,8 @@ impl PreparedScene {
         }
         self.counters.scalar_updates += 1;
         self.globals = None;
-        if self.uploaded && i < self.shown {
-            let (b, c) = (&mut self.backend, &self.clusters);
-            run(&self.spec.pool, || b.set_scalar(c, i))?;
-            self.counters.device_scalar_uploads += 1;
+        if self.uploaded && i < self.shown && !self.stale_scalars.contains(&i) {
+            self.stale_scalars.push(i);
         }
         Ok(())
     }
@@ -572,6 +575,17 @@ impl PreparedScene {
                     .insert("upload".into(), t.elapsed().as_secs_f64());
             }
             self.uploaded = true;
+            // The whole upload carried every cluster's current scalar.
+            self.stale_scalars.clear();
+        }
+        if !self.stale_scalars.is_empty() {
+            let mut changed = std::mem::take(&mut self.stale_scalars);
+            changed.sort_unstable();
+            let (b, c) = (&mut self.backend, &self.clusters[..shown]);
+            run(&self.spec.pool, || b.set_scalars(c, &changed))?;
+            if self.backend.name() != "cpu" {
+                self.counters.device_scalar_uploads += changed.len() as u64;
+            }
         }
         Ok(())
     }
