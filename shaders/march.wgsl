@@ -1,5 +1,8 @@
 enable wgpu_binding_array;
 
+// (Over 800 lines: the call graph of one entry point — element loads, exit tests, recovery,
+// integration — in one file, as the build joins only the prelude to it.)
+//
 // GPU element marcher: one invocation per ray segment, the twin of crates/march/src/lib.rs
 // (`MarchCluster::march`). From the segment's entry element and face it walks element to element
 // through the neighbour table, finds each element's exit face with 2-D orientation tests in the

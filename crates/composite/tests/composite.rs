@@ -1,5 +1,8 @@
 //! Compositor tests against independent answers: hand-computed values, a sort-everything
 //! reference, and exact properties of the overflow policies.
+//!
+//! (Over 800 lines: one test file per crate keeps the compositor's reference and its helpers in
+//! one place.)
 
 use proptest::prelude::*;
 use shellmarch_composite::synth::SynthScene;

@@ -57,6 +57,9 @@
 //!
 //! Not done yet (each a later step): arrays beyond `maxStorageBufferRange` (128 MiB on lavapipe) — [`GpuCluster::upload`] refuses
 //! them, they are to be split with [`shellmarch_vk::BigBuffer`].
+//!
+//! (Over 800 lines: the cluster upload, the scalar updates, the marcher's pipeline and its
+//! dispatch share `GpuCluster`'s private buffers.)
 
 use crate::{shaders, GpuFragment, GpuSegment};
 use bytemuck::{Pod, Zeroable};

@@ -3,6 +3,9 @@
 //!
 //! GPU tests print `SKIP <test>: <reason> (adapter: ...)` to stderr and pass when no Vulkan
 //! device exists, unless `SHELLMARCH_REQUIRE_GPU=1`. The flat-layout test needs no GPU.
+//!
+//! (Over 800 lines: the traversals' comparisons against the CPU share the cluster preparation
+//! and the matching helpers of this file.)
 
 use std::collections::BTreeMap;
 
