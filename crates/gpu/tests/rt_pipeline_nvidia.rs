@@ -24,96 +24,24 @@
 //! rt_pipeline_nvidia --no-run` (prints the binary's path), copy it, run it with
 //! `SHELLMARCH_REQUIRE_GPU=1 <binary> --nocapture --test-threads 1`.
 
+mod common;
+
 use std::collections::BTreeMap;
+
+use common::{cpu_segments, prepare, CpuSeg as Seg};
 
 use rayon::prelude::*;
 use shellmarch_generate::{lander, LanderParams, Partition};
 use shellmarch_gpu::traverse::{GpuShell, Traversal, TraverseParams, Traverser};
 use shellmarch_gpu::traverse_rt::{run_with_diag, RtDiag, RT_MAX_SKIPS};
 use shellmarch_gpu::GpuSegment;
-use shellmarch_mesh::{Cluster, GpuFrame, Mesh};
+use shellmarch_mesh::Mesh;
 use shellmarch_render::camera::Camera;
-use shellmarch_shell_bvh::traverse::{steps, ShellView, Step, TraversalRay, TraverseOptions};
-use shellmarch_shell_bvh::ShellBvh;
-use shellmarch_topology::Topology;
 use shellmarch_vk::Context;
-
-const SEGMENT_EYE_INSIDE: u32 = shellmarch_gpu::traverse::SEGMENT_EYE_INSIDE;
 
 fn note(msg: &str) {
     use std::io::Write as _;
     let _ = writeln!(std::io::stderr(), "{msg}");
-}
-
-struct Prep {
-    cluster: Cluster,
-    topo: Topology,
-    bvh: ShellBvh,
-    frame: GpuFrame,
-    bounds: [f64; 6],
-}
-
-fn prepare(mesh: Mesh) -> Vec<Prep> {
-    let b = mesh.bounds().unwrap();
-    let qe = GpuFrame::quantum_exp_for_extent((b[3] - b[0]).max(b[4] - b[1]).max(b[5] - b[2]));
-    mesh.clusters
-        .into_iter()
-        .map(|cluster| {
-            let topo = shellmarch_topology::build(&cluster).unwrap();
-            let tris: Vec<[u32; 3]> = topo.shell.tris.iter().map(|t| t.v).collect();
-            let bvh = ShellBvh::build(&cluster.positions, &tris);
-            let bounds = cluster.bounds().unwrap();
-            let frame = GpuFrame::for_cluster(&bounds, qe);
-            Prep {
-                cluster,
-                topo,
-                bvh,
-                frame,
-                bounds,
-            }
-        })
-        .collect()
-}
-
-#[derive(Clone, Copy, Debug, PartialEq)]
-struct Seg {
-    rec: u32,
-    face: u32,
-    t_in: f64,
-    t_exit: f64,
-}
-
-/// The renderer's CPU traversal (as crates/gpu/tests/traverse.rs `cpu_segments`).
-fn cpu_segments(pc: &Prep, eye: [f64; 3], d: [f64; 3]) -> Vec<Seg> {
-    let shell = ShellView {
-        bvh: &pc.bvh,
-        positions: &pc.cluster.positions,
-        tris: &pc.topo.shell.tris,
-        global_ids: &pc.cluster.global_ids,
-        bounds: &pc.bounds,
-    };
-    let ray = TraversalRay::new(eye, d);
-    let sh = &pc.topo.shell;
-    steps(&shell, &ray, TraverseOptions::default())
-        .into_iter()
-        .filter_map(|s| match s {
-            Step::Segment { t_in, entry, exit } => Some(Seg {
-                rec: sh.tris[entry as usize].rec,
-                face: sh.face[entry as usize] as u32,
-                t_in,
-                t_exit: exit.t,
-            }),
-            // The eye is inside: the segment starts at the eye, flagged, with the exit's
-            // element and face (the renderer locates the eye's element from there).
-            Step::EyeInside { exit } => Some(Seg {
-                rec: sh.tris[exit.tri as usize].rec,
-                face: SEGMENT_EYE_INSIDE | sh.face[exit.tri as usize] as u32,
-                t_in: 0.0,
-                t_exit: exit.t,
-            }),
-            Step::Touch { .. } | Step::Hole { .. } => None,
-        })
-        .collect()
 }
 
 fn group(segs: &[GpuSegment]) -> BTreeMap<(u32, u32), Vec<Seg>> {

@@ -7,7 +7,11 @@
 //! (Over 800 lines: the traversals' comparisons against the CPU share the cluster preparation
 //! and the matching helpers of this file.)
 
+mod common;
+
 use std::collections::BTreeMap;
+
+use common::{cpu_segments, prepare, Prep};
 
 use shellmarch_generate::{hard_case, lander, LanderParams, Partition};
 use shellmarch_gpu::traverse::{
@@ -16,12 +20,10 @@ use shellmarch_gpu::traverse::{
 };
 use shellmarch_gpu::GpuSegment;
 use shellmarch_march::{crossing, Crossing, RayFrame};
-use shellmarch_mesh::{Cluster, GpuFrame, Mesh};
+use shellmarch_mesh::Mesh;
 use shellmarch_render::camera::Camera;
-use shellmarch_shell_bvh::traverse::{steps, ShellView, Step, TraversalRay, TraverseOptions};
-use shellmarch_shell_bvh::{corners, ShellBvh};
+use shellmarch_shell_bvh::corners;
 use shellmarch_testkit::{assert_no_validation_errors, note, skip_lacking, Feature};
-use shellmarch_topology::Topology;
 use shellmarch_vk::Context;
 
 fn gpu(test: &str) -> Option<&'static Context> {
@@ -36,84 +38,9 @@ fn feature_of(t: Traversal) -> Feature {
     }
 }
 
-/// One cluster prepared as the renderer does (topology, shell BVH over f64 positions) plus its
-/// GPU frame.
-struct Prep {
-    cluster: Cluster,
-    topo: Topology,
-    bvh: ShellBvh,
-    frame: GpuFrame,
-    bounds: [f64; 6],
-}
-
-fn prepare(mesh: Mesh) -> Vec<Prep> {
-    let b = mesh.bounds().unwrap();
-    let qe = GpuFrame::quantum_exp_for_extent((b[3] - b[0]).max(b[4] - b[1]).max(b[5] - b[2]));
-    mesh.clusters
-        .into_iter()
-        .map(|cluster| {
-            let topo = shellmarch_topology::build(&cluster).unwrap();
-            let tris: Vec<[u32; 3]> = topo.shell.tris.iter().map(|t| t.v).collect();
-            let bvh = ShellBvh::build(&cluster.positions, &tris);
-            let bounds = cluster.bounds().unwrap();
-            let frame = GpuFrame::for_cluster(&bounds, qe);
-            Prep {
-                cluster,
-                topo,
-                bvh,
-                frame,
-                bounds,
-            }
-        })
-        .collect()
-}
-
 fn upload(ctx: &Context, p: &[Prep]) -> Vec<GpuShell> {
     p.iter()
         .map(|c| GpuShell::upload(ctx, &c.bvh, &c.cluster, &c.topo, &c.frame).unwrap())
-        .collect()
-}
-
-/// A segment of the CPU traversal.
-#[derive(Clone, Copy, Debug, PartialEq)]
-struct CpuSeg {
-    rec: u32,
-    face: u32,
-    t_in: f64,
-    t_exit: f64,
-}
-
-/// The renderer's CPU traversal without marching (`shellmarch_shell_bvh::traverse::steps`,
-/// continuing past each exit): the segments of one ray through one cluster.
-fn cpu_segments(pc: &Prep, eye: [f64; 3], d: [f64; 3]) -> Vec<CpuSeg> {
-    let shell = ShellView {
-        bvh: &pc.bvh,
-        positions: &pc.cluster.positions,
-        tris: &pc.topo.shell.tris,
-        global_ids: &pc.cluster.global_ids,
-        bounds: &pc.bounds,
-    };
-    let ray = TraversalRay::new(eye, d);
-    let sh = &pc.topo.shell;
-    steps(&shell, &ray, TraverseOptions::default())
-        .into_iter()
-        .filter_map(|s| match s {
-            Step::Segment { t_in, entry, exit } => Some(CpuSeg {
-                rec: sh.tris[entry as usize].rec,
-                face: sh.face[entry as usize] as u32,
-                t_in,
-                t_exit: exit.t,
-            }),
-            // The eye is inside: the segment starts at the eye, flagged, with the exit's
-            // element and face (the renderer locates the eye's element from there).
-            Step::EyeInside { exit } => Some(CpuSeg {
-                rec: sh.tris[exit.tri as usize].rec,
-                face: SEGMENT_EYE_INSIDE | sh.face[exit.tri as usize] as u32,
-                t_in: 0.0,
-                t_exit: exit.t,
-            }),
-            Step::Touch { .. } | Step::Hole { .. } => None,
-        })
         .collect()
 }
 
