@@ -348,23 +348,13 @@ impl GpuCluster {
         let shell_faces = ShellFaces::new(mc.shell);
         let shell: Vec<u32> = shell_faces.rows.iter().flatten().copied().collect();
         check("shell faces", shell.len() as u64 * 4)?;
-        // Relative to the midpoint of the cluster's range (in f64), so f32 keeps the precision
-        // of the range, not of the magnitude: a field like x + 2y + 3z on a mesh offset by 1e5
-        // has values ~6e5 (f32 spacing 0.06) and a range of a few units.
-        let scalar_ref =
-            shellmarch_mesh::finite_range(mc.scalar).map_or(0.0, |(lo, hi)| 0.5 * (lo + hi));
-        let scalar32: Vec<f32> = mc.scalar.iter().map(|&s| (s - scalar_ref) as f32).collect();
+        let (scalar32, scalar_ref) = device_scalar(mc.scalar);
         // Empty arrays still need a buffer to bind.
         let nonempty = |v: Vec<u32>| if v.is_empty() { vec![0] } else { v };
         let positions = if positions.is_empty() {
             vec![0.0f32; 3]
         } else {
             positions
-        };
-        let scalar32 = if scalar32.is_empty() {
-            vec![0.0f32]
-        } else {
-            scalar32
         };
         Ok(GpuCluster {
             id,
@@ -417,15 +407,8 @@ impl GpuCluster {
         &self.shell_faces
     }
 
-    /// Replaces the scalar (same length and association as uploaded), relative to the midpoint
-    /// of the new values' range as [`GpuCluster::upload`] makes it.
-    pub fn set_scalar(&mut self, ctx: &Context, scalar: &[f64]) -> Result<(), MarchError> {
-        update_scalars(ctx, &mut [(self, scalar)])
-    }
-
-    /// The device form of a new scalar: f32 values relative to the f64 midpoint of their
-    /// range (at least one value), and that midpoint; the length checked against the
-    /// cluster's vertices or elements.
+    /// [`device_scalar`] of a new scalar, its length checked against the cluster's vertices or
+    /// elements.
     fn scalar_values(&self, scalar: &[f64]) -> Result<(Vec<f32>, f64), MarchError> {
         let want = match self.association {
             Association::Point => self.vertices,
@@ -438,61 +421,58 @@ impl GpuCluster {
                 want,
             });
         }
-        let scalar_ref =
-            shellmarch_mesh::finite_range(scalar).map_or(0.0, |(lo, hi)| 0.5 * (lo + hi));
-        let mut v: Vec<f32> = scalar.iter().map(|&s| (s - scalar_ref) as f32).collect();
-        if v.is_empty() {
-            v.push(0.0);
-        }
-        Ok((v, scalar_ref))
+        Ok(device_scalar(scalar))
     }
 }
 
-/// Replaces the scalars of several clusters (each as [`GpuCluster::set_scalar`]), written in
-/// place into their device buffers through one staging buffer and one submission (a buffer
-/// whose size would change is replaced by a new upload). Nothing else is uploaded; the
+/// A scalar as the device holds it: f32 values relative to the f64 midpoint of their finite
+/// range (at least one value: empty arrays still need a buffer to bind), and that midpoint.
+/// Relative values keep the precision of the range, not of the magnitude: a field like
+/// x + 2y + 3z on a mesh offset by 1e5 has values ~6e5 (f32 spacing 0.06) and a range of a few
+/// units.
+fn device_scalar(scalar: &[f64]) -> (Vec<f32>, f64) {
+    let scalar_ref = shellmarch_mesh::finite_range(scalar).map_or(0.0, |(lo, hi)| 0.5 * (lo + hi));
+    let mut v: Vec<f32> = scalar.iter().map(|&s| (s - scalar_ref) as f32).collect();
+    if v.is_empty() {
+        v.push(0.0);
+    }
+    (v, scalar_ref)
+}
+
+/// Replaces the scalars of several clusters (same lengths and associations as uploaded, each
+/// relative to the midpoint of its new range as [`GpuCluster::upload`] makes it), written in
+/// place into their device buffers through one staging buffer and one submission. Nothing else is uploaded; the
 /// buffers keep their identity, so descriptor sets that name them stay valid.
 pub fn update_scalars(
     ctx: &Context,
     updates: &mut [(&mut GpuCluster, &[f64])],
 ) -> Result<(), MarchError> {
+    // Each length is checked against the cluster's, so each fits the buffer it was uploaded to.
     let mut values = Vec::with_capacity(updates.len());
     for (c, s) in updates.iter() {
         values.push(c.scalar_values(s)?);
     }
-    let in_place = |c: &GpuCluster, v: &[f32]| c.scalar.len_bytes() == (v.len() * 4) as u64;
-    let total: usize = updates
-        .iter()
-        .zip(&values)
-        .filter(|((c, _), (v, _))| in_place(c, v))
-        .map(|(_, (v, _))| v.len())
-        .sum();
-    if total > 0 {
-        let mut staging = ctx.staging_buffer(total as u64 * 4, true, "scalar update (staging)")?;
-        staging.write_with(total, |dst: &mut [f32]| {
-            let mut at = 0;
-            for ((c, _), (v, _)) in updates.iter().zip(&values) {
-                if in_place(c, v) {
-                    dst[at..at + v.len()].copy_from_slice(v);
-                    at += v.len();
-                }
-            }
-        });
-        let mut rec = ctx.recording("scalar update")?;
-        let mut at = 0u64;
-        for ((c, _), (v, _)) in updates.iter().zip(&values) {
-            if in_place(c, v) {
-                let bytes = v.len() as u64 * 4;
-                rec.copy(&staging, at, &c.scalar, 0, bytes);
-                at += bytes;
-            }
-        }
-        rec.submit()?;
+    let total: usize = values.iter().map(|(v, _)| v.len()).sum();
+    if total == 0 {
+        return Ok(());
     }
-    for ((c, _), (v, scalar_ref)) in updates.iter_mut().zip(values) {
-        if !in_place(c, &v) {
-            c.scalar = ctx.upload(&v)?;
+    let mut staging = ctx.staging_buffer(total as u64 * 4, true, "scalar update (staging)")?;
+    staging.write_with(total, |dst: &mut [f32]| {
+        let mut at = 0;
+        for (v, _) in &values {
+            dst[at..at + v.len()].copy_from_slice(v);
+            at += v.len();
         }
+    });
+    let mut rec = ctx.recording("scalar update")?;
+    let mut at = 0u64;
+    for ((c, _), (v, _)) in updates.iter().zip(&values) {
+        let bytes = v.len() as u64 * 4;
+        rec.copy(&staging, at, &c.scalar, 0, bytes);
+        at += bytes;
+    }
+    rec.submit()?;
+    for ((c, _), (_, scalar_ref)) in updates.iter_mut().zip(values) {
         c.scalar_ref = scalar_ref;
     }
     Ok(())

@@ -127,13 +127,23 @@ pub fn read_exr_channels(path: &Path) -> Result<ExrChannels, OutputError> {
 
 /// PNG: composited over `background` (straight RGBA, linear), sRGB-encoded, 8-bit RGBA.
 pub fn write_png(path: &Path, img: &Image, background: [f64; 4]) -> Result<(), OutputError> {
-    let buf = png_rgba8(img, background);
+    write_rgba8_png(path, img.width, img.height, &png_rgba8(img, background))
+}
+
+/// 8-bit RGBA rows (from the top) as a PNG, written to a temporary file and renamed into
+/// place (a failed write leaves no partial file).
+pub fn write_rgba8_png(
+    path: &Path,
+    width: u32,
+    height: u32,
+    rgba: &[u8],
+) -> Result<(), OutputError> {
     atomic(path, |tmp| {
         image::save_buffer_with_format(
             tmp,
-            &buf,
-            img.width,
-            img.height,
+            rgba,
+            width,
+            height,
             image::ColorType::Rgba8,
             image::ImageFormat::Png,
         )

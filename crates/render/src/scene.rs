@@ -132,6 +132,90 @@ fn default_size() -> u32 {
     512
 }
 
+impl CameraSection {
+    /// The checks a scene's camera passes (the viewer's states pass them too): eye and target
+    /// finite and apart, `up` not parallel to the view direction, field of view in (0, 179),
+    /// image size 1..=16384 per side. Err: the key and the problem.
+    pub fn check(&self) -> Result<(), (&'static str, String)> {
+        let c = self;
+        if c.eye
+            .iter()
+            .chain(&c.target)
+            .chain(&c.up)
+            .any(|x| !x.is_finite())
+        {
+            return Err(("camera.eye", "eye, target and up must be finite".into()));
+        }
+        let d = [
+            c.target[0] - c.eye[0],
+            c.target[1] - c.eye[1],
+            c.target[2] - c.eye[2],
+        ];
+        let dl = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        if !(dl > 0.0) || !dl.is_finite() {
+            return Err((
+                "camera.target",
+                "must differ from camera.eye (eye and target coincide: degenerate camera)".into(),
+            ));
+        }
+        let cr = [
+            d[1] * c.up[2] - d[2] * c.up[1],
+            d[2] * c.up[0] - d[0] * c.up[2],
+            d[0] * c.up[1] - d[1] * c.up[0],
+        ];
+        let cl = (cr[0] * cr[0] + cr[1] * cr[1] + cr[2] * cr[2]).sqrt();
+        if !(cl > 1e-12 * dl) {
+            return Err((
+                "camera.up",
+                "must not be parallel to the view direction (degenerate camera)".into(),
+            ));
+        }
+        if !(c.fovy_deg > 0.0 && c.fovy_deg < 179.0) {
+            return Err((
+                "camera.fovy_deg",
+                format!("must be in (0, 179), got {}", c.fovy_deg),
+            ));
+        }
+        if c.width == 0 || c.height == 0 || c.width > 16384 || c.height > 16384 {
+            return Err((
+                "camera.width",
+                format!(
+                    "image size {}x{} must be 1..16384 on each side",
+                    c.width, c.height
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The check a transfer function's `range` passes: finite, lo < hi.
+pub fn check_range(r: [f64; 2]) -> Result<(), String> {
+    if !(r[0].is_finite() && r[1].is_finite() && r[1] > r[0]) {
+        return Err(format!("must be [lo, hi] with lo < hi, got {r:?}"));
+    }
+    Ok(())
+}
+
+/// The checks transfer-function control points `[s, r, g, b, a]` pass: at least one, finite,
+/// a in [0, 1], s not decreasing.
+pub fn check_points(p: &[[f64; 5]]) -> Result<(), String> {
+    if p.is_empty() {
+        return Err("needs at least one point".into());
+    }
+    for (k, q) in p.iter().enumerate() {
+        if q.iter().any(|x| !x.is_finite()) || q[4] < 0.0 || q[4] > 1.0 {
+            return Err(format!(
+                "point {k} {q:?}: values must be finite and a in [0, 1]"
+            ));
+        }
+        if k > 0 && q[0] < p[k - 1][0] {
+            return Err(format!("point {k}: s must not decrease"));
+        }
+    }
+    Ok(())
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct TfSection {
@@ -326,53 +410,14 @@ impl Scene {
             }
         }
         if let Some(c) = &self.camera {
-            let d = [
-                c.target[0] - c.eye[0],
-                c.target[1] - c.eye[1],
-                c.target[2] - c.eye[2],
-            ];
-            let dl = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-            if !(dl > 0.0) || !dl.is_finite() {
-                return bad(
-                    "camera.target",
-                    "must differ from camera.eye (degenerate camera)".into(),
-                );
-            }
-            let cr = [
-                d[1] * c.up[2] - d[2] * c.up[1],
-                d[2] * c.up[0] - d[0] * c.up[2],
-                d[0] * c.up[1] - d[1] * c.up[0],
-            ];
-            let cl = (cr[0] * cr[0] + cr[1] * cr[1] + cr[2] * cr[2]).sqrt();
-            if !(cl > 1e-12 * dl) {
-                return bad(
-                    "camera.up",
-                    "must not be parallel to the view direction (degenerate camera)".into(),
-                );
-            }
-            if !(c.fovy_deg > 0.0 && c.fovy_deg < 179.0) {
-                return bad(
-                    "camera.fovy_deg",
-                    format!("must be in (0, 179), got {}", c.fovy_deg),
-                );
-            }
-            if c.width == 0 || c.height == 0 || c.width > 16384 || c.height > 16384 {
-                return bad(
-                    "camera.width",
-                    format!(
-                        "image size {}x{} must be 1..16384 on each side",
-                        c.width, c.height
-                    ),
-                );
+            if let Err((key, message)) = c.check() {
+                return bad(key, message);
             }
         }
         let tf = &self.transfer_function;
         if let Some(r) = tf.range {
-            if !(r[0].is_finite() && r[1].is_finite() && r[1] > r[0]) {
-                return bad(
-                    "transfer_function.range",
-                    format!("must be [lo, hi] with lo < hi, got {r:?}"),
-                );
+            if let Err(message) = check_range(r) {
+                return bad("transfer_function.range", message);
             }
         }
         if tf.points.is_some() && tf.preset.is_some() {
@@ -382,25 +427,8 @@ impl Scene {
             );
         }
         if let Some(p) = &tf.points {
-            if p.is_empty() {
-                return bad(
-                    "transfer_function.points",
-                    "needs at least one point".into(),
-                );
-            }
-            for (k, q) in p.iter().enumerate() {
-                if q.iter().any(|x| !x.is_finite()) || q[4] < 0.0 || q[4] > 1.0 {
-                    return bad(
-                        "transfer_function.points",
-                        format!("point {k} {q:?}: values must be finite and a in [0, 1]"),
-                    );
-                }
-                if k > 0 && q[0] < p[k - 1][0] {
-                    return bad(
-                        "transfer_function.points",
-                        format!("point {k}: s must not decrease"),
-                    );
-                }
+            if let Err(message) = check_points(p) {
+                return bad("transfer_function.points", message);
             }
         }
         if let Some(name) = &tf.preset {

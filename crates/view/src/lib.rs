@@ -48,6 +48,9 @@ pub enum ViewError {
     Window(String),
     #[error("{path}: {message}")]
     Write { path: PathBuf, message: String },
+    /// An image file could not be written (the error names it).
+    #[error(transparent)]
+    Output(#[from] shellmarch_render::output::OutputError),
     #[error("rank {rank}: {message}")]
     Rank { rank: usize, message: String },
     #[error("{0}")]
@@ -262,19 +265,12 @@ impl Player {
     }
 }
 
-fn write_png(path: &Path, w: u32, h: u32, rgba: &[u8]) -> Result<(), ViewError> {
-    image::save_buffer_with_format(
-        path,
-        rgba,
-        w,
-        h,
-        image::ColorType::Rgba8,
-        image::ImageFormat::Png,
-    )
-    .map_err(|e| ViewError::Write {
+/// A write error naming the file.
+fn write_err(path: &Path, e: &dyn std::fmt::Display) -> ViewError {
+    ViewError::Write {
         path: path.into(),
         message: e.to_string(),
-    })
+    }
 }
 
 /// Saves screenshot `n` (the view texture, no panel) in `dir`, with the colour legend of
@@ -289,7 +285,7 @@ fn screenshot(
         legend::draw(&mut rgba, w, h, &s.points, s.range);
     }
     let p = dir.join(format!("frame_{n:04}.png"));
-    write_png(&p, w, h, &rgba)?;
+    shellmarch_render::output::write_rgba8_png(&p, w, h, &rgba)?;
     Ok(p)
 }
 
@@ -298,22 +294,15 @@ fn unused_name(dir: &Path, prefix: &str, ext: &str) -> Result<PathBuf, ViewError
     (0..10_000)
         .map(|i| dir.join(format!("{prefix}_{i:04}.{ext}")))
         .find(|p| !p.exists())
-        .ok_or_else(|| ViewError::Write {
-            path: dir.into(),
-            message: format!("{prefix}_0000 … {prefix}_9999 all exist"),
-        })
+        .ok_or_else(|| write_err(dir, &format!("{prefix}_0000 … {prefix}_9999 all exist")))
 }
 
 /// The camera-save key: the camera as a `[camera]` TOML, `dir/camera_NNNN.toml` with the
 /// first unused number.
 pub fn save_camera(dir: &Path, state: &ViewState) -> Result<PathBuf, ViewError> {
-    let werr = |path: &Path, e: &dyn std::fmt::Display| ViewError::Write {
-        path: path.into(),
-        message: e.to_string(),
-    };
-    std::fs::create_dir_all(dir).map_err(|e| werr(dir, &e))?;
+    std::fs::create_dir_all(dir).map_err(|e| write_err(dir, &e))?;
     let p = unused_name(dir, "camera", "toml")?;
-    std::fs::write(&p, state::camera_toml(state)).map_err(|e| werr(&p, &e))?;
+    std::fs::write(&p, state::camera_toml(state)).map_err(|e| write_err(&p, &e))?;
     Ok(p)
 }
 
@@ -335,37 +324,28 @@ pub fn load_colormap(path: &Path) -> Result<(Vec<[f64; 5]>, [f64; 2]), ViewError
 /// scene TOML that renders it and the transfer function as a ParaView colormap JSON, named
 /// `view_NNNN.*` with the first unused number.
 pub fn save_view(dir: &Path, base: &Scene, r: &Rendered) -> Result<PathBuf, ViewError> {
-    let werr = |path: &Path, e: &dyn std::fmt::Display| ViewError::Write {
-        path: path.into(),
-        message: e.to_string(),
-    };
-    std::fs::create_dir_all(dir).map_err(|e| werr(dir, &e))?;
-    let stem = (0..10_000)
-        .map(|i| dir.join(format!("view_{i:04}")))
-        .find(|s| !s.with_extension("toml").exists())
-        .ok_or_else(|| werr(dir, &"view_0000 … view_9999 all exist"))?;
+    std::fs::create_dir_all(dir).map_err(|e| write_err(dir, &e))?;
+    let stem = unused_name(dir, "view", "toml")?.with_extension("");
     let mut state = r.state.clone();
     (state.width, state.height) = (r.width, r.height);
     let png = stem.with_extension("png");
-    shellmarch_render::output::write_png(&png, &r.image, base.render.background)
-        .map_err(|e| werr(&png, &e))?;
+    shellmarch_render::output::write_png(&png, &r.image, base.render.background)?;
     let exr = stem.with_extension("exr");
     shellmarch_render::output::write_exr(
         &exr,
         &r.image,
         &shellmarch_render::output::Diagnostics { steps: None },
-    )
-    .map_err(|e| werr(&exr, &e))?;
+    )?;
     let toml_path = stem.with_extension("toml");
-    let text = state::scene_toml(base, &state).map_err(|e| werr(&toml_path, &e))?;
-    std::fs::write(&toml_path, text).map_err(|e| werr(&toml_path, &e))?;
+    let text = state::scene_toml(base, &state).map_err(|e| write_err(&toml_path, &e))?;
+    std::fs::write(&toml_path, text).map_err(|e| write_err(&toml_path, &e))?;
     let json_path = stem.with_extension("json");
     let name = stem.file_name().unwrap_or_default().to_string_lossy();
     std::fs::write(
         &json_path,
         colormap::export(&state.render_points(), state.range, &name),
     )
-    .map_err(|e| werr(&json_path, &e))?;
+    .map_err(|e| write_err(&json_path, &e))?;
     tracing::info!(
         "view: saved {}, {} and {}",
         png.display(),

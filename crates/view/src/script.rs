@@ -10,6 +10,14 @@ use std::path::Path;
 /// script file can ask for).
 pub const MAX_FRAMES: u32 = 100_000;
 pub const MAX_KEYFRAMES: usize = 10_000;
+/// Most frames of a whole script, and most control points one keyframe may give (the GPU
+/// marcher's `MAX_TF_POINTS`): every frame holds its own state, so these bound what a script
+/// makes the viewer hold (with [`MAX_POINT_FRAMES`]).
+pub const MAX_TOTAL_FRAMES: u64 = 1_000_000;
+pub const MAX_POINTS: usize = 4096;
+/// Most control points summed over a script's frames (each frame's state holds its points):
+/// 10⁷ points are 400 MB.
+pub const MAX_POINT_FRAMES: u64 = 10_000_000;
 /// Longest wait, seconds.
 pub const MAX_WAIT_S: f64 = 3600.0;
 
@@ -102,6 +110,7 @@ impl Script {
                 message: format!("{} keyframes (at most {MAX_KEYFRAMES})", s.keyframe.len()),
             });
         }
+        let mut total = 0u64;
         for (i, k) in s.keyframe.iter().enumerate() {
             let bad = |message: String| ScriptError::Invalid {
                 path: path.display().to_string(),
@@ -111,6 +120,17 @@ impl Script {
             let frames = k.frames.unwrap_or(1);
             if frames == 0 || frames > MAX_FRAMES {
                 return Err(bad(format!("frames = {frames} is not in 1..={MAX_FRAMES}")));
+            }
+            total += frames as u64;
+            if total > MAX_TOTAL_FRAMES {
+                return Err(bad(format!(
+                    "the script reaches {total} frames here (at most {MAX_TOTAL_FRAMES} in all)"
+                )));
+            }
+            if let Some(p) = &k.points {
+                if p.len() > MAX_POINTS {
+                    return Err(bad(format!("{} points (at most {MAX_POINTS})", p.len())));
+                }
             }
             let wait = k.wait.unwrap_or(0.0);
             if !(0.0..=MAX_WAIT_S).contains(&wait) {
@@ -124,6 +144,7 @@ impl Script {
     pub fn frames(&self, start: &ViewState, path: &Path) -> Result<Vec<ScriptFrame>, ScriptError> {
         let mut out = Vec::new();
         let mut cur = start.clone();
+        let mut point_frames = 0u64;
         for (i, k) in self.keyframe.iter().enumerate() {
             let mut goal = cur.clone();
             goal.eye = k.eye.unwrap_or(goal.eye);
@@ -157,6 +178,17 @@ impl Script {
                 message,
             })?;
             let n = k.frames.unwrap_or(1);
+            point_frames += n as u64 * goal.points.len() as u64;
+            if point_frames > MAX_POINT_FRAMES {
+                return Err(ScriptError::Invalid {
+                    path: path.display().to_string(),
+                    index: i,
+                    message: format!(
+                        "the frames up to here hold {point_frames} control points in all (at \
+                         most {MAX_POINT_FRAMES}: fewer frames or points)"
+                    ),
+                });
+            }
             for f in 1..=n {
                 let t = f as f64 / n as f64;
                 let mut s = goal.clone();
@@ -267,6 +299,29 @@ mod tests {
         let s = Script::parse("[[keyframe]]\neye = [0.0, 0.0, 0.0]\n", p).unwrap();
         let e = s.frames(&start(), p).unwrap_err().to_string();
         assert!(e.contains("coincide"), "{e}");
+        // Bounds on what a script can make the viewer hold: 11 keyframes of 100 000 frames
+        // pass the per-keyframe bound and exceed the script's 10⁶; 4097 points exceed 4096;
+        // 3000 points over 5000 frames are 1.5e7 point-frames, over 10⁷.
+        let long = "[[keyframe]]\nframes = 100000\n".repeat(11);
+        let e = Script::parse(&long, p).unwrap_err().to_string();
+        assert!(
+            e.contains("keyframe 10") && e.contains("1100000 frames"),
+            "{e}"
+        );
+        let pts = |n: usize| {
+            let v: Vec<String> = (0..n)
+                .map(|i| format!("[{}, 1.0, 1.0, 1.0, 0.5]", i as f64 / n as f64))
+                .collect();
+            format!("points = [{}]\n", v.join(", "))
+        };
+        let e = Script::parse(&format!("[[keyframe]]\n{}", pts(4097)), p)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("4097 points"), "{e}");
+        let heavy = format!("[[keyframe]]\n{}frames = 5000\n", pts(3000));
+        let s = Script::parse(&heavy, p).unwrap();
+        let e = s.frames(&start(), p).unwrap_err().to_string();
+        assert!(e.contains("15000000 control points"), "{e}");
     }
 
     #[test]

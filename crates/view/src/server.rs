@@ -209,19 +209,9 @@ impl Server {
         requests: Receiver<Msg>,
         replies: Sender<Reply>,
     ) -> Result<(), ViewError> {
+        let mut pending: Option<Msg> = None;
         loop {
-            let mut msg = requests.recv().unwrap_or(Msg::Quit);
-            // Drain: a newer frame replaces a queued one; a bounds request or quit is kept.
-            while !matches!(msg, Msg::Quit | Msg::VisibleBounds { .. }) {
-                match requests.try_recv() {
-                    Ok(m) => msg = m,
-                    Err(std::sync::mpsc::TryRecvError::Empty) => break,
-                    Err(std::sync::mpsc::TryRecvError::Disconnected) => {
-                        msg = Msg::Quit;
-                        break;
-                    }
-                }
-            }
+            let msg = next_request(&requests, &mut pending);
             if comm.size() > 1 {
                 let bytes = serde_json::to_vec(&msg).expect("messages serialise");
                 comm.broadcast(&bytes);
@@ -267,7 +257,7 @@ impl Server {
                         r.id = *id;
                         Reply::Frame(Box::new(r))
                     }
-                    None => Reply::Bounds(None),
+                    None => Reply::Failed("rank 0's frame has no image".into()),
                 }))
             }
             Msg::VisibleBounds { state } => {
@@ -275,6 +265,33 @@ impl Server {
             }
         }
     }
+}
+
+/// The next request to serve: `pending` (a message found while draining) first, else the
+/// next one from the front end (its hang-up reads as quit). Queued frames are drained: a newer
+/// frame replaces an older one (the front end waits for the newest id); any other message
+/// found behind a frame is kept in `pending` for the next turn, so a frame is never dropped
+/// for a bounds request or quit.
+fn next_request(requests: &Receiver<Msg>, pending: &mut Option<Msg>) -> Msg {
+    let mut msg = match pending.take() {
+        Some(m) => m,
+        None => requests.recv().unwrap_or(Msg::Quit),
+    };
+    while matches!(msg, Msg::Frame { .. }) {
+        match requests.try_recv() {
+            Ok(m @ Msg::Frame { .. }) => msg = m,
+            Ok(m) => {
+                *pending = Some(m);
+                break;
+            }
+            Err(std::sync::mpsc::TryRecvError::Empty) => break,
+            Err(std::sync::mpsc::TryRecvError::Disconnected) => {
+                *pending = Some(Msg::Quit);
+                break;
+            }
+        }
+    }
+    msg
 }
 
 /// Sum of `v` over ranks, on rank 0 (its own value elsewhere).
@@ -398,4 +415,49 @@ fn visible_bounds(
         }
     }
     Ok((out[0] <= out[3]).then_some(out))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(id: u64) -> Msg {
+        Msg::Frame {
+            id,
+            state: crate::state::tests::state(),
+            reduce: 1,
+        }
+    }
+
+    fn id(m: &Msg) -> Option<u64> {
+        match m {
+            Msg::Frame { id, .. } => Some(*id),
+            _ => None,
+        }
+    }
+
+    /// Queued frames collapse to the newest; a bounds request or quit behind a frame is served
+    /// after it, never in its place (the front end waits for that frame's reply).
+    #[test]
+    fn draining_keeps_the_newest_frame_and_what_follows_it() {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let state = crate::state::tests::state();
+        tx.send(frame(1)).unwrap();
+        tx.send(frame(2)).unwrap();
+        tx.send(Msg::VisibleBounds { state }).unwrap();
+        tx.send(frame(3)).unwrap();
+        let mut pending = None;
+        assert_eq!(id(&next_request(&rx, &mut pending)), Some(2));
+        assert!(matches!(
+            next_request(&rx, &mut pending),
+            Msg::VisibleBounds { .. }
+        ));
+        assert_eq!(id(&next_request(&rx, &mut pending)), Some(3));
+        // A hang-up behind a frame: the frame first, then quit.
+        tx.send(frame(4)).unwrap();
+        drop(tx);
+        assert_eq!(id(&next_request(&rx, &mut pending)), Some(4));
+        assert!(matches!(next_request(&rx, &mut pending), Msg::Quit));
+        assert!(matches!(next_request(&rx, &mut pending), Msg::Quit));
+    }
 }

@@ -2,7 +2,7 @@
 //! (the frame's input, and the TOML the save key writes), and the mouse's camera moves.
 
 use serde::{Deserialize, Serialize};
-use shellmarch_render::scene::{CameraSection, ModeKey, Scene};
+use shellmarch_render::scene::{check_points, check_range, CameraSection, ModeKey, Scene};
 
 /// The state every frame is rendered from (broadcast to every rank under MPI).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -170,8 +170,9 @@ impl ViewState {
 
     /// The eye rotated by `deg` degrees about the up axis through the target.
     pub fn orbited_eye(&self, deg: f64) -> [f64; 3] {
-        let v = sub(self.eye, self.target);
-        add(self.target, rotate(v, norm(self.up), deg.to_radians()))
+        shellmarch_render::camera::Camera::from_section(&self.camera())
+            .orbit(deg)
+            .eye
     }
 
     /// Moves eye and target across the view by `dx`, `dy` pixels of the full frame.
@@ -214,43 +215,24 @@ impl ViewState {
 
     /// Checks what a script or the panel may set: finite numbers, a positive size and scale.
     pub fn check(&self) -> Result<(), String> {
-        let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
-        if !finite(&self.eye) || !finite(&self.target) || !finite(&self.up) {
-            return Err("camera eye, target and up must be finite".into());
-        }
-        if dot(sub(self.eye, self.target), sub(self.eye, self.target)) == 0.0 {
-            return Err("camera eye and target coincide".into());
-        }
-        if !(self.fovy_deg > 0.0 && self.fovy_deg < 180.0) {
-            return Err(format!("fovy_deg {} is not in (0, 180)", self.fovy_deg));
-        }
-        if self.width == 0 || self.height == 0 || self.width > 16384 || self.height > 16384 {
-            return Err(format!(
-                "size {}x{} is not in 1..=16384",
-                self.width, self.height
-            ));
-        }
+        // The scene's own checks: a state that passes saves as a scene `render` accepts.
+        self.camera()
+            .check()
+            .map_err(|(key, message)| format!("{key}: {message}"))?;
         if !(self.opacity_scale > 0.0 && self.opacity_scale.is_finite()) {
             return Err(format!(
                 "opacity_scale {} must be positive",
                 self.opacity_scale
             ));
         }
-        if !finite(&self.range) || self.range[1] < self.range[0] {
-            return Err(format!(
-                "range {:?} must be finite and increasing",
-                self.range
-            ));
-        }
+        check_range(self.range).map_err(|m| format!("transfer_function.range: {m}"))?;
         if self.log_opacity && !(self.range[0] > 0.0 && self.range[1] > self.range[0]) {
             return Err(format!(
                 "log-scale opacity needs a positive, increasing range, not {:?}",
                 self.range
             ));
         }
-        if self.points.is_empty() || self.points.iter().any(|p| !finite(p)) {
-            return Err("transfer-function points must be non-empty and finite".into());
-        }
+        check_points(&self.points).map_err(|m| format!("transfer_function.points: {m}"))?;
         if let Some(s) = self.step {
             if !(s > 0.0 && s.is_finite()) {
                 return Err(format!("step {s} must be positive"));
@@ -346,7 +328,7 @@ pub fn camera_toml(state: &ViewState) -> String {
 }
 
 /// The `[camera]` section of a TOML file (a camera file or a whole scene: other tables are
-/// ignored), checked: finite, eye off the target, field of view in (0, 180).
+/// ignored), checked as a scene's camera is (`CameraSection::check`).
 pub fn parse_camera(text: &str, path: &std::path::Path) -> Result<CameraSection, String> {
     #[derive(Deserialize)]
     struct File {
@@ -355,18 +337,14 @@ pub fn parse_camera(text: &str, path: &std::path::Path) -> Result<CameraSection,
     let named = |m: String| format!("{}: {m}", path.display());
     let f: File = toml::from_str(text).map_err(|e| named(e.to_string().trim_end().into()))?;
     let c = f.camera.ok_or_else(|| named("no [camera] table".into()))?;
-    let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
-    if !finite(&c.eye) || !finite(&c.target) || !finite(&c.up) || !c.fovy_deg.is_finite() {
-        return Err(named(
-            "camera eye, target, up and fovy_deg must be finite".into(),
-        ));
+    // The size is the view's, not the file's: only the camera proper is checked.
+    CameraSection {
+        width: 1,
+        height: 1,
+        ..c.clone()
     }
-    if c.eye == c.target {
-        return Err(named("camera eye and target coincide".into()));
-    }
-    if !(c.fovy_deg > 0.0 && c.fovy_deg < 180.0) {
-        return Err(named(format!("fovy_deg {} is not in (0, 180)", c.fovy_deg)));
-    }
+    .check()
+    .map_err(|(key, message)| named(format!("{key}: {message}")))?;
     Ok(c)
 }
 
@@ -408,9 +386,9 @@ pub fn scene_toml(base: &Scene, state: &ViewState) -> Result<String, String> {
     if let Some(c) = &m.clusters_by {
         out.push_str(&format!("clusters_by = {}\n", toml_str(c)));
     }
-    out.push_str(&format!("validation = {}\n", value_text(&m.validation)));
+    out.push_str(&format!("validation = {}\n", value_text(&m.validation)?));
     out.push_str(&format!("repair = {}\n", m.repair));
-    out.push_str(&format!("reorder = {}\n", value_text(&m.reorder)));
+    out.push_str(&format!("reorder = {}\n", value_text(&m.reorder)?));
     out.push_str(&format!("memory_check = {}\n", m.memory_check));
     #[derive(Serialize)]
     struct Rest<'a> {
@@ -434,10 +412,10 @@ fn toml_str(s: &str) -> String {
 }
 
 /// A value as one TOML value (the enums of the mesh section).
-fn value_text<T: Serialize>(v: &T) -> String {
+fn value_text<T: Serialize>(v: &T) -> Result<String, String> {
     toml::Value::try_from(v)
         .map(|v| v.to_string())
-        .unwrap_or_else(|_| "\"\"".into())
+        .map_err(|e| e.to_string())
 }
 
 /// ModeKey as the scene spells it.
@@ -451,10 +429,10 @@ pub fn mode_name(m: ModeKey) -> &'static str {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn state() -> ViewState {
+    pub(crate) fn state() -> ViewState {
         ViewState {
             eye: [10.0, 0.0, 0.0],
             target: [0.0, 0.0, 0.0],
@@ -583,11 +561,11 @@ mod tests {
         assert_eq!((back.width, back.height), (100, 80));
         assert_eq!(back.points, other.points);
         // A scene file's camera is read too; bad files name themselves.
-        let scene = "[mesh]\npath = \"m.vtu\"\nfield = \"f\"\n[camera]\neye = [0.0, 0.0, 5.0]\ntarget = [0.0, 0.0, 0.0]\n";
+        let scene = "[mesh]\npath = \"m.vtu\"\nfield = \"f\"\n[camera]\neye = [0.0, -5.0, 0.0]\ntarget = [0.0, 0.0, 0.0]\n";
         let c = parse_camera(scene, "s.toml".as_ref()).unwrap();
         assert_eq!(
             (c.eye, c.up, c.fovy_deg),
-            ([0.0, 0.0, 5.0], [0.0, 0.0, 1.0], 35.0)
+            ([0.0, -5.0, 0.0], [0.0, 0.0, 1.0], 35.0)
         );
         for (text, want) in [
             ("[mesh]\n", "no [camera]"),
@@ -598,6 +576,11 @@ mod tests {
             (
                 "[camera]\neye = [1.0, 0.0, 0.0]\ntarget = [0.0, 0.0, 0.0]\nfovy_deg = 180.0\n",
                 "fovy_deg",
+            ),
+            // The default up (z) along the view direction: what `render` refuses too.
+            (
+                "[camera]\neye = [0.0, 0.0, 5.0]\ntarget = [0.0, 0.0, 0.0]\n",
+                "parallel",
             ),
             (
                 "[camera]\neye = [1.0, 0.0, 0.0]\ntarget = [0.0, 0.0, 0.0]\nzoom = 2\n",
