@@ -5,17 +5,26 @@ use crate::{generate_mesh, gpu_env, summary, write_mesh};
 use anyhow::{Context, Result};
 use clap::Args;
 use shellmarch_composite::Comm;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
+/// The demo lander's options, shared by `demo` and `view` (without a scene).
 #[derive(Args)]
-pub struct DemoArgs {
+struct DemoLander {
     /// Where the generated lander is cached.
     #[arg(long, default_value = "demo-cache")]
     cache: PathBuf,
+    /// Elements of the generated lander.
     #[arg(long, default_value_t = 200_000)]
     elements: usize,
+    /// Image width and height.
     #[arg(long, default_value_t = 384)]
     size: u32,
+}
+
+#[derive(Args)]
+pub struct DemoArgs {
+    #[command(flatten)]
+    lander: DemoLander,
     #[arg(short, long, default_value = "demo.png")]
     output: PathBuf,
 }
@@ -51,23 +60,15 @@ pub struct ViewArgs {
     /// Draw the colour legend (a scalar bar with the range) into every --screenshot frame.
     #[arg(long)]
     legend: bool,
-    /// Demo lander (no scene): cache folder, elements and image size, as for `demo`.
-    #[arg(long, default_value = "demo-cache")]
-    cache: PathBuf,
-    #[arg(long, default_value_t = 200_000)]
-    elements: usize,
-    #[arg(long, default_value_t = 384)]
-    size: u32,
+    /// The demo lander (no scene), as for `demo`.
+    #[command(flatten)]
+    lander: DemoLander,
 }
 
 /// The demo lander's scene (generated into `cache` on first use, by rank 0), as `demo` renders
 /// it and `view` opens it; writes `cache/demo.toml`.
-fn demo_scene(
-    cache: &Path,
-    elements: usize,
-    size: u32,
-    comm: &dyn Comm,
-) -> Result<shellmarch_render::scene::Scene> {
+fn demo_scene(lander: &DemoLander, comm: &dyn Comm) -> Result<shellmarch_render::scene::Scene> {
+    let (cache, elements, size) = (lander.cache.as_path(), lander.elements, lander.size);
     std::fs::create_dir_all(cache)
         .with_context(|| format!("{}: cannot create cache folder", cache.display()))?;
     let mesh_path = cache.join(format!("lander_{elements}_8_graph_1.pvtu"));
@@ -106,11 +107,11 @@ pub fn cmd_demo(
     device: shellmarch_vk::ContextOptions,
     cpu: shellmarch_render::frame::CpuOptions,
 ) -> Result<()> {
-    let scene = demo_scene(&a.cache, a.elements, a.size, comm)?;
+    let scene = demo_scene(&a.lander, comm)?;
     let opts = shellmarch_render::RenderOptions {
         png: Some(a.output.clone()),
         exr: Some(a.output.with_extension("exr")),
-        default_size: Some((a.size, a.size)),
+        default_size: Some((a.lander.size, a.lander.size)),
         traversal: gpu_env(),
         device,
         cpu,
@@ -135,7 +136,7 @@ pub fn cmd_view(
 ) -> Result<()> {
     let scene = match &a.scene {
         Some(p) => shellmarch_render::scene::Scene::load(p)?,
-        None => demo_scene(&a.cache, a.elements, a.size, comm)?,
+        None => demo_scene(&a.lander, comm)?,
     };
     let script = match &a.script {
         Some(p) => Some((shellmarch_view::script::Script::load(p)?, p.clone())),

@@ -32,9 +32,10 @@ pub trait Comm {
     fn max_message_bytes(&self) -> usize {
         usize::MAX
     }
-    /// Rank 0's `data` on every rank (`MPI_Bcast`); the other ranks' `data` is ignored. Built
-    /// on [`Comm::all_reduce_max_u32`] (the length) and [`Comm::all_to_all_v`] (rank 0 sends
-    /// its block to every rank); payloads are limited to `u32::MAX` bytes.
+    /// Rank 0's `data` on every rank; the other ranks' `data` is ignored. `MpiComm` makes it
+    /// two `MPI_Bcast`s (length, bytes); this default, for other communicators, is built on
+    /// [`Comm::all_reduce_max_u32`] (the length) and [`Comm::all_to_all_v`] (rank 0 sends its
+    /// block to every rank), with payloads limited to `u32::MAX` bytes.
     fn broadcast(&self, data: &[u8]) -> Vec<u8> {
         let (rank, size) = (self.rank(), self.size());
         if size <= 1 {
@@ -232,6 +233,31 @@ mod mpi_impl {
                 }
                 None => root.gather_varcount_into(send),
             }
+        }
+        fn broadcast(&self, data: &[u8]) -> Vec<u8> {
+            // Two MPI_Bcasts from rank 0: the length, then the bytes.
+            let root = self.world.process_at_rank(0);
+            let mut n = if self.rank() == 0 {
+                u64::try_from(data.len()).expect("usize fits u64")
+            } else {
+                0
+            };
+            root.broadcast_into(&mut n);
+            if n > self.max_message_bytes() as u64 {
+                self.abort(&format!(
+                    "broadcast of {n} bytes exceeds MPI's {} per message",
+                    self.max_message_bytes()
+                ));
+            }
+            let mut buf = if self.rank() == 0 {
+                data.to_vec()
+            } else {
+                vec![0u8; n as usize]
+            };
+            if n > 0 {
+                root.broadcast_into(&mut buf[..]);
+            }
+            buf
         }
         fn abort(&self, msg: &str) -> ! {
             eprintln!("shellmarch-composite: rank {}: {msg}", self.rank());

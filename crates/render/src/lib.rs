@@ -257,6 +257,16 @@ pub fn all_reduce_minmax(comm: &dyn Comm, mins: &mut [f64], maxs: &mut [f64]) {
     }
 }
 
+/// The alpha the outputs carry: in `path_length` and `element_count` modes a pixel is opaque
+/// where a ray met the mesh (any fragment) and clear elsewhere, whatever the composited alpha.
+pub fn output_alpha(img: &mut Image, mode: Mode) {
+    if matches!(mode, Mode::PathLength | Mode::ElementCount) {
+        for (p, &n) in img.rgba.iter_mut().zip(&img.fragments) {
+            p[3] = if n > 0 { 1.0 } else { 0.0 };
+        }
+    }
+}
+
 /// Clusters of rank `rank` out of `n` when `size` ranks share them round-robin.
 pub fn assign_round_robin(n: usize, size: usize, rank: usize) -> Vec<usize> {
     (rank..n).step_by(size.max(1)).collect()
@@ -491,11 +501,7 @@ pub fn render_clusters(
     let Some((mut img, diag)) = result else {
         return Ok(None);
     };
-    if matches!(prm.mode, Mode::PathLength | Mode::ElementCount) {
-        for (p, &n) in img.rgba.iter_mut().zip(&img.fragments) {
-            p[3] = if n > 0 { 1.0 } else { 0.0 };
-        }
-    }
+    output_alpha(&mut img, prm.mode);
     if let Some(p) = &opts.exr {
         output::write_exr(
             p,

@@ -67,7 +67,6 @@ pub struct Info {
     pub reason: String,
     pub ranks: usize,
     pub elements: u64,
-    pub bounds: [f64; 6],
     pub field: String,
     pub field_range: (f64, f64),
     /// Counts of the field's values in `HISTOGRAM_BINS` equal bins over `field_range`, all
@@ -127,7 +126,6 @@ impl Server {
             .to_lowercase(),
             ranks: comm.size(),
             elements,
-            bounds: g.bounds,
             field: scene.mesh.field.clone(),
             field_range: g.field_range,
             histogram,
@@ -163,14 +161,7 @@ impl Server {
         let Some((mut img, _)) = out.image else {
             return Ok(None);
         };
-        if matches!(
-            spec.params.mode,
-            shellmarch_march::Mode::PathLength | shellmarch_march::Mode::ElementCount
-        ) {
-            for (p, &n) in img.rgba.iter_mut().zip(&img.fragments) {
-                p[3] = if n > 0 { 1.0 } else { 0.0 };
-            }
-        }
+        shellmarch_render::output_alpha(&mut img, spec.params.mode);
         let rgba8 = shellmarch_render::output::png_rgba8(&img, scene.render.background);
         let mut timings = rr.stages_s.clone();
         timings.insert("frame".into(), t0.elapsed().as_secs_f64());
@@ -389,31 +380,13 @@ fn visible_bounds(
             grow(&[c.bounds[3], c.bounds[4], c.bounds[5]]);
         }
     }
-    // Every rank's box on rank 0.
-    let mine: Vec<u8> = b.iter().flat_map(|x| x.to_le_bytes()).collect();
-    let size = comm.size();
-    let all = if comm.rank() == 0 {
-        let mut recv = vec![0u8; 48 * size];
-        comm.gather_v(&mine, Some((&mut recv, &vec![48; size])));
-        recv
-    } else {
-        comm.gather_v(&mine, None);
+    // Every rank's box, reduced (the render's own min/max reduction); the answer is rank 0's.
+    let (lo, hi) = b.split_at_mut(3);
+    shellmarch_render::all_reduce_minmax(comm, lo, hi);
+    if comm.rank() != 0 {
         return Ok(None);
-    };
-    let mut out = [
-        f64::INFINITY,
-        f64::INFINITY,
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-        f64::NEG_INFINITY,
-        f64::NEG_INFINITY,
-    ];
-    for r in all.chunks_exact(48) {
-        for k in 0..6 {
-            let v = f64::from_le_bytes(r[8 * k..8 * k + 8].try_into().expect("8 bytes"));
-            out[k] = if k < 3 { out[k].min(v) } else { out[k].max(v) };
-        }
     }
+    let out = b;
     Ok((out[0] <= out[3]).then_some(out))
 }
 

@@ -346,10 +346,18 @@ impl App<'_> {
         ui.window.request_redraw();
     }
 
+    /// Takes `s` as the view if it differs and passes the checks; an edit that fails them is
+    /// not taken and the panel says why.
     fn changed(&mut self, s: ViewState) {
-        if s != self.state && s.check().is_ok() {
-            self.state = s;
-            self.changed_at = Instant::now();
+        if s == self.state {
+            return;
+        }
+        match s.check() {
+            Ok(()) => {
+                self.state = s;
+                self.changed_at = Instant::now();
+            }
+            Err(e) => self.panel.message = format!("not applied: {e}"),
         }
     }
 
@@ -427,7 +435,8 @@ impl App<'_> {
                 (s.points, s.range) = (points, range);
                 match s.check() {
                     Ok(()) => {
-                        self.changed(s);
+                        self.state = s;
+                        self.changed_at = Instant::now();
                         format!("colormap from {}", p.display())
                     }
                     Err(e) => format!("{}: {e}", p.display()),
