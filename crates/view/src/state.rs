@@ -454,9 +454,14 @@ pub(crate) mod tests {
     fn orbit_keeps_distance_and_zoom_scales_it() {
         let mut s = state();
         s.orbit(std::f64::consts::FRAC_PI_2, 0.0);
-        // A quarter turn about +z takes +x to ±y at the same distance (1e-12: rounding of
-        // sin/cos of π/2).
-        assert!((s.eye[0]).abs() < 1e-12 && (s.eye[1].abs() - 10.0).abs() < 1e-12);
+        // Dragging by +π/2 turns the eye by −π/2 about +z (the scene turns with the mouse):
+        // +x goes to −y at the same distance (by hand: cos(−π/2) = 0, sin(−π/2) = −1; 1e-12
+        // for the rounding of both).
+        assert!(
+            s.eye[0].abs() < 1e-12 && (s.eye[1] + 10.0).abs() < 1e-12 && s.eye[2].abs() < 1e-12,
+            "{:?}",
+            s.eye
+        );
         s.zoom(0.5);
         let d = dot(s.eye, s.eye).sqrt();
         assert!((d - 5.0).abs() < 1e-12, "{d}");
