@@ -5,9 +5,10 @@
 //! 1. **load**: pieces are decoded up to `threads` at a time; each holds its file's bytes and the
 //!    decoded arrays ([`DECODE_PER_ID`] …) beside the clusters loaded so far;
 //! 2. **prepare**: clusters are prepared one after another; preparing cluster `k` holds the
-//!    prepared clusters before it, the loaded ones from it on, and `k`'s topology and BVH build
-//!    buffers; a prepared cluster has dropped its element arrays for the compacted records;
-//! 3. **render**: every prepared cluster plus the frame's buffers.
+//!    prepared clusters before it, the loaded ones from it on, and `k`'s topology buffers; a
+//!    prepared cluster has dropped its element arrays for the compacted records;
+//! 3. **bvh**: every prepared cluster plus the shell BVH builds, `threads` clusters at once;
+//! 4. **render**: every prepared cluster plus the frame's buffers.
 //!
 //! The peak is the largest phase, plus the process's own base. Element-type mixes are not in
 //! the headers; the average vertices per cell (connectivity length / cells) bounds the
@@ -35,6 +36,10 @@ pub const DECODE_PER_POINT: f64 = 48.0;
 /// Transient bytes of one cluster's topology build per element face (128-bit sort keys and
 /// their scatter buffer).
 pub const TOPOLOGY_PER_FACE: f64 = 32.0;
+/// Transient bytes per shell triangle of one cluster's BVH build (its boxes, Morton keys, the
+/// builder's node arrays before collapse): the clusters' BVHs are built `threads` at a time
+/// after every cluster's topology.
+pub const BVH_BUILD_PER_TRI: f64 = 192.0;
 /// The process itself (code, allocator, thread stacks) on the CPU path (8 MB measured for
 /// `mesh info` of a 20 k-element mesh).
 pub const BASE_CPU: u64 = 16 << 20;
@@ -98,6 +103,7 @@ struct Sizes {
     shell: f64,
     decode: f64,
     topology: f64,
+    bvh_build: f64,
 }
 
 impl Sizes {
@@ -163,6 +169,7 @@ fn sizes(p: &PieceCounts) -> Sizes {
         topology: (TOPOLOGY_PER_FACE + 4.0) * faces
             + compact_per_cell(v) * nc
             + SHELL_BYTES_PER_TRI * tris,
+        bvh_build: BVH_BUILD_PER_TRI * tris,
     }
 }
 
@@ -234,6 +241,22 @@ pub fn estimate(pieces: &[PieceCounts], threads: usize, pixels: u64, gpu: bool) 
         ),
     ];
     common(&mut prepare);
+    // the shell BVHs: every cluster prepared, the largest `threads` builds at once
+    let mut builds: Vec<f64> = s.iter().map(|x| x.bvh_build).collect();
+    builds.sort_by(|a, b| b.total_cmp(a));
+    let mut bvh = vec![
+        part("positions", sum(&|x| x.positions, 0..n)),
+        part("global_ids", sum(&|x| x.global_ids, 0..n)),
+        part("field", sum(&|x| x.field, 0..n)),
+        part("elements_compacted", sum(&|x| x.compact, 0..n)),
+        part("connectivity", sum(&|x| x.connectivity, 0..n)),
+        part("shell and shell BVH", sum(&|x| x.shell, 0..n)),
+        part(
+            &format!("building shell BVHs ({} clusters at once)", threads.max(1).min(n)),
+            builds.iter().take(threads.max(1)).sum(),
+        ),
+    ];
+    common(&mut bvh);
     let mut render = vec![
         part("positions", sum(&|x| x.positions, 0..n)),
         part("global_ids", sum(&|x| x.global_ids, 0..n)),
@@ -245,7 +268,12 @@ pub fn estimate(pieces: &[PieceCounts], threads: usize, pixels: u64, gpu: bool) 
     ];
     common(&mut render);
     let total = |p: &[Part]| p.iter().map(|x| x.bytes).sum::<u64>();
-    let mut phases = [("load", load), ("prepare", prepare), ("render", render)];
+    let mut phases = [
+        ("load", load),
+        ("prepare", prepare),
+        ("bvh", bvh),
+        ("render", render),
+    ];
     phases.sort_by_key(|(_, p)| std::cmp::Reverse(total(p)));
     let [(phase, parts), ..] = phases;
     Estimate {

@@ -83,6 +83,28 @@ impl PreparedCluster {
     /// Renumbers the cluster as `reorder` says, builds topology and shell BVH; moves the named
     /// scalar field out of the cluster.
     pub fn with_reorder(
+        cluster: Cluster,
+        field: &str,
+        reorder: Reorder,
+    ) -> Result<PreparedCluster, PrepareError> {
+        let mut p = Self::without_bvh(cluster, field, reorder)?;
+        p.build_bvh();
+        Ok(p)
+    }
+
+    /// Builds (or rebuilds) the shell BVH over the shell's triangles and records its time. The
+    /// render's preparation builds its clusters' BVHs in parallel with each other after their
+    /// topologies (each build also runs on the current rayon pool).
+    pub fn build_bvh(&mut self) {
+        let t1 = Instant::now();
+        let tris: Vec<[u32; 3]> = self.topo.shell.tris.iter().map(|t| t.v).collect();
+        self.bvh = ShellBvh::build(&self.cluster.positions, &tris);
+        self.bvh_s = t1.elapsed().as_secs_f64();
+    }
+
+    /// [`PreparedCluster::with_reorder`] with an empty shell BVH: call
+    /// [`PreparedCluster::build_bvh`] before tracing rays.
+    pub(crate) fn without_bvh(
         mut cluster: Cluster,
         field: &str,
         reorder: Reorder,
@@ -134,10 +156,8 @@ impl PreparedCluster {
         let tc = Instant::now();
         let compact = compact(&cluster.elements);
         let compact_s = tc.elapsed().as_secs_f64();
-        let t1 = Instant::now();
-        let tris: Vec<[u32; 3]> = topo.shell.tris.iter().map(|t| t.v).collect();
-        let bvh = ShellBvh::build(&cluster.positions, &tris);
-        let bvh_s = t1.elapsed().as_secs_f64();
+        let bvh = ShellBvh::build(&[], &[]);
+        let bvh_s = 0.0;
         let bounds = cluster.bounds().unwrap_or([0.0; 6]);
         let scalar_range = shellmarch_mesh::finite_range(&f.values);
         // Model only what the scene needs: from here on the marchers read the compacted records,

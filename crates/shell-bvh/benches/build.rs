@@ -1,6 +1,7 @@
 //! Shell-BVH build time of the generated lander's clusters, one thread against two (or a given
-//! list), interleaved (A, B, A, B …). The clusters are built one after another, as the render
-//! prepares them, each build on a rayon pool of the given size. Prints wall and CPU seconds,
+//! list), interleaved (A, B, A, B …). The clusters are built one after another (`serial`) and in
+//! parallel with each other (`across`, as the render builds them), each build itself on a rayon
+//! pool of the given size. Prints wall and CPU seconds,
 //! M triangles/s, and the trees' quality: SAH cost (summed over clusters), node count, primitive
 //! tests per ray of a fixed ray set, and a hash of the trees (equal hashes: the same trees
 //! whatever the thread count).
@@ -179,24 +180,33 @@ fn main() {
     let sh = shells(&a, &path);
     let tris: usize = sh.iter().map(|s| s.1.len()).sum();
     println!(
-        "machine: {} threads available; lander {} elements, {} clusters, {tris} shell triangles (built one cluster after another)",
+        "machine: {} threads available; lander {} elements, {} clusters, {tris} shell triangles; `serial`: one cluster after another, `across`: clusters in parallel (as the render builds them)",
         std::thread::available_parallelism().map_or(1, |n| n.get()),
         a.elements,
         a.clusters
     );
-    println!("threads   wall_s   cpu_s  Mtris/s        sah  nodes      tests/ray  tree_hash");
-    let mut rows: Vec<(usize, f64)> = Vec::new();
+    println!("threads mode     wall_s   cpu_s  Mtris/s        sah  nodes      tests/ray  tree_hash");
+    let mut rows: Vec<(usize, bool, f64)> = Vec::new();
     for rep in 0..a.reps {
-        for &th in &a.threads {
+        for (&th, across) in a
+            .threads
+            .iter()
+            .flat_map(|t| [(t, false), (t, true)])
+        {
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(th)
                 .build()
                 .unwrap();
             let (c0, t) = (cpu_s(), Instant::now());
-            let bvhs: Vec<ShellBvh> =
-                pool.install(|| sh.iter().map(|(p, tr)| ShellBvh::build(p, tr)).collect());
+            let bvhs: Vec<ShellBvh> = pool.install(|| {
+                if across {
+                    sh.par_iter().map(|(p, tr)| ShellBvh::build(p, tr)).collect()
+                } else {
+                    sh.iter().map(|(p, tr)| ShellBvh::build(p, tr)).collect()
+                }
+            });
             let (wall, cpu) = (t.elapsed().as_secs_f64(), cpu_s() - c0);
-            rows.push((th, wall));
+            rows.push((th, across, wall));
             let sah: f64 = bvhs.iter().map(|b| b.sah_cost()).sum();
             let nodes: usize = bvhs.iter().map(|b| b.node_count()).sum();
             let mut h = std::collections::hash_map::DefaultHasher::new();
@@ -204,7 +214,7 @@ fn main() {
                 b.tree_hash(&mut h);
             }
             // The ray statistic on the first repetition only (it costs more than the build).
-            let tpr = if rep == 0 {
+            let tpr = if rep == 0 && !across {
                 let per: Vec<f64> = bvhs
                     .iter()
                     .zip(&sh)
@@ -215,26 +225,30 @@ fn main() {
                 "        -".into()
             };
             println!(
-                "{th:>7} {wall:>8.3} {cpu:>7.2} {:>8.2} {sah:>10.1} {nodes:>6} {tpr:>14}  {:016x}",
+                "{th:>7} {:<7} {wall:>8.3} {cpu:>7.2} {:>8.2} {sah:>10.1} {nodes:>6} {tpr:>14}  {:016x}",
+                if across { "across" } else { "serial" },
                 tris as f64 / 1e6 / wall,
                 h.finish()
             );
         }
     }
-    let best = |th: usize| {
+    let best = |th: usize, across: bool| {
         rows.iter()
-            .filter(|r| r.0 == th)
-            .map(|r| r.1)
+            .filter(|r| r.0 == th && r.1 == across)
+            .map(|r| r.2)
             .fold(f64::INFINITY, f64::min)
     };
-    let base = best(a.threads[0]);
+    let base = best(a.threads[0], false);
     for &th in &a.threads[1..] {
-        println!(
-            "best of {}: {} thread(s) {base:.3} s, {th} threads {:.3} s: {:.2}x",
-            a.reps,
-            a.threads[0],
-            best(th),
-            base / best(th)
-        );
+        for across in [false, true] {
+            println!(
+                "best of {}: {} thread(s) {base:.3} s, {th} threads {} {:.3} s: {:.2}x",
+                a.reps,
+                a.threads[0],
+                if across { "across" } else { "serial" },
+                best(th, across),
+                base / best(th, across)
+            );
+        }
     }
 }

@@ -286,7 +286,7 @@ impl PreparedScene {
             check_orientation(&mut c, spec, &mut checked, &mut repaired)?;
             let sample = edge_sample(&c);
             let p =
-                PreparedCluster::with_reorder(c, &spec.field, spec.reorder).map_err(|source| {
+                PreparedCluster::without_bvh(c, &spec.field, spec.reorder).map_err(|source| {
                     RenderError::Prepare {
                         path: spec.path.clone(),
                         source,
@@ -315,6 +315,15 @@ impl PreparedScene {
         if let Some(b) = bar {
             b.finish_and_clear();
         }
+        // The shell BVHs, clusters in parallel (each build parallel inside too): at 64 clusters
+        // one after another the builds scaled only 2.2x on 16 cores. Each tree is the same
+        // whatever the threads do.
+        let t_bvh = std::time::Instant::now();
+        run(&spec.pool, || {
+            use rayon::prelude::*;
+            prepared.par_iter_mut().for_each(PreparedCluster::build_bvh)
+        });
+        let bvh_wall_s = t_bvh.elapsed().as_secs_f64();
         if repaired > 0 {
             info!("rank {rank}: mesh.repair: reoriented {repaired} inverted elements");
         }
@@ -334,10 +343,9 @@ impl PreparedScene {
         }
         rr.repaired_elements = repaired as u64;
         rr.validation = checked;
-        let (mut topo_s, mut bvh_s) = (0.0, 0.0);
+        let mut topo_s = 0.0;
         for p in &prepared {
             topo_s += p.topology_s;
-            bvh_s += p.bvh_s;
             rr.clusters.push(p.cluster.id);
             rr.elements += p.elements() as u64;
             rr.points += p.cluster.positions.len() as u64;
@@ -345,7 +353,7 @@ impl PreparedScene {
         }
         rr.bytes = bytes_of(&prepared);
         rr.stages_s.insert("topology".into(), topo_s);
-        rr.stages_s.insert("bvh_build".into(), bvh_s);
+        rr.stages_s.insert("bvh_build".into(), bvh_wall_s);
         Ok((prepared, rr, samples))
     }
 
