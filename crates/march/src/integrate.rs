@@ -200,18 +200,86 @@ pub(crate) fn sample_linear_slow(
     table: Option<&SampleTable>,
 ) {
     let alpha_exp = dt / prm.tf.unit_distance;
+    if let Some((c, alpha, ln_keep)) = table.and_then(|t| t.constant_between(&prm.tf, sa, sb)) {
+        if let Some(n) = samples_before(k, dt, t1) {
+            *k_next = k + constant_run(c, alpha, ln_keep, n, prm.early_termination, acc);
+            return;
+        }
+    }
     // The field's slope along the chord, once per element (no division per sample).
     let g = if t1 > t0 { (sb - sa) / (t1 - t0) } else { 0.0 };
+    // The accumulator in locals (not through `acc` per sample: its stores and reloads were
+    // the loop's critical path).
+    let mut a = *acc;
     while k * dt < t1 {
         let ts = k * dt;
         let s = sa + g * (ts - t0);
         k += 1.0;
-        if sample_add(&prm.tf, alpha_exp, s, table, acc) && acc.opacity() >= prm.early_termination {
-            *k_next = k;
-            return;
+        if sample_add(&prm.tf, alpha_exp, s, table, &mut a) && a.opacity() >= prm.early_termination
+        {
+            break;
         }
     }
+    *acc = a;
     *k_next = k;
+}
+
+/// How many samples j·dt, j = k, k + 1, …, lie below `t1` (`k·dt < t1`), exactly as the
+/// sample loop counts them; `None` where a guess and two corrections do not find it.
+#[inline]
+pub(crate) fn samples_before(k: f64, dt: f64, t1: f64) -> Option<f64> {
+    let mut n = (ceil_exact(t1 / dt) - k).max(1.0);
+    for _ in 0..2 {
+        if n > 1.0 && (k + n - 1.0) * dt >= t1 {
+            n -= 1.0;
+        }
+    }
+    for _ in 0..2 {
+        if (k + n) * dt < t1 {
+            n += 1.0;
+        }
+    }
+    ((k + n - 1.0) * dt < t1 && (k + n) * dt >= t1).then_some(n)
+}
+
+/// `n` samples of one colour `c` and opacity `alpha` (`ln_keep` = ln(1 − α)) composited in
+/// closed form: transmittance T·(1 − α)^m and colour c·(T − T·(1 − α)^m), which is what m
+/// passes of [`Accum::add`] sum to (up to rounding). Stops after the first sample at which the
+/// opacity reaches `early_termination`, as the loop does. Returns the samples taken.
+#[inline(never)]
+pub(crate) fn constant_run(
+    c: [f64; 3],
+    alpha: f64,
+    ln_keep: f64,
+    n: f64,
+    early_termination: f64,
+    acc: &mut Accum,
+) -> f64 {
+    if !(alpha > 0.0) {
+        return n;
+    }
+    let t = acc.trans;
+    let floor = 1.0 - early_termination;
+    let mut m = n;
+    let mut t_m = t * (n * ln_keep).exp();
+    if 1.0 - t_m >= early_termination {
+        // The first sample at which T·(1 − α)^i ≤ 1 − early_termination.
+        let i = if t <= floor || !(floor > 0.0) {
+            1.0
+        } else {
+            ceil_exact((floor / t).ln() / ln_keep).max(1.0)
+        };
+        if i < n {
+            m = i;
+            t_m = t * (m * ln_keep).exp();
+        }
+    }
+    let w = t - t_m;
+    acc.rgb[0] += w * c[0];
+    acc.rgb[1] += w * c[1];
+    acc.rgb[2] += w * c[2];
+    acc.trans = t_m;
+    m
 }
 
 /// One `volume` sample of scalar `s` added to `acc` (exactly, or from `table`); whether it
@@ -327,6 +395,65 @@ mod tests {
             );
         }
         assert!((ex.trans - r.trans).abs() < 1e-7);
+    }
+
+    #[test]
+    fn samples_before_counts_as_the_loop_does() {
+        let mut x = 0.318_f64;
+        for _ in 0..20_000 {
+            x = (x * 7.919 + 0.37) % 1.0;
+            let dt = 1e-3 + x * 0.05;
+            let k = (x * 1e4).floor() + 1.0;
+            let t1 = k * dt + x * 3.0 + dt * ((x * 1e6) % 1.0);
+            if k * dt >= t1 {
+                continue;
+            }
+            let mut n = 0.0;
+            while (k + n) * dt < t1 {
+                n += 1.0;
+            }
+            assert_eq!(samples_before(k, dt, t1), Some(n), "k {k} dt {dt} t1 {t1}");
+        }
+        // t1 exactly on a grid point: that sample is not taken
+        assert_eq!(samples_before(3.0, 0.5, 2.5), Some(2.0));
+    }
+
+    #[test]
+    fn constant_run_equals_the_sample_loop() {
+        // The closed form against m passes of `Accum::add`, with and without early termination,
+        // from a fresh and a partly opaque accumulator. Tolerance: the loop's m rounding steps
+        // against one exp (relative 1e-12 over ≤ 5000 samples).
+        for &(alpha, n, et, t0) in &[
+            (0.0024, 500.0, 0.99, 1.0),
+            (0.0024, 5000.0, 0.99, 1.0),
+            (0.3, 40.0, 0.99, 0.5),
+            (0.3, 40.0, 2.0, 1.0),
+            (0.05, 3.0, 0.99, 0.011),
+            (0.05, 1.0, 0.99, 0.005),
+        ] {
+            let c = [0.2, 0.5, 0.9];
+            let mut a = Accum::new();
+            a.trans = t0;
+            let mut b = a;
+            let mut m_loop = 0.0;
+            while m_loop < n {
+                b.add(c, alpha);
+                m_loop += 1.0;
+                if b.opacity() >= et {
+                    break;
+                }
+            }
+            let m = constant_run(c, alpha, (1.0 - alpha).ln(), n, et, &mut a);
+            assert_eq!(m, m_loop, "alpha {alpha} n {n} et {et}");
+            assert!((a.trans - b.trans).abs() <= 1e-12 * b.trans.max(1e-300) + 1e-15);
+            for k in 0..3 {
+                assert!((a.rgb[k] - b.rgb[k]).abs() < 1e-12, "{:?} {:?}", a, b);
+            }
+        }
+        // invisible runs change nothing
+        let mut a = Accum::new();
+        assert_eq!(constant_run([1.0; 3], 0.0, 0.0, 7.0, 0.99, &mut a), 7.0);
+        assert_eq!(a, Accum::new());
     }
 
     #[test]

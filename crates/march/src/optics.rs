@@ -221,6 +221,35 @@ impl SampleTable {
     }
 
     /// Built for this transfer function and exponent?
+    /// The colour, α and ln(1 − α) that [`SampleTable::sample`] returns for every scalar
+    /// between `s0` and `s1` when both lie more than one table cell beyond the same end of
+    /// the range, where it returns one constant (`tf` is the table's); `None` otherwise
+    /// (also for NaN). Runs of such samples are composited in closed form.
+    #[inline]
+    pub fn constant_between(
+        &self,
+        tf: &TransferFunction,
+        s0: f64,
+        s1: f64,
+    ) -> Option<([f64; 3], f64, f64)> {
+        if !(self.scale > 0.0) {
+            return None;
+        }
+        let (lo, hi) = (s0.min(s1), s0.max(s1));
+        let (xl, xh) = (
+            (lo - tf.range[0]) * self.scale,
+            (hi - tf.range[0]) * self.scale,
+        );
+        let v = if xl > Self::CELLS as f64 + 1.0 && xh.is_finite() {
+            self.above
+        } else if xh < -1.0 && xl.is_finite() {
+            self.below
+        } else {
+            None
+        }?;
+        Some((v.0, v.1, (1.0 - v.1).ln()))
+    }
+
     pub fn matches(&self, tf: &TransferFunction, q: f64) -> bool {
         self.q.to_bits() == q.to_bits() && self.tf == *tf
     }

@@ -252,7 +252,10 @@ pub fn estimate(pieces: &[PieceCounts], threads: usize, pixels: u64, gpu: bool) 
         part("connectivity", sum(&|x| x.connectivity, 0..n)),
         part("shell and shell BVH", sum(&|x| x.shell, 0..n)),
         part(
-            &format!("building shell BVHs ({} clusters at once)", threads.max(1).min(n)),
+            &format!(
+                "building shell BVHs ({} clusters at once)",
+                threads.max(1).min(n)
+            ),
             builds.iter().take(threads.max(1)).sum(),
         ),
     ];

@@ -185,14 +185,12 @@ fn main() {
         a.elements,
         a.clusters
     );
-    println!("threads mode     wall_s   cpu_s  Mtris/s        sah  nodes      tests/ray  tree_hash");
+    println!(
+        "threads mode     wall_s   cpu_s  Mtris/s        sah  nodes      tests/ray  tree_hash"
+    );
     let mut rows: Vec<(usize, bool, f64)> = Vec::new();
     for rep in 0..a.reps {
-        for (&th, across) in a
-            .threads
-            .iter()
-            .flat_map(|t| [(t, false), (t, true)])
-        {
+        for (&th, across) in a.threads.iter().flat_map(|t| [(t, false), (t, true)]) {
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(th)
                 .build()
@@ -200,7 +198,9 @@ fn main() {
             let (c0, t) = (cpu_s(), Instant::now());
             let bvhs: Vec<ShellBvh> = pool.install(|| {
                 if across {
-                    sh.par_iter().map(|(p, tr)| ShellBvh::build(p, tr)).collect()
+                    sh.par_iter()
+                        .map(|(p, tr)| ShellBvh::build(p, tr))
+                        .collect()
                 } else {
                     sh.iter().map(|(p, tr)| ShellBvh::build(p, tr)).collect()
                 }
