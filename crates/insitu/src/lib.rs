@@ -385,7 +385,7 @@ impl Session {
 
     /// Moves the mesh's vertices (collective): the same parts as [`Session::set_mesh`] with
     /// new positions and the same connectivity (checked). Recomputes only what depends on
-    /// positions: bounds, the median edge (the default step), orientation checks, and refits
+    /// positions: bounds, the default step's statistics, orientation checks, and refits
     /// the shell BVH (its tree kept, boxes recomputed bottom-up; `counters().bvh_refits`); the
     /// device copy is uploaded again before the next frame. Timed in
     /// [`Session::timings`] (`set_positions.*`, each stage summed over the parts).

@@ -43,7 +43,7 @@ pub enum Fragments {
 /// What a frame shows.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum Mode {
-    /// Ray marching with a fixed step (`View::step`, default half the median edge).
+    /// Ray marching with a fixed step (`View::step`, default: the renderer's default step, `shellmarch_render::step`).
     #[default]
     Volume,
     /// Exact integration of the piecewise-linear transfer function per element.

@@ -55,12 +55,10 @@ fn main() {
         "[mesh]\npath = \"bench\"\nfield = \"pressure\"\n[camera]\neye = [16.0, -16.0, 9.0]\ntarget = [1.5, 0.0, 0.0]\nfovy_deg = 40.0\nwidth = {size}\nheight = {size}\n[transfer_function]\npoints = [[0.0, 0.1, 0.2, 0.9, 0.0], [0.3, 0.1, 0.3, 0.9, 0.02], [0.6, 0.9, 0.9, 0.9, 0.1], [1.0, 0.8, 0.05, 0.02, 0.6]]\nunit_distance = 0.5\n"
     );
     // Default dt, as the renderer derives it.
-    let dt0 = 0.5
-        * mesh
-            .clusters
-            .iter()
-            .filter_map(shellmarch_render::prepare::median_edge)
-            .fold(f64::INFINITY, f64::min);
+    let dt0 = shellmarch_render::step::default_dt_of(
+        &mesh.clusters,
+        &Scene::parse(&format!("{base}[render]\n"), Path::new("bench.toml")).unwrap(),
+    );
     let run = |render: &str| -> (f64, Vec<f32>) {
         // Variants that name no backend run on the CPU (the reference always does).
         let render = if render.contains("backend") {

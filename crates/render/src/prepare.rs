@@ -1,5 +1,6 @@
 //! Per-cluster preparation, done once per loaded mesh: topology, shell BVH, the rendered scalar.
 
+use crate::step::{StepSample, StepStats};
 use shellmarch_march::compact::{compact, Compacted};
 use shellmarch_march::{MarchCluster, TransferFunction};
 use shellmarch_mesh::{Association, Cluster, ElemType, Reordering};
@@ -31,7 +32,9 @@ pub struct PreparedCluster {
     pub reorder_s: f64,
     /// The renumbering applied (`new → old`), if any.
     pub reordering: Option<Reordering>,
-    median_edge: Option<f64>,
+    /// The elements the default step is measured on, and its statistics ([`crate::step`]).
+    step_sample: StepSample,
+    step_stats: StepStats,
 }
 
 /// How a cluster's vertices and elements are renumbered before topology (`mesh.reorder`).
@@ -131,7 +134,7 @@ impl PreparedCluster {
             });
         }
         // Sampled over the file's element order: the default dt must not depend on the numbering.
-        let median_edge = median_edge(&cluster);
+        let mut step_sample = StepSample::of(&cluster);
         let t0 = Instant::now();
         let mut perm = None;
         if reorder != Reorder::None {
@@ -151,6 +154,11 @@ impl PreparedCluster {
             })?;
         if let Some(p) = &perm {
             restore_shell_order(&mut topo.shell, p);
+            let mut new_of_old = vec![0u32; p.vertices.len()];
+            for (new, &old) in p.vertices.iter().enumerate() {
+                new_of_old[old as usize] = new as u32;
+            }
+            step_sample.renumber(&new_of_old);
         }
         let topology_s = t0.elapsed().as_secs_f64();
         let tc = Instant::now();
@@ -177,6 +185,10 @@ impl PreparedCluster {
         compact.hexes.shrink_to_fit();
         compact.order.iter_mut().for_each(Vec::shrink_to_fit);
         f.values.shrink_to_fit();
+        let step_stats = step_sample.stats(
+            &cluster.positions,
+            (f.association == Association::Point).then_some(&f.values[..]),
+        );
         Ok(PreparedCluster {
             element_counts,
             cluster,
@@ -192,7 +204,8 @@ impl PreparedCluster {
             compact_s,
             reorder_s,
             reordering: perm,
-            median_edge,
+            step_stats,
+            step_sample,
         })
     }
 
@@ -205,15 +218,18 @@ impl PreparedCluster {
         }
     }
 
-    /// Median edge length over a deterministic sample of at most 4096 elements (first edge of
-    /// each), used for the default sampling step.
-    pub fn median_edge(&self) -> Option<f64> {
-        self.median_edge
+    /// The default step's statistics of this cluster ([`crate::step`]).
+    pub fn step_stats(&self) -> StepStats {
+        self.step_stats
     }
 
-    /// Replaces the median edge (after the positions moved).
-    pub fn set_median_edge(&mut self, m: Option<f64>) {
-        self.median_edge = m;
+    /// Measures the default step's statistics again (after the positions or the scalar
+    /// changed).
+    pub fn refresh_step_stats(&mut self) {
+        self.step_stats = self.step_sample.stats(
+            &self.cluster.positions,
+            (self.association == Association::Point).then_some(&self.scalar[..]),
+        );
     }
 
     /// The CPU marcher's view of this cluster: compacted records, connectivity, shell,
@@ -280,37 +296,4 @@ fn restore_shell_order(shell: &mut shellmarch_topology::Shell, perm: &Reordering
     keys.sort_unstable();
     shell.tris = keys.iter().map(|&(_, j)| shell.tris[j as usize]).collect();
     shell.face = keys.iter().map(|&(_, j)| shell.face[j as usize]).collect();
-}
-
-pub fn median_edge(c: &Cluster) -> Option<f64> {
-    let n = c.elements.total();
-    if n == 0 {
-        return None;
-    }
-    let stride = n.div_ceil(4096).max(1);
-    let mut lens = Vec::with_capacity(n / stride + 1);
-    let mut k = 0;
-    for t in ElemType::ALL {
-        for i in 0..c.elements.count(t) {
-            if k % stride == 0 {
-                let v = c.elements.vertices(t, i);
-                let f = t.faces()[0];
-                for e in 0..f.len() {
-                    let a = c.positions[v[f[e] as usize] as usize];
-                    let b = c.positions[v[f[(e + 1) % f.len()] as usize] as usize];
-                    lens.push(
-                        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2))
-                            .sqrt(),
-                    );
-                }
-            }
-            k += 1;
-        }
-    }
-    lens.retain(|x| x.is_finite() && *x > 0.0);
-    if lens.is_empty() {
-        return None;
-    }
-    lens.sort_by(|a, b| a.total_cmp(b));
-    Some(lens[lens.len() / 2])
 }

@@ -314,7 +314,7 @@ impl Default for FragmentsKey {
 pub struct RenderSection {
     #[serde(default)]
     pub mode: ModeKey,
-    /// World-space sampling distance; default: half the median edge length.
+    /// World-space sampling distance; default: [`crate::step::default_dt`].
     #[serde(default)]
     pub step: Option<f64>,
     #[serde(default = "default_et")]

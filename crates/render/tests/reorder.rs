@@ -171,7 +171,8 @@ fn reordered_cluster_is_a_permutation() {
         let pm = PreparedCluster::with_reorder(c.clone(), "cellp", Reorder::Morton).unwrap();
         assert!(pn.reordering.is_none());
         assert_eq!(pm.element_counts, pn.element_counts);
-        assert_eq!(pm.median_edge(), pn.median_edge());
+        assert_eq!(pm.step_stats(), pn.step_stats());
+        assert!(pm.step_stats().size.is_some());
         assert_eq!(pm.topo.shell.tris.len(), pn.topo.shell.tris.len());
         assert_eq!(pm.topo.shell.face, pn.topo.shell.face);
         let pr = pm.reordering.as_ref().unwrap();

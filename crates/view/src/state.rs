@@ -29,7 +29,7 @@ pub struct ViewState {
     #[serde(default)]
     pub log_opacity: bool,
     pub mode: ModeKey,
-    /// Volume step; `None`: the library's default (half the median edge).
+    /// Volume step; `None`: the library's default (`shellmarch_render::step`).
     pub step: Option<f64>,
 }
 

@@ -55,8 +55,10 @@ pub struct Counters {
 pub struct Globals {
     pub bounds: [f64; 6],
     pub field_range: (f64, f64),
-    /// Smallest per-cluster median edge (the default volume step is half of it).
-    pub median_edge: f64,
+    /// Smallest cluster size and largest cluster gradient of the default volume step
+    /// ([`crate::step`]).
+    pub step_size: f64,
+    pub step_gradient: f64,
     /// Elements of the largest cluster on any rank (for the default step limit).
     pub max_cluster_elements: usize,
 }

@@ -91,48 +91,8 @@ pub struct PreparedScene {
     pub counters: Counters,
     globals: Option<Globals>,
     spec: PrepareSpec,
-    /// Per cluster (given order), the vertex pairs whose lengths give the median edge.
-    edge_samples: Vec<Vec<[u32; 2]>>,
     /// Seconds of the last [`PreparedScene::set_positions`], by stage.
     pub positions_s: std::collections::BTreeMap<String, f64>,
-}
-
-/// The vertex pairs [`crate::prepare::median_edge`] measures: the first face's edges of every
-/// `⌈n/4096⌉`-th element.
-fn edge_sample(c: &Cluster) -> Vec<[u32; 2]> {
-    let n = c.elements.total();
-    let stride = n.div_ceil(4096).max(1);
-    let mut out = Vec::new();
-    let mut k = 0;
-    for t in ElemType::ALL {
-        for i in 0..c.elements.count(t) {
-            if k % stride == 0 {
-                let v = c.elements.vertices(t, i);
-                let f = t.faces()[0];
-                for e in 0..f.len() {
-                    out.push([v[f[e] as usize], v[f[(e + 1) % f.len()] as usize]]);
-                }
-            }
-            k += 1;
-        }
-    }
-    out
-}
-
-fn median_of_pairs(p: &[[f64; 3]], pairs: &[[u32; 2]]) -> Option<f64> {
-    let mut lens: Vec<f64> = pairs
-        .iter()
-        .map(|&[a, b]| {
-            let (a, b) = (p[a as usize], p[b as usize]);
-            ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
-        })
-        .filter(|x| x.is_finite() && *x > 0.0)
-        .collect();
-    if lens.is_empty() {
-        return None;
-    }
-    lens.sort_by(|a, b| a.total_cmp(b));
-    Some(lens[lens.len() / 2])
 }
 
 fn examples(ex: &[(u32, ElemType, usize)]) -> Vec<String> {
@@ -205,7 +165,7 @@ impl PreparedScene {
         let rank = comm.rank();
         let plan = agree(comm, choose_backend(spec.backend, spec.traversal))?;
         let local = run(&spec.pool, || Self::prepare_local(clusters, &spec, rank));
-        let (prepared, report, edge_samples) = agree(comm, local)?;
+        let (prepared, report) = agree(comm, local)?;
         let n = prepared.len() as u64;
         // The device: opened after preparation, so a rank that has no GPU still knows its
         // clusters.
@@ -259,32 +219,28 @@ impl PreparedScene {
             },
             globals: None,
             spec,
-            edge_samples,
             positions_s: Default::default(),
         };
         ps.globals = Some(ps.agree_globals(comm)?);
         Ok(ps)
     }
 
-    #[allow(clippy::type_complexity)]
     fn prepare_local(
         clusters: Vec<Cluster>,
         spec: &PrepareSpec,
         rank: usize,
-    ) -> Result<(Vec<PreparedCluster>, RankReport, Vec<Vec<[u32; 2]>>), RenderError> {
+    ) -> Result<(Vec<PreparedCluster>, RankReport), RenderError> {
         let mut rr = RankReport {
             rank,
             ..Default::default()
         };
         let mut prepared = Vec::with_capacity(clusters.len());
-        let mut samples = Vec::with_capacity(clusters.len());
         let mut repaired = 0usize;
         let bar = crate::progress::prepare_bar(rank, &clusters);
         let mut checked = ValidationSummary::default();
         for mut c in clusters {
             let n = c.elements.total() as u64;
             check_orientation(&mut c, spec, &mut checked, &mut repaired)?;
-            let sample = edge_sample(&c);
             let p =
                 PreparedCluster::without_bvh(c, &spec.field, spec.reorder).map_err(|source| {
                     RenderError::Prepare {
@@ -292,21 +248,6 @@ impl PreparedScene {
                         source,
                     }
                 })?;
-            // In the renumbered cluster's vertex numbering.
-            let sample = match &p.reordering {
-                Some(r) => {
-                    let mut inv = vec![0u32; r.vertices.len()];
-                    for (new, &old) in r.vertices.iter().enumerate() {
-                        inv[old as usize] = new as u32;
-                    }
-                    sample
-                        .iter()
-                        .map(|&[a, b]| [inv[a as usize], inv[b as usize]])
-                        .collect()
-                }
-                None => sample,
-            };
-            samples.push(sample);
             prepared.push(p);
             if let Some(b) = &bar {
                 b.inc(n);
@@ -354,13 +295,14 @@ impl PreparedScene {
         rr.bytes = bytes_of(&prepared);
         rr.stages_s.insert("topology".into(), topo_s);
         rr.stages_s.insert("bvh_build".into(), bvh_wall_s);
-        Ok((prepared, rr, samples))
+        Ok((prepared, rr))
     }
 
-    /// Bounds, field range, median edge and largest cluster over all ranks (collective).
+    /// Bounds, field range, the default step's statistics and largest cluster over all ranks
+    /// (collective).
     fn agree_globals(&self, comm: &dyn Comm) -> Result<Globals, RenderError> {
-        let mut mins = [f64::INFINITY; 6];
-        let mut maxs = [f64::NEG_INFINITY; 6];
+        let mut mins = [f64::INFINITY; 7];
+        let mut maxs = [f64::NEG_INFINITY; 7];
         for p in &self.clusters {
             // The largest cluster's element count (for the default step limit).
             maxs[5] = maxs[5].max(p.elements() as f64);
@@ -372,9 +314,14 @@ impl PreparedScene {
                 mins[3] = mins[3].min(lo);
                 maxs[3] = maxs[3].max(hi);
             }
-            if let Some(m) = p.median_edge() {
-                // Smallest per-cluster median edge (as −max of −x).
+            let st = p.step_stats();
+            if let Some(m) = st.size {
+                // Smallest cluster size (as −max of −x).
                 maxs[4] = maxs[4].max(-m);
+            }
+            if let Some(g) = st.gradient {
+                // Largest cluster gradient.
+                maxs[6] = maxs[6].max(g);
             }
         }
         crate::all_reduce_minmax(comm, &mut mins, &mut maxs);
@@ -390,7 +337,8 @@ impl PreparedScene {
             } else {
                 (0.0, 1.0)
             },
-            median_edge: -maxs[4],
+            step_size: -maxs[4],
+            step_gradient: maxs[6].max(0.0),
             max_cluster_elements: maxs[5].max(0.0) as usize,
         })
     }
@@ -477,6 +425,7 @@ impl PreparedScene {
         let relayout = p.association != association;
         p.association = association;
         p.scalar_range = shellmarch_mesh::finite_range(&p.scalar);
+        p.refresh_step_stats();
         if relayout {
             self.uploaded = false;
         }
@@ -489,7 +438,7 @@ impl PreparedScene {
     }
 
     /// Moves the vertices of cluster `k` (topology unchanged): recomputes its bounds, the
-    /// median edge and refits the shell triangles' BVH (no topology or tree rebuild), and re-uploads the
+    /// default step's statistics and refits the shell triangles' BVH (no topology or tree rebuild), and re-uploads the
     /// rank's clusters to the device before the next frame. `positions` are in the numbering
     /// the cluster was given in. Orientation checks are the caller's (they need the element
     /// arrays, which the prepared cluster no longer holds). Local (no collective).
@@ -518,8 +467,7 @@ impl PreparedScene {
         p.bounds = p.cluster.bounds().unwrap_or([0.0; 6]);
         let copy_s = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
-        let me = median_of_pairs(&p.cluster.positions, &self.edge_samples[self.order[i]]);
-        p.set_median_edge(me);
+        p.refresh_step_stats();
         let median_s = t1.elapsed().as_secs_f64();
         let t2 = Instant::now();
         let tris: Vec<[u32; 3]> = p.topo.shell.tris.iter().map(|t| t.v).collect();
@@ -535,6 +483,7 @@ impl PreparedScene {
         self.counters.position_updates += 1;
         self.positions_s
             .insert("positions_and_bounds".into(), copy_s);
+        // The key keeps its name: the default step's statistics measured again.
         self.positions_s.insert("median_edge".into(), median_s);
         self.positions_s.insert("bvh_refit".into(), bvh_s);
         self.globals = None;
@@ -614,7 +563,11 @@ impl PreparedScene {
         let tf = crate::transfer_function(scene, g.field_range);
         let mode = match scene.render.mode {
             ModeKey::Volume => Mode::Volume {
-                dt: scene.render.step.unwrap_or(0.5 * g.median_edge),
+                dt: scene.render.step.unwrap_or(crate::step::default_dt(
+                    g.step_size,
+                    g.step_gradient,
+                    &tf,
+                )),
             },
             ModeKey::Exact => Mode::Exact,
             ModeKey::PathLength => Mode::PathLength,
