@@ -29,6 +29,9 @@ pub struct PieceCounts {
     /// `points` and `cells` come from the file's headers (else they are 0 and only
     /// `file_bytes` is known).
     pub from_header: bool,
+    /// The arrays are compressed (a VTU's `compressor`): decoding holds the inflated arrays
+    /// beside the file's bytes.
+    pub compressed: bool,
 }
 
 fn io(path: &Path, source: std::io::Error) -> IngestError {
@@ -51,6 +54,7 @@ pub fn piece_counts(path: &Path, opts: &ReadOptions) -> Result<Vec<PieceCounts>,
             cells: 0,
             connectivity: None,
             from_header: false,
+            compressed: false,
         })
     };
     let kind = kind_of(path)?;
@@ -141,6 +145,7 @@ fn ugrid_counts(path: &Path) -> Result<PieceCounts, IngestError> {
         cells,
         connectivity: Some(4 * tet + 5 * pyr + 6 * wedge + 8 * hex),
         from_header: true,
+        compressed: false,
     })
 }
 
@@ -172,10 +177,12 @@ fn vtu_counts(path: &Path) -> Result<PieceCounts, IngestError> {
         cells: 0,
         connectivity: None,
         from_header: false,
+        compressed: false,
     };
     if whole {
         // small enough to parse as the reader does
         let d = vtu::parse_vtu(path, &head)?;
+        out.compressed = d.zlib;
         out.points = d.pieces.iter().map(|p| p.npoints).sum();
         out.cells = d.pieces.iter().map(|p| p.ncells).sum();
         out.from_header = true;
@@ -199,6 +206,7 @@ fn vtu_counts(path: &Path) -> Result<PieceCounts, IngestError> {
     let Some(d) = vtu::parse_vtu_head(path, &head[..us + 1]) else {
         return Ok(out);
     };
+    out.compressed = d.zlib;
     out.points = d.pieces.iter().map(|p| p.npoints).sum();
     out.cells = d.pieces.iter().map(|p| p.ncells).sum();
     out.from_header = true;

@@ -4,9 +4,10 @@
 //!
 //! 1. **load**: pieces are decoded up to `threads` at a time; each holds its file's bytes and the
 //!    decoded arrays ([`DECODE_PER_ID`] …) beside the clusters loaded so far;
-//! 2. **prepare**: clusters are prepared one after another; preparing cluster `k` holds the
-//!    prepared clusters before it, the loaded ones from it on, and `k`'s topology buffers; a
-//!    prepared cluster has dropped its element arrays for the compacted records;
+//! 2. **prepare**: clusters are prepared `threads` at a time; preparing the group from cluster
+//!    `k` holds the prepared clusters before it, the loaded ones from it on, and the group's
+//!    topology buffers; a prepared cluster has dropped its element arrays for the compacted
+//!    records;
 //! 3. **bvh**: every prepared cluster plus the shell BVH builds, `threads` clusters at once;
 //! 4. **render**: every prepared cluster plus the frame's buffers.
 //!
@@ -24,18 +25,25 @@ use shellmarch_ingest::PieceCounts;
 /// partition) the mean over clusters is 8.4 at 124 k elements per cluster and 8.9 at 625 k
 /// (single clusters reach 16); 12 is taken, as the estimate sums over clusters.
 pub const SHELL_K: f64 = 12.0;
-/// Bytes per shell triangle: the 17-byte shell record and the shell BVH (97 bytes per triangle
-/// measured by `ShellBvh::bytes` on the 1 M-element lander; 100 taken).
-pub const SHELL_BYTES_PER_TRI: f64 = 117.0;
-/// Transient bytes of decoding one piece beyond its file's bytes, per connectivity entry, per
-/// cell and per point: the decoded `u64` copies of connectivity, offsets and types beside the
-/// narrowed ones, and the `f64` point coordinates beside the `[f64; 3]` positions.
-pub const DECODE_PER_ID: f64 = 16.0;
-pub const DECODE_PER_CELL: f64 = 24.0;
-pub const DECODE_PER_POINT: f64 = 48.0;
-/// Transient bytes of one cluster's topology build per element face (128-bit sort keys and
-/// their scatter buffer).
-pub const TOPOLOGY_PER_FACE: f64 = 32.0;
+/// Bytes per shell triangle: the 17-byte shell record and the shell BVH (25 bytes per triangle
+/// by `ShellBvh::bytes` on the 100 M lander, 8.25 M triangles, after the builder's maps are
+/// dropped; 33 taken).
+pub const SHELL_BYTES_PER_TRI: f64 = 50.0;
+/// Transient bytes of decoding one compressed piece beyond its file's bytes, per connectivity
+/// entry, per cell and per point: the inflated 64-bit connectivity and offsets and the `f64`
+/// point coordinates beside the narrowed arrays (a raw appended piece holds only its file's
+/// bytes). Measured on the dev box (`mesh info` of the 10 M lander's 16 pieces, peak RSS on 16
+/// threads less that on 1, per piece): raw appended 32 MB for 34–37 MB files, zlib 36.5 MB for
+/// 9.3 MB files (model: 39 MB). Inline base64 pieces over 1 MiB have no counts here (4× their
+/// bytes, [`PER_FILE_BYTE_UNKNOWN`]; measured 70 MB per 45 MB piece).
+pub const DECODE_PER_ID: f64 = 8.0;
+pub const DECODE_PER_CELL: f64 = 8.0;
+pub const DECODE_PER_POINT: f64 = 24.0;
+/// Transient bytes of one cluster's topology build per element face (sort keys and their
+/// scatter buffer, bucketed, so not all faces' at once): on the 10 M lander (16 clusters of
+/// 625 k elements, 16 threads) preparing all 16 at once stayed below the load phase's peak,
+/// i.e. at most ≈ 60 bytes per element; this gives ≈ 76 with the compacted records.
+pub const TOPOLOGY_PER_FACE: f64 = 12.0;
 /// Transient bytes per shell triangle of one cluster's BVH build (its boxes, Morton keys, the
 /// builder's node arrays before collapse): the clusters' BVHs are built `threads` at a time
 /// after every cluster's topology.
@@ -43,9 +51,10 @@ pub const BVH_BUILD_PER_TRI: f64 = 192.0;
 /// The process itself (code, allocator, thread stacks) on the CPU path (8 MB measured for
 /// `mesh info` of a 20 k-element mesh).
 pub const BASE_CPU: u64 = 16 << 20;
-/// The Vulkan path's driver, device-memory mappings and upload staging: derived from the H200
-/// host's runs of the lander (peak RSS 5.0 GB at 100 M elements and 16.5 GB at 400 M, i.e.
-/// ≈ 41 bytes per element plus ≈ 0.9 GB).
+/// The Vulkan path's driver, device-memory mappings and upload staging, in the render phase
+/// only (the device is opened after preparation): derived from the H200 host's runs of the
+/// lander (peak RSS 5.0 GB at 100 M elements and 16.5 GB at 400 M, i.e. ≈ 41 bytes per element
+/// plus ≈ 0.9 GB).
 pub const BASE_GPU: u64 = 1 << 30;
 /// Bytes per pixel of the frame (image, depth, fragment lists at a few fragments per pixel).
 pub const FRAME_PER_PIXEL: u64 = 256;
@@ -160,10 +169,14 @@ fn sizes(p: &PieceCounts) -> Sizes {
         compact: compact_per_cell(v) * nc,
         connectivity: 4.0 * faces,
         shell: SHELL_BYTES_PER_TRI * tris,
+        // raw appended arrays are converted straight from the file's bytes; compressed ones
+        // are inflated first
         decode: p.file_bytes as f64
-            + DECODE_PER_ID * k
-            + DECODE_PER_CELL * nc
-            + DECODE_PER_POINT * np,
+            + if p.compressed {
+                DECODE_PER_ID * k + DECODE_PER_CELL * nc + DECODE_PER_POINT * np
+            } else {
+                0.0
+            },
         // the cluster being prepared: its sort buffers beside its new connectivity, compacted
         // records and shell (its element arrays are still counted as loaded)
         topology: (TOPOLOGY_PER_FACE + 4.0) * faces
@@ -176,7 +189,8 @@ fn sizes(p: &PieceCounts) -> Sizes {
 /// The estimate for these pieces (in the order they are prepared), `threads` decoding at once,
 /// `pixels` per frame and the Vulkan path or not.
 pub fn estimate(pieces: &[PieceCounts], threads: usize, pixels: u64, gpu: bool) -> Estimate {
-    let base = if gpu { BASE_GPU } else { BASE_CPU };
+    // The device is opened after preparation: its driver and staging only in the render phase.
+    let render_base = if gpu { BASE_GPU } else { BASE_CPU };
     let frame = pixels * FRAME_PER_PIXEL;
     let unknown: u64 = pieces
         .iter()
@@ -191,7 +205,7 @@ pub fn estimate(pieces: &[PieceCounts], threads: usize, pixels: u64, gpu: bool) 
         name: name.into(),
         bytes: b.max(0.0) as u64,
     };
-    let common = |parts: &mut Vec<Part>| {
+    let common = |parts: &mut Vec<Part>, base: u64| {
         parts.push(part("process base", base as f64));
         if unknown > 0 {
             parts.push(part(
@@ -214,11 +228,15 @@ pub fn estimate(pieces: &[PieceCounts], threads: usize, pixels: u64, gpu: bool) 
             in_flight,
         ),
     ];
-    common(&mut load);
-    // prepare: the cluster k at which before + after + its transient is largest
+    common(&mut load, BASE_CPU);
+    // prepare: clusters `threads` at a time; the group starting at k at which before + after +
+    // the group's transients is largest
+    let t = threads.max(1);
     let mut best = (0.0, 0usize);
-    for (k, x) in s.iter().enumerate() {
-        let v = sum(&|x| x.prepared(), 0..k) + sum(&|x| x.loaded(), k..n) + x.topology;
+    for k in (0..n).step_by(t) {
+        let v = sum(&|x| x.prepared(), 0..k)
+            + sum(&|x| x.loaded(), k..n)
+            + sum(&|x| x.topology, k..(k + t).min(n));
         if v > best.0 {
             best = (v, k);
         }
@@ -236,11 +254,14 @@ pub fn estimate(pieces: &[PieceCounts], threads: usize, pixels: u64, gpu: bool) 
         part("connectivity", sum(&|x| x.connectivity, 0..k)),
         part("shell and shell BVH", sum(&|x| x.shell, 0..k)),
         part(
-            "preparing one cluster (topology, compaction, BVH)",
-            s.get(k).map_or(0.0, |x| x.topology),
+            &format!(
+                "preparing {} clusters at once (topology, compaction)",
+                t.min(n.saturating_sub(k)).max(1)
+            ),
+            sum(&|x| x.topology, k.min(n)..(k + t).min(n)),
         ),
     ];
-    common(&mut prepare);
+    common(&mut prepare, BASE_CPU);
     // the shell BVHs: every cluster prepared, the largest `threads` builds at once
     let mut builds: Vec<f64> = s.iter().map(|x| x.bvh_build).collect();
     builds.sort_by(|a, b| b.total_cmp(a));
@@ -259,7 +280,7 @@ pub fn estimate(pieces: &[PieceCounts], threads: usize, pixels: u64, gpu: bool) 
             builds.iter().take(threads.max(1)).sum(),
         ),
     ];
-    common(&mut bvh);
+    common(&mut bvh, BASE_CPU);
     let mut render = vec![
         part("positions", sum(&|x| x.positions, 0..n)),
         part("global_ids", sum(&|x| x.global_ids, 0..n)),
@@ -269,7 +290,7 @@ pub fn estimate(pieces: &[PieceCounts], threads: usize, pixels: u64, gpu: bool) 
         part("shell and shell BVH", sum(&|x| x.shell, 0..n)),
         part("frame", frame as f64),
     ];
-    common(&mut render);
+    common(&mut render, render_base);
     let total = |p: &[Part]| p.iter().map(|x| x.bytes).sum::<u64>();
     let mut phases = [
         ("load", load),
@@ -298,6 +319,7 @@ mod tests {
             cells,
             connectivity: k,
             from_header: true,
+            compressed: false,
         }
     }
 
@@ -328,6 +350,7 @@ mod tests {
         // unknown counts: 4x the file
         let u = PieceCounts {
             from_header: false,
+            compressed: false,
             ..piece(0, 0, None, 1 << 30)
         };
         let e = estimate(&[u], 1, 0, false);
