@@ -163,6 +163,9 @@ pub(crate) fn prism_corners(p: &[[f64; 3]]) -> f64 {
     m
 }
 
+/// Elements per run of [`choose`]'s parallel scoring.
+const CHOOSE_RUN: usize = 1 << 16;
+
 pub(crate) fn choose<const N: usize>(
     elem: ElemType,
     pos: &[[f64; 3]],
@@ -190,8 +193,8 @@ pub(crate) fn choose<const N: usize>(
             candidates: Vec::new(),
         };
     }
+    use rayon::prelude::*;
     let mut scores = Vec::new();
-    let mut p = [[0.0f64; 3]; N];
     for &c in candidates {
         let map = map_of(c);
         let mut s = CandidateScore {
@@ -200,18 +203,33 @@ pub(crate) fn choose<const N: usize>(
             positive_volume: 0,
             min_jacobian_sum: 0.0,
         };
-        for e in els {
-            for k in 0..N {
-                p[k] = pos[e[map[k]] as usize];
-            }
-            let j = corners(&p);
-            if j > CORNER_JACOBIAN_MIN {
-                s.valid_corners += 1;
-            }
-            s.min_jacobian_sum += if j.is_finite() { j } else { -1.0 };
-            if elem.signed_volume(&p) > 0.0 {
-                s.positive_volume += 1;
-            }
+        // Fixed runs scored in parallel, their sums added in run order: the same score (bits
+        // included) whatever the thread count.
+        let runs: Vec<(usize, usize, f64)> = els
+            .par_chunks(CHOOSE_RUN)
+            .map(|run| {
+                let mut p = [[0.0f64; 3]; N];
+                let (mut valid, mut positive, mut sum) = (0usize, 0usize, 0.0f64);
+                for e in run {
+                    for k in 0..N {
+                        p[k] = pos[e[map[k]] as usize];
+                    }
+                    let j = corners(&p);
+                    if j > CORNER_JACOBIAN_MIN {
+                        valid += 1;
+                    }
+                    sum += if j.is_finite() { j } else { -1.0 };
+                    if elem.signed_volume(&p) > 0.0 {
+                        positive += 1;
+                    }
+                }
+                (valid, positive, sum)
+            })
+            .collect();
+        for (valid, positive, sum) in runs {
+            s.valid_corners += valid;
+            s.positive_volume += positive;
+            s.min_jacobian_sum += sum;
         }
         scores.push(s);
     }

@@ -62,6 +62,9 @@ pub(crate) struct Input<'a, R: Read> {
 }
 
 pub(crate) const CHUNK: usize = 1 << 20;
+/// Bytes read at a time by [`Input::items_par`], and items per parallel run within them.
+pub(crate) const PAR_CHUNK: usize = 16 << 20;
+pub(crate) const PAR_RUN: usize = 8192;
 
 impl<'a, R: Read> Input<'a, R> {
     pub(crate) fn new(r: R, path: &'a Path, len: u64, fortran: bool) -> Self {
@@ -185,6 +188,51 @@ impl<'a, R: Read> Input<'a, R> {
             i += k as u64;
         }
         Ok(())
+    }
+
+    /// Reads `n` items of `size` bytes, converting them on the current rayon pool: up to
+    /// [`PAR_CHUNK`] bytes are read at a time and cut into runs of [`PAR_RUN`] items converted
+    /// in parallel; `f(index, bytes, file_offset)`. The items come back in file order and the
+    /// error returned is the first item's in file order, as with [`Input::items`].
+    pub(crate) fn items_par<T: Send>(
+        &mut self,
+        n: u64,
+        size: usize,
+        big: bool,
+        f: impl Fn(u64, &[u8], u64) -> Result<T, IngestError> + Sync,
+    ) -> Result<Vec<T>, IngestError> {
+        use rayon::prelude::*;
+        let per = (PAR_CHUNK / size).max(1) as u64;
+        let mut out = Vec::with_capacity(n as usize);
+        let mut buf = vec![0u8; (per.min(n) as usize) * size];
+        let mut i = 0u64;
+        while i < n {
+            let k = per.min(n - i) as usize;
+            let b = &mut buf[..k * size];
+            let start = self.pos;
+            self.read(b, big)?;
+            let runs: Vec<Result<Vec<T>, IngestError>> = b
+                .par_chunks(PAR_RUN * size)
+                .enumerate()
+                .map(|(r, run)| {
+                    let first = (r * PAR_RUN) as u64;
+                    run.chunks_exact(size)
+                        .enumerate()
+                        .map(|(j, item)| {
+                            let at = first + j as u64;
+                            // file offset of the item (exact for streams, approximate across
+                            // Fortran markers)
+                            f(i + at, item, start + at * size as u64)
+                        })
+                        .collect()
+                })
+                .collect();
+            for r in runs {
+                out.extend(r?);
+            }
+            i += k as u64;
+        }
+        Ok(out)
     }
 
     /// Checks the trailing marker of the record the data ended in (when it ended exactly there).
@@ -467,11 +515,10 @@ pub(crate) fn parse<R: Read>(
     }
     // nodes
     let nn = counts.nodes as usize;
-    let mut positions = vec![[0.0f64; 3]; nn];
-    inp.items(counts.nodes, 3 * rs, big, |i, b, _| {
-        positions[i as usize] = [v.real(b), v.real(&b[rs..]), v.real(&b[2 * rs..])];
-        Ok(())
+    let positions = inp.items_par(counts.nodes, 3 * rs, big, |_, b, _| {
+        Ok([v.real(b), v.real(&b[rs..]), v.real(&b[2 * rs..])])
     })?;
+    debug_assert_eq!(positions.len(), nn);
     // boundary faces and their ids: skipped
     let face_ints = counts
         .triangles
@@ -494,17 +541,15 @@ pub(crate) fn parse<R: Read>(
         ($n:expr, $nv:expr, $kind:expr, $slot:expr) => {{
             let n: u64 = $n;
             let kept = keep.map_or(n, |k| k[$slot].min(n)) as usize;
-            let mut out: Vec<[u32; $nv]> = Vec::with_capacity(kept);
-            inp.items(n, $nv * is, big, |e, b, off| {
+            let mut out: Vec<[u32; $nv]> = inp.items_par(n, $nv * is, big, |e, b, off| {
                 let mut a = [0u32; $nv];
                 for k in 0..$nv {
                     a[k] = node(v.int(&b[k * is..]), $kind, e, k, off + (k * is) as u64)?;
                 }
-                if (e as usize) < kept {
-                    out.push(a);
-                }
-                Ok(())
+                Ok(a)
             })?;
+            out.truncate(kept);
+            out.shrink_to_fit();
             out
         }};
     }
