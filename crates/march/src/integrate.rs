@@ -399,7 +399,7 @@ mod tests {
 
     #[test]
     fn samples_before_counts_as_the_loop_does() {
-        let mut x = 0.318_f64;
+        let mut x = 0.3127_f64;
         for _ in 0..20_000 {
             x = (x * 7.919 + 0.37) % 1.0;
             let dt = 1e-3 + x * 0.05;
