@@ -254,10 +254,10 @@ pub fn estimate(pieces: &[PieceCounts], threads: usize, pixels: u64, gpu: bool) 
         part("connectivity", sum(&|x| x.connectivity, 0..k)),
         part("shell and shell BVH", sum(&|x| x.shell, 0..k)),
         part(
-            &format!(
-                "preparing {} clusters at once (topology, compaction)",
-                t.min(n.saturating_sub(k)).max(1)
-            ),
+            &match t.min(n.saturating_sub(k)).max(1) {
+                1 => "preparing one cluster (topology, compaction)".to_string(),
+                g => format!("preparing {g} clusters at once (topology, compaction)"),
+            },
             sum(&|x| x.topology, k.min(n)..(k + t).min(n)),
         ),
     ];
@@ -273,10 +273,10 @@ pub fn estimate(pieces: &[PieceCounts], threads: usize, pixels: u64, gpu: bool) 
         part("connectivity", sum(&|x| x.connectivity, 0..n)),
         part("shell and shell BVH", sum(&|x| x.shell, 0..n)),
         part(
-            &format!(
-                "building shell BVHs ({} clusters at once)",
-                threads.max(1).min(n)
-            ),
+            &match threads.max(1).min(n) {
+                1 => "building one shell BVH at a time".to_string(),
+                g => format!("building shell BVHs ({g} clusters at once)"),
+            },
             builds.iter().take(threads.max(1)).sum(),
         ),
     ];

@@ -348,6 +348,39 @@ fn mirrored_on_purpose_renders_the_same() {
 }
 
 #[test]
+fn preparation_is_the_same_on_one_and_three_threads() {
+    // 8 clusters, elements mirrored on purpose in two of them: the clusters are prepared
+    // `threads` at a time in parallel and merged in cluster order, so the image (default step
+    // included), the validation counts and their examples must not depend on the thread count.
+    let mut mesh = load("bl_medium.vtu", Some("part"));
+    for c in [2usize, 5] {
+        let e = &mut mesh.clusters[c].elements;
+        for i in (0..e.tets.len()).step_by(101) {
+            ElemType::Tet.reorient(&mut e.tets[i]);
+        }
+        for i in (0..e.wedges.len()).step_by(23) {
+            ElemType::Wedge.reorient(&mut e.wedges[i]);
+        }
+    }
+    let sc = scene(&cameras()[0], "", "mode = \"volume\"\n");
+    let run = |threads: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| common::render_exr(&mesh, &sc))
+    };
+    let (r1, a) = run(1);
+    let (r3, b) = run(3);
+    let v1 = &r1["per_rank"][0]["validation"];
+    assert!(v1["mirrored"].as_u64().unwrap() > 0, "{v1}");
+    assert_eq!(v1, &r3["per_rank"][0]["validation"]);
+    assert_eq!(r1["step"], r3["step"]);
+    assert_eq!(r1["lost_segments"], 0);
+    assert_eq!(common::bits(&a), common::bits(&b));
+}
+
+#[test]
 fn strict_refuses_naming_examples() {
     let cam = &cameras()[0];
     let sc = scene(cam, "validation = \"strict\"\n", "mode = \"path_length\"\n");
