@@ -153,6 +153,8 @@ pub struct SampleTable {
     /// constant (`None`: where it is not).
     below: Option<([f64; 3], f64)>,
     above: Option<([f64; 3], f64)>,
+    /// ln(1 − α) of `below` and `above` (0 where absent), for runs composited in closed form.
+    ln_keep: [f64; 2],
     /// Cells per unit of the scalar (`CELLS / (range[1] − range[0])`; 0 for an empty range):
     /// a sample's cell coordinate is one multiplication, no division.
     scale: f64,
@@ -201,6 +203,7 @@ impl SampleTable {
             ),
             _ => (None, None),
         };
+        let ln_keep = [below, above].map(|v| v.map_or(0.0, |(_, a)| (1.0 - a).ln()));
         SampleTable {
             tf: tf.clone(),
             q,
@@ -208,6 +211,7 @@ impl SampleTable {
             exact,
             below,
             above,
+            ln_keep,
             scale: {
                 let w = tf.range[1] - tf.range[0];
                 let sc = n as f64 / w;
@@ -220,11 +224,10 @@ impl SampleTable {
         }
     }
 
-    /// Built for this transfer function and exponent?
     /// The colour, α and ln(1 − α) that [`SampleTable::sample`] returns for every scalar
     /// between `s0` and `s1` when both lie more than one table cell beyond the same end of
     /// the range, where it returns one constant (`tf` is the table's); `None` otherwise
-    /// (also for NaN). Runs of such samples are composited in closed form.
+    /// (also for a NaN or infinite end). Runs of such samples are composited in closed form.
     #[inline]
     pub fn constant_between(
         &self,
@@ -232,7 +235,8 @@ impl SampleTable {
         s0: f64,
         s1: f64,
     ) -> Option<([f64; 3], f64, f64)> {
-        if !(self.scale > 0.0) {
+        // A NaN or infinite end: `sample` takes the exact path there (not the constant).
+        if !(self.scale > 0.0 && s0.is_finite() && s1.is_finite()) {
             return None;
         }
         let (lo, hi) = (s0.min(s1), s0.max(s1));
@@ -240,16 +244,17 @@ impl SampleTable {
             (lo - tf.range[0]) * self.scale,
             (hi - tf.range[0]) * self.scale,
         );
-        let v = if xl > Self::CELLS as f64 + 1.0 && xh.is_finite() {
-            self.above
+        let (v, ln_keep) = if xl > Self::CELLS as f64 + 1.0 && xh.is_finite() {
+            (self.above, self.ln_keep[1])
         } else if xh < -1.0 && xl.is_finite() {
-            self.below
+            (self.below, self.ln_keep[0])
         } else {
-            None
-        }?;
-        Some((v.0, v.1, (1.0 - v.1).ln()))
+            (None, 0.0)
+        };
+        v.map(|(c, a)| (c, a, ln_keep))
     }
 
+    /// Built for this transfer function and exponent?
     pub fn matches(&self, tf: &TransferFunction, q: f64) -> bool {
         self.q.to_bits() == q.to_bits() && self.tf == *tf
     }

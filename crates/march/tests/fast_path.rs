@@ -224,3 +224,41 @@ fn sample_table_outside_the_range_is_the_exact_path_bitwise() {
         }
     }
 }
+
+/// A run whose chord ends both lie beyond one end of the range is constant: `constant_between`
+/// gives the exact path's colour and α there (the colour and `1 − (1 − a)^q` of `eval`, and
+/// ln(1 − α)), and nothing for chords reaching into the range, across it, or with NaN.
+#[test]
+fn constant_runs_are_the_exact_path_beyond_the_range() {
+    let tf = params(1.0).tf;
+    let (lo, hi) = (tf.range[0], tf.range[1]);
+    let w = hi - lo;
+    for q in [0.245, 2.5] {
+        let t = SampleTable::new(&tf, q);
+        for (s0, s1) in [(hi + 0.1 * w, hi + 3.0 * w), (lo - 2.0 * w, lo - 0.01 * w)] {
+            let (c, a, ln_keep) = t.constant_between(&tf, s0, s1).expect("constant beyond");
+            for k in 0..=10 {
+                let s = s0 + (s1 - s0) * k as f64 / 10.0;
+                let (ec, ea) = tf.eval(s);
+                let want = if ea > 0.0 {
+                    1.0 - (1.0 - ea).powf(q)
+                } else {
+                    0.0
+                };
+                assert_eq!((c, a), (ec, want), "s {s}");
+            }
+            assert_eq!(ln_keep, (1.0 - a).ln());
+        }
+        for (s0, s1) in [
+            (hi - 0.01 * w, hi + w),
+            (lo - w, hi + w),
+            (lo + 0.2 * w, lo + 0.3 * w),
+            (f64::NAN, hi + w),
+            (hi + w, f64::NAN),
+            (hi + w, f64::INFINITY),
+            (f64::NEG_INFINITY, lo - w),
+        ] {
+            assert!(t.constant_between(&tf, s0, s1).is_none(), "{s0} {s1}");
+        }
+    }
+}

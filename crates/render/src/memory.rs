@@ -242,54 +242,45 @@ pub fn estimate(pieces: &[PieceCounts], threads: usize, pixels: u64, gpu: bool) 
         }
     }
     let k = best.1;
-    let mut prepare = vec![
-        part("positions", sum(&|x| x.positions, 0..n)),
-        part("global_ids", sum(&|x| x.global_ids, 0..n)),
-        part("field", sum(&|x| x.field, 0..n)),
-        part(
-            "elements (not yet compacted)",
-            sum(&|x| x.elements, k.min(n)..n),
-        ),
-        part("elements_compacted", sum(&|x| x.compact, 0..k)),
-        part("connectivity", sum(&|x| x.connectivity, 0..k)),
-        part("shell and shell BVH", sum(&|x| x.shell, 0..k)),
-        part(
-            &match t.min(n.saturating_sub(k)).max(1) {
-                1 => "preparing one cluster (topology, compaction)".to_string(),
-                g => format!("preparing {g} clusters at once (topology, compaction)"),
-            },
-            sum(&|x| x.topology, k.min(n)..(k + t).min(n)),
-        ),
-    ];
+    // What the clusters before `k` keep once prepared, beside every cluster's positions, ids
+    // and field.
+    let kept = |k: usize| {
+        vec![
+            part("positions", sum(&|x| x.positions, 0..n)),
+            part("global_ids", sum(&|x| x.global_ids, 0..n)),
+            part("field", sum(&|x| x.field, 0..n)),
+            part("elements_compacted", sum(&|x| x.compact, 0..k)),
+            part("connectivity", sum(&|x| x.connectivity, 0..k)),
+            part("shell and shell BVH", sum(&|x| x.shell, 0..k)),
+        ]
+    };
+    let mut prepare = kept(k);
+    prepare.push(part(
+        "elements (not yet compacted)",
+        sum(&|x| x.elements, k.min(n)..n),
+    ));
+    prepare.push(part(
+        &match t.min(n.saturating_sub(k)).max(1) {
+            1 => "preparing one cluster (topology, compaction)".to_string(),
+            g => format!("preparing {g} clusters at once (topology, compaction)"),
+        },
+        sum(&|x| x.topology, k.min(n)..(k + t).min(n)),
+    ));
     common(&mut prepare, BASE_CPU);
     // the shell BVHs: every cluster prepared, the largest `threads` builds at once
     let mut builds: Vec<f64> = s.iter().map(|x| x.bvh_build).collect();
     builds.sort_by(|a, b| b.total_cmp(a));
-    let mut bvh = vec![
-        part("positions", sum(&|x| x.positions, 0..n)),
-        part("global_ids", sum(&|x| x.global_ids, 0..n)),
-        part("field", sum(&|x| x.field, 0..n)),
-        part("elements_compacted", sum(&|x| x.compact, 0..n)),
-        part("connectivity", sum(&|x| x.connectivity, 0..n)),
-        part("shell and shell BVH", sum(&|x| x.shell, 0..n)),
-        part(
-            &match threads.max(1).min(n) {
-                1 => "building one shell BVH at a time".to_string(),
-                g => format!("building shell BVHs ({g} clusters at once)"),
-            },
-            builds.iter().take(threads.max(1)).sum(),
-        ),
-    ];
+    let mut bvh = kept(n);
+    bvh.push(part(
+        &match threads.max(1).min(n) {
+            1 => "building one shell BVH at a time".to_string(),
+            g => format!("building shell BVHs ({g} clusters at once)"),
+        },
+        builds.iter().take(threads.max(1)).sum(),
+    ));
     common(&mut bvh, BASE_CPU);
-    let mut render = vec![
-        part("positions", sum(&|x| x.positions, 0..n)),
-        part("global_ids", sum(&|x| x.global_ids, 0..n)),
-        part("field", sum(&|x| x.field, 0..n)),
-        part("elements_compacted", sum(&|x| x.compact, 0..n)),
-        part("connectivity", sum(&|x| x.connectivity, 0..n)),
-        part("shell and shell BVH", sum(&|x| x.shell, 0..n)),
-        part("frame", frame as f64),
-    ];
+    let mut render = kept(n);
+    render.push(part("frame", frame as f64));
     common(&mut render, render_base);
     let total = |p: &[Part]| p.iter().map(|x| x.bytes).sum::<u64>();
     let mut phases = [
