@@ -7,7 +7,6 @@ use shellmarch_mesh::{Association, Cluster, ElemType, Reordering};
 use shellmarch_shell_bvh::traverse::ShellView;
 use shellmarch_shell_bvh::ShellBvh;
 use shellmarch_topology::Topology;
-use std::time::Instant;
 
 /// One cluster ready to render.
 pub struct PreparedCluster {
@@ -24,12 +23,6 @@ pub struct PreparedCluster {
     pub association: Association,
     pub bounds: [f64; 6],
     pub scalar_range: Option<(f64, f64)>,
-    pub topology_s: f64,
-    pub bvh_s: f64,
-    /// Seconds spent compacting the elements.
-    pub compact_s: f64,
-    /// Seconds spent renumbering (`mesh.reorder`).
-    pub reorder_s: f64,
     /// The renumbering applied (`new → old`), if any.
     pub reordering: Option<Reordering>,
     /// The elements the default step is measured on, and its statistics ([`crate::step`]).
@@ -95,14 +88,12 @@ impl PreparedCluster {
         Ok(p)
     }
 
-    /// Builds (or rebuilds) the shell BVH over the shell's triangles and records its time. The
+    /// Builds (or rebuilds) the shell BVH over the shell's triangles. The
     /// render's preparation builds its clusters' BVHs in parallel with each other after their
     /// topologies (each build also runs on the current rayon pool).
     pub fn build_bvh(&mut self) {
-        let t1 = Instant::now();
         let tris: Vec<[u32; 3]> = self.topo.shell.tris.iter().map(|t| t.v).collect();
         self.bvh = ShellBvh::build(&self.cluster.positions, &tris);
-        self.bvh_s = t1.elapsed().as_secs_f64();
     }
 
     /// [`PreparedCluster::with_reorder`] with an empty shell BVH: call
@@ -135,7 +126,6 @@ impl PreparedCluster {
         }
         // Sampled over the file's element order: the default dt must not depend on the numbering.
         let mut step_sample = StepSample::of(&cluster);
-        let t0 = Instant::now();
         let mut perm = None;
         if reorder != Reorder::None {
             cluster.fields.push(f);
@@ -145,8 +135,6 @@ impl PreparedCluster {
             });
             f = cluster.fields.pop().expect("pushed above");
         }
-        let reorder_s = t0.elapsed().as_secs_f64();
-        let t0 = Instant::now();
         let mut topo =
             shellmarch_topology::build(&cluster).map_err(|source| PrepareError::Topology {
                 cluster: cluster.id,
@@ -160,12 +148,8 @@ impl PreparedCluster {
             }
             step_sample.renumber(&new_of_old);
         }
-        let topology_s = t0.elapsed().as_secs_f64();
-        let tc = Instant::now();
         let compact = compact(&cluster.elements);
-        let compact_s = tc.elapsed().as_secs_f64();
         let bvh = ShellBvh::build(&[], &[]);
-        let bvh_s = 0.0;
         let bounds = cluster.bounds().unwrap_or([0.0; 6]);
         let scalar_range = shellmarch_mesh::finite_range(&f.values);
         // Model only what the scene needs: from here on the marchers read the compacted records,
@@ -199,10 +183,6 @@ impl PreparedCluster {
             association: f.association,
             bounds,
             scalar_range,
-            topology_s,
-            bvh_s,
-            compact_s,
-            reorder_s,
             reordering: perm,
             step_stats,
             step_sample,

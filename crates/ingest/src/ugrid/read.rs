@@ -62,7 +62,7 @@ pub(crate) struct Input<'a, R: Read> {
 }
 
 pub(crate) const CHUNK: usize = 1 << 20;
-/// Bytes read at a time by [`Input::items_par`], and items per parallel run within them.
+/// Bytes read at a time by [`Input::items`], and items per parallel run within them.
 pub(crate) const PAR_CHUNK: usize = 16 << 20;
 pub(crate) const PAR_RUN: usize = 8192;
 
@@ -165,36 +165,11 @@ impl<'a, R: Read> Input<'a, R> {
         Ok(())
     }
 
-    /// Reads `n` items of `size` bytes in chunks; `f(index, bytes, file_offset)`.
-    pub(crate) fn items(
-        &mut self,
-        n: u64,
-        size: usize,
-        big: bool,
-        mut f: impl FnMut(u64, &[u8], u64) -> Result<(), IngestError>,
-    ) -> Result<(), IngestError> {
-        let per = (CHUNK / size).max(1) as u64;
-        let mut buf = vec![0u8; (per.min(n) as usize) * size];
-        let mut i = 0u64;
-        while i < n {
-            let k = per.min(n - i) as usize;
-            let b = &mut buf[..k * size];
-            let start = self.pos;
-            self.read(b, big)?;
-            for (j, item) in b.chunks_exact(size).enumerate() {
-                // file offset of the item (exact for streams, approximate across Fortran markers)
-                f(i + j as u64, item, start + (j * size) as u64)?;
-            }
-            i += k as u64;
-        }
-        Ok(())
-    }
-
     /// Reads `n` items of `size` bytes, converting them on the current rayon pool: up to
     /// [`PAR_CHUNK`] bytes are read at a time and cut into runs of [`PAR_RUN`] items converted
     /// in parallel; `f(index, bytes, file_offset)`. The items come back in file order and the
-    /// error returned is the first item's in file order, as with [`Input::items`].
-    pub(crate) fn items_par<T: Send>(
+    /// error returned is the first item's in file order.
+    pub(crate) fn items<T: Send>(
         &mut self,
         n: u64,
         size: usize,
@@ -253,8 +228,16 @@ impl<'a, R: Read> Input<'a, R> {
         Ok(())
     }
 
+    /// Reads past `n` payload bytes ([`CHUNK`] at a time; Fortran markers checked on the way).
     pub(crate) fn skip(&mut self, n: u64, big: bool) -> Result<(), IngestError> {
-        self.items(n, 1, big, |_, _, _| Ok(()))
+        let mut buf = vec![0u8; n.min(CHUNK as u64) as usize];
+        let mut left = n;
+        while left > 0 {
+            let k = left.min(CHUNK as u64) as usize;
+            self.read(&mut buf[..k], big)?;
+            left -= k as u64;
+        }
+        Ok(())
     }
 }
 
@@ -515,7 +498,7 @@ pub(crate) fn parse<R: Read>(
     }
     // nodes
     let nn = counts.nodes as usize;
-    let positions = inp.items_par(counts.nodes, 3 * rs, big, |_, b, _| {
+    let positions = inp.items(counts.nodes, 3 * rs, big, |_, b, _| {
         Ok([v.real(b), v.real(&b[rs..]), v.real(&b[2 * rs..])])
     })?;
     debug_assert_eq!(positions.len(), nn);
@@ -541,7 +524,7 @@ pub(crate) fn parse<R: Read>(
         ($n:expr, $nv:expr, $kind:expr, $slot:expr) => {{
             let n: u64 = $n;
             let kept = keep.map_or(n, |k| k[$slot].min(n)) as usize;
-            let mut out: Vec<[u32; $nv]> = inp.items_par(n, $nv * is, big, |e, b, off| {
+            let mut out: Vec<[u32; $nv]> = inp.items(n, $nv * is, big, |e, b, off| {
                 let mut a = [0u32; $nv];
                 for k in 0..$nv {
                     a[k] = node(v.int(&b[k * is..]), $kind, e, k, off + (k * is) as u64)?;
