@@ -169,10 +169,8 @@ impl PreparedCluster {
         compact.hexes.shrink_to_fit();
         compact.order.iter_mut().for_each(Vec::shrink_to_fit);
         f.values.shrink_to_fit();
-        let step_stats = step_sample.stats(
-            &cluster.positions,
-            (f.association == Association::Point).then_some(&f.values[..]),
-        );
+        let step_stats =
+            step_sample.stats((f.association == Association::Point).then_some(&f.values[..]));
         Ok(PreparedCluster {
             element_counts,
             cluster,
@@ -203,13 +201,15 @@ impl PreparedCluster {
         self.step_stats
     }
 
-    /// Measures the default step's statistics again (after the positions or the scalar
-    /// changed).
-    pub fn refresh_step_stats(&mut self) {
-        self.step_stats = self.step_sample.stats(
-            &self.cluster.positions,
-            (self.association == Association::Point).then_some(&self.scalar[..]),
-        );
+    /// Measures the default step's statistics again: after the positions moved (`moved`, the
+    /// sampled elements' sizes too) or the scalar changed (only the spreads of its values).
+    pub fn refresh_step_stats(&mut self, moved: bool) {
+        if moved {
+            self.step_sample.measure(&self.cluster.positions);
+        }
+        self.step_stats = self
+            .step_sample
+            .stats((self.association == Association::Point).then_some(&self.scalar[..]));
     }
 
     /// The CPU marcher's view of this cluster: compacted records, connectivity, shell,

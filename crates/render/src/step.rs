@@ -35,6 +35,9 @@ pub const SAMPLES_PER_FEATURE: f64 = 2.0;
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct StepSample {
     elems: Vec<(ElemType, [u32; 8])>,
+    /// Per sampled element its size and volume (NaN where not measurable), from the positions
+    /// last measured: a new scalar needs only the spreads of its values.
+    sizes: Vec<(f64, f64)>,
 }
 
 /// One cluster's step statistics (see the module doc).
@@ -48,7 +51,7 @@ pub struct StepStats {
 }
 
 impl StepSample {
-    /// Every `⌈n/SAMPLE⌉`-th element of `c` in type order.
+    /// Every `⌈n/SAMPLE⌉`-th element of `c` in type order, measured over `c`'s positions.
     pub fn of(c: &Cluster) -> StepSample {
         let n = c.elements.total();
         let stride = n.div_ceil(SAMPLE).max(1);
@@ -67,10 +70,15 @@ impl StepSample {
                 k += 1;
             }
         }
-        StepSample { elems }
+        let mut s = StepSample {
+            elems,
+            sizes: Vec::new(),
+        };
+        s.measure(&c.positions);
+        s
     }
 
-    /// Renames the vertices: `new_of_old[old] = new`.
+    /// Renames the vertices: `new_of_old[old] = new` (the same elements: sizes unchanged).
     pub fn renumber(&mut self, new_of_old: &[u32]) {
         for (t, ids) in &mut self.elems {
             for v in &mut ids[..t.num_vertices()] {
@@ -79,44 +87,51 @@ impl StepSample {
         }
     }
 
-    /// The statistics over `positions` and, for a point field, its values.
-    pub fn stats(&self, positions: &[[f64; 3]], point_scalar: Option<&[f64]>) -> StepStats {
+    /// Measures the sampled elements' sizes (mean face-edge length) and volumes over
+    /// `positions` (after they moved).
+    pub fn measure(&mut self, positions: &[[f64; 3]]) {
+        let mut p = [[0.0; 3]; 8];
+        self.sizes = self
+            .elems
+            .iter()
+            .map(|(t, ids)| {
+                let n = t.num_vertices();
+                for k in 0..n {
+                    match positions.get(ids[k] as usize) {
+                        Some(&q) => p[k] = q,
+                        None => return (f64::NAN, f64::NAN),
+                    }
+                }
+                // Every face edge once per face it bounds: each edge counts twice, uniformly.
+                let (mut sum, mut m) = (0.0, 0usize);
+                for f in t.faces() {
+                    for e in 0..f.len() {
+                        let (a, b) = (p[f[e] as usize], p[f[(e + 1) % f.len()] as usize]);
+                        sum +=
+                            ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2))
+                                .sqrt();
+                        m += 1;
+                    }
+                }
+                (sum / m as f64, t.signed_volume(&p[..n]).abs())
+            })
+            .collect();
+    }
+
+    /// The statistics over the measured sizes and, for a point field, its values.
+    pub fn stats(&self, point_scalar: Option<&[f64]>) -> StepStats {
         let mut hv: Vec<(f64, f64)> = Vec::with_capacity(self.elems.len());
         let mut grads: Vec<f64> = Vec::with_capacity(self.elems.len());
-        let mut p = [[0.0; 3]; 8];
-        for (t, ids) in &self.elems {
-            let n = t.num_vertices();
-            let mut ok = true;
-            for k in 0..n {
-                match positions.get(ids[k] as usize) {
-                    Some(&q) => p[k] = q,
-                    None => ok = false,
-                }
-            }
-            if !ok {
-                continue;
-            }
-            // Every face edge once per face it bounds: each edge counts twice, uniformly.
-            let (mut sum, mut m) = (0.0, 0usize);
-            for f in t.faces() {
-                for e in 0..f.len() {
-                    let (a, b) = (p[f[e] as usize], p[f[(e + 1) % f.len()] as usize]);
-                    sum += ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2))
-                        .sqrt();
-                    m += 1;
-                }
-            }
-            let h = sum / m as f64;
+        for ((t, ids), &(h, vol)) in self.elems.iter().zip(&self.sizes) {
             if !(h.is_finite() && h > 0.0) {
                 continue;
             }
-            let vol = t.signed_volume(&p[..n]).abs();
             if vol.is_finite() && vol > 0.0 {
                 hv.push((h, vol));
             }
             if let Some(s) = point_scalar {
                 let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-                for &v in &ids[..n] {
+                for &v in &ids[..t.num_vertices()] {
                     if let Some(&x) = s.get(v as usize) {
                         lo = lo.min(x);
                         hi = hi.max(x);
@@ -182,7 +197,7 @@ pub fn default_dt_of(clusters: &[Cluster], scene: &crate::scene::Scene) -> f64 {
         let point = f
             .as_ref()
             .and_then(|(a, v)| (*a == shellmarch_mesh::Association::Point).then_some(&v[..]));
-        let st = StepSample::of(c).stats(&c.positions, point);
+        let st = StepSample::of(c).stats(point);
         if let Some(s) = st.size {
             size = size.min(s);
         }
@@ -281,12 +296,37 @@ mod tests {
                 0.01,
             );
         }
-        let st = StepSample::of(&c).stats(&c.positions, None);
+        let st = StepSample::of(&c).stats(None);
         let h = st.size.unwrap();
         assert!((h - 1.0).abs() < 1e-12, "{h}");
         assert_eq!(st.gradient, None);
-        let e = StepSample::of(&Cluster::new(2)).stats(&[], None);
+        let e = StepSample::of(&Cluster::new(2)).stats(None);
         assert_eq!(e, StepStats::default());
+    }
+
+    #[test]
+    fn sizes_follow_moved_positions_and_a_new_scalar_alone_keeps_them() {
+        let mut c = Cluster::new(0);
+        for k in 0..10 {
+            push_cube(&mut c, [k as f64, 0.0, 0.0], 1.0);
+        }
+        let mut st = StepSample::of(&c);
+        let s: Vec<f64> = c.positions.iter().map(|p| 3.0 * p[0]).collect();
+        let a = st.stats(Some(&s));
+        assert!((a.size.unwrap() - 1.0).abs() < 1e-12);
+        // Each unit cube spans 3 in the field along x: change per length 3 / 1.
+        assert!((a.gradient.unwrap() - 3.0).abs() < 1e-12, "{a:?}");
+        // The mesh scaled by 2: the sizes double and the change per length halves once
+        // measured again; a new scalar alone does not move the sizes.
+        let moved: Vec<[f64; 3]> = c.positions.iter().map(|p| p.map(|x| 2.0 * x)).collect();
+        let s2: Vec<f64> = s.iter().map(|x| 2.0 * x).collect();
+        let b = st.stats(Some(&s2));
+        assert_eq!(b.size, a.size);
+        assert!((b.gradient.unwrap() - 6.0).abs() < 1e-12);
+        st.measure(&moved);
+        let m = st.stats(Some(&s));
+        assert!((m.size.unwrap() - 2.0).abs() < 1e-12);
+        assert!((m.gradient.unwrap() - 1.5).abs() < 1e-12, "{m:?}");
     }
 
     #[test]
@@ -309,7 +349,7 @@ mod tests {
                 cube as f64 + rise * x
             })
             .collect();
-        let st = StepSample::of(&c).stats(&c.positions, Some(&s));
+        let st = StepSample::of(&c).stats(Some(&s));
         assert!((st.size.unwrap() - 1.0).abs() < 1e-12);
         assert!((st.gradient.unwrap() - 10.0).abs() < 1e-12, "{:?}", st);
         // A transfer function over [0, 10] whose narrowest visible piece is 0.05 of it (0.5

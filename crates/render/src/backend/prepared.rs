@@ -467,7 +467,7 @@ impl PreparedScene {
         let relayout = p.association != association;
         p.association = association;
         p.scalar_range = shellmarch_mesh::finite_range(&p.scalar);
-        p.refresh_step_stats();
+        p.refresh_step_stats(false);
         if relayout {
             self.uploaded = false;
         }
@@ -509,7 +509,7 @@ impl PreparedScene {
         p.bounds = p.cluster.bounds().unwrap_or([0.0; 6]);
         let copy_s = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
-        p.refresh_step_stats();
+        p.refresh_step_stats(true);
         let median_s = t1.elapsed().as_secs_f64();
         let t2 = Instant::now();
         let tris: Vec<[u32; 3]> = p.topo.shell.tris.iter().map(|t| t.v).collect();
