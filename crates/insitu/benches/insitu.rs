@@ -45,6 +45,9 @@ struct Args {
     /// CSV file rows are appended to.
     #[arg(long, default_value = "target/insitu.csv")]
     csv: PathBuf,
+    /// Passed by `cargo bench` to every bench binary; ignored.
+    #[arg(long, hide = true)]
+    bench: bool,
 }
 
 fn rss_bytes() -> u64 {
