@@ -178,25 +178,17 @@ pub fn default_dt(size: f64, gradient: f64, tf: &TransferFunction) -> f64 {
 /// The default step the renderer takes for `scene` over these (unprepared) clusters, as
 /// [`default_dt`] of their statistics (for benchmarks that run rows at multiples of it).
 pub fn default_dt_of(clusters: &[Cluster], scene: &crate::scene::Scene) -> f64 {
-    let field = |c: &'_ Cluster| {
-        c.fields
-            .iter()
-            .find(|f| f.name == scene.mesh.field)
-            .map(|f| (f.association, f.values.clone()))
-    };
     let (mut size, mut grad) = (f64::INFINITY, 0.0f64);
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for c in clusters {
-        let f = field(c);
-        if let Some((_, v)) = &f {
-            if let Some((a, b)) = shellmarch_mesh::finite_range(v) {
-                lo = lo.min(a);
-                hi = hi.max(b);
-            }
+        let f = c.fields.iter().find(|f| f.name == scene.mesh.field);
+        if let Some((a, b)) = f.and_then(|f| shellmarch_mesh::finite_range(&f.values)) {
+            lo = lo.min(a);
+            hi = hi.max(b);
         }
         let point = f
-            .as_ref()
-            .and_then(|(a, v)| (*a == shellmarch_mesh::Association::Point).then_some(&v[..]));
+            .filter(|f| f.association == shellmarch_mesh::Association::Point)
+            .map(|f| &f.values[..]);
         let st = StepSample::of(c).stats(point);
         if let Some(s) = st.size {
             size = size.min(s);

@@ -376,6 +376,10 @@ fn preparation_is_the_same_on_one_and_three_threads() {
     assert!(v1["mirrored"].as_u64().unwrap() > 0, "{v1}");
     assert_eq!(v1, &r3["per_rank"][0]["validation"]);
     assert_eq!(r1["step"], r3["step"]);
+    // The benchmarks' reckoning of the default step (from the unprepared clusters) is the
+    // render's.
+    let dt = shellmarch_render::step::default_dt_of(&mesh.clusters, &sc);
+    assert_eq!(r1["step"].as_f64(), Some(dt));
     assert_eq!(r1["lost_segments"], 0);
     assert_eq!(common::bits(&a), common::bits(&b));
 }
