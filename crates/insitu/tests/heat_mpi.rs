@@ -165,15 +165,10 @@ fn heat_on_two_ranks_cpu_matches_the_file_path() {
 #[test]
 fn heat_on_two_ranks_vulkan() {
     let test = "heat_on_two_ranks_vulkan";
-    if shellmarch_render::gpu_frame::open_device(true, &shellmarch_testkit::device_options())
-        .is_err()
+    if let Err(e) =
+        shellmarch_render::gpu_frame::open_device(true, &shellmarch_testkit::device_options())
     {
-        let why = "no Vulkan device";
-        assert!(
-            std::env::var("SHELLMARCH_REQUIRE_GPU").as_deref() != Ok("1"),
-            "{test}: {why} and SHELLMARCH_REQUIRE_GPU=1"
-        );
-        println!("SKIP {test}: {why}");
+        shellmarch_testkit::skip_no_device(test, &e.to_string());
         return;
     }
     let Some((lines, _dir)) = run(test, "vulkan", false) else {

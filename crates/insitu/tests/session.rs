@@ -407,15 +407,10 @@ fn bad_input_names_the_array_and_leaves_the_session_usable() {
 #[test]
 fn vulkan_field_update_equals_a_fresh_session() {
     let test = "vulkan_field_update_equals_a_fresh_session";
-    if shellmarch_render::gpu_frame::open_device(true, &shellmarch_testkit::device_options())
-        .is_err()
+    if let Err(e) =
+        shellmarch_render::gpu_frame::open_device(true, &shellmarch_testkit::device_options())
     {
-        let why = "no Vulkan device";
-        assert!(
-            std::env::var("SHELLMARCH_REQUIRE_GPU").as_deref() != Ok("1"),
-            "{test}: {why} and SHELLMARCH_REQUIRE_GPU=1"
-        );
-        println!("SKIP {test}: {why}");
+        shellmarch_testkit::skip_no_device(test, &e.to_string());
         return;
     }
     let (own, b) = solver();
