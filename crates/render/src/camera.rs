@@ -117,9 +117,6 @@ impl RayGen {
     /// `margin` pixels; `[0, 0, 0, 0]` when it lies off the image; `None` when a corner is not in
     /// front of the eye (then every pixel may see it).
     pub fn pixel_rect(&self, b: &[f64; 6], margin: f64) -> Option<[u32; 4]> {
-        let dot = |a: [f64; 3], c: [f64; 3]| a[0] * c[0] + a[1] * c[1] + a[2] * c[2];
-        let len2 = |a: [f64; 3]| dot(a, a);
-        let (rl2, ul2) = (len2(self.r), len2(self.u));
         let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
         for k in 0..8 {
             let p = [
@@ -127,17 +124,10 @@ impl RayGen {
                 b[if k & 2 == 0 { 1 } else { 4 }],
                 b[if k & 4 == 0 { 2 } else { 5 }],
             ];
-            let v = sub(p, self.eye);
-            let z = dot(v, self.f);
-            if !(z > 1e-9 * len2(v).sqrt()) {
+            let ([i, j], z, dist) = self.project(p);
+            if !(z > 1e-9 * dist) {
                 return None;
             }
-            // P = s (f + x r + y u) with f, r, u orthogonal: x = (v·r) / (|r|² z).
-            let x = dot(v, self.r) / (rl2 * z);
-            let y = dot(v, self.u) / (ul2 * z);
-            // Pixel rule of `dir`: x = 2 (i + 0.5) / w − 1, y = 1 − 2 (j + 0.5) / h.
-            let i = (x + 1.0) * 0.5 * self.w as f64 - 0.5;
-            let j = (1.0 - y) * 0.5 * self.h as f64 - 0.5;
             x0 = x0.min(i);
             x1 = x1.max(i);
             y0 = y0.min(j);
@@ -157,6 +147,30 @@ impl RayGen {
             (hi_x - lo_x) as u32 + 1,
             (hi_y - lo_y) as u32 + 1,
         ])
+    }
+}
+
+impl RayGen {
+    /// Where point `p` projects: its pixel coordinates (i, j) in the rule of [`RayGen::dir`]
+    /// (pixel centres at whole numbers; meaningful where the depth is positive), its depth along
+    /// the view direction and its distance from the eye.
+    #[inline]
+    pub fn project(&self, p: [f64; 3]) -> ([f64; 2], f64, f64) {
+        let dot = |a: [f64; 3], c: [f64; 3]| a[0] * c[0] + a[1] * c[1] + a[2] * c[2];
+        let v = sub(p, self.eye);
+        let z = dot(v, self.f);
+        // P = s (f + x r + y u) with f, r, u orthogonal: x = (v·r) / (|r|² z).
+        let x = dot(v, self.r) / (dot(self.r, self.r) * z);
+        let y = dot(v, self.u) / (dot(self.u, self.u) * z);
+        // Pixel rule of `dir`: x = 2 (i + 0.5) / w − 1, y = 1 − 2 (j + 0.5) / h.
+        let i = (x + 1.0) * 0.5 * self.w as f64 - 0.5;
+        let j = (1.0 - y) * 0.5 * self.h as f64 - 0.5;
+        ([i, j], z, dot(v, v).sqrt())
+    }
+
+    /// Image width and height in pixels.
+    pub fn size(&self) -> (u32, u32) {
+        (self.w, self.h)
     }
 }
 

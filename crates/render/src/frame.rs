@@ -6,6 +6,7 @@
 
 use crate::camera::Camera;
 use crate::prepare::{PreparedCluster, Reorder};
+use crate::screen::{BandCandidates, ScreenBins};
 use rayon::prelude::*;
 use shellmarch_composite::{Fragment, FragmentPolicy, FragmentStore, Image, PixelLists, RowMut};
 use shellmarch_march::{
@@ -81,6 +82,9 @@ pub struct CpuOptions {
     pub scalar_walk: bool,
     /// How the shell traversal finds segments (crossing lists or two queries per segment).
     pub traverse: TraverseOptions,
+    /// The crossing lists' candidates from the frame's screen bins (`crate::screen`) rather
+    /// than a BVH walk per ray and cluster (the same segments; A/B timing).
+    pub screen_bins: bool,
     /// Print each lost segment (pixel, cluster, t) to stderr.
     pub debug_lost: bool,
 }
@@ -101,6 +105,7 @@ impl CpuOptions {
             per_segment: false,
             list_max: MAX_CROSSINGS,
         },
+        screen_bins: true,
         debug_lost: false,
     };
     /// The plain paths the fast ones must match bit for bit: the scalar walk and two BVH
@@ -111,6 +116,7 @@ impl CpuOptions {
             per_segment: true,
             list_max: MAX_CROSSINGS,
         },
+        screen_bins: false,
         ..CpuOptions::FAST
     };
     /// [`CpuOptions::FAST`], printing each lost segment.
@@ -122,6 +128,7 @@ impl CpuOptions {
     /// [`CpuOptions::FAST`] with the environment's overrides: `SHELLMARCH_REORDER`
     /// (`none` / `morton` / `shuffle`), `SHELLMARCH_SCALAR_WALK`,
     /// `SHELLMARCH_TRAVERSE_PER_SEGMENT`, `SHELLMARCH_TRAVERSE_LIST_MAX=n`,
+    /// `SHELLMARCH_TRAVERSE_BVH_WALK` (crossing lists from a BVH walk, not the screen bins),
     /// `SHELLMARCH_DEBUG_LOST` (set = on). Values that do not parse are ignored with a warning.
     /// For the CLI and for tests that want the variables; the library never calls it.
     pub fn from_env() -> CpuOptions {
@@ -150,6 +157,7 @@ impl CpuOptions {
                 ),
             }
         }
+        o.screen_bins = !set("SHELLMARCH_TRAVERSE_BVH_WALK");
         o.debug_lost = set("SHELLMARCH_DEBUG_LOST");
         o
     }
@@ -177,13 +185,20 @@ pub fn render_fragments(
         }
     });
     static ONCE: std::sync::Once = std::sync::Once::new();
-    if opts.traverse.per_segment {
-        ONCE.call_once(|| {
+    ONCE.call_once(|| {
+        if opts.traverse.per_segment {
             tracing::info!(
                 "CPU traversal: two BVH queries per segment (TraverseOptions::per_segment)"
             )
-        });
-    }
+        } else if opts.screen_bins {
+            tracing::info!(
+                "CPU traversal: crossing lists from screen bins of the shells (a BVH walk per \
+                 ray for clusters near the eye's plane)"
+            )
+        } else {
+            tracing::info!("CPU traversal: crossing lists from a BVH walk per ray and cluster")
+        }
+    });
     render_fragments_walk(clusters, cam, prm, policy, opts)
 }
 
@@ -251,6 +266,17 @@ fn render_fragments_walk(
         .collect();
     let eye_elem = eye_elements(clusters, &marchers, cam, &gen, prm);
     let t0 = std::time::Instant::now();
+    let screen = (opts.screen_bins && !opts.traverse.per_segment)
+        .then(|| ScreenBins::new(clusters, &gen, TILE));
+    if let Some(sb) = &screen {
+        tracing::debug!(
+            "screen bins: {} of {} clusters walk their BVH (a shell triangle near the eye's plane), \
+             {} bytes",
+            sb.bvh_clusters(),
+            clusters.len(),
+            sb.bytes()
+        );
+    }
     // Bands of TILE rows, walked in TILE × TILE tiles: neighbouring rays visit the same
     // elements, so a tile's rays find them in cache. Within a tile, LANES rays march at once,
     // one element each in turn, so the dependent loads of one ray's step overlap with another's
@@ -272,6 +298,7 @@ fn render_fragments_walk(
                 gen: &gen,
                 prm,
                 traverse: opts.traverse,
+                screen: screen.as_ref(),
                 simd_walk: !opts.scalar_walk,
                 debug_lost: opts.debug_lost,
             };
@@ -315,6 +342,8 @@ struct BandJob<'a, 'b> {
     prm: &'a MarchParams,
     /// How the shell traversal finds segments (crossing lists or per-segment queries).
     traverse: TraverseOptions,
+    /// The frame's screen bins, where the crossing lists take their candidates from them.
+    screen: Option<&'b ScreenBins>,
     /// Step the lanes on the tet walk together ([`WalkBlock`], where the CPU has AVX-512).
     simd_walk: bool,
     /// Print each lost segment to stderr.
@@ -324,12 +353,17 @@ struct BandJob<'a, 'b> {
 impl<'a> BandJob<'a, '_> {
     /// Marches one band of TILE rows in TILE × TILE tiles, LANES rays at once.
     fn run(&self, band: &mut [(RowMut<'_>, &mut [u32])]) -> Counts {
+        let mut cands = BandCandidates::default();
+        if let (Some(sb), Some(first)) = (self.screen, band.first()) {
+            sb.band(first.0.y, &mut cands);
+        }
+        let cands = self.screen.map(|sb| (sb, &cands));
         if self.simd_walk {
-            if let Some(c) = self.run_simd(band) {
+            if let Some(c) = self.run_simd(band, cands) {
                 return c;
             }
         }
-        self.run_any(band)
+        self.run_any(band, cands)
     }
 
     /// Ends `job`'s segment (its result into the pixel's fragments) and seeks the pixel's
@@ -342,6 +376,7 @@ impl<'a> BandJob<'a, '_> {
         xs: &mut Crossings,
         band: &mut [(RowMut<'_>, &mut [u32])],
         c: &mut Counts,
+        cands: Cands<'_>,
     ) -> Option<MarchLane> {
         let r = self.marchers[job.ci].lane_result(lane, self.prm);
         finish(
@@ -363,6 +398,7 @@ impl<'a> BandJob<'a, '_> {
             &mut band[job.r].0,
             c,
             self.debug_lost,
+            cands,
         );
         if next.is_none() {
             band[job.r].1[job.x as usize] = job.px_steps;
@@ -380,12 +416,14 @@ impl<'a> BandJob<'a, '_> {
         xs: &mut Crossings,
         band: &mut [(RowMut<'_>, &mut [u32])],
         c: &mut Counts,
+        cands: Cands<'_>,
     ) -> Option<(RayJob, MarchLane)> {
         let gen = self.gen;
         while *next < pixels.len() {
             let (r, x) = pixels[*next];
             *next += 1;
             let d = gen.dir(x, band[r].0.y);
+            let (cand, cand_end) = cands.map_or((0, 0), |(_, bc)| bc.range(x, band[r].0.y));
             let mut job = RayJob {
                 x,
                 r,
@@ -397,6 +435,8 @@ impl<'a> BandJob<'a, '_> {
                 px_steps: 0,
                 t_in: 0.0,
                 exit_t: 0.0,
+                cand,
+                cand_end,
             };
             match seek(
                 &mut job,
@@ -408,6 +448,7 @@ impl<'a> BandJob<'a, '_> {
                 &mut band[r].0,
                 c,
                 self.debug_lost,
+                cands,
             ) {
                 Some(l) => return Some((job, l)),
                 None => band[r].1[x as usize] = job.px_steps,
@@ -417,7 +458,7 @@ impl<'a> BandJob<'a, '_> {
     }
 
     #[inline(always)]
-    fn run_any(&self, band: &mut [(RowMut<'_>, &mut [u32])]) -> Counts {
+    fn run_any(&self, band: &mut [(RowMut<'_>, &mut [u32])], cands: Cands<'_>) -> Counts {
         let (marchers, cam, prm) = (self.marchers, self.cam, self.prm);
         let mut c = Counts::default();
         // One crossing list per lane (the ray in it, the cluster it is in).
@@ -441,7 +482,7 @@ impl<'a> BandJob<'a, '_> {
                             active = true;
                             continue;
                         }
-                        match self.next_segment(job, lane, xs, band, &mut c) {
+                        match self.next_segment(job, lane, xs, band, &mut c, cands) {
                             Some(l) => {
                                 *lane = l;
                                 active = true;
@@ -451,7 +492,8 @@ impl<'a> BandJob<'a, '_> {
                         }
                     }
                     // Refill the free lane from the next pixels.
-                    if let Some(s) = self.first_segment(&pixels, &mut next, xs, band, &mut c) {
+                    if let Some(s) = self.first_segment(&pixels, &mut next, xs, band, &mut c, cands)
+                    {
                         *slot = Some(s);
                         active = true;
                     }
@@ -470,7 +512,7 @@ impl<'a> BandJob<'a, '_> {
     /// `None` where the CPU has no AVX-512. Out of line, so that the scalar loop compiles as
     /// it does without it.
     #[inline(never)]
-    fn run_simd(&self, band: &mut [(RowMut<'_>, &mut [u32])]) -> Option<Counts> {
+    fn run_simd(&self, band: &mut [(RowMut<'_>, &mut [u32])], cands: Cands<'_>) -> Option<Counts> {
         let mut blk: WalkBlock<'a> = WalkBlock::new()?;
         let (marchers, cam, prm) = (self.marchers, self.cam, self.prm);
         let mut c = Counts::default();
@@ -510,7 +552,7 @@ impl<'a> BandJob<'a, '_> {
                             active = true;
                             continue;
                         }
-                        match self.next_segment(job, lane, xs, band, &mut c) {
+                        match self.next_segment(job, lane, xs, band, &mut c, cands) {
                             Some(l) => {
                                 *lane = l;
                                 active = true;
@@ -520,7 +562,8 @@ impl<'a> BandJob<'a, '_> {
                         }
                     }
                     // Refill the free lane from the next pixels.
-                    if let Some(s) = self.first_segment(&pixels, &mut next, xs, band, &mut c) {
+                    if let Some(s) = self.first_segment(&pixels, &mut next, xs, band, &mut c, cands)
+                    {
                         *slot = Some(s);
                         active = true;
                     }
@@ -563,7 +606,14 @@ struct RayJob {
     /// The segment being marched: entry t and the shell exit t.
     t_in: f64,
     exit_t: f64,
+    /// The pixel's screen-bin candidates not yet used (a range of `BandCandidates::items`,
+    /// cluster by cluster).
+    cand: usize,
+    cand_end: usize,
 }
+
+/// The frame's screen bins and the band's candidates, where the crossing lists use them.
+type Cands<'a> = Option<(&'a ScreenBins, &'a BandCandidates)>;
 
 /// Advances `job` through its clusters' shells to the next segment to march and returns its
 /// lane; segments that need no lane (eye inside a cluster, holes) are handled here. `None`:
@@ -579,13 +629,31 @@ fn seek<'a>(
     row: &mut RowMut<'_>,
     c: &mut Counts,
     debug_lost: bool,
+    cands: Cands<'_>,
 ) -> Option<MarchLane> {
     let ray = job.ray;
     while job.ci < clusters.len() {
         let (pc, mc) = (&clusters[job.ci], &marchers[job.ci]);
         let shell = pc.shell_view();
         if !job.in_cluster {
-            if !xs.enter(&shell, &ray) {
+            let entered = match cands {
+                Some((sb, bc)) if sb.uses(job.ci) => {
+                    // The pixel's candidates of this cluster (those of clusters the ray
+                    // passed by are skipped).
+                    let items = bc.items();
+                    let ci = job.ci as u32;
+                    while job.cand < job.cand_end && items[job.cand].0 < ci {
+                        job.cand += 1;
+                    }
+                    let s = job.cand;
+                    while job.cand < job.cand_end && items[job.cand].0 == ci {
+                        job.cand += 1;
+                    }
+                    xs.enter_from(&shell, &ray, items[s..job.cand].iter().map(|&(_, t)| t))
+                }
+                _ => xs.enter(&shell, &ray),
+            };
+            if !entered {
                 job.ci += 1;
                 continue;
             }

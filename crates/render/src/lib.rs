@@ -19,6 +19,7 @@ pub mod prepare;
 pub mod presets;
 pub mod progress;
 pub mod scene;
+mod screen;
 pub mod step;
 
 use scene::{ComponentKey, Scene, TimeStepKey};

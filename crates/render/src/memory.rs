@@ -58,6 +58,13 @@ pub const BASE_CPU: u64 = 16 << 20;
 pub const BASE_GPU: u64 = 1 << 30;
 /// Bytes per pixel of the frame (image, depth, fragment lists at a few fragments per pixel).
 pub const FRAME_PER_PIXEL: u64 = 256;
+/// The CPU frame's screen bins (`crate::screen`): 20 bytes per shell triangle and band of rows
+/// it meets; bands crossed by a triangle beyond its first grow with the pixels. Measured on the
+/// 1.2 M-element boundary-layer fixture (169 k shell triangles): 1.36 MB at 128², 3.95 MB at
+/// 512²; this estimate gives 4.2 and 6.2 MB.
+pub const SCREEN_BINS_PER_TRI: f64 = 24.0;
+/// Per pixel, in the screen bins' estimate ([`SCREEN_BINS_PER_TRI`]).
+pub const SCREEN_BINS_PER_PIXEL: u64 = 8;
 /// Peak bytes per file byte where only the file size is known: a binary uncompressed file
 /// spends at least ≈ 21 bytes per tet (Int32 ids, offsets, UInt8 type) and 12 per point,
 /// against ≈ 60 resident bytes per element at the peak: 4× covers it.
@@ -110,6 +117,8 @@ struct Sizes {
     compact: f64,
     connectivity: f64,
     shell: f64,
+    /// Shell triangles.
+    tris: f64,
     decode: f64,
     topology: f64,
     bvh_build: f64,
@@ -169,6 +178,7 @@ fn sizes(p: &PieceCounts) -> Sizes {
         compact: compact_per_cell(v) * nc,
         connectivity: 4.0 * faces,
         shell: SHELL_BYTES_PER_TRI * tris,
+        tris,
         // raw appended arrays are converted straight from the file's bytes; compressed ones
         // are inflated first
         decode: p.file_bytes as f64
@@ -281,6 +291,13 @@ pub fn estimate(pieces: &[PieceCounts], threads: usize, pixels: u64, gpu: bool) 
     common(&mut bvh, BASE_CPU);
     let mut render = kept(n);
     render.push(part("frame", frame as f64));
+    if !gpu {
+        let tris: f64 = s.iter().map(|x| x.tris).sum();
+        render.push(part(
+            "screen bins",
+            SCREEN_BINS_PER_TRI * tris + (SCREEN_BINS_PER_PIXEL * pixels) as f64,
+        ));
+    }
     common(&mut render, render_base);
     let total = |p: &[Part]| p.iter().map(|x| x.bytes).sum::<u64>();
     let mut phases = [

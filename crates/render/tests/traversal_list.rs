@@ -1,10 +1,13 @@
-//! The CPU frame finds a ray's segments in a cluster from one list of its shell crossings (one
-//! BVH walk per ray and cluster). It must give exactly the segments of the two BVH queries per
-//! segment it replaced (`SHELLMARCH_TRAVERSE_PER_SEGMENT=1`): the same images, bit for bit, and
-//! the same counters — on landers in graph-grown and interleaved clusters (many re-entries per
-//! ray and cluster), with the eye inside the mesh, and on every hard case (seams with gaps and
-//! overlaps, slivers, offset 1e5, …); and again with lists of 3 crossings, so that most rays
-//! overflow them and take the per-segment queries for that cluster.
+//! The CPU frame finds a ray's segments in a cluster from one list of its shell crossings, whose
+//! candidates come from the frame's screen bins (the shell triangles binned to pixels) or, with
+//! `SHELLMARCH_TRAVERSE_BVH_WALK=1`, from one BVH walk per ray and cluster. Both must give
+//! exactly the segments of the two BVH queries per segment they replaced
+//! (`SHELLMARCH_TRAVERSE_PER_SEGMENT=1`): the same images, bit for bit, and the same counters —
+//! on landers in graph-grown and interleaved clusters (many re-entries per ray and cluster), with
+//! the eye inside the mesh (clusters cut by the eye's plane walk their BVH), with the eye just
+//! outside a cluster's box, and on every hard case (seams with gaps and overlaps, slivers,
+//! offset 1e5, …); and again with lists of 3 crossings, so that most rays overflow them and
+//! take the per-segment queries for that cluster.
 
 mod common;
 
@@ -23,8 +26,14 @@ fn render(
     mesh: &Mesh,
     text: &str,
     per_segment: bool,
+    bvh_walk: bool,
     list_max: Option<usize>,
 ) -> (Channels, [u64; 5]) {
+    if bvh_walk {
+        std::env::set_var("SHELLMARCH_TRAVERSE_BVH_WALK", "1");
+    } else {
+        std::env::remove_var("SHELLMARCH_TRAVERSE_BVH_WALK");
+    }
     if per_segment {
         std::env::set_var("SHELLMARCH_TRAVERSE_PER_SEGMENT", "1");
     } else {
@@ -38,6 +47,7 @@ fn render(
     let (rep, ch) = common::render_exr(mesh, &sc);
     std::env::remove_var("SHELLMARCH_TRAVERSE_PER_SEGMENT");
     std::env::remove_var("SHELLMARCH_TRAVERSE_LIST_MAX");
+    std::env::remove_var("SHELLMARCH_TRAVERSE_BVH_WALK");
     let f = &rep["per_rank"][0]["frame"];
     let n = |k: &str| {
         f[k].as_u64()
@@ -72,12 +82,18 @@ fn crossing_lists_give_the_per_segment_queries_segments() {
     let outside =
         "[camera]\neye = [18.0, -22.0, 9.0]\ntarget = [2.0, 0.0, 0.0]\nwidth = 64\nheight = 48\n";
     let inside = "[camera]\neye = [-3.0, 1.5, 0.5]\ntarget = [6.0, 0.0, 0.0]\nfovy_deg = 70.0\nwidth = 48\nheight = 40\n";
+    // Close behind the lander's far end, looking along it: near shell triangles project large.
+    let near = "[camera]\neye = [13.0, 0.4, 0.3]\ntarget = [0.0, 0.0, 0.0]\nfovy_deg = 80.0\nwidth = 40\nheight = 40\n";
     for (name, clusters, partition) in [
         ("lander 6 graph", 6, Partition::Graph),
         ("lander 8 interleaved", 8, Partition::Interleaved),
     ] {
         let m = lander_mesh(clusters, partition);
-        for (cam, where_) in [(outside, "outside"), (inside, "eye inside")] {
+        for (cam, where_) in [
+            (outside, "outside"),
+            (inside, "eye inside"),
+            (near, "eye near"),
+        ] {
             for mode in ["volume", "path_length"] {
                 let text = format!(
                     "[mesh]\npath = \"unused.pvtu\"\nfield = \"pressure\"\n{cam}{TF}[render]\nmode = \"{mode}\"\nbackend = \"cpu\"\n"
@@ -97,10 +113,15 @@ fn crossing_lists_give_the_per_segment_queries_segments() {
     }
     let mut multi = 0;
     for (name, m, text) in &cases {
-        let (a, ca) = render(m, text, false, None);
-        let (b, cb) = render(m, text, true, None);
-        let (c, cc) = render(m, text, false, Some(3));
-        for (what, o, co) in [("per segment", &b, cb), ("lists of 3 + fallback", &c, cc)] {
+        let (a, ca) = render(m, text, false, false, None);
+        let (b, cb) = render(m, text, true, false, None);
+        let (c, cc) = render(m, text, false, false, Some(3));
+        let (d, cd) = render(m, text, false, true, None);
+        for (what, o, co) in [
+            ("per segment", &b, cb),
+            ("lists of 3 + fallback", &c, cc),
+            ("BVH walk lists", &d, cd),
+        ] {
             assert_eq!(
                 ca, co,
                 "{name}, {what}: counters [segments, steps, lost, recovered, nudges]"

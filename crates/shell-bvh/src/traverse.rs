@@ -223,15 +223,12 @@ impl Crossings {
                 .is_none_or(|t| shell.positions[t.v[0] as usize] == shell.bvh.origin),
             "shell view: positions are not the ones the BVH was built over"
         );
-        let Some((_, t_box)) = slab(shell.bounds, ray.frame.o, ray.d) else {
+        if !self.start(shell, ray) {
             return false;
-        };
-        self.t_box = t_box;
-        self.n = 0;
-        self.off = self.per_segment;
+        }
         if !self.off {
             let (eye, d) = (ray.frame.o, ray.d);
-            let back = 1e-6 * t_box.abs().max(1.0);
+            let back = 1e-6 * self.t_box.abs().max(1.0);
             let o = [
                 eye[0] - back * d[0],
                 eye[1] - back * d[1],
@@ -241,21 +238,62 @@ impl Crossings {
             shell
                 .bvh
                 .visit_range(o, d, 0.0, t_hi * (1.0 + 1e-9) + 1e-9 + back, |tri| {
-                    if let Some((t, k)) = shell.crossing(&ray.frame, tri) {
-                        if self.n >= self.cap {
-                            self.off = true;
-                        } else {
-                            self.v[self.n] = Xing {
-                                t,
-                                tri,
-                                exit: k == Crossing::Exit,
-                            };
-                            self.n += 1;
-                        }
-                    }
+                    self.test(shell, ray, tri);
                 });
         }
         true
+    }
+
+    /// [`Crossings::enter`] with the crossings found among `candidates` instead of a BVH
+    /// walk: the caller's superset of the shell triangles `ray` crosses at t ≥ −1e-9·max(t_box, 1)
+    /// (the CPU frame bins them to the pixels on the screen). The same segments as `enter`
+    /// wherever `candidates` holds every such triangle: [`Crossings::next`] uses no crossing
+    /// further behind the eye (its tolerance is 1e-10·max(t, 1)), and the list's order never
+    /// matters (ties go by triangle index).
+    pub fn enter_from(
+        &mut self,
+        shell: &ShellView<'_>,
+        ray: &TraversalRay,
+        candidates: impl IntoIterator<Item = u32>,
+    ) -> bool {
+        if !self.start(shell, ray) {
+            return false;
+        }
+        if !self.off {
+            for tri in candidates {
+                self.test(shell, ray, tri);
+            }
+        }
+        true
+    }
+
+    /// The box test and an empty list; `false` when the ray misses the cluster's box.
+    #[inline]
+    fn start(&mut self, shell: &ShellView<'_>, ray: &TraversalRay) -> bool {
+        let Some((_, t_box)) = slab(shell.bounds, ray.frame.o, ray.d) else {
+            return false;
+        };
+        self.t_box = t_box;
+        self.n = 0;
+        self.off = self.per_segment;
+        true
+    }
+
+    /// The exact crossing test of `tri`, into the list (a full list turns it off).
+    #[inline]
+    fn test(&mut self, shell: &ShellView<'_>, ray: &TraversalRay, tri: u32) {
+        if let Some((t, k)) = shell.crossing(&ray.frame, tri) {
+            if self.n >= self.cap {
+                self.off = true;
+            } else {
+                self.v[self.n] = Xing {
+                    t,
+                    tri,
+                    exit: k == Crossing::Exit,
+                };
+                self.n += 1;
+            }
+        }
     }
 
     /// The far end of the cluster's box along the ray (valid after [`Crossings::enter`]).

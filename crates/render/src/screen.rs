@@ -1,0 +1,256 @@
+//! Screen bins: the CPU frame's shell traversal without a BVH walk per ray and cluster.
+//!
+//! Per frame and cluster, every shell triangle in front of the eye is projected with the
+//! frame's pinhole ([`RayGen::project`]) and listed in each band of rows its *pixel rectangle*
+//! meets: the pixel centres within the bounding box of its three projected corners, widened by
+//! [`MARGIN`] pixels. A band expands its triangles into per-pixel candidate lists (cluster by
+//! cluster, each in shell order, [`BandCandidates`]), and each ray tests its pixel's candidates
+//! with the exact crossing test ([`Crossings::enter_from`]) instead of walking the cluster's
+//! BVH. Every triangle a pixel's ray crosses is among its candidates: the ray crosses a triangle
+//! in front of the eye only where its direction lies in the triangle's projection, and the
+//! projection and the exact test round by ~1e-12 of a pixel at most, far below the margin. So
+//! the crossing lists, and the segments, are the BVH walk's (test `traversal_list`).
+//!
+//! A cluster with a shell triangle near or across the eye's plane (not wholly in front of the
+//! eye, nor wholly and clearly behind it) has no bounded projection: its rays walk its BVH as
+//! before. Triangles wholly behind the eye by more than 1e-6 of the cluster's distance are
+//! dropped: no ray crosses them at a t the traversal uses (it looks 1e-10·max(t, 1) behind the
+//! eye at most).
+//!
+//! Memory: 20 bytes per (triangle, band) per frame, and per band in work, 8 bytes per candidate
+//! of its pixels.
+
+use crate::camera::RayGen;
+use crate::prepare::PreparedCluster;
+use rayon::prelude::*;
+
+/// Pixels a triangle's rectangle is widened by (each side).
+pub const MARGIN: f64 = 0.01;
+
+/// Relative depth a triangle's corners must have to count as in front of the eye (their
+/// distance from it times this): below it the projection is not used.
+const FRONT: f64 = 1e-6;
+
+/// One shell triangle listed in a band: its index in the shell and its pixel rectangle
+/// (inclusive bounds).
+#[derive(Clone, Copy, Debug)]
+struct Binned {
+    tri: u32,
+    x0: u32,
+    x1: u32,
+    y0: u32,
+    y1: u32,
+}
+
+/// One cluster's shell triangles binned to bands of rows.
+struct ClusterBins {
+    /// Per band, the range of `tris` listed in it.
+    band_off: Vec<u32>,
+    tris: Vec<Binned>,
+}
+
+/// Every cluster's shell triangles binned to the bands of one frame.
+pub(crate) struct ScreenBins {
+    width: u32,
+    height: u32,
+    band_rows: u32,
+    /// Per cluster; `None`: its rays walk the BVH.
+    clusters: Vec<Option<ClusterBins>>,
+}
+
+impl ScreenBins {
+    /// Bins every cluster's shell for the frame of `gen` in bands of `band_rows` rows
+    /// (clusters in parallel on the current rayon pool).
+    pub(crate) fn new(clusters: &[PreparedCluster], gen: &RayGen, band_rows: usize) -> ScreenBins {
+        let (width, height) = gen.size();
+        let band_rows = band_rows.max(1) as u32;
+        ScreenBins {
+            width,
+            height,
+            band_rows,
+            clusters: clusters
+                .par_iter()
+                .map(|pc| bin_cluster(pc, gen, band_rows))
+                .collect(),
+        }
+    }
+
+    /// Whether cluster `ci`'s rays take their candidates from the bins (else the BVH walk).
+    #[inline]
+    pub(crate) fn uses(&self, ci: usize) -> bool {
+        self.clusters.get(ci).is_some_and(|c| c.is_some())
+    }
+
+    /// Clusters whose rays walk the BVH (a shell triangle near the eye's plane).
+    pub(crate) fn bvh_clusters(&self) -> usize {
+        self.clusters.iter().filter(|c| c.is_none()).count()
+    }
+
+    /// Heap bytes held (the binned triangles and their band offsets).
+    pub(crate) fn bytes(&self) -> usize {
+        self.clusters
+            .iter()
+            .flatten()
+            .map(|c| c.band_off.capacity() * 4 + c.tris.capacity() * std::mem::size_of::<Binned>())
+            .sum()
+    }
+
+    /// The per-pixel candidates of the band whose first row is `y0` (rows `y0 .. y0 +
+    /// band_rows`), into `out` (its storage reused).
+    pub(crate) fn band(&self, y0: u32, out: &mut BandCandidates) {
+        let w = self.width as usize;
+        let b = (y0 / self.band_rows) as usize;
+        let y1 = (y0 + self.band_rows).min(self.height);
+        let np = (y1.saturating_sub(y0)) as usize * w;
+        out.y0 = y0;
+        out.width = self.width;
+        out.off.clear();
+        out.off.resize(np + 1, 0);
+        let rows = |r: &Binned| r.y0.max(y0)..=r.y1.min(y1.saturating_sub(1));
+        fn listed(c: &ClusterBins, b: usize) -> &[Binned] {
+            &c.tris[c.band_off[b] as usize..c.band_off[b + 1] as usize]
+        }
+        // Counts per pixel (at index pixel + 1), then their prefix sums: the lists' starts.
+        for c in self.clusters.iter().flatten() {
+            for r in listed(c, b) {
+                for y in rows(r) {
+                    let row = (y - y0) as usize * w + 1;
+                    for x in r.x0..=r.x1 {
+                        out.off[row + x as usize] += 1;
+                    }
+                }
+            }
+        }
+        for k in 1..out.off.len() {
+            out.off[k] += out.off[k - 1];
+        }
+        out.items.clear();
+        out.items.resize(out.off[np] as usize, (0, 0));
+        out.pos.clear();
+        out.pos.extend_from_slice(&out.off[..np]);
+        for (ci, c) in self.clusters.iter().enumerate() {
+            let Some(c) = c else { continue };
+            for r in listed(c, b) {
+                for y in rows(r) {
+                    let row = (y - y0) as usize * w;
+                    for x in r.x0..=r.x1 {
+                        let p = &mut out.pos[row + x as usize];
+                        out.items[*p as usize] = (ci as u32, r.tri);
+                        *p += 1;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// One band's per-pixel candidates: `(cluster, shell triangle)` pairs, cluster by cluster.
+#[derive(Default)]
+pub(crate) struct BandCandidates {
+    y0: u32,
+    width: u32,
+    off: Vec<u32>,
+    pos: Vec<u32>,
+    items: Vec<(u32, u32)>,
+}
+
+impl BandCandidates {
+    /// The range of [`BandCandidates::items`] of pixel `(x, y)` (a row of this band).
+    #[inline]
+    pub(crate) fn range(&self, x: u32, y: u32) -> (usize, usize) {
+        let p = (y - self.y0) as usize * self.width as usize + x as usize;
+        (self.off[p] as usize, self.off[p + 1] as usize)
+    }
+
+    #[inline]
+    pub(crate) fn items(&self) -> &[(u32, u32)] {
+        &self.items
+    }
+}
+
+/// Bins one cluster's shell; `None` where a triangle is near or across the eye's plane.
+fn bin_cluster(pc: &PreparedCluster, gen: &RayGen, band_rows: u32) -> Option<ClusterBins> {
+    let (w, h) = gen.size();
+    let (wf, hf) = (w as f64, h as f64);
+    let tris = &pc.topo.shell.tris;
+    let pos = &pc.cluster.positions;
+    let b = &pc.bounds;
+    // The cluster's farthest box corner from the eye: the scale of "clearly behind".
+    let mut far: f64 = 1.0;
+    for k in 0..8 {
+        let p = [
+            b[if k & 1 == 0 { 0 } else { 3 }],
+            b[if k & 2 == 0 { 1 } else { 4 }],
+            b[if k & 4 == 0 { 2 } else { 5 }],
+        ];
+        far = far.max(gen.project(p).2);
+    }
+    if !far.is_finite() {
+        return None;
+    }
+    let behind = -FRONT * far;
+    let bands = h.div_ceil(band_rows) as usize;
+    let mut counts = vec![0u32; bands + 1];
+    let mut rects: Vec<Binned> = Vec::with_capacity(tris.len() / 4);
+    for (k, t) in tris.iter().enumerate() {
+        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+        let (mut front, mut back) = (true, true);
+        for &v in &t.v {
+            let (ij, z, d) = gen.project(pos[v as usize]);
+            front &= z > FRONT * d;
+            back &= z < behind;
+            for a in 0..2 {
+                lo[a] = lo[a].min(ij[a]);
+                hi[a] = hi[a].max(ij[a]);
+            }
+        }
+        if !front {
+            if back {
+                continue;
+            }
+            return None;
+        }
+        let x0 = (lo[0] - MARGIN).ceil().max(0.0);
+        let x1 = (hi[0] + MARGIN).floor().min(wf - 1.0);
+        let y0 = (lo[1] - MARGIN).ceil().max(0.0);
+        let y1 = (hi[1] + MARGIN).floor().min(hf - 1.0);
+        if !(x0 <= x1 && y0 <= y1) {
+            continue;
+        }
+        let r = Binned {
+            tri: k as u32,
+            x0: x0 as u32,
+            x1: x1 as u32,
+            y0: y0 as u32,
+            y1: y1 as u32,
+        };
+        for band in r.y0 / band_rows..=r.y1 / band_rows {
+            counts[band as usize + 1] += 1;
+        }
+        rects.push(r);
+    }
+    for k in 1..counts.len() {
+        counts[k] += counts[k - 1];
+    }
+    let mut out = vec![
+        Binned {
+            tri: 0,
+            x0: 0,
+            x1: 0,
+            y0: 0,
+            y1: 0
+        };
+        counts[bands] as usize
+    ];
+    let mut at = counts.clone();
+    for r in &rects {
+        for band in r.y0 / band_rows..=r.y1 / band_rows {
+            out[at[band as usize] as usize] = *r;
+            at[band as usize] += 1;
+        }
+    }
+    Some(ClusterBins {
+        band_off: counts,
+        tris: out,
+    })
+}
