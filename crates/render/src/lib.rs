@@ -292,7 +292,9 @@ fn check_memory(
         backend::choose_backend(scene.render.backend, scene.render.traversal)?,
         backend::Plan::Cpu
     );
-    let est = memory::estimate(&pieces, rayon::current_num_threads(), pixels, gpu);
+    // The scene's renumbering (`CpuOptions::reorder` overrides it only for A/B runs).
+    let reorder = scene.mesh.reorder != prepare::Reorder::None;
+    let est = memory::estimate(&pieces, rayon::current_num_threads(), pixels, gpu, reorder);
     let avail = mem_available();
     info!(
         "rank {rank}: memory estimate {} at {} ({}){}",

@@ -117,6 +117,9 @@ struct Sizes {
     compact: f64,
     connectivity: f64,
     shell: f64,
+    /// The renumbering kept with a prepared cluster (`mesh.reorder`, 4 bytes per vertex and
+    /// per element; 0 without one).
+    reordering: f64,
     /// Shell triangles.
     tris: f64,
     decode: f64,
@@ -135,6 +138,7 @@ impl Sizes {
             + self.compact
             + self.connectivity
             + self.shell
+            + self.reordering
     }
 }
 
@@ -158,7 +162,12 @@ fn compact_per_cell(v: f64) -> f64 {
     }
 }
 
-fn sizes(p: &PieceCounts) -> Sizes {
+/// `reorder`: the clusters are renumbered before topology (`mesh.reorder`). The renumbering's
+/// transients (sort keys, the permuted copies of positions, ids, fields and element arrays:
+/// about 32 bytes per vertex, or 24 per element plus a copy of its vertex ids and 8 per
+/// vertex) end before topology starts and stay below its transient (≥ 69 bytes per tet, 129
+/// per hex), so only the kept permutation is added.
+fn sizes(p: &PieceCounts, reorder: bool) -> Sizes {
     let (np, nc) = (p.points as f64, p.cells as f64);
     // without a connectivity length, every cell counts as a hex
     let k = p.connectivity.map_or(8.0 * nc, |k| k as f64);
@@ -178,6 +187,7 @@ fn sizes(p: &PieceCounts) -> Sizes {
         compact: compact_per_cell(v) * nc,
         connectivity: 4.0 * faces,
         shell: SHELL_BYTES_PER_TRI * tris,
+        reordering: if reorder { 4.0 * (np + nc) } else { 0.0 },
         tris,
         // raw appended arrays are converted straight from the file's bytes; compressed ones
         // are inflated first
@@ -197,8 +207,15 @@ fn sizes(p: &PieceCounts) -> Sizes {
 }
 
 /// The estimate for these pieces (in the order they are prepared), `threads` decoding at once,
-/// `pixels` per frame and the Vulkan path or not.
-pub fn estimate(pieces: &[PieceCounts], threads: usize, pixels: u64, gpu: bool) -> Estimate {
+/// `pixels` per frame, the Vulkan path or not, and the clusters renumbered (`mesh.reorder`) or
+/// not.
+pub fn estimate(
+    pieces: &[PieceCounts],
+    threads: usize,
+    pixels: u64,
+    gpu: bool,
+    reorder: bool,
+) -> Estimate {
     // The device is opened after preparation: its driver and staging only in the render phase.
     let render_base = if gpu { BASE_GPU } else { BASE_CPU };
     let frame = pixels * FRAME_PER_PIXEL;
@@ -207,7 +224,11 @@ pub fn estimate(pieces: &[PieceCounts], threads: usize, pixels: u64, gpu: bool) 
         .filter(|p| !p.from_header)
         .map(|p| p.file_bytes * PER_FILE_BYTE_UNKNOWN)
         .sum();
-    let s: Vec<Sizes> = pieces.iter().filter(|p| p.from_header).map(sizes).collect();
+    let s: Vec<Sizes> = pieces
+        .iter()
+        .filter(|p| p.from_header)
+        .map(|p| sizes(p, reorder))
+        .collect();
     let sum =
         |f: &dyn Fn(&Sizes) -> f64, r: std::ops::Range<usize>| -> f64 { s[r].iter().map(f).sum() };
     let n = s.len();
@@ -262,6 +283,7 @@ pub fn estimate(pieces: &[PieceCounts], threads: usize, pixels: u64, gpu: bool) 
             part("elements_compacted", sum(&|x| x.compact, 0..k)),
             part("connectivity", sum(&|x| x.connectivity, 0..k)),
             part("shell and shell BVH", sum(&|x| x.shell, 0..k)),
+            part("renumbering (mesh.reorder)", sum(&|x| x.reordering, 0..k)),
         ]
     };
     let mut prepare = kept(k);
@@ -349,11 +371,19 @@ mod tests {
         let p: Vec<PieceCounts> = (0..8)
             .map(|_| piece(250_000, 1_000_000, Some(4_300_000), 60_000_000))
             .collect();
-        let one = estimate(&p, 1, 1 << 20, false);
-        let four = estimate(&p, 4, 1 << 20, false);
+        let one = estimate(&p, 1, 1 << 20, false, true);
+        let four = estimate(&p, 4, 1 << 20, false, true);
         assert!(four.bytes >= one.bytes);
-        let half = estimate(&p[..4], 1, 1 << 20, false);
+        let half = estimate(&p[..4], 1, 1 << 20, false, true);
         assert!(half.bytes < one.bytes);
+        // the kept renumbering: 4 bytes per vertex and element of every prepared cluster
+        let plain = estimate(&p, 1, 1 << 20, false, false);
+        assert_eq!(
+            one.bytes - plain.bytes,
+            8 * 4 * (250_000 + 1_000_000),
+            "{}",
+            one.describe()
+        );
         assert!(!one.describe().is_empty());
         // unknown counts: 4x the file
         let u = PieceCounts {
@@ -361,7 +391,7 @@ mod tests {
             compressed: false,
             ..piece(0, 0, None, 1 << 30)
         };
-        let e = estimate(&[u], 1, 0, false);
+        let e = estimate(&[u], 1, 0, false, true);
         assert_eq!(e.bytes, BASE_CPU + 4 * (1 << 30));
     }
 }

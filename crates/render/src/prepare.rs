@@ -34,13 +34,14 @@ pub struct PreparedCluster {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Reorder {
-    /// Keep the file's numbering (the default: on the benchmark lander, whose generator already
-    /// numbers cells layer by layer, Morton order measured the same frame time).
-    #[default]
+    /// Keep the file's numbering.
     None,
     /// Vertices by the Morton code of their position, elements of each type by the Morton code
     /// of their centroid ([`Cluster::reorder_morton`]); the shell's triangle order is restored
-    /// to the file numbering's, so images are bitwise the same.
+    /// to the file numbering's, so images are bitwise the same. The default: meshes from other
+    /// tools are numbered less coherently than the generator's lander (where Morton order
+    /// measured the same frame time; on the gmsh boundary-layer fixture it measured −13 %).
+    #[default]
     Morton,
     /// Spatially random numbering (a hash of the position / centroid), for measuring how much
     /// locality matters; only through the CLI's `SHELLMARCH_REORDER=shuffle`

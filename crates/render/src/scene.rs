@@ -512,9 +512,9 @@ mod tests {
     fn mesh_reorder_key() {
         use crate::prepare::Reorder;
         let base = "[mesh]\npath = \"a\"\nfield = \"p\"\n";
-        assert_eq!(parse(base).unwrap().mesh.reorder, Reorder::None);
-        let m = parse(&format!("{base}reorder = \"morton\"\n")).unwrap();
-        assert_eq!(m.mesh.reorder, Reorder::Morton);
+        assert_eq!(parse(base).unwrap().mesh.reorder, Reorder::Morton);
+        let m = parse(&format!("{base}reorder = \"none\"\n")).unwrap();
+        assert_eq!(m.mesh.reorder, Reorder::None);
         assert!(parse(&format!("{base}reorder = \"shuffle\"\n")).is_err());
         assert!(parse(&format!("{base}reorder = \"hilbert\"\n")).is_err());
     }
