@@ -212,7 +212,7 @@ impl PreparedScene {
                 ))),
                 Err(e) => {
                     let b = run(&spec.pool, || CpuBackend::with_options(spec.cpu_options));
-                    info!("rank {rank}: backend auto: no hardware GPU ({e}); using obvhs traversal and the CPU marcher on {}", b.device());
+                    info!("rank {rank}: backend auto: no hardware GPU ({e}); using the CPU shell traversal and marcher on {}", b.device());
                     Ok(Box::new(b))
                 }
             },
