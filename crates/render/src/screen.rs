@@ -254,3 +254,104 @@ fn bin_cluster(pc: &PreparedCluster, gen: &RayGen, band_rows: u32) -> Option<Clu
         tris: out,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::Camera;
+    use shellmarch_generate::{lander, LanderParams, Partition};
+    use shellmarch_shell_bvh::traverse::TraversalRay;
+
+    /// Every shell triangle a pixel's ray crosses at t ≥ 0 (by the exact test, over all the
+    /// cluster's triangles) is among that pixel's candidates; the clusters left to the BVH walk
+    /// are those with a shell corner not in front of the eye. With the eye inside the mesh
+    /// (some clusters cut by its plane) and outside it (none).
+    #[test]
+    fn candidates_hold_every_crossed_triangle() {
+        let m = lander(&LanderParams {
+            elements: 8_000,
+            clusters: 4,
+            partition: Partition::Graph,
+            seed: 3,
+        })
+        .unwrap();
+        let clusters: Vec<PreparedCluster> = m
+            .clusters
+            .iter()
+            .map(|c| PreparedCluster::new(c.clone(), "pressure").unwrap())
+            .collect();
+        let (w, h) = (24u32, 18u32);
+        let cams = [
+            ([-3.0, 1.5, 0.5], [6.0, 0.0, 0.0], 70.0, true),
+            ([18.0, -22.0, 9.0], [2.0, 0.0, 0.0], 40.0, false),
+        ];
+        for (eye, target, fovy_deg, inside) in cams {
+            let cam = Camera {
+                eye,
+                target,
+                up: [0.0, 0.0, 1.0],
+                fovy_deg,
+                width: w,
+                height: h,
+            };
+            let gen = cam.basis();
+            let sb = ScreenBins::new(&clusters, &gen, 8);
+            let mut bc = BandCandidates::default();
+            let (mut tested, mut crossed) = (0usize, 0usize);
+            for (ci, pc) in clusters.iter().enumerate() {
+                // Left to the BVH walk exactly where a shell corner is not in front of the eye.
+                let pos = &pc.cluster.positions;
+                let any_not_in_front = pc.topo.shell.tris.iter().any(|t| {
+                    t.v.iter().any(|&v| {
+                        let (_, z, d) = gen.project(pos[v as usize]);
+                        !(z > FRONT * d)
+                    })
+                });
+                if !any_not_in_front {
+                    assert!(sb.uses(ci), "cluster {ci} wholly in front, yet not binned");
+                }
+                if !sb.uses(ci) {
+                    assert!(any_not_in_front, "cluster {ci}");
+                    continue;
+                }
+                tested += 1;
+                let shell = pc.shell_view();
+                for y0 in (0..h).step_by(8) {
+                    sb.band(y0, &mut bc);
+                    for y in y0..(y0 + 8).min(h) {
+                        for x in 0..w {
+                            let ray = TraversalRay::new(gen.eye, gen.dir(x, y));
+                            let (s, e) = bc.range(x, y);
+                            let mine: Vec<u32> = bc.items()[s..e]
+                                .iter()
+                                .filter(|&&(c, _)| c == ci as u32)
+                                .map(|&(_, t)| t)
+                                .collect();
+                            for tri in 0..pc.topo.shell.tris.len() as u32 {
+                                if let Some((t, _)) = shell.crossing(&ray.frame, tri) {
+                                    if t >= 0.0 {
+                                        crossed += 1;
+                                        assert!(
+                                            mine.contains(&tri),
+                                            "pixel ({x}, {y}), cluster {ci}: crossed triangle \
+                                             {tri} (t {t}) is not a candidate"
+                                        );
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            assert!(
+                tested > 0 && crossed > 100,
+                "{tested} clusters, {crossed} crossings"
+            );
+            if inside {
+                assert!(sb.bvh_clusters() > 0, "the eye's plane cuts no cluster");
+            } else {
+                assert_eq!(sb.bvh_clusters(), 0);
+            }
+        }
+    }
+}
