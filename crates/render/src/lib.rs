@@ -5,9 +5,10 @@
 //! EXR / PNG / JSON report`. The same code runs alone ([`shellmarch_composite::LocalComm`]) and
 //! under `mpirun` (`MpiComm`, feature `mpi`); clusters are assigned to ranks round-robin.
 //!
-//! Both backends, the CPU path (obvhs traversal + the CPU marcher) and the Vulkan path, sit
-//! behind one trait ([`backend::Backend`]) driven by [`backend::PreparedScene`], which
-//! `shellmarch render` and embedding solvers share. `backend = "auto"` logs what it chose and why.
+//! Both backends, the CPU path (the shell traversal from per-frame screen bins of the shells,
+//! obvhs BVH walks near the eye's plane, and the CPU marcher) and the Vulkan path, sit behind one
+//! trait ([`backend::Backend`]) driven by [`backend::PreparedScene`], which `shellmarch render`
+//! and embedding solvers share. `backend = "auto"` logs what it chose and why.
 
 pub mod backend;
 pub mod camera;
