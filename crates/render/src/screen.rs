@@ -33,7 +33,7 @@ const FRONT: f64 = 1e-6;
 
 /// One shell triangle listed in a band: its index in the shell and its pixel rectangle
 /// (inclusive bounds).
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, Default)]
 struct Binned {
     tri: u32,
     x0: u32,
@@ -232,16 +232,7 @@ fn bin_cluster(pc: &PreparedCluster, gen: &RayGen, band_rows: u32) -> Option<Clu
     for k in 1..counts.len() {
         counts[k] += counts[k - 1];
     }
-    let mut out = vec![
-        Binned {
-            tri: 0,
-            x0: 0,
-            x1: 0,
-            y0: 0,
-            y1: 0
-        };
-        counts[bands] as usize
-    ];
+    let mut out = vec![Binned::default(); counts[bands] as usize];
     let mut at = counts.clone();
     for r in &rects {
         for band in r.y0 / band_rows..=r.y1 / band_rows {
