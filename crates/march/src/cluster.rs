@@ -5,7 +5,7 @@
 
 use crate::optics::SampleTable;
 use crate::ray::RayFrame;
-use crate::tet::{tet_ids, tet_ids_src, FRESH, NO_SRC};
+use crate::tet::{prefetch, tet_ids, tet_ids_src, FRESH, NO_SRC};
 use shellmarch_compact::{reconstruct, Compacted};
 use shellmarch_mesh::{Association, ElemType, FACE_NONE};
 use shellmarch_topology::{pack, unpack, Connectivity, Shell};
@@ -358,6 +358,31 @@ impl<'a> MarchCluster<'a> {
     #[inline(always)]
     pub(crate) fn step(&self, e: &Elem, f: usize) -> Result<Option<(ElemState, usize)>, ()> {
         self.step_src(e, f).map(|o| o.map(|(st, nf, _)| (st, nf)))
+    }
+
+    /// Asks for the cache lines the general path reads first in element `st` (its face
+    /// neighbour row, its vertices' positions, global ids and point values), so that they
+    /// arrive while the other lanes take their steps. A hint: no effect on results.
+    #[inline]
+    pub(crate) fn prefetch_elem(&self, st: &ElemState) {
+        let (t, i) = unpack(st.rec);
+        let row = self.conn.base[t as usize] + i as usize * t.num_faces();
+        if let Some(r) = self.conn.neighbors.get(row) {
+            prefetch(r);
+        }
+        for &id in &st.ids[..t.num_vertices()] {
+            if let Some(p) = self.positions.get(id as usize) {
+                prefetch(p);
+            }
+            if let Some(g) = self.global_ids.get(id as usize) {
+                prefetch(g);
+            }
+            if self.association == Association::Point {
+                if let Some(s) = self.scalar.get(id as usize) {
+                    prefetch(s);
+                }
+            }
+        }
     }
 
     /// [`MarchCluster::step`], and for a tet neighbour where each of its slots comes from:

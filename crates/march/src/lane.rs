@@ -177,6 +177,7 @@ impl<'a> MarchCluster<'a> {
             has_sv: false,
             tol_abs: 0.0,
         };
+        self.prefetch_elem(&start);
         MarchLane {
             ray: *ray,
             st: start,
@@ -436,6 +437,9 @@ impl<'a> MarchCluster<'a> {
                         lane.tet = w;
                         lane.tet_on = true;
                     }
+                }
+                if !lane.tet_on {
+                    self.prefetch_elem(&next);
                 }
                 lane.st = next;
                 lane.entry = nf;
