@@ -156,8 +156,13 @@ impl RayGen {
     /// the view direction and its distance from the eye.
     #[inline]
     pub fn project(&self, p: [f64; 3]) -> ([f64; 2], f64, f64) {
+        self.project_rel(sub(p, self.eye))
+    }
+
+    /// [`RayGen::project`] of the point `eye + v`.
+    #[inline]
+    pub fn project_rel(&self, v: [f64; 3]) -> ([f64; 2], f64, f64) {
         let dot = |a: [f64; 3], c: [f64; 3]| a[0] * c[0] + a[1] * c[1] + a[2] * c[2];
-        let v = sub(p, self.eye);
         let z = dot(v, self.f);
         // P = s (f + x r + y u) with f, r, u orthogonal: x = (v·r) / (|r|² z).
         let x = dot(v, self.r) / (dot(self.r, self.r) * z);
@@ -166,6 +171,13 @@ impl RayGen {
         let i = (x + 1.0) * 0.5 * self.w as f64 - 0.5;
         let j = (1.0 - y) * 0.5 * self.h as f64 - 0.5;
         ([i, j], z, dot(v, v).sqrt())
+    }
+
+    /// A lower bound of the cosine between any pixel centre's ray and the forward axis (of
+    /// `z / |v|` for a point `v` on such a ray): 1 / √(1 + |r|² + |u|²), the image's corner.
+    pub fn min_cos(&self) -> f64 {
+        let dot = |a: [f64; 3]| a[0] * a[0] + a[1] * a[1] + a[2] * a[2];
+        1.0 / (dot(self.f) + dot(self.r) + dot(self.u)).sqrt()
     }
 
     /// Image width and height in pixels.

@@ -193,7 +193,7 @@ pub fn render_fragments(
         } else if opts.screen_bins {
             tracing::info!(
                 "CPU traversal: crossing lists from screen bins of the shells (a BVH walk per \
-                 ray for clusters near the eye's plane)"
+                 ray for clusters with a shell triangle's plane next to the eye)"
             )
         } else {
             tracing::info!("CPU traversal: crossing lists from a BVH walk per ray and cluster")
@@ -270,7 +270,7 @@ fn render_fragments_walk(
         .then(|| ScreenBins::new(clusters, &gen, TILE));
     if let Some(sb) = &screen {
         tracing::debug!(
-            "screen bins: {} of {} clusters walk their BVH (a shell triangle near the eye's plane), \
+            "screen bins: {} of {} clusters walk their BVH (a shell triangle's plane next to the eye), \
              {} bytes",
             sb.bvh_clusters(),
             clusters.len(),

@@ -11,11 +11,14 @@
 //! projection and the exact test round by ~1e-12 of a pixel at most, far below the margin. So
 //! the crossing lists, and the segments, are the BVH walk's (test `traversal_list`).
 //!
-//! A cluster with a shell triangle near or across the eye's plane (not wholly in front of the
-//! eye, nor wholly and clearly behind it) has no bounded projection: its rays walk its BVH as
-//! before. Triangles wholly behind the eye by more than 1e-6 of the cluster's distance are
-//! dropped: no ray crosses them at a t the traversal uses (it looks 1e-10·max(t, 1) behind the
-//! eye at most).
+//! A triangle across the eye's plane (not wholly in front of the eye, nor wholly and clearly
+//! behind it) has no bounded projection; it is clipped at a depth below which no pixel's ray can
+//! cross it, set by the distance of its plane from the eye ([`clipped_extent`]), and the clipped
+//! polygon is projected. A cluster with a triangle whose plane passes within 2e-6 of the
+//! cluster's distance from the eye (the eye on or next to its shell) has no such depth: its rays
+//! walk its BVH as before. Triangles wholly behind the eye by more than 1e-6 of the cluster's
+//! distance are dropped: no ray crosses them at a t the traversal uses (it looks 1e-10·max(t, 1)
+//! behind the eye at most).
 //!
 //! Memory: 20 bytes per (triangle, band) per frame, and per band in work, 8 bytes per candidate
 //! of its pixels.
@@ -81,7 +84,7 @@ impl ScreenBins {
         self.clusters.get(ci).is_some_and(|c| c.is_some())
     }
 
-    /// Clusters whose rays walk the BVH (a shell triangle near the eye's plane).
+    /// Clusters whose rays walk the BVH (a shell triangle's plane next to the eye).
     pub(crate) fn bvh_clusters(&self) -> usize {
         self.clusters.iter().filter(|c| c.is_none()).count()
     }
@@ -168,7 +171,7 @@ impl BandCandidates {
     }
 }
 
-/// Bins one cluster's shell; `None` where a triangle is near or across the eye's plane.
+/// Bins one cluster's shell; `None` where a triangle's plane passes next to the eye.
 fn bin_cluster(pc: &PreparedCluster, gen: &RayGen, band_rows: u32) -> Option<ClusterBins> {
     let (w, h) = gen.size();
     let (wf, hf) = (w as f64, h as f64);
@@ -192,6 +195,7 @@ fn bin_cluster(pc: &PreparedCluster, gen: &RayGen, band_rows: u32) -> Option<Clu
     let bands = h.div_ceil(band_rows) as usize;
     let mut counts = vec![0u32; bands + 1];
     let mut rects: Vec<Binned> = Vec::with_capacity(tris.len() / 4);
+    let cos_min = gen.min_cos();
     for (k, t) in tris.iter().enumerate() {
         let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
         let (mut front, mut back) = (true, true);
@@ -208,7 +212,11 @@ fn bin_cluster(pc: &PreparedCluster, gen: &RayGen, band_rows: u32) -> Option<Clu
             if back {
                 continue;
             }
-            return None;
+            let rel = t.v.map(|v| sub(pos[v as usize], gen.eye));
+            match clipped_extent(gen, rel, far, cos_min)? {
+                Some((l, h)) => (lo, hi) = (l, h),
+                None => continue,
+            }
         }
         let x0 = (lo[0] - MARGIN).ceil().max(0.0);
         let x1 = (hi[0] + MARGIN).floor().min(wf - 1.0);
@@ -246,6 +254,78 @@ fn bin_cluster(pc: &PreparedCluster, gen: &RayGen, band_rows: u32) -> Option<Clu
     })
 }
 
+fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+/// The projected bounding box of the part of a triangle near or across the eye's plane
+/// (corners `v` relative to the eye) that a pixel's ray can cross at a t the traversal uses.
+///
+/// A pixel's ray with unit direction d crosses the triangle's plane at a point P with
+/// |P| = |t| ≥ δ, the plane's distance from the eye, and depth z = t·(d·f) ≥ δ·`cos_min` for
+/// t ≥ 0. So with ζ = δ·`cos_min`/2 every crossing at t ≥ 0 lies in the part of the triangle
+/// at depth ≥ ζ, whose projection is bounded: the triangle is clipped there and its polygon's
+/// corners projected. A crossing at t < 0 lies |t| ≥ δ behind, and δ > 2·[`FRONT`]·`far`
+/// (required here) is far beyond the 1e-10·max(t, 1) the traversal looks behind the eye (every
+/// t it uses is within the cluster's box, `far` its farthest corner's distance).
+/// ζ ≥ FRONT·`far` bounds the projection's magnification as for triangles wholly in front.
+///
+/// `Some(None)`: no part at depth ≥ ζ (no ray crosses it at a used t); `None`: the plane
+/// passes too near the eye (or the triangle is degenerate) — the cluster walks its BVH.
+fn clipped_extent(
+    gen: &RayGen,
+    v: [[f64; 3]; 3],
+    far: f64,
+    cos_min: f64,
+) -> Option<Option<([f64; 2], [f64; 2])>> {
+    let cross = |a: [f64; 3], b: [f64; 3]| {
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
+    };
+    let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let n = cross(sub(v[1], v[0]), sub(v[2], v[0]));
+    let nn = dot(n, n).sqrt();
+    let delta = dot(n, v[0]).abs() / nn;
+    let zeta = 0.5 * delta * cos_min;
+    if !(nn > 0.0 && delta.is_finite() && zeta > FRONT * far && delta > 2.0 * FRONT * far) {
+        return None;
+    }
+    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    let mut any = false;
+    let mut add = |p: [f64; 3]| {
+        let (ij, z, _) = gen.project_rel(p);
+        if z > 0.0 {
+            any = true;
+            for a in 0..2 {
+                lo[a] = lo[a].min(ij[a]);
+                hi[a] = hi[a].max(ij[a]);
+            }
+        }
+    };
+    let z = v.map(|p| gen.project_rel(p).1);
+    for k in 0..3 {
+        let (a, b) = (k, (k + 1) % 3);
+        if z[a] >= zeta {
+            add(v[a]);
+        }
+        if (z[a] < zeta) != (z[b] < zeta) {
+            let s = (zeta - z[a]) / (z[b] - z[a]);
+            add([
+                v[a][0] + (v[b][0] - v[a][0]) * s,
+                v[a][1] + (v[b][1] - v[a][1]) * s,
+                v[a][2] + (v[b][2] - v[a][2]) * s,
+            ]);
+        }
+    }
+    if !(lo[0].is_finite() && lo[1].is_finite() && hi[0].is_finite() && hi[1].is_finite()) {
+        return if any { None } else { Some(None) };
+    }
+    Some(Some((lo, hi)))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -253,10 +333,11 @@ mod tests {
     use shellmarch_generate::{lander, LanderParams, Partition};
     use shellmarch_shell_bvh::traverse::TraversalRay;
 
-    /// Every shell triangle a pixel's ray crosses at t ≥ 0 (by the exact test, over all the
-    /// cluster's triangles) is among that pixel's candidates; the clusters left to the BVH walk
-    /// are those with a shell corner not in front of the eye. With the eye inside the mesh
-    /// (some clusters cut by its plane) and outside it (none).
+    /// Every shell triangle a pixel's ray crosses at t ≥ −1e-9 (by the exact test, over all
+    /// the cluster's triangles) is among that pixel's candidates — with the eye inside the mesh
+    /// (clusters cut by its plane, whose triangles across it are clipped), outside it (no cut),
+    /// and on a shell triangle of a cluster (its plane through the eye: that cluster alone
+    /// walks its BVH). The traversal looks 1e-10·max(t, 1) behind the eye at most.
     #[test]
     fn candidates_hold_every_crossed_triangle() {
         let m = lander(&LanderParams {
@@ -272,11 +353,20 @@ mod tests {
             .map(|c| PreparedCluster::new(c.clone(), "pressure").unwrap())
             .collect();
         let (w, h) = (24u32, 18u32);
+        // A point on a shell triangle of cluster 1 (its centroid) for the third camera.
+        let on_shell = {
+            let pc = &clusters[1];
+            let t = pc.topo.shell.tris[pc.topo.shell.tris.len() / 2];
+            let p = t.v.map(|v| pc.cluster.positions[v as usize]);
+            [0, 1, 2].map(|a| (p[0][a] + p[1][a] + p[2][a]) / 3.0)
+        };
         let cams = [
-            ([-3.0, 1.5, 0.5], [6.0, 0.0, 0.0], 70.0, true),
-            ([18.0, -22.0, 9.0], [2.0, 0.0, 0.0], 40.0, false),
+            ([-3.0, 1.5, 0.5], [6.0, 0.0, 0.0], 70.0, "inside"),
+            ([-3.0, 1.5, 0.5], [-3.0, 9.0, 0.0], 130.0, "inside, wide"),
+            ([18.0, -22.0, 9.0], [2.0, 0.0, 0.0], 40.0, "outside"),
+            (on_shell, [6.0, 0.0, 0.0], 70.0, "on shell"),
         ];
-        for (eye, target, fovy_deg, inside) in cams {
+        for (eye, target, fovy_deg, case) in cams {
             let cam = Camera {
                 eye,
                 target,
@@ -288,9 +378,10 @@ mod tests {
             let gen = cam.basis();
             let sb = ScreenBins::new(&clusters, &gen, 8);
             let mut bc = BandCandidates::default();
-            let (mut tested, mut crossed) = (0usize, 0usize);
+            let (mut tested, mut crossed, mut cut) = (0usize, 0usize, 0usize);
+            // Crossings of triangles not wholly in front of the eye (binned by clipping).
+            let mut crossed_cut = 0usize;
             for (ci, pc) in clusters.iter().enumerate() {
-                // Left to the BVH walk exactly where a shell corner is not in front of the eye.
                 let pos = &pc.cluster.positions;
                 let any_not_in_front = pc.topo.shell.tris.iter().any(|t| {
                     t.v.iter().any(|&v| {
@@ -299,13 +390,13 @@ mod tests {
                     })
                 });
                 if !any_not_in_front {
-                    assert!(sb.uses(ci), "cluster {ci} wholly in front, yet not binned");
+                    assert!(sb.uses(ci), "{case}: cluster {ci} wholly in front, yet not binned");
                 }
                 if !sb.uses(ci) {
-                    assert!(any_not_in_front, "cluster {ci}");
                     continue;
                 }
                 tested += 1;
+                cut += any_not_in_front as usize;
                 let shell = pc.shell_view();
                 for y0 in (0..h).step_by(8) {
                     sb.band(y0, &mut bc);
@@ -320,12 +411,20 @@ mod tests {
                                 .collect();
                             for tri in 0..pc.topo.shell.tris.len() as u32 {
                                 if let Some((t, _)) = shell.crossing(&ray.frame, tri) {
-                                    if t >= 0.0 {
+                                    if t >= -1e-9 {
                                         crossed += 1;
+                                        crossed_cut += pc.topo.shell.tris[tri as usize]
+                                            .v
+                                            .iter()
+                                            .any(|&v| {
+                                                let (_, z, d) = gen.project(pos[v as usize]);
+                                                !(z > FRONT * d)
+                                            })
+                                            as usize;
                                         assert!(
                                             mine.contains(&tri),
-                                            "pixel ({x}, {y}), cluster {ci}: crossed triangle \
-                                             {tri} (t {t}) is not a candidate"
+                                            "{case}: pixel ({x}, {y}), cluster {ci}: crossed \
+                                             triangle {tri} (t {t}) is not a candidate"
                                         );
                                     }
                                 }
@@ -335,13 +434,18 @@ mod tests {
                 }
             }
             assert!(
-                tested > 0 && crossed > 100,
-                "{tested} clusters, {crossed} crossings"
+                case == "on shell" || (tested > 0 && crossed > 100),
+                "{case}: {tested} clusters, {crossed} crossings"
             );
-            if inside {
-                assert!(sb.bvh_clusters() > 0, "the eye's plane cuts no cluster");
-            } else {
-                assert_eq!(sb.bvh_clusters(), 0);
+            match case {
+                // The eye's plane cuts clusters, and they are binned (clipped), none walks.
+                "inside" | "inside, wide" => assert!(
+                    cut > 0 && sb.bvh_clusters() == 0 && (case == "inside" || crossed_cut > 20),
+                    "{case}: {cut} cut clusters, {crossed_cut} crossings of their cut triangles"
+                ),
+                "outside" => assert!(cut == 0 && sb.bvh_clusters() == 0),
+                // The plane of the triangle under the eye passes through it.
+                _ => assert!(!sb.uses(1), "{case}: cluster 1 binned"),
             }
         }
     }

@@ -4,7 +4,7 @@
 //! exactly the segments of the two BVH queries per segment they replaced
 //! (`SHELLMARCH_TRAVERSE_PER_SEGMENT=1`): the same images, bit for bit, and the same counters —
 //! on landers in graph-grown and interleaved clusters (many re-entries per ray and cluster), with
-//! the eye inside the mesh (clusters cut by the eye's plane walk their BVH), with the eye just
+//! the eye inside the mesh (clusters cut by the eye's plane, binned by clipping), with the eye just
 //! outside a cluster's box, and on every hard case (seams with gaps and overlaps, slivers,
 //! offset 1e5, …); and again with lists of 3 crossings, so that most rays overflow them and
 //! take the per-segment queries for that cluster.
