@@ -278,9 +278,11 @@ impl<'a> MarchCluster<'a> {
     /// [`MarchCluster::exit_face_hit`] for a pyramid, wedge or hex without the tie rule: each
     /// quad face's split is its rotation from the slot of the smallest global id
     /// (`split_quad`'s rule, read from the element's own ids once: no id searches per face),
-    /// each triangle's three edge functions are computed once and tested together. The faces
-    /// and triangles are offered in the general loop's order with bitwise its weights and t, so
-    /// the pick is the general loop's. `None` (decide with the general path) when an edge
+    /// each triangle's three edge functions are computed once and tested together, into a bit
+    /// mask of the triangles that pass (no branch per triangle); where one passes, it is the
+    /// exit (or none, strict and behind), as in `exit_tet`. Otherwise the passing triangles
+    /// are offered in the general loop's order with bitwise its weights and t, so the pick is
+    /// the general loop's. `None` (decide with the general path) when an edge
     /// function is exactly zero: the symbolic-perturbation tie rule lives there.
     #[inline]
     pub(crate) fn exit_poly(
@@ -298,15 +300,24 @@ impl<'a> MarchCluster<'a> {
         }
         let p = &e.p;
         let ed = |x: usize, y: usize| p[x][0] * p[y][1] - p[x][1] * p[y][0];
-        let mut pick = ExitPick::default();
+        // Every candidate triangle (face order, a quad's two halves in split order) with its
+        // weights, computed once; which pass is a bit mask (no branch per triangle).
+        let mut tris = [([0usize; 3], 0usize); 12];
+        let mut ws = [[0.0f64; 3]; 12];
+        let (mut nt, mut pass, mut zero) = (0usize, 0u32, false);
         for (f, fv) in e.t.faces().iter().enumerate() {
-            let mut tris = [[0usize; 3]; 2];
-            let nt = if fv.len() == 3 {
-                if f == entry {
-                    continue;
+            let mut add = |a: usize, b: usize, c: usize| {
+                let (wc, wa, wb) = (ed(a, b), ed(b, c), ed(c, a));
+                zero |= (wa == 0.0) | (wb == 0.0) | (wc == 0.0);
+                pass |= (((wa > 0.0) & (wb > 0.0) & (wc > 0.0)) as u32) << nt;
+                tris[nt] = ([a, b, c], f);
+                ws[nt] = [wa, wb, wc];
+                nt += 1;
+            };
+            if fv.len() == 3 {
+                if f != entry {
+                    add(fv[0] as usize, fv[1] as usize, fv[2] as usize);
                 }
-                tris[0] = [fv[0] as usize, fv[1] as usize, fv[2] as usize];
-                1
             } else {
                 let s = [
                     fv[0] as usize,
@@ -322,36 +333,48 @@ impl<'a> MarchCluster<'a> {
                     }
                 }
                 let (a, b, c, d) = (s[k], s[(k + 1) & 3], s[(k + 2) & 3], s[(k + 3) & 3]);
-                tris = [[a, b, c], [a, c, d]];
-                2
-            };
-            for &[a, b, c] in &tris[..nt] {
-                let (wc, wa, wb) = (ed(a, b), ed(b, c), ed(c, a));
-                if (wa == 0.0) | (wb == 0.0) | (wc == 0.0) {
-                    return None;
-                }
-                if !((wa > 0.0) & (wb > 0.0) & (wc > 0.0)) {
-                    continue;
-                }
-                let s = wa + wb + wc;
-                let t = if s > 0.0 {
-                    let (za, zb, zc) = (p[a][2], p[b][2], p[c][2]);
-                    ((wa * za + wb * zb + wc * zc) / s)
-                        .max(za.min(zb).min(zc))
-                        .min(za.max(zb).max(zc))
-                } else {
-                    p[a][2].max(p[b][2]).max(p[c][2])
-                };
-                let h = ExitHit {
-                    f,
-                    t,
-                    tri: [a, b, c],
-                    w: [wa, wb, wc],
-                    ws: s,
-                    nudge: false,
-                };
-                pick.offer(h, t_in, tol);
+                add(a, b, c);
+                add(a, c, d);
             }
+        }
+        if zero {
+            return None;
+        }
+        let hit = |j: usize| {
+            let ([a, b, c], f) = tris[j];
+            let [wa, wb, wc] = ws[j];
+            let s = wa + wb + wc;
+            let t = if s > 0.0 {
+                let (za, zb, zc) = (p[a][2], p[b][2], p[c][2]);
+                ((wa * za + wb * zb + wc * zc) / s)
+                    .max(za.min(zb).min(zc))
+                    .min(za.max(zb).max(zc))
+            } else {
+                p[a][2].max(p[b][2]).max(p[c][2])
+            };
+            ExitHit {
+                f,
+                t,
+                tri: [a, b, c],
+                w: [wa, wb, wc],
+                ws: s,
+                nudge: false,
+            }
+        };
+        if pass.count_ones() == 1 {
+            // The usual case: one triangle passes; the pick below would take it (or none).
+            let h = hit(pass.trailing_zeros() as usize);
+            let ahead = h.t >= t_in - tol;
+            return Some((ahead || !strict).then_some(ExitHit {
+                nudge: !ahead,
+                ..h
+            }));
+        }
+        let mut pick = ExitPick::default();
+        while pass != 0 {
+            let j = pass.trailing_zeros() as usize;
+            pass &= pass - 1;
+            pick.offer(hit(j), t_in, tol);
         }
         Some(pick.finish(strict))
     }
@@ -399,10 +422,22 @@ mod tests {
             x
         };
         let gids: Vec<u64> = (0..64).map(|_| rnd() % 1000).collect();
-        // A grid of 5 values per axis around the ray (the origin of x, y).
+        // A grid of 5 values per axis around the ray (the origin of x, y) for half the
+        // vertices (ties, exact sums); off the grid for the other half (rounded sums, so the
+        // weights' and t's bits depend on the order of operations).
         let c = |r: u64| (r % 5) as f64 - 2.0;
         let coords: Vec<[f64; 3]> = (0..64)
-            .map(|_| [c(rnd()), c(rnd()), (rnd() % 9) as f64 * 0.25])
+            .map(|k| {
+                let off = |r: u64| {
+                    if k % 2 == 0 {
+                        0.0
+                    } else {
+                        (r % 1_000_003) as f64 / 1_000_003.0 * 0.9
+                    }
+                };
+                let (x, y, z) = (rnd(), rnd(), rnd());
+                [c(x) + off(x >> 20), c(y) + off(y >> 20), (z % 9) as f64 * 0.25 + off(z >> 20)]
+            })
             .collect();
         let positions = vec![[0.0; 3]; 64];
         let mc = MarchCluster::new(
