@@ -365,10 +365,7 @@ impl<'a> MarchCluster<'a> {
             // The usual case: one triangle passes; the pick below would take it (or none).
             let h = hit(pass.trailing_zeros() as usize);
             let ahead = h.t >= t_in - tol;
-            return Some((ahead || !strict).then_some(ExitHit {
-                nudge: !ahead,
-                ..h
-            }));
+            return Some((ahead || !strict).then_some(ExitHit { nudge: !ahead, ..h }));
         }
         let mut pick = ExitPick::default();
         while pass != 0 {
@@ -436,7 +433,11 @@ mod tests {
                     }
                 };
                 let (x, y, z) = (rnd(), rnd(), rnd());
-                [c(x) + off(x >> 20), c(y) + off(y >> 20), (z % 9) as f64 * 0.25 + off(z >> 20)]
+                [
+                    c(x) + off(x >> 20),
+                    c(y) + off(y >> 20),
+                    (z % 9) as f64 * 0.25 + off(z >> 20),
+                ]
             })
             .collect();
         let positions = vec![[0.0; 3]; 64];

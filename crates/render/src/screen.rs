@@ -390,7 +390,10 @@ mod tests {
                     })
                 });
                 if !any_not_in_front {
-                    assert!(sb.uses(ci), "{case}: cluster {ci} wholly in front, yet not binned");
+                    assert!(
+                        sb.uses(ci),
+                        "{case}: cluster {ci} wholly in front, yet not binned"
+                    );
                 }
                 if !sb.uses(ci) {
                     continue;
@@ -413,14 +416,11 @@ mod tests {
                                 if let Some((t, _)) = shell.crossing(&ray.frame, tri) {
                                     if t >= -1e-9 {
                                         crossed += 1;
-                                        crossed_cut += pc.topo.shell.tris[tri as usize]
-                                            .v
-                                            .iter()
-                                            .any(|&v| {
+                                        crossed_cut +=
+                                            pc.topo.shell.tris[tri as usize].v.iter().any(|&v| {
                                                 let (_, z, d) = gen.project(pos[v as usize]);
                                                 !(z > FRONT * d)
-                                            })
-                                            as usize;
+                                            }) as usize;
                                         assert!(
                                             mine.contains(&tri),
                                             "{case}: pixel ({x}, {y}), cluster {ci}: crossed \
