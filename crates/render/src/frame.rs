@@ -266,8 +266,9 @@ fn render_fragments_walk(
         .collect();
     let eye_elem = eye_elements(clusters, &marchers, cam, &gen, prm);
     let t0 = std::time::Instant::now();
+    let band_rows = band_rows(cam.height as usize, rayon::current_num_threads());
     let screen = (opts.screen_bins && !opts.traverse.per_segment)
-        .then(|| ScreenBins::new(clusters, &gen, TILE));
+        .then(|| ScreenBins::new(clusters, &gen, band_rows));
     if let Some(sb) = &screen {
         tracing::debug!(
             "screen bins: {} of {} clusters walk their BVH (a shell triangle's plane next to the eye), \
@@ -277,8 +278,9 @@ fn render_fragments_walk(
             sb.bytes()
         );
     }
-    // Bands of TILE rows, walked in TILE × TILE tiles: neighbouring rays visit the same
-    // elements, so a tile's rays find them in cache. Within a tile, LANES rays march at once,
+    // Bands of TILE rows (fewer where that would leave less than four bands per thread: the
+    // bands are the units the threads share), walked in tiles of TILE columns: neighbouring
+    // rays visit the same elements, so a tile's rays find them in cache. Within a tile, LANES rays march at once,
     // one element each in turn, so the dependent loads of one ray's step overlap with another's
     // (each lane computes exactly what a lone march would). Where the CPU has AVX-512,
     // WALK_LANES rays march at once, those on the tet walk taking their steps together
@@ -288,7 +290,7 @@ fn render_fragments_walk(
     store
         .par_rows_mut()
         .zip(steps.par_chunks_mut(w.max(1)))
-        .chunks(TILE)
+        .chunks(band_rows)
         .for_each(|mut band| {
             let job = BandJob {
                 clusters,
@@ -331,7 +333,18 @@ fn render_fragments_walk(
     }
 }
 
-/// What one band of TILE rows needs ([`render_fragments`]).
+/// Rows per band for an image of `height` rows on `threads` threads: TILE, or fewer (down to
+/// 1) so that there are at least four bands per thread to share (a small image on many cores).
+fn band_rows(height: usize, threads: usize) -> usize {
+    let want = 4 * threads.max(1);
+    if height.div_ceil(TILE) >= want {
+        TILE
+    } else {
+        (height / want).clamp(1, TILE)
+    }
+}
+
+/// What one band of rows needs ([`render_fragments`]).
 struct BandJob<'a, 'b> {
     clusters: &'a [PreparedCluster],
     marchers: &'b [MarchCluster<'a>],
@@ -351,7 +364,7 @@ struct BandJob<'a, 'b> {
 }
 
 impl<'a> BandJob<'a, '_> {
-    /// Marches one band of TILE rows in TILE × TILE tiles, LANES rays at once.
+    /// Marches one band of rows in tiles of TILE columns, LANES rays at once.
     fn run(&self, band: &mut [(RowMut<'_>, &mut [u32])]) -> Counts {
         let mut cands = BandCandidates::default();
         if let (Some(sb), Some(first)) = (self.screen, band.first()) {
@@ -891,5 +904,70 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// Bands are TILE rows unless that leaves fewer than four per thread.
+    #[test]
+    fn band_rows_leave_four_bands_per_thread() {
+        assert_eq!(band_rows(128, 2), 8);
+        assert_eq!(band_rows(128, 16), 2);
+        assert_eq!(band_rows(1024, 16), 8);
+        assert_eq!(band_rows(100, 4), 6);
+        assert_eq!(band_rows(5, 64), 1);
+        assert_eq!(band_rows(0, 8), 1);
+    }
+
+    /// The frame's fragments, per-pixel steps and counters do not depend on the thread count,
+    /// which sets the band height (8 rows on 1 thread, 1 row on 16 threads at 48 rows).
+    #[test]
+    fn thread_count_and_band_height_change_no_bit() {
+        let m = lander(&LanderParams {
+            elements: 12_000,
+            clusters: 3,
+            partition: Partition::Graph,
+            seed: 5,
+        })
+        .unwrap();
+        let b = m.bounds().unwrap();
+        // Eye inside the mesh's box, so some rays start inside a cluster.
+        let mut cam = Camera::framing(&b, 64, 48);
+        cam.eye = [
+            0.5 * (b[0] + b[3]) - 0.3 * (b[3] - b[0]),
+            0.5 * (b[1] + b[4]),
+            0.5 * (b[2] + b[5]),
+        ];
+        let clusters: Vec<PreparedCluster> = m
+            .clusters
+            .iter()
+            .map(|c| PreparedCluster::new(c.clone(), "pressure").unwrap())
+            .collect();
+        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+        for c in &m.clusters {
+            for &v in &c.field("pressure").unwrap().values {
+                lo = lo.min(v);
+                hi = hi.max(v);
+            }
+        }
+        let prm = MarchParams {
+            mode: Mode::Volume { dt: 0.05 },
+            tf: TransferFunction {
+                range: [lo, hi],
+                points: vec![[0.0, 0.1, 0.2, 0.9, 0.05], [1.0, 0.8, 0.05, 0.02, 0.4]],
+                unit_distance: 2.0,
+            },
+            early_termination: 0.99,
+            max_steps: 1_000_000,
+        };
+        let on = |n: usize| {
+            assert!(band_rows(48, n) == if n == 1 { 8 } else { 1 });
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(n)
+                .build()
+                .unwrap()
+                .install(|| render(&clusters, &cam, &prm, false))
+        };
+        let (a, b) = (on(1), on(16));
+        assert!(a.1.len() > 1000, "{} fragments", a.1.len());
+        assert!(a == b, "1 and 16 threads differ");
     }
 }
