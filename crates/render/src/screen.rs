@@ -23,7 +23,7 @@
 //! Memory: 20 bytes per (triangle, band) per frame, and per band in work, 8 bytes per candidate
 //! of its pixels.
 
-use crate::camera::RayGen;
+use crate::camera::{cross, sub, RayGen};
 use crate::prepare::PreparedCluster;
 use rayon::prelude::*;
 
@@ -254,10 +254,6 @@ fn bin_cluster(pc: &PreparedCluster, gen: &RayGen, band_rows: u32) -> Option<Clu
     })
 }
 
-fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-
 /// The projected bounding box of the part of a triangle near or across the eye's plane
 /// (corners `v` relative to the eye) that a pixel's ray can cross at a t the traversal uses.
 ///
@@ -278,13 +274,6 @@ fn clipped_extent(
     far: f64,
     cos_min: f64,
 ) -> Option<Option<([f64; 2], [f64; 2])>> {
-    let cross = |a: [f64; 3], b: [f64; 3]| {
-        [
-            a[1] * b[2] - a[2] * b[1],
-            a[2] * b[0] - a[0] * b[2],
-            a[0] * b[1] - a[1] * b[0],
-        ]
-    };
     let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
     let n = cross(sub(v[1], v[0]), sub(v[2], v[0]));
     let nn = dot(n, n).sqrt();
