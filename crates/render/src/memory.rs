@@ -58,10 +58,11 @@ pub const BASE_CPU: u64 = 16 << 20;
 pub const BASE_GPU: u64 = 1 << 30;
 /// Bytes per pixel of the frame (image, depth, fragment lists at a few fragments per pixel).
 pub const FRAME_PER_PIXEL: u64 = 256;
-/// The CPU frame's screen bins (`crate::screen`): 20 bytes per shell triangle and band of rows
-/// it meets; bands crossed by a triangle beyond its first grow with the pixels. Measured on the
-/// 1.2 M-element boundary-layer fixture (169 k shell triangles): 1.36 MB at 128², 3.95 MB at
-/// 512²; this estimate gives 4.2 and 6.2 MB.
+/// The CPU frame's screen bins (`crate::screen`): 24 bytes per shell triangle and band of rows
+/// it meets (triangles whose pixel rectangle holds no candidate are not listed); bands crossed
+/// by a triangle beyond its first grow with the pixels. Measured on the 1.2 M-element
+/// boundary-layer fixture (169 k shell triangles): 1.17 MB at 128², 4.32 MB at 512²; this
+/// estimate gives 4.2 and 6.2 MB.
 pub const SCREEN_BINS_PER_TRI: f64 = 24.0;
 /// Per pixel, in the screen bins' estimate ([`SCREEN_BINS_PER_TRI`]).
 pub const SCREEN_BINS_PER_PIXEL: u64 = 8;

@@ -3,7 +3,9 @@
 //! Per frame and cluster, every shell triangle in front of the eye is projected with the
 //! frame's pinhole ([`RayGen::project`]) and listed in each band of rows its *pixel rectangle*
 //! meets: the pixel centres within the bounding box of its three projected corners, widened by
-//! [`MARGIN`] pixels. A band expands its triangles into per-pixel candidate lists (cluster by
+//! [`MARGIN`] pixels. Where the rectangle is small (up to 32 pixels), a mask keeps only the
+//! pixel centres within [`MARGIN`] of the projected triangle itself (its three edges as lines
+//! in pixel coordinates); a triangle whose mask is empty is not listed. A band expands its triangles into per-pixel candidate lists (cluster by
 //! cluster, each in shell order, [`BandCandidates`]), and each ray tests its pixel's candidates
 //! with the exact crossing test ([`Crossings::enter_from`]) instead of walking the cluster's
 //! BVH. Every triangle a pixel's ray crosses is among its candidates: the ray crosses a triangle
@@ -20,7 +22,7 @@
 //! distance are dropped: no ray crosses them at a t the traversal uses (it looks 1e-10·max(t, 1)
 //! behind the eye at most).
 //!
-//! Memory: 20 bytes per (triangle, band) per frame, and per band in work, 8 bytes per candidate
+//! Memory: 24 bytes per (triangle, band) per frame, and per band in work, 8 bytes per candidate
 //! of its pixels.
 
 use crate::camera::{cross, sub, RayGen};
@@ -34,8 +36,9 @@ pub const MARGIN: f64 = 0.01;
 /// distance from it times this): below it the projection is not used.
 const FRONT: f64 = 1e-6;
 
-/// One shell triangle listed in a band: its index in the shell and its pixel rectangle
-/// (inclusive bounds).
+/// One shell triangle listed in a band: its index in the shell, its pixel rectangle
+/// (inclusive bounds) and, for a rectangle of at most [`MASK_PIXELS`] pixels, which of them are
+/// candidates (bit `(y − y0)·width + (x − x0)`; all of a larger one are).
 #[derive(Clone, Copy, Debug, Default)]
 struct Binned {
     tri: u32,
@@ -43,6 +46,65 @@ struct Binned {
     x1: u32,
     y0: u32,
     y1: u32,
+    mask: u32,
+}
+
+/// Pixels of a rectangle small enough for a candidate mask ([`Binned::mask`]).
+const MASK_PIXELS: u32 = 32;
+
+impl Binned {
+    /// Whether pixel (x, y) of the rectangle is a candidate.
+    #[inline]
+    fn takes(&self, x: u32, y: u32) -> bool {
+        let w = self.x1 - self.x0 + 1;
+        if w * (self.y1 - self.y0 + 1) > MASK_PIXELS {
+            return true;
+        }
+        self.mask >> ((y - self.y0) * w + (x - self.x0)) & 1 != 0
+    }
+}
+
+/// A triangle's projected edges as lines `a·x + b·y + c` in pixel coordinates, each the
+/// signed distance from the edge, positive inside: a pixel centre farther than [`MARGIN`]
+/// outside one of them is no candidate. (0, 0, 1) thrice accepts every pixel of the rectangle
+/// (a clipped or degenerate triangle).
+#[derive(Clone, Copy, Debug)]
+struct Edges([[f64; 3]; 3]);
+
+impl Edges {
+    const ALL: Edges = Edges([[0.0, 0.0, 1.0]; 3]);
+
+    /// The edges of the triangle with projected corners `p` (pixel coordinates).
+    fn new(p: [[f64; 2]; 3]) -> Edges {
+        let cr = |u: [f64; 2], v: [f64; 2], w: [f64; 2]| {
+            (v[0] - u[0]) * (w[1] - u[1]) - (v[1] - u[1]) * (w[0] - u[0])
+        };
+        let s = cr(p[0], p[1], p[2]);
+        if !(s.abs() > 0.0 && s.is_finite()) {
+            return Edges::ALL;
+        }
+        let sg = s.signum();
+        let mut out = Edges::ALL;
+        for k in 0..3 {
+            let (u, v) = (p[k], p[(k + 1) % 3]);
+            let (dx, dy) = (v[0] - u[0], v[1] - u[1]);
+            let l = (dx * dx + dy * dy).sqrt();
+            if !(l > 0.0 && l.is_finite()) {
+                return Edges::ALL;
+            }
+            let (a, b) = (-sg * dy / l, sg * dx / l);
+            out.0[k] = [a, b, -(a * u[0] + b * u[1])];
+        }
+        out
+    }
+
+    /// Pixel centre (x, y) within [`MARGIN`] of the triangle.
+    #[inline]
+    fn near(&self, x: u32, y: u32) -> bool {
+        let (x, y) = (x as f64, y as f64);
+        let d = |l: [f64; 3]| l[0] * x + l[1] * y + l[2];
+        (d(self.0[0]) >= -MARGIN) & (d(self.0[1]) >= -MARGIN) & (d(self.0[2]) >= -MARGIN)
+    }
 }
 
 /// One cluster's shell triangles binned to bands of rows.
@@ -119,7 +181,7 @@ impl ScreenBins {
                 for y in rows(r) {
                     let row = (y - y0) as usize * w + 1;
                     for x in r.x0..=r.x1 {
-                        out.off[row + x as usize] += 1;
+                        out.off[row + x as usize] += r.takes(x, y) as u32;
                     }
                 }
             }
@@ -137,6 +199,9 @@ impl ScreenBins {
                 for y in rows(r) {
                     let row = (y - y0) as usize * w;
                     for x in r.x0..=r.x1 {
+                        if !r.takes(x, y) {
+                            continue;
+                        }
                         let p = &mut out.pos[row + x as usize];
                         out.items[*p as usize] = (ci as u32, r.tri);
                         *p += 1;
@@ -199,16 +264,23 @@ fn bin_cluster(pc: &PreparedCluster, gen: &RayGen, band_rows: u32) -> Option<Clu
     for (k, t) in tris.iter().enumerate() {
         let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
         let (mut front, mut back) = (true, true);
-        for &v in &t.v {
+        let mut corners = [[0.0; 2]; 3];
+        for (c, &v) in corners.iter_mut().zip(&t.v) {
             let (ij, z, d) = gen.project(pos[v as usize]);
             front &= z > FRONT * d;
             back &= z < behind;
+            *c = ij;
             for a in 0..2 {
                 lo[a] = lo[a].min(ij[a]);
                 hi[a] = hi[a].max(ij[a]);
             }
         }
-        if !front {
+        // Wholly in front, the ray crosses the triangle only where its direction lies in the
+        // projection of the three corners (a triangle); clipped, the rectangle alone.
+        let mut e = Edges::ALL;
+        if front {
+            e = Edges::new(corners);
+        } else {
             if back {
                 continue;
             }
@@ -225,13 +297,25 @@ fn bin_cluster(pc: &PreparedCluster, gen: &RayGen, band_rows: u32) -> Option<Clu
         if !(x0 <= x1 && y0 <= y1) {
             continue;
         }
-        let r = Binned {
+        let mut r = Binned {
             tri: k as u32,
             x0: x0 as u32,
             x1: x1 as u32,
             y0: y0 as u32,
             y1: y1 as u32,
+            mask: 0,
         };
+        let rw = r.x1 - r.x0 + 1;
+        if rw * (r.y1 - r.y0 + 1) <= MASK_PIXELS {
+            for y in r.y0..=r.y1 {
+                for x in r.x0..=r.x1 {
+                    r.mask |= (e.near(x, y) as u32) << ((y - r.y0) * rw + (x - r.x0));
+                }
+            }
+            if r.mask == 0 {
+                continue;
+            }
+        }
         for band in r.y0 / band_rows..=r.y1 / band_rows {
             counts[band as usize + 1] += 1;
         }
@@ -368,6 +452,8 @@ mod tests {
             let sb = ScreenBins::new(&clusters, &gen, 8);
             let mut bc = BandCandidates::default();
             let (mut tested, mut crossed, mut cut) = (0usize, 0usize, 0usize);
+            // Candidates of the binned clusters' pixels, against their crossings.
+            let mut candidates = 0usize;
             // Crossings of triangles not wholly in front of the eye (binned by clipping).
             let mut crossed_cut = 0usize;
             for (ci, pc) in clusters.iter().enumerate() {
@@ -401,6 +487,7 @@ mod tests {
                                 .filter(|&&(c, _)| c == ci as u32)
                                 .map(|&(_, t)| t)
                                 .collect();
+                            candidates += mine.len();
                             for tri in 0..pc.topo.shell.tris.len() as u32 {
                                 if let Some((t, _)) = shell.crossing(&ray.frame, tri) {
                                     if t >= -1e-9 {
@@ -425,6 +512,14 @@ mod tests {
             assert!(
                 case == "on shell" || (tested > 0 && crossed > 100),
                 "{case}: {tested} clusters, {crossed} crossings"
+            );
+            // The projected triangles' edges keep the candidates near the crossings: with the
+            // pixel rectangles alone these views give 2.7–3.0 candidates per crossing, with the
+            // edges 1.1 (eye outside; inside) and 1.6 (inside, wide: more triangles across the
+            // eye's plane, clipped, whose rectangles are taken whole).
+            assert!(
+                case == "on shell" || candidates <= crossed * 2,
+                "{case}: {candidates} candidates for {crossed} crossings"
             );
             match case {
                 // The eye's plane cuts clusters, and they are binned (clipped), none walks.
