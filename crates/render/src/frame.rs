@@ -271,8 +271,8 @@ fn render_fragments_walk(
         .then(|| ScreenBins::new(clusters, &gen, band_rows));
     if let Some(sb) = &screen {
         tracing::debug!(
-            "screen bins: {} of {} clusters walk their BVH (a shell triangle's plane next to the eye), \
-             {} bytes",
+            "screen bins: {} of {} clusters walk their BVH (a shell triangle's plane next to the \
+             eye), {} bytes",
             sb.bvh_clusters(),
             clusters.len(),
             sb.bytes()
@@ -280,12 +280,12 @@ fn render_fragments_walk(
     }
     // Bands of TILE rows (fewer where that would leave less than four bands per thread: the
     // bands are the units the threads share), walked in tiles of TILE columns: neighbouring
-    // rays visit the same elements, so a tile's rays find them in cache. Within a tile, LANES rays march at once,
-    // one element each in turn, so the dependent loads of one ray's step overlap with another's
-    // (each lane computes exactly what a lone march would). Where the CPU has AVX-512,
-    // WALK_LANES rays march at once, those on the tet walk taking their steps together
-    // (`WalkBlock`, the same bits), and a finished lane takes the band's next pixel in tile
-    // order (`BandJob::run_simd`). Fragments go to their own pixel in that pixel's segment
+    // rays visit the same elements, so a tile's rays find them in cache. Within a tile, LANES
+    // rays march at once, one element each in turn, so the dependent loads of one ray's step
+    // overlap with another's (each lane computes exactly what a lone march would). Where the
+    // CPU has AVX-512, WALK_LANES rays march at once, those on the tet walk taking their steps
+    // together (`WalkBlock`, the same bits), and a finished lane takes the band's next pixel in
+    // tile order (`BandJob::run_simd`). Fragments go to their own pixel in that pixel's segment
     // order, so neither order changes the result.
     store
         .par_rows_mut()

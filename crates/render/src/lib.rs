@@ -6,9 +6,9 @@
 //! under `mpirun` (`MpiComm`, feature `mpi`); clusters are assigned to ranks round-robin.
 //!
 //! Both backends, the CPU path (the shell traversal from per-frame screen bins of the shells,
-//! obvhs BVH walks where the eye is next to a shell triangle's plane, and the CPU marcher) and the Vulkan path, sit behind one
-//! trait ([`backend::Backend`]) driven by [`backend::PreparedScene`], which `shellmarch render`
-//! and embedding solvers share. `backend = "auto"` logs what it chose and why.
+//! obvhs BVH walks where the eye is next to a shell triangle's plane, and the CPU marcher) and
+//! the Vulkan path, sit behind one trait ([`backend::Backend`]) driven by
+//! [`backend::PreparedScene`], which `shellmarch render` and embedding solvers share. `backend = "auto"` logs what it chose and why.
 
 pub mod backend;
 pub mod camera;

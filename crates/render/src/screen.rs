@@ -5,13 +5,14 @@
 //! meets: the pixel centres within the bounding box of its three projected corners, widened by
 //! [`MARGIN`] pixels. Where the rectangle is small (up to 32 pixels), a mask keeps only the
 //! pixel centres within [`MARGIN`] of the projected triangle itself (its three edges as lines
-//! in pixel coordinates); a triangle whose mask is empty is not listed. A band expands its triangles into per-pixel candidate lists (cluster by
-//! cluster, each in shell order, [`BandCandidates`]), and each ray tests its pixel's candidates
-//! with the exact crossing test ([`Crossings::enter_from`]) instead of walking the cluster's
-//! BVH. Every triangle a pixel's ray crosses is among its candidates: the ray crosses a triangle
-//! in front of the eye only where its direction lies in the triangle's projection, and the
-//! projection and the exact test round by ~1e-12 of a pixel at most, far below the margin. So
-//! the crossing lists, and the segments, are the BVH walk's (test `traversal_list`).
+//! in pixel coordinates); a triangle whose mask is empty is not listed. A band expands its
+//! triangles into per-pixel candidate lists (cluster by cluster, each in shell order,
+//! [`BandCandidates`]), and each ray tests its pixel's candidates with the exact crossing test
+//! ([`Crossings::enter_from`]) instead of walking the cluster's BVH. Every triangle a pixel's
+//! ray crosses is among its candidates: the ray crosses a triangle in front of the eye only
+//! where its direction lies in the triangle's projection, and the projection and the exact test
+//! round by ~1e-12 of a pixel at most, far below the margin. So the crossing lists, and the
+//! segments, are the BVH walk's (test `traversal_list`).
 //!
 //! A triangle across the eye's plane (not wholly in front of the eye, nor wholly and clearly
 //! behind it) has no bounded projection; it is clipped at a depth below which no pixel's ray can
@@ -53,14 +54,17 @@ struct Binned {
 const MASK_PIXELS: u32 = 32;
 
 impl Binned {
-    /// Whether pixel (x, y) of the rectangle is a candidate.
+    /// The rectangle's width, and whether it has a mask ([`Binned::takes`]).
     #[inline]
-    fn takes(&self, x: u32, y: u32) -> bool {
+    fn shape(&self) -> (u32, bool) {
         let w = self.x1 - self.x0 + 1;
-        if w * (self.y1 - self.y0 + 1) > MASK_PIXELS {
-            return true;
-        }
-        self.mask >> ((y - self.y0) * w + (x - self.x0)) & 1 != 0
+        (w, w * (self.y1 - self.y0 + 1) <= MASK_PIXELS)
+    }
+
+    /// Whether pixel (x, y) of the rectangle is a candidate, given its [`Binned::shape`].
+    #[inline]
+    fn takes(&self, (w, masked): (u32, bool), x: u32, y: u32) -> bool {
+        !masked || self.mask >> ((y - self.y0) * w + (x - self.x0)) & 1 != 0
     }
 }
 
@@ -178,10 +182,11 @@ impl ScreenBins {
         // Counts per pixel (at index pixel + 1), then their prefix sums: the lists' starts.
         for c in self.clusters.iter().flatten() {
             for r in listed(c, b) {
+                let shape = r.shape();
                 for y in rows(r) {
                     let row = (y - y0) as usize * w + 1;
                     for x in r.x0..=r.x1 {
-                        out.off[row + x as usize] += r.takes(x, y) as u32;
+                        out.off[row + x as usize] += r.takes(shape, x, y) as u32;
                     }
                 }
             }
@@ -196,10 +201,11 @@ impl ScreenBins {
         for (ci, c) in self.clusters.iter().enumerate() {
             let Some(c) = c else { continue };
             for r in listed(c, b) {
+                let shape = r.shape();
                 for y in rows(r) {
                     let row = (y - y0) as usize * w;
                     for x in r.x0..=r.x1 {
-                        if !r.takes(x, y) {
+                        if !r.takes(shape, x, y) {
                             continue;
                         }
                         let p = &mut out.pos[row + x as usize];
@@ -275,12 +281,7 @@ fn bin_cluster(pc: &PreparedCluster, gen: &RayGen, band_rows: u32) -> Option<Clu
                 hi[a] = hi[a].max(ij[a]);
             }
         }
-        // Wholly in front, the ray crosses the triangle only where its direction lies in the
-        // projection of the three corners (a triangle); clipped, the rectangle alone.
-        let mut e = Edges::ALL;
-        if front {
-            e = Edges::new(corners);
-        } else {
+        if !front {
             if back {
                 continue;
             }
@@ -305,8 +306,15 @@ fn bin_cluster(pc: &PreparedCluster, gen: &RayGen, band_rows: u32) -> Option<Clu
             y1: y1 as u32,
             mask: 0,
         };
-        let rw = r.x1 - r.x0 + 1;
-        if rw * (r.y1 - r.y0 + 1) <= MASK_PIXELS {
+        let (rw, masked) = r.shape();
+        if masked {
+            // Wholly in front, the ray crosses the triangle only where its direction lies in
+            // the projection of the three corners (a triangle); clipped, the rectangle alone.
+            let e = if front {
+                Edges::new(corners)
+            } else {
+                Edges::ALL
+            };
             for y in r.y0..=r.y1 {
                 for x in r.x0..=r.x1 {
                     r.mask |= (e.near(x, y) as u32) << ((y - r.y0) * rw + (x - r.x0));
@@ -342,12 +350,13 @@ fn bin_cluster(pc: &PreparedCluster, gen: &RayGen, band_rows: u32) -> Option<Clu
 /// (corners `v` relative to the eye) that a pixel's ray can cross at a t the traversal uses.
 ///
 /// A pixel's ray with unit direction d crosses the triangle's plane at a point P with
-/// |P| = |t| ≥ δ, the plane's distance from the eye, and depth z = t·(d·f) ≥ δ·`cos_min` for
-/// t ≥ 0. So with ζ = δ·`cos_min`/2 every crossing at t ≥ 0 lies in the part of the triangle
-/// at depth ≥ ζ, whose projection is bounded: the triangle is clipped there and its polygon's
-/// corners projected. A crossing at t < 0 lies |t| ≥ δ behind, and δ > 2·[`FRONT`]·`far`
-/// (required here) is far beyond the 1e-10·max(t, 1) the traversal looks behind the eye (every
-/// t it uses is within the cluster's box, `far` its farthest corner's distance).
+/// |P| = |t| ≥ δ, the plane's distance from the eye, and depth z = t·(d·f) ≥ δ·`cos_min`
+/// for t ≥ 0. So with ζ = δ·`cos_min`/2 every crossing at t ≥ 0 lies in the part of the
+/// triangle at depth ≥ ζ, whose projection is bounded: the triangle is clipped there and its
+/// polygon's corners projected. A crossing at t < 0 lies |t| ≥ δ behind, and
+/// δ > 2·[`FRONT`]·`far` (required here) is far beyond the 1e-10·max(t, 1) the traversal looks
+/// behind the eye (every t it uses is within the cluster's box, `far` its farthest corner's
+/// distance).
 /// ζ ≥ FRONT·`far` bounds the projection's magnification as for triangles wholly in front.
 ///
 /// `Some(None)`: no part at depth ≥ ζ (no ray crosses it at a used t); `None`: the plane
