@@ -39,6 +39,14 @@ impl ExitPick {
         }
     }
 
+    /// The pick when `h` is the only candidate (what `offer` then `finish` give, without the
+    /// two slots): ahead of `t_in − tol` it is the exit, else a nudge unless `strict`.
+    #[inline]
+    pub(crate) fn only(h: ExitHit, t_in: f64, tol: f64, strict: bool) -> Option<ExitHit> {
+        let ahead = h.t >= t_in - tol;
+        (ahead || !strict).then_some(ExitHit { nudge: !ahead, ..h })
+    }
+
     #[inline]
     pub(crate) fn finish(self, strict: bool) -> Option<ExitHit> {
         if self.best.is_none() && !strict {
@@ -242,15 +250,15 @@ impl<'a> MarchCluster<'a> {
             let w = weights(f);
             let ws = w[0] + w[1] + w[2];
             let t = tet_face_t(p, tri, w, ws);
-            let ahead = t >= t_in - tol;
-            return Some((ahead || !strict).then_some(ExitHit {
+            let h = ExitHit {
                 f,
                 t,
                 tri,
                 w,
                 ws,
-                nudge: !ahead,
-            }));
+                nudge: false,
+            };
+            return Some(ExitPick::only(h, t_in, tol, strict));
         }
         let faces: [([usize; 3], [f64; 3]); 4] = [0, 1, 2, 3].map(|f| (TET_TRI[f], weights(f)));
         let mut pick = ExitPick::default();
@@ -340,32 +348,28 @@ impl<'a> MarchCluster<'a> {
         if zero {
             return None;
         }
+        // A passing triangle's weights are all > 0, so their sum is too: `exit_tri`'s t.
         let hit = |j: usize| {
-            let ([a, b, c], f) = tris[j];
-            let [wa, wb, wc] = ws[j];
-            let s = wa + wb + wc;
-            let t = if s > 0.0 {
-                let (za, zb, zc) = (p[a][2], p[b][2], p[c][2]);
-                ((wa * za + wb * zb + wc * zc) / s)
-                    .max(za.min(zb).min(zc))
-                    .min(za.max(zb).max(zc))
-            } else {
-                p[a][2].max(p[b][2]).max(p[c][2])
-            };
+            let (tri, f) = tris[j];
+            let w = ws[j];
+            let s = w[0] + w[1] + w[2];
             ExitHit {
                 f,
-                t,
-                tri: [a, b, c],
-                w: [wa, wb, wc],
+                t: tet_face_t(p, tri, w, s),
+                tri,
+                w,
                 ws: s,
                 nudge: false,
             }
         };
         if pass.count_ones() == 1 {
             // The usual case: one triangle passes; the pick below would take it (or none).
-            let h = hit(pass.trailing_zeros() as usize);
-            let ahead = h.t >= t_in - tol;
-            return Some((ahead || !strict).then_some(ExitHit { nudge: !ahead, ..h }));
+            return Some(ExitPick::only(
+                hit(pass.trailing_zeros() as usize),
+                t_in,
+                tol,
+                strict,
+            ));
         }
         let mut pick = ExitPick::default();
         while pass != 0 {
